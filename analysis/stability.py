@@ -1,0 +1,271 @@
+"""Stability of ``ṗ = -A p + c``: the non-zero spectrum of A and the limits it implies.
+
+For a non-zero eigenvalue ``λ = ρ e^{iφ}`` of A:
+
+- the formation is stable iff every ``Re λ > 0``; the slowest mode is ``min Re λ`` and
+  its time constant ``1 / min Re λ`` (seconds);
+- a uniform delay τ keeps it stable iff ``τ < (π/2 - |φ|)/ρ`` for all λ (delay margin);
+- forward-Euler steps of length h are stable iff ``|1 - hλ| < 1``, i.e.
+  ``h < 2 Re λ / |λ|²`` for all λ (largest Euler step).
+
+For κ = 0 a certificate holds for any size: if every sensor's rotation angle
+``θ_i < π/2`` then every non-zero eigenvalue of ``D_x L̄`` has
+``Re λ ≥ min_i(a_i cos θ_i) λ₂(L)``, ``|arg λ| ≤ max θ_i`` and ``|λ| ≤ max a_i λ_max(L)``
+(the non-zero spectrum of ``D_x L̄`` is that of ``L̄^{1/2} D_x L̄^{1/2}``, whose numerical
+range lies in that cone). It gives certified lower bounds on the delay margin and on
+the Euler step when the full spectrum is too large to compute.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from numpy.typing import NDArray
+
+from analysis.graph import Graph, kron_eye
+from analysis.maneuver import Maneuver, lambda_hat
+from analysis.sensors import block_diag, rotation_angle
+from analysis.system import LinearSwarm
+
+DENSE_LIMIT = 3000
+"""Largest n·m for which the full spectrum is computed densely."""
+
+ComplexArray = NDArray[np.complex128]
+
+
+@dataclass(frozen=True)
+class Spectrum:
+    """Non-zero eigenvalues of A.
+
+    Attributes
+    ----------
+    eigenvalues : ndarray of complex, shape (k,)
+        Sorted by real part, ascending.
+    complete : bool
+        True when these are all ``n·m - m`` (or grounded-block) eigenvalues; False when
+        only the extreme ones (near zero and largest magnitude) were computed.
+    """
+
+    eigenvalues: ComplexArray
+    complete: bool
+
+
+@dataclass(frozen=True)
+class Stability:
+    """Stability summary.
+
+    Attributes
+    ----------
+    stable : bool
+    basis : str
+        ``"full spectrum"``, ``"certificate"`` or ``"partial spectrum"``.
+    slowest_rate : float
+        ``min Re λ`` (1/s); negative when unstable.
+    time_constant : float
+        ``1 / slowest_rate`` (s); ``inf`` when not stable.
+    delay_margin : float
+        Largest uniform delay (s) keeping stability; 0 when unstable.
+    max_euler_step : float
+        Largest stable forward-Euler step (s); 0 when unstable.
+    spectrum : Spectrum
+    """
+
+    stable: bool
+    basis: str
+    slowest_rate: float
+    time_constant: float
+    delay_margin: float
+    max_euler_step: float
+    spectrum: Spectrum
+
+
+def _sort(ev: NDArray[np.complex128]) -> ComplexArray:
+    ev = np.asarray(ev, dtype=np.complex128)
+    return ev[np.lexsort((ev.imag, ev.real))]
+
+
+def nonzero_spectrum(system: LinearSwarm, dense_limit: int = DENSE_LIMIT, k: int = 12) -> Spectrum:
+    """The non-zero eigenvalues of A.
+
+    Without pinned agents, A has exactly m zero eigenvalues (eigenvectors ``1_n ⊗ ê_l``)
+    which are removed. With pinned agents the relevant spectrum is that of the block of
+    the free agents.
+
+    Parameters
+    ----------
+    system : LinearSwarm
+    dense_limit : int
+        Dense eigen-decomposition up to this many rows.
+    k : int
+        For larger systems, how many eigenvalues to take at each end (near zero by
+        shift-invert, and of largest magnitude).
+    """
+    n, m = system.n, system.m
+    a = sp.csr_matrix(system.a)
+    n_zero = m
+    if system.pinned:
+        pins = np.concatenate([np.arange(i * m, (i + 1) * m) for i in system.pinned])
+        free = np.setdiff1d(np.arange(n * m), pins)
+        a = sp.csr_matrix(a[free][:, free])
+        n_zero = 0
+    size = a.shape[0]
+    if size == 0:
+        return Spectrum(np.zeros(0, dtype=np.complex128), True)
+    if size <= dense_limit:
+        ev = np.linalg.eigvals(a.toarray())
+        order = np.argsort(np.abs(ev))
+        return Spectrum(_sort(ev[order[n_zero:]]), True)
+    kk = min(k, size - 2)
+    scale = float(abs(a).sum(axis=1).max())
+    shift = -1e-6 * scale
+    near = spla.eigs(sp.csc_matrix(a), k=min(kk + n_zero, size - 2), sigma=shift,
+                     which="LM", return_eigenvectors=False)
+    near = near[np.argsort(np.abs(near))][n_zero:]
+    far = spla.eigs(a, k=kk, which="LM", return_eigenvectors=False, tol=1e-8)
+    return Spectrum(_sort(np.concatenate([near, far])), False)
+
+
+def limits(eigenvalues: NDArray[np.complex128]) -> tuple[float, float, float]:
+    """Slowest rate, delay margin and largest Euler step implied by eigenvalues.
+
+    Returns
+    -------
+    slowest_rate : float
+        ``min Re λ`` (1/s), ``inf`` for an empty set.
+    delay_margin : float
+        ``min (π/2 - |φ|)/ρ`` (s), 0 if any ``Re λ <= 0``.
+    max_euler_step : float
+        ``min 2 Re λ / |λ|²`` (s), 0 if any ``Re λ <= 0``.
+    """
+    ev = np.asarray(eigenvalues, dtype=np.complex128)
+    if ev.size == 0:
+        return math.inf, math.inf, math.inf
+    slowest = float(ev.real.min())
+    if slowest <= 0.0:
+        return slowest, 0.0, 0.0
+    rho = np.abs(ev)
+    phi = np.abs(np.angle(ev))
+    return slowest, float(np.min((np.pi / 2 - phi) / rho)), float(np.min(2 * ev.real / rho**2))
+
+
+def certificate(
+    graph: Graph, sensors: NDArray[np.float64]
+) -> tuple[bool, float, float, float] | None:
+    """The κ = 0 cone certificate (module docstring).
+
+    Parameters
+    ----------
+    sensors : ndarray, shape (n, m, m)
+
+    Returns
+    -------
+    (stable, rate_lower_bound, delay_margin_lower_bound, euler_step_lower_bound) or None
+        ``None`` when some rotation angle is ``>= π/2`` (no conclusion).
+    """
+    scales = np.array([abs(np.linalg.det(d)) ** (1.0 / d.shape[0]) for d in sensors])
+    thetas = np.array([rotation_angle(d / s) for d, s in zip(sensors, scales, strict=True)])
+    if np.any(thetas >= np.pi / 2):
+        return None
+    lap = graph.laplacian()
+    if graph.n <= 400:
+        ev = np.linalg.eigvalsh(lap.toarray())
+        lam2, lam_max = float(ev[1]), float(ev[-1])
+    else:
+        lam_max = float(spla.eigsh(lap, k=1, which="LA", return_eigenvectors=False)[0])
+        # λ₂ via shift-invert just below 0 on the grounded-free Laplacian spectrum
+        vals = spla.eigsh(sp.csc_matrix(lap), k=2, sigma=-1e-9 * lam_max, which="LM",
+                          return_eigenvectors=False)
+        lam2 = float(np.sort(vals)[1])
+    rate = float(np.min(scales * np.cos(thetas))) * lam2
+    rho_max = float(np.max(scales)) * lam_max
+    th = float(np.max(thetas))
+    return True, rate, (np.pi / 2 - th) / rho_max, 2 * np.cos(th) / rho_max
+
+
+def analyse_stability(
+    system: LinearSwarm,
+    graph: Graph | None = None,
+    sensors: NDArray[np.float64] | None = None,
+    kappa_is_zero: bool = True,
+    dense_limit: int = DENSE_LIMIT,
+) -> Stability:
+    """Stability summary of a closed loop.
+
+    Parameters
+    ----------
+    system : LinearSwarm
+    graph, sensors : optional
+        When given with ``kappa_is_zero`` and no pins, the cone certificate is used for
+        systems too large for a full spectrum.
+    """
+    spec = nonzero_spectrum(system, dense_limit=dense_limit)
+    slowest, delay, euler = limits(spec.eigenvalues)
+    basis = "full spectrum" if spec.complete else "partial spectrum"
+    stable = slowest > 0.0
+    if not spec.complete and graph is not None and sensors is not None and kappa_is_zero \
+            and not system.pinned:
+        cert = certificate(graph, sensors)
+        if cert is not None:
+            basis = "certificate"
+            stable = True
+            # The partial spectrum gives the values; the certificate guarantees bounds.
+            delay = min(delay, cert[2]) if delay > 0 else cert[2]
+            euler = min(euler, cert[3]) if euler > 0 else cert[3]
+    tc = 1.0 / slowest if stable and slowest > 0 else math.inf
+    return Stability(stable=bool(stable), basis=basis, slowest_rate=slowest, time_constant=tc,
+                     delay_margin=delay if stable else 0.0,
+                     max_euler_step=euler if stable else 0.0, spectrum=spec)
+
+
+def kappa_critical(
+    graph: Graph,
+    p_star: NDArray[np.float64],
+    maneuver: Maneuver,
+    sensors: NDArray[np.float64] | None = None,
+    dense_limit: int = 600,
+    rel_tol: float = 1e-10,
+) -> float | None:
+    """Exact critical gain: the smallest ``s > 0`` at which ``D_x(L̄ - s·sign(κ)Λ̂)`` has a
+    non-zero eigenvalue reaching the imaginary axis, for the designed μ held fixed.
+
+    Returns
+    -------
+    float or None
+        ``|κ|`` units; ``0.0`` if unstable already at ``s → 0`` (sensors alone);
+        ``inf`` if no crossing up to ``10⁴ |κ|``; ``None`` if the system is too large for
+        the dense scan.
+    """
+    p = np.asarray(p_star, dtype=np.float64)
+    n, m = p.shape
+    if n * m > dense_limit:
+        return None
+    lbar = kron_eye(graph.laplacian(), m).toarray()
+    lam = np.sign(maneuver.kappa) * lambda_hat(graph, maneuver).toarray()
+    dx = np.eye(n * m) if sensors is None else block_diag(sensors).toarray()
+
+    def rate(s: float) -> float:
+        ev = np.linalg.eigvals(dx @ (lbar - s * lam))
+        ev = ev[np.argsort(np.abs(ev))][m:]
+        return float(ev.real.min())
+
+    k0 = abs(maneuver.kappa)
+    if rate(1e-9 * k0) <= 0.0:
+        return 0.0
+    grid = k0 * np.geomspace(1e-3, 1e4, 141)
+    lo = 0.0
+    for s in grid:
+        if rate(float(s)) <= 0.0:
+            hi = float(s)
+            while hi - lo > rel_tol * hi:
+                mid = 0.5 * (lo + hi)
+                if rate(mid) > 0.0:
+                    lo = mid
+                else:
+                    hi = mid
+            return 0.5 * (lo + hi)
+        lo = float(s)
+    return math.inf

@@ -1,0 +1,202 @@
+"""Steady state ``p(t) → p̃ + (1_n ⊗ ṽ) t`` of ``ṗ = -A p + c``.
+
+General form (any connected graph, sensors and maneuver combined, THEORY.md):
+
+- ``W`` (n·m × m) spans the left null space of ``A`` (``Wᵀ A = 0``);
+- ``ṽ = (Wᵀ (1_n ⊗ I_m))⁻¹ Wᵀ c``;
+- ``p̃`` solves ``A p̃ = c - 1_n ⊗ ṽ`` and is centred on the origin.
+
+Both solves ground one agent's m coordinates and use one sparse LU of the remaining
+(n-1)·m × (n-1)·m block of A, so the cost is that of a sparse factorisation, not of a
+dense solve. For trees the paper's eqs. ztilde/vtilde (extended with the maneuver term)
+are provided as an independent check, and for ``κ = 0`` the closed form
+``ṽ = (Σ D_i⁻¹)⁻¹ Σ D_i⁻¹ (L̄ p*)_i``.
+
+With pinned agents the left null space changes: a pinned agent is a fixed point, so the
+drift is zero and ``p̃`` is the unique equilibrium with the pinned bodies where they are;
+see :func:`pinned_equilibrium`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from numpy.typing import NDArray
+
+from analysis.graph import Graph, kron_eye
+from analysis.maneuver import Maneuver, m_hat
+from analysis.sensors import block_diag
+from analysis.system import LinearSwarm
+
+FloatArray = NDArray[np.float64]
+
+
+class SteadyStateError(ArithmeticError):
+    """The steady state is not defined (singular grounded system)."""
+
+
+@dataclass(frozen=True)
+class SteadyState:
+    """Predicted steady motion.
+
+    Attributes
+    ----------
+    velocity : ndarray, shape (m,)
+        Common drift velocity ṽ (units / s).
+    shape : ndarray, shape (n, m)
+        Distorted shape p̃, centred on the origin.
+    residual : float
+        ``max |A p̃ - (c - 1⊗ṽ)|``: how well the consistency condition holds.
+    """
+
+    velocity: FloatArray
+    shape: FloatArray
+    residual: float
+
+    def relative_positions(self, graph: Graph) -> FloatArray:
+        """z̃ per edge, shape (|E|, m), as tail − head."""
+        return self.shape[graph.tails] - self.shape[graph.heads]
+
+
+def steady_state(system: LinearSwarm, ground: int = 0) -> SteadyState:
+    """General steady state by the left-null-space formula (any connected graph).
+
+    Parameters
+    ----------
+    system : LinearSwarm
+        Without pinned agents (use :func:`pinned_equilibrium` for those).
+    ground : int
+        Agent whose coordinates are grounded in the sparse solves.
+
+    Raises
+    ------
+    SteadyStateError
+        If the grounded block is singular (the zero eigenvalue is not simple in each axis).
+    """
+    if system.pinned:
+        raise ValueError("use pinned_equilibrium for a system with pinned agents")
+    n, m = system.n, system.m
+    a = sp.csc_matrix(system.a)
+    idx = np.arange(n * m)
+    pin = idx[ground * m : (ground + 1) * m]
+    free = np.setdiff1d(idx, pin)
+    a_ff = sp.csc_matrix(a[free][:, free])
+    try:
+        lu = spla.splu(a_ff, permc_spec="COLAMD")
+    except RuntimeError as exc:
+        raise SteadyStateError(f"grounded system is singular: {exc}") from exc
+    # Left null space: Aᵀ w = 0 with w_P = e_l  =>  A_FFᵀ w_F = -(A_PF)ᵀ e_l
+    a_pf = a[pin][:, free].toarray()  # (m, (n-1)m)
+    w = np.zeros((n * m, m))
+    w[pin, :] = np.eye(m)
+    w[free, :] = lu.solve(-a_pf.T.copy(), trans="T")
+    ones = np.tile(np.eye(m), (n, 1))  # 1_n ⊗ I_m
+    gram = w.T @ ones
+    velocity = np.linalg.solve(gram, w.T @ system.c)
+    rhs = system.c - ones @ velocity
+    p = np.zeros(n * m)
+    p[free] = lu.solve(rhs[free])
+    if not np.all(np.isfinite(p)):
+        raise SteadyStateError("grounded system is singular")
+    residual = float(np.max(np.abs(a @ p - rhs))) if n * m else 0.0
+    shape = p.reshape(n, m)
+    shape = shape - shape.mean(axis=0)
+    return SteadyState(velocity=velocity, shape=shape, residual=residual)
+
+
+def pinned_equilibrium(
+    system: LinearSwarm, pinned_positions: NDArray[np.float64]
+) -> SteadyState:
+    """Equilibrium with some agents held still (crashed bodies).
+
+    Parameters
+    ----------
+    system : LinearSwarm
+        With ``system.pinned`` non-empty.
+    pinned_positions : ndarray, shape (len(pinned), m)
+        Where the pinned bodies stay.
+
+    Returns
+    -------
+    SteadyState
+        ``velocity = 0`` and the equilibrium (NOT centred: the pinned bodies fix it).
+    """
+    n, m = system.n, system.m
+    pins = np.concatenate([np.arange(i * m, (i + 1) * m) for i in system.pinned])
+    free = np.setdiff1d(np.arange(n * m), pins)
+    a = sp.csc_matrix(system.a)
+    p = np.zeros(n * m)
+    p[pins] = np.asarray(pinned_positions, dtype=np.float64).reshape(-1)
+    rhs = system.c[free] - a[free][:, pins] @ p[pins]
+    try:
+        p[free] = spla.splu(sp.csc_matrix(a[free][:, free])).solve(rhs)
+    except RuntimeError as exc:
+        raise SteadyStateError(f"pinned system is singular: {exc}") from exc
+    residual = float(np.max(np.abs(a @ p - system.c)))
+    return SteadyState(velocity=np.zeros(m), shape=p.reshape(n, m), residual=residual)
+
+
+def drift_velocity_closed_form(
+    graph: Graph, p_star: NDArray[np.float64], sensors: NDArray[np.float64]
+) -> FloatArray:
+    """``ṽ = (Σ D_i⁻¹)⁻¹ Σ D_i⁻¹ (L̄ p*)_i`` (κ = 0, any connected graph).
+
+    Parameters
+    ----------
+    sensors : ndarray, shape (n, m, m)
+        ``D_i``.
+
+    Returns
+    -------
+    ndarray, shape (m,)
+    """
+    p = np.asarray(p_star, dtype=np.float64)
+    n, m = p.shape
+    lp = (kron_eye(graph.laplacian(), m) @ p.reshape(-1)).reshape(n, m)
+    dinv = np.linalg.inv(sensors)
+    return np.asarray(
+        np.linalg.solve(dinv.sum(axis=0), np.einsum("iab,ib->a", dinv, lp)), dtype=np.float64
+    )
+
+
+def steady_state_tree(
+    graph: Graph,
+    p_star: NDArray[np.float64],
+    sensors: NDArray[np.float64],
+    maneuver: Maneuver | None = None,
+) -> tuple[FloatArray, FloatArray]:
+    """The paper's tree formulas (eqs. ztilde and vtilde), with the maneuver term added.
+
+    ``z̃ = (B̄ᵀ D_x (B̄ D̄_ω - κM̂))⁻¹ B̄ᵀ B̄ D̄_ω z*`` and
+    ``1 ⊗ ṽ = -(D_x (B̄ D̄_ω - κM̂) z̃ - B̄ D̄_ω z*)``; with ``κ = 0`` these are exactly
+    eqs. ztilde and vtilde.
+
+    Returns
+    -------
+    z_tilde : ndarray, shape (|E|, m)
+    v_per_agent : ndarray, shape (n, m)
+        The right-hand side of eq. vtilde per agent: every row equals ṽ on a tree.
+
+    Raises
+    ------
+    ValueError
+        If the graph is not a tree.
+    """
+    if not graph.is_tree():
+        raise ValueError("the tree formulas need a tree")
+    p = np.asarray(p_star, dtype=np.float64)
+    n, m = p.shape
+    bbar = kron_eye(graph.incidence(), m)
+    dw = sp.diags(np.repeat(graph.weights, m))
+    dx = block_diag(sensors)
+    g = bbar @ dw
+    if maneuver is not None:
+        g = g - maneuver.kappa * m_hat(graph, maneuver)
+    zstar = bbar.T @ p.reshape(-1)
+    lhs = sp.csc_matrix(bbar.T @ dx @ g)
+    z = spla.spsolve(lhs, bbar.T @ (bbar @ (dw @ zstar)))
+    v = -(dx @ (g @ z) - bbar @ (dw @ zstar))
+    return np.asarray(z, dtype=np.float64).reshape(-1, m), np.asarray(v).reshape(n, m)

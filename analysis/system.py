@@ -1,0 +1,82 @@
+"""The closed loop of every run: ``ṗ = -A p + c``.
+
+With sensors ``D_x = blockdiag(a_i R_i)`` and an optional maneuver ``κΛ̂``::
+
+    A = D_x (L̄ - κΛ̂),   c = L̄ p*.
+
+``κ = 0`` with ``D_x = I`` is eq. uLcon; ``D_x = I`` is eq. Lwtil3; ``κ = 0`` is eq. cldx.
+A pinned (crashed) agent contributes zero rows: its body does not move.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from analysis.graph import Graph, kron_eye
+from analysis.maneuver import Maneuver, lambda_hat
+from analysis.sensors import block_diag
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class LinearSwarm:
+    """``ṗ = -A p + c`` for n agents in dimension m.
+
+    Attributes
+    ----------
+    a : scipy.sparse.csr_matrix, shape (n·m, n·m)
+    c : ndarray, shape (n·m,)
+    n, m : int
+    pinned : tuple of int
+        Agent indices held still (zero rows in A and c).
+    """
+
+    a: sp.csr_matrix
+    c: FloatArray
+    n: int
+    m: int
+    pinned: tuple[int, ...] = field(default_factory=tuple)
+
+    def rhs(self, p: NDArray[np.float64]) -> FloatArray:
+        """Velocity ``-A p + c`` for a stacked configuration p of length n·m."""
+        return np.asarray(-(self.a @ p) + self.c, dtype=np.float64)
+
+
+def closed_loop(
+    graph: Graph,
+    p_star: NDArray[np.float64],
+    sensors: NDArray[np.float64] | None = None,
+    maneuver: Maneuver | None = None,
+    pinned: tuple[int, ...] = (),
+) -> LinearSwarm:
+    """Assemble ``A = D_x(L̄ - κΛ̂)`` and ``c = L̄ p*``.
+
+    Parameters
+    ----------
+    graph : Graph
+    p_star : ndarray, shape (n, m)
+    sensors : ndarray, shape (n, m, m), optional
+        Blocks ``D_i = a_i R_i``; identity when omitted.
+    maneuver : Maneuver, optional
+    pinned : tuple of int
+        Agents whose rows are zeroed (a body that stays where it is).
+    """
+    p = np.asarray(p_star, dtype=np.float64)
+    n, m = p.shape
+    lbar = kron_eye(graph.laplacian(), m)
+    core = lbar if maneuver is None else sp.csr_matrix(lbar - maneuver.kappa * lambda_hat(graph, maneuver))
+    a = core if sensors is None else sp.csr_matrix(block_diag(sensors) @ core)
+    c = np.asarray(lbar @ p.reshape(-1), dtype=np.float64)
+    if pinned:
+        keep = np.ones(n * m)
+        for i in pinned:
+            keep[i * m : (i + 1) * m] = 0.0
+        a = sp.csr_matrix(sp.diags(keep) @ a)
+        c = c * keep
+    a.eliminate_zeros()
+    return LinearSwarm(a=a, c=c, n=n, m=m, pinned=tuple(sorted(pinned)))

@@ -1,0 +1,1 @@
+"""Deployment: the ``driftswarm`` command line, the launcher and the Zenoh configurations."""

@@ -1,0 +1,428 @@
+"""Scenario files (TOML): loading and strict validation.
+
+A scenario describes a formation once: agents with reference positions and sensors,
+an edge list with weights, an optional maneuver and the run settings. Validation is
+strict: every problem raises :class:`ScenarioError` naming the file, the field and the
+fix, and the command line turns it into one line and exit code 2.
+
+This module is pure (tomllib and numpy): no bus, no serializer, no viewer.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+TOP_KEYS = ("name", "dim", "description", "agents", "edges", "maneuver", "run")
+AGENT_KEYS = ("id", "reference", "sensor", "initial", "rate")
+SENSOR_KEYS = ("scale", "rotation")
+EDGE_KEYS = ("tail", "head", "weight")
+MANEUVER_KEYS = ("velocity", "kappa")
+RUN_KEYS = (
+    "dt",
+    "duration",
+    "seed",
+    "initial_spread",
+    "agent_rate",
+    "command_timeout",
+    "startup_timeout",
+    "missing_command",
+)
+MISSING_POLICIES = ("hold", "zero")
+
+
+class ScenarioError(ValueError):
+    """A scenario file is invalid.
+
+    Parameters
+    ----------
+    path : str
+        The file.
+    field : str
+        Dotted field name, e.g. ``agents[3].sensor.scale``.
+    message : str
+        What is wrong and how to fix it.
+    """
+
+    def __init__(self, path: str, field: str, message: str) -> None:
+        self.path, self.field, self.message = path, field, message
+        super().__init__(f"{path}: {field}: {message}")
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """One agent of a scenario.
+
+    Attributes
+    ----------
+    id : int
+        The scenario id (edges refer to it).
+    reference : ndarray, shape (m,)
+        ``p*_i``.
+    scale : float
+        Sensor scale ``a_i > 0``.
+    rotation : ndarray
+        Misalignment: shape () in 1D/2D (radians), (3,) rotation vector in 3D.
+    initial : ndarray, shape (m,) or None
+    rate : float or None
+        Control rate override (Hz) for realtime mode.
+    """
+
+    id: int
+    reference: FloatArray
+    scale: float
+    rotation: FloatArray
+    initial: FloatArray | None
+    rate: float | None
+
+
+@dataclass(frozen=True)
+class EdgeSpec:
+    """An edge ``(tail, head)`` by agent id, with weight ω > 0."""
+
+    tail: int
+    head: int
+    weight: float
+
+
+@dataclass(frozen=True)
+class ManeuverSpec:
+    """Desired velocity v* (shape (m,)) and optional gain κ."""
+
+    velocity: FloatArray
+    kappa: float | None
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Runtime settings.
+
+    Attributes
+    ----------
+    dt : float
+        Integration step (s of simulation time).
+    duration : float
+        Simulated time (s).
+    seed : int
+    initial_spread : float
+        Std. dev. of the seeded random offset added to ``p*`` when no ``initial`` is given.
+    agent_rate : float
+        Default control rate (Hz) of agents in realtime mode.
+    command_timeout : float
+        Lockstep: wall seconds the world waits for a tick's commands before applying the
+        ``missing_command`` policy.
+    startup_timeout : float
+        Wall seconds for all agents to come up.
+    missing_command : str
+        ``"hold"`` (last command) or ``"zero"``.
+    """
+
+    dt: float = 0.01
+    duration: float = 100.0
+    seed: int = 0
+    initial_spread: float = 5.0
+    agent_rate: float = 50.0
+    command_timeout: float = 2.0
+    startup_timeout: float = 30.0
+    missing_command: str = "hold"
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario.
+
+    Attributes
+    ----------
+    name : str
+    dim : int
+        m.
+    agents : tuple of AgentSpec
+        In file order; index i of every stacked vector is ``agents[i]``.
+    edges : tuple of EdgeSpec
+        In file order.
+    maneuver : ManeuverSpec or None
+    run : RunSpec
+    path : str
+        Where it was read from.
+    source : str
+        The TOML text as read.
+    """
+
+    name: str
+    dim: int
+    agents: tuple[AgentSpec, ...]
+    edges: tuple[EdgeSpec, ...]
+    maneuver: ManeuverSpec | None
+    run: RunSpec
+    path: str = ""
+    source: str = ""
+    description: str = ""
+    _index: dict[int, int] = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def n(self) -> int:
+        """Number of agents."""
+        return len(self.agents)
+
+    @property
+    def ids(self) -> list[int]:
+        """Agent ids in file order."""
+        return [a.id for a in self.agents]
+
+    def index_of(self, agent_id: int) -> int:
+        """Position of an agent id in file order (KeyError if unknown)."""
+        return self._index[agent_id]
+
+    def reference(self) -> FloatArray:
+        """``p*`` as an (n, m) array."""
+        return np.array([a.reference for a in self.agents], dtype=np.float64).reshape(self.n, self.dim)
+
+    def edge_indices(self) -> list[tuple[int, int]]:
+        """Edges as ``(tail_index, head_index)`` pairs in file order."""
+        return [(self._index[e.tail], self._index[e.head]) for e in self.edges]
+
+    def initial_positions(self) -> FloatArray:
+        """``p(0)``, shape (n, m): ``initial`` where given, else ``p*`` plus a seeded offset."""
+        rng = np.random.default_rng(self.run.seed)
+        offsets = rng.normal(0.0, self.run.initial_spread, size=(self.n, self.dim))
+        out = self.reference() + offsets
+        for i, a in enumerate(self.agents):
+            if a.initial is not None:
+                out[i] = a.initial
+        return out
+
+
+def _suggest(key: str, allowed: tuple[str, ...]) -> str:
+    close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.6)
+    if close:
+        return f"unknown key '{key}': did you mean '{close[0]}'?"
+    return f"unknown key '{key}': allowed keys are {', '.join(allowed)}"
+
+
+class _Reader:
+    """Field-by-field validation with precise error locations."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def fail(self, fld: str, msg: str) -> ScenarioError:
+        return ScenarioError(self.path, fld, msg)
+
+    def table(self, obj: Any, fld: str, allowed: tuple[str, ...]) -> dict[str, Any]:
+        if not isinstance(obj, dict):
+            raise self.fail(fld, f"must be a table, got {type(obj).__name__}")
+        for key in obj:
+            if key not in allowed:
+                raise self.fail(f"{fld}.{key}" if fld else key, _suggest(key, allowed))
+        return obj
+
+    def number(self, obj: Any, fld: str, *, positive: bool = False, nonneg: bool = False) -> float:
+        if isinstance(obj, bool) or not isinstance(obj, int | float):
+            raise self.fail(fld, f"must be a number, got {obj!r}")
+        val = float(obj)
+        if not math.isfinite(val):
+            raise self.fail(fld, f"must be finite, got {obj!r}")
+        if positive and val <= 0:
+            raise self.fail(fld, f"must be > 0, got {obj!r}")
+        if nonneg and val < 0:
+            raise self.fail(fld, f"must be >= 0, got {obj!r}")
+        return val
+
+    def integer(self, obj: Any, fld: str, *, minimum: int | None = None) -> int:
+        if isinstance(obj, bool) or not isinstance(obj, int):
+            raise self.fail(fld, f"must be an integer, got {obj!r}")
+        if minimum is not None and obj < minimum:
+            raise self.fail(fld, f"must be >= {minimum}, got {obj!r}")
+        return int(obj)
+
+    def vector(self, obj: Any, fld: str, length: int) -> FloatArray:
+        if not isinstance(obj, list):
+            raise self.fail(fld, f"must be a list of {length} numbers, got {obj!r}")
+        if len(obj) != length:
+            raise self.fail(fld, f"must have {length} numbers (dim = {length}), got {len(obj)}")
+        return np.array([self.number(v, f"{fld}[{i}]") for i, v in enumerate(obj)])
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file.
+
+    Raises
+    ------
+    ScenarioError
+        On any problem, including a missing or unreadable file and TOML syntax errors.
+    """
+    p = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(p, "(file)", f"cannot read: {exc.strerror or exc}") from exc
+    return parse_scenario(text, p)
+
+
+def parse_scenario(text: str, path: str = "<string>") -> Scenario:
+    """Validate scenario TOML text (see :func:`load_scenario`)."""
+    rd = _Reader(path)
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(path, "(syntax)", f"not valid TOML: {exc}") from exc
+    rd.table(doc, "", TOP_KEYS)
+    for req in ("name", "dim", "agents", "edges"):
+        if req not in doc:
+            raise rd.fail(req, "is required")
+    name = doc["name"]
+    if not isinstance(name, str) or not name.strip():
+        raise rd.fail("name", "must be a non-empty string")
+    description = doc.get("description", "")
+    if not isinstance(description, str):
+        raise rd.fail("description", "must be a string")
+    dim = rd.integer(doc["dim"], "dim", minimum=1)
+
+    raw_agents = doc["agents"]
+    if not isinstance(raw_agents, list) or len(raw_agents) < 2:
+        raise rd.fail("agents", "needs at least 2 [[agents]] entries")
+    agents: list[AgentSpec] = []
+    index: dict[int, int] = {}
+    for i, ra in enumerate(raw_agents):
+        f = f"agents[{i}]"
+        rd.table(ra, f, AGENT_KEYS)
+        if "id" not in ra:
+            raise rd.fail(f"{f}.id", "is required")
+        aid = rd.integer(ra["id"], f"{f}.id", minimum=0)
+        if aid in index:
+            raise rd.fail(f"{f}.id", f"duplicate id {aid} (also agents[{index[aid]}])")
+        if "reference" not in ra:
+            raise rd.fail(f"{f}.reference", f"is required: a list of {dim} numbers")
+        ref = rd.vector(ra["reference"], f"{f}.reference", dim)
+        sensor = rd.table(ra.get("sensor", {}), f"{f}.sensor", SENSOR_KEYS)
+        scale = rd.number(sensor.get("scale", 1.0), f"{f}.sensor.scale", positive=True)
+        rot_raw = sensor.get("rotation", 0.0)
+        if dim == 3 and isinstance(rot_raw, list):
+            rot = rd.vector(rot_raw, f"{f}.sensor.rotation", 3)
+        elif dim == 3:
+            val = rd.number(rot_raw, f"{f}.sensor.rotation")
+            if val != 0.0:
+                raise rd.fail(f"{f}.sensor.rotation",
+                              "in 3D give a rotation vector [rx, ry, rz] in radians")
+            rot = np.zeros(3)
+        else:
+            if isinstance(rot_raw, list):
+                raise rd.fail(f"{f}.sensor.rotation",
+                              f"in {dim}D the rotation is one angle in radians, not a list")
+            rot = np.array(rd.number(rot_raw, f"{f}.sensor.rotation"))
+            if dim == 1 and float(rot) != 0.0:
+                raise rd.fail(f"{f}.sensor.rotation", "in 1D the only rotation is 0")
+            if dim > 3 and float(rot) != 0.0:
+                raise rd.fail(f"{f}.sensor.rotation",
+                              f"rotations are supported in 2D and 3D only; use 0 in {dim}D")
+        initial = rd.vector(ra["initial"], f"{f}.initial", dim) if "initial" in ra else None
+        rate = rd.number(ra["rate"], f"{f}.rate", positive=True) if "rate" in ra else None
+        index[aid] = i
+        agents.append(AgentSpec(aid, ref, scale, rot, initial, rate))
+
+    raw_edges = doc["edges"]
+    if not isinstance(raw_edges, list) or not raw_edges:
+        raise rd.fail("edges", "needs at least one [[edges]] entry")
+    edges: list[EdgeSpec] = []
+    seen: dict[frozenset[int], int] = {}
+    for k, re_ in enumerate(raw_edges):
+        f = f"edges[{k}]"
+        rd.table(re_, f, EDGE_KEYS)
+        ends = []
+        for end in ("tail", "head"):
+            if end not in re_:
+                raise rd.fail(f"{f}.{end}", "is required: an agent id")
+            v = rd.integer(re_[end], f"{f}.{end}")
+            if v not in index:
+                raise rd.fail(f"{f}.{end}", f"names unknown agent id {v}")
+            ends.append(v)
+        if ends[0] == ends[1]:
+            raise rd.fail(f, f"self-loop on agent {ends[0]}: tail and head must differ")
+        key = frozenset(ends)
+        if key in seen:
+            raise rd.fail(f, f"duplicate edge {ends[0]}-{ends[1]} (also edges[{seen[key]}])")
+        seen[key] = k
+        w = rd.number(re_.get("weight", 1.0), f"{f}.weight", positive=True)
+        edges.append(EdgeSpec(ends[0], ends[1], w))
+    _check_connected(rd, len(agents), [(index[e.tail], index[e.head]) for e in edges],
+                     [a.id for a in agents])
+
+    maneuver = None
+    if "maneuver" in doc:
+        rm = rd.table(doc["maneuver"], "maneuver", MANEUVER_KEYS)
+        if "velocity" not in rm:
+            raise rd.fail("maneuver.velocity", f"is required: a list of {dim} numbers")
+        vel = rd.vector(rm["velocity"], "maneuver.velocity", dim)
+        kappa = rd.number(rm["kappa"], "maneuver.kappa") if "kappa" in rm else None
+        if kappa is not None and kappa == 0.0:
+            raise rd.fail("maneuver.kappa", "must be non-zero (it scales the motion parameters)")
+        maneuver = ManeuverSpec(vel, kappa)
+
+    rr = rd.table(doc.get("run", {}), "run", RUN_KEYS)
+    run = RunSpec(
+        dt=rd.number(rr.get("dt", RunSpec.dt), "run.dt", positive=True),
+        duration=rd.number(rr.get("duration", RunSpec.duration), "run.duration", positive=True),
+        seed=rd.integer(rr.get("seed", RunSpec.seed), "run.seed", minimum=0),
+        initial_spread=rd.number(rr.get("initial_spread", RunSpec.initial_spread),
+                                 "run.initial_spread", nonneg=True),
+        agent_rate=rd.number(rr.get("agent_rate", RunSpec.agent_rate), "run.agent_rate",
+                             positive=True),
+        command_timeout=rd.number(rr.get("command_timeout", RunSpec.command_timeout),
+                                  "run.command_timeout", positive=True),
+        startup_timeout=rd.number(rr.get("startup_timeout", RunSpec.startup_timeout),
+                                  "run.startup_timeout", positive=True),
+        missing_command=str(rr.get("missing_command", RunSpec.missing_command)),
+    )
+    if run.missing_command not in MISSING_POLICIES:
+        raise rd.fail("run.missing_command",
+                      f"must be one of {', '.join(MISSING_POLICIES)}, got {run.missing_command!r}")
+    if run.dt > run.duration:
+        raise rd.fail("run.dt", f"must not exceed run.duration ({run.duration})")
+
+    scen = Scenario(name=name, dim=dim, agents=tuple(agents), edges=tuple(edges),
+                    maneuver=maneuver, run=run, path=path, source=text,
+                    description=description, _index=index)
+    if maneuver is not None:
+        _check_maneuver(rd, scen)
+    return scen
+
+
+def _check_connected(rd: _Reader, n: int, edges: list[tuple[int, int]], ids: list[int]) -> None:
+    parent = list(range(n))
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for t, h in edges:
+        parent[find(t)] = find(h)
+    roots = {find(i) for i in range(n)}
+    if len(roots) > 1:
+        lonely = [ids[i] for i in range(n) if find(i) != find(0)]
+        raise rd.fail("edges", f"the graph is disconnected: agents {lonely[:10]} are not "
+                               f"connected to agent {ids[0]}; add edges to join them")
+
+
+def _check_maneuver(rd: _Reader, scen: Scenario) -> None:
+    # Imported here so the scenario model stays usable without the theory engine loaded.
+    from analysis.graph import Graph
+    from analysis.maneuver import ManeuverError, design_maneuver
+
+    assert scen.maneuver is not None
+    g = Graph.from_edges(scen.n, scen.edge_indices(), [e.weight for e in scen.edges])
+    try:
+        design_maneuver(g, scen.reference(), scen.maneuver.velocity,
+                        scen.maneuver.kappa if scen.maneuver.kappa is not None else 1.0)
+    except ManeuverError as exc:
+        raise rd.fail("maneuver.velocity", f"cannot be designed: {exc}") from exc
