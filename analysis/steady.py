@@ -95,7 +95,7 @@ def steady_state(system: LinearSwarm, ground: int = 0) -> SteadyState:
     w[free, :] = lu.solve(-a_pf.T.copy(), trans="T")
     ones = np.tile(np.eye(m), (n, 1))  # 1_n ⊗ I_m
     gram = w.T @ ones
-    velocity = np.linalg.solve(gram, w.T @ system.c)
+    velocity = np.asarray(np.linalg.solve(gram, w.T @ system.c), dtype=np.float64)
     rhs = system.c - ones @ velocity
     p = np.zeros(n * m)
     p[free] = lu.solve(rhs[free])

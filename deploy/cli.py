@@ -2,7 +2,7 @@
 
 Every sub-command parses its arguments, builds its config and calls the role's
 ``run(config, ...)``. A bad scenario exits with code 2 and one line naming the file,
-the field and the fix.
+the field and the fix, never a traceback.
 """
 
 from __future__ import annotations
@@ -10,41 +10,94 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from schema.scenario import ScenarioError, load_scenario
 
 EXIT_USAGE = 2
 
 
-def _cmd_predict(args: argparse.Namespace) -> int:
+def cmd_predict(argv: Sequence[str]) -> int:
+    """``driftswarm predict SCENARIO [--json]``."""
+    ap = argparse.ArgumentParser(prog="driftswarm predict",
+                                 description="what the theory says about a scenario")
+    ap.add_argument("scenario", help="scenario TOML file")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    args = ap.parse_args(argv)
     from analysis.predict import predict, summary
 
-    scen = load_scenario(args.scenario)
-    pred = predict(scen)
-    if args.json:
-        print(json.dumps(pred))
-    else:
-        print(summary(pred))
+    pred = predict(load_scenario(args.scenario))
+    print(json.dumps(pred) if args.json else summary(pred))
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of every sub-command."""
-    ap = argparse.ArgumentParser(prog="driftswarm", description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("predict", help="what the theory says about a scenario")
-    p.add_argument("scenario", help="scenario TOML file")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=_cmd_predict)
-    return ap
+def cmd_run(argv: Sequence[str]) -> int:
+    """``driftswarm run SCENARIO [--mode ...] [--speed X] [--out DIR]``."""
+    from deploy.bus import BusOptions
+    from deploy.launch import LaunchConfig, add_run_args, run
+
+    ap = argparse.ArgumentParser(prog="driftswarm run",
+                                 description="launch a world and one process per agent")
+    add_run_args(ap)
+    args = ap.parse_args(argv)
+    if args.speed <= 0:
+        ap.error("--speed must be > 0")
+    scen = load_scenario(args.scenario)
+    bus = None
+    if args.connect or args.zenoh_config:
+        bus = BusOptions(connect=tuple(args.connect), config_file=args.zenoh_config)
+    return run(LaunchConfig(scenario=scen, mode=args.mode, speed=args.speed,
+                            out_root=Path(args.out), run_id=args.run_id, bus=bus,
+                            duration=args.duration, progress=args.progress))
+
+
+def cmd_world(argv: Sequence[str]) -> int:
+    from world.node import main
+
+    return main(list(argv))
+
+
+def cmd_agent(argv: Sequence[str]) -> int:
+    from agents.node import main
+
+    return main(list(argv))
+
+
+def cmd_analyze(argv: Sequence[str]) -> int:
+    from analysis.analyze import main
+
+    return main(list(argv))
+
+
+COMMANDS: dict[str, tuple[Callable[[Sequence[str]], int], str]] = {
+    "predict": (cmd_predict, "what the theory says about a scenario"),
+    "run": (cmd_run, "launch and supervise a world and one process per agent"),
+    "world": (cmd_world, "run the world process by hand"),
+    "agent": (cmd_agent, "run agent process(es) by hand"),
+    "analyze": (cmd_analyze, "compare a recorded run with the prediction"),
+}
+
+
+def usage() -> str:
+    lines = ["usage: driftswarm COMMAND [options]", "", "commands:"]
+    lines += [f"  {name:<9} {helptext}" for name, (_, helptext) in COMMANDS.items()]
+    lines += ["", "driftswarm COMMAND --help for a command's options"]
+    return "\n".join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``driftswarm`` console script."""
-    args = build_parser().parse_args(argv)
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help"):
+        print(usage())
+        return 0 if args else EXIT_USAGE
+    if args[0] not in COMMANDS:
+        print(f"driftswarm: error: unknown command {args[0]!r}\n{usage()}", file=sys.stderr)
+        return EXIT_USAGE
+    func = COMMANDS[args[0]][0]
     try:
-        return int(args.func(args))
+        return int(func(args[1:]))
     except ScenarioError as exc:
         print(f"driftswarm: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

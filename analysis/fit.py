@@ -1,0 +1,94 @@
+"""Estimators for recorded trajectories (pure numpy).
+
+Conventions: ``t`` has shape (K,), positions ``P`` shape (K, n, m), edges as index
+arrays ``tails``/``heads`` (|E|,).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+SETTLE_DECADES = 8.0
+"""The run counts as settled after ``SETTLE_DECADES / σ`` seconds (transient ∝ e^{-σt})."""
+
+
+def settle_time(slowest_rate: float | None, t_end: float, max_fraction: float = 0.6) -> tuple[float, bool]:
+    """When to start the settled tail.
+
+    Returns
+    -------
+    t_settle : float
+        ``min(SETTLE_DECADES / σ, max_fraction · t_end)`` (s).
+    settled : bool
+        False when the cap binds (the run may be too short to have settled).
+    """
+    cap = max_fraction * t_end
+    if slowest_rate is None or slowest_rate <= 0:
+        return cap, False
+    ts = SETTLE_DECADES / slowest_rate
+    return (ts, True) if ts <= cap else (cap, False)
+
+
+def fit_velocity(t: FloatArray, positions: FloatArray) -> tuple[FloatArray, float]:
+    """Least-squares common velocity of the centroid, ``c(t) = c0 + v t``.
+
+    Parameters
+    ----------
+    t : ndarray, shape (K,)
+    positions : ndarray, shape (K, n, m)
+
+    Returns
+    -------
+    v : ndarray, shape (m,)
+        Units per second.
+    rms : float
+        RMS residual of the fit (units).
+    """
+    c = positions.mean(axis=1)
+    x = np.stack([np.ones_like(t), t], axis=1)
+    coef, *_ = np.linalg.lstsq(x, c, rcond=None)
+    resid = c - x @ coef
+    return np.asarray(coef[1], dtype=np.float64), float(np.sqrt(np.mean(resid**2)))
+
+
+def edge_vectors(positions: FloatArray, tails: NDArray[np.int64],
+                 heads: NDArray[np.int64]) -> FloatArray:
+    """``z_k(t) = p_tail(t) - p_head(t)``, shape (K, |E|, m)."""
+    return np.asarray(positions[:, tails] - positions[:, heads], dtype=np.float64)
+
+
+def error_norms(t: FloatArray, positions: FloatArray, tails: NDArray[np.int64],
+                heads: NDArray[np.int64], z_tilde: FloatArray,
+                v_tilde: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The paper's Figure 3 signals.
+
+    Returns
+    -------
+    shape_err : ndarray, shape (K,)
+        ``||z(t) - z̃||``.
+    velocity_err : ndarray, shape (K-1,)
+        ``||ṗ(t) - 1 ⊗ ṽ||`` with ṗ by forward differences (at t[:-1]).
+    """
+    z = edge_vectors(positions, tails, heads)
+    shape_err = np.linalg.norm((z - z_tilde[None]).reshape(len(t), -1), axis=1)
+    dt = np.diff(t)[:, None, None]
+    pdot = np.diff(positions, axis=0) / dt
+    vel_err = np.linalg.norm((pdot - v_tilde[None, None, :]).reshape(len(t) - 1, -1), axis=1)
+    return shape_err, vel_err
+
+
+def convergence_rate(t: FloatArray, err: FloatArray, lo: float = 1e-6,
+                     hi: float = 0.3) -> float | None:
+    """Exponential decay rate of an error signal (1/s), by a log-linear fit where
+    ``lo · e0 < e(t) < hi · e0``; None if too few points."""
+    if len(err) < 3 or err[0] <= 0:
+        return None
+    e0 = float(err[0])
+    mask = (err > lo * e0) & (err < hi * e0)
+    if mask.sum() < 5:
+        return None
+    slope = np.polyfit(t[mask], np.log(err[mask]), 1)[0]
+    return float(-slope)

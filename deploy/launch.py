@@ -1,0 +1,193 @@
+"""``driftswarm run``: launch and supervise a world and one OS process per agent.
+
+Every child is started exactly as a user would start it by hand (``driftswarm world``,
+``driftswarm agent``) in ONE new process group, so stopping the run is one signal to one
+group. The world decides when the run ends; the launcher waits for it, then gives the
+agents 2 s to leave before it signals the group. Ctrl-C or SIGTERM stops everything
+within 2 s: SIGTERM to the group, SIGKILL to whatever is left after 1.5 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from deploy.bus import BusOptions
+from schema.scenario import Scenario
+
+GRACE_S = 1.5
+
+
+@dataclass(frozen=True)
+class LaunchConfig:
+    """What ``driftswarm run`` needs.
+
+    Attributes
+    ----------
+    scenario : Scenario
+    mode : str
+    speed : float
+    out_root : Path
+        Run directories go under it, one per run id.
+    run_id : str
+    bus : BusOptions or None
+        None: private peer network on a free loopback port.
+    duration : float or None
+    extra_world_args : list of str
+    """
+
+    scenario: Scenario
+    mode: str = "lockstep"
+    speed: float = 1.0
+    out_root: Path = Path("runs")
+    run_id: str = ""
+    bus: BusOptions | None = None
+    duration: float | None = None
+    progress: bool | None = None
+    extra_world_args: list[str] = field(default_factory=list)
+
+
+def fresh_run_id(name: str) -> str:
+    """``<name>-<UTC time>-<random>``: unique across concurrent runs."""
+    from world.node import _slug
+
+    return f"{_slug(name)[:24]}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}-" \
+           f"{secrets.token_hex(3)}"
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _cli() -> list[str]:
+    return [sys.executable, "-m", "deploy.cli"]
+
+
+class Supervisor:
+    """Starts the children in one process group and stops them all."""
+
+    def __init__(self) -> None:
+        self.procs: list[subprocess.Popen[bytes]] = []
+        self.pgid: int | None = None
+
+    def spawn(self, argv: list[str], *, quiet: bool = False) -> subprocess.Popen[bytes]:
+        kwargs: dict[str, object] = {}
+        if self.pgid is None:
+            kwargs["process_group"] = 0
+        else:
+            kwargs["process_group"] = self.pgid
+        out = subprocess.DEVNULL if quiet else None
+        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, **kwargs)  # type: ignore[call-overload]
+        if self.pgid is None:
+            self.pgid = proc.pid
+        self.procs.append(proc)
+        return proc
+
+    def alive(self) -> list[subprocess.Popen[bytes]]:
+        return [p for p in self.procs if p.poll() is None]
+
+    def signal_group(self, sig: int) -> None:
+        if self.pgid is None:
+            return
+        try:
+            os.killpg(self.pgid, sig)
+        except ProcessLookupError:
+            pass
+
+    def wait_all(self, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        for p in self.procs:
+            left = deadline - time.monotonic()
+            try:
+                p.wait(timeout=max(left, 0.0))
+            except subprocess.TimeoutExpired:
+                return False
+        return True
+
+    def stop(self) -> None:
+        """SIGTERM the group, then SIGKILL after the grace period; reap everything."""
+        if self.alive():
+            self.signal_group(signal.SIGTERM)
+            if not self.wait_all(GRACE_S):
+                self.signal_group(signal.SIGKILL)
+                self.wait_all(5.0)
+        # the group may hold processes we did not reap directly (none expected)
+        self.signal_group(signal.SIGKILL)
+
+
+def run(cfg: LaunchConfig) -> int:
+    """Launch, supervise, and return the world's exit code (130 on Ctrl-C/SIGTERM)."""
+    scen = cfg.scenario
+    run_id = cfg.run_id or fresh_run_id(scen.name)
+    out = cfg.out_root / run_id
+    if cfg.bus is None:
+        port = free_port()
+        world_bus = BusOptions(listen=(f"tcp/127.0.0.1:{port}",))
+        agent_bus = BusOptions(connect=(f"tcp/127.0.0.1:{port}",))
+    else:
+        world_bus = agent_bus = cfg.bus
+    scen_path = str(Path(scen.path).resolve())
+    common = ["--scenario", scen_path, "--run-id", run_id, "--mode", cfg.mode,
+              "--speed", repr(cfg.speed)]
+    world_argv = [*_cli(), "world", *common, "--out", str(out), *world_bus.argv(),
+                  *cfg.extra_world_args]
+    if cfg.duration is not None:
+        world_argv += ["--duration", repr(cfg.duration)]
+    if cfg.progress is not None:
+        world_argv += ["--progress" if cfg.progress else "--no-progress"]
+    sup = Supervisor()
+    interrupted = False
+
+    def on_signal(signum: int, _frame: object) -> None:
+        nonlocal interrupted
+        interrupted = True
+        raise KeyboardInterrupt
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        world = sup.spawn(world_argv)
+        for aid in scen.ids:
+            sup.spawn([*_cli(), "agent", *common, "--id", str(aid), *agent_bus.argv()])
+        print(f"driftswarm: run {run_id}: world + {scen.n} agents ({cfg.mode}); "
+              f"recording to {out}", file=sys.stderr)
+        code = world.wait()
+        if not sup.wait_all(2.0):
+            print("driftswarm: agents still up 2 s after the world ended; stopping them",
+                  file=sys.stderr)
+    except KeyboardInterrupt:
+        code = 130
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        sup.stop()
+    if interrupted:
+        code = 130
+    print(f"driftswarm: run {run_id} ended (exit {code}); analyse with: "
+          f"driftswarm analyze {out}", file=sys.stderr)
+    return code
+
+
+def add_run_args(ap: argparse.ArgumentParser) -> None:
+    """Options of ``driftswarm run``."""
+    ap.add_argument("scenario", help="scenario TOML file")
+    ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    ap.add_argument("--speed", type=float, default=1.0,
+                    help="realtime: simulation seconds per wall second")
+    ap.add_argument("--out", default="runs", help="directory for run directories (runs/)")
+    ap.add_argument("--run-id", default="", help="run id (default: fresh)")
+    ap.add_argument("--duration", type=float, help="override run.duration (s)")
+    ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None)
+    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="join an existing zenoh network instead of a private one")
+    ap.add_argument("--zenoh-config", metavar="FILE")

@@ -1,0 +1,25 @@
+"""The math modules import no bus, serializer or viewer."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+MATH = [
+    "analysis.graph", "analysis.sensors", "analysis.maneuver", "analysis.system",
+    "analysis.steady", "analysis.stability", "analysis.predict", "schema.scenario",
+    "agents.control", "world.dynamics",
+]
+FORBIDDEN = ("zenoh", "msgpack", "rerun", "mcap")
+
+
+def test_math_modules_import_no_bus_serializer_or_viewer() -> None:
+    code = (
+        "import importlib, sys\n"
+        f"for mod in {MATH!r}: importlib.import_module(mod)\n"
+        f"bad = sorted(m for m in sys.modules if m.split('.')[0] in {FORBIDDEN!r})\n"
+        "print(','.join(bad))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, cwd=ROOT, check=True)
+    assert out.stdout.strip() == "", f"math modules pulled in: {out.stdout}"

@@ -1,0 +1,138 @@
+"""Every scenario validation rule: exit code 2 and one line naming file, field and fix."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from deploy.cli import main
+from schema.scenario import ScenarioError, load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = sorted((ROOT / "scenarios").glob("*.toml"))
+
+BASE = """name = "t"
+dim = 2
+[[agents]]
+id = 1
+reference = [0.0, 0.0]
+[[agents]]
+id = 2
+reference = [1.0, 0.0]
+[[edges]]
+tail = 1
+head = 2
+"""
+
+CASES = [
+    # (description, toml, field fragment, message fragment)
+    ("unknown top key", 'nmae = "x"\n' + BASE, "nmae", "did you mean 'name'"),
+    ("unknown agent key", BASE.replace("id = 2\n", "id = 2\nrefrence = [0.0, 1.0]\n"),
+     "agents[1].refrence", "did you mean 'reference'"),
+    ("unknown sensor key", BASE.replace("id = 2\n", "id = 2\nsensor = { scael = 1.0 }\n"),
+     "agents[1].sensor.scael", "did you mean 'scale'"),
+    ("unknown edge key", BASE + "wieght = 1.0\n", "edges[0].wieght", "did you mean 'weight'"),
+    ("unknown run key", BASE + "[run]\ndt = 0.1\nduraton = 5.0\n", "run.duraton",
+     "did you mean 'duration'"),
+    ("duplicate id", BASE.replace("id = 2", "id = 1"), "agents[1].id", "duplicate id 1"),
+    ("unknown agent in edge", BASE.replace("head = 2", "head = 7"), "edges[0].head",
+     "unknown agent id 7"),
+    ("self loop", BASE.replace("head = 2", "head = 1"), "edges[0]", "self-loop"),
+    ("duplicate edge", BASE + "[[edges]]\ntail = 2\nhead = 1\n", "edges[1]", "duplicate edge"),
+    ("disconnected", BASE + "[[agents]]\nid = 3\nreference = [5.0, 5.0]\n", "edges",
+     "disconnected"),
+    ("wrong vector length", BASE.replace("reference = [1.0, 0.0]", "reference = [1.0]"),
+     "agents[1].reference", "must have 2 numbers"),
+    ("nan", BASE.replace("reference = [1.0, 0.0]", "reference = [nan, 0.0]"),
+     "agents[1].reference[0]", "finite"),
+    ("inf", BASE.replace("reference = [1.0, 0.0]", "reference = [1.0, inf]"),
+     "agents[1].reference[1]", "finite"),
+    ("scale zero", BASE.replace("id = 2\n", "id = 2\nsensor = { scale = 0.0 }\n"),
+     "agents[1].sensor.scale", "> 0"),
+    ("scale negative", BASE.replace("id = 2\n", "id = 2\nsensor = { scale = -1.0 }\n"),
+     "agents[1].sensor.scale", "> 0"),
+    ("weight zero", BASE + "weight = 0.0\n", "edges[0].weight", "> 0"),
+    ("weight negative", BASE + "weight = -2\n", "edges[0].weight", "> 0"),
+    ("maneuver undesignable",
+     BASE.replace("reference = [1.0, 0.0]", "reference = [0.0, 0.0]")
+     + "[maneuver]\nvelocity = [1.0, 0.0]\n", "maneuver.velocity", "cannot be designed"),
+    ("maneuver kappa zero", BASE + "[maneuver]\nvelocity = [1.0, 0.0]\nkappa = 0.0\n",
+     "maneuver.kappa", "non-zero"),
+    ("maneuver wrong length", BASE + "[maneuver]\nvelocity = [1.0]\n", "maneuver.velocity",
+     "must have 2 numbers"),
+    ("2D rotation as list", BASE.replace("id = 2\n", "id = 2\nsensor = { rotation = [0.1] }\n"),
+     "agents[1].sensor.rotation", "one angle"),
+    ("3D rotation wrong length",
+     BASE.replace("dim = 2", "dim = 3").replace("[0.0, 0.0]", "[0.0, 0.0, 0.0]")
+     .replace("[1.0, 0.0]", "[1.0, 0.0, 0.0]")
+     .replace("id = 2\n", "id = 2\nsensor = { rotation = [0.1, 0.2] }\n"),
+     "agents[1].sensor.rotation", "must have 3 numbers"),
+    ("dt not positive", BASE + "[run]\ndt = 0.0\n", "run.dt", "> 0"),
+    ("duration not a number", BASE + '[run]\nduration = "long"\n', "run.duration", "number"),
+    ("bad policy", BASE + '[run]\nmissing_command = "guess"\n', "run.missing_command",
+     "hold, zero"),
+    ("missing name", BASE.replace('name = "t"\n', ""), "name", "required"),
+    ("one agent", 'name = "t"\ndim = 2\n[[agents]]\nid = 1\nreference = [0.0, 0.0]\n'
+     "[[edges]]\ntail = 1\nhead = 1\n", "agents", "at least 2"),
+    ("bad toml", BASE + "[[edges\n", "(syntax)", "not valid TOML"),
+    ("id not int", BASE.replace("id = 2", 'id = "two"'), "agents[1].id", "integer"),
+    ("initial wrong length", BASE.replace("id = 2\n", "id = 2\ninitial = [1.0, 2.0, 3.0]\n"),
+     "agents[1].initial", "must have 2 numbers"),
+]
+
+
+@pytest.mark.parametrize(("desc", "text", "fld", "msg"), CASES, ids=[c[0] for c in CASES])
+def test_rule(tmp_path: Path, capsys: pytest.CaptureFixture[str], desc: str, text: str,
+              fld: str, msg: str) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    assert info.value.field == fld, desc
+    assert msg in info.value.message, desc
+    assert main(["predict", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert str(path) in err[0] and fld in err[0] and msg in err[0]
+
+
+def test_missing_file(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    assert main(["predict", str(tmp_path / "nope.toml")]) == 2
+    assert "cannot read" in capsys.readouterr().err
+
+
+def test_bad_scenario_no_traceback_in_a_real_process(tmp_path: Path) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(BASE.replace("id = 2\n", "id = 2\nsensor = { scale = -1.0 }\n"))
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "predict", str(path)],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert proc.stderr.count("\n") == 1
+
+
+@pytest.mark.parametrize("path", SCENARIOS, ids=[p.stem for p in SCENARIOS])
+def test_shipped_scenarios_validate(path: Path) -> None:
+    scen = load_scenario(path)
+    assert scen.n >= 2 and len(scen.edges) >= 1
+
+
+def test_shipped_set_covers_the_issue() -> None:
+    scens = {p.stem: load_scenario(p) for p in SCENARIOS}
+    from analysis.predict import build_model
+
+    models = {k: build_model(s) for k, s in scens.items()}
+    assert scens["paper_tree9"].n == 9 and models["paper_tree9"].graph.is_tree()
+    assert scens["square_maneuver"].maneuver is not None
+    assert scens["two_agent_scale"].n == 2
+    assert any(not m.graph.is_tree() for m in models.values())
+    assert any(s.dim == 3 for s in scens.values())
+
+
+def test_initial_positions_are_seeded() -> None:
+    scen = load_scenario(ROOT / "scenarios" / "paper_tree9.toml")
+    a, b = scen.initial_positions(), scen.initial_positions()
+    assert (a == b).all() and a.shape == (9, 2)

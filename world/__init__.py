@@ -1,0 +1,1 @@
+"""The world: integrates the agents' motion, owns the truth, records the run."""

@@ -1,0 +1,405 @@
+"""The world process: owns the truth, integrates ``ṗ_i = u_i``, records, ends the run.
+
+Lockstep (deterministic): publish tick k, wait for every live agent's command for tick
+k (at most ``run.command_timeout`` wall seconds), apply the missing-command policy
+to whoever did not answer, step once. Realtime: step at a fixed rate against the wall
+clock × ``speed`` with the newest command of each agent; nobody waits for anybody.
+
+Readiness comes from Zenoh liveliness tokens, never from sleeping: the world starts
+when every agent's token is up, and learns of deaths from the token's DELETE.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from analysis.predict import build_model, predict
+from deploy.proc import RateLimitedLog, identity, setup_logging, versions
+from schema.scenario import Scenario
+from schema.wire import (
+    Command,
+    Control,
+    DropCounter,
+    Event,
+    Info,
+    Keys,
+    State,
+    WireError,
+    decode,
+    encode,
+)
+from world.dynamics import INTEGRATORS, saturate
+from world.recorder import Recorder
+
+FloatArray = NDArray[np.float64]
+
+EXIT_OK, EXIT_STARTUP, EXIT_SIGNAL = 0, 3, 4
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """What the world needs to run.
+
+    Attributes
+    ----------
+    scenario : Scenario
+    run_id : str
+    out_dir : Path
+        Run directory (created).
+    mode : str
+        ``lockstep`` or ``realtime``.
+    speed : float
+        Realtime: simulation seconds per wall second.
+    duration : float or None
+        Overrides ``run.duration``.
+    max_speed : float or None
+        Command saturation (counted).
+    integrator : str
+        Key of :data:`world.dynamics.INTEGRATORS`.
+    progress : bool or None
+        Progress bar on stderr; None: only when stderr is a terminal.
+    argv : list of str
+        The command line, for the metadata.
+    """
+
+    scenario: Scenario
+    run_id: str
+    out_dir: Path
+    mode: str = "lockstep"
+    speed: float = 1.0
+    duration: float | None = None
+    max_speed: float | None = None
+    integrator: str = "euler"
+    progress: bool | None = None
+    argv: list[str] = field(default_factory=list)
+
+
+class World:
+    """World logic on a given session (it does not own the process)."""
+
+    def __init__(self, cfg: WorldConfig, session: Any, stop: threading.Event) -> None:
+        self.cfg = cfg
+        self.scen = cfg.scenario
+        self.session = session
+        self.stop = stop
+        self.keys = Keys(cfg.run_id)
+        self.log = setup_logging(f"world[{cfg.run_id}]")
+        self.rlog = RateLimitedLog(self.log)
+        self.ids = tuple(self.scen.ids)
+        self.m = self.scen.dim
+        self.n = self.scen.n
+        self.drops = DropCounter()
+        self.cond = threading.Condition()
+        self.alive: set[int] = set()
+        self.ever_alive: set[int] = set()
+        self.latest: dict[int, Command] = {}
+        self.received_at: dict[int, float] = {}
+        self.answered: set[int] = set()
+        self.current_tick = -1
+        self.t = 0.0
+        self.missing = 0
+        self.saturated = 0
+        self.processes: dict[str, Any] = {}
+        self.events: list[dict[str, Any]] = []
+        cfg.out_dir.mkdir(parents=True, exist_ok=True)
+        self.recorder = Recorder(cfg.out_dir / "run.mcap")
+        self.meta: dict[str, Any] = {}
+
+    # --- callbacks (zenoh threads) ----------------------------------------------------
+    def _on_any(self, sample: Any) -> None:
+        self.recorder.write(str(sample.key_expr), bytes(sample.payload.to_bytes()))
+
+    def _on_cmd(self, sample: Any) -> None:
+        key = str(sample.key_expr)
+        src = self.keys.agent_of(key)
+        try:
+            cmd = decode(sample.payload.to_bytes(), self.keys.run, Command, dim=self.m,
+                         ids=self.ids)
+            if cmd.agent != src:
+                raise WireError("source", f"agent {cmd.agent} published under {src}")
+        except WireError as exc:
+            self._drop(key, str(src), exc)
+            return
+        with self.cond:
+            self.latest[cmd.agent] = cmd
+            self.received_at[cmd.agent] = time.monotonic()
+            if cmd.tick == self.current_tick:
+                self.answered.add(cmd.agent)
+                if self.alive <= self.answered:
+                    self.cond.notify_all()
+
+    def _on_alive(self, sample: Any) -> None:
+        import zenoh
+
+        agent = self.keys.agent_of(str(sample.key_expr))
+        if agent is None or agent not in self.ids:
+            return
+        with self.cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(agent)
+                self.ever_alive.add(agent)
+                kind = "joined"
+            else:
+                self.alive.discard(agent)
+                kind = "left"
+            self.cond.notify_all()
+        self.event(kind, f"agent {agent} {kind}", {"agent": agent})
+
+    def _drop(self, key: str, src: str, exc: WireError) -> None:
+        self.drops.add(key, src, exc.reason)
+        self.rlog.warning(f"drop:{key}:{exc.reason}", f"dropped message on {key}: {exc}")
+
+    def _on_info_query(self, query: Any) -> None:
+        info = Info(self.keys.run, "world", None, t=self.t, version=versions()["driftswarm"],
+                    **identity())
+        query.reply(self.keys.world_info, encode(info))
+
+    # --- helpers ---------------------------------------------------------------------
+    def event(self, kind: str, text: str, data: dict[str, Any] | None = None) -> None:
+        """Publish (and so record) an event."""
+        ev = Event(self.keys.run, "world", kind, self.t, text, data or {})
+        self.events.append({"t": self.t, "kind": kind, "text": text, **(data or {})})
+        self.session.put(self.keys.world_events, encode(ev))
+
+    def _write_meta(self, **extra: Any) -> None:
+        self.meta.update(extra)
+        self.meta["malformed"] = {"total": self.drops.total, "by_key": self.drops.as_list()}
+        tmp = self.cfg.out_dir / "meta.json.tmp"
+        tmp.write_text(json.dumps(self.meta, indent=2))
+        tmp.replace(self.cfg.out_dir / "meta.json")
+
+    def _query_infos(self) -> None:
+        for aid in sorted(self.alive):
+            try:
+                for reply in self.session.get(self.keys.agent_info(aid), timeout=5.0):
+                    if reply.ok is None:
+                        continue
+                    try:
+                        info = decode(reply.ok.payload.to_bytes(), self.keys.run, Info)
+                    except WireError as exc:
+                        self._drop(self.keys.agent_info(aid), str(aid), exc)
+                        continue
+                    self.processes[f"agent/{aid}"] = {"pid": info.pid, "host": info.host,
+                                                      "version": info.version, **info.extra}
+            except Exception as exc:  # a query failure is reported, never fatal
+                self.log.warning("info query to agent %s failed: %s", aid, exc)
+
+    # --- main ------------------------------------------------------------------------
+    def run(self) -> int:
+        """Run to completion; returns the exit code."""
+        cfg, scen, keys = self.cfg, self.scen, self.keys
+        (cfg.out_dir / "scenario.toml").write_text(scen.source)
+        model = build_model(scen)
+        (cfg.out_dir / "prediction.json").write_text(json.dumps(predict(scen, model)))
+        self.meta = {
+            "run_id": keys.run, "scenario": scen.name, "scenario_path": scen.path,
+            "seed": scen.run.seed, "mode": cfg.mode, "speed": cfg.speed,
+            "dt": scen.run.dt, "duration": cfg.duration or scen.run.duration,
+            "missing_command_policy": scen.run.missing_command,
+            "command_timeout": scen.run.command_timeout, "max_speed": cfg.max_speed,
+            "integrator": cfg.integrator, "versions": versions(), "argv": cfg.argv,
+            "processes": self.processes, "started": time.time(), "ended": None,
+            "exit_reason": "running", "ids": list(self.ids), "dim": self.m,
+        }
+        self.processes["world"] = identity()
+        self._write_meta()
+        s = self.session
+        subs = [
+            s.declare_subscriber(keys.everything, self._on_any),
+            s.declare_subscriber(keys.all_agent_cmds, self._on_cmd),
+            s.liveliness().declare_subscriber(keys.all_agent_alive, self._on_alive, history=True),
+            s.declare_queryable(keys.world_info, self._on_info_query),
+        ]
+        pub_state = s.declare_publisher(keys.world_state, express=True)
+        token = s.liveliness().declare_token(keys.world_alive)
+        code, reason = EXIT_OK, "completed"
+        try:
+            deadline = time.monotonic() + scen.run.startup_timeout
+            with self.cond:
+                while not self.stop.is_set() and len(self.alive) < self.n:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        break
+                    self.cond.wait(min(left, 0.2))
+                missing = sorted(set(self.ids) - self.alive)
+            if self.stop.is_set():
+                code, reason = EXIT_SIGNAL, "signal before start"
+            elif missing:
+                code, reason = EXIT_STARTUP, f"agents not up within {scen.run.startup_timeout:g} s"
+                self.log.error("%s: %s", reason, ", ".join(map(str, missing)))
+                print(f"driftswarm world: error: agents {missing} did not come up within "
+                      f"{scen.run.startup_timeout:g} s; the run did not start", file=sys.stderr)
+                self.meta["missing_agents"] = missing
+            else:
+                self._query_infos()
+                self._write_meta()
+                s.put(keys.world_control, encode(Control(keys.run, "start", 0.0)))
+                reason = self._loop(pub_state, model)
+                if self.stop.is_set():
+                    code = EXIT_SIGNAL
+        finally:
+            s.put(keys.world_control, encode(Control(keys.run, "stop", self.t, reason)))
+            token.undeclare()
+            for sub in subs:
+                sub.undeclare()
+            self.meta.update(ended=time.time(), exit_reason=reason, final_time=self.t,
+                             missing_commands=self.missing, saturated_commands=self.saturated,
+                             events=self.events)
+            self._write_meta()
+            self.recorder.close(self.meta)
+        return code
+
+    def _loop(self, pub_state: Any, model: Any) -> str:
+        cfg, scen = self.cfg, self.scen
+        dt = scen.run.dt
+        duration = cfg.duration or scen.run.duration
+        n_ticks = round(duration / dt)
+        step = INTEGRATORS[cfg.integrator]
+        p = scen.initial_positions()
+        hold = scen.run.missing_command == "hold"
+        lockstep = cfg.mode == "lockstep"
+        u_last = np.zeros((self.n, self.m))
+        index = {aid: i for i, aid in enumerate(self.ids)}
+        bar = _progress(cfg.progress, n_ticks, dt)
+        period = dt / cfg.speed
+        wall0 = time.monotonic()
+        try:
+            for k in range(n_ticks + 1):
+                self.t = k * dt
+                final = k == n_ticks
+                with self.cond:
+                    self.current_tick = k
+                    self.answered = set()
+                pub_state.put(encode(State(self.keys.run, k, self.t, self.ids, p, final)))
+                if final:
+                    return "completed"
+                if lockstep:
+                    with self.cond:
+                        ok = self.cond.wait_for(
+                            lambda: self.stop.is_set() or self.alive <= self.answered,
+                            timeout=scen.run.command_timeout)
+                        fresh = set(self.answered)
+                        latest = dict(self.latest)
+                    if not ok:
+                        self.rlog.warning("slow", f"tick {k}: no command from "
+                                          f"{sorted(set(self.ids) - fresh)} within "
+                                          f"{scen.run.command_timeout:g} s; policy "
+                                          f"'{scen.run.missing_command}'")
+                else:
+                    now = time.monotonic()
+                    with self.cond:
+                        latest = dict(self.latest)
+                        fresh = {a for a, w in self.received_at.items()
+                                 if now - w <= scen.run.command_timeout}
+                if self.stop.is_set():
+                    return "signal"
+                u = u_last.copy() if hold else np.zeros((self.n, self.m))
+                for aid in self.ids:
+                    cmd = latest.get(aid)
+                    if aid in fresh and cmd is not None:
+                        u[index[aid]] = cmd.u
+                    else:
+                        self.missing += 1
+                u, nsat = saturate(u, cfg.max_speed)
+                self.saturated += nsat
+                u_last = u
+                p = step(p, u, dt)
+                if bar is not None and (k % 20 == 0):
+                    bar.update(k - bar.n)
+                    bar.set_postfix_str(f"alive {len(self.alive)}/{self.n}", refresh=False)
+                if not lockstep:
+                    target = wall0 + (k + 1) * period
+                    left = target - time.monotonic()
+                    if left > 0 and self.stop.wait(left):
+                        return "signal"
+        finally:
+            if bar is not None:
+                bar.close()
+        return "completed"
+
+
+def _progress(enabled: bool | None, n_ticks: int, dt: float) -> Any:
+    """A tqdm bar over ticks when wanted (default: stderr is a terminal)."""
+    if enabled is None:
+        enabled = sys.stderr.isatty()
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=n_ticks, unit="tick", dynamic_ncols=True, file=sys.stderr,
+                desc="sim", bar_format="{desc} {percentage:3.0f}%|{bar}| t={postfix} "
+                "{n_fmt}/{total_fmt} ticks [{elapsed}<{remaining}, {rate_fmt}]")
+
+
+def run(cfg: WorldConfig, session: Any, stop: threading.Event) -> int:
+    """Run the world on an open session until the run ends or ``stop`` is set."""
+    return World(cfg, session, stop).run()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``driftswarm world``: parse, build the config, open the session, run."""
+    import argparse
+
+    import zenoh
+
+    from deploy.bus import DEFAULT_ENDPOINT, add_bus_args, bus_options, zenoh_config
+    from deploy.proc import stop_on_signals
+    from schema.scenario import load_scenario
+
+    ap = argparse.ArgumentParser(prog="driftswarm world", description="run the world process")
+    add_world_args(ap)
+    add_bus_args(ap)
+    args = ap.parse_args(argv)
+    cfg = world_config(args, load_scenario(args.scenario), sys.argv if argv is None else argv)
+    stop = stop_on_signals()
+    bus = bus_options(args, default_listen=(DEFAULT_ENDPOINT,))
+    with zenoh.open(zenoh_config(bus)) as session:
+        return run(cfg, session, stop)
+
+
+def add_world_args(ap: Any) -> None:
+    """World options (shared with the CLI dispatcher)."""
+    ap.add_argument("--scenario", required=True, help="scenario TOML file")
+    ap.add_argument("--run-id", help="run namespace (default: the scenario name)")
+    ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    ap.add_argument("--speed", type=float, default=1.0, help="realtime: sim seconds per wall s")
+    ap.add_argument("--duration", type=float, help="override run.duration (s)")
+    ap.add_argument("--max-speed", type=float, help="saturate commands at this norm")
+    ap.add_argument("--out", help="run directory (default: runs/<run-id>)")
+    ap.add_argument("--progress", action=argparse_bool(), default=None,
+                    help="show a progress bar (default: when stderr is a terminal)")
+
+
+def argparse_bool() -> Any:
+    import argparse
+
+    return argparse.BooleanOptionalAction
+
+
+def world_config(args: Any, scen: Scenario, argv: list[str]) -> WorldConfig:
+    """Build a :class:`WorldConfig` from parsed arguments."""
+    from schema.wire import check_run_id
+
+    run_id = check_run_id(args.run_id or _slug(scen.name))
+    if args.speed <= 0 or not math.isfinite(args.speed):
+        raise SystemExit("driftswarm world: error: --speed must be > 0")
+    out = Path(args.out) if args.out else Path("runs") / run_id
+    return WorldConfig(scenario=scen, run_id=run_id, out_dir=out, mode=args.mode,
+                       speed=args.speed, duration=args.duration, max_speed=args.max_speed,
+                       progress=args.progress, argv=list(argv))
+
+
+def _slug(name: str) -> str:
+    import re
+
+    return re.sub(r"[^A-Za-z0-9_-]+", "-", name).strip("-")[:40] or "run"

@@ -1,0 +1,78 @@
+"""The run's log: every sample that crossed the run's keys, in MCAP.
+
+Each key becomes an MCAP channel (``message_encoding = "msgpack"``, the bytes exactly
+as they crossed the bus, malformed ones included). ``log_time`` is the wall clock at
+reception (ns), ``publish_time`` the message's simulation time (ns) when it has one.
+Chunks are small and each is flushed to the file when complete, so a killed writer leaves a file that
+reads back up to its last complete chunk (see :mod:`analysis.runlog`).
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from mcap.writer import CompressionType, Writer
+
+from schema.wire import peek
+
+CHUNK_BYTES = 32 * 1024
+FLUSH_S = 0.5
+"""At most this long (wall s) between a sample's arrival and its reaching the file."""
+
+
+class Recorder:
+    """Thread-safe MCAP writer for raw bus samples.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.mcap`` file to create.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._file = open(self.path, "wb")
+        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES,
+                              compression=CompressionType.NONE)
+        self._writer.start(profile="driftswarm", library="driftswarm")
+        self._channels: dict[str, int] = {}
+        self._lock = threading.Lock()
+        self._closed = False
+        self._last_flush = time.monotonic()
+        self.count = 0
+
+    def write(self, key: str, payload: bytes, wall_ns: int | None = None) -> None:
+        """Append one sample (called from zenoh callback threads)."""
+        head = peek(payload)
+        t = head.get("t") if head else None
+        pub = int(t * 1e9) if isinstance(t, int | float) and 0 <= t < 1e9 else 0
+        with self._lock:
+            if self._closed:
+                return
+            ch = self._channels.get(key)
+            if ch is None:
+                ch = self._writer.register_channel(key, "msgpack", 0)
+                self._channels[key] = ch
+            self._writer.add_message(ch, wall_ns or time.time_ns(), payload, pub, self.count)
+            self.count += 1
+            now = time.monotonic()
+            if now - self._last_flush >= FLUSH_S:
+                self._writer.flush()
+                self._last_flush = now
+
+    def close(self, metadata: dict[str, Any] | None = None) -> None:
+        """Write the metadata record and the summary, then close the file."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            if metadata is not None:
+                self._writer.add_metadata(
+                    "run", {k: v if isinstance(v, str) else json.dumps(v)
+                            for k, v in metadata.items()})
+            self._writer.finish()
+            self._file.close()
