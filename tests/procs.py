@@ -1,0 +1,95 @@
+"""Helpers for multi-process tests: hard timeouts, process-group kills, no orphans.
+
+Every test uses a fresh run id and fresh ports; :func:`pids_with` finds any process whose
+command line carries the run id, so nothing started by a test can outlive it.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CLI = [sys.executable, "-m", "deploy.cli"]
+
+
+def fresh_run_id(tag: str) -> str:
+    return f"t-{tag}-{uuid.uuid4().hex[:10]}"
+
+
+def pids_with(token: str) -> list[int]:
+    """PIDs of live processes whose command line contains ``token``."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            stat = (d / "stat").read_text()
+        except OSError:
+            continue
+        if token in cmd and ") Z " not in stat:
+            out.append(int(d.name))
+    return out
+
+
+def reap(token: str, timeout: float = 5.0) -> list[int]:
+    """SIGKILL every process carrying ``token``; returns those that had to be killed."""
+    killed = pids_with(token)
+    for pid in killed:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    deadline = time.monotonic() + timeout
+    while pids_with(token) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return killed
+
+
+@contextmanager
+def started(argv: list[str], token: str, **kw: object) -> Iterator[subprocess.Popen[str]]:
+    """Start a process in its own session; on exit kill its group and anything with token."""
+    env = dict(os.environ, CI="1", PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(argv, cwd=ROOT, env=env, text=True, start_new_session=True,
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, **kw)  # type: ignore[call-overload]
+    try:
+        yield proc
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        try:
+            proc.communicate(timeout=10)
+        except (subprocess.TimeoutExpired, ValueError):
+            pass
+        reap(token)
+
+
+def run_cli(args: list[str], token: str, timeout: float) -> subprocess.CompletedProcess[str]:
+    """Run ``driftswarm ARGS`` to completion with a hard timeout."""
+    with started([*CLI, *args], token) as proc:
+        try:
+            out, err = proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired as exc:
+            raise AssertionError(f"driftswarm {' '.join(args)} exceeded {timeout} s") from exc
+        return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def wait_for(pred, timeout: float, what: str, interval: float = 0.05) -> None:  # type: ignore[no-untyped-def]
+    """Poll ``pred()`` until true (tests only; the product never coordinates this way)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")

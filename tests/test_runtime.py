@@ -1,0 +1,219 @@
+"""The distributed runtime end to end: real processes over Zenoh.
+
+Each test uses a fresh run id, a fresh port and hard timeouts, and kills what it started.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from analysis.analyze import analyze
+from analysis.predict import build_model
+from analysis.runlog import read_run
+from deploy.launch import free_port
+from tests.procs import CLI, ROOT, fresh_run_id, pids_with, run_cli, started, wait_for
+
+pytestmark = pytest.mark.multiprocess
+PAPER = str(ROOT / "scenarios" / "paper_tree9.toml")
+TWO = str(ROOT / "scenarios" / "two_agent_scale.toml")
+
+
+def euler_reference(run_dir: Path) -> np.ndarray:
+    """Centralised forward Euler of the same system from the same p(0)."""
+    run = read_run(run_dir)
+    system = build_model(run.scenario).system()
+    p = run.scenario.initial_positions().reshape(-1)
+    out = [p]
+    for _ in range(len(run.t) - 1):
+        p = p + run.scenario.run.dt * system.rhs(p)
+        out.append(p)
+    return np.array(out).reshape(run.positions.shape)
+
+
+def test_lockstep_paper_end_to_end(tmp_path: Path) -> None:
+    rid = fresh_run_id("lock")
+    res = run_cli(["run", PAPER, "--run-id", rid, "--out", str(tmp_path)], rid, timeout=240)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "sim" not in res.stderr.split("recording to")[0]  # no progress bar off a terminal
+    run_dir = tmp_path / rid
+    run = read_run(run_dir)
+    assert not run.truncated and len(run.t) == 10001
+    # the distributed trajectory IS the centralised forward-Euler one
+    np.testing.assert_allclose(run.positions, euler_reference(run_dir), rtol=0, atol=1e-9)
+    out = analyze(run)
+    pred = out["predicted"]
+    assert out["settled"]
+    assert out["velocity_error"] < 1e-4
+    np.testing.assert_allclose(out["velocity"], pred["velocity"], atol=1e-4)
+    np.testing.assert_allclose(out["relative_positions"], pred["relative_positions"], atol=1e-3)
+    assert out["shape_error"] < 1e-3
+    assert out["missing_commands"] == 0 and out["malformed"]["total"] == 0
+    rate = out["convergence_rate"]
+    assert rate is not None and abs(rate - pred["slowest_rate"]) < 0.1 * pred["slowest_rate"]
+    meta = json.loads((run_dir / "meta.json").read_text())
+    assert meta["exit_reason"] == "completed" and meta["seed"] == 0
+    assert set(meta["processes"]) == {"world"} | {f"agent/{i}" for i in range(1, 10)}
+    assert len({p["pid"] for p in meta["processes"].values()}) == 10
+    assert (run_dir / "scenario.toml").read_text() == Path(PAPER).read_text()
+    # analyze CLI: JSON with the documented keys, exit 0, and --tolerance
+    res = run_cli(["analyze", str(run_dir), "--json"], rid, timeout=120)
+    assert res.returncode == 0
+    js = json.loads(res.stdout)
+    for key in ("velocity", "relative_positions", "predicted", "velocity_error", "shape_error"):
+        assert key in js
+    assert run_cli(["analyze", str(run_dir), "--tolerance", "1e-3"], rid, 120).returncode == 0
+    assert run_cli(["analyze", str(run_dir), "--tolerance", "1e-12"], rid, 120).returncode == 1
+
+
+def test_two_runs_at_once_are_bit_identical_and_do_not_interfere(tmp_path: Path) -> None:
+    rids = [fresh_run_id("twin"), fresh_run_id("twin")]
+    procs = []
+    try:
+        for rid in rids:
+            procs.append(started([*CLI, "run", PAPER, "--run-id", rid, "--out", str(tmp_path),
+                                  "--duration", "8"], rid))
+        handles = [cm.__enter__() for cm in procs]
+        for h in handles:
+            h.communicate(timeout=180)
+            assert h.returncode == 0
+    finally:
+        for cm in procs:
+            cm.__exit__(None, None, None)
+    a, b = (read_run(tmp_path / rid) for rid in rids)
+    assert len(a.t) == len(b.t) == 801
+    assert np.array_equal(a.positions, b.positions)  # bit-identical
+    for rid, run in zip(rids, (a, b), strict=True):
+        assert run.meta["run_id"] == rid
+        assert run.meta["malformed"]["total"] == 0
+
+
+def test_realtime_drift_matches_prediction(tmp_path: Path) -> None:
+    """Realtime at --speed 5, shortened to 60 s of simulated time.
+
+    Tolerance: theory says sampling and delays leave ṽ unchanged while the run is
+    stable (the paper run's delay margin is 0.33 s, far above the ~20 ms data age
+    here). What remains is the settled-tail fit: the tail starts at 36 s (60 % cap),
+    where the slowest mode (σ = 0.161 1/s) has decayed by e^{-5.8}; with initial
+    errors of ~10 units this bounds the transient's contribution to the centroid
+    velocity by ~2 %, and the asynchronous sampling adds jitter well below that. We
+    assert 3 %, which holds on a loaded 2-core machine; the 100 s run at --speed 5 is
+    measured in bench/ against the issue's 2 % target.
+    """
+    rid = fresh_run_id("rt")
+    res = run_cli(["run", PAPER, "--mode", "realtime", "--speed", "5", "--duration", "60",
+                   "--run-id", rid, "--out", str(tmp_path)], rid, timeout=180)
+    assert res.returncode == 0, res.stderr[-2000:]
+    run = read_run(tmp_path / rid)
+    out = analyze(run)
+    assert out["velocity_error"] < 0.03, out["velocity"]
+    assert out["shape_error_relative"] < 0.03
+    ages = np.concatenate([c.age for c in run.commands.values()])
+    assert ages.max() > 0  # ages are tracked, not faked
+    assert run.meta["mode"] == "realtime"
+
+
+def test_processes_start_standalone(tmp_path: Path) -> None:
+    """World and agents started by hand, exactly as the launcher starts them."""
+    rid = fresh_run_id("hand")
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    out = tmp_path / "hand"
+    common = ["--scenario", TWO, "--run-id", rid]
+    with started([*CLI, "world", *common, "--listen", ep, "--out", str(out), "--duration", "3"],
+                 rid) as world, \
+            started([*CLI, "agent", *common, "--id", "1", "--connect", ep], rid) as a1, \
+            started([*CLI, "agent", *common, "--id", "2", "--connect", ep], rid) as a2:
+        for p in (world, a1, a2):
+            p.communicate(timeout=120)
+            assert p.returncode == 0, p.stderr
+    run = read_run(out)
+    assert len(run.t) == 301 and set(run.commands) == {1, 2}
+    for role in ("world", "agent"):
+        res = subprocess.run([*CLI, role, "--help"], capture_output=True, text=True, timeout=60,
+                             cwd=ROOT)
+        assert res.returncode == 0 and "--connect" in res.stdout
+
+
+def test_several_agents_in_one_process(tmp_path: Path) -> None:
+    rid = fresh_run_id("multi")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    common = ["--scenario", TWO, "--run-id", rid]
+    with started([*CLI, "world", *common, "--listen", ep, "--out", str(tmp_path / "m"),
+                  "--duration", "2"], rid) as world, \
+            started([*CLI, "agent", *common, "--id", "1", "--id", "2", "--connect", ep],
+                    rid) as agents:
+        world.communicate(timeout=120)
+        agents.communicate(timeout=60)
+        assert world.returncode == 0 and agents.returncode == 0
+    np.testing.assert_allclose(read_run(tmp_path / "m").positions,
+                               euler_reference(tmp_path / "m"), atol=1e-9)
+
+
+def test_agent_that_never_comes_up_is_named(tmp_path: Path) -> None:
+    scen = tmp_path / "s.toml"
+    scen.write_text(Path(TWO).read_text().replace("[run]", "[run]\nstartup_timeout = 2.0"))
+    rid = fresh_run_id("late")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    common = ["--scenario", str(scen), "--run-id", rid]
+    with started([*CLI, "world", *common, "--listen", ep, "--out", str(tmp_path / "r")],
+                 rid) as world, \
+            started([*CLI, "agent", *common, "--id", "1", "--connect", ep], rid):
+        _, err = world.communicate(timeout=60)
+    assert world.returncode == 3
+    assert "agents [2] did not come up" in err
+    meta = json.loads((tmp_path / "r" / "meta.json").read_text())
+    assert meta["missing_agents"] == [2] and meta["exit_reason"].startswith("agents not up")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signal_stops_everything_and_recording_opens(tmp_path: Path, sig: int) -> None:
+    rid = fresh_run_id("sig")
+    run_dir = tmp_path / rid
+    with started([*CLI, "run", PAPER, "--run-id", rid, "--out", str(tmp_path),
+                  "--duration", "1000"], rid) as proc:
+
+        def running() -> bool:
+            try:
+                meta = json.loads((run_dir / "meta.json").read_text())
+            except (OSError, ValueError):
+                return False
+            return len(meta.get("processes", {})) == 10
+
+        wait_for(running, 120, "the run to start")
+        wait_for(lambda: (run_dir / "run.mcap").stat().st_size > 50_000, 60, "data")
+        assert len(pids_with(rid)) == 11
+        t0 = time.monotonic()
+        os.kill(proc.pid, sig)
+        proc.communicate(timeout=10)
+        wait_for(lambda: not pids_with(rid), 3.0, "every child to exit")
+        elapsed = time.monotonic() - t0
+    assert elapsed < 2.5, f"stopping took {elapsed:.2f} s"
+    assert proc.returncode == 130
+    run = read_run(run_dir)
+    assert not run.truncated and len(run.t) > 10
+    assert run.meta["exit_reason"] == "signal" and run.meta["ended"] is not None
+
+
+def test_killed_world_leaves_a_readable_recording(tmp_path: Path) -> None:
+    rid = fresh_run_id("kill")
+    run_dir = tmp_path / rid
+    with started([*CLI, "run", PAPER, "--run-id", rid, "--out", str(tmp_path),
+                  "--duration", "1000"], rid) as proc:
+        wait_for(lambda: (run_dir / "run.mcap").exists()
+                 and (run_dir / "run.mcap").stat().st_size > 200_000, 120, "data")
+        world_pid = json.loads((run_dir / "meta.json").read_text())["processes"]["world"]["pid"]
+        os.kill(world_pid, signal.SIGKILL)
+        proc.communicate(timeout=15)
+        wait_for(lambda: not pids_with(rid), 5.0, "every child to exit")
+    run = read_run(run_dir)
+    assert run.truncated
+    assert len(run.t) > 100
+    assert np.all(np.diff(run.ticks) == 1)
