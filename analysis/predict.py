@@ -56,7 +56,12 @@ def build_model(scen: Scenario) -> Model:
     graph = Graph.from_edges(scen.n, scen.edge_indices(), [e.weight for e in scen.edges])
     p_star = scen.reference()
     m = scen.dim
-    rots = [rotation_matrix(a.rotation, m) for a in scen.agents]
+    if m == 2:
+        r = np.array([float(a.rotation) for a in scen.agents])
+        c, s = np.cos(r), np.sin(r)
+        rots: Any = np.stack([np.stack([c, -s], axis=1), np.stack([s, c], axis=1)], axis=1)
+    else:
+        rots = [rotation_matrix(a.rotation, m) for a in scen.agents]
     sensors = sensor_blocks(np.array([a.scale for a in scen.agents]), rots)
     man = None
     if scen.maneuver is not None:

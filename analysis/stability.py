@@ -88,7 +88,8 @@ def _sort(ev: NDArray[np.complex128]) -> ComplexArray:
     return ev[np.lexsort((ev.imag, ev.real))]
 
 
-def nonzero_spectrum(system: LinearSwarm, dense_limit: int = DENSE_LIMIT, k: int = 12) -> Spectrum:
+def nonzero_spectrum(system: LinearSwarm, dense_limit: int = DENSE_LIMIT, k: int = 4,
+                     far: bool = True) -> Spectrum:
     """The non-zero eigenvalues of A.
 
     Without pinned agents, A has exactly m zero eigenvalues (eigenvectors ``1_n ⊗ ê_l``)
@@ -103,6 +104,8 @@ def nonzero_spectrum(system: LinearSwarm, dense_limit: int = DENSE_LIMIT, k: int
     k : int
         For larger systems, how many eigenvalues to take at each end (near zero by
         shift-invert, and of largest magnitude).
+    far : bool
+        For larger systems, whether to compute the largest-magnitude end as well.
     """
     n, m = system.n, system.m
     a = sp.csr_matrix(system.a)
@@ -123,10 +126,12 @@ def nonzero_spectrum(system: LinearSwarm, dense_limit: int = DENSE_LIMIT, k: int
     scale = float(abs(a).sum(axis=1).max())
     shift = -1e-6 * scale
     near = spla.eigs(sp.csc_matrix(a), k=min(kk + n_zero, size - 2), sigma=shift,
-                     which="LM", return_eigenvectors=False)
+                     which="LM", return_eigenvectors=False, tol=1e-8)
     near = near[np.argsort(np.abs(near))][n_zero:]
-    far = spla.eigs(a, k=kk, which="LM", return_eigenvectors=False, tol=1e-8)
-    return Spectrum(_sort(np.concatenate([near, far])), False)
+    if not far:
+        return Spectrum(_sort(near), False)
+    big = spla.eigs(a, k=kk, which="LM", return_eigenvectors=False, tol=1e-6)
+    return Spectrum(_sort(np.concatenate([near, big])), False)
 
 
 def limits(eigenvalues: NDArray[np.complex128]) -> tuple[float, float, float]:
@@ -166,8 +171,17 @@ def certificate(
     (stable, rate_lower_bound, delay_margin_lower_bound, euler_step_lower_bound) or None
         ``None`` when some rotation angle is ``>= π/2`` (no conclusion).
     """
-    scales = np.array([abs(np.linalg.det(d)) ** (1.0 / d.shape[0]) for d in sensors])
-    thetas = np.array([rotation_angle(d / s) for d, s in zip(sensors, scales, strict=True)])
+    m = sensors.shape[1]
+    scales = np.abs(np.linalg.det(sensors)) ** (1.0 / m)
+    rots = sensors / scales[:, None, None]
+    if m == 1:
+        thetas = np.zeros(len(scales))
+    elif m == 2:
+        thetas = np.abs(np.arctan2(rots[:, 1, 0], rots[:, 0, 0]))
+    elif m == 3:
+        thetas = np.arccos(np.clip((np.trace(rots, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0))
+    else:
+        thetas = np.array([rotation_angle(r) for r in rots])
     if np.any(thetas >= np.pi / 2):
         return None
     lap = graph.laplacian()
@@ -202,19 +216,22 @@ def analyse_stability(
         When given with ``kappa_is_zero`` and no pins, the cone certificate is used for
         systems too large for a full spectrum.
     """
-    spec = nonzero_spectrum(system, dense_limit=dense_limit)
+    large = system.a.shape[0] > dense_limit
+    cert = None
+    if large and graph is not None and sensors is not None and kappa_is_zero \
+            and not system.pinned:
+        cert = certificate(graph, sensors)
+    spec = nonzero_spectrum(system, dense_limit=dense_limit, far=cert is None)
     slowest, delay, euler = limits(spec.eigenvalues)
     basis = "full spectrum" if spec.complete else "partial spectrum"
     stable = slowest > 0.0
-    if not spec.complete and graph is not None and sensors is not None and kappa_is_zero \
-            and not system.pinned:
-        cert = certificate(graph, sensors)
-        if cert is not None:
-            basis = "certificate"
-            stable = True
-            # The partial spectrum gives the values; the certificate guarantees bounds.
-            delay = min(delay, cert[2]) if delay > 0 else cert[2]
-            euler = min(euler, cert[3]) if euler > 0 else cert[3]
+    if cert is not None:
+        # Near-zero eigenvalues give the slowest mode; the certificate guarantees
+        # stability and lower bounds on the delay margin and Euler step.
+        basis = "certificate"
+        stable = True
+        delay = min(delay, cert[2]) if delay > 0 else cert[2]
+        euler = min(euler, cert[3]) if euler > 0 else cert[3]
     tc = 1.0 / slowest if stable and slowest > 0 else math.inf
     return Stability(stable=bool(stable), basis=basis, slowest_rate=slowest, time_constant=tc,
                      delay_margin=delay if stable else 0.0,

@@ -1,0 +1,86 @@
+"""Benchmark: ``driftswarm predict`` on a 2D tree of n = 100,000 agents.
+
+Prints a table of what it measured on this machine. Targets (issue 2): velocity and
+shape in under 2 s once the scenario is loaded; the whole command, TOML parsing
+included, in under 10 s.
+
+Run: ``python -m bench.scale_predict [--n 100000]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def write_tree_scenario(path: Path, n: int, seed: int = 0) -> None:
+    """A random recursive tree on a jittered grid with mildly mismatched sensors."""
+    rng = np.random.default_rng(seed)
+    side = int(np.ceil(np.sqrt(n)))
+    ref = np.stack([np.arange(n) % side, np.arange(n) // side], axis=1) * 10.0
+    scales = rng.uniform(0.95, 1.05, n)
+    rots = rng.uniform(-0.17, 0.17, n)
+    parents = [int(rng.integers(max(0, i - 3 * side), i)) for i in range(1, n)]
+    lines = [f'name = "tree-{n}"', "dim = 2", ""]
+    for i in range(n):
+        lines.append(f"[[agents]]\nid = {i}\nreference = [{ref[i, 0]:.1f}, {ref[i, 1]:.1f}]\n"
+                     f"sensor = {{ scale = {scales[i]:.6f}, rotation = {rots[i]:.6f} }}\n")
+    for i, p in enumerate(parents, start=1):
+        lines.append(f"[[edges]]\ntail = {p}\nhead = {i}\n")
+    path.write_text("\n".join(lines))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=100_000)
+    args = ap.parse_args()
+    from analysis.predict import build_model, predict
+    from analysis.steady import steady_state
+    from schema.scenario import load_scenario
+
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "tree.toml"
+        write_tree_scenario(path, args.n)
+        t0 = time.perf_counter()
+        scen = load_scenario(path)
+        t_load = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        model = build_model(scen)
+        ss = steady_state(model.system())
+        t_steady = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        pred = predict(scen, model)
+        t_predict = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-m", "deploy.cli", "predict", str(path), "--json"],
+                              capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).resolve().parents[1])
+        t_cmd = time.perf_counter() - t0
+        size_mb = path.stat().st_size / 1e6
+    rows = [
+        ("scenario", f"2D tree, n = {args.n:,}, {size_mb:.1f} MB TOML"),
+        ("load + validate TOML", f"{t_load:.2f} s"),
+        ("velocity + shape (model + sparse LU)", f"{t_steady:.2f} s   (target < 2 s)"),
+        ("full predict() incl. spectrum", f"{t_predict:.2f} s   ({pred['stability_basis']})"),
+        ("whole `driftswarm predict --json`", f"{t_cmd:.2f} s   (target < 10 s)"),
+        ("steady residual max|A p~ - (c - 1 v~)|", f"{ss.residual:.2e}"),
+        ("json bytes", f"{len(proc.stdout):,}"),
+    ]
+    print(f"# predict at scale on {platform.machine()}, {os.cpu_count()} cores, "
+          f"Python {platform.python_version()}")
+    print(f"# rerun: python -m bench.scale_predict --n {args.n}")
+    w = max(len(r[0]) for r in rows)
+    for k, v in rows:
+        print(f"| {k:<{w}} | {v} |")
+
+
+if __name__ == "__main__":
+    main()
