@@ -400,14 +400,15 @@ def parse_scenario(text: str, path: str = "<string>") -> Scenario:
 
 def _parse_toml(text: str, path: str) -> dict[str, Any]:
     """Parse TOML with rtoml (Rust, ~5x faster on 100k-agent files), else tomllib."""
+    loads: Any = tomllib.loads
     try:
         import rtoml
+
+        loads = rtoml.loads
     except ImportError:  # pragma: no cover - rtoml is a declared dependency
-        rtoml = None
+        pass
     try:
-        if rtoml is not None:
-            return dict(rtoml.loads(text))
-        return tomllib.loads(text)
+        return dict(loads(text))
     except (tomllib.TOMLDecodeError, ValueError) as exc:
         msg = " ".join(str(exc).split())
         raise ScenarioError(path, "(syntax)", f"not valid TOML: {msg}") from exc
