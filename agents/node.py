@@ -219,7 +219,7 @@ def run(cfg: AgentConfig, session: Any, stop: threading.Event) -> int:
 
 
 def _model(scen: Scenario) -> Any:
-    from analysis.predict import build_model
+    from analysis.model import build_model
 
     return build_model(scen)
 

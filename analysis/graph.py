@@ -14,10 +14,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -77,6 +80,8 @@ class Graph:
 
     def incidence(self) -> sp.csr_matrix:
         """Incidence matrix ``B``, shape (n, |E|): +1 at the tail, -1 at the head."""
+        import scipy.sparse as sp
+
         k = np.arange(self.n_edges)
         rows = np.concatenate([self.tails, self.heads])
         cols = np.concatenate([k, k])
@@ -85,6 +90,8 @@ class Graph:
 
     def laplacian(self) -> sp.csr_matrix:
         """Weighted Laplacian ``L = B D_ω Bᵀ``, shape (n, n)."""
+        import scipy.sparse as sp
+
         b = self.incidence()
         return sp.csr_matrix(b @ sp.diags(self.weights) @ b.T)
 
@@ -92,6 +99,8 @@ class Graph:
         """Whether the undirected graph is connected (``n == 1`` counts as connected)."""
         if self.n <= 1:
             return True
+        import scipy.sparse as sp
+
         adj = sp.csr_matrix(
             (np.ones(self.n_edges), (self.tails, self.heads)), shape=(self.n, self.n)
         )
@@ -121,6 +130,8 @@ class Graph:
 
 def kron_eye(mat: sp.spmatrix | NDArray[np.float64], m: int) -> sp.csr_matrix:
     """Return ``X̄ = X ⊗ I_m`` as a CSR matrix."""
+    import scipy.sparse as sp
+
     return sp.csr_matrix(sp.kron(sp.csr_matrix(mat), sp.identity(m, format="csr")))
 
 

@@ -22,11 +22,13 @@ before the formation loses stability.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 from analysis.graph import Graph, kron_eye
 
@@ -124,6 +126,8 @@ def design_maneuver(
 
 def m_hat(graph: Graph, man: Maneuver) -> sp.csr_matrix:
     """``M̂`` (eq. Mhat), shape (n·m, |E|·m): block (tail,k) = μ_{tail,head}, (head,k) = -μ_{head,tail}."""
+    import scipy.sparse as sp
+
     m = man.mu_tail.shape[1]
     ne = graph.n_edges
     k = np.arange(ne)
@@ -142,6 +146,8 @@ def m_hat(graph: Graph, man: Maneuver) -> sp.csr_matrix:
 
 def lambda_hat(graph: Graph, man: Maneuver) -> sp.csr_matrix:
     """``Λ̂ = M̂ B̄ᵀ`` (eq. Lamh), shape (n·m, n·m)."""
+    import scipy.sparse as sp
+
     m = man.mu_tail.shape[1]
     return sp.csr_matrix(m_hat(graph, man) @ kron_eye(graph.incidence(), m).T)
 
@@ -164,6 +170,9 @@ def kappa_bound(graph: Graph, man: Maneuver) -> float | None:
     """
     if not graph.is_tree() or not np.allclose(graph.weights, graph.weights[0]):
         return None
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
     m = man.mu_tail.shape[1]
     omega = float(graph.weights[0])
     b = graph.incidence()

@@ -9,10 +9,13 @@ radians), turned into a matrix with Rodrigues' formula. In 1D ``SO(1) = {1}``.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 FloatArray = NDArray[np.float64]
 
@@ -101,5 +104,7 @@ def block_diag(blocks: NDArray[np.float64]) -> sp.csr_matrix:
     ----------
     blocks : ndarray, shape (n, m, m)
     """
+    import scipy.sparse as sp
+
     n, m, _ = blocks.shape
     return sp.csr_matrix(sp.bsr_matrix((blocks, np.arange(n), np.arange(n + 1)), shape=(n * m, n * m)))

@@ -93,6 +93,7 @@ class World:
         self.session = session
         self.stop = stop
         self.keys = Keys(cfg.run_id)
+        self.cmd_head = self.keys.prefix + "/agent/"
         self.log = setup_logging(f"world[{cfg.run_id}]")
         self.rlog = RateLimitedLog(self.log)
         self.ids = tuple(self.scen.ids)
@@ -110,6 +111,8 @@ class World:
         self.missing = 0
         self.saturated = 0
         self.processes: dict[str, Any] = {}
+        self.tick_wall: list[float] = []
+        self.t_created = time.monotonic()
         self.events: list[dict[str, Any]] = []
         cfg.out_dir.mkdir(parents=True, exist_ok=True)
         self.recorder = Recorder(cfg.out_dir / "run.mcap")
@@ -117,14 +120,17 @@ class World:
 
     # --- callbacks (zenoh threads) ----------------------------------------------------
     def _on_any(self, sample: Any) -> None:
-        self.recorder.write(str(sample.key_expr), bytes(sample.payload.to_bytes()))
-
-    def _on_cmd(self, sample: Any) -> None:
+        """Every sample of the run: record it, and take commands from agent cmd keys."""
         key = str(sample.key_expr)
+        payload = sample.payload.to_bytes()
+        self.recorder.write(key, payload)
+        if key.endswith("/cmd") and key.startswith(self.cmd_head):
+            self._on_cmd(key, payload)
+
+    def _on_cmd(self, key: str, payload: bytes) -> None:
         src = self.keys.agent_of(key)
         try:
-            cmd = decode(sample.payload.to_bytes(), self.keys.run, Command, dim=self.m,
-                         ids=self.ids)
+            cmd = decode(payload, self.keys.run, Command, dim=self.m, ids=self.ids)
             if cmd.agent != src:
                 raise WireError("source", f"agent {cmd.agent} published under {src}")
         except WireError as exc:
@@ -216,7 +222,6 @@ class World:
         s = self.session
         subs = [
             s.declare_subscriber(keys.everything, self._on_any),
-            s.declare_subscriber(keys.all_agent_cmds, self._on_cmd),
             s.liveliness().declare_subscriber(keys.all_agent_alive, self._on_alive, history=True),
             s.declare_queryable(keys.world_info, self._on_info_query),
         ]
@@ -241,10 +246,13 @@ class World:
                       f"{scen.run.startup_timeout:g} s; the run did not start", file=sys.stderr)
                 self.meta["missing_agents"] = missing
             else:
+                self.meta["startup_s"] = time.monotonic() - self.t_created
                 self._query_infos()
                 self._write_meta()
                 s.put(keys.world_control, encode(Control(keys.run, "start", 0.0)))
+                t_loop = time.monotonic()
                 reason = self._loop(pub_state, model)
+                self.meta["loop_wall_s"] = time.monotonic() - t_loop
                 if self.stop.is_set():
                     code = EXIT_SIGNAL
         finally:
@@ -252,6 +260,11 @@ class World:
             token.undeclare()
             for sub in subs:
                 sub.undeclare()
+            if self.tick_wall:
+                tw = np.array(self.tick_wall)
+                self.meta["tick_latency_s"] = {
+                    "p50": float(np.median(tw)), "p99": float(np.quantile(tw, 0.99)),
+                    "mean": float(tw.mean()), "max": float(tw.max()), "count": len(tw)}
             self.meta.update(ended=time.time(), exit_reason=reason, final_time=self.t,
                              missing_commands=self.missing, saturated_commands=self.saturated,
                              events=self.events)
@@ -280,6 +293,7 @@ class World:
                 with self.cond:
                     self.current_tick = k
                     self.answered = set()
+                t_pub = time.perf_counter()
                 pub_state.put(encode(State(self.keys.run, k, self.t, self.ids, p, final)))
                 if final:
                     return "completed"
@@ -290,6 +304,7 @@ class World:
                             timeout=scen.run.command_timeout)
                         fresh = set(self.answered)
                         latest = dict(self.latest)
+                    self.tick_wall.append(time.perf_counter() - t_pub)
                     if not ok:
                         self.rlog.warning("slow", f"tick {k}: no command from "
                                           f"{sorted(set(self.ids) - fresh)} within "

@@ -2,7 +2,7 @@
 
 Each key becomes an MCAP channel (``message_encoding = "msgpack"``, the bytes exactly
 as they crossed the bus, malformed ones included). ``log_time`` is the wall clock at
-reception (ns), ``publish_time`` the message's simulation time (ns) when it has one.
+reception (ns), and so is ``publish_time``: the simulation time is inside each message.
 Chunks are small and each is flushed to the file when complete, so a killed writer leaves a file that
 reads back up to its last complete chunk (see :mod:`analysis.runlog`).
 """
@@ -16,8 +16,6 @@ from pathlib import Path
 from typing import Any
 
 from mcap.writer import CompressionType, Writer
-
-from schema.wire import peek
 
 CHUNK_BYTES = 32 * 1024
 FLUSH_S = 0.5
@@ -47,9 +45,7 @@ class Recorder:
 
     def write(self, key: str, payload: bytes, wall_ns: int | None = None) -> None:
         """Append one sample (called from zenoh callback threads)."""
-        head = peek(payload)
-        t = head.get("t") if head else None
-        pub = int(t * 1e9) if isinstance(t, int | float) and 0 <= t < 1e9 else 0
+        wall = wall_ns or time.time_ns()
         with self._lock:
             if self._closed:
                 return
@@ -57,7 +53,7 @@ class Recorder:
             if ch is None:
                 ch = self._writer.register_channel(key, "msgpack", 0)
                 self._channels[key] = ch
-            self._writer.add_message(ch, wall_ns or time.time_ns(), payload, pub, self.count)
+            self._writer.add_message(ch, wall, payload, wall, self.count)
             self.count += 1
             now = time.monotonic()
             if now - self._last_flush >= FLUSH_S:
