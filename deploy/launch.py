@@ -173,9 +173,23 @@ def run(cfg: LaunchConfig) -> int:
         sup.stop()
     if interrupted:
         code = 130
+    _point_latest(cfg.out_root, run_id)
     print(f"driftswarm: run {run_id} ended (exit {code}); analyse with: "
           f"driftswarm analyze {out}", file=sys.stderr)
     return code
+
+
+def _point_latest(root: Path, run_id: str) -> None:
+    """Make ``<root>/latest`` a symlink to the newest run (best effort)."""
+    link = root / "latest"
+    if not (root / run_id).is_dir():
+        return
+    tmp = root / f".latest-{run_id}"
+    try:
+        tmp.symlink_to(run_id)
+        tmp.replace(link)
+    except OSError:
+        tmp.unlink(missing_ok=True)
 
 
 def add_run_args(ap: argparse.ArgumentParser) -> None:

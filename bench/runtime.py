@@ -1,0 +1,149 @@
+"""Benchmark of the distributed runtime on this machine.
+
+- lockstep: ticks/s, per-tick latency p50/p99 (world publishes tick k → every command
+  for tick k received) for n = 9, 25, 50, 100 agent processes, beside the Zenoh
+  loopback round trip measured in the same run; startup time (world up → all tokens);
+- realtime: the command rate each agent actually held and the p99 data age, n = 9, 50;
+- the resident memory (VmRSS) of one agent process.
+
+Run: ``python -m bench.runtime [--sizes 9 25 50 100] [--ticks 500]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.pong import round_trip
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def grid_tree(path: Path, n: int, seed: int = 0, duration: float = 5.0,
+              rate: float = 50.0) -> None:
+    """A random tree on a 10-unit grid with mildly mismatched sensors."""
+    rng = np.random.default_rng(seed)
+    side = int(np.ceil(np.sqrt(n)))
+    lines = [f'name = "bench-{n}"', "dim = 2", ""]
+    for i in range(n):
+        lines.append(f"[[agents]]\nid = {i + 1}\nreference = [{10.0 * (i % side)}, "
+                     f"{10.0 * (i // side)}]\nsensor = {{ scale = {rng.uniform(0.95, 1.05):.5f},"
+                     f" rotation = {rng.uniform(-0.1, 0.1):.5f} }}\n")
+    for i in range(1, n):
+        lines.append(f"[[edges]]\ntail = {int(rng.integers(0, i)) + 1}\nhead = {i + 1}\n")
+    lines.append(f"[run]\ndt = 0.01\nduration = {duration}\nstartup_timeout = 120.0\n"
+                 f"agent_rate = {rate}\ninitial_spread = 2.0\n")
+    path.write_text("\n".join(lines))
+
+
+def vm_rss_kib(pid: int) -> int | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
+           sample_rss: bool = False) -> tuple[dict, Path, int | None]:
+    run_id = f"bench-{mode}-{os.getpid()}-{time.monotonic_ns() % 10**9}"
+    rss: list[int] = []
+    launched = time.time()
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", str(scen), "--mode", mode,
+                             "--speed", str(speed), "--out", str(out), "--run-id", run_id,
+                             "--no-progress"], cwd=ROOT, stderr=subprocess.DEVNULL)
+    run_dir = out / run_id
+
+    def sampler() -> None:
+        while proc.poll() is None:
+            try:
+                meta = json.loads((run_dir / "meta.json").read_text())
+                pid = meta["processes"]["agent/1"]["pid"]
+                val = vm_rss_kib(pid)
+                if val:
+                    rss.append(val)
+            except (OSError, ValueError, KeyError):
+                pass
+            time.sleep(0.5)
+
+    th = threading.Thread(target=sampler, daemon=True)
+    if sample_rss:
+        th.start()
+    proc.wait(timeout=900)
+    if proc.returncode != 0:
+        raise RuntimeError(f"run failed with {proc.returncode}")
+    meta = json.loads((run_dir / "meta.json").read_text())
+    meta["all_up_after_launch_s"] = meta["started"] + meta["startup_s"] - launched
+    return meta, run_dir, max(rss) if rss else None
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[9, 25, 50, 100])
+    ap.add_argument("--realtime-sizes", type=int, nargs="+", default=[9, 50])
+    ap.add_argument("--ticks", type=int, default=500)
+    args = ap.parse_args()
+    from analysis.analyze import analyze
+    from analysis.runlog import read_run
+
+    rtt = round_trip()
+    print(f"# driftswarm runtime bench on {platform.machine()}, {os.cpu_count()} cores, "
+          f"Python {platform.python_version()}; {time.strftime('%Y-%m-%d')}")
+    print(f"# rerun: python -m bench.runtime --sizes {' '.join(map(str, args.sizes))} "
+          f"--ticks {args.ticks}")
+    print(f"# zenoh loopback round trip (2 processes, peer): p50 {rtt['p50'] * 1e3:.3f} ms, "
+          f"p99 {rtt['p99'] * 1e3:.3f} ms\n")
+    print("| lockstep n | all up after launch, s | ticks/s | tick p50 ms | tick p99 ms | p50 / RTT |")
+    print("|---|---|---|---|---|---|")
+    rss_kib = None
+    with tempfile.TemporaryDirectory() as d:
+        for n in args.sizes:
+            scen = Path(d) / f"s{n}.toml"
+            grid_tree(scen, n, duration=args.ticks * 0.01)
+            meta, _, rss = launch(scen, Path(d), "lockstep", sample_rss=rss_kib is None)
+            rss_kib = rss_kib or rss
+            lat = meta["tick_latency_s"]
+            tps = lat["count"] / meta["loop_wall_s"]
+            print(f"| {n} | {meta['all_up_after_launch_s']:.2f} | {tps:.0f} | {lat['p50'] * 1e3:.2f} | "
+                  f"{lat['p99'] * 1e3:.2f} | {lat['p50'] / rtt['p50']:.1f} |", flush=True)
+        print("\n| realtime n | speed | target Hz (sim) | held Hz (sim), min / median | "
+              "p99 data age ms (sim) |")
+        print("|---|---|---|---|---|")
+        for n in args.realtime_sizes:
+            scen = Path(d) / f"r{n}.toml"
+            grid_tree(scen, n, duration=10.0)
+            _, run_dir, _ = launch(scen, Path(d), "realtime", speed=1.0)
+            run = read_run(run_dir)
+            rates = []
+            ages = []
+            for log in run.commands.values():
+                span = log.wall[-1] - log.wall[0]
+                rates.append((len(log.wall) - 1) / span)
+                ages.append(log.age)
+            age99 = float(np.quantile(np.concatenate(ages), 0.99))
+            print(f"| {n} | 1 | 50 | {min(rates):.1f} / {np.median(rates):.1f} | "
+                  f"{age99 * 1e3:.1f} |", flush=True)
+        scen = ROOT / "scenarios" / "paper_tree9.toml"
+        _, run_dir, _ = launch(scen, Path(d), "realtime", speed=5.0)
+        res = analyze(read_run(run_dir))
+        print(f"\npaper scenario, realtime --speed 5, 100 s simulated: drift error "
+              f"{res['velocity_error']:.2e} (target < 2e-2), shape error "
+              f"{res['shape_error_relative']:.2e} relative")
+    print(f"resident memory of one agent process (VmRSS, peak sampled): "
+          f"{(rss_kib or 0) / 1024:.1f} MiB")
+
+
+if __name__ == "__main__":
+    main()
