@@ -32,7 +32,8 @@ def predict(scen: Scenario, model: Model | None = None) -> dict[str, Any]:
     """The prediction of a scenario as a JSON-ready dict.
 
     Keys: ``velocity`` (m floats), ``relative_positions`` (z̃ per edge, file order,
-    tail − head), ``shape`` (p̃ per agent, file order, centred), ``stable``,
+    tail − head), ``shape`` (p̃ per agent, file order, centred), ``asymptote_offset``
+    (b with ``p(t) → p̃ + 1 ⊗ (ṽ t + b)`` from the scenario's p(0)), ``stable``,
     ``eigenvalues`` (non-zero, [re, im]), ``kappa``/``kappa_bound``/``kappa_critical``
     (with a maneuver), ``delay_margin``, ``max_euler_step`` and more (see README).
     """
@@ -67,6 +68,8 @@ def predict(scen: Scenario, model: Model | None = None) -> dict[str, Any]:
         "delay_margin": _f(st.delay_margin),
         "max_euler_step": _f(st.max_euler_step),
         "is_tree": model.graph.is_tree(),
+        "initial": scen.initial_positions().tolist(),
+        "asymptote_offset": ss.asymptote_offset(scen.initial_positions()).tolist(),
     }
     if model.graph.is_tree() and scen.n <= 5000:
         zt, vt = steady_state_tree(model.graph, model.p_star, model.sensors, model.maneuver)

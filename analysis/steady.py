@@ -55,6 +55,29 @@ class SteadyState:
     velocity: FloatArray
     shape: FloatArray
     residual: float
+    left_null: FloatArray | None = None
+
+    def asymptote_offset(self, p0: NDArray[np.float64]) -> FloatArray:
+        """Common offset b of the asymptote ``p(t) → p̃ + 1 ⊗ (ṽ t + b)`` from ``p(0)``.
+
+        ``Wᵀ p(t) = Wᵀ p(0) + Wᵀ c t`` holds exactly (continuous time and forward
+        Euler alike), so ``b = (Wᵀ(1 ⊗ I))⁻¹ Wᵀ (p(0) - p̃)``.
+
+        Parameters
+        ----------
+        p0 : ndarray, shape (n, m)
+
+        Returns
+        -------
+        ndarray, shape (m,)
+        """
+        if self.left_null is None:
+            raise ValueError("no left null space stored (pinned system)")
+        w = self.left_null
+        n, m = self.shape.shape
+        ones = np.tile(np.eye(m), (n, 1))
+        rhs = w.T @ (np.asarray(p0, dtype=np.float64).reshape(-1) - self.shape.reshape(-1))
+        return np.asarray(np.linalg.solve(w.T @ ones, rhs), dtype=np.float64)
 
     def relative_positions(self, graph: Graph) -> FloatArray:
         """z̃ per edge, shape (|E|, m), as tail − head."""
@@ -104,7 +127,7 @@ def steady_state(system: LinearSwarm, ground: int = 0) -> SteadyState:
     residual = float(np.max(np.abs(a @ p - rhs))) if n * m else 0.0
     shape = p.reshape(n, m)
     shape = shape - shape.mean(axis=0)
-    return SteadyState(velocity=velocity, shape=shape, residual=residual)
+    return SteadyState(velocity=velocity, shape=shape, residual=residual, left_null=w)
 
 
 def pinned_equilibrium(

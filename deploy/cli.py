@@ -49,7 +49,8 @@ def cmd_run(argv: Sequence[str]) -> int:
         bus = BusOptions(connect=tuple(args.connect), config_file=args.zenoh_config)
     return run(LaunchConfig(scenario=scen, mode=args.mode, speed=args.speed,
                             out_root=Path(args.out), run_id=args.run_id, bus=bus,
-                            duration=args.duration, progress=args.progress))
+                            duration=args.duration, progress=args.progress, viz=args.viz,
+                            rrd=args.rrd))
 
 
 def cmd_world(argv: Sequence[str]) -> int:
@@ -70,12 +71,33 @@ def cmd_analyze(argv: Sequence[str]) -> int:
     return main(list(argv))
 
 
+def cmd_viz(argv: Sequence[str]) -> int:
+    from analysis.view import main_viz
+
+    return main_viz(list(argv))
+
+
+def cmd_view(argv: Sequence[str]) -> int:
+    from analysis.view import main_view
+
+    return main_view(list(argv))
+
+
+def cmd_report(argv: Sequence[str]) -> int:
+    from analysis.report import main
+
+    return main(list(argv))
+
+
 COMMANDS: dict[str, tuple[Callable[[Sequence[str]], int], str]] = {
     "predict": (cmd_predict, "what the theory says about a scenario"),
     "run": (cmd_run, "launch and supervise a world and one process per agent"),
     "world": (cmd_world, "run the world process by hand"),
     "agent": (cmd_agent, "run agent process(es) by hand"),
     "analyze": (cmd_analyze, "compare a recorded run with the prediction"),
+    "viz": (cmd_viz, "live rerun view of a running swarm (its own process)"),
+    "view": (cmd_view, "replay a recorded run into the rerun view"),
+    "report": (cmd_report, "PNG after the paper's Figure 3 and a Markdown summary"),
 }
 
 

@@ -41,6 +41,10 @@ class LaunchConfig:
     bus : BusOptions or None
         None: private peer network on a free loopback port.
     duration : float or None
+    viz : str or None
+        ``native`` or ``web``: start a live viewer process.
+    rrd : str or None
+        Save the live view to this .rrd file (no viewer).
     extra_world_args : list of str
     """
 
@@ -52,6 +56,8 @@ class LaunchConfig:
     bus: BusOptions | None = None
     duration: float | None = None
     progress: bool | None = None
+    viz: str | None = None
+    rrd: str | None = None
     extra_world_args: list[str] = field(default_factory=list)
 
 
@@ -146,6 +152,21 @@ def run(cfg: LaunchConfig) -> int:
         world_argv += ["--duration", repr(cfg.duration)]
     if cfg.progress is not None:
         world_argv += ["--progress" if cfg.progress else "--no-progress"]
+    viz_argv = None
+    if cfg.viz or cfg.rrd:
+        viz_argv = [*_cli(), "viz", "--scenario", scen_path, "--run-id", run_id,
+                    *agent_bus.argv()]
+        if cfg.rrd:
+            viz_argv += ["--rrd", str(Path(cfg.rrd).resolve())]
+        elif cfg.viz == "web" or not os.environ.get("DISPLAY"):
+            if cfg.viz != "web":
+                print("driftswarm: no display for the native viewer; serving the web viewer "
+                      "instead (use --rrd FILE to save without a viewer)", file=sys.stderr)
+            viz_argv += ["--web", "--web-port", str(free_port()), "--grpc-port",
+                         str(free_port())]
+        else:
+            viz_argv += ["--spawn"]
+        world_argv += ["--expect-viewer"]
     sup = Supervisor()
     interrupted = False
 
@@ -157,11 +178,16 @@ def run(cfg: LaunchConfig) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         world = sup.spawn(world_argv)
+        viewer = sup.spawn(viz_argv) if viz_argv else None
         for aid in scen.ids:
             sup.spawn([*_cli(), "agent", *common, "--id", str(aid), *agent_bus.argv()])
         print(f"driftswarm: run {run_id}: world + {scen.n} agents ({cfg.mode}); "
               f"recording to {out}", file=sys.stderr)
         code = world.wait()
+        if viewer is not None and cfg.viz == "web" and viewer.poll() is None:
+            print("driftswarm: run finished; the web viewer keeps serving until Ctrl-C",
+                  file=sys.stderr)
+            viewer.wait()
         if not sup.wait_all(2.0):
             print("driftswarm: agents still up 2 s after the world ended; stopping them",
                   file=sys.stderr)
@@ -205,3 +231,6 @@ def add_run_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="join an existing zenoh network instead of a private one")
     ap.add_argument("--zenoh-config", metavar="FILE")
+    ap.add_argument("--viz", nargs="?", const="native", choices=("native", "web"),
+                    help="live rerun view: the native viewer (default) or 'web' (localhost)")
+    ap.add_argument("--rrd", metavar="FILE", help="save the live view to a .rrd file, no viewer")

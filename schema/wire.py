@@ -18,6 +18,7 @@ under the world's, so routers can confine each with access control)::
     driftswarm/<run>/agent/<id>/cmd     agent → world: command for tick k
     driftswarm/<run>/agent/<id>/alive   liveliness token of agent <id>
     driftswarm/<run>/agent/<id>/info    queryable: pid, host, version
+    driftswarm/<run>/viewer/alive       liveliness token of a live viewer
 """
 
 from __future__ import annotations
@@ -92,6 +93,11 @@ class Keys:
     @property
     def world_events(self) -> str:
         return f"{self.prefix}/world/events"
+
+    @property
+    def viewer_alive(self) -> str:
+        """Liveliness token of a live viewer (the world may wait for it at startup)."""
+        return f"{self.prefix}/viewer/alive"
 
     def agent_prefix(self, agent: int) -> str:
         return f"{self.prefix}/agent/{agent}"

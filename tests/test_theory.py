@@ -292,3 +292,18 @@ def test_forward_euler_keeps_the_steady_state_exactly() -> None:
         q = q + h * system.rhs(q)
     np.testing.assert_allclose(q.reshape(3, 2) - ss.shape, np.tile(ss.velocity * 50 * h, (3, 1)),
                                atol=1e-10)
+
+
+@given(cases(tree=False, dims=(2, 3)))
+@SETTINGS
+def test_asymptote_offset_predicts_where_the_swarm_goes(case: Case) -> None:
+    system = closed_loop(case.graph, case.p_star, case.sensors)
+    ss = steady_state(system)
+    st = analyse_stability(system)
+    p0 = np.random.default_rng(3).normal(0, 5, size=(system.n, system.m))
+    b = ss.asymptote_offset(p0)
+    t_end = 30.0 / st.slowest_rate
+    p_end, _ = integrate(system, p0, t_end)
+    expected = ss.shape + ss.velocity * t_end + b
+    np.testing.assert_allclose(p_end.reshape(system.n, system.m), expected,
+                               atol=1e-6 * (1 + np.abs(expected).max()))

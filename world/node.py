@@ -68,6 +68,9 @@ class WorldConfig:
         Key of :data:`world.dynamics.INTEGRATORS`.
     progress : bool or None
         Progress bar on stderr; None: only when stderr is a terminal.
+    expect_viewer : bool
+        Also wait (startup only) for a live viewer's liveliness token, so the view
+        holds the whole run. The physics never waits for the viewer after that.
     argv : list of str
         The command line, for the metadata.
     """
@@ -81,6 +84,7 @@ class WorldConfig:
     max_speed: float | None = None
     integrator: str = "euler"
     progress: bool | None = None
+    expect_viewer: bool = False
     argv: list[str] = field(default_factory=list)
 
 
@@ -102,6 +106,7 @@ class World:
         self.drops = DropCounter()
         self.cond = threading.Condition()
         self.alive: set[int] = set()
+        self.viewer_up = False
         self.ever_alive: set[int] = set()
         self.latest: dict[int, Command] = {}
         self.received_at: dict[int, float] = {}
@@ -160,6 +165,16 @@ class World:
                 kind = "left"
             self.cond.notify_all()
         self.event(kind, f"agent {agent} {kind}", {"agent": agent})
+
+    def _on_viewer(self, sample: Any) -> None:
+        import zenoh
+
+        with self.cond:
+            self.viewer_up = sample.kind == zenoh.SampleKind.PUT
+            self.cond.notify_all()
+
+    def _ready(self) -> bool:
+        return len(self.alive) >= self.n and (self.viewer_up or not self.cfg.expect_viewer)
 
     def _drop(self, key: str, src: str, exc: WireError) -> None:
         self.drops.add(key, src, exc.reason)
@@ -223,6 +238,7 @@ class World:
         subs = [
             s.declare_subscriber(keys.everything, self._on_any),
             s.liveliness().declare_subscriber(keys.all_agent_alive, self._on_alive, history=True),
+            s.liveliness().declare_subscriber(keys.viewer_alive, self._on_viewer, history=True),
             s.declare_queryable(keys.world_info, self._on_info_query),
         ]
         pub_state = s.declare_publisher(keys.world_state, express=True)
@@ -231,7 +247,7 @@ class World:
         try:
             deadline = time.monotonic() + scen.run.startup_timeout
             with self.cond:
-                while not self.stop.is_set() and len(self.alive) < self.n:
+                while not self.stop.is_set() and not self._ready():
                     left = deadline - time.monotonic()
                     if left <= 0:
                         break
@@ -239,6 +255,10 @@ class World:
                 missing = sorted(set(self.ids) - self.alive)
             if self.stop.is_set():
                 code, reason = EXIT_SIGNAL, "signal before start"
+            elif not missing and not self._ready():
+                code, reason = EXIT_STARTUP, "viewer not up"
+                print(f"driftswarm world: error: the viewer did not come up within "
+                      f"{scen.run.startup_timeout:g} s; the run did not start", file=sys.stderr)
             elif missing:
                 code, reason = EXIT_STARTUP, f"agents not up within {scen.run.startup_timeout:g} s"
                 self.log.error("%s: %s", reason, ", ".join(map(str, missing)))
@@ -393,6 +413,8 @@ def add_world_args(ap: Any) -> None:
     ap.add_argument("--out", help="run directory (default: runs/<run-id>)")
     ap.add_argument("--progress", action=argparse_bool(), default=None,
                     help="show a progress bar (default: when stderr is a terminal)")
+    ap.add_argument("--expect-viewer", action="store_true",
+                    help="also wait at startup for a live viewer (driftswarm viz)")
 
 
 def argparse_bool() -> Any:
@@ -411,7 +433,8 @@ def world_config(args: Any, scen: Scenario, argv: list[str]) -> WorldConfig:
     out = Path(args.out) if args.out else Path("runs") / run_id
     return WorldConfig(scenario=scen, run_id=run_id, out_dir=out, mode=args.mode,
                        speed=args.speed, duration=args.duration, max_speed=args.max_speed,
-                       progress=args.progress, argv=list(argv))
+                       progress=args.progress, expect_viewer=args.expect_viewer,
+                       argv=list(argv))
 
 
 def _slug(name: str) -> str:

@@ -1,0 +1,137 @@
+"""``driftswarm report RUN``: the paper's Figure 3 for this run, and a Markdown summary.
+
+``report.png`` (1400 × 560 px): left, the trajectories with × at p(0) and ● at the end and
+the final graph drawn (the predicted distorted shape dashed on the same centroid);
+right, ``||z(t) − z̃||`` and ``||ṗ(t) − 1 ⊗ ṽ||`` against time on a log scale.
+``report.md``: scenario, predicted against measured velocity and shape, relative
+errors, faults and malformed-message counts — the same numbers as ``analyze --json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from analysis.analyze import analyze
+from analysis.fit import error_norms
+from analysis.runlog import RunData, read_run
+
+WIDTH_IN, HEIGHT_IN, DPI = 14.0, 5.6, 100
+
+
+def figure(run: RunData, res: dict[str, Any], path: Path) -> None:
+    """Write the two-panel PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scen = run.scenario
+    pred = res["predicted"]
+    tails = np.array([scen.index_of(e.tail) for e in scen.edges])
+    heads = np.array([scen.index_of(e.head) for e in scen.edges])
+    pos = run.positions
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(WIDTH_IN, HEIGHT_IN), dpi=DPI)
+    x = pos[..., 0]
+    y = pos[..., 1] if scen.dim > 1 else np.zeros_like(x)
+    for i in range(scen.n):
+        ax1.plot(x[:, i], y[:, i], lw=1.0)
+    ax1.plot(x[0], y[0], "kx", ms=7, label="p(0)")
+    ax1.plot(x[-1], y[-1], "ko", ms=6, label=f"p({run.t[-1]:g})")
+    for t_, h_ in zip(tails, heads, strict=True):
+        ax1.plot([x[-1, t_], x[-1, h_]], [y[-1, t_], y[-1, h_]], "k-", lw=1.2)
+    shape = np.array(pred["shape"])
+    if pred["stable"] and scen.dim > 1:
+        c = pos[-1].mean(axis=0)
+        ps = shape + c
+        for t_, h_ in zip(tails, heads, strict=True):
+            ax1.plot([ps[t_, 0], ps[h_, 0]], [ps[t_, 1], ps[h_, 1]], "--", color="tab:orange",
+                     lw=1.0)
+        ax1.plot([], [], "--", color="tab:orange", label="predicted p~ (same centroid)")
+    for i, aid in enumerate(scen.ids):
+        ax1.annotate(str(aid), (x[-1, i], y[-1, i]), textcoords="offset points", xytext=(4, 4),
+                     fontsize=8)
+    ax1.set_title(f"{scen.name}: trajectories ({res['mode']}"
+                  + (f", {scen.dim}D shown in x-y" if scen.dim == 3 else "") + ")")
+    ax1.set_xlabel("x")
+    ax1.set_ylabel("y")
+    ax1.set_aspect("equal", adjustable="datalim")
+    ax1.legend(loc="best", fontsize=8)
+    ax1.grid(alpha=0.3)
+    e_shape, e_vel = error_norms(run.t, pos, tails, heads, np.array(pred["relative_positions"]),
+                                 np.array(pred["velocity"]))
+    ax2.semilogy(run.t, np.maximum(e_shape, 1e-16), color="tab:blue", label="||z(t) - z~||")
+    ax2.semilogy(run.t[:-1], np.maximum(e_vel, 1e-16), color="tab:orange",
+                 label="||dp/dt - 1 (x) v~||")
+    ax2.axvline(res["settle_time"], color="gray", ls=":", lw=1, label="settled tail starts")
+    ax2.set_xlabel("simulation time (s)")
+    ax2.set_title("error norms (paper Fig. 3, right)")
+    ax2.legend(loc="best", fontsize=8)
+    ax2.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+
+
+def markdown(res: dict[str, Any], run: RunData) -> str:
+    """The summary; numbers printed with ``repr`` so they equal ``analyze --json``."""
+    pred = res["predicted"]
+    faults = [ev for ev in run.events if ev.kind == "fault"]
+    mal = res["malformed"]
+    lines = [
+        f"# driftswarm report: {run.scenario.name}",
+        "",
+        f"- run: `{res['run_id']}` ({res['mode']}, exit reason: {res['exit_reason']})",
+        f"- states: {res['states']}, t_end = {res['t_end']!r} s, settled tail from "
+        f"{res['settle_time']!r} s" + ("" if res["settled"] else " (run may be too short)"),
+        f"- agents: {run.scenario.n}, edges: {len(run.scenario.edges)}, dim: {run.scenario.dim}",
+        "",
+        "| quantity | predicted | measured | error |",
+        "|---|---|---|---|",
+        f"| velocity | {pred['velocity']!r} | {res['velocity']!r} | "
+        f"{res['velocity_error']!r} ({res['velocity_error_kind']}) |",
+        f"| shape (max over edges of abs(z - z~)) | 0 | {res['shape_error']!r} | "
+        f"{res['shape_error_relative']!r} (relative) |",
+        f"| slowest rate (1/s) | {pred['slowest_rate']!r} | {res['convergence_rate']!r} | |",
+        "",
+        "## Relative positions z~ (tail - head)",
+        "",
+        "| edge | predicted | measured |",
+        "|---|---|---|",
+    ]
+    for e, zp, zm in zip(run.scenario.edges, pred["relative_positions"],
+                         res["relative_positions"], strict=True):
+        lines.append(f"| {e.tail}-{e.head} | {zp!r} | {zm!r} |")
+    lines += ["", "## Faults", ""]
+    lines += [f"- t = {ev.t!r} s: {ev.text}" for ev in faults] or ["- none"]
+    lines += ["", "## Malformed messages", "", f"- total: {mal.get('total', 0)}"]
+    for row in mal.get("by_key", []):
+        lines.append(f"- {row['key']} from {row['source'] or '?'}: {row['count']} "
+                     f"({row['reason']})")
+    lines += ["", f"missing commands: {res['missing_commands']}", ""]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``driftswarm report RUN [--out DIR]``."""
+    ap = argparse.ArgumentParser(prog="driftswarm report", description=__doc__.splitlines()[0])
+    ap.add_argument("run", help="run directory")
+    ap.add_argument("--out", help="directory for report.png and report.md (default: RUN)")
+    args = ap.parse_args(argv)
+    try:
+        run = read_run(args.run)
+        res = analyze(run)
+    except (OSError, ValueError) as exc:
+        print(f"driftswarm report: error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path(args.run)
+    out.mkdir(parents=True, exist_ok=True)
+    figure(run, res, out / "report.png")
+    (out / "report.md").write_text(markdown(res, run))
+    print(f"driftswarm report: wrote {out / 'report.png'} and {out / 'report.md'}",
+          file=sys.stderr)
+    return 0

@@ -1,0 +1,250 @@
+"""The swarm view: live from the bus, or replayed from a recording, into rerun.
+
+:class:`SwarmView` turns the run's messages (states, commands, events) into what the
+viewer shows, through :mod:`analysis.rerun_adapter` (the only rerun importer). Live,
+it is its own Zenoh subscriber in its own process: the callback only appends to a
+bounded queue (oldest dropped), so a slow or closed viewer never slows the swarm.
+Replay feeds the same class from ``run.mcap``, so both give the same entities.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from analysis.predict import predict
+from schema.scenario import Scenario, load_scenario
+from schema.wire import Command, Control, Event, Keys, State, WireError, decode
+
+DEFAULT_EVERY = 0.05
+"""Simulation seconds between logged steps (downsampling)."""
+
+
+class SwarmView:
+    """Derives the view of a run from its messages.
+
+    Parameters
+    ----------
+    scen : Scenario
+    sink : analysis.rerun_adapter.RerunSink
+    every : float
+        Log a step at most every ``every`` simulation seconds (and always the final one).
+    """
+
+    def __init__(self, scen: Scenario, sink: Any, every: float = DEFAULT_EVERY) -> None:
+        self.scen, self.sink, self.every = scen, sink, every
+        pred = predict(scen)
+        self.z_tilde = np.array(pred["relative_positions"])
+        self.v_tilde = np.array(pred["velocity"])
+        self.p_tilde = np.array(pred["shape"])
+        self.offset = np.array(pred["asymptote_offset"])
+        self.stable = bool(pred["stable"])
+        ref = scen.reference()
+        self.ref_c = ref - ref.mean(axis=0)
+        self.tails = np.array([scen.index_of(e.tail) for e in scen.edges])
+        self.heads = np.array([scen.index_of(e.head) for e in scen.edges])
+        self.index = {a: i for i, a in enumerate(scen.ids)}
+        self.u = np.zeros((scen.n, scen.dim))
+        self.age = np.zeros(scen.n)
+        self.prev: State | None = None
+        self.last_logged = -np.inf
+        self.logged = 0
+        sink.static([str(i) for i in scen.ids])
+        sink.event(0.0, f"scenario {scen.name}: predicted drift {self.v_tilde.round(6).tolist()}"
+                   f", {'stable' if self.stable else 'UNSTABLE'}")
+
+    def on_state(self, st: State) -> None:
+        prev, self.prev = self.prev, st
+        if st.t - self.last_logged < self.every - 1e-12 and not st.final:
+            return
+        self.last_logged = st.t
+        p = st.positions
+        c = p.mean(axis=0)
+        predicted = self.p_tilde + self.v_tilde * st.t + self.offset if self.stable else None
+        self.sink.swarm(st.t, p, self.u, self.ref_c + c, predicted)
+        z = p[self.tails] - p[self.heads]
+        shape_err = float(np.linalg.norm(z - self.z_tilde))
+        vel_err = None
+        if prev is not None and st.t > prev.t:
+            pdot = (p - prev.positions) / (st.t - prev.t)
+            vel_err = float(np.linalg.norm(pdot - self.v_tilde))
+        self.sink.errors(st.t, shape_err, vel_err)
+        self.sink.commands(st.t, np.linalg.norm(self.u, axis=1), self.age)
+        self.logged += 1
+
+    def on_command(self, cmd: Command) -> None:
+        i = self.index.get(cmd.agent)
+        if i is not None:
+            self.u[i] = cmd.u
+            self.age[i] = cmd.age
+
+    def on_event(self, ev: Event) -> None:
+        level = "WARN" if ev.kind in ("left", "warning", "fault") else "INFO"
+        self.sink.event(ev.t, f"[{ev.source}] {ev.text}", level)
+
+    def dispatch(self, keys: Keys, key: str, payload: bytes) -> None:
+        """Route one raw sample of the run (malformed ones are ignored here)."""
+        scen = self.scen
+        try:
+            if key == keys.world_state:
+                self.on_state(decode(payload, keys.run, State, dim=scen.dim,
+                                     ids=tuple(scen.ids)))
+            elif key.endswith("/cmd") and keys.agent_of(key) is not None:
+                self.on_command(decode(payload, keys.run, Command, dim=scen.dim,
+                                       ids=tuple(scen.ids)))
+            elif key == keys.world_events:
+                self.on_event(decode(payload, keys.run, Event))
+        except WireError:
+            pass
+
+
+def _make_sink(spec: Any, scen: Scenario, recording_id: str) -> Any:
+    from analysis.rerun_adapter import RerunSink
+
+    tails = np.array([scen.index_of(e.tail) for e in scen.edges])
+    heads = np.array([scen.index_of(e.head) for e in scen.edges])
+    return RerunSink(spec, recording_id, scen.dim, scen.ids, tails, heads)
+
+
+def replay(run_dir: Path, spec: Any, every: float = DEFAULT_EVERY) -> SwarmView:
+    """Replay a recorded run into a sink; returns the view (for its counters)."""
+    import json
+
+    from mcap.reader import NonSeekingReader
+
+    scen = load_scenario(run_dir / "scenario.toml")
+    meta = json.loads((run_dir / "meta.json").read_text())
+    keys = Keys(meta["run_id"])
+    sink = _make_sink(spec, scen, meta["run_id"])
+    view = SwarmView(scen, sink, every)
+    with open(run_dir / "run.mcap", "rb") as f:
+        try:
+            for _s, channel, message in NonSeekingReader(f).iter_messages(log_time_order=False):
+                view.dispatch(keys, channel.topic, message.data)
+        except Exception:  # a truncated recording replays up to its last chunk
+            pass
+    sink.close()
+    return view
+
+
+def live(scen: Scenario, run_id: str, spec: Any, session: Any, stop: threading.Event,
+         every: float = DEFAULT_EVERY) -> int:
+    """Follow a running swarm until the world stops the run (or ``stop`` is set)."""
+    keys = Keys(run_id)
+    sink = _make_sink(spec, scen, run_id)
+    if getattr(sink, "url", None):
+        print(f"driftswarm viz: web viewer at {sink.url}", file=sys.stderr, flush=True)
+    view = SwarmView(scen, sink, every)
+    queue: collections.deque[tuple[str, bytes]] = collections.deque(maxlen=20000)
+    ready = threading.Event()
+    done = threading.Event()
+
+    def on_sample(sample: Any) -> None:
+        queue.append((str(sample.key_expr), sample.payload.to_bytes()))
+        ready.set()
+
+    def consume() -> None:
+        while True:
+            ready.wait(0.2)
+            ready.clear()
+            while queue:
+                key, payload = queue.popleft()
+                view.dispatch(keys, key, payload)
+                if key == keys.world_control:
+                    try:
+                        if decode(payload, keys.run, Control).action == "stop":
+                            done.set()
+                    except WireError:
+                        pass
+            if done.is_set() or stop.is_set():
+                return
+
+    sub = session.declare_subscriber(keys.everything, on_sample)
+    token = session.liveliness().declare_token(keys.viewer_alive)
+    worker = threading.Thread(target=consume, name="viz", daemon=True)
+    worker.start()
+    try:
+        while worker.is_alive() and not stop.wait(0.2):
+            pass
+        done.set()
+        worker.join(timeout=5.0)
+    finally:
+        token.undeclare()
+        sub.undeclare()
+        sink.close()
+    return 0
+
+
+def sink_spec(args: argparse.Namespace) -> Any:
+    """A :class:`SinkSpec` from ``--rrd`` / ``--web`` / ``--spawn`` / ``--connect-viewer``."""
+    from analysis.rerun_adapter import SinkSpec
+
+    if args.rrd:
+        return SinkSpec("rrd", args.rrd)
+    if args.web:
+        return SinkSpec("web", web_port=args.web_port, grpc_port=args.grpc_port)
+    if getattr(args, "connect_viewer", None):
+        return SinkSpec("grpc", args.connect_viewer)
+    return SinkSpec("spawn")
+
+
+def add_sink_args(ap: argparse.ArgumentParser) -> None:
+    g = ap.add_mutually_exclusive_group()
+    g.add_argument("--rrd", metavar="FILE", help="save a .rrd recording, no viewer")
+    g.add_argument("--web", action="store_true", help="serve the web viewer on localhost")
+    g.add_argument("--spawn", action="store_true", help="open the native viewer (default)")
+    ap.add_argument("--web-port", type=int, help="web viewer port (with --web)")
+    ap.add_argument("--grpc-port", type=int, help="rerun gRPC port (with --web)")
+    ap.add_argument("--every", type=float, default=DEFAULT_EVERY,
+                    help="simulation seconds between logged steps")
+
+
+def main_viz(argv: list[str]) -> int:
+    """``driftswarm viz``: the live view as its own process."""
+    import zenoh
+
+    from deploy.bus import DEFAULT_ENDPOINT, add_bus_args, bus_options, zenoh_config
+    from deploy.proc import stop_on_signals
+    from schema.wire import check_run_id
+    from world.node import _slug
+
+    ap = argparse.ArgumentParser(prog="driftswarm viz", description="live rerun view of a run")
+    ap.add_argument("--scenario", required=True)
+    ap.add_argument("--run-id")
+    add_sink_args(ap)
+    add_bus_args(ap)
+    args = ap.parse_args(argv)
+    scen = load_scenario(args.scenario)
+    run_id = check_run_id(args.run_id or _slug(scen.name))
+    stop = stop_on_signals()
+    bus = bus_options(args, default_connect=(DEFAULT_ENDPOINT,))
+    with zenoh.open(zenoh_config(bus)) as session:
+        return live(scen, run_id, sink_spec(args), session, stop, args.every)
+
+
+def main_view(argv: list[str]) -> int:
+    """``driftswarm view RUN``: replay a recorded run into the same view."""
+    from deploy.proc import stop_on_signals
+
+    ap = argparse.ArgumentParser(prog="driftswarm view", description="replay a run into rerun")
+    ap.add_argument("run", help="run directory")
+    add_sink_args(ap)
+    args = ap.parse_args(argv)
+    spec = sink_spec(args)
+    run_dir = Path(args.run)
+    if not (run_dir / "run.mcap").exists():
+        print(f"driftswarm view: error: {run_dir}: no run.mcap here", file=sys.stderr)
+        return 2
+    stop = stop_on_signals()
+    view = replay(run_dir, spec, args.every)
+    print(f"driftswarm view: replayed {view.logged} steps", file=sys.stderr)
+    if spec.kind == "web":
+        print("driftswarm view: serving; Ctrl-C to stop", file=sys.stderr)
+        stop.wait()
+    return 0

@@ -1,0 +1,154 @@
+"""The rerun view (live and replay) and the report."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from analysis.analyze import analyze
+from analysis.runlog import read_run
+from tests.procs import CLI, ROOT, fresh_run_id, pids_with, run_cli, started, wait_for
+
+pytestmark = pytest.mark.multiprocess
+SQUARE = str(ROOT / "scenarios" / "square_maneuver.toml")
+PAPER = str(ROOT / "scenarios" / "paper_tree9.toml")
+PYRAMID = str(ROOT / "scenarios" / "tetra3d.toml")
+
+
+def rrd_entities(path: Path) -> dict[str, list[Any]]:
+    """Entity path → list of row dicts (column name → value), read with rerun's reader."""
+    from rerun import chunk
+
+    out: dict[str, list[Any]] = {}
+    for c in chunk.RrdReader(str(path)).stream().to_chunks():
+        rb = c.to_record_batch()
+        names = [n for n in rb.schema.names if ":" in n]
+        cols = {n: rb.column(n).to_pylist() for n in names}
+        rows = [{n: cols[n][i] for n in names} for i in range(rb.num_rows)]
+        out.setdefault(str(c.entity_path), []).extend(rows)
+    return out
+
+
+def column(rows: list[dict[str, Any]], name: str) -> list[Any]:
+    return [r[name] for r in rows if r.get(name) is not None]
+
+
+@pytest.fixture(scope="module")
+def square_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    tmp = tmp_path_factory.mktemp("viz")
+    rid = fresh_run_id("viz")
+    rrd = tmp / "live.rrd"
+    res = run_cli(["run", SQUARE, "--run-id", rid, "--out", str(tmp), "--duration", "15",
+                   "--rrd", str(rrd)], rid, timeout=180)
+    assert res.returncode == 0, res.stderr[-2000:]
+    return tmp / rid, rrd
+
+
+def test_live_rrd_holds_the_view(square_run: tuple[Path, Path]) -> None:
+    _, rrd = square_run
+    ents = rrd_entities(rrd)
+    for path in ("/swarm/agents", "/swarm/edges", "/swarm/reference", "/swarm/predicted",
+                 "/swarm/velocity", "/errors/shape", "/errors/velocity", "/commands/norm",
+                 "/commands/age", "/events"):
+        assert path in ents, f"{path} missing from {sorted(ents)}"
+    steps = column(ents["/swarm/agents"], "Points2D:positions")
+    assert len(steps) >= 250  # 15 s at one logged step per 0.05 s, the whole run
+    assert all(len(s) == 4 for s in steps)  # one point per agent per logged step
+    labels = column(ents["/swarm/agents"], "Points2D:labels")
+    assert labels[0] == ["1", "2", "3", "4"]
+    # the predicted shape is p~ on the asymptote: at the end it sits on the agents
+    pred_pts = column(ents["/swarm/predicted/points"], "Points2D:positions")
+    np.testing.assert_allclose(np.array(pred_pts[-1]), np.array(steps[-1]), atol=0.05)
+    for series in ("/errors/shape", "/errors/velocity"):
+        vals = np.array([v[0] for v in column(ents[series], "Scalars:scalars")])
+        assert vals[-1] < 1e-2 * vals[:5].max(), series  # decreasing on a stable run
+        tail = vals[len(vals) // 4:]
+        assert np.all(np.diff(tail) <= 1e-9 + 1e-6 * tail[:-1]), series
+    norms = column(ents["/commands/norm"], "Scalars:scalars")
+    assert all(len(v) == 4 for v in norms)
+
+
+def test_view_replays_the_same_entities(square_run: tuple[Path, Path], tmp_path: Path) -> None:
+    run_dir, live = square_run
+    replay = tmp_path / "replay.rrd"
+    res = run_cli(["view", str(run_dir), "--rrd", str(replay)], "view-" + run_dir.name, 120)
+    assert res.returncode == 0, res.stderr
+    a, b = rrd_entities(live), rrd_entities(replay)
+    assert set(a) - {"/__properties"} == set(b) - {"/__properties"}
+    sa = column(a["/swarm/agents"], "Points2D:positions")
+    sb = column(b["/swarm/agents"], "Points2D:positions")
+    assert len(sa) == len(sb)
+    np.testing.assert_allclose(np.array(sa), np.array(sb))
+
+
+def test_3d_scenario_is_shown_in_3d(tmp_path: Path) -> None:
+    rid = fresh_run_id("viz3")
+    rrd = tmp_path / "p.rrd"
+    res = run_cli(["run", PYRAMID, "--run-id", rid, "--out", str(tmp_path), "--duration", "2",
+                   "--rrd", str(rrd)], rid, timeout=180)
+    assert res.returncode == 0
+    ents = rrd_entities(rrd)
+    pts = column(ents["/swarm/agents"], "Points3D:positions")
+    assert pts and all(len(s) == 5 and len(s[0]) == 3 for s in pts)
+
+
+def test_report_png_and_summary(square_run: tuple[Path, Path], tmp_path: Path) -> None:
+    run_dir, _ = square_run
+    res = run_cli(["report", str(run_dir), "--out", str(tmp_path)], "rep-" + run_dir.name, 120)
+    assert res.returncode == 0, res.stderr
+    import matplotlib.image as mpimg
+
+    img = mpimg.imread(tmp_path / "report.png")
+    assert img.shape[:2] == (560, 1400)
+    assert float(np.var(img[..., :3])) > 1e-3  # not blank
+    md = (tmp_path / "report.md").read_text()
+    out = json.loads(run_cli(["analyze", str(run_dir), "--json"], "an-" + run_dir.name,
+                             120).stdout)
+    assert repr(out["velocity"]) in md
+    assert repr(out["predicted"]["velocity"]) in md
+    assert repr(out["velocity_error"]) in md and repr(out["shape_error"]) in md
+    assert repr(out["shape_error_relative"]) in md
+    for z in out["relative_positions"]:
+        assert repr(z) in md
+    assert "Malformed messages" in md and "total: 0" in md
+    assert analyze(read_run(run_dir))["velocity"] == out["velocity"]
+
+
+def _port_open(port: int) -> bool:
+    with socket.socket() as s:
+        s.settimeout(0.5)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def test_viz_web_then_stop_leaves_nothing_behind(tmp_path: Path) -> None:
+    rid = fresh_run_id("web")
+    lines: list[str] = []
+    with started([*CLI, "run", PAPER, "--run-id", rid, "--out", str(tmp_path),
+                  "--duration", "1000", "--viz", "web"], rid) as proc:
+        assert proc.stderr is not None
+        err = proc.stderr
+
+        def pump() -> None:
+            for line in err:
+                lines.append(line)
+
+        threading.Thread(target=pump, daemon=True).start()
+        wait_for(lambda: any("web viewer at" in ln for ln in lines), 120, "the viewer URL")
+        url = next(ln for ln in lines if "web viewer at" in ln)
+        ports = [int(p) for p in re.findall(r":(\d{4,5})", url)]
+        assert len(ports) == 2, url
+        wait_for(lambda: all(_port_open(p) for p in ports), 30, "the viewer ports")
+        wait_for(lambda: (tmp_path / rid / "run.mcap").exists(), 60, "the run")
+        os.kill(proc.pid, signal.SIGINT)
+        proc.wait(timeout=15)
+        wait_for(lambda: not pids_with(rid), 3.0, "every process to exit")
+    wait_for(lambda: not any(_port_open(p) for p in ports), 5.0, "the ports to close")
