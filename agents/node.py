@@ -20,7 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from agents.control import ControlLaw, LocalLaw, displacement_consensus, local_laws, sense
+from agents.control import ControlLaw, displacement_consensus, sense
+from analysis.local import LocalLaw, local_laws
 from deploy.proc import RateLimitedLog, identity, setup_logging, versions
 from schema.scenario import Scenario
 from schema.wire import (

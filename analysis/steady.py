@@ -19,7 +19,7 @@ see :func:`pinned_equilibrium`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -193,9 +193,9 @@ def steady_state_tree(
 ) -> tuple[FloatArray, FloatArray]:
     """The paper's tree formulas (eqs. ztilde and vtilde), with the maneuver term added.
 
-    ``z̃ = (B̄ᵀ D_x (B̄ D̄_ω - κM̂))⁻¹ B̄ᵀ B̄ D̄_ω z*`` and
-    ``1 ⊗ ṽ = -(D_x (B̄ D̄_ω - κM̂) z̃ - B̄ D̄_ω z*)``; with ``κ = 0`` these are exactly
-    eqs. ztilde and vtilde.
+    ``z̃ = (B̄ᵀ (D_x B̄ D̄_ω - κM̂_D))⁻¹ B̄ᵀ B̄ D̄_ω z*`` and
+    ``1 ⊗ ṽ = -((D_x B̄ D̄_ω - κM̂_D) z̃ - B̄ D̄_ω z*)``, ``M̂_D`` with blocks ``μ_ij D_i``
+    (see analysis.system); with ``κ = 0`` these are exactly eqs. ztilde and vtilde.
 
     Returns
     -------
@@ -215,11 +215,14 @@ def steady_state_tree(
     bbar = kron_eye(graph.incidence(), m)
     dw = sp.diags(np.repeat(graph.weights, m))
     dx = block_diag(sensors)
-    g = bbar @ dw
+    g = dx @ bbar @ dw
     if maneuver is not None:
-        g = g - maneuver.kappa * m_hat(graph, maneuver)
+        man = replace(maneuver,
+                      mu_tail=np.einsum("kab,kbc->kac", maneuver.mu_tail, sensors[graph.tails]),
+                      mu_head=np.einsum("kab,kbc->kac", maneuver.mu_head, sensors[graph.heads]))
+        g = g - maneuver.kappa * m_hat(graph, man)
     zstar = bbar.T @ p.reshape(-1)
-    lhs = sp.csc_matrix(bbar.T @ dx @ g)
+    lhs = sp.csc_matrix(bbar.T @ g)
     z = spla.spsolve(lhs, bbar.T @ (bbar @ (dw @ zstar)))
-    v = -(dx @ (g @ z) - bbar @ (dw @ zstar))
+    v = -(g @ z - bbar @ (dw @ zstar))
     return np.asarray(z, dtype=np.float64).reshape(-1, m), np.asarray(v).reshape(n, m)

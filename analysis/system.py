@@ -2,7 +2,12 @@
 
 With sensors ``D_x = blockdiag(a_i R_i)`` and an optional maneuver ``κΛ̂``::
 
-    A = D_x (L̄ - κΛ̂),   c = L̄ p*.
+    A = D_x L̄ - κ Λ̂_D,   c = L̄ p*,
+
+where ``Λ̂_D = M̂_D B̄ᵀ`` takes the blocks ``μ_ij D_i``: agent i applies μ_ij to its own
+measurement ``D_i z_ij`` (the control law of THEORY.md). For scalar μ this is exactly
+THEORY.md's ``D_x (L̄ - κΛ̂)``; for matrix μ with distorted sensors the compact formula
+would apply D_i after μ_ij, which is not what the control law does.
 
 ``κ = 0`` with ``D_x = I`` is eq. uLcon; ``D_x = I`` is eq. Lwtil3; ``κ = 0`` is eq. cldx.
 A pinned (crashed) agent contributes zero rows: its body does not move.
@@ -10,7 +15,7 @@ A pinned (crashed) agent contributes zero rows: its body does not move.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -69,8 +74,14 @@ def closed_loop(
     p = np.asarray(p_star, dtype=np.float64)
     n, m = p.shape
     lbar = kron_eye(graph.laplacian(), m)
-    core = lbar if maneuver is None else sp.csr_matrix(lbar - maneuver.kappa * lambda_hat(graph, maneuver))
-    a = core if sensors is None else sp.csr_matrix(block_diag(sensors) @ core)
+    a = lbar if sensors is None else sp.csr_matrix(block_diag(sensors) @ lbar)
+    if maneuver is not None:
+        man = maneuver
+        if sensors is not None:
+            # the agent applies μ_ij to its own measurement D_i z_ij (agents.control)
+            man = replace(man, mu_tail=np.einsum("kab,kbc->kac", man.mu_tail, sensors[graph.tails]),
+                          mu_head=np.einsum("kab,kbc->kac", man.mu_head, sensors[graph.heads]))
+        a = sp.csr_matrix(a - man.kappa * lambda_hat(graph, man))
     c = np.asarray(lbar @ p.reshape(-1), dtype=np.float64)
     if pinned:
         keep = np.ones(n * m)

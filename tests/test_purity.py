@@ -8,7 +8,7 @@ ROOT = Path(__file__).resolve().parents[1]
 MATH = [
     "analysis.graph", "analysis.sensors", "analysis.maneuver", "analysis.system",
     "analysis.steady", "analysis.stability", "analysis.predict", "analysis.model",
-    "analysis.fit", "schema.scenario",
+    "analysis.fit", "analysis.local", "schema.scenario",
     "agents.control", "world.dynamics",
 ]
 FORBIDDEN = ("zenoh", "msgpack", "rerun", "mcap")

@@ -217,3 +217,14 @@ def test_killed_world_leaves_a_readable_recording(tmp_path: Path) -> None:
     assert run.truncated
     assert len(run.t) > 100
     assert np.all(np.diff(run.ticks) == 1)
+
+
+def test_3d_maneuver_with_matrix_mu_and_sensors_equals_the_engine(tmp_path: Path) -> None:
+    """Matrix μ (agents with too few neighbours in 3D), distorted sensors and a maneuver:
+    the agents' own law and the engine's A agree, tick for tick."""
+    rid = fresh_run_id("pyr")
+    res = run_cli(["run", str(ROOT / "scenarios" / "tetra3d.toml"), "--run-id", rid,
+                   "--out", str(tmp_path), "--duration", "5"], rid, timeout=180)
+    assert res.returncode == 0, res.stderr[-2000:]
+    np.testing.assert_allclose(read_run(tmp_path / rid).positions,
+                               euler_reference(tmp_path / rid), atol=1e-9)

@@ -307,3 +307,31 @@ def test_asymptote_offset_predicts_where_the_swarm_goes(case: Case) -> None:
     expected = ss.shape + ss.velocity * t_end + b
     np.testing.assert_allclose(p_end.reshape(system.n, system.m), expected,
                                atol=1e-6 * (1 + np.abs(expected).max()))
+
+
+@given(cases(tree=False, dims=(1, 2, 3)))
+@SETTINGS
+def test_matrix_and_agent_by_agent_assembly_agree(case: Case) -> None:
+    """closed_loop (sparse, for scale) equals the loop built from each agent's law."""
+    from analysis.local import closed_loop_from_laws, local_laws
+    from analysis.model import Model
+
+    v = np.linspace(0.3, -0.2, case.m)
+    man = design_maneuver(case.graph, case.p_star, v, kappa=0.4)
+    model = Model(case.graph, case.p_star, case.sensors, man)
+    a = closed_loop(case.graph, case.p_star, case.sensors, man)
+    b = closed_loop_from_laws(local_laws(model), case.graph.n, case.m)
+    np.testing.assert_allclose(a.a.toarray(), b.a.toarray(), atol=1e-12)
+    np.testing.assert_allclose(a.c, b.c, atol=1e-12)
+
+
+@given(cases(tree=True, dims=(2, 3)))
+@SETTINGS
+def test_tree_formulas_with_maneuver_and_sensors(case: Case) -> None:
+    v = np.linspace(0.2, -0.3, case.m)
+    man = design_maneuver(case.graph, case.p_star, v, kappa=0.5)
+    system = closed_loop(case.graph, case.p_star, case.sensors, man)
+    ss = steady_state(system)
+    z_tree, v_tree = steady_state_tree(case.graph, case.p_star, case.sensors, man)
+    np.testing.assert_allclose(z_tree, ss.relative_positions(case.graph), atol=1e-8)
+    np.testing.assert_allclose(v_tree, np.tile(ss.velocity, (case.graph.n, 1)), atol=1e-8)
