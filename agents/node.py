@@ -3,15 +3,23 @@
 It subscribes to the world's state, takes its own and its neighbours' true positions,
 applies ITS OWN sensor ``D_i`` and control law, and publishes its command under its own
 key prefix. It knows nothing of the others beyond what arrives on the bus. Several
-nodes may share one process and one session: a node owns no process state.
+nodes may share one process and one session: a node owns no process state (a
+``crash`` fault is the exception: it kills the hosting process, by design).
 
 - lockstep: answer every state (tick k) with the command for tick k;
 - realtime: a timer at the agent's own rate uses the newest state it has and reports
-  how old it is (``age``, simulation seconds).
+  how old it is (``age``, simulation seconds); data older than ``run.max_age`` counts
+  as missing: no command is sent, and it is counted.
+
+Faults (:mod:`agents.faults`) come from the scenario's ``[[faults]]`` and from live
+``driftswarm inject`` requests, which are acknowledged and announced as events.
 """
 
 from __future__ import annotations
 
+import collections
+import os
+import signal
 import sys
 import threading
 import time
@@ -21,20 +29,27 @@ from typing import Any
 import numpy as np
 
 from agents.control import ControlLaw, displacement_consensus, sense
+from agents.faults import AgentFaults
 from analysis.local import LocalLaw, local_laws
 from deploy.proc import RateLimitedLog, identity, setup_logging, versions
-from schema.scenario import Scenario
+from schema.scenario import Scenario, ScenarioError, parse_fault
 from schema.wire import (
+    Ack,
     Command,
     Control,
     DropCounter,
+    Event,
     Info,
+    Inject,
     Keys,
     State,
     WireError,
     decode,
     encode,
 )
+
+HISTORY_S = 30.0
+"""Simulation seconds of states kept for measurement delays."""
 
 
 @dataclass(frozen=True)
@@ -53,6 +68,8 @@ class AgentConfig:
         Realtime: simulation seconds per wall second.
     on_world_loss : str
         ``exit`` or ``wait`` when the world's liveliness token disappears.
+    law : callable
+        The control law (``agents.control.displacement_consensus`` by default).
     """
 
     scenario: Scenario
@@ -82,15 +99,23 @@ class AgentNode:
         self.keys = Keys(cfg.run_id)
         self.id = local.agent
         self.scen = cfg.scenario
+        self.m = self.scen.dim
         self.ids = tuple(self.scen.ids)
         self.log = setup_logging(f"agent[{self.id}]")
         self.rlog = RateLimitedLog(self.log)
         self.drops = DropCounter()
         self.seq = 0
+        self.counts: collections.Counter[str] = collections.Counter()
+        spec = self.scen.agents[local.index]
+        self.faults = AgentFaults(local, spec.scale, spec.rotation,
+                                  {a: i for i, a in enumerate(self.ids)},
+                                  [f for f in self.scen.faults if f.agent == self.id])
+        self._history: collections.deque[State] = collections.deque()
+        self._cmd_queue: collections.deque[tuple[float, np.ndarray]] = collections.deque()
         self._newest: tuple[State, float] | None = None
-        self._lock = threading.Lock()
-        rate = self.scen.agents[local.index].rate or self.scen.run.agent_rate
-        self.rate = rate  # Hz of simulation time
+        self._t_last = -1.0
+        self._lock = threading.RLock()
+        self.rate = spec.rate or self.scen.run.agent_rate  # Hz of simulation time
         self._decls: list[Any] = []
         self._pub: Any = None
         self._token: Any = None
@@ -100,13 +125,14 @@ class AgentNode:
 
     # --- lifecycle ---------------------------------------------------------------------
     def start(self) -> None:
-        """Declare subscribers, queryable and publisher, then the liveliness token."""
+        """Declare subscribers, queryables and publisher, then the liveliness token."""
         s, k = self.session, self.keys
         self._pub = s.declare_publisher(k.agent_cmd(self.id), express=True)
         self._decls = [
             s.declare_subscriber(k.world_state, self._on_state),
             s.declare_subscriber(k.world_control, self._on_control),
             s.declare_queryable(k.agent_info(self.id), self._on_info),
+            s.declare_queryable(k.agent_inject(self.id), self._on_inject),
             s.liveliness().declare_subscriber(k.world_alive, self._on_world_alive, history=True),
         ]
         if self.cfg.mode == "realtime":
@@ -127,36 +153,94 @@ class AgentNode:
             self._timer.join(timeout=1.0)
 
     # --- control -------------------------------------------------------------------------
-    def command(self, state: State) -> np.ndarray:
-        """The command for a state: own sensor, own law."""
-        own = state.positions[self.local.index]
-        others = state.positions[list(self.local.neighbours)]
-        return self.cfg.law(self.local, sense(self.local, own, others))
+    def _state_at(self, t: float) -> State | None:
+        """The newest state no newer than ``t`` (for measurement delays)."""
+        for st in reversed(self._history):
+            if st.t <= t + 1e-12:
+                return st
+        return None
 
-    def _publish(self, state: State, age: float) -> None:
-        u = self.command(state)
+    def command(self, state: State, law: LocalLaw | None = None) -> np.ndarray:
+        """The command for a state: own (possibly faulty) sensor, own law."""
+        law = law or self.local
+        own = state.positions[law.index]
+        others = state.positions[list(law.neighbours)]
+        return self.cfg.law(law, sense(law, own, others))
+
+    def _step(self, newest: State, age: float) -> None:
+        """One control step at the newest state's simulation time."""
+        t = newest.t
+        f = self.faults
+        f.observe(t)
+        if f.crash_due(t):
+            self.log.warning("crash fault at t=%.3f: SIGKILL to this process", t)
+            os.kill(os.getpid(), signal.SIGKILL)
+        if f.frozen(t):
+            self.counts["frozen"] += 1
+            return
+        max_age = self.scen.run.max_age
+        if max_age is not None and age > max_age:
+            self.counts["stale"] += 1
+            self.rlog.warning("stale", f"neighbour data {age:.3f} s old > max_age {max_age:g}")
+            return
+        rogue = f.rogue(t, self.m)
+        if rogue is not None and rogue.mode == "malformed":
+            self.counts["rogue"] += 1
+            self._pub.put(f.garbage(t))
+            return
+        if rogue is not None:
+            assert rogue.u is not None
+            u = np.asarray(rogue.u, dtype=np.float64)
+            self.counts["rogue"] += 1
+        else:
+            src = newest
+            d = f.delay(t, "measurements")
+            if d > 0:
+                found = self._state_at(t - d)
+                if found is None:
+                    self.counts["no-data"] += 1
+                    return
+                src = found
+            law = f.law(t)
+            own = src.positions[law.index]
+            others = src.positions[list(law.neighbours)]
+            measured = f.noisy(t, sense(law, own, others))
+            u = self.cfg.law(law, measured)
+            dc = f.delay(t, "commands")
+            if dc > 0:
+                self._cmd_queue.append((t, u))
+                ready = [c for c in self._cmd_queue if c[0] <= t - dc + 1e-12]
+                if not ready:
+                    self.counts["no-data"] += 1
+                    return
+                u = ready[-1][1]
+                while self._cmd_queue and self._cmd_queue[0][0] < ready[-1][0]:
+                    self._cmd_queue.popleft()
+        if f.lose(t):
+            self.counts["lost"] += 1
+            return
         self.seq += 1
-        self._pub.put(encode(Command(self.keys.run, self.id, state.tick, state.t, u, age,
-                                     self.seq)))
+        self._pub.put(encode(Command(self.keys.run, self.id, newest.tick, t, u, age, self.seq)))
 
     def _on_state(self, sample: Any) -> None:
         try:
-            st = decode(sample.payload.to_bytes(), self.keys.run, State,
-                        dim=self.scen.dim, ids=self.ids)
+            st = decode(sample.payload.to_bytes(), self.keys.run, State, dim=self.m, ids=self.ids)
         except WireError as exc:
             key = str(sample.key_expr)
             self.drops.add(key, "world", exc.reason)
             self.rlog.warning(f"drop:{exc.reason}", f"dropped message on {key}: {exc}")
             return
-        if st.final:
-            self.final_seen.set()
-        if self.cfg.mode == "lockstep":
-            if not st.final:
-                self._publish(st, 0.0)
-        else:
-            with self._lock:
-                if self._newest is None or st.tick > self._newest[0].tick:
-                    self._newest = (st, time.monotonic())
+        with self._lock:
+            if st.final:
+                self.final_seen.set()
+            self._history.append(st)
+            while self._history and self._history[0].t < st.t - HISTORY_S:
+                self._history.popleft()
+            if self.cfg.mode == "lockstep":
+                if not st.final:
+                    self._step(st, 0.0)
+            elif self._newest is None or st.tick > self._newest[0].tick:
+                self._newest = (st, time.monotonic())
 
     def _tick_loop(self) -> None:
         period = 1.0 / (self.rate * self.cfg.speed)
@@ -165,15 +249,16 @@ class AgentNode:
             nxt += period
             with self._lock:
                 newest = self._newest
-            if newest is not None and not newest[0].final:
-                st, arrived = newest
-                self._publish(st, (time.monotonic() - arrived) * self.cfg.speed)
+                if newest is not None and not newest[0].final:
+                    st, arrived = newest
+                    self._step(st, (time.monotonic() - arrived) * self.cfg.speed)
             left = nxt - time.monotonic()
             if left < -period:  # fell behind: skip, do not burst
                 nxt = time.monotonic()
             elif left > 0 and self.stop.wait(left):
                 return
 
+    # --- control plane -----------------------------------------------------------------
     def _on_control(self, sample: Any) -> None:
         try:
             msg = decode(sample.payload.to_bytes(), self.keys.run, Control)
@@ -200,8 +285,38 @@ class AgentNode:
     def _on_info(self, query: Any) -> None:
         info = Info(self.keys.run, "agent", self.id, version=versions()["driftswarm"],
                     extra={"mode": self.cfg.mode, "rate_hz": self.rate,
-                           "dropped": self.drops.total}, **identity())
+                           "dropped": self.drops.as_list(), "dropped_total": self.drops.total,
+                           "counts": dict(self.counts)}, **identity())
         query.reply(self.keys.agent_info(self.id), encode(info))
+
+    def _on_inject(self, query: Any) -> None:
+        """Apply a live fault and acknowledge it (or say why not)."""
+        key = self.keys.agent_inject(self.id)
+        with self._lock:
+            now = self._history[-1].t if self._history else 0.0
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            req = decode(payload, self.keys.run, Inject)
+            raw = dict(req.fault)
+            raw["agent"] = self.id
+            raw.setdefault("at", now)
+            duration = raw.pop("duration", None)
+            if duration is not None:
+                raw["until"] = float(raw["at"]) + float(duration)
+            fault = parse_fault(raw, self.scen, source="inject", fld="fault")
+        except (WireError, ScenarioError, TypeError, ValueError) as exc:
+            if isinstance(exc, WireError):
+                self.drops.add(key, "inject", exc.reason)
+            query.reply(key, encode(Ack(self.keys.run, now, False, str(exc))))
+            return
+        with self._lock:
+            self.faults.add(fault)
+        text = f"injected: {fault.describe()}"
+        self.log.info("%s", text)
+        self.session.put(self.keys.agent_events(self.id),
+                         encode(Event(self.keys.run, f"agent/{self.id}", "fault", now, text,
+                                      {**fault.to_dict(), "phase": "start", "live": True})))
+        query.reply(key, encode(Ack(self.keys.run, now, True, text)))
 
 
 def run(cfg: AgentConfig, session: Any, stop: threading.Event) -> int:
@@ -259,7 +374,6 @@ def add_agent_args(ap: Any) -> None:
 
 def agent_config(args: Any, scen: Scenario) -> AgentConfig:
     """Build an :class:`AgentConfig`; unknown ids are a usage error (exit 2)."""
-    from schema.scenario import ScenarioError
     from schema.wire import check_run_id
     from world.node import _slug
 

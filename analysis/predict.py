@@ -92,6 +92,10 @@ def predict(scen: Scenario, model: Model | None = None) -> dict[str, Any]:
             out["kappa_critical_note"] = "no crossing found up to 1e4*|kappa|"
         elif kc is None:
             out["kappa_critical_note"] = "system too large for the dense scan"
+    if scen.faults:
+        from analysis.faults import predict_faults
+
+        out["segments"] = predict_faults(model, scen)
     out["timing"] = {"steady_s": t_steady, "total_s": time.perf_counter() - t0}
     return out
 

@@ -69,6 +69,7 @@ class RunData:
     positions: FloatArray
     commands: dict[int, CommandLog]
     events: list[Event]
+    """World events and agents' live-fault events, in arrival order."""
     messages: int
     truncated: bool
     undecodable: DropCounter = field(default_factory=DropCounter)
@@ -103,7 +104,8 @@ def read_run(path: str | Path) -> RunData:
                         cmd = decode(message.data, run_id, Command, dim=scen.dim, ids=ids)
                         if cmd.agent == keys.agent_of(topic):
                             cmds[cmd.agent].append((cmd, message.log_time / 1e9))
-                    elif topic == keys.world_events:
+                    elif topic == keys.world_events or (
+                            topic.endswith("/events") and keys.agent_of(topic) is not None):
                         ev = decode(message.data, run_id, Event)
                         events.append(ev)
                 except WireError as exc:

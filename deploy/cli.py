@@ -89,6 +89,12 @@ def cmd_report(argv: Sequence[str]) -> int:
     return main(list(argv))
 
 
+def cmd_inject(argv: Sequence[str]) -> int:
+    from deploy.inject import main
+
+    return main(list(argv))
+
+
 COMMANDS: dict[str, tuple[Callable[[Sequence[str]], int], str]] = {
     "predict": (cmd_predict, "what the theory says about a scenario"),
     "run": (cmd_run, "launch and supervise a world and one process per agent"),
@@ -98,6 +104,7 @@ COMMANDS: dict[str, tuple[Callable[[Sequence[str]], int], str]] = {
     "viz": (cmd_viz, "live rerun view of a running swarm (its own process)"),
     "view": (cmd_view, "replay a recorded run into the rerun view"),
     "report": (cmd_report, "PNG after the paper's Figure 3 and a Markdown summary"),
+    "inject": (cmd_inject, "inject a fault into a running agent (acknowledged)"),
 }
 
 

@@ -19,6 +19,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from deploy.bus import BusOptions
 from schema.scenario import Scenario
@@ -132,6 +133,51 @@ class Supervisor:
         self.signal_group(signal.SIGKILL)
 
 
+class Restarter:
+    """Listens to the world's events and restarts crashed agents when told to.
+
+    Crash faults SIGKILL the agent's process; the world announces ``restart`` events at
+    ``at + restart_after`` simulation seconds; this restarts the process the same way
+    the launcher first started it. It is the launcher's only Zenoh session.
+    """
+
+    def __init__(self, run_id: str, bus: BusOptions, spawn: Any) -> None:
+        self.keys_run = run_id
+        self.bus = bus
+        self.spawn = spawn
+        self.restarted: list[int] = []
+        self._session: Any = None
+        self._sub: Any = None
+
+    def start(self) -> None:
+        import zenoh
+
+        from deploy.bus import zenoh_config
+        from schema.wire import Event, Keys, WireError, decode
+
+        keys = Keys(self.keys_run)
+
+        def on_event(sample: Any) -> None:
+            try:
+                ev = decode(sample.payload.to_bytes(), keys.run, Event)
+            except WireError:
+                return
+            agent = ev.data.get("agent")
+            if ev.kind == "restart" and isinstance(agent, int):
+                print(f"driftswarm: restarting agent {agent} (t = {ev.t:g} s)", file=sys.stderr)
+                self.restarted.append(agent)
+                self.spawn(agent)
+
+        self._session = zenoh.open(zenoh_config(self.bus))
+        self._sub = self._session.declare_subscriber(keys.world_events, on_event)
+
+    def close(self) -> None:
+        if self._sub is not None:
+            self._sub.undeclare()
+        if self._session is not None:
+            self._session.close()
+
+
 def run(cfg: LaunchConfig) -> int:
     """Launch, supervise, and return the world's exit code (130 on Ctrl-C/SIGTERM)."""
     scen = cfg.scenario
@@ -179,8 +225,14 @@ def run(cfg: LaunchConfig) -> int:
     try:
         world = sup.spawn(world_argv)
         viewer = sup.spawn(viz_argv) if viz_argv else None
+
+        def agent_argv(aid: int) -> list[str]:
+            return [*_cli(), "agent", *common, "--id", str(aid), *agent_bus.argv()]
+
         for aid in scen.ids:
-            sup.spawn([*_cli(), "agent", *common, "--id", str(aid), *agent_bus.argv()])
+            sup.spawn(agent_argv(aid))
+        restarter = Restarter(run_id, agent_bus, lambda aid: sup.spawn(agent_argv(aid)))
+        restarter.start()
         print(f"driftswarm: run {run_id}: world + {scen.n} agents ({cfg.mode}); "
               f"recording to {out}", file=sys.stderr)
         code = world.wait()
@@ -196,6 +248,8 @@ def run(cfg: LaunchConfig) -> int:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+        if "restarter" in locals():
+            restarter.close()
         sup.stop()
     if interrupted:
         code = 130

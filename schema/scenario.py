@@ -13,7 +13,7 @@ from __future__ import annotations
 import difflib
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 
-TOP_KEYS = ("name", "dim", "description", "agents", "edges", "maneuver", "run")
+TOP_KEYS = ("name", "dim", "description", "agents", "edges", "maneuver", "run", "faults")
 AGENT_KEYS = ("id", "reference", "sensor", "initial", "rate")
 SENSOR_KEYS = ("scale", "rotation")
 EDGE_KEYS = ("tail", "head", "weight")
@@ -36,8 +36,26 @@ RUN_KEYS = (
     "command_timeout",
     "startup_timeout",
     "missing_command",
+    "max_age",
+    "max_speed",
 )
 MISSING_POLICIES = ("hold", "zero")
+FAULT_COMMON = ("agent", "kind", "at", "until")
+FAULT_FIELDS: dict[str, tuple[str, ...]] = {
+    "scale": ("value",),
+    "rotation": ("value",),
+    "bias": ("value",),
+    "noise": ("std", "seed"),
+    "dropout": ("neighbour",),
+    "delay": ("value", "target"),
+    "loss": ("probability", "seed"),
+    "freeze": (),
+    "crash": ("restart_after",),
+    "rogue": ("mode", "value", "seed"),
+}
+FAULT_KINDS = tuple(FAULT_FIELDS)
+DELAY_TARGETS = ("measurements", "commands")
+ROGUE_MODES = ("constant", "random", "malformed")
 
 
 class ScenarioError(ValueError):
@@ -123,7 +141,13 @@ class RunSpec:
     startup_timeout : float
         Wall seconds for all agents to come up.
     missing_command : str
-        ``"hold"`` (last command) or ``"zero"``.
+        ``"hold"`` (last command) or ``"zero"``, for a live agent with no fresh command.
+        A dead agent (liveliness token gone) always gets zero: its body stays put.
+    max_age : float or None
+        Realtime: neighbour data older than this (simulation s) counts as missing; the
+        agent then sends no command and counts it.
+    max_speed : float or None
+        Commands are saturated at this norm by the world (counted).
     """
 
     dt: float = 0.01
@@ -134,6 +158,87 @@ class RunSpec:
     command_timeout: float = 2.0
     startup_timeout: float = 30.0
     missing_command: str = "hold"
+    max_age: float | None = None
+    max_speed: float | None = None
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    """One fault on one agent (scheduled in ``[[faults]]`` or injected live).
+
+    Attributes
+    ----------
+    agent : int
+        Scenario id.
+    kind : str
+        One of :data:`FAULT_KINDS`.
+    at : float
+        Simulation time it starts (s).
+    until : float or None
+        When it ends (s); None: until the end of the run.
+    value : ndarray or None
+        ``scale``: new a_i (shape ()); ``rotation``: new misalignment (radians in 2D,
+        rotation vector in 3D); ``bias``: offset (m,); ``delay``: seconds (shape ());
+        ``rogue`` constant: the command (m,); ``rogue`` random: its scale (m,).
+    std : float
+        ``noise``: standard deviation of the Gaussian added to each measurement.
+    seed : int
+        ``noise``, ``loss``, ``rogue``: random stream seed (with the agent id).
+    neighbour : int or None
+        ``dropout``: the neighbour id the agent stops seeing.
+    target : str
+        ``delay``: ``measurements`` or ``commands``.
+    probability : float
+        ``loss``: probability that each outgoing command is dropped.
+    restart_after : float or None
+        ``crash``: simulation seconds until the agent is restarted; None: it stays down.
+    mode : str
+        ``rogue``: ``constant``, ``random`` or ``malformed``.
+    """
+
+    agent: int
+    kind: str
+    at: float
+    until: float | None = None
+    value: FloatArray | None = None
+    std: float = 0.0
+    seed: int = 0
+    neighbour: int | None = None
+    target: str = "measurements"
+    probability: float = 0.0
+    restart_after: float | None = None
+    mode: str = "constant"
+
+    def active(self, t: float) -> bool:
+        """Whether the fault is on at simulation time t."""
+        return self.at <= t and (self.until is None or t < self.until)
+
+    def describe(self) -> str:
+        """A short human-readable line."""
+        extra = {"scale": f"value={self._v()}", "rotation": f"value={self._v()}",
+                 "bias": f"value={self._v()}", "noise": f"std={self.std:g}",
+                 "dropout": f"neighbour={self.neighbour}",
+                 "delay": f"{self._v()} s on {self.target}",
+                 "loss": f"p={self.probability:g}", "freeze": "",
+                 "crash": f"restart_after={self.restart_after}",
+                 "rogue": f"mode={self.mode}"}[self.kind]
+        span = f"t={self.at:g}" + (f"..{self.until:g}" if self.until is not None else "")
+        return f"agent {self.agent}: {self.kind} {extra} ({span})".replace("  ", " ")
+
+    def _v(self) -> str:
+        return "none" if self.value is None else str(np.round(self.value, 6).tolist())
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON/msgpack-ready form (inverse of :func:`parse_fault`)."""
+        d: dict[str, Any] = {"agent": self.agent, "kind": self.kind, "at": self.at}
+        if self.until is not None:
+            d["until"] = self.until
+        for key in FAULT_FIELDS[self.kind]:
+            val = getattr(self, key)
+            if val is None:
+                continue
+            d[key] = val.tolist() if isinstance(val, np.ndarray) else val
+        return d
 
 
 @dataclass(frozen=True)
@@ -151,6 +256,8 @@ class Scenario:
         In file order.
     maneuver : ManeuverSpec or None
     run : RunSpec
+    faults : tuple of FaultSpec
+        Scheduled faults, in file order.
     path : str
         Where it was read from.
     source : str
@@ -163,6 +270,7 @@ class Scenario:
     edges: tuple[EdgeSpec, ...]
     maneuver: ManeuverSpec | None
     run: RunSpec
+    faults: tuple[FaultSpec, ...] = ()
     path: str = ""
     source: str = ""
     description: str = ""
@@ -383,6 +491,10 @@ def parse_scenario(text: str, path: str = "<string>") -> Scenario:
         startup_timeout=rd.number(rr.get("startup_timeout", RunSpec.startup_timeout),
                                   "run.startup_timeout", positive=True),
         missing_command=str(rr.get("missing_command", RunSpec.missing_command)),
+        max_age=(rd.number(rr["max_age"], "run.max_age", positive=True)
+                 if "max_age" in rr else None),
+        max_speed=(rd.number(rr["max_speed"], "run.max_speed", positive=True)
+                   if "max_speed" in rr else None),
     )
     if run.missing_command not in MISSING_POLICIES:
         raise rd.fail("run.missing_command",
@@ -395,7 +507,122 @@ def parse_scenario(text: str, path: str = "<string>") -> Scenario:
                     description=description, _index=index)
     if maneuver is not None:
         _check_maneuver(rd, scen)
-    return scen
+    raw_faults = doc.get("faults", [])
+    if not isinstance(raw_faults, list):
+        raise rd.fail("faults", "must be an array of tables: write [[faults]] entries")
+    faults = tuple(_parse_fault(rd, rf, scen, f"faults[{k}]") for k, rf in enumerate(raw_faults))
+    _check_overlaps(rd, faults)
+    return replace(scen, faults=faults)
+
+
+def parse_fault(raw: dict[str, Any], scen: Scenario, source: str = "<inject>",
+                fld: str = "fault") -> FaultSpec:
+    """Validate one fault (a ``[[faults]]`` table or a live injection) against a scenario.
+
+    Raises
+    ------
+    ScenarioError
+    """
+    return _parse_fault(_Reader(source), raw, scen, fld)
+
+
+def _parse_fault(rd: _Reader, raw: Any, scen: Scenario, f: str) -> FaultSpec:
+    if not isinstance(raw, dict):
+        raise rd.fail(f, "must be a table")
+    kind = raw.get("kind")
+    if kind is None:
+        raise rd.fail(f"{f}.kind", f"is required: one of {', '.join(FAULT_KINDS)}")
+    if kind not in FAULT_FIELDS:
+        close = difflib.get_close_matches(str(kind), FAULT_KINDS, n=1, cutoff=0.6)
+        hint = f"did you mean '{close[0]}'?" if close else f"use one of {', '.join(FAULT_KINDS)}"
+        raise rd.fail(f"{f}.kind", f"unknown fault kind {kind!r}: {hint}")
+    rd.table(raw, f, FAULT_COMMON + FAULT_FIELDS[kind])
+    if "agent" not in raw:
+        raise rd.fail(f"{f}.agent", "is required: an agent id")
+    agent = rd.integer(raw["agent"], f"{f}.agent")
+    if agent not in scen._index:
+        raise rd.fail(f"{f}.agent", f"names unknown agent id {agent}")
+    if "at" not in raw:
+        raise rd.fail(f"{f}.at", "is required: the simulation time (s) the fault starts")
+    at = rd.number(raw["at"], f"{f}.at", nonneg=True)
+    until = rd.number(raw["until"], f"{f}.until") if "until" in raw else None
+    if until is not None and until <= at:
+        raise rd.fail(f"{f}.until", f"must be later than at ({at:g}), got {until:g}")
+    if kind == "crash" and until is not None:
+        raise rd.fail(f"{f}.until", "a crash has no 'until': use restart_after (s) instead")
+    m = scen.dim
+    out: dict[str, Any] = {"agent": agent, "kind": kind, "at": at, "until": until}
+
+    def need(key: str) -> Any:
+        if key not in raw:
+            raise rd.fail(f"{f}.{key}", f"is required for a {kind} fault")
+        return raw[key]
+
+    if kind == "scale":
+        out["value"] = np.array(rd.number(need("value"), f"{f}.value", positive=True))
+    elif kind == "rotation":
+        val = need("value")
+        if m == 3:
+            out["value"] = rd.vector(val, f"{f}.value", 3)
+        elif m == 2:
+            if isinstance(val, list):
+                raise rd.fail(f"{f}.value", "in 2D the rotation is one angle in radians")
+            out["value"] = np.array(rd.number(val, f"{f}.value"))
+        else:
+            raise rd.fail(f"{f}.kind", f"rotation faults need dim 2 or 3 (dim is {m})")
+    elif kind == "bias":
+        out["value"] = rd.vector(need("value"), f"{f}.value", m)
+    elif kind == "noise":
+        out["std"] = rd.number(need("std"), f"{f}.std", positive=True)
+    elif kind == "dropout":
+        nb = rd.integer(need("neighbour"), f"{f}.neighbour")
+        nbrs = {e.head if e.tail == agent else e.tail for e in scen.edges
+                if agent in (e.tail, e.head)}
+        if nb not in nbrs:
+            raise rd.fail(f"{f}.neighbour", f"agent {agent} has no neighbour {nb} "
+                                            f"(its neighbours: {sorted(nbrs)})")
+        out["neighbour"] = nb
+    elif kind == "delay":
+        out["value"] = np.array(rd.number(need("value"), f"{f}.value", nonneg=True))
+        target = raw.get("target", "measurements")
+        if target not in DELAY_TARGETS:
+            raise rd.fail(f"{f}.target", f"must be one of {', '.join(DELAY_TARGETS)}")
+        out["target"] = target
+    elif kind == "loss":
+        p = rd.number(need("probability"), f"{f}.probability")
+        if not 0.0 <= p <= 1.0:
+            raise rd.fail(f"{f}.probability", f"must be within [0, 1], got {p:g}")
+        out["probability"] = p
+    elif kind == "crash":
+        if "restart_after" in raw:
+            out["restart_after"] = rd.number(raw["restart_after"], f"{f}.restart_after",
+                                             positive=True)
+    elif kind == "rogue":
+        mode = raw.get("mode", "constant")
+        if mode not in ROGUE_MODES:
+            raise rd.fail(f"{f}.mode", f"must be one of {', '.join(ROGUE_MODES)}")
+        out["mode"] = mode
+        if mode == "constant":
+            out["value"] = rd.vector(need("value"), f"{f}.value", m)
+        elif "value" in raw:
+            out["value"] = rd.vector(raw["value"], f"{f}.value", m)
+    if "seed" in raw:
+        out["seed"] = rd.integer(raw["seed"], f"{f}.seed", minimum=0)
+    return FaultSpec(**out)
+
+
+def _check_overlaps(rd: _Reader, faults: tuple[FaultSpec, ...]) -> None:
+    seen: dict[tuple[int, str], list[tuple[int, FaultSpec]]] = {}
+    for k, flt in enumerate(faults):
+        for j, other in seen.get((flt.agent, flt.kind), []):
+            end_o = other.until if other.until is not None else math.inf
+            end_f = flt.until if flt.until is not None else math.inf
+            if flt.kind == "dropout" and flt.neighbour != other.neighbour:
+                continue
+            if flt.at < end_o and other.at < end_f:
+                raise rd.fail(f"faults[{k}]", f"overlaps faults[{j}] (same agent, same kind); "
+                                              "end one before the other starts")
+        seen.setdefault((flt.agent, flt.kind), []).append((k, flt))
 
 
 def _parse_toml(text: str, path: str) -> dict[str, Any]:

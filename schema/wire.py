@@ -18,6 +18,8 @@ under the world's, so routers can confine each with access control)::
     driftswarm/<run>/agent/<id>/cmd     agent → world: command for tick k
     driftswarm/<run>/agent/<id>/alive   liveliness token of agent <id>
     driftswarm/<run>/agent/<id>/info    queryable: pid, host, version
+    driftswarm/<run>/agent/<id>/inject  queryable: live fault injection, acknowledged
+    driftswarm/<run>/agent/<id>/events  agent → all: faults it applied live
     driftswarm/<run>/viewer/alive       liveliness token of a live viewer
 """
 
@@ -110,6 +112,12 @@ class Keys:
 
     def agent_info(self, agent: int) -> str:
         return f"{self.agent_prefix(agent)}/info"
+
+    def agent_inject(self, agent: int) -> str:
+        return f"{self.agent_prefix(agent)}/inject"
+
+    def agent_events(self, agent: int) -> str:
+        return f"{self.agent_prefix(agent)}/events"
 
     @property
     def all_agent_cmds(self) -> str:
@@ -218,8 +226,29 @@ class Event:
     data: dict[str, Any] = field(default_factory=dict)
 
 
-Message = State | Command | Control | Info | Event
-_TYPES = {State: "state", Command: "cmd", Control: "control", Info: "info", Event: "event"}
+@dataclass(frozen=True)
+class Inject:
+    """A live fault request (``driftswarm inject`` → agent). ``fault`` holds the fields
+    of a ``[[faults]]`` table; ``at`` may be absent (now), ``duration`` replaces ``until``."""
+
+    run: str
+    t: float
+    fault: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class Ack:
+    """An agent's answer to :class:`Inject`: applied (with its sim time) or refused."""
+
+    run: str
+    t: float
+    ok: bool
+    text: str = ""
+
+
+Message = State | Command | Control | Info | Event | Inject | Ack
+_TYPES = {State: "state", Command: "cmd", Control: "control", Info: "info", Event: "event",
+          Inject: "inject", Ack: "ack"}
 _ACTIONS = ("start", "stop")
 
 
@@ -242,6 +271,10 @@ def encode(msg: Message) -> bytes:
         base.update(action=msg.action, reason=msg.reason)
     elif isinstance(msg, Event):
         base.update(source=msg.source, kind=msg.kind, text=msg.text, data=msg.data)
+    elif isinstance(msg, Inject):
+        base.update(fault=msg.fault)
+    elif isinstance(msg, Ack):
+        base.update(ok=bool(msg.ok), text=msg.text)
     else:
         base.update(role=msg.role, agent=msg.agent, pid=int(msg.pid), host=msg.host,
                     version=msg.version, extra=msg.extra)
@@ -277,7 +310,7 @@ def _array(d: dict[str, Any], key: str, count: int) -> FloatArray:
     return arr
 
 
-M = TypeVar("M", State, Command, Control, Info, Event)
+M = TypeVar("M", State, Command, Control, Info, Event, Inject, Ack)
 
 
 def decode(payload: bytes, run: str, expect: type[M], *, dim: int | None = None,
@@ -359,6 +392,10 @@ def decode_any(payload: bytes, run: str, expect: type[Message] | None = None, *,
     if cls is Event:
         return Event(run, _get(d, "source", str), _get(d, "kind", str), t,
                      _get(d, "text", str), _get(d, "data", dict))
+    if cls is Inject:
+        return Inject(run, t, _get(d, "fault", dict))
+    if cls is Ack:
+        return Ack(run, t, _get(d, "ok", bool), _get(d, "text", str))
     agent_v = d.get("agent")
     if agent_v is not None and (not isinstance(agent_v, int) or isinstance(agent_v, bool)):
         raise WireError("schema", "agent must be an integer or nil")

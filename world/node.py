@@ -16,7 +16,7 @@ import math
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -85,6 +85,7 @@ class WorldConfig:
     integrator: str = "euler"
     progress: bool | None = None
     expect_viewer: bool = False
+    endpoints: tuple[str, ...] = ()
     argv: list[str] = field(default_factory=list)
 
 
@@ -109,11 +110,14 @@ class World:
         self.viewer_up = False
         self.ever_alive: set[int] = set()
         self.latest: dict[int, Command] = {}
+        self.stalled: set[int] = set()
+        self.live_restarts: list[tuple[float, int]] = []
         self.received_at: dict[int, float] = {}
         self.answered: set[int] = set()
         self.current_tick = -1
         self.t = 0.0
         self.missing = 0
+        self.dead_ticks = 0
         self.saturated = 0
         self.processes: dict[str, Any] = {}
         self.tick_wall: list[float] = []
@@ -125,12 +129,54 @@ class World:
 
     # --- callbacks (zenoh threads) ----------------------------------------------------
     def _on_any(self, sample: Any) -> None:
-        """Every sample of the run: record it, and take commands from agent cmd keys."""
+        """Every sample of the run: record it, validate it, take commands from cmd keys.
+
+        Nothing that fails validation is used; it is counted per key, source and reason.
+        """
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
         self.recorder.write(key, payload)
-        if key.endswith("/cmd") and key.startswith(self.cmd_head):
-            self._on_cmd(key, payload)
+        k = self.keys
+        if key.startswith(self.cmd_head):
+            rest = key[len(self.cmd_head):].split("/")
+            src = rest[0]
+            if not src.isdigit() or int(src) not in self.ids:
+                self._drop(key, src, WireError("unknown-agent", f"no agent {src!r}"))
+            elif len(rest) == 2 and rest[1] == "cmd":
+                self._on_cmd(key, payload)
+            elif len(rest) == 2 and rest[1] == "events":
+                self._on_agent_event(key, src, payload)
+            else:
+                self._drop(key, src, WireError("unknown-key", key))
+        elif key == k.world_state:
+            self._check(key, "world?", payload, State)
+        elif key == k.world_control:
+            self._check(key, "world?", payload, Control)
+        elif key == k.world_events:
+            self._check(key, "world?", payload, Event)
+        else:
+            self._drop(key, "?", WireError("unknown-key", key))
+
+    def _on_agent_event(self, key: str, src: str, payload: bytes) -> None:
+        """Agents announce live faults; a live crash with restart_after is scheduled here."""
+        try:
+            ev = decode(payload, self.keys.run, Event)
+        except WireError as exc:
+            self._drop(key, src, exc)
+            return
+        d = ev.data
+        if ev.kind == "fault":
+            self.events.append({"t": ev.t, "kind": "fault", "text": ev.text, **d})
+            if d.get("kind") == "crash" and isinstance(d.get("restart_after"), int | float):
+                with self.cond:
+                    self.live_restarts.append((float(d.get("at", ev.t)) + d["restart_after"],
+                                               int(src)))
+
+    def _check(self, key: str, src: str, payload: bytes, cls: Any) -> None:
+        try:
+            decode(payload, self.keys.run, cls, dim=self.m, ids=self.ids)
+        except WireError as exc:
+            self._drop(key, src, exc)
 
     def _on_cmd(self, key: str, payload: bytes) -> None:
         src = self.keys.agent_of(key)
@@ -146,8 +192,13 @@ class World:
             self.received_at[cmd.agent] = time.monotonic()
             if cmd.tick == self.current_tick:
                 self.answered.add(cmd.agent)
-                if self.alive <= self.answered:
+                self.stalled.discard(cmd.agent)
+                if self._all_answered():
                     self.cond.notify_all()
+
+    def _all_answered(self) -> bool:
+        """Every live, non-stalled agent answered the current tick."""
+        return (self.alive - self.stalled) <= self.answered
 
     def _on_alive(self, sample: Any) -> None:
         import zenoh
@@ -157,14 +208,15 @@ class World:
             return
         with self.cond:
             if sample.kind == zenoh.SampleKind.PUT:
+                kind = "rejoined" if agent in self.ever_alive else "joined"
                 self.alive.add(agent)
                 self.ever_alive.add(agent)
-                kind = "joined"
+                self.stalled.discard(agent)
             else:
                 self.alive.discard(agent)
                 kind = "left"
             self.cond.notify_all()
-        self.event(kind, f"agent {agent} {kind}", {"agent": agent})
+        self.event(kind, f"agent {agent} {kind}", {"agent": agent, "wall": time.time()})
 
     def _on_viewer(self, sample: Any) -> None:
         import zenoh
@@ -191,6 +243,26 @@ class World:
         ev = Event(self.keys.run, "world", kind, self.t, text, data or {})
         self.events.append({"t": self.t, "kind": kind, "text": text, **(data or {})})
         self.session.put(self.keys.world_events, encode(ev))
+
+    def _announce_faults(self, t_prev: float, t: float) -> None:
+        """Publish the scheduled faults that start or end in (t_prev, t], and restarts."""
+        for f in self.scen.faults:
+            if t_prev < f.at <= t:
+                self.event("fault", f"{f.describe()} starts", {**f.to_dict(), "phase": "start"})
+                if f.kind == "crash" and f.restart_after is None:
+                    self.event("fault", f"agent {f.agent} stays down (pinned, u = 0)",
+                               {"agent": f.agent, "phase": "pinned"})
+            if f.until is not None and t_prev < f.until <= t:
+                self.event("fault", f"{f.describe()} ends", {**f.to_dict(), "phase": "end"})
+            if f.kind == "crash" and f.restart_after is not None \
+                    and t_prev < f.at + f.restart_after <= t:
+                self.event("restart", f"agent {f.agent} to be restarted",
+                           {"agent": f.agent, "fault_at": f.at})
+        with self.cond:
+            due = [(tr, a) for tr, a in self.live_restarts if tr <= t]
+            self.live_restarts = [(tr, a) for tr, a in self.live_restarts if tr > t]
+        for _tr, agent in due:
+            self.event("restart", f"agent {agent} to be restarted", {"agent": agent})
 
     def _write_meta(self, **extra: Any) -> None:
         self.meta.update(extra)
@@ -231,6 +303,7 @@ class World:
             "integrator": cfg.integrator, "versions": versions(), "argv": cfg.argv,
             "processes": self.processes, "started": time.time(), "ended": None,
             "exit_reason": "running", "ids": list(self.ids), "dim": self.m,
+            "endpoints": list(cfg.endpoints),
         }
         self.processes["world"] = identity()
         self._write_meta()
@@ -273,6 +346,8 @@ class World:
                 t_loop = time.monotonic()
                 reason = self._loop(pub_state, model)
                 self.meta["loop_wall_s"] = time.monotonic() - t_loop
+                if not self.stop.is_set():
+                    self._query_infos()  # the agents' own drop and fault counters, at the end
                 if self.stop.is_set():
                     code = EXIT_SIGNAL
         finally:
@@ -287,7 +362,8 @@ class World:
                     "mean": float(tw.mean()), "max": float(tw.max()), "count": len(tw)}
             self.meta.update(ended=time.time(), exit_reason=reason, final_time=self.t,
                              missing_commands=self.missing, saturated_commands=self.saturated,
-                             events=self.events)
+                             dead_agent_ticks=self.dead_ticks, events=self.events,
+                             faults=[f.to_dict() for f in scen.faults])
             self._write_meta()
             self.recorder.close(self.meta)
         return code
@@ -298,6 +374,7 @@ class World:
         duration = cfg.duration or scen.run.duration
         n_ticks = round(duration / dt)
         step = INTEGRATORS[cfg.integrator]
+        max_speed = cfg.max_speed if cfg.max_speed is not None else scen.run.max_speed
         p = scen.initial_positions()
         hold = scen.run.missing_command == "hold"
         lockstep = cfg.mode == "lockstep"
@@ -313,6 +390,7 @@ class World:
                 with self.cond:
                     self.current_tick = k
                     self.answered = set()
+                self._announce_faults((k - 1) * dt, self.t)
                 t_pub = time.perf_counter()
                 pub_state.put(encode(State(self.keys.run, k, self.t, self.ids, p, final)))
                 if final:
@@ -320,10 +398,14 @@ class World:
                 if lockstep:
                     with self.cond:
                         ok = self.cond.wait_for(
-                            lambda: self.stop.is_set() or self.alive <= self.answered,
+                            lambda: self.stop.is_set() or self._all_answered(),
                             timeout=scen.run.command_timeout)
                         fresh = set(self.answered)
                         latest = dict(self.latest)
+                        alive = set(self.alive)
+                        if not ok:
+                            # not waited for again until they answer a tick
+                            self.stalled |= alive - fresh
                     self.tick_wall.append(time.perf_counter() - t_pub)
                     if not ok:
                         self.rlog.warning("slow", f"tick {k}: no command from "
@@ -334,6 +416,7 @@ class World:
                     now = time.monotonic()
                     with self.cond:
                         latest = dict(self.latest)
+                        alive = set(self.alive)
                         fresh = {a for a, w in self.received_at.items()
                                  if now - w <= scen.run.command_timeout}
                 if self.stop.is_set():
@@ -341,11 +424,14 @@ class World:
                 u = u_last.copy() if hold else np.zeros((self.n, self.m))
                 for aid in self.ids:
                     cmd = latest.get(aid)
-                    if aid in fresh and cmd is not None:
+                    if aid not in alive:
+                        u[index[aid]] = 0.0  # a dead agent's body stays where it is
+                        self.dead_ticks += 1
+                    elif aid in fresh and cmd is not None:
                         u[index[aid]] = cmd.u
                     else:
                         self.missing += 1
-                u, nsat = saturate(u, cfg.max_speed)
+                u, nsat = saturate(u, max_speed)
                 self.saturated += nsat
                 u_last = u
                 p = step(p, u, dt)
@@ -398,6 +484,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = world_config(args, load_scenario(args.scenario), sys.argv if argv is None else argv)
     stop = stop_on_signals()
     bus = bus_options(args, default_listen=(DEFAULT_ENDPOINT,))
+    cfg = replace(cfg, endpoints=bus.listen + bus.connect)
     with zenoh.open(zenoh_config(bus)) as session:
         return run(cfg, session, stop)
 

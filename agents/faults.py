@@ -1,0 +1,146 @@
+"""What faults do to one agent (pure: no bus, no I/O).
+
+:class:`AgentFaults` holds an agent's scheduled and injected faults and answers, for a
+simulation time t, how its law, measurements and commands are changed. The node
+(:mod:`agents.node`) asks and obeys; the world and the theory never see this object.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from analysis.local import LocalLaw
+from analysis.sensors import rotation_matrix
+from schema.scenario import FaultSpec
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass
+class Rogue:
+    """A rogue command: ``mode`` constant/random/malformed, with its value."""
+
+    mode: str
+    u: FloatArray | None
+
+
+@dataclass
+class AgentFaults:
+    """The faults of one agent.
+
+    Parameters
+    ----------
+    base : LocalLaw
+        The law without faults.
+    scale : float
+        The agent's nominal sensor scale a_i.
+    rotation : ndarray
+        Its nominal misalignment (scenario form).
+    index_of : dict of int to int
+        Scenario id → index (for dropout neighbours).
+    faults : list of FaultSpec
+    """
+
+    base: LocalLaw
+    scale: float
+    rotation: FloatArray
+    index_of: dict[int, int]
+    faults: list[FaultSpec] = field(default_factory=list)
+    _rngs: dict[int, np.random.Generator] = field(default_factory=dict)
+    _first_t: float | None = None
+
+    def add(self, fault: FaultSpec) -> None:
+        """Add a fault (scheduled or live)."""
+        self.faults.append(fault)
+
+    def _active(self, t: float, kind: str) -> list[FaultSpec]:
+        return [f for f in self.faults if f.kind == kind and f.active(t)]
+
+    def _rng(self, f: FaultSpec) -> np.random.Generator:
+        key = id(f)
+        if key not in self._rngs:
+            self._rngs[key] = np.random.default_rng([f.seed, self.base.agent, len(self._rngs)])
+        return self._rngs[key]
+
+    def observe(self, t: float) -> None:
+        """Note the first simulation time this agent saw (a restarted agent must not
+        replay a crash that is already in the past)."""
+        if self._first_t is None:
+            self._first_t = t
+
+    def law(self, t: float) -> LocalLaw:
+        """The law in force at t: sensor (scale, rotation), bias and dropped links."""
+        law = self.base
+        sc = self._active(t, "scale")
+        rot = self._active(t, "rotation")
+        if sc or rot:
+            m = law.sensor.shape[0]
+            a = float(sc[-1].value) if sc and sc[-1].value is not None else self.scale
+            r = rot[-1].value if rot and rot[-1].value is not None else self.rotation
+            law = law.with_sensor(a * rotation_matrix(r, m))
+        bias = self._active(t, "bias")
+        if bias and bias[-1].value is not None:
+            law = law.with_bias(bias[-1].value)
+        for f in self._active(t, "dropout"):
+            if f.neighbour is not None:
+                law = law.without(self.index_of[f.neighbour])
+        return law
+
+    def noisy(self, t: float, measured: FloatArray) -> FloatArray:
+        """Measurements plus the seeded Gaussian noise of active noise faults."""
+        out = measured
+        for f in self._active(t, "noise"):
+            out = out + self._rng(f).normal(0.0, f.std, size=measured.shape)
+        return out
+
+    def delay(self, t: float, target: str) -> float:
+        """Active delay (simulation s) on ``measurements`` or ``commands``."""
+        ds = [float(f.value) for f in self._active(t, "delay")
+              if f.target == target and f.value is not None]
+        return max(ds) if ds else 0.0
+
+    def lose(self, t: float) -> bool:
+        """Whether this outgoing command is lost (seeded)."""
+        return any(self._rng(f).random() < f.probability for f in self._active(t, "loss"))
+
+    def frozen(self, t: float) -> bool:
+        return bool(self._active(t, "freeze"))
+
+    def rogue(self, t: float, m: int) -> Rogue | None:
+        """The rogue command in force at t, if any."""
+        act = self._active(t, "rogue")
+        if not act:
+            return None
+        f = act[-1]
+        if f.mode == "constant":
+            return Rogue("constant", f.value)
+        if f.mode == "random":
+            scale = f.value if f.value is not None else np.ones(m)
+            return Rogue("random", self._rng(f).normal(0.0, 1.0, m) * scale)
+        return Rogue("malformed", None)
+
+    def garbage(self, t: float) -> bytes:
+        """Malformed bytes for a rogue ``malformed`` agent (seeded)."""
+        f = self._active(t, "rogue")[-1]
+        n = int(self._rng(f).integers(1, 64))
+        return bytes(self._rng(f).integers(0, 256, n, dtype=np.uint8))
+
+    def crash_due(self, t: float) -> bool:
+        """Whether a crash fault starts at or before t and this agent lived before it."""
+        first = self._first_t if self._first_t is not None else t
+        return any(f.at <= t and first < f.at for f in self.faults if f.kind == "crash")
+
+    def changes(self, t_prev: float, t: float) -> list[tuple[str, FaultSpec]]:
+        """Faults that started or ended in (t_prev, t]."""
+        out = []
+        for f in self.faults:
+            if t_prev < f.at <= t:
+                out.append(("start", f))
+            end = f.until if f.until is not None else math.inf
+            if t_prev < end <= t:
+                out.append(("end", f))
+        return out

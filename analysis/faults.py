@@ -1,0 +1,223 @@
+"""Predictions under faults: one linear system per segment between fault events.
+
+A segment is a time interval with a fixed set of active faults and of dead agents.
+Its closed loop is assembled agent by agent (:func:`analysis.local.closed_loop_from_laws`)
+from each agent's law as the faults change it:
+
+- ``scale`` / ``rotation``: the agent's sensor ``D_i``;
+- ``bias``: an affine term in ``c``;
+- ``dropout``: agent i stops seeing j, so the graph becomes directed (A is no longer
+  ``D_x`` times a symmetric matrix);
+- a dead agent (a crash that stays down) or a ``freeze``/``malformed`` agent under the
+  ``zero`` policy: its body stays where it is, a pinned row (``u = 0``);
+- ``rogue`` constant: the agent is a leader moving at that command.
+
+Pinned bodies stop the drift: with anchored agents A_PP moving at a common velocity v
+(0 when pinned), the free agents settle to ``p_F = q + 1 ⊗ v t`` with
+``A_FF q = c_F - A_FP p_P(0) - 1 ⊗ v`` — and pinning cures no instability: the free
+block's eigenvalues decide. ``noise``, ``delay`` and ``loss`` leave the prediction as it
+was (zero-mean noise, and THEORY.md: delays and sampling do not change ṽ while stable);
+``freeze`` or ``malformed`` under ``hold``, ``rogue`` random: no linear prediction.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from numpy.typing import NDArray
+
+from analysis.local import LocalLaw, closed_loop_from_laws, local_laws
+from analysis.model import Model
+from analysis.sensors import rotation_matrix
+from analysis.stability import limits, nonzero_spectrum
+from analysis.steady import steady_state
+from schema.scenario import FaultSpec, Scenario
+
+FloatArray = NDArray[np.float64]
+
+UNCHANGED = ("noise", "delay", "loss")
+
+
+@dataclass
+class Segment:
+    """A time interval with fixed faults and dead agents.
+
+    Attributes
+    ----------
+    start, end : float
+        Simulation seconds.
+    faults : list of FaultSpec
+        Active during the segment.
+    dead : set of int
+        Agent ids whose process is down.
+    """
+
+    start: float
+    end: float
+    faults: list[FaultSpec] = field(default_factory=list)
+    dead: set[int] = field(default_factory=set)
+
+
+def segments(scen: Scenario, faults: list[FaultSpec], t_end: float,
+             down: list[tuple[float, float, int]] | None = None) -> list[Segment]:
+    """Split [0, t_end] at every fault start/end and every death/return.
+
+    Parameters
+    ----------
+    faults : list of FaultSpec
+        Scheduled and live faults.
+    down : list of (t_left, t_back, agent)
+        Observed (or expected) intervals during which an agent was dead; ``t_back`` may
+        be ``inf``.
+    """
+    down = down or []
+    cuts = {0.0, t_end}
+    for f in faults:
+        if f.kind == "crash":
+            continue  # crashes act through `down`
+        cuts.add(min(f.at, t_end))
+        if f.until is not None:
+            cuts.add(min(f.until, t_end))
+    for a, b, _ in down:
+        cuts.add(min(a, t_end))
+        if math.isfinite(b):
+            cuts.add(min(b, t_end))
+    times = sorted(c for c in cuts if 0.0 <= c <= t_end)
+    out = []
+    for a, b in itertools.pairwise(times):
+        if b - a <= 1e-9:
+            continue
+        mid = 0.5 * (a + b)
+        act = [f for f in faults if f.kind != "crash" and f.active(mid)]
+        dead = {ag for lo, hi, ag in down if lo <= mid < hi}
+        out.append(Segment(a, b, act, dead))
+    return out
+
+
+def expected_down(scen: Scenario, t_end: float) -> list[tuple[float, float, int]]:
+    """Dead intervals a scenario's crash faults imply (restart: back after restart_after)."""
+    out = []
+    for f in scen.faults:
+        if f.kind == "crash":
+            back = f.at + f.restart_after if f.restart_after is not None else math.inf
+            out.append((f.at, back, f.agent))
+    return out
+
+
+def segment_laws(model: Model, scen: Scenario, seg: Segment
+                 ) -> tuple[list[LocalLaw], set[int], dict[int, FloatArray], list[str]]:
+    """Each agent's law in a segment, the pinned and leader agents (indices), and notes
+    on what could not be predicted."""
+    ids = scen.ids
+    laws = local_laws(model, ids)
+    idx = {a: i for i, a in enumerate(ids)}
+    pinned = {idx[a] for a in seg.dead}
+    leaders: dict[int, FloatArray] = {}
+    notes: list[str] = []
+    zero = scen.run.missing_command == "zero"
+    for f in seg.faults:
+        i = idx[f.agent]
+        spec = scen.agents[i]
+        law = laws[i]
+        if f.kind in ("scale", "rotation"):
+            cur_a = float(np.abs(np.linalg.det(law.sensor)) ** (1.0 / scen.dim))
+            if f.kind == "scale":
+                rot = law.sensor / cur_a
+                law = law.with_sensor(float(f.value) * rot)  # type: ignore[arg-type]
+            else:
+                law = law.with_sensor(cur_a * rotation_matrix(f.value, scen.dim))  # type: ignore[arg-type]
+        elif f.kind == "bias" and f.value is not None:
+            law = law.with_bias(f.value)
+        elif f.kind == "dropout" and f.neighbour is not None:
+            law = law.without(idx[f.neighbour])
+        elif f.kind == "rogue" and f.mode == "constant" and f.value is not None:
+            leaders[i] = np.asarray(f.value, dtype=np.float64)
+        elif f.kind in ("freeze", "rogue") and zero and not (f.kind == "rogue"
+                                                             and f.mode == "random"):
+            pinned.add(i)
+        elif f.kind in ("freeze", "rogue"):
+            why = f"mode {f.mode}" if f.kind == "rogue" else "hold policy"
+            notes.append(f"agent {spec.id}: {f.kind} ({why}) has no linear prediction")
+        laws[i] = law
+    for i, law in enumerate(laws):
+        if not law.neighbours and i not in leaders:
+            pinned.add(i)  # sees nobody: u = 0
+    return laws, pinned, leaders, notes
+
+
+def predict_segment(model: Model, scen: Scenario, seg: Segment,
+                    anchored_positions: FloatArray | None = None) -> dict[str, Any]:
+    """The prediction of one segment (JSON-ready).
+
+    Parameters
+    ----------
+    anchored_positions : ndarray, shape (n, m), optional
+        Positions at the segment start, used for pinned and leader bodies (they fix the
+        absolute placement; with one anchored agent the relative positions do not
+        depend on it).
+    """
+    n, m = scen.n, scen.dim
+    laws, pinned, leaders, notes = segment_laws(model, scen, seg)
+    out: dict[str, Any] = {
+        "start": seg.start, "end": seg.end,
+        "faults": [f.describe() for f in seg.faults],
+        "dead": sorted(seg.dead),
+        "pinned": [scen.ids[i] for i in sorted(pinned)],
+        "leaders": [scen.ids[i] for i in sorted(leaders)],
+        "notes": notes,
+        "predicted": not notes,
+    }
+    if any(f.kind in UNCHANGED for f in seg.faults):
+        out["notes"] = [*notes, "noise/delay/loss leave the prediction unchanged"]
+    if notes:
+        return out
+    system = closed_loop_from_laws(laws, n, m, tuple(sorted(pinned)), leaders)
+    spec = nonzero_spectrum(system)
+    slowest, delay, euler = limits(spec.eigenvalues)
+    out.update(stable=bool(slowest > 0), slowest_rate=slowest if math.isfinite(slowest) else None,
+               eigenvalues=[[float(e.real), float(e.imag)] for e in spec.eigenvalues],
+               delay_margin=delay, max_euler_step=euler)
+    anchors = sorted(pinned | set(leaders))
+    if not anchors:
+        ss = steady_state(system)
+        shape = ss.shape
+        vel = ss.velocity
+    else:
+        vels = {tuple(np.round(leaders.get(i, np.zeros(m)), 12)) for i in anchors}
+        if len(vels) > 1:
+            out["notes"] = [*out["notes"], "anchored agents move at different velocities: "
+                            "no common steady motion"]
+            out["predicted"] = False
+            return out
+        vel = np.array(next(iter(vels)), dtype=np.float64)
+        p0 = (np.zeros((n, m)) if anchored_positions is None
+              else np.asarray(anchored_positions, dtype=np.float64))
+        pins = np.concatenate([np.arange(i * m, (i + 1) * m) for i in anchors])
+        free = np.setdiff1d(np.arange(n * m), pins)
+        a = sp.csc_matrix(system.a)
+        p = p0.reshape(-1).copy()
+        rhs = system.c[free] - a[free][:, pins] @ p[pins] - np.tile(vel, len(free) // m)
+        p[free] = spla.splu(sp.csc_matrix(a[free][:, free])).solve(rhs)
+        shape = p.reshape(n, m)
+    tails = np.array([scen.index_of(e.tail) for e in scen.edges])
+    heads = np.array([scen.index_of(e.head) for e in scen.edges])
+    out.update(velocity=np.asarray(vel).tolist(),
+               relative_positions=(shape[tails] - shape[heads]).tolist(),
+               shape=shape.tolist())
+    if len(anchors) > 1 and anchored_positions is None:
+        out["notes"] = [*out["notes"], "several anchored agents: relative positions depend "
+                        "on where they stopped (analyze uses the recorded positions)"]
+    return out
+
+
+def predict_faults(model: Model, scen: Scenario) -> list[dict[str, Any]]:
+    """A priori per-segment predictions from the scheduled faults."""
+    t_end = scen.run.duration
+    return [predict_segment(model, scen, seg)
+            for seg in segments(scen, list(scen.faults), t_end, expected_down(scen, t_end))]

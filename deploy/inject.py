@@ -1,0 +1,101 @@
+"""``driftswarm inject``: put a fault into a running agent, live, and wait for its ack.
+
+The request goes over Zenoh as a query to ``driftswarm/<run>/agent/<id>/inject``; the
+agent validates it against its scenario (the same rules as ``[[faults]]``), applies it
+from its current simulation time (or ``--at``), announces it as an event (recorded)
+and replies. Exit codes: 0 acknowledged, 2 refused or bad arguments, 3 no answer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from deploy.bus import BusOptions, add_bus_args, bus_options, zenoh_config
+from schema.scenario import FAULT_KINDS
+from schema.wire import Ack, Inject, Keys, WireError, check_run_id, decode, encode
+
+
+def _value(text: str) -> float | list[float]:
+    parts = [float(x) for x in text.replace(",", " ").split()]
+    return parts[0] if len(parts) == 1 else parts
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="driftswarm inject", description=__doc__.splitlines()[0])
+    ap.add_argument("run", nargs="?", help="run directory (reads run id and endpoint from "
+                                          "meta.json); or give --run-id and --connect")
+    ap.add_argument("--run-id")
+    ap.add_argument("--agent", type=int, required=True)
+    ap.add_argument("--kind", required=True, choices=FAULT_KINDS)
+    ap.add_argument("--value", type=_value, help="number, or comma-separated vector")
+    ap.add_argument("--std", type=float)
+    ap.add_argument("--seed", type=int)
+    ap.add_argument("--neighbour", type=int)
+    ap.add_argument("--target", choices=("measurements", "commands"))
+    ap.add_argument("--probability", type=float)
+    ap.add_argument("--restart-after", type=float)
+    ap.add_argument("--mode", choices=("constant", "random", "malformed"))
+    ap.add_argument("--at", type=float, help="simulation time to start (default: now)")
+    ap.add_argument("--until", type=float, help="simulation time to end")
+    ap.add_argument("--for", dest="duration", type=float, help="duration (s) instead of --until")
+    ap.add_argument("--timeout", type=float, default=10.0, help="wall seconds to wait for the ack")
+    add_bus_args(ap)
+    return ap
+
+
+def fault_fields(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``[[faults]]``-style fields of the request."""
+    out: dict[str, Any] = {"kind": args.kind}
+    for name in ("value", "std", "seed", "neighbour", "target", "probability",
+                 "restart_after", "mode", "at", "until", "duration"):
+        val = getattr(args, name)
+        if val is not None:
+            out[name] = val
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    import zenoh
+
+    args = build_parser().parse_args(argv)
+    run_id = args.run_id
+    bus: BusOptions = bus_options(args)
+    if args.run:
+        meta_path = Path(args.run) / "meta.json"
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, ValueError) as exc:
+            print(f"driftswarm inject: error: {meta_path}: {exc}", file=sys.stderr)
+            return 2
+        run_id = run_id or meta["run_id"]
+        if not bus.connect and not bus.config_file:
+            eps = tuple(e.replace("0.0.0.0", "127.0.0.1") for e in meta.get("endpoints", []))
+            bus = BusOptions(mode=bus.mode, connect=eps)
+    if not run_id:
+        print("driftswarm inject: error: give a run directory or --run-id", file=sys.stderr)
+        return 2
+    keys = Keys(check_run_id(run_id))
+    req = Inject(keys.run, 0.0, fault_fields(args))
+    with zenoh.open(zenoh_config(bus)) as session:
+        replies = session.get(keys.agent_inject(args.agent), payload=encode(req),
+                              timeout=args.timeout)
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            try:
+                ack = decode(reply.ok.payload.to_bytes(), keys.run, Ack)
+            except WireError as exc:
+                print(f"driftswarm inject: error: malformed reply: {exc}", file=sys.stderr)
+                return 3
+            if ack.ok:
+                print(f"acknowledged at t = {ack.t:g} s: {ack.text}")
+                return 0
+            print(f"driftswarm inject: refused: {ack.text}", file=sys.stderr)
+            return 2
+    print(f"driftswarm inject: error: no answer from agent {args.agent} of run {run_id} "
+          f"within {args.timeout:g} s", file=sys.stderr)
+    return 3
