@@ -344,9 +344,7 @@ def main(argv: list[str] | None = None) -> int:
     """``driftswarm agent``: parse, build the config, open the session, run."""
     import argparse
 
-    import zenoh
-
-    from deploy.bus import DEFAULT_ENDPOINT, add_bus_args, bus_options, zenoh_config
+    from deploy.bus import DEFAULT_ENDPOINT, add_bus_args, bus_options, open_session
     from deploy.proc import stop_on_signals
     from schema.scenario import load_scenario
 
@@ -357,7 +355,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = agent_config(args, load_scenario(args.scenario))
     stop = stop_on_signals()
     bus = bus_options(args, default_connect=(DEFAULT_ENDPOINT,))
-    with zenoh.open(zenoh_config(bus)) as session:
+    with open_session(bus, "driftswarm agent") as session:
         return run(cfg, session, stop)
 
 

@@ -207,9 +207,8 @@ def add_sink_args(ap: argparse.ArgumentParser) -> None:
 
 def main_viz(argv: list[str]) -> int:
     """``driftswarm viz``: the live view as its own process."""
-    import zenoh
 
-    from deploy.bus import DEFAULT_ENDPOINT, add_bus_args, bus_options, zenoh_config
+    from deploy.bus import DEFAULT_ENDPOINT, add_bus_args, bus_options, open_session
     from deploy.proc import stop_on_signals
     from schema.wire import check_run_id
     from world.node import _slug
@@ -224,7 +223,7 @@ def main_viz(argv: list[str]) -> int:
     run_id = check_run_id(args.run_id or _slug(scen.name))
     stop = stop_on_signals()
     bus = bus_options(args, default_connect=(DEFAULT_ENDPOINT,))
-    with zenoh.open(zenoh_config(bus)) as session:
+    with open_session(bus, "driftswarm viz") as session:
         return live(scen, run_id, sink_spec(args), session, stop, args.every)
 
 

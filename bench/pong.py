@@ -1,4 +1,6 @@
-"""Zenoh loopback round trip between two Python processes (peer to peer).
+"""Zenoh loopback round trip between two Python processes, in the runtime's topology:
+the measuring side hosts the router (like the world), the echo side is a client (like
+an agent).
 
 ``python -m bench.pong serve ENDPOINT`` answers pings; :func:`round_trip` measures.
 """
@@ -16,7 +18,8 @@ import numpy as np
 def _conf(listen: str | None = None, connect: str | None = None):  # type: ignore[no-untyped-def]
     from deploy.bus import BusOptions, zenoh_config
 
-    return zenoh_config(BusOptions(listen=(listen,) if listen else (),
+    return zenoh_config(BusOptions(mode="router" if listen else "client",
+                                   listen=(listen,) if listen else (),
                                    connect=(connect,) if connect else ()))
 
 

@@ -103,7 +103,7 @@ def main() -> None:
           f"Python {platform.python_version()}; {time.strftime('%Y-%m-%d')}")
     print(f"# rerun: python -m bench.runtime --sizes {' '.join(map(str, args.sizes))} "
           f"--ticks {args.ticks}")
-    print(f"# zenoh loopback round trip (2 processes, peer): p50 {rtt['p50'] * 1e3:.3f} ms, "
+    print(f"# zenoh loopback round trip (2 processes, router <-> client): p50 {rtt['p50'] * 1e3:.3f} ms, "
           f"p99 {rtt['p99'] * 1e3:.3f} ms\n")
     print("| lockstep n | all up after launch, s | ticks/s | tick p50 ms | tick p99 ms | p50 / RTT |")
     print("|---|---|---|---|---|---|")

@@ -1,7 +1,11 @@
 """Zenoh session configuration shared by every process.
 
-Default: peer mode on loopback with explicit endpoints and multicast scouting off
-(nothing to install, nothing to start first). The world listens, agents connect.
+Default: a private network on loopback with explicit endpoints and scouting off
+(nothing to install, nothing to start first). The world's session runs in ``router``
+mode and listens; agents, the viewer and tools connect to it as ``client``s, so every
+message passes through one place that can route (and, later, enforce access control).
+A Python router is a real Zenoh router (routing, ACL, TLS), without zenohd's plugins.
+Peers would need gossip and a listener each to reach one another; clients do not.
 ``--connect`` (repeatable) and ``--zenoh-config FILE`` join an existing router or
 network instead, so agents can live on other machines.
 """
@@ -23,14 +27,14 @@ class BusOptions:
     Attributes
     ----------
     mode : str
-        ``peer`` or ``client``.
+        ``router``, ``peer`` or ``client``.
     listen, connect : tuple of str
         Zenoh endpoints.
     config_file : str or None
         A JSON5 zenoh config; listed endpoints and mode still apply on top of it.
     """
 
-    mode: str = "peer"
+    mode: str = "client"
     listen: tuple[str, ...] = field(default_factory=tuple)
     connect: tuple[str, ...] = field(default_factory=tuple)
     config_file: str | None = None
@@ -55,16 +59,33 @@ def add_bus_args(ap: argparse.ArgumentParser) -> None:
     g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="zenoh endpoint to listen on (repeatable)")
     g.add_argument("--zenoh-config", metavar="FILE", help="JSON5 zenoh configuration file")
-    g.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer")
+    g.add_argument("--zenoh-mode", choices=("router", "peer", "client"), default=None,
+                   help="zenoh mode (default: router for the world, client for the others)")
 
 
 def bus_options(args: argparse.Namespace, *, default_listen: tuple[str, ...] = (),
-                default_connect: tuple[str, ...] = ()) -> BusOptions:
+                default_connect: tuple[str, ...] = (), default_mode: str = "client"
+                ) -> BusOptions:
     """Build :class:`BusOptions`; the defaults apply only when no endpoint and no file is given."""
     listen, connect = tuple(args.listen), tuple(args.connect)
     if not listen and not connect and not args.zenoh_config:
         listen, connect = default_listen, default_connect
-    return BusOptions(args.zenoh_mode, listen, connect, args.zenoh_config)
+    return BusOptions(args.zenoh_mode or default_mode, listen, connect, args.zenoh_config)
+
+
+def open_session(opts: BusOptions, prog: str):  # type: ignore[no-untyped-def]
+    """``zenoh.open`` with a clear one-line error (exit 3) when the bus cannot be joined."""
+    import sys
+
+    import zenoh
+
+    try:
+        return zenoh.open(zenoh_config(opts))
+    except zenoh.ZError as exc:
+        where = ", ".join(opts.connect or opts.listen) or "(config file)"
+        print(f"{prog}: error: cannot join the zenoh network at {where} as {opts.mode}: {exc}",
+              file=sys.stderr)
+        raise SystemExit(3) from None
 
 
 def zenoh_config(opts: BusOptions):  # type: ignore[no-untyped-def]
@@ -83,5 +104,6 @@ def zenoh_config(opts: BusOptions):  # type: ignore[no-untyped-def]
     if opts.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
         if opts.mode == "client":
-            conf.insert_json5("connect/timeout_ms", "10000")
+            # the world's router may still be starting: keep trying for a minute
+            conf.insert_json5("connect/timeout_ms", "60000")
     return conf

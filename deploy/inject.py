@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from deploy.bus import BusOptions, add_bus_args, bus_options, zenoh_config
+from deploy.bus import BusOptions, add_bus_args, bus_options, open_session
 from schema.scenario import FAULT_KINDS
 from schema.wire import Ack, Inject, Keys, WireError, check_run_id, decode, encode
 
@@ -59,7 +59,6 @@ def fault_fields(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import zenoh
 
     args = build_parser().parse_args(argv)
     run_id = args.run_id
@@ -80,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     keys = Keys(check_run_id(run_id))
     req = Inject(keys.run, 0.0, fault_fields(args))
-    with zenoh.open(zenoh_config(bus)) as session:
+    with open_session(bus, "driftswarm inject") as session:
         replies = session.get(keys.agent_inject(args.agent), payload=encode(req),
                               timeout=args.timeout)
         for reply in replies:

@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import argparse
 import os
+import random
 import secrets
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,11 +72,23 @@ def fresh_run_id(name: str) -> str:
            f"{secrets.token_hex(3)}"
 
 
+PORT_RANGE = (20000, 32767)
+"""Listening ports are drawn below Linux's ephemeral range (32768-60999), so an outgoing
+connection can never take the port between this check and the world's bind."""
+
+
 def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A random TCP port on 127.0.0.1, below the ephemeral range, free a moment ago."""
+    rng = random.SystemRandom()
+    for _ in range(200):
+        port = rng.randint(*PORT_RANGE)
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError("no free port found in the listening range")
 
 
 def _cli() -> list[str]:
@@ -148,8 +162,14 @@ class Restarter:
         self.restarted: list[int] = []
         self._session: Any = None
         self._sub: Any = None
+        self._lock = threading.Lock()
+        self._closed = False
 
     def start(self) -> None:
+        """Join the bus in the background: the launcher never waits for it."""
+        threading.Thread(target=self._join, name="restarter", daemon=True).start()
+
+    def _join(self) -> None:
         import zenoh
 
         from deploy.bus import zenoh_config
@@ -168,14 +188,26 @@ class Restarter:
                 self.restarted.append(agent)
                 self.spawn(agent)
 
-        self._session = zenoh.open(zenoh_config(self.bus))
-        self._sub = self._session.declare_subscriber(keys.world_events, on_event)
+        try:
+            session = zenoh.open(zenoh_config(self.bus))
+        except zenoh.ZError as exc:
+            print(f"driftswarm: restarts unavailable: cannot join the run's bus: {exc}",
+                  file=sys.stderr)
+            return
+        with self._lock:
+            if self._closed:
+                session.close()
+                return
+            self._session = session
+            self._sub = session.declare_subscriber(keys.world_events, on_event)
 
     def close(self) -> None:
-        if self._sub is not None:
-            self._sub.undeclare()
-        if self._session is not None:
-            self._session.close()
+        with self._lock:
+            self._closed = True
+            if self._sub is not None:
+                self._sub.undeclare()
+            if self._session is not None:
+                self._session.close()
 
 
 def run(cfg: LaunchConfig) -> int:
@@ -185,8 +217,8 @@ def run(cfg: LaunchConfig) -> int:
     out = cfg.out_root / run_id
     if cfg.bus is None:
         port = free_port()
-        world_bus = BusOptions(listen=(f"tcp/127.0.0.1:{port}",))
-        agent_bus = BusOptions(connect=(f"tcp/127.0.0.1:{port}",))
+        world_bus = BusOptions(mode="router", listen=(f"tcp/127.0.0.1:{port}",))
+        agent_bus = BusOptions(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
     else:
         world_bus = agent_bus = cfg.bus
     scen_path = str(Path(scen.path).resolve())

@@ -82,8 +82,8 @@ def test_two_runs_at_once_are_bit_identical_and_do_not_interfere(tmp_path: Path)
                                   "--duration", "8"], rid))
         handles = [cm.__enter__() for cm in procs]
         for h in handles:
-            h.communicate(timeout=180)
-            assert h.returncode == 0
+            _, err = h.communicate(timeout=180)
+            assert h.returncode == 0, err[-3000:]
     finally:
         for cm in procs:
             cm.__exit__(None, None, None)

@@ -471,9 +471,7 @@ def main(argv: list[str] | None = None) -> int:
     """``driftswarm world``: parse, build the config, open the session, run."""
     import argparse
 
-    import zenoh
-
-    from deploy.bus import DEFAULT_ENDPOINT, add_bus_args, bus_options, zenoh_config
+    from deploy.bus import DEFAULT_ENDPOINT, add_bus_args, bus_options, open_session
     from deploy.proc import stop_on_signals
     from schema.scenario import load_scenario
 
@@ -483,9 +481,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     cfg = world_config(args, load_scenario(args.scenario), sys.argv if argv is None else argv)
     stop = stop_on_signals()
-    bus = bus_options(args, default_listen=(DEFAULT_ENDPOINT,))
+    bus = bus_options(args, default_listen=(DEFAULT_ENDPOINT,), default_mode="router")
     cfg = replace(cfg, endpoints=bus.listen + bus.connect)
-    with zenoh.open(zenoh_config(bus)) as session:
+    with open_session(bus, "driftswarm world") as session:
         return run(cfg, session, stop)
 
 

@@ -1,0 +1,79 @@
+"""A garbage flooder for tests: malformed messages on every key of a run.
+
+``python -m tests.flood ENDPOINT RUN_ID IDS COUNT OUT_JSON`` waits for the world's
+liveliness token, publishes COUNT malformed messages spread over every key of the run,
+and writes what it sent (per key) to OUT_JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import threading
+from collections import Counter
+
+import msgpack
+import numpy as np
+
+
+def garbage(kind: int, run: str, rng: np.random.Generator, dim: int) -> bytes:
+    """One malformed payload of a given flavour."""
+    good_vec = np.zeros(dim).tobytes()
+    flavours = [
+        lambda: bytes(rng.integers(0, 256, int(rng.integers(1, 40)), dtype=np.uint8)),  # not msgpack
+        lambda: b"\xc1",
+        lambda: msgpack.packb({"v": 99, "type": "cmd", "run": run, "t": 0.0}),  # version
+        lambda: msgpack.packb({"v": 1, "type": "cmd", "run": "other-run", "t": 0.0, "agent": 1,
+                               "tick": 0, "u": good_vec, "age": 0.0, "seq": 0}),  # another run
+        lambda: msgpack.packb({"v": 1, "type": "cmd", "run": run, "t": math.nan, "agent": 1,
+                               "tick": 0, "u": good_vec, "age": 0.0, "seq": 0}),  # NaN
+        lambda: msgpack.packb({"v": 1, "type": "cmd", "run": run, "t": 0.0, "agent": 1,
+                               "tick": 0, "u": np.array([np.inf] * dim).tobytes(), "age": 0.0,
+                               "seq": 0}),  # inf
+        lambda: msgpack.packb({"v": 1, "type": "cmd", "run": run, "t": 0.0, "agent": 1,
+                               "tick": 0, "u": np.zeros(dim + 1).tobytes(), "age": 0.0,
+                               "seq": 0}),  # wrong length
+        lambda: msgpack.packb({"v": 1, "type": "cmd", "run": run, "t": 0.0, "agent": 999,
+                               "tick": 0, "u": good_vec, "age": 0.0, "seq": 0}),  # unknown id
+        lambda: msgpack.packb({"v": 1, "type": "state", "run": run, "t": 0.0, "tick": 0,
+                               "ids": [1], "m": dim, "p": b"", "final": False}),  # bad state
+        lambda: msgpack.packb([1, 2, 3]),  # wrong schema
+    ]
+    return bytes(flavours[kind % len(flavours)]())
+
+
+def main() -> None:
+    import zenoh
+
+    from deploy.bus import BusOptions, zenoh_config
+    from schema.wire import Keys
+
+    endpoint, run, ids_s, count_s, out = sys.argv[1:6]
+    ids = [int(x) for x in ids_s.split(",")]
+    count = int(count_s)
+    keys = Keys(run)
+    targets = [keys.world_state, keys.world_control, keys.world_events,
+               f"{keys.prefix}/agent/999/cmd", f"{keys.prefix}/agent/x/cmd",
+               f"{keys.prefix}/nowhere/at/all"]
+    for a in ids:
+        targets += [keys.agent_cmd(a), keys.agent_events(a)]
+    rng = np.random.default_rng(7)
+    sent: Counter[str] = Counter()
+    with zenoh.open(zenoh_config(BusOptions(connect=(endpoint,)))) as s:
+        up = threading.Event()
+        s.liveliness().declare_subscriber(keys.world_alive, lambda _smp: up.set(), history=True)
+        if not up.wait(120):
+            raise SystemExit("world never came up")
+        pubs = {k: s.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
+                for k in targets}
+        for i in range(count):
+            key = targets[i % len(targets)]
+            pubs[key].put(garbage(i // len(targets), run, rng, 2))
+            sent[key] += 1
+    with open(out, "w") as f:
+        json.dump(dict(sent), f)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,253 @@
+"""Faults end to end: sensor step, one-way dropout, crash (pinned and restarted), live
+injection, and a garbage flood that must change nothing."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from analysis.analyze import analyze
+from analysis.faults import Segment, predict_segment
+from analysis.model import build_model
+from analysis.predict import predict
+from analysis.runlog import read_run
+from deploy.launch import free_port
+from schema.scenario import load_scenario
+from tests.procs import CLI, ROOT, fresh_run_id, run_cli, started, wait_for
+
+pytestmark = pytest.mark.multiprocess
+
+HEX = """name = "hex"
+dim = 2
+[[agents]]
+id = 1
+reference = [10.0, 0.0]
+[[agents]]
+id = 2
+reference = [5.0, 8.66]
+[[agents]]
+id = 3
+reference = [-5.0, 8.66]
+sensor = { scale = 1.05, rotation = 0.05 }
+[[agents]]
+id = 4
+reference = [-10.0, 0.0]
+[[agents]]
+id = 5
+reference = [-5.0, -8.66]
+sensor = { scale = 0.97 }
+[[agents]]
+id = 6
+reference = [5.0, -8.66]
+""" + "".join(f"[[edges]]\ntail = {a}\nhead = {a % 6 + 1}\n" for a in range(1, 7))
+
+
+def scenario(tmp: Path, extra: str, run: str) -> Path:
+    p = tmp / "s.toml"
+    p.write_text(HEX + extra + "\n[run]\ndt = 0.01\ninitial_spread = 2.0\n" + run)
+    return p
+
+
+def run_and_analyze(tmp: Path, scen: Path, *args: str, timeout: float = 240) -> dict:
+    rid = fresh_run_id("flt")
+    res = run_cli(["run", str(scen), "--run-id", rid, "--out", str(tmp), *args], rid, timeout)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return analyze(read_run(tmp / rid))
+
+
+def test_sensor_step_gives_two_settled_segments(tmp_path: Path) -> None:
+    scen = scenario(tmp_path, '[[faults]]\nagent = 2\nkind = "scale"\nat = 15.0\nvalue = 0.9\n',
+                    "duration = 30.0\n")
+    out = run_and_analyze(tmp_path, scen)
+    segs = out["segments"]
+    assert len(segs) == 2
+    v0 = np.array(segs[0]["predicted"]["velocity"])
+    v1 = np.array(segs[1]["predicted"]["velocity"])
+    assert np.linalg.norm(v1 - v0) > 0.05  # the step changes the prediction
+    for seg in segs:
+        m = seg["measured"]
+        assert m["settled"]
+        assert m["velocity_error"] < 1e-3, m
+        assert m["shape_error_relative"] < 1e-3, m
+    # the transient after the event starts away from the new prediction and decays
+    tr = segs[1]["measured"]["transient"]
+    assert tr["shape_error_at_start"] > 100 * tr["shape_error_at_end"]
+
+
+def test_one_way_dropout_matches_the_directed_prediction(tmp_path: Path) -> None:
+    scen = scenario(tmp_path, '[[faults]]\nagent = 1\nkind = "dropout"\nat = 0.0\nneighbour = 2\n',
+                    "duration = 30.0\n")
+    out = run_and_analyze(tmp_path, scen)
+    (seg,) = out["segments"]
+    pred = seg["predicted"]
+    undirected = predict(load_scenario(scen))
+    assert np.linalg.norm(np.array(pred["velocity"]) - undirected["velocity"]) > 0.01
+    m = seg["measured"]
+    assert m["settled"] and m["velocity_error"] < 1e-3 and m["shape_error_relative"] < 1e-3
+
+
+def test_crash_without_restart_is_noticed_and_settles_pinned(tmp_path: Path) -> None:
+    """Realtime; SIGKILL from outside. The world's liveliness sees it within 1 s (stated
+    bound; ECOSYSTEM.md measured ~0.05 s), and the rest settles to the pinned prediction."""
+    scen = scenario(tmp_path, "", "duration = 60.0\n")
+    rid = fresh_run_id("kill")
+    run_dir = tmp_path / rid
+    with started([*CLI, "run", str(scen), "--run-id", rid, "--out", str(tmp_path),
+                  "--mode", "realtime", "--speed", "4"], rid) as proc:
+        def ready() -> bool:
+            try:
+                return len(json.loads((run_dir / "meta.json").read_text())["processes"]) == 7
+            except (OSError, ValueError, KeyError):
+                return False
+
+        wait_for(ready, 120, "the run")
+        pid = json.loads((run_dir / "meta.json").read_text())["processes"]["agent/3"]["pid"]
+        time.sleep(1.0)  # let the swarm run a little (test pacing only)
+        killed_at = time.time()
+        os.kill(pid, signal.SIGKILL)
+        proc.communicate(timeout=120)
+        assert proc.returncode == 0
+    run = read_run(run_dir)
+    left = [e for e in run.events if e.kind == "left" and e.data.get("agent") == 3]
+    assert left and left[0].data["wall"] - killed_at < 1.0
+    out = analyze(run)
+    last = out["segments"][-1]
+    assert last["predicted"]["dead"] == [3]
+    assert last["predicted"]["velocity"] == [0.0, 0.0]  # pinning stops the drift
+    m = last["measured"]
+    assert m["settled"], m
+    assert m["velocity_error_abs"] < 1e-3 and m["shape_error_relative"] < 1e-2, m
+    # the body stays where it was
+    i = run.scenario.index_of(3)
+    k = int(np.searchsorted(run.t, left[0].t))
+    still = run.positions[k + 1:, i]
+    assert np.max(np.abs(still - still[0])) < 1e-12
+
+
+def test_crash_with_restart_rejoins_and_drift_returns(tmp_path: Path) -> None:
+    scen = scenario(tmp_path, '[[faults]]\nagent = 3\nkind = "crash"\nat = 8.0\n'
+                    'restart_after = 6.0\n', "duration = 40.0\n")
+    out = run_and_analyze(tmp_path, scen, "--mode", "realtime", "--speed", "2")
+    kinds = [(e["kind"], e["text"]) for e in out["events"]]
+    assert ("left", "agent 3 left") in kinds and ("rejoined", "agent 3 rejoined") in kinds
+    base = predict(load_scenario(scen))
+    last = out["segments"][-1]
+    assert last["predicted"]["dead"] == []
+    np.testing.assert_allclose(last["predicted"]["velocity"], base["velocity"], atol=1e-12)
+    m = last["measured"]
+    assert m["settled"] and m["velocity_error"] < 1e-2 and m["shape_error_relative"] < 1e-2, m
+    assert any(s["predicted"]["dead"] == [3] for s in out["segments"])
+
+
+def test_live_inject_reaches_the_agent_and_changes_its_behaviour(tmp_path: Path) -> None:
+    scen = scenario(tmp_path, "", "duration = 1000.0\n")
+    rid = fresh_run_id("inj")
+    run_dir = tmp_path / rid
+    with started([*CLI, "run", str(scen), "--run-id", rid, "--out", str(tmp_path)],
+                 rid) as proc:
+        def progressed() -> bool:
+            try:
+                return (run_dir / "run.mcap").stat().st_size > 300_000
+            except OSError:
+                return False
+
+        wait_for(progressed, 120, "the run to get going")
+        res = run_cli(["inject", str(run_dir), "--agent", "2", "--kind", "scale",
+                       "--value", "0.85"], rid + "-inj", timeout=60)
+        assert res.returncode == 0, res.stderr
+        assert "acknowledged" in res.stdout
+        bad = run_cli(["inject", str(run_dir), "--agent", "2", "--kind", "dropout",
+                       "--neighbour", "5"], rid + "-inj2", timeout=60)
+        assert bad.returncode == 2 and "no neighbour 5" in bad.stderr
+        t_inj = float(res.stdout.split("t = ")[1].split(" s")[0])
+        # let the new segment settle (8 time constants) before stopping the run
+        target = t_inj + 25.0
+        wait_for(lambda: read_run(run_dir).t[-1] > target if (run_dir / "run.mcap").exists()
+                 else False, 240, "the run to pass the settling time", interval=1.0)
+        os.kill(proc.pid, signal.SIGINT)
+        proc.communicate(timeout=30)
+    run = read_run(run_dir)
+    out = analyze(run)
+    seg = out["segments"][-1]
+    assert seg["predicted"]["faults"] and "scale" in seg["predicted"]["faults"][0]
+    assert abs(seg["predicted"]["start"] - t_inj) < 1e-9
+    base = predict(run.scenario)
+    assert np.linalg.norm(np.array(seg["predicted"]["velocity"]) - base["velocity"]) > 0.05
+    m = seg["measured"]
+    assert m["settled"] and m["velocity_error"] < 1e-3, m
+    assert any(e.kind == "fault" and e.source == "agent/2" for e in run.events)
+
+
+def test_garbage_flood_changes_nothing_and_is_counted(tmp_path: Path) -> None:
+    scen = scenario(tmp_path, "", "duration = 25.0\ncommand_timeout = 10.0\n")
+    ref_id = fresh_run_id("clean")
+    assert run_cli(["run", str(scen), "--run-id", ref_id, "--out", str(tmp_path)], ref_id,
+                   240).returncode == 0
+    rid = fresh_run_id("flood")
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    out_json = tmp_path / "sent.json"
+    common = ["--scenario", str(scen), "--run-id", rid]
+    count = 12_000
+    with started([*CLI, "world", *common, "--listen", ep, "--out", str(tmp_path / rid)],
+                 rid) as world, \
+            started([*CLI[:1], "-m", "tests.flood", ep, rid, "1,2,3,4,5,6", str(count),
+                     str(out_json)], rid) as flooder:
+        agents = [started([*CLI, "agent", *common, "--id", str(a), "--connect", ep], rid)
+                  for a in range(1, 7)]
+        procs = [cm.__enter__() for cm in agents]
+        try:
+            _, ferr = flooder.communicate(timeout=180)
+            assert flooder.returncode == 0, ferr[-3000:]
+            _, werr = world.communicate(timeout=240)
+            assert world.returncode == 0, werr[-3000:]
+            for p in procs:
+                _, aerr = p.communicate(timeout=30)
+                assert p.returncode == 0, aerr[-3000:]  # no process crashed on garbage
+        finally:
+            for cm in agents:
+                cm.__exit__(None, None, None)
+    sent = json.loads(out_json.read_text())
+    assert sum(sent.values()) == count
+    clean, flooded = read_run(tmp_path / ref_id), read_run(tmp_path / rid)
+    assert np.array_equal(clean.positions, flooded.positions)  # bit-identical
+    mal = flooded.meta["malformed"]
+    assert mal["total"] == count
+    by_key: dict[str, int] = {}
+    for row in mal["by_key"]:
+        by_key[row["key"]] = by_key.get(row["key"], 0) + row["count"]
+    assert by_key == sent
+    # each agent saw (and dropped) every garbage message on the keys it listens to
+    prefix = f"driftswarm/{rid}/world/"
+    to_agents = sent[prefix + "state"] + sent[prefix + "control"]
+    for a in range(1, 7):
+        assert flooded.meta["processes"][f"agent/{a}"]["dropped_total"] == to_agents
+    res = analyze(flooded)
+    assert res["malformed"]["total"] == count
+
+
+def test_pinning_prediction_matches_integration() -> None:
+    """Engine check without processes: a pinned agent stops the drift; the free agents
+    settle where predict_segment says, from any start."""
+    scen_path = ROOT / "scenarios" / "paper_tree9.toml"
+    scen = load_scenario(scen_path)
+    model = build_model(scen)
+    seg = Segment(0.0, 1e9, [], {5})
+    p0 = scen.initial_positions()
+    pred = predict_segment(model, scen, seg, p0)
+    from analysis.faults import segment_laws
+    from analysis.local import closed_loop_from_laws
+
+    laws, pinned, leaders, _ = segment_laws(model, scen, seg)
+    system = closed_loop_from_laws(laws, scen.n, scen.dim, tuple(sorted(pinned)), leaders)
+    p = p0.reshape(-1).copy()
+    for _ in range(20000):
+        p = p + 0.01 * system.rhs(p)
+    np.testing.assert_allclose(p.reshape(scen.n, 2), np.array(pred["shape"]), atol=1e-6)
+    assert pred["velocity"] == [0.0, 0.0]
