@@ -70,6 +70,9 @@ class AgentConfig:
         ``exit`` or ``wait`` when the world's liveliness token disappears.
     law : callable
         The control law (``agents.control.displacement_consensus`` by default).
+    view_rrd, view_grpc : str or None
+        Log what this agent's own sensor measured into the run's rerun recording (same
+        recording id), to a file (``{id}`` in the path is replaced) or a viewer's gRPC URL.
     """
 
     scenario: Scenario
@@ -79,6 +82,8 @@ class AgentConfig:
     speed: float = 1.0
     on_world_loss: str = "exit"
     law: ControlLaw = field(default=displacement_consensus)
+    view_rrd: str | None = None
+    view_grpc: str | None = None
 
 
 class AgentNode:
@@ -122,11 +127,33 @@ class AgentNode:
         self._timer: threading.Thread | None = None
         self.world_seen = threading.Event()
         self.final_seen = threading.Event()
+        self._view: Any = None
+        self._view_last = -np.inf
+
+    # --- own view ------------------------------------------------------------------------
+    def _open_view(self) -> None:
+        if not (self.cfg.view_rrd or self.cfg.view_grpc):
+            return
+        from analysis.rerun_adapter import RerunSink, SinkSpec
+
+        spec = (SinkSpec("rrd", self.cfg.view_rrd.replace("{id}", str(self.id)))
+                if self.cfg.view_rrd else SinkSpec("grpc", self.cfg.view_grpc or ""))
+        scen = self.scen
+        self._view = RerunSink(spec, self.keys.run, scen.dim, scen.ids,
+                               np.array([scen.index_of(e.tail) for e in scen.edges]),
+                               np.array([scen.index_of(e.head) for e in scen.edges]),
+                               with_blueprint=False)
+
+    def _log_view(self, t: float, own: np.ndarray, measured: np.ndarray) -> None:
+        if self._view is not None and t - self._view_last >= 0.05 - 1e-12:
+            self._view_last = t
+            self._view.agent_view(self.id, t, own, measured)
 
     # --- lifecycle ---------------------------------------------------------------------
     def start(self) -> None:
         """Declare subscribers, queryables and publisher, then the liveliness token."""
         s, k = self.session, self.keys
+        self._open_view()
         self._pub = s.declare_publisher(k.agent_cmd(self.id), express=True)
         self._decls = [
             s.declare_subscriber(k.world_state, self._on_state),
@@ -151,6 +178,9 @@ class AgentNode:
         self._decls = []
         if self._timer is not None:
             self._timer.join(timeout=1.0)
+        if self._view is not None:
+            self._view.close()
+            self._view = None
 
     # --- control -------------------------------------------------------------------------
     def _state_at(self, t: float) -> State | None:
@@ -205,6 +235,7 @@ class AgentNode:
             own = src.positions[law.index]
             others = src.positions[list(law.neighbours)]
             measured = f.noisy(t, sense(law, own, others))
+            self._log_view(t, own, measured)
             u = self.cfg.law(law, measured)
             dc = f.delay(t, "commands")
             if dc > 0:
@@ -368,6 +399,10 @@ def add_agent_args(ap: Any) -> None:
     ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     ap.add_argument("--speed", type=float, default=1.0, help="realtime: sim seconds per wall s")
     ap.add_argument("--on-world-loss", choices=("exit", "wait"), default="exit")
+    ap.add_argument("--view-rrd", metavar="PATH",
+                    help="log this agent's own measurements to a .rrd ({id} is replaced)")
+    ap.add_argument("--view-grpc", metavar="URL",
+                    help="log this agent's own measurements to a rerun viewer (gRPC URL)")
 
 
 def agent_config(args: Any, scen: Scenario) -> AgentConfig:
@@ -383,4 +418,5 @@ def agent_config(args: Any, scen: Scenario) -> AgentConfig:
         raise SystemExit(2)
     return AgentConfig(scenario=scen, agent_ids=tuple(args.ids),
                        run_id=check_run_id(args.run_id or _slug(scen.name)), mode=args.mode,
-                       speed=args.speed, on_world_loss=args.on_world_loss)
+                       speed=args.speed, on_world_loss=args.on_world_loss,
+                       view_rrd=args.view_rrd, view_grpc=args.view_grpc)

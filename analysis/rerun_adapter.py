@@ -67,17 +67,21 @@ class RerunSink:
     ids : sequence of int
     tails, heads : ndarray of int
         Edge endpoints (agent indices).
+    with_blueprint : bool
+        Send the default layout (the view process does; agents logging their own view
+        into the same recording do not).
     """
 
     def __init__(self, spec: SinkSpec, recording_id: str, dim: int, ids: list[int],
-                 tails: NDArray[np.int64], heads: NDArray[np.int64]) -> None:
+                 tails: NDArray[np.int64], heads: NDArray[np.int64],
+                 with_blueprint: bool = True) -> None:
         self.dim = 3 if dim == 3 else 2
         self.m = dim
         self.ids = ids
         self.tails, self.heads = tails, heads
         self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
         self.url: str | None = None
-        bp = self.blueprint()
+        bp = self.blueprint() if with_blueprint else None
         if spec.kind == "rrd":
             self.rec.save(spec.target, default_blueprint=bp)
         elif spec.kind == "spawn":

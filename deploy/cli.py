@@ -50,7 +50,7 @@ def cmd_run(argv: Sequence[str]) -> int:
     return run(LaunchConfig(scenario=scen, mode=args.mode, speed=args.speed,
                             out_root=Path(args.out), run_id=args.run_id, bus=bus,
                             duration=args.duration, progress=args.progress, viz=args.viz,
-                            rrd=args.rrd))
+                            rrd=args.rrd, agent_views=args.agent_views))
 
 
 def cmd_world(argv: Sequence[str]) -> int:

@@ -48,6 +48,9 @@ class LaunchConfig:
         ``native`` or ``web``: start a live viewer process.
     rrd : str or None
         Save the live view to this .rrd file (no viewer).
+    agent_views : bool
+        Agents also log what their own sensors measured, into the same recording: beside
+        the .rrd as ``<stem>.agent-<id>.rrd``, or to the live viewer.
     extra_world_args : list of str
     """
 
@@ -61,6 +64,7 @@ class LaunchConfig:
     progress: bool | None = None
     viz: str | None = None
     rrd: str | None = None
+    agent_views: bool = False
     extra_world_args: list[str] = field(default_factory=list)
 
 
@@ -231,19 +235,26 @@ def run(cfg: LaunchConfig) -> int:
     if cfg.progress is not None:
         world_argv += ["--progress" if cfg.progress else "--no-progress"]
     viz_argv = None
+    view_args: list[str] = []
     if cfg.viz or cfg.rrd:
         viz_argv = [*_cli(), "viz", "--scenario", scen_path, "--run-id", run_id,
                     *agent_bus.argv()]
         if cfg.rrd:
-            viz_argv += ["--rrd", str(Path(cfg.rrd).resolve())]
+            rrd = Path(cfg.rrd).resolve()
+            viz_argv += ["--rrd", str(rrd)]
+            view_args = ["--view-rrd", str(rrd.with_name(rrd.stem + ".agent-{id}.rrd"))]
         elif cfg.viz == "web" or not os.environ.get("DISPLAY"):
             if cfg.viz != "web":
                 print("driftswarm: no display for the native viewer; serving the web viewer "
                       "instead (use --rrd FILE to save without a viewer)", file=sys.stderr)
-            viz_argv += ["--web", "--web-port", str(free_port()), "--grpc-port",
-                         str(free_port())]
+            grpc_port = free_port()
+            viz_argv += ["--web", "--web-port", str(free_port()), "--grpc-port", str(grpc_port)]
+            view_args = ["--view-grpc", f"rerun+http://127.0.0.1:{grpc_port}/proxy"]
         else:
             viz_argv += ["--spawn"]
+            view_args = ["--view-grpc", "rerun+http://127.0.0.1:9876/proxy"]
+        if not cfg.agent_views:
+            view_args = []
         world_argv += ["--expect-viewer"]
     sup = Supervisor()
     interrupted = False
@@ -259,7 +270,7 @@ def run(cfg: LaunchConfig) -> int:
         viewer = sup.spawn(viz_argv) if viz_argv else None
 
         def agent_argv(aid: int) -> list[str]:
-            return [*_cli(), "agent", *common, "--id", str(aid), *agent_bus.argv()]
+            return [*_cli(), "agent", *common, "--id", str(aid), *agent_bus.argv(), *view_args]
 
         for aid in scen.ids:
             sup.spawn(agent_argv(aid))
@@ -320,3 +331,5 @@ def add_run_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--viz", nargs="?", const="native", choices=("native", "web"),
                     help="live rerun view: the native viewer (default) or 'web' (localhost)")
     ap.add_argument("--rrd", metavar="FILE", help="save the live view to a .rrd file, no viewer")
+    ap.add_argument("--agent-views", action="store_true",
+                    help="agents log their own sensor's view into the same recording")

@@ -1,7 +1,7 @@
 """A garbage flooder for tests: malformed messages on every key of a run.
 
-``python -m tests.flood ENDPOINT RUN_ID IDS COUNT OUT_JSON`` waits for the world's
-liveliness token, publishes COUNT malformed messages spread over every key of the run,
+``python -m tests.flood ENDPOINT RUN_ID IDS COUNT OUT_JSON`` waits for the world's and
+every agent's liveliness token, publishes COUNT malformed messages spread over every key of the run,
 and writes what it sent (per key) to OUT_JSON.
 """
 
@@ -62,9 +62,18 @@ def main() -> None:
     sent: Counter[str] = Counter()
     with zenoh.open(zenoh_config(BusOptions(connect=(endpoint,)))) as s:
         up = threading.Event()
-        s.liveliness().declare_subscriber(keys.world_alive, lambda _smp: up.set(), history=True)
+        alive: set[str] = set()
+
+        def on_token(smp: zenoh.Sample) -> None:
+            alive.add(str(smp.key_expr))
+            if keys.world_alive in alive and all(keys.agent_alive(a) in alive for a in ids):
+                up.set()
+
+        # flood once the world and every agent are up, so every listener sees it all
+        s.liveliness().declare_subscriber(keys.world_alive, on_token, history=True)
+        s.liveliness().declare_subscriber(keys.all_agent_alive, on_token, history=True)
         if not up.wait(120):
-            raise SystemExit("world never came up")
+            raise SystemExit("the run never came up")
         pubs = {k: s.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
                 for k in targets}
         for i in range(count):

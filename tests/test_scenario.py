@@ -136,3 +136,71 @@ def test_initial_positions_are_seeded() -> None:
     scen = load_scenario(ROOT / "scenarios" / "paper_tree9.toml")
     a, b = scen.initial_positions(), scen.initial_positions()
     assert (a == b).all() and a.shape == (9, 2)
+
+
+FAULT_CASES = [
+    ("unknown kind", 'kind = "scael"\nagent = 1\nat = 1.0\nvalue = 1.1', "faults[0].kind",
+     "did you mean 'scale'"),
+    ("missing kind", "agent = 1\nat = 1.0", "faults[0].kind", "is required"),
+    ("unknown agent", 'kind = "scale"\nagent = 9\nat = 1.0\nvalue = 1.1', "faults[0].agent",
+     "unknown agent id 9"),
+    ("missing at", 'kind = "scale"\nagent = 1\nvalue = 1.1', "faults[0].at", "is required"),
+    ("negative at", 'kind = "scale"\nagent = 1\nat = -1.0\nvalue = 1.1', "faults[0].at", ">= 0"),
+    ("until before at", 'kind = "scale"\nagent = 1\nat = 5.0\nuntil = 2.0\nvalue = 1.1',
+     "faults[0].until", "later than at"),
+    ("scale missing value", 'kind = "scale"\nagent = 1\nat = 1.0', "faults[0].value",
+     "required for a scale fault"),
+    ("scale not positive", 'kind = "scale"\nagent = 1\nat = 1.0\nvalue = 0.0', "faults[0].value",
+     "> 0"),
+    ("field of another kind", 'kind = "scale"\nagent = 1\nat = 1.0\nvalue = 1.1\nstd = 0.1',
+     "faults[0].std", "unknown key"),
+    ("bias wrong length", 'kind = "bias"\nagent = 1\nat = 1.0\nvalue = [1.0]', "faults[0].value",
+     "must have 2 numbers"),
+    ("noise nan", 'kind = "noise"\nagent = 1\nat = 1.0\nstd = nan', "faults[0].std", "finite"),
+    ("dropout not a neighbour", 'kind = "dropout"\nagent = 1\nat = 1.0\nneighbour = 1',
+     "faults[0].neighbour", "no neighbour 1"),
+    ("delay bad target", 'kind = "delay"\nagent = 1\nat = 1.0\nvalue = 0.1\ntarget = "x"',
+     "faults[0].target", "measurements, commands"),
+    ("loss probability", 'kind = "loss"\nagent = 1\nat = 1.0\nprobability = 1.5',
+     "faults[0].probability", "within [0, 1]"),
+    ("crash with until", 'kind = "crash"\nagent = 1\nat = 1.0\nuntil = 3.0', "faults[0].until",
+     "restart_after"),
+    ("rogue bad mode", 'kind = "rogue"\nagent = 1\nat = 1.0\nmode = "evil"', "faults[0].mode",
+     "constant, random, malformed"),
+    ("rogue constant needs value", 'kind = "rogue"\nagent = 1\nat = 1.0', "faults[0].value",
+     "required"),
+]
+
+
+@pytest.mark.parametrize(("desc", "body", "fld", "msg"), FAULT_CASES,
+                         ids=[c[0] for c in FAULT_CASES])
+def test_fault_rule(tmp_path: Path, capsys: pytest.CaptureFixture[str], desc: str, body: str,
+                    fld: str, msg: str) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(BASE + "\n[[faults]]\n" + body + "\n")
+    assert main(["predict", str(path)]) == 2, desc
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(path) in err[0] and fld in err[0] and msg in err[0], err
+
+
+def test_overlapping_faults_rejected(tmp_path: Path) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(BASE + '[[faults]]\nkind = "scale"\nagent = 1\nat = 1.0\nvalue = 1.1\n'
+                    '[[faults]]\nkind = "scale"\nagent = 1\nat = 2.0\nvalue = 1.2\n')
+    with pytest.raises(ScenarioError, match="overlaps faults"):
+        load_scenario(path)
+
+
+def test_valid_faults_round_trip(tmp_path: Path) -> None:
+    from schema.scenario import parse_fault
+
+    path = tmp_path / "ok.toml"
+    path.write_text(BASE + '[[faults]]\nkind = "bias"\nagent = 2\nat = 1.0\nuntil = 4.0\n'
+                    'value = [0.5, -0.5]\n[[faults]]\nkind = "crash"\nagent = 1\nat = 3.0\n'
+                    'restart_after = 2.0\n')
+    scen = load_scenario(path)
+    assert [f.kind for f in scen.faults] == ["bias", "crash"]
+    for f in scen.faults:
+        again = parse_fault(f.to_dict(), scen)
+        assert again.to_dict() == f.to_dict()
+    assert scen.faults[0].active(2.0) and not scen.faults[0].active(4.0)

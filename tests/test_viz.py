@@ -152,3 +152,21 @@ def test_viz_web_then_stop_leaves_nothing_behind(tmp_path: Path) -> None:
         proc.wait(timeout=15)
         wait_for(lambda: not pids_with(rid), 3.0, "every process to exit")
     wait_for(lambda: not any(_port_open(p) for p in ports), 5.0, "the ports to close")
+
+
+def test_agents_log_their_own_view_into_the_same_recording(tmp_path: Path) -> None:
+    from rerun import chunk
+
+    rid = fresh_run_id("aview")
+    rrd = tmp_path / "live.rrd"
+    res = run_cli(["run", SQUARE, "--run-id", rid, "--out", str(tmp_path), "--duration", "3",
+                   "--rrd", str(rrd), "--agent-views"], rid, timeout=180)
+    assert res.returncode == 0, res.stderr[-2000:]
+    live_id = chunk.RrdReader(str(rrd)).recordings()[0].recording_id
+    for aid in (1, 2, 3, 4):
+        path = tmp_path / f"live.agent-{aid}.rrd"
+        assert chunk.RrdReader(str(path)).recordings()[0].recording_id == live_id == rid
+        ents = rrd_entities(path)
+        arrows = column(ents[f"/swarm/sensed/{aid}"], "Arrows2D:vectors")
+        n_nbrs = {1: 2, 2: 2, 3: 1, 4: 1}[aid]
+        assert len(arrows) >= 50 and all(len(a) == n_nbrs for a in arrows)
