@@ -139,9 +139,7 @@ class AgentNode:
         spec = (SinkSpec("rrd", self.cfg.view_rrd.replace("{id}", str(self.id)))
                 if self.cfg.view_rrd else SinkSpec("grpc", self.cfg.view_grpc or ""))
         scen = self.scen
-        self._view = RerunSink(spec, self.keys.run, scen.dim, scen.ids,
-                               np.array([scen.index_of(e.tail) for e in scen.edges]),
-                               np.array([scen.index_of(e.head) for e in scen.edges]),
+        self._view = RerunSink(spec, self.keys.run, scen.dim, scen.ids, *scen.edge_arrays(),
                                with_blueprint=False)
 
     def _log_view(self, t: float, own: np.ndarray, measured: np.ndarray) -> None:

@@ -107,8 +107,7 @@ def analyze(run: RunData) -> dict[str, Any]:
     pred = predict(scen, model)
     if len(run.t) < 10:
         raise ValueError(f"{run.path}: only {len(run.t)} states recorded; nothing to analyse")
-    tails = np.array([scen.index_of(e.tail) for e in scen.edges])
-    heads = np.array([scen.index_of(e.head) for e in scen.edges])
+    tails, heads = scen.edge_arrays()
     t, pos = run.t, run.positions
     faults, down = fault_history(run)
     seg_out: list[dict[str, Any]] = []

@@ -205,8 +205,7 @@ def predict_segment(model: Model, scen: Scenario, seg: Segment,
         rhs = system.c[free] - a[free][:, pins] @ p[pins] - np.tile(vel, len(free) // m)
         p[free] = spla.splu(sp.csc_matrix(a[free][:, free])).solve(rhs)
         shape = p.reshape(n, m)
-    tails = np.array([scen.index_of(e.tail) for e in scen.edges])
-    heads = np.array([scen.index_of(e.head) for e in scen.edges])
+    tails, heads = scen.edge_arrays()
     out.update(velocity=np.asarray(vel).tolist(),
                relative_positions=(shape[tails] - shape[heads]).tolist(),
                shape=shape.tolist())

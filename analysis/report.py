@@ -32,8 +32,7 @@ def figure(run: RunData, res: dict[str, Any], path: Path) -> None:
 
     scen = run.scenario
     pred = res["predicted"]
-    tails = np.array([scen.index_of(e.tail) for e in scen.edges])
-    heads = np.array([scen.index_of(e.head) for e in scen.edges])
+    tails, heads = scen.edge_arrays()
     pos = run.positions
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(WIDTH_IN, HEIGHT_IN), dpi=DPI)
     x = pos[..., 0]

@@ -47,8 +47,7 @@ class SwarmView:
         self.stable = bool(pred["stable"])
         ref = scen.reference()
         self.ref_c = ref - ref.mean(axis=0)
-        self.tails = np.array([scen.index_of(e.tail) for e in scen.edges])
-        self.heads = np.array([scen.index_of(e.head) for e in scen.edges])
+        self.tails, self.heads = scen.edge_arrays()
         self.index = {a: i for i, a in enumerate(scen.ids)}
         self.u = np.zeros((scen.n, scen.dim))
         self.age = np.zeros(scen.n)
@@ -107,8 +106,7 @@ class SwarmView:
 def _make_sink(spec: Any, scen: Scenario, recording_id: str) -> Any:
     from analysis.rerun_adapter import RerunSink
 
-    tails = np.array([scen.index_of(e.tail) for e in scen.edges])
-    heads = np.array([scen.index_of(e.head) for e in scen.edges])
+    tails, heads = scen.edge_arrays()
     return RerunSink(spec, recording_id, scen.dim, scen.ids, tails, heads)
 
 

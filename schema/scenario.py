@@ -294,6 +294,11 @@ class Scenario:
         """``p*`` as an (n, m) array."""
         return np.array([a.reference for a in self.agents], dtype=np.float64).reshape(self.n, self.dim)
 
+    def edge_arrays(self) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Tail and head indices of every edge, in file order: two arrays of shape (|E|,)."""
+        pairs = np.array(self.edge_indices(), dtype=np.int64).reshape(-1, 2)
+        return pairs[:, 0].copy(), pairs[:, 1].copy()
+
     def edge_indices(self) -> list[tuple[int, int]]:
         """Edges as ``(tail_index, head_index)`` pairs in file order."""
         return [(self._index[e.tail], self._index[e.head]) for e in self.edges]
