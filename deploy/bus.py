@@ -104,6 +104,9 @@ def zenoh_config(opts: BusOptions):  # type: ignore[no-untyped-def]
     if opts.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
         if opts.mode == "client":
-            # the world's router may still be starting: keep trying for a minute
+            # the world's router may still be starting: keep trying for a minute, often
+            # (a hundred agents start at once; the default back-off would cost seconds)
             conf.insert_json5("connect/timeout_ms", "60000")
+            conf.insert_json5("connect/retry", json.dumps(
+                {"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 1.5}))
     return conf
