@@ -50,7 +50,8 @@ reference = [5.0, -8.66]
 
 def scenario(tmp: Path, extra: str, run: str) -> Path:
     p = tmp / "s.toml"
-    p.write_text(HEX + extra + "\n[run]\ndt = 0.01\ninitial_spread = 2.0\n" + run)
+    spread = "" if "initial_spread" in run else "initial_spread = 2.0\n"
+    p.write_text(HEX + extra + "\n[run]\ndt = 0.01\n" + spread + run)
     return p
 
 
@@ -251,3 +252,145 @@ def test_pinning_prediction_matches_integration() -> None:
         p = p + 0.01 * system.rhs(p)
     np.testing.assert_allclose(p.reshape(scen.n, 2), np.array(pred["shape"]), atol=1e-6)
     assert pred["velocity"] == [0.0, 0.0]
+
+
+KINDS = """
+[[faults]]
+agent = 1
+kind = "noise"
+at = 1.0
+until = 2.0
+std = 0.2
+seed = 3
+[[faults]]
+agent = 2
+kind = "freeze"
+at = 2.0
+until = 2.5
+[[faults]]
+agent = 3
+kind = "rogue"
+at = 3.0
+until = 3.5
+mode = "constant"
+value = [0.5, -0.25]
+[[faults]]
+agent = 4
+kind = "rogue"
+at = 4.0
+until = 4.5
+mode = "malformed"
+[[faults]]
+agent = 5
+kind = "loss"
+at = 5.0
+until = 7.0
+probability = 0.5
+[[faults]]
+agent = 6
+kind = "delay"
+at = 7.0
+until = 8.0
+value = 0.3
+[[faults]]
+agent = 1
+kind = "bias"
+at = 8.0
+until = 8.5
+value = [1.0, -2.0]
+[[faults]]
+agent = 2
+kind = "rotation"
+at = 9.0
+until = 9.5
+value = 0.4
+"""
+
+
+def test_every_fault_kind_has_its_effect(tmp_path: Path) -> None:
+    """Each kind leaves its signature in the recording (lockstep: exact checks)."""
+    from agents.control import displacement_consensus, sense
+    from analysis.local import local_laws
+    from analysis.sensors import rotation_matrix
+
+    scen_path = scenario(tmp_path, KINDS, "duration = 10.0\ncommand_timeout = 0.3\n")
+    runs = []
+    for _ in range(2):
+        rid = fresh_run_id("kinds")
+        res = run_cli(["run", str(scen_path), "--run-id", rid, "--out", str(tmp_path)], rid, 240)
+        assert res.returncode == 0, res.stderr[-3000:]
+        runs.append(read_run(tmp_path / rid))
+    run = runs[0]
+    scen = run.scenario
+    laws = local_laws(build_model(scen), scen.ids)
+    state_at = {int(k): p for k, p in zip(run.ticks, run.positions, strict=True)}
+    dt = scen.run.dt
+
+    def cmds(agent: int, t0: float, t1: float) -> list[tuple[int, np.ndarray]]:
+        log = run.commands[agent]
+        return [(int(k), u) for k, t, u in zip(log.tick, log.t, log.u, strict=True)
+                if t0 - 1e-9 <= t < t1 - 1e-9]
+
+    def law_u(agent: int, tick: int, law: object = None) -> np.ndarray:
+        lw = law or laws[scen.index_of(agent)]
+        p = state_at[tick]
+        return displacement_consensus(lw, sense(lw, p[lw.index], p[list(lw.neighbours)]))
+
+    # noise: commands differ from the noiseless law, and reproducibly so (seeded)
+    noisy = cmds(1, 1.0, 2.0)
+    assert all(np.linalg.norm(u - law_u(1, k)) > 1e-6 for k, u in noisy)
+    assert all(np.linalg.norm(u - law_u(1, k)) < 1e-9 for k, u in cmds(1, 0.0, 1.0))
+    # reproducible: the same noise in both runs (positions agree bit for bit until the
+    # first silenced agent, after which the lockstep stall policy is timing-dependent)
+    np.testing.assert_array_equal(runs[0].commands[1].u[:200], runs[1].commands[1].u[:200])
+    np.testing.assert_array_equal(runs[0].positions[:201], runs[1].positions[:201])
+    # freeze: agent 2 sends nothing while frozen, and resumes
+    assert cmds(2, 2.0, 2.5) == [] and cmds(2, 2.5, 3.0)
+    # rogue constant: exactly the value
+    assert all(np.array_equal(u, [0.5, -0.25]) for _, u in cmds(3, 3.0, 3.5))
+    # rogue malformed: dropped by the world, counted under agent 4's key
+    mal = {r["key"]: r["count"] for r in run.meta["malformed"]["by_key"]}
+    assert mal.get(f"driftswarm/{run.meta['run_id']}/agent/4/cmd", 0) == round(0.5 / dt)
+    assert cmds(4, 4.0, 4.5) == []
+    # loss: about half of agent 5's commands never arrive (seeded Bernoulli(0.5))
+    got = len(cmds(5, 5.0, 7.0))
+    assert 0.3 * 200 < got < 0.7 * 200
+    # delay: agent 6 acts on the state 0.3 s old
+    lag = round(0.3 / dt)
+    for k, u in cmds(6, 7.0, 8.0):
+        np.testing.assert_allclose(u, law_u(6, k - lag), atol=1e-12)
+    # bias: the law applied to biased measurements
+    biased = laws[scen.index_of(1)].with_bias(np.array([1.0, -2.0]))
+    for k, u in cmds(1, 8.0, 8.5):
+        np.testing.assert_allclose(u, law_u(1, k, biased), atol=1e-12)
+    # rotation: the law with the new misalignment
+    rot = laws[scen.index_of(2)].with_sensor(rotation_matrix(0.4, 2))
+    for k, u in cmds(2, 9.0, 9.5):
+        np.testing.assert_allclose(u, law_u(2, k, rot), atol=1e-12)
+    # every scheduled fault is an event with its simulation time
+    starts = [(e.data.get("kind"), e.t) for e in run.events
+              if e.kind == "fault" and e.data.get("phase") == "start"]
+    assert len(starts) == 8 and ("delay", 7.0) in starts
+
+
+def test_max_speed_saturates_and_counts(tmp_path: Path) -> None:
+    scen = scenario(tmp_path, "", "duration = 2.0\nmax_speed = 0.5\ninitial_spread = 6.0\n")
+    rid = fresh_run_id("sat")
+    assert run_cli(["run", str(scen), "--run-id", rid, "--out", str(tmp_path)], rid,
+                   120).returncode == 0
+    run = read_run(tmp_path / rid)
+    speeds = np.linalg.norm(np.diff(run.positions, axis=0), axis=2) / run.scenario.run.dt
+    assert speeds.max() <= 0.5 + 1e-9
+    assert run.meta["saturated_commands"] > 0
+
+
+def test_stale_data_counts_as_missing(tmp_path: Path) -> None:
+    scen = scenario(tmp_path, "", "duration = 3.0\nmax_age = 0.000001\n")
+    rid = fresh_run_id("stale")
+    assert run_cli(["run", str(scen), "--run-id", rid, "--out", str(tmp_path), "--mode",
+                    "realtime"], rid, 120).returncode == 0
+    run = read_run(tmp_path / rid)
+    counts = [p.get("counts", {}).get("stale", 0) for k, p in run.meta["processes"].items()
+              if k.startswith("agent/")]
+    assert len(counts) == 6 and min(counts) > 10
+    assert run.meta["missing_commands"] > 0
