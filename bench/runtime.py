@@ -57,13 +57,14 @@ def vm_rss_kib(pid: int) -> int | None:
 
 
 def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
-           sample_rss: bool = False) -> tuple[dict, Path, int | None]:
+           sample_rss: bool = False, per_process: int = 1) -> tuple[dict, Path, int | None]:
     run_id = f"bench-{mode}-{os.getpid()}-{time.monotonic_ns() % 10**9}"
     rss: list[int] = []
     launched = time.time()
     proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", str(scen), "--mode", mode,
                              "--speed", str(speed), "--out", str(out), "--run-id", run_id,
-                             "--no-progress"], cwd=ROOT, stderr=subprocess.DEVNULL)
+                             "--no-progress", "--agents-per-process", str(per_process)],
+                            cwd=ROOT, stderr=subprocess.DEVNULL)
     run_dir = out / run_id
 
     def sampler() -> None:
@@ -118,6 +119,17 @@ def main() -> None:
             tps = lat["count"] / meta["loop_wall_s"]
             print(f"| {n} | {meta['all_up_after_launch_s']:.2f} | {tps:.0f} | {lat['p50'] * 1e3:.2f} | "
                   f"{lat['p99'] * 1e3:.2f} | {lat['p50'] / rtt['p50']:.1f} |", flush=True)
+        print("\n| lockstep n, agents per process | processes | all up after launch, s | "
+              "ticks/s | tick p50 ms |")
+        print("|---|---|---|---|---|")
+        for n, k in ((100, 10),):
+            scen = Path(d) / f"g{n}.toml"
+            grid_tree(scen, n, duration=args.ticks * 0.01)
+            meta, _, _ = launch(scen, Path(d), "lockstep", per_process=k)
+            lat = meta["tick_latency_s"]
+            print(f"| {n}, {k} | {n // k + 1} | {meta['all_up_after_launch_s']:.2f} | "
+                  f"{lat['count'] / meta['loop_wall_s']:.0f} | {lat['p50'] * 1e3:.2f} |",
+                  flush=True)
         print("\n| realtime n | speed | target Hz (sim) | held Hz (sim), min / median | "
               "p99 data age ms (sim) |")
         print("|---|---|---|---|---|")

@@ -43,6 +43,8 @@ def cmd_run(argv: Sequence[str]) -> int:
     args = ap.parse_args(argv)
     if args.speed <= 0:
         ap.error("--speed must be > 0")
+    if args.agents_per_process < 1:
+        ap.error("--agents-per-process must be >= 1")
     scen = load_scenario(args.scenario)
     bus = None
     if args.connect or args.zenoh_config:
@@ -50,7 +52,8 @@ def cmd_run(argv: Sequence[str]) -> int:
     return run(LaunchConfig(scenario=scen, mode=args.mode, speed=args.speed,
                             out_root=Path(args.out), run_id=args.run_id, bus=bus,
                             duration=args.duration, progress=args.progress, viz=args.viz,
-                            rrd=args.rrd, agent_views=args.agent_views))
+                            rrd=args.rrd, agent_views=args.agent_views,
+                            agents_per_process=args.agents_per_process))
 
 
 def cmd_world(argv: Sequence[str]) -> int:

@@ -48,6 +48,9 @@ class LaunchConfig:
         ``native`` or ``web``: start a live viewer process.
     rrd : str or None
         Save the live view to this .rrd file (no viewer).
+    agents_per_process : int
+        Host this many agents in each agent process (1: one OS process per agent). A
+        ``crash`` fault kills the whole hosting process.
     agent_views : bool
         Agents also log what their own sensors measured, into the same recording: beside
         the .rrd as ``<stem>.agent-<id>.rrd``, or to the live viewer.
@@ -65,6 +68,7 @@ class LaunchConfig:
     viz: str | None = None
     rrd: str | None = None
     agent_views: bool = False
+    agents_per_process: int = 1
     extra_world_args: list[str] = field(default_factory=list)
 
 
@@ -269,14 +273,21 @@ def run(cfg: LaunchConfig) -> int:
         world = sup.spawn(world_argv)
         viewer = sup.spawn(viz_argv) if viz_argv else None
 
-        def agent_argv(aid: int) -> list[str]:
-            return [*_cli(), "agent", *common, "--id", str(aid), *agent_bus.argv(), *view_args]
+        k = max(1, cfg.agents_per_process)
+        groups = [scen.ids[i:i + k] for i in range(0, scen.n, k)]
+        group_of = {aid: g for g in groups for aid in g}
 
-        for aid in scen.ids:
-            sup.spawn(agent_argv(aid))
-        restarter = Restarter(run_id, agent_bus, lambda aid: sup.spawn(agent_argv(aid)))
+        def agent_argv(ids: list[int]) -> list[str]:
+            id_args = [x for aid in ids for x in ("--id", str(aid))]
+            return [*_cli(), "agent", *common, *id_args, *agent_bus.argv(), *view_args]
+
+        for group in groups:
+            sup.spawn(agent_argv(group))
+        restarter = Restarter(run_id, agent_bus,
+                              lambda aid: sup.spawn(agent_argv(group_of[aid])))
         restarter.start()
-        print(f"driftswarm: run {run_id}: world + {scen.n} agents ({cfg.mode}); "
+        print(f"driftswarm: run {run_id}: world + {scen.n} agents in {len(groups)} processes "
+              f"({cfg.mode}); "
               f"recording to {out}", file=sys.stderr)
         code = world.wait()
         if viewer is not None and cfg.viz == "web" and viewer.poll() is None:
@@ -331,5 +342,7 @@ def add_run_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--viz", nargs="?", const="native", choices=("native", "web"),
                     help="live rerun view: the native viewer (default) or 'web' (localhost)")
     ap.add_argument("--rrd", metavar="FILE", help="save the live view to a .rrd file, no viewer")
+    ap.add_argument("--agents-per-process", type=int, default=1, metavar="K",
+                    help="host K agents per OS process (default 1: one process per agent)")
     ap.add_argument("--agent-views", action="store_true",
                     help="agents log their own sensor's view into the same recording")
