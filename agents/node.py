@@ -342,6 +342,8 @@ class AgentNode:
             self.faults.add(fault)
         text = f"injected: {fault.describe()}"
         self.log.info("%s", text)
+        if self.stop.is_set():
+            return
         self.session.put(self.keys.agent_events(self.id),
                          encode(Event(self.keys.run, f"agent/{self.id}", "fault", now, text,
                                       {**fault.to_dict(), "phase": "start", "live": True})))

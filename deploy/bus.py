@@ -13,9 +13,12 @@ network instead, so agents can live on other machines.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -73,19 +76,38 @@ def bus_options(args: argparse.Namespace, *, default_listen: tuple[str, ...] = (
     return BusOptions(args.zenoh_mode or default_mode, listen, connect, args.zenoh_config)
 
 
-def open_session(opts: BusOptions, prog: str):  # type: ignore[no-untyped-def]
-    """``zenoh.open`` with a clear one-line error (exit 3) when the bus cannot be joined."""
+@contextlib.contextmanager
+def open_session(opts: BusOptions, prog: str) -> Iterator[Any]:
+    """A zenoh session as a context manager.
+
+    Joining fails with one clear line and exit code 3. Closing is retried once if a
+    late callback still holds the session (zenoh-python raises ``RuntimeError: Already
+    borrowed``), so a finished run never ends in a traceback.
+    """
     import sys
+    import time
 
     import zenoh
 
     try:
-        return zenoh.open(zenoh_config(opts))
+        session = zenoh.open(zenoh_config(opts))
     except zenoh.ZError as exc:
         where = ", ".join(opts.connect or opts.listen) or "(config file)"
         print(f"{prog}: error: cannot join the zenoh network at {where} as {opts.mode}: {exc}",
               file=sys.stderr)
         raise SystemExit(3) from None
+    try:
+        yield session
+    finally:
+        for attempt in range(20):
+            try:
+                session.close()
+                break
+            except RuntimeError:
+                if attempt == 19:
+                    print(f"{prog}: warning: the zenoh session stayed busy at close",
+                          file=sys.stderr)
+                time.sleep(0.05)
 
 
 def zenoh_config(opts: BusOptions):  # type: ignore[no-untyped-def]

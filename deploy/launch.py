@@ -215,7 +215,10 @@ class Restarter:
             if self._sub is not None:
                 self._sub.undeclare()
             if self._session is not None:
-                self._session.close()
+                try:
+                    self._session.close()
+                except RuntimeError:  # a late callback still holds it; the process ends anyway
+                    pass
 
 
 def run(cfg: LaunchConfig) -> int:

@@ -228,3 +228,31 @@ def test_3d_maneuver_with_matrix_mu_and_sensors_equals_the_engine(tmp_path: Path
     assert res.returncode == 0, res.stderr[-2000:]
     np.testing.assert_allclose(read_run(tmp_path / rid).positions,
                                euler_reference(tmp_path / rid), atol=1e-9)
+
+
+def test_agents_wait_for_a_lost_world_when_told_to(tmp_path: Path) -> None:
+    """--on-world-loss wait: agents outlive a killed world and serve its replacement."""
+    rid = fresh_run_id("wait")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    common = ["--scenario", TWO, "--run-id", rid]
+    agent_cmds = [[*CLI, "agent", *common, "--id", str(a), "--connect", ep,
+                   "--on-world-loss", "wait"] for a in (1, 2)]
+    with started([*CLI, "world", *common, "--listen", ep, "--out", str(tmp_path / "w1"),
+                  "--duration", "10000"], rid) as w1, \
+            started(agent_cmds[0], rid) as a1, started(agent_cmds[1], rid) as a2:
+        wait_for(lambda: (tmp_path / "w1" / "run.mcap").exists()
+                 and (tmp_path / "w1" / "run.mcap").stat().st_size > 20_000, 60, "run 1")
+        os.kill(w1.pid, signal.SIGKILL)
+        w1.communicate(timeout=10)
+        with pytest.raises(subprocess.TimeoutExpired):
+            a1.wait(timeout=2.0)  # still there, waiting
+        assert a2.poll() is None
+        with started([*CLI, "world", *common, "--listen", ep, "--out", str(tmp_path / "w2"),
+                      "--duration", "2"], rid) as w2:
+            _, err = w2.communicate(timeout=120)
+            assert w2.returncode == 0, err[-2000:]
+            for a in (a1, a2):  # (inside: leaving `started` reaps everything of the run)
+                a.communicate(timeout=30)
+                assert a.returncode == 0
+    run = read_run(tmp_path / "w2")
+    assert len(run.t) == 201 and set(run.commands) == {1, 2}

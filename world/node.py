@@ -121,6 +121,8 @@ class World:
         self.saturated = 0
         self.processes: dict[str, Any] = {}
         self.tick_wall: list[float] = []
+        self.closing = False
+        self._session_lock = threading.Lock()
         self.t_created = time.monotonic()
         self.events: list[dict[str, Any]] = []
         cfg.out_dir.mkdir(parents=True, exist_ok=True)
@@ -242,7 +244,9 @@ class World:
         """Publish (and so record) an event."""
         ev = Event(self.keys.run, "world", kind, self.t, text, data or {})
         self.events.append({"t": self.t, "kind": kind, "text": text, **(data or {})})
-        self.session.put(self.keys.world_events, encode(ev))
+        with self._session_lock:
+            if not self.closing:
+                self.session.put(self.keys.world_events, encode(ev))
 
     def _announce_faults(self, t_prev: float, t: float) -> None:
         """Publish the scheduled faults that start or end in (t_prev, t], and restarts."""
@@ -351,6 +355,8 @@ class World:
                 if self.stop.is_set():
                     code = EXIT_SIGNAL
         finally:
+            with self._session_lock:
+                self.closing = True  # callbacks stop using the session from here on
             s.put(keys.world_control, encode(Control(keys.run, "stop", self.t, reason)))
             token.undeclare()
             for sub in subs:
