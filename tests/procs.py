@@ -6,6 +6,7 @@ command line carries the run id, so nothing started by a test can outlive it.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -44,10 +45,8 @@ def reap(token: str, timeout: float = 5.0) -> list[int]:
     """SIGKILL every process carrying ``token``; returns those that had to be killed."""
     killed = pids_with(token)
     for pid in killed:
-        try:
+        with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
     deadline = time.monotonic() + timeout
     while pids_with(token) and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -64,14 +63,10 @@ def started(argv: list[str], token: str, **kw: object) -> Iterator[subprocess.Po
     try:
         yield proc
     finally:
-        try:
+        with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        try:
+        with contextlib.suppress(subprocess.TimeoutExpired, ValueError):
             proc.communicate(timeout=10)
-        except (subprocess.TimeoutExpired, ValueError):
-            pass
         reap(token)
 
 

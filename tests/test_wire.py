@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import msgpack
@@ -87,10 +88,8 @@ def test_state_with_wrong_ids_or_dim() -> None:
 @given(st.binary(max_size=300))
 @settings(max_examples=300, deadline=None)
 def test_arbitrary_bytes_never_escape_as_other_errors(data: bytes) -> None:
-    try:
+    with contextlib.suppress(WireError):  # only WireError may come out
         decode_any(data, RUN, dim=2, ids=IDS)
-    except WireError:
-        pass
 
 
 def test_keys_layout_and_agent_of() -> None:
