@@ -148,14 +148,27 @@ class AgentNode:
             self._view.agent_view(self.id, t, own, measured)
 
     # --- lifecycle ---------------------------------------------------------------------
-    def start(self) -> None:
-        """Declare subscribers, queryables and publisher, then the liveliness token."""
+    def start(self, own_subscribers: bool = True) -> None:
+        """Declare subscribers, queryables and publisher, then the liveliness token.
+
+        Parameters
+        ----------
+        own_subscribers : bool
+            False when a host process delivers the world's state and control messages to
+            several nodes from one subscriber each (see :func:`run`).
+        """
         s, k = self.session, self.keys
         self._open_view()
-        self._pub = s.declare_publisher(k.agent_cmd(self.id), express=True)
+        import zenoh
+
+        # BLOCK, not zenoh's default DROP: several agents of one process publish in a burst
+        # each tick, and a dropped command costs the lockstep world a whole bounded wait
+        self._pub = s.declare_publisher(k.agent_cmd(self.id), express=True,
+                                        congestion_control=zenoh.CongestionControl.BLOCK)
+        subs = [s.declare_subscriber(k.world_state, self._on_state),
+                s.declare_subscriber(k.world_control, self._on_control)] if own_subscribers else []
         self._decls = [
-            s.declare_subscriber(k.world_state, self._on_state),
-            s.declare_subscriber(k.world_control, self._on_control),
+            *subs,
             s.declare_queryable(k.agent_info(self.id), self._on_info),
             s.declare_queryable(k.agent_inject(self.id), self._on_inject),
             s.liveliness().declare_subscriber(k.world_alive, self._on_world_alive, history=True),
@@ -355,13 +368,30 @@ def run(cfg: AgentConfig, session: Any, stop: threading.Event) -> int:
     laws = local_laws(_model(cfg.scenario), cfg.scenario.ids)
     nodes = [AgentNode(laws[cfg.scenario.index_of(aid)], cfg, session, stop)
              for aid in cfg.agent_ids]
+    keys = Keys(cfg.run_id)
+    hosted: list[Any] = []
+    if len(nodes) > 1:
+        # one subscriber per process for the world's broadcasts, handed to every node in
+        # turn (zenoh delivered to several same-key subscribers of one session unevenly)
+        def on_state(sample: Any) -> None:
+            for node in nodes:
+                node._on_state(sample)
+
+        def on_control(sample: Any) -> None:
+            for node in nodes:
+                node._on_control(sample)
+
+        hosted = [session.declare_subscriber(keys.world_state, on_state),
+                  session.declare_subscriber(keys.world_control, on_control)]
     try:
         for node in nodes:
-            node.start()
+            node.start(own_subscribers=len(nodes) == 1)
         stop.wait()
     finally:
         for node in nodes:
             node.close()
+        for sub in hosted:
+            sub.undeclare()
     return 0
 
 
