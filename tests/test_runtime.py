@@ -256,3 +256,20 @@ def test_agents_wait_for_a_lost_world_when_told_to(tmp_path: Path) -> None:
                 assert a.returncode == 0
     run = read_run(tmp_path / "w2")
     assert len(run.t) == 201 and set(run.commands) == {1, 2}
+
+
+def test_many_agents_per_process_lose_no_command(tmp_path: Path) -> None:
+    """30 agents in 3 processes: every command of every tick arrives (no congestion
+    drops), so lockstep still equals the centralised Euler integration."""
+    from bench.runtime import grid_tree
+
+    scen = tmp_path / "g30.toml"
+    grid_tree(scen, 30, duration=2.0)
+    rid = fresh_run_id("grp")
+    res = run_cli(["run", str(scen), "--run-id", rid, "--out", str(tmp_path),
+                   "--agents-per-process", "10"], rid, timeout=180)
+    assert res.returncode == 0, res.stderr[-2000:]
+    run = read_run(tmp_path / rid)
+    assert run.meta["missing_commands"] == 0
+    assert len({p["pid"] for k, p in run.meta["processes"].items() if k != "world"}) == 3
+    np.testing.assert_allclose(run.positions, euler_reference(tmp_path / rid), atol=1e-9)
