@@ -173,3 +173,29 @@ def test_agents_log_their_own_view_into_the_same_recording(tmp_path: Path) -> No
         arrows = column(ents[f"/swarm/sensed/{aid}"], "Arrows2D:vectors")
         n_nbrs = {1: 2, 2: 2, 3: 1, 4: 1}[aid]
         assert len(arrows) >= 50 and all(len(a) == n_nbrs for a in arrows)
+
+
+def test_a_viewer_that_dies_does_not_stop_the_swarm(tmp_path: Path) -> None:
+    rid = fresh_run_id("vdie")
+    rrd = tmp_path / "v.rrd"
+    with started([*CLI, "run", PAPER, "--run-id", rid, "--out", str(tmp_path),
+                  "--duration", "20", "--rrd", str(rrd)], rid) as proc:
+        def viewer_pid() -> int | None:
+            for pid in pids_with(rid):
+                try:
+                    cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+                except OSError:
+                    continue
+                if b"viz" in cmd:
+                    return pid
+            return None
+
+        wait_for(lambda: (tmp_path / rid / "run.mcap").exists()
+                 and (tmp_path / rid / "run.mcap").stat().st_size > 100_000, 120, "the run")
+        pid = viewer_pid()
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        _, err = proc.communicate(timeout=180)
+        assert proc.returncode == 0, err[-2000:]
+    run = read_run(tmp_path / rid)
+    assert len(run.t) == 2001 and run.meta["exit_reason"] == "completed"
