@@ -13,8 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from analysis.local import LocalLaw
-from analysis.sensors import rotation_matrix
+from analysis.local import LocalLaw, faulted_law
 from schema.scenario import FaultSpec
 
 FloatArray = NDArray[np.float64]
@@ -74,21 +73,8 @@ class AgentFaults:
 
     def law(self, t: float) -> LocalLaw:
         """The law in force at t: sensor (scale, rotation), bias and dropped links."""
-        law = self.base
-        sc = self._active(t, "scale")
-        rot = self._active(t, "rotation")
-        if sc or rot:
-            m = law.sensor.shape[0]
-            a = float(sc[-1].value) if sc and sc[-1].value is not None else self.scale
-            r = rot[-1].value if rot and rot[-1].value is not None else self.rotation
-            law = law.with_sensor(a * rotation_matrix(r, m))
-        bias = self._active(t, "bias")
-        if bias and bias[-1].value is not None:
-            law = law.with_bias(bias[-1].value)
-        for f in self._active(t, "dropout"):
-            if f.neighbour is not None:
-                law = law.without(self.index_of[f.neighbour])
-        return law
+        return faulted_law(self.base, [f for f in self.faults if f.active(t)], self.scale,
+                           self.rotation, self.index_of)
 
     def noisy(self, t: float, measured: FloatArray) -> FloatArray:
         """Measurements plus the seeded Gaussian noise of active noise faults."""

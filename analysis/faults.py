@@ -32,9 +32,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
-from analysis.local import LocalLaw, closed_loop_from_laws, local_laws
+from analysis.local import LocalLaw, closed_loop_from_laws, faulted_law, local_laws
 from analysis.model import Model
-from analysis.sensors import rotation_matrix
 from analysis.stability import limits, nonzero_spectrum
 from analysis.steady import steady_state
 from schema.scenario import FaultSpec, Scenario
@@ -121,30 +120,17 @@ def segment_laws(model: Model, scen: Scenario, seg: Segment
     leaders: dict[int, FloatArray] = {}
     notes: list[str] = []
     zero = scen.run.missing_command == "zero"
-    for f in seg.faults:
-        i = idx[f.agent]
-        spec = scen.agents[i]
-        law = laws[i]
-        if f.kind in ("scale", "rotation"):
-            cur_a = float(np.abs(np.linalg.det(law.sensor)) ** (1.0 / scen.dim))
-            if f.kind == "scale":
-                rot = law.sensor / cur_a
-                law = law.with_sensor(float(f.value) * rot)  # type: ignore[arg-type]
-            else:
-                law = law.with_sensor(cur_a * rotation_matrix(f.value, scen.dim))  # type: ignore[arg-type]
-        elif f.kind == "bias" and f.value is not None:
-            law = law.with_bias(f.value)
-        elif f.kind == "dropout" and f.neighbour is not None:
-            law = law.without(idx[f.neighbour])
-        elif f.kind == "rogue" and f.mode == "constant" and f.value is not None:
-            leaders[i] = np.asarray(f.value, dtype=np.float64)
-        elif f.kind in ("freeze", "rogue") and zero and not (f.kind == "rogue"
-                                                             and f.mode == "random"):
-            pinned.add(i)
-        elif f.kind in ("freeze", "rogue"):
-            why = f"mode {f.mode}" if f.kind == "rogue" else "hold policy"
-            notes.append(f"agent {spec.id}: {f.kind} ({why}) has no linear prediction")
-        laws[i] = law
+    for i, spec in enumerate(scen.agents):
+        mine = [f for f in seg.faults if f.agent == spec.id]
+        laws[i] = faulted_law(laws[i], mine, spec.scale, spec.rotation, idx)
+        for f in mine:
+            if f.kind == "rogue" and f.mode == "constant" and f.value is not None:
+                leaders[i] = np.asarray(f.value, dtype=np.float64)
+            elif f.kind in ("freeze", "rogue") and zero and f.mode != "random":
+                pinned.add(i)
+            elif f.kind in ("freeze", "rogue"):
+                why = f"mode {f.mode}" if f.kind == "rogue" else "hold policy"
+                notes.append(f"agent {spec.id}: {f.kind} ({why}) has no linear prediction")
     for i, law in enumerate(laws):
         if not law.neighbours and i not in leaders:
             pinned.add(i)  # sees nobody: u = 0

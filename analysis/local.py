@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 
 if TYPE_CHECKING:
     from analysis.system import LinearSwarm
+    from schema.scenario import FaultSpec
 
 FloatArray = NDArray[np.float64]
 
@@ -107,6 +108,44 @@ def local_laws(model: object, ids: list[int] | None = None) -> list[LocalLaw]:
         out.append(LocalLaw(agent=i if ids is None else ids[i], index=i, neighbours=js,
                             zstar=zstar, weights=w, kappa_mu=km, sensor=np.array(sensors[i])))
     return out
+
+
+def faulted_law(base: LocalLaw, active: list[FaultSpec], scale: float,
+                rotation: NDArray[np.float64], index_of: dict[int, int]) -> LocalLaw:
+    """The law an agent runs while ``active`` faults are on (the one place this is decided,
+    used by the agent itself and by the per-segment predictions).
+
+    ``scale`` / ``rotation`` replace the nominal a_i / misalignment (the newest of each kind
+    wins), ``bias`` adds an offset to every measurement, ``dropout`` removes a neighbour.
+    Other kinds do not change the law.
+
+    Parameters
+    ----------
+    base : LocalLaw
+        The law without faults.
+    active : list of FaultSpec
+        This agent's active faults, oldest first.
+    scale, rotation
+        The agent's nominal sensor (scenario form).
+    index_of : dict of int to int
+        Scenario id → index (for dropout neighbours).
+    """
+    from analysis.sensors import rotation_matrix
+
+    law = base
+    sc = [f for f in active if f.kind == "scale" and f.value is not None]
+    rot = [f for f in active if f.kind == "rotation" and f.value is not None]
+    if sc or rot:
+        a = float(sc[-1].value) if sc else scale  # type: ignore[arg-type]
+        r = rot[-1].value if rot else rotation
+        law = law.with_sensor(a * rotation_matrix(r, law.sensor.shape[0]))  # type: ignore[arg-type]
+    bias = [f for f in active if f.kind == "bias" and f.value is not None]
+    if bias:
+        law = law.with_bias(bias[-1].value)  # type: ignore[arg-type]
+    for f in active:
+        if f.kind == "dropout" and f.neighbour is not None:
+            law = law.without(index_of[f.neighbour])
+    return law
 
 
 def closed_loop_from_laws(laws: list[LocalLaw], n: int, m: int,
