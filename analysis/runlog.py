@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 from collections import defaultdict
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -75,6 +76,25 @@ class RunData:
     undecodable: DropCounter = field(default_factory=DropCounter)
 
 
+@dataclass
+class Samples:
+    """Every recorded sample of a ``run.mcap`` in file order, as ``(key, payload,
+    log_time_s)``; a killed writer's partial last chunk ends the iteration and sets
+    ``truncated``."""
+
+    path: Path
+    truncated: bool = False
+
+    def __iter__(self) -> Iterator[tuple[str, bytes, float]]:
+        with open(self.path, "rb") as f:
+            try:
+                for _s, channel, message in NonSeekingReader(f).iter_messages(
+                        log_time_order=False):
+                    yield channel.topic, message.data, message.log_time / 1e9
+            except Exception:  # a killed writer leaves a partial last chunk
+                self.truncated = True
+
+
 def read_run(path: str | Path) -> RunData:
     """Read a run directory (or its ``run.mcap``)."""
     p = Path(path)
@@ -90,28 +110,23 @@ def read_run(path: str | Path) -> RunData:
     events: list[Event] = []
     bad = DropCounter()
     count = 0
-    truncated = False
-    with open(run_dir / "run.mcap", "rb") as f:
+    samples = Samples(run_dir / "run.mcap")
+    for topic, data, log_time in samples:
+        count += 1
         try:
-            for _schema, channel, message in NonSeekingReader(f).iter_messages(log_time_order=False):
-                count += 1
-                topic = channel.topic
-                try:
-                    if topic == keys.world_state:
-                        st = decode(message.data, run_id, State, dim=scen.dim, ids=ids)
-                        states.setdefault(st.tick, st)
-                    elif topic.endswith("/cmd") and keys.agent_of(topic) is not None:
-                        cmd = decode(message.data, run_id, Command, dim=scen.dim, ids=ids)
-                        if cmd.agent == keys.agent_of(topic):
-                            cmds[cmd.agent].append((cmd, message.log_time / 1e9))
-                    elif topic == keys.world_events or (
-                            topic.endswith("/events") and keys.agent_of(topic) is not None):
-                        ev = decode(message.data, run_id, Event)
-                        events.append(ev)
-                except WireError as exc:
-                    bad.add(topic, "", exc.reason)
-        except Exception:  # a killed writer leaves a partial last chunk
-            truncated = True
+            if topic == keys.world_state:
+                st = decode(data, run_id, State, dim=scen.dim, ids=ids)
+                states.setdefault(st.tick, st)
+            elif topic.endswith("/cmd") and keys.agent_of(topic) is not None:
+                cmd = decode(data, run_id, Command, dim=scen.dim, ids=ids)
+                if cmd.agent == keys.agent_of(topic):
+                    cmds[cmd.agent].append((cmd, log_time))
+            elif topic == keys.world_events or (
+                    topic.endswith("/events") and keys.agent_of(topic) is not None):
+                events.append(decode(data, run_id, Event))
+        except WireError as exc:
+            bad.add(topic, "", exc.reason)
+    truncated = samples.truncated
     order = sorted(states)
     n, m = scen.n, scen.dim
     pos = np.array([states[k].positions for k in order]).reshape(len(order), n, m)
@@ -129,12 +144,8 @@ def read_run(path: str | Path) -> RunData:
 
 
 def _guess_run_id(mcap_path: Path) -> str:
-    with open(mcap_path, "rb") as f:
-        try:
-            for _s, channel, _m in NonSeekingReader(f).iter_messages(log_time_order=False):
-                parts = channel.topic.split("/")
-                if len(parts) > 2 and parts[0] == "driftswarm":
-                    return parts[1]
-        except Exception:
-            pass
+    for topic, _data, _t in Samples(mcap_path):
+        parts = topic.split("/")
+        if len(parts) > 2 and parts[0] == "driftswarm":
+            return parts[1]
     raise ValueError(f"{mcap_path}: no driftswarm channel found")

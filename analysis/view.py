@@ -114,19 +114,15 @@ def replay(run_dir: Path, spec: Any, every: float = DEFAULT_EVERY) -> SwarmView:
     """Replay a recorded run into a sink; returns the view (for its counters)."""
     import json
 
-    from mcap.reader import NonSeekingReader
+    from analysis.runlog import Samples
 
     scen = load_scenario(run_dir / "scenario.toml")
     meta = json.loads((run_dir / "meta.json").read_text())
     keys = Keys(meta["run_id"])
     sink = _make_sink(spec, scen, meta["run_id"])
     view = SwarmView(scen, sink, every)
-    with open(run_dir / "run.mcap", "rb") as f:
-        try:
-            for _s, channel, message in NonSeekingReader(f).iter_messages(log_time_order=False):
-                view.dispatch(keys, channel.topic, message.data)
-        except Exception:  # a truncated recording replays up to its last chunk
-            pass
+    for key, payload, _t in Samples(run_dir / "run.mcap"):  # up to a truncated end
+        view.dispatch(keys, key, payload)
     sink.close()
     return view
 
