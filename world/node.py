@@ -11,6 +11,7 @@ when every agent's token is up, and learns of deaths from the token's DELETE.
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import sys
@@ -23,7 +24,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from analysis.predict import build_model, predict
+from analysis.model import build_model
+from analysis.predict import predict
 from deploy.proc import RateLimitedLog, identity, setup_logging, versions
 from schema.scenario import Scenario
 from schema.wire import (
@@ -303,7 +305,8 @@ class World:
             "seed": scen.run.seed, "mode": cfg.mode, "speed": cfg.speed,
             "dt": scen.run.dt, "duration": cfg.duration or scen.run.duration,
             "missing_command_policy": scen.run.missing_command,
-            "command_timeout": scen.run.command_timeout, "max_speed": cfg.max_speed,
+            "command_timeout": scen.run.command_timeout,
+            "max_speed": cfg.max_speed if cfg.max_speed is not None else scen.run.max_speed,
             "integrator": cfg.integrator, "versions": versions(), "argv": cfg.argv,
             "processes": self.processes, "started": time.time(), "ended": None,
             "exit_reason": "running", "ids": list(self.ids), "dim": self.m,
@@ -348,7 +351,7 @@ class World:
                 self._write_meta()
                 s.put(keys.world_control, encode(Control(keys.run, "start", 0.0)))
                 t_loop = time.monotonic()
-                reason = self._loop(pub_state, model)
+                reason = self._loop(pub_state)
                 self.meta["loop_wall_s"] = time.monotonic() - t_loop
                 if not self.stop.is_set():
                     self._query_infos()  # the agents' own drop and fault counters, at the end
@@ -374,7 +377,7 @@ class World:
             self.recorder.close(self.meta)
         return code
 
-    def _loop(self, pub_state: Any, model: Any) -> str:
+    def _loop(self, pub_state: Any) -> str:
         cfg, scen = self.cfg, self.scen
         dt = scen.run.dt
         duration = cfg.duration or scen.run.duration
@@ -386,7 +389,7 @@ class World:
         lockstep = cfg.mode == "lockstep"
         u_last = np.zeros((self.n, self.m))
         index = {aid: i for i, aid in enumerate(self.ids)}
-        bar = _progress(cfg.progress, n_ticks, dt)
+        bar = _progress(cfg.progress, n_ticks)
         period = dt / cfg.speed
         wall0 = time.monotonic()
         try:
@@ -443,7 +446,8 @@ class World:
                 p = step(p, u, dt)
                 if bar is not None and (k % 20 == 0):
                     bar.update(k - bar.n)
-                    bar.set_postfix_str(f"alive {len(self.alive)}/{self.n}", refresh=False)
+                    bar.set_postfix_str(f"t = {self.t:.2f} s, agents alive "
+                                        f"{len(self.alive)}/{self.n}", refresh=False)
                 if not lockstep:
                     target = wall0 + (k + 1) * period
                     left = target - time.monotonic()
@@ -455,8 +459,9 @@ class World:
         return "completed"
 
 
-def _progress(enabled: bool | None, n_ticks: int, dt: float) -> Any:
-    """A tqdm bar over ticks when wanted (default: stderr is a terminal)."""
+def _progress(enabled: bool | None, n_ticks: int) -> Any:
+    """A tqdm bar over ticks when wanted (default: stderr is a terminal): simulation time
+    and agents alive, ETA and ticks/s."""
     if enabled is None:
         enabled = sys.stderr.isatty()
     if not enabled:
@@ -464,8 +469,8 @@ def _progress(enabled: bool | None, n_ticks: int, dt: float) -> Any:
     from tqdm import tqdm
 
     return tqdm(total=n_ticks, unit="tick", dynamic_ncols=True, file=sys.stderr,
-                desc="sim", bar_format="{desc} {percentage:3.0f}%|{bar}| t={postfix} "
-                "{n_fmt}/{total_fmt} ticks [{elapsed}<{remaining}, {rate_fmt}]")
+                desc="sim", bar_format="{desc} {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} "
+                "ticks [{elapsed}<{remaining}, {rate_fmt}]{postfix}")
 
 
 def run(cfg: WorldConfig, session: Any, stop: threading.Event) -> int:
@@ -475,8 +480,6 @@ def run(cfg: WorldConfig, session: Any, stop: threading.Event) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """``driftswarm world``: parse, build the config, open the session, run."""
-    import argparse
-
     from deploy.bus import DEFAULT_ENDPOINT, add_bus_args, bus_options, open_session
     from deploy.proc import stop_on_signals
     from schema.scenario import load_scenario
@@ -502,16 +505,10 @@ def add_world_args(ap: Any) -> None:
     ap.add_argument("--duration", type=float, help="override run.duration (s)")
     ap.add_argument("--max-speed", type=float, help="saturate commands at this norm")
     ap.add_argument("--out", help="run directory (default: runs/<run-id>)")
-    ap.add_argument("--progress", action=argparse_bool(), default=None,
+    ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                     help="show a progress bar (default: when stderr is a terminal)")
     ap.add_argument("--expect-viewer", action="store_true",
                     help="also wait at startup for a live viewer (driftswarm viz)")
-
-
-def argparse_bool() -> Any:
-    import argparse
-
-    return argparse.BooleanOptionalAction
 
 
 def world_config(args: Any, scen: Scenario, argv: list[str]) -> WorldConfig:
@@ -520,7 +517,8 @@ def world_config(args: Any, scen: Scenario, argv: list[str]) -> WorldConfig:
 
     run_id = check_run_id(args.run_id or _slug(scen.name))
     if args.speed <= 0 or not math.isfinite(args.speed):
-        raise SystemExit("driftswarm world: error: --speed must be > 0")
+        print("driftswarm world: error: --speed must be > 0", file=sys.stderr)
+        raise SystemExit(2)
     out = Path(args.out) if args.out else Path("runs") / run_id
     return WorldConfig(scenario=scen, run_id=run_id, out_dir=out, mode=args.mode,
                        speed=args.speed, duration=args.duration, max_speed=args.max_speed,
