@@ -118,7 +118,6 @@ class AgentNode:
         self._history: collections.deque[State] = collections.deque()
         self._cmd_queue: collections.deque[tuple[float, np.ndarray]] = collections.deque()
         self._newest: tuple[State, float] | None = None
-        self._t_last = -1.0
         self._lock = threading.RLock()
         self.rate = spec.rate or self.scen.run.agent_rate  # Hz of simulation time
         self._decls: list[Any] = []
@@ -200,13 +199,6 @@ class AgentNode:
             if st.t <= t + 1e-12:
                 return st
         return None
-
-    def command(self, state: State, law: LocalLaw | None = None) -> np.ndarray:
-        """The command for a state: own (possibly faulty) sensor, own law."""
-        law = law or self.local
-        own = state.positions[law.index]
-        others = state.positions[list(law.neighbours)]
-        return self.cfg.law(law, sense(law, own, others))
 
     def _step(self, newest: State, age: float) -> None:
         """One control step at the newest state's simulation time."""
