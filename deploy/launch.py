@@ -19,7 +19,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -54,7 +54,6 @@ class LaunchConfig:
     agent_views : bool
         Agents also log what their own sensors measured, into the same recording: beside
         the .rrd as ``<stem>.agent-<id>.rrd``, or to the live viewer.
-    extra_world_args : list of str
     """
 
     scenario: Scenario
@@ -69,7 +68,6 @@ class LaunchConfig:
     rrd: str | None = None
     agent_views: bool = False
     agents_per_process: int = 1
-    extra_world_args: list[str] = field(default_factory=list)
 
 
 def fresh_run_id(name: str) -> str:
@@ -109,22 +107,21 @@ class Supervisor:
     def __init__(self) -> None:
         self.procs: list[subprocess.Popen[bytes]] = []
         self.pgid: int | None = None
+        self._lock = threading.Lock()
 
-    def spawn(self, argv: list[str], *, quiet: bool = False) -> subprocess.Popen[bytes]:
-        kwargs: dict[str, object] = {}
-        if self.pgid is None:
-            kwargs["process_group"] = 0
-        else:
-            kwargs["process_group"] = self.pgid
-        out = subprocess.DEVNULL if quiet else None
-        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, **kwargs)  # type: ignore[call-overload]
-        if self.pgid is None:
-            self.pgid = proc.pid
-        self.procs.append(proc)
-        return proc
+    def spawn(self, argv: list[str]) -> subprocess.Popen[bytes]:
+        """Start a child; the first one founds the group (may run on the restarter thread)."""
+        with self._lock:
+            proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL,
+                                    process_group=0 if self.pgid is None else self.pgid)
+            if self.pgid is None:
+                self.pgid = proc.pid
+            self.procs.append(proc)
+            return proc
 
     def alive(self) -> list[subprocess.Popen[bytes]]:
-        return [p for p in self.procs if p.poll() is None]
+        with self._lock:
+            return [p for p in self.procs if p.poll() is None]
 
     def signal_group(self, sig: int) -> None:
         if self.pgid is None:
@@ -136,7 +133,9 @@ class Supervisor:
 
     def wait_all(self, timeout: float) -> bool:
         deadline = time.monotonic() + timeout
-        for p in self.procs:
+        with self._lock:
+            procs = list(self.procs)
+        for p in procs:
             left = deadline - time.monotonic()
             try:
                 p.wait(timeout=max(left, 0.0))
@@ -235,8 +234,7 @@ def run(cfg: LaunchConfig) -> int:
     scen_path = str(Path(scen.path).resolve())
     common = ["--scenario", scen_path, "--run-id", run_id, "--mode", cfg.mode,
               "--speed", repr(cfg.speed)]
-    world_argv = [*_cli(), "world", *common, "--out", str(out), *world_bus.argv(),
-                  *cfg.extra_world_args]
+    world_argv = [*_cli(), "world", *common, "--out", str(out), *world_bus.argv()]
     if cfg.duration is not None:
         world_argv += ["--duration", repr(cfg.duration)]
     if cfg.progress is not None:
