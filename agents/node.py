@@ -429,8 +429,7 @@ def add_agent_args(ap: Any) -> None:
 
 def agent_config(args: Any, scen: Scenario) -> AgentConfig:
     """Build an :class:`AgentConfig`; unknown ids are a usage error (exit 2)."""
-    from schema.wire import check_run_id
-    from world.node import _slug
+    from schema.wire import check_run_id, run_id_from_name
 
     for aid in args.ids:
         if aid not in scen.ids:
@@ -439,6 +438,6 @@ def agent_config(args: Any, scen: Scenario) -> AgentConfig:
         print("driftswarm agent: error: --speed must be > 0", file=sys.stderr)
         raise SystemExit(2)
     return AgentConfig(scenario=scen, agent_ids=tuple(args.ids),
-                       run_id=check_run_id(args.run_id or _slug(scen.name)), mode=args.mode,
+                       run_id=check_run_id(args.run_id or run_id_from_name(scen.name)), mode=args.mode,
                        speed=args.speed, on_world_loss=args.on_world_loss,
                        view_rrd=args.view_rrd, view_grpc=args.view_grpc)

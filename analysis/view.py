@@ -204,8 +204,7 @@ def main_viz(argv: list[str]) -> int:
 
     from deploy.bus import DEFAULT_ENDPOINT, add_bus_args, bus_options, open_session
     from deploy.proc import stop_on_signals
-    from schema.wire import check_run_id
-    from world.node import _slug
+    from schema.wire import check_run_id, run_id_from_name
 
     ap = argparse.ArgumentParser(prog="driftswarm viz", description="live rerun view of a run")
     ap.add_argument("--scenario", required=True)
@@ -214,7 +213,7 @@ def main_viz(argv: list[str]) -> int:
     add_bus_args(ap)
     args = ap.parse_args(argv)
     scen = load_scenario(args.scenario)
-    run_id = check_run_id(args.run_id or _slug(scen.name))
+    run_id = check_run_id(args.run_id or run_id_from_name(scen.name))
     stop = stop_on_signals()
     bus = bus_options(args, default_connect=(DEFAULT_ENDPOINT,))
     with open_session(bus, "driftswarm viz") as session:

@@ -7,13 +7,24 @@ the field and the fix, never a traceback.
 
 from __future__ import annotations
 
-import argparse
-import json
+import os
 import sys
-from collections.abc import Callable, Sequence
-from pathlib import Path
 
-from schema.scenario import ScenarioError, load_scenario
+RUNTIME_COMMANDS = ("run", "world", "agent", "viz")
+"""Commands whose processes do only tiny linear algebra: their BLAS runs single-threaded.
+OpenBLAS reads this when numpy loads, so it is set before any import below; a value the
+user set wins. Measured: a 2-core machine spent 0.25 s of CPU per agent process starting
+BLAS worker threads that never ran."""
+if len(sys.argv) > 1 and sys.argv[1] in RUNTIME_COMMANDS:
+    for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+from collections.abc import Callable, Sequence  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from schema.scenario import ScenarioError, load_scenario  # noqa: E402
 
 EXIT_USAGE = 2
 

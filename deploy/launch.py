@@ -72,9 +72,9 @@ class LaunchConfig:
 
 def fresh_run_id(name: str) -> str:
     """``<name>-<UTC time>-<random>``: unique across concurrent runs."""
-    from world.node import _slug
+    from schema.wire import run_id_from_name
 
-    return f"{_slug(name)[:24]}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}-" \
+    return f"{run_id_from_name(name)[:24]}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}-" \
            f"{secrets.token_hex(3)}"
 
 

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import signal
 import socket
 import sys
 import threading
-from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -16,6 +16,8 @@ LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 def package_version() -> str:
     """The installed driftswarm version (or ``0+unknown`` from a source tree)."""
+    from importlib.metadata import PackageNotFoundError, version
+
     try:
         return version("driftswarm")
     except PackageNotFoundError:
@@ -23,7 +25,15 @@ def package_version() -> str:
 
 
 def versions() -> dict[str, str]:
-    """Versions of driftswarm, Python and the bus/serialization stack."""
+    """Versions of driftswarm, Python and the bus/serialization stack (read once; the
+    metadata import is deferred to the first call, off every process's start-up path)."""
+    return dict(_versions())
+
+
+@functools.cache
+def _versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
     out = {"driftswarm": package_version(), "python": sys.version.split()[0]}
     for pkg in ("eclipse-zenoh", "numpy", "scipy", "msgpack", "mcap"):
         try:

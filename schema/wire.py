@@ -57,6 +57,12 @@ def check_run_id(run_id: str) -> str:
     return run_id
 
 
+def run_id_from_name(name: str) -> str:
+    """A run id made from a scenario name (characters outside ``[A-Za-z0-9_-]`` become
+    ``-``, at most 40 of them; ``run`` if nothing is left)."""
+    return re.sub(r"[^A-Za-z0-9_-]+", "-", name).strip("-")[:40] or "run"
+
+
 @dataclass(frozen=True)
 class Keys:
     """Key expressions of one run."""

@@ -26,18 +26,26 @@ def test_math_modules_import_no_bus_serializer_or_viewer() -> None:
     assert out.stdout.strip() == "", f"math modules pulled in: {out.stdout}"
 
 
-def test_agent_process_does_not_load_scipy() -> None:
-    """Agents start by the hundred on two cores: their import path stays light."""
+def test_agent_start_up_path_stays_light() -> None:
+    """Agents start by the hundred on two cores: what an agent process loads before it
+    joins the bus (arguments, config, its own law) pulls in no scipy, no world or
+    recorder, no viewer or plotting, and no package metadata scan."""
+    heavy = ("scipy", "world", "mcap", "rerun", "matplotlib", "tqdm", "importlib.metadata")
     code = (
-        "import sys\n"
-        "from agents.node import _model\n"
-        "from agents.control import local_laws\n"
+        "import argparse, sys\n"
+        "from agents.node import _model, add_agent_args, agent_config\n"
+        "from analysis.local import local_laws\n"
         "from schema.scenario import load_scenario\n"
-        "scen = load_scenario('scenarios/square_maneuver.toml')\n"
-        "laws = local_laws(_model(scen), scen.ids)\n"
+        "ap = argparse.ArgumentParser()\n"
+        "add_agent_args(ap)\n"
+        "args = ap.parse_args(['--scenario', 'scenarios/square_maneuver.toml', '--id', '1'])\n"
+        "cfg = agent_config(args, load_scenario(args.scenario))\n"
+        "laws = local_laws(_model(cfg.scenario), cfg.scenario.ids)\n"
         "assert len(laws) == 4\n"
-        "print(','.join(m for m in sys.modules if m.split('.')[0] == 'scipy'))\n"
+        f"heavy = {heavy!r}\n"
+        "print(','.join(sorted(m for m in sys.modules\n"
+        "                      if m.split('.')[0] in heavy or m in heavy)))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=120, cwd=ROOT, check=True)
-    assert out.stdout.strip() == ""
+    assert out.stdout.strip() == "", f"the agent's start-up pulled in: {out.stdout}"

@@ -513,9 +513,9 @@ def add_world_args(ap: Any) -> None:
 
 def world_config(args: Any, scen: Scenario, argv: list[str]) -> WorldConfig:
     """Build a :class:`WorldConfig` from parsed arguments."""
-    from schema.wire import check_run_id
+    from schema.wire import check_run_id, run_id_from_name
 
-    run_id = check_run_id(args.run_id or _slug(scen.name))
+    run_id = check_run_id(args.run_id or run_id_from_name(scen.name))
     if args.speed <= 0 or not math.isfinite(args.speed):
         print("driftswarm world: error: --speed must be > 0", file=sys.stderr)
         raise SystemExit(2)
@@ -524,9 +524,3 @@ def world_config(args: Any, scen: Scenario, argv: list[str]) -> WorldConfig:
                        speed=args.speed, duration=args.duration, max_speed=args.max_speed,
                        progress=args.progress, expect_viewer=args.expect_viewer,
                        argv=list(argv))
-
-
-def _slug(name: str) -> str:
-    import re
-
-    return re.sub(r"[^A-Za-z0-9_-]+", "-", name).strip("-")[:40] or "run"
