@@ -27,6 +27,8 @@ from deploy.bus import BusOptions
 from schema.scenario import Scenario
 
 GRACE_S = 1.5
+RESTARTER_ATTEMPT_MS = 300
+"""How long one attempt of the launcher's own session to join the run's bus may take."""
 
 
 @dataclass(frozen=True)
@@ -171,10 +173,12 @@ class Restarter:
         self._sub: Any = None
         self._lock = threading.Lock()
         self._closed = False
+        self._thread: threading.Thread | None = None
 
     def start(self) -> None:
         """Join the bus in the background: the launcher never waits for it."""
-        threading.Thread(target=self._join, name="restarter", daemon=True).start()
+        self._thread = threading.Thread(target=self._join, name="restarter", daemon=True)
+        self._thread.start()
 
     def _join(self) -> None:
         import zenoh
@@ -195,12 +199,19 @@ class Restarter:
                 self.restarted.append(agent)
                 self.spawn(agent)
 
-        try:
-            session = zenoh.open(zenoh_config(self.bus))
-        except zenoh.ZError as exc:
-            print(f"driftswarm: restarts unavailable: cannot join the run's bus: {exc}",
-                  file=sys.stderr)
-            return
+        # short attempts, so close() never waits long for a thread inside zenoh.open (a
+        # thread still in zenoh's code when the interpreter exits aborts the process)
+        while True:
+            with self._lock:
+                if self._closed:
+                    return
+            conf = zenoh_config(self.bus)
+            conf.insert_json5("connect/timeout_ms", str(RESTARTER_ATTEMPT_MS))
+            try:
+                session = zenoh.open(conf)
+                break
+            except zenoh.ZError:
+                continue  # the world's router is not up yet (or is gone): try again
         with self._lock:
             if self._closed:
                 session.close()
@@ -209,8 +220,12 @@ class Restarter:
             self._sub = session.declare_subscriber(keys.world_events, on_event)
 
     def close(self) -> None:
+        """Stop: wait for the joining thread (one short attempt at most), leave the bus."""
         with self._lock:
             self._closed = True
+        if self._thread is not None:
+            self._thread.join(timeout=RESTARTER_ATTEMPT_MS / 1000 + 5.0)
+        with self._lock:
             if self._sub is not None:
                 self._sub.undeclare()
             if self._session is not None:

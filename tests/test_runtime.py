@@ -273,3 +273,22 @@ def test_many_agents_per_process_lose_no_command(tmp_path: Path) -> None:
     assert run.meta["missing_commands"] == 0
     assert len({p["pid"] for k, p in run.meta["processes"].items() if k != "world"}) == 3
     np.testing.assert_allclose(run.positions, euler_reference(tmp_path / rid), atol=1e-9)
+
+
+def test_launcher_session_stops_promptly_when_the_world_never_listens() -> None:
+    """The launcher's own session (restarts) joins in the background; closing it while it
+    is still trying must end that thread at once: a thread left inside zenoh's code
+    when the interpreter exits aborts the launcher ("FATAL: exception not rethrown")."""
+    import threading
+
+    from deploy.bus import BusOptions
+    from deploy.launch import RESTARTER_ATTEMPT_MS, Restarter
+
+    bus = BusOptions(mode="client", connect=(f"tcp/127.0.0.1:{free_port()}",))
+    r = Restarter("t-restarter", bus, lambda _aid: None)
+    r.start()
+    time.sleep(2 * RESTARTER_ATTEMPT_MS / 1000)  # let it fail at least once (not coordination)
+    t0 = time.monotonic()
+    r.close()
+    assert time.monotonic() - t0 < RESTARTER_ATTEMPT_MS / 1000 + 2.0
+    assert not any(t.name == "restarter" and t.is_alive() for t in threading.enumerate())
