@@ -128,6 +128,7 @@ class AgentNode:
         self.final_seen = threading.Event()
         self._view: Any = None
         self._view_last = -np.inf
+        self._neighbours = np.array(local.neighbours, dtype=np.intp)
 
     # --- own view ------------------------------------------------------------------------
     def _open_view(self) -> None:
@@ -215,6 +216,15 @@ class AgentNode:
         if max_age is not None and age > max_age:
             self.counts["stale"] += 1
             self.rlog.warning("stale", f"neighbour data {age:.3f} s old > max_age {max_age:g}")
+            return
+        if not f.faults and self._view is None:
+            # no fault scheduled or injected: the general path below, without its checks
+            law = self.local
+            pos = newest.positions
+            u = self.cfg.law(law, sense(law, pos[law.index], pos[self._neighbours]))
+            self.seq += 1
+            self._pub.put(encode(Command(self.keys.run, self.id, newest.tick, t, u, age,
+                                         self.seq)))
             return
         rogue = f.rogue(t, self.m)
         if rogue is not None and rogue.mode == "malformed":

@@ -255,6 +255,7 @@ class Ack:
 Message = State | Command | Control | Info | Event | Inject | Ack
 _TYPES = {State: "state", Command: "cmd", Control: "control", Info: "info", Event: "event",
           Inject: "inject", Ack: "ack"}
+_CLASSES = {name: cls for cls, name in _TYPES.items()}
 _ACTIONS = ("start", "stop")
 
 
@@ -287,10 +288,15 @@ def encode(msg: Message) -> bytes:
     return bytes(msgpack.packb(base, use_bin_type=True))
 
 
+_MISSING = object()
+
+
 def _get(d: dict[str, Any], key: str, kind: type | tuple[type, ...]) -> Any:
-    if key not in d:
+    val = d.get(key, _MISSING)
+    if type(val) is kind:  # the common case; a bool only passes where bool is asked for
+        return val
+    if val is _MISSING:
         raise WireError("schema", f"missing field {key!r}")
-    val = d[key]
     if isinstance(val, bool) and kind is not bool and bool not in (
             kind if isinstance(kind, tuple) else (kind,)):
         raise WireError("schema", f"field {key!r} has type bool")
@@ -300,7 +306,9 @@ def _get(d: dict[str, Any], key: str, kind: type | tuple[type, ...]) -> Any:
 
 
 def _finite(d: dict[str, Any], key: str) -> float:
-    val = float(_get(d, key, (int, float)))
+    val = d.get(key)
+    if type(val) is not float:
+        val = float(_get(d, key, (int, float)))
     if not math.isfinite(val):
         raise WireError("non-finite", f"field {key!r}")
     return val
@@ -310,10 +318,10 @@ def _array(d: dict[str, Any], key: str, count: int) -> FloatArray:
     raw = _get(d, key, bytes)
     if len(raw) != 8 * count:
         raise WireError("shape", f"field {key!r} has {len(raw) // 8} values, expected {count}")
-    arr = np.frombuffer(raw, dtype="<f8").astype(np.float64)
-    if not np.all(np.isfinite(arr)):
+    arr = np.frombuffer(raw, dtype="<f8")
+    if not np.isfinite(arr).all():
         raise WireError("non-finite", f"field {key!r}")
-    return arr
+    return arr.astype(np.float64)  # a writable copy in native byte order
 
 
 M = TypeVar("M", State, Command, Control, Info, Event, Inject, Ack)
@@ -359,7 +367,7 @@ def decode_any(payload: bytes, run: str, expect: type[Message] | None = None, *,
     if d.get("v") != VERSION:
         raise WireError("version", f"got {d.get('v')!r}, speak {VERSION}")
     kind = d.get("type")
-    cls = {v: k for k, v in _TYPES.items()}.get(kind) if isinstance(kind, str) else None
+    cls = _CLASSES.get(kind) if isinstance(kind, str) else None
     if cls is None:
         raise WireError("type", f"unknown type {kind!r}")
     if expect is not None and cls is not expect:
@@ -371,11 +379,11 @@ def decode_any(payload: bytes, run: str, expect: type[Message] | None = None, *,
         tick = _get(d, "tick", int)
         mm = _get(d, "m", int)
         raw_ids = _get(d, "ids", list)
-        if not all(isinstance(i, int) and not isinstance(i, bool) for i in raw_ids):
-            raise WireError("schema", "ids must be integers")
-        sid = tuple(raw_ids)
         if mm < 1 or (dim is not None and mm != dim):
             raise WireError("shape", f"dimension {mm}, expected {dim}")
+        if not all(type(i) is int for i in raw_ids):  # bool is not an id
+            raise WireError("schema", "ids must be integers")
+        sid = tuple(raw_ids)
         if ids is not None and sid != ids:
             raise WireError("unknown-agent", "state ids differ from the scenario's")
         pos = _array(d, "p", len(sid) * mm).reshape(len(sid), mm)

@@ -101,6 +101,7 @@ class World:
         self.stop = stop
         self.keys = Keys(cfg.run_id)
         self.cmd_head = self.keys.prefix + "/agent/"
+        self.cmd_keys = {self.keys.agent_cmd(a): a for a in cfg.scenario.ids}
         self.log = setup_logging(f"world[{cfg.run_id}]")
         self.rlog = RateLimitedLog(self.log)
         self.ids = tuple(self.scen.ids)
@@ -140,6 +141,10 @@ class World:
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
         self.recorder.write(key, payload)
+        agent = self.cmd_keys.get(key)
+        if agent is not None:  # the hot path: one command per agent per tick
+            self._on_cmd(key, agent, payload)
+            return
         k = self.keys
         if key.startswith(self.cmd_head):
             rest = key[len(self.cmd_head):].split("/")
@@ -147,7 +152,7 @@ class World:
             if not src.isdigit() or int(src) not in self.ids:
                 self._drop(key, src, WireError("unknown-agent", f"no agent {src!r}"))
             elif len(rest) == 2 and rest[1] == "cmd":
-                self._on_cmd(key, payload)
+                self._on_cmd(key, int(src), payload)
             elif len(rest) == 2 and rest[1] == "events":
                 self._on_agent_event(key, src, payload)
             else:
@@ -182,8 +187,7 @@ class World:
         except WireError as exc:
             self._drop(key, src, exc)
 
-    def _on_cmd(self, key: str, payload: bytes) -> None:
-        src = self.keys.agent_of(key)
+    def _on_cmd(self, key: str, src: int, payload: bytes) -> None:
         try:
             cmd = decode(payload, self.keys.run, Command, dim=self.m, ids=self.ids)
             if cmd.agent != src:
@@ -202,6 +206,8 @@ class World:
 
     def _all_answered(self) -> bool:
         """Every live, non-stalled agent answered the current tick."""
+        if len(self.answered) + len(self.stalled) < len(self.alive):
+            return False  # cheap necessary condition, checked on every command
         return (self.alive - self.stalled) <= self.answered
 
     def _on_alive(self, sample: Any) -> None:
@@ -252,6 +258,8 @@ class World:
 
     def _announce_faults(self, t_prev: float, t: float) -> None:
         """Publish the scheduled faults that start or end in (t_prev, t], and restarts."""
+        if not self.scen.faults and not self.live_restarts:
+            return
         for f in self.scen.faults:
             if t_prev < f.at <= t:
                 self.event("fault", f"{f.describe()} starts", {**f.to_dict(), "phase": "start"})
@@ -296,6 +304,8 @@ class World:
     # --- main ------------------------------------------------------------------------
     def run(self) -> int:
         """Run to completion; returns the exit code."""
+        import zenoh
+
         cfg, scen, keys = self.cfg, self.scen, self.keys
         (cfg.out_dir / "scenario.toml").write_text(scen.source)
         model = build_model(scen)
@@ -321,7 +331,10 @@ class World:
             s.liveliness().declare_subscriber(keys.viewer_alive, self._on_viewer, history=True),
             s.declare_queryable(keys.world_info, self._on_info_query),
         ]
-        pub_state = s.declare_publisher(keys.world_state, express=True)
+        # the world records its own states as it publishes them, so they are not looped
+        # back to its own subscriber (that cost a decode and a callback per tick)
+        pub_state = s.declare_publisher(keys.world_state, express=True,
+                                        allowed_destination=zenoh.Locality.REMOTE)
         token = s.liveliness().declare_token(keys.world_alive)
         code, reason = EXIT_OK, "completed"
         try:
@@ -401,7 +414,9 @@ class World:
                     self.answered = set()
                 self._announce_faults((k - 1) * dt, self.t)
                 t_pub = time.perf_counter()
-                pub_state.put(encode(State(self.keys.run, k, self.t, self.ids, p, final)))
+                payload = encode(State(self.keys.run, k, self.t, self.ids, p, final))
+                self.recorder.write(self.keys.world_state, payload)
+                pub_state.put(payload)
                 if final:
                     return "completed"
                 if lockstep:

@@ -9,6 +9,7 @@ reads back up to its last complete chunk (see :mod:`analysis.runlog`).
 
 from __future__ import annotations
 
+import collections
 import json
 import threading
 import time
@@ -20,10 +21,16 @@ from mcap.writer import CompressionType, Writer
 CHUNK_BYTES = 32 * 1024
 FLUSH_S = 0.5
 """At most this long (wall s) between a sample's arrival and its reaching the file."""
+DRAIN_S = 0.05
+"""The writer thread takes the queued samples this often (wall s)."""
 
 
 class Recorder:
     """Thread-safe MCAP writer for raw bus samples.
+
+    :meth:`write` only queues (it runs on zenoh's callback threads, on the lockstep
+    tick's critical path); a writer thread of its own encodes the queue into MCAP every
+    ``DRAIN_S`` and flushes the file at least every ``FLUSH_S``, in arrival order.
 
     Parameters
     ----------
@@ -38,30 +45,51 @@ class Recorder:
                               compression=CompressionType.NONE)
         self._writer.start(profile="driftswarm", library="driftswarm")
         self._channels: dict[str, int] = {}
+        self._queue: collections.deque[tuple[str, bytes, int]] = collections.deque()
         self._lock = threading.Lock()
         self._closed = False
+        self._stop = threading.Event()
         self._last_flush = time.monotonic()
+        self._unflushed = False
         self.count = 0
+        self._thread = threading.Thread(target=self._drain_loop, name="recorder", daemon=True)
+        self._thread.start()
 
     def write(self, key: str, payload: bytes, wall_ns: int | None = None) -> None:
-        """Append one sample (called from zenoh callback threads)."""
-        wall = wall_ns or time.time_ns()
+        """Queue one sample; its ``log_time`` is now (or ``wall_ns``), ns since the epoch."""
+        if not self._closed:
+            self._queue.append((key, payload, wall_ns or time.time_ns()))
+
+    def _drain_loop(self) -> None:
+        while not self._stop.wait(DRAIN_S):
+            self._drain()
+
+    def _drain(self) -> None:
         with self._lock:
             if self._closed:
                 return
-            ch = self._channels.get(key)
-            if ch is None:
-                ch = self._writer.register_channel(key, "msgpack", 0)
-                self._channels[key] = ch
-            self._writer.add_message(ch, wall, payload, wall, self.count)
-            self.count += 1
+            q = self._queue
+            while q:
+                key, payload, wall = q.popleft()
+                ch = self._channels.get(key)
+                if ch is None:
+                    ch = self._writer.register_channel(key, "msgpack", 0)
+                    self._channels[key] = ch
+                self._writer.add_message(ch, wall, payload, wall, self.count)
+                self.count += 1
+                self._unflushed = True
             now = time.monotonic()
-            if now - self._last_flush >= FLUSH_S:
+            if self._unflushed and now - self._last_flush >= FLUSH_S:
                 self._writer.flush()
                 self._last_flush = now
+                self._unflushed = False
 
     def close(self, metadata: dict[str, Any] | None = None) -> None:
-        """Write the metadata record and the summary, then close the file."""
+        """Write what is queued, the metadata record and the summary; close the file."""
+        self._stop.set()
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout=5.0)
+        self._drain()
         with self._lock:
             if self._closed:
                 return
