@@ -169,6 +169,7 @@ def analyze(run: RunData) -> dict[str, Any]:
                    for ev in run.events],
         "commands": cmd_stats,
         "missing_commands": run.meta.get("missing_commands"),
+        "realtime": run.meta.get("realtime"),
         "malformed": run.meta.get("malformed", {"total": 0}),
         "malformed_at_agents": agent_drops,
         "messages": run.messages,
@@ -200,6 +201,8 @@ def summary(res: dict[str, Any]) -> str:
         f"{'rate':<14}{('n/a' if rate is None else f'{rate:.6g} 1/s'):<40}"
         f"{(pred['slowest_rate'] or float('nan')):.6g} 1/s",
         *[_segment_line(s) for s in res["segments"]],
+        *([f"realtime      asked speed {rt['speed']:g}, achieved {rt['achieved_speed']:.4g}, "
+           f"{rt['late_ticks']} ticks late"] if (rt := res.get("realtime")) else []),
         f"missing commands {res['missing_commands']}, malformed messages "
         f"{res['malformed'].get('total', 0)}, recorded messages {res['messages']}"
         + (", file TRUNCATED" if res["truncated"] else ""),

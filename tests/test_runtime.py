@@ -118,6 +118,9 @@ def test_realtime_drift_matches_prediction(tmp_path: Path) -> None:
     ages = np.concatenate([c.age for c in run.commands.values()])
     assert ages.max() > 0  # ages are tracked, not faked
     assert run.meta["mode"] == "realtime"
+    rt = out["realtime"]  # what the world actually held against the wall clock
+    assert rt["speed"] == 5.0 and rt["late_ticks"] >= 0
+    assert 0.5 < rt["achieved_speed"] <= 5.0 * 1.01, rt
 
 
 def test_processes_start_standalone(tmp_path: Path) -> None:

@@ -122,6 +122,7 @@ class World:
         self.missing = 0
         self.dead_ticks = 0
         self.saturated = 0
+        self.late_ticks = 0
         self.processes: dict[str, Any] = {}
         self.tick_wall: list[float] = []
         self.closing = False
@@ -366,6 +367,15 @@ class World:
                 t_loop = time.monotonic()
                 reason = self._loop(pub_state)
                 self.meta["loop_wall_s"] = time.monotonic() - t_loop
+                if cfg.mode == "realtime" and self.meta["loop_wall_s"] > 0:
+                    # a world that cannot keep the rate runs as fast as it can: say so
+                    self.meta["realtime"] = {
+                        "speed": cfg.speed, "late_ticks": self.late_ticks,
+                        "achieved_speed": self.t / self.meta["loop_wall_s"]}
+                    if self.meta["realtime"]["achieved_speed"] < 0.98 * cfg.speed:
+                        self.log.warning("realtime: %d ticks late; achieved speed %.3g "
+                                         "(asked %g)", self.late_ticks,
+                                         self.meta["realtime"]["achieved_speed"], cfg.speed)
                 if not self.stop.is_set():
                     self._query_infos()  # the agents' own drop and fault counters, at the end
                 if self.stop.is_set():
@@ -466,7 +476,9 @@ class World:
                 if not lockstep:
                     target = wall0 + (k + 1) * period
                     left = target - time.monotonic()
-                    if left > 0 and self.stop.wait(left):
+                    if left < 0:
+                        self.late_ticks += 1  # behind the wall clock: no wait this tick
+                    elif self.stop.wait(left):
                         return "signal"
         finally:
             if bar is not None:
