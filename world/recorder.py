@@ -3,8 +3,9 @@
 Each key becomes an MCAP channel (``message_encoding = "msgpack"``, the bytes exactly
 as they crossed the bus, malformed ones included). ``log_time`` is the wall clock at
 reception (ns), and so is ``publish_time``: the simulation time is inside each message.
-Chunks are small and each is flushed to the file when complete, so a killed writer leaves a file that
-reads back up to its last complete chunk (see :mod:`analysis.runlog`).
+Chunks are small; the writer thread finishes the chunk in progress and flushes the file
+at least every ``FLUSH_S``, so a killed writer leaves a file that reads back up to its
+last flush (see :mod:`analysis.runlog`).
 """
 
 from __future__ import annotations
