@@ -1,18 +1,35 @@
-"""Zenoh loopback round trip between two Python processes, in the runtime's topology:
-the measuring side hosts the router (like the world), the echo side is a client (like
-an agent).
+"""Zenoh loopback round trips between Python processes, in the runtime's topology: the
+measuring side hosts the router (like the world), the echo sides are clients (like
+agents), with the runtime's settings (express publishers, callback subscribers).
 
-``python -m bench.pong serve ENDPOINT`` answers pings; :func:`round_trip` measures.
+- :func:`round_trip`: one echo process, one message there and back;
+- :func:`fan_out`: ``n`` echo processes answer one message each, and the measuring side
+  waits for all ``n`` answers: a lockstep tick with agents that do no work at all, i.e.
+  the floor that Zenoh and Python set for a tick on this machine.
+
+``python -m bench.pong serve ENDPOINT INDEX`` answers pings; ``python -m bench.pong [N]``
+measures.
 """
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time (s) a process has used so far (None once it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _conf(listen: str | None = None, connect: str | None = None):  # type: ignore[no-untyped-def]
@@ -23,54 +40,117 @@ def _conf(listen: str | None = None, connect: str | None = None):  # type: ignor
                                    connect=(connect,) if connect else ()))
 
 
-def serve(endpoint: str) -> None:
-    """Echo ``bench/ping`` to ``bench/pong`` until stdin closes."""
+def serve(endpoint: str, index: int) -> None:
+    """Echo ``bench/ping`` to ``bench/pong/<index>`` until stdin closes."""
     import zenoh
 
     with zenoh.open(_conf(connect=endpoint)) as s:
-        pub = s.declare_publisher("bench/pong", express=True)
+        pub = s.declare_publisher(f"bench/pong/{index}", express=True)
         s.declare_subscriber("bench/ping", lambda smp: pub.put(smp.payload.to_bytes()))
-        s.liveliness().declare_token("bench/ponger")
+        s.liveliness().declare_token(f"bench/ponger/{index}")
         sys.stdin.read()
 
 
-def round_trip(count: int = 2000) -> dict[str, float]:
-    """Median and p99 round trip (s) of a 100-byte message, measured now."""
+def fan_out(n: int, count: int = 2000) -> dict[str, float]:
+    """Median and p99 (s) of: publish one 100-byte message, receive all ``n`` echoes;
+    ``echo_cpu``: CPU time (s) one echo process spends per message, mean over them.
+
+    The first tenth of the samples is discarded (warm-up). Every echo process is
+    stopped (stdin closed, then killed after 10 s) before this returns.
+    """
     import zenoh
 
     from deploy.launch import free_port
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     with zenoh.open(_conf(listen=ep)) as s:
-        got = threading.Event()
-        up = threading.Event()
-        s.declare_subscriber("bench/pong", lambda _smp: got.set())
-        s.liveliness().declare_subscriber("bench/ponger", lambda _smp: up.set(), history=True)
-        proc = subprocess.Popen([sys.executable, "-m", "bench.pong", "serve", ep],
-                                stdin=subprocess.PIPE)
+        cond = threading.Condition()
+        got = [0]
+        up: set[str] = set()
+
+        def on_pong(_smp: object) -> None:
+            with cond:
+                got[0] += 1
+                if got[0] >= n:
+                    cond.notify()
+
+        def on_up(smp: object) -> None:
+            with cond:
+                up.add(str(smp.key_expr))  # type: ignore[attr-defined]
+                cond.notify()
+
+        s.declare_subscriber("bench/pong/*", on_pong)
+        s.liveliness().declare_subscriber("bench/ponger/*", on_up, history=True)
+        procs = [subprocess.Popen([sys.executable, "-m", "bench.pong", "serve", ep, str(i)],
+                                  stdin=subprocess.PIPE) for i in range(n)]
+        lat: list[float] = []
         try:
-            if not up.wait(30):
-                raise RuntimeError("pong process did not come up")
+            with cond:
+                if not cond.wait_for(lambda: len(up) >= n, timeout=60):
+                    raise RuntimeError(f"only {len(up)} of {n} echo processes came up")
             pub = s.declare_publisher("bench/ping", express=True)
-            lat = []
             payload = b"x" * 100
+            cpu0 = [cpu_seconds(p.pid) or 0.0 for p in procs]
             for _ in range(count):
-                got.clear()
+                with cond:
+                    got[0] = 0
                 t0 = time.perf_counter()
                 pub.put(payload)
-                if not got.wait(2.0):
-                    continue
+                with cond:
+                    if not cond.wait_for(lambda: got[0] >= n, timeout=2.0):
+                        continue
                 lat.append(time.perf_counter() - t0)
+            cpu1 = [cpu_seconds(p.pid) or 0.0 for p in procs]
         finally:
-            assert proc.stdin is not None
-            proc.stdin.close()
-            proc.wait(10)
+            for p in procs:
+                assert p.stdin is not None
+                p.stdin.close()
+            for p in procs:
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
     arr = np.array(lat[count // 10:])
-    return {"p50": float(np.median(arr)), "p99": float(np.quantile(arr, 0.99))}
+    return {"p50": float(np.median(arr)), "p99": float(np.quantile(arr, 0.99)),
+            "echo_cpu": float(np.mean(np.subtract(cpu1, cpu0))) / count}
+
+
+def pipe_ping_pong(same_core: bool, count: int = 5000) -> float:
+    """Round trip (s) of one byte between two processes over pipes, both on one core or
+    on two: what waking a sleeping process costs on this machine, Zenoh aside."""
+    cores = sorted(os.sched_getaffinity(0))
+    r1, w1 = os.pipe()
+    r2, w2 = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the echo side
+        os.sched_setaffinity(0, {cores[0]})
+        for _ in range(count):
+            os.read(r1, 1)
+            os.write(w2, b"x")
+        os._exit(0)
+    old = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {cores[0] if same_core or len(cores) == 1 else cores[1]})
+    try:
+        t0 = time.perf_counter()
+        for _ in range(count):
+            os.write(w1, b"x")
+            os.read(r2, 1)
+        return (time.perf_counter() - t0) / count
+    finally:
+        os.waitpid(pid, 0)
+        os.sched_setaffinity(0, old)
+        for fd in (r1, w1, r2, w2):
+            os.close(fd)
+
+
+def round_trip(count: int = 2000) -> dict[str, float]:
+    """Median and p99 round trip (s) of a 100-byte message to one echo process."""
+    return fan_out(1, count)
 
 
 if __name__ == "__main__":
-    if len(sys.argv) == 3 and sys.argv[1] == "serve":
-        serve(sys.argv[2])
+    if len(sys.argv) == 4 and sys.argv[1] == "serve":
+        serve(sys.argv[2], int(sys.argv[3]))
     else:
-        print(round_trip())
+        print(fan_out(int(sys.argv[1]) if len(sys.argv) > 1 else 1))

@@ -2,7 +2,9 @@
 
 - lockstep: ticks/s, per-tick latency p50/p99 (world publishes tick k → every command
   for tick k received) for n = 9, 25, 50, 100 agent processes, beside the Zenoh
-  loopback round trip measured in the same run; startup time (world up → all tokens);
+  loopback round trip measured in the same run and the Zenoh floor of a tick: the same
+  fan-out/fan-in to n echo processes that do no work (:func:`bench.pong.fan_out`);
+  startup time (launch → all agents' tokens seen by the world);
 - realtime: the command rate each agent actually held and the p99 data age, n = 9, 50;
 - the resident memory (VmRSS) of one agent process.
 
@@ -24,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.pong import round_trip
+from bench.pong import cpu_seconds, fan_out, pipe_ping_pong, round_trip
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -58,8 +60,14 @@ def vm_rss_kib(pid: int) -> int | None:
 
 def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
            sample_rss: bool = False, per_process: int = 1) -> tuple[dict, Path, int | None]:
+    """Run ``driftswarm run`` on ``scen``; return its meta.json (plus the start-up time
+    and, in lockstep, ``cpu_per_tick_s``: CPU seconds per tick of the world and of the
+    mean agent process, sampled from /proc while the loop runs), the run directory and
+    the peak resident memory (KiB) of agent 1's process if asked."""
     run_id = f"bench-{mode}-{os.getpid()}-{time.monotonic_ns() % 10**9}"
     rss: list[int] = []
+    first: dict[str, tuple[float, float]] = {}
+    last: dict[str, tuple[float, float]] = {}
     launched = time.time()
     proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", str(scen), "--mode", mode,
                              "--speed", str(speed), "--out", str(out), "--run-id", run_id,
@@ -67,26 +75,42 @@ def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
                             cwd=ROOT, stderr=subprocess.DEVNULL)
     run_dir = out / run_id
 
-    def sampler() -> None:
+    def sampler() -> None:  # a benchmark's observer: polling is fine here
         while proc.poll() is None:
             try:
                 meta = json.loads((run_dir / "meta.json").read_text())
-                pid = meta["processes"]["agent/1"]["pid"]
-                val = vm_rss_kib(pid)
-                if val:
-                    rss.append(val)
+                if sample_rss:
+                    val = vm_rss_kib(meta["processes"]["agent/1"]["pid"])
+                    if val:
+                        rss.append(val)
+                if "startup_s" in meta and meta.get("exit_reason") == "running":
+                    for name, info in meta["processes"].items():
+                        c = cpu_seconds(info["pid"])
+                        if c is not None:
+                            first.setdefault(name, (time.monotonic(), c))
+                            last[name] = (time.monotonic(), c)
             except (OSError, ValueError, KeyError):
                 pass
-            time.sleep(0.5)
+            time.sleep(0.1)
 
     th = threading.Thread(target=sampler, daemon=True)
-    if sample_rss:
-        th.start()
+    th.start()
     proc.wait(timeout=900)
+    th.join()
     if proc.returncode != 0:
         raise RuntimeError(f"run failed with {proc.returncode}")
     meta = json.loads((run_dir / "meta.json").read_text())
     meta["all_up_after_launch_s"] = meta["started"] + meta["startup_s"] - launched
+    lat = meta.get("tick_latency_s")
+    if mode == "lockstep" and lat:
+        tps = lat["count"] / meta["loop_wall_s"]
+        per_tick = {name: (last[name][1] - first[name][1]) / ((last[name][0] - first[name][0])
+                                                             * tps)
+                    for name in first if last[name][0] - first[name][0] > 0.5}
+        agents = [v for k, v in per_tick.items() if k.startswith("agent/")]
+        if "world" in per_tick and agents:
+            meta["cpu_per_tick_s"] = {"world": per_tick["world"],
+                                      "agent_mean": float(np.mean(agents))}
     return meta, run_dir, max(rss) if rss else None
 
 
@@ -94,7 +118,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[9, 25, 50, 100])
     ap.add_argument("--realtime-sizes", type=int, nargs="+", default=[9, 50])
-    ap.add_argument("--ticks", type=int, default=500)
+    ap.add_argument("--ticks", type=int, default=1000)
     args = ap.parse_args()
     from analysis.analyze import analyze
     from analysis.runlog import read_run
@@ -106,8 +130,13 @@ def main() -> None:
           f"--ticks {args.ticks}")
     print(f"# zenoh loopback round trip (2 processes, router <-> client): p50 {rtt['p50'] * 1e3:.3f} ms, "
           f"p99 {rtt['p99'] * 1e3:.3f} ms\n")
-    print("| lockstep n | all up after launch, s | ticks/s | tick p50 ms | tick p99 ms | p50 / RTT |")
-    print("|---|---|---|---|---|---|")
+    print(f"# waking a process (pipe ping-pong between 2 processes): "
+          f"{pipe_ping_pong(True) * 1e6:.1f} us on one core, "
+          f"{pipe_ping_pong(False) * 1e6:.1f} us across two cores\n")
+    print("| lockstep n | all up after launch, s | ticks/s | tick p50 ms | tick p99 ms | p50 / RTT "
+          "| floor p50 ms (n echo processes) | floor / RTT | CPU us per tick: world, "
+          "agent (mean), echo process |")
+    print("|---|---|---|---|---|---|---|---|---|")
     rss_kib = None
     with tempfile.TemporaryDirectory() as d:
         for n in args.sizes:
@@ -117,8 +146,14 @@ def main() -> None:
             rss_kib = rss_kib or rss
             lat = meta["tick_latency_s"]
             tps = lat["count"] / meta["loop_wall_s"]
+            floor = fan_out(n, count=1000)
+            cpu = meta.get("cpu_per_tick_s")
+            cpu_txt = (f"{cpu['world'] * 1e6:.0f}, {cpu['agent_mean'] * 1e6:.0f}, "
+                       if cpu else "n/a, n/a, ")
             print(f"| {n} | {meta['all_up_after_launch_s']:.2f} | {tps:.0f} | {lat['p50'] * 1e3:.2f} | "
-                  f"{lat['p99'] * 1e3:.2f} | {lat['p50'] / rtt['p50']:.1f} |", flush=True)
+                  f"{lat['p99'] * 1e3:.2f} | {lat['p50'] / rtt['p50']:.1f} | "
+                  f"{floor['p50'] * 1e3:.2f} | {floor['p50'] / rtt['p50']:.1f} | "
+                  f"{cpu_txt}{floor['echo_cpu'] * 1e6:.0f} |", flush=True)
         print("\n| lockstep n, agents per process | processes | all up after launch, s | "
               "ticks/s | tick p50 ms |")
         print("|---|---|---|---|---|")
