@@ -58,7 +58,5 @@ def displacement_consensus(local: LocalLaw, measured: NDArray[np.float64]) -> Fl
     -------
     ndarray, shape (m,)
     """
-    zhat = np.asarray(measured, dtype=np.float64)
-    u = -(local.weights[:, None] * (zhat - local.zstar)).sum(axis=0)
-    u = u + np.einsum("kab,kb->a", local.kappa_mu, zhat)
-    return np.asarray(u, dtype=np.float64)
+    # = -Σ ω_ij ẑ_ij + Σ κμ_ij ẑ_ij + Σ ω_ij z*_ij, as one product (LocalLaw.gain)
+    return np.asarray(local.gain @ np.ravel(measured) + local.offset, dtype=np.float64)

@@ -14,6 +14,7 @@ with ``G_ij = (ω_ij I - κμ_ij) D_i``. :func:`closed_loop_from_laws` assembles
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
@@ -63,6 +64,22 @@ class LocalLaw:
     def __post_init__(self) -> None:
         if self.bias.size == 0:
             object.__setattr__(self, "bias", np.zeros(self.sensor.shape[0]))
+
+    @functools.cached_property
+    def gain(self) -> FloatArray:
+        """``[κμ_ij - ω_ij I]`` for each neighbour j, side by side: shape (m, d·m).
+
+        The law is ``u_i = gain @ ẑ.ravel() + offset`` with ẑ of shape (d, m) (computed
+        once per law; a faulted law is a new object with its own).
+        """
+        m, d = self.sensor.shape[0], len(self.neighbours)
+        blocks = self.kappa_mu - self.weights[:, None, None] * np.eye(m)  # (d, m, m)
+        return np.ascontiguousarray(blocks.transpose(1, 0, 2).reshape(m, d * m))
+
+    @functools.cached_property
+    def offset(self) -> FloatArray:
+        """``Σ_j ω_ij z*_ij``, shape (m,)."""
+        return np.asarray((self.weights[:, None] * self.zstar).sum(axis=0), dtype=np.float64)
 
     def with_sensor(self, sensor: NDArray[np.float64]) -> LocalLaw:
         """A copy with another sensor matrix (a scale or rotation fault)."""
