@@ -1,17 +1,20 @@
 """The run's log: every sample that crossed the run's keys, in MCAP.
 
 Each key becomes an MCAP channel (``message_encoding = "msgpack"``, the bytes exactly
-as they crossed the bus, malformed ones included). ``log_time`` is the wall clock at
-reception (ns), and so is ``publish_time``: the simulation time is inside each message.
-Chunks are small; the writer thread finishes the chunk in progress and flushes the file
-at least every ``FLUSH_S``, so a killed writer leaves a file that reads back up to its
-last flush (see :mod:`analysis.runlog`).
+as they crossed the bus, malformed ones included). ``log_time`` is the wall clock (ns)
+when the world received the sample, or published it (its own states), and so is
+``publish_time``: the simulation time is inside each message. Chunks are small; the
+writer thread finishes the chunk in progress and flushes the file about every
+``FLUSH_S`` (at most ``FLUSH_S + DRAIN_S`` plus the encoding time after a sample
+arrived), so a killed writer leaves a file that reads back up to its last flush (see
+:mod:`analysis.runlog`).
 """
 
 from __future__ import annotations
 
 import collections
 import json
+import sys
 import threading
 import time
 from pathlib import Path
@@ -21,7 +24,7 @@ from mcap.writer import CompressionType, Writer
 
 CHUNK_BYTES = 32 * 1024
 FLUSH_S = 0.5
-"""At most this long (wall s) between a sample's arrival and its reaching the file."""
+"""The file is flushed this often (wall s) while samples arrive."""
 DRAIN_S = 0.05
 """The writer thread takes the queued samples this often (wall s)."""
 
@@ -53,6 +56,8 @@ class Recorder:
         self._last_flush = time.monotonic()
         self._unflushed = False
         self.count = 0
+        self.error: str | None = None
+        """Why recording stopped early (None while all is well)."""
         self._thread = threading.Thread(target=self._drain_loop, name="recorder", daemon=True)
         self._thread.start()
 
@@ -63,41 +68,65 @@ class Recorder:
 
     def _drain_loop(self) -> None:
         while not self._stop.wait(DRAIN_S):
-            self._drain()
-
-    def _drain(self) -> None:
-        with self._lock:
-            if self._closed:
+            try:
+                with self._lock:
+                    self._drain_locked()
+            except Exception as exc:  # a full disk, say: say so once, stop recording
+                self._fail(exc)
                 return
-            q = self._queue
-            while q:
-                key, payload, wall = q.popleft()
-                ch = self._channels.get(key)
-                if ch is None:
-                    ch = self._writer.register_channel(key, "msgpack", 0)
-                    self._channels[key] = ch
-                self._writer.add_message(ch, wall, payload, wall, self.count)
-                self.count += 1
-                self._unflushed = True
-            now = time.monotonic()
-            if self._unflushed and now - self._last_flush >= FLUSH_S:
-                self._writer.flush()
-                self._last_flush = now
-                self._unflushed = False
+
+    def _fail(self, exc: Exception) -> None:
+        with self._lock:
+            if self.error is None:
+                self.error = f"{type(exc).__name__}: {exc}"
+                print(f"driftswarm world: error: recording to {self.path} stopped: "
+                      f"{self.error}", file=sys.stderr)
+            self._closed = True
+            self._queue.clear()
+
+    def _drain_locked(self) -> None:
+        """Encode every queued sample, in arrival order; flush when ``FLUSH_S`` is due."""
+        if self._closed:
+            return
+        q = self._queue
+        while q:
+            key, payload, wall = q.popleft()
+            ch = self._channels.get(key)
+            if ch is None:
+                ch = self._writer.register_channel(key, "msgpack", 0)
+                self._channels[key] = ch
+            self._writer.add_message(ch, wall, payload, wall, self.count)
+            self.count += 1
+            self._unflushed = True
+        now = time.monotonic()
+        if self._unflushed and now - self._last_flush >= FLUSH_S:
+            self._writer.flush()
+            self._last_flush = now
+            self._unflushed = False
 
     def close(self, metadata: dict[str, Any] | None = None) -> None:
-        """Write what is queued, the metadata record and the summary; close the file."""
+        """Write what is queued, the metadata record and the summary; close the file.
+
+        Safe to call twice; after a recording error it only closes the file.
+        """
         self._stop.set()
         if self._thread is not threading.current_thread():
             self._thread.join(timeout=5.0)
-        self._drain()
-        with self._lock:
-            if self._closed:
-                return
-            self._closed = True
-            if metadata is not None:
-                self._writer.add_metadata(
-                    "run", {k: v if isinstance(v, str) else json.dumps(v)
-                            for k, v in metadata.items()})
-            self._writer.finish()
-            self._file.close()
+        try:
+            with self._lock:
+                if self._closed:
+                    if self.error is not None and not self._file.closed:
+                        self._file.close()
+                    return
+                self._drain_locked()  # under the same lock that ends writing
+                self._closed = True
+                if metadata is not None:
+                    self._writer.add_metadata(
+                        "run", {k: v if isinstance(v, str) else json.dumps(v)
+                                for k, v in metadata.items()})
+                self._writer.finish()
+                self._file.close()
+        except Exception as exc:
+            self._fail(exc)
+            if not self._file.closed:
+                self._file.close()

@@ -1,0 +1,64 @@
+"""The run recorder: order, what is on disk before close, close twice, a failing disk."""
+
+from __future__ import annotations
+
+import shutil
+import threading
+from pathlib import Path
+
+import pytest
+
+from analysis.runlog import Samples
+from tests.procs import wait_for
+from world.recorder import DRAIN_S, FLUSH_S, Recorder
+
+
+def on_disk(path: Path, tmp: Path) -> list[tuple[str, bytes]]:
+    """What a reader finds now, as if the writer had been killed (read from a copy)."""
+    snap = tmp / "snap.mcap"
+    shutil.copy(path, snap)
+    return [(k, d) for k, d, _ in Samples(snap)]
+
+
+def test_order_kept_and_flushed_without_further_writes_then_closed_twice(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    rec = Recorder(path)
+
+    def writer(i: int) -> None:
+        for k in range(500):
+            rec.write(f"k/{i}", f"{i}:{k}".encode())
+
+    threads = [threading.Thread(target=writer, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    # nothing else is written: the writer thread still flushes everything, within a bound
+    wait_for(lambda: len(on_disk(path, tmp_path)) == 2000, 10 * (FLUSH_S + DRAIN_S) + 5,
+             "the queued samples to reach the file")
+    rec.close({"exit_reason": "completed"})
+    rec.close({"exit_reason": "again"})  # a second close is a no-op
+    rec.write("late", b"x")  # after close: ignored
+    got = [(k, d) for k, d, _ in Samples(path)]
+    assert len(got) == 2000 and rec.error is None
+    for i in range(4):
+        assert [int(d.split(b":")[1]) for k, d in got if k == f"k/{i}"] == list(range(500))
+    assert not rec._thread.is_alive()
+
+
+def test_a_failing_disk_stops_recording_once_with_a_message(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rec = Recorder(tmp_path / "run.mcap")
+
+    def broken(*_args: object, **_kw: object) -> None:
+        raise OSError(28, "No space left on device")
+
+    rec._writer.add_message = broken  # type: ignore[method-assign]
+    rec.write("k", b"x")
+    wait_for(lambda: rec.error is not None, 10, "the recorder to notice the failure")
+    rec.write("k", b"y")  # ignored from now on: the queue does not grow
+    assert len(rec._queue) == 0
+    rec.close({"exit_reason": "completed"})  # never raises
+    assert "No space left on device" in (rec.error or "")
+    err = capsys.readouterr().err
+    assert err.count("recording to") == 1 and "stopped" in err
