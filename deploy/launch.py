@@ -29,6 +29,8 @@ from schema.scenario import Scenario
 GRACE_S = 1.5
 RESTARTER_ATTEMPT_MS = 300
 """How long one attempt of the launcher's own session to join the run's bus may take."""
+RESTARTER_QUIET_S = 10.0
+"""The launcher says restarts are unavailable once joining has failed this long."""
 
 
 @dataclass(frozen=True)
@@ -174,6 +176,7 @@ class Restarter:
         self._lock = threading.Lock()
         self._closed = False
         self._thread: threading.Thread | None = None
+        self._wake = threading.Event()
 
     def start(self) -> None:
         """Join the bus in the background: the launcher never waits for it."""
@@ -200,18 +203,30 @@ class Restarter:
                 self.spawn(agent)
 
         # short attempts, so close() never waits long for a thread inside zenoh.open (a
-        # thread still in zenoh's code when the interpreter exits aborts the process)
+        # thread still in zenoh's code when the interpreter exits aborts the process);
+        # each lasts at least RESTARTER_ATTEMPT_MS, so an error that fails at once (a
+        # config without endpoints) does not spin
+        first_failure: float | None = None
         while True:
             with self._lock:
                 if self._closed:
                     return
+            t0 = time.monotonic()
             conf = zenoh_config(self.bus)
             conf.insert_json5("connect/timeout_ms", str(RESTARTER_ATTEMPT_MS))
             try:
                 session = zenoh.open(conf)
                 break
-            except zenoh.ZError:
-                continue  # the world's router is not up yet (or is gone): try again
+            except zenoh.ZError as exc:  # the world's router is not up yet, or is gone
+                now = time.monotonic()
+                if first_failure is None:
+                    first_failure = now
+                elif first_failure > 0 and now - first_failure >= RESTARTER_QUIET_S:
+                    print(f"driftswarm: restarts unavailable so far: cannot join the run's "
+                          f"bus: {exc} (still trying)", file=sys.stderr)
+                    first_failure = -1.0  # said once
+                if self._wake.wait(max(0.0, RESTARTER_ATTEMPT_MS / 1000 - (now - t0))):
+                    return
         with self._lock:
             if self._closed:
                 session.close()
@@ -223,6 +238,7 @@ class Restarter:
         """Stop: wait for the joining thread (one short attempt at most), leave the bus."""
         with self._lock:
             self._closed = True
+        self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout=RESTARTER_ATTEMPT_MS / 1000 + 5.0)
         with self._lock:

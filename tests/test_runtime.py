@@ -295,3 +295,30 @@ def test_launcher_session_stops_promptly_when_the_world_never_listens() -> None:
     r.close()
     assert time.monotonic() - t0 < RESTARTER_ATTEMPT_MS / 1000 + 2.0
     assert not any(t.name == "restarter" and t.is_alive() for t in threading.enumerate())
+
+
+def test_launcher_session_does_not_spin_on_an_error_that_fails_at_once(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A zenoh config without endpoints fails in microseconds: the joining thread must
+    still take one attempt per RESTARTER_ATTEMPT_MS, not thousands per second."""
+    import zenoh
+
+    from deploy.bus import BusOptions
+    from deploy.launch import RESTARTER_ATTEMPT_MS, Restarter
+
+    conf = tmp_path / "noendpoint.json5"
+    conf.write_text("{scouting:{multicast:{enabled:false}, gossip:{enabled:false}}}")
+    attempts = []
+    real_open = zenoh.open
+
+    def counting_open(c: object) -> object:
+        attempts.append(time.monotonic())
+        return real_open(c)
+
+    monkeypatch.setattr(zenoh, "open", counting_open)
+    r = Restarter("t-restarter", BusOptions(mode="client", config_file=str(conf)),
+                  lambda _aid: None)
+    r.start()
+    time.sleep(1.0)  # observe the thread for a second (measuring, not coordinating)
+    r.close()
+    assert 1 <= len(attempts) <= 1.0 / (RESTARTER_ATTEMPT_MS / 1000) + 2, len(attempts)
