@@ -101,6 +101,7 @@ def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
         raise RuntimeError(f"run failed with {proc.returncode}")
     meta = json.loads((run_dir / "meta.json").read_text())
     meta["all_up_after_launch_s"] = meta["started"] + meta["startup_s"] - launched
+    meta["first_tick_after_launch_s"] = meta["loop_started"] - launched
     lat = meta.get("tick_latency_s")
     if mode == "lockstep" and lat:
         tps = lat["count"] / meta["loop_wall_s"]
@@ -133,9 +134,9 @@ def main() -> None:
     print(f"# waking a process (pipe ping-pong between 2 processes): "
           f"{pipe_ping_pong(True) * 1e6:.1f} us on one core, "
           f"{pipe_ping_pong(False) * 1e6:.1f} us across two cores\n")
-    print("| lockstep n | all up after launch, s | ticks/s | tick p50 ms | tick p99 ms | p50 / RTT "
-          "| floor p50 ms (n echo processes) | floor / RTT | CPU us per tick: world, "
-          "agent (mean), echo process |")
+    print("| lockstep n | all up / first tick after launch, s | ticks/s | tick p50 ms "
+          "| tick p99 ms | p50 / RTT | floor p50 ms (n echo processes) | floor / RTT "
+          "| CPU us per tick: world, agent (mean), echo process |")
     print("|---|---|---|---|---|---|---|---|---|")
     rss_kib = None
     with tempfile.TemporaryDirectory() as d:
@@ -150,19 +151,23 @@ def main() -> None:
             cpu = meta.get("cpu_per_tick_s")
             cpu_txt = (f"{cpu['world'] * 1e6:.0f}, {cpu['agent_mean'] * 1e6:.0f}, "
                        if cpu else "n/a, n/a, ")
-            print(f"| {n} | {meta['all_up_after_launch_s']:.2f} | {tps:.0f} | {lat['p50'] * 1e3:.2f} | "
+            print(f"| {n} | {meta['all_up_after_launch_s']:.2f} / "
+                  f"{meta['first_tick_after_launch_s']:.2f} | {tps:.0f} | {lat['p50'] * 1e3:.2f} | "
                   f"{lat['p99'] * 1e3:.2f} | {lat['p50'] / rtt['p50']:.1f} | "
-                  f"{floor['p50'] * 1e3:.2f} | {floor['p50'] / rtt['p50']:.1f} | "
+                  f"{floor['p50'] * 1e3:.2f}"
+                  + (f" ({floor['timeouts']} rounds timed out)" if floor["timeouts"] else "")
+                  + f" | {floor['p50'] / rtt['p50']:.1f} | "
                   f"{cpu_txt}{floor['echo_cpu'] * 1e6:.0f} |", flush=True)
-        print("\n| lockstep n, agents per process | processes | all up after launch, s | "
-              "ticks/s | tick p50 ms |")
+        print("\n| lockstep n, agents per process | processes | all up / first tick after "
+              "launch, s | ticks/s | tick p50 ms |")
         print("|---|---|---|---|---|")
         for n, k in ((100, 10),):
             scen = Path(d) / f"g{n}.toml"
             grid_tree(scen, n, duration=args.ticks * 0.01)
             meta, _, _ = launch(scen, Path(d), "lockstep", per_process=k)
             lat = meta["tick_latency_s"]
-            print(f"| {n}, {k} | {n // k + 1} | {meta['all_up_after_launch_s']:.2f} | "
+            print(f"| {n}, {k} | {n // k + 1} | {meta['all_up_after_launch_s']:.2f} / "
+                  f"{meta['first_tick_after_launch_s']:.2f} | "
                   f"{lat['count'] / meta['loop_wall_s']:.0f} | {lat['p50'] * 1e3:.2f} |",
                   flush=True)
         print("\n| realtime n | speed | target Hz (sim) | held Hz (sim), min / median | "

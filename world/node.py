@@ -287,20 +287,34 @@ class World:
         tmp.replace(self.cfg.out_dir / "meta.json")
 
     def _query_infos(self) -> None:
-        for aid in sorted(self.alive):
-            try:
-                for reply in self.session.get(self.keys.agent_info(aid), timeout=5.0):
-                    if reply.ok is None:
-                        continue
-                    try:
-                        info = decode(reply.ok.payload.to_bytes(), self.keys.run, Info)
-                    except WireError as exc:
-                        self._drop(self.keys.agent_info(aid), str(aid), exc)
-                        continue
-                    self.processes[f"agent/{aid}"] = {"pid": info.pid, "host": info.host,
-                                                      "version": info.version, **info.extra}
-            except Exception as exc:  # a query failure is reported, never fatal
-                self.log.warning("info query to agent %s failed: %s", aid, exc)
+        """Ask every agent for its pid, host, version and counters, in ONE query (the
+        agents answer in parallel; a hundred one-by-one queries cost seconds)."""
+        import zenoh
+
+        try:
+            replies = self.session.get(f"{self.keys.prefix}/agent/*/info",
+                                       target=zenoh.QueryTarget.ALL,
+                                       consolidation=zenoh.ConsolidationMode.NONE,
+                                       timeout=5.0)
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                key = str(reply.ok.key_expr)
+                src = self.keys.agent_of(key)
+                try:
+                    info = decode(reply.ok.payload.to_bytes(), self.keys.run, Info)
+                    if src not in self.ids or info.agent != src:
+                        raise WireError("source", f"info of agent {info.agent} under {key}")
+                except WireError as exc:
+                    self._drop(key, str(src), exc)
+                    continue
+                self.processes[f"agent/{src}"] = {"pid": info.pid, "host": info.host,
+                                                  "version": info.version, **info.extra}
+        except Exception as exc:  # a query failure is reported, never fatal
+            self.log.warning("info query to the agents failed: %s", exc)
+        missing = sorted(a for a in self.alive if f"agent/{a}" not in self.processes)
+        if missing:
+            self.log.warning("no info from agents %s", missing)
 
     # --- main ------------------------------------------------------------------------
     def run(self) -> int:
@@ -362,6 +376,7 @@ class World:
             else:
                 self.meta["startup_s"] = time.monotonic() - self.t_created
                 self._query_infos()
+                self.meta["loop_started"] = time.time()  # wall clock of tick 0
                 self._write_meta()
                 s.put(keys.world_control, encode(Control(keys.run, "start", 0.0)))
                 t_loop = time.monotonic()
@@ -395,9 +410,12 @@ class World:
             self.meta.update(ended=time.time(), exit_reason=reason, final_time=self.t,
                              missing_commands=self.missing, saturated_commands=self.saturated,
                              dead_agent_ticks=self.dead_ticks, events=self.events,
-                             faults=[f.to_dict() for f in scen.faults])
+                             faults=[f.to_dict() for f in scen.faults],
+                             recording_error=self.recorder.error)
             self._write_meta()
             self.recorder.close(self.meta)
+            if self.recorder.error is not None and self.meta["recording_error"] is None:
+                self._write_meta(recording_error=self.recorder.error)  # failed at the end
         return code
 
     def _loop(self, pub_state: Any) -> str:
