@@ -53,7 +53,8 @@ def serve(endpoint: str, index: int) -> None:
 
 def fan_out(n: int, count: int = 2000) -> dict[str, float]:
     """Median and p99 (s) of: publish one 100-byte message, receive all ``n`` echoes;
-    ``echo_cpu``: CPU time (s) one echo process spends per message, mean over them.
+    ``echo_cpu``: CPU time (s) one echo process spends per message, mean over them;
+    ``timeouts``: rounds not complete within 2 s (left out of the quantiles).
 
     The first tenth of the samples is discarded (warm-up). Every echo process is
     stopped (stdin closed, then killed after 10 s) before this returns.
@@ -66,13 +67,16 @@ def fan_out(n: int, count: int = 2000) -> dict[str, float]:
     with zenoh.open(_conf(listen=ep)) as s:
         cond = threading.Condition()
         got = [0]
+        current = [b""]
         up: set[str] = set()
 
-        def on_pong(_smp: object) -> None:
+        def on_pong(smp: object) -> None:
+            tag = smp.payload.to_bytes()[:8]  # type: ignore[attr-defined]
             with cond:
-                got[0] += 1
-                if got[0] >= n:
-                    cond.notify()
+                if tag == current[0]:  # a late echo of an earlier round does not count
+                    got[0] += 1
+                    if got[0] >= n:
+                        cond.notify()
 
         def on_up(smp: object) -> None:
             with cond:
@@ -84,20 +88,23 @@ def fan_out(n: int, count: int = 2000) -> dict[str, float]:
         procs = [subprocess.Popen([sys.executable, "-m", "bench.pong", "serve", ep, str(i)],
                                   stdin=subprocess.PIPE) for i in range(n)]
         lat: list[float] = []
+        timeouts = 0
         try:
             with cond:
                 if not cond.wait_for(lambda: len(up) >= n, timeout=60):
                     raise RuntimeError(f"only {len(up)} of {n} echo processes came up")
             pub = s.declare_publisher("bench/ping", express=True)
-            payload = b"x" * 100
             cpu0 = [cpu_seconds(p.pid) or 0.0 for p in procs]
-            for _ in range(count):
+            for seq in range(count):
+                tag = seq.to_bytes(8, "little")
                 with cond:
                     got[0] = 0
+                    current[0] = tag
                 t0 = time.perf_counter()
-                pub.put(payload)
+                pub.put(tag + b"x" * 92)  # 100 bytes
                 with cond:
                     if not cond.wait_for(lambda: got[0] >= n, timeout=2.0):
+                        timeouts += 1
                         continue
                 lat.append(time.perf_counter() - t0)
             cpu1 = [cpu_seconds(p.pid) or 0.0 for p in procs]
@@ -113,7 +120,8 @@ def fan_out(n: int, count: int = 2000) -> dict[str, float]:
                     p.wait()
     arr = np.array(lat[count // 10:])
     return {"p50": float(np.median(arr)), "p99": float(np.quantile(arr, 0.99)),
-            "echo_cpu": float(np.mean(np.subtract(cpu1, cpu0))) / count}
+            "echo_cpu": float(np.mean(np.subtract(cpu1, cpu0))) / count,
+            "timeouts": timeouts}
 
 
 def pipe_ping_pong(same_core: bool, count: int = 5000) -> float:

@@ -11,10 +11,11 @@ import os
 import sys
 
 RUNTIME_COMMANDS = ("run", "world", "agent", "viz")
-"""Commands whose processes do only tiny linear algebra: their BLAS runs single-threaded.
-OpenBLAS reads this when numpy loads, so it is set before any import below; a value the
-user set wins. Measured: a 2-core machine spent 0.25 s of CPU per agent process starting
-BLAS worker threads that never ran."""
+"""Commands whose BLAS runs single-threaded: agents and viewers do small-vector algebra,
+the world one prediction at start-up (of a scenario small enough to run as processes),
+and ``run`` passes the setting on to the processes it starts. OpenBLAS reads it when
+numpy loads, so it is set before any import below; a value the user set wins. Measured:
+a 2-core machine spent 0.25 s of CPU per agent process starting BLAS threads."""
 if len(sys.argv) > 1 and sys.argv[1] in RUNTIME_COMMANDS:
     for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(_var, "1")

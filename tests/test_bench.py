@@ -12,7 +12,7 @@ from tests.procs import pids_with
 def test_fan_out_probe_measures_and_leaves_no_process() -> None:
     res = fan_out(2, count=60)
     assert 0 < res["p50"] <= res["p99"] < 2.0
-    assert res["echo_cpu"] >= 0.0
+    assert res["echo_cpu"] >= 0.0 and res["timeouts"] == 0
     assert not pids_with("bench.pong serve")  # every echo process was stopped
 
 
