@@ -115,7 +115,12 @@ class AgentNode:
         self.faults = AgentFaults(local, spec.scale, spec.rotation,
                                   {a: i for i, a in enumerate(self.ids)},
                                   [f for f in self.scen.faults if f.agent == self.id])
-        self._history: collections.deque[State] = collections.deque()
+        # for measurement delays: (t, the rows this agent can see: itself, then its
+        # neighbours in law order), not whole states (a 1,000-agent swarm would keep
+        # 30 s x 100 Hz x 16 kB = 48 MB per agent)
+        self._history: collections.deque[tuple[float, np.ndarray]] = collections.deque()
+        self._rows = np.array([local.index, *local.neighbours], dtype=np.intp)
+        self._row_of = {j: c + 1 for c, j in enumerate(local.neighbours)} | {local.index: 0}
         self._cmd_queue: collections.deque[tuple[float, np.ndarray]] = collections.deque()
         self._newest: tuple[State, float] | None = None
         self._lock = threading.RLock()
@@ -194,11 +199,12 @@ class AgentNode:
             self._view = None
 
     # --- control -------------------------------------------------------------------------
-    def _state_at(self, t: float) -> State | None:
-        """The newest state no newer than ``t`` (for measurement delays)."""
-        for st in reversed(self._history):
-            if st.t <= t + 1e-12:
-                return st
+    def _seen_at(self, t: float) -> np.ndarray | None:
+        """The rows this agent saw in the newest state no newer than ``t`` (own first,
+        then neighbours in base-law order), for measurement delays."""
+        for ts, rows in reversed(self._history):
+            if ts <= t + 1e-12:
+                return rows
         return None
 
     def _step(self, newest: State, age: float) -> None:
@@ -236,17 +242,18 @@ class AgentNode:
             u = np.asarray(rogue.u, dtype=np.float64)
             self.counts["rogue"] += 1
         else:
-            src = newest
+            law = f.law(t)
             d = f.delay(t, "measurements")
             if d > 0:
-                found = self._state_at(t - d)
-                if found is None:
+                seen = self._seen_at(t - d)
+                if seen is None:
                     self.counts["no-data"] += 1
                     return
-                src = found
-            law = f.law(t)
-            own = src.positions[law.index]
-            others = src.positions[list(law.neighbours)]
+                own = seen[0]
+                others = seen[[self._row_of[j] for j in law.neighbours]]
+            else:
+                own = newest.positions[law.index]
+                others = newest.positions[list(law.neighbours)]
             measured = f.noisy(t, sense(law, own, others))
             self._log_view(t, own, measured)
             u = self.cfg.law(law, measured)
@@ -267,18 +274,31 @@ class AgentNode:
         self._pub.put(encode(Command(self.keys.run, self.id, newest.tick, t, u, age, self.seq)))
 
     def _on_state(self, sample: Any) -> None:
+        st = self.decode_state(sample)
+        if st is not None:
+            self.on_state(st)
+
+    def decode_state(self, sample: Any) -> State | None:
+        """The world's state in ``sample``, or None (dropped and counted)."""
         try:
-            st = decode(sample.payload.to_bytes(), self.keys.run, State, dim=self.m, ids=self.ids)
+            return decode(sample.payload.to_bytes(), self.keys.run, State, dim=self.m,
+                          ids=self.ids)
         except WireError as exc:
-            key = str(sample.key_expr)
-            self.drops.add(key, "world", exc.reason)
-            self.rlog.warning(f"drop:{exc.reason}", f"dropped message on {key}: {exc}")
-            return
+            self.drop(str(sample.key_expr), exc)
+            return None
+
+    def drop(self, key: str, exc: WireError) -> None:
+        """Count (and log, rate-limited) a malformed message from the world."""
+        self.drops.add(key, "world", exc.reason)
+        self.rlog.warning(f"drop:{exc.reason}", f"dropped message on {key}: {exc}")
+
+    def on_state(self, st: State) -> None:
+        """A valid state arrived: keep what this agent sees; in lockstep, answer it."""
         with self._lock:
             if st.final:
                 self.final_seen.set()
-            self._history.append(st)
-            while self._history and self._history[0].t < st.t - HISTORY_S:
+            self._history.append((st.t, st.positions[self._rows]))
+            while self._history and self._history[0][0] < st.t - HISTORY_S:
                 self._history.popleft()
             if self.cfg.mode == "lockstep":
                 if not st.final:
@@ -337,7 +357,7 @@ class AgentNode:
         """Apply a live fault and acknowledge it (or say why not)."""
         key = self.keys.agent_inject(self.id)
         with self._lock:
-            now = self._history[-1].t if self._history else 0.0
+            now = self._history[-1][0] if self._history else 0.0
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             req = decode(payload, self.keys.run, Inject)
@@ -376,8 +396,16 @@ def run(cfg: AgentConfig, session: Any, stop: threading.Event) -> int:
         # one subscriber per process for the world's broadcasts, handed to every node in
         # turn (zenoh delivered to several same-key subscribers of one session unevenly)
         def on_state(sample: Any) -> None:
+            # decoded and validated once for the process; each agent counts a drop
+            try:
+                st = decode(sample.payload.to_bytes(), keys.run, State, dim=cfg.scenario.dim,
+                            ids=tuple(cfg.scenario.ids))
+            except WireError as exc:
+                for node in nodes:
+                    node.drop(str(sample.key_expr), exc)
+                return
             for node in nodes:
-                node._on_state(sample)
+                node.on_state(st)
 
         def on_control(sample: Any) -> None:
             for node in nodes:
