@@ -141,12 +141,39 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     func = COMMANDS[args[0]][0]
     try:
-        return int(func(args[1:]))
+        code = int(func(args[1:]))
     except ScenarioError as exc:
         print(f"driftswarm: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        code = EXIT_USAGE
     except KeyboardInterrupt:
-        return 130
+        code = 130
+    if argv is None and args[0] in ENDS_WITHOUT_FINALIZATION:
+        _exit_now(code)
+    return code
+
+
+ENDS_WITHOUT_FINALIZATION = ("run", "world", "agent")
+"""Processes that end with ``os._exit`` once everything they opened is closed.
+
+Zenoh's native threads may still call into Python while the interpreter finalizes;
+CPython then ends such a thread with ``pthread_exit``, and that unwinding through Rust
+frames aborts the whole process ("FATAL: exception not rethrown", exit -6: seen at the
+end of ``driftswarm run`` in two test runs of many). These commands have closed their
+sessions, recordings and files when they return, so skipping finalization loses
+nothing and leaves no exit-time race. The viewer is not among them: rerun flushes at
+interpreter exit."""
+
+
+def _exit_now(code: int) -> None:
+    import logging
+
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
 
 
 if __name__ == "__main__":

@@ -244,11 +244,14 @@ class Restarter:
         with self._lock:
             if self._sub is not None:
                 self._sub.undeclare()
-            if self._session is not None:
+            session, self._session, self._sub = self._session, None, None
+        if session is not None:
+            for _attempt in range(20):
                 try:
-                    self._session.close()
-                except RuntimeError:  # a late callback still holds it; the process ends anyway
-                    pass
+                    session.close()
+                    break
+                except RuntimeError:  # "Already borrowed": a late callback still holds it
+                    time.sleep(0.05)  # back off, then retry (as deploy.bus.open_session does)
 
 
 def run(cfg: LaunchConfig) -> int:
