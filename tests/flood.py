@@ -2,7 +2,7 @@
 
 ``python -m tests.flood ENDPOINT RUN_ID IDS COUNT OUT_JSON`` waits for the world's and
 every agent's liveliness token, publishes COUNT malformed messages spread over every key of the run,
-and writes what it sent (per key) to OUT_JSON.
+and writes what it sent (per key) and when it finished (wall clock) to OUT_JSON.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import json
 import math
 import sys
 import threading
+import time
 from collections import Counter
 
 import msgpack
@@ -80,8 +81,9 @@ def main() -> None:
             key = targets[i % len(targets)]
             pubs[key].put(garbage(i // len(targets), run, rng, 2))
             sent[key] += 1
+        finished = time.time()  # wall clock when the last garbage message was handed over
     with open(out, "w") as f:
-        json.dump(dict(sent), f)
+        json.dump({"sent": dict(sent), "finished_wall": finished}, f)
 
 
 if __name__ == "__main__":

@@ -196,8 +196,11 @@ def test_garbage_flood_changes_nothing_and_is_counted(tmp_path: Path) -> None:
     out_json = tmp_path / "sent.json"
     common = ["--scenario", str(scen), "--run-id", rid]
     count = 12_000
-    with started([*CLI, "world", *common, "--listen", ep, "--out", str(tmp_path / rid)],
-                 rid) as world, \
+    # the flooded run is longer than the clean one (4x), so that the flood, which starts
+    # when the run does, is over long before the world stops listening; its first 25 s
+    # must equal the clean run bit for bit (lockstep)
+    with started([*CLI, "world", *common, "--listen", ep, "--out", str(tmp_path / rid),
+                  "--duration", "100"], rid) as world, \
             started([*CLI[:1], "-m", "tests.flood", ep, rid, "1,2,3,4,5,6", str(count),
                      str(out_json)], rid) as flooder:
         agents = [started([*CLI, "agent", *common, "--id", str(a), "--connect", ep], rid)
@@ -214,10 +217,15 @@ def test_garbage_flood_changes_nothing_and_is_counted(tmp_path: Path) -> None:
         finally:
             for cm in agents:
                 cm.__exit__(None, None, None)
-    sent = json.loads(out_json.read_text())
+    report = json.loads(out_json.read_text())
+    sent = report["sent"]
     assert sum(sent.values()) == count
     clean, flooded = read_run(tmp_path / ref_id), read_run(tmp_path / rid)
-    assert np.array_equal(clean.positions, flooded.positions)  # bit-identical
+    assert report["finished_wall"] < flooded.meta["ended"] - 1.0, \
+        "the flood outlasted the run: make the flooded run longer"
+    k = len(clean.positions)
+    assert k == 2501 and len(flooded.positions) == 10001
+    assert np.array_equal(clean.positions, flooded.positions[:k])  # bit-identical
     mal = flooded.meta["malformed"]
     assert mal["total"] == count
     by_key: dict[str, int] = {}
