@@ -133,7 +133,7 @@ class AgentNode:
         self.final_seen = threading.Event()
         self._view: Any = None
         self._view_last = -np.inf
-        self._neighbours = np.array(local.neighbours, dtype=np.intp)
+        self._neighbours = self._rows[1:]  # the base law's neighbour indices
 
     # --- own view ------------------------------------------------------------------------
     def _open_view(self) -> None:
