@@ -81,7 +81,14 @@ def main() -> None:
             key = targets[i % len(targets)]
             pubs[key].put(garbage(i // len(targets), run, rng, 2))
             sent[key] += 1
-        finished = time.time()  # wall clock when the last garbage message was handed over
+        # put() only queues (thousands fit in a batch); closing the session right away
+        # discards what is still queued. A query to the world travels behind the puts
+        # on the same link, so its reply means every garbage message has left this
+        # process and reached the world's router
+        if not any(r.ok is not None for r in s.get(keys.world_info, timeout=60,
+                                                   priority=zenoh.Priority.DATA)):
+            raise SystemExit("the world did not answer after the flood")
+        finished = time.time()  # wall clock when the last garbage message had arrived
     with open(out, "w") as f:
         json.dump({"sent": dict(sent), "finished_wall": finished}, f)
 
