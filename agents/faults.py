@@ -57,8 +57,6 @@ class AgentFaults:
         self.faults.append(fault)
 
     def _active(self, t: float, kind: str) -> list[FaultSpec]:
-        if not self.faults:  # the common case, asked several times per control step
-            return []
         return [f for f in self.faults if f.kind == kind and f.active(t)]
 
     def _rng(self, f: FaultSpec) -> np.random.Generator:
@@ -75,8 +73,6 @@ class AgentFaults:
 
     def law(self, t: float) -> LocalLaw:
         """The law in force at t: sensor (scale, rotation), bias and dropped links."""
-        if not self.faults:
-            return self.base
         return faulted_law(self.base, [f for f in self.faults if f.active(t)], self.scale,
                            self.rotation, self.index_of)
 
@@ -121,8 +117,6 @@ class AgentFaults:
 
     def crash_due(self, t: float) -> bool:
         """Whether a crash fault starts at or before t and this agent lived before it."""
-        if not self.faults:
-            return False
         first = self._first_t if self._first_t is not None else t
         return any(f.at <= t and first < f.at for f in self.faults if f.kind == "crash")
 
