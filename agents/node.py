@@ -281,11 +281,15 @@ class AgentNode:
     def decode_state(self, sample: Any) -> State | None:
         """The world's state in ``sample``, or None (dropped and counted)."""
         try:
-            return decode(sample.payload.to_bytes(), self.keys.run, State, dim=self.m,
-                          ids=self.ids)
+            return self.parse_state(sample)
         except WireError as exc:
             self.drop(str(sample.key_expr), exc)
             return None
+
+    def parse_state(self, sample: Any) -> State:
+        """Decode and validate the world's state in ``sample`` (raises WireError)."""
+        return decode(sample.payload.to_bytes(), self.keys.run, State, dim=self.m,
+                      ids=self.ids)
 
     def drop(self, key: str, exc: WireError) -> None:
         """Count (and log, rate-limited) a malformed message from the world."""
@@ -398,8 +402,7 @@ def run(cfg: AgentConfig, session: Any, stop: threading.Event) -> int:
         def on_state(sample: Any) -> None:
             # decoded and validated once for the process; each agent counts a drop
             try:
-                st = decode(sample.payload.to_bytes(), keys.run, State, dim=cfg.scenario.dim,
-                            ids=tuple(cfg.scenario.ids))
+                st = nodes[0].parse_state(sample)
             except WireError as exc:
                 for node in nodes:
                     node.drop(str(sample.key_expr), exc)
