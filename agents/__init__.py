@@ -1,1 +1,2 @@
-"""Agents: the local control law (pure) and the agent node that runs it on the bus."""
+"""Agents: the pure controller of one agent (its sensor, law and faults) and the node that
+runs it on the bus."""

@@ -1,39 +1,38 @@
-"""The agent node: one agent's control loop on the bus.
+"""The agent node: one agent's controller on the bus.
 
-It subscribes to the world's state, takes its own and its neighbours' true positions,
-applies ITS OWN sensor ``D_i`` and control law, and publishes its command under its own
-key prefix. It knows nothing of the others beyond what arrives on the bus. Several
-nodes may share one process and one session: a node owns no process state (a
-``crash`` fault is the exception: it kills the hosting process, by design).
+It subscribes to the world's state, hands each one to the agent's pure controller
+(:class:`~driftswarm.agents.core.AgentController`: its own sensor ``D_i``, control law and
+faults) and publishes what comes back under its own key prefix. It knows nothing of the
+others beyond what arrives on the bus. Several nodes may share one process and one
+session: a node owns no process state (a ``crash`` fault is the exception: it kills the
+hosting process, by design).
 
 - lockstep: answer every state (tick k) with the command for tick k;
 - realtime: a timer at the agent's own rate uses the newest state it has and reports
   how old it is (``age``, simulation seconds); data older than ``run.max_age`` counts
   as missing: no command is sent, and it is counted.
 
-Faults (:mod:`agents.faults`) come from the scenario's ``[[faults]]`` and from live
-``driftswarm inject`` requests, which are acknowledged and announced as events.
+Faults come from the scenario's ``[[faults]]`` and from live ``driftswarm inject``
+requests, which are acknowledged and announced as events.
 """
 
 from __future__ import annotations
 
-import collections
 import os
 import signal
-import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
-from agents.control import ControlLaw, displacement_consensus, sense
-from agents.faults import AgentFaults
-from analysis.local import LocalLaw, local_laws
-from deploy.proc import RateLimitedLog, identity, setup_logging, versions
-from schema.scenario import Scenario, ScenarioError, parse_fault
-from schema.wire import (
+from driftswarm.agents.core import AgentController, CrashDue, Garbage
+from driftswarm.runtime.proc import RateLimitedLog, identity, setup_logging, versions
+from driftswarm.schema.faults import parse_fault
+from driftswarm.schema.scenario import Scenario, ScenarioError
+from driftswarm.schema.wire import (
     Ack,
     Command,
     Control,
@@ -47,9 +46,18 @@ from schema.wire import (
     decode,
     encode,
 )
+from driftswarm.theory.local import ControlLaw, LocalLaw, displacement_consensus, local_laws
+from driftswarm.theory.model import build_model
 
-HISTORY_S = 30.0
-"""Simulation seconds of states kept for measurement delays."""
+
+class AgentView(Protocol):
+    """Where an agent logs what its own sensor measured (a viewer's recording)."""
+
+    def agent_view(self, agent: int, t: float, own: np.ndarray, measured: np.ndarray) -> None:
+        """Log the measurements ``measured`` (d, m) taken from ``own`` (m,) at time t."""
+
+    def close(self) -> None:
+        """Flush and close."""
 
 
 @dataclass(frozen=True)
@@ -69,10 +77,10 @@ class AgentConfig:
     on_world_loss : str
         ``exit`` or ``wait`` when the world's liveliness token disappears.
     law : callable
-        The control law (``agents.control.displacement_consensus`` by default).
-    view_rrd, view_grpc : str or None
-        Log what this agent's own sensor measured into the run's rerun recording (same
-        recording id), to a file (``{id}`` in the path is replaced) or a viewer's gRPC URL.
+        The control law (:func:`~driftswarm.theory.local.displacement_consensus` by default).
+    view : callable, optional
+        ``view(agent_id) -> AgentView``: where each hosted agent logs what its own sensor
+        measured (the entry point builds it; None: no such log).
     """
 
     scenario: Scenario
@@ -82,8 +90,7 @@ class AgentConfig:
     speed: float = 1.0
     on_world_loss: str = "exit"
     law: ControlLaw = field(default=displacement_consensus)
-    view_rrd: str | None = None
-    view_grpc: str | None = None
+    view: Callable[[int], AgentView] | None = None
 
 
 class AgentNode:
@@ -100,7 +107,7 @@ class AgentNode:
 
     def __init__(self, local: LocalLaw, cfg: AgentConfig, session: Any,
                  stop: threading.Event) -> None:
-        self.local, self.cfg, self.session, self.stop = local, cfg, session, stop
+        self.cfg, self.session, self.stop = cfg, session, stop
         self.keys = Keys(cfg.run_id)
         self.id = local.agent
         self.scen = cfg.scenario
@@ -109,21 +116,14 @@ class AgentNode:
         self.log = setup_logging(f"agent[{self.id}]")
         self.rlog = RateLimitedLog(self.log)
         self.drops = DropCounter()
-        self.seq = 0
-        self.counts: collections.Counter[str] = collections.Counter()
-        spec = self.scen.agents[local.index]
-        self.faults = AgentFaults(local, spec.scale, spec.rotation,
-                                  {a: i for i, a in enumerate(self.ids)},
-                                  [f for f in self.scen.faults if f.agent == self.id])
-        # for measurement delays: (t, the rows this agent can see: itself, then its
-        # neighbours in law order), not whole states (a 1,000-agent swarm would keep
-        # 30 s x 100 Hz x 16 kB = 48 MB per agent)
-        self._history: collections.deque[tuple[float, np.ndarray]] = collections.deque()
-        self._rows = np.array([local.index, *local.neighbours], dtype=np.intp)
-        self._row_of = {j: c + 1 for c, j in enumerate(local.neighbours)} | {local.index: 0}
-        self._cmd_queue: collections.deque[tuple[float, np.ndarray]] = collections.deque()
+        self._view: AgentView | None = None
+        self.ctl = AgentController(
+            local, cfg.run_id, {a: i for i, a in enumerate(self.ids)},
+            [f for f in self.scen.faults if f.agent == self.id], self.scen.run.max_age,
+            cfg.law)
         self._newest: tuple[State, float] | None = None
         self._lock = threading.RLock()
+        spec = self.scen.agents[local.index]
         self.rate = spec.rate or self.scen.run.agent_rate  # Hz of simulation time
         self._decls: list[Any] = []
         self._pub: Any = None
@@ -131,26 +131,6 @@ class AgentNode:
         self._timer: threading.Thread | None = None
         self.world_seen = threading.Event()
         self.final_seen = threading.Event()
-        self._view: Any = None
-        self._view_last = -np.inf
-        self._neighbours = self._rows[1:]  # the base law's neighbour indices
-
-    # --- own view ------------------------------------------------------------------------
-    def _open_view(self) -> None:
-        if not (self.cfg.view_rrd or self.cfg.view_grpc):
-            return
-        from analysis.rerun_adapter import RerunSink, SinkSpec
-
-        spec = (SinkSpec("rrd", self.cfg.view_rrd.replace("{id}", str(self.id)))
-                if self.cfg.view_rrd else SinkSpec("grpc", self.cfg.view_grpc or ""))
-        scen = self.scen
-        self._view = RerunSink(spec, self.keys.run, scen.dim, scen.ids, *scen.edge_arrays(),
-                               with_blueprint=False)
-
-    def _log_view(self, t: float, own: np.ndarray, measured: np.ndarray) -> None:
-        if self._view is not None and t - self._view_last >= 0.05 - 1e-12:
-            self._view_last = t
-            self._view.agent_view(self.id, t, own, measured)
 
     # --- lifecycle ---------------------------------------------------------------------
     def start(self, own_subscribers: bool = True) -> None:
@@ -163,7 +143,9 @@ class AgentNode:
             several nodes from one subscriber each (see :func:`run`).
         """
         s, k = self.session, self.keys
-        self._open_view()
+        if self.cfg.view is not None:
+            view = self._view = self.cfg.view(self.id)
+            self.ctl.view = lambda t, own, measured: view.agent_view(self.id, t, own, measured)
         import zenoh
 
         # BLOCK, not zenoh's default DROP: several agents of one process publish in a burst
@@ -199,79 +181,21 @@ class AgentNode:
             self._view = None
 
     # --- control -------------------------------------------------------------------------
-    def _seen_at(self, t: float) -> np.ndarray | None:
-        """The rows this agent saw in the newest state no newer than ``t`` (own first,
-        then neighbours in base-law order), for measurement delays."""
-        for ts, rows in reversed(self._history):
-            if ts <= t + 1e-12:
-                return rows
-        return None
-
     def _step(self, newest: State, age: float) -> None:
-        """One control step at the newest state's simulation time."""
-        t = newest.t
-        f = self.faults
-        f.observe(t)
-        if f.crash_due(t):
-            self.log.warning("crash fault at t=%.3f: SIGKILL to this process", t)
+        """One control step at the newest state's simulation time: publish its output."""
+        try:
+            out = self.ctl.step(newest, age)
+        except CrashDue as exc:
+            self.log.warning("%s: SIGKILL to this process", exc)
             os.kill(os.getpid(), signal.SIGKILL)
-        if f.frozen(t):
-            self.counts["frozen"] += 1
             return
-        max_age = self.scen.run.max_age
-        if max_age is not None and age > max_age:
-            self.counts["stale"] += 1
-            self.rlog.warning("stale", f"neighbour data {age:.3f} s old > max_age {max_age:g}")
-            return
-        if not f.faults and self._view is None:
-            # no fault scheduled or injected: the general path below, without its checks
-            law = self.local
-            pos = newest.positions
-            u = self.cfg.law(law, sense(law, pos[law.index], pos[self._neighbours]))
-            self.seq += 1
-            self._pub.put(encode(Command(self.keys.run, self.id, newest.tick, t, u, age,
-                                         self.seq)))
-            return
-        rogue = f.rogue(t, self.m)
-        if rogue is not None and rogue.mode == "malformed":
-            self.counts["rogue"] += 1
-            self._pub.put(f.garbage(t))
-            return
-        if rogue is not None:
-            assert rogue.u is not None
-            u = np.asarray(rogue.u, dtype=np.float64)
-            self.counts["rogue"] += 1
-        else:
-            law = f.law(t)
-            d = f.delay(t, "measurements")
-            if d > 0:
-                seen = self._seen_at(t - d)
-                if seen is None:
-                    self.counts["no-data"] += 1
-                    return
-                own = seen[0]
-                others = seen[[self._row_of[j] for j in law.neighbours]]
-            else:
-                own = newest.positions[law.index]
-                others = newest.positions[list(law.neighbours)]
-            measured = f.noisy(t, sense(law, own, others))
-            self._log_view(t, own, measured)
-            u = self.cfg.law(law, measured)
-            dc = f.delay(t, "commands")
-            if dc > 0:
-                self._cmd_queue.append((t, u))
-                ready = [c for c in self._cmd_queue if c[0] <= t - dc + 1e-12]
-                if not ready:
-                    self.counts["no-data"] += 1
-                    return
-                u = ready[-1][1]
-                while self._cmd_queue and self._cmd_queue[0][0] < ready[-1][0]:
-                    self._cmd_queue.popleft()
-        if f.lose(t):
-            self.counts["lost"] += 1
-            return
-        self.seq += 1
-        self._pub.put(encode(Command(self.keys.run, self.id, newest.tick, t, u, age, self.seq)))
+        if isinstance(out, Command):
+            self._pub.put(encode(out))
+        elif isinstance(out, Garbage):
+            self._pub.put(out.payload)
+        elif self.ctl.skipped == "stale":
+            self.rlog.warning("stale", f"neighbour data {age:.3f} s old > max_age "
+                                       f"{self.scen.run.max_age:g}")
 
     def _on_state(self, sample: Any) -> None:
         st = self.decode_state(sample)
@@ -301,9 +225,7 @@ class AgentNode:
         with self._lock:
             if st.final:
                 self.final_seen.set()
-            self._history.append((st.t, st.positions[self._rows]))
-            while self._history and self._history[0][0] < st.t - HISTORY_S:
-                self._history.popleft()
+            self.ctl.observe(st)
             if self.cfg.mode == "lockstep":
                 if not st.final:
                     self._step(st, 0.0)
@@ -354,14 +276,14 @@ class AgentNode:
         info = Info(self.keys.run, "agent", self.id, version=versions()["driftswarm"],
                     extra={"mode": self.cfg.mode, "rate_hz": self.rate,
                            "dropped": self.drops.as_list(), "dropped_total": self.drops.total,
-                           "counts": dict(self.counts)}, **identity())
+                           "counts": dict(self.ctl.counts)}, **identity())
         query.reply(self.keys.agent_info(self.id), encode(info))
 
     def _on_inject(self, query: Any) -> None:
         """Apply a live fault and acknowledge it (or say why not)."""
         key = self.keys.agent_inject(self.id)
         with self._lock:
-            now = self._history[-1][0] if self._history else 0.0
+            now = self.ctl.now
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             req = decode(payload, self.keys.run, Inject)
@@ -378,7 +300,7 @@ class AgentNode:
             query.reply(key, encode(Ack(self.keys.run, now, False, str(exc))))
             return
         with self._lock:
-            self.faults.add(fault)
+            self.ctl.add(fault)
         text = f"injected: {fault.describe()}"
         self.log.info("%s", text)
         if self.stop.is_set():
@@ -391,7 +313,7 @@ class AgentNode:
 
 def run(cfg: AgentConfig, session: Any, stop: threading.Event) -> int:
     """Host the configured agents on ``session`` until stopped."""
-    laws = local_laws(_model(cfg.scenario), cfg.scenario.ids)
+    laws = local_laws(build_model(cfg.scenario), cfg.scenario.ids)
     nodes = [AgentNode(laws[cfg.scenario.index_of(aid)], cfg, session, stop)
              for aid in cfg.agent_ids]
     keys = Keys(cfg.run_id)
@@ -426,59 +348,3 @@ def run(cfg: AgentConfig, session: Any, stop: threading.Event) -> int:
         for sub in hosted:
             sub.undeclare()
     return 0
-
-
-def _model(scen: Scenario) -> Any:
-    from analysis.model import build_model
-
-    return build_model(scen)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``driftswarm agent``: parse, build the config, open the session, run."""
-    import argparse
-
-    from deploy.bus import DEFAULT_ENDPOINT, add_bus_args, bus_options, open_session
-    from deploy.proc import stop_on_signals
-    from schema.scenario import load_scenario
-
-    ap = argparse.ArgumentParser(prog="driftswarm agent", description="run agent process(es)")
-    add_agent_args(ap)
-    add_bus_args(ap)
-    args = ap.parse_args(argv)
-    cfg = agent_config(args, load_scenario(args.scenario))
-    stop = stop_on_signals()
-    bus = bus_options(args, default_connect=(DEFAULT_ENDPOINT,))
-    with open_session(bus, "driftswarm agent") as session:
-        return run(cfg, session, stop)
-
-
-def add_agent_args(ap: Any) -> None:
-    """Agent options (shared with the CLI dispatcher)."""
-    ap.add_argument("--scenario", required=True, help="scenario TOML file")
-    ap.add_argument("--id", dest="ids", type=int, action="append", required=True,
-                    help="agent id from the scenario (repeatable: several agents, one process)")
-    ap.add_argument("--run-id", help="run namespace (default: the scenario name)")
-    ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
-    ap.add_argument("--speed", type=float, default=1.0, help="realtime: sim seconds per wall s")
-    ap.add_argument("--on-world-loss", choices=("exit", "wait"), default="exit")
-    ap.add_argument("--view-rrd", metavar="PATH",
-                    help="log this agent's own measurements to a .rrd ({id} is replaced)")
-    ap.add_argument("--view-grpc", metavar="URL",
-                    help="log this agent's own measurements to a rerun viewer (gRPC URL)")
-
-
-def agent_config(args: Any, scen: Scenario) -> AgentConfig:
-    """Build an :class:`AgentConfig`; unknown ids are a usage error (exit 2)."""
-    from schema.wire import check_run_id, run_id_from_name
-
-    for aid in args.ids:
-        if aid not in scen.ids:
-            raise ScenarioError(scen.path, "agents", f"no agent with id {aid} (ids: {scen.ids})")
-    if args.speed <= 0:
-        print("driftswarm agent: error: --speed must be > 0", file=sys.stderr)
-        raise SystemExit(2)
-    return AgentConfig(scenario=scen, agent_ids=tuple(args.ids),
-                       run_id=check_run_id(args.run_id or run_id_from_name(scen.name)), mode=args.mode,
-                       speed=args.speed, on_world_loss=args.on_world_loss,
-                       view_rrd=args.view_rrd, view_grpc=args.view_grpc)

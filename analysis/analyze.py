@@ -17,12 +17,13 @@ from typing import Any
 
 import numpy as np
 
-from analysis.faults import predict_segment, segments
-from analysis.fit import convergence_rate, edge_vectors, error_norms, fit_velocity, settle_time
-from analysis.model import build_model
-from analysis.predict import predict
-from analysis.runlog import RunData, read_run
-from schema.scenario import FaultSpec, ScenarioError, parse_fault
+from driftswarm.runtime.recording import RunData, load_run
+from driftswarm.schema.faults import FaultSpec, parse_fault
+from driftswarm.schema.scenario import ScenarioError
+from driftswarm.theory.faults import predict_segment, segments
+from driftswarm.theory.fit import convergence_rate, edge_vectors, error_norms, fit_velocity, settle_time
+from driftswarm.theory.model import build_model
+from driftswarm.theory.predict import predict
 
 EXIT_MISMATCH = 1
 
@@ -232,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="exit 1 if the relative velocity or shape error exceeds this")
     args = ap.parse_args(argv)
     try:
-        res = analyze(read_run(args.run))
+        res = analyze(load_run(args.run))
     except (OSError, ValueError) as exc:
         print(f"driftswarm analyze: error: {exc}", file=sys.stderr)
         return 2

@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from analysis.analyze import analyze
-from analysis.fit import error_norms
-from analysis.runlog import RunData, read_run
+from driftswarm.analysis.analyze import analyze
+from driftswarm.runtime.recording import RunData, load_run
+from driftswarm.theory.fit import error_norms
 
 WIDTH_IN, HEIGHT_IN, DPI = 14.0, 5.6, 100
 
@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", help="directory for report.png and report.md (default: RUN)")
     args = ap.parse_args(argv)
     try:
-        run = read_run(args.run)
+        run = load_run(args.run)
         res = analyze(run)
     except (OSError, ValueError) as exc:
         print(f"driftswarm report: error: {exc}", file=sys.stderr)

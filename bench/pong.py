@@ -33,7 +33,7 @@ def cpu_seconds(pid: int) -> float | None:
 
 
 def _conf(listen: str | None = None, connect: str | None = None):  # type: ignore[no-untyped-def]
-    from deploy.bus import BusOptions, zenoh_config
+    from driftswarm.runtime.bus import BusOptions, zenoh_config
 
     return zenoh_config(BusOptions(mode="router" if listen else "client",
                                    listen=(listen,) if listen else (),
@@ -61,7 +61,7 @@ def fan_out(n: int, count: int = 2000) -> dict[str, float]:
     """
     import zenoh
 
-    from deploy.launch import free_port
+    from driftswarm.deploy.launch import free_port
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     with zenoh.open(_conf(listen=ep)) as s:

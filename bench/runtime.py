@@ -69,7 +69,7 @@ def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
     first: dict[str, tuple[float, float]] = {}
     last: dict[str, tuple[float, float]] = {}
     launched = time.time()
-    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", str(scen), "--mode", mode,
+    proc = subprocess.Popen([sys.executable, "-m", "driftswarm", "run", str(scen), "--mode", mode,
                              "--speed", str(speed), "--out", str(out), "--run-id", run_id,
                              "--no-progress", "--agents-per-process", str(per_process)],
                             cwd=ROOT, stderr=subprocess.DEVNULL)
@@ -121,8 +121,8 @@ def main() -> None:
     ap.add_argument("--realtime-sizes", type=int, nargs="+", default=[9, 50])
     ap.add_argument("--ticks", type=int, default=1000)
     args = ap.parse_args()
-    from analysis.analyze import analyze
-    from analysis.runlog import read_run
+    from driftswarm.analysis.analyze import analyze
+    from driftswarm.runtime.recording import load_run
 
     rtt = round_trip()
     print(f"# driftswarm runtime bench on {platform.machine()}, {os.cpu_count()} cores, "
@@ -177,7 +177,7 @@ def main() -> None:
             scen = Path(d) / f"r{n}.toml"
             grid_tree(scen, n, duration=10.0)
             _, run_dir, _ = launch(scen, Path(d), "realtime", speed=1.0)
-            run = read_run(run_dir)
+            run = load_run(run_dir)
             rates = []
             ages = []
             for log in run.commands.values():
@@ -189,7 +189,7 @@ def main() -> None:
                   f"{age99 * 1e3:.1f} |", flush=True)
         scen = ROOT / "scenarios" / "paper_tree9.toml"
         _, run_dir, _ = launch(scen, Path(d), "realtime", speed=5.0)
-        res = analyze(read_run(run_dir))
+        res = analyze(load_run(run_dir))
         print(f"\npaper scenario, realtime --speed 5, 100 s simulated: drift error "
               f"{res['velocity_error']:.2e} (target < 2e-2), shape error "
               f"{res['shape_error_relative']:.2e} relative")

@@ -42,9 +42,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=100_000)
     args = ap.parse_args()
-    from analysis.predict import build_model, predict
-    from analysis.steady import steady_state
-    from schema.scenario import load_scenario
+    from driftswarm.schema.scenario import load_scenario
+    from driftswarm.theory.predict import build_model, predict
+    from driftswarm.theory.steady import steady_state
 
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "tree.toml"
@@ -60,7 +60,7 @@ def main() -> None:
         pred = predict(scen, model)
         t_predict = time.perf_counter() - t0
         t0 = time.perf_counter()
-        proc = subprocess.run([sys.executable, "-m", "deploy.cli", "predict", str(path), "--json"],
+        proc = subprocess.run([sys.executable, "-m", "driftswarm", "predict", str(path), "--json"],
                               capture_output=True, text=True, check=True,
                               cwd=Path(__file__).resolve().parents[1])
         t_cmd = time.perf_counter() - t0

@@ -1,1 +1,2 @@
-"""Deployment: the ``driftswarm`` command line, the launcher and the Zenoh configurations."""
+"""Deployment: the ``driftswarm`` command line, the thin entry points, the launcher and
+``inject``."""

@@ -20,107 +20,36 @@ if len(sys.argv) > 1 and sys.argv[1] in RUNTIME_COMMANDS:
     for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(_var, "1")
 
-import argparse  # noqa: E402
-import json  # noqa: E402
+import importlib  # noqa: E402
 from collections.abc import Callable, Sequence  # noqa: E402
-from pathlib import Path  # noqa: E402
 
-from schema.scenario import ScenarioError, load_scenario  # noqa: E402
+from driftswarm.schema.scenario import ScenarioError  # noqa: E402
 
 EXIT_USAGE = 2
 
-
-def cmd_predict(argv: Sequence[str]) -> int:
-    """``driftswarm predict SCENARIO [--json]``."""
-    ap = argparse.ArgumentParser(prog="driftswarm predict",
-                                 description="what the theory says about a scenario")
-    ap.add_argument("scenario", help="scenario TOML file")
-    ap.add_argument("--json", action="store_true", help="print one JSON object")
-    args = ap.parse_args(argv)
-    from analysis.predict import predict, summary
-
-    pred = predict(load_scenario(args.scenario))
-    print(json.dumps(pred) if args.json else summary(pred))
-    return 0
-
-
-def cmd_run(argv: Sequence[str]) -> int:
-    """``driftswarm run SCENARIO [--mode ...] [--speed X] [--out DIR]``."""
-    from deploy.bus import BusOptions
-    from deploy.launch import LaunchConfig, add_run_args, run
-
-    ap = argparse.ArgumentParser(prog="driftswarm run",
-                                 description="launch a world and one process per agent")
-    add_run_args(ap)
-    args = ap.parse_args(argv)
-    if args.speed <= 0:
-        ap.error("--speed must be > 0")
-    if args.agents_per_process < 1:
-        ap.error("--agents-per-process must be >= 1")
-    scen = load_scenario(args.scenario)
-    bus = None
-    if args.connect or args.zenoh_config:
-        bus = BusOptions(connect=tuple(args.connect), config_file=args.zenoh_config)
-    return run(LaunchConfig(scenario=scen, mode=args.mode, speed=args.speed,
-                            out_root=Path(args.out), run_id=args.run_id, bus=bus,
-                            duration=args.duration, progress=args.progress, viz=args.viz,
-                            rrd=args.rrd, agent_views=args.agent_views,
-                            agents_per_process=args.agents_per_process))
-
-
-def cmd_world(argv: Sequence[str]) -> int:
-    from world.node import main
-
-    return main(list(argv))
-
-
-def cmd_agent(argv: Sequence[str]) -> int:
-    from agents.node import main
-
-    return main(list(argv))
-
-
-def cmd_analyze(argv: Sequence[str]) -> int:
-    from analysis.analyze import main
-
-    return main(list(argv))
-
-
-def cmd_viz(argv: Sequence[str]) -> int:
-    from analysis.view import main_viz
-
-    return main_viz(list(argv))
-
-
-def cmd_view(argv: Sequence[str]) -> int:
-    from analysis.view import main_view
-
-    return main_view(list(argv))
-
-
-def cmd_report(argv: Sequence[str]) -> int:
-    from analysis.report import main
-
-    return main(list(argv))
-
-
-def cmd_inject(argv: Sequence[str]) -> int:
-    from deploy.inject import main
-
-    return main(list(argv))
-
-
-COMMANDS: dict[str, tuple[Callable[[Sequence[str]], int], str]] = {
-    "predict": (cmd_predict, "what the theory says about a scenario"),
-    "run": (cmd_run, "launch and supervise a world and one process per agent"),
-    "world": (cmd_world, "run the world process by hand"),
-    "agent": (cmd_agent, "run agent process(es) by hand"),
-    "analyze": (cmd_analyze, "compare a recorded run with the prediction"),
-    "viz": (cmd_viz, "live rerun view of a running swarm (its own process)"),
-    "view": (cmd_view, "replay a recorded run into the rerun view"),
-    "report": (cmd_report, "PNG after the paper's Figure 3 and a Markdown summary"),
-    "inject": (cmd_inject, "inject a fault into a running agent (acknowledged)"),
+COMMANDS: dict[str, tuple[str, str]] = {
+    "predict": ("driftswarm.deploy.commands:predict", "what the theory says about a scenario"),
+    "run": ("driftswarm.deploy.launch:main",
+            "launch and supervise a world and one process per agent"),
+    "world": ("driftswarm.deploy.commands:world", "run the world process by hand"),
+    "agent": ("driftswarm.deploy.commands:agent", "run agent process(es) by hand"),
+    "analyze": ("driftswarm.analysis.analyze:main", "compare a recorded run with the prediction"),
+    "viz": ("driftswarm.viz.view:main_viz", "live rerun view of a running swarm (its own process)"),
+    "view": ("driftswarm.viz.view:main_view", "replay a recorded run into the rerun view"),
+    "report": ("driftswarm.analysis.report:main",
+               "PNG after the paper's Figure 3 and a Markdown summary"),
+    "inject": ("driftswarm.deploy.inject:main", "inject a fault into a running agent (acknowledged)"),
 }
+"""Sub-command → (``module:function`` of its entry point, help line). Each entry point
+takes the sub-command's arguments and returns the exit code; its module is imported only
+when the sub-command runs."""
+
+
+def entry_point(name: str) -> Callable[[list[str]], int]:
+    """The entry point of sub-command ``name``."""
+    module, func = COMMANDS[name][0].split(":")
+    fn: Callable[[list[str]], int] = getattr(importlib.import_module(module), func)
+    return fn
 
 
 def usage() -> str:
@@ -139,9 +68,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args[0] not in COMMANDS:
         print(f"driftswarm: error: unknown command {args[0]!r}\n{usage()}", file=sys.stderr)
         return EXIT_USAGE
-    func = COMMANDS[args[0]][0]
     try:
-        code = int(func(args[1:]))
+        code = int(entry_point(args[0])(args[1:]))
     except ScenarioError as exc:
         print(f"driftswarm: error: {exc}", file=sys.stderr)
         code = EXIT_USAGE

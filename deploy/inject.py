@@ -14,9 +14,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from deploy.bus import BusOptions, add_bus_args, bus_options, open_session
-from schema.scenario import FAULT_KINDS
-from schema.wire import Ack, Inject, Keys, WireError, check_run_id, decode, encode
+from driftswarm.runtime.bus import BusOptions, add_bus_args, bus_options, open_session
+from driftswarm.schema.faults import FAULT_KINDS
+from driftswarm.schema.wire import Ack, Inject, Keys, WireError, check_run_id, decode, encode
 
 
 def _value(text: str) -> float | list[float]:
@@ -30,7 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
                                           "meta.json); or give --run-id and --connect")
     ap.add_argument("--run-id")
     ap.add_argument("--agent", type=int, required=True)
-    ap.add_argument("--kind", required=True, choices=FAULT_KINDS)
+    ap.add_argument("--kind", required=True, choices=tuple(FAULT_KINDS))
     ap.add_argument("--value", type=_value, help="number, or comma-separated vector")
     ap.add_argument("--std", type=float)
     ap.add_argument("--seed", type=int)

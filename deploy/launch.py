@@ -23,8 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from deploy.bus import BusOptions
-from schema.scenario import Scenario
+from driftswarm.runtime.bus import BusOptions
+from driftswarm.schema.scenario import Scenario
 
 GRACE_S = 1.5
 RESTARTER_ATTEMPT_MS = 300
@@ -76,7 +76,7 @@ class LaunchConfig:
 
 def fresh_run_id(name: str) -> str:
     """``<name>-<UTC time>-<random>``: unique across concurrent runs."""
-    from schema.wire import run_id_from_name
+    from driftswarm.schema.wire import run_id_from_name
 
     return f"{run_id_from_name(name)[:24]}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}-" \
            f"{secrets.token_hex(3)}"
@@ -102,7 +102,7 @@ def free_port() -> int:
 
 
 def _cli() -> list[str]:
-    return [sys.executable, "-m", "deploy.cli"]
+    return [sys.executable, "-m", "driftswarm"]
 
 
 class Supervisor:
@@ -186,8 +186,8 @@ class Restarter:
     def _join(self) -> None:
         import zenoh
 
-        from deploy.bus import zenoh_config
-        from schema.wire import Event, Keys, WireError, decode
+        from driftswarm.runtime.bus import zenoh_config
+        from driftswarm.schema.wire import Event, Keys, WireError, decode
 
         keys = Keys(self.keys_run)
 
@@ -251,7 +251,7 @@ class Restarter:
                     session.close()
                     break
                 except RuntimeError:  # "Already borrowed": a late callback still holds it
-                    time.sleep(0.05)  # back off, then retry (as deploy.bus.open_session does)
+                    time.sleep(0.05)  # back off, then retry (as driftswarm.runtime.bus.open_session does)
 
 
 def run(cfg: LaunchConfig) -> int:
@@ -381,3 +381,27 @@ def add_run_args(ap: argparse.ArgumentParser) -> None:
                     help="host K agents per OS process (default 1: one process per agent)")
     ap.add_argument("--agent-views", action="store_true",
                     help="agents log their own sensor's view into the same recording")
+
+
+def main(argv: list[str]) -> int:
+    """``driftswarm run SCENARIO [--mode ...] [--speed X] [--out DIR]``."""
+    from driftswarm.schema.scenario import load_scenario
+    from driftswarm.theory.model import check_scenario
+
+    ap = argparse.ArgumentParser(prog="driftswarm run",
+                                 description="launch a world and one process per agent")
+    add_run_args(ap)
+    args = ap.parse_args(argv)
+    if args.speed <= 0:
+        ap.error("--speed must be > 0")
+    if args.agents_per_process < 1:
+        ap.error("--agents-per-process must be >= 1")
+    scen = check_scenario(load_scenario(args.scenario))
+    bus = None
+    if args.connect or args.zenoh_config:
+        bus = BusOptions(connect=tuple(args.connect), config_file=args.zenoh_config)
+    return run(LaunchConfig(scenario=scen, mode=args.mode, speed=args.speed,
+                            out_root=Path(args.out), run_id=args.run_id, bus=bus,
+                            duration=args.duration, progress=args.progress, viz=args.viz,
+                            rrd=args.rrd, agent_views=args.agent_views,
+                            agents_per_process=args.agents_per_process))

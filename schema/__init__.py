@@ -1,1 +1,2 @@
-"""What the four roles (agents, world, analysis, deploy) share: the scenario model and the wire schema."""
+"""The ground floor: the scenario model (files, validation, fault kinds) and the wire (the
+only module that knows the bytes on the bus). It imports nothing else of the project."""

@@ -5,13 +5,13 @@ an edge list with weights, an optional maneuver and the run settings. Validation
 strict: every problem raises :class:`ScenarioError` naming the file, the field and the
 fix, and the command line turns it into one line and exit code 2.
 
-This module is pure (tomllib and numpy): no bus, no serializer, no viewer.
+This module is pure (tomllib and numpy) and imports nothing else of the project. Checks
+that need the mathematics (can the maneuver be designed for this formation?) are made by
+:func:`driftswarm.theory.model.check_scenario`, with the same kind of error.
 """
 
 from __future__ import annotations
 
-import difflib
-import math
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -19,6 +19,9 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+from driftswarm.schema.faults import FaultSpec, check_overlaps, read_fault
+from driftswarm.schema.validate import Reader, ScenarioError
 
 FloatArray = NDArray[np.float64]
 
@@ -40,42 +43,6 @@ RUN_KEYS = (
     "max_speed",
 )
 MISSING_POLICIES = ("hold", "zero")
-FAULT_COMMON = ("agent", "kind", "at", "until")
-FAULT_FIELDS: dict[str, tuple[str, ...]] = {
-    "scale": ("value",),
-    "rotation": ("value",),
-    "bias": ("value",),
-    "noise": ("std", "seed"),
-    "dropout": ("neighbour",),
-    "delay": ("value", "target"),
-    "loss": ("probability", "seed"),
-    "freeze": (),
-    "crash": ("restart_after",),
-    "rogue": ("mode", "value", "seed"),
-}
-FAULT_KINDS = tuple(FAULT_FIELDS)
-DELAY_TARGETS = ("measurements", "commands")
-ROGUE_MODES = ("constant", "random", "malformed")
-
-
-class ScenarioError(ValueError):
-    """A scenario file is invalid.
-
-    Parameters
-    ----------
-    path : str
-        The file.
-    field : str
-        Dotted field name, e.g. ``agents[3].sensor.scale``.
-    message : str
-        What is wrong and how to fix it.
-    """
-
-    def __init__(self, path: str, field: str, message: str) -> None:
-        self.path, self.field, self.message = path, field, message
-        super().__init__(f"{path}: {field}: {message}")
-
-
 @dataclass(frozen=True)
 class AgentSpec:
     """One agent of a scenario.
@@ -163,85 +130,6 @@ class RunSpec:
 
 
 @dataclass(frozen=True)
-class FaultSpec:
-    """One fault on one agent (scheduled in ``[[faults]]`` or injected live).
-
-    Attributes
-    ----------
-    agent : int
-        Scenario id.
-    kind : str
-        One of :data:`FAULT_KINDS`.
-    at : float
-        Simulation time it starts (s).
-    until : float or None
-        When it ends (s); None: until the end of the run.
-    value : ndarray or None
-        ``scale``: new a_i (shape ()); ``rotation``: new misalignment (radians in 2D,
-        rotation vector in 3D); ``bias``: offset (m,); ``delay``: seconds (shape ());
-        ``rogue`` constant: the command (m,); ``rogue`` random: its scale (m,).
-    std : float
-        ``noise``: standard deviation of the Gaussian added to each measurement.
-    seed : int
-        ``noise``, ``loss``, ``rogue``: random stream seed (with the agent id).
-    neighbour : int or None
-        ``dropout``: the neighbour id the agent stops seeing.
-    target : str
-        ``delay``: ``measurements`` or ``commands``.
-    probability : float
-        ``loss``: probability that each outgoing command is dropped.
-    restart_after : float or None
-        ``crash``: simulation seconds until the agent is restarted; None: it stays down.
-    mode : str
-        ``rogue``: ``constant``, ``random`` or ``malformed``.
-    """
-
-    agent: int
-    kind: str
-    at: float
-    until: float | None = None
-    value: FloatArray | None = None
-    std: float = 0.0
-    seed: int = 0
-    neighbour: int | None = None
-    target: str = "measurements"
-    probability: float = 0.0
-    restart_after: float | None = None
-    mode: str = "constant"
-
-    def active(self, t: float) -> bool:
-        """Whether the fault is on at simulation time t."""
-        return self.at <= t and (self.until is None or t < self.until)
-
-    def describe(self) -> str:
-        """A short human-readable line."""
-        extra = {"scale": f"value={self._v()}", "rotation": f"value={self._v()}",
-                 "bias": f"value={self._v()}", "noise": f"std={self.std:g}",
-                 "dropout": f"neighbour={self.neighbour}",
-                 "delay": f"{self._v()} s on {self.target}",
-                 "loss": f"p={self.probability:g}", "freeze": "",
-                 "crash": f"restart_after={self.restart_after}",
-                 "rogue": f"mode={self.mode}"}[self.kind]
-        span = f"t={self.at:g}" + (f"..{self.until:g}" if self.until is not None else "")
-        return f"agent {self.agent}: {self.kind} {extra} ({span})".replace("  ", " ")
-
-    def _v(self) -> str:
-        return "none" if self.value is None else str(np.round(self.value, 6).tolist())
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON/msgpack-ready form (inverse of :func:`parse_fault`)."""
-        d: dict[str, Any] = {"agent": self.agent, "kind": self.kind, "at": self.at}
-        if self.until is not None:
-            d["until"] = self.until
-        for key in FAULT_FIELDS[self.kind]:
-            val = getattr(self, key)
-            if val is None:
-                continue
-            d[key] = val.tolist() if isinstance(val, np.ndarray) else val
-        return d
-
-
-@dataclass(frozen=True)
 class Scenario:
     """A validated scenario.
 
@@ -314,62 +202,6 @@ class Scenario:
         return out
 
 
-def _suggest(key: str, allowed: tuple[str, ...]) -> str:
-    close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.6)
-    if close:
-        return f"unknown key '{key}': did you mean '{close[0]}'?"
-    return f"unknown key '{key}': allowed keys are {', '.join(allowed)}"
-
-
-class _Reader:
-    """Field-by-field validation with precise error locations."""
-
-    def __init__(self, path: str) -> None:
-        self.path = path
-
-    def fail(self, fld: str, msg: str) -> ScenarioError:
-        return ScenarioError(self.path, fld, msg)
-
-    def table(self, obj: Any, fld: str, allowed: tuple[str, ...]) -> dict[str, Any]:
-        if not isinstance(obj, dict):
-            raise self.fail(fld, f"must be a table, got {type(obj).__name__}")
-        for key in obj:
-            if key not in allowed:
-                raise self.fail(f"{fld}.{key}" if fld else key, _suggest(key, allowed))
-        return obj
-
-    def number(self, obj: Any, fld: str, *, positive: bool = False, nonneg: bool = False) -> float:
-        if isinstance(obj, bool) or not isinstance(obj, int | float):
-            raise self.fail(fld, f"must be a number, got {obj!r}")
-        val = float(obj)
-        if not math.isfinite(val):
-            raise self.fail(fld, f"must be finite, got {obj!r}")
-        if positive and val <= 0:
-            raise self.fail(fld, f"must be > 0, got {obj!r}")
-        if nonneg and val < 0:
-            raise self.fail(fld, f"must be >= 0, got {obj!r}")
-        return val
-
-    def integer(self, obj: Any, fld: str, *, minimum: int | None = None) -> int:
-        if isinstance(obj, bool) or not isinstance(obj, int):
-            raise self.fail(fld, f"must be an integer, got {obj!r}")
-        if minimum is not None and obj < minimum:
-            raise self.fail(fld, f"must be >= {minimum}, got {obj!r}")
-        return int(obj)
-
-    def vector(self, obj: Any, fld: str, length: int) -> FloatArray:
-        if type(obj) is list and len(obj) == length and all(
-                type(v) is float or type(v) is int for v in obj):
-            arr = np.array(obj, dtype=np.float64)
-            if np.all(np.isfinite(arr)):
-                return arr  # fast path; anything else gets the precise message below
-        if not isinstance(obj, list):
-            raise self.fail(fld, f"must be a list of {length} numbers, got {obj!r}")
-        if len(obj) != length:
-            raise self.fail(fld, f"must have {length} numbers (dim = {length}), got {len(obj)}")
-        return np.array([self.number(v, f"{fld}[{i}]") for i, v in enumerate(obj)])
-
-
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file.
 
@@ -388,7 +220,7 @@ def load_scenario(path: str | Path) -> Scenario:
 
 def parse_scenario(text: str, path: str = "<string>") -> Scenario:
     """Validate scenario TOML text (see :func:`load_scenario`)."""
-    rd = _Reader(path)
+    rd = Reader(path)
     doc = _parse_toml(text, path)
     rd.table(doc, "", TOP_KEYS)
     for req in ("name", "dim", "agents", "edges"):
@@ -510,124 +342,12 @@ def parse_scenario(text: str, path: str = "<string>") -> Scenario:
     scen = Scenario(name=name, dim=dim, agents=tuple(agents), edges=tuple(edges),
                     maneuver=maneuver, run=run, path=path, source=text,
                     description=description, _index=index)
-    if maneuver is not None:
-        _check_maneuver(rd, scen)
     raw_faults = doc.get("faults", [])
     if not isinstance(raw_faults, list):
         raise rd.fail("faults", "must be an array of tables: write [[faults]] entries")
-    faults = tuple(_parse_fault(rd, rf, scen, f"faults[{k}]") for k, rf in enumerate(raw_faults))
-    _check_overlaps(rd, faults)
+    faults = tuple(read_fault(rd, rf, scen, f"faults[{k}]") for k, rf in enumerate(raw_faults))
+    check_overlaps(rd, faults)
     return replace(scen, faults=faults)
-
-
-def parse_fault(raw: dict[str, Any], scen: Scenario, source: str = "<inject>",
-                fld: str = "fault") -> FaultSpec:
-    """Validate one fault (a ``[[faults]]`` table or a live injection) against a scenario.
-
-    Raises
-    ------
-    ScenarioError
-    """
-    return _parse_fault(_Reader(source), raw, scen, fld)
-
-
-def _parse_fault(rd: _Reader, raw: Any, scen: Scenario, f: str) -> FaultSpec:
-    if not isinstance(raw, dict):
-        raise rd.fail(f, "must be a table")
-    kind = raw.get("kind")
-    if kind is None:
-        raise rd.fail(f"{f}.kind", f"is required: one of {', '.join(FAULT_KINDS)}")
-    if kind not in FAULT_FIELDS:
-        close = difflib.get_close_matches(str(kind), FAULT_KINDS, n=1, cutoff=0.6)
-        hint = f"did you mean '{close[0]}'?" if close else f"use one of {', '.join(FAULT_KINDS)}"
-        raise rd.fail(f"{f}.kind", f"unknown fault kind {kind!r}: {hint}")
-    rd.table(raw, f, FAULT_COMMON + FAULT_FIELDS[kind])
-    if "agent" not in raw:
-        raise rd.fail(f"{f}.agent", "is required: an agent id")
-    agent = rd.integer(raw["agent"], f"{f}.agent")
-    if agent not in scen._index:
-        raise rd.fail(f"{f}.agent", f"names unknown agent id {agent}")
-    if "at" not in raw:
-        raise rd.fail(f"{f}.at", "is required: the simulation time (s) the fault starts")
-    at = rd.number(raw["at"], f"{f}.at", nonneg=True)
-    until = rd.number(raw["until"], f"{f}.until") if "until" in raw else None
-    if until is not None and until <= at:
-        raise rd.fail(f"{f}.until", f"must be later than at ({at:g}), got {until:g}")
-    if kind == "crash" and until is not None:
-        raise rd.fail(f"{f}.until", "a crash has no 'until': use restart_after (s) instead")
-    m = scen.dim
-    out: dict[str, Any] = {"agent": agent, "kind": kind, "at": at, "until": until}
-
-    def need(key: str) -> Any:
-        if key not in raw:
-            raise rd.fail(f"{f}.{key}", f"is required for a {kind} fault")
-        return raw[key]
-
-    if kind == "scale":
-        out["value"] = np.array(rd.number(need("value"), f"{f}.value", positive=True))
-    elif kind == "rotation":
-        val = need("value")
-        if m == 3:
-            out["value"] = rd.vector(val, f"{f}.value", 3)
-        elif m == 2:
-            if isinstance(val, list):
-                raise rd.fail(f"{f}.value", "in 2D the rotation is one angle in radians")
-            out["value"] = np.array(rd.number(val, f"{f}.value"))
-        else:
-            raise rd.fail(f"{f}.kind", f"rotation faults need dim 2 or 3 (dim is {m})")
-    elif kind == "bias":
-        out["value"] = rd.vector(need("value"), f"{f}.value", m)
-    elif kind == "noise":
-        out["std"] = rd.number(need("std"), f"{f}.std", positive=True)
-    elif kind == "dropout":
-        nb = rd.integer(need("neighbour"), f"{f}.neighbour")
-        nbrs = {e.head if e.tail == agent else e.tail for e in scen.edges
-                if agent in (e.tail, e.head)}
-        if nb not in nbrs:
-            raise rd.fail(f"{f}.neighbour", f"agent {agent} has no neighbour {nb} "
-                                            f"(its neighbours: {sorted(nbrs)})")
-        out["neighbour"] = nb
-    elif kind == "delay":
-        out["value"] = np.array(rd.number(need("value"), f"{f}.value", nonneg=True))
-        target = raw.get("target", "measurements")
-        if target not in DELAY_TARGETS:
-            raise rd.fail(f"{f}.target", f"must be one of {', '.join(DELAY_TARGETS)}")
-        out["target"] = target
-    elif kind == "loss":
-        p = rd.number(need("probability"), f"{f}.probability")
-        if not 0.0 <= p <= 1.0:
-            raise rd.fail(f"{f}.probability", f"must be within [0, 1], got {p:g}")
-        out["probability"] = p
-    elif kind == "crash":
-        if "restart_after" in raw:
-            out["restart_after"] = rd.number(raw["restart_after"], f"{f}.restart_after",
-                                             positive=True)
-    elif kind == "rogue":
-        mode = raw.get("mode", "constant")
-        if mode not in ROGUE_MODES:
-            raise rd.fail(f"{f}.mode", f"must be one of {', '.join(ROGUE_MODES)}")
-        out["mode"] = mode
-        if mode == "constant":
-            out["value"] = rd.vector(need("value"), f"{f}.value", m)
-        elif "value" in raw:
-            out["value"] = rd.vector(raw["value"], f"{f}.value", m)
-    if "seed" in raw:
-        out["seed"] = rd.integer(raw["seed"], f"{f}.seed", minimum=0)
-    return FaultSpec(**out)
-
-
-def _check_overlaps(rd: _Reader, faults: tuple[FaultSpec, ...]) -> None:
-    seen: dict[tuple[int, str], list[tuple[int, FaultSpec]]] = {}
-    for k, flt in enumerate(faults):
-        for j, other in seen.get((flt.agent, flt.kind), []):
-            end_o = other.until if other.until is not None else math.inf
-            end_f = flt.until if flt.until is not None else math.inf
-            if flt.kind == "dropout" and flt.neighbour != other.neighbour:
-                continue
-            if flt.at < end_o and other.at < end_f:
-                raise rd.fail(f"faults[{k}]", f"overlaps faults[{j}] (same agent, same kind); "
-                                              "end one before the other starts")
-        seen.setdefault((flt.agent, flt.kind), []).append((k, flt))
 
 
 def _parse_toml(text: str, path: str) -> dict[str, Any]:
@@ -646,7 +366,7 @@ def _parse_toml(text: str, path: str) -> dict[str, Any]:
         raise ScenarioError(path, "(syntax)", f"not valid TOML: {msg}") from exc
 
 
-def _check_connected(rd: _Reader, n: int, edges: list[tuple[int, int]], ids: list[int]) -> None:
+def _check_connected(rd: Reader, n: int, edges: list[tuple[int, int]], ids: list[int]) -> None:
     parent = list(range(n))
 
     def find(x: int) -> int:
@@ -663,16 +383,3 @@ def _check_connected(rd: _Reader, n: int, edges: list[tuple[int, int]], ids: lis
         raise rd.fail("edges", f"the graph is disconnected: agents {lonely[:10]} are not "
                                f"connected to agent {ids[0]}; add edges to join them")
 
-
-def _check_maneuver(rd: _Reader, scen: Scenario) -> None:
-    # Imported here so the scenario model stays usable without the theory engine loaded.
-    from analysis.graph import Graph
-    from analysis.maneuver import ManeuverError, design_maneuver
-
-    assert scen.maneuver is not None
-    g = Graph.from_edges(scen.n, scen.edge_indices(), [e.weight for e in scen.edges])
-    try:
-        design_maneuver(g, scen.reference(), scen.maneuver.velocity,
-                        scen.maneuver.kappa if scen.maneuver.kappa is not None else 1.0)
-    except ManeuverError as exc:
-        raise rd.fail("maneuver.velocity", f"cannot be designed: {exc}") from exc

@@ -47,8 +47,8 @@ def garbage(kind: int, run: str, rng: np.random.Generator, dim: int) -> bytes:
 def main() -> None:
     import zenoh
 
-    from deploy.bus import BusOptions, zenoh_config
-    from schema.wire import Keys
+    from driftswarm.runtime.bus import BusOptions, zenoh_config
+    from driftswarm.schema.wire import Keys
 
     endpoint, run, ids_s, count_s, out = sys.argv[1:6]
     ids = [int(x) for x in ids_s.split(",")]

@@ -18,7 +18,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-CLI = [sys.executable, "-m", "deploy.cli"]
+CLI = [sys.executable, "-m", "driftswarm"]
 
 
 def fresh_run_id(tag: str) -> str:

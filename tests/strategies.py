@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 from hypothesis import strategies as st
 
-from analysis.graph import Graph
-from analysis.sensors import rotation_matrix, sensor_blocks
+from driftswarm.theory.graph import Graph
+from driftswarm.theory.sensors import rotation_matrix, sensor_blocks
 
 
 @dataclass

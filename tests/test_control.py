@@ -6,8 +6,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents.control import displacement_consensus, sense
-from analysis.local import LocalLaw
+from driftswarm.theory.local import LocalLaw, displacement_consensus, sense
 
 
 @st.composite
@@ -17,7 +16,8 @@ def laws(draw: st.DrawFn) -> tuple[LocalLaw, np.ndarray, np.ndarray]:
     rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
     law = LocalLaw(agent=1, index=0, neighbours=tuple(range(1, d + 1)),
                    zstar=rng.normal(size=(d, m)), weights=rng.uniform(0.1, 3.0, d),
-                   kappa_mu=rng.normal(size=(d, m, m)), sensor=rng.normal(size=(m, m)),
+                   kappa_mu=rng.normal(size=(d, m, m)), rotation=rng.normal(size=(m, m)),
+                   scale=float(rng.uniform(0.5, 2.0)),
                    bias=rng.normal(size=m))
     return law, rng.normal(size=m), rng.normal(size=(d, m))
 

@@ -12,13 +12,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from analysis.analyze import analyze
-from analysis.faults import Segment, predict_segment
-from analysis.model import build_model
-from analysis.predict import predict
-from analysis.runlog import read_run
-from deploy.launch import free_port
-from schema.scenario import load_scenario
+from driftswarm.analysis.analyze import analyze
+from driftswarm.deploy.launch import free_port
+from driftswarm.runtime.recording import load_run
+from driftswarm.schema.scenario import load_scenario
+from driftswarm.theory.faults import Segment, predict_segment
+from driftswarm.theory.model import build_model
+from driftswarm.theory.predict import predict
 from tests.procs import CLI, ROOT, fresh_run_id, run_cli, started, wait_for
 
 pytestmark = pytest.mark.multiprocess
@@ -59,7 +59,7 @@ def run_and_analyze(tmp: Path, scen: Path, *args: str, timeout: float = 240) -> 
     rid = fresh_run_id("flt")
     res = run_cli(["run", str(scen), "--run-id", rid, "--out", str(tmp), *args], rid, timeout)
     assert res.returncode == 0, res.stderr[-3000:]
-    return analyze(read_run(tmp / rid))
+    return analyze(load_run(tmp / rid))
 
 
 def test_sensor_step_gives_two_settled_segments(tmp_path: Path) -> None:
@@ -114,7 +114,7 @@ def test_crash_without_restart_is_noticed_and_settles_pinned(tmp_path: Path) -> 
         os.kill(pid, signal.SIGKILL)
         proc.communicate(timeout=120)
         assert proc.returncode == 0
-    run = read_run(run_dir)
+    run = load_run(run_dir)
     left = [e for e in run.events if e.kind == "left" and e.data.get("agent") == 3]
     assert left and left[0].data["wall"] - killed_at < 1.0
     out = analyze(run)
@@ -169,11 +169,11 @@ def test_live_inject_reaches_the_agent_and_changes_its_behaviour(tmp_path: Path)
         t_inj = float(res.stdout.split("t = ")[1].split(" s")[0])
         # let the new segment settle (8 time constants) before stopping the run
         target = t_inj + 25.0
-        wait_for(lambda: read_run(run_dir).t[-1] > target if (run_dir / "run.mcap").exists()
+        wait_for(lambda: load_run(run_dir).t[-1] > target if (run_dir / "run.mcap").exists()
                  else False, 240, "the run to pass the settling time", interval=1.0)
         os.kill(proc.pid, signal.SIGINT)
         proc.communicate(timeout=30)
-    run = read_run(run_dir)
+    run = load_run(run_dir)
     out = analyze(run)
     seg = out["segments"][-1]
     assert seg["predicted"]["faults"] and "scale" in seg["predicted"]["faults"][0]
@@ -220,7 +220,7 @@ def test_garbage_flood_changes_nothing_and_is_counted(tmp_path: Path) -> None:
     report = json.loads(out_json.read_text())
     sent = report["sent"]
     assert sum(sent.values()) == count
-    clean, flooded = read_run(tmp_path / ref_id), read_run(tmp_path / rid)
+    clean, flooded = load_run(tmp_path / ref_id), load_run(tmp_path / rid)
     assert report["finished_wall"] < flooded.meta["ended"] - 1.0, \
         "the flood outlasted the run: make the flooded run longer"
     k = len(clean.positions)
@@ -250,8 +250,8 @@ def test_pinning_prediction_matches_integration() -> None:
     seg = Segment(0.0, 1e9, [], {5})
     p0 = scen.initial_positions()
     pred = predict_segment(model, scen, seg, p0)
-    from analysis.faults import segment_laws
-    from analysis.local import closed_loop_from_laws
+    from driftswarm.theory.faults import segment_laws
+    from driftswarm.theory.local import closed_loop_from_laws
 
     laws, pinned, leaders, _ = segment_laws(model, scen, seg)
     system = closed_loop_from_laws(laws, scen.n, scen.dim, tuple(sorted(pinned)), leaders)
@@ -317,9 +317,8 @@ value = 0.4
 
 def test_every_fault_kind_has_its_effect(tmp_path: Path) -> None:
     """Each kind leaves its signature in the recording (lockstep: exact checks)."""
-    from agents.control import displacement_consensus, sense
-    from analysis.local import local_laws
-    from analysis.sensors import rotation_matrix
+    from driftswarm.theory.local import displacement_consensus, local_laws, sense
+    from driftswarm.theory.sensors import rotation_matrix
 
     scen_path = scenario(tmp_path, KINDS, "duration = 10.0\ncommand_timeout = 0.3\n")
     runs = []
@@ -327,7 +326,7 @@ def test_every_fault_kind_has_its_effect(tmp_path: Path) -> None:
         rid = fresh_run_id("kinds")
         res = run_cli(["run", str(scen_path), "--run-id", rid, "--out", str(tmp_path)], rid, 240)
         assert res.returncode == 0, res.stderr[-3000:]
-        runs.append(read_run(tmp_path / rid))
+        runs.append(load_run(tmp_path / rid))
     run = runs[0]
     scen = run.scenario
     laws = local_laws(build_model(scen), scen.ids)
@@ -372,7 +371,7 @@ def test_every_fault_kind_has_its_effect(tmp_path: Path) -> None:
     for k, u in cmds(1, 8.0, 8.5):
         np.testing.assert_allclose(u, law_u(1, k, biased), atol=1e-12)
     # rotation: the law with the new misalignment
-    rot = laws[scen.index_of(2)].with_sensor(rotation_matrix(0.4, 2))
+    rot = laws[scen.index_of(2)].with_sensor(rotation=rotation_matrix(0.4, 2))
     for k, u in cmds(2, 9.0, 9.5):
         np.testing.assert_allclose(u, law_u(2, k, rot), atol=1e-12)
     # every scheduled fault is an event with its simulation time
@@ -386,7 +385,7 @@ def test_max_speed_saturates_and_counts(tmp_path: Path) -> None:
     rid = fresh_run_id("sat")
     assert run_cli(["run", str(scen), "--run-id", rid, "--out", str(tmp_path)], rid,
                    120).returncode == 0
-    run = read_run(tmp_path / rid)
+    run = load_run(tmp_path / rid)
     speeds = np.linalg.norm(np.diff(run.positions, axis=0), axis=2) / run.scenario.run.dt
     assert speeds.max() <= 0.5 + 1e-9
     assert run.meta["saturated_commands"] > 0
@@ -397,7 +396,7 @@ def test_stale_data_counts_as_missing(tmp_path: Path) -> None:
     rid = fresh_run_id("stale")
     assert run_cli(["run", str(scen), "--run-id", rid, "--out", str(tmp_path), "--mode",
                     "realtime"], rid, 120).returncode == 0
-    run = read_run(tmp_path / rid)
+    run = load_run(tmp_path / rid)
     counts = [p.get("counts", {}).get("stale", 0) for k, p in run.meta["processes"].items()
               if k.startswith("agent/")]
     assert len(counts) == 6 and min(counts) > 10

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from analysis.graph import Graph, kron_eye, relative_positions
+from driftswarm.theory.graph import Graph, kron_eye, relative_positions
 
 
 def test_incidence_sign_convention() -> None:

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from analysis.predict import build_model, predict
-from analysis.steady import steady_state
-from deploy.cli import main
-from schema.scenario import load_scenario
+from driftswarm.deploy.cli import main
+from driftswarm.schema.scenario import load_scenario
+from driftswarm.theory.predict import build_model, predict
+from driftswarm.theory.steady import steady_state
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,50 +1,36 @@
-"""The math modules import no bus, serializer or viewer."""
+"""An agent process's start-up stays light (the theory package's own purity is checked,
+walked whole, in test_layout)."""
 
 import subprocess
 import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-MATH = [
-    "analysis.graph", "analysis.sensors", "analysis.maneuver", "analysis.system",
-    "analysis.steady", "analysis.stability", "analysis.predict", "analysis.model",
-    "analysis.fit", "analysis.local", "schema.scenario",
-    "agents.control", "world.dynamics",
-]
-FORBIDDEN = ("zenoh", "msgpack", "rerun", "mcap")
-
-
-def test_math_modules_import_no_bus_serializer_or_viewer() -> None:
-    code = (
-        "import importlib, sys\n"
-        f"for mod in {MATH!r}: importlib.import_module(mod)\n"
-        f"bad = sorted(m for m in sys.modules if m.split('.')[0] in {FORBIDDEN!r})\n"
-        "print(','.join(bad))\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=120, cwd=ROOT, check=True)
-    assert out.stdout.strip() == "", f"math modules pulled in: {out.stdout}"
+from tests.procs import ROOT
 
 
 def test_agent_start_up_path_stays_light() -> None:
     """Agents start by the hundred on two cores: what an agent process loads before it
-    joins the bus (arguments, config, its own law) pulls in no scipy, no world or
-    recorder, no viewer or plotting, and no package metadata scan."""
-    heavy = ("scipy", "world", "mcap", "rerun", "matplotlib", "tqdm", "importlib.metadata")
+    joins the bus (the command line, arguments, config, its own law) pulls in no scipy,
+    no world or recorder, no viewer or plotting, and no package metadata scan."""
+    heavy = ("scipy", "mcap", "rerun", "matplotlib", "tqdm", "importlib.metadata",
+             "driftswarm.world", "driftswarm.viz", "driftswarm.analysis",
+             "driftswarm.runtime.recording")
     code = (
-        "import argparse, sys\n"
-        "from agents.node import _model, add_agent_args, agent_config\n"
-        "from analysis.local import local_laws\n"
-        "from schema.scenario import load_scenario\n"
-        "ap = argparse.ArgumentParser()\n"
-        "add_agent_args(ap)\n"
-        "args = ap.parse_args(['--scenario', 'scenarios/square_maneuver.toml', '--id', '1'])\n"
-        "cfg = agent_config(args, load_scenario(args.scenario))\n"
-        "laws = local_laws(_model(cfg.scenario), cfg.scenario.ids)\n"
-        "assert len(laws) == 4\n"
+        "import sys\n"
+        "import driftswarm.deploy.cli as cli\n"
+        "from driftswarm.agents.node import AgentConfig, AgentNode\n"
+        "from driftswarm.runtime.roles import add_role_args, run_id_of\n"
+        "from driftswarm.schema.scenario import load_scenario\n"
+        "from driftswarm.theory.local import local_laws\n"
+        "from driftswarm.theory.model import build_model, check_scenario\n"
+        "cli.entry_point('agent')\n"
+        "scen = check_scenario(load_scenario('scenarios/square_maneuver.toml'))\n"
+        "laws = local_laws(build_model(scen), scen.ids)\n"
+        "cfg = AgentConfig(scenario=scen, agent_ids=(1,), run_id='r')\n"
+        "node = AgentNode(laws[0], cfg, None, None)\n"
+        "assert len(laws) == 4 and node.ctl.law is laws[0]\n"
         f"heavy = {heavy!r}\n"
         "print(','.join(sorted(m for m in sys.modules\n"
-        "                      if m.split('.')[0] in heavy or m in heavy)))\n"
+        "                      if any(m == h or m.startswith(h + '.') for h in heavy))))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=120, cwd=ROOT, check=True)

@@ -8,9 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from analysis.runlog import Samples
+from driftswarm.runtime.recording import DRAIN_S, FLUSH_S, Recorder, Samples
 from tests.procs import wait_for
-from world.recorder import DRAIN_S, FLUSH_S, Recorder
 
 
 def on_disk(path: Path, tmp: Path) -> list[tuple[str, bytes]]:

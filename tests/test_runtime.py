@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from analysis.analyze import analyze
-from analysis.predict import build_model
-from analysis.runlog import read_run
-from deploy.launch import free_port
+from driftswarm.analysis.analyze import analyze
+from driftswarm.deploy.launch import free_port
+from driftswarm.runtime.recording import load_run
+from driftswarm.theory.predict import build_model
 from tests.procs import CLI, ROOT, fresh_run_id, pids_with, run_cli, started, wait_for
 
 pytestmark = pytest.mark.multiprocess
@@ -28,7 +28,7 @@ TWO = str(ROOT / "scenarios" / "two_agent_scale.toml")
 
 def euler_reference(run_dir: Path) -> np.ndarray:
     """Centralised forward Euler of the same system from the same p(0)."""
-    run = read_run(run_dir)
+    run = load_run(run_dir)
     system = build_model(run.scenario).system()
     p = run.scenario.initial_positions().reshape(-1)
     out = [p]
@@ -44,7 +44,7 @@ def test_lockstep_paper_end_to_end(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stderr[-2000:]
     assert "sim" not in res.stderr.split("recording to")[0]  # no progress bar off a terminal
     run_dir = tmp_path / rid
-    run = read_run(run_dir)
+    run = load_run(run_dir)
     assert not run.truncated and len(run.t) == 10001
     # the distributed trajectory IS the centralised forward-Euler one
     np.testing.assert_allclose(run.positions, euler_reference(run_dir), rtol=0, atol=1e-9)
@@ -87,7 +87,7 @@ def test_two_runs_at_once_are_bit_identical_and_do_not_interfere(tmp_path: Path)
     finally:
         for cm in procs:
             cm.__exit__(None, None, None)
-    a, b = (read_run(tmp_path / rid) for rid in rids)
+    a, b = (load_run(tmp_path / rid) for rid in rids)
     assert len(a.t) == len(b.t) == 801
     assert np.array_equal(a.positions, b.positions)  # bit-identical
     for rid, run in zip(rids, (a, b), strict=True):
@@ -111,7 +111,7 @@ def test_realtime_drift_matches_prediction(tmp_path: Path) -> None:
     res = run_cli(["run", PAPER, "--mode", "realtime", "--speed", "5", "--duration", "60",
                    "--run-id", rid, "--out", str(tmp_path)], rid, timeout=180)
     assert res.returncode == 0, res.stderr[-2000:]
-    run = read_run(tmp_path / rid)
+    run = load_run(tmp_path / rid)
     out = analyze(run)
     assert out["velocity_error"] < 0.03, out["velocity"]
     assert out["shape_error_relative"] < 0.03
@@ -137,7 +137,7 @@ def test_processes_start_standalone(tmp_path: Path) -> None:
         for p in (world, a1, a2):
             p.communicate(timeout=120)
             assert p.returncode == 0, p.stderr
-    run = read_run(out)
+    run = load_run(out)
     assert len(run.t) == 301 and set(run.commands) == {1, 2}
     for role in ("world", "agent"):
         res = subprocess.run([*CLI, role, "--help"], capture_output=True, text=True, timeout=60,
@@ -156,7 +156,7 @@ def test_several_agents_in_one_process(tmp_path: Path) -> None:
         world.communicate(timeout=120)
         agents.communicate(timeout=60)
         assert world.returncode == 0 and agents.returncode == 0
-    np.testing.assert_allclose(read_run(tmp_path / "m").positions,
+    np.testing.assert_allclose(load_run(tmp_path / "m").positions,
                                euler_reference(tmp_path / "m"), atol=1e-9)
 
 
@@ -200,7 +200,7 @@ def test_signal_stops_everything_and_recording_opens(tmp_path: Path, sig: int) -
         elapsed = time.monotonic() - t0
     assert elapsed < 2.5, f"stopping took {elapsed:.2f} s"
     assert proc.returncode == 130
-    run = read_run(run_dir)
+    run = load_run(run_dir)
     assert not run.truncated and len(run.t) > 10
     assert run.meta["exit_reason"] == "signal" and run.meta["ended"] is not None
 
@@ -216,7 +216,7 @@ def test_killed_world_leaves_a_readable_recording(tmp_path: Path) -> None:
         os.kill(world_pid, signal.SIGKILL)
         proc.communicate(timeout=15)
         wait_for(lambda: not pids_with(rid), 5.0, "every child to exit")
-    run = read_run(run_dir)
+    run = load_run(run_dir)
     assert run.truncated
     assert len(run.t) > 100
     assert np.all(np.diff(run.ticks) == 1)
@@ -229,7 +229,7 @@ def test_3d_maneuver_with_matrix_mu_and_sensors_equals_the_engine(tmp_path: Path
     res = run_cli(["run", str(ROOT / "scenarios" / "tetra3d.toml"), "--run-id", rid,
                    "--out", str(tmp_path), "--duration", "5"], rid, timeout=180)
     assert res.returncode == 0, res.stderr[-2000:]
-    np.testing.assert_allclose(read_run(tmp_path / rid).positions,
+    np.testing.assert_allclose(load_run(tmp_path / rid).positions,
                                euler_reference(tmp_path / rid), atol=1e-9)
 
 
@@ -257,7 +257,7 @@ def test_agents_wait_for_a_lost_world_when_told_to(tmp_path: Path) -> None:
             for a in (a1, a2):  # (inside: leaving `started` reaps everything of the run)
                 a.communicate(timeout=30)
                 assert a.returncode == 0
-    run = read_run(tmp_path / "w2")
+    run = load_run(tmp_path / "w2")
     assert len(run.t) == 201 and set(run.commands) == {1, 2}
 
 
@@ -272,7 +272,7 @@ def test_many_agents_per_process_lose_no_command(tmp_path: Path) -> None:
     res = run_cli(["run", str(scen), "--run-id", rid, "--out", str(tmp_path),
                    "--agents-per-process", "10"], rid, timeout=180)
     assert res.returncode == 0, res.stderr[-2000:]
-    run = read_run(tmp_path / rid)
+    run = load_run(tmp_path / rid)
     assert run.meta["missing_commands"] == 0
     assert len({p["pid"] for k, p in run.meta["processes"].items() if k != "world"}) == 3
     np.testing.assert_allclose(run.positions, euler_reference(tmp_path / rid), atol=1e-9)
@@ -284,8 +284,8 @@ def test_launcher_session_stops_promptly_when_the_world_never_listens() -> None:
     when the interpreter exits aborts the launcher ("FATAL: exception not rethrown")."""
     import threading
 
-    from deploy.bus import BusOptions
-    from deploy.launch import RESTARTER_ATTEMPT_MS, Restarter
+    from driftswarm.deploy.launch import RESTARTER_ATTEMPT_MS, Restarter
+    from driftswarm.runtime.bus import BusOptions
 
     bus = BusOptions(mode="client", connect=(f"tcp/127.0.0.1:{free_port()}",))
     r = Restarter("t-restarter", bus, lambda _aid: None)
@@ -303,8 +303,8 @@ def test_launcher_session_does_not_spin_on_an_error_that_fails_at_once(
     still take one attempt per RESTARTER_ATTEMPT_MS, not thousands per second."""
     import zenoh
 
-    from deploy.bus import BusOptions
-    from deploy.launch import RESTARTER_ATTEMPT_MS, Restarter
+    from driftswarm.deploy.launch import RESTARTER_ATTEMPT_MS, Restarter
+    from driftswarm.runtime.bus import BusOptions
 
     conf = tmp_path / "noendpoint.json5"
     conf.write_text("{scouting:{multicast:{enabled:false}, gossip:{enabled:false}}}")

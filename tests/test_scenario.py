@@ -8,8 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from deploy.cli import main
-from schema.scenario import ScenarioError, load_scenario
+import driftswarm
+from driftswarm.deploy.cli import main
+from driftswarm.schema.scenario import ScenarioError, load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = sorted((ROOT / "scenarios").glob("*.toml"))
@@ -90,7 +91,7 @@ def test_rule(tmp_path: Path, capsys: pytest.CaptureFixture[str], desc: str, tex
     path = tmp_path / "bad.toml"
     path.write_text(text)
     with pytest.raises(ScenarioError) as info:
-        load_scenario(path)
+        driftswarm.load_scenario(path)  # the file's rules and the theory's checks
     assert info.value.field == fld, desc
     assert msg in info.value.message, desc
     assert main(["predict", str(path)]) == 2
@@ -107,7 +108,7 @@ def test_missing_file(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> Non
 def test_bad_scenario_no_traceback_in_a_real_process(tmp_path: Path) -> None:
     path = tmp_path / "bad.toml"
     path.write_text(BASE.replace("id = 2\n", "id = 2\nsensor = { scale = -1.0 }\n"))
-    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "predict", str(path)],
+    proc = subprocess.run([sys.executable, "-m", "driftswarm", "predict", str(path)],
                           capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
@@ -122,7 +123,7 @@ def test_shipped_scenarios_validate(path: Path) -> None:
 
 def test_shipped_set_covers_the_issue() -> None:
     scens = {p.stem: load_scenario(p) for p in SCENARIOS}
-    from analysis.predict import build_model
+    from driftswarm.theory.predict import build_model
 
     models = {k: build_model(s) for k, s in scens.items()}
     assert scens["paper_tree9"].n == 9 and models["paper_tree9"].graph.is_tree()
@@ -192,7 +193,7 @@ def test_overlapping_faults_rejected(tmp_path: Path) -> None:
 
 
 def test_valid_faults_round_trip(tmp_path: Path) -> None:
-    from schema.scenario import parse_fault
+    from driftswarm.schema.faults import parse_fault
 
     path = tmp_path / "ok.toml"
     path.write_text(BASE + '[[faults]]\nkind = "bias"\nagent = 2\nat = 1.0\nuntil = 4.0\n'

@@ -12,22 +12,22 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from scipy.integrate import solve_ivp
 
-from analysis.graph import Graph, kron_eye
-from analysis.maneuver import (
+from driftswarm.theory.graph import Graph, kron_eye
+from driftswarm.theory.maneuver import (
     ManeuverError,
     design_maneuver,
     designed_velocities,
     kappa_bound,
     lambda_hat,
 )
-from analysis.sensors import rotation_matrix, sensor_blocks
-from analysis.stability import analyse_stability, kappa_critical, nonzero_spectrum
-from analysis.steady import (
+from driftswarm.theory.sensors import rotation_matrix, sensor_blocks
+from driftswarm.theory.stability import analyse_stability, kappa_critical, nonzero_spectrum
+from driftswarm.theory.steady import (
     drift_velocity_closed_form,
     steady_state,
     steady_state_tree,
 )
-from analysis.system import LinearSwarm, closed_loop
+from driftswarm.theory.system import LinearSwarm, closed_loop
 from tests.strategies import Case, cases
 
 SETTINGS = settings(max_examples=40, deadline=None,
@@ -262,7 +262,7 @@ def test_delay_margin_matches_characteristic_root(case: Case) -> None:
 
 
 def test_certificate_agrees_with_full_spectrum() -> None:
-    from analysis.stability import certificate
+    from driftswarm.theory.stability import certificate
 
     rng = np.random.default_rng(5)
     n = 30
@@ -313,8 +313,8 @@ def test_asymptote_offset_predicts_where_the_swarm_goes(case: Case) -> None:
 @SETTINGS
 def test_matrix_and_agent_by_agent_assembly_agree(case: Case) -> None:
     """closed_loop (sparse, for scale) equals the loop built from each agent's law."""
-    from analysis.local import closed_loop_from_laws, local_laws
-    from analysis.model import Model
+    from driftswarm.theory.local import closed_loop_from_laws, local_laws
+    from driftswarm.theory.model import Model
 
     v = np.linspace(0.3, -0.2, case.m)
     man = design_maneuver(case.graph, case.p_star, v, kappa=0.4)

@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from analysis.analyze import analyze
-from analysis.runlog import read_run
+from driftswarm.analysis.analyze import analyze
+from driftswarm.runtime.recording import load_run
 from tests.procs import CLI, ROOT, fresh_run_id, pids_with, run_cli, started, wait_for
 
 pytestmark = pytest.mark.multiprocess
@@ -123,7 +123,7 @@ def test_report_png_and_summary(square_run: tuple[Path, Path], tmp_path: Path) -
     for z in out["relative_positions"]:
         assert repr(z) in md
     assert "Malformed messages" in md and "total: 0" in md
-    assert analyze(read_run(run_dir))["velocity"] == out["velocity"]
+    assert analyze(load_run(run_dir))["velocity"] == out["velocity"]
 
 
 def _port_open(port: int) -> bool:
@@ -197,5 +197,5 @@ def test_a_viewer_that_dies_does_not_stop_the_swarm(tmp_path: Path) -> None:
         os.kill(pid, signal.SIGKILL)
         _, err = proc.communicate(timeout=180)
         assert proc.returncode == 0, err[-2000:]
-    run = read_run(tmp_path / rid)
+    run = load_run(tmp_path / rid)
     assert len(run.t) == 2001 and run.meta["exit_reason"] == "completed"

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from schema.wire import (
+from driftswarm.schema.wire import (
     Command,
     Control,
     DropCounter,

@@ -1,1 +1,2 @@
-"""The world: integrates the agents' motion, owns the truth, records the run."""
+"""The world: the pure tick policy and integrators, and the node that owns the truth on the
+bus and records the run."""

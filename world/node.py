@@ -11,24 +11,22 @@ when every agent's token is up, and learns of deaths from the token's DELETE.
 
 from __future__ import annotations
 
-import argparse
 import json
-import math
 import sys
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from analysis.model import build_model
-from analysis.predict import predict
-from deploy.proc import RateLimitedLog, identity, setup_logging, versions
-from schema.scenario import Scenario
-from schema.wire import (
+from driftswarm.runtime.proc import RateLimitedLog, identity, setup_logging, versions
+from driftswarm.runtime.recording import Recorder
+from driftswarm.schema.faults import FAULT_KINDS, Rule
+from driftswarm.schema.scenario import Scenario
+from driftswarm.schema.wire import (
     Command,
     Control,
     DropCounter,
@@ -40,8 +38,9 @@ from schema.wire import (
     decode,
     encode,
 )
-from world.dynamics import INTEGRATORS, saturate
-from world.recorder import Recorder
+from driftswarm.theory.model import build_model
+from driftswarm.theory.predict import predict
+from driftswarm.world.dynamics import INTEGRATORS, saturate
 
 FloatArray = NDArray[np.float64]
 
@@ -67,7 +66,7 @@ class WorldConfig:
     max_speed : float or None
         Command saturation (counted).
     integrator : str
-        Key of :data:`world.dynamics.INTEGRATORS`.
+        Key of :data:`driftswarm.world.dynamics.INTEGRATORS`.
     progress : bool or None
         Progress bar on stderr; None: only when stderr is a terminal.
     expect_viewer : bool
@@ -177,7 +176,9 @@ class World:
         d = ev.data
         if ev.kind == "fault":
             self.events.append({"t": ev.t, "kind": "fault", "text": ev.text, **d})
-            if d.get("kind") == "crash" and isinstance(d.get("restart_after"), int | float):
+            kind = FAULT_KINDS.get(str(d.get("kind")))
+            if kind is not None and kind.rule is Rule.DOWN \
+                    and isinstance(d.get("restart_after"), int | float):
                 with self.cond:
                     self.live_restarts.append((float(d.get("at", ev.t)) + d["restart_after"],
                                                int(src)))
@@ -264,12 +265,12 @@ class World:
         for f in self.scen.faults:
             if t_prev < f.at <= t:
                 self.event("fault", f"{f.describe()} starts", {**f.to_dict(), "phase": "start"})
-                if f.kind == "crash" and f.restart_after is None:
+                if f.info.rule is Rule.DOWN and f.restart_after is None:
                     self.event("fault", f"agent {f.agent} stays down (pinned, u = 0)",
                                {"agent": f.agent, "phase": "pinned"})
             if f.until is not None and t_prev < f.until <= t:
                 self.event("fault", f"{f.describe()} ends", {**f.to_dict(), "phase": "end"})
-            if f.kind == "crash" and f.restart_after is not None \
+            if f.info.rule is Rule.DOWN and f.restart_after is not None \
                     and t_prev < f.at + f.restart_after <= t:
                 self.event("restart", f"agent {f.agent} to be restarted",
                            {"agent": f.agent, "fault_at": f.at})
@@ -521,51 +522,3 @@ def _progress(enabled: bool | None, n_ticks: int) -> Any:
 def run(cfg: WorldConfig, session: Any, stop: threading.Event) -> int:
     """Run the world on an open session until the run ends or ``stop`` is set."""
     return World(cfg, session, stop).run()
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``driftswarm world``: parse, build the config, open the session, run."""
-    from deploy.bus import DEFAULT_ENDPOINT, add_bus_args, bus_options, open_session
-    from deploy.proc import stop_on_signals
-    from schema.scenario import load_scenario
-
-    ap = argparse.ArgumentParser(prog="driftswarm world", description="run the world process")
-    add_world_args(ap)
-    add_bus_args(ap)
-    args = ap.parse_args(argv)
-    cfg = world_config(args, load_scenario(args.scenario), sys.argv if argv is None else argv)
-    stop = stop_on_signals()
-    bus = bus_options(args, default_listen=(DEFAULT_ENDPOINT,), default_mode="router")
-    cfg = replace(cfg, endpoints=bus.listen + bus.connect)
-    with open_session(bus, "driftswarm world") as session:
-        return run(cfg, session, stop)
-
-
-def add_world_args(ap: Any) -> None:
-    """World options (shared with the CLI dispatcher)."""
-    ap.add_argument("--scenario", required=True, help="scenario TOML file")
-    ap.add_argument("--run-id", help="run namespace (default: the scenario name)")
-    ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
-    ap.add_argument("--speed", type=float, default=1.0, help="realtime: sim seconds per wall s")
-    ap.add_argument("--duration", type=float, help="override run.duration (s)")
-    ap.add_argument("--max-speed", type=float, help="saturate commands at this norm")
-    ap.add_argument("--out", help="run directory (default: runs/<run-id>)")
-    ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
-                    help="show a progress bar (default: when stderr is a terminal)")
-    ap.add_argument("--expect-viewer", action="store_true",
-                    help="also wait at startup for a live viewer (driftswarm viz)")
-
-
-def world_config(args: Any, scen: Scenario, argv: list[str]) -> WorldConfig:
-    """Build a :class:`WorldConfig` from parsed arguments."""
-    from schema.wire import check_run_id, run_id_from_name
-
-    run_id = check_run_id(args.run_id or run_id_from_name(scen.name))
-    if args.speed <= 0 or not math.isfinite(args.speed):
-        print("driftswarm world: error: --speed must be > 0", file=sys.stderr)
-        raise SystemExit(2)
-    out = Path(args.out) if args.out else Path("runs") / run_id
-    return WorldConfig(scenario=scen, run_id=run_id, out_dir=out, mode=args.mode,
-                       speed=args.speed, duration=args.duration, max_speed=args.max_speed,
-                       progress=args.progress, expect_viewer=args.expect_viewer,
-                       argv=list(argv))

@@ -1,7 +1,7 @@
 """Predictions under faults: one linear system per segment between fault events.
 
 A segment is a time interval with a fixed set of active faults and of dead agents.
-Its closed loop is assembled agent by agent (:func:`analysis.local.closed_loop_from_laws`)
+Its closed loop is assembled agent by agent (:func:`driftswarm.theory.local.closed_loop_from_laws`)
 from each agent's law as the faults change it:
 
 - ``scale`` / ``rotation``: the agent's sensor ``D_i``;
@@ -32,16 +32,14 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
-from analysis.local import LocalLaw, closed_loop_from_laws, faulted_law, local_laws
-from analysis.model import Model
-from analysis.stability import limits, nonzero_spectrum
-from analysis.steady import steady_state
-from schema.scenario import FaultSpec, Scenario
+from driftswarm.schema.faults import FaultSpec, Rule
+from driftswarm.schema.scenario import Scenario
+from driftswarm.theory.local import LocalLaw, closed_loop_from_laws, faulted_law, local_laws
+from driftswarm.theory.model import Model
+from driftswarm.theory.stability import limits, nonzero_spectrum
+from driftswarm.theory.steady import steady_state
 
 FloatArray = NDArray[np.float64]
-
-UNCHANGED = ("noise", "delay", "loss")
-
 
 @dataclass
 class Segment:
@@ -78,7 +76,7 @@ def segments(scen: Scenario, faults: list[FaultSpec], t_end: float,
     down = down or []
     cuts = {0.0, t_end}
     for f in faults:
-        if f.kind == "crash":
+        if f.info.rule is Rule.DOWN:
             continue  # crashes act through `down`
         cuts.add(min(f.at, t_end))
         if f.until is not None:
@@ -93,7 +91,7 @@ def segments(scen: Scenario, faults: list[FaultSpec], t_end: float,
         if b - a <= 1e-9:
             continue
         mid = 0.5 * (a + b)
-        act = [f for f in faults if f.kind != "crash" and f.active(mid)]
+        act = [f for f in faults if f.info.rule is not Rule.DOWN and f.active(mid)]
         dead = {ag for lo, hi, ag in down if lo <= mid < hi}
         out.append(Segment(a, b, act, dead))
     return out
@@ -103,7 +101,7 @@ def expected_down(scen: Scenario, t_end: float) -> list[tuple[float, float, int]
     """Dead intervals a scenario's crash faults imply (restart: back after restart_after)."""
     out = []
     for f in scen.faults:
-        if f.kind == "crash":
+        if f.info.rule is Rule.DOWN:
             back = f.at + f.restart_after if f.restart_after is not None else math.inf
             out.append((f.at, back, f.agent))
     return out
@@ -122,14 +120,17 @@ def segment_laws(model: Model, scen: Scenario, seg: Segment
     zero = scen.run.missing_command == "zero"
     for i, spec in enumerate(scen.agents):
         mine = [f for f in seg.faults if f.agent == spec.id]
-        laws[i] = faulted_law(laws[i], mine, spec.scale, spec.rotation, idx)
+        laws[i] = faulted_law(laws[i], mine, idx)
         for f in mine:
-            if f.kind == "rogue" and f.mode == "constant" and f.value is not None:
+            rule = f.info.rule
+            if rule is Rule.ROGUE and f.mode == "constant" and f.value is not None:
                 leaders[i] = np.asarray(f.value, dtype=np.float64)
-            elif f.kind in ("freeze", "rogue") and zero and f.mode != "random":
-                pinned.add(i)
-            elif f.kind in ("freeze", "rogue"):
-                why = f"mode {f.mode}" if f.kind == "rogue" else "hold policy"
+            elif rule not in (Rule.SILENT, Rule.ROGUE):
+                continue
+            elif zero and not (rule is Rule.ROGUE and f.mode == "random"):
+                pinned.add(i)  # u = 0: the body stays where it is
+            else:
+                why = f"mode {f.mode}" if rule is Rule.ROGUE else "hold policy"
                 notes.append(f"agent {spec.id}: {f.kind} ({why}) has no linear prediction")
     for i, law in enumerate(laws):
         if not law.neighbours and i not in leaders:
@@ -159,7 +160,7 @@ def predict_segment(model: Model, scen: Scenario, seg: Segment,
         "notes": notes,
         "predicted": not notes,
     }
-    if any(f.kind in UNCHANGED for f in seg.faults):
+    if any(f.info.rule is Rule.UNCHANGED for f in seg.faults):
         out["notes"] = [*notes, "noise/delay/loss leave the prediction unchanged"]
     if notes:
         return out

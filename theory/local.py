@@ -1,7 +1,7 @@
 """Each agent's local view of a formation, and the closed loop assembled from them.
 
 :class:`LocalLaw` is exactly what agent i may know: neighbours, reference offsets,
-weights, motion parameters and its own sensor. The control law (``agents.control``)
+weights, motion parameters and its own sensor. The control law (``driftswarm.theory.local``)
 computes::
 
     u_i = - Σ_j ω_ij (ẑ_ij - z*_ij) + Σ_j κμ_ij ẑ_ij,   ẑ_ij = D_i z_ij + b_i
@@ -15,6 +15,7 @@ with ``G_ij = (ω_ij I - κμ_ij) D_i``. :func:`closed_loop_from_laws` assembles
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
@@ -22,8 +23,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 if TYPE_CHECKING:
-    from analysis.system import LinearSwarm
-    from schema.scenario import FaultSpec
+    from driftswarm.schema.faults import FaultSpec
+    from driftswarm.theory.model import Model
+    from driftswarm.theory.system import LinearSwarm
 
 FloatArray = NDArray[np.float64]
 
@@ -46,8 +48,10 @@ class LocalLaw:
         ``ω_ij``.
     kappa_mu : ndarray, shape (d, m, m)
         ``κ μ_ij`` (zeros without a maneuver).
-    sensor : ndarray, shape (m, m)
-        ``D_i = a_i R_i``.
+    rotation : ndarray, shape (m, m)
+        ``R_i``, the sensor's misalignment.
+    scale : float
+        ``a_i > 0``, the sensor's scale.
     bias : ndarray, shape (m,)
         Constant offset added to every measurement (a ``bias`` fault; zeros normally).
     """
@@ -58,12 +62,18 @@ class LocalLaw:
     zstar: FloatArray
     weights: FloatArray
     kappa_mu: FloatArray
-    sensor: FloatArray
+    rotation: FloatArray
+    scale: float = 1.0
     bias: FloatArray = field(default_factory=lambda: np.zeros(0))
 
     def __post_init__(self) -> None:
         if self.bias.size == 0:
-            object.__setattr__(self, "bias", np.zeros(self.sensor.shape[0]))
+            object.__setattr__(self, "bias", np.zeros(self.rotation.shape[0]))
+
+    @functools.cached_property
+    def sensor(self) -> FloatArray:
+        """``D_i = a_i R_i``, shape (m, m)."""
+        return np.asarray(self.scale * self.rotation, dtype=np.float64)
 
     @functools.cached_property
     def gain(self) -> FloatArray:
@@ -81,9 +91,13 @@ class LocalLaw:
         """``Σ_j ω_ij z*_ij``, shape (m,)."""
         return np.asarray((self.weights[:, None] * self.zstar).sum(axis=0), dtype=np.float64)
 
-    def with_sensor(self, sensor: NDArray[np.float64]) -> LocalLaw:
-        """A copy with another sensor matrix (a scale or rotation fault)."""
-        return replace(self, sensor=np.asarray(sensor, dtype=np.float64))
+    def with_sensor(self, scale: float | None = None,
+                    rotation: NDArray[np.float64] | None = None) -> LocalLaw:
+        """A copy with another scale ``a_i`` and/or misalignment ``R_i`` (m, m): a scale
+        or rotation fault; what is not given stays as it is."""
+        return replace(self, scale=self.scale if scale is None else float(scale),
+                       rotation=self.rotation if rotation is None
+                       else np.asarray(rotation, dtype=np.float64))
 
     def with_bias(self, bias: NDArray[np.float64]) -> LocalLaw:
         """A copy with a measurement bias (a bias fault)."""
@@ -97,20 +111,58 @@ class LocalLaw:
                        kappa_mu=self.kappa_mu[keep])
 
 
+ControlLaw = Callable[[LocalLaw, NDArray[np.float64]], FloatArray]
+"""``law(local, measured) -> u``: measured has shape (d, m), u shape (m,). A different
+controller is any function with the signature of :func:`displacement_consensus`."""
 
-def local_laws(model: object, ids: list[int] | None = None) -> list[LocalLaw]:
-    """Every agent's :class:`LocalLaw` from an ``analysis.predict.Model``.
+
+def sense(local: LocalLaw, own: NDArray[np.float64], others: NDArray[np.float64]) -> FloatArray:
+    """Agent i's distorted measurements ``ẑ_ij = D_i (p_i - p_j) + b_i``.
 
     Parameters
     ----------
-    model : analysis.model.Model
+    own : ndarray, shape (m,)
+        ``p_i``.
+    others : ndarray, shape (d, m)
+        ``p_j`` for each neighbour, in ``local.neighbours`` order.
+
+    Returns
+    -------
+    ndarray, shape (d, m)
+    """
+    rel = np.asarray(own, dtype=np.float64)[None, :] - np.asarray(others, dtype=np.float64)
+    return np.asarray(rel @ local.sensor.T + local.bias, dtype=np.float64)
+
+
+def displacement_consensus(local: LocalLaw, measured: NDArray[np.float64]) -> FloatArray:
+    """``u_i = -Σ ω_ij (ẑ_ij - z*_ij) + Σ κμ_ij ẑ_ij`` (units / s).
+
+    Parameters
+    ----------
+    measured : ndarray, shape (d, m)
+        ``ẑ_ij`` from :func:`sense`.
+
+    Returns
+    -------
+    ndarray, shape (m,)
+    """
+    # = -Σ ω_ij ẑ_ij + Σ κμ_ij ẑ_ij + Σ ω_ij z*_ij, as one product (LocalLaw.gain)
+    return np.asarray(local.gain @ np.ravel(measured) + local.offset, dtype=np.float64)
+
+
+
+def local_laws(model: Model, ids: list[int] | None = None) -> list[LocalLaw]:
+    """Every agent's :class:`LocalLaw` from a model: its sensor, neighbours, reference
+    offsets, weights and motion parameters, built once here.
+
+    Parameters
+    ----------
+    model : Model
     ids : list of int, optional
         Scenario ids in scenario order (default: the indices).
     """
-    graph = model.graph  # type: ignore[attr-defined]
-    p_star = model.p_star  # type: ignore[attr-defined]
-    sensors = model.sensors  # type: ignore[attr-defined]
-    man = model.maneuver  # type: ignore[attr-defined]
+    graph, p_star, man = model.graph, model.p_star, model.maneuver
+    scales, rotations = model.sensor_factors()
     m = p_star.shape[1]
     out = []
     for i, nbrs in enumerate(graph.neighbours()):
@@ -123,18 +175,19 @@ def local_laws(model: object, ids: list[int] | None = None) -> list[LocalLaw]:
             km = np.array([man.kappa * (man.mu_tail[k] if s > 0 else man.mu_head[k])
                            for _, k, s in nbrs])
         out.append(LocalLaw(agent=i if ids is None else ids[i], index=i, neighbours=js,
-                            zstar=zstar, weights=w, kappa_mu=km, sensor=np.array(sensors[i])))
+                            zstar=zstar, weights=w, kappa_mu=km,
+                            rotation=np.array(rotations[i]), scale=float(scales[i])))
     return out
 
 
-def faulted_law(base: LocalLaw, active: list[FaultSpec], scale: float,
-                rotation: NDArray[np.float64], index_of: dict[int, int]) -> LocalLaw:
+def faulted_law(base: LocalLaw, active: list[FaultSpec], index_of: dict[int, int]) -> LocalLaw:
     """The law an agent runs while ``active`` faults are on (the one place this is decided,
     used by the agent itself and by the per-segment predictions).
 
-    ``scale`` / ``rotation`` replace the nominal a_i / misalignment (the newest of each kind
-    wins), ``bias`` adds an offset to every measurement, ``dropout`` removes a neighbour.
-    Other kinds do not change the law.
+    Each fault acts through its kind's :class:`~driftswarm.schema.faults.LawEffect`: a new
+    scale ``a_i`` or misalignment ``R_i`` (the newest of each wins; the other part of the
+    sensor stays nominal), a measurement bias, or a neighbour no longer seen (one-way
+    dropout). Other kinds do not change the law.
 
     Parameters
     ----------
@@ -142,25 +195,28 @@ def faulted_law(base: LocalLaw, active: list[FaultSpec], scale: float,
         The law without faults.
     active : list of FaultSpec
         This agent's active faults, oldest first.
-    scale, rotation
-        The agent's nominal sensor (scenario form).
     index_of : dict of int to int
         Scenario id → index (for dropout neighbours).
     """
-    from analysis.sensors import rotation_matrix
+    from driftswarm.schema.faults import LawEffect
+    from driftswarm.theory.sensors import rotation_matrix
 
     law = base
-    sc = [f for f in active if f.kind == "scale" and f.value is not None]
-    rot = [f for f in active if f.kind == "rotation" and f.value is not None]
+    by_effect: dict[LawEffect, list[FaultSpec]] = {}
+    for f in active:
+        by_effect.setdefault(f.info.law, []).append(f)
+    sc = [f for f in by_effect.get(LawEffect.SCALE, []) if f.value is not None]
+    rot = [f for f in by_effect.get(LawEffect.ROTATION, []) if f.value is not None]
     if sc or rot:
-        a = float(sc[-1].value) if sc else scale  # type: ignore[arg-type]
-        r = rot[-1].value if rot else rotation
-        law = law.with_sensor(a * rotation_matrix(r, law.sensor.shape[0]))  # type: ignore[arg-type]
-    bias = [f for f in active if f.kind == "bias" and f.value is not None]
+        law = law.with_sensor(
+            scale=float(sc[-1].value) if sc else None,  # type: ignore[arg-type]
+            rotation=rotation_matrix(rot[-1].value, law.rotation.shape[0]) if rot  # type: ignore[arg-type]
+            else None)
+    bias = [f for f in by_effect.get(LawEffect.BIAS, []) if f.value is not None]
     if bias:
         law = law.with_bias(bias[-1].value)  # type: ignore[arg-type]
-    for f in active:
-        if f.kind == "dropout" and f.neighbour is not None:
+    for f in by_effect.get(LawEffect.DROP_LINK, []):
+        if f.neighbour is not None:
             law = law.without(index_of[f.neighbour])
     return law
 
@@ -186,7 +242,7 @@ def closed_loop_from_laws(laws: list[LocalLaw], n: int, m: int,
     """
     import scipy.sparse as sp
 
-    from analysis.system import LinearSwarm
+    from driftswarm.theory.system import LinearSwarm
 
     leaders = leaders or {}
     rows: list[int] = []

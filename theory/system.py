@@ -21,9 +21,9 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from analysis.graph import Graph, kron_eye
-from analysis.maneuver import Maneuver, lambda_hat
-from analysis.sensors import block_diag
+from driftswarm.theory.graph import Graph, kron_eye
+from driftswarm.theory.maneuver import Maneuver, lambda_hat
+from driftswarm.theory.sensors import block_diag
 
 FloatArray = NDArray[np.float64]
 
@@ -78,7 +78,7 @@ def closed_loop(
     if maneuver is not None:
         man = maneuver
         if sensors is not None:
-            # the agent applies μ_ij to its own measurement D_i z_ij (agents.control)
+            # the agent applies μ_ij to its own measurement D_i z_ij (driftswarm.theory.local)
             man = replace(man, mu_tail=np.einsum("kab,kbc->kac", man.mu_tail, sensors[graph.tails]),
                           mu_head=np.einsum("kab,kbc->kac", man.mu_head, sensors[graph.heads]))
         a = sp.csr_matrix(a - man.kappa * lambda_hat(graph, man))

@@ -26,10 +26,10 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
-from analysis.graph import Graph, kron_eye
-from analysis.maneuver import Maneuver, lambda_hat
-from analysis.sensors import block_diag, rotation_angle
-from analysis.system import LinearSwarm
+from driftswarm.theory.graph import Graph, kron_eye
+from driftswarm.theory.maneuver import Maneuver, lambda_hat
+from driftswarm.theory.sensors import block_diag, rotation_angle
+from driftswarm.theory.system import LinearSwarm
 
 DENSE_LIMIT = 3000
 """Largest n·m for which the full spectrum is computed densely."""

@@ -1,7 +1,7 @@
 """The swarm view: live from the bus, or replayed from a recording, into rerun.
 
 :class:`SwarmView` turns the run's messages (states, commands, events) into what the
-viewer shows, through :mod:`analysis.rerun_adapter` (the only rerun importer). Live,
+viewer shows, through :mod:`driftswarm.viz.rerun_sink` (the only rerun importer). Live,
 it is its own Zenoh subscriber in its own process: the callback only appends to a
 bounded queue (oldest dropped), so a slow or closed viewer never slows the swarm.
 Replay feeds the same class from ``run.mcap``, so both give the same entities.
@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from analysis.predict import predict
-from schema.scenario import Scenario, load_scenario
-from schema.wire import Command, Control, Event, Keys, State, WireError, decode
+from driftswarm.schema.scenario import Scenario, load_scenario
+from driftswarm.schema.wire import Command, Control, Event, Keys, State, WireError, decode
+from driftswarm.theory.predict import predict
 
 DEFAULT_EVERY = 0.05
 """Simulation seconds between logged steps (downsampling)."""
@@ -32,7 +32,7 @@ class SwarmView:
     Parameters
     ----------
     scen : Scenario
-    sink : analysis.rerun_adapter.RerunSink
+    sink : driftswarm.viz.rerun_sink.RerunSink
     every : float
         Log a step at most every ``every`` simulation seconds (and always the final one).
     """
@@ -104,7 +104,7 @@ class SwarmView:
 
 
 def _make_sink(spec: Any, scen: Scenario, recording_id: str) -> Any:
-    from analysis.rerun_adapter import RerunSink
+    from driftswarm.viz.rerun_sink import RerunSink
 
     tails, heads = scen.edge_arrays()
     return RerunSink(spec, recording_id, scen.dim, scen.ids, tails, heads)
@@ -114,7 +114,7 @@ def replay(run_dir: Path, spec: Any, every: float = DEFAULT_EVERY) -> SwarmView:
     """Replay a recorded run into a sink; returns the view (for its counters)."""
     import json
 
-    from analysis.runlog import Samples
+    from driftswarm.runtime.recording import Samples
 
     scen = load_scenario(run_dir / "scenario.toml")
     meta = json.loads((run_dir / "meta.json").read_text())
@@ -176,15 +176,13 @@ def live(scen: Scenario, run_id: str, spec: Any, session: Any, stop: threading.E
 
 
 def sink_spec(args: argparse.Namespace) -> Any:
-    """A :class:`SinkSpec` from ``--rrd`` / ``--web`` / ``--spawn`` / ``--connect-viewer``."""
-    from analysis.rerun_adapter import SinkSpec
+    """A :class:`SinkSpec` from ``--rrd`` / ``--web`` / ``--spawn``."""
+    from driftswarm.viz.rerun_sink import SinkSpec
 
     if args.rrd:
         return SinkSpec("rrd", args.rrd)
     if args.web:
         return SinkSpec("web", web_port=args.web_port, grpc_port=args.grpc_port)
-    if getattr(args, "connect_viewer", None):
-        return SinkSpec("grpc", args.connect_viewer)
     return SinkSpec("spawn")
 
 
@@ -201,28 +199,22 @@ def add_sink_args(ap: argparse.ArgumentParser) -> None:
 
 def main_viz(argv: list[str]) -> int:
     """``driftswarm viz``: the live view as its own process."""
+    from driftswarm.runtime.roles import add_role_args, role_bus, role_main, run_id_of
 
-    from deploy.bus import DEFAULT_ENDPOINT, add_bus_args, bus_options, open_session
-    from deploy.proc import stop_on_signals
-    from schema.wire import check_run_id, run_id_from_name
-
-    ap = argparse.ArgumentParser(prog="driftswarm viz", description="live rerun view of a run")
-    ap.add_argument("--scenario", required=True)
-    ap.add_argument("--run-id")
+    prog = "driftswarm viz"
+    ap = argparse.ArgumentParser(prog=prog, description="live rerun view of a run")
+    add_role_args(ap, timing=False)
     add_sink_args(ap)
-    add_bus_args(ap)
     args = ap.parse_args(argv)
     scen = load_scenario(args.scenario)
-    run_id = check_run_id(args.run_id or run_id_from_name(scen.name))
-    stop = stop_on_signals()
-    bus = bus_options(args, default_connect=(DEFAULT_ENDPOINT,))
-    with open_session(bus, "driftswarm viz") as session:
-        return live(scen, run_id, sink_spec(args), session, stop, args.every)
+    run_id, spec = run_id_of(args, scen), sink_spec(args)
+    return role_main(prog, role_bus(args),
+                     lambda session, stop: live(scen, run_id, spec, session, stop, args.every))
 
 
 def main_view(argv: list[str]) -> int:
     """``driftswarm view RUN``: replay a recorded run into the same view."""
-    from deploy.proc import stop_on_signals
+    from driftswarm.runtime.proc import stop_on_signals
 
     ap = argparse.ArgumentParser(prog="driftswarm view", description="replay a run into rerun")
     ap.add_argument("run", help="run directory")

@@ -13,11 +13,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from analysis.maneuver import designed_velocities, kappa_bound
-from analysis.model import Model, build_model
-from analysis.stability import Stability, analyse_stability, kappa_critical
-from analysis.steady import SteadyState, steady_state, steady_state_tree
-from schema.scenario import Scenario
+from driftswarm.schema.scenario import Scenario
+from driftswarm.theory.maneuver import designed_velocities, kappa_bound
+from driftswarm.theory.model import Model, build_model
+from driftswarm.theory.stability import Stability, analyse_stability, kappa_critical
+from driftswarm.theory.steady import SteadyState, steady_state, steady_state_tree
 
 FloatArray = NDArray[np.float64]
 
@@ -93,7 +93,7 @@ def predict(scen: Scenario, model: Model | None = None) -> dict[str, Any]:
         elif kc is None:
             out["kappa_critical_note"] = "system too large for the dense scan"
     if scen.faults:
-        from analysis.faults import predict_faults
+        from driftswarm.theory.faults import predict_faults
 
         out["segments"] = predict_faults(model, scen)
     out["timing"] = {"steady_s": t_steady, "total_s": time.perf_counter() - t0}

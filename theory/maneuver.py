@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 if TYPE_CHECKING:
     import scipy.sparse as sp
 
-from analysis.graph import Graph, kron_eye
+from driftswarm.theory.graph import Graph, kron_eye
 
 FloatArray = NDArray[np.float64]
 

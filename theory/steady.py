@@ -26,10 +26,10 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
-from analysis.graph import Graph, kron_eye
-from analysis.maneuver import Maneuver, m_hat
-from analysis.sensors import block_diag
-from analysis.system import LinearSwarm
+from driftswarm.theory.graph import Graph, kron_eye
+from driftswarm.theory.maneuver import Maneuver, m_hat
+from driftswarm.theory.sensors import block_diag
+from driftswarm.theory.system import LinearSwarm
 
 FloatArray = NDArray[np.float64]
 
@@ -195,7 +195,7 @@ def steady_state_tree(
 
     ``z̃ = (B̄ᵀ (D_x B̄ D̄_ω - κM̂_D))⁻¹ B̄ᵀ B̄ D̄_ω z*`` and
     ``1 ⊗ ṽ = -((D_x B̄ D̄_ω - κM̂_D) z̃ - B̄ D̄_ω z*)``, ``M̂_D`` with blocks ``μ_ij D_i``
-    (see analysis.system); with ``κ = 0`` these are exactly eqs. ztilde and vtilde.
+    (see driftswarm.theory.system); with ``κ = 0`` these are exactly eqs. ztilde and vtilde.
 
     Returns
     -------

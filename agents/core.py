@@ -1,0 +1,205 @@
+"""One agent's controller: the pure core of an agent (no bus, no I/O, no clock).
+
+:class:`AgentController` is built once from the agent's :class:`LocalLaw` (its own sensor
+``D_i = a_i R_i``, neighbours, references and motion parameters) and its faults. It is
+handed every state the world publishes (:meth:`~AgentController.observe`) and, when a
+command is due, returns it (:meth:`~AgentController.step`)::
+
+    ẑ_ij = D_i (p_i - p_j) + b_i,   u_i = -Σ_j ω_ij (ẑ_ij - z*_ij) + Σ_j κμ_ij ẑ_ij
+
+with whatever its active faults change: the law (sensor, bias, dropped links), noise on
+the measurements, measurement or command delays, lost commands, silence, a rogue command
+or garbage, a crash. The node (:mod:`driftswarm.agents.node`) decides when to step
+(every state in lockstep, its own rate in realtime), publishes what comes back and acts
+on :class:`CrashDue`.
+"""
+
+from __future__ import annotations
+
+import collections
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from driftswarm.agents.faults import AgentFaults
+from driftswarm.schema.faults import FaultSpec
+from driftswarm.schema.wire import Command, State
+from driftswarm.theory.local import ControlLaw, LocalLaw, displacement_consensus, sense
+
+FloatArray = NDArray[np.float64]
+
+HISTORY_S = 30.0
+"""Simulation seconds of states kept for measurement delays."""
+
+ViewLog = Callable[[float, FloatArray, FloatArray], None]
+"""``view(t, own, measured)``: what the agent's own sensor measured, shapes (m,), (d, m)."""
+
+
+@dataclass(frozen=True)
+class Garbage:
+    """Malformed bytes a rogue ``malformed`` agent sends instead of a command."""
+
+    payload: bytes
+
+
+class CrashDue(Exception):
+    """A crash fault is due: the hosting process is to be killed."""
+
+
+class AgentController:
+    """One agent's sensing, law and faults.
+
+    Parameters
+    ----------
+    law : LocalLaw
+        The agent's law without faults.
+    run_id : str
+        Carried in every command.
+    index_of : dict of int to int
+        Scenario id → index (dropout faults name neighbours by id).
+    faults : list of FaultSpec
+        Its scheduled faults (live ones are :meth:`add`\\ ed).
+    max_age : float or None
+        Data older than this (simulation s) counts as missing: no command.
+    control : callable
+        The control law (:func:`~driftswarm.theory.local.displacement_consensus`).
+    view : callable, optional
+        Called with what the sensor measured (at most every 0.05 s of simulation time).
+    """
+
+    def __init__(self, law: LocalLaw, run_id: str, index_of: dict[int, int],
+                 faults: list[FaultSpec], max_age: float | None = None,
+                 control: ControlLaw = displacement_consensus, view: ViewLog | None = None
+                 ) -> None:
+        self.law, self.run_id, self.max_age = law, run_id, max_age
+        self.control, self.view = control, view
+        self.id = law.agent
+        self.m = law.rotation.shape[0]
+        self.faults = AgentFaults(law, index_of, list(faults))
+        self.seq = 0
+        self.counts: collections.Counter[str] = collections.Counter()
+        # for measurement delays: (t, the rows this agent can see: itself, then its
+        # neighbours in law order), not whole states (a 1,000-agent swarm would keep
+        # 30 s x 100 Hz x 16 kB = 48 MB per agent)
+        self._history: collections.deque[tuple[float, FloatArray]] = collections.deque()
+        self._rows = np.array([law.index, *law.neighbours], dtype=np.intp)
+        self._row_of = {j: c + 1 for c, j in enumerate(law.neighbours)} | {law.index: 0}
+        self._neighbours = self._rows[1:]  # the base law's neighbour indices
+        self._cmd_queue: collections.deque[tuple[float, FloatArray]] = collections.deque()
+        self._view_last = -np.inf
+        self.skipped = ""
+        """Why the last :meth:`step` sent nothing (``frozen``, ``stale``, ``no-data``,
+        ``lost``), or empty."""
+
+    @property
+    def now(self) -> float:
+        """Simulation time of the newest state observed (0 before any)."""
+        return self._history[-1][0] if self._history else 0.0
+
+    def add(self, fault: FaultSpec) -> None:
+        """Add a live fault."""
+        self.faults.add(fault)
+
+    def observe(self, st: State) -> None:
+        """Keep what this agent sees of a state (for measurement delays)."""
+        self._history.append((st.t, st.positions[self._rows]))
+        while self._history and self._history[0][0] < st.t - HISTORY_S:
+            self._history.popleft()
+
+    def _seen_at(self, t: float) -> FloatArray | None:
+        """The rows this agent saw in the newest state no newer than ``t`` (own first,
+        then neighbours in base-law order)."""
+        for ts, rows in reversed(self._history):
+            if ts <= t + 1e-12:
+                return rows
+        return None
+
+    def _command(self, st: State, u: FloatArray, age: float) -> Command:
+        self.seq += 1
+        return Command(self.run_id, self.id, st.tick, st.t, u, age, self.seq)
+
+    def step(self, st: State, age: float) -> Command | Garbage | None:
+        """The agent's output for the newest state ``st``, its data ``age`` old (sim s).
+
+        Returns
+        -------
+        Command, Garbage or None
+            None when nothing is sent (silent, stale, lost, or not enough history for a
+            delay), each counted in :attr:`counts`.
+
+        Raises
+        ------
+        CrashDue
+            When a crash fault is due.
+        """
+        t = st.t
+        f = self.faults
+        self.skipped = ""
+        f.observe(t)
+        if f.crash_due(t):
+            raise CrashDue(f"crash fault at t={t:.3f}")
+        if f.silent(t):
+            self._skip("frozen")
+            return None
+        if self.max_age is not None and age > self.max_age:
+            self._skip("stale")
+            return None
+        if not f.faults and self.view is None:
+            # no fault scheduled or injected: the general path below, without its checks
+            law, pos = self.law, st.positions
+            u = self.control(law, sense(law, pos[law.index], pos[self._neighbours]))
+            return self._command(st, u, age)
+        rogue = f.rogue(t, self.m)
+        if rogue is not None:
+            self.counts["rogue"] += 1
+            if rogue.mode == "malformed":
+                return Garbage(f.garbage(t))
+            assert rogue.u is not None
+            u = np.asarray(rogue.u, dtype=np.float64)
+        else:
+            out = self._faulted_u(st)
+            if out is None:
+                self._skip("no-data")
+                return None
+            u = out
+        if f.lose(t):
+            self._skip("lost")
+            return None
+        return self._command(st, u, age)
+
+    def _skip(self, why: str) -> None:
+        self.counts[why] += 1
+        self.skipped = why
+
+    def _faulted_u(self, st: State) -> FloatArray | None:
+        """The faulted law's command at ``st``, with measurement noise and delays and
+        command delays (None: no data old enough yet)."""
+        t, f = st.t, self.faults
+        law = f.law(t)
+        d = f.delay(t, "measurements")
+        if d > 0:
+            seen = self._seen_at(t - d)
+            if seen is None:
+                return None
+            own = seen[0]
+            others = seen[[self._row_of[j] for j in law.neighbours]]
+        else:
+            own = st.positions[law.index]
+            others = st.positions[list(law.neighbours)]
+        measured = f.noisy(t, sense(law, own, others))
+        if self.view is not None and t - self._view_last >= 0.05 - 1e-12:
+            self._view_last = t
+            self.view(t, own, measured)
+        u = self.control(law, measured)
+        dc = f.delay(t, "commands")
+        if dc <= 0:
+            return u
+        self._cmd_queue.append((t, u))
+        ready = [c for c in self._cmd_queue if c[0] <= t - dc + 1e-12]
+        if not ready:
+            return None
+        while self._cmd_queue and self._cmd_queue[0][0] < ready[-1][0]:
+            self._cmd_queue.popleft()
+        return ready[-1][1]

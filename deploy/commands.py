@@ -1,0 +1,106 @@
+"""Thin entry points: ``driftswarm predict``, ``world`` and ``agent``.
+
+Each parses its arguments, builds its config and calls the role's ``run``; the world and
+the agents run on a session through :func:`~driftswarm.runtime.roles.role_main`, exactly
+as the launcher starts them. A bad scenario file is a :class:`ScenarioError`: the
+command line prints one line and exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from driftswarm.runtime.roles import add_role_args, check_speed, role_bus, role_main, run_id_of
+from driftswarm.schema.scenario import Scenario, ScenarioError, load_scenario
+from driftswarm.theory.model import check_scenario
+
+
+def predict(argv: list[str]) -> int:
+    """``driftswarm predict SCENARIO [--json]``: what the theory says, before anything runs."""
+    from driftswarm.theory.predict import predict as predict_scenario
+    from driftswarm.theory.predict import summary
+
+    ap = argparse.ArgumentParser(prog="driftswarm predict",
+                                 description="what the theory says about a scenario")
+    ap.add_argument("scenario", help="scenario TOML file")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    args = ap.parse_args(argv)
+    pred = predict_scenario(load_scenario(args.scenario))
+    print(json.dumps(pred) if args.json else summary(pred))
+    return 0
+
+
+def world(argv: list[str]) -> int:
+    """``driftswarm world --scenario S [...]``: the world process, by hand."""
+    from driftswarm.world.node import WorldConfig, run
+
+    prog = "driftswarm world"
+    ap = argparse.ArgumentParser(prog=prog, description="run the world process")
+    add_role_args(ap)
+    ap.add_argument("--duration", type=float, help="override run.duration (s)")
+    ap.add_argument("--max-speed", type=float, help="saturate commands at this norm")
+    ap.add_argument("--out", help="run directory (default: runs/<run-id>)")
+    ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                    help="show a progress bar (default: when stderr is a terminal)")
+    ap.add_argument("--expect-viewer", action="store_true",
+                    help="also wait at startup for a live viewer (driftswarm viz)")
+    args = ap.parse_args(argv)
+    scen = check_scenario(load_scenario(args.scenario))
+    run_id = run_id_of(args, scen)
+    bus = role_bus(args, listen=True)
+    cfg = WorldConfig(scenario=scen, run_id=run_id,
+                      out_dir=Path(args.out) if args.out else Path("runs") / run_id,
+                      mode=args.mode, speed=check_speed(prog, args.speed),
+                      duration=args.duration, max_speed=args.max_speed,
+                      progress=args.progress, expect_viewer=args.expect_viewer,
+                      endpoints=bus.listen + bus.connect, argv=list(argv))
+    return role_main(prog, bus, lambda session, stop: run(cfg, session, stop))
+
+
+def agent(argv: list[str]) -> int:
+    """``driftswarm agent --scenario S --id I [--id J ...]``: agent process(es), by hand."""
+    from driftswarm.agents.node import AgentConfig, run
+
+    prog = "driftswarm agent"
+    ap = argparse.ArgumentParser(prog=prog, description="run agent process(es)")
+    add_role_args(ap)
+    ap.add_argument("--id", dest="ids", type=int, action="append", required=True,
+                    help="agent id from the scenario (repeatable: several agents, one process)")
+    ap.add_argument("--on-world-loss", choices=("exit", "wait"), default="exit")
+    ap.add_argument("--view-rrd", metavar="PATH",
+                    help="log this agent's own measurements to a .rrd ({id} is replaced)")
+    ap.add_argument("--view-grpc", metavar="URL",
+                    help="log this agent's own measurements to a rerun viewer (gRPC URL)")
+    args = ap.parse_args(argv)
+    scen = check_scenario(load_scenario(args.scenario))
+    for aid in args.ids:
+        if aid not in scen.ids:
+            raise ScenarioError(scen.path, "agents", f"no agent with id {aid} (ids: {scen.ids})")
+    cfg = AgentConfig(scenario=scen, agent_ids=tuple(args.ids), run_id=run_id_of(args, scen),
+                      mode=args.mode, speed=check_speed(prog, args.speed),
+                      on_world_loss=args.on_world_loss,
+                      view=_agent_view(scen, run_id_of(args, scen), args.view_rrd,
+                                       args.view_grpc))
+    return role_main(prog, role_bus(args), lambda session, stop: run(cfg, session, stop))
+
+
+def _agent_view(scen: Scenario, run_id: str, rrd: str | None, grpc: str | None) -> Any:
+    """``view(agent_id)``: a rerun sink in the run's recording for that agent's own view
+    (to ``rrd`` with ``{id}`` replaced, or to a viewer at ``grpc``), or None."""
+    if not (rrd or grpc):
+        return None
+
+    def view(agent_id: int) -> Any:
+        from driftswarm.viz.rerun_sink import RerunSink, SinkSpec
+
+        spec = SinkSpec("rrd", rrd.replace("{id}", str(agent_id))) if rrd \
+            else SinkSpec("grpc", grpc or "")
+        return RerunSink(spec, run_id, scen.dim, scen.ids, *scen.edge_arrays(),
+                         with_blueprint=False)
+
+    return view
+
+

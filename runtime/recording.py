@@ -1,0 +1,274 @@
+"""The recording format of a run: its writer and its reader.
+
+A run directory holds ``scenario.toml`` (as it ran), ``meta.json`` (run id, seed,
+versions, mode, processes, start/end, exit reason, malformed-message counts),
+``prediction.json`` and ``run.mcap``.
+
+``run.mcap`` holds every sample that crossed the run's keys: each key is an MCAP channel
+(``message_encoding = "msgpack"``, the bytes exactly as they crossed the bus, malformed
+ones included). ``log_time`` is the wall clock (ns) when the world received the sample,
+or published it (its own states), and so is ``publish_time``: the simulation time is
+inside each message. Chunks are small; the writer thread finishes the chunk in progress
+and flushes the file about every ``FLUSH_S`` (at most ``FLUSH_S + DRAIN_S`` plus the
+encoding time after a sample arrived), so a killed writer leaves a file that reads back
+up to its last flush: a file without a summary is read sequentially up to its last
+complete chunk and flagged ``truncated``.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import sys
+import threading
+import time
+from collections import defaultdict
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.reader import NonSeekingReader
+from mcap.writer import CompressionType, Writer
+from numpy.typing import NDArray
+
+from driftswarm.schema.scenario import Scenario, load_scenario
+from driftswarm.schema.wire import Command, DropCounter, Event, Keys, State, WireError, decode
+
+FloatArray = NDArray[np.float64]
+
+CHUNK_BYTES = 32 * 1024
+FLUSH_S = 0.5
+"""The file is flushed this often (wall s) while samples arrive."""
+DRAIN_S = 0.05
+"""The writer thread takes the queued samples this often (wall s)."""
+
+
+class Recorder:
+    """Thread-safe MCAP writer for raw bus samples.
+
+    :meth:`write` only queues (it runs on zenoh's callback threads, on the lockstep
+    tick's critical path); a writer thread of its own encodes the queue into MCAP every
+    ``DRAIN_S`` and flushes the file at least every ``FLUSH_S``, in arrival order.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.mcap`` file to create.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._file = open(self.path, "wb")
+        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES,
+                              compression=CompressionType.NONE)
+        self._writer.start(profile="driftswarm", library="driftswarm")
+        self._channels: dict[str, int] = {}
+        self._queue: collections.deque[tuple[str, bytes, int]] = collections.deque()
+        self._lock = threading.Lock()
+        self._closed = False
+        self._stop = threading.Event()
+        self._last_flush = time.monotonic()
+        self._unflushed = False
+        self.count = 0
+        self.error: str | None = None
+        """Why recording stopped early (None while all is well)."""
+        self._thread = threading.Thread(target=self._drain_loop, name="recorder", daemon=True)
+        self._thread.start()
+
+    def write(self, key: str, payload: bytes, wall_ns: int | None = None) -> None:
+        """Queue one sample; its ``log_time`` is now (or ``wall_ns``), ns since the epoch."""
+        if not self._closed:
+            self._queue.append((key, payload, wall_ns or time.time_ns()))
+
+    def _drain_loop(self) -> None:
+        while not self._stop.wait(DRAIN_S):
+            try:
+                with self._lock:
+                    self._drain_locked()
+            except Exception as exc:  # a full disk, say: say so once, stop recording
+                self._fail(exc)
+                return
+
+    def _fail(self, exc: Exception) -> None:
+        with self._lock:
+            if self.error is None:
+                self.error = f"{type(exc).__name__}: {exc}"
+                print(f"driftswarm world: error: recording to {self.path} stopped: "
+                      f"{self.error}", file=sys.stderr)
+            self._closed = True
+            self._queue.clear()
+
+    def _drain_locked(self) -> None:
+        """Encode every queued sample, in arrival order; flush when ``FLUSH_S`` is due."""
+        if self._closed:
+            return
+        q = self._queue
+        while q:
+            key, payload, wall = q.popleft()
+            ch = self._channels.get(key)
+            if ch is None:
+                ch = self._writer.register_channel(key, "msgpack", 0)
+                self._channels[key] = ch
+            self._writer.add_message(ch, wall, payload, wall, self.count)
+            self.count += 1
+            self._unflushed = True
+        now = time.monotonic()
+        if self._unflushed and now - self._last_flush >= FLUSH_S:
+            self._writer.flush()
+            self._last_flush = now
+            self._unflushed = False
+
+    def close(self, metadata: dict[str, Any] | None = None) -> None:
+        """Write what is queued, the metadata record and the summary; close the file.
+
+        Safe to call twice; after a recording error it only closes the file.
+        """
+        self._stop.set()
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout=5.0)
+        try:
+            with self._lock:
+                if self._closed:
+                    if self.error is not None and not self._file.closed:
+                        self._file.close()
+                    return
+                self._drain_locked()  # under the same lock that ends writing
+                self._closed = True
+                if metadata is not None:
+                    self._writer.add_metadata(
+                        "run", {k: v if isinstance(v, str) else json.dumps(v)
+                                for k, v in metadata.items()})
+                self._writer.finish()
+                self._file.close()
+        except Exception as exc:
+            self._fail(exc)
+            if not self._file.closed:
+                self._file.close()
+
+
+
+@dataclass
+class CommandLog:
+    """One agent's commands, in arrival order.
+
+    Attributes
+    ----------
+    tick : ndarray of int, shape (k,)
+    t : ndarray, shape (k,)
+        Simulation time of the state each command answered (s).
+    u : ndarray, shape (k, m)
+    age : ndarray, shape (k,)
+        Data age reported by the agent (simulation s).
+    wall : ndarray, shape (k,)
+        Reception wall time (s since the epoch).
+    """
+
+    tick: NDArray[np.int64]
+    t: FloatArray
+    u: FloatArray
+    age: FloatArray
+    wall: FloatArray
+
+
+@dataclass
+class RunData:
+    """A recorded run, decoded.
+
+    Attributes
+    ----------
+    t : ndarray, shape (K,)
+        Simulation time of each recorded state (s).
+    ticks : ndarray of int, shape (K,)
+    positions : ndarray, shape (K, n, m)
+        True positions.
+    """
+
+    path: Path
+    scenario: Scenario
+    meta: dict[str, Any]
+    t: FloatArray
+    ticks: NDArray[np.int64]
+    positions: FloatArray
+    commands: dict[int, CommandLog]
+    events: list[Event]
+    """World events and agents' live-fault events, in arrival order."""
+    messages: int
+    truncated: bool
+    undecodable: DropCounter = field(default_factory=DropCounter)
+
+
+@dataclass
+class Samples:
+    """Every recorded sample of a ``run.mcap`` in file order, as ``(key, payload,
+    log_time_s)``; a killed writer's partial last chunk ends the iteration and sets
+    ``truncated``."""
+
+    path: Path
+    truncated: bool = False
+
+    def __iter__(self) -> Iterator[tuple[str, bytes, float]]:
+        with open(self.path, "rb") as f:
+            try:
+                for _s, channel, message in NonSeekingReader(f).iter_messages(
+                        log_time_order=False):
+                    yield channel.topic, message.data, message.log_time / 1e9
+            except Exception:  # a killed writer leaves a partial last chunk
+                self.truncated = True
+
+
+def load_run(path: str | Path) -> RunData:
+    """Read a run directory (or its ``run.mcap``)."""
+    p = Path(path)
+    run_dir = p.parent if p.suffix == ".mcap" else p
+    scen = load_scenario(run_dir / "scenario.toml")
+    meta_path = run_dir / "meta.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    run_id = meta.get("run_id") or _guess_run_id(run_dir / "run.mcap")
+    keys = Keys(run_id)
+    ids = tuple(scen.ids)
+    states: dict[int, State] = {}
+    cmds: dict[int, list[tuple[Command, float]]] = defaultdict(list)
+    events: list[Event] = []
+    bad = DropCounter()
+    count = 0
+    samples = Samples(run_dir / "run.mcap")
+    for topic, data, log_time in samples:
+        count += 1
+        try:
+            if topic == keys.world_state:
+                st = decode(data, run_id, State, dim=scen.dim, ids=ids)
+                states.setdefault(st.tick, st)
+            elif topic.endswith("/cmd") and keys.agent_of(topic) is not None:
+                cmd = decode(data, run_id, Command, dim=scen.dim, ids=ids)
+                if cmd.agent == keys.agent_of(topic):
+                    cmds[cmd.agent].append((cmd, log_time))
+            elif topic == keys.world_events or (
+                    topic.endswith("/events") and keys.agent_of(topic) is not None):
+                events.append(decode(data, run_id, Event))
+        except WireError as exc:
+            bad.add(topic, "", exc.reason)
+    truncated = samples.truncated
+    order = sorted(states)
+    n, m = scen.n, scen.dim
+    pos = np.array([states[k].positions for k in order]).reshape(len(order), n, m)
+    return RunData(
+        path=run_dir, scenario=scen, meta=meta,
+        t=np.array([states[k].t for k in order], dtype=np.float64),
+        ticks=np.array(order, dtype=np.int64), positions=pos,
+        commands={a: CommandLog(
+            tick=np.array([c.tick for c, _ in lst], dtype=np.int64),
+            t=np.array([c.t for c, _ in lst]),
+            u=np.array([c.u for c, _ in lst]).reshape(len(lst), m),
+            age=np.array([c.age for c, _ in lst]),
+            wall=np.array([w for _, w in lst])) for a, lst in cmds.items()},
+        events=events, messages=count, truncated=truncated, undecodable=bad)
+
+
+def _guess_run_id(mcap_path: Path) -> str:
+    for topic, _data, _t in Samples(mcap_path):
+        parts = topic.split("/")
+        if len(parts) > 2 and parts[0] == "driftswarm":
+            return parts[1]
+    raise ValueError(f"{mcap_path}: no driftswarm channel found")

@@ -1,0 +1,379 @@
+"""Fault kinds: one registry, and the validated :class:`FaultSpec`.
+
+Each entry of :data:`FAULT_KINDS` says everything about one kind in one place: its
+parameters and how they are validated, what it does to the agent's control law
+(:class:`LawEffect`), what the agent process does while it is on
+(:class:`AgentEffect`), and how a segment with it is predicted (:class:`Rule`). The
+theory engine, the agent and the world act on those effects, never on kind names, so a
+new kind whose effects exist already is one new entry here.
+
+A fault is scheduled in a scenario's ``[[faults]]`` or injected live; both are validated
+by :func:`parse_fault` with the same rules.
+"""
+
+from __future__ import annotations
+
+import difflib
+import enum
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from driftswarm.schema.validate import Reader, ScenarioError
+
+FloatArray = NDArray[np.float64]
+
+FAULT_COMMON = ("agent", "kind", "at", "until")
+DELAY_TARGETS = ("measurements", "commands")
+ROGUE_MODES = ("constant", "random", "malformed")
+
+
+class _Edge(Protocol):
+    @property
+    def tail(self) -> int: ...
+    @property
+    def head(self) -> int: ...
+
+
+class Scenario(Protocol):
+    """What fault validation needs of a scenario (:class:`driftswarm.schema.scenario.Scenario`
+    has it): its dimension, agent ids and edges."""
+
+    @property
+    def dim(self) -> int: ...
+    @property
+    def ids(self) -> list[int]: ...
+    @property
+    def edges(self) -> tuple[_Edge, ...]: ...
+
+
+class LawEffect(enum.Enum):
+    """What a fault changes in the agent's control law while it is on."""
+
+    NONE = "none"
+    SCALE = "scale"            # a_i := value
+    ROTATION = "rotation"      # R_i := R(value)
+    BIAS = "bias"              # every measurement + value
+    DROP_LINK = "drop-link"    # the agent stops seeing one neighbour (directed graph)
+
+
+class AgentEffect(enum.Enum):
+    """What the agent process does differently while a fault is on."""
+
+    NONE = "none"
+    NOISE = "noise"            # seeded Gaussian noise on every measurement
+    DELAY = "delay"            # acts on old measurements, or sends its commands late
+    LOSS = "loss"              # drops each outgoing command with a probability
+    SILENT = "silent"          # sends nothing (freeze)
+    ROGUE = "rogue"            # sends a command of its own choosing, or garbage
+    CRASH = "crash"            # the process is killed (and restarted after a while)
+
+
+class Rule(enum.Enum):
+    """How the theory predicts a segment during which a fault is on."""
+
+    LAW = "law"                # the faulted law's linear system
+    UNCHANGED = "unchanged"    # zero-mean noise, delays and losses leave ṽ and p̃ as they were
+    SILENT = "silent"          # u = 0 under the 'zero' policy (a pinned body); 'hold': none
+    ROGUE = "rogue"            # constant: a leader at that command; random: none;
+                               # malformed: as SILENT
+    DOWN = "down"              # acts through the interval the agent is dead
+
+
+Parse = Callable[[Reader, dict[str, Any], Scenario, str, int], dict[str, Any]]
+"""``parse(rd, raw, scen, fld, agent) -> fields``: the kind's own fields, validated."""
+
+
+@dataclass(frozen=True)
+class FaultKind:
+    """One fault kind.
+
+    Attributes
+    ----------
+    name : str
+        As written in ``kind = "..."``.
+    fields : tuple of str
+        Its own parameters (beyond ``agent``, ``kind``, ``at``, ``until``).
+    parse : callable
+        Validates those parameters (:data:`Parse`).
+    describe : callable
+        ``describe(fault) -> str``: the parameters in a few words.
+    law, agent, rule
+        Its effects: on the law, on the agent process, on the prediction.
+    """
+
+    name: str
+    fields: tuple[str, ...]
+    parse: Parse
+    describe: Callable[[FaultSpec], str]
+    law: LawEffect = LawEffect.NONE
+    agent: AgentEffect = AgentEffect.NONE
+    rule: Rule = Rule.LAW
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    """One fault on one agent (scheduled in ``[[faults]]`` or injected live).
+
+    Attributes
+    ----------
+    agent : int
+        Scenario id.
+    kind : str
+        A key of :data:`FAULT_KINDS`.
+    at : float
+        Simulation time it starts (s).
+    until : float or None
+        When it ends (s); None: until the end of the run.
+    value : ndarray or None
+        ``scale``: new a_i (shape ()); ``rotation``: new misalignment (radians in 2D,
+        rotation vector in 3D); ``bias``: offset (m,); ``delay``: seconds (shape ());
+        ``rogue`` constant: the command (m,); ``rogue`` random: its scale (m,).
+    std : float
+        ``noise``: standard deviation of the Gaussian added to each measurement.
+    seed : int
+        ``noise``, ``loss``, ``rogue``: random stream seed (with the agent id).
+    neighbour : int or None
+        ``dropout``: the neighbour id the agent stops seeing.
+    target : str
+        ``delay``: ``measurements`` or ``commands``.
+    probability : float
+        ``loss``: probability that each outgoing command is dropped.
+    restart_after : float or None
+        ``crash``: simulation seconds until the agent is restarted; None: it stays down.
+    mode : str
+        ``rogue``: ``constant``, ``random`` or ``malformed``.
+    """
+
+    agent: int
+    kind: str
+    at: float
+    until: float | None = None
+    value: FloatArray | None = None
+    std: float = 0.0
+    seed: int = 0
+    neighbour: int | None = None
+    target: str = "measurements"
+    probability: float = 0.0
+    restart_after: float | None = None
+    mode: str = "constant"
+
+    @property
+    def info(self) -> FaultKind:
+        """This fault's entry in :data:`FAULT_KINDS`."""
+        return FAULT_KINDS[self.kind]
+
+    def active(self, t: float) -> bool:
+        """Whether the fault is on at simulation time t."""
+        return self.at <= t and (self.until is None or t < self.until)
+
+    def describe(self) -> str:
+        """A short human-readable line."""
+        extra = self.info.describe(self)
+        span = f"t={self.at:g}" + (f"..{self.until:g}" if self.until is not None else "")
+        return f"agent {self.agent}: {self.kind} {extra} ({span})".replace("  ", " ")
+
+    def value_text(self) -> str:
+        """``value`` rounded to 6 decimals, as a list (``none`` when absent)."""
+        return "none" if self.value is None else str(np.round(self.value, 6).tolist())
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON/msgpack-ready form (inverse of :func:`parse_fault`)."""
+        d: dict[str, Any] = {"agent": self.agent, "kind": self.kind, "at": self.at}
+        if self.until is not None:
+            d["until"] = self.until
+        for key in self.info.fields:
+            val = getattr(self, key)
+            if val is None:
+                continue
+            d[key] = val.tolist() if isinstance(val, np.ndarray) else val
+        return d
+
+
+def _need(rd: Reader, raw: dict[str, Any], fld: str, key: str) -> Any:
+    if key not in raw:
+        raise rd.fail(f"{fld}.{key}", f"is required for a {raw['kind']} fault")
+    return raw[key]
+
+
+def _scale(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
+    return {"value": np.array(rd.number(_need(rd, raw, f, "value"), f"{f}.value", positive=True))}
+
+
+def _rotation(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str,
+              agent: int) -> dict[str, Any]:
+    val = _need(rd, raw, f, "value")
+    if scen.dim == 3:
+        return {"value": rd.vector(val, f"{f}.value", 3)}
+    if scen.dim != 2:
+        raise rd.fail(f"{f}.kind", f"rotation faults need dim 2 or 3 (dim is {scen.dim})")
+    if isinstance(val, list):
+        raise rd.fail(f"{f}.value", "in 2D the rotation is one angle in radians")
+    return {"value": np.array(rd.number(val, f"{f}.value"))}
+
+
+def _bias(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
+    return {"value": rd.vector(_need(rd, raw, f, "value"), f"{f}.value", scen.dim)}
+
+
+def _noise(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
+    return {"std": rd.number(_need(rd, raw, f, "std"), f"{f}.std", positive=True)}
+
+
+def _dropout(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str,
+             agent: int) -> dict[str, Any]:
+    nb = rd.integer(_need(rd, raw, f, "neighbour"), f"{f}.neighbour")
+    nbrs = {e.head if e.tail == agent else e.tail for e in scen.edges
+            if agent in (e.tail, e.head)}
+    if nb not in nbrs:
+        raise rd.fail(f"{f}.neighbour", f"agent {agent} has no neighbour {nb} "
+                                        f"(its neighbours: {sorted(nbrs)})")
+    return {"neighbour": nb}
+
+
+def _delay(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
+    value = np.array(rd.number(_need(rd, raw, f, "value"), f"{f}.value", nonneg=True))
+    target = raw.get("target", "measurements")
+    if target not in DELAY_TARGETS:
+        raise rd.fail(f"{f}.target", f"must be one of {', '.join(DELAY_TARGETS)}")
+    return {"value": value, "target": target}
+
+
+def _loss(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
+    p = rd.number(_need(rd, raw, f, "probability"), f"{f}.probability")
+    if not 0.0 <= p <= 1.0:
+        raise rd.fail(f"{f}.probability", f"must be within [0, 1], got {p:g}")
+    return {"probability": p}
+
+
+def _nothing(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str,
+             agent: int) -> dict[str, Any]:
+    return {}
+
+
+def _crash(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
+    if "until" in raw:
+        raise rd.fail(f"{f}.until", "a crash has no 'until': use restart_after (s) instead")
+    if "restart_after" not in raw:
+        return {}
+    return {"restart_after": rd.number(raw["restart_after"], f"{f}.restart_after",
+                                       positive=True)}
+
+
+def _rogue(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
+    mode = raw.get("mode", "constant")
+    if mode not in ROGUE_MODES:
+        raise rd.fail(f"{f}.mode", f"must be one of {', '.join(ROGUE_MODES)}")
+    out: dict[str, Any] = {"mode": mode}
+    if mode == "constant":
+        out["value"] = rd.vector(_need(rd, raw, f, "value"), f"{f}.value", scen.dim)
+    elif "value" in raw:
+        out["value"] = rd.vector(raw["value"], f"{f}.value", scen.dim)
+    return out
+
+
+FAULT_KINDS: dict[str, FaultKind] = {k.name: k for k in (
+    FaultKind("scale", ("value",), _scale, lambda f: f"value={f.value_text()}",
+              law=LawEffect.SCALE),
+    FaultKind("rotation", ("value",), _rotation, lambda f: f"value={f.value_text()}",
+              law=LawEffect.ROTATION),
+    FaultKind("bias", ("value",), _bias, lambda f: f"value={f.value_text()}",
+              law=LawEffect.BIAS),
+    FaultKind("noise", ("std", "seed"), _noise, lambda f: f"std={f.std:g}",
+              agent=AgentEffect.NOISE, rule=Rule.UNCHANGED),
+    FaultKind("dropout", ("neighbour",), _dropout, lambda f: f"neighbour={f.neighbour}",
+              law=LawEffect.DROP_LINK),
+    FaultKind("delay", ("value", "target"), _delay,
+              lambda f: f"{f.value_text()} s on {f.target}", agent=AgentEffect.DELAY,
+              rule=Rule.UNCHANGED),
+    FaultKind("loss", ("probability", "seed"), _loss, lambda f: f"p={f.probability:g}",
+              agent=AgentEffect.LOSS, rule=Rule.UNCHANGED),
+    FaultKind("freeze", (), _nothing, lambda f: "", agent=AgentEffect.SILENT,
+              rule=Rule.SILENT),
+    FaultKind("crash", ("restart_after",), _crash,
+              lambda f: f"restart_after={f.restart_after}", agent=AgentEffect.CRASH,
+              rule=Rule.DOWN),
+    FaultKind("rogue", ("mode", "value", "seed"), _rogue, lambda f: f"mode={f.mode}",
+              agent=AgentEffect.ROGUE, rule=Rule.ROGUE),
+)}
+"""Every fault kind, by name."""
+
+
+def parse_fault(raw: dict[str, Any], scen: Scenario, source: str = "<inject>",
+                fld: str = "fault") -> FaultSpec:
+    """Validate one fault (a ``[[faults]]`` table or a live injection) against a scenario.
+
+    Parameters
+    ----------
+    raw : dict
+        The table's fields.
+    scen : Scenario
+        Its agents, edges and dimension.
+    source, fld : str
+        File (or ``inject``) and dotted field name for error messages.
+
+    Raises
+    ------
+    ScenarioError
+    """
+    return read_fault(Reader(source), raw, scen, fld)
+
+
+def read_fault(rd: Reader, raw: Any, scen: Scenario, f: str) -> FaultSpec:
+    """:func:`parse_fault` with a reader of its own (scenario files share theirs)."""
+    if not isinstance(raw, dict):
+        raise rd.fail(f, "must be a table")
+    kind = raw.get("kind")
+    if kind is None:
+        raise rd.fail(f"{f}.kind", f"is required: one of {', '.join(FAULT_KINDS)}")
+    if kind not in FAULT_KINDS:
+        close = difflib.get_close_matches(str(kind), tuple(FAULT_KINDS), n=1, cutoff=0.6)
+        hint = f"did you mean '{close[0]}'?" if close else f"use one of {', '.join(FAULT_KINDS)}"
+        raise rd.fail(f"{f}.kind", f"unknown fault kind {kind!r}: {hint}")
+    info = FAULT_KINDS[kind]
+    rd.table(raw, f, FAULT_COMMON + info.fields)
+    if "agent" not in raw:
+        raise rd.fail(f"{f}.agent", "is required: an agent id")
+    agent = rd.integer(raw["agent"], f"{f}.agent")
+    if agent not in scen.ids:
+        raise rd.fail(f"{f}.agent", f"names unknown agent id {agent}")
+    if "at" not in raw:
+        raise rd.fail(f"{f}.at", "is required: the simulation time (s) the fault starts")
+    at = rd.number(raw["at"], f"{f}.at", nonneg=True)
+    until = rd.number(raw["until"], f"{f}.until") if "until" in raw else None
+    if until is not None and until <= at:
+        raise rd.fail(f"{f}.until", f"must be later than at ({at:g}), got {until:g}")
+    fields = info.parse(rd, raw, scen, f, agent)
+    if "seed" in raw:
+        fields["seed"] = rd.integer(raw["seed"], f"{f}.seed", minimum=0)
+    return FaultSpec(agent=agent, kind=kind, at=at, until=until, **fields)
+
+
+def check_overlaps(rd: Reader, faults: tuple[FaultSpec, ...]) -> None:
+    """Two faults of the same kind on the same agent (and, for dropouts, the same
+    neighbour) must not be on at the same time.
+
+    Raises
+    ------
+    ScenarioError
+        Naming the later of the two.
+    """
+    seen: dict[tuple[int, str], list[tuple[int, FaultSpec]]] = {}
+    for k, flt in enumerate(faults):
+        for j, other in seen.get((flt.agent, flt.kind), []):
+            end_o = other.until if other.until is not None else math.inf
+            end_f = flt.until if flt.until is not None else math.inf
+            if flt.info.law is LawEffect.DROP_LINK and flt.neighbour != other.neighbour:
+                continue
+            if flt.at < end_o and other.at < end_f:
+                raise rd.fail(f"faults[{k}]", f"overlaps faults[{j}] (same agent, same kind); "
+                                              "end one before the other starts")
+        seen.setdefault((flt.agent, flt.kind), []).append((k, flt))
+
+
+__all__ = ["FAULT_KINDS", "AgentEffect", "FaultKind", "FaultSpec", "LawEffect", "Rule",
+           "ScenarioError", "parse_fault"]
