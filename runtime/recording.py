@@ -34,7 +34,16 @@ from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
 
 from driftswarm.schema.scenario import Scenario, load_scenario
-from driftswarm.schema.wire import Command, DropCounter, Event, Keys, State, WireError, decode
+from driftswarm.schema.wire import (
+    Command,
+    DropCounter,
+    Event,
+    KeyRouter,
+    Keys,
+    State,
+    WireError,
+    decode,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -234,18 +243,19 @@ def load_run(path: str | Path) -> RunData:
     bad = DropCounter()
     count = 0
     samples = Samples(run_dir / "run.mcap")
+    router = KeyRouter(keys, ids)
     for topic, data, log_time in samples:
         count += 1
+        kind, agent, _src = router.route(topic)
         try:
-            if topic == keys.world_state:
+            if kind == "state":
                 st = decode(data, run_id, State, dim=scen.dim, ids=ids)
                 states.setdefault(st.tick, st)
-            elif topic.endswith("/cmd") and keys.agent_of(topic) is not None:
+            elif kind == "cmd":
                 cmd = decode(data, run_id, Command, dim=scen.dim, ids=ids)
-                if cmd.agent == keys.agent_of(topic):
+                if cmd.agent == agent:
                     cmds[cmd.agent].append((cmd, log_time))
-            elif topic == keys.world_events or (
-                    topic.endswith("/events") and keys.agent_of(topic) is not None):
+            elif kind in ("world-events", "agent-events"):
                 events.append(decode(data, run_id, Event))
         except WireError as exc:
             bad.add(topic, "", exc.reason)

@@ -28,8 +28,9 @@ from __future__ import annotations
 import math
 import re
 from collections import Counter
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import Any, NamedTuple, TypeVar
 
 import msgpack
 import numpy as np
@@ -140,6 +141,67 @@ class Keys:
             return None
         part = key[len(head):].split("/", 1)[0]
         return int(part) if part.isdigit() else None
+
+
+class Route(NamedTuple):
+    """What a key of the run carries, from :meth:`KeyRouter.route`.
+
+    Attributes
+    ----------
+    kind : str
+        ``state``, ``control``, ``world-events`` (the world's keys), ``cmd``,
+        ``agent-events`` (an agent's), ``agent-other`` (another key under ``agent/``) or
+        ``unknown`` (anything else of the run).
+    agent : int or None
+        The agent id of an ``agent/<id>/...`` key whose id is a number.
+    source : str
+        Who the key says sent it, for drop counts: the id segment of an agent key,
+        ``world?`` for the world's keys, ``?`` otherwise.
+    """
+
+    kind: str
+    agent: int | None
+    source: str
+
+
+class KeyRouter:
+    """The one place that maps a key of a run to what it carries.
+
+    The run's fixed keys (the world's, and each known agent's ``cmd`` and ``events``) are
+    looked up in one dict: a command costs one lookup on the world's hot path.
+
+    Parameters
+    ----------
+    keys : Keys
+    ids : iterable of int
+        The scenario's agent ids (other numeric ids are parsed, not looked up).
+    """
+
+    def __init__(self, keys: Keys, ids: Iterable[int] = ()) -> None:
+        self.keys = keys
+        self._head = f"{keys.prefix}/agent/"
+        self._exact: dict[str, Route] = {
+            keys.world_state: Route("state", None, "world?"),
+            keys.world_control: Route("control", None, "world?"),
+            keys.world_events: Route("world-events", None, "world?"),
+        }
+        for a in ids:
+            self._exact[keys.agent_cmd(a)] = Route("cmd", a, str(a))
+            self._exact[keys.agent_events(a)] = Route("agent-events", a, str(a))
+
+    def route(self, key: str) -> Route:
+        """What ``key`` carries."""
+        found = self._exact.get(key)
+        if found is not None:
+            return found
+        if not key.startswith(self._head):
+            return Route("unknown", None, "?")
+        rest = key[len(self._head):].split("/")
+        src = rest[0]
+        agent = int(src) if src.isdigit() else None
+        if agent is not None and len(rest) == 2 and rest[1] in ("cmd", "events"):
+            return Route("cmd" if rest[1] == "cmd" else "agent-events", agent, src)
+        return Route("agent-other", agent, src)
 
 
 # --- messages ------------------------------------------------------------------------

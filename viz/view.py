@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from driftswarm.schema.scenario import Scenario, load_scenario
-from driftswarm.schema.wire import Command, Control, Event, Keys, State, WireError, decode
+from driftswarm.schema.wire import Command, Control, Event, KeyRouter, Keys, State, WireError, decode
 from driftswarm.theory.predict import predict
 
 DEFAULT_EVERY = 0.05
@@ -32,13 +32,18 @@ class SwarmView:
     Parameters
     ----------
     scen : Scenario
+    run_id : str
+        The run whose keys :meth:`dispatch` routes.
     sink : driftswarm.viz.rerun_sink.RerunSink
     every : float
         Log a step at most every ``every`` simulation seconds (and always the final one).
     """
 
-    def __init__(self, scen: Scenario, sink: Any, every: float = DEFAULT_EVERY) -> None:
+    def __init__(self, scen: Scenario, run_id: str, sink: Any, every: float = DEFAULT_EVERY
+                 ) -> None:
         self.scen, self.sink, self.every = scen, sink, every
+        self.ids = tuple(scen.ids)
+        self.router = KeyRouter(Keys(run_id), self.ids)
         pred = predict(scen)
         self.z_tilde = np.array(pred["relative_positions"])
         self.v_tilde = np.array(pred["velocity"])
@@ -87,18 +92,17 @@ class SwarmView:
         level = "WARN" if ev.kind in ("left", "warning", "fault") else "INFO"
         self.sink.event(ev.t, f"[{ev.source}] {ev.text}", level)
 
-    def dispatch(self, keys: Keys, key: str, payload: bytes) -> None:
+    def dispatch(self, key: str, payload: bytes) -> None:
         """Route one raw sample of the run (malformed ones are ignored here)."""
-        scen = self.scen
+        scen, run = self.scen, self.router.keys.run
+        kind = self.router.route(key).kind
         try:
-            if key == keys.world_state:
-                self.on_state(decode(payload, keys.run, State, dim=scen.dim,
-                                     ids=tuple(scen.ids)))
-            elif key.endswith("/cmd") and keys.agent_of(key) is not None:
-                self.on_command(decode(payload, keys.run, Command, dim=scen.dim,
-                                       ids=tuple(scen.ids)))
-            elif key == keys.world_events:
-                self.on_event(decode(payload, keys.run, Event))
+            if kind == "state":
+                self.on_state(decode(payload, run, State, dim=scen.dim, ids=self.ids))
+            elif kind == "cmd":
+                self.on_command(decode(payload, run, Command, dim=scen.dim, ids=self.ids))
+            elif kind == "world-events":
+                self.on_event(decode(payload, run, Event))
         except WireError:
             pass
 
@@ -120,9 +124,9 @@ def replay(run_dir: Path, spec: Any, every: float = DEFAULT_EVERY) -> SwarmView:
     meta = json.loads((run_dir / "meta.json").read_text())
     keys = Keys(meta["run_id"])
     sink = _make_sink(spec, scen, meta["run_id"])
-    view = SwarmView(scen, sink, every)
+    view = SwarmView(scen, keys.run, sink, every)
     for key, payload, _t in Samples(run_dir / "run.mcap"):  # up to a truncated end
-        view.dispatch(keys, key, payload)
+        view.dispatch(key, payload)
     sink.close()
     return view
 
@@ -134,7 +138,7 @@ def live(scen: Scenario, run_id: str, spec: Any, session: Any, stop: threading.E
     sink = _make_sink(spec, scen, run_id)
     if getattr(sink, "url", None):
         print(f"driftswarm viz: web viewer at {sink.url}", file=sys.stderr, flush=True)
-    view = SwarmView(scen, sink, every)
+    view = SwarmView(scen, keys.run, sink, every)
     queue: collections.deque[tuple[str, bytes]] = collections.deque(maxlen=20000)
     ready = threading.Event()
     done = threading.Event()
@@ -149,7 +153,7 @@ def live(scen: Scenario, run_id: str, spec: Any, session: Any, stop: threading.E
             ready.clear()
             while queue:
                 key, payload = queue.popleft()
-                view.dispatch(keys, key, payload)
+                view.dispatch(key, payload)
                 if key == keys.world_control:
                     try:
                         if decode(payload, keys.run, Control).action == "stop":

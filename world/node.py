@@ -32,6 +32,7 @@ from driftswarm.schema.wire import (
     DropCounter,
     Event,
     Info,
+    KeyRouter,
     Keys,
     State,
     WireError,
@@ -40,7 +41,8 @@ from driftswarm.schema.wire import (
 )
 from driftswarm.theory.model import build_model
 from driftswarm.theory.predict import predict
-from driftswarm.world.dynamics import INTEGRATORS, saturate
+from driftswarm.world.core import Inbox, Snapshot, TickPolicy
+from driftswarm.world.dynamics import INTEGRATORS
 
 FloatArray = NDArray[np.float64]
 
@@ -91,46 +93,41 @@ class WorldConfig:
 
 
 class World:
-    """World logic on a given session (it does not own the process)."""
+    """The world on a given session (it does not own the process).
+
+    Its callbacks record every sample, validate it and hand commands and liveliness to
+    the :class:`~driftswarm.world.core.Inbox`; its loop runs the
+    :class:`~driftswarm.world.core.TickPolicy` once per tick and publishes the state.
+    """
 
     def __init__(self, cfg: WorldConfig, session: Any, stop: threading.Event) -> None:
-        self.cfg = cfg
-        self.scen = cfg.scenario
-        self.session = session
-        self.stop = stop
+        self.cfg, self.scen, self.session, self.stop = cfg, cfg.scenario, session, stop
         self.keys = Keys(cfg.run_id)
-        self.cmd_head = self.keys.prefix + "/agent/"
-        self.cmd_keys = {self.keys.agent_cmd(a): a for a in cfg.scenario.ids}
+        self.ids = tuple(self.scen.ids)
+        self.m, self.n = self.scen.dim, self.scen.n
+        self.router = KeyRouter(self.keys, self.ids)
         self.log = setup_logging(f"world[{cfg.run_id}]")
         self.rlog = RateLimitedLog(self.log)
-        self.ids = tuple(self.scen.ids)
-        self.m = self.scen.dim
-        self.n = self.scen.n
         self.drops = DropCounter()
-        self.cond = threading.Condition()
-        self.alive: set[int] = set()
-        self.viewer_up = False
-        self.ever_alive: set[int] = set()
-        self.latest: dict[int, Command] = {}
-        self.stalled: set[int] = set()
-        self.live_restarts: list[tuple[float, int]] = []
-        self.received_at: dict[int, float] = {}
-        self.answered: set[int] = set()
-        self.current_tick = -1
+        self.inbox = Inbox(self.n)
+        self.policy = TickPolicy(self.ids, self.m, self.scen.run.missing_command == "hold",
+                                 self.max_speed, INTEGRATORS[cfg.integrator])
         self.t = 0.0
-        self.missing = 0
-        self.dead_ticks = 0
-        self.saturated = 0
         self.late_ticks = 0
-        self.processes: dict[str, Any] = {}
         self.tick_wall: list[float] = []
+        self.processes: dict[str, Any] = {}
+        self.events: list[dict[str, Any]] = []
+        self.meta: dict[str, Any] = {}
         self.closing = False
         self._session_lock = threading.Lock()
         self.t_created = time.monotonic()
-        self.events: list[dict[str, Any]] = []
         cfg.out_dir.mkdir(parents=True, exist_ok=True)
         self.recorder = Recorder(cfg.out_dir / "run.mcap")
-        self.meta: dict[str, Any] = {}
+
+    @property
+    def max_speed(self) -> float | None:
+        """The command saturation in force (the option, else the scenario's)."""
+        return self.cfg.max_speed if self.cfg.max_speed is not None else self.scen.run.max_speed
 
     # --- callbacks (zenoh threads) ----------------------------------------------------
     def _on_any(self, sample: Any) -> None:
@@ -141,30 +138,17 @@ class World:
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
         self.recorder.write(key, payload)
-        agent = self.cmd_keys.get(key)
-        if agent is not None:  # the hot path: one command per agent per tick
-            self._on_cmd(key, agent, payload)
-            return
-        k = self.keys
-        if key.startswith(self.cmd_head):
-            rest = key[len(self.cmd_head):].split("/")
-            src = rest[0]
-            if not src.isdigit() or int(src) not in self.ids:
-                self._drop(key, src, WireError("unknown-agent", f"no agent {src!r}"))
-            elif len(rest) == 2 and rest[1] == "cmd":
-                self._on_cmd(key, int(src), payload)
-            elif len(rest) == 2 and rest[1] == "events":
-                self._on_agent_event(key, src, payload)
-            else:
-                self._drop(key, src, WireError("unknown-key", key))
-        elif key == k.world_state:
-            self._check(key, "world?", payload, State)
-        elif key == k.world_control:
-            self._check(key, "world?", payload, Control)
-        elif key == k.world_events:
-            self._check(key, "world?", payload, Event)
+        kind, agent, src = self.router.route(key)
+        if kind in ("cmd", "agent-events", "agent-other") and agent not in self.ids:
+            self._drop(key, src, WireError("unknown-agent", f"no agent {src!r}"))
+        elif kind == "cmd":
+            self._on_cmd(key, agent, payload)  # type: ignore[arg-type]
+        elif kind == "agent-events":
+            self._on_agent_event(key, src, payload)
+        elif kind in _WORLD_KEYS:
+            self._check(key, src, payload, _WORLD_KEYS[kind])
         else:
-            self._drop(key, "?", WireError("unknown-key", key))
+            self._drop(key, src, WireError("unknown-key", key))
 
     def _on_agent_event(self, key: str, src: str, payload: bytes) -> None:
         """Agents announce live faults; a live crash with restart_after is scheduled here."""
@@ -179,9 +163,8 @@ class World:
             kind = FAULT_KINDS.get(str(d.get("kind")))
             if kind is not None and kind.rule is Rule.DOWN \
                     and isinstance(d.get("restart_after"), int | float):
-                with self.cond:
-                    self.live_restarts.append((float(d.get("at", ev.t)) + d["restart_after"],
-                                               int(src)))
+                self.inbox.schedule_restart(float(d.get("at", ev.t)) + d["restart_after"],
+                                            int(src))
 
     def _check(self, key: str, src: str, payload: bytes, cls: Any) -> None:
         try:
@@ -197,20 +180,7 @@ class World:
         except WireError as exc:
             self._drop(key, str(src), exc)
             return
-        with self.cond:
-            self.latest[cmd.agent] = cmd
-            self.received_at[cmd.agent] = time.monotonic()
-            if cmd.tick == self.current_tick:
-                self.answered.add(cmd.agent)
-                self.stalled.discard(cmd.agent)
-                if self._all_answered():
-                    self.cond.notify_all()
-
-    def _all_answered(self) -> bool:
-        """Every live, non-stalled agent answered the current tick."""
-        if len(self.answered) + len(self.stalled) < len(self.alive):
-            return False  # cheap necessary condition, checked on every command
-        return (self.alive - self.stalled) <= self.answered
+        self.inbox.command(cmd)
 
     def _on_alive(self, sample: Any) -> None:
         import zenoh
@@ -218,27 +188,13 @@ class World:
         agent = self.keys.agent_of(str(sample.key_expr))
         if agent is None or agent not in self.ids:
             return
-        with self.cond:
-            if sample.kind == zenoh.SampleKind.PUT:
-                kind = "rejoined" if agent in self.ever_alive else "joined"
-                self.alive.add(agent)
-                self.ever_alive.add(agent)
-                self.stalled.discard(agent)
-            else:
-                self.alive.discard(agent)
-                kind = "left"
-            self.cond.notify_all()
+        kind = self.inbox.liveliness(agent, sample.kind == zenoh.SampleKind.PUT)
         self.event(kind, f"agent {agent} {kind}", {"agent": agent, "wall": time.time()})
 
     def _on_viewer(self, sample: Any) -> None:
         import zenoh
 
-        with self.cond:
-            self.viewer_up = sample.kind == zenoh.SampleKind.PUT
-            self.cond.notify_all()
-
-    def _ready(self) -> bool:
-        return len(self.alive) >= self.n and (self.viewer_up or not self.cfg.expect_viewer)
+        self.inbox.viewer(sample.kind == zenoh.SampleKind.PUT)
 
     def _drop(self, key: str, src: str, exc: WireError) -> None:
         self.drops.add(key, src, exc.reason)
@@ -260,7 +216,7 @@ class World:
 
     def _announce_faults(self, t_prev: float, t: float) -> None:
         """Publish the scheduled faults that start or end in (t_prev, t], and restarts."""
-        if not self.scen.faults and not self.live_restarts:
+        if not self.scen.faults and not self.inbox.restarts:
             return
         for f in self.scen.faults:
             if t_prev < f.at <= t:
@@ -274,10 +230,7 @@ class World:
                     and t_prev < f.at + f.restart_after <= t:
                 self.event("restart", f"agent {f.agent} to be restarted",
                            {"agent": f.agent, "fault_at": f.at})
-        with self.cond:
-            due = [(tr, a) for tr, a in self.live_restarts if tr <= t]
-            self.live_restarts = [(tr, a) for tr, a in self.live_restarts if tr > t]
-        for _tr, agent in due:
+        for agent in self.inbox.due_restarts(t):
             self.event("restart", f"agent {agent} to be restarted", {"agent": agent})
 
     def _write_meta(self, **extra: Any) -> None:
@@ -313,7 +266,7 @@ class World:
                                                   "version": info.version, **info.extra}
         except Exception as exc:  # a query failure is reported, never fatal
             self.log.warning("info query to the agents failed: %s", exc)
-        missing = sorted(a for a in self.alive if f"agent/{a}" not in self.processes)
+        missing = sorted(a for a in self.inbox.alive if f"agent/{a}" not in self.processes)
         if missing:
             self.log.warning("no info from agents %s", missing)
 
@@ -322,25 +275,8 @@ class World:
         """Run to completion; returns the exit code."""
         import zenoh
 
-        cfg, scen, keys = self.cfg, self.scen, self.keys
-        (cfg.out_dir / "scenario.toml").write_text(scen.source)
-        model = build_model(scen)
-        (cfg.out_dir / "prediction.json").write_text(json.dumps(predict(scen, model)))
-        self.meta = {
-            "run_id": keys.run, "scenario": scen.name, "scenario_path": scen.path,
-            "seed": scen.run.seed, "mode": cfg.mode, "speed": cfg.speed,
-            "dt": scen.run.dt, "duration": cfg.duration or scen.run.duration,
-            "missing_command_policy": scen.run.missing_command,
-            "command_timeout": scen.run.command_timeout,
-            "max_speed": cfg.max_speed if cfg.max_speed is not None else scen.run.max_speed,
-            "integrator": cfg.integrator, "versions": versions(), "argv": cfg.argv,
-            "processes": self.processes, "started": time.time(), "ended": None,
-            "exit_reason": "running", "ids": list(self.ids), "dim": self.m,
-            "endpoints": list(cfg.endpoints),
-        }
-        self.processes["world"] = identity()
-        self._write_meta()
-        s = self.session
+        keys, s = self.keys, self.session
+        self._begin_meta()
         subs = [
             s.declare_subscriber(keys.everything, self._on_any),
             s.liveliness().declare_subscriber(keys.all_agent_alive, self._on_alive, history=True),
@@ -354,48 +290,7 @@ class World:
         token = s.liveliness().declare_token(keys.world_alive)
         code, reason = EXIT_OK, "completed"
         try:
-            deadline = time.monotonic() + scen.run.startup_timeout
-            with self.cond:
-                while not self.stop.is_set() and not self._ready():
-                    left = deadline - time.monotonic()
-                    if left <= 0:
-                        break
-                    self.cond.wait(min(left, 0.2))
-                missing = sorted(set(self.ids) - self.alive)
-            if self.stop.is_set():
-                code, reason = EXIT_SIGNAL, "signal before start"
-            elif not missing and not self._ready():
-                code, reason = EXIT_STARTUP, "viewer not up"
-                print(f"driftswarm world: error: the viewer did not come up within "
-                      f"{scen.run.startup_timeout:g} s; the run did not start", file=sys.stderr)
-            elif missing:
-                code, reason = EXIT_STARTUP, f"agents not up within {scen.run.startup_timeout:g} s"
-                self.log.error("%s: %s", reason, ", ".join(map(str, missing)))
-                print(f"driftswarm world: error: agents {missing} did not come up within "
-                      f"{scen.run.startup_timeout:g} s; the run did not start", file=sys.stderr)
-                self.meta["missing_agents"] = missing
-            else:
-                self.meta["startup_s"] = time.monotonic() - self.t_created
-                self._query_infos()
-                self.meta["loop_started"] = time.time()  # wall clock of tick 0
-                self._write_meta()
-                s.put(keys.world_control, encode(Control(keys.run, "start", 0.0)))
-                t_loop = time.monotonic()
-                reason = self._loop(pub_state)
-                self.meta["loop_wall_s"] = time.monotonic() - t_loop
-                if cfg.mode == "realtime" and self.meta["loop_wall_s"] > 0:
-                    # a world that cannot keep the rate runs as fast as it can: say so
-                    self.meta["realtime"] = {
-                        "speed": cfg.speed, "late_ticks": self.late_ticks,
-                        "achieved_speed": self.t / self.meta["loop_wall_s"]}
-                    if self.meta["realtime"]["achieved_speed"] < 0.98 * cfg.speed:
-                        self.log.warning("realtime: %d ticks late; achieved speed %.3g "
-                                         "(asked %g)", self.late_ticks,
-                                         self.meta["realtime"]["achieved_speed"], cfg.speed)
-                if not self.stop.is_set():
-                    self._query_infos()  # the agents' own drop and fault counters, at the end
-                if self.stop.is_set():
-                    code = EXIT_SIGNAL
+            code, reason = self._start_and_loop(pub_state)
         finally:
             with self._session_lock:
                 self.closing = True  # callbacks stop using the session from here on
@@ -403,106 +298,150 @@ class World:
             token.undeclare()
             for sub in subs:
                 sub.undeclare()
-            if self.tick_wall:
-                tw = np.array(self.tick_wall)
-                self.meta["tick_latency_s"] = {
-                    "p50": float(np.median(tw)), "p99": float(np.quantile(tw, 0.99)),
-                    "mean": float(tw.mean()), "max": float(tw.max()), "count": len(tw)}
-            self.meta.update(ended=time.time(), exit_reason=reason, final_time=self.t,
-                             missing_commands=self.missing, saturated_commands=self.saturated,
-                             dead_agent_ticks=self.dead_ticks, events=self.events,
-                             faults=[f.to_dict() for f in scen.faults],
-                             recording_error=self.recorder.error)
-            self._write_meta()
-            self.recorder.close(self.meta)
-            if self.recorder.error is not None and self.meta["recording_error"] is None:
-                self._write_meta(recording_error=self.recorder.error)  # failed at the end
+            self._end_meta(reason)
         return code
 
+    def _begin_meta(self) -> None:
+        """Write the scenario as it runs, the prediction and the first metadata."""
+        cfg, scen, keys = self.cfg, self.scen, self.keys
+        (cfg.out_dir / "scenario.toml").write_text(scen.source)
+        model = build_model(scen)
+        (cfg.out_dir / "prediction.json").write_text(json.dumps(predict(scen, model)))
+        self.meta = {
+            "run_id": keys.run, "scenario": scen.name, "scenario_path": scen.path,
+            "seed": scen.run.seed, "mode": cfg.mode, "speed": cfg.speed,
+            "dt": scen.run.dt, "duration": cfg.duration or scen.run.duration,
+            "missing_command_policy": scen.run.missing_command,
+            "command_timeout": scen.run.command_timeout,
+            "max_speed": self.max_speed,
+            "integrator": cfg.integrator, "versions": versions(), "argv": cfg.argv,
+            "processes": self.processes, "started": time.time(), "ended": None,
+            "exit_reason": "running", "ids": list(self.ids), "dim": self.m,
+            "endpoints": list(cfg.endpoints),
+        }
+        self.processes["world"] = identity()
+        self._write_meta()
+
+    def _start_and_loop(self, pub_state: Any) -> tuple[int, str]:
+        """Wait for every agent (and the viewer), then run the loop: (exit code, reason)."""
+        scen, keys = self.scen, self.keys
+        timeout = scen.run.startup_timeout
+        up = self.inbox.await_startup(self.stop, timeout, self.cfg.expect_viewer)
+        missing = sorted(set(self.ids) - set(up))
+        if self.stop.is_set():
+            return EXIT_SIGNAL, "signal before start"
+        if missing:
+            reason = f"agents not up within {timeout:g} s"
+            self.log.error("%s: %s", reason, ", ".join(map(str, missing)))
+            print(f"driftswarm world: error: agents {missing} did not come up within "
+                  f"{timeout:g} s; the run did not start", file=sys.stderr)
+            self.meta["missing_agents"] = missing
+            return EXIT_STARTUP, reason
+        if not self.inbox.ready(self.cfg.expect_viewer):
+            print(f"driftswarm world: error: the viewer did not come up within "
+                  f"{timeout:g} s; the run did not start", file=sys.stderr)
+            return EXIT_STARTUP, "viewer not up"
+        self.meta["startup_s"] = time.monotonic() - self.t_created
+        self._query_infos()
+        self.meta["loop_started"] = time.time()  # wall clock of tick 0
+        self._write_meta()
+        self.session.put(keys.world_control, encode(Control(keys.run, "start", 0.0)))
+        t_loop = time.monotonic()
+        reason = self._loop(pub_state)
+        self.meta["loop_wall_s"] = time.monotonic() - t_loop
+        if self.cfg.mode == "realtime" and self.meta["loop_wall_s"] > 0:
+            self._note_realtime()
+        if self.stop.is_set():
+            return EXIT_SIGNAL, reason
+        self._query_infos()  # the agents' own drop and fault counters, at the end
+        return (EXIT_SIGNAL if self.stop.is_set() else EXIT_OK), reason
+
+    def _note_realtime(self) -> None:
+        """A world that cannot keep the rate runs as fast as it can: say so."""
+        speed = self.cfg.speed
+        self.meta["realtime"] = {"speed": speed, "late_ticks": self.late_ticks,
+                                 "achieved_speed": self.t / self.meta["loop_wall_s"]}
+        if self.meta["realtime"]["achieved_speed"] < 0.98 * speed:
+            self.log.warning("realtime: %d ticks late; achieved speed %.3g (asked %g)",
+                             self.late_ticks, self.meta["realtime"]["achieved_speed"], speed)
+
+    def _end_meta(self, reason: str) -> None:
+        """The final metadata, and the recording closed with it."""
+        if self.tick_wall:
+            tw = np.array(self.tick_wall)
+            self.meta["tick_latency_s"] = {
+                "p50": float(np.median(tw)), "p99": float(np.quantile(tw, 0.99)),
+                "mean": float(tw.mean()), "max": float(tw.max()), "count": len(tw)}
+        p = self.policy
+        self.meta.update(ended=time.time(), exit_reason=reason, final_time=self.t,
+                         missing_commands=p.missing, saturated_commands=p.saturated,
+                         dead_agent_ticks=p.dead_ticks, events=self.events,
+                         faults=[f.to_dict() for f in self.scen.faults],
+                         recording_error=self.recorder.error)
+        self._write_meta()
+        self.recorder.close(self.meta)
+        if self.recorder.error is not None and self.meta["recording_error"] is None:
+            self._write_meta(recording_error=self.recorder.error)  # failed at the end
+
     def _loop(self, pub_state: Any) -> str:
+        """Publish tick k, gather its commands, step; until the end or a signal."""
         cfg, scen = self.cfg, self.scen
         dt = scen.run.dt
-        duration = cfg.duration or scen.run.duration
-        n_ticks = round(duration / dt)
-        step = INTEGRATORS[cfg.integrator]
-        max_speed = cfg.max_speed if cfg.max_speed is not None else scen.run.max_speed
+        n_ticks = round((cfg.duration or scen.run.duration) / dt)
         p = scen.initial_positions()
-        hold = scen.run.missing_command == "hold"
-        lockstep = cfg.mode == "lockstep"
-        u_last = np.zeros((self.n, self.m))
-        index = {aid: i for i, aid in enumerate(self.ids)}
         bar = _progress(cfg.progress, n_ticks)
-        period = dt / cfg.speed
         wall0 = time.monotonic()
         try:
             for k in range(n_ticks + 1):
                 self.t = k * dt
-                final = k == n_ticks
-                with self.cond:
-                    self.current_tick = k
-                    self.answered = set()
+                self.inbox.begin_tick(k)
                 self._announce_faults((k - 1) * dt, self.t)
                 t_pub = time.perf_counter()
-                payload = encode(State(self.keys.run, k, self.t, self.ids, p, final))
+                payload = encode(State(self.keys.run, k, self.t, self.ids, p, k == n_ticks))
                 self.recorder.write(self.keys.world_state, payload)
                 pub_state.put(payload)
-                if final:
+                if k == n_ticks:
                     return "completed"
-                if lockstep:
-                    with self.cond:
-                        ok = self.cond.wait_for(
-                            lambda: self.stop.is_set() or self._all_answered(),
-                            timeout=scen.run.command_timeout)
-                        fresh = set(self.answered)
-                        latest = dict(self.latest)
-                        alive = set(self.alive)
-                        if not ok:
-                            # not waited for again until they answer a tick
-                            self.stalled |= alive - fresh
-                    self.tick_wall.append(time.perf_counter() - t_pub)
-                    if not ok:
-                        self.rlog.warning("slow", f"tick {k}: no command from "
-                                          f"{sorted(set(self.ids) - fresh)} within "
-                                          f"{scen.run.command_timeout:g} s; policy "
-                                          f"'{scen.run.missing_command}'")
-                else:
-                    now = time.monotonic()
-                    with self.cond:
-                        latest = dict(self.latest)
-                        alive = set(self.alive)
-                        fresh = {a for a, w in self.received_at.items()
-                                 if now - w <= scen.run.command_timeout}
+                snap = self._gather(k, t_pub)
                 if self.stop.is_set():
                     return "signal"
-                u = u_last.copy() if hold else np.zeros((self.n, self.m))
-                for aid in self.ids:
-                    cmd = latest.get(aid)
-                    if aid not in alive:
-                        u[index[aid]] = 0.0  # a dead agent's body stays where it is
-                        self.dead_ticks += 1
-                    elif aid in fresh and cmd is not None:
-                        u[index[aid]] = cmd.u
-                    else:
-                        self.missing += 1
-                u, nsat = saturate(u, max_speed)
-                self.saturated += nsat
-                u_last = u
-                p = step(p, u, dt)
+                p = self.policy.advance(p, snap, dt)
                 if bar is not None and (k % 20 == 0):
                     bar.update(k - bar.n)
                     bar.set_postfix_str(f"t = {self.t:.2f} s, agents alive "
-                                        f"{len(self.alive)}/{self.n}", refresh=False)
-                if not lockstep:
-                    target = wall0 + (k + 1) * period
-                    left = target - time.monotonic()
-                    if left < 0:
-                        self.late_ticks += 1  # behind the wall clock: no wait this tick
-                    elif self.stop.wait(left):
-                        return "signal"
+                                        f"{len(self.inbox.alive)}/{self.n}", refresh=False)
+                if cfg.mode != "lockstep" and self._pace(wall0 + (k + 1) * dt / cfg.speed):
+                    return "signal"
         finally:
             if bar is not None:
                 bar.close()
         return "completed"
+
+    def _gather(self, k: int, t_pub: float) -> Snapshot:
+        """Tick k's commands: lockstep waits (bounded) for every live agent's answer;
+        realtime takes the newest of each."""
+        run = self.scen.run
+        if self.cfg.mode != "lockstep":
+            return self.inbox.snapshot(run.command_timeout)
+        snap = self.inbox.await_tick(self.stop, run.command_timeout)
+        self.tick_wall.append(time.perf_counter() - t_pub)
+        if not snap.complete:
+            self.rlog.warning("slow", f"tick {k}: no command from "
+                              f"{sorted(set(self.ids) - snap.fresh)} within "
+                              f"{run.command_timeout:g} s; policy '{run.missing_command}'")
+        return snap
+
+    def _pace(self, target: float) -> bool:
+        """Realtime: wait for the wall clock to reach ``target``; True if stopped."""
+        left = target - time.monotonic()
+        if left < 0:
+            self.late_ticks += 1  # behind the wall clock: no wait this tick
+            return False
+        return self.stop.wait(left)
+
+
+_WORLD_KEYS = {"state": State, "control": Control, "world-events": Event}
+"""Route kind → message class of the world's own keys (validated when others use them)."""
 
 
 def _progress(enabled: bool | None, n_ticks: int) -> Any:

@@ -1,0 +1,118 @@
+"""The world's pure core without a bus: the tick policy, the inbox the lockstep loop waits
+on, and the one key router."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from driftswarm.schema.wire import Command, KeyRouter, Keys
+from driftswarm.world.core import Inbox, Snapshot, TickPolicy
+from driftswarm.world.dynamics import euler_single_integrator
+
+IDS = (4, 7, 9)
+
+
+def cmd(agent: int, tick: int, u: list[float]) -> Command:
+    return Command("r", agent, tick, 0.01 * tick, np.array(u))
+
+
+@pytest.mark.parametrize("hold", [True, False])
+def test_policy_fresh_missing_dead_and_the_step(hold: bool) -> None:
+    pol = TickPolicy(IDS, 2, hold, None, euler_single_integrator)
+    p = np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 0.0]])
+    first = Snapshot({4: cmd(4, 0, [1, 0]), 7: cmd(7, 0, [0, 2]), 9: cmd(9, 0, [3, 3])},
+                     set(IDS), set(IDS))
+    p1 = pol.advance(p, first, 0.1)
+    np.testing.assert_array_equal(p1, p + 0.1 * np.array([[1, 0], [0, 2], [3, 3]]))
+    # tick 1: agent 7 alive but silent, agent 9 dead
+    second = Snapshot({4: cmd(4, 1, [0, 1]), 7: cmd(7, 0, [0, 2])}, {4, 7}, {4})
+    u = pol.velocities(second)
+    np.testing.assert_array_equal(u[0], [0, 1])
+    np.testing.assert_array_equal(u[1], [0, 2] if hold else [0, 0])  # the policy
+    np.testing.assert_array_equal(u[2], [0, 0])  # a dead body stays put
+    assert (pol.missing, pol.dead_ticks, pol.saturated) == (1, 1, 0)
+
+
+def test_policy_saturates_each_row_at_max_speed() -> None:
+    pol = TickPolicy(IDS, 2, False, 1.0, euler_single_integrator)
+    snap = Snapshot({4: cmd(4, 0, [3, 4]), 7: cmd(7, 0, [0.6, 0.0]), 9: cmd(9, 0, [0, -2])},
+                    set(IDS), set(IDS))
+    u = pol.velocities(snap)
+    np.testing.assert_allclose(u, [[0.6, 0.8], [0.6, 0.0], [0.0, -1.0]], rtol=0, atol=1e-15)
+    assert pol.saturated == 2
+
+
+def test_lockstep_wait_completes_on_the_last_answer_and_stalls_the_silent() -> None:
+    box = Inbox(len(IDS))
+    for a in IDS:
+        assert box.liveliness(a, True) == "joined"
+    stop = threading.Event()
+    box.begin_tick(0)
+    for a in IDS:
+        box.command(cmd(a, 0, [0, 0]))
+    snap = box.await_tick(stop, timeout=5.0)
+    assert snap.complete and snap.fresh == set(IDS)
+    # tick 1: agent 9 says nothing: the bounded wait ends incomplete and stalls it
+    box.begin_tick(1)
+    box.command(cmd(4, 1, [0, 0]))
+    box.command(cmd(7, 1, [0, 0]))
+    box.command(cmd(9, 0, [0, 0]))  # an old tick answers nothing
+    snap = box.await_tick(stop, timeout=0.05)
+    assert not snap.complete and snap.fresh == {4, 7} and box.stalled == {9}
+    # tick 2: a stalled agent is not waited for; its answer un-stalls it
+    box.begin_tick(2)
+    box.command(cmd(4, 2, [0, 0]))
+    box.command(cmd(7, 2, [0, 0]))
+    assert box.await_tick(stop, timeout=5.0).complete
+    box.command(cmd(9, 2, [0, 0]))
+    assert box.stalled == set()
+    assert box.liveliness(9, False) == "left" and box.liveliness(9, True) == "rejoined"
+
+
+def test_lockstep_wait_is_woken_by_a_command_from_another_thread() -> None:
+    box = Inbox(1)
+    box.liveliness(4, True)
+    box.begin_tick(0)
+    threading.Timer(0.05, lambda: box.command(cmd(4, 0, [1, 1]))).start()
+    snap = box.await_tick(threading.Event(), timeout=30.0)
+    assert snap.complete and snap.fresh == {4}
+
+
+def test_startup_wait_and_realtime_freshness() -> None:
+    box = Inbox(2)
+    stop = threading.Event()
+    box.liveliness(4, True)
+    assert box.await_startup(stop, 0.05, viewer=False) == [4]
+    box.liveliness(7, True)
+    assert box.await_startup(stop, 5.0, viewer=False) == [4, 7]
+    assert not box.ready(viewer=True)
+    box.viewer(True)
+    assert box.ready(viewer=True)
+    box.command(cmd(4, 3, [0, 0]), now=100.0)
+    box.command(cmd(7, 3, [0, 0]), now=101.5)
+    snap = box.snapshot(timeout=1.0, now=102.0)
+    assert snap.fresh == {7} and set(snap.latest) == {4, 7}
+    box.schedule_restart(5.0, 7)
+    assert box.due_restarts(4.9) == [] and box.due_restarts(5.0) == [7]
+    assert box.due_restarts(6.0) == []
+
+
+def test_key_router_names_every_key_of_the_run() -> None:
+    keys = Keys("r")
+    router = KeyRouter(keys, IDS)
+    assert router.route(keys.world_state) == ("state", None, "world?")
+    assert router.route(keys.world_control) == ("control", None, "world?")
+    assert router.route(keys.world_events) == ("world-events", None, "world?")
+    assert router.route(keys.agent_cmd(7)) == ("cmd", 7, "7")
+    assert router.route(keys.agent_events(9)) == ("agent-events", 9, "9")
+    # ids outside the scenario are parsed, not looked up: the caller decides
+    assert router.route(keys.agent_cmd(12)) == ("cmd", 12, "12")
+    assert router.route("driftswarm/r/agent/x/cmd") == ("agent-other", None, "x")
+    assert router.route("driftswarm/r/agent/7/junk") == ("agent-other", 7, "7")
+    assert router.route("driftswarm/r/agent/7/cmd/more") == ("agent-other", 7, "7")
+    assert router.route("driftswarm/r/junk/1") == ("unknown", None, "?")
+    for key in (keys.agent_cmd(7), "driftswarm/r/agent/12/events", keys.world_state):
+        assert router.route(key).agent == keys.agent_of(key)
