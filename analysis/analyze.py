@@ -13,6 +13,7 @@ import argparse
 import json
 import math
 import sys
+from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -20,10 +21,10 @@ import numpy as np
 from driftswarm.runtime.recording import RunData, load_run
 from driftswarm.schema.faults import FaultSpec, parse_fault
 from driftswarm.schema.scenario import ScenarioError
-from driftswarm.theory.faults import predict_segment, segments
+from driftswarm.theory.faults import SegmentPrediction, predict_segment, segments
 from driftswarm.theory.fit import convergence_rate, edge_vectors, error_norms, fit_velocity, settle_time
 from driftswarm.theory.model import build_model
-from driftswarm.theory.predict import predict
+from driftswarm.theory.predict import Prediction, predict
 
 EXIT_MISMATCH = 1
 
@@ -35,10 +36,88 @@ def _stats(x: np.ndarray) -> dict[str, float | int]:
             "p99": float(np.quantile(x, 0.99)), "max": float(np.max(x))}
 
 
+@dataclass(frozen=True)
+class Transient:
+    """The paper's two error norms at the ends of a measured interval."""
+
+    shape_error_at_start: float
+    shape_error_at_end: float
+    velocity_error_at_end: float | None
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """What a recorded interval shows, beside a prediction.
+
+    Attributes
+    ----------
+    start, end : float
+        The interval's first and last recorded times (simulation s).
+    settle_time : float
+        Where the settled tail starts (s).
+    settled : bool
+        False when the tail had to be cut short (the run may not have settled).
+    velocity : ndarray, shape (m,)
+        Least-squares drift of the centroid over the tail (units / s).
+    velocity_fit_rms : float
+        RMS residual of that fit (units).
+    relative_positions : ndarray, shape (|E|, m)
+        The tail's mean z per edge.
+    velocity_error : float
+        ``|v - ṽ| / |ṽ|``, or ``|v - ṽ|`` when ṽ = 0 (``velocity_error_kind`` says which).
+    velocity_error_kind : str
+    velocity_error_abs : float
+    shape_error : float
+        ``max_k |z_k - z̃_k|`` (units).
+    shape_error_relative : float
+        ``shape_error / max_k |z̃_k|``.
+    convergence_rate : float or None
+        Log-linear fit of ``||z(t) - z̃||`` (1/s).
+    transient : Transient
+    """
+
+    start: float
+    end: float
+    settle_time: float
+    settled: bool
+    velocity: np.ndarray
+    velocity_fit_rms: float
+    relative_positions: np.ndarray
+    velocity_error: float
+    velocity_error_kind: str
+    velocity_error_abs: float
+    shape_error: float
+    shape_error_relative: float
+    convergence_rate: float | None
+    transient: Transient
+
+    def to_json(self) -> dict[str, Any]:
+        """The JSON form (``analyze --json`` ``segments[].measured``)."""
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        out.update(velocity=self.velocity.tolist(),
+                   relative_positions=self.relative_positions.tolist(),
+                   transient=asdict(self.transient))
+        return out
+
+
 def measure(t: np.ndarray, pos: np.ndarray, tails: np.ndarray, heads: np.ndarray,
             start: float, end: float, rate: float | None, z_pred: np.ndarray,
-            v_pred: np.ndarray) -> dict[str, Any]:
-    """Measured drift and shape over the settled tail of [start, end], beside a prediction."""
+            v_pred: np.ndarray) -> Measurement:
+    """Measured drift and shape over the settled tail of [start, end], beside a prediction.
+
+    Parameters
+    ----------
+    t : ndarray, shape (K,)
+        Simulation times (s).
+    pos : ndarray, shape (K, n, m)
+    tails, heads : ndarray of int, shape (|E|,)
+    start, end : float
+        The interval (s).
+    rate : float or None
+        The predicted slowest rate (1/s): the tail starts ``SETTLE_DECADES / rate`` in.
+    z_pred : ndarray, shape (|E|, m)
+    v_pred : ndarray, shape (m,)
+    """
     inside = (t >= start - 1e-9) & (t <= end + 1e-9)
     ts, ps = t[inside], pos[inside]
     length = float(ts[-1] - ts[0]) if len(ts) > 1 else 0.0
@@ -54,21 +133,127 @@ def measure(t: np.ndarray, pos: np.ndarray, tails: np.ndarray, heads: np.ndarray
     shape_abs = float(np.max(np.linalg.norm(z_meas - z_pred, axis=1)))
     z_scale = float(np.max(np.linalg.norm(z_pred, axis=1)))
     e_shape, e_vel = error_norms(ts, ps, tails, heads, z_pred, v_pred)
-    return {
-        "start": float(ts[0]), "end": float(ts[-1]),
-        "settle_time": float(ts[0] + rel_settle), "settled": settled,
-        "velocity": v.tolist(), "velocity_fit_rms": v_rms,
-        "relative_positions": z_meas.tolist(),
-        "velocity_error": v_abs / v_norm if v_norm > 1e-12 else v_abs,
-        "velocity_error_kind": "relative" if v_norm > 1e-12 else "absolute (predicted 0)",
-        "velocity_error_abs": v_abs,
-        "shape_error": shape_abs,
-        "shape_error_relative": shape_abs / z_scale if z_scale > 0 else shape_abs,
-        "convergence_rate": convergence_rate(ts - ts[0], e_shape),
-        "transient": {"shape_error_at_start": float(e_shape[0]),
-                      "shape_error_at_end": float(e_shape[-1]),
-                      "velocity_error_at_end": float(e_vel[-1]) if len(e_vel) else None},
-    }
+    return Measurement(
+        start=float(ts[0]), end=float(ts[-1]), settle_time=float(ts[0] + rel_settle),
+        settled=settled, velocity=v, velocity_fit_rms=v_rms, relative_positions=z_meas,
+        velocity_error=v_abs / v_norm if v_norm > 1e-12 else v_abs,
+        velocity_error_kind="relative" if v_norm > 1e-12 else "absolute (predicted 0)",
+        velocity_error_abs=v_abs, shape_error=shape_abs,
+        shape_error_relative=shape_abs / z_scale if z_scale > 0 else shape_abs,
+        convergence_rate=convergence_rate(ts - ts[0], e_shape),
+        transient=Transient(float(e_shape[0]), float(e_shape[-1]),
+                            float(e_vel[-1]) if len(e_vel) else None))
+
+
+@dataclass(frozen=True)
+class SegmentResult:
+    """One segment between fault events: its prediction and, where it can be compared
+    (predicted and stable), what the recording shows."""
+
+    predicted: SegmentPrediction
+    measured: Measurement | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        """``{"predicted": ..., "measured": ...}`` (``measured`` only where measured)."""
+        out: dict[str, Any] = {"predicted": self.predicted.to_json()}
+        if self.measured is not None:
+            out["measured"] = self.measured.to_json()
+        return out
+
+
+@dataclass(frozen=True)
+class Analysis:
+    """A recorded run beside the theory: the result of ``driftswarm analyze``.
+
+    Attributes
+    ----------
+    run : str
+        The run directory.
+    meta : dict
+        The run's ``meta.json``.
+    states : int
+        Recorded states.
+    t_end : float
+        Simulation time of the last one (s).
+    truncated : bool
+        The recording ends in a partial chunk (its writer was killed).
+    compared_with : str
+        ``whole run`` or the segment the top-level numbers compare with.
+    compared_velocity, compared_relative_positions : ndarray
+        That prediction's ṽ (m,) and z̃ (|E|, m).
+    measured : Measurement
+        The top-level comparison.
+    shape : ndarray, shape (n, m)
+        The last recorded positions, centred.
+    prediction : Prediction
+    segments : list of SegmentResult
+    faults : list of str
+        Scheduled and live faults, described.
+    events : list of dict
+        ``t``, ``source``, ``kind``, ``text`` of every recorded event.
+    commands : dict of str to dict
+        Per agent id: count, norm and age statistics, wall rate.
+    messages : int
+        Recorded samples.
+    """
+
+    run: str
+    meta: dict[str, Any]
+    states: int
+    t_end: float
+    truncated: bool
+    compared_with: str
+    compared_velocity: np.ndarray
+    compared_relative_positions: np.ndarray
+    measured: Measurement
+    shape: np.ndarray
+    prediction: Prediction
+    segments: list[SegmentResult]
+    faults: list[str]
+    events: list[dict[str, Any]]
+    commands: dict[str, dict[str, Any]]
+    messages: int
+
+    @property
+    def malformed(self) -> dict[str, Any]:
+        """The world's malformed-message counts (``total``, ``by_key``)."""
+        return dict(self.meta.get("malformed", {"total": 0}))
+
+    @property
+    def worst_error(self) -> float:
+        """The larger of the relative velocity and shape errors (for ``--tolerance``)."""
+        return max(self.measured.velocity_error, self.measured.shape_error_relative)
+
+    def to_json(self) -> dict[str, Any]:
+        """The JSON of ``driftswarm analyze --json``."""
+        meta, m = self.meta, self.measured.to_json()
+        return {
+            "run": self.run, "run_id": meta.get("run_id"), "mode": meta.get("mode"),
+            "exit_reason": meta.get("exit_reason"), "states": self.states,
+            "t_end": self.t_end, "truncated": self.truncated,
+            "compared_with": self.compared_with,
+            "compared_prediction": {"velocity": self.compared_velocity.tolist(),
+                                    "relative_positions":
+                                        self.compared_relative_positions.tolist()},
+            **{k: m[k] for k in ("settle_time", "settled", "velocity", "velocity_fit_rms",
+                                 "relative_positions", "velocity_error", "velocity_error_kind",
+                                 "velocity_error_abs", "shape_error", "shape_error_relative",
+                                 "convergence_rate")},
+            "shape": self.shape.tolist(),
+            "predicted_rate": self.prediction.slowest_rate,
+            "final_shape_error_norm": self.measured.transient.shape_error_at_end,
+            "final_velocity_error_norm": self.measured.transient.velocity_error_at_end,
+            "segments": [s.to_json() for s in self.segments],
+            "faults": self.faults, "events": self.events, "commands": self.commands,
+            "missing_commands": meta.get("missing_commands"),
+            "realtime": meta.get("realtime"),
+            "malformed": meta.get("malformed", {"total": 0}),
+            "malformed_at_agents": {k: v.get("dropped_total", 0) for k, v in
+                                    meta.get("processes", {}).items()
+                                    if k.startswith("agent/")},
+            "messages": self.messages,
+            "predicted": self.prediction.to_json(),
+        }
 
 
 def fault_history(run: RunData) -> tuple[list[FaultSpec], list[tuple[float, float, int]]]:
@@ -96,12 +281,17 @@ def fault_history(run: RunData) -> tuple[list[FaultSpec], list[tuple[float, floa
     return faults, down
 
 
-def analyze(run: RunData) -> dict[str, Any]:
+def analyze(run: RunData) -> Analysis:
     """Measurements of a recorded run and their errors against the prediction.
 
     With faults (scheduled, live, or agents that died), each segment between fault
     events is measured beside its own prediction (``segments``), and the top-level
-    numbers compare the last segment with its prediction.
+    numbers compare the last measured segment with its prediction.
+
+    Raises
+    ------
+    ValueError
+        With fewer than 10 recorded states.
     """
     scen = run.scenario
     model = build_model(scen)
@@ -111,117 +301,98 @@ def analyze(run: RunData) -> dict[str, Any]:
     tails, heads = scen.edge_arrays()
     t, pos = run.t, run.positions
     faults, down = fault_history(run)
-    seg_out: list[dict[str, Any]] = []
+    results: list[SegmentResult] = []
     if faults or down:
         for seg in segments(scen, faults, float(t[-1]), down):
             k0 = int(np.searchsorted(t, seg.start - 1e-9))
             sp = predict_segment(model, scen, seg, pos[min(k0, len(t) - 1)])
-            entry: dict[str, Any] = {"predicted": sp}
-            if sp.get("predicted") and sp.get("stable"):
-                entry["measured"] = measure(t, pos, tails, heads, seg.start, seg.end,
-                                            sp.get("slowest_rate"),
-                                            np.array(sp["relative_positions"]),
-                                            np.array(sp["velocity"]))
-            seg_out.append(entry)
-    last = next((s for s in reversed(seg_out) if "measured" in s), None)
-    ref_v, ref_z = pred["velocity"], pred["relative_positions"]
+            measured = None
+            if sp.measurable:
+                assert sp.spectrum is not None and sp.velocity is not None
+                measured = measure(t, pos, tails, heads, seg.start, seg.end,
+                                   sp.spectrum.slowest_rate, sp.relative_positions,  # type: ignore[arg-type]
+                                   sp.velocity)
+            results.append(SegmentResult(sp, measured))
+    last = next((s for s in reversed(results) if s.measured is not None), None)
     if last is not None:
-        main = last["measured"]
-        compared = f"last segment from t = {last['predicted']['start']:g} s"
-        ref_v, ref_z = last["predicted"]["velocity"], last["predicted"]["relative_positions"]
+        assert last.measured is not None and last.predicted.velocity is not None
+        main, ref_v = last.measured, last.predicted.velocity
+        ref_z = last.predicted.relative_positions
+        compared = f"last segment from t = {last.predicted.start:g} s"
     else:
-        main = measure(t, pos, tails, heads, 0.0, float(t[-1]), pred["slowest_rate"],
-                       np.array(pred["relative_positions"]), np.array(pred["velocity"]))
+        ref_v, ref_z = pred.velocity, pred.relative_positions
+        main = measure(t, pos, tails, heads, 0.0, float(t[-1]), pred.slowest_rate, ref_z, ref_v)
         compared = "whole run"
-    cmd_stats: dict[str, dict[str, Any]] = {}
-    for aid in scen.ids:
+    return Analysis(
+        run=str(run.path), meta=run.meta, states=len(t), t_end=float(t[-1]),
+        truncated=run.truncated, compared_with=compared, compared_velocity=ref_v,
+        compared_relative_positions=ref_z, measured=main,  # type: ignore[arg-type]
+        shape=pos[-1] - pos[-1].mean(axis=0), prediction=pred, segments=results,
+        faults=[f.describe() for f in faults],
+        events=[{"t": ev.t, "source": ev.source, "kind": ev.kind, "text": ev.text}
+                for ev in run.events],
+        commands=command_stats(run), messages=run.messages)
+
+
+def command_stats(run: RunData) -> dict[str, dict[str, Any]]:
+    """Per agent id: how many commands, their norms and data ages, and the wall rate."""
+    out: dict[str, dict[str, Any]] = {}
+    for aid in run.scenario.ids:
         log = run.commands.get(aid)
         if log is None:
-            cmd_stats[str(aid)] = {"count": 0}
+            out[str(aid)] = {"count": 0}
             continue
         norms = np.linalg.norm(log.u, axis=1)
         wall_rate = (len(log.wall) - 1) / (log.wall[-1] - log.wall[0]) \
             if len(log.wall) > 1 and log.wall[-1] > log.wall[0] else None
-        cmd_stats[str(aid)] = {"count": len(norms), "norm": _stats(norms),
-                               "age": _stats(log.age), "wall_rate_hz": wall_rate}
-    agent_drops = {k: v.get("dropped_total", 0) for k, v in
-                   run.meta.get("processes", {}).items() if k.startswith("agent/")}
-    out: dict[str, Any] = {
-        "run": str(run.path),
-        "run_id": run.meta.get("run_id"),
-        "mode": run.meta.get("mode"),
-        "exit_reason": run.meta.get("exit_reason"),
-        "states": len(t),
-        "t_end": float(t[-1]),
-        "truncated": run.truncated,
-        "compared_with": compared,
-        "compared_prediction": {"velocity": ref_v, "relative_positions": ref_z},
-        **{k: main[k] for k in ("settle_time", "settled", "velocity", "velocity_fit_rms",
-                                "relative_positions", "velocity_error", "velocity_error_kind",
-                                "velocity_error_abs", "shape_error", "shape_error_relative",
-                                "convergence_rate")},
-        "shape": (pos[-1] - pos[-1].mean(axis=0)).tolist(),
-        "predicted_rate": pred["slowest_rate"],
-        "final_shape_error_norm": main["transient"]["shape_error_at_end"],
-        "final_velocity_error_norm": main["transient"]["velocity_error_at_end"],
-        "segments": seg_out,
-        "faults": [f.describe() for f in faults],
-        "events": [{"t": ev.t, "source": ev.source, "kind": ev.kind, "text": ev.text}
-                   for ev in run.events],
-        "commands": cmd_stats,
-        "missing_commands": run.meta.get("missing_commands"),
-        "realtime": run.meta.get("realtime"),
-        "malformed": run.meta.get("malformed", {"total": 0}),
-        "malformed_at_agents": agent_drops,
-        "messages": run.messages,
-        "predicted": pred,
-    }
+        out[str(aid)] = {"count": len(norms), "norm": _stats(norms), "age": _stats(log.age),
+                         "wall_rate_hz": wall_rate}
     return out
 
 
-def summary(res: dict[str, Any]) -> str:
+def summary(res: Analysis) -> str:
     """A readable side-by-side table."""
-    pred = res["predicted"]
 
-    def vec(v: list[float]) -> str:
+    def vec(v: np.ndarray | list[float]) -> str:
         return "[" + ", ".join(f"{x:+.6f}" for x in v) + "]"
 
-    rate = res["convergence_rate"]
+    m = res.measured
+    rate = m.convergence_rate
+    rt = res.meta.get("realtime")
     lines = [
-        f"run           {res['run']}  ({res['mode']}, {res['states']} states, "
-        f"t_end = {res['t_end']:g} s, {res['exit_reason']})",
-        f"settled tail  t >= {res['settle_time']:.3g} s"
-        + ("" if res["settled"] else "  (WARNING: run may be too short to have settled)"),
-        f"compared with {res['compared_with']}",
+        f"run           {res.run}  ({res.meta.get('mode')}, {res.states} states, "
+        f"t_end = {res.t_end:g} s, {res.meta.get('exit_reason')})",
+        f"settled tail  t >= {m.settle_time:.3g} s"
+        + ("" if m.settled else "  (WARNING: run may be too short to have settled)"),
+        f"compared with {res.compared_with}",
         f"{'':14}{'measured':<40}{'predicted':<40}error",
-        f"{'velocity':<14}{vec(res['velocity']):<40}"
-        f"{vec(res['compared_prediction']['velocity']):<40}"
-        f"{res['velocity_error']:.3e} ({res['velocity_error_kind']})",
-        f"{'shape':<14}{'max |z - z~| over edges':<40}{'':<40}{res['shape_error']:.3e} "
-        f"({res['shape_error_relative']:.2e} relative)",
+        f"{'velocity':<14}{vec(m.velocity):<40}{vec(res.compared_velocity):<40}"
+        f"{m.velocity_error:.3e} ({m.velocity_error_kind})",
+        f"{'shape':<14}{'max |z - z~| over edges':<40}{'':<40}{m.shape_error:.3e} "
+        f"({m.shape_error_relative:.2e} relative)",
         f"{'rate':<14}{('n/a' if rate is None else f'{rate:.6g} 1/s'):<40}"
-        f"{(pred['slowest_rate'] or float('nan')):.6g} 1/s",
-        *[_segment_line(s) for s in res["segments"]],
+        f"{(res.prediction.slowest_rate or float('nan')):.6g} 1/s",
+        *[_segment_line(s) for s in res.segments],
         *([f"realtime      asked speed {rt['speed']:g}, achieved {rt['achieved_speed']:.4g}, "
-           f"{rt['late_ticks']} ticks late"] if (rt := res.get("realtime")) else []),
-        f"missing commands {res['missing_commands']}, malformed messages "
-        f"{res['malformed'].get('total', 0)}, recorded messages {res['messages']}"
-        + (", file TRUNCATED" if res["truncated"] else ""),
+           f"{rt['late_ticks']} ticks late"] if rt else []),
+        f"missing commands {res.meta.get('missing_commands')}, malformed messages "
+        f"{res.malformed.get('total', 0)}, recorded messages {res.messages}"
+        + (", file TRUNCATED" if res.truncated else ""),
     ]
     return "\n".join(lines)
 
 
-def _segment_line(s: dict[str, Any]) -> str:
-    p = s["predicted"]
-    head = f"segment {p['start']:8.3f} .. {p['end']:8.3f} s  " + (
-        "; ".join(p["faults"]) or "no faults") + (f"; dead {p['dead']}" if p["dead"] else "")
-    if "measured" not in s:
-        why = "; ".join(p.get("notes", [])) or ("unstable" if not p.get("stable") else "")
+def _segment_line(s: SegmentResult) -> str:
+    p = s.predicted
+    head = f"segment {p.start:8.3f} .. {p.end:8.3f} s  " + (
+        "; ".join(p.faults) or "no faults") + (f"; dead {p.dead}" if p.dead else "")
+    if s.measured is None:
+        why = "; ".join(p.notes) or ("unstable" if not p.stable else "")
         return f"{head}\n    no comparison: {why}"
-    m = s["measured"]
-    return (f"{head}\n    velocity measured {np.round(m['velocity'], 6).tolist()} predicted "
-            f"{np.round(p['velocity'], 6).tolist()}  error {m['velocity_error']:.2e}; shape "
-            f"error {m['shape_error']:.2e}" + ("" if m["settled"] else "  (not settled)"))
+    m = s.measured
+    return (f"{head}\n    velocity measured {np.round(m.velocity, 6).tolist()} predicted "
+            f"{np.round(p.velocity, 6).tolist()}  error {m.velocity_error:.2e}; shape "  # type: ignore[arg-type]
+            f"error {m.shape_error:.2e}" + ("" if m.settled else "  (not settled)"))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -237,9 +408,9 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError) as exc:
         print(f"driftswarm analyze: error: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps(res, default=_json_default) if args.json else summary(res))
+    print(json.dumps(res.to_json(), default=_json_default) if args.json else summary(res))
     if args.tolerance is not None:
-        worst = max(res["velocity_error"], res["shape_error_relative"])
+        worst = res.worst_error
         if not math.isfinite(worst) or worst > args.tolerance:
             print(f"driftswarm analyze: mismatch: error {worst:.3e} > tolerance "
                   f"{args.tolerance:g}", file=sys.stderr)

@@ -12,18 +12,17 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from driftswarm.analysis.analyze import analyze
+from driftswarm.analysis.analyze import Analysis, analyze
 from driftswarm.runtime.recording import RunData, load_run
 from driftswarm.theory.fit import error_norms
 
 WIDTH_IN, HEIGHT_IN, DPI = 14.0, 5.6, 100
 
 
-def figure(run: RunData, res: dict[str, Any], path: Path) -> None:
+def figure(run: RunData, res: Analysis, path: Path) -> None:
     """Write the two-panel PNG."""
     import matplotlib
 
@@ -31,7 +30,7 @@ def figure(run: RunData, res: dict[str, Any], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     scen = run.scenario
-    pred = res["predicted"]
+    pred = res.prediction
     tails, heads = scen.edge_arrays()
     pos = run.positions
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(WIDTH_IN, HEIGHT_IN), dpi=DPI)
@@ -43,8 +42,8 @@ def figure(run: RunData, res: dict[str, Any], path: Path) -> None:
     ax1.plot(x[-1], y[-1], "ko", ms=6, label=f"p({run.t[-1]:g})")
     for t_, h_ in zip(tails, heads, strict=True):
         ax1.plot([x[-1, t_], x[-1, h_]], [y[-1, t_], y[-1, h_]], "k-", lw=1.2)
-    shape = np.array(pred["shape"])
-    if pred["stable"] and scen.dim > 1:
+    shape = pred.shape
+    if pred.stable and scen.dim > 1:
         c = pos[-1].mean(axis=0)
         ps = shape + c
         for t_, h_ in zip(tails, heads, strict=True):
@@ -54,19 +53,19 @@ def figure(run: RunData, res: dict[str, Any], path: Path) -> None:
     for i, aid in enumerate(scen.ids):
         ax1.annotate(str(aid), (x[-1, i], y[-1, i]), textcoords="offset points", xytext=(4, 4),
                      fontsize=8)
-    ax1.set_title(f"{scen.name}: trajectories ({res['mode']}"
+    ax1.set_title(f"{scen.name}: trajectories ({res.meta.get('mode')}"
                   + (f", {scen.dim}D shown in x-y" if scen.dim == 3 else "") + ")")
     ax1.set_xlabel("x")
     ax1.set_ylabel("y")
     ax1.set_aspect("equal", adjustable="datalim")
     ax1.legend(loc="best", fontsize=8)
     ax1.grid(alpha=0.3)
-    e_shape, e_vel = error_norms(run.t, pos, tails, heads, np.array(pred["relative_positions"]),
-                                 np.array(pred["velocity"]))
+    e_shape, e_vel = error_norms(run.t, pos, tails, heads, pred.relative_positions,
+                                 pred.velocity)
     ax2.semilogy(run.t, np.maximum(e_shape, 1e-16), color="tab:blue", label="||z(t) - z~||")
     ax2.semilogy(run.t[:-1], np.maximum(e_vel, 1e-16), color="tab:orange",
                  label="||dp/dt - 1 (x) v~||")
-    ax2.axvline(res["settle_time"], color="gray", ls=":", lw=1, label="settled tail starts")
+    ax2.axvline(res.measured.settle_time, color="gray", ls=":", lw=1, label="settled tail starts")
     ax2.set_xlabel("simulation time (s)")
     ax2.set_title("error norms (paper Fig. 3, right)")
     ax2.legend(loc="best", fontsize=8)
@@ -76,34 +75,36 @@ def figure(run: RunData, res: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
-def markdown(res: dict[str, Any], run: RunData) -> str:
-    """The summary; numbers printed with ``repr`` so they equal ``analyze --json``."""
-    pred = res["predicted"]
+def markdown(res: Analysis, run: RunData) -> str:
+    """The summary; numbers printed with ``repr`` of the values ``analyze --json`` holds,
+    so they are equal."""
+    pred, m, meta = res.prediction, res.measured, res.meta
     faults = [ev for ev in run.events if ev.kind == "fault"]
-    mal = res["malformed"]
+    mal = res.malformed
     lines = [
         f"# driftswarm report: {run.scenario.name}",
         "",
-        f"- run: `{res['run_id']}` ({res['mode']}, exit reason: {res['exit_reason']})",
-        f"- states: {res['states']}, t_end = {res['t_end']!r} s, settled tail from "
-        f"{res['settle_time']!r} s" + ("" if res["settled"] else " (run may be too short)"),
+        f"- run: `{meta.get('run_id')}` ({meta.get('mode')}, exit reason: "
+        f"{meta.get('exit_reason')})",
+        f"- states: {res.states}, t_end = {res.t_end!r} s, settled tail from "
+        f"{m.settle_time!r} s" + ("" if m.settled else " (run may be too short)"),
         f"- agents: {run.scenario.n}, edges: {len(run.scenario.edges)}, dim: {run.scenario.dim}",
         "",
         "| quantity | predicted | measured | error |",
         "|---|---|---|---|",
-        f"| velocity | {pred['velocity']!r} | {res['velocity']!r} | "
-        f"{res['velocity_error']!r} ({res['velocity_error_kind']}) |",
-        f"| shape (max over edges of abs(z - z~)) | 0 | {res['shape_error']!r} | "
-        f"{res['shape_error_relative']!r} (relative) |",
-        f"| slowest rate (1/s) | {pred['slowest_rate']!r} | {res['convergence_rate']!r} | |",
+        f"| velocity | {pred.velocity.tolist()!r} | {m.velocity.tolist()!r} | "
+        f"{m.velocity_error!r} ({m.velocity_error_kind}) |",
+        f"| shape (max over edges of abs(z - z~)) | 0 | {m.shape_error!r} | "
+        f"{m.shape_error_relative!r} (relative) |",
+        f"| slowest rate (1/s) | {pred.slowest_rate!r} | {m.convergence_rate!r} | |",
         "",
         "## Relative positions z~ (tail - head)",
         "",
         "| edge | predicted | measured |",
         "|---|---|---|",
     ]
-    for e, zp, zm in zip(run.scenario.edges, pred["relative_positions"],
-                         res["relative_positions"], strict=True):
+    for e, zp, zm in zip(run.scenario.edges, pred.relative_positions.tolist(),
+                         m.relative_positions.tolist(), strict=True):
         lines.append(f"| {e.tail}-{e.head} | {zp!r} | {zm!r} |")
     lines += ["", "## Faults", ""]
     lines += [f"- t = {ev.t!r} s: {ev.text}" for ev in faults] or ["- none"]
@@ -111,7 +112,7 @@ def markdown(res: dict[str, Any], run: RunData) -> str:
     for row in mal.get("by_key", []):
         lines.append(f"- {row['key']} from {row['source'] or '?'}: {row['count']} "
                      f"({row['reason']})")
-    lines += ["", f"missing commands: {res['missing_commands']}", ""]
+    lines += ["", f"missing commands: {meta.get('missing_commands')}", ""]
     return "\n".join(lines)
 
 

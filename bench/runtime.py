@@ -191,8 +191,8 @@ def main() -> None:
         _, run_dir, _ = launch(scen, Path(d), "realtime", speed=5.0)
         res = analyze(load_run(run_dir))
         print(f"\npaper scenario, realtime --speed 5, 100 s simulated: drift error "
-              f"{res['velocity_error']:.2e} (target < 2e-2), shape error "
-              f"{res['shape_error_relative']:.2e} relative")
+              f"{res.measured.velocity_error:.2e} (target < 2e-2), shape error "
+              f"{res.measured.shape_error_relative:.2e} relative")
     print(f"resident memory of one agent process (VmRSS, peak sampled): "
           f"{(rss_kib or 0) / 1024:.1f} MiB")
 

@@ -69,7 +69,7 @@ def main() -> None:
         ("scenario", f"2D tree, n = {args.n:,}, {size_mb:.1f} MB TOML"),
         ("load + validate TOML", f"{t_load:.2f} s"),
         ("velocity + shape (model + sparse LU)", f"{t_steady:.2f} s   (target < 2 s)"),
-        ("full predict() incl. spectrum", f"{t_predict:.2f} s   ({pred['stability_basis']})"),
+        ("full predict() incl. spectrum", f"{t_predict:.2f} s   ({pred.stability_basis})"),
         ("whole `driftswarm predict --json`", f"{t_cmd:.2f} s   (target < 10 s)"),
         ("steady residual max|A p~ - (c - 1 v~)|", f"{ss.residual:.2e}"),
         ("json bytes", f"{len(proc.stdout):,}"),

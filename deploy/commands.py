@@ -21,7 +21,6 @@ from driftswarm.theory.model import check_scenario
 def predict(argv: list[str]) -> int:
     """``driftswarm predict SCENARIO [--json]``: what the theory says, before anything runs."""
     from driftswarm.theory.predict import predict as predict_scenario
-    from driftswarm.theory.predict import summary
 
     ap = argparse.ArgumentParser(prog="driftswarm predict",
                                  description="what the theory says about a scenario")
@@ -29,7 +28,7 @@ def predict(argv: list[str]) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
     pred = predict_scenario(load_scenario(args.scenario))
-    print(json.dumps(pred) if args.json else summary(pred))
+    print(json.dumps(pred.to_json()) if args.json else pred.summary())
     return 0
 
 

@@ -28,15 +28,16 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from driftswarm.runtime.recording import RunData, load_run
     from driftswarm.schema.scenario import Scenario, ScenarioError
-    from driftswarm.theory.predict import predict
+    from driftswarm.theory.predict import Prediction, predict
 
-__all__ = ["RunData", "Scenario", "ScenarioError", "load_run", "load_scenario",
+__all__ = ["Prediction", "RunData", "Scenario", "ScenarioError", "load_run", "load_scenario",
            "predict"]
 
 _EXPORTS = {
     "Scenario": "driftswarm.schema.scenario",
     "ScenarioError": "driftswarm.schema.scenario",
     "predict": "driftswarm.theory.predict",
+    "Prediction": "driftswarm.theory.predict",
     "load_run": "driftswarm.runtime.recording",
     "RunData": "driftswarm.runtime.recording",
 }

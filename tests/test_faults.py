@@ -59,7 +59,7 @@ def run_and_analyze(tmp: Path, scen: Path, *args: str, timeout: float = 240) -> 
     rid = fresh_run_id("flt")
     res = run_cli(["run", str(scen), "--run-id", rid, "--out", str(tmp), *args], rid, timeout)
     assert res.returncode == 0, res.stderr[-3000:]
-    return analyze(load_run(tmp / rid))
+    return analyze(load_run(tmp / rid)).to_json()
 
 
 def test_sensor_step_gives_two_settled_segments(tmp_path: Path) -> None:
@@ -88,7 +88,7 @@ def test_one_way_dropout_matches_the_directed_prediction(tmp_path: Path) -> None
     (seg,) = out["segments"]
     pred = seg["predicted"]
     undirected = predict(load_scenario(scen))
-    assert np.linalg.norm(np.array(pred["velocity"]) - undirected["velocity"]) > 0.01
+    assert np.linalg.norm(np.array(pred["velocity"]) - undirected.velocity) > 0.01
     m = seg["measured"]
     assert m["settled"] and m["velocity_error"] < 1e-3 and m["shape_error_relative"] < 1e-3
 
@@ -117,7 +117,7 @@ def test_crash_without_restart_is_noticed_and_settles_pinned(tmp_path: Path) -> 
     run = load_run(run_dir)
     left = [e for e in run.events if e.kind == "left" and e.data.get("agent") == 3]
     assert left and left[0].data["wall"] - killed_at < 1.0
-    out = analyze(run)
+    out = analyze(run).to_json()
     last = out["segments"][-1]
     assert last["predicted"]["dead"] == [3]
     assert last["predicted"]["velocity"] == [0.0, 0.0]  # pinning stops the drift
@@ -140,7 +140,7 @@ def test_crash_with_restart_rejoins_and_drift_returns(tmp_path: Path) -> None:
     base = predict(load_scenario(scen))
     last = out["segments"][-1]
     assert last["predicted"]["dead"] == []
-    np.testing.assert_allclose(last["predicted"]["velocity"], base["velocity"], atol=1e-12)
+    np.testing.assert_allclose(last["predicted"]["velocity"], base.velocity, atol=1e-12)
     m = last["measured"]
     assert m["settled"] and m["velocity_error"] < 1e-2 and m["shape_error_relative"] < 1e-2, m
     assert any(s["predicted"]["dead"] == [3] for s in out["segments"])
@@ -174,12 +174,12 @@ def test_live_inject_reaches_the_agent_and_changes_its_behaviour(tmp_path: Path)
         os.kill(proc.pid, signal.SIGINT)
         proc.communicate(timeout=30)
     run = load_run(run_dir)
-    out = analyze(run)
+    out = analyze(run).to_json()
     seg = out["segments"][-1]
     assert seg["predicted"]["faults"] and "scale" in seg["predicted"]["faults"][0]
     assert abs(seg["predicted"]["start"] - t_inj) < 1e-9
     base = predict(run.scenario)
-    assert np.linalg.norm(np.array(seg["predicted"]["velocity"]) - base["velocity"]) > 0.05
+    assert np.linalg.norm(np.array(seg["predicted"]["velocity"]) - base.velocity) > 0.05
     m = seg["measured"]
     assert m["settled"] and m["velocity_error"] < 1e-3, m
     assert any(e.kind == "fault" and e.source == "agent/2" for e in run.events)
@@ -238,7 +238,7 @@ def test_garbage_flood_changes_nothing_and_is_counted(tmp_path: Path) -> None:
     for a in range(1, 7):
         assert flooded.meta["processes"][f"agent/{a}"]["dropped_total"] == to_agents
     res = analyze(flooded)
-    assert res["malformed"]["total"] == count
+    assert res.malformed["total"] == count
 
 
 def test_pinning_prediction_matches_integration() -> None:
@@ -258,8 +258,9 @@ def test_pinning_prediction_matches_integration() -> None:
     p = p0.reshape(-1).copy()
     for _ in range(20000):
         p = p + 0.01 * system.rhs(p)
-    np.testing.assert_allclose(p.reshape(scen.n, 2), np.array(pred["shape"]), atol=1e-6)
-    assert pred["velocity"] == [0.0, 0.0]
+    assert pred.shape is not None and pred.velocity is not None
+    np.testing.assert_allclose(p.reshape(scen.n, 2), pred.shape, atol=1e-6)
+    assert pred.velocity.tolist() == [0.0, 0.0]
 
 
 KINDS = """

@@ -58,6 +58,6 @@ def test_text_summary(capsys: pytest.CaptureFixture[str]) -> None:
 
 def test_every_shipped_scenario_predicts() -> None:
     for path in sorted((ROOT / "scenarios").glob("*.toml")):
-        out = predict(load_scenario(path))
+        out = predict(load_scenario(path)).to_json()
         assert out["steady_residual"] < 1e-9
         json.dumps(out, allow_nan=False)

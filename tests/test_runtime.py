@@ -48,7 +48,7 @@ def test_lockstep_paper_end_to_end(tmp_path: Path) -> None:
     assert not run.truncated and len(run.t) == 10001
     # the distributed trajectory IS the centralised forward-Euler one
     np.testing.assert_allclose(run.positions, euler_reference(run_dir), rtol=0, atol=1e-9)
-    out = analyze(run)
+    out = analyze(run).to_json()
     pred = out["predicted"]
     assert out["settled"]
     assert out["velocity_error"] < 1e-4
@@ -112,7 +112,7 @@ def test_realtime_drift_matches_prediction(tmp_path: Path) -> None:
                    "--run-id", rid, "--out", str(tmp_path)], rid, timeout=180)
     assert res.returncode == 0, res.stderr[-2000:]
     run = load_run(tmp_path / rid)
-    out = analyze(run)
+    out = analyze(run).to_json()
     assert out["velocity_error"] < 0.03, out["velocity"]
     assert out["shape_error_relative"] < 0.03
     ages = np.concatenate([c.age for c in run.commands.values()])

@@ -123,7 +123,7 @@ def test_report_png_and_summary(square_run: tuple[Path, Path], tmp_path: Path) -
     for z in out["relative_positions"]:
         assert repr(z) in md
     assert "Malformed messages" in md and "total: 0" in md
-    assert analyze(load_run(run_dir))["velocity"] == out["velocity"]
+    assert analyze(load_run(run_dir)).measured.velocity.tolist() == out["velocity"]
 
 
 def _port_open(port: int) -> bool:

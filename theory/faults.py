@@ -28,8 +28,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
 from driftswarm.schema.faults import FaultSpec, Rule
@@ -37,7 +35,8 @@ from driftswarm.schema.scenario import Scenario
 from driftswarm.theory.local import LocalLaw, closed_loop_from_laws, faulted_law, local_laws
 from driftswarm.theory.model import Model
 from driftswarm.theory.stability import limits, nonzero_spectrum
-from driftswarm.theory.steady import steady_state
+from driftswarm.theory.steady import SteadyState, SteadyStateError, anchored_equilibrium, steady_state
+from driftswarm.theory.system import LinearSwarm
 
 FloatArray = NDArray[np.float64]
 
@@ -138,12 +137,105 @@ def segment_laws(model: Model, scen: Scenario, seg: Segment
     return laws, pinned, leaders, notes
 
 
+@dataclass(frozen=True)
+class SegmentSpectrum:
+    """Stability of a segment's closed loop (the free agents' block when some are anchored).
+
+    Attributes
+    ----------
+    stable : bool
+    slowest_rate : float or None
+        ``min Re λ`` (1/s); None when there is no free mode.
+    eigenvalues : ndarray of complex, shape (k,)
+    delay_margin, max_euler_step : float
+        Seconds (0 when unstable).
+    """
+
+    stable: bool
+    slowest_rate: float | None
+    eigenvalues: NDArray[np.complex128]
+    delay_margin: float
+    max_euler_step: float
+
+
+@dataclass(frozen=True)
+class SegmentPrediction:
+    """The prediction of one segment between fault events.
+
+    Attributes
+    ----------
+    start, end : float
+        Simulation seconds.
+    faults : list of str
+        The active faults, described.
+    dead, pinned, leaders : list of int
+        Agent ids: down, held still (u = 0), moving at a constant rogue command.
+    notes : list of str
+        What could not be predicted, or holds with a caveat.
+    predicted : bool
+        Whether there is a linear prediction.
+    spectrum : SegmentSpectrum or None
+        None when the segment has no linear prediction.
+    velocity : ndarray, shape (m,), or None
+        Common steady velocity ṽ (units / s).
+    relative_positions : ndarray, shape (|E|, m), or None
+        z̃ per edge, tail − head.
+    shape : ndarray, shape (n, m), or None
+        p̃; with anchored agents, where the free ones settle relative to them.
+    """
+
+    start: float
+    end: float
+    faults: list[str]
+    dead: list[int]
+    pinned: list[int]
+    leaders: list[int]
+    notes: list[str]
+    predicted: bool
+    spectrum: SegmentSpectrum | None = None
+    velocity: FloatArray | None = None
+    relative_positions: FloatArray | None = None
+    shape: FloatArray | None = None
+
+    @property
+    def stable(self) -> bool | None:
+        """The segment's stability (None without a linear prediction)."""
+        return None if self.spectrum is None else self.spectrum.stable
+
+    @property
+    def measurable(self) -> bool:
+        """Predicted, stable and with a steady state: a run can be measured against it."""
+        return self.predicted and bool(self.stable) and self.velocity is not None
+
+    def to_json(self) -> dict[str, Any]:
+        """The JSON form (``predict --json`` ``segments``, ``analyze --json``)."""
+        out: dict[str, Any] = {
+            "start": self.start, "end": self.end, "faults": self.faults, "dead": self.dead,
+            "pinned": self.pinned, "leaders": self.leaders, "notes": self.notes,
+            "predicted": self.predicted,
+        }
+        if self.spectrum is not None:
+            sp = self.spectrum
+            out.update(stable=sp.stable, slowest_rate=sp.slowest_rate,
+                       eigenvalues=[[float(e.real), float(e.imag)] for e in sp.eigenvalues],
+                       delay_margin=sp.delay_margin, max_euler_step=sp.max_euler_step)
+        if self.velocity is not None:
+            assert self.relative_positions is not None and self.shape is not None
+            out.update(velocity=self.velocity.tolist(),
+                       relative_positions=self.relative_positions.tolist(),
+                       shape=self.shape.tolist())
+        return out
+
+
 def predict_segment(model: Model, scen: Scenario, seg: Segment,
-                    anchored_positions: FloatArray | None = None) -> dict[str, Any]:
-    """The prediction of one segment (JSON-ready).
+                    anchored_positions: FloatArray | None = None) -> SegmentPrediction:
+    """The prediction of one segment.
 
     Parameters
     ----------
+    model : Model
+    scen : Scenario
+    seg : Segment
     anchored_positions : ndarray, shape (n, m), optional
         Positions at the segment start, used for pinned and leader bodies (they fix the
         absolute placement; with one anchored agent the relative positions do not
@@ -151,58 +243,53 @@ def predict_segment(model: Model, scen: Scenario, seg: Segment,
     """
     n, m = scen.n, scen.dim
     laws, pinned, leaders, notes = segment_laws(model, scen, seg)
-    out: dict[str, Any] = {
-        "start": seg.start, "end": seg.end,
-        "faults": [f.describe() for f in seg.faults],
-        "dead": sorted(seg.dead),
-        "pinned": [scen.ids[i] for i in sorted(pinned)],
-        "leaders": [scen.ids[i] for i in sorted(leaders)],
-        "notes": notes,
-        "predicted": not notes,
-    }
+    head = dict(start=seg.start, end=seg.end, faults=[f.describe() for f in seg.faults],
+                dead=sorted(seg.dead), pinned=[scen.ids[i] for i in sorted(pinned)],
+                leaders=[scen.ids[i] for i in sorted(leaders)])
+    shown = list(notes)
     if any(f.info.rule is Rule.UNCHANGED for f in seg.faults):
-        out["notes"] = [*notes, "noise/delay/loss leave the prediction unchanged"]
+        shown.append("noise/delay/loss leave the prediction unchanged")
     if notes:
-        return out
+        return SegmentPrediction(**head, notes=shown, predicted=False)  # type: ignore[arg-type]
     system = closed_loop_from_laws(laws, n, m, tuple(sorted(pinned)), leaders)
     spec = nonzero_spectrum(system)
     slowest, delay, euler = limits(spec.eigenvalues)
-    out.update(stable=bool(slowest > 0), slowest_rate=slowest if math.isfinite(slowest) else None,
-               eigenvalues=[[float(e.real), float(e.imag)] for e in spec.eigenvalues],
-               delay_margin=delay, max_euler_step=euler)
+    spectrum = SegmentSpectrum(bool(slowest > 0), slowest if math.isfinite(slowest) else None,
+                               spec.eigenvalues, delay, euler)
     anchors = sorted(pinned | set(leaders))
-    if not anchors:
-        ss = steady_state(system)
-        shape = ss.shape
-        vel = ss.velocity
-    else:
-        vels = {tuple(np.round(leaders.get(i, np.zeros(m)), 12)) for i in anchors}
-        if len(vels) > 1:
-            out["notes"] = [*out["notes"], "anchored agents move at different velocities: "
-                            "no common steady motion"]
-            out["predicted"] = False
-            return out
-        vel = np.array(next(iter(vels)), dtype=np.float64)
-        p0 = (np.zeros((n, m)) if anchored_positions is None
-              else np.asarray(anchored_positions, dtype=np.float64))
-        pins = np.concatenate([np.arange(i * m, (i + 1) * m) for i in anchors])
-        free = np.setdiff1d(np.arange(n * m), pins)
-        a = sp.csc_matrix(system.a)
-        p = p0.reshape(-1).copy()
-        rhs = system.c[free] - a[free][:, pins] @ p[pins] - np.tile(vel, len(free) // m)
-        p[free] = spla.splu(sp.csc_matrix(a[free][:, free])).solve(rhs)
-        shape = p.reshape(n, m)
-    tails, heads = scen.edge_arrays()
-    out.update(velocity=np.asarray(vel).tolist(),
-               relative_positions=(shape[tails] - shape[heads]).tolist(),
-               shape=shape.tolist())
+    try:
+        ss = _steady(system, anchors, leaders, anchored_positions)
+    except SteadyStateError as exc:
+        shown.append(str(exc))
+        return SegmentPrediction(**head, notes=shown, predicted=False,  # type: ignore[arg-type]
+                                 spectrum=spectrum)
     if len(anchors) > 1 and anchored_positions is None:
-        out["notes"] = [*out["notes"], "several anchored agents: relative positions depend "
-                        "on where they stopped (analyze uses the recorded positions)"]
-    return out
+        shown.append("several anchored agents: relative positions depend on where they "
+                     "stopped (analyze uses the recorded positions)")
+    tails, heads = scen.edge_arrays()
+    return SegmentPrediction(**head, notes=shown, predicted=True,  # type: ignore[arg-type]
+                             spectrum=spectrum, velocity=np.asarray(ss.velocity),
+                             relative_positions=ss.shape[tails] - ss.shape[heads],
+                             shape=ss.shape)
 
 
-def predict_faults(model: Model, scen: Scenario) -> list[dict[str, Any]]:
+def _steady(system: LinearSwarm, anchors: list[int], leaders: dict[int, FloatArray],
+            anchored_positions: FloatArray | None) -> SteadyState:
+    """The segment's steady motion: the free swarm's drift, or where the free agents
+    settle around anchored bodies (that must all move at one velocity)."""
+    if not anchors:
+        return steady_state(system)
+    m = system.m
+    vels = {tuple(np.round(leaders.get(i, np.zeros(m)), 12)) for i in anchors}
+    if len(vels) > 1:
+        raise SteadyStateError("anchored agents move at different velocities: no common "
+                               "steady motion")
+    p0 = (np.zeros((system.n, m)) if anchored_positions is None
+          else np.asarray(anchored_positions, dtype=np.float64))
+    return anchored_equilibrium(system, p0[anchors], np.array(next(iter(vels))))
+
+
+def predict_faults(model: Model, scen: Scenario) -> list[SegmentPrediction]:
     """A priori per-segment predictions from the scheduled faults."""
     t_end = scen.run.duration
     return [predict_segment(model, scen, seg)

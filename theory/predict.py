@@ -1,14 +1,15 @@
 """Everything the theory says about a scenario, before anything runs.
 
-:func:`build_model` turns a validated scenario into matrices; :func:`predict` returns
-the prediction as a JSON-ready dict (the contract of ``driftswarm predict --json``).
+:func:`predict` builds a scenario's matrices (:func:`~driftswarm.theory.model.build_model`)
+and returns a :class:`Prediction`, whose ``to_json()`` is ``driftswarm predict --json``.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from typing import Any
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -19,6 +20,9 @@ from driftswarm.theory.model import Model, build_model
 from driftswarm.theory.stability import Stability, analyse_stability, kappa_critical
 from driftswarm.theory.steady import SteadyState, steady_state, steady_state_tree
 
+if TYPE_CHECKING:
+    from driftswarm.theory.faults import SegmentPrediction
+
 FloatArray = NDArray[np.float64]
 
 def _f(x: float | None) -> float | None:
@@ -28,15 +32,154 @@ def _f(x: float | None) -> float | None:
     return float(x)
 
 
-def predict(scen: Scenario, model: Model | None = None) -> dict[str, Any]:
-    """The prediction of a scenario as a JSON-ready dict.
+@dataclass(frozen=True)
+class ManeuverPrediction:
+    """What the theory says of a scenario's maneuver.
 
-    Keys: ``velocity`` (m floats), ``relative_positions`` (z̃ per edge, file order,
-    tail − head), ``shape`` (p̃ per agent, file order, centred), ``asymptote_offset``
-    (b with ``p(t) → p̃ + 1 ⊗ (ṽ t + b)`` from the scenario's p(0)), ``stable``,
-    ``eigenvalues`` (non-zero, [re, im]), ``kappa``/``kappa_bound``/``kappa_critical``
-    (with a maneuver), ``delay_margin``, ``max_euler_step`` and more (see README).
+    Attributes
+    ----------
+    velocity : ndarray, shape (m,)
+        The designed v* (units / s).
+    designed_velocity_gap : float
+        ``max_i |κ (Λ̂ p*)_i - v*|``: how exactly the design rule holds.
+    scalar_mu_agents, matrix_mu_agents : list of int
+        Agent ids whose μ_ij are scalars (their reference vectors span R^m) or matrices.
+    kappa : float
+    kappa_bound : float or None
+        Proposition 1's sufficient bound on |κ| (None where it does not apply).
+    kappa_critical : float or None
+        Where the spectrum first reaches the imaginary axis (None: too large to scan, or
+        no crossing up to 10⁴ |κ|; ``kappa_critical_note`` says which).
+    kappa_critical_note : str or None
     """
+
+    velocity: FloatArray
+    designed_velocity_gap: float
+    scalar_mu_agents: list[int]
+    matrix_mu_agents: list[int]
+    kappa: float
+    kappa_bound: float | None
+    kappa_critical: float | None
+    kappa_critical_note: str | None = None
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """Everything the theory says about a scenario, before anything runs.
+
+    Attributes
+    ----------
+    scenario : str
+    n, dim : int
+    ids : list of int
+        Agent ids, file order (row i of every array is ``ids[i]``).
+    edges : list of [tail, head]
+        By id, file order.
+    velocity : ndarray, shape (m,)
+        Drift velocity ṽ (units / s).
+    relative_positions : ndarray, shape (|E|, m)
+        z̃ per edge, tail − head.
+    reference_relative_positions : ndarray, shape (|E|, m)
+        z* per edge.
+    shape : ndarray, shape (n, m)
+        p̃, centred on the origin.
+    shape_error : float
+        ``max_k |z̃_k - z*_k|`` (units).
+    steady_residual : float
+        ``max |A p̃ - (c - 1 ⊗ ṽ)|``.
+    stable : bool
+    stability_basis : str
+        ``full spectrum``, ``certificate`` or ``partial spectrum``.
+    eigenvalues : ndarray of complex, shape (k,)
+        Non-zero eigenvalues of A, by real part.
+    spectrum_complete : bool
+    slowest_rate, time_constant, delay_margin, max_euler_step : float or None
+        1/s, s, s, s (None where infinite).
+    is_tree : bool
+    initial : ndarray, shape (n, m)
+        p(0).
+    asymptote_offset : ndarray, shape (m,)
+        b with ``p(t) → p̃ + 1 ⊗ (ṽ t + b)`` from p(0).
+    tree_formula_gap : float or None
+        On trees (n ≤ 5000), how closely the paper's tree formulas agree.
+    maneuver : ManeuverPrediction or None
+    segments : list of SegmentPrediction or None
+        With scheduled faults: one prediction per segment between fault events.
+    timing : dict of str to float
+        ``steady_s`` and ``total_s``: wall seconds spent.
+    """
+
+    scenario: str
+    n: int
+    dim: int
+    ids: list[int]
+    edges: list[list[int]]
+    velocity: FloatArray
+    relative_positions: FloatArray
+    reference_relative_positions: FloatArray
+    shape: FloatArray
+    shape_error: float
+    steady_residual: float
+    stable: bool
+    stability_basis: str
+    eigenvalues: NDArray[np.complex128]
+    spectrum_complete: bool
+    slowest_rate: float | None
+    time_constant: float | None
+    delay_margin: float | None
+    max_euler_step: float | None
+    is_tree: bool
+    initial: FloatArray
+    asymptote_offset: FloatArray
+    tree_formula_gap: float | None = None
+    maneuver: ManeuverPrediction | None = None
+    segments: list[SegmentPrediction] | None = None
+    timing: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def speed(self) -> float:
+        """``|ṽ|`` (units / s)."""
+        return float(np.linalg.norm(self.velocity))
+
+    def to_json(self) -> dict[str, Any]:
+        """The JSON of ``driftswarm predict --json`` (and the run's ``prediction.json``)."""
+        out: dict[str, Any] = {
+            "scenario": self.scenario, "n": self.n, "dim": self.dim, "ids": self.ids,
+            "edges": self.edges, "velocity": self.velocity.tolist(), "speed": self.speed,
+            "relative_positions": self.relative_positions.tolist(),
+            "reference_relative_positions": self.reference_relative_positions.tolist(),
+            "shape": self.shape.tolist(), "shape_error": self.shape_error,
+            "steady_residual": self.steady_residual, "stable": self.stable,
+            "stability_basis": self.stability_basis,
+            "eigenvalues": [[float(e.real), float(e.imag)] for e in self.eigenvalues],
+            "spectrum_complete": self.spectrum_complete, "slowest_rate": self.slowest_rate,
+            "time_constant": self.time_constant, "delay_margin": self.delay_margin,
+            "max_euler_step": self.max_euler_step, "is_tree": self.is_tree,
+            "initial": self.initial.tolist(), "asymptote_offset": self.asymptote_offset.tolist(),
+        }
+        if self.tree_formula_gap is not None:
+            out["tree_formula_gap"] = self.tree_formula_gap
+        if (man := self.maneuver) is not None:
+            out["maneuver"] = {"velocity": man.velocity.tolist(),
+                               "designed_velocity_gap": man.designed_velocity_gap,
+                               "scalar_mu_agents": man.scalar_mu_agents,
+                               "matrix_mu_agents": man.matrix_mu_agents}
+            out.update(kappa=man.kappa, kappa_bound=man.kappa_bound,
+                       kappa_critical=man.kappa_critical)
+            if man.kappa_critical_note is not None:
+                out["kappa_critical_note"] = man.kappa_critical_note
+        if self.segments is not None:
+            out["segments"] = [seg.to_json() for seg in self.segments]
+        out["timing"] = self.timing
+        return out
+
+    def summary(self) -> str:
+        """A readable multi-line summary (``driftswarm predict``)."""
+        return summary(self)
+
+
+def predict(scen: Scenario, model: Model | None = None) -> Prediction:
+    """The prediction of a scenario (see :class:`Prediction`)."""
     t0 = time.perf_counter()
     model = model or build_model(scen)
     system = model.system()
@@ -46,92 +189,80 @@ def predict(scen: Scenario, model: Model | None = None) -> dict[str, Any]:
     zstar = model.p_star[model.graph.tails] - model.p_star[model.graph.heads]
     st: Stability = analyse_stability(system, model.graph, model.sensors,
                                       kappa_is_zero=model.maneuver is None)
-    out: dict[str, Any] = {
-        "scenario": scen.name,
-        "n": scen.n,
-        "dim": scen.dim,
-        "ids": scen.ids,
-        "edges": [[e.tail, e.head] for e in scen.edges],
-        "velocity": ss.velocity.tolist(),
-        "speed": float(np.linalg.norm(ss.velocity)),
-        "relative_positions": z.tolist(),
-        "reference_relative_positions": zstar.tolist(),
-        "shape": ss.shape.tolist(),
-        "shape_error": float(np.max(np.linalg.norm(z - zstar, axis=1))),
-        "steady_residual": ss.residual,
-        "stable": st.stable,
-        "stability_basis": st.basis,
-        "eigenvalues": [[float(e.real), float(e.imag)] for e in st.spectrum.eigenvalues],
-        "spectrum_complete": st.spectrum.complete,
-        "slowest_rate": _f(st.slowest_rate),
-        "time_constant": _f(st.time_constant),
-        "delay_margin": _f(st.delay_margin),
-        "max_euler_step": _f(st.max_euler_step),
-        "is_tree": model.graph.is_tree(),
-        "initial": scen.initial_positions().tolist(),
-        "asymptote_offset": ss.asymptote_offset(scen.initial_positions()).tolist(),
-    }
+    gap = None
     if model.graph.is_tree() and scen.n <= 5000:
         zt, vt = steady_state_tree(model.graph, model.p_star, model.sensors, model.maneuver)
-        out["tree_formula_gap"] = float(max(np.max(np.abs(zt - z)),
-                                            np.max(np.abs(vt - ss.velocity))))
-    if model.maneuver is not None:
-        man = model.maneuver
-        vi = designed_velocities(model.graph, model.p_star, man)
-        out["maneuver"] = {
-            "velocity": man.velocity.tolist(),
-            "designed_velocity_gap": float(np.max(np.abs(vi - man.velocity))),
-            "scalar_mu_agents": [scen.ids[i] for i in np.flatnonzero(man.scalar)],
-            "matrix_mu_agents": [scen.ids[i] for i in np.flatnonzero(~man.scalar)],
-        }
-        out["kappa"] = man.kappa
-        out["kappa_bound"] = _f(kappa_bound(model.graph, man))
-        kc = kappa_critical(model.graph, model.p_star, man, model.sensors)
-        out["kappa_critical"] = _f(kc)
-        if kc is not None and not math.isfinite(kc):
-            out["kappa_critical_note"] = "no crossing found up to 1e4*|kappa|"
-        elif kc is None:
-            out["kappa_critical_note"] = "system too large for the dense scan"
+        gap = float(max(np.max(np.abs(zt - z)), np.max(np.abs(vt - ss.velocity))))
+    segs = None
     if scen.faults:
         from driftswarm.theory.faults import predict_faults
 
-        out["segments"] = predict_faults(model, scen)
-    out["timing"] = {"steady_s": t_steady, "total_s": time.perf_counter() - t0}
-    return out
+        segs = predict_faults(model, scen)
+    return Prediction(
+        scenario=scen.name, n=scen.n, dim=scen.dim, ids=scen.ids,
+        edges=[[e.tail, e.head] for e in scen.edges], velocity=ss.velocity,
+        relative_positions=z, reference_relative_positions=zstar, shape=ss.shape,
+        shape_error=float(np.max(np.linalg.norm(z - zstar, axis=1))),
+        steady_residual=ss.residual, stable=st.stable, stability_basis=st.basis,
+        eigenvalues=st.spectrum.eigenvalues, spectrum_complete=st.spectrum.complete,
+        slowest_rate=_f(st.slowest_rate), time_constant=_f(st.time_constant),
+        delay_margin=_f(st.delay_margin), max_euler_step=_f(st.max_euler_step),
+        is_tree=model.graph.is_tree(), initial=scen.initial_positions(),
+        asymptote_offset=ss.asymptote_offset(scen.initial_positions()),
+        tree_formula_gap=gap, maneuver=_maneuver(scen, model), segments=segs,
+        timing={"steady_s": t_steady, "total_s": time.perf_counter() - t0})
 
 
-def summary(pred: dict[str, Any]) -> str:
-    """A readable multi-line summary of :func:`predict`'s output."""
+def _maneuver(scen: Scenario, model: Model) -> ManeuverPrediction | None:
+    man = model.maneuver
+    if man is None:
+        return None
+    vi = designed_velocities(model.graph, model.p_star, man)
+    kc = kappa_critical(model.graph, model.p_star, man, model.sensors)
+    note = None
+    if kc is not None and not math.isfinite(kc):
+        note = "no crossing found up to 1e4*|kappa|"
+    elif kc is None:
+        note = "system too large for the dense scan"
+    return ManeuverPrediction(
+        velocity=man.velocity, designed_velocity_gap=float(np.max(np.abs(vi - man.velocity))),
+        scalar_mu_agents=[scen.ids[i] for i in np.flatnonzero(man.scalar)],
+        matrix_mu_agents=[scen.ids[i] for i in np.flatnonzero(~man.scalar)],
+        kappa=man.kappa, kappa_bound=_f(kappa_bound(model.graph, man)),
+        kappa_critical=_f(kc), kappa_critical_note=note)
 
-    def vec(v: list[float]) -> str:
+
+def summary(pred: Prediction) -> str:
+    """A readable multi-line summary of a :class:`Prediction`."""
+
+    def vec(v: NDArray[np.float64] | list[float]) -> str:
         return "[" + ", ".join(f"{x:+.6g}" for x in v) + "]"
 
     lines = [
-        f"scenario      {pred['scenario']}  (n = {pred['n']}, dim = {pred['dim']}, "
-        f"{'tree' if pred['is_tree'] else 'graph with cycles'}, {len(pred['edges'])} edges)",
-        f"velocity      {vec(pred['velocity'])}  (speed {pred['speed']:.6g} units/s)",
-        f"shape error   {pred['shape_error']:.6g}  (max over edges of |z~ - z*|)",
-        f"stable        {'yes' if pred['stable'] else 'NO'}  ({pred['stability_basis']})",
+        f"scenario      {pred.scenario}  (n = {pred.n}, dim = {pred.dim}, "
+        f"{'tree' if pred.is_tree else 'graph with cycles'}, {len(pred.edges)} edges)",
+        f"velocity      {vec(pred.velocity)}  (speed {pred.speed:.6g} units/s)",
+        f"shape error   {pred.shape_error:.6g}  (max over edges of |z~ - z*|)",
+        f"stable        {'yes' if pred.stable else 'NO'}  ({pred.stability_basis})",
     ]
-    if pred["slowest_rate"] is not None:
-        lines.append(f"slowest mode  Re = {pred['slowest_rate']:.6g} 1/s"
-                     + (f"  (time constant {pred['time_constant']:.6g} s)"
-                        if pred["time_constant"] else ""))
-    lines.append(f"delay margin  {pred['delay_margin'] or 0.0:.6g} s (uniform delay)")
-    lines.append(f"Euler step    < {pred['max_euler_step'] or 0.0:.6g} s")
-    if "kappa" in pred:
-        kb = pred["kappa_bound"]
-        kc = pred["kappa_critical"]
-        lines.append(f"maneuver      v* = {vec(pred['maneuver']['velocity'])}, kappa = "
-                     f"{pred['kappa']:.6g}, Prop. 1 bound = "
+    if pred.slowest_rate is not None:
+        lines.append(f"slowest mode  Re = {pred.slowest_rate:.6g} 1/s"
+                     + (f"  (time constant {pred.time_constant:.6g} s)"
+                        if pred.time_constant else ""))
+    lines.append(f"delay margin  {pred.delay_margin or 0.0:.6g} s (uniform delay)")
+    lines.append(f"Euler step    < {pred.max_euler_step or 0.0:.6g} s")
+    if (man := pred.maneuver) is not None:
+        kb, kc = man.kappa_bound, man.kappa_critical
+        lines.append(f"maneuver      v* = {vec(man.velocity)}, kappa = "
+                     f"{man.kappa:.6g}, Prop. 1 bound = "
                      f"{'n/a' if kb is None else f'{kb:.6g}'}, critical = "
                      f"{'n/a' if kc is None else f'{kc:.6g}'}")
-    if "tree_formula_gap" in pred:
-        lines.append(f"tree check    paper eqs. ztilde/vtilde agree to {pred['tree_formula_gap']:.2e}")
+    if pred.tree_formula_gap is not None:
+        lines.append(f"tree check    paper eqs. ztilde/vtilde agree to {pred.tree_formula_gap:.2e}")
     lines.append("relative positions z~ (tail - head):")
-    for (t, h), z, zs in zip(pred["edges"][:20], pred["relative_positions"],
-                             pred["reference_relative_positions"], strict=False):
+    for (t, h), z, zs in zip(pred.edges[:20], pred.relative_positions,
+                             pred.reference_relative_positions, strict=False):
         lines.append(f"  {t:>4} - {h:<4} {vec(z)}   (reference {vec(zs)})")
-    if len(pred["edges"]) > 20:
-        lines.append(f"  ... {len(pred['edges']) - 20} more (use --json)")
+    if len(pred.edges) > 20:
+        lines.append(f"  ... {len(pred.edges) - 20} more (use --json)")
     return "\n".join(lines)

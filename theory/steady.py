@@ -14,7 +14,7 @@ are provided as an independent check, and for ``κ = 0`` the closed form
 
 With pinned agents the left null space changes: a pinned agent is a fixed point, so the
 drift is zero and ``p̃`` is the unique equilibrium with the pinned bodies where they are;
-see :func:`pinned_equilibrium`.
+see :func:`anchored_equilibrium`.
 """
 
 from __future__ import annotations
@@ -90,7 +90,7 @@ def steady_state(system: LinearSwarm, ground: int = 0) -> SteadyState:
     Parameters
     ----------
     system : LinearSwarm
-        Without pinned agents (use :func:`pinned_equilibrium` for those).
+        Without pinned agents (use :func:`anchored_equilibrium` for those).
     ground : int
         Agent whose coordinates are grounded in the sparse solves.
 
@@ -100,7 +100,7 @@ def steady_state(system: LinearSwarm, ground: int = 0) -> SteadyState:
         If the grounded block is singular (the zero eigenvalue is not simple in each axis).
     """
     if system.pinned:
-        raise ValueError("use pinned_equilibrium for a system with pinned agents")
+        raise ValueError("use anchored_equilibrium for a system with pinned agents")
     n, m = system.n, system.m
     a = sp.csc_matrix(system.a)
     idx = np.arange(n * m)
@@ -130,36 +130,56 @@ def steady_state(system: LinearSwarm, ground: int = 0) -> SteadyState:
     return SteadyState(velocity=velocity, shape=shape, residual=residual, left_null=w)
 
 
-def pinned_equilibrium(
-    system: LinearSwarm, pinned_positions: NDArray[np.float64]
-) -> SteadyState:
-    """Equilibrium with some agents held still (crashed bodies).
+def anchored_equilibrium(system: LinearSwarm, anchored_positions: NDArray[np.float64],
+                         velocity: NDArray[np.float64] | None = None) -> SteadyState:
+    """Where the free agents settle when ``system.pinned`` agents are anchored.
+
+    The anchored bodies (crashed, so held still, or leaders at one constant velocity v)
+    move as ``p_P(t) = p_P(0) + 1 ⊗ v t``. The free agents then settle to
+    ``p_F(t) = q + 1 ⊗ v t`` with
+
+        A_FF q = c_F - A_FP p_P(0) - 1 ⊗ v,
+
+    one sparse LU of the free block. Anchoring cures no instability: the free block's
+    eigenvalues decide whether the free agents get there.
 
     Parameters
     ----------
     system : LinearSwarm
-        With ``system.pinned`` non-empty.
-    pinned_positions : ndarray, shape (len(pinned), m)
-        Where the pinned bodies stay.
+        With ``system.pinned`` non-empty (the anchored agents, rows zero in A).
+    anchored_positions : ndarray, shape (len(pinned), m)
+        Where the anchored bodies are at the segment's start.
+    velocity : ndarray, shape (m,), optional
+        Their common velocity v (units / s); zero when omitted.
 
     Returns
     -------
     SteadyState
-        ``velocity = 0`` and the equilibrium (NOT centred: the pinned bodies fix it).
+        ``velocity = v`` and the configuration at that start, anchored bodies included
+        (NOT centred: the anchors fix it).
+
+    Raises
+    ------
+    SteadyStateError
+        If the free block is singular (a free part of the swarm sees no anchor).
     """
     n, m = system.n, system.m
+    v = np.zeros(m) if velocity is None else np.asarray(velocity, dtype=np.float64)
     pins = np.concatenate([np.arange(i * m, (i + 1) * m) for i in system.pinned])
     free = np.setdiff1d(np.arange(n * m), pins)
     a = sp.csc_matrix(system.a)
     p = np.zeros(n * m)
-    p[pins] = np.asarray(pinned_positions, dtype=np.float64).reshape(-1)
-    rhs = system.c[free] - a[free][:, pins] @ p[pins]
+    p[pins] = np.asarray(anchored_positions, dtype=np.float64).reshape(-1)
+    rhs = system.c[free] - a[free][:, pins] @ p[pins] - np.tile(v, len(free) // m)
     try:
         p[free] = spla.splu(sp.csc_matrix(a[free][:, free])).solve(rhs)
     except RuntimeError as exc:
-        raise SteadyStateError(f"pinned system is singular: {exc}") from exc
-    residual = float(np.max(np.abs(a @ p - system.c)))
-    return SteadyState(velocity=np.zeros(m), shape=p.reshape(n, m), residual=residual)
+        raise SteadyStateError(f"the free agents' block is singular: {exc}") from exc
+    if not np.all(np.isfinite(p)):
+        raise SteadyStateError("the free agents' block is singular")
+    target = system.c[free] - np.tile(v, len(free) // m)
+    residual = float(np.max(np.abs(a[free] @ p - target))) if len(free) else 0.0
+    return SteadyState(velocity=v, shape=p.reshape(n, m), residual=residual)
 
 
 def drift_velocity_closed_form(

@@ -45,11 +45,9 @@ class SwarmView:
         self.ids = tuple(scen.ids)
         self.router = KeyRouter(Keys(run_id), self.ids)
         pred = predict(scen)
-        self.z_tilde = np.array(pred["relative_positions"])
-        self.v_tilde = np.array(pred["velocity"])
-        self.p_tilde = np.array(pred["shape"])
-        self.offset = np.array(pred["asymptote_offset"])
-        self.stable = bool(pred["stable"])
+        self.z_tilde, self.v_tilde = pred.relative_positions, pred.velocity
+        self.p_tilde, self.offset = pred.shape, pred.asymptote_offset
+        self.stable = pred.stable
         ref = scen.reference()
         self.ref_c = ref - ref.mean(axis=0)
         self.tails, self.heads = scen.edge_arrays()

@@ -306,7 +306,7 @@ class World:
         cfg, scen, keys = self.cfg, self.scen, self.keys
         (cfg.out_dir / "scenario.toml").write_text(scen.source)
         model = build_model(scen)
-        (cfg.out_dir / "prediction.json").write_text(json.dumps(predict(scen, model)))
+        (cfg.out_dir / "prediction.json").write_text(json.dumps(predict(scen, model).to_json()))
         self.meta = {
             "run_id": keys.run, "scenario": scen.name, "scenario_path": scen.path,
             "seed": scen.run.seed, "mode": cfg.mode, "speed": cfg.speed,
