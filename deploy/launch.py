@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from driftswarm.runtime.bus import BusOptions
+from driftswarm.runtime.bus import BusOptions, close_session
 from driftswarm.schema.scenario import Scenario
 
 GRACE_S = 1.5
@@ -246,12 +246,7 @@ class Restarter:
                 self._sub.undeclare()
             session, self._session, self._sub = self._session, None, None
         if session is not None:
-            for _attempt in range(20):
-                try:
-                    session.close()
-                    break
-                except RuntimeError:  # "Already borrowed": a late callback still holds it
-                    time.sleep(0.05)  # back off, then retry (as driftswarm.runtime.bus.open_session does)
+            close_session(session, None)  # no warning: the launcher reports the run itself
 
 
 def run(cfg: LaunchConfig) -> int:

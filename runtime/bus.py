@@ -80,12 +80,10 @@ def bus_options(args: argparse.Namespace, *, default_listen: tuple[str, ...] = (
 def open_session(opts: BusOptions, prog: str) -> Iterator[Any]:
     """A zenoh session as a context manager.
 
-    Joining fails with one clear line and exit code 3. Closing is retried once if a
-    late callback still holds the session (zenoh-python raises ``RuntimeError: Already
-    borrowed``), so a finished run never ends in a traceback.
+    Joining fails with one clear line and exit code 3. Closing goes through
+    :func:`close_session`, so a finished run never ends in a traceback.
     """
     import sys
-    import time
 
     import zenoh
 
@@ -99,19 +97,56 @@ def open_session(opts: BusOptions, prog: str) -> Iterator[Any]:
     try:
         yield session
     finally:
-        for attempt in range(20):
-            try:
-                session.close()
-                break
-            except RuntimeError:
-                if attempt == 19:
-                    print(f"{prog}: warning: the zenoh session stayed busy at close",
-                          file=sys.stderr)
-                time.sleep(0.05)
+        close_session(session, prog)
+
+
+CLOSE_RETRY_S = 0.05
+"""Back-off (s) between two attempts of :func:`close_session`."""
+
+
+def close_session(session: Any, prog: str | None, attempts: int = 20) -> bool:
+    """Close a zenoh session, retrying while a late callback still holds it.
+
+    zenoh-python raises ``RuntimeError: Already borrowed`` from ``close()`` while one of
+    the session's callbacks is still running; each such failure is followed by a
+    back-off of :data:`CLOSE_RETRY_S` seconds and another attempt.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        The session to close.
+    prog : str or None
+        For the warning printed to stderr when every attempt failed
+        (``<prog>: warning: the zenoh session stayed busy at close``); None: no warning.
+    attempts : int, optional
+        How many times ``close()`` is tried (default 20, about 1 s in all).
+
+    Returns
+    -------
+    bool
+        True if the session closed, False if it stayed busy through every attempt.
+    """
+    import sys
+    import time
+
+    for attempt in range(attempts):
+        try:
+            session.close()
+            return True
+        except RuntimeError:
+            if attempt == attempts - 1 and prog is not None:
+                print(f"{prog}: warning: the zenoh session stayed busy at close",
+                      file=sys.stderr)
+            time.sleep(CLOSE_RETRY_S)
+    return False
 
 
 def zenoh_config(opts: BusOptions):  # type: ignore[no-untyped-def]
-    """A ``zenoh.Config`` for these options (values are JSON5 strings, see ECOSYSTEM.md)."""
+    """A ``zenoh.Config`` for these options.
+
+    ``Config.insert_json5`` takes every value as JSON5 text, so strings and lists are
+    written with ``json.dumps`` (``"false"`` is the boolean, ``'"client"'`` the string).
+    """
     import zenoh
 
     if opts.config_file:
