@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from driftswarm.runtime.stats import summarize
+
 
 def cpu_seconds(pid: int) -> float | None:
     """User + system CPU time (s) a process has used so far (None once it is gone)."""
@@ -118,8 +120,8 @@ def fan_out(n: int, count: int = 2000) -> dict[str, float]:
                 except subprocess.TimeoutExpired:
                     p.kill()
                     p.wait()
-    arr = np.array(lat[count // 10:])
-    return {"p50": float(np.median(arr)), "p99": float(np.quantile(arr, 0.99)),
+    st = summarize(lat[count // 10:])
+    return {"p50": st["p50"], "p99": st["p99"],
             "echo_cpu": float(np.mean(np.subtract(cpu1, cpu0))) / count,
             "timeouts": timeouts}
 

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.pong import cpu_seconds, fan_out, pipe_ping_pong, round_trip
+from driftswarm.runtime.stats import summarize
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -184,8 +185,8 @@ def main() -> None:
                 span = log.wall[-1] - log.wall[0]
                 rates.append((len(log.wall) - 1) / span)
                 ages.append(log.age)
-            age99 = float(np.quantile(np.concatenate(ages), 0.99))
-            print(f"| {n} | 1 | 50 | {min(rates):.1f} / {np.median(rates):.1f} | "
+            age99 = summarize(np.concatenate(ages))["p99"]
+            print(f"| {n} | 1 | 50 | {min(rates):.1f} / {summarize(rates)['p50']:.1f} | "
                   f"{age99 * 1e3:.1f} |", flush=True)
         scen = ROOT / "scenarios" / "paper_tree9.toml"
         _, run_dir, _ = launch(scen, Path(d), "realtime", speed=5.0)
