@@ -35,6 +35,21 @@ class ScenarioError(ValueError):
 
 
 def suggest(key: str, allowed: tuple[str, ...]) -> str:
+    """The message for an unknown key: the closest allowed key, else the whole list.
+
+    Parameters
+    ----------
+    key : str
+        The key that is not allowed.
+    allowed : tuple of str
+        The keys that are.
+
+    Returns
+    -------
+    str
+        ``unknown key 'K': did you mean 'X'?`` when an allowed key is close enough
+        (``difflib`` ratio >= 0.6), else ``unknown key 'K': allowed keys are A, B, ...``.
+    """
     close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.6)
     if close:
         return f"unknown key '{key}': did you mean '{close[0]}'?"
@@ -42,15 +57,57 @@ def suggest(key: str, allowed: tuple[str, ...]) -> str:
 
 
 class Reader:
-    """Reads one file's fields; every ``fail`` names the file and the field."""
+    """Reads one file's fields; every ``fail`` names the file and the field.
+
+    Parameters
+    ----------
+    path : str
+        The file, as it appears in every error.
+    """
 
     def __init__(self, path: str) -> None:
         self.path = path
 
     def fail(self, fld: str, msg: str) -> ScenarioError:
+        """The error for one field of this file, to be raised by the caller.
+
+        Parameters
+        ----------
+        fld : str
+            Dotted field name, e.g. ``agents[3].sensor.scale``.
+        msg : str
+            What is wrong and how to fix it.
+
+        Returns
+        -------
+        ScenarioError
+            Not raised here: ``raise rd.fail(...)`` keeps the raise visible at the call.
+        """
         return ScenarioError(self.path, fld, msg)
 
     def table(self, obj: Any, fld: str, allowed: tuple[str, ...]) -> dict[str, Any]:
+        """Check that a value is a table whose keys are all allowed.
+
+        Parameters
+        ----------
+        obj : Any
+            The parsed TOML value.
+        fld : str
+            Its dotted field name (``""`` for the top level).
+        allowed : tuple of str
+            The keys it may have; none is required here.
+
+        Returns
+        -------
+        dict
+            ``obj`` itself.
+
+        Raises
+        ------
+        ScenarioError
+            If ``obj`` is not a table, or at the first unknown key (field ``fld.key``,
+            message from :func:`suggest`).
+        """
         if not isinstance(obj, dict):
             raise self.fail(fld, f"must be a table, got {type(obj).__name__}")
         for key in obj:
@@ -59,6 +116,28 @@ class Reader:
         return obj
 
     def number(self, obj: Any, fld: str, *, positive: bool = False, nonneg: bool = False) -> float:
+        """Read a finite number (an integer or a float; a boolean is not a number).
+
+        Parameters
+        ----------
+        obj : Any
+            The parsed TOML value.
+        fld : str
+            Its dotted field name.
+        positive : bool, optional
+            Require ``> 0``.
+        nonneg : bool, optional
+            Require ``>= 0``.
+
+        Returns
+        -------
+        float
+
+        Raises
+        ------
+        ScenarioError
+            If ``obj`` is not a number, is not finite, or breaks a bound asked for.
+        """
         if isinstance(obj, bool) or not isinstance(obj, int | float):
             raise self.fail(fld, f"must be a number, got {obj!r}")
         val = float(obj)
@@ -71,6 +150,26 @@ class Reader:
         return val
 
     def integer(self, obj: Any, fld: str, *, minimum: int | None = None) -> int:
+        """Read an integer (a boolean or a float such as ``1.0`` is not one).
+
+        Parameters
+        ----------
+        obj : Any
+            The parsed TOML value.
+        fld : str
+            Its dotted field name.
+        minimum : int or None, optional
+            Require ``>= minimum``.
+
+        Returns
+        -------
+        int
+
+        Raises
+        ------
+        ScenarioError
+            If ``obj`` is not an integer or is below ``minimum``.
+        """
         if isinstance(obj, bool) or not isinstance(obj, int):
             raise self.fail(fld, f"must be an integer, got {obj!r}")
         if minimum is not None and obj < minimum:
@@ -78,6 +177,31 @@ class Reader:
         return int(obj)
 
     def vector(self, obj: Any, fld: str, length: int) -> FloatArray:
+        """Read a list of ``length`` finite numbers.
+
+        A plain list of ints and floats of the right length takes a fast path (one
+        array conversion and one finiteness check, the case of every well-formed file);
+        anything else is checked element by element for the precise message.
+
+        Parameters
+        ----------
+        obj : Any
+            The parsed TOML value.
+        fld : str
+            Its dotted field name; an element's error names ``fld[i]``.
+        length : int
+            The required number of elements (the scenario's ``dim``, or 3).
+
+        Returns
+        -------
+        ndarray of float64, shape (length,)
+
+        Raises
+        ------
+        ScenarioError
+            If ``obj`` is not a list, has the wrong length, or an element is not a finite
+            number (see :meth:`number`).
+        """
         if type(obj) is list and len(obj) == length and all(
                 type(v) is float or type(v) is int for v in obj):
             arr = np.array(obj, dtype=np.float64)
