@@ -43,6 +43,8 @@ RUN_KEYS = (
     "max_speed",
 )
 MISSING_POLICIES = ("hold", "zero")
+
+
 @dataclass(frozen=True)
 class AgentSpec:
     """One agent of a scenario.
@@ -219,9 +221,29 @@ def load_scenario(path: str | Path) -> Scenario:
 
 
 def parse_scenario(text: str, path: str = "<string>") -> Scenario:
-    """Validate scenario TOML text (see :func:`load_scenario`)."""
+    """Validate scenario TOML text (see :func:`load_scenario`).
+
+    Sections are checked in this order, each stopping at its first problem: the top-level
+    keys, ``name``/``description``/``dim``, ``[[agents]]``, ``[[edges]]`` (and that they
+    connect every agent), ``[maneuver]``, ``[run]``, ``[[faults]]``.
+    """
     rd = Reader(path)
     doc = _parse_toml(text, path)
+    name, description, dim = _read_header(rd, doc)
+    agents, index = _read_agents(rd, doc["agents"], dim)
+    edges = _read_edges(rd, doc["edges"], index)
+    _check_connected(rd, len(agents), [(index[e.tail], index[e.head]) for e in edges],
+                     [a.id for a in agents])
+    maneuver = _read_maneuver(rd, doc["maneuver"], dim) if "maneuver" in doc else None
+    run = _read_run(rd, doc.get("run", {}))
+    scen = Scenario(name=name, dim=dim, agents=tuple(agents), edges=tuple(edges),
+                    maneuver=maneuver, run=run, path=path, source=text,
+                    description=description, _index=index)
+    return replace(scen, faults=_read_faults(rd, doc.get("faults", []), scen))
+
+
+def _read_header(rd: Reader, doc: dict[str, Any]) -> tuple[str, str, int]:
+    """The top-level keys, then ``name``, ``description`` and ``dim``."""
     rd.table(doc, "", TOP_KEYS)
     for req in ("name", "dim", "agents", "edges"):
         if req not in doc:
@@ -233,50 +255,62 @@ def parse_scenario(text: str, path: str = "<string>") -> Scenario:
     if not isinstance(description, str):
         raise rd.fail("description", "must be a string")
     dim = rd.integer(doc["dim"], "dim", minimum=1)
+    return name, description, dim
 
-    raw_agents = doc["agents"]
+
+def _read_agents(rd: Reader, raw_agents: Any, dim: int) -> tuple[list[AgentSpec], dict[int, int]]:
+    """``[[agents]]`` in file order, and each id's position in it."""
     if not isinstance(raw_agents, list) or len(raw_agents) < 2:
         raise rd.fail("agents", "needs at least 2 [[agents]] entries")
     agents: list[AgentSpec] = []
     index: dict[int, int] = {}
     for i, ra in enumerate(raw_agents):
-        f = f"agents[{i}]"
-        rd.table(ra, f, AGENT_KEYS)
-        if "id" not in ra:
-            raise rd.fail(f"{f}.id", "is required")
-        aid = rd.integer(ra["id"], f"{f}.id", minimum=0)
-        if aid in index:
-            raise rd.fail(f"{f}.id", f"duplicate id {aid} (also agents[{index[aid]}])")
-        if "reference" not in ra:
-            raise rd.fail(f"{f}.reference", f"is required: a list of {dim} numbers")
-        ref = rd.vector(ra["reference"], f"{f}.reference", dim)
-        sensor = rd.table(ra.get("sensor", {}), f"{f}.sensor", SENSOR_KEYS)
-        scale = rd.number(sensor.get("scale", 1.0), f"{f}.sensor.scale", positive=True)
-        rot_raw = sensor.get("rotation", 0.0)
-        if dim == 3 and isinstance(rot_raw, list):
-            rot = rd.vector(rot_raw, f"{f}.sensor.rotation", 3)
-        elif dim == 3:
-            val = rd.number(rot_raw, f"{f}.sensor.rotation")
-            if val != 0.0:
-                raise rd.fail(f"{f}.sensor.rotation",
-                              "in 3D give a rotation vector [rx, ry, rz] in radians")
-            rot = np.zeros(3)
-        else:
-            if isinstance(rot_raw, list):
-                raise rd.fail(f"{f}.sensor.rotation",
-                              f"in {dim}D the rotation is one angle in radians, not a list")
-            rot = np.array(rd.number(rot_raw, f"{f}.sensor.rotation"))
-            if dim == 1 and float(rot) != 0.0:
-                raise rd.fail(f"{f}.sensor.rotation", "in 1D the only rotation is 0")
-            if dim > 3 and float(rot) != 0.0:
-                raise rd.fail(f"{f}.sensor.rotation",
-                              f"rotations are supported in 2D and 3D only; use 0 in {dim}D")
-        initial = rd.vector(ra["initial"], f"{f}.initial", dim) if "initial" in ra else None
-        rate = rd.number(ra["rate"], f"{f}.rate", positive=True) if "rate" in ra else None
-        index[aid] = i
-        agents.append(AgentSpec(aid, ref, scale, rot, initial, rate))
+        agent = _read_agent(rd, ra, f"agents[{i}]", dim, index)
+        index[agent.id] = i
+        agents.append(agent)
+    return agents, index
 
-    raw_edges = doc["edges"]
+
+def _read_agent(rd: Reader, ra: Any, f: str, dim: int, index: dict[int, int]) -> AgentSpec:
+    """One ``[[agents]]`` entry; ``index`` holds the ids read before it."""
+    rd.table(ra, f, AGENT_KEYS)
+    if "id" not in ra:
+        raise rd.fail(f"{f}.id", "is required")
+    aid = rd.integer(ra["id"], f"{f}.id", minimum=0)
+    if aid in index:
+        raise rd.fail(f"{f}.id", f"duplicate id {aid} (also agents[{index[aid]}])")
+    if "reference" not in ra:
+        raise rd.fail(f"{f}.reference", f"is required: a list of {dim} numbers")
+    ref = rd.vector(ra["reference"], f"{f}.reference", dim)
+    sensor = rd.table(ra.get("sensor", {}), f"{f}.sensor", SENSOR_KEYS)
+    scale = rd.number(sensor.get("scale", 1.0), f"{f}.sensor.scale", positive=True)
+    rot = _read_rotation(rd, sensor.get("rotation", 0.0), f"{f}.sensor.rotation", dim)
+    initial = rd.vector(ra["initial"], f"{f}.initial", dim) if "initial" in ra else None
+    rate = rd.number(ra["rate"], f"{f}.rate", positive=True) if "rate" in ra else None
+    return AgentSpec(aid, ref, scale, rot, initial, rate)
+
+
+def _read_rotation(rd: Reader, rot_raw: Any, fld: str, dim: int) -> FloatArray:
+    """A sensor's misalignment: a rotation vector in 3D, one angle in 2D, 0 otherwise."""
+    if dim == 3 and isinstance(rot_raw, list):
+        return rd.vector(rot_raw, fld, 3)
+    if dim == 3:
+        val = rd.number(rot_raw, fld)
+        if val != 0.0:
+            raise rd.fail(fld, "in 3D give a rotation vector [rx, ry, rz] in radians")
+        return np.zeros(3)
+    if isinstance(rot_raw, list):
+        raise rd.fail(fld, f"in {dim}D the rotation is one angle in radians, not a list")
+    rot = np.array(rd.number(rot_raw, fld))
+    if dim == 1 and float(rot) != 0.0:
+        raise rd.fail(fld, "in 1D the only rotation is 0")
+    if dim > 3 and float(rot) != 0.0:
+        raise rd.fail(fld, f"rotations are supported in 2D and 3D only; use 0 in {dim}D")
+    return rot
+
+
+def _read_edges(rd: Reader, raw_edges: Any, index: dict[int, int]) -> list[EdgeSpec]:
+    """``[[edges]]`` in file order: known ends, no self-loop, no duplicate (either way)."""
     if not isinstance(raw_edges, list) or not raw_edges:
         raise rd.fail("edges", "needs at least one [[edges]] entry")
     edges: list[EdgeSpec] = []
@@ -300,21 +334,24 @@ def parse_scenario(text: str, path: str = "<string>") -> Scenario:
         seen[key] = k
         w = rd.number(re_.get("weight", 1.0), f"{f}.weight", positive=True)
         edges.append(EdgeSpec(ends[0], ends[1], w))
-    _check_connected(rd, len(agents), [(index[e.tail], index[e.head]) for e in edges],
-                     [a.id for a in agents])
+    return edges
 
-    maneuver = None
-    if "maneuver" in doc:
-        rm = rd.table(doc["maneuver"], "maneuver", MANEUVER_KEYS)
-        if "velocity" not in rm:
-            raise rd.fail("maneuver.velocity", f"is required: a list of {dim} numbers")
-        vel = rd.vector(rm["velocity"], "maneuver.velocity", dim)
-        kappa = rd.number(rm["kappa"], "maneuver.kappa") if "kappa" in rm else None
-        if kappa is not None and kappa == 0.0:
-            raise rd.fail("maneuver.kappa", "must be non-zero (it scales the motion parameters)")
-        maneuver = ManeuverSpec(vel, kappa)
 
-    rr = rd.table(doc.get("run", {}), "run", RUN_KEYS)
+def _read_maneuver(rd: Reader, raw: Any, dim: int) -> ManeuverSpec:
+    """``[maneuver]``: a velocity of ``dim`` numbers and an optional non-zero κ."""
+    rm = rd.table(raw, "maneuver", MANEUVER_KEYS)
+    if "velocity" not in rm:
+        raise rd.fail("maneuver.velocity", f"is required: a list of {dim} numbers")
+    vel = rd.vector(rm["velocity"], "maneuver.velocity", dim)
+    kappa = rd.number(rm["kappa"], "maneuver.kappa") if "kappa" in rm else None
+    if kappa is not None and kappa == 0.0:
+        raise rd.fail("maneuver.kappa", "must be non-zero (it scales the motion parameters)")
+    return ManeuverSpec(vel, kappa)
+
+
+def _read_run(rd: Reader, raw: Any) -> RunSpec:
+    """``[run]``, every setting defaulting to :class:`RunSpec`'s."""
+    rr = rd.table(raw, "run", RUN_KEYS)
     run = RunSpec(
         dt=rd.number(rr.get("dt", RunSpec.dt), "run.dt", positive=True),
         duration=rd.number(rr.get("duration", RunSpec.duration), "run.duration", positive=True),
@@ -338,16 +375,16 @@ def parse_scenario(text: str, path: str = "<string>") -> Scenario:
                       f"must be one of {', '.join(MISSING_POLICIES)}, got {run.missing_command!r}")
     if run.dt > run.duration:
         raise rd.fail("run.dt", f"must not exceed run.duration ({run.duration})")
+    return run
 
-    scen = Scenario(name=name, dim=dim, agents=tuple(agents), edges=tuple(edges),
-                    maneuver=maneuver, run=run, path=path, source=text,
-                    description=description, _index=index)
-    raw_faults = doc.get("faults", [])
+
+def _read_faults(rd: Reader, raw_faults: Any, scen: Scenario) -> tuple[FaultSpec, ...]:
+    """``[[faults]]`` in file order, checked against the scenario and for overlaps."""
     if not isinstance(raw_faults, list):
         raise rd.fail("faults", "must be an array of tables: write [[faults]] entries")
     faults = tuple(read_fault(rd, rf, scen, f"faults[{k}]") for k, rf in enumerate(raw_faults))
     check_overlaps(rd, faults)
-    return replace(scen, faults=faults)
+    return faults
 
 
 def _parse_toml(text: str, path: str) -> dict[str, Any]:
@@ -367,6 +404,7 @@ def _parse_toml(text: str, path: str) -> dict[str, Any]:
 
 
 def _check_connected(rd: Reader, n: int, edges: list[tuple[int, int]], ids: list[int]) -> None:
+    """Every agent is joined to the first one (union-find over edge index pairs)."""
     parent = list(range(n))
 
     def find(x: int) -> int:
