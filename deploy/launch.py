@@ -249,8 +249,46 @@ class Restarter:
             close_session(session, None)  # no warning: the launcher reports the run itself
 
 
-def run(cfg: LaunchConfig) -> int:
-    """Launch, supervise, and return the world's exit code (130 on Ctrl-C/SIGTERM)."""
+@dataclass(frozen=True)
+class LaunchPlan:
+    """The command lines of one run, decided before any process starts.
+
+    Attributes
+    ----------
+    run_id : str
+    out : Path
+        The run directory the world records to.
+    agent_bus : BusOptions
+        How agents, the viewer and the launcher's restarter join the bus.
+    world_argv : list of str
+    viz_argv : list of str or None
+        None: no viewer process.
+    groups : list of list of int
+        Agent ids hosted by each agent process, in scenario order.
+    common : list of str
+        ``--scenario``, ``--run-id``, ``--mode`` and ``--speed``, for the world and agents.
+    view_args : list of str
+        Where agents log their own view (``--view-rrd`` or ``--view-grpc``), or nothing.
+    """
+
+    run_id: str
+    out: Path
+    agent_bus: BusOptions
+    world_argv: list[str]
+    viz_argv: list[str] | None
+    groups: list[list[int]]
+    common: list[str]
+    view_args: list[str]
+
+    def agent_argv(self, ids: list[int]) -> list[str]:
+        """``driftswarm agent`` hosting ``ids``."""
+        id_args = [x for aid in ids for x in ("--id", str(aid))]
+        return [*_cli(), "agent", *self.common, *id_args, *self.agent_bus.argv(),
+                *self.view_args]
+
+
+def plan_run(cfg: LaunchConfig) -> LaunchPlan:
+    """Choose the run id, the buses and every child's command line (ports are drawn here)."""
     scen = cfg.scenario
     run_id = cfg.run_id or fresh_run_id(scen.name)
     out = cfg.out_root / run_id
@@ -268,29 +306,53 @@ def run(cfg: LaunchConfig) -> int:
         world_argv += ["--duration", repr(cfg.duration)]
     if cfg.progress is not None:
         world_argv += ["--progress" if cfg.progress else "--no-progress"]
-    viz_argv = None
-    view_args: list[str] = []
-    if cfg.viz or cfg.rrd:
-        viz_argv = [*_cli(), "viz", "--scenario", scen_path, "--run-id", run_id,
-                    *agent_bus.argv()]
-        if cfg.rrd:
-            rrd = Path(cfg.rrd).resolve()
-            viz_argv += ["--rrd", str(rrd)]
-            view_args = ["--view-rrd", str(rrd.with_name(rrd.stem + ".agent-{id}.rrd"))]
-        elif cfg.viz == "web" or not os.environ.get("DISPLAY"):
-            if cfg.viz != "web":
-                print("driftswarm: no display for the native viewer; serving the web viewer "
-                      "instead (use --rrd FILE to save without a viewer)", file=sys.stderr)
-            grpc_port = free_port()
-            viz_argv += ["--web", "--web-port", str(free_port()), "--grpc-port", str(grpc_port)]
-            view_args = ["--view-grpc", f"rerun+http://127.0.0.1:{grpc_port}/proxy"]
-        else:
-            viz_argv += ["--spawn"]
-            view_args = ["--view-grpc", "rerun+http://127.0.0.1:9876/proxy"]
-        if not cfg.agent_views:
-            view_args = []
+    viz_argv, view_args = _viewer_argv(cfg, scen_path, run_id, agent_bus)
+    if viz_argv is not None:
         world_argv += ["--expect-viewer"]
+    k = max(1, cfg.agents_per_process)
+    groups = [scen.ids[i:i + k] for i in range(0, scen.n, k)]
+    return LaunchPlan(run_id, out, agent_bus, world_argv, viz_argv, groups, common, view_args)
+
+
+def _viewer_argv(cfg: LaunchConfig, scen_path: str, run_id: str, agent_bus: BusOptions
+                 ) -> tuple[list[str] | None, list[str]]:
+    """``driftswarm viz`` (None without ``--viz``/``--rrd``) and the agents' view options."""
+    if not (cfg.viz or cfg.rrd):
+        return None, []
+    viz_argv = [*_cli(), "viz", "--scenario", scen_path, "--run-id", run_id, *agent_bus.argv()]
+    if cfg.rrd:
+        rrd = Path(cfg.rrd).resolve()
+        viz_argv += ["--rrd", str(rrd)]
+        view_args = ["--view-rrd", str(rrd.with_name(rrd.stem + ".agent-{id}.rrd"))]
+    elif cfg.viz == "web" or not os.environ.get("DISPLAY"):
+        if cfg.viz != "web":
+            print("driftswarm: no display for the native viewer; serving the web viewer "
+                  "instead (use --rrd FILE to save without a viewer)", file=sys.stderr)
+        grpc_port = free_port()
+        viz_argv += ["--web", "--web-port", str(free_port()), "--grpc-port", str(grpc_port)]
+        view_args = ["--view-grpc", f"rerun+http://127.0.0.1:{grpc_port}/proxy"]
+    else:
+        viz_argv += ["--spawn"]
+        view_args = ["--view-grpc", "rerun+http://127.0.0.1:9876/proxy"]
+    return viz_argv, (view_args if cfg.agent_views else [])
+
+
+def run(cfg: LaunchConfig) -> int:
+    """Launch, supervise, and return the world's exit code (130 on Ctrl-C/SIGTERM)."""
+    plan = plan_run(cfg)
+    code = _supervise(cfg, plan)
+    _point_latest(cfg.out_root, plan.run_id)
+    print(f"driftswarm: run {plan.run_id} ended (exit {code}); analyse with: "
+          f"driftswarm analyze {plan.out}", file=sys.stderr)
+    return code
+
+
+def _supervise(cfg: LaunchConfig, plan: LaunchPlan) -> int:
+    """Start every child, wait for the world, stop them all; 130 on Ctrl-C/SIGTERM."""
     sup = Supervisor()
+    group_of = {aid: g for g in plan.groups for aid in g}
+    restarter = Restarter(plan.run_id, plan.agent_bus,
+                          lambda aid: sup.spawn(plan.agent_argv(group_of[aid])))
     interrupted = False
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -300,46 +362,39 @@ def run(cfg: LaunchConfig) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        world = sup.spawn(world_argv)
-        viewer = sup.spawn(viz_argv) if viz_argv else None
-
-        k = max(1, cfg.agents_per_process)
-        groups = [scen.ids[i:i + k] for i in range(0, scen.n, k)]
-        group_of = {aid: g for g in groups for aid in g}
-
-        def agent_argv(ids: list[int]) -> list[str]:
-            id_args = [x for aid in ids for x in ("--id", str(aid))]
-            return [*_cli(), "agent", *common, *id_args, *agent_bus.argv(), *view_args]
-
-        for group in groups:
-            sup.spawn(agent_argv(group))
-        restarter = Restarter(run_id, agent_bus,
-                              lambda aid: sup.spawn(agent_argv(group_of[aid])))
-        restarter.start()
-        print(f"driftswarm: run {run_id}: world + {scen.n} agents in {len(groups)} processes "
-              f"({cfg.mode}); "
-              f"recording to {out}", file=sys.stderr)
-        code = world.wait()
-        if viewer is not None and cfg.viz == "web" and viewer.poll() is None:
-            print("driftswarm: run finished; the web viewer keeps serving until Ctrl-C",
-                  file=sys.stderr)
-            viewer.wait()
-        if not sup.wait_all(2.0):
-            print("driftswarm: agents still up 2 s after the world ended; stopping them",
-                  file=sys.stderr)
+        code = _start_and_wait(cfg, plan, sup, restarter)
     except KeyboardInterrupt:
         code = 130
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-        if "restarter" in locals():
-            restarter.close()
+        restarter.close()  # a no-op if it was never started
         sup.stop()
     if interrupted:
         code = 130
-    _point_latest(cfg.out_root, run_id)
-    print(f"driftswarm: run {run_id} ended (exit {code}); analyse with: "
-          f"driftswarm analyze {out}", file=sys.stderr)
+    return code
+
+
+def _start_and_wait(cfg: LaunchConfig, plan: LaunchPlan, sup: Supervisor,
+                    restarter: Restarter) -> int:
+    """World, viewer, agents, then the restarter; wait for the world (and a web viewer),
+    then give the agents 2 s to leave. Returns the world's exit code."""
+    world = sup.spawn(plan.world_argv)
+    viewer = sup.spawn(plan.viz_argv) if plan.viz_argv else None
+    for group in plan.groups:
+        sup.spawn(plan.agent_argv(group))
+    restarter.start()
+    print(f"driftswarm: run {plan.run_id}: world + {cfg.scenario.n} agents in "
+          f"{len(plan.groups)} processes ({cfg.mode}); "
+          f"recording to {plan.out}", file=sys.stderr)
+    code = world.wait()
+    if viewer is not None and cfg.viz == "web" and viewer.poll() is None:
+        print("driftswarm: run finished; the web viewer keeps serving until Ctrl-C",
+              file=sys.stderr)
+        viewer.wait()
+    if not sup.wait_all(2.0):
+        print("driftswarm: agents still up 2 s after the world ended; stopping them",
+              file=sys.stderr)
     return code
 
 
