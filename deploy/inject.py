@@ -20,11 +20,13 @@ from driftswarm.schema.wire import Ack, Inject, Keys, WireError, check_run_id, d
 
 
 def _value(text: str) -> float | list[float]:
+    """``--value``: one number, or a vector written with commas and/or spaces."""
     parts = [float(x) for x in text.replace(",", " ").split()]
     return parts[0] if len(parts) == 1 else parts
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The options of ``driftswarm inject``: the target, the fault's fields, the bus."""
     ap = argparse.ArgumentParser(prog="driftswarm inject", description=__doc__.splitlines()[0])
     ap.add_argument("run", nargs="?", help="run directory (reads run id and endpoint from "
                                           "meta.json); or give --run-id and --connect")
@@ -59,7 +61,11 @@ def fault_fields(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``driftswarm inject [RUN_DIR] --agent ID --kind KIND ...``: exit 0, 2 or 3 (see above).
 
+    The run id is ``--run-id``, else ``run_id`` from ``RUN_DIR/meta.json``; the bus is the
+    one given, else the endpoints in that meta.json (``0.0.0.0`` read as ``127.0.0.1``).
+    """
     args = build_parser().parse_args(argv)
     run_id = args.run_id
     bus: BusOptions = bus_options(args)
