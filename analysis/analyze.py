@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from driftswarm.runtime.recording import RunData, load_run
+from driftswarm.runtime.stats import summarize
 from driftswarm.schema.faults import FaultSpec, parse_fault
 from driftswarm.schema.scenario import ScenarioError
 from driftswarm.theory.faults import SegmentPrediction, predict_segment, segments
@@ -27,13 +28,6 @@ from driftswarm.theory.model import build_model
 from driftswarm.theory.predict import Prediction, predict
 
 EXIT_MISMATCH = 1
-
-
-def _stats(x: np.ndarray) -> dict[str, float | int]:
-    if x.size == 0:
-        return {"count": 0}
-    return {"count": int(x.size), "mean": float(np.mean(x)), "p50": float(np.median(x)),
-            "p99": float(np.quantile(x, 0.99)), "max": float(np.max(x))}
 
 
 @dataclass(frozen=True)
@@ -345,7 +339,7 @@ def command_stats(run: RunData) -> dict[str, dict[str, Any]]:
         norms = np.linalg.norm(log.u, axis=1)
         wall_rate = (len(log.wall) - 1) / (log.wall[-1] - log.wall[0]) \
             if len(log.wall) > 1 and log.wall[-1] > log.wall[0] else None
-        out[str(aid)] = {"count": len(norms), "norm": _stats(norms), "age": _stats(log.age),
+        out[str(aid)] = {"count": len(norms), "norm": summarize(norms), "age": summarize(log.age),
                          "wall_rate_hz": wall_rate}
     return out
 

@@ -60,6 +60,10 @@ def fan_out(n: int, count: int = 2000) -> dict[str, float]:
 
     The first tenth of the samples is discarded (warm-up). Every echo process is
     stopped (stdin closed, then killed after 10 s) before this returns.
+
+    It is one function of ~70 lines on purpose: the two callbacks, the echo processes
+    and the timing loop share one session, one condition and the round's tag, and the
+    ``finally`` that stops the processes must cover all of them.
     """
     import zenoh
 

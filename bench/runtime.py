@@ -117,14 +117,12 @@ def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
 
 
 def main() -> None:
+    """Print every table (see the module docstring)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[9, 25, 50, 100])
     ap.add_argument("--realtime-sizes", type=int, nargs="+", default=[9, 50])
     ap.add_argument("--ticks", type=int, default=1000)
     args = ap.parse_args()
-    from driftswarm.analysis.analyze import analyze
-    from driftswarm.runtime.recording import load_run
-
     rtt = round_trip()
     print(f"# driftswarm runtime bench on {platform.machine()}, {os.cpu_count()} cores, "
           f"Python {platform.python_version()}; {time.strftime('%Y-%m-%d')}")
@@ -135,67 +133,92 @@ def main() -> None:
     print(f"# waking a process (pipe ping-pong between 2 processes): "
           f"{pipe_ping_pong(True) * 1e6:.1f} us on one core, "
           f"{pipe_ping_pong(False) * 1e6:.1f} us across two cores\n")
+    with tempfile.TemporaryDirectory() as d:
+        rss_kib = lockstep_table(Path(d), args.sizes, args.ticks, rtt)
+        hosted_table(Path(d), args.ticks)
+        realtime_table(Path(d), args.realtime_sizes)
+        paper_realtime(Path(d))
+    print(f"resident memory of one agent process (VmRSS, peak sampled): "
+          f"{(rss_kib or 0) / 1024:.1f} MiB")
+
+
+def lockstep_table(d: Path, sizes: list[int], ticks: int, rtt: dict[str, float]) -> int | None:
+    """Lockstep, one process per agent, beside the echo floor; returns an agent's RSS (KiB)."""
     print("| lockstep n | all up / first tick after launch, s | ticks/s | tick p50 ms "
           "| tick p99 ms | p50 / RTT | floor p50 ms (n echo processes) | floor / RTT "
           "| CPU us per tick: world, agent (mean), echo process |")
     print("|---|---|---|---|---|---|---|---|---|")
     rss_kib = None
-    with tempfile.TemporaryDirectory() as d:
-        for n in args.sizes:
-            scen = Path(d) / f"s{n}.toml"
-            grid_tree(scen, n, duration=args.ticks * 0.01)
-            meta, _, rss = launch(scen, Path(d), "lockstep", sample_rss=rss_kib is None)
-            rss_kib = rss_kib or rss
-            lat = meta["tick_latency_s"]
-            tps = lat["count"] / meta["loop_wall_s"]
-            floor = fan_out(n, count=1000)
-            cpu = meta.get("cpu_per_tick_s")
-            cpu_txt = (f"{cpu['world'] * 1e6:.0f}, {cpu['agent_mean'] * 1e6:.0f}, "
-                       if cpu else "n/a, n/a, ")
-            print(f"| {n} | {meta['all_up_after_launch_s']:.2f} / "
-                  f"{meta['first_tick_after_launch_s']:.2f} | {tps:.0f} | {lat['p50'] * 1e3:.2f} | "
-                  f"{lat['p99'] * 1e3:.2f} | {lat['p50'] / rtt['p50']:.1f} | "
-                  f"{floor['p50'] * 1e3:.2f}"
-                  + (f" ({floor['timeouts']} rounds timed out)" if floor["timeouts"] else "")
-                  + f" | {floor['p50'] / rtt['p50']:.1f} | "
-                  f"{cpu_txt}{floor['echo_cpu'] * 1e6:.0f} |", flush=True)
-        print("\n| lockstep n, agents per process | processes | all up / first tick after "
-              "launch, s | ticks/s | tick p50 ms |")
-        print("|---|---|---|---|---|")
-        for n, k in ((100, 10),):
-            scen = Path(d) / f"g{n}.toml"
-            grid_tree(scen, n, duration=args.ticks * 0.01)
-            meta, _, _ = launch(scen, Path(d), "lockstep", per_process=k)
-            lat = meta["tick_latency_s"]
-            print(f"| {n}, {k} | {n // k + 1} | {meta['all_up_after_launch_s']:.2f} / "
-                  f"{meta['first_tick_after_launch_s']:.2f} | "
-                  f"{lat['count'] / meta['loop_wall_s']:.0f} | {lat['p50'] * 1e3:.2f} |",
-                  flush=True)
-        print("\n| realtime n | speed | target Hz (sim) | held Hz (sim), min / median | "
-              "p99 data age ms (sim) |")
-        print("|---|---|---|---|---|")
-        for n in args.realtime_sizes:
-            scen = Path(d) / f"r{n}.toml"
-            grid_tree(scen, n, duration=10.0)
-            _, run_dir, _ = launch(scen, Path(d), "realtime", speed=1.0)
-            run = load_run(run_dir)
-            rates = []
-            ages = []
-            for log in run.commands.values():
-                span = log.wall[-1] - log.wall[0]
-                rates.append((len(log.wall) - 1) / span)
-                ages.append(log.age)
-            age99 = summarize(np.concatenate(ages))["p99"]
-            print(f"| {n} | 1 | 50 | {min(rates):.1f} / {summarize(rates)['p50']:.1f} | "
-                  f"{age99 * 1e3:.1f} |", flush=True)
-        scen = ROOT / "scenarios" / "paper_tree9.toml"
-        _, run_dir, _ = launch(scen, Path(d), "realtime", speed=5.0)
-        res = analyze(load_run(run_dir))
-        print(f"\npaper scenario, realtime --speed 5, 100 s simulated: drift error "
-              f"{res.measured.velocity_error:.2e} (target < 2e-2), shape error "
-              f"{res.measured.shape_error_relative:.2e} relative")
-    print(f"resident memory of one agent process (VmRSS, peak sampled): "
-          f"{(rss_kib or 0) / 1024:.1f} MiB")
+    for n in sizes:
+        scen = d / f"s{n}.toml"
+        grid_tree(scen, n, duration=ticks * 0.01)
+        meta, _, rss = launch(scen, d, "lockstep", sample_rss=rss_kib is None)
+        rss_kib = rss_kib or rss
+        lat = meta["tick_latency_s"]
+        tps = lat["count"] / meta["loop_wall_s"]
+        floor = fan_out(n, count=1000)
+        cpu = meta.get("cpu_per_tick_s")
+        cpu_txt = (f"{cpu['world'] * 1e6:.0f}, {cpu['agent_mean'] * 1e6:.0f}, "
+                   if cpu else "n/a, n/a, ")
+        print(f"| {n} | {meta['all_up_after_launch_s']:.2f} / "
+              f"{meta['first_tick_after_launch_s']:.2f} | {tps:.0f} | {lat['p50'] * 1e3:.2f} | "
+              f"{lat['p99'] * 1e3:.2f} | {lat['p50'] / rtt['p50']:.1f} | "
+              f"{floor['p50'] * 1e3:.2f}"
+              + (f" ({floor['timeouts']} rounds timed out)" if floor["timeouts"] else "")
+              + f" | {floor['p50'] / rtt['p50']:.1f} | "
+              f"{cpu_txt}{floor['echo_cpu'] * 1e6:.0f} |", flush=True)
+    return rss_kib
+
+
+def hosted_table(d: Path, ticks: int) -> None:
+    """Lockstep with several agents hosted per process."""
+    print("\n| lockstep n, agents per process | processes | all up / first tick after "
+          "launch, s | ticks/s | tick p50 ms |")
+    print("|---|---|---|---|---|")
+    for n, k in ((100, 10),):
+        scen = d / f"g{n}.toml"
+        grid_tree(scen, n, duration=ticks * 0.01)
+        meta, _, _ = launch(scen, d, "lockstep", per_process=k)
+        lat = meta["tick_latency_s"]
+        print(f"| {n}, {k} | {n // k + 1} | {meta['all_up_after_launch_s']:.2f} / "
+              f"{meta['first_tick_after_launch_s']:.2f} | "
+              f"{lat['count'] / meta['loop_wall_s']:.0f} | {lat['p50'] * 1e3:.2f} |",
+              flush=True)
+
+
+def realtime_table(d: Path, sizes: list[int]) -> None:
+    """Realtime at 50 Hz: the rate each agent held and the p99 age of its data."""
+    from driftswarm.runtime.recording import load_run
+
+    print("\n| realtime n | speed | target Hz (sim) | held Hz (sim), min / median | "
+          "p99 data age ms (sim) |")
+    print("|---|---|---|---|---|")
+    for n in sizes:
+        scen = d / f"r{n}.toml"
+        grid_tree(scen, n, duration=10.0)
+        _, run_dir, _ = launch(scen, d, "realtime", speed=1.0)
+        run = load_run(run_dir)
+        rates = []
+        ages = []
+        for log in run.commands.values():
+            span = log.wall[-1] - log.wall[0]
+            rates.append((len(log.wall) - 1) / span)
+            ages.append(log.age)
+        age99 = summarize(np.concatenate(ages))["p99"]
+        print(f"| {n} | 1 | 50 | {min(rates):.1f} / {summarize(rates)['p50']:.1f} | "
+              f"{age99 * 1e3:.1f} |", flush=True)
+
+
+def paper_realtime(d: Path) -> None:
+    """The paper scenario in realtime at --speed 5: its drift error against the target."""
+    from driftswarm.analysis.analyze import analyze
+    from driftswarm.runtime.recording import load_run
+
+    _, run_dir, _ = launch(ROOT / "scenarios" / "paper_tree9.toml", d, "realtime", speed=5.0)
+    res = analyze(load_run(run_dir))
+    print(f"\npaper scenario, realtime --speed 5, 100 s simulated: drift error "
+          f"{res.measured.velocity_error:.2e} (target < 2e-2), shape error "
+          f"{res.measured.shape_error_relative:.2e} relative")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Benchmark: ``driftswarm predict`` on a 2D tree of n = 100,000 agents.
 
-Prints a table of what it measured on this machine. Targets (issue 2): velocity and
+Prints a table of what it measured on this machine. Targets: velocity and
 shape in under 2 s once the scenario is loaded; the whole command, TOML parsing
 included, in under 10 s.
 

@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 import re
 from collections import Counter
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, TypeVar
 
@@ -437,46 +437,75 @@ def decode_any(payload: bytes, run: str, expect: type[Message] | None = None, *,
     if _get(d, "run", str) != run:
         raise WireError("run", f"message of run {d['run']!r}")
     t = _finite(d, "t")
-    if cls is State:
-        tick = _get(d, "tick", int)
-        mm = _get(d, "m", int)
-        raw_ids = _get(d, "ids", list)
-        if mm < 1 or (dim is not None and mm != dim):
-            raise WireError("shape", f"dimension {mm}, expected {dim}")
-        if not all(type(i) is int for i in raw_ids):  # bool is not an id
-            raise WireError("schema", "ids must be integers")
-        sid = tuple(raw_ids)
-        if ids is not None and sid != ids:
-            raise WireError("unknown-agent", "state ids differ from the scenario's")
-        pos = _array(d, "p", len(sid) * mm).reshape(len(sid), mm)
-        return State(run, tick, t, sid, pos, bool(_get(d, "final", bool)))
-    if cls is Command:
-        agent = _get(d, "agent", int)
-        if ids is not None and agent not in ids:
-            raise WireError("unknown-agent", f"agent {agent}")
-        if dim is None:
-            raw = _get(d, "u", bytes)
-            dim = len(raw) // 8
-        u = _array(d, "u", dim)
-        return Command(run, agent, _get(d, "tick", int), t, u, _finite(d, "age"),
-                       _get(d, "seq", int))
-    if cls is Control:
-        action = _get(d, "action", str)
-        if action not in _ACTIONS:
-            raise WireError("schema", f"unknown action {action!r}")
-        return Control(run, action, t, _get(d, "reason", str))
-    if cls is Event:
-        return Event(run, _get(d, "source", str), _get(d, "kind", str), t,
-                     _get(d, "text", str), _get(d, "data", dict))
-    if cls is Inject:
-        return Inject(run, t, _get(d, "fault", dict))
-    if cls is Ack:
-        return Ack(run, t, _get(d, "ok", bool), _get(d, "text", str))
+    return _BODIES[cls](d, run, t, dim, ids)
+
+
+def _state(d: dict[str, Any], run: str, t: float, dim: int | None,
+           ids: tuple[int, ...] | None) -> State:
+    tick = _get(d, "tick", int)
+    mm = _get(d, "m", int)
+    raw_ids = _get(d, "ids", list)
+    if mm < 1 or (dim is not None and mm != dim):
+        raise WireError("shape", f"dimension {mm}, expected {dim}")
+    if not all(type(i) is int for i in raw_ids):  # bool is not an id
+        raise WireError("schema", "ids must be integers")
+    sid = tuple(raw_ids)
+    if ids is not None and sid != ids:
+        raise WireError("unknown-agent", "state ids differ from the scenario's")
+    pos = _array(d, "p", len(sid) * mm).reshape(len(sid), mm)
+    return State(run, tick, t, sid, pos, bool(_get(d, "final", bool)))
+
+
+def _command(d: dict[str, Any], run: str, t: float, dim: int | None,
+             ids: tuple[int, ...] | None) -> Command:
+    agent = _get(d, "agent", int)
+    if ids is not None and agent not in ids:
+        raise WireError("unknown-agent", f"agent {agent}")
+    if dim is None:
+        raw = _get(d, "u", bytes)
+        dim = len(raw) // 8
+    u = _array(d, "u", dim)
+    return Command(run, agent, _get(d, "tick", int), t, u, _finite(d, "age"),
+                   _get(d, "seq", int))
+
+
+def _control(d: dict[str, Any], run: str, t: float, dim: int | None,
+             ids: tuple[int, ...] | None) -> Control:
+    action = _get(d, "action", str)
+    if action not in _ACTIONS:
+        raise WireError("schema", f"unknown action {action!r}")
+    return Control(run, action, t, _get(d, "reason", str))
+
+
+def _event(d: dict[str, Any], run: str, t: float, dim: int | None,
+           ids: tuple[int, ...] | None) -> Event:
+    return Event(run, _get(d, "source", str), _get(d, "kind", str), t,
+                 _get(d, "text", str), _get(d, "data", dict))
+
+
+def _inject(d: dict[str, Any], run: str, t: float, dim: int | None,
+            ids: tuple[int, ...] | None) -> Inject:
+    return Inject(run, t, _get(d, "fault", dict))
+
+
+def _ack(d: dict[str, Any], run: str, t: float, dim: int | None,
+         ids: tuple[int, ...] | None) -> Ack:
+    return Ack(run, t, _get(d, "ok", bool), _get(d, "text", str))
+
+
+def _info(d: dict[str, Any], run: str, t: float, dim: int | None,
+          ids: tuple[int, ...] | None) -> Info:
     agent_v = d.get("agent")
     if agent_v is not None and (not isinstance(agent_v, int) or isinstance(agent_v, bool)):
         raise WireError("schema", "agent must be an integer or nil")
     return Info(run, _get(d, "role", str), agent_v, _get(d, "pid", int), _get(d, "host", str),
                 _get(d, "version", str), t, _get(d, "extra", dict))
+
+
+_BODIES: dict[type, Callable[..., Message]] = {
+    State: _state, Command: _command, Control: _control, Event: _event, Inject: _inject,
+    Ack: _ack, Info: _info}
+"""Message class → the decoder of its own fields (after the common header)."""
 
 
 def peek(payload: bytes) -> dict[str, Any] | None:

@@ -16,7 +16,8 @@ Pinned bodies stop the drift: with anchored agents A_PP moving at a common veloc
 (0 when pinned), the free agents settle to ``p_F = q + 1 ⊗ v t`` with
 ``A_FF q = c_F - A_FP p_P(0) - 1 ⊗ v`` — and pinning cures no instability: the free
 block's eigenvalues decide. ``noise``, ``delay`` and ``loss`` leave the prediction as it
-was (zero-mean noise, and THEORY.md: delays and sampling do not change ṽ while stable);
+was (zero-mean noise; a uniform delay and forward-Euler sampling leave ṽ and p̃
+unchanged while the loop stays stable);
 ``freeze`` or ``malformed`` under ``hold``, ``rogue`` random: no linear prediction.
 """
 

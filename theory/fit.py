@@ -60,24 +60,42 @@ def edge_vectors(positions: FloatArray, tails: NDArray[np.int64],
     return np.asarray(positions[:, tails] - positions[:, heads], dtype=np.float64)
 
 
+def shape_error(positions: FloatArray, tails: NDArray[np.int64], heads: NDArray[np.int64],
+                z_tilde: FloatArray) -> FloatArray:
+    """``||z(t) - z̃||`` (the paper's Figure 3, right, first signal), shape (K,).
+
+    Parameters
+    ----------
+    positions : ndarray, shape (K, n, m)
+    tails, heads : ndarray of int, shape (|E|,)
+    z_tilde : ndarray, shape (|E|, m)
+    """
+    z = edge_vectors(positions, tails, heads)
+    return np.asarray(np.linalg.norm((z - z_tilde[None]).reshape(len(positions), -1), axis=1))
+
+
+def velocity_error(t: FloatArray, positions: FloatArray, v_tilde: FloatArray) -> FloatArray:
+    """``||ṗ(t) - 1 ⊗ ṽ||`` with ṗ by forward differences (at ``t[:-1]``), shape (K-1,).
+
+    Parameters
+    ----------
+    t : ndarray, shape (K,)
+    positions : ndarray, shape (K, n, m)
+    v_tilde : ndarray, shape (m,)
+    """
+    if len(t) < 2:
+        return np.zeros(0)
+    pdot = np.diff(positions, axis=0) / np.diff(t)[:, None, None]
+    return np.asarray(np.linalg.norm((pdot - v_tilde[None, None, :]).reshape(len(t) - 1, -1),
+                                     axis=1))
+
+
 def error_norms(t: FloatArray, positions: FloatArray, tails: NDArray[np.int64],
                 heads: NDArray[np.int64], z_tilde: FloatArray,
                 v_tilde: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """The paper's Figure 3 signals.
-
-    Returns
-    -------
-    shape_err : ndarray, shape (K,)
-        ``||z(t) - z̃||``.
-    velocity_err : ndarray, shape (K-1,)
-        ``||ṗ(t) - 1 ⊗ ṽ||`` with ṗ by forward differences (at t[:-1]).
-    """
-    z = edge_vectors(positions, tails, heads)
-    shape_err = np.linalg.norm((z - z_tilde[None]).reshape(len(t), -1), axis=1)
-    dt = np.diff(t)[:, None, None]
-    pdot = np.diff(positions, axis=0) / dt
-    vel_err = np.linalg.norm((pdot - v_tilde[None, None, :]).reshape(len(t) - 1, -1), axis=1)
-    return shape_err, vel_err
+    """The paper's Figure 3 signals: :func:`shape_error`, shape (K,), and
+    :func:`velocity_error`, shape (K-1,)."""
+    return shape_error(positions, tails, heads, z_tilde), velocity_error(t, positions, v_tilde)
 
 
 def convergence_rate(t: FloatArray, err: FloatArray, lo: float = 1e-6,

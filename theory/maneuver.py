@@ -1,6 +1,6 @@
 """Maneuver design: motion parameters μ_ij, the matrices M̂ and Λ̂, and the κ limits.
 
-The design rule (paper eq. vs, THEORY.md) is that every agent ``i`` gets the same
+The design rule (the paper's eq. vs) is that every agent ``i`` gets the same
 steady-state velocity::
 
     v* = κ Σ_{j ∈ N_i} μ_ij z*_ij ,   z*_ij = p*_i - p*_j .

@@ -1,6 +1,7 @@
 """Steady state ``p(t) → p̃ + (1_n ⊗ ṽ) t`` of ``ṗ = -A p + c``.
 
-General form (any connected graph, sensors and maneuver combined, THEORY.md):
+General form (any connected graph, sensors and maneuver combined; the paper proves the
+tree case only):
 
 - ``W`` (n·m × m) spans the left null space of ``A`` (``Wᵀ A = 0``);
 - ``ṽ = (Wᵀ (1_n ⊗ I_m))⁻¹ Wᵀ c``;

@@ -5,9 +5,10 @@ With sensors ``D_x = blockdiag(a_i R_i)`` and an optional maneuver ``κΛ̂``::
     A = D_x L̄ - κ Λ̂_D,   c = L̄ p*,
 
 where ``Λ̂_D = M̂_D B̄ᵀ`` takes the blocks ``μ_ij D_i``: agent i applies μ_ij to its own
-measurement ``D_i z_ij`` (the control law of THEORY.md). For scalar μ this is exactly
-THEORY.md's ``D_x (L̄ - κΛ̂)``; for matrix μ with distorted sensors the compact formula
-would apply D_i after μ_ij, which is not what the control law does.
+measurement ``D_i z_ij``, as its control law
+``u_i = -Σ_j ω_ij (D_i z_ij - z*_ij) + κ Σ_j μ_ij D_i z_ij`` says. For scalar μ this is
+exactly the compact ``D_x (L̄ - κΛ̂)``; for matrix μ with distorted sensors the compact
+formula would apply D_i after μ_ij, which is not what the control law does.
 
 ``κ = 0`` with ``D_x = I`` is eq. uLcon; ``D_x = I`` is eq. Lwtil3; ``κ = 0`` is eq. cldx.
 A pinned (crashed) agent contributes zero rows: its body does not move.

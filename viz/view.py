@@ -20,6 +20,7 @@ import numpy as np
 
 from driftswarm.schema.scenario import Scenario, load_scenario
 from driftswarm.schema.wire import Command, Control, Event, KeyRouter, Keys, State, WireError, decode
+from driftswarm.theory.fit import shape_error, velocity_error
 from driftswarm.theory.predict import predict
 
 DEFAULT_EVERY = 0.05
@@ -70,12 +71,11 @@ class SwarmView:
         c = p.mean(axis=0)
         predicted = self.p_tilde + self.v_tilde * st.t + self.offset if self.stable else None
         self.sink.swarm(st.t, p, self.u, self.ref_c + c, predicted)
-        z = p[self.tails] - p[self.heads]
-        shape_err = float(np.linalg.norm(z - self.z_tilde))
+        shape_err = float(shape_error(p[None], self.tails, self.heads, self.z_tilde)[0])
         vel_err = None
         if prev is not None and st.t > prev.t:
-            pdot = (p - prev.positions) / (st.t - prev.t)
-            vel_err = float(np.linalg.norm(pdot - self.v_tilde))
+            vel_err = float(velocity_error(np.array([prev.t, st.t]),
+                                           np.stack([prev.positions, p]), self.v_tilde)[0])
         self.sink.errors(st.t, shape_err, vel_err)
         self.sink.commands(st.t, np.linalg.norm(self.u, axis=1), self.age)
         self.logged += 1

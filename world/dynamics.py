@@ -2,7 +2,10 @@
 
 An :data:`Integrator` advances all bodies by one step ``dt`` (simulation seconds) given
 their commands; the default is the single integrator ``ṗ_i = u_i`` stepped by forward
-Euler, ``p⁺ = p + dt·u``, which THEORY.md shows keeps ``ṽ`` and ``p̃`` exactly.
+Euler, ``p⁺ = p + dt·u``. Forward Euler of the closed loop ``ṗ = -A p + c`` keeps ``ṽ`` and
+``p̃`` exactly: with ``A(1 ⊗ ṽ) = 0`` and ``A p̃ = c - 1 ⊗ ṽ``, the drift
+``p̃ + 1 ⊗ ṽ t`` solves the stepped system as it solves the continuous one. It is stable
+iff ``|1 - dt·λ| < 1`` for every non-zero eigenvalue λ of A.
 """
 
 from __future__ import annotations

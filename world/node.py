@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 from driftswarm.runtime.proc import RateLimitedLog, identity, setup_logging, versions
 from driftswarm.runtime.recording import Recorder
+from driftswarm.runtime.stats import summarize
 from driftswarm.schema.faults import FAULT_KINDS, Rule
 from driftswarm.schema.scenario import Scenario
 from driftswarm.schema.wire import (
@@ -368,10 +369,7 @@ class World:
     def _end_meta(self, reason: str) -> None:
         """The final metadata, and the recording closed with it."""
         if self.tick_wall:
-            tw = np.array(self.tick_wall)
-            self.meta["tick_latency_s"] = {
-                "p50": float(np.median(tw)), "p99": float(np.quantile(tw, 0.99)),
-                "mean": float(tw.mean()), "max": float(tw.max()), "count": len(tw)}
+            self.meta["tick_latency_s"] = summarize(self.tick_wall)
         p = self.policy
         self.meta.update(ended=time.time(), exit_reason=reason, final_time=self.t,
                          missing_commands=p.missing, saturated_commands=p.saturated,
