@@ -146,12 +146,18 @@ class SegmentResult:
 
     predicted: SegmentPrediction
     measured: Measurement | None = None
+    groups: list[Measurement | None] | None = None
+    """A split segment: each group measured beside its own prediction (same order as
+    ``predicted.groups``; None for a group that cannot be measured)."""
 
     def to_json(self) -> dict[str, Any]:
-        """``{"predicted": ..., "measured": ...}`` (``measured`` only where measured)."""
+        """``{"predicted": ..., "measured": ...}`` (``measured`` only where measured;
+        ``measured_groups`` for a split segment)."""
         out: dict[str, Any] = {"predicted": self.predicted.to_json()}
         if self.measured is not None:
             out["measured"] = self.measured.to_json()
+        if self.groups is not None:
+            out["measured_groups"] = [None if g is None else g.to_json() for g in self.groups]
         return out
 
 
@@ -306,7 +312,7 @@ def analyze(run: RunData) -> Analysis:
                 measured = measure(t, pos, tails, heads, seg.start, seg.end,
                                    sp.spectrum.slowest_rate, sp.relative_positions,  # type: ignore[arg-type]
                                    sp.velocity)
-            results.append(SegmentResult(sp, measured))
+            results.append(SegmentResult(sp, measured, measure_groups(run, sp)))
     last = next((s for s in reversed(results) if s.measured is not None), None)
     if last is not None:
         assert last.measured is not None and last.predicted.velocity is not None
@@ -326,6 +332,30 @@ def analyze(run: RunData) -> Analysis:
         events=[{"t": ev.t, "source": ev.source, "kind": ev.kind, "text": ev.text}
                 for ev in run.events],
         commands=command_stats(run), messages=run.messages)
+
+
+def measure_groups(run: RunData, sp: SegmentPrediction) -> list[Measurement | None] | None:
+    """Each group of a split segment measured beside its own drift and shape: its
+    agents' centroid velocity and the relative positions of the edges inside it (None
+    for a segment that is not split; None for a group not stable or without an edge)."""
+    if sp.groups is None or sp.spectrum is None:
+        return None
+    scen = run.scenario
+    tails, heads = scen.edge_arrays()
+    out: list[Measurement | None] = []
+    for g in sp.groups:
+        members = np.array([scen.index_of(a) for a in g.agents])
+        local = {int(i): c for c, i in enumerate(members)}
+        inside = [k for k in range(len(tails)) if int(tails[k]) in local
+                  and int(heads[k]) in local]
+        if not g.stable or not inside:
+            out.append(None)
+            continue
+        lt = np.array([local[int(tails[k])] for k in inside])
+        lh = np.array([local[int(heads[k])] for k in inside])
+        out.append(measure(run.t, run.positions[:, members], lt, lh, sp.start, sp.end,
+                           sp.spectrum.slowest_rate, g.shape[lt] - g.shape[lh], g.velocity))
+    return out
 
 
 def command_stats(run: RunData) -> dict[str, dict[str, Any]]:
@@ -380,6 +410,12 @@ def _segment_line(s: SegmentResult) -> str:
     p = s.predicted
     head = f"segment {p.start:8.3f} .. {p.end:8.3f} s  " + (
         "; ".join(p.faults) or "no faults") + (f"; dead {p.dead}" if p.dead else "")
+    if s.groups and p.groups is not None:
+        return head + "".join(
+            f"\n    group {g.agents}: velocity measured {np.round(m.velocity, 6).tolist()} "
+            f"predicted {np.round(g.velocity, 6).tolist()}  error {m.velocity_error:.2e}; "
+            f"shape error {m.shape_error:.2e}" + ("" if m.settled else "  (not settled)")
+            for g, m in zip(p.groups, s.groups, strict=True) if m is not None)
     if s.measured is None:
         why = "; ".join(p.notes) or ("unstable" if not p.stable else "")
         return f"{head}\n    no comparison: {why}"

@@ -29,13 +29,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from driftswarm.schema.faults import FaultSpec, Rule
 from driftswarm.schema.scenario import Scenario
 from driftswarm.theory.local import LocalLaw, closed_loop_from_laws, faulted_law, local_laws
 from driftswarm.theory.model import Model
-from driftswarm.theory.stability import limits, nonzero_spectrum
+from driftswarm.theory.stability import analyse_stability
 from driftswarm.theory.steady import SteadyState, SteadyStateError, anchored_equilibrium, steady_state
 from driftswarm.theory.system import LinearSwarm
 
@@ -138,25 +139,113 @@ def segment_laws(model: Model, scen: Scenario, seg: Segment
     return laws, pinned, leaders, notes
 
 
+def sensing_groups(laws: list[LocalLaw], n: int) -> tuple[list[list[int]], list[int]]:
+    """The parts of a directed sensing graph that move on their own.
+
+    Agent i senses j when j is among ``laws[i].neighbours``; i's motion then depends on
+    j's. A closed strongly connected component (agents that sense each other and nobody
+    outside) drifts on its own; an agent all of whose sensing paths end in one such
+    component follows it.
+
+    Parameters
+    ----------
+    laws : list of LocalLaw
+        ``laws[i].index == i``.
+    n : int
+
+    Returns
+    -------
+    groups : list of list of int
+        Per closed component (ordered by its smallest index), its agents and those that
+        follow it alone (indices, ascending).
+    torn : list of int
+        Agents whose sensing reaches several closed components: no steady motion of theirs.
+    """
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    rows = [law.index for law in laws for _ in law.neighbours]
+    cols = [j for law in laws for j in law.neighbours]
+    adj = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    ncomp, label = connected_components(adj, directed=True, connection="strong")
+    # condensation: component a -> b when some agent of a senses some agent of b
+    out: list[set[int]] = [set() for _ in range(ncomp)]
+    for i, j in zip(rows, cols, strict=True):
+        if label[i] != label[j]:
+            out[label[i]].add(int(label[j]))
+    sinks = sorted({int(c) for c in range(ncomp) if not out[c]},
+                   key=lambda c: int(np.flatnonzero(label == c)[0]))
+    reach: dict[int, frozenset[int]] = {}
+
+    def sinks_of(c: int) -> frozenset[int]:
+        if c not in reach:
+            reach[c] = frozenset([c]) if not out[c] else frozenset().union(
+                *(sinks_of(d) for d in out[c]))
+        return reach[c]
+
+    import sys
+
+    limit = sys.getrecursionlimit()
+    sys.setrecursionlimit(max(limit, 10 * ncomp + 100))
+    try:
+        per_agent = [sinks_of(int(label[i])) for i in range(n)]
+    finally:
+        sys.setrecursionlimit(limit)
+    groups = [[i for i in range(n) if per_agent[i] == frozenset([c])] for c in sinks]
+    torn = [i for i in range(n) if len(per_agent[i]) > 1]
+    return groups, torn
+
+
+@dataclass(frozen=True)
+class GroupPrediction:
+    """One part of a split sensing graph: it drifts on its own.
+
+    Attributes
+    ----------
+    agents : list of int
+        Its agent ids (a closed component and those that follow it alone).
+    velocity : ndarray, shape (m,)
+        Its drift ṽ (units / s).
+    shape : ndarray, shape (len(agents), m)
+        Its p̃, centred on the origin.
+    stable : bool or None
+        Whether it gets there (its own block's spectrum).
+    """
+
+    agents: list[int]
+    velocity: FloatArray
+    shape: FloatArray
+    stable: bool | None
+
+    def to_json(self) -> dict[str, Any]:
+        """``{"agents", "velocity", "shape", "stable"}``."""
+        return {"agents": self.agents, "velocity": self.velocity.tolist(),
+                "shape": self.shape.tolist(), "stable": self.stable}
+
+
 @dataclass(frozen=True)
 class SegmentSpectrum:
     """Stability of a segment's closed loop (the free agents' block when some are anchored).
 
     Attributes
     ----------
-    stable : bool
+    stable : bool or None
+        None when it cannot be decided (``basis`` says why).
     slowest_rate : float or None
         ``min Re λ`` (1/s); None when there is no free mode.
     eigenvalues : ndarray of complex, shape (k,)
-    delay_margin, max_euler_step : float
-        Seconds (0 when unstable).
+    delay_margin, max_euler_step : float or None
+        Seconds (0 when unstable; None when only part of a large spectrum is known).
+    basis : str
+        How stability was decided (:class:`~driftswarm.theory.stability.Stability`).
     """
 
-    stable: bool
+    stable: bool | None
     slowest_rate: float | None
     eigenvalues: NDArray[np.complex128]
-    delay_margin: float
-    max_euler_step: float
+    delay_margin: float | None
+    max_euler_step: float | None
+    basis: str = "full spectrum"
 
 
 @dataclass(frozen=True)
@@ -180,9 +269,14 @@ class SegmentPrediction:
     velocity : ndarray, shape (m,), or None
         Common steady velocity ṽ (units / s).
     relative_positions : ndarray, shape (|E|, m), or None
-        z̃ per edge, tail − head.
+        z̃ per edge, tail − head (None when the shape is decided at run time: several
+        anchored bodies whose resting places only the run knows).
     shape : ndarray, shape (n, m), or None
-        p̃; with anchored agents, where the free ones settle relative to them.
+        p̃, centred on the origin (with anchored agents: where everybody settles around
+        them, centred).
+    groups : list of GroupPrediction or None
+        When dropouts split the sensing graph: each part's own drift and shape (then
+        there is no single ``velocity``, ``relative_positions`` or ``shape``).
     """
 
     start: float
@@ -197,6 +291,12 @@ class SegmentPrediction:
     velocity: FloatArray | None = None
     relative_positions: FloatArray | None = None
     shape: FloatArray | None = None
+    groups: list[GroupPrediction] | None = None
+
+    @property
+    def split(self) -> bool:
+        """The sensing graph is split: no one drift, one per group (:attr:`groups`)."""
+        return self.groups is not None
 
     @property
     def stable(self) -> bool | None:
@@ -206,7 +306,8 @@ class SegmentPrediction:
     @property
     def measurable(self) -> bool:
         """Predicted, stable and with a steady state: a run can be measured against it."""
-        return self.predicted and bool(self.stable) and self.velocity is not None
+        return self.predicted and bool(self.stable) and self.velocity is not None \
+            and self.relative_positions is not None
 
     def to_json(self) -> dict[str, Any]:
         """The JSON form (``predict --json`` ``segments``, ``analyze --json``)."""
@@ -220,11 +321,12 @@ class SegmentPrediction:
             out.update(stable=sp.stable, slowest_rate=sp.slowest_rate,
                        eigenvalues=[[float(e.real), float(e.imag)] for e in sp.eigenvalues],
                        delay_margin=sp.delay_margin, max_euler_step=sp.max_euler_step)
-        if self.velocity is not None:
-            assert self.relative_positions is not None and self.shape is not None
-            out.update(velocity=self.velocity.tolist(),
-                       relative_positions=self.relative_positions.tolist(),
-                       shape=self.shape.tolist())
+        for key in ("velocity", "relative_positions", "shape"):
+            value = getattr(self, key)
+            if value is not None:
+                out[key] = value.tolist()
+        if self.groups is not None:
+            out.update(split=True, groups=[g.to_json() for g in self.groups])
         return out
 
 
@@ -253,11 +355,15 @@ def predict_segment(model: Model, scen: Scenario, seg: Segment,
     if notes:
         return SegmentPrediction(**head, notes=shown, predicted=False)  # type: ignore[arg-type]
     system = closed_loop_from_laws(laws, n, m, tuple(sorted(pinned)), leaders)
-    spec = nonzero_spectrum(system)
-    slowest, delay, euler = limits(spec.eigenvalues)
-    spectrum = SegmentSpectrum(bool(slowest > 0), slowest if math.isfinite(slowest) else None,
-                               spec.eigenvalues, delay, euler)
     anchors = sorted(pinned | set(leaders))
+    if not anchors:
+        groups, torn = sensing_groups(laws, n)
+        if len(groups) > 1:
+            return _split_segment(scen, system, groups, torn, head, shown)
+    st = analyse_stability(system)
+    spectrum = SegmentSpectrum(st.stable, st.slowest_rate if math.isfinite(st.slowest_rate)
+                               else None, st.spectrum.eigenvalues, st.delay_margin,
+                               st.max_euler_step, st.basis)
     try:
         ss = _steady(system, anchors, leaders, anchored_positions)
     except SteadyStateError as exc:
@@ -265,13 +371,50 @@ def predict_segment(model: Model, scen: Scenario, seg: Segment,
         return SegmentPrediction(**head, notes=shown, predicted=False,  # type: ignore[arg-type]
                                  spectrum=spectrum)
     if len(anchors) > 1 and anchored_positions is None:
-        shown.append("several anchored agents: relative positions depend on where they "
-                     "stopped (analyze uses the recorded positions)")
+        shown.append("several anchored agents: the shape depends on where they stopped, so "
+                     "it is decided at run time (analyze uses the recorded positions)")
+        return SegmentPrediction(**head, notes=shown, predicted=True,  # type: ignore[arg-type]
+                                 spectrum=spectrum, velocity=np.asarray(ss.velocity))
     tails, heads = scen.edge_arrays()
     return SegmentPrediction(**head, notes=shown, predicted=True,  # type: ignore[arg-type]
                              spectrum=spectrum, velocity=np.asarray(ss.velocity),
                              relative_positions=ss.shape[tails] - ss.shape[heads],
-                             shape=ss.shape)
+                             shape=ss.shape - ss.shape.mean(axis=0) if anchors else ss.shape)
+
+
+def _split_segment(scen: Scenario, system: LinearSwarm, groups: list[list[int]],
+                   torn: list[int], head: dict[str, Any], notes: list[str]
+                   ) -> SegmentPrediction:
+    """A segment whose sensing graph fell apart: each group's own drift and shape."""
+    m = system.m
+    preds, stabs = [], []
+    for members in groups:
+        rows = np.concatenate([np.arange(i * m, (i + 1) * m) for i in members])
+        sub = LinearSwarm(a=sp.csr_matrix(system.a[rows][:, rows]), c=system.c[rows],
+                          n=len(members), m=m)
+        st = analyse_stability(sub)
+        ss = steady_state(sub)
+        stabs.append(st)
+        preds.append(GroupPrediction([scen.ids[i] for i in members], ss.velocity, ss.shape,
+                                     st.stable))
+    notes = [*notes, f"the sensing graph is split into {len(groups)} groups, each with its "
+             "own drift"]
+    if torn:
+        notes.append(f"agents {[scen.ids[i] for i in torn]} follow several groups: no "
+                     "steady motion of theirs")
+    flags = [st.stable for st in stabs]
+    stable = None if None in flags else all(flags)
+    rates = [st.slowest_rate for st in stabs]
+    delays = [st.delay_margin for st in stabs]
+    eulers = [st.max_euler_step for st in stabs]
+    spectrum = SegmentSpectrum(
+        stable, min(rates) if math.isfinite(min(rates)) else None,
+        np.concatenate([st.spectrum.eigenvalues for st in stabs]),
+        None if None in delays else min(delays),  # type: ignore[type-var]
+        None if None in eulers else min(eulers),  # type: ignore[type-var]
+        "per group: " + ", ".join(sorted({st.basis for st in stabs})))
+    return SegmentPrediction(**head, notes=notes, predicted=True,
+                             spectrum=spectrum, groups=preds)
 
 
 def _steady(system: LinearSwarm, anchors: list[int], leaders: dict[int, FloatArray],

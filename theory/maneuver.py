@@ -158,17 +158,31 @@ def designed_velocities(graph: Graph, p_star: NDArray[np.float64], man: Maneuver
     return (man.kappa * (lambda_hat(graph, man) @ p.reshape(-1))).reshape(p.shape)
 
 
-def kappa_bound(graph: Graph, man: Maneuver) -> float | None:
+def kappa_bound(graph: Graph, man: Maneuver,
+                sensors: NDArray[np.float64] | None = None) -> float | None:
     """Sufficient bound of Proposition 1: ``ω* λ_min(B̄ᵀB̄) / ||B̄ᵀ M̂||₂``.
+
+    The proposition is proved for ideal sensors (``D_x = I``) on trees with uniform
+    weights; with distorted sensors it bounds nothing (three agents with every rotation
+    1.5 rad and κ = 5 are unstable under a "bound" of 7.07), so none is given.
+
+    Parameters
+    ----------
+    graph : Graph
+    man : Maneuver
+    sensors : ndarray, shape (n, m, m), optional
+        ``D_i``; identity when omitted.
 
     Returns
     -------
     float or None
-        The bound on |κ| for the designed μ held fixed; ``None`` when the proposition does
-        not apply (the graph is not a tree or the weights are not uniform) or when
-        ``M̂ = 0`` (no bound needed: returned as ``inf``).
+        The bound on |κ| for the designed μ held fixed (``inf`` when ``M̂ = 0``: no bound
+        needed); ``None`` when the proposition does not apply: the graph is not a tree,
+        the weights are not uniform, or some sensor is not ideal.
     """
     if not graph.is_tree() or not np.allclose(graph.weights, graph.weights[0]):
+        return None
+    if sensors is not None and not ideal_sensors(sensors):
         return None
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
@@ -189,3 +203,9 @@ def kappa_bound(graph: Graph, man: Maneuver) -> float | None:
     else:
         norm = float(spla.svds(bm, k=1, return_singular_vectors=False)[0])
     return omega * lam_min / norm
+
+
+def ideal_sensors(sensors: NDArray[np.float64]) -> bool:
+    """Whether every ``D_i`` (shape (n, m, m)) is the identity (to 1e-12)."""
+    m = sensors.shape[1]
+    return bool(np.allclose(sensors, np.eye(m)[None], rtol=0.0, atol=1e-12))

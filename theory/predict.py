@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from driftswarm.schema.scenario import Scenario
-from driftswarm.theory.maneuver import designed_velocities, kappa_bound
+from driftswarm.theory.maneuver import Maneuver, designed_velocities, ideal_sensors, kappa_bound
 from driftswarm.theory.model import Model, build_model
 from driftswarm.theory.stability import Stability, analyse_stability, kappa_critical
 from driftswarm.theory.steady import SteadyState, steady_state, steady_state_tree
@@ -46,7 +46,8 @@ class ManeuverPrediction:
         Agent ids whose μ_ij are scalars (their reference vectors span R^m) or matrices.
     kappa : float
     kappa_bound : float or None
-        Proposition 1's sufficient bound on |κ| (None where it does not apply).
+        Proposition 1's sufficient bound on |κ| (None where it does not apply:
+        ``kappa_bound_note`` says why).
     kappa_critical : float or None
         Where the spectrum first reaches the imaginary axis (None: too large to scan, or
         no crossing up to 10⁴ |κ|; ``kappa_critical_note`` says which).
@@ -61,6 +62,7 @@ class ManeuverPrediction:
     kappa_bound: float | None
     kappa_critical: float | None
     kappa_critical_note: str | None = None
+    kappa_bound_note: str | None = None
 
 
 @dataclass(frozen=True)
@@ -87,9 +89,11 @@ class Prediction:
         ``max_k |z̃_k - z*_k|`` (units).
     steady_residual : float
         ``max |A p̃ - (c - 1 ⊗ ṽ)|``.
-    stable : bool
+    stable : bool or None
+        None when it cannot be decided (``stability_basis`` says why): never a guess.
     stability_basis : str
-        ``full spectrum``, ``certificate`` or ``partial spectrum``.
+        ``full spectrum``, ``certificate``, ``rightmost eigenvalues`` or
+        ``undecided: <reason>`` (see :class:`~driftswarm.theory.stability.Stability`).
     eigenvalues : ndarray of complex, shape (k,)
         Non-zero eigenvalues of A, by real part.
     spectrum_complete : bool
@@ -120,7 +124,7 @@ class Prediction:
     shape: FloatArray
     shape_error: float
     steady_residual: float
-    stable: bool
+    stable: bool | None
     stability_basis: str
     eigenvalues: NDArray[np.complex128]
     spectrum_complete: bool
@@ -168,6 +172,8 @@ class Prediction:
                        kappa_critical=man.kappa_critical)
             if man.kappa_critical_note is not None:
                 out["kappa_critical_note"] = man.kappa_critical_note
+            if man.kappa_bound_note is not None:
+                out["kappa_bound_note"] = man.kappa_bound_note
         if self.segments is not None:
             out["segments"] = [seg.to_json() for seg in self.segments]
         out["timing"] = self.timing
@@ -228,8 +234,26 @@ def _maneuver(scen: Scenario, model: Model) -> ManeuverPrediction | None:
         velocity=man.velocity, designed_velocity_gap=float(np.max(np.abs(vi - man.velocity))),
         scalar_mu_agents=[scen.ids[i] for i in np.flatnonzero(man.scalar)],
         matrix_mu_agents=[scen.ids[i] for i in np.flatnonzero(~man.scalar)],
-        kappa=man.kappa, kappa_bound=_f(kappa_bound(model.graph, man)),
-        kappa_critical=_f(kc), kappa_critical_note=note)
+        kappa=man.kappa, kappa_bound=_f(kappa_bound(model.graph, man, model.sensors)),
+        kappa_critical=_f(kc), kappa_critical_note=note,
+        kappa_bound_note=_bound_note(model, man))
+
+
+def _bound_note(model: Model, man: Maneuver) -> str | None:
+    """Why Proposition 1 gives no bound here (None when it gives one)."""
+    g = model.graph
+    if not g.is_tree():
+        return "Proposition 1 is for trees; this graph has cycles"
+    if not np.allclose(g.weights, g.weights[0]):
+        return "Proposition 1 is for uniform weights"
+    if not ideal_sensors(model.sensors):
+        return ("Proposition 1 assumes ideal sensors (D_x = I); with distorted sensors it "
+                "bounds nothing: kappa_critical is the exact limit")
+    return None
+
+
+def _yes_no(stable: bool | None) -> str:
+    return "undecided" if stable is None else "yes" if stable else "NO"
 
 
 def summary(pred: Prediction) -> str:
@@ -243,7 +267,7 @@ def summary(pred: Prediction) -> str:
         f"{'tree' if pred.is_tree else 'graph with cycles'}, {len(pred.edges)} edges)",
         f"velocity      {vec(pred.velocity)}  (speed {pred.speed:.6g} units/s)",
         f"shape error   {pred.shape_error:.6g}  (max over edges of |z~ - z*|)",
-        f"stable        {'yes' if pred.stable else 'NO'}  ({pred.stability_basis})",
+        f"stable        {_yes_no(pred.stable)}  ({pred.stability_basis})",
     ]
     if pred.slowest_rate is not None:
         lines.append(f"slowest mode  Re = {pred.slowest_rate:.6g} 1/s"

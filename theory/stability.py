@@ -20,16 +20,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
-from driftswarm.theory.graph import Graph, kron_eye
-from driftswarm.theory.maneuver import Maneuver, lambda_hat
-from driftswarm.theory.sensors import block_diag, rotation_angle
-from driftswarm.theory.system import LinearSwarm
+from driftswarm.theory.graph import Graph
+from driftswarm.theory.maneuver import Maneuver
+from driftswarm.theory.sensors import rotation_angle
+from driftswarm.theory.system import LinearSwarm, sensed_lambda_hat, sensed_laplacian
 
 DENSE_LIMIT = 3000
 """Largest n·m for which the full spectrum is computed densely."""
@@ -60,26 +61,32 @@ class Stability:
 
     Attributes
     ----------
-    stable : bool
+    stable : bool or None
+        None when it could not be decided (``basis`` says why): never a guess.
     basis : str
-        ``"full spectrum"``, ``"certificate"`` or ``"partial spectrum"``.
+        How it was decided: ``full spectrum`` (dense, every eigenvalue), ``certificate``
+        (κ = 0, no pins, every sensor misaligned by less than 90°: stable at any size),
+        ``rightmost eigenvalues`` (shift-invert Arnoldi on the Cayley transform, every
+        returned eigenpair's residual verified), or ``undecided: <reason>``.
     slowest_rate : float
-        ``min Re λ`` (1/s); negative when unstable.
+        ``min Re λ`` over the eigenvalues computed (1/s); negative when unstable.
     time_constant : float
         ``1 / slowest_rate`` (s); ``inf`` when not stable.
-    delay_margin : float
-        Largest uniform delay (s) keeping stability; 0 when unstable.
-    max_euler_step : float
-        Largest stable forward-Euler step (s); 0 when unstable.
+    delay_margin : float or None
+        Largest uniform delay (s) keeping stability (0 when unstable; with the
+        certificate, a certified lower bound; None when only part of the spectrum is
+        known and no certificate holds).
+    max_euler_step : float or None
+        Largest stable forward-Euler step (s), likewise.
     spectrum : Spectrum
     """
 
-    stable: bool
+    stable: bool | None
     basis: str
     slowest_rate: float
     time_constant: float
-    delay_margin: float
-    max_euler_step: float
+    delay_margin: float | None
+    max_euler_step: float | None
     spectrum: Spectrum
 
 
@@ -207,35 +214,145 @@ def analyse_stability(
     kappa_is_zero: bool = True,
     dense_limit: int = DENSE_LIMIT,
 ) -> Stability:
-    """Stability summary of a closed loop.
+    """Stability of a closed loop, decided, or ``stable = None`` with the reason.
+
+    Up to ``dense_limit`` rows: every eigenvalue (dense). Larger: the cone certificate
+    where it applies (``graph`` and ``sensors`` given, κ = 0, no pins, every angle below
+    90°), else the rightmost eigenvalues (:func:`rightmost_eigenvalues`); if those cannot
+    be computed and verified, the answer is None.
 
     Parameters
     ----------
     system : LinearSwarm
     graph, sensors : optional
-        When given with ``kappa_is_zero`` and no pins, the cone certificate is used for
-        systems too large for a full spectrum.
+        For the certificate.
+    kappa_is_zero : bool
+        No maneuver (the certificate needs κ = 0).
+    dense_limit : int
+        Largest number of rows decided densely.
     """
-    large = system.a.shape[0] > dense_limit
+    size = system.a.shape[0] - m_pinned(system)
+    if size <= dense_limit:
+        spec = nonzero_spectrum(system, dense_limit=dense_limit)
+        slowest, delay, euler = limits(spec.eigenvalues)
+        return _summary(slowest > 0.0, "full spectrum", slowest, delay, euler, spec)
     cert = None
-    if large and graph is not None and sensors is not None and kappa_is_zero \
-            and not system.pinned:
+    if graph is not None and sensors is not None and kappa_is_zero and not system.pinned:
         cert = certificate(graph, sensors)
-    spec = nonzero_spectrum(system, dense_limit=dense_limit, far=cert is None)
-    slowest, delay, euler = limits(spec.eigenvalues)
-    basis = "full spectrum" if spec.complete else "partial spectrum"
-    stable = slowest > 0.0
     if cert is not None:
-        # Near-zero eigenvalues give the slowest mode; the certificate guarantees
-        # stability and lower bounds on the delay margin and Euler step.
-        basis = "certificate"
-        stable = True
-        delay = min(delay, cert[2]) if delay > 0 else cert[2]
-        euler = min(euler, cert[3]) if euler > 0 else cert[3]
+        # near-zero eigenvalues give the slowest mode; the certificate guarantees
+        # stability and lower bounds on the delay margin and the Euler step
+        spec = nonzero_spectrum(system, dense_limit=dense_limit, far=False)
+        slowest, delay, euler = limits(spec.eigenvalues)
+        return _summary(True, "certificate", slowest, min(delay, cert[2]) if delay > 0
+                        else cert[2], min(euler, cert[3]) if euler > 0 else cert[3], spec)
+    found = rightmost_eigenvalues(system)
+    if isinstance(found, str):
+        near = nonzero_spectrum(system, dense_limit=dense_limit, far=False)
+        return _summary(None, f"undecided: {found}", limits(near.eigenvalues)[0], None, None,
+                        near)
+    near_ev = nonzero_spectrum(system, dense_limit=dense_limit, far=False).eigenvalues
+    spec = Spectrum(_sort(np.concatenate([near_ev, found])), False)
+    slowest = float(spec.eigenvalues.real.min())
+    # a partial spectrum bounds the delay margin and the Euler step from above only
+    return _summary(slowest > 0.0, "rightmost eigenvalues", slowest,
+                    None if slowest > 0 else 0.0, None if slowest > 0 else 0.0, spec)
+
+
+def m_pinned(system: LinearSwarm) -> int:
+    """Rows of the pinned agents (left out of every spectrum)."""
+    return len(system.pinned) * system.m
+
+
+def _summary(stable: bool | None, basis: str, slowest: float, delay: float | None,
+             euler: float | None, spec: Spectrum) -> Stability:
     tc = 1.0 / slowest if stable and slowest > 0 else math.inf
-    return Stability(stable=bool(stable), basis=basis, slowest_rate=slowest, time_constant=tc,
-                     delay_margin=delay if stable else 0.0,
-                     max_euler_step=euler if stable else 0.0, spectrum=spec)
+    return Stability(stable=None if stable is None else bool(stable), basis=basis,
+                     slowest_rate=slowest, time_constant=tc,
+                     delay_margin=delay if stable or delay is None else 0.0,
+                     max_euler_step=euler if stable or euler is None else 0.0, spectrum=spec)
+
+
+RESIDUAL_TOL = 1e-8
+"""Largest relative residual ``|A v - λ v| / (|A|₁ |v|)`` accepted for a computed eigenpair."""
+
+
+def rightmost_eigenvalues(system: LinearSwarm, k: int = 8) -> ComplexArray | str:
+    """The ``k`` non-zero eigenvalues of A nearest the imaginary axis or left of it, with
+    their eigenpairs verified; or a string saying why they could not be had.
+
+    The Cayley transform ``C = (A + σI)⁻¹ (A - σI)`` (σ > 0) maps an eigenvalue λ of A to
+    ``μ = (λ - σ)/(λ + σ)``, and ``|μ| > 1`` exactly when ``Re λ < 0``. So the eigenvalues of
+    C of largest magnitude, which implicitly restarted Arnoldi (ARPACK) finds reliably
+    with one sparse LU of ``A + σI``, are those of A nearest the imaginary axis and every
+    unstable one. The m zero eigenvalues of an unpinned system (eigenvectors
+    ``1_n ⊗ ê_l``) are projected out with the left null space, so they cannot hide
+    others. Each returned λ is mapped back, ``λ = σ (1 + μ)/(1 - μ)``, and its eigenvector
+    checked against A itself (:data:`RESIDUAL_TOL`).
+
+    Parameters
+    ----------
+    system : LinearSwarm
+    k : int
+        How many eigenvalues to compute.
+
+    Returns
+    -------
+    ndarray of complex, shape (k,), or str
+    """
+    a, zero_proj = _deflated(system)
+    size = a.shape[0]
+    if size <= k + 2:
+        return "system too small for Arnoldi"
+    norm1 = float(abs(a).sum(axis=0).max()) or 1.0
+    sigma = float(np.mean(np.abs(a.diagonal()))) or norm1
+    try:
+        lu = spla.splu(sp.csc_matrix(a + sigma * sp.identity(size, format="csc")))
+    except RuntimeError:
+        return "A + sigma I is singular (an eigenvalue at -sigma)"
+
+    def apply(x: NDArray[np.complex128]) -> NDArray[np.complex128]:
+        y = lu.solve(np.asarray(a @ x - sigma * x))
+        return zero_proj(y)
+
+    op = spla.LinearOperator((size, size), matvec=apply, dtype=np.float64)
+    try:
+        mu, vecs = spla.eigs(op, k=k, which="LM", tol=1e-12, ncv=min(size - 1, max(4 * k, 40)),
+                             maxiter=20 * size)
+    except spla.ArpackNoConvergence:
+        return "the rightmost eigenvalues did not converge (ARPACK)"
+    keep = np.abs(mu) > 1e-9  # the projected-out zero modes map to 0
+    mu, vecs = mu[keep], vecs[:, keep]
+    if not len(mu) or np.any(np.abs(1.0 - mu) < 1e-14):
+        return "an eigenvalue too large to map back"
+    lam = sigma * (1.0 + mu) / (1.0 - mu)
+    res = np.linalg.norm(a @ vecs - vecs * lam[None, :], axis=0) / (
+        norm1 * np.linalg.norm(vecs, axis=0))
+    if np.any(res > RESIDUAL_TOL):
+        return f"a computed eigenpair failed its residual check ({float(res.max()):.1e})"
+    return _sort(lam)
+
+
+def _deflated(system: LinearSwarm) -> tuple[sp.csr_matrix, Any]:
+    """The matrix whose spectrum decides (the free block when agents are pinned) and the
+    projector that removes A's zero modes (identity when pinned)."""
+    n, m = system.n, system.m
+    a = sp.csr_matrix(system.a)
+    if system.pinned:
+        pins = np.concatenate([np.arange(i * m, (i + 1) * m) for i in system.pinned])
+        free = np.setdiff1d(np.arange(n * m), pins)
+        return sp.csr_matrix(a[free][:, free]), lambda y: y
+    from driftswarm.theory.steady import SteadyStateError, steady_state
+
+    ones = np.tile(np.eye(m), (n, 1))  # right null space 1_n ⊗ I_m
+    try:
+        w = steady_state(system).left_null
+    except SteadyStateError:
+        w = None
+    if w is None:
+        return a, lambda y: y
+    g = np.linalg.inv(w.T @ ones)
+    return a, lambda y: y - ones @ (g @ (w.T @ y))
 
 
 def kappa_critical(
@@ -246,8 +363,13 @@ def kappa_critical(
     dense_limit: int = 600,
     rel_tol: float = 1e-10,
 ) -> float | None:
-    """Exact critical gain: the smallest ``s > 0`` at which ``D_x(L̄ - s·sign(κ)Λ̂)`` has a
-    non-zero eigenvalue reaching the imaginary axis, for the designed μ held fixed.
+    """Exact critical gain of the system that runs: the smallest ``s > 0`` at which
+    ``D_x L̄ - s·sign(κ)·Λ̂_D`` has a non-zero eigenvalue reaching the imaginary axis, for
+    the designed μ held fixed (``Λ̂_D`` has the blocks ``μ_ij D_i`` of the agents' law).
+
+    Found by a geometric scan of ``s`` over ``[10⁻³, 10⁴]·|κ|`` and bisection of the first
+    crossing to ``rel_tol``; a window of instability narrower than the scan's step
+    (a factor 1.12) could be missed.
 
     Returns
     -------
@@ -260,12 +382,11 @@ def kappa_critical(
     n, m = p.shape
     if n * m > dense_limit:
         return None
-    lbar = kron_eye(graph.laplacian(), m).toarray()
-    lam = np.sign(maneuver.kappa) * lambda_hat(graph, maneuver).toarray()
-    dx = np.eye(n * m) if sensors is None else block_diag(sensors).toarray()
+    base = sensed_laplacian(graph, m, sensors).toarray()
+    lam = np.sign(maneuver.kappa) * sensed_lambda_hat(graph, maneuver, sensors).toarray()
 
     def rate(s: float) -> float:
-        ev = np.linalg.eigvals(dx @ (lbar - s * lam))
+        ev = np.linalg.eigvals(base - s * lam)
         ev = ev[np.argsort(np.abs(ev))][m:]
         return float(ev.real.min())
 

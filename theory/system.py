@@ -53,6 +53,25 @@ class LinearSwarm:
         return np.asarray(-(self.a @ p) + self.c, dtype=np.float64)
 
 
+def sensed_laplacian(graph: Graph, m: int,
+                     sensors: NDArray[np.float64] | None = None) -> sp.csr_matrix:
+    """``D_x L̄``, shape (n·m, n·m): every agent's consensus term through its own sensor
+    (``L̄`` when ``sensors`` is None)."""
+    lbar = kron_eye(graph.laplacian(), m)
+    return lbar if sensors is None else sp.csr_matrix(block_diag(sensors) @ lbar)
+
+
+def sensed_lambda_hat(graph: Graph, maneuver: Maneuver,
+                      sensors: NDArray[np.float64] | None = None) -> sp.csr_matrix:
+    """``Λ̂_D = M̂_D B̄ᵀ``, shape (n·m, n·m), with blocks ``μ_ij D_i``: agent i applies its
+    motion parameters to its own measurement ``D_i z_ij`` (``Λ̂`` when ``sensors`` is None)."""
+    man = maneuver
+    if sensors is not None:
+        man = replace(man, mu_tail=np.einsum("kab,kbc->kac", man.mu_tail, sensors[graph.tails]),
+                      mu_head=np.einsum("kab,kbc->kac", man.mu_head, sensors[graph.heads]))
+    return lambda_hat(graph, man)
+
+
 def closed_loop(
     graph: Graph,
     p_star: NDArray[np.float64],
@@ -60,7 +79,7 @@ def closed_loop(
     maneuver: Maneuver | None = None,
     pinned: tuple[int, ...] = (),
 ) -> LinearSwarm:
-    """Assemble ``A = D_x(L̄ - κΛ̂)`` and ``c = L̄ p*``.
+    """Assemble ``A = D_x L̄ - κΛ̂_D`` and ``c = L̄ p*``.
 
     Parameters
     ----------
@@ -75,14 +94,9 @@ def closed_loop(
     p = np.asarray(p_star, dtype=np.float64)
     n, m = p.shape
     lbar = kron_eye(graph.laplacian(), m)
-    a = lbar if sensors is None else sp.csr_matrix(block_diag(sensors) @ lbar)
+    a = sensed_laplacian(graph, m, sensors)
     if maneuver is not None:
-        man = maneuver
-        if sensors is not None:
-            # the agent applies μ_ij to its own measurement D_i z_ij (driftswarm.theory.local)
-            man = replace(man, mu_tail=np.einsum("kab,kbc->kac", man.mu_tail, sensors[graph.tails]),
-                          mu_head=np.einsum("kab,kbc->kac", man.mu_head, sensors[graph.heads]))
-        a = sp.csr_matrix(a - man.kappa * lambda_hat(graph, man))
+        a = sp.csr_matrix(a - maneuver.kappa * sensed_lambda_hat(graph, maneuver, sensors))
     c = np.asarray(lbar @ p.reshape(-1), dtype=np.float64)
     if pinned:
         keep = np.ones(n * m)
