@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,8 +11,7 @@ from driftswarm.deploy.cli import main
 from driftswarm.schema.scenario import load_scenario
 from driftswarm.theory.predict import build_model, predict
 from driftswarm.theory.steady import steady_state
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.procs import ROOT
 
 
 def run_json(capsys: pytest.CaptureFixture[str], name: str) -> dict:

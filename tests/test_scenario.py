@@ -11,8 +11,8 @@ import pytest
 import driftswarm
 from driftswarm.deploy.cli import main
 from driftswarm.schema.scenario import ScenarioError, load_scenario
+from tests.procs import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = sorted((ROOT / "scenarios").glob("*.toml"))
 
 BASE = """name = "t"
