@@ -2,11 +2,14 @@
 
 Every test uses a fresh run id and fresh ports; :func:`pids_with` finds any process whose
 command line carries the run id, so nothing started by a test can outlive it.
+
+:data:`ROOT`, the repository root, is defined here once for the whole suite.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import subprocess
@@ -14,8 +17,9 @@ import sys
 import time
 import uuid
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
+from typing import Self
 
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "driftswarm"]
@@ -70,6 +74,28 @@ def started(argv: list[str], token: str, **kw: object) -> Iterator[subprocess.Po
         reap(token)
 
 
+class ProcessGroup:
+    """Processes entered with :func:`started` on one ``ExitStack``: :meth:`stop` (or leaving
+    the ``with`` block) kills them, the last started first, and reaps their tokens."""
+
+    def __init__(self) -> None:
+        self._stack = ExitStack()
+
+    def __call__(self, argv: list[str], token: str, **kw: object) -> subprocess.Popen[str]:
+        """Start ``argv`` as :func:`started` does; it is stopped with the group."""
+        return self._stack.enter_context(started(argv, token, **kw))
+
+    def stop(self) -> None:
+        """Kill and reap everything started so far (the group can start more after)."""
+        self._stack.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
 def run_cli(args: list[str], token: str, timeout: float) -> subprocess.CompletedProcess[str]:
     """Run ``driftswarm ARGS`` to completion with a hard timeout."""
     with started([*CLI, *args], token) as proc:
@@ -88,3 +114,39 @@ def wait_for(pred, timeout: float, what: str, interval: float = 0.05) -> None:  
             return
         time.sleep(interval)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def wait_until_gone(token: str, timeout: float, what: str) -> None:
+    """Poll until no live process carries ``token``."""
+    wait_for(lambda: not pids_with(token), timeout, what)
+
+
+def wait_for_recording(run_dir: Path, timeout: float, what: str,
+                       more_than: int | None = None) -> None:
+    """Poll until ``run_dir/run.mcap`` exists and, given ``more_than``, holds more than that
+    many bytes."""
+    mcap = run_dir / "run.mcap"
+
+    def ready() -> bool:
+        try:
+            size = mcap.stat().st_size
+        except OSError:
+            return False
+        return more_than is None or size > more_than
+
+    wait_for(ready, timeout, what)
+
+
+def wait_for_processes(run_dir: Path, count: int, timeout: float, what: str) -> None:
+    """Poll until ``run_dir/meta.json`` lists ``count`` processes (a file that is missing
+    or being rewritten counts as not yet)."""
+    meta = run_dir / "meta.json"
+
+    def ready() -> bool:
+        try:
+            processes = json.loads(meta.read_text()).get("processes", {})
+        except (OSError, ValueError):
+            return False
+        return len(processes) == count
+
+    wait_for(ready, timeout, what)
