@@ -19,7 +19,7 @@ from driftswarm.schema.scenario import load_scenario
 from driftswarm.theory.faults import Segment, predict_segment
 from driftswarm.theory.model import build_model
 from driftswarm.theory.predict import predict
-from tests.procs import CLI, ROOT, fresh_run_id, run_cli, started, wait_for
+from tests.procs import CLI, ROOT, ProcessGroup, fresh_run_id, run_cli, started, wait_for
 
 pytestmark = pytest.mark.multiprocess
 
@@ -185,7 +185,8 @@ def test_live_inject_reaches_the_agent_and_changes_its_behaviour(tmp_path: Path)
     assert any(e.kind == "fault" and e.source == "agent/2" for e in run.events)
 
 
-def test_garbage_flood_changes_nothing_and_is_counted(tmp_path: Path) -> None:
+def test_garbage_flood_changes_nothing_and_is_counted(tmp_path: Path,
+                                                      procs: ProcessGroup) -> None:
     scen = scenario(tmp_path, "", "duration = 25.0\ncommand_timeout = 10.0\n")
     ref_id = fresh_run_id("clean")
     assert run_cli(["run", str(scen), "--run-id", ref_id, "--out", str(tmp_path)], ref_id,
@@ -199,24 +200,20 @@ def test_garbage_flood_changes_nothing_and_is_counted(tmp_path: Path) -> None:
     # the flooded run is longer than the clean one (4x), so that the flood, which starts
     # when the run does, is over long before the world stops listening; its first 25 s
     # must equal the clean run bit for bit (lockstep)
-    with started([*CLI, "world", *common, "--listen", ep, "--out", str(tmp_path / rid),
-                  "--duration", "100"], rid) as world, \
-            started([*CLI[:1], "-m", "tests.flood", ep, rid, "1,2,3,4,5,6", str(count),
-                     str(out_json)], rid) as flooder:
-        agents = [started([*CLI, "agent", *common, "--id", str(a), "--connect", ep], rid)
-                  for a in range(1, 7)]
-        procs = [cm.__enter__() for cm in agents]
-        try:
-            _, ferr = flooder.communicate(timeout=180)
-            assert flooder.returncode == 0, ferr[-3000:]
-            _, werr = world.communicate(timeout=240)
-            assert world.returncode == 0, werr[-3000:]
-            for p in procs:
-                _, aerr = p.communicate(timeout=30)
-                assert p.returncode == 0, aerr[-3000:]  # no process crashed on garbage
-        finally:
-            for cm in agents:
-                cm.__exit__(None, None, None)
+    world = procs([*CLI, "world", *common, "--listen", ep, "--out", str(tmp_path / rid),
+                   "--duration", "100"], rid)
+    flooder = procs([*CLI[:1], "-m", "tests.flood", ep, rid, "1,2,3,4,5,6", str(count),
+                     str(out_json)], rid)
+    agents = [procs([*CLI, "agent", *common, "--id", str(a), "--connect", ep], rid)
+              for a in range(1, 7)]
+    _, ferr = flooder.communicate(timeout=180)
+    assert flooder.returncode == 0, ferr[-3000:]
+    _, werr = world.communicate(timeout=240)
+    assert world.returncode == 0, werr[-3000:]
+    for p in agents:
+        _, aerr = p.communicate(timeout=30)
+        assert p.returncode == 0, aerr[-3000:]  # no process crashed on garbage
+    procs.stop()  # everything of the run killed and reaped before the recordings are read
     report = json.loads(out_json.read_text())
     sent = report["sent"]
     assert sum(sent.values()) == count

@@ -19,7 +19,7 @@ from driftswarm.analysis.analyze import analyze
 from driftswarm.deploy.launch import free_port
 from driftswarm.runtime.recording import load_run
 from driftswarm.theory.predict import build_model
-from tests.procs import CLI, ROOT, fresh_run_id, pids_with, run_cli, started, wait_for
+from tests.procs import CLI, ROOT, ProcessGroup, fresh_run_id, pids_with, run_cli, started, wait_for
 
 pytestmark = pytest.mark.multiprocess
 PAPER = str(ROOT / "scenarios" / "paper_tree9.toml")
@@ -73,20 +73,15 @@ def test_lockstep_paper_end_to_end(tmp_path: Path) -> None:
     assert run_cli(["analyze", str(run_dir), "--tolerance", "1e-12"], rid, 120).returncode == 1
 
 
-def test_two_runs_at_once_are_bit_identical_and_do_not_interfere(tmp_path: Path) -> None:
+def test_two_runs_at_once_are_bit_identical_and_do_not_interfere(
+        tmp_path: Path, procs: ProcessGroup) -> None:
     rids = [fresh_run_id("twin"), fresh_run_id("twin")]
-    procs = []
-    try:
-        for rid in rids:
-            procs.append(started([*CLI, "run", PAPER, "--run-id", rid, "--out", str(tmp_path),
-                                  "--duration", "8"], rid))
-        handles = [cm.__enter__() for cm in procs]
-        for h in handles:
-            _, err = h.communicate(timeout=180)
-            assert h.returncode == 0, err[-3000:]
-    finally:
-        for cm in procs:
-            cm.__exit__(None, None, None)
+    handles = [procs([*CLI, "run", PAPER, "--run-id", rid, "--out", str(tmp_path),
+                      "--duration", "8"], rid) for rid in rids]
+    for h in handles:
+        _, err = h.communicate(timeout=180)
+        assert h.returncode == 0, err[-3000:]
+    procs.stop()  # both runs killed and reaped before their recordings are read
     a, b = (load_run(tmp_path / rid) for rid in rids)
     assert len(a.t) == len(b.t) == 801
     assert np.array_equal(a.positions, b.positions)  # bit-identical
