@@ -19,7 +19,17 @@ from driftswarm.schema.scenario import load_scenario
 from driftswarm.theory.faults import Segment, predict_segment
 from driftswarm.theory.model import build_model
 from driftswarm.theory.predict import predict
-from tests.procs import CLI, ROOT, ProcessGroup, fresh_run_id, run_cli, started, wait_for
+from tests.procs import (
+    CLI,
+    ROOT,
+    ProcessGroup,
+    fresh_run_id,
+    run_cli,
+    started,
+    wait_for,
+    wait_for_processes,
+    wait_for_recording,
+)
 
 pytestmark = pytest.mark.multiprocess
 
@@ -101,13 +111,7 @@ def test_crash_without_restart_is_noticed_and_settles_pinned(tmp_path: Path) -> 
     run_dir = tmp_path / rid
     with started([*CLI, "run", str(scen), "--run-id", rid, "--out", str(tmp_path),
                   "--mode", "realtime", "--speed", "4"], rid) as proc:
-        def ready() -> bool:
-            try:
-                return len(json.loads((run_dir / "meta.json").read_text())["processes"]) == 7
-            except (OSError, ValueError, KeyError):
-                return False
-
-        wait_for(ready, 120, "the run")
+        wait_for_processes(run_dir, 7, 120, "the run")
         pid = json.loads((run_dir / "meta.json").read_text())["processes"]["agent/3"]["pid"]
         time.sleep(1.0)  # let the swarm run a little (test pacing only)
         killed_at = time.time()
@@ -152,13 +156,7 @@ def test_live_inject_reaches_the_agent_and_changes_its_behaviour(tmp_path: Path)
     run_dir = tmp_path / rid
     with started([*CLI, "run", str(scen), "--run-id", rid, "--out", str(tmp_path)],
                  rid) as proc:
-        def progressed() -> bool:
-            try:
-                return (run_dir / "run.mcap").stat().st_size > 300_000
-            except OSError:
-                return False
-
-        wait_for(progressed, 120, "the run to get going")
+        wait_for_recording(run_dir, 120, "the run to get going", more_than=300_000)
         res = run_cli(["inject", str(run_dir), "--agent", "2", "--kind", "scale",
                        "--value", "0.85"], rid + "-inj", timeout=60)
         assert res.returncode == 0, res.stderr

@@ -19,7 +19,18 @@ from driftswarm.analysis.analyze import analyze
 from driftswarm.deploy.launch import free_port
 from driftswarm.runtime.recording import load_run
 from driftswarm.theory.predict import build_model
-from tests.procs import CLI, ROOT, ProcessGroup, fresh_run_id, pids_with, run_cli, started, wait_for
+from tests.procs import (
+    CLI,
+    ROOT,
+    ProcessGroup,
+    fresh_run_id,
+    pids_with,
+    run_cli,
+    started,
+    wait_for_processes,
+    wait_for_recording,
+    wait_until_gone,
+)
 
 pytestmark = pytest.mark.multiprocess
 PAPER = str(ROOT / "scenarios" / "paper_tree9.toml")
@@ -177,21 +188,13 @@ def test_signal_stops_everything_and_recording_opens(tmp_path: Path, sig: int) -
     run_dir = tmp_path / rid
     with started([*CLI, "run", PAPER, "--run-id", rid, "--out", str(tmp_path),
                   "--duration", "1000"], rid) as proc:
-
-        def running() -> bool:
-            try:
-                meta = json.loads((run_dir / "meta.json").read_text())
-            except (OSError, ValueError):
-                return False
-            return len(meta.get("processes", {})) == 10
-
-        wait_for(running, 120, "the run to start")
-        wait_for(lambda: (run_dir / "run.mcap").stat().st_size > 50_000, 60, "data")
+        wait_for_processes(run_dir, 10, 120, "the run to start")
+        wait_for_recording(run_dir, 60, "data", more_than=50_000)
         assert len(pids_with(rid)) == 11
         t0 = time.monotonic()
         os.kill(proc.pid, sig)
         proc.communicate(timeout=10)
-        wait_for(lambda: not pids_with(rid), 3.0, "every child to exit")
+        wait_until_gone(rid, 3.0, "every child to exit")
         elapsed = time.monotonic() - t0
     assert elapsed < 2.5, f"stopping took {elapsed:.2f} s"
     assert proc.returncode == 130
@@ -205,12 +208,11 @@ def test_killed_world_leaves_a_readable_recording(tmp_path: Path) -> None:
     run_dir = tmp_path / rid
     with started([*CLI, "run", PAPER, "--run-id", rid, "--out", str(tmp_path),
                   "--duration", "1000"], rid) as proc:
-        wait_for(lambda: (run_dir / "run.mcap").exists()
-                 and (run_dir / "run.mcap").stat().st_size > 200_000, 120, "data")
+        wait_for_recording(run_dir, 120, "data", more_than=200_000)
         world_pid = json.loads((run_dir / "meta.json").read_text())["processes"]["world"]["pid"]
         os.kill(world_pid, signal.SIGKILL)
         proc.communicate(timeout=15)
-        wait_for(lambda: not pids_with(rid), 5.0, "every child to exit")
+        wait_until_gone(rid, 5.0, "every child to exit")
     run = load_run(run_dir)
     assert run.truncated
     assert len(run.t) > 100
@@ -238,8 +240,7 @@ def test_agents_wait_for_a_lost_world_when_told_to(tmp_path: Path) -> None:
     with started([*CLI, "world", *common, "--listen", ep, "--out", str(tmp_path / "w1"),
                   "--duration", "10000"], rid) as w1, \
             started(agent_cmds[0], rid) as a1, started(agent_cmds[1], rid) as a2:
-        wait_for(lambda: (tmp_path / "w1" / "run.mcap").exists()
-                 and (tmp_path / "w1" / "run.mcap").stat().st_size > 20_000, 60, "run 1")
+        wait_for_recording(tmp_path / "w1", 60, "run 1", more_than=20_000)
         os.kill(w1.pid, signal.SIGKILL)
         w1.communicate(timeout=10)
         with pytest.raises(subprocess.TimeoutExpired):

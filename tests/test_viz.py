@@ -16,7 +16,17 @@ import pytest
 
 from driftswarm.analysis.analyze import analyze
 from driftswarm.runtime.recording import load_run
-from tests.procs import CLI, ROOT, fresh_run_id, pids_with, run_cli, started, wait_for
+from tests.procs import (
+    CLI,
+    ROOT,
+    fresh_run_id,
+    pids_with,
+    run_cli,
+    started,
+    wait_for,
+    wait_for_recording,
+    wait_until_gone,
+)
 
 pytestmark = pytest.mark.multiprocess
 SQUARE = str(ROOT / "scenarios" / "square_maneuver.toml")
@@ -150,10 +160,10 @@ def test_viz_web_then_stop_leaves_nothing_behind(tmp_path: Path) -> None:
         ports = [int(p) for p in re.findall(r":(\d{4,5})", url)]
         assert len(ports) == 2, url
         wait_for(lambda: all(_port_open(p) for p in ports), 30, "the viewer ports")
-        wait_for(lambda: (tmp_path / rid / "run.mcap").exists(), 60, "the run")
+        wait_for_recording(tmp_path / rid, 60, "the run")
         os.kill(proc.pid, signal.SIGINT)
         proc.wait(timeout=15)
-        wait_for(lambda: not pids_with(rid), 3.0, "every process to exit")
+        wait_until_gone(rid, 3.0, "every process to exit")
     wait_for(lambda: not any(_port_open(p) for p in ports), 5.0, "the ports to close")
 
 
@@ -190,8 +200,7 @@ def test_a_viewer_that_dies_does_not_stop_the_swarm(tmp_path: Path) -> None:
                     return pid
             return None
 
-        wait_for(lambda: (tmp_path / rid / "run.mcap").exists()
-                 and (tmp_path / rid / "run.mcap").stat().st_size > 100_000, 120, "the run")
+        wait_for_recording(tmp_path / rid, 120, "the run", more_than=100_000)
         pid = viewer_pid()
         assert pid is not None
         os.kill(pid, signal.SIGKILL)
