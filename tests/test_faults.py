@@ -7,6 +7,7 @@ import json
 import os
 import signal
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -56,13 +57,19 @@ sensor = { scale = 0.97 }
 id = 6
 reference = [5.0, -8.66]
 """ + "".join(f"[[edges]]\ntail = {a}\nhead = {a % 6 + 1}\n" for a in range(1, 7))
+HexScenario = Callable[[str, str], Path]
 
 
-def scenario(tmp: Path, extra: str, run: str) -> Path:
-    p = tmp / "s.toml"
-    spread = "" if "initial_spread" in run else "initial_spread = 2.0\n"
-    p.write_text(HEX + extra + "\n[run]\ndt = 0.01\n" + spread + run)
-    return p
+@pytest.fixture
+def hex_scenario(scenario_file: Callable[..., Path]) -> HexScenario:
+    """``hex_scenario(extra, run)``: the hexagon, then ``extra``, then a ``[run]`` table of
+    dt 0.01, initial_spread 2.0 (unless ``run`` sets it) and ``run``; in tmp_path."""
+
+    def build(extra: str, run: str) -> Path:
+        spread = "" if "initial_spread" in run else "initial_spread = 2.0\n"
+        return scenario_file(HEX + extra + "\n[run]\ndt = 0.01\n" + spread + run)
+
+    return build
 
 
 def run_and_analyze(tmp: Path, scen: Path, *args: str, timeout: float = 240) -> dict:
@@ -72,9 +79,9 @@ def run_and_analyze(tmp: Path, scen: Path, *args: str, timeout: float = 240) -> 
     return analyze(load_run(tmp / rid))
 
 
-def test_sensor_step_gives_two_settled_segments(tmp_path: Path) -> None:
-    scen = scenario(tmp_path, '[[faults]]\nagent = 2\nkind = "scale"\nat = 15.0\nvalue = 0.9\n',
-                    "duration = 30.0\n")
+def test_sensor_step_gives_two_settled_segments(tmp_path: Path, hex_scenario: HexScenario) -> None:
+    scen = hex_scenario('[[faults]]\nagent = 2\nkind = "scale"\nat = 15.0\nvalue = 0.9\n',
+                        "duration = 30.0\n")
     out = run_and_analyze(tmp_path, scen)
     segs = out["segments"]
     assert len(segs) == 2
@@ -91,9 +98,9 @@ def test_sensor_step_gives_two_settled_segments(tmp_path: Path) -> None:
     assert tr["shape_error_at_start"] > 100 * tr["shape_error_at_end"]
 
 
-def test_one_way_dropout_matches_the_directed_prediction(tmp_path: Path) -> None:
-    scen = scenario(tmp_path, '[[faults]]\nagent = 1\nkind = "dropout"\nat = 0.0\nneighbour = 2\n',
-                    "duration = 30.0\n")
+def test_one_way_dropout_matches_the_directed_prediction(tmp_path: Path, hex_scenario: HexScenario) -> None:
+    scen = hex_scenario('[[faults]]\nagent = 1\nkind = "dropout"\nat = 0.0\nneighbour = 2\n',
+                        "duration = 30.0\n")
     out = run_and_analyze(tmp_path, scen)
     (seg,) = out["segments"]
     pred = seg["predicted"]
@@ -103,14 +110,14 @@ def test_one_way_dropout_matches_the_directed_prediction(tmp_path: Path) -> None
     assert m["settled"] and m["velocity_error"] < 1e-3 and m["shape_error_relative"] < 1e-3
 
 
-def test_crash_without_restart_is_noticed_and_settles_pinned(tmp_path: Path) -> None:
+def test_crash_without_restart_is_noticed_and_settles_pinned(
+        tmp_path: Path, run_id: str, hex_scenario: HexScenario) -> None:
     """Realtime; SIGKILL from outside. The world's liveliness sees it within 1 s (stated
     bound; ECOSYSTEM.md measured ~0.05 s), and the rest settles to the pinned prediction."""
-    scen = scenario(tmp_path, "", "duration = 60.0\n")
-    rid = fresh_run_id("kill")
-    run_dir = tmp_path / rid
-    with started([*CLI, "run", str(scen), "--run-id", rid, "--out", str(tmp_path),
-                  "--mode", "realtime", "--speed", "4"], rid) as proc:
+    scen = hex_scenario("", "duration = 60.0\n")
+    run_dir = tmp_path / run_id
+    with started([*CLI, "run", str(scen), "--run-id", run_id, "--out", str(tmp_path),
+                  "--mode", "realtime", "--speed", "4"], run_id) as proc:
         wait_for_processes(run_dir, 7, 120, "the run")
         pid = json.loads((run_dir / "meta.json").read_text())["processes"]["agent/3"]["pid"]
         time.sleep(1.0)  # let the swarm run a little (test pacing only)
@@ -135,9 +142,9 @@ def test_crash_without_restart_is_noticed_and_settles_pinned(tmp_path: Path) -> 
     assert np.max(np.abs(still - still[0])) < 1e-12
 
 
-def test_crash_with_restart_rejoins_and_drift_returns(tmp_path: Path) -> None:
-    scen = scenario(tmp_path, '[[faults]]\nagent = 3\nkind = "crash"\nat = 8.0\n'
-                    'restart_after = 6.0\n', "duration = 40.0\n")
+def test_crash_with_restart_rejoins_and_drift_returns(tmp_path: Path, hex_scenario: HexScenario) -> None:
+    scen = hex_scenario('[[faults]]\nagent = 3\nkind = "crash"\nat = 8.0\n'
+                        'restart_after = 6.0\n', "duration = 40.0\n")
     out = run_and_analyze(tmp_path, scen, "--mode", "realtime", "--speed", "2")
     kinds = [(e["kind"], e["text"]) for e in out["events"]]
     assert ("left", "agent 3 left") in kinds and ("rejoined", "agent 3 rejoined") in kinds
@@ -150,19 +157,19 @@ def test_crash_with_restart_rejoins_and_drift_returns(tmp_path: Path) -> None:
     assert any(s["predicted"]["dead"] == [3] for s in out["segments"])
 
 
-def test_live_inject_reaches_the_agent_and_changes_its_behaviour(tmp_path: Path) -> None:
-    scen = scenario(tmp_path, "", "duration = 1000.0\n")
-    rid = fresh_run_id("inj")
-    run_dir = tmp_path / rid
-    with started([*CLI, "run", str(scen), "--run-id", rid, "--out", str(tmp_path)],
-                 rid) as proc:
+def test_live_inject_reaches_the_agent_and_changes_its_behaviour(
+        tmp_path: Path, run_id: str, hex_scenario: HexScenario) -> None:
+    scen = hex_scenario("", "duration = 1000.0\n")
+    run_dir = tmp_path / run_id
+    with started([*CLI, "run", str(scen), "--run-id", run_id, "--out", str(tmp_path)],
+                 run_id) as proc:
         wait_for_recording(run_dir, 120, "the run to get going", more_than=300_000)
         res = run_cli(["inject", str(run_dir), "--agent", "2", "--kind", "scale",
-                       "--value", "0.85"], rid + "-inj", timeout=60)
+                       "--value", "0.85"], run_id + "-inj", timeout=60)
         assert res.returncode == 0, res.stderr
         assert "acknowledged" in res.stdout
         bad = run_cli(["inject", str(run_dir), "--agent", "2", "--kind", "dropout",
-                       "--neighbour", "5"], rid + "-inj2", timeout=60)
+                       "--neighbour", "5"], run_id + "-inj2", timeout=60)
         assert bad.returncode == 2 and "no neighbour 5" in bad.stderr
         t_inj = float(res.stdout.split("t = ")[1].split(" s")[0])
         # let the new segment settle (8 time constants) before stopping the run
@@ -183,9 +190,9 @@ def test_live_inject_reaches_the_agent_and_changes_its_behaviour(tmp_path: Path)
     assert any(e.kind == "fault" and e.source == "agent/2" for e in run.events)
 
 
-def test_garbage_flood_changes_nothing_and_is_counted(tmp_path: Path,
-                                                      procs: ProcessGroup) -> None:
-    scen = scenario(tmp_path, "", "duration = 25.0\ncommand_timeout = 10.0\n")
+def test_garbage_flood_changes_nothing_and_is_counted(
+        tmp_path: Path, hex_scenario: HexScenario, procs: ProcessGroup) -> None:
+    scen = hex_scenario("", "duration = 25.0\ncommand_timeout = 10.0\n")
     ref_id = fresh_run_id("clean")
     assert run_cli(["run", str(scen), "--run-id", ref_id, "--out", str(tmp_path)], ref_id,
                    240).returncode == 0
@@ -310,12 +317,12 @@ value = 0.4
 """
 
 
-def test_every_fault_kind_has_its_effect(tmp_path: Path) -> None:
+def test_every_fault_kind_has_its_effect(tmp_path: Path, hex_scenario: HexScenario) -> None:
     """Each kind leaves its signature in the recording (lockstep: exact checks)."""
     from driftswarm.theory.local import displacement_consensus, local_laws, sense
     from driftswarm.theory.sensors import rotation_matrix
 
-    scen_path = scenario(tmp_path, KINDS, "duration = 10.0\ncommand_timeout = 0.3\n")
+    scen_path = hex_scenario(KINDS, "duration = 10.0\ncommand_timeout = 0.3\n")
     runs = []
     for _ in range(2):
         rid = fresh_run_id("kinds")
@@ -375,23 +382,21 @@ def test_every_fault_kind_has_its_effect(tmp_path: Path) -> None:
     assert len(starts) == 8 and ("delay", 7.0) in starts
 
 
-def test_max_speed_saturates_and_counts(tmp_path: Path) -> None:
-    scen = scenario(tmp_path, "", "duration = 2.0\nmax_speed = 0.5\ninitial_spread = 6.0\n")
-    rid = fresh_run_id("sat")
-    assert run_cli(["run", str(scen), "--run-id", rid, "--out", str(tmp_path)], rid,
+def test_max_speed_saturates_and_counts(tmp_path: Path, run_id: str, hex_scenario: HexScenario) -> None:
+    scen = hex_scenario("", "duration = 2.0\nmax_speed = 0.5\ninitial_spread = 6.0\n")
+    assert run_cli(["run", str(scen), "--run-id", run_id, "--out", str(tmp_path)], run_id,
                    120).returncode == 0
-    run = load_run(tmp_path / rid)
+    run = load_run(tmp_path / run_id)
     speeds = np.linalg.norm(np.diff(run.positions, axis=0), axis=2) / run.scenario.run.dt
     assert speeds.max() <= 0.5 + 1e-9
     assert run.meta["saturated_commands"] > 0
 
 
-def test_stale_data_counts_as_missing(tmp_path: Path) -> None:
-    scen = scenario(tmp_path, "", "duration = 3.0\nmax_age = 0.000001\n")
-    rid = fresh_run_id("stale")
-    assert run_cli(["run", str(scen), "--run-id", rid, "--out", str(tmp_path), "--mode",
-                    "realtime"], rid, 120).returncode == 0
-    run = load_run(tmp_path / rid)
+def test_stale_data_counts_as_missing(tmp_path: Path, run_id: str, hex_scenario: HexScenario) -> None:
+    scen = hex_scenario("", "duration = 3.0\nmax_age = 0.000001\n")
+    assert run_cli(["run", str(scen), "--run-id", run_id, "--out", str(tmp_path), "--mode",
+                    "realtime"], run_id, 120).returncode == 0
+    run = load_run(tmp_path / run_id)
     counts = [p.get("counts", {}).get("stale", 0) for k, p in run.meta["processes"].items()
               if k.startswith("agent/")]
     assert len(counts) == 6 and min(counts) > 10

@@ -10,6 +10,7 @@ import os
 import signal
 import subprocess
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -49,12 +50,11 @@ def euler_reference(run_dir: Path) -> np.ndarray:
     return np.array(out).reshape(run.positions.shape)
 
 
-def test_lockstep_paper_end_to_end(tmp_path: Path) -> None:
-    rid = fresh_run_id("lock")
-    res = run_cli(["run", PAPER, "--run-id", rid, "--out", str(tmp_path)], rid, timeout=240)
+def test_lockstep_paper_end_to_end(tmp_path: Path, run_id: str) -> None:
+    res = run_cli(["run", PAPER, "--run-id", run_id, "--out", str(tmp_path)], run_id, timeout=240)
     assert res.returncode == 0, res.stderr[-2000:]
     assert "sim" not in res.stderr.split("recording to")[0]  # no progress bar off a terminal
-    run_dir = tmp_path / rid
+    run_dir = tmp_path / run_id
     run = load_run(run_dir)
     assert not run.truncated and len(run.t) == 10001
     # the distributed trajectory IS the centralised forward-Euler one
@@ -75,13 +75,13 @@ def test_lockstep_paper_end_to_end(tmp_path: Path) -> None:
     assert len({p["pid"] for p in meta["processes"].values()}) == 10
     assert (run_dir / "scenario.toml").read_text() == Path(PAPER).read_text()
     # analyze CLI: JSON with the documented keys, exit 0, and --tolerance
-    res = run_cli(["analyze", str(run_dir), "--json"], rid, timeout=120)
+    res = run_cli(["analyze", str(run_dir), "--json"], run_id, timeout=120)
     assert res.returncode == 0
     js = json.loads(res.stdout)
     for key in ("velocity", "relative_positions", "predicted", "velocity_error", "shape_error"):
         assert key in js
-    assert run_cli(["analyze", str(run_dir), "--tolerance", "1e-3"], rid, 120).returncode == 0
-    assert run_cli(["analyze", str(run_dir), "--tolerance", "1e-12"], rid, 120).returncode == 1
+    assert run_cli(["analyze", str(run_dir), "--tolerance", "1e-3"], run_id, 120).returncode == 0
+    assert run_cli(["analyze", str(run_dir), "--tolerance", "1e-12"], run_id, 120).returncode == 1
 
 
 def test_two_runs_at_once_are_bit_identical_and_do_not_interfere(
@@ -101,7 +101,7 @@ def test_two_runs_at_once_are_bit_identical_and_do_not_interfere(
         assert run.meta["malformed"]["total"] == 0
 
 
-def test_realtime_drift_matches_prediction(tmp_path: Path) -> None:
+def test_realtime_drift_matches_prediction(tmp_path: Path, run_id: str) -> None:
     """Realtime at --speed 5, shortened to 60 s of simulated time.
 
     Tolerance: theory says sampling and delays leave ṽ unchanged while the run is
@@ -113,11 +113,10 @@ def test_realtime_drift_matches_prediction(tmp_path: Path) -> None:
     assert 3 %, which holds on a loaded 2-core machine; the 100 s run at --speed 5 is
     measured in bench/ against the issue's 2 % target.
     """
-    rid = fresh_run_id("rt")
     res = run_cli(["run", PAPER, "--mode", "realtime", "--speed", "5", "--duration", "60",
-                   "--run-id", rid, "--out", str(tmp_path)], rid, timeout=180)
+                   "--run-id", run_id, "--out", str(tmp_path)], run_id, timeout=180)
     assert res.returncode == 0, res.stderr[-2000:]
-    run = load_run(tmp_path / rid)
+    run = load_run(tmp_path / run_id)
     out = analyze(run)
     assert out["velocity_error"] < 0.03, out["velocity"]
     assert out["shape_error_relative"] < 0.03
@@ -129,17 +128,16 @@ def test_realtime_drift_matches_prediction(tmp_path: Path) -> None:
     assert 0.5 < rt["achieved_speed"] <= 5.0 * 1.01, rt
 
 
-def test_processes_start_standalone(tmp_path: Path) -> None:
+def test_processes_start_standalone(tmp_path: Path, run_id: str) -> None:
     """World and agents started by hand, exactly as the launcher starts them."""
-    rid = fresh_run_id("hand")
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     out = tmp_path / "hand"
-    common = ["--scenario", TWO, "--run-id", rid]
+    common = ["--scenario", TWO, "--run-id", run_id]
     with started([*CLI, "world", *common, "--listen", ep, "--out", str(out), "--duration", "3"],
-                 rid) as world, \
-            started([*CLI, "agent", *common, "--id", "1", "--connect", ep], rid) as a1, \
-            started([*CLI, "agent", *common, "--id", "2", "--connect", ep], rid) as a2:
+                 run_id) as world, \
+            started([*CLI, "agent", *common, "--id", "1", "--connect", ep], run_id) as a1, \
+            started([*CLI, "agent", *common, "--id", "2", "--connect", ep], run_id) as a2:
         for p in (world, a1, a2):
             p.communicate(timeout=120)
             assert p.returncode == 0, p.stderr
@@ -151,14 +149,13 @@ def test_processes_start_standalone(tmp_path: Path) -> None:
         assert res.returncode == 0 and "--connect" in res.stdout
 
 
-def test_several_agents_in_one_process(tmp_path: Path) -> None:
-    rid = fresh_run_id("multi")
+def test_several_agents_in_one_process(tmp_path: Path, run_id: str) -> None:
     ep = f"tcp/127.0.0.1:{free_port()}"
-    common = ["--scenario", TWO, "--run-id", rid]
+    common = ["--scenario", TWO, "--run-id", run_id]
     with started([*CLI, "world", *common, "--listen", ep, "--out", str(tmp_path / "m"),
-                  "--duration", "2"], rid) as world, \
+                  "--duration", "2"], run_id) as world, \
             started([*CLI, "agent", *common, "--id", "1", "--id", "2", "--connect", ep],
-                    rid) as agents:
+                    run_id) as agents:
         world.communicate(timeout=120)
         agents.communicate(timeout=60)
         assert world.returncode == 0 and agents.returncode == 0
@@ -166,15 +163,14 @@ def test_several_agents_in_one_process(tmp_path: Path) -> None:
                                euler_reference(tmp_path / "m"), atol=1e-9)
 
 
-def test_agent_that_never_comes_up_is_named(tmp_path: Path) -> None:
-    scen = tmp_path / "s.toml"
-    scen.write_text(Path(TWO).read_text().replace("[run]", "[run]\nstartup_timeout = 2.0"))
-    rid = fresh_run_id("late")
+def test_agent_that_never_comes_up_is_named(
+        tmp_path: Path, run_id: str, scenario_file: Callable[..., Path]) -> None:
+    scen = scenario_file(Path(TWO).read_text().replace("[run]", "[run]\nstartup_timeout = 2.0"))
     ep = f"tcp/127.0.0.1:{free_port()}"
-    common = ["--scenario", str(scen), "--run-id", rid]
+    common = ["--scenario", str(scen), "--run-id", run_id]
     with started([*CLI, "world", *common, "--listen", ep, "--out", str(tmp_path / "r")],
-                 rid) as world, \
-            started([*CLI, "agent", *common, "--id", "1", "--connect", ep], rid):
+                 run_id) as world, \
+            started([*CLI, "agent", *common, "--id", "1", "--connect", ep], run_id):
         _, err = world.communicate(timeout=60)
     assert world.returncode == 3
     assert "agents [2] did not come up" in err
@@ -183,18 +179,17 @@ def test_agent_that_never_comes_up_is_named(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_signal_stops_everything_and_recording_opens(tmp_path: Path, sig: int) -> None:
-    rid = fresh_run_id("sig")
-    run_dir = tmp_path / rid
-    with started([*CLI, "run", PAPER, "--run-id", rid, "--out", str(tmp_path),
-                  "--duration", "1000"], rid) as proc:
+def test_signal_stops_everything_and_recording_opens(tmp_path: Path, sig: int, run_id: str) -> None:
+    run_dir = tmp_path / run_id
+    with started([*CLI, "run", PAPER, "--run-id", run_id, "--out", str(tmp_path),
+                  "--duration", "1000"], run_id) as proc:
         wait_for_processes(run_dir, 10, 120, "the run to start")
         wait_for_recording(run_dir, 60, "data", more_than=50_000)
-        assert len(pids_with(rid)) == 11
+        assert len(pids_with(run_id)) == 11
         t0 = time.monotonic()
         os.kill(proc.pid, sig)
         proc.communicate(timeout=10)
-        wait_until_gone(rid, 3.0, "every child to exit")
+        wait_until_gone(run_id, 3.0, "every child to exit")
         elapsed = time.monotonic() - t0
     assert elapsed < 2.5, f"stopping took {elapsed:.2f} s"
     assert proc.returncode == 130
@@ -203,43 +198,40 @@ def test_signal_stops_everything_and_recording_opens(tmp_path: Path, sig: int) -
     assert run.meta["exit_reason"] == "signal" and run.meta["ended"] is not None
 
 
-def test_killed_world_leaves_a_readable_recording(tmp_path: Path) -> None:
-    rid = fresh_run_id("kill")
-    run_dir = tmp_path / rid
-    with started([*CLI, "run", PAPER, "--run-id", rid, "--out", str(tmp_path),
-                  "--duration", "1000"], rid) as proc:
+def test_killed_world_leaves_a_readable_recording(tmp_path: Path, run_id: str) -> None:
+    run_dir = tmp_path / run_id
+    with started([*CLI, "run", PAPER, "--run-id", run_id, "--out", str(tmp_path),
+                  "--duration", "1000"], run_id) as proc:
         wait_for_recording(run_dir, 120, "data", more_than=200_000)
         world_pid = json.loads((run_dir / "meta.json").read_text())["processes"]["world"]["pid"]
         os.kill(world_pid, signal.SIGKILL)
         proc.communicate(timeout=15)
-        wait_until_gone(rid, 5.0, "every child to exit")
+        wait_until_gone(run_id, 5.0, "every child to exit")
     run = load_run(run_dir)
     assert run.truncated
     assert len(run.t) > 100
     assert np.all(np.diff(run.ticks) == 1)
 
 
-def test_3d_maneuver_with_matrix_mu_and_sensors_equals_the_engine(tmp_path: Path) -> None:
+def test_3d_maneuver_with_matrix_mu_and_sensors_equals_the_engine(tmp_path: Path, run_id: str) -> None:
     """Matrix μ (agents with too few neighbours in 3D), distorted sensors and a maneuver:
     the agents' own law and the engine's A agree, tick for tick."""
-    rid = fresh_run_id("pyr")
-    res = run_cli(["run", str(ROOT / "scenarios" / "tetra3d.toml"), "--run-id", rid,
-                   "--out", str(tmp_path), "--duration", "5"], rid, timeout=180)
+    res = run_cli(["run", str(ROOT / "scenarios" / "tetra3d.toml"), "--run-id", run_id,
+                   "--out", str(tmp_path), "--duration", "5"], run_id, timeout=180)
     assert res.returncode == 0, res.stderr[-2000:]
-    np.testing.assert_allclose(load_run(tmp_path / rid).positions,
-                               euler_reference(tmp_path / rid), atol=1e-9)
+    np.testing.assert_allclose(load_run(tmp_path / run_id).positions,
+                               euler_reference(tmp_path / run_id), atol=1e-9)
 
 
-def test_agents_wait_for_a_lost_world_when_told_to(tmp_path: Path) -> None:
+def test_agents_wait_for_a_lost_world_when_told_to(tmp_path: Path, run_id: str) -> None:
     """--on-world-loss wait: agents outlive a killed world and serve its replacement."""
-    rid = fresh_run_id("wait")
     ep = f"tcp/127.0.0.1:{free_port()}"
-    common = ["--scenario", TWO, "--run-id", rid]
+    common = ["--scenario", TWO, "--run-id", run_id]
     agent_cmds = [[*CLI, "agent", *common, "--id", str(a), "--connect", ep,
                    "--on-world-loss", "wait"] for a in (1, 2)]
     with started([*CLI, "world", *common, "--listen", ep, "--out", str(tmp_path / "w1"),
-                  "--duration", "10000"], rid) as w1, \
-            started(agent_cmds[0], rid) as a1, started(agent_cmds[1], rid) as a2:
+                  "--duration", "10000"], run_id) as w1, \
+            started(agent_cmds[0], run_id) as a1, started(agent_cmds[1], run_id) as a2:
         wait_for_recording(tmp_path / "w1", 60, "run 1", more_than=20_000)
         os.kill(w1.pid, signal.SIGKILL)
         w1.communicate(timeout=10)
@@ -247,7 +239,7 @@ def test_agents_wait_for_a_lost_world_when_told_to(tmp_path: Path) -> None:
             a1.wait(timeout=2.0)  # still there, waiting
         assert a2.poll() is None
         with started([*CLI, "world", *common, "--listen", ep, "--out", str(tmp_path / "w2"),
-                      "--duration", "2"], rid) as w2:
+                      "--duration", "2"], run_id) as w2:
             _, err = w2.communicate(timeout=120)
             assert w2.returncode == 0, err[-2000:]
             for a in (a1, a2):  # (inside: leaving `started` reaps everything of the run)
@@ -257,21 +249,20 @@ def test_agents_wait_for_a_lost_world_when_told_to(tmp_path: Path) -> None:
     assert len(run.t) == 201 and set(run.commands) == {1, 2}
 
 
-def test_many_agents_per_process_lose_no_command(tmp_path: Path) -> None:
+def test_many_agents_per_process_lose_no_command(tmp_path: Path, run_id: str) -> None:
     """30 agents in 3 processes: every command of every tick arrives (no congestion
     drops), so lockstep still equals the centralised Euler integration."""
     from bench.runtime import grid_tree
 
     scen = tmp_path / "g30.toml"
     grid_tree(scen, 30, duration=2.0)
-    rid = fresh_run_id("grp")
-    res = run_cli(["run", str(scen), "--run-id", rid, "--out", str(tmp_path),
-                   "--agents-per-process", "10"], rid, timeout=180)
+    res = run_cli(["run", str(scen), "--run-id", run_id, "--out", str(tmp_path),
+                   "--agents-per-process", "10"], run_id, timeout=180)
     assert res.returncode == 0, res.stderr[-2000:]
-    run = load_run(tmp_path / rid)
+    run = load_run(tmp_path / run_id)
     assert run.meta["missing_commands"] == 0
     assert len({p["pid"] for k, p in run.meta["processes"].items() if k != "world"}) == 3
-    np.testing.assert_allclose(run.positions, euler_reference(tmp_path / rid), atol=1e-9)
+    np.testing.assert_allclose(run.positions, euler_reference(tmp_path / run_id), atol=1e-9)
 
 
 def test_launcher_session_stops_promptly_when_the_world_never_listens() -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -86,10 +87,9 @@ CASES = [
 
 
 @pytest.mark.parametrize(("desc", "text", "fld", "msg"), CASES, ids=[c[0] for c in CASES])
-def test_rule(tmp_path: Path, capsys: pytest.CaptureFixture[str], desc: str, text: str,
-              fld: str, msg: str) -> None:
-    path = tmp_path / "bad.toml"
-    path.write_text(text)
+def test_rule(scenario_file: Callable[..., Path], capsys: pytest.CaptureFixture[str], desc: str,
+              text: str, fld: str, msg: str) -> None:
+    path = scenario_file(text, "bad.toml")
     with pytest.raises(ScenarioError) as info:
         driftswarm.load_scenario(path)  # the file's rules and the theory's checks
     assert info.value.field == fld, desc
@@ -105,9 +105,8 @@ def test_missing_file(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> Non
     assert "cannot read" in capsys.readouterr().err
 
 
-def test_bad_scenario_no_traceback_in_a_real_process(tmp_path: Path) -> None:
-    path = tmp_path / "bad.toml"
-    path.write_text(BASE.replace("id = 2\n", "id = 2\nsensor = { scale = -1.0 }\n"))
+def test_bad_scenario_no_traceback_in_a_real_process(scenario_file: Callable[..., Path]) -> None:
+    path = scenario_file(BASE.replace("id = 2\n", "id = 2\nsensor = { scale = -1.0 }\n"), "bad.toml")
     proc = subprocess.run([sys.executable, "-m", "driftswarm", "predict", str(path)],
                           capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert proc.returncode == 2
@@ -175,30 +174,28 @@ FAULT_CASES = [
 
 @pytest.mark.parametrize(("desc", "body", "fld", "msg"), FAULT_CASES,
                          ids=[c[0] for c in FAULT_CASES])
-def test_fault_rule(tmp_path: Path, capsys: pytest.CaptureFixture[str], desc: str, body: str,
-                    fld: str, msg: str) -> None:
-    path = tmp_path / "bad.toml"
-    path.write_text(BASE + "\n[[faults]]\n" + body + "\n")
+def test_fault_rule(scenario_file: Callable[..., Path], capsys: pytest.CaptureFixture[str],
+                    desc: str, body: str, fld: str, msg: str) -> None:
+    path = scenario_file(BASE + "\n[[faults]]\n" + body + "\n", "bad.toml")
     assert main(["predict", str(path)]) == 2, desc
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(path) in err[0] and fld in err[0] and msg in err[0], err
 
 
-def test_overlapping_faults_rejected(tmp_path: Path) -> None:
-    path = tmp_path / "bad.toml"
-    path.write_text(BASE + '[[faults]]\nkind = "scale"\nagent = 1\nat = 1.0\nvalue = 1.1\n'
-                    '[[faults]]\nkind = "scale"\nagent = 1\nat = 2.0\nvalue = 1.2\n')
+def test_overlapping_faults_rejected(scenario_file: Callable[..., Path]) -> None:
+    path = scenario_file(BASE + '[[faults]]\nkind = "scale"\nagent = 1\nat = 1.0\nvalue = 1.1\n'
+                         '[[faults]]\nkind = "scale"\nagent = 1\nat = 2.0\nvalue = 1.2\n',
+                         "bad.toml")
     with pytest.raises(ScenarioError, match="overlaps faults"):
         load_scenario(path)
 
 
-def test_valid_faults_round_trip(tmp_path: Path) -> None:
+def test_valid_faults_round_trip(scenario_file: Callable[..., Path]) -> None:
     from driftswarm.schema.faults import parse_fault
 
-    path = tmp_path / "ok.toml"
-    path.write_text(BASE + '[[faults]]\nkind = "bias"\nagent = 2\nat = 1.0\nuntil = 4.0\n'
-                    'value = [0.5, -0.5]\n[[faults]]\nkind = "crash"\nagent = 1\nat = 3.0\n'
-                    'restart_after = 2.0\n')
+    path = scenario_file(BASE + '[[faults]]\nkind = "bias"\nagent = 2\nat = 1.0\nuntil = 4.0\n'
+                         'value = [0.5, -0.5]\n[[faults]]\nkind = "crash"\nagent = 1\nat = 3.0\n'
+                         'restart_after = 2.0\n', "ok.toml")
     scen = load_scenario(path)
     assert [f.kind for f in scen.faults] == ["bias", "crash"]
     for f in scen.faults:

@@ -103,11 +103,10 @@ def test_view_replays_the_same_entities(square_run: tuple[Path, Path], tmp_path:
     np.testing.assert_allclose(np.array(sb[0]), np.array(sa[0]))
 
 
-def test_3d_scenario_is_shown_in_3d(tmp_path: Path) -> None:
-    rid = fresh_run_id("viz3")
+def test_3d_scenario_is_shown_in_3d(tmp_path: Path, run_id: str) -> None:
     rrd = tmp_path / "p.rrd"
-    res = run_cli(["run", PYRAMID, "--run-id", rid, "--out", str(tmp_path), "--duration", "2",
-                   "--rrd", str(rrd)], rid, timeout=180)
+    res = run_cli(["run", PYRAMID, "--run-id", run_id, "--out", str(tmp_path), "--duration", "2",
+                   "--rrd", str(rrd)], run_id, timeout=180)
     assert res.returncode == 0
     ents = rrd_entities(rrd)
     pts = column(ents["/swarm/agents"], "Points3D:positions")
@@ -142,11 +141,10 @@ def _port_open(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) == 0
 
 
-def test_viz_web_then_stop_leaves_nothing_behind(tmp_path: Path) -> None:
-    rid = fresh_run_id("web")
+def test_viz_web_then_stop_leaves_nothing_behind(tmp_path: Path, run_id: str) -> None:
     lines: list[str] = []
-    with started([*CLI, "run", PAPER, "--run-id", rid, "--out", str(tmp_path),
-                  "--duration", "1000", "--viz", "web"], rid) as proc:
+    with started([*CLI, "run", PAPER, "--run-id", run_id, "--out", str(tmp_path),
+                  "--duration", "1000", "--viz", "web"], run_id) as proc:
         assert proc.stderr is not None
         err = proc.stderr
 
@@ -160,38 +158,36 @@ def test_viz_web_then_stop_leaves_nothing_behind(tmp_path: Path) -> None:
         ports = [int(p) for p in re.findall(r":(\d{4,5})", url)]
         assert len(ports) == 2, url
         wait_for(lambda: all(_port_open(p) for p in ports), 30, "the viewer ports")
-        wait_for_recording(tmp_path / rid, 60, "the run")
+        wait_for_recording(tmp_path / run_id, 60, "the run")
         os.kill(proc.pid, signal.SIGINT)
         proc.wait(timeout=15)
-        wait_until_gone(rid, 3.0, "every process to exit")
+        wait_until_gone(run_id, 3.0, "every process to exit")
     wait_for(lambda: not any(_port_open(p) for p in ports), 5.0, "the ports to close")
 
 
-def test_agents_log_their_own_view_into_the_same_recording(tmp_path: Path) -> None:
+def test_agents_log_their_own_view_into_the_same_recording(tmp_path: Path, run_id: str) -> None:
     from rerun import chunk
 
-    rid = fresh_run_id("aview")
     rrd = tmp_path / "live.rrd"
-    res = run_cli(["run", SQUARE, "--run-id", rid, "--out", str(tmp_path), "--duration", "3",
-                   "--rrd", str(rrd), "--agent-views"], rid, timeout=180)
+    res = run_cli(["run", SQUARE, "--run-id", run_id, "--out", str(tmp_path), "--duration", "3",
+                   "--rrd", str(rrd), "--agent-views"], run_id, timeout=180)
     assert res.returncode == 0, res.stderr[-2000:]
     live_id = chunk.RrdReader(str(rrd)).recordings()[0].recording_id
     for aid in (1, 2, 3, 4):
         path = tmp_path / f"live.agent-{aid}.rrd"
-        assert chunk.RrdReader(str(path)).recordings()[0].recording_id == live_id == rid
+        assert chunk.RrdReader(str(path)).recordings()[0].recording_id == live_id == run_id
         ents = rrd_entities(path)
         arrows = column(ents[f"/swarm/sensed/{aid}"], "Arrows2D:vectors")
         n_nbrs = {1: 2, 2: 2, 3: 1, 4: 1}[aid]
         assert len(arrows) >= 50 and all(len(a) == n_nbrs for a in arrows)
 
 
-def test_a_viewer_that_dies_does_not_stop_the_swarm(tmp_path: Path) -> None:
-    rid = fresh_run_id("vdie")
+def test_a_viewer_that_dies_does_not_stop_the_swarm(tmp_path: Path, run_id: str) -> None:
     rrd = tmp_path / "v.rrd"
-    with started([*CLI, "run", PAPER, "--run-id", rid, "--out", str(tmp_path),
-                  "--duration", "20", "--rrd", str(rrd)], rid) as proc:
+    with started([*CLI, "run", PAPER, "--run-id", run_id, "--out", str(tmp_path),
+                  "--duration", "20", "--rrd", str(rrd)], run_id) as proc:
         def viewer_pid() -> int | None:
-            for pid in pids_with(rid):
+            for pid in pids_with(run_id):
                 try:
                     cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
                 except OSError:
@@ -200,11 +196,11 @@ def test_a_viewer_that_dies_does_not_stop_the_swarm(tmp_path: Path) -> None:
                     return pid
             return None
 
-        wait_for_recording(tmp_path / rid, 120, "the run", more_than=100_000)
+        wait_for_recording(tmp_path / run_id, 120, "the run", more_than=100_000)
         pid = viewer_pid()
         assert pid is not None
         os.kill(pid, signal.SIGKILL)
         _, err = proc.communicate(timeout=180)
         assert proc.returncode == 0, err[-2000:]
-    run = load_run(tmp_path / rid)
+    run = load_run(tmp_path / run_id)
     assert len(run.t) == 2001 and run.meta["exit_reason"] == "completed"
