@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import time
+
 import pytest
 
 from bench.pong import cpu_seconds, fan_out, pipe_ping_pong
@@ -10,17 +13,22 @@ from tests.procs import pids_with
 
 @pytest.mark.timeout(120)
 def test_fan_out_probe_measures_and_leaves_no_process() -> None:
+    t0 = time.monotonic()
     res = fan_out(2, count=60)
+    elapsed = time.monotonic() - t0
     assert 0 < res["p50"] <= res["p99"] < 2.0
-    assert res["echo_cpu"] >= 0.0 and res["timeouts"] == 0
+    # echo_cpu is CPU seconds per message; /proc counts CPU in clock ticks, so 60 messages
+    # may well register none. Bound it from above instead: while measuring, an echo
+    # process cannot use more CPU than the call's wall time on every core it may run on,
+    # plus the rounding of user and system time to whole ticks (one each).
+    ceiling = len(os.sched_getaffinity(0)) * elapsed + 2 / os.sysconf("SC_CLK_TCK")
+    assert 0.0 <= res["echo_cpu"] * 60 <= ceiling and res["timeouts"] == 0
     assert not pids_with("bench.pong serve")  # every echo process was stopped
 
 
 def test_pipe_ping_pong_and_cpu_seconds() -> None:
     assert 0 < pipe_ping_pong(True, count=200) < 0.1
     assert 0 < pipe_ping_pong(False, count=200) < 0.1
-    import os
-
     before = cpu_seconds(os.getpid())
     assert before is not None and before > 0
     assert cpu_seconds(2**22 + 12345) is None  # no such process

@@ -124,7 +124,8 @@ def test_realtime_drift_matches_prediction(tmp_path: Path, run_id: str) -> None:
     assert ages.max() > 0  # ages are tracked, not faked
     assert run.meta["mode"] == "realtime"
     rt = out["realtime"]  # what the world actually held against the wall clock
-    assert rt["speed"] == 5.0 and rt["late_ticks"] >= 0
+    n_ticks = round(60 / run.scenario.run.dt)  # the world's ticks (--duration 60)
+    assert rt["speed"] == 5.0 and 0 <= rt["late_ticks"] <= n_ticks  # at most one per tick
     assert 0.5 < rt["achieved_speed"] <= 5.0 * 1.01, rt
 
 
