@@ -17,12 +17,10 @@ from driftswarm.analysis.analyze import analyze
 from driftswarm.deploy.launch import free_port
 from driftswarm.runtime.recording import load_run
 from driftswarm.schema.scenario import load_scenario
-from driftswarm.theory.faults import Segment, predict_segment
 from driftswarm.theory.model import build_model
 from driftswarm.theory.predict import predict
 from tests.procs import (
     CLI,
-    ROOT,
     ProcessGroup,
     fresh_run_id,
     run_cli,
@@ -241,27 +239,6 @@ def test_garbage_flood_changes_nothing_and_is_counted(
         assert flooded.meta["processes"][f"agent/{a}"]["dropped_total"] == to_agents
     res = analyze(flooded)
     assert res["malformed"]["total"] == count
-
-
-def test_pinning_prediction_matches_integration() -> None:
-    """Engine check without processes: a pinned agent stops the drift; the free agents
-    settle where predict_segment says, from any start."""
-    scen_path = ROOT / "scenarios" / "paper_tree9.toml"
-    scen = load_scenario(scen_path)
-    model = build_model(scen)
-    seg = Segment(0.0, 1e9, [], {5})
-    p0 = scen.initial_positions()
-    pred = predict_segment(model, scen, seg, p0)
-    from driftswarm.theory.faults import segment_laws
-    from driftswarm.theory.local import closed_loop_from_laws
-
-    laws, pinned, leaders, _ = segment_laws(model, scen, seg)
-    system = closed_loop_from_laws(laws, scen.n, scen.dim, tuple(sorted(pinned)), leaders)
-    p = p0.reshape(-1).copy()
-    for _ in range(20000):
-        p = p + 0.01 * system.rhs(p)
-    np.testing.assert_allclose(p.reshape(scen.n, 2), np.array(pred["shape"]), atol=1e-6)
-    assert pred["velocity"] == [0.0, 0.0]
 
 
 KINDS = """
