@@ -1,4 +1,6 @@
-"""The agent's control law equals THEORY.md's formula, term by term."""
+"""The agent's control law equals the displacement-consensus formula
+``u_i = -Σ ω_ij (ẑ_ij - z*_ij) + Σ κμ_ij ẑ_ij`` with ``ẑ_ij = D_i (p_i - p_j) + b_i``,
+term by term."""
 
 from __future__ import annotations
 

@@ -110,8 +110,9 @@ def test_one_way_dropout_matches_the_directed_prediction(tmp_path: Path, hex_sce
 
 def test_crash_without_restart_is_noticed_and_settles_pinned(
         tmp_path: Path, run_id: str, hex_scenario: HexScenario) -> None:
-    """Realtime; SIGKILL from outside. The world's liveliness sees it within 1 s (stated
-    bound; ECOSYSTEM.md measured ~0.05 s), and the rest settles to the pinned prediction."""
+    """Realtime; SIGKILL from outside. The world's liveliness sees it within 1 s (the stated
+    bound; on loopback it has been measured at about 0.05 s), and the rest settles to the
+    pinned prediction."""
     scen = hex_scenario("", "duration = 60.0\n")
     run_dir = tmp_path / run_id
     with started([*CLI, "run", str(scen), "--run-id", run_id, "--out", str(tmp_path),

@@ -1,4 +1,6 @@
-"""Incidence and Laplacian conventions (THEORY.md)."""
+"""Incidence and Laplacian conventions: B has +1 at an edge's tail and -1 at its head, so
+``(B ⊗ I)ᵀ p`` gives ``z_e = p_tail - p_head``; ``L = B diag(w) Bᵀ`` has the ones vector in
+its kernel."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""The checks THEORY.md asks of every theory change.
+"""Checks of the theory: closed forms, centralised integration, maneuvers and stability.
 
 Closed forms are checked against each other and against residuals of the defining
 equations, and a centralised integration of ṗ = -A p + c is checked against the
@@ -59,7 +59,7 @@ def assert_converges(graph: Graph, system: LinearSwarm, seed: int = 0) -> None:
                                np.tile(ss.velocity, (system.n, 1)), atol=1e-6 * scale)
 
 
-# --- the closed forms of THEORY.md -------------------------------------------------
+# --- closed forms of the drift velocity and the steady shape ------------------------
 
 @pytest.mark.parametrize("a", [0.5, 0.9, 1.2, 3.0])
 @pytest.mark.parametrize("m", [1, 2, 3])
