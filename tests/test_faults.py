@@ -21,6 +21,7 @@ from driftswarm.theory.model import build_model
 from driftswarm.theory.predict import predict
 from tests.procs import (
     CLI,
+    ROOT,
     ProcessGroup,
     fresh_run_id,
     run_cli,
@@ -379,3 +380,52 @@ def test_stale_data_counts_as_missing(tmp_path: Path, run_id: str, hex_scenario:
               if k.startswith("agent/")]
     assert len(counts) == 6 and min(counts) > 10
     assert run.meta["missing_commands"] > 0
+
+
+def paper_with(faults: str, duration: float) -> str:
+    """The paper scenario with extra ``[[faults]]`` and another duration."""
+    text = (ROOT / "scenarios" / "paper_tree9.toml").read_text() + faults
+    return text.replace("duration = 100.0", f"duration = {duration}")
+
+
+def test_split_sensing_graph_is_measured_group_by_group(
+        tmp_path: Path, run_id: str, scenario_file: Callable[..., Path]) -> None:
+    """Agents 4 and 5 stop seeing each other from t = 10 to 160 s: the run's two halves
+    drift apart, each as its own group's prediction says (and not as one swarm)."""
+    scen = scenario_file(paper_with("".join(
+        f'\n[[faults]]\nagent = {a}\nkind = "dropout"\nat = 10.0\nuntil = 160.0\n'
+        f"neighbour = {b}\n" for a, b in ((4, 5), (5, 4))), 180.0))
+    res = run_cli(["run", str(scen), "--run-id", run_id, "--out", str(tmp_path)], run_id, 300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = analyze(load_run(tmp_path / run_id)).to_json()
+    split = [s for s in out["segments"] if s["predicted"].get("split")]
+    assert len(split) == 1 and "measured" not in split[0]
+    groups = split[0]["predicted"]["groups"]
+    measured = split[0]["measured_groups"]
+    assert [g["agents"] for g in groups] == [[1, 2, 3, 4], [5, 6, 7, 8, 9]]
+    assert np.linalg.norm(np.subtract(groups[0]["velocity"], groups[1]["velocity"])) > 0.5
+    for g, m in zip(groups, measured, strict=True):
+        assert m is not None and m["settled"], m
+        np.testing.assert_allclose(m["velocity"], g["velocity"], atol=1e-3)
+        assert m["shape_error"] < 1e-3, m
+
+
+def test_two_crashed_bodies_settle_where_the_recorded_resting_places_say(
+        tmp_path: Path, run_id: str, scenario_file: Callable[..., Path]) -> None:
+    """Agents 1 and 9 crash at t = 30 and stay down: predict leaves the shape to the run;
+    analyze predicts it from where the two bodies stopped, and the free agents settle
+    there to 1e-3."""
+    scen = scenario_file(paper_with("".join(
+        f'\n[[faults]]\nagent = {a}\nkind = "crash"\nat = 30.0\n' for a in (1, 9)), 130.0))
+    pred = predict(load_scenario(scen)).to_json()
+    assert "relative_positions" not in pred["segments"][-1]
+    res = run_cli(["run", str(scen), "--run-id", run_id, "--out", str(tmp_path)], run_id, 300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = analyze(load_run(tmp_path / run_id)).to_json()
+    last = out["segments"][-1]
+    assert last["predicted"]["dead"] == [1, 9]
+    assert last["predicted"]["velocity"] == [0.0, 0.0]
+    m = last["measured"]
+    assert m["settled"], m
+    np.testing.assert_allclose(m["relative_positions"], last["predicted"]["relative_positions"],
+                               atol=1e-3)

@@ -320,7 +320,8 @@ class SegmentPrediction:
             sp = self.spectrum
             out.update(stable=sp.stable, slowest_rate=sp.slowest_rate,
                        eigenvalues=[[float(e.real), float(e.imag)] for e in sp.eigenvalues],
-                       delay_margin=sp.delay_margin, max_euler_step=sp.max_euler_step)
+                       delay_margin=sp.delay_margin, max_euler_step=sp.max_euler_step,
+                       stability_basis=sp.basis)
         for key in ("velocity", "relative_positions", "shape"):
             value = getattr(self, key)
             if value is not None:

@@ -69,7 +69,9 @@ class Stability:
         ``rightmost eigenvalues`` (shift-invert Arnoldi on the Cayley transform, every
         returned eigenpair's residual verified), or ``undecided: <reason>``.
     slowest_rate : float
-        ``min Re λ`` over the eigenvalues computed (1/s); negative when unstable.
+        ``min Re λ`` over the eigenvalues computed (1/s); negative when unstable. From
+        the rightmost eigenvalues of an unstable system it is an eigenvalue's real part,
+        not necessarily the most negative one.
     time_constant : float
         ``1 / slowest_rate`` (s); ``inf`` when not stable.
     delay_margin : float or None
