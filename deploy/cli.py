@@ -36,6 +36,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "analyze": ("driftswarm.analysis.analyze:main", "compare a recorded run with the prediction"),
     "viz": ("driftswarm.viz.view:main_viz", "live rerun view of a running swarm (its own process)"),
     "view": ("driftswarm.viz.view:main_view", "replay a recorded run into the rerun view"),
+    "sweep": ("driftswarm.analysis.sweep:main",
+              "Monte-Carlo robustness: random sensors, P(unstable), drift, maps"),
     "report": ("driftswarm.analysis.report:main",
                "PNG after the paper's Figure 3 and a Markdown summary"),
     "inject": ("driftswarm.deploy.inject:main", "inject a fault into a running agent (acknowledged)"),

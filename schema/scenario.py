@@ -204,6 +204,52 @@ class Scenario:
         return out
 
 
+def with_sensors(scen: Scenario, scales: NDArray[np.float64],
+                 rotations: NDArray[np.float64]) -> Scenario:
+    """The scenario with every agent's sensor replaced.
+
+    Parameters
+    ----------
+    scales : ndarray, shape (n,)
+        ``a_i > 0``.
+    rotations : ndarray
+        Shape (n,) of angles (radians) in 1D/2D, (n, 3) rotation vectors in 3D.
+    """
+    agents = tuple(replace(a, scale=float(sc), rotation=np.array(r, dtype=np.float64))
+                   for a, sc, r in zip(scen.agents, scales, rotations, strict=True))
+    return replace(scen, agents=agents, source="", path="")
+
+
+def scenario_to_toml(scen: Scenario) -> str:
+    """A scenario as TOML text that :func:`parse_scenario` reads back to the same
+    scenario (floats written exactly)."""
+    import rtoml
+
+    doc: dict[str, Any] = {"name": scen.name, "dim": scen.dim}
+    if scen.description:
+        doc["description"] = scen.description
+    agents = []
+    for a in scen.agents:
+        rot = a.rotation.tolist() if scen.dim == 3 else float(a.rotation)
+        entry: dict[str, Any] = {"id": a.id, "reference": a.reference.tolist(),
+                                 "sensor": {"scale": a.scale, "rotation": rot}}
+        if a.initial is not None:
+            entry["initial"] = a.initial.tolist()
+        if a.rate is not None:
+            entry["rate"] = a.rate
+        agents.append(entry)
+    doc["agents"] = agents
+    doc["edges"] = [{"tail": e.tail, "head": e.head, "weight": e.weight} for e in scen.edges]
+    if scen.maneuver is not None:
+        doc["maneuver"] = {"velocity": scen.maneuver.velocity.tolist()}
+        if scen.maneuver.kappa is not None:
+            doc["maneuver"]["kappa"] = scen.maneuver.kappa
+    doc["run"] = {k: v for k, v in vars(scen.run).items() if v is not None}
+    if scen.faults:
+        doc["faults"] = [f.to_dict() for f in scen.faults]
+    return str(rtoml.dumps(doc))
+
+
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file.
 

@@ -30,7 +30,7 @@ ROLE_LIBRARIES = {
     "msgpack": {"schema.wire"},
     "mcap": {"runtime.recording"},
     "rerun": {"viz.rerun_sink"},
-    "matplotlib": {"analysis.report"},
+    "matplotlib": {"analysis.report", "analysis.sweep"},
     "zenoh": {"runtime.bus", "agents.node", "world.node", "viz.view", "deploy.launch",
               "deploy.inject"},
 }

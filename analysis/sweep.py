@@ -1,0 +1,372 @@
+"""``driftswarm sweep SCENARIO``: how robust a formation is to sensors drawn at random.
+
+Each draw replaces every agent's sensor (scale uniform in ``[1 − S, 1 + S]``, misalignment
+uniform in ``[−R, R]`` radians, about a random axis in 3D) and the theory engine says,
+for all draws at once (:mod:`driftswarm.theory.sweep`), whether the formation is stable,
+how fast it drifts and how far its shape is distorted (and, with a maneuver, its
+κ_critical). The summary gives ``P(unstable)`` with its 95 % Wilson interval and the
+p05/p50/p95 of the drift speed and shape error over the stable draws. ``--map`` does the
+same over a grid of (S, R) and draws the two heat maps; ``--check K`` runs K of the
+draws as real distributed lockstep runs and puts the measured drift beside the
+predicted one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from driftswarm.schema.scenario import Scenario, ScenarioError, load_scenario, scenario_to_toml
+from driftswarm.schema.scenario import with_sensors as scenario_with_sensors
+from driftswarm.theory.model import build_model, check_scenario
+from driftswarm.theory.sweep import (
+    BatchModel,
+    DrawResults,
+    Draws,
+    draw_sensors,
+    quantiles,
+    wilson_interval,
+)
+
+BATCH = 2000
+"""Draws evaluated together (bounded memory: B·(n·m)² floats)."""
+
+
+@dataclass(frozen=True)
+class SweepSummary:
+    """The statistics of one set of draws (``driftswarm sweep --json``).
+
+    Attributes
+    ----------
+    draws : int
+    scale_spread, rotation_spread : float
+        S and R (R in radians).
+    seed : int
+    unstable : int
+        Draws with a non-zero eigenvalue of ``Re λ ≤ 0``.
+    speed, shape_error : dict or None
+        p05/p50/p95 over the stable draws (units / s; units).
+    kappa : float or None
+        The scenario's κ (with a maneuver).
+    kappa_exceeds_critical : float or None
+        Fraction of draws whose κ_critical is below the scenario's |κ|.
+    kappa_critical : dict or None
+        p05/p50/p95 of κ_critical over the draws where it is finite.
+    draws_per_s : float
+        Wall-clock throughput of the evaluation.
+    check : list of dict
+        ``--check``: per distributed run, the predicted and the measured drift.
+    """
+
+    draws: int
+    scale_spread: float
+    rotation_spread: float
+    seed: int
+    unstable: int
+    speed: dict[str, float] | None
+    shape_error: dict[str, float] | None
+    kappa: float | None
+    kappa_exceeds_critical: float | None
+    kappa_critical: dict[str, float] | None
+    draws_per_s: float
+    check: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def p_unstable(self) -> float:
+        """Fraction of unstable draws."""
+        return self.unstable / self.draws if self.draws else 0.0
+
+    def to_json(self) -> dict[str, Any]:
+        """The JSON of ``driftswarm sweep --json`` (``draws_per_s`` last)."""
+        out: dict[str, Any] = {
+            "draws": self.draws, "scale_spread": self.scale_spread,
+            "rotation_spread": self.rotation_spread, "seed": self.seed,
+            "p_unstable": self.p_unstable,
+            "p_unstable_ci": list(wilson_interval(self.unstable, self.draws)),
+            "speed": self.speed, "shape_error": self.shape_error,
+        }
+        if self.kappa is not None:
+            out.update(kappa=self.kappa, kappa_exceeds_critical=self.kappa_exceeds_critical,
+                       kappa_critical=self.kappa_critical)
+        if self.check:
+            out["check"] = self.check
+        out["draws_per_s"] = self.draws_per_s
+        return out
+
+
+def run_draws(bm: BatchModel, n: int, m: int, count: int, scale_spread: float,
+              rotation_spread: float, seed: int, progress: Any = None
+              ) -> tuple[Draws, DrawResults, float]:
+    """Draw and evaluate ``count`` sensors sets in batches; returns the draws, results
+    and the wall seconds the evaluation took."""
+    draws = draw_sensors(n, m, count, scale_spread, rotation_spread,
+                         np.random.default_rng(seed))
+    parts: list[DrawResults] = []
+    t0 = time.perf_counter()
+    for lo in range(0, count, BATCH):
+        parts.append(bm.evaluate(draws[lo:lo + BATCH]))
+        if progress is not None:
+            progress.update(min(BATCH, count - lo))
+    wall = time.perf_counter() - t0
+    kc = None if parts[0].kappa_critical is None else np.concatenate(
+        [p.kappa_critical for p in parts if p.kappa_critical is not None])
+    res = DrawResults(np.concatenate([p.stable for p in parts]),
+                      np.concatenate([p.speed for p in parts]),
+                      np.concatenate([p.shape_error for p in parts]),
+                      np.concatenate([p.velocity for p in parts]), kc)
+    return draws, res, wall
+
+
+def summarize_draws(scen: Scenario, res: DrawResults, scale_spread: float,
+                    rotation_spread: float, seed: int, wall: float) -> SweepSummary:
+    """The statistics of a set of evaluated draws."""
+    ok = res.stable
+    kappa = kexc = kcq = None
+    if res.kappa_critical is not None and scen.maneuver is not None:
+        kappa = scen.maneuver.kappa if scen.maneuver.kappa is not None else 1.0
+        kexc = float(np.mean(res.kappa_critical < abs(kappa)))
+        finite = res.kappa_critical[np.isfinite(res.kappa_critical)]
+        kcq = quantiles(finite)
+    return SweepSummary(
+        draws=len(ok), scale_spread=scale_spread, rotation_spread=rotation_spread,
+        seed=seed, unstable=int((~ok).sum()), speed=quantiles(res.speed[ok]),
+        shape_error=quantiles(res.shape_error[ok]), kappa=kappa,
+        kappa_exceeds_critical=kexc, kappa_critical=kcq,
+        draws_per_s=len(ok) / wall if wall > 0 else math.inf)
+
+
+def check_runs(scen: Scenario, draws: Draws, res: DrawResults, count: int,
+               timeout: float = 600.0) -> list[dict[str, Any]]:
+    """Run the first ``count`` draws as distributed lockstep runs (``driftswarm run``, one
+    process per agent) and measure their drift (``analyze``)."""
+    from driftswarm.analysis.analyze import analyze
+    from driftswarm.runtime.recording import load_run
+
+    out = []
+    with tempfile.TemporaryDirectory(prefix="driftswarm-check-") as tmp:
+        for b in range(min(count, len(draws))):
+            path = Path(tmp) / f"draw{b}.toml"
+            path.write_text(scenario_to_toml(scenario_with_sensors(
+                scen, draws.scales[b], draws.params[b])))
+            run_id = f"sweep-check-{b}-{int(time.time() * 1e3) % 10**9}"
+            proc = subprocess.run(
+                [sys.executable, "-m", "driftswarm", "run", str(path), "--out", tmp,
+                 "--run-id", run_id, "--no-progress"], capture_output=True, text=True,
+                timeout=timeout)
+            row: dict[str, Any] = {"draw": b, "stable": bool(res.stable[b]),
+                                   "predicted_velocity": res.velocity[b].tolist(),
+                                   "exit_code": proc.returncode}
+            if proc.returncode == 0:
+                a = analyze(load_run(Path(tmp) / run_id))
+                row.update(measured_velocity=a.measured.velocity.tolist(),
+                           velocity_error=a.measured.velocity_error,
+                           velocity_error_kind=a.measured.velocity_error_kind,
+                           settled=a.measured.settled)
+            out.append(row)
+    return out
+
+
+def parse_map(text: str) -> tuple[list[float], list[float]]:
+    """``"S1,S2,... x R1,R2,..."`` → (scale spreads, rotation spreads).
+
+    Raises
+    ------
+    ValueError
+        With what is wrong.
+    """
+    parts = text.lower().split("x")
+    if len(parts) != 2:
+        raise ValueError("write the grid as S1,S2,... x R1,R2,...")
+    try:
+        ss = [float(v) for v in parts[0].split(",") if v.strip()]
+        rs = [float(v) for v in parts[1].split(",") if v.strip()]
+    except ValueError as exc:
+        raise ValueError(f"not a number in the grid: {exc}") from None
+    if not ss or not rs:
+        raise ValueError("the grid needs at least one S and one R")
+    _check_spreads(ss, rs)
+    return ss, rs
+
+
+def _check_spreads(ss: list[float], rs: list[float]) -> None:
+    for s in ss:
+        if not (math.isfinite(s) and 0.0 <= s < 1.0):
+            raise ValueError(f"scale spread {s:g} must be within [0, 1)")
+    for r in rs:
+        if not (math.isfinite(r) and r >= 0.0):
+            raise ValueError(f"rotation spread {r:g} must be >= 0 (radians)")
+
+
+def sweep_map(scen: Scenario, bm: BatchModel, ss: list[float], rs: list[float], count: int,
+              seed: int, progress: Any = None) -> list[SweepSummary]:
+    """One summary per grid cell, row-major over S then R (cell k uses seed + k)."""
+    out = []
+    for i, s in enumerate(ss):
+        for j, r in enumerate(rs):
+            k = i * len(rs) + j
+            _, res, wall = run_draws(bm, scen.n, scen.dim, count, s, r, seed + k, progress)
+            out.append(summarize_draws(scen, res, s, r, seed + k, wall))
+    return out
+
+
+def map_figure(scen: Scenario, ss: list[float], rs: list[float], cells: list[SweepSummary],
+               path: Path) -> None:
+    """``sweep.png``: P(unstable) and the median drift speed over the (S, R) grid, with
+    the certificate's line R = π/2 (below it, κ = 0: every draw is stable)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    p = np.array([c.p_unstable for c in cells]).reshape(len(ss), len(rs))
+    v = np.array([np.nan if c.speed is None else c.speed["p50"] for c in cells]).reshape(
+        len(ss), len(rs))
+    fig, axes = plt.subplots(1, 2, figsize=(12.0, 4.8), dpi=100)
+    panels = ((p, "P(unstable)", "magma", (0.0, 1.0)),
+              (v, "median drift speed |ṽ| (units/s), stable draws", "viridis", (None, None)))
+    for ax, (data, title, cmap, (vmin, vmax)) in zip(axes, panels, strict=True):
+        im = ax.imshow(data, origin="lower", aspect="auto", cmap=cmap, vmin=vmin, vmax=vmax,
+                       extent=_extent(rs, ss))
+        fig.colorbar(im, ax=ax)
+        for i, s in enumerate(ss):
+            for j, r in enumerate(rs):
+                if np.isfinite(data[i, j]):
+                    ax.text(r, s, f"{data[i, j]:.2g}", ha="center", va="center", fontsize=7,
+                            color="white" if (vmax is not None and data[i, j] > 0.5) else "k")
+        if scen.maneuver is None and rs[0] <= math.pi / 2 <= rs[-1]:
+            ax.axvline(math.pi / 2, color="cyan", ls="--", lw=1.2,
+                       label="certificate: all angles < 90° left of this line")
+            ax.legend(loc="upper left", fontsize=7)
+        ax.set_xlabel("rotation spread R (rad)")
+        ax.set_ylabel("scale spread S")
+        ax.set_title(title, fontsize=10)
+    fig.suptitle(f"{scen.name}: {cells[0].draws} random sensor draws per cell")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _extent(xs: list[float], ys: list[float]) -> tuple[float, float, float, float]:
+    def edges(v: list[float]) -> tuple[float, float]:
+        if len(v) == 1:
+            return v[0] - 0.5 * (abs(v[0]) or 1.0), v[0] + 0.5 * (abs(v[0]) or 1.0)
+        return v[0] - 0.5 * (v[1] - v[0]), v[-1] + 0.5 * (v[-1] - v[-2])
+
+    x0, x1 = edges(xs)
+    y0, y1 = edges(ys)
+    return x0, x1, y0, y1
+
+
+def text_summary(scen: Scenario, s: SweepSummary) -> str:
+    """A readable summary of one sweep."""
+    lo, hi = wilson_interval(s.unstable, s.draws)
+
+    def q(d: dict[str, float] | None, unit: str) -> str:
+        return "n/a" if d is None else (f"p05 {d['p05']:.4g}  p50 {d['p50']:.4g}  "
+                                        f"p95 {d['p95']:.4g} {unit}")
+
+    lines = [f"scenario      {scen.name}  (n = {scen.n}, dim = {scen.dim})",
+             f"draws         {s.draws}  (S = {s.scale_spread:g}, R = {s.rotation_spread:g} rad, "
+             f"seed {s.seed}; {s.draws_per_s:,.0f} draws/s)",
+             f"P(unstable)   {s.p_unstable:.4f}  (95 % Wilson interval {lo:.4f} .. {hi:.4f})",
+             f"drift speed   {q(s.speed, 'units/s')}  (stable draws)",
+             f"shape error   {q(s.shape_error, 'units')}  (max over edges of |z~ - z*|)"]
+    if s.kappa is not None:
+        lines.append(f"kappa         {s.kappa:g} exceeds kappa_critical in "
+                     f"{s.kappa_exceeds_critical:.4f} of the draws")
+    for row in s.check:
+        meas = row.get("measured_velocity")
+        lines.append(f"check draw {row['draw']}: predicted {np.round(row['predicted_velocity'], 6)}"
+                     f", measured {'n/a' if meas is None else np.round(meas, 6)}"
+                     + (f" (error {row['velocity_error']:.2e})" if meas is not None else ""))
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The options of ``driftswarm sweep``."""
+    ap = argparse.ArgumentParser(prog="driftswarm sweep", description=__doc__.splitlines()[0])
+    ap.add_argument("scenario", help="scenario TOML file")
+    ap.add_argument("--draws", type=int, default=1000, help="draws (per grid cell with --map)")
+    ap.add_argument("--scale-spread", type=float, default=0.1, metavar="S",
+                    help="a_i uniform in [1-S, 1+S] (default 0.1)")
+    ap.add_argument("--rotation-spread", type=float, default=0.2, metavar="R",
+                    help="r_i uniform in [-R, R] radians (default 0.2)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--out", help="directory for sweep.json (and sweep.png with --map)")
+    ap.add_argument("--map", metavar="S1,S2,... x R1,R2,...",
+                    help="sweep a grid of (S, R) and draw the heat maps")
+    ap.add_argument("--check", type=int, default=0, metavar="K",
+                    help="run K draws as real distributed lockstep runs")
+    ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                    help="progress bar (default: when stderr is a terminal)")
+    return ap
+
+
+def main(argv: list[str]) -> int:
+    """``driftswarm sweep SCENARIO --draws N [...]``."""
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    if args.draws < 1:
+        ap.error("--draws must be >= 1")
+    if args.check < 0:
+        ap.error("--check must be >= 0")
+    try:
+        grid = parse_map(args.map) if args.map else None
+        _check_spreads([args.scale_spread], [args.rotation_spread])
+    except ValueError as exc:
+        ap.error(str(exc))
+    scen = check_scenario(load_scenario(args.scenario))
+    try:
+        bm = BatchModel(build_model(scen))
+    except ValueError as exc:
+        raise ScenarioError(scen.path, "agents", f"too large for a sweep: {exc}") from None
+    total = args.draws * (len(grid[0]) * len(grid[1]) if grid else 1)
+    bar = _progress(args.progress, total)
+    try:
+        if grid is not None:
+            cells = sweep_map(scen, bm, grid[0], grid[1], args.draws, args.seed, bar)
+            doc: dict[str, Any] = {"scenario": scen.name, "grid": [c.to_json() for c in cells],
+                                   "scale_spreads": grid[0], "rotation_spreads": grid[1]}
+            out = Path(args.out or ".")
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "sweep.json").write_text(json.dumps(doc, indent=1))
+            map_figure(scen, grid[0], grid[1], cells, out / "sweep.png")
+            print(json.dumps(doc) if args.json else "\n\n".join(text_summary(scen, c)
+                                                                 for c in cells))
+            print(f"driftswarm sweep: wrote {out / 'sweep.json'} and {out / 'sweep.png'}",
+                  file=sys.stderr)
+            return 0
+        draws, res, wall = run_draws(bm, scen.n, scen.dim, args.draws, args.scale_spread,
+                                     args.rotation_spread, args.seed, bar)
+    finally:
+        if bar is not None:
+            bar.close()
+    summ = summarize_draws(scen, res, args.scale_spread, args.rotation_spread, args.seed, wall)
+    if args.check:
+        summ = SweepSummary(**{**vars(summ), "check": check_runs(scen, draws, res, args.check)})
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "sweep.json").write_text(json.dumps(summ.to_json(), indent=1))
+    print(json.dumps(summ.to_json()) if args.json else text_summary(scen, summ))
+    return 0
+
+
+def _progress(enabled: bool | None, total: int) -> Any:
+    if enabled is None:
+        enabled = sys.stderr.isatty()
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="draw", file=sys.stderr, dynamic_ncols=True, desc="sweep")
