@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from driftswarm.schema.scenario import Scenario, ScenarioError, load_scenario, scenario_to_toml
 from driftswarm.schema.scenario import with_sensors as scenario_with_sensors
@@ -235,14 +236,15 @@ def map_figure(scen: Scenario, ss: list[float], rs: list[float], cells: list[Swe
     panels = ((p, "P(unstable)", "magma", (0.0, 1.0)),
               (v, "median drift speed |ṽ| (units/s), stable draws", "viridis", (None, None)))
     for ax, (data, title, cmap, (vmin, vmax)) in zip(axes, panels, strict=True):
-        im = ax.imshow(data, origin="lower", aspect="auto", cmap=cmap, vmin=vmin, vmax=vmax,
-                       extent=_extent(rs, ss))
-        fig.colorbar(im, ax=ax)
+        mesh = ax.pcolormesh(_edges(rs), _edges(ss), data, cmap=cmap, vmin=vmin, vmax=vmax)
+        fig.colorbar(mesh, ax=ax)
         for i, s in enumerate(ss):
             for j, r in enumerate(rs):
                 if np.isfinite(data[i, j]):
+                    shade = mesh.cmap(mesh.norm(data[i, j]))
+                    dark = 0.299 * shade[0] + 0.587 * shade[1] + 0.114 * shade[2] < 0.5
                     ax.text(r, s, f"{data[i, j]:.2g}", ha="center", va="center", fontsize=7,
-                            color="white" if (vmax is not None and data[i, j] > 0.5) else "k")
+                            color="white" if dark else "black")
         if scen.maneuver is None and rs[0] <= math.pi / 2 <= rs[-1]:
             ax.axvline(math.pi / 2, color="cyan", ls="--", lw=1.2,
                        label="certificate: all angles < 90° left of this line")
@@ -256,15 +258,14 @@ def map_figure(scen: Scenario, ss: list[float], rs: list[float], cells: list[Swe
     plt.close(fig)
 
 
-def _extent(xs: list[float], ys: list[float]) -> tuple[float, float, float, float]:
-    def edges(v: list[float]) -> tuple[float, float]:
-        if len(v) == 1:
-            return v[0] - 0.5 * (abs(v[0]) or 1.0), v[0] + 0.5 * (abs(v[0]) or 1.0)
-        return v[0] - 0.5 * (v[1] - v[0]), v[-1] + 0.5 * (v[-1] - v[-2])
-
-    x0, x1 = edges(xs)
-    y0, y1 = edges(ys)
-    return x0, x1, y0, y1
+def _edges(v: list[float]) -> NDArray[np.float64]:
+    """Cell edges around grid values (midpoints; half a step beyond the ends)."""
+    x = np.asarray(v, dtype=np.float64)
+    if len(x) == 1:
+        half = 0.5 * (abs(x[0]) or 1.0)
+        return np.array([x[0] - half, x[0] + half])
+    mid = 0.5 * (x[1:] + x[:-1])
+    return np.concatenate([[x[0] - (mid[0] - x[0])], mid, [x[-1] + (x[-1] - mid[-1])]])
 
 
 def text_summary(scen: Scenario, s: SweepSummary) -> str:

@@ -264,3 +264,17 @@ def test_many_agents_per_process_lose_no_command(tmp_path: Path, run_id: str) ->
     assert run.meta["missing_commands"] == 0
     assert len({p["pid"] for k, p in run.meta["processes"].items() if k != "world"}) == 3
     np.testing.assert_allclose(run.positions, euler_reference(tmp_path / run_id), atol=1e-9)
+
+
+def test_sweep_check_runs_a_draw_for_real_and_measures_its_drift(tmp_path: Path) -> None:
+    """``sweep --check 2``: two of the random draws run as distributed lockstep runs; the
+    drift each run shows is the drift the batch predicted for its draw."""
+    res = run_cli(["sweep", TWO, "--draws", "50", "--scale-spread", "0.2",
+                   "--rotation-spread", "0.5", "--check", "2", "--json"], "sweep-check", 300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout)
+    assert len(out["check"]) == 2
+    for row in out["check"]:
+        assert row["exit_code"] == 0 and row["stable"] and row["settled"]
+        np.testing.assert_allclose(row["measured_velocity"], row["predicted_velocity"],
+                                   rtol=1e-4, atol=1e-6)
