@@ -49,7 +49,10 @@ class LaunchConfig:
         None: private peer network on a free loopback port.
     duration : float or None
     viz : str or None
-        ``native`` or ``web``: start a live viewer process.
+        ``native`` or ``web``: start a live viewer process. A web viewer keeps serving
+        after the run until Ctrl-C (or SIGTERM).
+    bind : str
+        IP address a web viewer listens on.
     rrd : str or None
         Save the live view to this .rrd file (no viewer).
     agents_per_process : int
@@ -69,6 +72,7 @@ class LaunchConfig:
     duration: float | None = None
     progress: bool | None = None
     viz: str | None = None
+    bind: str = "127.0.0.1"
     rrd: str | None = None
     agent_views: bool = False
     agents_per_process: int = 1
@@ -329,8 +333,11 @@ def _viewer_argv(cfg: LaunchConfig, scen_path: str, run_id: str, agent_bus: BusO
             print("driftswarm: no display for the native viewer; serving the web viewer "
                   "instead (use --rrd FILE to save without a viewer)", file=sys.stderr)
         grpc_port = free_port()
-        viz_argv += ["--web", "--web-port", str(free_port()), "--grpc-port", str(grpc_port)]
-        view_args = ["--view-grpc", f"rerun+http://127.0.0.1:{grpc_port}/proxy"]
+        viz_argv += ["--web", "--web-port", str(free_port()), "--grpc-port", str(grpc_port),
+                     "--bind", cfg.bind]
+        host = cfg.bind if cfg.bind not in ("0.0.0.0", "::") else "127.0.0.1"
+        host = f"[{host}]" if ":" in host else host
+        view_args = ["--view-grpc", f"rerun+http://{host}:{grpc_port}/proxy"]
     else:
         viz_argv += ["--spawn"]
         view_args = ["--view-grpc", "rerun+http://127.0.0.1:9876/proxy"]
@@ -361,8 +368,9 @@ def _supervise(cfg: LaunchConfig, plan: LaunchPlan) -> int:
         raise KeyboardInterrupt
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    ended: list[int] = []  # the world's exit code, once the world has ended
     try:
-        code = _start_and_wait(cfg, plan, sup, restarter)
+        code = _start_and_wait(cfg, plan, sup, restarter, ended)
     except KeyboardInterrupt:
         code = 130
     finally:
@@ -370,15 +378,18 @@ def _supervise(cfg: LaunchConfig, plan: LaunchPlan) -> int:
             signal.signal(s, h)
         restarter.close()  # a no-op if it was never started
         sup.stop()
+    if ended:  # Ctrl-C while the web viewer served a finished run: the run's own code
+        return ended[0]
     if interrupted:
         code = 130
     return code
 
 
 def _start_and_wait(cfg: LaunchConfig, plan: LaunchPlan, sup: Supervisor,
-                    restarter: Restarter) -> int:
-    """World, viewer, agents, then the restarter; wait for the world (and a web viewer),
-    then give the agents 2 s to leave. Returns the world's exit code."""
+                    restarter: Restarter, ended: list[int]) -> int:
+    """World, viewer, agents, then the restarter; wait for the world, give the agents 2 s
+    to leave, then wait for a web viewer (it serves until Ctrl-C). Returns the world's
+    exit code, also put in ``ended`` when the world ends."""
     world = sup.spawn(plan.world_argv)
     viewer = sup.spawn(plan.viz_argv) if plan.viz_argv else None
     for group in plan.groups:
@@ -388,13 +399,20 @@ def _start_and_wait(cfg: LaunchConfig, plan: LaunchPlan, sup: Supervisor,
           f"{len(plan.groups)} processes ({cfg.mode}); "
           f"recording to {plan.out}", file=sys.stderr)
     code = world.wait()
-    if viewer is not None and cfg.viz == "web" and viewer.poll() is None:
-        print("driftswarm: run finished; the web viewer keeps serving until Ctrl-C",
-              file=sys.stderr)
+    ended.append(code)
+    web = viewer is not None and cfg.viz == "web"
+    deadline = time.monotonic() + 2.0
+    for p in [p for p in sup.alive() if not (web and p is viewer)]:
+        try:
+            p.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            print("driftswarm: agents still up 2 s after the world ended; stopping them",
+                  file=sys.stderr)
+            break
+    if web and viewer is not None and viewer.poll() is None:
+        print(f"driftswarm: run {plan.run_id} finished (exit {code}); the web viewer keeps "
+              "serving until Ctrl-C", file=sys.stderr, flush=True)
         viewer.wait()
-    if not sup.wait_all(2.0):
-        print("driftswarm: agents still up 2 s after the world ended; stopping them",
-              file=sys.stderr)
     return code
 
 
@@ -425,7 +443,11 @@ def add_run_args(ap: argparse.ArgumentParser) -> None:
                     help="join an existing zenoh network instead of a private one")
     ap.add_argument("--zenoh-config", metavar="FILE")
     ap.add_argument("--viz", nargs="?", const="native", choices=("native", "web"),
-                    help="live rerun view: the native viewer (default) or 'web' (localhost)")
+                    help="live rerun view: the native viewer (default) or 'web' (served on "
+                         "127.0.0.1, and after the run until Ctrl-C)")
+    ap.add_argument("--bind", metavar="ADDR", default="127.0.0.1",
+                    help="with --viz web: IP address the viewer listens on (0.0.0.0: every "
+                         "interface)")
     ap.add_argument("--rrd", metavar="FILE", help="save the live view to a .rrd file, no viewer")
     ap.add_argument("--agents-per-process", type=int, default=1, metavar="K",
                     help="host K agents per OS process (default 1: one process per agent)")
@@ -453,5 +475,5 @@ def main(argv: list[str]) -> int:
     return run(LaunchConfig(scenario=scen, mode=args.mode, speed=args.speed,
                             out_root=Path(args.out), run_id=args.run_id, bus=bus,
                             duration=args.duration, progress=args.progress, viz=args.viz,
-                            rrd=args.rrd, agent_views=args.agent_views,
+                            bind=args.bind, rrd=args.rrd, agent_views=args.agent_views,
                             agents_per_process=args.agents_per_process))

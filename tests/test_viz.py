@@ -69,7 +69,9 @@ def test_live_rrd_holds_the_view(square_run: tuple[Path, Path]) -> None:
     pred_pts = column(ents["/swarm/predicted/points"], "Points2D:positions")
     np.testing.assert_allclose(np.array(pred_pts[-1]), np.array(steps[-1]), atol=0.05)
     for series in ("/errors/shape", "/errors/velocity"):
-        vals = np.array([v[0] for v in column(ents[series], "Scalars:scalars")])
+        logs = np.array([v[0] for v in column(ents[series], "Scalars:scalars")])
+        assert np.all(logs < 3) and np.all(logs >= -16), series  # log10 of the norms
+        vals = 10.0 ** logs
         assert vals[-1] < 1e-2 * vals[:5].max(), series  # decreasing on a stable run
         tail = vals[len(vals) // 4:]
         assert np.all(np.diff(tail) <= 1e-9 + 1e-6 * tail[:-1]), series

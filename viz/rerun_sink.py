@@ -5,18 +5,33 @@ Entities (batched: one entity per kind, never one per agent):
 - ``swarm/agents`` points with ids; ``swarm/edges`` line strips; ``swarm/velocity``
   arrows of each agent's command; ``swarm/reference`` p* placed on the current
   centroid; ``swarm/predicted`` p̃ on the predicted asymptote ``1 ⊗ (ṽ t + b)``;
-- ``errors/shape`` ``||z(t) − z̃||`` and ``errors/velocity`` ``||ṗ(t) − 1⊗ṽ||`` (the paper's
-  Figure 3, right); ``commands/norm`` and ``commands/age`` one series per agent;
+- ``errors/shape`` log10 ``‖z(t) − z̃‖`` and ``errors/velocity`` log10 ``‖ṗ(t) − 1⊗ṽ‖``
+  (the paper's Figure 3, right, which has a log axis; Rerun 0.41's plots have no log
+  scale, so the series hold the base-10 logarithm, norms below ``ERROR_FLOOR`` shown at
+  the floor); ``commands/norm`` and ``commands/age`` one series per agent;
 - ``events`` a text log of joins, losses, faults and warnings.
 
 Everything is on the ``sim_time`` timeline (seconds of simulation time). Analytics are
 off when ``CI`` is set (rerun's own rule); tests set it.
+
+The web sink is a :class:`WebServer`: the ``rerun`` command-line program bundled with
+rerun-sdk, serving the web viewer and the gRPC proxy on ``127.0.0.1`` (or the address
+asked for). The SDK's own ``serve_grpc``/``serve_web_viewer`` listen on every interface
+and offer no bind address, and their port closes when the recording disconnects; the
+proxy process keeps every message it received for viewers that connect later, until it
+is stopped.
 """
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+import threading
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 import numpy as np
 import rerun as rr
@@ -31,6 +46,19 @@ TIMELINE = "sim_time"
 AGENT_COLOR = (66, 135, 245)
 REF_COLOR = (160, 160, 160)
 PRED_COLOR = (240, 120, 40)
+SHAPE_ERROR_COLOR = (31, 119, 180)
+VELOCITY_ERROR_COLOR = (214, 39, 40)
+
+ERROR_FLOOR = 1e-16
+"""Error norms below this are shown at ``log10(ERROR_FLOOR)`` (an exact zero has no log)."""
+SHAPE_ERROR_LABEL = "log₁₀ ‖z(t) − z̃‖"
+VELOCITY_ERROR_LABEL = "log₁₀ ‖ṗ(t) − 1⊗ṽ‖"
+
+DEFAULT_BIND = "127.0.0.1"
+DEFAULT_GRPC_PORT = 9876
+DEFAULT_WEB_PORT = 9090
+SERVER_START_S = 30.0
+"""Wall seconds the rerun server may take to report both ports listening."""
 
 
 @dataclass(frozen=True)
@@ -41,17 +69,127 @@ class SinkSpec:
     ----------
     kind : str
         ``rrd`` (save to ``target``), ``spawn`` (native viewer), ``web`` (serve the web
-        viewer on localhost and print its URL), or ``grpc`` (connect to ``target``).
+        viewer on ``bind`` and print its URL), or ``grpc`` (connect to ``target``).
     target : str
         File path for ``rrd``; URL for ``grpc``.
     web_port : int or None
+        HTTP port of the web viewer (None: 9090).
     grpc_port : int or None
+        Port of the gRPC proxy the web viewer reads from (None: 9876).
+    bind : str
+        IP address both web ports listen on: ``127.0.0.1`` unless asked otherwise
+        (``0.0.0.0`` or ``::`` for every interface).
     """
 
     kind: str
     target: str = ""
     web_port: int | None = None
     grpc_port: int | None = None
+    bind: str = DEFAULT_BIND
+
+
+class WebServerError(RuntimeError):
+    """The rerun server did not start (a port taken, say); the message says why."""
+
+
+def rerun_program() -> str:
+    """Path of the ``rerun`` program bundled with rerun-sdk (``RERUN_CLI_PATH`` wins)."""
+    if "RERUN_CLI_PATH" in os.environ:
+        return os.environ["RERUN_CLI_PATH"]
+    import rerun_cli
+
+    return str(Path(rerun_cli.__file__).parent / "rerun")
+
+
+class WebServer:
+    """The web viewer and the gRPC proxy it reads from, served by a ``rerun`` process.
+
+    The process keeps serving, and keeps what it received, until :meth:`stop` (or until
+    its process group is signalled: it shares its parent's). The constructor returns once
+    the program reported both ports listening.
+
+    Parameters
+    ----------
+    bind : str
+        IP address both ports listen on.
+    grpc_port, web_port : int or None
+        None: rerun's defaults, 9876 and 9090.
+
+    Attributes
+    ----------
+    url : str
+        What to open in a browser: the web viewer, told where the data is.
+    grpc_url : str
+        Where a recording (or an agent's own view) connects to log into it.
+
+    Raises
+    ------
+    WebServerError
+        The program exited or stayed silent for ``SERVER_START_S``; its last line says why.
+    """
+
+    def __init__(self, bind: str = DEFAULT_BIND, grpc_port: int | None = None,
+                 web_port: int | None = None) -> None:
+        self.bind = bind
+        self.grpc_port = grpc_port or DEFAULT_GRPC_PORT
+        self.web_port = web_port or DEFAULT_WEB_PORT
+        wildcard = bind in ("0.0.0.0", "::", "")
+        local = "127.0.0.1" if wildcard or bind.startswith("127.") else bind
+        host = _url_host(_public_host() if wildcard else local)
+        self.grpc_url = f"rerun+http://{_url_host(local)}:{self.grpc_port}/proxy"
+        public_grpc = f"rerun+http://{host}:{self.grpc_port}/proxy"
+        self.url = f"http://{host}:{self.web_port}/?url={quote(public_grpc, safe=':/[]')}"
+        argv = [rerun_program(), "--serve-web", "--bind", bind, "--port", str(self.grpc_port),
+                "--web-viewer-port", str(self.web_port)]
+        if not (bind.startswith("127.") or bind == "::1"):
+            # a browser on another host loads the viewer from an origin that is not localhost
+            argv += ["--cors-allow-origin", f"http://*:{self.web_port}"]
+        env = dict(os.environ, NO_COLOR="1", RUST_LOG_STYLE="never")
+        self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.PIPE, text=True, env=env)
+        self._up = threading.Event()
+        self._last = ""
+        threading.Thread(target=self._watch, name="rerun-server", daemon=True).start()
+        if not self._up.wait(SERVER_START_S) or self.proc.poll() is not None:
+            self.stop()
+            raise WebServerError(f"the rerun web server ({bind}, ports {self.grpc_port} and "
+                                 f"{self.web_port}) did not start: {self._last or 'no output'}")
+
+    def _watch(self) -> None:
+        """Wait for both "listening" lines, then pass on rerun's warnings and errors."""
+        assert self.proc.stderr is not None
+        seen: set[str] = set()
+        for line in self.proc.stderr:
+            text = line.strip()
+            self._last = text or self._last
+            for mark in ("Listening for gRPC", "Hosting a web-viewer"):
+                if mark in text:
+                    seen.add(mark)
+            if len(seen) == 2:
+                self._up.set()
+            if " WARN " in text or " ERROR " in text:
+                print(f"rerun: {text}", file=sys.stderr, flush=True)
+        self._up.set()  # the program ended: the constructor looks at its exit
+
+    def stop(self) -> None:
+        """End the server process (SIGTERM, then SIGKILL after 5 s); both ports close."""
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5.0)
+
+
+def _public_host() -> str:
+    import socket
+
+    return socket.gethostname()
+
+
+def _url_host(host: str) -> str:
+    return f"[{host}]" if ":" in host else host
 
 
 class RerunSink:
@@ -81,16 +219,16 @@ class RerunSink:
         self.tails, self.heads = tails, heads
         self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
         self.url: str | None = None
+        self.server: WebServer | None = None
         bp = self.blueprint() if with_blueprint else None
         if spec.kind == "rrd":
             self.rec.save(spec.target, default_blueprint=bp)
         elif spec.kind == "spawn":
             self.rec.spawn(default_blueprint=bp)
         elif spec.kind == "web":
-            grpc_url = self.rec.serve_grpc(grpc_port=spec.grpc_port, default_blueprint=bp)
-            rr.serve_web_viewer(web_port=spec.web_port, open_browser=False, connect_to=grpc_url)
-            port = spec.web_port or 9090
-            self.url = f"http://localhost:{port}/?url={grpc_url}"
+            self.server = WebServer(spec.bind, spec.grpc_port, spec.web_port)
+            self.rec.connect_grpc(self.server.grpc_url, default_blueprint=bp)
+            self.url = self.server.url
         elif spec.kind == "grpc":
             self.rec.connect_grpc(spec.target, default_blueprint=bp)
         else:
@@ -104,7 +242,8 @@ class RerunSink:
             rrb.Horizontal(
                 spatial(origin="swarm", name="swarm"),
                 rrb.Vertical(
-                    rrb.TimeSeriesView(origin="errors", name="errors (paper Fig. 3, right)"),
+                    rrb.TimeSeriesView(origin="errors",
+                                       name="log₁₀ error norms (paper Fig. 3, right)"),
                     rrb.TimeSeriesView(origin="commands/norm", name="command norms"),
                     rrb.TimeSeriesView(origin="commands/age", name="neighbour data age"),
                     rrb.TextLogView(origin="events", name="events"),
@@ -135,8 +274,10 @@ class RerunSink:
     # --- content ----------------------------------------------------------------------
     def static(self, names: list[str]) -> None:
         """Series names and styles that never change."""
-        self.rec.log("errors/shape", rr.SeriesLines(names=["||z - z~||"]), static=True)
-        self.rec.log("errors/velocity", rr.SeriesLines(names=["||p' - 1 (x) v~||"]),
+        self.rec.log("errors/shape", rr.SeriesLines(names=[SHAPE_ERROR_LABEL],
+                                                    colors=[SHAPE_ERROR_COLOR]), static=True)
+        self.rec.log("errors/velocity", rr.SeriesLines(names=[VELOCITY_ERROR_LABEL],
+                                                       colors=[VELOCITY_ERROR_COLOR]),
                      static=True)
         self.rec.log("commands/norm", rr.SeriesLines(names=names), static=True)
         self.rec.log("commands/age", rr.SeriesLines(names=names), static=True)
@@ -161,10 +302,11 @@ class RerunSink:
                                                                  radii=0.3))
 
     def errors(self, t: float, shape_err: float, vel_err: float | None) -> None:
+        """The two error norms at ``t`` (s), logged as log10 (floored at ``ERROR_FLOOR``)."""
         self.time(t)
-        self.rec.log("errors/shape", rr.Scalars([shape_err]))
+        self.rec.log("errors/shape", rr.Scalars([log10_error(shape_err)]))
         if vel_err is not None:
-            self.rec.log("errors/velocity", rr.Scalars([vel_err]))
+            self.rec.log("errors/velocity", rr.Scalars([log10_error(vel_err)]))
 
     def commands(self, t: float, norms: FloatArray, ages: FloatArray) -> None:
         self.time(t)
@@ -184,6 +326,21 @@ class RerunSink:
         self.rec.log(f"swarm/sensed/{agent}", arrows(origins=origin,
                                                      vectors=-self._pts(measured)))
 
+    def flush(self) -> None:
+        """Block until everything logged so far has left for the sink."""
+        self.rec.flush()
+
     def close(self) -> None:
+        """Flush and disconnect. A web sink's server keeps serving until :meth:`stop_serving`."""
         self.rec.flush()
         self.rec.disconnect()
+
+    def stop_serving(self) -> None:
+        """Stop the web server, if this sink has one (both ports close)."""
+        if self.server is not None:
+            self.server.stop()
+
+
+def log10_error(norm: float) -> float:
+    """``log10(max(norm, ERROR_FLOOR))``: what the error series show for a norm."""
+    return float(np.log10(max(float(norm), ERROR_FLOOR)))

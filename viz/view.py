@@ -113,7 +113,11 @@ def _make_sink(spec: Any, scen: Scenario, recording_id: str) -> Any:
 
 
 def replay(run_dir: Path, spec: Any, every: float = DEFAULT_EVERY) -> SwarmView:
-    """Replay a recorded run into a sink; returns the view (for its counters)."""
+    """Replay a recorded run into a sink; returns the view (for its counters).
+
+    The sink is flushed and disconnected; a web sink's server still serves what it
+    received (``view.sink.url``) until ``view.sink.stop_serving()``.
+    """
     import json
 
     from driftswarm.runtime.recording import Samples
@@ -122,20 +126,43 @@ def replay(run_dir: Path, spec: Any, every: float = DEFAULT_EVERY) -> SwarmView:
     meta = json.loads((run_dir / "meta.json").read_text())
     keys = Keys(meta["run_id"])
     sink = _make_sink(spec, scen, meta["run_id"])
-    view = SwarmView(scen, keys.run, sink, every)
-    for key, payload, _t in Samples(run_dir / "run.mcap"):  # up to a truncated end
-        view.dispatch(key, payload)
-    sink.close()
+    try:
+        view = SwarmView(scen, keys.run, sink, every)
+        for key, payload, _t in Samples(run_dir / "run.mcap"):  # up to a truncated end
+            view.dispatch(key, payload)
+        sink.close()
+    except BaseException:
+        sink.stop_serving()
+        raise
     return view
 
 
 def live(scen: Scenario, run_id: str, spec: Any, session: Any, stop: threading.Event,
          every: float = DEFAULT_EVERY) -> int:
-    """Follow a running swarm until the world stops the run (or ``stop`` is set)."""
+    """Follow a running swarm until the world stops the run (or ``stop`` is set).
+
+    A web sink keeps serving after the run ended, until ``stop`` is set (SIGINT or
+    SIGTERM); every other sink is closed when the run ends.
+    """
     keys = Keys(run_id)
     sink = _make_sink(spec, scen, run_id)
     if getattr(sink, "url", None):
         print(f"driftswarm viz: web viewer at {sink.url}", file=sys.stderr, flush=True)
+    try:
+        _follow(scen, keys, sink, session, stop, every)
+        if getattr(sink, "server", None) is not None and not stop.is_set():
+            sink.flush()
+            print(f"driftswarm viz: the run ended; the web viewer keeps serving at {sink.url} "
+                  "until Ctrl-C", file=sys.stderr, flush=True)
+            stop.wait()
+    finally:
+        sink.stop_serving()
+    return 0
+
+
+def _follow(scen: Scenario, keys: Keys, sink: Any, session: Any, stop: threading.Event,
+            every: float) -> None:
+    """Log the run's messages into ``sink`` until the world stops the run or ``stop``."""
     view = SwarmView(scen, keys.run, sink, every)
     queue: collections.deque[tuple[str, bytes]] = collections.deque(maxlen=20000)
     ready = threading.Event()
@@ -174,7 +201,6 @@ def live(scen: Scenario, run_id: str, spec: Any, session: Any, stop: threading.E
         token.undeclare()
         sub.undeclare()
         sink.close()
-    return 0
 
 
 def sink_spec(args: argparse.Namespace) -> Any:
@@ -184,17 +210,22 @@ def sink_spec(args: argparse.Namespace) -> Any:
     if args.rrd:
         return SinkSpec("rrd", args.rrd)
     if args.web:
-        return SinkSpec("web", web_port=args.web_port, grpc_port=args.grpc_port)
+        return SinkSpec("web", web_port=args.web_port, grpc_port=args.grpc_port,
+                        bind=args.bind)
     return SinkSpec("spawn")
 
 
 def add_sink_args(ap: argparse.ArgumentParser) -> None:
     g = ap.add_mutually_exclusive_group()
     g.add_argument("--rrd", metavar="FILE", help="save a .rrd recording, no viewer")
-    g.add_argument("--web", action="store_true", help="serve the web viewer on localhost")
+    g.add_argument("--web", action="store_true",
+                   help="serve the web viewer (on 127.0.0.1 unless --bind)")
     g.add_argument("--spawn", action="store_true", help="open the native viewer (default)")
-    ap.add_argument("--web-port", type=int, help="web viewer port (with --web)")
-    ap.add_argument("--grpc-port", type=int, help="rerun gRPC port (with --web)")
+    ap.add_argument("--web-port", type=int, help="web viewer port (with --web; default 9090)")
+    ap.add_argument("--grpc-port", type=int, help="rerun gRPC port (with --web; default 9876)")
+    ap.add_argument("--bind", metavar="ADDR", default="127.0.0.1",
+                    help="IP address the web viewer's ports listen on (default 127.0.0.1; "
+                         "0.0.0.0 opens them to every host that can reach this one)")
     ap.add_argument("--every", type=float, default=DEFAULT_EVERY,
                     help="simulation seconds between logged steps")
 
@@ -210,27 +241,53 @@ def main_viz(argv: list[str]) -> int:
     args = ap.parse_args(argv)
     scen = load_scenario(args.scenario)
     run_id, spec = run_id_of(args, scen), sink_spec(args)
-    return role_main(prog, role_bus(args),
-                     lambda session, stop: live(scen, run_id, spec, session, stop, args.every))
+
+    def follow(session: Any, stop: threading.Event) -> int:
+        from driftswarm.viz.rerun_sink import WebServerError
+
+        try:
+            return live(scen, run_id, spec, session, stop, args.every)
+        except WebServerError as exc:
+            print(f"{prog}: error: {exc}", file=sys.stderr)
+            return 2
+
+    return role_main(prog, role_bus(args), follow)
 
 
 def main_view(argv: list[str]) -> int:
     """``driftswarm view RUN``: replay a recorded run into the same view."""
     from driftswarm.runtime.proc import stop_on_signals
+    from driftswarm.viz.rerun_sink import WebServerError
 
-    ap = argparse.ArgumentParser(prog="driftswarm view", description="replay a run into rerun")
+    prog = "driftswarm view"
+    ap = argparse.ArgumentParser(prog=prog, description="replay a run into rerun")
     ap.add_argument("run", help="run directory")
     add_sink_args(ap)
+    ap.add_argument("--for", dest="serve_for", type=float, metavar="SECONDS",
+                    help="with --web: stop serving after SECONDS (default: until Ctrl-C)")
     args = ap.parse_args(argv)
+    if args.serve_for is not None and (not args.web or args.serve_for < 0):
+        ap.error("--for takes seconds >= 0 and needs --web")
     spec = sink_spec(args)
     run_dir = Path(args.run)
     if not (run_dir / "run.mcap").exists():
-        print(f"driftswarm view: error: {run_dir}: no run.mcap here", file=sys.stderr)
+        print(f"{prog}: error: {run_dir}: no run.mcap here (give a run directory)",
+              file=sys.stderr)
         return 2
     stop = stop_on_signals()
-    view = replay(run_dir, spec, args.every)
-    print(f"driftswarm view: replayed {view.logged} steps", file=sys.stderr)
+    try:
+        view = replay(run_dir, spec, args.every)
+    except WebServerError as exc:
+        print(f"{prog}: error: {exc} (choose others with --web-port/--grpc-port)",
+              file=sys.stderr)
+        return 2
+    print(f"{prog}: replayed {view.logged} steps", file=sys.stderr, flush=True)
     if spec.kind == "web":
-        print("driftswarm view: serving; Ctrl-C to stop", file=sys.stderr)
-        stop.wait()
+        until = "Ctrl-C" if args.serve_for is None else f"{args.serve_for:g} s pass or Ctrl-C"
+        print(f"{prog}: web viewer at {view.sink.url}", file=sys.stderr)
+        print(f"{prog}: serving until {until}", file=sys.stderr, flush=True)
+        try:
+            stop.wait(args.serve_for)
+        finally:
+            view.sink.stop_serving()
     return 0
