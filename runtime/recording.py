@@ -6,13 +6,14 @@ versions, mode, processes, start/end, exit reason, malformed-message counts),
 
 ``run.mcap`` holds every sample that crossed the run's keys: each key is an MCAP channel
 (``message_encoding = "msgpack"``, the bytes exactly as they crossed the bus, malformed
-ones included). ``log_time`` is the wall clock (ns) when the world received the sample,
-or published it (its own states), and so is ``publish_time``: the simulation time is
-inside each message. Chunks are small; the writer thread finishes the chunk in progress
-and flushes the file about every ``FLUSH_S`` (at most ``FLUSH_S + DRAIN_S`` plus the
-encoding time after a sample arrived), so a killed writer leaves a file that reads back
-up to its last flush: a file without a summary is read sequentially up to its last
-complete chunk and flagged ``truncated``.
+ones included), in zstd-compressed chunks (``COMPRESSION``; MCAP readers decompress
+them, the ``mcap`` package with ``zstandard`` installed). ``log_time`` is the wall clock
+(ns) when the world received the sample, or published it (its own states), and so is
+``publish_time``: the simulation time is inside each message. Chunks are small; the
+writer thread finishes the chunk in progress and flushes the file about every ``FLUSH_S``
+(at most ``FLUSH_S + DRAIN_S`` plus the encoding time after a sample arrived), so a
+killed writer leaves a file that reads back up to its last flush: a file without a
+summary is read sequentially up to its last complete chunk and flagged ``truncated``.
 """
 
 from __future__ import annotations
@@ -48,6 +49,8 @@ from driftswarm.schema.wire import (
 FloatArray = NDArray[np.float64]
 
 CHUNK_BYTES = 32 * 1024
+COMPRESSION = CompressionType.ZSTD
+"""Chunk compression of ``run.mcap`` (each chunk compressed on its own)."""
 FLUSH_S = 0.5
 """The file is flushed this often (wall s) while samples arrive."""
 DRAIN_S = 0.05
@@ -70,8 +73,7 @@ class Recorder:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self._file = open(self.path, "wb")
-        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES,
-                              compression=CompressionType.NONE)
+        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=COMPRESSION)
         self._writer.start(profile="driftswarm", library="driftswarm")
         self._channels: dict[str, int] = {}
         self._queue: collections.deque[tuple[str, bytes, int]] = collections.deque()

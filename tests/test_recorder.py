@@ -61,3 +61,27 @@ def test_a_failing_disk_stops_recording_once_with_a_message(
     assert "No space left on device" in (rec.error or "")
     err = capsys.readouterr().err
     assert err.count("recording to") == 1 and "stopped" in err
+
+
+def test_chunks_are_compressed_and_a_cut_file_still_reads(tmp_path: Path) -> None:
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    path = tmp_path / "run.mcap"
+    rec = Recorder(path)
+    payload = bytes(range(64)) * 4  # a state-sized, repetitive sample
+    for k in range(4000):
+        rec.write(f"driftswarm/r/agent/{k % 9}/cmd", payload)
+    rec.close({"exit_reason": "completed"})
+    with open(path, "rb") as f:
+        chunks = [r for r in StreamReader(f, emit_chunks=True).records
+                  if isinstance(r, Chunk)]
+    assert len(chunks) > 1 and {c.compression for c in chunks} == {"zstd"}
+    raw = sum(c.uncompressed_size for c in chunks)
+    assert path.stat().st_size < raw / 4  # compressed on disk
+    assert [d for _, d, _ in Samples(path)] == [payload] * 4000
+    cut = tmp_path / "cut.mcap"  # what a killed writer leaves: no summary, a partial chunk
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    samples = Samples(cut)
+    got = [d for _, d, _ in samples]
+    assert samples.truncated and 0 < len(got) < 4000 and set(got) == {payload}
