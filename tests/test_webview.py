@@ -16,6 +16,14 @@ import numpy as np
 import pytest
 
 from driftswarm.deploy.launch import free_port
+from tests.browser import (
+    Page,
+    chromium,
+    chromium_path,
+    screenshot_when,
+    settled_screenshot,
+    shows_the_swarm,
+)
 from tests.procs import CLI, ROOT, fresh_run_id, pids_with, reap, run_cli, started, wait_for
 
 SQUARE = str(ROOT / "scenarios" / "square_maneuver.toml")
@@ -192,3 +200,74 @@ def _reaping_rerun(ports: list[int]) -> Iterator[None]:
     finally:
         if ports:
             reap(f"--web-viewer-port {ports[0]}")
+
+
+# --- in a browser ----------------------------------------------------------------------
+
+DOCS_SCREENSHOT = ROOT / "docs" / "web_view.png"
+"""Where the live-run browser test saves its screenshot when ``DRIFTSWARM_DOCS_SCREENSHOT``
+is set (the README shows it)."""
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Page]:
+    if chromium_path() is None:
+        pytest.skip("no chromium on PATH (.ci/run installs Debian's chromium)")
+    with chromium(free_port()) as page:
+        yield page
+
+
+def _sees_the_swarm(rgb: np.ndarray) -> bool:  # type: ignore[type-arg]
+    from driftswarm.viz.rerun_sink import AGENT_COLOR, PRED_COLOR
+
+    return shows_the_swarm(rgb, AGENT_COLOR, PRED_COLOR)
+
+
+@pytest.mark.multiprocess
+@pytest.mark.timeout(300)
+def test_browser_shows_the_live_run(browser: Page, tmp_path: Path) -> None:
+    rid = fresh_run_id("wlive")
+    ports: list[int] = []
+    with started([*CLI, "run", PAPER, "--run-id", rid, "--out", str(tmp_path), "--duration",
+                  "20", "--mode", "realtime", "--speed", "5", "--viz", "web", "--no-progress"],
+                 rid) as proc, _reaping_rerun(ports):
+        err = Lines(proc)
+        url, found = url_of(err.wait("web viewer at", 120))
+        ports += found
+        png = screenshot_when(browser, url, _sees_the_swarm, 90)
+        (tmp_path / "live.png").write_bytes(png)
+        err.wait("keeps serving until Ctrl-C", 60)
+        if os.environ.get("DRIFTSWARM_DOCS_SCREENSHOT"):  # the whole run, once drawn
+            screenshot_when(browser, url, _sees_the_swarm, 90)
+            DOCS_SCREENSHOT.write_bytes(settled_screenshot(browser, 60))
+        os.kill(proc.pid, signal.SIGINT)
+        assert proc.wait(timeout=15) == 0
+    wait_for(lambda: all(listen_addresses(p) == set() for p in ports), 5.0, "the ports to close")
+
+
+@pytest.mark.multiprocess
+@pytest.mark.timeout(180)
+def test_browser_shows_the_replay(browser: Page, square_run: Path) -> None:
+    web, grpc = free_port(), free_port()
+    with started([*CLI, "view", str(square_run), "--web", "--web-port", str(web),
+                  "--grpc-port", str(grpc), "--for", "150"], f"--web-viewer-port {web}") as proc:
+        err = Lines(proc)
+        url, _ = url_of(err.wait("web viewer at", 60))
+        screenshot_when(browser, url, _sees_the_swarm, 90)
+        assert proc.poll() is None  # still serving
+        os.kill(proc.pid, signal.SIGINT)
+        assert proc.wait(timeout=15) == 0
+    for port in (web, grpc):
+        assert listen_addresses(port) == set(), port
+
+
+def test_a_blank_page_and_the_welcome_page_do_not_pass() -> None:
+    """The pixel check itself: white, and a page without the predicted shape, fail."""
+    white = np.full((800, 1280, 3), 255, np.uint8)
+    assert not _sees_the_swarm(white)
+    agents_only = white.copy()
+    agents_only[100:200, 100:200] = (66, 135, 245)
+    assert not _sees_the_swarm(agents_only)
+    both = agents_only.copy()
+    both[300:320, 100:300] = (240, 120, 40)
+    assert _sees_the_swarm(both)
