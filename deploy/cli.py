@@ -39,6 +39,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("driftswarm.analysis.report:main",
                "PNG after the paper's Figure 3 and a Markdown summary"),
     "inject": ("driftswarm.deploy.inject:main", "inject a fault into a running agent (acknowledged)"),
+    "export": ("driftswarm.analysis.export:main",
+               "a recorded run as tables: csv, parquet or npz"),
 }
 """Sub-command → (``module:function`` of its entry point, help line). Each entry point
 takes the sub-command's arguments and returns the exit code; its module is imported only

@@ -19,6 +19,7 @@ summary is read sequentially up to its last complete chunk and flagged ``truncat
 from __future__ import annotations
 
 import collections
+import functools
 import json
 import sys
 import threading
@@ -185,15 +186,38 @@ class CommandLog:
 
 @dataclass
 class RunData:
-    """A recorded run, decoded.
+    """A recorded run, decoded: what :func:`driftswarm.load_run` returns.
 
     Attributes
     ----------
-    t : ndarray, shape (K,)
-        Simulation time of each recorded state (s).
-    ticks : ndarray of int, shape (K,)
-    positions : ndarray, shape (K, n, m)
-        True positions.
+    path : Path
+        The run directory.
+    scenario : Scenario
+        The scenario as it ran (``scenario.toml``).
+    meta : dict
+        ``meta.json`` (run id, seed, mode, processes, exit reason, counts, timing).
+    t : ndarray, shape (T,)
+        Simulation time of each recorded state (s); also :attr:`times`.
+    ticks : ndarray of int, shape (T,)
+    positions : ndarray, shape (T, n, m)
+        True positions (units), agents in scenario order (:attr:`ids`).
+    commands : dict of int to CommandLog
+        Each agent's commands in arrival order; :attr:`u` and :attr:`ages` put them on
+        the states' time base.
+    events : list of Event
+        World events and agents' live-fault events, in arrival order (:attr:`faults`
+        holds the fault events; :meth:`events_table` all of them as columns).
+    messages : int
+        Samples in ``run.mcap``.
+    truncated : bool
+        The file ended in a partial chunk (its writer was killed).
+
+    Examples
+    --------
+    >>> import driftswarm
+    >>> run = driftswarm.load_run("runs/latest")           # doctest: +SKIP
+    >>> run.times.shape, run.positions.shape, run.u.shape  # doctest: +SKIP
+    ((10001,), (10001, 9, 2), (10001, 9, 2))
     """
 
     path: Path
@@ -208,6 +232,110 @@ class RunData:
     messages: int
     truncated: bool
     undecodable: DropCounter = field(default_factory=DropCounter)
+
+    @property
+    def times(self) -> FloatArray:
+        """Simulation time of each recorded state, shape (T,), s (the same array as ``t``)."""
+        return self.t
+
+    @property
+    def ids(self) -> list[int]:
+        """Agent ids in the order of the ``n`` axis of every array."""
+        return list(self.scenario.ids)
+
+    @functools.cached_property
+    def _on_states(self) -> tuple[FloatArray, FloatArray]:
+        """(u, ages) on the states' ticks: the newest command computed from state k or
+        an earlier one, NaN before an agent's first command."""
+        n, m = self.scenario.n, self.scenario.dim
+        u = np.full((len(self.ticks), n, m), np.nan)
+        ages = np.full((len(self.ticks), n), np.nan)
+        for i, aid in enumerate(self.scenario.ids):
+            log = self.commands.get(aid)
+            if log is None or len(log.tick) == 0:
+                continue
+            order = np.argsort(log.tick, kind="stable")
+            ticks = log.tick[order]
+            k = np.searchsorted(ticks, self.ticks, side="right") - 1
+            ok = k >= 0
+            u[ok, i] = log.u[order][k[ok]]
+            ages[ok, i] = log.age[order][k[ok]]
+        return u, ages
+
+    @property
+    def u(self) -> FloatArray:
+        """Each agent's command in effect at each state, shape (T, n, m), units/s: the
+        newest one computed from that state or an earlier one (NaN before the first)."""
+        return self._on_states[0]
+
+    @property
+    def ages(self) -> FloatArray:
+        """Age of the oldest neighbour data behind :attr:`u`, shape (T, n), simulation s."""
+        return self._on_states[1]
+
+    @property
+    def faults(self) -> list[Event]:
+        """The fault events (starts and ends, scenario and live), in arrival order."""
+        return [ev for ev in self.events if ev.kind == "fault"]
+
+    @functools.cached_property
+    def prediction(self) -> Any:
+        """What the theory predicts for the scenario (a
+        :class:`driftswarm.theory.predict.Prediction`), computed on first use."""
+        from driftswarm.theory.predict import predict
+
+        return predict(self.scenario)
+
+    def states_table(self) -> dict[str, NDArray[Any]]:
+        """One row per (state, agent), long format, as columns of equal length T·n.
+
+        Columns: ``time`` (s), ``tick``, ``agent`` (id), ``x``, ``y``, ``z`` (as many as
+        the scenario has dimensions, units), ``ux``, ``uy``, ``uz`` (the command in effect,
+        units/s, NaN before the first) and ``age`` (simulation s).
+        """
+        T, n, m = self.positions.shape
+        cols: dict[str, NDArray[Any]] = {
+            "time": np.repeat(self.t, n),
+            "tick": np.repeat(self.ticks, n),
+            "agent": np.tile(np.array(self.ids, dtype=np.int64), T),
+        }
+        for j, axis in enumerate("xyz"[:m]):
+            cols[axis] = self.positions[:, :, j].reshape(-1)
+        for j, axis in enumerate("xyz"[:m]):
+            cols[f"u{axis}"] = self.u[:, :, j].reshape(-1)
+        cols["age"] = self.ages.reshape(-1)
+        return cols
+
+    def events_table(self) -> dict[str, NDArray[Any]]:
+        """One row per event: ``time`` (simulation s), ``source``, ``kind``, ``agent``
+        (the agent it concerns, -1 if none) and ``text``."""
+        def agent_of(ev: Event) -> int:
+            a = ev.data.get("agent")
+            return a if isinstance(a, int) and not isinstance(a, bool) else -1
+
+        return {
+            "time": np.array([ev.t for ev in self.events], dtype=np.float64),
+            "source": np.array([ev.source for ev in self.events], dtype=str),
+            "kind": np.array([ev.kind for ev in self.events], dtype=str),
+            "agent": np.array([agent_of(ev) for ev in self.events], dtype=np.int64),
+            "text": np.array([ev.text for ev in self.events], dtype=str),
+        }
+
+    def to_pandas(self) -> tuple[Any, Any]:
+        """``(states, events)`` as pandas DataFrames (:meth:`states_table`,
+        :meth:`events_table`).
+
+        Raises
+        ------
+        ImportError
+            pandas is not installed (``pip install 'driftswarm[data]'``).
+        """
+        try:
+            import pandas as pd
+        except ImportError as exc:
+            raise ImportError("RunData.to_pandas needs pandas: pip install pandas "
+                              "(or 'driftswarm[data]')") from exc
+        return pd.DataFrame(self.states_table()), pd.DataFrame(self.events_table())
 
 
 @dataclass

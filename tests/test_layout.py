@@ -31,6 +31,8 @@ ROLE_LIBRARIES = {
     "mcap": {"runtime.recording"},
     "rerun": {"viz.rerun_sink"},
     "matplotlib": {"analysis.report"},
+    "pandas": {"runtime.recording"},
+    "pyarrow": {"analysis.export"},
     "zenoh": {"runtime.bus", "agents.node", "world.node", "viz.view", "deploy.launch",
               "deploy.inject"},
 }

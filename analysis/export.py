@@ -1,0 +1,109 @@
+"""``driftswarm export RUN --to csv|parquet|npz``: a recorded run as plain tables.
+
+Two long-format tables (:meth:`driftswarm.runtime.recording.RunData.states_table` and
+:meth:`~driftswarm.runtime.recording.RunData.events_table`):
+
+- ``states``: one row per (state, agent): ``time`` (simulation s), ``tick``, ``agent``
+  (id), ``x``, ``y``[, ``z``] (units), ``ux``, ``uy``[, ``uz``] (the command in effect,
+  units/s, empty/NaN before the agent's first command), ``age`` (simulation s);
+- ``events``: one row per event: ``time``, ``source``, ``kind``, ``agent`` (-1: none),
+  ``text``.
+
+``csv`` writes ``states.csv`` and ``events.csv``; ``parquet`` writes ``states.parquet``
+and ``events.parquet`` (needs pyarrow, the ``data`` extra); ``npz`` writes one
+``run.npz`` with the arrays on the states' time base (``times`` (T,), ``ids`` (n,),
+``positions`` (T, n, m), ``u`` (T, n, m), ``ages`` (T, n)) and the events' columns as
+``events_<column>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from driftswarm.runtime.recording import RunData, load_run
+
+FORMATS = ("csv", "parquet", "npz")
+
+Table = dict[str, NDArray[Any]]
+
+
+class ExportError(Exception):
+    """A format's library is missing; the message says how to get it."""
+
+
+def write_csv(table: Table, path: Path) -> None:
+    """Write columns as CSV with a header; floats as ``repr`` (round-trip exact), NaN
+    as an empty field."""
+    names = list(table)
+    cols = [table[n].tolist() for n in names]
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(names)
+        for row in zip(*cols, strict=True):
+            w.writerow(["" if isinstance(v, float) and math.isnan(v) else
+                        repr(v) if isinstance(v, float) else v for v in row])
+
+
+def write_parquet(table: Table, path: Path) -> None:
+    """Write columns as one Parquet file (pyarrow)."""
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError as exc:
+        raise ExportError("--to parquet needs pyarrow: pip install pyarrow "
+                          "(or pip install 'driftswarm[data]')") from exc
+    pq.write_table(pa.table({k: pa.array(v) for k, v in table.items()}), str(path))
+
+
+def write_npz(run: RunData, path: Path) -> None:
+    """The arrays on the states' time base and the events' columns, in one ``.npz``."""
+    arrays: dict[str, Any] = {"times": run.times, "ticks": run.ticks,
+                              "ids": np.array(run.ids, dtype=np.int64),
+                              "positions": run.positions, "u": run.u, "ages": run.ages}
+    arrays.update({f"events_{k}": v for k, v in run.events_table().items()})
+    np.savez_compressed(path, **arrays)
+
+
+def export(run: RunData, fmt: str, out: Path) -> list[Path]:
+    """Write ``run`` in format ``fmt`` (one of ``FORMATS``) under ``out``; the files."""
+    out.mkdir(parents=True, exist_ok=True)
+    if fmt == "npz":
+        path = out / "run.npz"
+        write_npz(run, path)
+        return [path]
+    writer = write_csv if fmt == "csv" else write_parquet
+    paths = [out / f"states.{fmt}", out / f"events.{fmt}"]
+    writer(run.states_table(), paths[0])
+    writer(run.events_table(), paths[1])
+    return paths
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``driftswarm export RUN --to FORMAT [--out DIR]``."""
+    prog = "driftswarm export"
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    ap.add_argument("run", help="run directory")
+    ap.add_argument("--to", required=True, choices=FORMATS, help="output format")
+    ap.add_argument("--out", metavar="DIR", help="directory for the files (default: RUN)")
+    args = ap.parse_args(argv)
+    run_dir = Path(args.run)
+    if not (run_dir / "run.mcap").is_file():
+        print(f"{prog}: error: {run_dir}: no run.mcap here (give a run directory)",
+              file=sys.stderr)
+        return 2
+    try:
+        run = load_run(run_dir)
+        paths = export(run, args.to, Path(args.out) if args.out else run_dir)
+    except (OSError, ValueError, ExportError) as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{prog}: wrote {', '.join(str(p) for p in paths)}", file=sys.stderr)
+    return 0

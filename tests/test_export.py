@@ -1,0 +1,110 @@
+"""Runs as data: ``driftswarm.load_run`` arrays, ``to_pandas``, ``driftswarm export``."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import driftswarm
+from driftswarm.runtime.recording import Recorder
+from driftswarm.schema.wire import Command, Event, Keys, State, encode
+from tests.procs import ROOT, run_cli
+
+TWO = ROOT / "scenarios" / "two_agent_scale.toml"
+RID = "t-export-run"
+
+
+@pytest.fixture()
+def run_dir(tmp_path: Path) -> Path:
+    """A recorded run written with the world's own recorder: 5 states of 2 agents, agent
+    1 answering every state, agent 2 from tick 2 on (older data), one fault event."""
+    d = tmp_path / RID
+    d.mkdir()
+    shutil.copy(TWO, d / "scenario.toml")
+    (d / "meta.json").write_text(json.dumps({"run_id": RID, "mode": "lockstep"}))
+    keys = Keys(RID)
+    rec = Recorder(d / "run.mcap")
+    for k in range(5):
+        t = 0.01 * k
+        p = np.array([[10.0 + k, 0.5 * k], [0.0, -k]])
+        rec.write(keys.world_state, encode(State(RID, k, t, (1, 2), p, final=k == 4)))
+        rec.write(keys.agent_cmd(1), encode(Command(RID, 1, k, t, np.array([k, 1.0]), 0.0, k)))
+        if k >= 2:
+            rec.write(keys.agent_cmd(2),
+                      encode(Command(RID, 2, k, t, np.array([-1.0, k]), 0.25, k)))
+    rec.write(keys.world_events, encode(Event(RID, "world", "fault", 0.02, "agent 2 scale x2",
+                                              {"agent": 2, "kind": "scale"})))
+    rec.write(keys.world_events, encode(Event(RID, "world", "joined", 0.0, "agent 1 joined")))
+    rec.close({"exit_reason": "completed"})
+    return d
+
+
+def test_load_run_gives_arrays_on_the_states_time_base(run_dir: Path) -> None:
+    run = driftswarm.load_run(run_dir)
+    assert run.ids == [1, 2]
+    np.testing.assert_allclose(run.times, 0.01 * np.arange(5))
+    assert run.positions.shape == (5, 2, 2) and run.u.shape == (5, 2, 2)
+    np.testing.assert_allclose(run.positions[3], [[13.0, 1.5], [0.0, -3.0]])
+    np.testing.assert_allclose(run.u[:, 0], [[k, 1.0] for k in range(5)])
+    assert np.isnan(run.u[:2, 1]).all()  # agent 2 had not answered yet
+    np.testing.assert_allclose(run.u[2:, 1], [[-1.0, k] for k in range(2, 5)])
+    np.testing.assert_allclose(run.ages[2:, 1], 0.25)
+    assert [ev.text for ev in run.faults] == ["agent 2 scale x2"]
+    assert run.meta["run_id"] == RID
+    np.testing.assert_allclose(run.prediction.velocity, [10 * 0.2 / 2.2, 0.0], rtol=1e-9)
+
+
+def test_to_pandas_long_format(run_dir: Path) -> None:
+    states, events = driftswarm.load_run(run_dir).to_pandas()
+    assert list(states.columns) == ["time", "tick", "agent", "x", "y", "ux", "uy", "age"]
+    assert len(states) == 10
+    row = states[(states.tick == 3) & (states.agent == 2)].iloc[0]
+    assert (row.x, row.y, row.ux, row.uy, row.age) == (0.0, -3.0, -1.0, 3.0, 0.25)
+    assert list(events.kind) == ["fault", "joined"] and list(events.agent) == [2, -1]
+
+
+def test_export_csv_npz_parquet(run_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    for fmt in ("csv", "npz", "parquet"):
+        res = run_cli(["export", str(run_dir), "--to", fmt, "--out", str(out)], RID, 60)
+        assert res.returncode == 0, res.stderr
+    with open(out / "states.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 10 and list(rows[0]) == ["time", "tick", "agent", "x", "y", "ux",
+                                                 "uy", "age"]
+    r = next(r for r in rows if r["tick"] == "1" and r["agent"] == "2")
+    assert (float(r["x"]), float(r["y"]), r["ux"]) == (0.0, -1.0, "")  # NaN: no command yet
+    with open(out / "events.csv") as f:
+        assert [e["kind"] for e in csv.DictReader(f)] == ["fault", "joined"]
+    z = np.load(out / "run.npz")
+    run = driftswarm.load_run(run_dir)
+    np.testing.assert_array_equal(z["positions"], run.positions)
+    np.testing.assert_array_equal(z["u"], run.u)
+    assert z["events_kind"].tolist() == ["fault", "joined"]
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(out / "states.parquet")
+    np.testing.assert_array_equal(table.column("y").to_numpy(), run.positions[:, :, 1].ravel())
+    assert pq.read_table(out / "events.parquet").column("agent").to_pylist() == [2, -1]
+
+
+def test_export_bad_input_exits_2_with_one_line(tmp_path: Path) -> None:
+    res = run_cli(["export", str(tmp_path), "--to", "csv"], "t-export-bad", 60)
+    assert res.returncode == 2 and res.stderr.count("\n") == 1
+    assert "no run.mcap" in res.stderr
+
+
+def test_parquet_without_pyarrow_says_how_to_get_it(run_dir: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    from driftswarm.analysis import export
+
+    monkeypatch.setitem(sys.modules, "pyarrow", None)  # import pyarrow raises ImportError
+    with pytest.raises(export.ExportError, match="pip install"):
+        export.export(driftswarm.load_run(run_dir), "parquet", run_dir / "x")
