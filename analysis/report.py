@@ -2,9 +2,12 @@
 
 ``report.png`` (1400 × 560 px): left, the trajectories with × at p(0) and ● at the end and
 the final graph drawn (the predicted distorted shape dashed on the same centroid);
-right, ``||z(t) − z̃||`` and ``||ṗ(t) − 1 ⊗ ṽ||`` against time on a log scale.
+right, ``‖z(t) − z̃‖`` and ``‖ṗ(t) − 1 ⊗ ṽ‖`` against time on a log scale (labels in
+mathtext), the time of every segment with an active fault or a dead agent shaded.
 ``report.md``: scenario, predicted against measured velocity and shape, relative
-errors, faults and malformed-message counts — the same numbers as ``analyze --json``.
+errors, the segment table (each segment between fault events beside its own
+prediction), faults and malformed-message counts — the same numbers as
+``analyze --json``.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -22,8 +26,23 @@ from driftswarm.theory.fit import error_norms
 WIDTH_IN, HEIGHT_IN, DPI = 14.0, 5.6, 100
 
 
+SHAPE_LABEL = r"$\|z(t) - \tilde{z}\|$"
+VELOCITY_LABEL = r"$\|\dot{p}(t) - \mathbf{1} \otimes \tilde{v}\|$"
+FAULT_SHADE = "tab:red"
+
+
 def figure(run: RunData, res: Analysis, path: Path) -> None:
     """Write the two-panel PNG."""
+    import matplotlib.pyplot as plt
+
+    fig = build_figure(run, res)
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+
+
+def build_figure(run: RunData, res: Analysis) -> Any:
+    """The two-panel figure (a matplotlib Figure, Agg backend): trajectories left, the
+    error norms right with fault segments shaded."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -49,7 +68,7 @@ def figure(run: RunData, res: Analysis, path: Path) -> None:
         for t_, h_ in zip(tails, heads, strict=True):
             ax1.plot([ps[t_, 0], ps[h_, 0]], [ps[t_, 1], ps[h_, 1]], "--", color="tab:orange",
                      lw=1.0)
-        ax1.plot([], [], "--", color="tab:orange", label="predicted p~ (same centroid)")
+        ax1.plot([], [], "--", color="tab:orange", label=r"predicted $\tilde{p}$ (same centroid)")
     for i, aid in enumerate(scen.ids):
         ax1.annotate(str(aid), (x[-1, i], y[-1, i]), textcoords="offset points", xytext=(4, 4),
                      fontsize=8)
@@ -62,17 +81,23 @@ def figure(run: RunData, res: Analysis, path: Path) -> None:
     ax1.grid(alpha=0.3)
     e_shape, e_vel = error_norms(run.t, pos, tails, heads, pred.relative_positions,
                                  pred.velocity)
-    ax2.semilogy(run.t, np.maximum(e_shape, 1e-16), color="tab:blue", label="||z(t) - z~||")
+    ax2.semilogy(run.t, np.maximum(e_shape, 1e-16), color="tab:blue", label=SHAPE_LABEL)
     ax2.semilogy(run.t[:-1], np.maximum(e_vel, 1e-16), color="tab:orange",
-                 label="||dp/dt - 1 (x) v~||")
+                 label=VELOCITY_LABEL)
     ax2.axvline(res.measured.settle_time, color="gray", ls=":", lw=1, label="settled tail starts")
+    shaded = False
+    for seg in res.segments:
+        p = seg.predicted
+        if p.faults or p.dead:
+            ax2.axvspan(p.start, p.end, color=FAULT_SHADE, alpha=0.12, lw=0,
+                        label=None if shaded else "fault active")
+            shaded = True
     ax2.set_xlabel("simulation time (s)")
     ax2.set_title("error norms (paper Fig. 3, right)")
     ax2.legend(loc="best", fontsize=8)
     ax2.grid(alpha=0.3, which="both")
     fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    return fig
 
 
 def markdown(res: Analysis, run: RunData) -> str:
@@ -106,6 +131,8 @@ def markdown(res: Analysis, run: RunData) -> str:
     for e, zp, zm in zip(run.scenario.edges, pred.relative_positions.tolist(),
                          m.relative_positions.tolist(), strict=True):
         lines.append(f"| {e.tail}-{e.head} | {zp!r} | {zm!r} |")
+    lines += ["", "## Segments", ""]
+    lines += segment_table(res)
     lines += ["", "## Faults", ""]
     lines += [f"- t = {ev.t!r} s: {ev.text}" for ev in faults] or ["- none"]
     lines += ["", "## Malformed messages", "", f"- total: {mal.get('total', 0)}"]
@@ -114,6 +141,27 @@ def markdown(res: Analysis, run: RunData) -> str:
                      f"({row['reason']})")
     lines += ["", f"missing commands: {meta.get('missing_commands')}", ""]
     return "\n".join(lines)
+
+
+def segment_table(res: Analysis) -> list[str]:
+    """Markdown rows: each segment between fault events, its faults, predicted against
+    measured velocity and the errors (``repr`` of the ``analyze --json`` values)."""
+    if not res.segments:
+        return ["- one segment, the whole run: no faults"]
+    rows = ["| segment (s) | faults | predicted velocity | measured velocity | "
+            "velocity error | shape error |", "|---|---|---|---|---|---|"]
+    for seg in res.segments:
+        p, m = seg.predicted, seg.measured
+        active = "; ".join(p.faults) + (f"; dead {p.dead}" if p.dead else "") or "none"
+        v_pred = "not predicted" if p.velocity is None else repr(p.velocity.tolist())
+        if m is None:
+            why = "; ".join(p.notes) or ("unstable" if p.stable is False else "not measured")
+            rows.append(f"| {p.start!r} – {p.end!r} | {active} | {v_pred} | ({why}) | | |")
+        else:
+            rows.append(f"| {p.start!r} – {p.end!r} | {active} | {v_pred} | "
+                        f"{m.velocity.tolist()!r} | {m.velocity_error!r} | {m.shape_error!r}"
+                        + ("" if m.settled else " (not settled)") + " |")
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:

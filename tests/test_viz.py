@@ -201,3 +201,41 @@ def test_a_viewer_that_dies_does_not_stop_the_swarm(tmp_path: Path) -> None:
         assert proc.returncode == 0, err[-2000:]
     run = load_run(tmp_path / rid)
     assert len(run.t) == 2001 and run.meta["exit_reason"] == "completed"
+
+
+def test_report_shades_fault_segments_and_tables_them(tmp_path: Path) -> None:
+    from driftswarm.analysis.report import (
+        SHAPE_LABEL,
+        VELOCITY_LABEL,
+        build_figure,
+        markdown,
+    )
+
+    scen = tmp_path / "two_fault.toml"
+    scen.write_text((ROOT / "scenarios" / "two_agent_scale.toml").read_text().replace(
+        "[run]", '[[faults]]\nagent = 2\nkind = "scale"\nat = 3.0\nuntil = 6.0\nvalue = 1.1\n\n'
+        "[run]"))
+    rid = fresh_run_id("repf")
+    res = run_cli(["run", str(scen), "--run-id", rid, "--out", str(tmp_path), "--duration", "10"],
+                  rid, timeout=180)
+    assert res.returncode == 0, res.stderr[-2000:]
+    run = load_run(tmp_path / rid)
+    result = analyze(run)
+    starts = [s.predicted.start for s in result.segments]
+    assert starts == pytest.approx([0.0, 3.0, 6.0])
+    fig = build_figure(run, result)
+    ax2 = fig.axes[1]
+    labels = [t.get_text() for t in ax2.get_legend().get_texts()]
+    assert SHAPE_LABEL in labels and VELOCITY_LABEL in labels and "fault active" in labels
+    assert SHAPE_LABEL == r"$\|z(t) - \tilde{z}\|$"
+    spans = [p.get_x() for p in ax2.patches]  # one shaded span: the faulty segment
+    assert spans == pytest.approx([3.0])
+    assert ax2.patches[0].get_width() == pytest.approx(3.0)
+    fig.canvas.draw()  # the mathtext parses
+    md = markdown(result, run)
+    table = md.split("## Segments", 1)[1].split("## Faults", 1)[0]
+    rows = [r for r in table.splitlines() if r.startswith("| ") and "segment (s)" not in r]
+    assert len(rows) == 3 and "none" in rows[0] and "scale" in rows[1]
+    for seg, row in zip(result.segments, rows, strict=True):
+        assert seg.measured is not None
+        assert repr(seg.measured.velocity_error) in row and repr(seg.measured.shape_error) in row
