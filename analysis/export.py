@@ -1,4 +1,5 @@
-"""``driftswarm export RUN --to csv|parquet|npz``: a recorded run as plain tables.
+"""``driftswarm export RUN --to csv|parquet|npz|foxglove``: a recorded run as plain tables,
+or as an MCAP with Foxglove's schemas (:mod:`driftswarm.analysis.foxglove`).
 
 Two long-format tables (:meth:`driftswarm.runtime.recording.RunData.states_table` and
 :meth:`~driftswarm.runtime.recording.RunData.events_table`):
@@ -30,7 +31,7 @@ from numpy.typing import NDArray
 
 from driftswarm.runtime.recording import RunData, load_run
 
-FORMATS = ("csv", "parquet", "npz")
+FORMATS = ("csv", "parquet", "npz", "foxglove")
 
 Table = dict[str, NDArray[Any]]
 
@@ -75,6 +76,15 @@ def write_npz(run: RunData, path: Path) -> None:
 def export(run: RunData, fmt: str, out: Path) -> list[Path]:
     """Write ``run`` in format ``fmt`` (one of ``FORMATS``) under ``out``; the files."""
     out.mkdir(parents=True, exist_ok=True)
+    if fmt == "foxglove":
+        from driftswarm.analysis.foxglove import FoxgloveMissing, write_foxglove
+
+        path = out / "foxglove.mcap"
+        try:
+            write_foxglove(run, path)
+        except FoxgloveMissing as exc:
+            raise ExportError(str(exc)) from None
+        return [path]
     if fmt == "npz":
         path = out / "run.npz"
         write_npz(run, path)

@@ -108,3 +108,50 @@ def test_parquet_without_pyarrow_says_how_to_get_it(run_dir: Path,
     monkeypatch.setitem(sys.modules, "pyarrow", None)  # import pyarrow raises ImportError
     with pytest.raises(export.ExportError, match="pip install"):
         export.export(driftswarm.load_run(run_dir), "parquet", run_dir / "x")
+
+
+def test_export_foxglove_every_message_decodes_against_its_schema(run_dir: Path,
+                                                                   tmp_path: Path) -> None:
+    """``--to foxglove``: the swarm as foxglove.SceneUpdate (protobuf, decoded with the
+    schema the file carries), the error norms and events as JSON validated against the
+    JSON schemas the file carries; the agents and the predicted shape as two entities."""
+    import jsonschema
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    out = tmp_path / "fox"
+    assert run_cli(["export", str(run_dir), "--to", "foxglove", "--out", str(out)],
+                   RID, 120).returncode == 0
+    counts: dict[str, int] = {}
+    decoder = DecoderFactory()
+    with open(out / "foxglove.mcap", "rb") as f:
+        reader = make_reader(f)
+        for schema, channel, message in reader.iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            if channel.message_encoding == "protobuf":
+                assert schema is not None and schema.name == "foxglove.SceneUpdate"
+                decode = decoder.decoder_for(channel.message_encoding, schema)
+                assert decode is not None
+                update = decode(message.data)
+                ids = [e.id for e in update.entities]
+                assert ids[0] == "agents" and len(update.entities[0].spheres) == 2
+                assert len(update.entities[0].lines[0].points) == 2  # one edge, two ends
+                assert ids[1:] in ([], ["predicted"])
+            else:
+                assert channel.message_encoding == "json" and schema is not None
+                assert schema.encoding == "jsonschema"
+                jsonschema.validate(json.loads(message.data), json.loads(schema.data))
+    # states every 0.01 s for 0.04 s, logged at most every 0.05 s: the first and the last
+    events = len(driftswarm.load_run(run_dir).events)
+    assert counts == {"/swarm": 2, "/errors": 2, "/events": events} and events >= 1
+
+
+def test_foxglove_without_the_sdk_says_how_to_get_it(run_dir: Path, tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    from driftswarm.analysis.export import ExportError, export
+
+    monkeypatch.setitem(sys.modules, "foxglove", None)  # an import of it now fails
+    with pytest.raises(ExportError, match="pip install foxglove-sdk"):
+        export(driftswarm.load_run(run_dir), "foxglove", tmp_path / "out")

@@ -33,6 +33,7 @@ ROLE_LIBRARIES = {
     "matplotlib": {"analysis.report", "analysis.sweep"},
     "pandas": {"runtime.recording"},
     "pyarrow": {"analysis.export"},
+    "foxglove": {"analysis.foxglove"},
     "zenoh": {"runtime.bus", "agents.node", "world.node", "viz.view", "deploy.launch",
               "deploy.inject"},
 }
