@@ -70,29 +70,6 @@ def write_foxglove(run: RunData, path: Path, every: float = 0.05) -> int:
     tails, heads = scen.edge_arrays()
     ctx = foxglove.Context()
     count = 0
-
-    def xyz(p: np.ndarray) -> tuple[float, float, float]:
-        q = np.zeros(3)
-        q[: min(3, len(p))] = p[:3]
-        return float(q[0]), float(q[1]), float(q[2])
-
-    def entity(name: str, t: float, p: np.ndarray, rgba: tuple[float, ...]) -> Any:
-        color = fm.Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
-        spheres = []
-        for x in p:
-            cx, cy, cz = xyz(x)
-            spheres.append(fm.SpherePrimitive(pose=fm.Pose(position=fm.Vector3(
-                x=cx, y=cy, z=cz)), size=fm.Vector3(x=0.8, y=0.8, z=0.8), color=color))
-        edges = []
-        for k in range(len(tails)):
-            for x in (p[tails[k]], p[heads[k]]):
-                cx, cy, cz = xyz(x)
-                edges.append(fm.Point3(x=cx, y=cy, z=cz))
-        line = fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, thickness=0.15,
-                                points=edges, color=color)
-        return fm.SceneEntity(timestamp=fm.Timestamp.from_epoch_secs(t), frame_id="world",
-                              id=name, spheres=spheres, lines=[line])
-
     with foxglove.open_mcap(str(path), allow_overwrite=True, context=ctx):
         swarm = SceneUpdateChannel("/swarm", context=ctx)
         errors = foxglove.Channel("/errors", schema=ERRORS_SCHEMA, message_encoding="json",
@@ -105,10 +82,10 @@ def write_foxglove(run: RunData, path: Path, every: float = 0.05) -> int:
             if t - last < every - 1e-12 and not final:
                 continue
             p = run.positions[k]
-            ents = [entity("agents", float(t), p, AGENT_RGBA)]
+            ents = [_entity(fm, tails, heads, "agents", float(t), p, AGENT_RGBA)]
             if pred.stable:
-                ents.append(entity("predicted", float(t), pred.shape + pred.velocity * t
-                                   + pred.asymptote_offset, PRED_RGBA))
+                ents.append(_entity(fm, tails, heads, "predicted", float(t), pred.shape
+                                    + pred.velocity * t + pred.asymptote_offset, PRED_RGBA))
             swarm.log(fm.SceneUpdate(entities=ents), log_time=_ns(float(t)))
             e_shape = float(shape_error(p[None], tails, heads, pred.relative_positions)[0])
             e_vel = None
@@ -123,3 +100,30 @@ def write_foxglove(run: RunData, path: Path, every: float = 0.05) -> int:
                         "text": ev.text}, log_time=_ns(max(0.0, float(ev.t))))
             count += 1
     return count
+
+
+def _xyz(p: np.ndarray) -> tuple[float, float, float]:
+    """A point of dimension 1, 2 or 3 in 3D (missing coordinates 0)."""
+    q = np.zeros(3)
+    q[: min(3, len(p))] = p[:3]
+    return float(q[0]), float(q[1]), float(q[2])
+
+
+def _entity(fm: Any, tails: np.ndarray, heads: np.ndarray, name: str, t: float,
+            p: np.ndarray, rgba: tuple[float, ...]) -> Any:
+    """One ``SceneEntity``: a sphere per agent at ``p`` (n, m), the edges as a line list."""
+    color = fm.Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
+    spheres = []
+    for x in p:
+        cx, cy, cz = _xyz(x)
+        spheres.append(fm.SpherePrimitive(pose=fm.Pose(position=fm.Vector3(x=cx, y=cy, z=cz)),
+                                          size=fm.Vector3(x=0.8, y=0.8, z=0.8), color=color))
+    edges = []
+    for k in range(len(tails)):
+        for x in (p[tails[k]], p[heads[k]]):
+            cx, cy, cz = _xyz(x)
+            edges.append(fm.Point3(x=cx, y=cy, z=cz))
+    line = fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, thickness=0.15,
+                            points=edges, color=color)
+    return fm.SceneEntity(timestamp=fm.Timestamp.from_epoch_secs(t), frame_id="world", id=name,
+                          spheres=spheres, lines=[line])
