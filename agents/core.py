@@ -12,6 +12,10 @@ the measurements, measurement or command delays, lost commands, silence, a rogue
 or garbage, a crash. The node (:mod:`driftswarm.agents.node`) decides when to step
 (every state in lockstep, its own rate in realtime), publishes what comes back and acts
 on :class:`CrashDue`.
+
+:class:`TickGuard` decides whether a state's tick (or a control message's time) is one
+the world could have published by now; the node drops and counts the others before the
+controller sees them, so a forged state far ahead never becomes the agent's clock.
 """
 
 from __future__ import annotations
@@ -42,6 +46,81 @@ class Garbage:
     """Malformed bytes a rogue ``malformed`` agent sends instead of a command."""
 
     payload: bytes
+
+
+LOCKSTEP_TICKS_PER_S = 10_000.0
+"""Lockstep: the most ticks per wall second a world is taken to advance (it waits for its
+agents each tick; a world whose every agent is stalled runs far below this)."""
+LOCKSTEP_SLACK = 50
+"""Lockstep: ticks a state may be ahead of the last accepted one regardless of time
+(states lost on the way)."""
+REALTIME_RATE_TOL = 0.25
+"""Realtime: relative tolerance on the world's schedule of ``speed / dt`` ticks per wall s."""
+REALTIME_SLACK_S = 2.0
+"""Realtime: wall seconds of schedule a state may be ahead regardless of time (a world
+catching up after falling behind; at least ``LOCKSTEP_SLACK`` ticks)."""
+TIME_TOL = 1e-6
+"""Relative tolerance between a state's ``t`` and ``tick * dt``."""
+
+
+class TickGuard:
+    """Whether a state's tick is plausible, from what one agent knows (pure).
+
+    The world publishes tick k at simulation time ``k * dt``. After the last accepted
+    state (tick ``k0``, received at wall time ``w0``), a state received at wall time
+    ``w`` may carry a tick up to ``k0 + slack + rate * (w - w0)``: in lockstep
+    ``rate = LOCKSTEP_TICKS_PER_S`` and ``slack = LOCKSTEP_SLACK``; in realtime
+    ``rate = (1 + REALTIME_RATE_TOL) * speed / dt`` and ``slack`` is ``REALTIME_SLACK_S``
+    of that schedule (at least ``LOCKSTEP_SLACK``). A state further ahead, or whose ``t``
+    is not ``tick * dt``, is refused and the anchor stays where it was, so a forged state
+    with tick 10^9 is dropped and the world's next state is accepted. The first state
+    is accepted as it comes (nothing is known before it). Older or repeated ticks are
+    accepted and do not move the anchor.
+
+    Parameters
+    ----------
+    dt : float
+        The scenario's time step (s).
+    mode : str
+        ``lockstep`` or ``realtime``.
+    speed : float
+        Realtime: simulation seconds per wall second.
+    """
+
+    def __init__(self, dt: float, mode: str = "lockstep", speed: float = 1.0) -> None:
+        self.dt = dt
+        if mode == "lockstep":
+            self.rate, self.slack = LOCKSTEP_TICKS_PER_S, float(LOCKSTEP_SLACK)
+        else:
+            sched = speed / dt
+            self.rate = (1.0 + REALTIME_RATE_TOL) * sched
+            self.slack = max(float(LOCKSTEP_SLACK), REALTIME_SLACK_S * sched)
+        self.tick: int | None = None
+        self.wall = 0.0
+
+    def limit(self, wall: float) -> float:
+        """The highest plausible tick at wall time ``wall`` (inf before any state)."""
+        if self.tick is None:
+            return np.inf
+        return self.tick + self.slack + self.rate * max(0.0, wall - self.wall)
+
+    def check(self, tick: int, t: float, wall: float) -> str | None:
+        """Accept a state (None; the anchor moves to it if it is newer) or say why not
+        (``time-mismatch``: ``t`` is not ``tick * dt``; ``tick-jump``: too far ahead)."""
+        if not abs(t - tick * self.dt) <= TIME_TOL * max(1.0, abs(t)):
+            return "time-mismatch"
+        if tick > self.limit(wall):
+            return "tick-jump"
+        if self.tick is None or tick > self.tick:
+            self.tick, self.wall = tick, wall
+        return None
+
+    def check_time(self, t: float, wall: float) -> str | None:
+        """A control message at simulation time ``t``: None, or ``time-jump`` when ``t``
+        is beyond the highest plausible tick's time."""
+        if not t <= self.limit(wall) * self.dt:
+            return "time-jump"
+        return None
 
 
 class CrashDue(Exception):

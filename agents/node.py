@@ -14,6 +14,12 @@ hosting process, by design).
 
 Faults come from the scenario's ``[[faults]]`` and from live ``driftswarm inject``
 requests, which are acknowledged and announced as events.
+
+Whoever publishes on the world's keys, a state whose tick the world could not have
+reached yet, or whose time is not ``tick * dt``, and a control message from beyond
+that time, are dropped and counted (:class:`~driftswarm.agents.core.TickGuard`; reasons
+``tick-jump``, ``time-mismatch``, ``time-jump`` under source ``world`` in the counters
+the info query reports as ``dropped``); they never become the agent's clock.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from driftswarm.agents.core import AgentController, CrashDue, Garbage
+from driftswarm.agents.core import AgentController, CrashDue, Garbage, TickGuard
 from driftswarm.runtime.proc import RateLimitedLog, identity, setup_logging, versions
 from driftswarm.schema.faults import parse_fault
 from driftswarm.schema.scenario import Scenario, ScenarioError
@@ -122,6 +128,7 @@ class AgentNode:
             [f for f in self.scen.faults if f.agent == self.id], self.scen.run.max_age,
             cfg.law)
         self._newest: tuple[State, float] | None = None
+        self.guard = TickGuard(self.scen.run.dt, cfg.mode, cfg.speed)
         self._lock = threading.RLock()
         spec = self.scen.agents[local.index]
         self.rate = spec.rate or self.scen.run.agent_rate  # Hz of simulation time
@@ -220,9 +227,19 @@ class AgentNode:
         self.drops.add(key, "world", exc.reason)
         self.rlog.warning(f"drop:{exc.reason}", f"dropped message on {key}: {exc}")
 
+    def _implausible(self, key: str, why: str, text: str) -> None:
+        self.drops.add(key, "world", why)
+        self.rlog.warning(f"drop:{why}", f"dropped message on {key}: {why}: {text}")
+
     def on_state(self, st: State) -> None:
-        """A valid state arrived: keep what this agent sees; in lockstep, answer it."""
+        """A valid state arrived: unless its tick is implausible (dropped and counted),
+        keep what this agent sees; in lockstep, answer it."""
         with self._lock:
+            why = self.guard.check(st.tick, st.t, time.monotonic())
+            if why is not None:
+                self._implausible(self.keys.world_state, why,
+                                  f"tick {st.tick} at t={st.t:g} after tick {self.guard.tick}")
+                return
             if st.final:
                 self.final_seen.set()
             self.ctl.observe(st)
@@ -254,6 +271,11 @@ class AgentNode:
             msg = decode(sample.payload.to_bytes(), self.keys.run, Control)
         except WireError as exc:
             self.drops.add(str(sample.key_expr), "world", exc.reason)
+            return
+        with self._lock:
+            why = self.guard.check_time(msg.t, time.monotonic())
+        if why is not None:
+            self._implausible(str(sample.key_expr), why, f"{msg.action} at t={msg.t:g}")
             return
         if msg.action == "stop":
             self.log.debug("world stopped the run (%s)", msg.reason)
