@@ -13,12 +13,27 @@ and flushes the file about every ``FLUSH_S`` (at most ``FLUSH_S + DRAIN_S`` plus
 encoding time after a sample arrived), so a killed writer leaves a file that reads back
 up to its last flush: a file without a summary is read sequentially up to its last
 complete chunk and flagged ``truncated``.
+
+Origin of a sample, as far as the world can tell: the world publishes its own states,
+control messages and events so that they never loop back to its own subscriber, and
+records them as it publishes them, on channels without metadata. A sample that
+*arrives* at the world on one of its own keys (``world/state``, ``world/control``,
+``world/events``) therefore came from another session: it is recorded on a channel of
+the same topic with metadata ``{"origin": "foreign"}`` (:data:`ORIGIN_FOREIGN`). A sample
+on a key outside the run's key layout (not a world key, nor a known agent's ``cmd`` or
+``events``) is recorded on a channel with metadata ``{"origin": "outside-layout"}``
+(:data:`ORIGIN_OUTSIDE`) and only its first :data:`OUTSIDE_BYTES` bytes are kept, so
+junk cannot inflate the recording. Samples on the agents' keys are recorded as they
+arrived, on channels without metadata. :func:`load_run` never takes a state, control or
+event from a channel with an origin: the world's own state for each tick stands.
 """
 
 from __future__ import annotations
 
 import collections
+import fcntl
 import json
+import os
 import sys
 import threading
 import time
@@ -52,6 +67,62 @@ FLUSH_S = 0.5
 """The file is flushed this often (wall s) while samples arrive."""
 DRAIN_S = 0.05
 """The writer thread takes the queued samples this often (wall s)."""
+ORIGIN_FOREIGN = "foreign"
+"""Channel origin of samples that arrived at the world on its own keys."""
+ORIGIN_OUTSIDE = "outside-layout"
+"""Channel origin of samples on keys outside the run's key layout (payloads truncated)."""
+OUTSIDE_BYTES = 64
+"""Bytes kept of each sample recorded with origin :data:`ORIGIN_OUTSIDE`."""
+
+
+LOCK_NAME = ".lock"
+"""The lock file of a run directory (held by its world for the whole run)."""
+
+
+class RunDirBusy(Exception):
+    """The run directory is locked by a running world."""
+
+
+def lock_run_dir(run_dir: Path) -> int:
+    """Create ``run_dir`` and take its exclusive lock (``fcntl.flock`` on ``.lock``).
+
+    Returns
+    -------
+    int
+        The file descriptor that holds the lock (closing it releases the lock; the lock
+        also ends with the process).
+
+    Raises
+    ------
+    RunDirBusy
+        Another process holds the lock: a world is recording there now.
+    """
+    run_dir.mkdir(parents=True, exist_ok=True)
+    fd = os.open(run_dir / LOCK_NAME, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise RunDirBusy(f"{run_dir} is in use by a running world (its {LOCK_NAME} is "
+                         "locked); choose another --run-id or --out") from None
+    os.ftruncate(fd, 0)
+    os.write(fd, f"{os.getpid()}\n".encode())
+    return fd
+
+
+def run_dir_locked(run_dir: Path) -> bool:
+    """Whether a running world holds ``run_dir``'s lock (False if there is no lock file)."""
+    try:
+        fd = os.open(run_dir / LOCK_NAME, os.O_RDWR | os.O_CLOEXEC)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
+    return False
 
 
 class Recorder:
@@ -73,8 +144,8 @@ class Recorder:
         self._writer = Writer(self._file, chunk_size=CHUNK_BYTES,
                               compression=CompressionType.NONE)
         self._writer.start(profile="driftswarm", library="driftswarm")
-        self._channels: dict[str, int] = {}
-        self._queue: collections.deque[tuple[str, bytes, int]] = collections.deque()
+        self._channels: dict[tuple[str, str], int] = {}
+        self._queue: collections.deque[tuple[str, bytes, int, str]] = collections.deque()
         self._lock = threading.Lock()
         self._closed = False
         self._stop = threading.Event()
@@ -86,10 +157,18 @@ class Recorder:
         self._thread = threading.Thread(target=self._drain_loop, name="recorder", daemon=True)
         self._thread.start()
 
-    def write(self, key: str, payload: bytes, wall_ns: int | None = None) -> None:
-        """Queue one sample; its ``log_time`` is now (or ``wall_ns``), ns since the epoch."""
+    def write(self, key: str, payload: bytes, wall_ns: int | None = None,
+              origin: str = "") -> None:
+        """Queue one sample; its ``log_time`` is now (or ``wall_ns``), ns since the epoch.
+
+        ``origin`` (empty, :data:`ORIGIN_FOREIGN` or :data:`ORIGIN_OUTSIDE`) selects a
+        channel of the topic with that ``origin`` metadata; an ``ORIGIN_OUTSIDE`` payload
+        is cut to :data:`OUTSIDE_BYTES` bytes.
+        """
         if not self._closed:
-            self._queue.append((key, payload, wall_ns or time.time_ns()))
+            if origin == ORIGIN_OUTSIDE:
+                payload = payload[:OUTSIDE_BYTES]
+            self._queue.append((key, payload, wall_ns or time.time_ns(), origin))
 
     def _drain_loop(self) -> None:
         while not self._stop.wait(DRAIN_S):
@@ -115,11 +194,12 @@ class Recorder:
             return
         q = self._queue
         while q:
-            key, payload, wall = q.popleft()
-            ch = self._channels.get(key)
+            key, payload, wall, origin = q.popleft()
+            ch = self._channels.get((key, origin))
             if ch is None:
-                ch = self._writer.register_channel(key, "msgpack", 0)
-                self._channels[key] = ch
+                ch = self._writer.register_channel(
+                    key, "msgpack", 0, metadata={"origin": origin} if origin else {})
+                self._channels[key, origin] = ch
             self._writer.add_message(ch, wall, payload, wall, self.count)
             self.count += 1
             self._unflushed = True
@@ -218,11 +298,18 @@ class Samples:
     truncated: bool = False
 
     def __iter__(self) -> Iterator[tuple[str, bytes, float]]:
+        for topic, data, log_time, _origin in self.records():
+            yield topic, data, log_time
+
+    def records(self) -> Iterator[tuple[str, bytes, float, str]]:
+        """``(key, payload, log_time_s, origin)``: the channel's ``origin`` metadata
+        (empty for the world's own samples and the agents' keys)."""
         with open(self.path, "rb") as f:
             try:
                 for _s, channel, message in NonSeekingReader(f).iter_messages(
                         log_time_order=False):
-                    yield channel.topic, message.data, message.log_time / 1e9
+                    yield (channel.topic, message.data, message.log_time / 1e9,
+                           channel.metadata.get("origin", ""))
             except Exception:  # a killed writer leaves a partial last chunk
                 self.truncated = True
 
@@ -244,9 +331,12 @@ def load_run(path: str | Path) -> RunData:
     count = 0
     samples = Samples(run_dir / "run.mcap")
     router = KeyRouter(keys, ids)
-    for topic, data, log_time in samples:
+    for topic, data, log_time, origin in samples.records():
         count += 1
         kind, agent, _src = router.route(topic)
+        if origin and kind in ("state", "control", "world-events"):
+            bad.add(topic, origin, "foreign")  # never the world's: not part of the run
+            continue
         try:
             if kind == "state":
                 st = decode(data, run_id, State, dim=scen.dim, ids=ids)

@@ -1,15 +1,29 @@
-"""The run recorder: order, what is on disk before close, close twice, a failing disk."""
+"""The run recorder: order, what is on disk before close, close twice, a failing disk;
+foreign states never replace the world's, junk keys are kept truncated."""
 
 from __future__ import annotations
 
+import json
 import shutil
 import threading
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from driftswarm.runtime.recording import DRAIN_S, FLUSH_S, Recorder, Samples
-from tests.procs import wait_for
+from driftswarm.runtime.recording import (
+    DRAIN_S,
+    FLUSH_S,
+    ORIGIN_FOREIGN,
+    ORIGIN_OUTSIDE,
+    OUTSIDE_BYTES,
+    Recorder,
+    Samples,
+    load_run,
+)
+from driftswarm.schema.scenario import load_scenario
+from driftswarm.schema.wire import Keys, State, encode
+from tests.procs import ROOT, wait_for
 
 
 def on_disk(path: Path, tmp: Path) -> list[tuple[str, bytes]]:
@@ -61,3 +75,54 @@ def test_a_failing_disk_stops_recording_once_with_a_message(
     assert "No space left on device" in (rec.error or "")
     err = capsys.readouterr().err
     assert err.count("recording to") == 1 and "stopped" in err
+
+
+def _recorded_run(tmp_path: Path, forged: bool, junk: int = 0) -> tuple[Path, np.ndarray]:
+    """A run directory written through the recorder as the world writes it: its own
+    states (no origin), and, with ``forged``, a forged state on every tick, half of them
+    before the world's own, recorded as foreign; ``junk`` 1 MiB samples on junk keys."""
+    scen_path = ROOT / "scenarios" / "two_agent_scale.toml"
+    scen = load_scenario(scen_path)
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "scenario.toml").write_text(scen_path.read_text())
+    (run_dir / "meta.json").write_text(json.dumps({"run_id": "t-rec"}))
+    keys = Keys("t-rec")
+    rec = Recorder(run_dir / "run.mcap")
+    rng = np.random.default_rng(1)
+    truth = rng.normal(size=(20, scen.n, scen.dim))
+    ids = tuple(scen.ids)
+    for k in range(20):
+        own = encode(State("t-rec", k, k * scen.run.dt, ids, truth[k], k == 19))
+        fake = encode(State("t-rec", k, k * scen.run.dt, ids, truth[k] + 100.0))
+        if forged and k % 2 == 0:
+            rec.write(keys.world_state, fake, origin=ORIGIN_FOREIGN)
+        rec.write(keys.world_state, own)
+        if forged and k % 2 == 1:
+            rec.write(keys.world_state, fake, origin=ORIGIN_FOREIGN)
+    for j in range(junk):
+        rec.write(f"{keys.prefix}/junk/{j}", bytes(1 << 20), origin=ORIGIN_OUTSIDE)
+    rec.close({"exit_reason": "completed"})
+    return run_dir, truth
+
+
+def test_forged_states_never_replace_the_worlds_own(tmp_path: Path) -> None:
+    run_dir, truth = _recorded_run(tmp_path, forged=True)
+    run = load_run(run_dir)
+    assert run.positions.shape == truth.shape
+    np.testing.assert_array_equal(run.positions, truth)
+    assert run.undecodable.total == 20
+    assert {r["reason"] for r in run.undecodable.as_list()} == {"foreign"}
+    # the forged samples are in the file, on a channel marked foreign
+    origins = {(k, o) for k, _d, _t, o in Samples(run_dir / "run.mcap").records()}
+    assert origins == {("driftswarm/t-rec/world/state", ""),
+                       ("driftswarm/t-rec/world/state", ORIGIN_FOREIGN)}
+
+
+def test_junk_keys_are_recorded_truncated(tmp_path: Path) -> None:
+    run_dir, truth = _recorded_run(tmp_path, forged=False, junk=150)
+    mcap = run_dir / "run.mcap"
+    assert mcap.stat().st_size < 200_000  # 150 MiB of junk payloads sent
+    junk = [d for k, d, _t, o in Samples(mcap).records() if o == ORIGIN_OUTSIDE]
+    assert len(junk) == 150 and all(len(d) == OUTSIDE_BYTES for d in junk)
+    np.testing.assert_array_equal(load_run(run_dir).positions, truth)

@@ -7,11 +7,24 @@ clock × ``speed`` with the newest command of each agent; nobody waits for anybo
 
 Readiness comes from Zenoh liveliness tokens, never from sleeping: the world starts
 when every agent's token is up, and learns of deaths from the token's DELETE.
+
+The world publishes its states, control messages and events only to other sessions
+(``allowed_destination=REMOTE``) and records each as it publishes it. So any sample
+that *arrives* on the world's own keys came from someone else: it is recorded on a
+channel marked ``{"origin": "foreign"}`` and counted in meta.json's ``malformed``
+(reason ``foreign`` when it decodes, else the decode's reason). A sample on a key
+outside the run's layout (unknown key, unknown agent) is counted per key and reason
+and recorded on a channel marked ``{"origin": "outside-layout"}`` with its payload cut
+to a few bytes (:mod:`driftswarm.runtime.recording`).
+
+The run directory is locked (:func:`~driftswarm.runtime.recording.lock_run_dir`) for
+as long as the world runs: a second world on the same directory refuses to start.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import threading
 import time
@@ -23,7 +36,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from driftswarm.runtime.proc import RateLimitedLog, identity, setup_logging, versions
-from driftswarm.runtime.recording import Recorder
+from driftswarm.runtime.recording import (
+    ORIGIN_FOREIGN,
+    ORIGIN_OUTSIDE,
+    Recorder,
+    RunDirBusy,
+    lock_run_dir,
+)
 from driftswarm.runtime.stats import summarize
 from driftswarm.schema.faults import FAULT_KINDS, Rule
 from driftswarm.schema.scenario import Scenario
@@ -47,7 +66,7 @@ from driftswarm.world.dynamics import INTEGRATORS
 
 FloatArray = NDArray[np.float64]
 
-EXIT_OK, EXIT_STARTUP, EXIT_SIGNAL = 0, 3, 4
+EXIT_OK, EXIT_USAGE, EXIT_STARTUP, EXIT_SIGNAL = 0, 2, 3, 4
 
 
 @dataclass(frozen=True)
@@ -122,8 +141,12 @@ class World:
         self.closing = False
         self._session_lock = threading.Lock()
         self.t_created = time.monotonic()
-        cfg.out_dir.mkdir(parents=True, exist_ok=True)
-        self.recorder = Recorder(cfg.out_dir / "run.mcap")
+        self._lock_fd = lock_run_dir(cfg.out_dir)  # before anything in it is opened
+        try:
+            self.recorder = Recorder(cfg.out_dir / "run.mcap")
+        except BaseException:
+            os.close(self._lock_fd)
+            raise
 
     @property
     def max_speed(self) -> float | None:
@@ -138,17 +161,22 @@ class World:
         """
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
-        self.recorder.write(key, payload)
         kind, agent, src = self.router.route(key)
         if kind in ("cmd", "agent-events", "agent-other") and agent not in self.ids:
+            self.recorder.write(key, payload, origin=ORIGIN_OUTSIDE)
             self._drop(key, src, WireError("unknown-agent", f"no agent {src!r}"))
         elif kind == "cmd":
+            self.recorder.write(key, payload)
             self._on_cmd(key, agent, payload)  # type: ignore[arg-type]
         elif kind == "agent-events":
+            self.recorder.write(key, payload)
             self._on_agent_event(key, src, payload)
         elif kind in _WORLD_KEYS:
+            # the world's own samples never loop back: this one is someone else's
+            self.recorder.write(key, payload, origin=ORIGIN_FOREIGN)
             self._check(key, src, payload, _WORLD_KEYS[kind])
         else:
+            self.recorder.write(key, payload, origin=ORIGIN_OUTSIDE)
             self._drop(key, src, WireError("unknown-key", key))
 
     def _on_agent_event(self, key: str, src: str, payload: bytes) -> None:
@@ -168,10 +196,15 @@ class World:
                                             int(src))
 
     def _check(self, key: str, src: str, payload: bytes, cls: Any) -> None:
+        """A sample on one of the world's keys from another session: counted once, by
+        the decode's reason, or as ``foreign`` when it decodes."""
         try:
             decode(payload, self.keys.run, cls, dim=self.m, ids=self.ids)
         except WireError as exc:
             self._drop(key, src, exc)
+            return
+        self._drop(key, src, WireError(ORIGIN_FOREIGN, "a valid message on the world's key "
+                                                       "from another session"))
 
     def _on_cmd(self, key: str, src: int, payload: bytes) -> None:
         try:
@@ -213,7 +246,14 @@ class World:
         self.events.append({"t": self.t, "kind": kind, "text": text, **(data or {})})
         with self._session_lock:
             if not self.closing:
-                self.session.put(self.keys.world_events, encode(ev))
+                self._publish(self.keys.world_events, encode(ev))
+
+    def _publish(self, key: str, payload: bytes) -> None:
+        """Record, then put to the other sessions only (never back to this one)."""
+        import zenoh
+
+        self.recorder.write(key, payload)
+        self.session.put(key, payload, allowed_destination=zenoh.Locality.REMOTE)
 
     def _announce_faults(self, t_prev: float, t: float) -> None:
         """Publish the scheduled faults that start or end in (t_prev, t], and restarts."""
@@ -295,11 +335,14 @@ class World:
         finally:
             with self._session_lock:
                 self.closing = True  # callbacks stop using the session from here on
-            s.put(keys.world_control, encode(Control(keys.run, "stop", self.t, reason)))
+            self._publish(keys.world_control, encode(Control(keys.run, "stop", self.t, reason)))
             token.undeclare()
             for sub in subs:
                 sub.undeclare()
-            self._end_meta(reason)
+            try:
+                self._end_meta(reason)
+            finally:
+                os.close(self._lock_fd)
         return code
 
     def _begin_meta(self) -> None:
@@ -346,7 +389,7 @@ class World:
         self._query_infos()
         self.meta["loop_started"] = time.time()  # wall clock of tick 0
         self._write_meta()
-        self.session.put(keys.world_control, encode(Control(keys.run, "start", 0.0)))
+        self._publish(keys.world_control, encode(Control(keys.run, "start", 0.0)))
         t_loop = time.monotonic()
         reason = self._loop(pub_state)
         self.meta["loop_wall_s"] = time.monotonic() - t_loop
@@ -457,5 +500,13 @@ def _progress(enabled: bool | None, n_ticks: int) -> Any:
 
 
 def run(cfg: WorldConfig, session: Any, stop: threading.Event) -> int:
-    """Run the world on an open session until the run ends or ``stop`` is set."""
-    return World(cfg, session, stop).run()
+    """Run the world on an open session until the run ends or ``stop`` is set.
+
+    A run directory in use by another world: one line on stderr and exit 2.
+    """
+    try:
+        world = World(cfg, session, stop)
+    except RunDirBusy as exc:
+        print(f"driftswarm world: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    return world.run()
