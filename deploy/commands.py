@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +35,7 @@ def predict(argv: list[str]) -> int:
 
 def world(argv: list[str]) -> int:
     """``driftswarm world --scenario S [...]``: the world process, by hand."""
+    from driftswarm.runtime.recording import run_dir_locked
     from driftswarm.world.node import WorldConfig, run
 
     prog = "driftswarm world"
@@ -50,8 +52,12 @@ def world(argv: list[str]) -> int:
     scen = check_scenario(load_scenario(args.scenario))
     run_id = run_id_of(args, scen)
     bus = role_bus(args, listen=True)
-    cfg = WorldConfig(scenario=scen, run_id=run_id,
-                      out_dir=Path(args.out) if args.out else Path("runs") / run_id,
+    out_dir = Path(args.out) if args.out else Path("runs") / run_id
+    if run_dir_locked(out_dir):  # before joining; the world takes the lock itself
+        print(f"{prog}: error: {out_dir} is in use by a running world; choose another "
+              "--run-id or --out", file=sys.stderr)
+        return 2
+    cfg = WorldConfig(scenario=scen, run_id=run_id, out_dir=out_dir,
                       mode=args.mode, speed=check_speed(prog, args.speed),
                       duration=args.duration, max_speed=args.max_speed,
                       progress=args.progress, expect_viewer=args.expect_viewer,

@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         run_id = run_id or meta["run_id"]
         if not bus.connect and not bus.config_file:
             eps = tuple(e.replace("0.0.0.0", "127.0.0.1") for e in meta.get("endpoints", []))
-            bus = BusOptions(mode=bus.mode, connect=eps)
+            bus = BusOptions(mode=bus.mode, connect=eps, connect_timeout=bus.connect_timeout)
     if not run_id:
         print("driftswarm inject: error: give a run directory or --run-id", file=sys.stderr)
         return 2

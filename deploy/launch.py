@@ -5,6 +5,12 @@ Every child is started exactly as a user would start it by hand (``driftswarm wo
 group. The world decides when the run ends; the launcher waits for it, then gives the
 agents 2 s to leave before it signals the group. Ctrl-C or SIGTERM stops everything
 within 2 s: SIGTERM to the group, SIGKILL to whatever is left after 1.5 s.
+
+Before any process starts, the launcher refuses (one line, exit 2) a run directory
+that a running world holds locked, and a missing or invalid ``--zenoh-config``; with
+``--connect`` it first joins the network itself (waiting at most ``--connect-timeout``
+seconds, saying so while it waits; exit 3 when nothing answers). It suggests analysing
+the run only when something was recorded.
 """
 
 from __future__ import annotations
@@ -23,7 +29,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from driftswarm.runtime.bus import BusOptions, close_session
+from driftswarm.runtime.bus import (
+    BusOptions,
+    add_connect_timeout_arg,
+    checked_config,
+    close_session,
+    join,
+)
+from driftswarm.runtime.recording import run_dir_locked
 from driftswarm.schema.scenario import Scenario
 
 GRACE_S = 1.5
@@ -340,10 +353,22 @@ def _viewer_argv(cfg: LaunchConfig, scen_path: str, run_id: str, agent_bus: BusO
 def run(cfg: LaunchConfig) -> int:
     """Launch, supervise, and return the world's exit code (130 on Ctrl-C/SIGTERM)."""
     plan = plan_run(cfg)
+    if run_dir_locked(plan.out):
+        print(f"driftswarm run: error: {plan.out} is in use by a running world; choose "
+              "another --run-id or --out", file=sys.stderr)
+        return 2
+    if cfg.bus is not None:
+        checked_config(cfg.bus, "driftswarm run")
+        if cfg.bus.connect or cfg.bus.config_file:
+            close_session(join(cfg.bus, "driftswarm run"), None)  # reachable, before any child
     code = _supervise(cfg, plan)
     _point_latest(cfg.out_root, plan.run_id)
-    print(f"driftswarm: run {plan.run_id} ended (exit {code}); analyse with: "
-          f"driftswarm analyze {plan.out}", file=sys.stderr)
+    if (plan.out / "run.mcap").is_file():
+        print(f"driftswarm: run {plan.run_id} ended (exit {code}); analyse with: "
+              f"driftswarm analyze {plan.out}", file=sys.stderr)
+    else:
+        print(f"driftswarm: run {plan.run_id} ended (exit {code}); nothing was recorded",
+              file=sys.stderr)
     return code
 
 
@@ -424,6 +449,7 @@ def add_run_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="join an existing zenoh network instead of a private one")
     ap.add_argument("--zenoh-config", metavar="FILE")
+    add_connect_timeout_arg(ap)
     ap.add_argument("--viz", nargs="?", const="native", choices=("native", "web"),
                     help="live rerun view: the native viewer (default) or 'web' (localhost)")
     ap.add_argument("--rrd", metavar="FILE", help="save the live view to a .rrd file, no viewer")
@@ -449,7 +475,9 @@ def main(argv: list[str]) -> int:
     scen = check_scenario(load_scenario(args.scenario))
     bus = None
     if args.connect or args.zenoh_config:
-        bus = BusOptions(connect=tuple(args.connect), config_file=args.zenoh_config)
+        bus = BusOptions(connect=tuple(args.connect), config_file=args.zenoh_config,
+                         connect_timeout=args.connect_timeout)
+        checked_config(bus, "driftswarm run")
     return run(LaunchConfig(scenario=scen, mode=args.mode, speed=args.speed,
                             out_root=Path(args.out), run_id=args.run_id, bus=bus,
                             duration=args.duration, progress=args.progress, viz=args.viz,

@@ -8,6 +8,12 @@ A Python router is a real Zenoh router (routing, ACL, TLS), without zenohd's plu
 Peers would need gossip and a listener each to reach one another; clients do not.
 ``--connect`` (repeatable) and ``--zenoh-config FILE`` join an existing router or
 network instead, so agents can live on other machines.
+
+A configuration is loaded before anything joins: a missing or invalid ``--zenoh-config``
+file (or endpoint) is one line on stderr and exit 2. A client that connects waits at most
+``--connect-timeout`` seconds (default :data:`CONNECT_TIMEOUT_S`) for the network, saying
+every :data:`PROGRESS_S` seconds that it is still waiting, then fails with one line and
+exit 3.
 """
 
 from __future__ import annotations
@@ -15,12 +21,19 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+CONNECT_TIMEOUT_S = 30.0
+"""How long a client waits for the network by default (s)."""
+PROGRESS_S = 5.0
+"""A waiting client says so this often (s)."""
+EXIT_USAGE, EXIT_UNREACHABLE = 2, 3
 
 
 @dataclass(frozen=True)
@@ -35,12 +48,15 @@ class BusOptions:
         Zenoh endpoints.
     config_file : str or None
         A JSON5 zenoh config; listed endpoints and mode still apply on top of it.
+    connect_timeout : float
+        A client with ``connect`` endpoints waits this long (s) for the network.
     """
 
     mode: str = "client"
     listen: tuple[str, ...] = field(default_factory=tuple)
     connect: tuple[str, ...] = field(default_factory=tuple)
     config_file: str | None = None
+    connect_timeout: float = CONNECT_TIMEOUT_S
 
     def argv(self) -> list[str]:
         """The command-line form of these options (for the launcher)."""
@@ -51,6 +67,8 @@ class BusOptions:
             out += ["--connect", e]
         if self.config_file:
             out += ["--zenoh-config", self.config_file]
+        if self.connect_timeout != CONNECT_TIMEOUT_S:
+            out += ["--connect-timeout", repr(self.connect_timeout)]
         return out
 
 
@@ -64,6 +82,20 @@ def add_bus_args(ap: argparse.ArgumentParser) -> None:
     g.add_argument("--zenoh-config", metavar="FILE", help="JSON5 zenoh configuration file")
     g.add_argument("--zenoh-mode", choices=("router", "peer", "client"), default=None,
                    help="zenoh mode (default: router for the world, client for the others)")
+    add_connect_timeout_arg(g)
+
+
+def add_connect_timeout_arg(ap: Any) -> None:
+    """``--connect-timeout S`` (a positive finite number of seconds)."""
+    ap.add_argument("--connect-timeout", type=_timeout, default=CONNECT_TIMEOUT_S, metavar="S",
+                    help=f"wait at most S seconds for the network (default {CONNECT_TIMEOUT_S:g})")
+
+
+def _timeout(text: str) -> float:
+    val = float(text)
+    if not (math.isfinite(val) and val > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text}")
+    return val
 
 
 def bus_options(args: argparse.Namespace, *, default_listen: tuple[str, ...] = (),
@@ -73,31 +105,76 @@ def bus_options(args: argparse.Namespace, *, default_listen: tuple[str, ...] = (
     listen, connect = tuple(args.listen), tuple(args.connect)
     if not listen and not connect and not args.zenoh_config:
         listen, connect = default_listen, default_connect
-    return BusOptions(args.zenoh_mode or default_mode, listen, connect, args.zenoh_config)
+    return BusOptions(args.zenoh_mode or default_mode, listen, connect, args.zenoh_config,
+                      args.connect_timeout)
+
+
+def one_line(exc: BaseException) -> str:
+    """A zenoh error as one line: its location and message, without the source path."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    where = next((ln[3:].strip() for ln in lines if ln.startswith("-->")), "")
+    said = next((ln[1:].strip() for ln in lines if ln.startswith("=")), "")
+    text = f"line:column {where}: {said}" if where and said else " ".join(lines)
+    return re.sub(r" at /\S+:\d+\.?$", "", text) or type(exc).__name__
+
+
+def checked_config(opts: BusOptions, prog: str):  # type: ignore[no-untyped-def]
+    """:func:`zenoh_config`, or one line on stderr and ``SystemExit(2)`` when the
+    configuration file is missing or invalid (or an endpoint is)."""
+    import sys
+
+    import zenoh
+
+    try:
+        return zenoh_config(opts)
+    except (zenoh.ZError, OSError, ValueError) as exc:
+        what = f"--zenoh-config {opts.config_file}" if opts.config_file else "zenoh options"
+        print(f"{prog}: error: {what}: {one_line(exc)}", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE) from None
 
 
 @contextlib.contextmanager
 def open_session(opts: BusOptions, prog: str) -> Iterator[Any]:
     """A zenoh session as a context manager.
 
-    Joining fails with one clear line and exit code 3. Closing goes through
+    A bad configuration is one line and exit code 2 (:func:`checked_config`); a client
+    with ``connect`` endpoints tries for ``opts.connect_timeout`` seconds in attempts of
+    at most :data:`PROGRESS_S`, with a line on stderr after each failed one; joining
+    fails with one clear line and exit code 3. Closing goes through
     :func:`close_session`, so a finished run never ends in a traceback.
     """
-    import sys
-
-    import zenoh
-
-    try:
-        session = zenoh.open(zenoh_config(opts))
-    except zenoh.ZError as exc:
-        where = ", ".join(opts.connect or opts.listen) or "(config file)"
-        print(f"{prog}: error: cannot join the zenoh network at {where} as {opts.mode}: {exc}",
-              file=sys.stderr)
-        raise SystemExit(3) from None
+    session = join(opts, prog)
     try:
         yield session
     finally:
         close_session(session, prog)
+
+
+def join(opts: BusOptions, prog: str) -> Any:
+    """Open a zenoh session as :func:`open_session` does (the caller closes it)."""
+    import sys
+    import time
+
+    import zenoh
+
+    checked_config(opts, prog)
+    where = ", ".join(opts.connect or opts.listen) or "(config file)"
+    sliced = opts.mode == "client" and bool(opts.connect)
+    t0 = time.monotonic()
+    deadline = t0 + opts.connect_timeout
+    while True:
+        left = deadline - time.monotonic()
+        try:
+            return zenoh.open(zenoh_config(opts, min(left, PROGRESS_S) if sliced else None))
+        except zenoh.ZError as exc:
+            waited = time.monotonic() - t0
+            if not sliced or deadline - time.monotonic() < 0.05:
+                within = f" within {opts.connect_timeout:g} s" if sliced else ""
+                print(f"{prog}: error: cannot join the zenoh network at {where} as "
+                      f"{opts.mode}{within}: {one_line(exc)}", file=sys.stderr)
+                raise SystemExit(EXIT_UNREACHABLE) from None
+            print(f"{prog}: waiting for the zenoh network at {where} ({waited:.0f} s of "
+                  f"{opts.connect_timeout:g} s)", file=sys.stderr)
 
 
 CLOSE_RETRY_S = 0.05
@@ -141,8 +218,11 @@ def close_session(session: Any, prog: str | None, attempts: int = 20) -> bool:
     return False
 
 
-def zenoh_config(opts: BusOptions):  # type: ignore[no-untyped-def]
+def zenoh_config(opts: BusOptions, attempt_s: float | None = None):  # type: ignore[no-untyped-def]
     """A ``zenoh.Config`` for these options.
+
+    A client with ``connect`` endpoints gives up joining after ``attempt_s`` seconds
+    (default ``opts.connect_timeout``).
 
     ``Config.insert_json5`` takes every value as JSON5 text, so strings and lists are
     written with ``json.dumps`` (``"false"`` is the boolean, ``'"client"'`` the string).
@@ -161,9 +241,10 @@ def zenoh_config(opts: BusOptions):  # type: ignore[no-untyped-def]
     if opts.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
         if opts.mode == "client":
-            # the world's router may still be starting: keep trying for a minute, often
+            # the world's router may still be starting: keep trying, often
             # (a hundred agents start at once; the default back-off would cost seconds)
-            conf.insert_json5("connect/timeout_ms", "60000")
+            wait = opts.connect_timeout if attempt_s is None else attempt_s
+            conf.insert_json5("connect/timeout_ms", str(max(1, round(wait * 1000))))
             conf.insert_json5("connect/retry", json.dumps(
                 {"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 1.5}))
     return conf
