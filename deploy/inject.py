@@ -4,6 +4,10 @@ The request goes over Zenoh as a query to ``driftswarm/<run>/agent/<id>/inject``
 agent validates it against its scenario (the same rules as ``[[faults]]``), applies it
 from its current simulation time (or ``--at``), announces it as an event (recorded)
 and replies. Exit codes: 0 acknowledged, 2 refused or bad arguments, 3 no answer.
+
+Given a run directory, the agent id and the fault are first checked against the run's
+``scenario.toml`` (:func:`check_locally`): an unknown agent or an out-of-range value is
+refused at once, before anything is sent.
 """
 
 from __future__ import annotations
@@ -60,6 +64,34 @@ def fault_fields(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
+def check_locally(run_dir: Path, agent: int, fields: dict[str, Any]) -> str | None:
+    """Why the run's agents would refuse this fault (None: no reason known here).
+
+    The run's ``scenario.toml`` names its agents and bounds each fault's values with the
+    same rules the agent applies (``at`` defaults to 0 and ``--for`` is taken from it).
+    A run directory without a readable scenario is not checked.
+    """
+    from driftswarm.schema.faults import parse_fault
+    from driftswarm.schema.scenario import ScenarioError, load_scenario
+
+    try:
+        scen = load_scenario(run_dir / "scenario.toml")
+    except (OSError, ScenarioError):
+        return None
+    if agent not in scen.ids:
+        return f"no such agent {agent} in run {run_dir} (its agents: {scen.ids})"
+    raw = dict(fields, agent=agent)
+    raw.setdefault("at", 0.0)
+    duration = raw.pop("duration", None)
+    if duration is not None:
+        raw["until"] = float(raw["at"]) + float(duration)
+    try:
+        parse_fault(raw, scen, source="inject", fld="fault")
+    except ScenarioError as exc:
+        return str(exc)
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     """``driftswarm inject [RUN_DIR] --agent ID --kind KIND ...``: exit 0, 2 or 3 (see above).
 
@@ -76,7 +108,11 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, ValueError) as exc:
             print(f"driftswarm inject: error: {meta_path}: {exc}", file=sys.stderr)
             return 2
-        run_id = run_id or meta["run_id"]
+        run_id = run_id or meta.get("run_id")
+        why = check_locally(Path(args.run), args.agent, fault_fields(args))
+        if why is not None:
+            print(f"driftswarm inject: refused: {why}", file=sys.stderr)
+            return 2
         if not bus.connect and not bus.config_file:
             eps = tuple(e.replace("0.0.0.0", "127.0.0.1") for e in meta.get("endpoints", []))
             bus = BusOptions(mode=bus.mode, connect=eps, connect_timeout=bus.connect_timeout)

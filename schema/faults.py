@@ -8,7 +8,11 @@ theory engine, the agent and the world act on those effects, never on kind names
 new kind whose effects exist already is one new entry here.
 
 A fault is scheduled in a scenario's ``[[faults]]`` or injected live; both are validated
-by :func:`parse_fault` with the same rules.
+by :func:`parse_fault` with the same rules. Finite but absurd values are refused, with
+the limit in the message: ``scale`` value ≤ :data:`SCALE_MAX`, ``rotation`` magnitude ≤
+:data:`ROTATION_MAX` rad, ``bias`` and ``rogue`` components within ±:data:`VALUE_MAX`,
+``noise`` std ≤ :data:`NOISE_STD_MAX`, ``delay`` ≤ :data:`DELAY_MAX_S` s, ``crash``
+restart_after ≤ :data:`RESTART_MAX_S` s.
 """
 
 from __future__ import annotations
@@ -28,6 +32,19 @@ from driftswarm.schema.validate import Reader, ScenarioError
 FloatArray = NDArray[np.float64]
 
 FAULT_COMMON = ("agent", "kind", "at", "until")
+
+SCALE_MAX = 1e3
+"""``scale``: the largest new gain a_i (finite but absurd values are refused)."""
+ROTATION_MAX = 100.0
+"""``rotation``: the largest misalignment (radians, or the rotation vector's norm)."""
+VALUE_MAX = 1e6
+"""``bias`` and ``rogue``: the largest magnitude of each component (units or units/s)."""
+NOISE_STD_MAX = 1e3
+"""``noise``: the largest standard deviation."""
+DELAY_MAX_S = 30.0
+"""``delay``: the longest delay (simulation s; an agent keeps 30 s of states)."""
+RESTART_MAX_S = 1e6
+"""``crash``: the longest ``restart_after`` (simulation s)."""
 DELAY_TARGETS = ("measurements", "commands")
 ROGUE_MODES = ("constant", "random", "malformed")
 
@@ -200,28 +217,54 @@ def _need(rd: Reader, raw: dict[str, Any], fld: str, key: str) -> Any:
     return raw[key]
 
 
+def _at_most(rd: Reader, val: float, fld: str, limit: float) -> float:
+    """``val`` (a magnitude), or a ScenarioError naming the limit."""
+    if not val <= limit:
+        raise rd.fail(fld, f"must be at most {limit:g}, got {val:g}")
+    return val
+
+
+def _each_at_most(rd: Reader, vec: FloatArray, fld: str, limit: float) -> FloatArray:
+    """``vec`` when every component's magnitude is at most ``limit``."""
+    for i, x in enumerate(vec):
+        if not abs(x) <= limit:
+            raise rd.fail(f"{fld}[{i}]", f"must be within ±{limit:g}, got {x:g}")
+    return vec
+
+
 def _scale(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
-    return {"value": np.array(rd.number(_need(rd, raw, f, "value"), f"{f}.value", positive=True))}
+    """``value`` in (0, :data:`SCALE_MAX`]."""
+    val = rd.number(_need(rd, raw, f, "value"), f"{f}.value", positive=True)
+    return {"value": np.array(_at_most(rd, val, f"{f}.value", SCALE_MAX))}
 
 
 def _rotation(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str,
               agent: int) -> dict[str, Any]:
+    """An angle (2D) or rotation vector (3D) of magnitude at most :data:`ROTATION_MAX`."""
     val = _need(rd, raw, f, "value")
     if scen.dim == 3:
-        return {"value": rd.vector(val, f"{f}.value", 3)}
+        vec = rd.vector(val, f"{f}.value", 3)
+        _at_most(rd, float(np.linalg.norm(vec)), f"{f}.value (its norm)", ROTATION_MAX)
+        return {"value": vec}
     if scen.dim != 2:
         raise rd.fail(f"{f}.kind", f"rotation faults need dim 2 or 3 (dim is {scen.dim})")
     if isinstance(val, list):
         raise rd.fail(f"{f}.value", "in 2D the rotation is one angle in radians")
-    return {"value": np.array(rd.number(val, f"{f}.value"))}
+    angle = rd.number(val, f"{f}.value")
+    _at_most(rd, abs(angle), f"{f}.value (its magnitude)", ROTATION_MAX)
+    return {"value": np.array(angle)}
 
 
 def _bias(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
-    return {"value": rd.vector(_need(rd, raw, f, "value"), f"{f}.value", scen.dim)}
+    """``value``: dim components within ±:data:`VALUE_MAX`."""
+    return {"value": _each_at_most(rd, rd.vector(_need(rd, raw, f, "value"), f"{f}.value",
+                                                 scen.dim), f"{f}.value", VALUE_MAX)}
 
 
 def _noise(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
-    return {"std": rd.number(_need(rd, raw, f, "std"), f"{f}.std", positive=True)}
+    """``std`` in (0, :data:`NOISE_STD_MAX`]."""
+    std = rd.number(_need(rd, raw, f, "std"), f"{f}.std", positive=True)
+    return {"std": _at_most(rd, std, f"{f}.std", NOISE_STD_MAX)}
 
 
 def _dropout(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str,
@@ -236,7 +279,9 @@ def _dropout(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str,
 
 
 def _delay(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
-    value = np.array(rd.number(_need(rd, raw, f, "value"), f"{f}.value", nonneg=True))
+    """``value`` in [0, :data:`DELAY_MAX_S`] seconds, on ``target``."""
+    value = np.array(_at_most(rd, rd.number(_need(rd, raw, f, "value"), f"{f}.value",
+                                            nonneg=True), f"{f}.value", DELAY_MAX_S))
     target = raw.get("target", "measurements")
     if target not in DELAY_TARGETS:
         raise rd.fail(f"{f}.target", f"must be one of {', '.join(DELAY_TARGETS)}")
@@ -260,11 +305,13 @@ def _crash(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) 
         raise rd.fail(f"{f}.until", "a crash has no 'until': use restart_after (s) instead")
     if "restart_after" not in raw:
         return {}
-    return {"restart_after": rd.number(raw["restart_after"], f"{f}.restart_after",
-                                       positive=True)}
+    return {"restart_after": _at_most(rd, rd.number(raw["restart_after"], f"{f}.restart_after",
+                                                    positive=True), f"{f}.restart_after",
+                                      RESTART_MAX_S)}
 
 
 def _rogue(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
+    """``mode``, and ``value`` (the command or its scale) within ±:data:`VALUE_MAX`."""
     mode = raw.get("mode", "constant")
     if mode not in ROGUE_MODES:
         raise rd.fail(f"{f}.mode", f"must be one of {', '.join(ROGUE_MODES)}")
@@ -273,6 +320,8 @@ def _rogue(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) 
         out["value"] = rd.vector(_need(rd, raw, f, "value"), f"{f}.value", scen.dim)
     elif "value" in raw:
         out["value"] = rd.vector(raw["value"], f"{f}.value", scen.dim)
+    if "value" in out:
+        _each_at_most(rd, out["value"], f"{f}.value", VALUE_MAX)
     return out
 
 
