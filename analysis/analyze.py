@@ -13,7 +13,7 @@ import argparse
 import json
 import math
 import sys
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -195,6 +195,13 @@ class Analysis:
         Per agent id: count, norm and age statistics, wall rate.
     messages : int
         Recorded samples.
+    cut_short : bool
+        meta.json is missing, or still says ``exit_reason = "running"`` with no
+        ``ended``: the world was killed (or is still running).
+    nonfinite : list of str
+        The top-level results that came out non-finite (data too large to measure),
+        reported as null in the JSON; and ``states-dropped:<reason>`` for states the
+        reader refused (non-finite positions, say).
     """
 
     run: str
@@ -213,6 +220,8 @@ class Analysis:
     events: list[dict[str, Any]]
     commands: dict[str, dict[str, Any]]
     messages: int
+    cut_short: bool = False
+    nonfinite: list[str] = field(default_factory=list)
 
     @property
     def malformed(self) -> dict[str, Any]:
@@ -227,7 +236,7 @@ class Analysis:
     def to_json(self) -> dict[str, Any]:
         """The JSON of ``driftswarm analyze --json``."""
         meta, m = self.meta, self.measured.to_json()
-        return {
+        return _finite_or_none({
             "run": self.run, "run_id": meta.get("run_id"), "mode": meta.get("mode"),
             "exit_reason": meta.get("exit_reason"), "states": self.states,
             "t_end": self.t_end, "truncated": self.truncated,
@@ -252,8 +261,39 @@ class Analysis:
                                     meta.get("processes", {}).items()
                                     if k.startswith("agent/")},
             "messages": self.messages,
+            "cut_short": self.cut_short, "nonfinite": self.nonfinite,
             "predicted": self.prediction.to_json(),
-        }
+        })
+
+
+def _finite_or_none(obj: Any) -> Any:
+    """``obj`` with every non-finite float replaced by None (strict JSON has no NaN)."""
+    if isinstance(obj, dict):
+        return {k: _finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite_or_none(v) for v in obj]
+    if isinstance(obj, float | np.floating) and not math.isfinite(float(obj)):
+        return None
+    return obj
+
+
+def _nonfinite(main: Measurement, run: RunData) -> list[str]:
+    """Names of the top-level results that are not finite, and refused states."""
+    out = [name for name, val in (
+        ("velocity", main.velocity), ("velocity_error", main.velocity_error),
+        ("shape_error", main.shape_error), ("positions", run.positions))
+        if not np.isfinite(np.asarray(val, dtype=np.float64)).all()]
+    state_key = f"/{run.meta.get('run_id', '')}/world/state"
+    for row in run.undecodable.as_list():
+        if row["key"].endswith(state_key) and row["reason"] != "foreign":
+            out.append(f"states-dropped:{row['reason']}:{row['count']}")
+    return out
+
+
+def cut_short(meta: dict[str, Any]) -> bool:
+    """Whether meta.json says the run never ended (missing, or ``running`` without
+    ``ended``: its world was killed)."""
+    return not meta or (meta.get("exit_reason") == "running" and meta.get("ended") is None)
 
 
 def fault_history(run: RunData) -> tuple[list[FaultSpec], list[tuple[float, float, int]]]:
@@ -293,6 +333,11 @@ def analyze(run: RunData) -> Analysis:
     ValueError
         With fewer than 10 recorded states.
     """
+    with np.errstate(all="ignore"):  # huge data is reported (``nonfinite``), not warned of
+        return _analyze(run)
+
+
+def _analyze(run: RunData) -> Analysis:
     scen = run.scenario
     model = build_model(scen)
     pred = predict(scen, model)
@@ -331,7 +376,8 @@ def analyze(run: RunData) -> Analysis:
         faults=[f.describe() for f in faults],
         events=[{"t": ev.t, "source": ev.source, "kind": ev.kind, "text": ev.text}
                 for ev in run.events],
-        commands=command_stats(run), messages=run.messages)
+        commands=command_stats(run), messages=run.messages, cut_short=cut_short(run.meta),
+        nonfinite=_nonfinite(main, run))
 
 
 def measure_groups(run: RunData, sp: SegmentPrediction) -> list[Measurement | None] | None:
@@ -402,6 +448,9 @@ def summary(res: Analysis) -> str:
         f"missing commands {res.meta.get('missing_commands')}, malformed messages "
         f"{res.malformed.get('total', 0)}, recorded messages {res.messages}"
         + (", file TRUNCATED" if res.truncated else ""),
+        *(["WARNING: the run was cut short: meta.json still says 'running' and has no end "
+           "(the world was killed, or is still running)"] if res.cut_short else []),
+        *([f"WARNING: non-finite data: {', '.join(res.nonfinite)}"] if res.nonfinite else []),
     ]
     return "\n".join(lines)
 

@@ -7,11 +7,15 @@ from __future__ import annotations
 import json
 import re
 import time
+import warnings
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from driftswarm.analysis.analyze import main as analyze_main
 from driftswarm.deploy import inject
+from driftswarm.runtime.recording import Recorder
 from driftswarm.schema.faults import (
     DELAY_MAX_S,
     NOISE_STD_MAX,
@@ -20,6 +24,7 @@ from driftswarm.schema.faults import (
     parse_fault,
 )
 from driftswarm.schema.scenario import ScenarioError, load_scenario
+from driftswarm.schema.wire import Keys, State, encode
 from tests.procs import ROOT
 
 TWO = ROOT / "scenarios" / "two_agent_scale.toml"
@@ -72,3 +77,50 @@ def test_inject_refuses_an_absurd_value_before_sending(run_dir: Path,
     assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"at most {SCALE_MAX:g}" in err[0]
+
+
+def _huge_run(d: Path, meta: dict[str, object]) -> Path:
+    """A recorded run whose positions blow up to ~1e300 and one state that is garbage."""
+    scen = load_scenario(TWO)
+    d.mkdir()
+    (d / "scenario.toml").write_text(TWO.read_text())
+    (d / "meta.json").write_text(json.dumps({"run_id": "t-nf", **meta}))
+    rec = Recorder(d / "run.mcap")
+    key = Keys("t-nf").world_state
+    for k in range(40):
+        p = np.full((scen.n, scen.dim), float(k))
+        if k > 20:
+            p = np.full((scen.n, scen.dim), 1e300 * (k + 1) ** 3 * (-1) ** k)
+        payload = b"\x90" if k == 30 else encode(State("t-nf", k, k * scen.run.dt,
+                                                        tuple(scen.ids), p, k == 39))
+        rec.write(key, payload)
+    rec.close({})
+    return d
+
+
+def test_analyze_reports_non_finite_data_and_a_cut_short_run(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    d = _huge_run(tmp_path / "huge", {"exit_reason": "running", "ended": None})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no overflow warnings either
+        assert analyze_main([str(d), "--json"]) == 0
+        out = capsys.readouterr().out
+
+        def no_constants(name: str) -> None:
+            raise AssertionError(f"not strict JSON: {name}")
+
+        js = json.loads(out, parse_constant=no_constants)
+        assert js["cut_short"] is True
+        assert "velocity_error" in js["nonfinite"] and js["velocity_error"] is None
+        assert any(x.startswith("states-dropped:") for x in js["nonfinite"])
+        assert analyze_main([str(d)]) == 0
+    text = capsys.readouterr().out
+    assert "cut short" in text and "non-finite data" in text
+
+
+def test_a_completed_run_is_not_cut_short() -> None:
+    from driftswarm.analysis.analyze import cut_short
+
+    assert cut_short({}) and cut_short({"exit_reason": "running", "ended": None})
+    assert not cut_short({"exit_reason": "completed", "ended": 1.0})
+    assert not cut_short({"exit_reason": "signal", "ended": 1.0})
