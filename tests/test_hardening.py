@@ -5,6 +5,7 @@ in use; ``analyze`` reports non-finite data and runs that were cut short."""
 from __future__ import annotations
 
 import json
+import os
 import re
 import time
 import warnings
@@ -15,7 +16,8 @@ import pytest
 
 from driftswarm.analysis.analyze import main as analyze_main
 from driftswarm.deploy import inject
-from driftswarm.runtime.recording import Recorder
+from driftswarm.deploy.launch import free_port
+from driftswarm.runtime.recording import Recorder, RunDirBusy, lock_run_dir, run_dir_locked
 from driftswarm.schema.faults import (
     DELAY_MAX_S,
     NOISE_STD_MAX,
@@ -25,7 +27,7 @@ from driftswarm.schema.faults import (
 )
 from driftswarm.schema.scenario import ScenarioError, load_scenario
 from driftswarm.schema.wire import Keys, State, encode
-from tests.procs import ROOT
+from tests.procs import ROOT, run_cli
 
 TWO = ROOT / "scenarios" / "two_agent_scale.toml"
 
@@ -124,3 +126,57 @@ def test_a_completed_run_is_not_cut_short() -> None:
     assert cut_short({}) and cut_short({"exit_reason": "running", "ended": None})
     assert not cut_short({"exit_reason": "completed", "ended": 1.0})
     assert not cut_short({"exit_reason": "signal", "ended": 1.0})
+
+
+def test_a_locked_run_directory_is_refused(tmp_path: Path, run_id: str) -> None:
+    out = tmp_path / "runs"
+    fd = lock_run_dir(out / run_id)  # as a running world holds it
+    try:
+        with pytest.raises(RunDirBusy):
+            lock_run_dir(out / run_id)
+        assert run_dir_locked(out / run_id)
+        for args in (["run", str(TWO), "--run-id", run_id, "--out", str(out)],
+                     ["world", "--scenario", str(TWO), "--run-id", run_id,
+                      "--out", str(out / run_id), "--listen", "tcp/127.0.0.1:9"]):
+            res = run_cli(args, run_id, timeout=60)
+            assert res.returncode == 2, res.stderr
+            lines = res.stderr.strip().splitlines()
+            assert len(lines) == 1 and "in use by a running world" in lines[0], lines
+        assert not (out / run_id / "run.mcap").exists()
+    finally:
+        os.close(fd)
+    assert not run_dir_locked(out / run_id)
+
+
+@pytest.mark.parametrize("text", [None, "{mode: 12, ", "{nonsense_key: 1}"])
+def test_a_bad_zenoh_config_is_one_line_before_anything_starts(
+        tmp_path: Path, run_id: str, text: str | None) -> None:
+    conf = tmp_path / "z.json5"
+    if text is not None:
+        conf.write_text(text)
+    for args in (["run", str(TWO), "--run-id", run_id, "--out", str(tmp_path),
+                  "--zenoh-config", str(conf)],
+                 ["agent", "--scenario", str(TWO), "--id", "1", "--run-id", run_id,
+                  "--zenoh-config", str(conf)]):
+        res = run_cli(args, run_id, timeout=60)
+        assert res.returncode == 2, res.stderr
+        lines = res.stderr.strip().splitlines()
+        assert len(lines) == 1 and "--zenoh-config" in lines[0], lines
+        assert "Traceback" not in res.stderr
+    assert not (tmp_path / run_id).exists()
+
+
+@pytest.mark.multiprocess
+def test_connect_to_nothing_waits_bounded_and_says_so(tmp_path: Path, run_id: str) -> None:
+    port = free_port()  # nothing listens there
+    t0 = time.monotonic()
+    res = run_cli(["run", str(TWO), "--run-id", run_id, "--out", str(tmp_path),
+                   "--connect", f"tcp/127.0.0.1:{port}", "--connect-timeout", "6"], run_id,
+                  timeout=60)
+    assert time.monotonic() - t0 < 30
+    assert res.returncode == 3, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert any("waiting for the zenoh network" in ln for ln in lines), lines
+    assert "cannot join the zenoh network" in lines[-1] and "within 6 s" in lines[-1]
+    assert "Traceback" not in res.stderr and "analyze" not in res.stderr
+    assert not (tmp_path / run_id).exists()
