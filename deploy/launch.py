@@ -494,6 +494,13 @@ def main(argv: list[str]) -> int:
         ap.error("--speed must be > 0")
     if args.agents_per_process < 1:
         ap.error("--agents-per-process must be >= 1")
+    if args.run_id:
+        from driftswarm.schema.wire import check_run_id
+
+        try:
+            check_run_id(args.run_id)
+        except ValueError as exc:
+            ap.error(str(exc))
     scen = check_scenario(load_scenario(args.scenario))
     bus = None
     if args.connect or args.zenoh_config:

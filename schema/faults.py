@@ -379,7 +379,7 @@ def read_fault(rd: Reader, raw: Any, scen: Scenario, f: str) -> FaultSpec:
     kind = raw.get("kind")
     if kind is None:
         raise rd.fail(f"{f}.kind", f"is required: one of {', '.join(FAULT_KINDS)}")
-    if kind not in FAULT_KINDS:
+    if not isinstance(kind, str) or kind not in FAULT_KINDS:
         close = difflib.get_close_matches(str(kind), tuple(FAULT_KINDS), n=1, cutoff=0.6)
         hint = f"did you mean '{close[0]}'?" if close else f"use one of {', '.join(FAULT_KINDS)}"
         raise rd.fail(f"{f}.kind", f"unknown fault kind {kind!r}: {hint}")

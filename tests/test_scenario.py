@@ -202,3 +202,21 @@ def test_valid_faults_round_trip(scenario_file: Callable[..., Path]) -> None:
         again = parse_fault(f.to_dict(), scen)
         assert again.to_dict() == f.to_dict()
     assert scen.faults[0].active(2.0) and not scen.faults[0].active(4.0)
+
+
+def test_fault_kind_of_the_wrong_type_is_one_line(tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(BASE + '[[faults]]\nagent = 1\nkind = []\nat = 1.0\n')
+    assert main(["predict", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "faults[0].kind" in err[0] and "unknown fault kind" in err[0]
+
+
+@pytest.mark.parametrize("rid", ["../x", "a/b", "x" * 65])
+def test_run_refuses_a_run_id_that_is_not_a_name(rid: str,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        main(["run", str(SCENARIOS[0]), "--run-id", rid])
+    assert info.value.code == 2
+    assert "run id" in capsys.readouterr().err
