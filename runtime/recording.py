@@ -420,16 +420,21 @@ class RunData:
 
 @dataclass
 class Samples:
-    """Every recorded sample of a ``run.mcap`` in file order, as ``(key, payload,
-    log_time_s)``; a killed writer's partial last chunk ends the iteration and sets
-    ``truncated``."""
+    """The recorded samples of a ``run.mcap`` in file order; a killed writer's partial last
+    chunk ends the iteration and sets ``truncated``.
+
+    Iterating gives the run's own samples, ``(key, payload, log_time_s)``: the world's
+    and those on the agents' keys, never one recorded with an origin (foreign, or outside
+    the key layout), so a replay shows the world's truth as :func:`load_run` reads it;
+    :meth:`records` gives every sample with its origin."""
 
     path: Path
     truncated: bool = False
 
     def __iter__(self) -> Iterator[tuple[str, bytes, float]]:
-        for topic, data, log_time, _origin in self.records():
-            yield topic, data, log_time
+        for topic, data, log_time, origin in self.records():
+            if not origin:
+                yield topic, data, log_time
 
     def records(self) -> Iterator[tuple[str, bytes, float, str]]:
         """``(key, payload, log_time_s, origin)``: the channel's ``origin`` metadata

@@ -138,6 +138,9 @@ def test_forged_states_never_replace_the_worlds_own(tmp_path: Path) -> None:
     assert run.undecodable.total == 20
     assert {r["reason"] for r in run.undecodable.as_list()} == {"foreign"}
     # the forged samples are in the file, on a channel marked foreign
+    # a replay iterates the run's own samples only: the world's states, in order
+    own = list(Samples(run_dir / "run.mcap"))
+    assert len(own) == 20 and all(k == "driftswarm/t-rec/world/state" for k, _d, _t in own)
     origins = {(k, o) for k, _d, _t, o in Samples(run_dir / "run.mcap").records()}
     assert origins == {("driftswarm/t-rec/world/state", ""),
                        ("driftswarm/t-rec/world/state", ORIGIN_FOREIGN)}
