@@ -215,6 +215,7 @@ def analyse_stability(
     sensors: NDArray[np.float64] | None = None,
     kappa_is_zero: bool = True,
     dense_limit: int = DENSE_LIMIT,
+    left_null: NDArray[np.float64] | None = None,
 ) -> Stability:
     """Stability of a closed loop, decided, or ``stable = None`` with the reason.
 
@@ -232,6 +233,9 @@ def analyse_stability(
         No maneuver (the certificate needs κ = 0).
     dense_limit : int
         Largest number of rows decided densely.
+    left_null : ndarray, shape (n·m, m), optional
+        A basis of A's left null space, if the caller has it (a steady state's); else it
+        is computed when the rightmost eigenvalues need it.
     """
     size = system.a.shape[0] - m_pinned(system)
     if size <= dense_limit:
@@ -248,7 +252,7 @@ def analyse_stability(
         slowest, delay, euler = limits(spec.eigenvalues)
         return _summary(True, "certificate", slowest, min(delay, cert[2]) if delay > 0
                         else cert[2], min(euler, cert[3]) if euler > 0 else cert[3], spec)
-    found = rightmost_eigenvalues(system)
+    found = rightmost_eigenvalues(system, left_null=left_null)
     if isinstance(found, str):
         near = nonzero_spectrum(system, dense_limit=dense_limit, far=False)
         return _summary(None, f"undecided: {found}", limits(near.eigenvalues)[0], None, None,
@@ -279,7 +283,8 @@ RESIDUAL_TOL = 1e-8
 """Largest relative residual ``|A v - λ v| / (|A|₁ |v|)`` accepted for a computed eigenpair."""
 
 
-def rightmost_eigenvalues(system: LinearSwarm, k: int = 8) -> ComplexArray | str:
+def rightmost_eigenvalues(system: LinearSwarm, k: int = 8,
+                          left_null: NDArray[np.float64] | None = None) -> ComplexArray | str:
     """The ``k`` non-zero eigenvalues of A nearest the imaginary axis or left of it, with
     their eigenpairs verified; or a string saying why they could not be had.
 
@@ -297,12 +302,14 @@ def rightmost_eigenvalues(system: LinearSwarm, k: int = 8) -> ComplexArray | str
     system : LinearSwarm
     k : int
         How many eigenvalues to compute.
+    left_null : ndarray, shape (n·m, m), optional
+        A's left null space (computed by one sparse LU when not given).
 
     Returns
     -------
     ndarray of complex, shape (k,), or str
     """
-    a, zero_proj = _deflated(system)
+    a, zero_proj = _deflated(system, left_null)
     size = a.shape[0]
     if size <= k + 2:
         return "system too small for Arnoldi"
@@ -335,7 +342,8 @@ def rightmost_eigenvalues(system: LinearSwarm, k: int = 8) -> ComplexArray | str
     return _sort(lam)
 
 
-def _deflated(system: LinearSwarm) -> tuple[sp.csr_matrix, Any]:
+def _deflated(system: LinearSwarm, w: NDArray[np.float64] | None = None
+              ) -> tuple[sp.csr_matrix, Any]:
     """The matrix whose spectrum decides (the free block when agents are pinned) and the
     projector that removes A's zero modes (identity when pinned)."""
     n, m = system.n, system.m
@@ -347,10 +355,11 @@ def _deflated(system: LinearSwarm) -> tuple[sp.csr_matrix, Any]:
     from driftswarm.theory.steady import SteadyStateError, steady_state
 
     ones = np.tile(np.eye(m), (n, 1))  # right null space 1_n ⊗ I_m
-    try:
-        w = steady_state(system).left_null
-    except SteadyStateError:
-        w = None
+    if w is None:
+        try:
+            w = steady_state(system).left_null
+        except SteadyStateError:
+            w = None
     if w is None:
         return a, lambda y: y
     g = np.linalg.inv(w.T @ ones)
