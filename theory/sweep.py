@@ -147,26 +147,34 @@ class BatchModel:
         self.c = (np.kron(self.lap, np.eye(self.m)) @ p.reshape(-1))
         self.zstar = p[g.tails] - p[g.heads]
 
+    def parts(self, sensors: FloatArray) -> tuple[FloatArray, FloatArray | None]:
+        """``D_x,b L̄`` and ``Λ̂_D,b`` (blocks ``μ_ij D_i``; None without a maneuver) for
+        every draw, each of shape (B, n·m, n·m)."""
+        n, m = self.n, self.m
+        bsz = len(sensors)
+        base = np.einsum("biac,ij->biajc", sensors, self.lap).reshape(bsz, n * m, n * m)
+        man = self.maneuver
+        if man is None:
+            return base, None
+        g = self.graph
+        tl = np.einsum("kab,xkbc->xkac", man.mu_tail, sensors[:, g.tails])
+        hd = np.einsum("kab,xkbc->xkac", man.mu_head, sensors[:, g.heads])
+        lam = np.zeros((bsz, n, m, n, m))
+        for k, (t, h) in enumerate(zip(g.tails.tolist(), g.heads.tolist(), strict=True)):
+            lam[:, t, :, t, :] += tl[:, k]
+            lam[:, t, :, h, :] -= tl[:, k]
+            lam[:, h, :, t, :] -= hd[:, k]
+            lam[:, h, :, h, :] += hd[:, k]
+        return base, lam.reshape(bsz, n * m, n * m)
+
     def matrices(self, sensors: FloatArray, s: float | None = None) -> FloatArray:
         """``A_b = D_x,b L̄ − s Λ̂_D,b`` for every draw, shape (B, n·m, n·m) (``s`` = κ
         when None)."""
-        n, m = self.n, self.m
-        bsz = len(sensors)
-        a = np.einsum("biac,ij->biajc", sensors, self.lap)  # (D_i L_ij)
-        man = self.maneuver
-        if man is not None:
-            kappa = man.kappa if s is None else s
-            g = self.graph
-            tl = np.einsum("kab,xkbc->xkac", man.mu_tail, sensors[:, g.tails])
-            hd = np.einsum("kab,xkbc->xkac", man.mu_head, sensors[:, g.heads])
-            lam = np.zeros((bsz, n, m, n, m))
-            for k, (t, h) in enumerate(zip(g.tails.tolist(), g.heads.tolist(), strict=True)):
-                lam[:, t, :, t, :] += tl[:, k]
-                lam[:, t, :, h, :] -= tl[:, k]
-                lam[:, h, :, t, :] -= hd[:, k]
-                lam[:, h, :, h, :] += hd[:, k]
-            a = a - kappa * lam
-        return np.asarray(a.reshape(bsz, n * m, n * m))
+        base, lam = self.parts(sensors)
+        if lam is None:
+            return base
+        assert self.maneuver is not None
+        return base - (self.maneuver.kappa if s is None else s) * lam
 
     def rates(self, a: FloatArray) -> FloatArray:
         """``min Re λ`` over the non-zero eigenvalues of each ``A_b``, shape (B,).
@@ -220,25 +228,31 @@ class BatchModel:
         k0 = abs(self.maneuver.kappa)
         sign = math.copysign(1.0, self.maneuver.kappa)
         bsz = len(sensors)
+        base, lam = self.parts(sensors)  # built once; A(s) = base - sign·s·lam
+        assert lam is not None
+
+        def rates_at(idx: NDArray[np.intp], s: FloatArray | float) -> FloatArray:
+            scale = sign * np.broadcast_to(np.asarray(s, dtype=np.float64), idx.shape)
+            return self.rates(base[idx] - scale[:, None, None] * lam[idx])
+
         out = np.full(bsz, np.inf)
         lo = np.zeros(bsz)
         hi = np.full(bsz, np.nan)
-        start = self.rates(self.matrices(sensors, sign * 1e-9 * k0)) <= 0
+        start = rates_at(np.arange(bsz), 1e-9 * k0) <= 0
         out[start] = 0.0
         open_ = ~start
         for s in k0 * np.geomspace(1e-3, 1e4, 61):
             idx = np.flatnonzero(open_)
             if not len(idx):
                 break
-            bad = self.rates(self.matrices(sensors[idx], sign * s)) <= 0
+            bad = rates_at(idx, s) <= 0
             hi[idx[bad]] = s
             lo[idx[~bad]] = s
             open_[idx[bad]] = False
         todo = np.flatnonzero(np.isfinite(hi))
         while len(todo):
             mid = 0.5 * (lo[todo] + hi[todo])
-            rates = np.array([self.rates(self.matrices(sensors[[b]], sign * x))[0]
-                              for b, x in zip(todo, mid, strict=True)])
+            rates = rates_at(todo, mid)
             lo[todo[rates > 0]] = mid[rates > 0]
             hi[todo[rates <= 0]] = mid[rates <= 0]
             todo = todo[hi[todo] - lo[todo] > rel_tol * hi[todo]]
