@@ -364,10 +364,11 @@ def run(cfg: LaunchConfig) -> int:
         print(f"driftswarm run: error: {plan.out} is in use by a running world; choose "
               "another --run-id or --out", file=sys.stderr)
         return 2
-    if cfg.bus is not None:
+    if cfg.bus is not None and (cfg.bus.connect or cfg.bus.config_file):
+        # the config checked (one line, exit 2) and the network reachable, before any child
+        close_session(join(cfg.bus, "driftswarm run"), None)
+    elif cfg.bus is not None:
         checked_config(cfg.bus, "driftswarm run")
-        if cfg.bus.connect or cfg.bus.config_file:
-            close_session(join(cfg.bus, "driftswarm run"), None)  # reachable, before any child
     code = _supervise(cfg, plan)
     _point_latest(cfg.out_root, plan.run_id)
     if (plan.out / "run.mcap").is_file():
@@ -505,8 +506,7 @@ def main(argv: list[str]) -> int:
     bus = None
     if args.connect or args.zenoh_config:
         bus = BusOptions(connect=tuple(args.connect), config_file=args.zenoh_config,
-                         connect_timeout=args.connect_timeout)
-        checked_config(bus, "driftswarm run")
+                         connect_timeout=args.connect_timeout)  # checked by run()
     return run(LaunchConfig(scenario=scen, mode=args.mode, speed=args.speed,
                             out_root=Path(args.out), run_id=args.run_id, bus=bus,
                             duration=args.duration, progress=args.progress, viz=args.viz,
