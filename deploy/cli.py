@@ -41,6 +41,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("driftswarm.analysis.report:main",
                "PNG after the paper's Figure 3 and a Markdown summary"),
     "inject": ("driftswarm.deploy.inject:main", "inject a fault into a running agent (acknowledged)"),
+    "router": ("driftswarm.deploy.router:main", "a Zenoh router for one host of a deployment"),
+    "deploy": ("driftswarm.deploy.bundle:main",
+               "one bundle per host: router config, ACL, credentials, certificates, start.sh"),
+    "delay-proxy": ("driftswarm.deploy.delay:main",
+                    "a TCP relay that adds a fixed delay each way (a slow link)"),
     "export": ("driftswarm.analysis.export:main",
                "a recorded run as tables: csv, parquet or npz"),
 }
@@ -58,7 +63,7 @@ def entry_point(name: str) -> Callable[[list[str]], int]:
 
 def usage() -> str:
     lines = ["usage: driftswarm COMMAND [options]", "", "commands:"]
-    lines += [f"  {name:<9} {helptext}" for name, (_, helptext) in COMMANDS.items()]
+    lines += [f"  {name:<12} {helptext}" for name, (_, helptext) in COMMANDS.items()]
     lines += ["", "driftswarm COMMAND --help for a command's options"]
     return "\n".join(lines)
 

@@ -50,6 +50,9 @@ class BusOptions:
         A JSON5 zenoh config; listed endpoints and mode still apply on top of it.
     connect_timeout : float
         A client with ``connect`` endpoints waits this long (s) for the network.
+    extra : tuple of (str, str)
+        Further ``(key, JSON5 value)`` settings applied last (a router's ACL, its
+        user/password file, its TLS files); not part of :meth:`argv`.
     """
 
     mode: str = "client"
@@ -57,6 +60,7 @@ class BusOptions:
     connect: tuple[str, ...] = field(default_factory=tuple)
     config_file: str | None = None
     connect_timeout: float = CONNECT_TIMEOUT_S
+    extra: tuple[tuple[str, str], ...] = ()
 
     def argv(self) -> list[str]:
         """The command-line form of these options (for the launcher)."""
@@ -247,4 +251,6 @@ def zenoh_config(opts: BusOptions, attempt_s: float | None = None):  # type: ign
             conf.insert_json5("connect/timeout_ms", str(max(1, round(wait * 1000))))
             conf.insert_json5("connect/retry", json.dumps(
                 {"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 1.5}))
+    for key, value in opts.extra:
+        conf.insert_json5(key, value)
     return conf
