@@ -11,7 +11,8 @@ network instead, so agents can live on other machines.
 
 A configuration is loaded before anything joins: a missing or invalid ``--zenoh-config``
 file (or endpoint) is one line on stderr and exit 2. A client that connects waits at most
-``--connect-timeout`` seconds (default :data:`CONNECT_TIMEOUT_S`) for the network, saying
+``--connect-timeout`` seconds (default :data:`CONNECT_TIMEOUT_S`) for the network (its
+``--connect`` endpoints, else those the configuration file lists), saying
 every :data:`PROGRESS_S` seconds that it is still waiting, then fails with one line and
 exit 3.
 """
@@ -157,9 +158,14 @@ def join(opts: BusOptions, prog: str) -> Any:
 
     import zenoh
 
-    checked_config(opts, prog)
-    where = ", ".join(opts.connect or opts.listen) or "(config file)"
-    sliced = opts.mode == "client" and bool(opts.connect)
+    conf = checked_config(opts, prog)
+    connects = opts.connect or file_endpoints(conf, "connect")
+    where = ", ".join(connects or opts.listen or file_endpoints(conf, "listen")) or "(config file)"
+    sliced = opts.mode == "client" and bool(connects)
+    hint = ""
+    if sliced and opts.config_file and _json(conf, "transport/auth/usrpwd/user"):
+        hint = (f" (if it is up, its router refused the credentials in {opts.config_file}: "
+                "they belong to one run only)")
     t0 = time.monotonic()
     deadline = t0 + opts.connect_timeout
     while True:
@@ -171,7 +177,7 @@ def join(opts: BusOptions, prog: str) -> Any:
             if not sliced or deadline - time.monotonic() < 0.05:
                 within = f" within {opts.connect_timeout:g} s" if sliced else ""
                 print(f"{prog}: error: cannot join the zenoh network at {where} as "
-                      f"{opts.mode}{within}: {one_line(exc)}", file=sys.stderr)
+                      f"{opts.mode}{within}{hint}: {one_line(exc)}", file=sys.stderr)
                 raise SystemExit(EXIT_UNREACHABLE) from None
             print(f"{prog}: waiting for the zenoh network at {where} ({waited:.0f} s of "
                   f"{opts.connect_timeout:g} s)", file=sys.stderr)
@@ -218,10 +224,26 @@ def close_session(session: Any, prog: str | None, attempts: int = 20) -> bool:
     return False
 
 
+def _json(conf: Any, key: str) -> Any:
+    """The value at ``key`` of a ``zenoh.Config``, as Python (None when absent)."""
+    try:
+        return json.loads(conf.get_json(key))
+    except Exception:  # an unknown key: zenoh raises its own error type
+        return None
+
+
+def file_endpoints(conf: Any, which: str) -> tuple[str, ...]:
+    """The ``listen`` or ``connect`` endpoints a ``zenoh.Config`` lists (a plain list;
+    the per-mode form ``{router: [...], ...}`` counts as none)."""
+    eps = _json(conf, f"{which}/endpoints")
+    return tuple(str(e) for e in eps) if isinstance(eps, list) else ()
+
+
 def zenoh_config(opts: BusOptions, attempt_s: float | None = None):  # type: ignore[no-untyped-def]
     """A ``zenoh.Config`` for these options.
 
-    A client with ``connect`` endpoints gives up joining after ``attempt_s`` seconds
+    A client with ``connect`` endpoints (given, or listed in the configuration file)
+    gives up joining after ``attempt_s`` seconds
     (default ``opts.connect_timeout``).
 
     ``Config.insert_json5`` takes every value as JSON5 text, so strings and lists are
@@ -240,6 +262,7 @@ def zenoh_config(opts: BusOptions, attempt_s: float | None = None):  # type: ign
         conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
     if opts.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+    if opts.connect or file_endpoints(conf, "connect"):
         if opts.mode == "client":
             # the world's router may still be starting: keep trying, often
             # (a hundred agents start at once; the default back-off would cost seconds)
