@@ -8,6 +8,11 @@ and replies. Exit codes: 0 acknowledged, 2 refused or bad arguments, 3 no answer
 Given a run directory, the agent id and the fault are first checked against the run's
 ``scenario.toml`` (:func:`check_locally`): an unknown agent or an out-of-range value is
 refused at once, before anything is sent.
+
+Identity: a run started by ``driftswarm run`` (secure by default) admits only its own
+identities; given its run directory, ``inject`` joins as the run's ``tool`` identity,
+``<run>/secrets/tool.json5``, which may query the agents' ``inject`` and nothing else.
+``--zenoh-config``/``--connect`` override this.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from driftswarm.deploy.access import config_path
 from driftswarm.runtime.bus import BusOptions, add_bus_args, bus_options, open_session
 from driftswarm.schema.faults import FAULT_KINDS
 from driftswarm.schema.wire import Ack, Inject, Keys, WireError, check_run_id, decode, encode
@@ -32,8 +38,10 @@ def _value(text: str) -> float | list[float]:
 def build_parser() -> argparse.ArgumentParser:
     """The options of ``driftswarm inject``: the target, the fault's fields, the bus."""
     ap = argparse.ArgumentParser(prog="driftswarm inject", description=__doc__.splitlines()[0])
-    ap.add_argument("run", nargs="?", help="run directory (reads run id and endpoint from "
-                                          "meta.json); or give --run-id and --connect")
+    ap.add_argument("run", nargs="?", help="run directory, or a run id under runs/ (reads the "
+                                          "run id and endpoint from meta.json, the credentials "
+                                          "from secrets/tool.json5); or give --run-id and "
+                                          "--connect")
     ap.add_argument("--run-id")
     ap.add_argument("--agent", type=int, required=True)
     ap.add_argument("--kind", required=True, choices=tuple(FAULT_KINDS))
@@ -96,26 +104,37 @@ def main(argv: list[str] | None = None) -> int:
     """``driftswarm inject [RUN_DIR] --agent ID --kind KIND ...``: exit 0, 2 or 3 (see above).
 
     The run id is ``--run-id``, else ``run_id`` from ``RUN_DIR/meta.json``; the bus is the
-    one given, else the endpoints in that meta.json (``0.0.0.0`` read as ``127.0.0.1``).
+    one given, else the endpoints in that meta.json (``0.0.0.0`` read as ``127.0.0.1``)
+    with the run's tool identity ``RUN_DIR/secrets/tool.json5`` when the run has one.
+    ``RUN_DIR`` that is not a directory but names one under ``runs/`` means that one.
     """
     args = build_parser().parse_args(argv)
     run_id = args.run_id
     bus: BusOptions = bus_options(args)
     if args.run:
-        meta_path = Path(args.run) / "meta.json"
+        run_dir = Path(args.run)
+        if not run_dir.is_dir() and (Path("runs") / args.run).is_dir():
+            run_dir = Path("runs") / args.run
+        meta_path = run_dir / "meta.json"
         try:
             meta = json.loads(meta_path.read_text())
         except (OSError, ValueError) as exc:
             print(f"driftswarm inject: error: {meta_path}: {exc}", file=sys.stderr)
             return 2
         run_id = run_id or meta.get("run_id")
-        why = check_locally(Path(args.run), args.agent, fault_fields(args))
+        why = check_locally(run_dir, args.agent, fault_fields(args))
         if why is not None:
             print(f"driftswarm inject: refused: {why}", file=sys.stderr)
             return 2
         if not bus.connect and not bus.config_file:
             eps = tuple(e.replace("0.0.0.0", "127.0.0.1") for e in meta.get("endpoints", []))
-            bus = BusOptions(mode=bus.mode, connect=eps, connect_timeout=bus.connect_timeout)
+            tool = config_path(run_dir, "tool")
+            try:
+                has_tool = tool.exists()
+            except PermissionError:  # there, but not ours: zenoh says so in one line
+                has_tool = True
+            bus = BusOptions(mode=bus.mode, connect=eps, connect_timeout=bus.connect_timeout,
+                             config_file=str(tool) if has_tool else None)
     if not run_id:
         print("driftswarm inject: error: give a run directory or --run-id", file=sys.stderr)
         return 2

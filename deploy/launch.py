@@ -6,8 +6,17 @@ group. The world decides when the run ends; the launcher waits for it, then give
 agents 2 s to leave before it signals the group. Ctrl-C or SIGTERM stops everything
 within 2 s: SIGTERM to the group, SIGKILL to whatever is left after 1.5 s.
 
+Secure by default: on its private network the launcher gives every process its own
+identity and the world's router a default-deny access-control policy
+(:mod:`driftswarm.deploy.access`), written to ``<run>/secrets/`` (mode 0700, files
+0600) before any child starts; each child gets its own file with ``--zenoh-config``
+(endpoints stay on argv, credentials never do). ``--insecure`` skips this (no
+credentials, no ACL) and says so. ``--connect``/``--zenoh-config`` join your network
+with your configuration instead, for every process alike.
+
 Before any process starts, the launcher refuses (one line, exit 2) a run directory
-that a running world holds locked, and a missing or invalid ``--zenoh-config``; with
+that a running world or another launcher holds locked, and a missing or invalid
+``--zenoh-config``; with
 ``--connect`` it first joins the network itself (waiting at most ``--connect-timeout``
 seconds, saying so while it waits; exit 3 when nothing answers). It suggests analysing
 the run only when something was recorded.
@@ -16,6 +25,7 @@ the run only when something was recorded.
 from __future__ import annotations
 
 import argparse
+import fcntl
 import os
 import random
 import secrets
@@ -25,10 +35,17 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from driftswarm.deploy.access import (
+    RunAccess,
+    agent_identity_name,
+    config_path,
+    plan_access,
+    write_run_secrets,
+)
 from driftswarm.runtime.bus import (
     BusOptions,
     add_connect_timeout_arg,
@@ -74,6 +91,8 @@ class LaunchConfig:
     agent_views : bool
         Agents also log what their own sensors measured, into the same recording: beside
         the .rrd as ``<stem>.agent-<id>.rrd``, or to the live viewer.
+    insecure : bool
+        On the private network: no credentials and no access control.
     """
 
     scenario: Scenario
@@ -89,6 +108,7 @@ class LaunchConfig:
     rrd: str | None = None
     agent_views: bool = False
     agents_per_process: int = 1
+    insecure: bool = False
 
 
 def fresh_run_id(name: str) -> str:
@@ -276,7 +296,8 @@ class LaunchPlan:
     out : Path
         The run directory the world records to.
     agent_bus : BusOptions
-        How agents, the viewer and the launcher's restarter join the bus.
+        How agents, the viewer and the launcher's restarter join the bus, before any
+        identity's configuration file is added (see :meth:`bus_for`).
     world_argv : list of str
     viz_argv : list of str or None
         None: no viewer process.
@@ -286,6 +307,9 @@ class LaunchPlan:
         ``--scenario``, ``--run-id``, ``--mode`` and ``--speed``, for the world and agents.
     view_args : list of str
         Where agents log their own view (``--view-rrd`` or ``--view-grpc``), or nothing.
+    access : RunAccess or None
+        The run's identities and policy (None: ``--insecure`` or an external network);
+        :func:`run` writes them before any child starts.
     """
 
     run_id: str
@@ -296,12 +320,25 @@ class LaunchPlan:
     groups: list[list[int]]
     common: list[str]
     view_args: list[str]
+    access: RunAccess | None = None
+
+    def bus_for(self, identity: str) -> BusOptions:
+        """How the identity ``identity`` (``agent-3``, ``viewer``, ``restarter``, ...)
+        joins: :attr:`agent_bus` plus its own ``<run>/secrets/<identity>.json5``."""
+        return _with_identity(self.agent_bus, self.out, identity, self.access)
 
     def agent_argv(self, ids: list[int]) -> list[str]:
         """``driftswarm agent`` hosting ``ids``."""
         id_args = [x for aid in ids for x in ("--id", str(aid))]
-        return [*_cli(), "agent", *self.common, *id_args, *self.agent_bus.argv(),
-                *self.view_args]
+        bus = self.bus_for(agent_identity_name(ids))
+        return [*_cli(), "agent", *self.common, *id_args, *bus.argv(), *self.view_args]
+
+
+def _with_identity(bus: BusOptions, out: Path, identity: str, access: RunAccess | None
+                   ) -> BusOptions:
+    if access is None:
+        return bus
+    return replace(bus, config_file=str(config_path(out.resolve(), identity)))
 
 
 def plan_run(cfg: LaunchConfig) -> LaunchPlan:
@@ -309,10 +346,16 @@ def plan_run(cfg: LaunchConfig) -> LaunchPlan:
     scen = cfg.scenario
     run_id = cfg.run_id or fresh_run_id(scen.name)
     out = cfg.out_root / run_id
+    k = max(1, cfg.agents_per_process)
+    groups = [scen.ids[i:i + k] for i in range(0, scen.n, k)]
+    access = None
     if cfg.bus is None:
         port = free_port()
         world_bus = BusOptions(mode="router", listen=(f"tcp/127.0.0.1:{port}",))
         agent_bus = BusOptions(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+        if not cfg.insecure:
+            access = plan_access(run_id, groups)
+            world_bus = _with_identity(world_bus, out, "world", access)
     else:
         world_bus = agent_bus = cfg.bus
     scen_path = str(Path(scen.path).resolve())
@@ -323,12 +366,12 @@ def plan_run(cfg: LaunchConfig) -> LaunchPlan:
         world_argv += ["--duration", repr(cfg.duration)]
     if cfg.progress is not None:
         world_argv += ["--progress" if cfg.progress else "--no-progress"]
-    viz_argv, view_args = _viewer_argv(cfg, scen_path, run_id, agent_bus)
+    viz_argv, view_args = _viewer_argv(cfg, scen_path, run_id,
+                                       _with_identity(agent_bus, out, "viewer", access))
     if viz_argv is not None:
         world_argv += ["--expect-viewer"]
-    k = max(1, cfg.agents_per_process)
-    groups = [scen.ids[i:i + k] for i in range(0, scen.n, k)]
-    return LaunchPlan(run_id, out, agent_bus, world_argv, viz_argv, groups, common, view_args)
+    return LaunchPlan(run_id, out, agent_bus, world_argv, viz_argv, groups, common, view_args,
+                      access)
 
 
 def _viewer_argv(cfg: LaunchConfig, scen_path: str, run_id: str, agent_bus: BusOptions
@@ -369,7 +412,29 @@ def run(cfg: LaunchConfig) -> int:
         close_session(join(cfg.bus, "driftswarm run"), None)
     elif cfg.bus is not None:
         checked_config(cfg.bus, "driftswarm run")
-    code = _supervise(cfg, plan)
+    launch_lock = None
+    if plan.access is not None:
+        launch_lock = _hold_launch_lock(plan.out)
+        if launch_lock is None:
+            print(f"driftswarm run: error: {plan.out} is in use by another driftswarm run; "
+                  "choose another --run-id or --out", file=sys.stderr)
+            return 2
+        try:
+            write_run_secrets(plan.out, plan.access, plan.agent_bus.connect[0])
+        except OSError as exc:
+            os.close(launch_lock)
+            print(f"driftswarm run: error: cannot write the run's credentials under "
+                  f"{plan.out}: {exc}; choose another --out", file=sys.stderr)
+            return 2
+    elif cfg.bus is None:
+        print("driftswarm run: warning: --insecure: the run's bus has no authentication and "
+              "no access control; any local process can join it, steer the agents and stop "
+              "the run", file=sys.stderr)
+    try:
+        code = _supervise(cfg, plan)
+    finally:
+        if launch_lock is not None:
+            os.close(launch_lock)
     _point_latest(cfg.out_root, plan.run_id)
     if (plan.out / "run.mcap").is_file():
         print(f"driftswarm: run {plan.run_id} ended (exit {code}); analyse with: "
@@ -380,11 +445,30 @@ def run(cfg: LaunchConfig) -> int:
     return code
 
 
+LAUNCH_LOCK = ".launch.lock"
+"""Held (``flock``) by the launcher that writes a run directory's credentials, for as
+long as it runs: a second launcher on the same directory refuses to start instead of
+replacing credentials that the first run's processes are reading."""
+
+
+def _hold_launch_lock(run_dir: Path) -> int | None:
+    """Create ``run_dir`` and lock its :data:`LAUNCH_LOCK`: the descriptor, or None when
+    another launcher holds it."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    fd = os.open(run_dir / LAUNCH_LOCK, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        return None
+    return fd
+
+
 def _supervise(cfg: LaunchConfig, plan: LaunchPlan) -> int:
     """Start every child, wait for the world, stop them all; 130 on Ctrl-C/SIGTERM."""
     sup = Supervisor()
     group_of = {aid: g for g in plan.groups for aid in g}
-    restarter = Restarter(plan.run_id, plan.agent_bus,
+    restarter = Restarter(plan.run_id, plan.bus_for("restarter"),
                           lambda aid: sup.spawn(plan.agent_argv(group_of[aid])))
     interrupted = False
 
@@ -469,6 +553,8 @@ def add_run_args(ap: argparse.ArgumentParser) -> None:
                     help="join an existing zenoh network instead of a private one")
     ap.add_argument("--zenoh-config", metavar="FILE")
     add_connect_timeout_arg(ap)
+    ap.add_argument("--insecure", action="store_true",
+                    help="private network without credentials or access control (debugging)")
     ap.add_argument("--viz", nargs="?", const="native", choices=("native", "web"),
                     help="live rerun view: the native viewer (default) or 'web' (served on "
                          "127.0.0.1, and after the run until Ctrl-C)")
@@ -511,4 +597,5 @@ def main(argv: list[str]) -> int:
                             out_root=Path(args.out), run_id=args.run_id, bus=bus,
                             duration=args.duration, progress=args.progress, viz=args.viz,
                             bind=args.bind, rrd=args.rrd, agent_views=args.agent_views,
-                            agents_per_process=args.agents_per_process))
+                            agents_per_process=args.agents_per_process,
+                            insecure=args.insecure))

@@ -27,16 +27,24 @@ def test_private_bus_world_and_agents(tmp_path: Path) -> None:
     assert plan.common == common
     (listen,) = [plan.world_argv[i + 1] for i, a in enumerate(plan.world_argv) if a == "--listen"]
     port = listen.rsplit(":", 1)[1]
+    secrets = (tmp_path / "r1" / "secrets").resolve()  # secure by default
     assert plan.world_argv == [*CLI, "world", *common, "--out", str(tmp_path / "r1"),
                                "--zenoh-mode", "router", "--listen", f"tcp/127.0.0.1:{port}",
+                               "--zenoh-config", str(secrets / "world.json5"),
                                "--duration", "3.0", "--no-progress"]
     assert plan.agent_bus == BusOptions(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
     assert plan.viz_argv is None and plan.view_args == []
     ids = scen.ids
     assert plan.groups == [ids[0:4], ids[4:8], ids[8:9]]
-    assert plan.agent_argv([ids[0], ids[1]]) == [
-        *CLI, "agent", *common, "--id", str(ids[0]), "--id", str(ids[1]),
-        "--zenoh-mode", "client", "--connect", f"tcp/127.0.0.1:{port}"]
+    assert plan.agent_argv(ids[0:4]) == [
+        *CLI, "agent", *common, *(x for i in ids[0:4] for x in ("--id", str(i))),
+        "--zenoh-mode", "client", "--connect", f"tcp/127.0.0.1:{port}",
+        "--zenoh-config", str(secrets / f"agent-{ids[0]}.json5")]
+    insecure = plan_run(LaunchConfig(scenario=scen, out_root=tmp_path, run_id="r1",
+                                     insecure=True))
+    assert insecure.agent_argv([ids[0]]) == [
+        *CLI, "agent", *insecure.common, "--id", str(ids[0]), "--zenoh-mode", "client",
+        "--connect", insecure.agent_bus.connect[0]]
 
 
 def test_given_bus_and_rrd_viewer_with_agent_views(tmp_path: Path) -> None:
@@ -70,3 +78,26 @@ def test_fresh_run_id_when_none_given(tmp_path: Path) -> None:
     plan = plan_run(LaunchConfig(scenario=load_scenario(PAPER), out_root=tmp_path))
     assert plan.run_id and plan.out == tmp_path / plan.run_id
     assert plan.common[plan.common.index("--run-id") + 1] == plan.run_id
+
+
+def test_launch_plan_passes_credentials_by_file_only(tmp_path: Path) -> None:
+    scen = load_scenario(PAPER)
+    plan = plan_run(LaunchConfig(scenario=scen, out_root=tmp_path, run_id="r-sec",
+                                 agents_per_process=4, viz="web"))
+    assert plan.access is not None
+    run_dir = (tmp_path / "r-sec").resolve()
+    argvs = [plan.world_argv, plan.viz_argv or [], *(plan.agent_argv(g) for g in plan.groups)]
+    for argv in argvs:
+        text = " ".join(argv)
+        assert not any(i.password in text for i in plan.access.identities)
+    def conf_of(argv: list[str]) -> str:
+        return argv[argv.index("--zenoh-config") + 1]
+    assert conf_of(plan.world_argv) == str(run_dir / "secrets" / "world.json5")
+    assert conf_of(plan.viz_argv or []) == str(run_dir / "secrets" / "viewer.json5")
+    assert [conf_of(plan.agent_argv(g)) for g in plan.groups] == [
+        str(run_dir / "secrets" / f"agent-{g[0]}.json5") for g in plan.groups]
+    assert plan.bus_for("restarter").config_file == str(run_dir / "secrets" / "restarter.json5")
+    assert not (tmp_path / "r-sec").exists()  # planning writes nothing
+    insecure = plan_run(LaunchConfig(scenario=scen, out_root=tmp_path, run_id="r-ins",
+                                     insecure=True))
+    assert insecure.access is None and "--zenoh-config" not in insecure.world_argv
