@@ -23,9 +23,10 @@ runs::
 Optional top-level keys: ``router_port`` (TLS port every router listens on for the
 other routers, default :data:`ROUTER_PORT`) and ``client_port`` (loopback port on which
 a host's router serves its own processes, default :data:`CLIENT_PORT`); a host may
-override either. Every agent of the scenario is hosted exactly once. Any problem is a
-:class:`~driftswarm.schema.validate.ScenarioError` naming the file, the field and the fix
-(one line and exit code 2 on the command line).
+override either, and may list ``connect`` endpoints its router dials instead of the world
+host's router (e.g. a ``driftswarm delay-proxy``). Every agent of the scenario is hosted
+exactly once. Any problem is a :class:`~driftswarm.schema.validate.ScenarioError` naming
+the file, the field and the fix (one line and exit code 2 on the command line).
 """
 
 from __future__ import annotations
@@ -46,7 +47,8 @@ CLIENT_PORT = 7448
 
 _NAME = re.compile(r"^[a-z][a-z0-9-]{0,30}$")
 _TOP = ("world", "router_port", "client_port", "hosts")
-_HOST = ("name", "address", "agents", "agents_per_process", "router_port", "client_port")
+_HOST = ("name", "address", "agents", "agents_per_process", "router_port", "client_port",
+         "connect")
 
 
 @dataclass(frozen=True)
@@ -67,6 +69,9 @@ class Host:
         TLS port for routers; loopback port for this host's own processes.
     world : bool
         This host runs the world.
+    connect : tuple of str
+        Endpoints this host's router dials instead of the world host's router (e.g. a
+        ``driftswarm delay-proxy`` in front of it); empty: the world host's router.
     """
 
     name: str
@@ -76,6 +81,7 @@ class Host:
     router_port: int
     client_port: int
     world: bool
+    connect: tuple[str, ...] = ()
 
     @property
     def groups(self) -> list[list[int]]:
@@ -139,6 +145,13 @@ def _address(r: Reader, obj: Any, fld: str) -> str:
     return text
 
 
+def _endpoints(r: Reader, obj: Any, fld: str) -> tuple[str, ...]:
+    if not isinstance(obj, list) or not all(isinstance(e, str) and re.fullmatch(
+            r"tls/[^\s]+:\d{1,5}", e) for e in obj):
+        raise r.fail(fld, 'must be a list of TLS endpoints, e.g. ["tls/10.0.0.1:7449"]')
+    return tuple(obj)
+
+
 def parse_hosts(doc: Any, scen: Scenario, path: str = "HOSTS.toml") -> Hosts:
     """Validate a parsed hosts document against a scenario.
 
@@ -192,7 +205,8 @@ def parse_hosts(doc: Any, scen: Scenario, path: str = "HOSTS.toml") -> Hosts:
             agents=ids, agents_per_process=k,
             router_port=_port(r, h.get("router_port", default_router), f"{fld}.router_port"),
             client_port=_port(r, h.get("client_port", default_client), f"{fld}.client_port"),
-            world=h["name"] == world))
+            world=h["name"] == world, connect=_endpoints(r, h.get("connect", []),
+                                                          f"{fld}.connect")))
     return Hosts(path, tuple(hosts))
 
 

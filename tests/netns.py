@@ -97,7 +97,7 @@ class Hosts:
               cwd: Path | None = None, env: dict[str, str] | None = None
               ) -> subprocess.Popen[bytes]:
         """Start ``argv`` inside ``host``, in a new process group; output to ``log``."""
-        out: Any = open(log, "ab") if log is not None else subprocess.DEVNULL  # noqa: SIM115
+        out: Any = open(log, "ab") if log is not None else subprocess.DEVNULL
         try:
             proc = subprocess.Popen(["ip", "netns", "exec", self.ns[host], *argv],
                                     stdin=subprocess.DEVNULL, stdout=out,

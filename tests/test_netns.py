@@ -1,0 +1,187 @@
+"""Many hosts over real network stacks: three Linux network namespaces on one bridge.
+
+Host ``a`` runs the world and a router, ``b`` a router and agents 1-4, ``c`` a router and
+agents 5-9, each started from its own ``driftswarm deploy`` bundle (its ``start.sh``),
+exactly as on three machines. Routers talk mutual TLS over the bridge; each host's
+processes join their own router with their own user and password.
+
+Needs root (CI runs as root); elsewhere the module is skipped with the reason. The
+namespaces are made once for the module and deleted at its end; the test checks that
+none is left behind (every link lived inside them). Every process is killed by process
+group after each test.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tests.netns import Hosts, namespaces, unavailable
+from tests.procs import CLI, ROOT, fresh_run_id
+
+pytestmark = pytest.mark.multiprocess
+
+ADDRESSES = {"a": "10.77.0.1", "b": "10.77.0.2", "c": "10.77.0.3"}
+SCENARIO = ROOT / "scenarios" / "paper_tree9.toml"
+RUN_TIMEOUT_S = 150.0
+
+
+@pytest.fixture(scope="module")
+def lan() -> Iterator[Hosts]:
+    why = unavailable()
+    if why is not None:
+        pytest.skip(f"network namespaces unavailable here: {why}")
+    before = namespaces()
+    with Hosts(ADDRESSES) as hosts:
+        yield hosts
+    left = namespaces() - before
+    assert not left, f"namespaces left behind: {sorted(left)}"
+
+
+@pytest.fixture
+def net(lan: Hosts) -> Iterator[Hosts]:
+    """The module's hosts, with every process started by the test killed afterwards."""
+    try:
+        yield lan
+    finally:
+        lan.kill_all()
+        lan.procs.clear()
+
+
+def hosts_toml(tmp_path: Path, extra: dict[str, str] | None = None) -> Path:
+    """HOSTS.toml for a, b, c with fresh ports (``extra``: more lines per host)."""
+    rp, cp = random.sample(range(20000, 32000), 2)
+    lines = ['world = "a"', f"router_port = {rp}", f"client_port = {cp}"]
+    for name, addr in ADDRESSES.items():
+        lines += ["[[hosts]]", f'name = "{name}"', f'address = "{addr}"']
+        lines += {"a": [], "b": ["agents = [1, 2, 3, 4]"], "c": ["agents = 5"]}[name]
+        lines += [(extra or {}).get(name, "")]
+    path = tmp_path / "hosts.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def deploy(tmp_path: Path, run_id: str, *args: str, extra: dict[str, str] | None = None
+           ) -> Path:
+    out = tmp_path / "bundles"
+    subprocess.run([*CLI, "deploy", str(SCENARIO), "--hosts", str(hosts_toml(tmp_path, extra)),
+                    "--out", str(out), "--run-id", run_id, *args],
+                   check=True, cwd=ROOT, capture_output=True, timeout=60)
+    return out
+
+
+def start(net: Hosts, out: Path, host: str) -> subprocess.Popen[bytes]:
+    env = dict(os.environ, DS=f"{sys.executable} -m driftswarm", PYTHONUNBUFFERED="1")
+    return net.start(host, ["sh", str(out / host / "start.sh")], log=out / f"{host}.log",
+                     env=env)
+
+
+def wait_all(procs: dict[str, subprocess.Popen[bytes]], out: Path) -> dict[str, int]:
+    deadline = time.monotonic() + RUN_TIMEOUT_S
+    codes = {}
+    for host, p in procs.items():
+        try:
+            codes[host] = p.wait(timeout=max(1.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            logs = {h: (out / f"{h}.log").read_text()[-2000:] for h in procs}
+            pytest.fail(f"host {host} still running after {RUN_TIMEOUT_S:g} s; logs: {logs}")
+    return codes
+
+
+def test_three_hosts_lockstep_is_bit_identical_to_one_host(net: Hosts, tmp_path: Path) -> None:
+    from driftswarm import load_run
+
+    run_id = fresh_run_id("netns")
+    out = deploy(tmp_path, run_id, "--duration", "5")
+    procs = {h: start(net, out, h) for h in ("a", "b", "c")}
+    codes = wait_all(procs, out)
+    assert codes == {"a": 0, "b": 0, "c": 0}, {h: (out / f"{h}.log").read_text()[-1500:]
+                                               for h in procs}
+    single = tmp_path / "single"
+    ran = subprocess.run([*CLI, "run", str(SCENARIO), "--duration", "5", "--run-id", run_id,
+                          "--out", str(single)], cwd=ROOT, capture_output=True, text=True,
+                         timeout=RUN_TIMEOUT_S)
+    assert ran.returncode == 0, ran.stderr[-3000:]
+    many, one = load_run(out / "a" / "runs" / run_id), load_run(single / run_id)
+    assert many.positions.shape == one.positions.shape == (501, 9, 2)
+    assert one.meta["dead_agent_ticks"] == 0, ran.stderr[-3000:]
+    assert np.array_equal(many.positions, one.positions)  # bit-identical
+    assert many.meta["malformed"]["total"] == 0
+    assert sorted(many.commands) == list(range(1, 10))
+    # nothing but the bundles' own processes: no namespace process outlives its host
+    for h in ("a", "b", "c"):
+        assert procs[h].poll() is not None
+
+
+def _probe(net: Hosts, host: str, *args: str, log: Path) -> subprocess.Popen[bytes]:
+    return net.start(host, [sys.executable, "-m", "tests.zprobe", *args], log=log, cwd=ROOT)
+
+
+class Sub:
+    """``tests.zprobe sub`` inside a namespace, with a pipe to ask for its counts."""
+
+    def __init__(self, net: Hosts, host: str, config: Path, key: str) -> None:
+        self.proc = subprocess.Popen(
+            ["ip", "netns", "exec", net.ns[host], sys.executable, "-m", "tests.zprobe", "sub",
+             str(config), key], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            text=True, process_group=0)
+        net.procs.append(self.proc)  # type: ignore[arg-type]
+        assert self.proc.stdout is not None and self.proc.stdin is not None
+        self.out, self.inp = self.proc.stdout, self.proc.stdin
+        assert self.out.readline().strip() == "ready"
+
+    def counts(self) -> dict[str, Any]:
+        self.inp.write("count\n")
+        self.inp.flush()
+        result: dict[str, Any] = json.loads(self.out.readline())
+        return result
+
+
+def test_a_router_with_a_certificate_from_another_ca_is_refused(net: Hosts, tmp_path: Path
+                                                                 ) -> None:
+    """Host b's router replaced by one whose certificate has the right name (``b``) but
+    comes from another CA, carrying agent 1's real credentials: nothing it sends reaches
+    host a. The real router b, started next with the same client, delivers."""
+    from driftswarm.deploy.certs import Authority
+
+    run_id = fresh_run_id("ca")
+    out = deploy(tmp_path, run_id)
+    a, b = out / "a", out / "b"
+    net.start("a", [*CLI, "router", "--zenoh-config", "secrets/router.json5"],
+              log=tmp_path / "router-a.log", cwd=a)
+    key = f"driftswarm/{run_id}/agent/1/cmd"
+    sub = Sub(net, "a", a / "secrets" / "world.json5", key)  # may receive agent commands
+    # the rogue: same bundle, same name, certificate from another CA
+    rogue = tmp_path / "rogue"
+    subprocess.run(["cp", "-r", str(b), str(rogue)], check=True)
+    other = Authority("another CA").write_host(rogue / "tls", "b", (ADDRESSES["b"],))
+    assert other.ca == rogue / "tls" / "ca.pem"
+    rogue_router = net.start("b", [*CLI, "router", "--zenoh-config", "secrets/router.json5"],
+                             log=tmp_path / "router-rogue.log", cwd=rogue)
+    pub = _probe(net, "b", "pub", str(rogue / "secrets" / "agent-1.json5"), key, "300", "rogue",
+                 log=tmp_path / "pub-rogue.log")
+    assert pub.wait(timeout=60) == 0 and "sent 300" in (tmp_path / "pub-rogue.log").read_text()
+    os.killpg(rogue_router.pid, signal.SIGKILL)
+    rogue_router.wait(timeout=10)
+    net.start("b", [*CLI, "router", "--zenoh-config", "secrets/router.json5"],
+              log=tmp_path / "router-b.log", cwd=b)
+    pub = _probe(net, "b", "pub", str(b / "secrets" / "agent-1.json5"), key, "300", "real",
+                 log=tmp_path / "pub-real.log")
+    assert pub.wait(timeout=60) == 0
+    deadline = time.monotonic() + 20
+    while sub.counts().get("real", 0) == 0 and time.monotonic() < deadline:
+        time.sleep(0.2)
+    seen = sub.counts()
+    assert seen.get("real", 0) > 0, "the real router b delivered nothing: no control"
+    assert "rogue" not in seen, seen  # 0 of 300 from the router with the wrong CA
