@@ -296,6 +296,29 @@ def cut_short(meta: dict[str, Any]) -> bool:
     return not meta or (meta.get("exit_reason") == "running" and meta.get("ended") is None)
 
 
+def _outages(run: RunData) -> list[FaultSpec]:
+    """Realtime intervals during which a live agent was not heard from (the world's
+    ``lost`` .. ``found`` events), as ``freeze`` faults: the world applied the
+    missing-command policy to the agent, exactly as it does for a frozen one."""
+    out: list[FaultSpec] = []
+    since: dict[int, float] = {}
+    for ev in run.events:
+        agent = ev.data.get("agent")
+        if ev.source != "world" or not isinstance(agent, int):
+            continue
+        if ev.kind == "lost":
+            since.setdefault(agent, ev.t)
+        elif ev.kind in ("found", "left") and agent in since:
+            t0 = since.pop(agent)
+            if ev.t > t0:
+                out.append(parse_fault({"kind": "freeze", "agent": agent, "at": t0,
+                                        "until": ev.t}, run.scenario, source="recording"))
+    for agent, t0 in since.items():
+        out.append(parse_fault({"kind": "freeze", "agent": agent, "at": t0}, run.scenario,
+                               source="recording"))
+    return out
+
+
 def fault_history(run: RunData) -> tuple[list[FaultSpec], list[tuple[float, float, int]]]:
     """Scheduled and live faults, and the intervals agents were dead, from a recording."""
     scen = run.scenario
@@ -307,6 +330,7 @@ def fault_history(run: RunData) -> tuple[list[FaultSpec], list[tuple[float, floa
                 faults.append(parse_fault(raw, scen, source="recording"))
             except ScenarioError:
                 continue
+    faults += _outages(run)
     down: list[tuple[float, float, int]] = []
     open_: dict[int, float] = {}
     for ev in run.events:

@@ -25,6 +25,13 @@ from types import TracebackType
 from typing import Any
 
 PREFIX_LEN = 24
+TCP_RETRIES2 = 3
+"""Each host's ``net.ipv4.tcp_retries2``: a TCP connection whose sent data stays
+unacknowledged through 3 retransmissions (about 3 s) is aborted. Zenoh 1.10 does not
+close a link whose writer is blocked on a full socket, even once its lease has expired
+(seen here: a router sending 100 states/s over a cut link kept the link, and the tokens
+behind it, for the whole 7 s cut); the kernel's abort is what ends such a link. Linux's
+default (15) takes about 15 minutes."""
 
 
 def _ip(*args: str) -> None:
@@ -82,6 +89,9 @@ class Hosts:
                 ns = self.ns[host]
                 _ip("netns", "add", ns)
                 _ip("-n", ns, "link", "set", "lo", "up")
+                subprocess.run(["ip", "netns", "exec", ns, "sysctl", "-q", "-w",
+                                f"net.ipv4.tcp_retries2={TCP_RETRIES2}"], check=True,
+                               capture_output=True, timeout=10)
                 _ip("link", "add", "eth0", "netns", ns, "type", "veth", "peer", "name",
                     self._port(host), "netns", self.bridge_ns)
                 _ip("-n", self.bridge_ns, "link", "set", self._port(host), "master", "br0")

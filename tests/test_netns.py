@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -131,10 +132,10 @@ def _probe(net: Hosts, host: str, *args: str, log: Path) -> subprocess.Popen[byt
 class Sub:
     """``tests.zprobe sub`` inside a namespace, with a pipe to ask for its counts."""
 
-    def __init__(self, net: Hosts, host: str, config: Path, key: str) -> None:
+    def __init__(self, net: Hosts, host: str, config: Path, key: str, *more: str) -> None:
         self.proc = subprocess.Popen(
             ["ip", "netns", "exec", net.ns[host], sys.executable, "-m", "tests.zprobe", "sub",
-             str(config), key], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+             str(config), key, *more], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
             text=True, process_group=0)
         net.procs.append(self.proc)  # type: ignore[arg-type]
         assert self.proc.stdout is not None and self.proc.stdin is not None
@@ -185,3 +186,51 @@ def test_a_router_with_a_certificate_from_another_ca_is_refused(net: Hosts, tmp_
     seen = sub.counts()
     assert seen.get("real", 0) > 0, "the real router b delivered nothing: no control"
     assert "rogue" not in seen, seen  # 0 of 300 from the router with the wrong CA
+
+
+def test_a_cut_link_is_an_outage_segment_and_the_run_goes_on(net: Hosts, tmp_path: Path
+                                                             ) -> None:
+    """Realtime: host c's link goes down for 5 s, then comes back. The world marks agents
+    5-9 lost (their tokens go with the link's lease) and applies the missing-command
+    policy, they rejoin, every host ends with exit 0, the recording has every tick, and
+    ``analyze`` shows the outage as a segment with 5-9 dead."""
+    from driftswarm import load_run
+
+    run_id = fresh_run_id("cut")
+    out = deploy(tmp_path, run_id, "--mode", "realtime", "--duration", "16")
+    procs = {h: start(net, out, h) for h in ("a", "b", "c")}
+    states = f"driftswarm/{run_id}/world/state"
+    sub = Sub(net, "a", out / "a" / "secrets" / "viewer-a.json5", states, "bykey")
+    deadline = time.monotonic() + 90
+    while sub.counts().get(states, 0) < 300:  # 3 s of the run at 100 Hz
+        assert time.monotonic() < deadline, "the run did not start"
+        assert all(p.poll() is None for p in procs.values())
+        time.sleep(0.2)
+    net.link("c", up=False)
+    time.sleep(5.0)  # the outage itself
+    net.link("c", up=True)
+    codes = wait_all(procs, out)
+    logs = {h: (out / f"{h}.log").read_text()[-1500:] for h in procs}
+    assert codes == {"a": 0, "b": 0, "c": 0}, logs
+    run = load_run(out / "a" / "runs" / run_id)
+    assert np.all(np.diff(run.ticks) == 1) and run.t[-1] == pytest.approx(16.0), "lost ticks"
+    events = [(e.kind, e.data.get("agent")) for e in run.events]
+    for aid in range(5, 10):  # lost while the link was down (token or commands), back after
+        assert ("lost", aid) in events or ("left", aid) in events, events
+        assert ("found", aid) in events or ("rejoined", aid) in events, events
+    for aid in range(1, 5):
+        assert ("lost", aid) not in events and ("left", aid) not in events, events
+    res = subprocess.run([*CLI, "analyze", str(out / "a" / "runs" / run_id), "--json"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    segs = [s["predicted"] for s in json.loads(res.stdout)["segments"]]
+
+    def out_of_touch(seg: dict[str, Any]) -> set[int]:
+        frozen = {int(m) for f in seg["faults"] for m in re.findall(r"agent (\d+): freeze", f)}
+        return set(seg["dead"]) | frozen
+
+    outage = [s for s in segs if out_of_touch(s) & set(range(5, 10))]
+    assert any(out_of_touch(s) >= set(range(5, 10)) for s in outage), segs
+    t_on, t_off = min(s["start"] for s in outage), max(s["end"] for s in outage)
+    assert 4.0 < t_off - t_on < 12.0, segs  # the 5 s cut, plus the command timeout's slack
+    assert all(not out_of_touch(s) & set(range(1, 5)) for s in segs), segs

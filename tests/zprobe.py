@@ -1,7 +1,8 @@
 """A tiny Zenoh client for tests that run inside network namespaces (a separate process).
 
-``python -m tests.zprobe sub CONFIG KEY``: subscribe to ``KEY``, print ``ready``, then
-answer each ``count`` line on stdin with one JSON line ``{payload: count}``.
+``python -m tests.zprobe sub CONFIG KEY [bykey]``: subscribe to ``KEY``, print ``ready``,
+then answer each ``count`` line on stdin with one JSON line ``{payload: count}`` (with
+``bykey``: ``{key: count}``).
 
 ``python -m tests.zprobe pub CONFIG KEY N TAG``: put ``TAG`` on ``KEY`` ``N`` times,
 100 per second, then print ``sent N``.
@@ -29,11 +30,13 @@ def main(argv: list[str]) -> None:
     session = zenoh.open(conf)
     if cmd == "sub":
         seen: Counter[str] = Counter()
+        bykey = argv[3:4] == ["bykey"]
         lock = threading.Lock()
 
         def on_sample(sample: zenoh.Sample) -> None:
             with lock:
-                seen[sample.payload.to_bytes().decode(errors="replace")] += 1
+                seen[str(sample.key_expr) if bykey
+                     else sample.payload.to_bytes().decode(errors="replace")] += 1
 
         session.declare_subscriber(key, on_sample)
         print("ready", flush=True)

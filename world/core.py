@@ -226,3 +226,31 @@ class TickPolicy:
         return self.integrator(p, self.velocities(snap), dt)
 
 
+
+
+@dataclass
+class Silence:
+    """Realtime: which live agents have gone quiet (their newest command is older than the
+    command timeout), and when they speak again.
+
+    An agent is *lost* while its liveliness token is up but no command of its has
+    arrived within the command timeout, after it had sent at least one (a link outage
+    that has not yet cost the agent its token, a frozen process); the world applies the
+    missing-command policy to it meanwhile. It is *found* again with its next fresh
+    command. A dead agent is neither: its token's DELETE says more.
+
+    Attributes
+    ----------
+    lost : set of int
+        Agents lost now.
+    """
+
+    lost: set[int] = field(default_factory=set)
+
+    def update(self, snap: Snapshot) -> tuple[list[int], list[int]]:
+        """The agents lost and found since the last snapshot (ascending ids)."""
+        quiet = {a for a in snap.alive if a in snap.latest and a not in snap.fresh}
+        newly = sorted(quiet - self.lost)
+        back = sorted(a for a in self.lost - quiet if a in snap.alive)
+        self.lost = quiet
+        return newly, back

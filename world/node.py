@@ -61,7 +61,7 @@ from driftswarm.schema.wire import (
 )
 from driftswarm.theory.model import build_model
 from driftswarm.theory.predict import predict
-from driftswarm.world.core import Inbox, Snapshot, TickPolicy
+from driftswarm.world.core import Inbox, Silence, Snapshot, TickPolicy
 from driftswarm.world.dynamics import INTEGRATORS
 
 FloatArray = NDArray[np.float64]
@@ -130,6 +130,7 @@ class World:
         self.rlog = RateLimitedLog(self.log)
         self.drops = DropCounter()
         self.inbox = Inbox(self.n)
+        self.silence = Silence()
         self.policy = TickPolicy(self.ids, self.m, self.scen.run.missing_command == "hold",
                                  self.max_speed, INTEGRATORS[cfg.integrator])
         self.t = 0.0
@@ -463,7 +464,14 @@ class World:
         realtime takes the newest of each."""
         run = self.scen.run
         if self.cfg.mode != "lockstep":
-            return self.inbox.snapshot(run.command_timeout)
+            snap = self.inbox.snapshot(run.command_timeout)
+            lost, found = self.silence.update(snap)
+            for aid in lost:
+                self.event("lost", f"agent {aid}: no command for {run.command_timeout:g} s; "
+                           f"policy '{run.missing_command}'", {"agent": aid})
+            for aid in found:
+                self.event("found", f"agent {aid} heard from again", {"agent": aid})
+            return snap
         snap = self.inbox.await_tick(self.stop, run.command_timeout)
         self.tick_wall.append(time.perf_counter() - t_pub)
         if not snap.complete:
