@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from driftswarm.runtime.bus import endpoints_of
 from driftswarm.runtime.roles import add_role_args, check_speed, role_bus, role_main, run_id_of
 from driftswarm.schema.scenario import Scenario, ScenarioError, load_scenario
 from driftswarm.theory.model import check_scenario
@@ -61,7 +62,7 @@ def world(argv: list[str]) -> int:
                       mode=args.mode, speed=check_speed(prog, args.speed),
                       duration=args.duration, max_speed=args.max_speed,
                       progress=args.progress, expect_viewer=args.expect_viewer,
-                      endpoints=bus.listen + bus.connect, argv=list(argv))
+                      endpoints=endpoints_of(bus), argv=list(argv))
     return role_main(prog, bus, lambda session, stop: run(cfg, session, stop))
 
 

@@ -239,6 +239,21 @@ def file_endpoints(conf: Any, which: str) -> tuple[str, ...]:
     return tuple(str(e) for e in eps) if isinstance(eps, list) else ()
 
 
+def endpoints_of(opts: BusOptions) -> tuple[str, ...]:
+    """The endpoints a session with these options listens on and connects to: the
+    options' own, else those its configuration file lists (none if it does not load;
+    joining reports that)."""
+    if opts.listen or opts.connect or not opts.config_file:
+        return opts.listen + opts.connect
+    import zenoh
+
+    try:
+        conf = zenoh.Config.from_file(str(Path(opts.config_file)))
+    except (zenoh.ZError, OSError, ValueError):
+        return ()
+    return file_endpoints(conf, "listen") + file_endpoints(conf, "connect")
+
+
 def zenoh_config(opts: BusOptions, attempt_s: float | None = None):  # type: ignore[no-untyped-def]
     """A ``zenoh.Config`` for these options.
 

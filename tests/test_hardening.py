@@ -180,3 +180,39 @@ def test_connect_to_nothing_waits_bounded_and_says_so(tmp_path: Path, run_id: st
     assert "cannot join the zenoh network" in lines[-1] and "within 6 s" in lines[-1]
     assert "Traceback" not in res.stderr and "analyze" not in res.stderr
     assert not (tmp_path / run_id).exists()
+
+
+def test_a_run_directory_another_launcher_writes_credentials_to_is_refused(
+        tmp_path: Path, run_id: str) -> None:
+    """The launcher that wrote a run directory's credentials holds it for the whole run:
+    a second ``driftswarm run`` with the same --run-id and --out refuses, before it
+    replaces credentials the first run's processes read."""
+    import fcntl
+
+    from driftswarm.deploy.launch import LAUNCH_LOCK
+
+    run_dir = tmp_path / run_id
+    (run_dir / "secrets").mkdir(parents=True)
+    (run_dir / "secrets" / "tool.json5").write_text("{}")
+    fd = os.open(run_dir / LAUNCH_LOCK, os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a running launcher holds it
+        res = run_cli(["run", str(TWO), "--run-id", run_id, "--out", str(tmp_path)], run_id,
+                      timeout=60)
+    finally:
+        os.close(fd)
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "in use by another driftswarm run" in lines[0], lines
+    assert (run_dir / "secrets" / "tool.json5").read_text() == "{}"  # left as it was
+    assert not (run_dir / "run.mcap").exists()
+
+
+def test_inject_finds_a_run_by_its_id_under_runs(run_dir: Path, tmp_path: Path,
+                                                 monkeypatch: pytest.MonkeyPatch,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "runs").mkdir()
+    run_dir.rename(tmp_path / "runs" / "t-inject")
+    monkeypatch.chdir(tmp_path)
+    code = inject.main(["t-inject", "--agent", "999", "--kind", "freeze"])
+    assert code == 2 and "no such agent 999 in run runs/t-inject" in capsys.readouterr().err

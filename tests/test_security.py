@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from driftswarm.deploy.access import client_config, config_path
+from driftswarm.deploy.access import client_config, config_path, plan_access, write_run_secrets
+from driftswarm.deploy.launch import free_port
 from driftswarm.runtime.recording import Samples, load_run
 from driftswarm.schema.wire import (
     Command,
@@ -178,3 +179,24 @@ def test_an_attacker_with_run_credentials_changes_nothing(
               if key == keys.agent_events(3) and decode(d, rid, Event).kind == "probe"]
     assert len(probes) == 10  # what agent 3 may send is recorded
 
+
+
+def test_processes_started_by_hand_with_their_files_alone(
+        tmp_path: Path, run_id: str, scenario_file: Any, procs: ProcessGroup) -> None:
+    """The files hold everything: endpoints, credentials, the policy. Agents started
+    before the world wait for its router (the bounded wait of a --connect)."""
+    scen = scenario_file(SCENARIO.replace("duration = 15.0", "duration = 2.0"))
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    run_dir = tmp_path / run_id
+    paths = write_run_secrets(run_dir, plan_access(run_id, [[3], [5]]), ep)
+    common = ["--scenario", str(scen), "--run-id", run_id]
+    agents = [procs([*CLI, "agent", *common, "--id", str(a), "--zenoh-config",
+                     str(paths[f"agent-{a}"])], run_id) for a in (3, 5)]
+    world = procs([*CLI, "world", *common, "--out", str(run_dir), "--zenoh-config",
+                   str(paths["world"])], run_id)
+    for p in (world, *agents):
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 0, err[-2000:]
+    run = load_run(run_dir)
+    assert len(run.t) == 201 and set(run.commands) == {3, 5}
+    assert run.meta["endpoints"] == [ep] and run.meta["malformed"]["total"] == 0
