@@ -64,7 +64,13 @@ Zenoh facts this relies on (checked with eclipse-zenoh 1.10.2, Python, on loopba
   egress, ``reply`` ingress. Liveliness token: ``liveliness_token`` ingress at the
   declarer; seen by a liveliness subscriber (with or without ``history``):
   ``declare_liveliness_subscriber`` ingress and ``liveliness_token`` egress at it
-  (no ``liveliness_query`` rule is needed for ``history=True``).
+  (no ``liveliness_query`` rule is needed for ``history=True``); the token's
+  undeclaration (the subscriber's DELETE) passes the same rules.
+- A refused declaration is dropped silently: the session gets no error, its subscriber
+  or queryable just never receives anything through the router. But a client delivers
+  what the router does send it to *every* matching subscriber of its own: a refused
+  subscriber on ``P/**`` in a session whose ``P/world/state`` subscriber is allowed
+  still sees those states (and nothing else).
 - A subject lists ``usernames``, ``cert_common_names`` and ``interfaces``; Zenoh
   matches the Cartesian product: OR within a list, AND across lists, an omitted list
   matches anything. Only ``usernames`` was exercised here; ``cert_common_names``
