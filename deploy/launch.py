@@ -414,17 +414,18 @@ def run(cfg: LaunchConfig) -> int:
         checked_config(cfg.bus, "driftswarm run")
     launch_lock = None
     if plan.access is not None:
-        launch_lock = _hold_launch_lock(plan.out)
-        if launch_lock is None:
-            print(f"driftswarm run: error: {plan.out} is in use by another driftswarm run; "
-                  "choose another --run-id or --out", file=sys.stderr)
-            return 2
         try:
+            launch_lock = _hold_launch_lock(plan.out)
+            if launch_lock is None:
+                print(f"driftswarm run: error: {plan.out} is in use by another driftswarm "
+                      "run; choose another --run-id or --out", file=sys.stderr)
+                return 2
             write_run_secrets(plan.out, plan.access, plan.agent_bus.connect[0])
         except OSError as exc:
-            os.close(launch_lock)
+            if launch_lock is not None:
+                os.close(launch_lock)
             print(f"driftswarm run: error: cannot write the run's credentials under "
-                  f"{plan.out}: {exc}; choose another --out", file=sys.stderr)
+                  f"{plan.out}: {exc.strerror or exc}; choose another --out", file=sys.stderr)
             return 2
     elif cfg.bus is None:
         print("driftswarm run: warning: --insecure: the run's bus has no authentication and "
