@@ -73,8 +73,15 @@ Zenoh facts this relies on (checked with eclipse-zenoh 1.10.2, Python, on loopba
   still sees those states (and nothing else).
 - A subject lists ``usernames``, ``cert_common_names`` and ``interfaces``; Zenoh
   matches the Cartesian product: OR within a list, AND across lists, an omitted list
-  matches anything. Only ``usernames`` was exercised here; ``cert_common_names``
-  (mTLS) is passed through unchanged.
+  matches anything.
+- ``cert_common_names`` works with mTLS (checked with a client, not yet router to
+  router): a router listening on ``tls/localhost:PORT`` with ``transport/link/tls``
+  ``root_ca_certificate``, ``listen_certificate``/``listen_private_key`` and
+  ``enable_mtls: true``, and clients with ``connect_certificate``/``connect_private_key``
+  (certificates made with ``cryptography``, CN = the subject's name, SAN = localhost):
+  a client whose CN the subject names delivered 5 of 5 puts it was granted, another
+  client of the same CA 0 of 5, and a client whose certificate another CA signed was
+  refused (the same "Timeout!" as a refused password).
 """
 
 from __future__ import annotations
