@@ -467,7 +467,7 @@ def config_path(run_dir: Path, name: str) -> Path:
     return secrets_dir(run_dir) / f"{name}.json5"
 
 
-def _write_private(path: Path, text: str) -> None:
+def write_private(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` with mode 0600, replacing it atomically."""
     tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
@@ -500,13 +500,13 @@ def write_run_secrets(run_dir: Path, access: RunAccess, endpoint: str) -> dict[s
         raise OSError(f"{d} is not a directory")
     os.chmod(d, 0o700)
     dictionary = d / DICTIONARY
-    _write_private(dictionary, access.dictionary())
+    write_private(dictionary, access.dictionary())
     policy = access.policy()
     out: dict[str, Path] = {}
     for ident in access.identities:
         conf = router_config([endpoint], dictionary, policy) if ident.role == "world" \
             else client_config([endpoint], ident)
         path = config_path(d.parent, ident.name)
-        _write_private(path, json.dumps(conf, indent=1) + "\n")
+        write_private(path, json.dumps(conf, indent=1) + "\n")
         out[ident.name] = path
     return out

@@ -57,7 +57,6 @@ from driftswarm.deploy.access import (
     Grant,
     Identity,
     Subject,
-    _write_private,
     access_control,
     agent_grant,
     agent_identity_name,
@@ -66,6 +65,7 @@ from driftswarm.deploy.access import (
     union,
     viewer_grant,
     world_grant,
+    write_private,
 )
 from driftswarm.deploy.certs import Authority, tls_config
 from driftswarm.deploy.hosts import Host, Hosts, load_hosts
@@ -294,10 +294,10 @@ def write_bundles(dep: Deployment, out: Path) -> dict[str, Path]:
         sec = d / "secrets"
         sec.mkdir(mode=0o700, exist_ok=True)
         os.chmod(sec, 0o700)
-        _write_private(sec / DICTIONARY, dictionary(dep, host))
-        _write_private(sec / "router.json5", json.dumps(router_document(dep, host), indent=1))
+        write_private(sec / DICTIONARY, dictionary(dep, host))
+        write_private(sec / "router.json5", json.dumps(router_document(dep, host), indent=1))
         for ident in dep.identities[host.name]:
-            _write_private(sec / f"{ident.name}.json5",
+            write_private(sec / f"{ident.name}.json5",
                            json.dumps(client_config([host.client_endpoint], ident), indent=1))
         shutil.copyfile(dep.scenario.path, d / "scenario.toml")
         script = d / "start.sh"

@@ -34,6 +34,7 @@ ROLE_LIBRARIES = {
     "pandas": {"runtime.recording"},
     "pyarrow": {"analysis.export"},
     "foxglove": {"analysis.foxglove"},
+    "cryptography": {"deploy.certs"},
     "zenoh": {"runtime.bus", "agents.node", "world.node", "viz.view", "deploy.launch",
               "deploy.inject"},
 }
