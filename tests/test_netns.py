@@ -60,9 +60,15 @@ def net(lan: Hosts) -> Iterator[Hosts]:
         lan.procs.clear()
 
 
-def hosts_toml(tmp_path: Path, extra: dict[str, str] | None = None) -> Path:
-    """HOSTS.toml for a, b, c with fresh ports (``extra``: more lines per host)."""
-    rp, cp = random.sample(range(20000, 32000), 2)
+def fresh_ports(k: int = 2) -> list[int]:
+    return random.sample(range(20000, 32000), k)
+
+
+def hosts_toml(tmp_path: Path, extra: dict[str, str] | None = None,
+               ports: list[int] | None = None) -> Path:
+    """HOSTS.toml for a, b, c with fresh ports (or ``ports``: router and client port;
+    ``extra``: more lines per host)."""
+    rp, cp = ports or fresh_ports()
     lines = ['world = "a"', f"router_port = {rp}", f"client_port = {cp}"]
     for name, addr in ADDRESSES.items():
         lines += ["[[hosts]]", f'name = "{name}"', f'address = "{addr}"']
@@ -73,10 +79,11 @@ def hosts_toml(tmp_path: Path, extra: dict[str, str] | None = None) -> Path:
     return path
 
 
-def deploy(tmp_path: Path, run_id: str, *args: str, extra: dict[str, str] | None = None
-           ) -> Path:
+def deploy(tmp_path: Path, run_id: str, *args: str, extra: dict[str, str] | None = None,
+           ports: list[int] | None = None) -> Path:
     out = tmp_path / "bundles"
-    subprocess.run([*CLI, "deploy", str(SCENARIO), "--hosts", str(hosts_toml(tmp_path, extra)),
+    hosts = hosts_toml(tmp_path, extra, ports)
+    subprocess.run([*CLI, "deploy", str(SCENARIO), "--hosts", str(hosts),
                     "--out", str(out), "--run-id", run_id, *args],
                    check=True, cwd=ROOT, capture_output=True, timeout=60)
     return out
@@ -234,3 +241,48 @@ def test_a_cut_link_is_an_outage_segment_and_the_run_goes_on(net: Hosts, tmp_pat
     t_on, t_off = min(s["start"] for s in outage), max(s["end"] for s in outage)
     assert 4.0 < t_off - t_on < 12.0, segs  # the 5 s cut, plus the command timeout's slack
     assert all(not out_of_touch(s) & set(range(1, 5)) for s in segs), segs
+
+
+@pytest.mark.parametrize("one_way", [0.01, 0.3])
+def test_a_slow_link_below_and_above_the_delay_margin(net: Hosts, tmp_path: Path,
+                                                      one_way: float) -> None:
+    """Realtime, every agent behind a ``delay-proxy``: the loop's delay is about twice the
+    proxy's (state out, command back). Below ``predict``'s ``delay_margin`` the shape
+    error decays; above it, it grows."""
+    from driftswarm import load_run
+    from driftswarm.theory.fit import shape_error
+    from driftswarm.theory.predict import predict
+
+    pred = predict(load_scenario_file())
+    margin = pred.delay_margin
+    assert margin is not None and 2 * 0.01 + 0.05 < margin < 2 * 0.3
+    router, client, proxy = fresh_ports(3)
+    world = ADDRESSES["a"]
+    via = {h: f'connect = ["tls/{world}:{proxy}"]' for h in ("b", "c")}
+    run_id = fresh_run_id("delay")
+    out = deploy(tmp_path, run_id, "--mode", "realtime", "--duration", "20", extra=via,
+                 ports=[router, client])
+    net.start("a", [*CLI, "delay-proxy", "--listen", f"{world}:{proxy}", "--to",
+                    f"{world}:{router}", "--delay", repr(one_way)],
+              log=out / "proxy.log", cwd=ROOT)
+    procs = {h: start(net, out, h) for h in ("a", "b", "c")}
+    codes = wait_all(procs, out)
+    assert codes == {"a": 0, "b": 0, "c": 0}, {h: (out / f"{h}.log").read_text()[-1500:]
+                                               for h in procs}
+    run = load_run(out / "a" / "runs" / run_id)
+    tails, heads = run.scenario.edge_arrays()
+    err = shape_error(run.positions, tails, heads, pred.relative_positions)
+    np.savez(tmp_path / "shape_error.npz", t=run.t, err=err, one_way=one_way, margin=margin)
+    early = float(err[(run.t >= 2.0) & (run.t <= 4.0)].mean())
+    late = float(err[run.t >= 18.0].mean())
+    print(f"one-way delay {one_way} s (margin {margin:.3f} s): error {early:.3g} -> {late:.3g}")
+    if 2 * one_way < margin:
+        assert late < 0.3 * early, (early, late)  # about exp(-0.16 * 15) = 0.09
+    else:
+        assert late > 10 * early, (early, late)
+
+
+def load_scenario_file() -> Any:
+    from driftswarm.schema.scenario import load_scenario
+
+    return load_scenario(SCENARIO)
