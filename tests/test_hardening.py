@@ -9,6 +9,7 @@ import os
 import re
 import time
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -216,3 +217,41 @@ def test_inject_finds_a_run_by_its_id_under_runs(run_dir: Path, tmp_path: Path,
     monkeypatch.chdir(tmp_path)
     code = inject.main(["t-inject", "--agent", "999", "--kind", "freeze"])
     assert code == 2 and "no such agent 999 in run runs/t-inject" in capsys.readouterr().err
+
+
+@pytest.fixture
+def tiny_disk(tmp_path: Path) -> Iterator[Path]:
+    """A 600 KiB tmpfs (root only): room for the run's small files, not its recording."""
+    import subprocess
+
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    if os.geteuid() != 0:
+        pytest.skip("mounting a small tmpfs needs root")
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=600k", "tmpfs", str(mnt)],
+                         capture_output=True, text=True, timeout=10)
+    if res.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {res.stderr.strip()}")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True, timeout=10)
+
+
+@pytest.mark.multiprocess
+def test_a_full_disk_ends_the_run_cleanly_with_recording_error(tiny_disk: Path,
+                                                              run_id: str) -> None:
+    """The recording fills the disk: the recorder says so, the run goes on to its end,
+    the world exits 5 without a traceback, and meta.json is final (not ``running``) with
+    ``recording_error``; analyze still reads what was recorded and says it is cut."""
+    res = run_cli(["run", str(ROOT / "scenarios" / "paper_tree9.toml"), "--duration", "30",
+                   "--run-id", run_id, "--out", str(tiny_disk)], run_id, timeout=180)
+    assert res.returncode == 5, res.stderr
+    assert "Traceback" not in res.stderr, res.stderr
+    assert "No space left on device" in res.stderr
+    meta = json.loads((tiny_disk / run_id / "meta.json").read_text())
+    assert meta["exit_reason"] == "completed" and meta["final_time"] == pytest.approx(30.0)
+    assert "No space left on device" in meta["recording_error"]
+    out = run_cli(["analyze", str(tiny_disk / run_id)], run_id, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "TRUNCATED" in out.stdout

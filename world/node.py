@@ -17,6 +17,12 @@ outside the run's layout (unknown key, unknown agent) is counted per key and rea
 and recorded on a channel marked ``{"origin": "outside-layout"}`` with its payload cut
 to a few bytes (:mod:`driftswarm.runtime.recording`).
 
+Exit codes: 0 the run completed and was recorded; 2 bad usage or a run directory in use;
+3 the agents (or the viewer) did not come up; 4 stopped by a signal; 5 the recording
+stopped early (a full disk, say): the run still went on to its end, the recorder said
+why, and meta.json holds ``recording_error`` (or, when not even meta.json can be
+written, one line on stderr says so).
+
 The run directory is locked (:func:`~driftswarm.runtime.recording.lock_run_dir`) for
 as long as the world runs: a second world on the same directory refuses to start.
 """
@@ -66,7 +72,7 @@ from driftswarm.world.dynamics import INTEGRATORS
 
 FloatArray = NDArray[np.float64]
 
-EXIT_OK, EXIT_USAGE, EXIT_STARTUP, EXIT_SIGNAL = 0, 2, 3, 4
+EXIT_OK, EXIT_USAGE, EXIT_STARTUP, EXIT_SIGNAL, EXIT_RECORDING = 0, 2, 3, 4, 5
 
 
 @dataclass(frozen=True)
@@ -275,12 +281,40 @@ class World:
         for agent in self.inbox.due_restarts(t):
             self.event("restart", f"agent {agent} to be restarted", {"agent": agent})
 
-    def _write_meta(self, **extra: Any) -> None:
+    def _write_meta(self, **extra: Any) -> bool:
+        """Write meta.json (atomically, through a temporary file); True if written.
+
+        On a full disk (or any OSError) the file is rewritten in place instead, which
+        frees its old blocks first: the whole metadata, else its essentials (run id,
+        exit reason, recording error, end) with ``meta_error`` saying what was lost.
+        If even that fails, one line on stderr says why; never a traceback.
+        """
         self.meta.update(extra)
         self.meta["malformed"] = {"total": self.drops.total, "by_key": self.drops.as_list()}
-        tmp = self.cfg.out_dir / "meta.json.tmp"
-        tmp.write_text(json.dumps(self.meta, indent=2))
-        tmp.replace(self.cfg.out_dir / "meta.json")
+        final, tmp = self.cfg.out_dir / "meta.json", self.cfg.out_dir / "meta.json.tmp"
+        try:
+            tmp.write_text(json.dumps(self.meta, indent=2))
+            tmp.replace(final)
+            return True
+        except OSError as exc:
+            first = exc
+            tmp.unlink(missing_ok=True)
+        why = first.strerror or str(first)
+        essentials = {k: self.meta.get(k) for k in (
+            "run_id", "scenario", "mode", "started", "ended", "exit_reason", "final_time",
+            "recording_error")}
+        essentials["meta_error"] = f"the full metadata could not be written: {why}"
+        for doc in (self.meta, essentials):
+            try:
+                with open(final, "w", encoding="utf-8") as f:
+                    f.write(json.dumps(doc))
+                return True
+            except OSError:
+                continue
+        print(f"driftswarm world: error: cannot write {final}: {why} (exit reason "
+              f"{self.meta.get('exit_reason')!r}, recording error "
+              f"{self.meta.get('recording_error')!r})", file=sys.stderr)
+        return False
 
     def _query_infos(self) -> None:
         """Ask every agent for its pid, host, version and counters, in ONE query (the
@@ -344,6 +378,11 @@ class World:
                 self._end_meta(reason)
             finally:
                 os.close(self._lock_fd)
+        if code == EXIT_OK and self.recorder.error is not None:
+            print(f"driftswarm world: error: the recording stopped early: "
+                  f"{self.recorder.error}; the run went on to its end ({reason}) unrecorded "
+                  f"(meta.json: recording_error)", file=sys.stderr)
+            code = EXIT_RECORDING
         return code
 
     def _begin_meta(self) -> None:
