@@ -198,13 +198,13 @@ def test_a_router_with_a_certificate_from_another_ca_is_refused(net: Hosts, tmp_
 def test_a_cut_link_is_an_outage_segment_and_the_run_goes_on(net: Hosts, tmp_path: Path
                                                              ) -> None:
     """Realtime: host c's link goes down for 5 s, then comes back. The world marks agents
-    5-9 lost (their tokens go with the link's lease) and applies the missing-command
-    policy, they rejoin, every host ends with exit 0, the recording has every tick, and
-    ``analyze`` shows the outage as a segment with 5-9 dead."""
+    5-9 lost and applies the missing-command policy, they come back, host b's tool bundle
+    injects into agent 7 on host c, every host ends with exit 0, the recording has every
+    tick, and ``analyze`` shows the outage as a segment."""
     from driftswarm import load_run
 
     run_id = fresh_run_id("cut")
-    out = deploy(tmp_path, run_id, "--mode", "realtime", "--duration", "16")
+    out = deploy(tmp_path, run_id, "--mode", "realtime", "--duration", "12")
     procs = {h: start(net, out, h) for h in ("a", "b", "c")}
     states = f"driftswarm/{run_id}/world/state"
     sub = Sub(net, "a", out / "a" / "secrets" / "viewer-a.json5", states, "bykey")
@@ -213,6 +213,12 @@ def test_a_cut_link_is_an_outage_segment_and_the_run_goes_on(net: Hosts, tmp_pat
         assert time.monotonic() < deadline, "the run did not start"
         assert all(p.poll() is None for p in procs.values())
         time.sleep(0.2)
+    # host b's tool bundle reaches agent 7 on host c, through both routers
+    tool = json.loads((out / "b" / "bundle.json").read_text())["tool"]["inject"]
+    inj = net.start("b", [*CLI, *tool[1:], "--agent", "7", "--kind", "scale", "--value", "1",
+                          "--for", "1", "--timeout", "20"], log=out / "inject.log",
+                    cwd=out / "b")
+    assert inj.wait(timeout=60) == 0, (out / "inject.log").read_text()
     net.link("c", up=False)
     time.sleep(5.0)  # the outage itself
     net.link("c", up=True)
@@ -220,7 +226,7 @@ def test_a_cut_link_is_an_outage_segment_and_the_run_goes_on(net: Hosts, tmp_pat
     logs = {h: (out / f"{h}.log").read_text()[-1500:] for h in procs}
     assert codes == {"a": 0, "b": 0, "c": 0}, logs
     run = load_run(out / "a" / "runs" / run_id)
-    assert np.all(np.diff(run.ticks) == 1) and run.t[-1] == pytest.approx(16.0), "lost ticks"
+    assert np.all(np.diff(run.ticks) == 1) and run.t[-1] == pytest.approx(12.0), "lost ticks"
     events = [(e.kind, e.data.get("agent")) for e in run.events]
     for aid in range(5, 10):  # lost while the link was down (token or commands), back after
         assert ("lost", aid) in events or ("left", aid) in events, events
@@ -239,8 +245,17 @@ def test_a_cut_link_is_an_outage_segment_and_the_run_goes_on(net: Hosts, tmp_pat
     outage = [s for s in segs if out_of_touch(s) & set(range(5, 10))]
     assert any(out_of_touch(s) >= set(range(5, 10)) for s in outage), segs
     t_on, t_off = min(s["start"] for s in outage), max(s["end"] for s in outage)
-    assert 4.0 < t_off - t_on < 12.0, segs  # the 5 s cut, plus the command timeout's slack
+    # lost once silent for the command timeout, back once heard from: the 5 s cut less it
+    timeout = run.scenario.run.command_timeout
+    assert 5.0 - timeout - 0.5 < t_off - t_on < 12.0, segs
+    for aid in range(5, 10):  # and nothing arrived from behind the cut link meanwhile
+        gap = float(np.max(np.diff(run.commands[aid].t)))
+        assert 4.5 < gap < 12.0 and t_on < t_off, (aid, gap)
     assert all(not out_of_touch(s) & set(range(1, 5)) for s in segs), segs
+
+
+SPEED = 2.0
+"""The delay runs' realtime speed: a wall delay d is a simulated delay SPEED * d."""
 
 
 @pytest.mark.parametrize("one_way", [0.01, 0.3])
@@ -248,7 +263,8 @@ def test_a_slow_link_below_and_above_the_delay_margin(net: Hosts, tmp_path: Path
                                                       one_way: float) -> None:
     """Realtime, every agent behind a ``delay-proxy``: the loop's delay is about twice the
     proxy's (state out, command back). Below ``predict``'s ``delay_margin`` the shape
-    error decays; above it, it grows."""
+    error decays; above it, it grows. ``one_way`` is in simulated seconds (the proxy
+    holds ``one_way / SPEED`` wall seconds; the run goes at ``SPEED``)."""
     from driftswarm import load_run
     from driftswarm.theory.fit import shape_error
     from driftswarm.theory.predict import predict
@@ -260,10 +276,10 @@ def test_a_slow_link_below_and_above_the_delay_margin(net: Hosts, tmp_path: Path
     world = ADDRESSES["a"]
     via = {h: f'connect = ["tls/{world}:{proxy}"]' for h in ("b", "c")}
     run_id = fresh_run_id("delay")
-    out = deploy(tmp_path, run_id, "--mode", "realtime", "--duration", "20", extra=via,
-                 ports=[router, client])
+    out = deploy(tmp_path, run_id, "--mode", "realtime", "--speed", repr(SPEED), "--duration",
+                 "20", extra=via, ports=[router, client])
     net.start("a", [*CLI, "delay-proxy", "--listen", f"{world}:{proxy}", "--to",
-                    f"{world}:{router}", "--delay", repr(one_way)],
+                    f"{world}:{router}", "--delay", repr(one_way / SPEED)],
               log=out / "proxy.log", cwd=ROOT)
     procs = {h: start(net, out, h) for h in ("a", "b", "c")}
     codes = wait_all(procs, out)
