@@ -49,6 +49,8 @@ def world(argv: list[str]) -> int:
                     help="show a progress bar (default: when stderr is a terminal)")
     ap.add_argument("--expect-viewer", action="store_true",
                     help="also wait at startup for a live viewer (driftswarm viz)")
+    ap.add_argument("--insecure", action="store_true",
+                    help="router without --zenoh-config: run open, without the warning")
     args = ap.parse_args(argv)
     scen = check_scenario(load_scenario(args.scenario))
     run_id = run_id_of(args, scen)
@@ -63,6 +65,11 @@ def world(argv: list[str]) -> int:
                       duration=args.duration, max_speed=args.max_speed,
                       progress=args.progress, expect_viewer=args.expect_viewer,
                       endpoints=endpoints_of(bus), argv=list(argv))
+    if bus.mode == "router" and not bus.config_file and not args.insecure:
+        print(f"{prog}: warning: no --zenoh-config: this world's router has no "
+              "authentication and no access control; any local process can join, steer "
+              "the agents and stop the run (driftswarm run writes per-run credentials; "
+              "--insecure silences this)", file=sys.stderr)
     return role_main(prog, bus, lambda session, stop: run(cfg, session, stop))
 
 

@@ -362,6 +362,8 @@ def plan_run(cfg: LaunchConfig) -> LaunchPlan:
     common = ["--scenario", scen_path, "--run-id", run_id, "--mode", cfg.mode,
               "--speed", repr(cfg.speed)]
     world_argv = [*_cli(), "world", *common, "--out", str(out), *world_bus.argv()]
+    if cfg.bus is None and cfg.insecure:
+        world_argv += ["--insecure"]  # said once, by the launcher
     if cfg.duration is not None:
         world_argv += ["--duration", repr(cfg.duration)]
     if cfg.progress is not None:
@@ -594,6 +596,9 @@ def main(argv: list[str]) -> int:
     if args.connect or args.zenoh_config:
         bus = BusOptions(connect=tuple(args.connect), config_file=args.zenoh_config,
                          connect_timeout=args.connect_timeout)  # checked by run()
+        if args.insecure:
+            print("driftswarm run: warning: --insecure does nothing with --connect/"
+                  "--zenoh-config: your network's own configuration applies", file=sys.stderr)
     return run(LaunchConfig(scenario=scen, mode=args.mode, speed=args.speed,
                             out_root=Path(args.out), run_id=args.run_id, bus=bus,
                             duration=args.duration, progress=args.progress, viz=args.viz,
