@@ -155,10 +155,16 @@ class AgentNode:
             self.ctl.view = lambda t, own, measured: view.agent_view(self.id, t, own, measured)
         import zenoh
 
-        # BLOCK, not zenoh's default DROP: several agents of one process publish in a burst
-        # each tick, and a dropped command costs the lockstep world a whole bounded wait
+        # lockstep: BLOCK, not zenoh's default DROP: several agents of one process publish
+        # in a burst each tick, and a dropped command costs the lockstep world a whole
+        # bounded wait. Realtime: DROP, as the world's states: a blocked command would
+        # stall every router queue it shares, so one subscriber behind a cut link (a
+        # viewer on another host) froze the whole swarm; a dropped one is replaced by
+        # the next
+        cc = zenoh.CongestionControl.BLOCK if self.cfg.mode == "lockstep" \
+            else zenoh.CongestionControl.DROP
         self._pub = s.declare_publisher(k.agent_cmd(self.id), express=True,
-                                        congestion_control=zenoh.CongestionControl.BLOCK)
+                                        congestion_control=cc)
         subs = [s.declare_subscriber(k.world_state, self._on_state),
                 s.declare_subscriber(k.world_control, self._on_control)] if own_subscribers else []
         self._decls = [
