@@ -199,13 +199,18 @@ def test_a_cut_link_is_an_outage_segment_and_the_run_goes_on(net: Hosts, tmp_pat
                                                              ) -> None:
     """Realtime: host c's link goes down for 5 s, then comes back. The world marks agents
     5-9 lost and applies the missing-command policy, they come back, host b's tool bundle
-    injects into agent 7 on host c, every host ends with exit 0, the recording has every
-    tick, and ``analyze`` shows the outage as a segment."""
+    injects into agent 7 on host c, host c's viewer records what reaches it, every host
+    ends with exit 0, the recording has every tick, and ``analyze`` shows the outage as a
+    segment."""
     from driftswarm import load_run
 
     run_id = fresh_run_id("cut")
     out = deploy(tmp_path, run_id, "--mode", "realtime", "--duration", "12")
     procs = {h: start(net, out, h) for h in ("a", "b", "c")}
+    # host c's tool bundle watches the run live (read-only viewer identity), into a .rrd
+    viz = json.loads((out / "c" / "bundle.json").read_text())["tool"]["viz"]
+    viewer = net.start("c", [*CLI, *viz[1:], "--rrd", str(out / "c-view.rrd")],
+                       log=out / "viz.log", cwd=out / "c")
     states = f"driftswarm/{run_id}/world/state"
     sub = Sub(net, "a", out / "a" / "secrets" / "viewer-a.json5", states, "bykey")
     deadline = time.monotonic() + 90
@@ -225,6 +230,12 @@ def test_a_cut_link_is_an_outage_segment_and_the_run_goes_on(net: Hosts, tmp_pat
     codes = wait_all(procs, out)
     logs = {h: (out / f"{h}.log").read_text()[-1500:] for h in procs}
     assert codes == {"a": 0, "b": 0, "c": 0}, logs
+    assert viewer.wait(timeout=60) == 0, (out / "viz.log").read_text()[-1500:]
+    from tests.test_viz import rrd_entities
+
+    seen = rrd_entities(out / "c-view.rrd")["/swarm/agents"]
+    # the run as seen from c (a viewer starts late and misses the cut: a few dozen steps)
+    assert sum(1 for r in seen if r.get("Points2D:positions")) > 10
     run = load_run(out / "a" / "runs" / run_id)
     assert np.all(np.diff(run.ticks) == 1) and run.t[-1] == pytest.approx(12.0), "lost ticks"
     events = [(e.kind, e.data.get("agent")) for e in run.events]
