@@ -20,7 +20,19 @@ under the world's, so routers can confine each with access control)::
     driftswarm/<run>/agent/<id>/info    queryable: pid, host, version
     driftswarm/<run>/agent/<id>/inject  queryable: live fault injection, acknowledged
     driftswarm/<run>/agent/<id>/events  agent → all: faults it applied live
+    driftswarm/<run>/host/<h>/cmd       hosting process h → world: its agents' commands
     driftswarm/<run>/viewer/alive       liveliness token of a live viewer
+
+Schema versions: version 1 has the message types ``state``, ``cmd``, ``control``,
+``info``, ``event``, ``inject`` and ``ack``; version 2 (:data:`VERSION`) adds ``batch``
+(:class:`Batch`: the commands of every agent of one hosting process for one tick, as
+arrays). Each message carries the version that introduced its type, so the bytes of a
+version-1 type are unchanged; the decoder reads both versions.
+
+Hosting processes: with ``K`` agents per process, process ``h`` hosts the agents of
+block ``h`` of :func:`host_blocks` (the scenario's ids in order, ``K`` at a time). The
+world knows the blocks, so a batch on ``host/<h>/cmd`` may only carry rows of block
+``h``'s agents; other rows are dropped and counted (``not-owned``).
 """
 
 from __future__ import annotations
@@ -36,7 +48,10 @@ import msgpack
 import numpy as np
 from numpy.typing import NDArray
 
-VERSION = 1
+VERSION = 2
+"""The wire schema version this code speaks (recorded in meta.json as ``wire_version``)."""
+VERSIONS = (1, 2)
+"""Versions the decoder reads."""
 ROOT = "driftswarm"
 _RUN_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
@@ -126,6 +141,10 @@ class Keys:
     def agent_events(self, agent: int) -> str:
         return f"{self.agent_prefix(agent)}/events"
 
+    def host_cmd(self, host: int) -> str:
+        """Key of hosting process ``host``'s command batches."""
+        return f"{self.prefix}/host/{host}/cmd"
+
     @property
     def all_agent_cmds(self) -> str:
         return f"{self.prefix}/agent/*/cmd"
@@ -143,6 +162,14 @@ class Keys:
         return int(part) if part.isdigit() else None
 
 
+def host_blocks(ids: Iterable[int], per_process: int) -> list[tuple[int, ...]]:
+    """The agent ids each hosting process owns: ``ids`` (scenario order) ``per_process``
+    at a time; block ``h`` belongs to hosting process ``h``."""
+    seq = list(ids)
+    k = max(1, int(per_process))
+    return [tuple(seq[i:i + k]) for i in range(0, len(seq), k)]
+
+
 class Route(NamedTuple):
     """What a key of the run carries, from :meth:`KeyRouter.route`.
 
@@ -150,10 +177,11 @@ class Route(NamedTuple):
     ----------
     kind : str
         ``state``, ``control``, ``world-events`` (the world's keys), ``cmd``,
-        ``agent-events`` (an agent's), ``agent-other`` (another key under ``agent/``) or
-        ``unknown`` (anything else of the run).
+        ``agent-events`` (an agent's), ``agent-other`` (another key under ``agent/``),
+        ``batch`` (``host/<h>/cmd``) or ``unknown`` (anything else of the run).
     agent : int or None
-        The agent id of an ``agent/<id>/...`` key whose id is a number.
+        The agent id of an ``agent/<id>/...`` key whose id is a number; for ``batch``,
+        the hosting process's index ``h``.
     source : str
         Who the key says sent it, for drop counts: the id segment of an agent key,
         ``world?`` for the world's keys, ``?`` otherwise.
@@ -180,6 +208,7 @@ class KeyRouter:
     def __init__(self, keys: Keys, ids: Iterable[int] = ()) -> None:
         self.keys = keys
         self._head = f"{keys.prefix}/agent/"
+        self._host_head = f"{keys.prefix}/host/"
         self._exact: dict[str, Route] = {
             keys.world_state: Route("state", None, "world?"),
             keys.world_control: Route("control", None, "world?"),
@@ -194,6 +223,11 @@ class KeyRouter:
         found = self._exact.get(key)
         if found is not None:
             return found
+        if key.startswith(self._host_head):
+            parts = key[len(self._host_head):].split("/")
+            if len(parts) == 2 and parts[1] == "cmd" and parts[0].isdigit():
+                return Route("batch", int(parts[0]), f"host/{parts[0]}")
+            return Route("unknown", None, "?")
         if not key.startswith(self._head):
             return Route("unknown", None, "?")
         rest = key[len(self._head):].split("/")
@@ -314,9 +348,50 @@ class Ack:
     text: str = ""
 
 
-Message = State | Command | Control | Info | Event | Inject | Ack
+@dataclass(frozen=True)
+class Batch:
+    """The commands of several agents of one hosting process (hosting process → world),
+    one row per agent (schema version 2).
+
+    Attributes
+    ----------
+    host : int
+        The hosting process's index (its block of :func:`host_blocks`).
+    t : float
+        Simulation time of the newest state the rows answer (s).
+    ids : ndarray of int64, shape (k,)
+        Agent ids, one per row.
+    ticks : ndarray of int64, shape (k,)
+        Tick of the state each row was computed from.
+    ts : ndarray, shape (k,)
+        Simulation time of that state (s).
+    u : ndarray, shape (k, m)
+        Commanded velocities (units / s).
+    ages : ndarray, shape (k,)
+        Age of the oldest data each row used (simulation s).
+    seq : int
+        The hosting process's own batch counter.
+    """
+
+    run: str
+    host: int
+    t: float
+    ids: NDArray[np.int64]
+    ticks: NDArray[np.int64]
+    ts: FloatArray
+    u: FloatArray
+    ages: FloatArray
+    seq: int = 0
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+Message = State | Command | Control | Info | Event | Inject | Ack | Batch
 _TYPES = {State: "state", Command: "cmd", Control: "control", Info: "info", Event: "event",
-          Inject: "inject", Ack: "ack"}
+          Inject: "inject", Ack: "ack", Batch: "batch"}
+_SINCE = {"batch": 2}
+"""Message type → the schema version that introduced it (1 if absent)."""
 _CLASSES = {name: cls for cls, name in _TYPES.items()}
 _ACTIONS = ("start", "stop")
 
@@ -325,11 +400,21 @@ def _vec(a: NDArray[np.float64]) -> bytes:
     return np.ascontiguousarray(a, dtype="<f8").tobytes()
 
 
+def _ivec(a: NDArray[np.int64]) -> bytes:
+    return np.ascontiguousarray(a, dtype="<i8").tobytes()
+
+
 def encode(msg: Message) -> bytes:
-    """Serialize a message to msgpack bytes."""
-    base: dict[str, Any] = {"v": VERSION, "type": _TYPES[type(msg)], "run": msg.run,
+    """Serialize a message to msgpack bytes (``v``: the version that introduced its type)."""
+    kind = _TYPES[type(msg)]
+    base: dict[str, Any] = {"v": _SINCE.get(kind, 1), "type": kind, "run": msg.run,
                             "t": float(msg.t)}
-    if isinstance(msg, State):
+    if isinstance(msg, Batch):
+        u = np.asarray(msg.u, dtype=np.float64)
+        base.update(host=int(msg.host), m=int(u.shape[1]), ids=_ivec(msg.ids),
+                    ticks=_ivec(msg.ticks), ts=_vec(msg.ts), u=_vec(u), ages=_vec(msg.ages),
+                    seq=int(msg.seq))
+    elif isinstance(msg, State):
         pos = np.asarray(msg.positions, dtype=np.float64)
         base.update(tick=int(msg.tick), ids=list(msg.ids), m=int(pos.shape[1]),
                     p=_vec(pos), final=bool(msg.final))
@@ -386,7 +471,7 @@ def _array(d: dict[str, Any], key: str, count: int) -> FloatArray:
     return arr.astype(np.float64)  # a writable copy in native byte order
 
 
-M = TypeVar("M", State, Command, Control, Info, Event, Inject, Ack)
+M = TypeVar("M", State, Command, Control, Info, Event, Inject, Ack, Batch)
 
 
 def decode(payload: bytes, run: str, expect: type[M], *, dim: int | None = None,
@@ -419,6 +504,15 @@ def decode_any(payload: bytes, run: str, expect: type[Message] | None = None, *,
         ``reason`` is one of ``msgpack``, ``schema``, ``version``, ``type``, ``run``,
         ``non-finite``, ``shape``, ``unknown-agent``.
     """
+    d, cls, t = _header(payload, run, expect)
+    if cls is Batch:
+        return _batch(d, run, t, dim, None, None)[0]
+    return _BODIES[cls](d, run, t, dim, ids)
+
+
+def _header(payload: bytes, run: str, expect: type[Message] | None
+            ) -> tuple[dict[str, Any], type, float]:
+    """Unpack and check the common header: (the map, the message class, ``t``)."""
     try:
         d = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_bin_len=1 << 26,
                             max_str_len=1 << 16, max_array_len=1 << 20, max_map_len=64)
@@ -426,18 +520,124 @@ def decode_any(payload: bytes, run: str, expect: type[Message] | None = None, *,
         raise WireError("msgpack", type(exc).__name__) from None
     if not isinstance(d, dict):
         raise WireError("schema", "not a map")
-    if d.get("v") != VERSION:
-        raise WireError("version", f"got {d.get('v')!r}, speak {VERSION}")
+    v = d.get("v")
+    if type(v) is not int or v not in VERSIONS:
+        raise WireError("version", f"got {v!r}, speak {VERSIONS}")
     kind = d.get("type")
     cls = _CLASSES.get(kind) if isinstance(kind, str) else None
     if cls is None:
         raise WireError("type", f"unknown type {kind!r}")
+    since = _SINCE.get(str(kind), 1)
+    if v < since:
+        raise WireError("version", f"type {kind!r} needs version {since}, got {v}")
     if expect is not None and cls is not expect:
         raise WireError("type", f"got {kind!r} where {_TYPES[expect]!r} belongs")
     if _get(d, "run", str) != run:
         raise WireError("run", f"message of run {d['run']!r}")
-    t = _finite(d, "t")
-    return _BODIES[cls](d, run, t, dim, ids)
+    return d, cls, _finite(d, "t")
+
+
+BATCH_TIME_TOL = 1e-6
+"""Relative tolerance between a batch row's time and ``tick * dt``."""
+
+
+def decode_batch(payload: bytes, run: str, *, dim: int | None = None,
+                 owned: NDArray[np.int64] | None = None, dt: float | None = None
+                 ) -> tuple[Batch, Counter[str]]:
+    """Decode a :class:`Batch`, validated as arrays: the rows that fail are dropped.
+
+    Parameters
+    ----------
+    payload : bytes
+    run : str
+        Expected run id.
+    dim : int, optional
+        Expected dimension m.
+    owned : ndarray of int, optional
+        The agent ids the sending hosting process owns; rows of other ids are dropped
+        (``not-owned``).
+    dt : float, optional
+        The scenario's step (s): a row whose time is not ``tick * dt`` is dropped
+        (``time-mismatch``).
+
+    Returns
+    -------
+    batch : Batch
+        The rows that passed, in their order.
+    dropped : Counter
+        Dropped rows by reason: ``non-finite`` (u, time or age), ``tick`` (negative),
+        ``time-mismatch``, ``not-owned``, ``duplicate`` (an id already in the batch).
+        Each dropped row is counted once, under the first reason in that order.
+
+    Raises
+    ------
+    WireError
+        The batch as a whole is malformed (the reasons of :func:`decode_any`, and
+        ``shape`` when the arrays do not agree in length); nothing of it is used.
+    """
+    d, _cls, t = _header(payload, run, Batch)
+    return _batch(d, run, t, dim, owned, dt)
+
+
+def _ints(d: dict[str, Any], key: str) -> NDArray[np.int64]:
+    raw = _get(d, key, bytes)
+    if len(raw) % 8:
+        raise WireError("shape", f"field {key!r} is {len(raw)} bytes, not whole int64s")
+    return np.frombuffer(raw, dtype="<i8").astype(np.int64)
+
+
+def _floats(d: dict[str, Any], key: str, count: int) -> FloatArray:
+    raw = _get(d, key, bytes)
+    if len(raw) != 8 * count:
+        raise WireError("shape", f"field {key!r} has {len(raw) // 8} values, expected {count}")
+    return np.frombuffer(raw, dtype="<f8").astype(np.float64)
+
+
+def _batch(d: dict[str, Any], run: str, t: float, dim: int | None,
+           owned: NDArray[np.int64] | None, dt: float | None) -> tuple[Batch, Counter[str]]:
+    host = _get(d, "host", int)
+    mm = _get(d, "m", int)
+    if host < 0:
+        raise WireError("schema", f"host {host}")
+    if mm < 1 or (dim is not None and mm != dim):
+        raise WireError("shape", f"dimension {mm}, expected {dim}")
+    ids = _ints(d, "ids")
+    ticks = _ints(d, "ticks")
+    k = len(ids)
+    if len(ticks) != k:
+        raise WireError("shape", f"{len(ticks)} ticks for {k} ids")
+    ts = _floats(d, "ts", k)
+    ages = _floats(d, "ages", k)
+    u = _floats(d, "u", k * mm).reshape(k, mm)
+    seq = _get(d, "seq", int)
+    dropped: Counter[str] = Counter()
+    bad = np.zeros(k, dtype=bool)
+
+    def rule(reason: str, fails: NDArray[np.bool_]) -> None:
+        new = fails & ~bad
+        count = int(new.sum())
+        if count:
+            dropped[reason] += count
+            bad[new] = True
+
+    rule("non-finite", ~(np.isfinite(u).all(axis=1) & np.isfinite(ts) & np.isfinite(ages)))
+    rule("tick", ticks < 0)
+    if dt is not None:
+        with np.errstate(invalid="ignore"):
+            rule("time-mismatch", ~(np.abs(ts - ticks * dt)
+                                    <= BATCH_TIME_TOL * np.maximum(1.0, np.abs(ts))))
+    if owned is not None:
+        rule("not-owned", ~np.isin(ids, owned))
+    if k > 1:
+        first = np.zeros(k, dtype=bool)
+        keep = np.flatnonzero(~bad)
+        _, at = np.unique(ids[keep], return_index=True)
+        first[keep[at]] = True
+        rule("duplicate", ~first)
+    if dropped:
+        ok = ~bad
+        ids, ticks, ts, u, ages = ids[ok], ticks[ok], ts[ok], u[ok], ages[ok]
+    return Batch(run, host, t, ids, ticks, ts, u, ages, seq), dropped
 
 
 def _state(d: dict[str, Any], run: str, t: float, dim: int | None,

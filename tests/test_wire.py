@@ -12,17 +12,21 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from driftswarm.schema.wire import (
+    Batch,
     Command,
     Control,
     DropCounter,
     Event,
     Info,
+    KeyRouter,
     Keys,
     State,
     WireError,
     decode,
     decode_any,
+    decode_batch,
     encode,
+    host_blocks,
 )
 
 RUN = "r1"
@@ -58,7 +62,8 @@ def raw(**over: object) -> bytes:
     (b"\xc1\xc1\xc1", "msgpack"),
     (b"", "msgpack"),
     (msgpack.packb([1, 2, 3]), "schema"),
-    (raw(v=2), "version"),
+    (raw(v=3), "version"),
+    (raw(v=True), "version"),
     (raw(type="bogus"), "type"),
     (raw(type="state"), "type"),
     (raw(run="other"), "run"),
@@ -106,3 +111,72 @@ def test_drop_counter() -> None:
     c.add("k", "s", "msgpack")
     c.add("k", "s", "msgpack")
     assert c.total == 2 and c.as_list()[0]["count"] == 2
+
+
+# --- version 2: batches ------------------------------------------------------------
+
+def batch(ids: list[int], u: np.ndarray, ticks: list[int] | None = None,
+          ts: list[float] | None = None, host: int = 0) -> Batch:
+    k = len(ids)
+    ticks = ticks if ticks is not None else [7] * k
+    return Batch(RUN, host, 0.07, np.array(ids), np.array(ticks),
+                 np.array(ts if ts is not None else [0.01 * x for x in ticks]),
+                 np.asarray(u, dtype=float), np.zeros(k), 3)
+
+
+def test_batch_round_trip_is_exact_and_v1_bytes_are_unchanged() -> None:
+    u = np.array([[0.1 + 1e-17, -1 / 3], [2.0, 3.0], [-0.0, 5e-324]])
+    out, dropped = decode_batch(encode(batch([1, 2, 3], u)), RUN, dim=2,
+                                owned=np.array(IDS), dt=0.01)
+    assert not dropped and out.host == 0 and out.seq == 3 and len(out) == 3
+    assert out.ids.tolist() == [1, 2, 3] and out.ticks.tolist() == [7, 7, 7]
+    assert out.u.tobytes() == u.tobytes()  # bit for bit
+    # the version-1 types still say v = 1: their bytes are what version-1 code wrote
+    assert msgpack.unpackb(encode(state()))["v"] == 1
+    assert msgpack.unpackb(encode(batch([1], np.zeros((1, 2)))))["v"] == 2
+    assert decode_any(encode(batch([1], np.zeros((1, 2)))), RUN).ids.tolist() == [1]  # type: ignore[union-attr]
+
+
+def test_batch_with_bad_rows_drops_exactly_those_and_counts_them() -> None:
+    u = np.zeros((8, 2))
+    u[1, 0] = np.nan                 # row 1: non-finite
+    u[3, 1] = np.inf                 # row 3: non-finite
+    ids = [1, 2, 3, 9, 2, 3, 1, 1]   # row 3 also not owned (counted once, non-finite)
+    ticks = [7, 7, -1, 7, 7, 7, 7, 7]  # row 2: negative tick
+    ts = [0.01 * t for t in ticks]
+    ts[6] = 0.5                      # row 6: time is not tick * dt; row 7: 1 again
+    out, dropped = decode_batch(encode(batch(ids, u, ticks, ts)), RUN, dim=2,
+                                owned=np.array(IDS), dt=0.01)
+    assert dropped == {"non-finite": 2, "tick": 1, "time-mismatch": 1, "duplicate": 1}
+    assert out.ids.tolist() == [1, 2, 3]  # rows 0, 4 (first good 2), 5 (first good 3)
+    assert np.isfinite(out.u).all()
+    out, dropped = decode_batch(encode(batch([1, 5, 6, 2], np.ones((4, 2)))), RUN, dim=2,
+                                owned=np.array(IDS))
+    assert dropped == {"not-owned": 2} and out.ids.tolist() == [1, 2]
+
+
+@pytest.mark.parametrize(("change", "reason"), [
+    ({"ticks": np.zeros(2, dtype="<i8").tobytes()}, "shape"),
+    ({"u": np.zeros(5).tobytes()}, "shape"),
+    ({"ids": b"\x00" * 7}, "shape"),
+    ({"m": 3}, "shape"),
+    ({"v": 1}, "version"),
+    ({"host": -1}, "schema"),
+    ({"ts": [0.0, 0.0, 0.0]}, "schema"),
+])
+def test_a_malformed_batch_is_refused_whole(change: dict[str, object], reason: str) -> None:
+    d = msgpack.unpackb(encode(batch([1, 2, 3], np.zeros((3, 2)))))
+    d.update(change)
+    with pytest.raises(WireError) as info:
+        decode_batch(msgpack.packb(d, use_bin_type=True), RUN, dim=2, owned=np.array(IDS))
+    assert info.value.reason == reason
+
+
+def test_host_blocks_and_key() -> None:
+    assert host_blocks([4, 7, 9, 11, 12], 2) == [(4, 7), (9, 11), (12,)]
+    assert host_blocks([4, 7], 1) == [(4,), (7,)]
+    k = Keys("abc")
+    assert k.host_cmd(3) == "driftswarm/abc/host/3/cmd"
+    r = KeyRouter(k, [1, 2])
+    assert r.route(k.host_cmd(3)) == ("batch", 3, "host/3")
+    assert r.route("driftswarm/abc/host/x/cmd").kind == "unknown"
