@@ -8,8 +8,8 @@ import threading
 import numpy as np
 import pytest
 
-from driftswarm.schema.wire import Command, KeyRouter, Keys
-from driftswarm.world.core import Inbox, Snapshot, TickPolicy
+from driftswarm.schema.wire import Batch, Command, KeyRouter, Keys
+from driftswarm.world.core import Inbox, Snapshot, TickPolicy, id_ranges, missing_report, spoken_list
 from driftswarm.world.dynamics import euler_single_integrator
 
 IDS = (4, 7, 9)
@@ -23,12 +23,11 @@ def cmd(agent: int, tick: int, u: list[float]) -> Command:
 def test_policy_fresh_missing_dead_and_the_step(hold: bool) -> None:
     pol = TickPolicy(IDS, 2, hold, None, euler_single_integrator)
     p = np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 0.0]])
-    first = Snapshot({4: cmd(4, 0, [1, 0]), 7: cmd(7, 0, [0, 2]), 9: cmd(9, 0, [3, 3])},
-                     set(IDS), set(IDS))
+    first = Snapshot.of(IDS, 2, {4: [1, 0], 7: [0, 2], 9: [3, 3]}, set(IDS), set(IDS))
     p1 = pol.advance(p, first, 0.1)
     np.testing.assert_array_equal(p1, p + 0.1 * np.array([[1, 0], [0, 2], [3, 3]]))
     # tick 1: agent 7 alive but silent, agent 9 dead
-    second = Snapshot({4: cmd(4, 1, [0, 1]), 7: cmd(7, 0, [0, 2])}, {4, 7}, {4})
+    second = Snapshot.of(IDS, 2, {4: [0, 1], 7: [0, 2]}, {4, 7}, {4})
     u = pol.velocities(second)
     np.testing.assert_array_equal(u[0], [0, 1])
     np.testing.assert_array_equal(u[1], [0, 2] if hold else [0, 0])  # the policy
@@ -38,15 +37,14 @@ def test_policy_fresh_missing_dead_and_the_step(hold: bool) -> None:
 
 def test_policy_saturates_each_row_at_max_speed() -> None:
     pol = TickPolicy(IDS, 2, False, 1.0, euler_single_integrator)
-    snap = Snapshot({4: cmd(4, 0, [3, 4]), 7: cmd(7, 0, [0.6, 0.0]), 9: cmd(9, 0, [0, -2])},
-                    set(IDS), set(IDS))
+    snap = Snapshot.of(IDS, 2, {4: [3, 4], 7: [0.6, 0.0], 9: [0, -2]}, set(IDS), set(IDS))
     u = pol.velocities(snap)
     np.testing.assert_allclose(u, [[0.6, 0.8], [0.6, 0.0], [0.0, -1.0]], rtol=0, atol=1e-15)
     assert pol.saturated == 2
 
 
 def test_lockstep_wait_completes_on_the_last_answer_and_stalls_the_silent() -> None:
-    box = Inbox(len(IDS))
+    box = Inbox(IDS, 2)
     for a in IDS:
         assert box.liveliness(a, True) == "joined"
     stop = threading.Event()
@@ -54,14 +52,14 @@ def test_lockstep_wait_completes_on_the_last_answer_and_stalls_the_silent() -> N
     for a in IDS:
         box.command(cmd(a, 0, [0, 0]))
     snap = box.await_tick(stop, timeout=5.0)
-    assert snap.complete and snap.fresh == set(IDS)
+    assert snap.complete and snap.fresh_ids == set(IDS)
     # tick 1: agent 9 says nothing: the bounded wait ends incomplete and stalls it
     box.begin_tick(1)
     box.command(cmd(4, 1, [0, 0]))
     box.command(cmd(7, 1, [0, 0]))
     box.command(cmd(9, 0, [0, 0]))  # an old tick answers nothing
     snap = box.await_tick(stop, timeout=0.05)
-    assert not snap.complete and snap.fresh == {4, 7} and box.stalled == {9}
+    assert not snap.complete and snap.fresh_ids == {4, 7} and box.stalled == {9}
     # tick 2: a stalled agent is not waited for; its answer un-stalls it
     box.begin_tick(2)
     box.command(cmd(4, 2, [0, 0]))
@@ -73,16 +71,16 @@ def test_lockstep_wait_completes_on_the_last_answer_and_stalls_the_silent() -> N
 
 
 def test_lockstep_wait_is_woken_by_a_command_from_another_thread() -> None:
-    box = Inbox(1)
+    box = Inbox((4,), 2)
     box.liveliness(4, True)
     box.begin_tick(0)
     threading.Timer(0.05, lambda: box.command(cmd(4, 0, [1, 1]))).start()
     snap = box.await_tick(threading.Event(), timeout=30.0)
-    assert snap.complete and snap.fresh == {4}
+    assert snap.complete and snap.fresh_ids == {4}
 
 
 def test_startup_wait_and_realtime_freshness() -> None:
-    box = Inbox(2)
+    box = Inbox((4, 7), 2)
     stop = threading.Event()
     box.liveliness(4, True)
     assert box.await_startup(stop, 0.05, viewer=False) == [4]
@@ -94,7 +92,7 @@ def test_startup_wait_and_realtime_freshness() -> None:
     box.command(cmd(4, 3, [0, 0]), now=100.0)
     box.command(cmd(7, 3, [0, 0]), now=101.5)
     snap = box.snapshot(timeout=1.0, now=102.0)
-    assert snap.fresh == {7} and set(snap.latest) == {4, 7}
+    assert snap.fresh_ids == {7} and snap.where(snap.has) == {4, 7}
     box.schedule_restart(5.0, 7)
     assert box.due_restarts(4.9) == [] and box.due_restarts(5.0) == [7]
     assert box.due_restarts(6.0) == []
@@ -116,3 +114,42 @@ def test_key_router_names_every_key_of_the_run() -> None:
     assert router.route("driftswarm/r/junk/1") == ("unknown", None, "?")
     for key in (keys.agent_cmd(7), "driftswarm/r/agent/12/events", keys.world_state):
         assert router.route(key).agent == keys.agent_of(key)
+
+
+def test_a_batch_answers_its_rows_at_once_and_wakes_the_wait() -> None:
+    box = Inbox(IDS, 2)
+    for a in IDS:
+        box.liveliness(a, True)
+    box.begin_tick(3)
+    box.command(cmd(9, 3, [5, 5]))
+    rows = Batch("r", 0, 0.03, np.array([7, 4]), np.array([3, 2]), np.array([0.03, 0.02]),
+                 np.array([[1.0, 2.0], [3.0, 4.0]]), np.zeros(2))
+    box.batch(rows)  # agent 4 answered an older tick: its command is kept, not counted
+    assert not box.all_answered()
+    box.batch(Batch("r", 0, 0.03, np.array([4]), np.array([3]), np.array([0.03]),
+                    np.array([[6.0, 6.0]]), np.zeros(1)))
+    snap = box.await_tick(threading.Event(), timeout=5.0)
+    assert snap.complete and snap.fresh_ids == set(IDS)
+    np.testing.assert_array_equal(snap.u, [[6, 6], [1, 2], [5, 5]])
+
+
+def test_missing_agents_are_said_as_ranges_and_counts() -> None:
+    ids = list(range(1, 10_001))
+    up = set(range(1, 108)) | set(range(626, 767)) | set(range(1251, 10_001))
+    up -= {5000}
+    blocks = [tuple(ids[i:i + 625]) for i in range(0, 10_000, 625)]
+    text = missing_report(ids, up, blocks)
+    # 518 + 484 + 1; block 0 (1-625) has 1-107 up, block 1 (626-1250) 626-766: every
+    # process has joined
+    assert text == "1,003 of 10,000 not up: 108-625, 767-1250, 5000"
+    gone = missing_report(ids, up - set(range(626, 767)), blocks)
+    assert gone == "1,144 of 10,000 not up: 108-1250, 5000; process 1 never joined"
+    none_up = missing_report(ids, set(range(626, 1251)), blocks)
+    assert none_up.startswith("9,375 of 10,000 not up: 1-625, 1251-10000; processes 0, 2, 3,")
+    assert none_up.endswith("... and 5 more never joined")
+    # ids need not be numbered consecutively: a range is a run in scenario order
+    assert id_ranges([4, 7, 9, 12, 30], [True, True, False, True, True]) == "4-7, 12-30"
+    assert id_ranges(list(range(100)), [i % 2 == 0 for i in range(100)], limit=3) == \
+        "0, 2, 4, ... and 47 more ranges"
+    assert missing_report([1, 2], {1}) == "1 of 2 not up: 2"  # one agent per process
+    assert spoken_list([1, 3, 5]) == "1, 3 and 5" and spoken_list([2]) == "2"

@@ -14,69 +14,206 @@ bodies::
 
 with ``step`` an integrator of :mod:`driftswarm.world.dynamics` (forward Euler of
 ``ṗ_i = u_i`` by default).
+
+Both work on whole arrays, row i being agent ``ids[i]``: a batch of commands from a
+hosting process is written into the inbox's arrays at once, and the policy and the
+saturation are array operations, so a tick costs no Python loop over the agents.
+
+:func:`id_ranges` and :func:`missing_report` say which agents are missing as ranges and
+counts (a 10,000-agent run's startup error is one short line, not 8,750 numbers).
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
-from driftswarm.schema.wire import Command
+from driftswarm.schema.wire import Batch, Command
 from driftswarm.world.dynamics import Integrator, saturate
 
 FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+
+def _runs(mask: BoolArray) -> list[tuple[int, int]]:
+    """Maximal runs of True in ``mask`` as (first, last) indices."""
+    m = np.concatenate(([False], np.asarray(mask, dtype=bool), [False]))
+    edges = np.flatnonzero(m[1:] != m[:-1])
+    return [(int(a), int(b) - 1) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+
+
+def id_ranges(ids: Sequence[int], mask: BoolArray | Sequence[bool], limit: int = 10) -> str:
+    """The ids where ``mask`` holds, as ranges of consecutive entries of ``ids``.
+
+    Parameters
+    ----------
+    ids : sequence of int, length n
+        Agent ids in scenario order (a range is a run of consecutive entries).
+    mask : array of bool, shape (n,)
+    limit : int
+        At most this many ranges are written; the rest are counted.
+
+    Returns
+    -------
+    str
+        e.g. ``"108-625, 767-1250, 3001"``, or ``"108-625, ... and 37 more ranges"``.
+    """
+    runs = _runs(np.asarray(mask, dtype=bool))
+    parts = [f"{ids[a]}" if a == b else f"{ids[a]}-{ids[b]}" for a, b in runs[:limit]]
+    if len(runs) > limit:
+        rest = len(runs) - limit
+        parts.append(f"... and {rest:,} more range{'s' if rest > 1 else ''}")
+    return ", ".join(parts)
+
+
+def spoken_list(items: Sequence[int], limit: int = 10) -> str:
+    """``"1"``, ``"1 and 3"``, ``"1, 3 and 5"``; past ``limit``: ``"1, 3, ... and 12 more"``."""
+    words = [str(x) for x in items]
+    if len(words) > limit:
+        return ", ".join(words[:limit]) + f", ... and {len(words) - limit:,} more"
+    if len(words) <= 1:
+        return "".join(words)
+    return ", ".join(words[:-1]) + " and " + words[-1]
+
+
+def missing_report(ids: Sequence[int], up: set[int] | Sequence[int],
+                   blocks: Sequence[Sequence[int]] | None = None) -> str:
+    """Which agents are not up, as counts and ranges, and which hosting processes have
+    none of their agents up.
+
+    Parameters
+    ----------
+    ids : sequence of int
+        Agent ids in scenario order.
+    up : set of int
+        The ids that are up.
+    blocks : sequence of sequence of int, optional
+        The agents of each hosting process (process h hosts ``blocks[h]``); only
+        reported when some process hosts more than one agent.
+
+    Returns
+    -------
+    str
+        e.g. ``"8,750 of 10,000 not up: 108-625, 767-1250; processes 1, 3 and 5 never
+        joined"``.
+    """
+    upset = set(up)
+    missing = np.array([a not in upset for a in ids], dtype=bool)
+    text = f"{int(missing.sum()):,} of {len(ids):,} not up: {id_ranges(ids, missing)}"
+    if blocks is not None and any(len(b) > 1 for b in blocks):
+        never = [h for h, b in enumerate(blocks) if not any(a in upset for a in b)]
+        if never:
+            text += (f"; process{'es' if len(never) > 1 else ''} {spoken_list(never)} "
+                     f"never joined")
+    return text
 
 
 @dataclass
 class Snapshot:
-    """One tick's view of the inbox.
+    """One tick's view of the inbox, as arrays (row i is agent ``ids[i]``).
 
     Attributes
     ----------
-    latest : dict of int to Command
-        Each agent's newest command.
-    alive : set of int
-        Agents whose liveliness token is up.
-    fresh : set of int
-        Agents whose command counts for this tick (lockstep: answered it; realtime:
-        arrived within the command timeout).
+    ids : tuple of int
+        Agent ids in scenario order.
+    u : ndarray, shape (n, m)
+        Each agent's newest command (units / s; rows without one are zero).
+    has : ndarray of bool, shape (n,)
+        The agent has sent a command.
+    alive : ndarray of bool, shape (n,)
+        Its liveliness token is up.
+    fresh : ndarray of bool, shape (n,)
+        Its command counts for this tick (lockstep: answered it; realtime: arrived
+        within the command timeout).
     complete : bool
         Lockstep: every live agent answered within the wait (always True in realtime).
     """
 
-    latest: dict[int, Command]
-    alive: set[int]
-    fresh: set[int]
+    ids: tuple[int, ...]
+    u: FloatArray
+    has: BoolArray
+    alive: BoolArray
+    fresh: BoolArray
     complete: bool = True
+
+    @classmethod
+    def of(cls, ids: Sequence[int], m: int, latest: dict[int, Sequence[float]],
+           alive: set[int], fresh: set[int], complete: bool = True) -> Snapshot:
+        """A snapshot from per-agent values (tests and tools): ``latest`` id → command."""
+        u = np.zeros((len(ids), m))
+        for i, a in enumerate(ids):
+            if a in latest:
+                u[i] = latest[a]
+        return cls(tuple(ids), u, np.array([a in latest for a in ids], dtype=bool),
+                   np.array([a in alive for a in ids], dtype=bool),
+                   np.array([a in fresh for a in ids], dtype=bool), complete)
+
+    def where(self, mask: BoolArray) -> set[int]:
+        """The ids of the rows where ``mask`` holds."""
+        return {self.ids[i] for i in np.flatnonzero(mask)}
+
+    @property
+    def fresh_ids(self) -> set[int]:
+        return self.where(self.fresh)
 
 
 class Inbox:
-    """What the callbacks collected, shared with the loop under :attr:`cond`.
+    """What the callbacks collected, shared with the loop under :attr:`cond`, as arrays.
 
     Parameters
     ----------
-    n : int
-        Number of agents (the run starts when this many are alive).
+    ids : sequence of int
+        Agent ids in scenario order (the run starts when all are alive).
+    m : int
+        Dimension of a command.
     """
 
-    def __init__(self, n: int) -> None:
-        self.n = n
+    def __init__(self, ids: Sequence[int], m: int) -> None:
+        self.ids = tuple(ids)
+        self.n, self.m = len(self.ids), m
+        self.row_of = {a: i for i, a in enumerate(self.ids)}
+        arr = np.array(self.ids, dtype=np.int64)
+        self._perm = np.argsort(arr, kind="stable")
+        self._sorted = arr[self._perm]
         self.cond = threading.Condition()
-        self.alive: set[int] = set()
-        self.ever_alive: set[int] = set()
-        self.latest: dict[int, Command] = {}
-        self.received_at: dict[int, float] = {}
-        self.answered: set[int] = set()
-        self.stalled: set[int] = set()
+        self.u = np.zeros((self.n, m))
+        self.has = np.zeros(self.n, dtype=bool)
+        self.received_at = np.full(self.n, -np.inf)
+        self.alive_rows = np.zeros(self.n, dtype=bool)
+        self.ever_alive = np.zeros(self.n, dtype=bool)
+        self.answered = np.zeros(self.n, dtype=bool)
+        self.stalled_rows = np.zeros(self.n, dtype=bool)
         """Agents that missed a lockstep wait: not waited for again until they answer."""
+        self._n_alive = self._n_answered = self._n_stalled = 0
         self.current_tick = -1
         self.viewer_up = False
         self.restarts: list[tuple[float, int]] = []
         """Live crash faults with ``restart_after``: (simulation time due, agent)."""
+
+    @property
+    def alive(self) -> set[int]:
+        """Ids whose liveliness token is up."""
+        with self.cond:
+            return {self.ids[i] for i in np.flatnonzero(self.alive_rows)}
+
+    @property
+    def n_alive(self) -> int:
+        return self._n_alive
+
+    @property
+    def stalled(self) -> set[int]:
+        """Ids not waited for until they answer a tick."""
+        with self.cond:
+            return {self.ids[i] for i in np.flatnonzero(self.stalled_rows)}
+
+    def rows(self, ids: NDArray[np.int64]) -> NDArray[np.intp]:
+        """Rows of ``ids`` (every one a scenario id)."""
+        return self._perm[np.searchsorted(self._sorted, ids)]
 
     def schedule_restart(self, t: float, agent: int) -> None:
         """A live crash announced a restart of ``agent`` at simulation time ``t``."""
@@ -90,28 +227,61 @@ class Inbox:
             self.restarts = [(tr, a) for tr, a in self.restarts if tr > t]
         return due
 
+    def _unstall(self, rows: NDArray[np.intp]) -> None:
+        hit = rows[self.stalled_rows[rows]]
+        if len(hit):
+            self.stalled_rows[hit] = False
+            self._n_stalled = int(self.stalled_rows.sum())
+
     def command(self, cmd: Command, now: float | None = None) -> None:
         """A valid command arrived (``now``: its monotonic arrival time)."""
+        i = self.row_of[cmd.agent]
         with self.cond:
-            self.latest[cmd.agent] = cmd
-            self.received_at[cmd.agent] = time.monotonic() if now is None else now
+            self.u[i] = cmd.u
+            self.has[i] = True
+            self.received_at[i] = time.monotonic() if now is None else now
             if cmd.tick == self.current_tick:
-                self.answered.add(cmd.agent)
-                self.stalled.discard(cmd.agent)
+                if not self.answered[i]:
+                    self.answered[i] = True
+                    self._n_answered += 1
+                if self.stalled_rows[i]:
+                    self.stalled_rows[i] = False
+                    self._n_stalled -= 1
+                if self.all_answered():
+                    self.cond.notify_all()
+
+    def batch(self, b: Batch, now: float | None = None) -> None:
+        """A valid batch arrived (its rows already checked: scenario ids, each once)."""
+        if len(b) == 0:
+            return
+        rows = self.rows(b.ids)
+        with self.cond:
+            self.u[rows] = b.u
+            self.has[rows] = True
+            self.received_at[rows] = time.monotonic() if now is None else now
+            cur = rows[b.ticks == self.current_tick]
+            if len(cur):
+                new = cur[~self.answered[cur]]
+                self.answered[new] = True
+                self._n_answered += len(new)
+                self._unstall(cur)
                 if self.all_answered():
                     self.cond.notify_all()
 
     def liveliness(self, agent: int, up: bool) -> str:
         """An agent's token appeared or went; returns ``joined``, ``rejoined`` or ``left``."""
+        i = self.row_of[agent]
         with self.cond:
             if up:
-                kind = "rejoined" if agent in self.ever_alive else "joined"
-                self.alive.add(agent)
-                self.ever_alive.add(agent)
-                self.stalled.discard(agent)
+                kind = "rejoined" if self.ever_alive[i] else "joined"
+                self.alive_rows[i] = self.ever_alive[i] = True
+                if self.stalled_rows[i]:
+                    self.stalled_rows[i] = False
+                    self._n_stalled -= 1
             else:
-                self.alive.discard(agent)
+                self.alive_rows[i] = False
                 kind = "left"
+            self._n_alive = int(self.alive_rows.sum())
             self.cond.notify_all()
         return kind
 
@@ -123,31 +293,50 @@ class Inbox:
 
     def all_answered(self) -> bool:
         """Every live, non-stalled agent answered the current tick (call under cond)."""
-        if len(self.answered) + len(self.stalled) < len(self.alive):
-            return False  # cheap necessary condition, checked on every command
-        return (self.alive - self.stalled) <= self.answered
+        if self._n_answered + self._n_stalled < self._n_alive:
+            return False  # cheap necessary condition, checked on every arrival
+        return not bool(np.any(self.alive_rows & ~self.stalled_rows & ~self.answered))
 
     def begin_tick(self, k: int) -> None:
         """Tick ``k`` starts: nobody has answered it yet."""
         with self.cond:
             self.current_tick = k
-            self.answered = set()
+            self.answered[:] = False
+            self._n_answered = 0
 
-    def await_startup(self, stop: threading.Event, timeout: float, viewer: bool) -> list[int]:
-        """Wait until all ``n`` agents (and, with ``viewer``, the viewer) are up, ``stop``
-        is set, or ``timeout`` wall seconds pass; returns the ids that are up."""
-        deadline = time.monotonic() + timeout
+    def await_startup(self, stop: threading.Event, timeout: float, viewer: bool,
+                      progress: Callable[[int], None] | None = None,
+                      every: float = 1.0) -> list[int]:
+        """Wait until all agents (and, with ``viewer``, the viewer) are up, ``stop``
+        is set, or ``timeout`` wall seconds pass; returns the ids that are up.
+
+        ``progress(up)`` is called with the number of agents up every ``every`` wall
+        seconds while the wait lasts (first after ``every`` s), when that number changed.
+        """
+        t0 = time.monotonic()
+        deadline = t0 + timeout
+        said, next_say = -1, t0 + every
         with self.cond:
             while not stop.is_set() and not self.ready(viewer):
-                left = deadline - time.monotonic()
+                now = time.monotonic()
+                left = deadline - now
                 if left <= 0:
                     break
-                self.cond.wait(min(left, 0.2))
-            return sorted(self.alive)
+                if progress is not None and now >= next_say:
+                    next_say = now + every
+                    if self._n_alive != said:
+                        said = self._n_alive
+                        progress(said)
+                self.cond.wait(min(left, 0.2, max(next_say - now, 0.01)))
+            return [self.ids[i] for i in np.flatnonzero(self.alive_rows)]
 
     def ready(self, viewer: bool) -> bool:
         """All agents are up (and the viewer, if expected)."""
-        return len(self.alive) >= self.n and (self.viewer_up or not viewer)
+        return self._n_alive >= self.n and (self.viewer_up or not viewer)
+
+    def _snap(self, fresh: BoolArray, complete: bool = True) -> Snapshot:
+        return Snapshot(self.ids, self.u.copy(), self.has.copy(), self.alive_rows.copy(),
+                        fresh, complete)
 
     def await_tick(self, stop: threading.Event, timeout: float) -> Snapshot:
         """Lockstep: wait up to ``timeout`` wall seconds for every live agent's command
@@ -156,17 +345,17 @@ class Inbox:
         with self.cond:
             ok = self.cond.wait_for(lambda: stop.is_set() or self.all_answered(),
                                     timeout=timeout)
-            snap = Snapshot(dict(self.latest), set(self.alive), set(self.answered), ok)
+            snap = self._snap(self.answered.copy(), ok)
             if not ok:
-                self.stalled |= snap.alive - snap.fresh
+                self.stalled_rows |= snap.alive & ~snap.fresh
+                self._n_stalled = int(self.stalled_rows.sum())
         return snap
 
     def snapshot(self, timeout: float, now: float | None = None) -> Snapshot:
         """Realtime: the newest commands; fresh = arrived within ``timeout`` wall s."""
         now = time.monotonic() if now is None else now
         with self.cond:
-            fresh = {a for a, w in self.received_at.items() if now - w <= timeout}
-            return Snapshot(dict(self.latest), set(self.alive), fresh)
+            return self._snap(self.has & (now - self.received_at <= timeout))
 
 
 @dataclass
@@ -201,21 +390,16 @@ class TickPolicy:
 
     def __post_init__(self) -> None:
         self.u_last = np.zeros((len(self.ids), self.m))
-        self._index = {aid: i for i, aid in enumerate(self.ids)}
 
     def velocities(self, snap: Snapshot) -> FloatArray:
         """The velocities applied this tick, shape (n, m) (counters updated)."""
-        n = len(self.ids)
-        u = self.u_last.copy() if self.hold else np.zeros((n, self.m))
-        for aid in self.ids:
-            cmd = snap.latest.get(aid)
-            if aid not in snap.alive:
-                u[self._index[aid]] = 0.0  # a dead agent's body stays where it is
-                self.dead_ticks += 1
-            elif aid in snap.fresh and cmd is not None:
-                u[self._index[aid]] = cmd.u
-            else:
-                self.missing += 1
+        u = self.u_last.copy() if self.hold else np.zeros((len(self.ids), self.m))
+        use = snap.alive & snap.fresh & snap.has
+        u[use] = snap.u[use]
+        dead = ~snap.alive
+        u[dead] = 0.0  # a dead agent's body stays where it is
+        self.dead_ticks += int(dead.sum())
+        self.missing += int((snap.alive & ~use).sum())
         u, nsat = saturate(u, self.max_speed)
         self.saturated += nsat
         self.u_last = u
@@ -224,5 +408,3 @@ class TickPolicy:
     def advance(self, p: FloatArray, snap: Snapshot, dt: float) -> FloatArray:
         """``p(k+1)`` from ``p(k)`` (n, m) and this tick's commands."""
         return self.integrator(p, self.velocities(snap), dt)
-
-
