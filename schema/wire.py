@@ -724,10 +724,11 @@ class DropCounter:
     def __init__(self) -> None:
         self.counts: Counter[tuple[str, str, str]] = Counter()
 
-    def add(self, key: str, source: str, reason: str) -> int:
-        """Count one drop and return the running total for that (key, source, reason)."""
+    def add(self, key: str, source: str, reason: str, count: int = 1) -> int:
+        """Count ``count`` drops (one message, or rows of a batch) and return the running
+        total for that (key, source, reason)."""
         k = (key, source, reason)
-        self.counts[k] += 1
+        self.counts[k] += count
         return self.counts[k]
 
     @property

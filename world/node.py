@@ -47,6 +47,7 @@ from driftswarm.runtime.stats import summarize
 from driftswarm.schema.faults import FAULT_KINDS, Rule
 from driftswarm.schema.scenario import Scenario
 from driftswarm.schema.wire import (
+    VERSION,
     Command,
     Control,
     DropCounter,
@@ -57,11 +58,13 @@ from driftswarm.schema.wire import (
     State,
     WireError,
     decode,
+    decode_batch,
     encode,
+    host_blocks,
 )
 from driftswarm.theory.model import build_model
 from driftswarm.theory.predict import predict
-from driftswarm.world.core import Inbox, Snapshot, TickPolicy
+from driftswarm.world.core import Inbox, Snapshot, TickPolicy, id_ranges, missing_report
 from driftswarm.world.dynamics import INTEGRATORS
 
 FloatArray = NDArray[np.float64]
@@ -94,6 +97,9 @@ class WorldConfig:
     expect_viewer : bool
         Also wait (startup only) for a live viewer's liveliness token, so the view
         holds the whole run. The physics never waits for the viewer after that.
+    agents_per_process : int
+        How the agents are hosted (:func:`~driftswarm.schema.wire.host_blocks`): hosting
+        process h may send batches on ``host/<h>/cmd`` for the agents of block h only.
     argv : list of str
         The command line, for the metadata.
     """
@@ -110,6 +116,7 @@ class WorldConfig:
     expect_viewer: bool = False
     endpoints: tuple[str, ...] = ()
     argv: list[str] = field(default_factory=list)
+    agents_per_process: int = 1
 
 
 class World:
@@ -129,7 +136,9 @@ class World:
         self.log = setup_logging(f"world[{cfg.run_id}]")
         self.rlog = RateLimitedLog(self.log)
         self.drops = DropCounter()
-        self.inbox = Inbox(self.n)
+        self.inbox = Inbox(self.ids, self.m)
+        self.blocks = host_blocks(self.ids, cfg.agents_per_process)
+        self._owned = [np.array(b, dtype=np.int64) for b in self.blocks]
         self.policy = TickPolicy(self.ids, self.m, self.scen.run.missing_command == "hold",
                                  self.max_speed, INTEGRATORS[cfg.integrator])
         self.t = 0.0
@@ -168,6 +177,14 @@ class World:
         elif kind == "cmd":
             self.recorder.write(key, payload)
             self._on_cmd(key, agent, payload)  # type: ignore[arg-type]
+        elif kind == "batch":
+            assert agent is not None  # the host index
+            if agent >= len(self.blocks):
+                self.recorder.write(key, payload, origin=ORIGIN_OUTSIDE)
+                self._drop(key, src, WireError("unknown-host", f"no hosting process {agent}"))
+            else:
+                self.recorder.write(key, payload)
+                self._on_batch(key, agent, src, payload)
         elif kind == "agent-events":
             self.recorder.write(key, payload)
             self._on_agent_event(key, src, payload)
@@ -215,6 +232,23 @@ class World:
             self._drop(key, str(src), exc)
             return
         self.inbox.command(cmd)
+
+    def _on_batch(self, key: str, host: int, src: str, payload: bytes) -> None:
+        """A hosting process's batch: its good rows go to the inbox at once; rows of
+        agents it does not host, and otherwise bad rows, are dropped and counted."""
+        try:
+            batch, dropped = decode_batch(payload, self.keys.run, dim=self.m,
+                                          owned=self._owned[host], dt=self.scen.run.dt)
+            if batch.host != host:
+                raise WireError("source", f"batch of host {batch.host} published under {host}")
+        except WireError as exc:
+            self._drop(key, src, exc)
+            return
+        for reason, count in dropped.items():
+            self.drops.add(key, src, reason, count)
+            self.rlog.warning(f"drop:{key}:{reason}", f"dropped {count} row(s) of a batch on "
+                                                      f"{key}: {reason}")
+        self.inbox.batch(batch)
 
     def _on_alive(self, sample: Any) -> None:
         import zenoh
@@ -307,9 +341,12 @@ class World:
                                                   "version": info.version, **info.extra}
         except Exception as exc:  # a query failure is reported, never fatal
             self.log.warning("info query to the agents failed: %s", exc)
-        missing = sorted(a for a in self.inbox.alive if f"agent/{a}" not in self.processes)
-        if missing:
-            self.log.warning("no info from agents %s", missing)
+        alive = self.inbox.alive
+        silent = np.array([a in alive and f"agent/{a}" not in self.processes
+                           for a in self.ids], dtype=bool)
+        if silent.any():
+            self.log.warning("no info from %d agents: %s", int(silent.sum()),
+                             id_ranges(self.ids, silent))
 
     # --- main ------------------------------------------------------------------------
     def run(self) -> int:
@@ -362,6 +399,7 @@ class World:
             "processes": self.processes, "started": time.time(), "ended": None,
             "exit_reason": "running", "ids": list(self.ids), "dim": self.m,
             "endpoints": list(cfg.endpoints),
+            "wire_version": VERSION, "agents_per_process": cfg.agents_per_process,
         }
         self.processes["world"] = identity()
         self._write_meta()
@@ -370,15 +408,22 @@ class World:
         """Wait for every agent (and the viewer), then run the loop: (exit code, reason)."""
         scen, keys = self.scen, self.keys
         timeout = scen.run.startup_timeout
-        up = self.inbox.await_startup(self.stop, timeout, self.cfg.expect_viewer)
-        missing = sorted(set(self.ids) - set(up))
+        n = self.n
+
+        def progress(count: int) -> None:
+            print(f"driftswarm world: agents up {count:,}/{n:,}", file=sys.stderr, flush=True)
+
+        up = self.inbox.await_startup(self.stop, timeout, self.cfg.expect_viewer, progress)
+        upset = set(up)
+        missing = [a for a in self.ids if a not in upset]
         if self.stop.is_set():
             return EXIT_SIGNAL, "signal before start"
         if missing:
             reason = f"agents not up within {timeout:g} s"
-            self.log.error("%s: %s", reason, ", ".join(map(str, missing)))
-            print(f"driftswarm world: error: agents {missing} did not come up within "
-                  f"{timeout:g} s; the run did not start", file=sys.stderr)
+            text = missing_report(self.ids, upset, self.blocks)
+            self.log.error("%s: %s", reason, text)
+            print(f"driftswarm world: error: {text}, {timeout:g} s after the world started "
+                  f"waiting; the run did not start", file=sys.stderr)
             self.meta["missing_agents"] = missing
             return EXIT_STARTUP, reason
         if not self.inbox.ready(self.cfg.expect_viewer):
@@ -450,7 +495,7 @@ class World:
                 if bar is not None and (k % 20 == 0):
                     bar.update(k - bar.n)
                     bar.set_postfix_str(f"t = {self.t:.2f} s, agents alive "
-                                        f"{len(self.inbox.alive)}/{self.n}", refresh=False)
+                                        f"{self.inbox.n_alive}/{self.n}", refresh=False)
                 if cfg.mode != "lockstep" and self._pace(wall0 + (k + 1) * dt / cfg.speed):
                     return "signal"
         finally:
@@ -467,8 +512,9 @@ class World:
         snap = self.inbox.await_tick(self.stop, run.command_timeout)
         self.tick_wall.append(time.perf_counter() - t_pub)
         if not snap.complete:
-            self.rlog.warning("slow", f"tick {k}: no command from "
-                              f"{sorted(set(self.ids) - snap.fresh)} within "
+            late = ~snap.fresh
+            self.rlog.warning("slow", f"tick {k}: no command from {int(late.sum()):,} "
+                              f"agents ({id_ranges(self.ids, late)}) within "
                               f"{run.command_timeout:g} s; policy '{run.missing_command}'")
         return snap
 
