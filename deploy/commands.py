@@ -48,6 +48,7 @@ def world(argv: list[str]) -> int:
                     help="show a progress bar (default: when stderr is a terminal)")
     ap.add_argument("--expect-viewer", action="store_true",
                     help="also wait at startup for a live viewer (driftswarm viz)")
+    _per_process_arg(ap)
     args = ap.parse_args(argv)
     scen = check_scenario(load_scenario(args.scenario))
     run_id = run_id_of(args, scen)
@@ -61,7 +62,8 @@ def world(argv: list[str]) -> int:
                       mode=args.mode, speed=check_speed(prog, args.speed),
                       duration=args.duration, max_speed=args.max_speed,
                       progress=args.progress, expect_viewer=args.expect_viewer,
-                      endpoints=bus.listen + bus.connect, argv=list(argv))
+                      endpoints=bus.listen + bus.connect, argv=list(argv),
+                      agents_per_process=args.agents_per_process)
     return role_main(prog, bus, lambda session, stop: run(cfg, session, stop))
 
 
@@ -79,6 +81,7 @@ def agent(argv: list[str]) -> int:
                     help="log this agent's own measurements to a .rrd ({id} is replaced)")
     ap.add_argument("--view-grpc", metavar="URL",
                     help="log this agent's own measurements to a rerun viewer (gRPC URL)")
+    _per_process_arg(ap)
     args = ap.parse_args(argv)
     scen = check_scenario(load_scenario(args.scenario))
     for aid in args.ids:
@@ -87,9 +90,25 @@ def agent(argv: list[str]) -> int:
     cfg = AgentConfig(scenario=scen, agent_ids=tuple(args.ids), run_id=run_id_of(args, scen),
                       mode=args.mode, speed=check_speed(prog, args.speed),
                       on_world_loss=args.on_world_loss,
+                      agents_per_process=args.agents_per_process,
                       view=_agent_view(scen, run_id_of(args, scen), args.view_rrd,
                                        args.view_grpc))
     return role_main(prog, role_bus(args), lambda session, stop: run(cfg, session, stop))
+
+
+def _per_process_arg(ap: argparse.ArgumentParser) -> None:
+    """``--agents-per-process K``: the run's hosting layout (the world and its agents must
+    be told the same K)."""
+    def positive(text: str) -> int:
+        k = int(text)
+        if k < 1:
+            raise argparse.ArgumentTypeError("must be >= 1")
+        return k
+
+    ap.add_argument("--agents-per-process", type=positive, default=1, metavar="K",
+                    help="the run hosts K agents per process: process h hosts the scenario's "
+                         "agents h*K .. h*K+K-1 and sends their commands as one batch "
+                         "(default 1)")
 
 
 def _agent_view(scen: Scenario, run_id: str, rrd: str | None, grpc: str | None) -> Any:

@@ -38,6 +38,7 @@ from driftswarm.runtime.bus import (
 )
 from driftswarm.runtime.recording import run_dir_locked
 from driftswarm.schema.scenario import Scenario
+from driftswarm.schema.wire import host_blocks
 
 GRACE_S = 1.5
 RESTARTER_ATTEMPT_MS = 300
@@ -68,9 +69,11 @@ class LaunchConfig:
         IP address a web viewer listens on.
     rrd : str or None
         Save the live view to this .rrd file (no viewer).
-    agents_per_process : int
-        Host this many agents in each agent process (1: one OS process per agent). A
-        ``crash`` fault kills the whole hosting process.
+    agents_per_process : int or None
+        Host this many agents in each agent process (1: one OS process per agent); None:
+        :func:`default_agents_per_process`. A ``crash`` fault stops its own agent (its
+        liveliness token and its commands); with one agent per process it kills the
+        process.
     agent_views : bool
         Agents also log what their own sensors measured, into the same recording: beside
         the .rrd as ``<stem>.agent-<id>.rrd``, or to the live viewer.
@@ -88,7 +91,21 @@ class LaunchConfig:
     bind: str = "127.0.0.1"
     rrd: str | None = None
     agent_views: bool = False
-    agents_per_process: int = 1
+    agents_per_process: int | None = 1
+
+
+MANY_AGENTS = 200
+"""Above this many agents, ``driftswarm run`` hosts several agents per process by default."""
+
+
+def default_agents_per_process(n: int, cores: int | None = None) -> int:
+    """Agents per process when ``--agents-per-process`` is not given: 1 (one process per
+    agent) up to :data:`MANY_AGENTS` agents, else enough for about two processes per core
+    (``ceil(n / (2 * cores))``)."""
+    if n <= MANY_AGENTS:
+        return 1
+    c = cores or os.cpu_count() or 1
+    return -(-n // (2 * c))
 
 
 def fresh_run_id(name: str) -> str:
@@ -316,8 +333,11 @@ def plan_run(cfg: LaunchConfig) -> LaunchPlan:
     else:
         world_bus = agent_bus = cfg.bus
     scen_path = str(Path(scen.path).resolve())
+    k = cfg.agents_per_process or default_agents_per_process(scen.n)
     common = ["--scenario", scen_path, "--run-id", run_id, "--mode", cfg.mode,
               "--speed", repr(cfg.speed)]
+    if k > 1:  # the world checks each batch against the same blocks
+        common += ["--agents-per-process", str(k)]
     world_argv = [*_cli(), "world", *common, "--out", str(out), *world_bus.argv()]
     if cfg.duration is not None:
         world_argv += ["--duration", repr(cfg.duration)]
@@ -326,8 +346,7 @@ def plan_run(cfg: LaunchConfig) -> LaunchPlan:
     viz_argv, view_args = _viewer_argv(cfg, scen_path, run_id, agent_bus)
     if viz_argv is not None:
         world_argv += ["--expect-viewer"]
-    k = max(1, cfg.agents_per_process)
-    groups = [scen.ids[i:i + k] for i in range(0, scen.n, k)]
+    groups = [list(b) for b in host_blocks(scen.ids, k)]
     return LaunchPlan(run_id, out, agent_bus, world_argv, viz_argv, groups, common, view_args)
 
 
@@ -383,9 +402,9 @@ def run(cfg: LaunchConfig) -> int:
 def _supervise(cfg: LaunchConfig, plan: LaunchPlan) -> int:
     """Start every child, wait for the world, stop them all; 130 on Ctrl-C/SIGTERM."""
     sup = Supervisor()
-    group_of = {aid: g for g in plan.groups for aid in g}
+    # a crash stops one agent, hosted or not: its restart hosts that agent alone
     restarter = Restarter(plan.run_id, plan.agent_bus,
-                          lambda aid: sup.spawn(plan.agent_argv(group_of[aid])))
+                          lambda aid: sup.spawn(plan.agent_argv([aid])))
     interrupted = False
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -476,8 +495,9 @@ def add_run_args(ap: argparse.ArgumentParser) -> None:
                     help="with --viz web: IP address the viewer listens on (0.0.0.0: every "
                          "interface)")
     ap.add_argument("--rrd", metavar="FILE", help="save the live view to a .rrd file, no viewer")
-    ap.add_argument("--agents-per-process", type=int, default=1, metavar="K",
-                    help="host K agents per OS process (default 1: one process per agent)")
+    ap.add_argument("--agents-per-process", type=int, default=None, metavar="K",
+                    help="host K agents per OS process (default: 1, one process per agent, "
+                         f"up to {MANY_AGENTS} agents; beyond, about 2 processes per core)")
     ap.add_argument("--agent-views", action="store_true",
                     help="agents log their own sensor's view into the same recording")
 
@@ -493,7 +513,7 @@ def main(argv: list[str]) -> int:
     args = ap.parse_args(argv)
     if args.speed <= 0:
         ap.error("--speed must be > 0")
-    if args.agents_per_process < 1:
+    if args.agents_per_process is not None and args.agents_per_process < 1:
         ap.error("--agents-per-process must be >= 1")
     if args.run_id:
         from driftswarm.schema.wire import check_run_id

@@ -23,7 +23,7 @@ def test_private_bus_world_and_agents(tmp_path: Path) -> None:
                                  agents_per_process=4))
     assert plan.run_id == "r1" and plan.out == tmp_path / "r1"
     common = ["--scenario", str(PAPER.resolve()), "--run-id", "r1", "--mode", "realtime",
-              "--speed", "2.0"]
+              "--speed", "2.0", "--agents-per-process", "4"]  # the world checks the blocks
     assert plan.common == common
     (listen,) = [plan.world_argv[i + 1] for i, a in enumerate(plan.world_argv) if a == "--listen"]
     port = listen.rsplit(":", 1)[1]
@@ -70,3 +70,19 @@ def test_fresh_run_id_when_none_given(tmp_path: Path) -> None:
     plan = plan_run(LaunchConfig(scenario=load_scenario(PAPER), out_root=tmp_path))
     assert plan.run_id and plan.out == tmp_path / plan.run_id
     assert plan.common[plan.common.index("--run-id") + 1] == plan.run_id
+
+
+def test_many_agents_get_a_default_hosting_layout(tmp_path: Path) -> None:
+    """Up to 200 agents one process each; beyond, about two processes per core, unless
+    --agents-per-process says otherwise."""
+    from driftswarm.deploy.launch import default_agents_per_process
+
+    assert default_agents_per_process(9, cores=2) == 1
+    assert default_agents_per_process(200, cores=2) == 1
+    assert default_agents_per_process(10_000, cores=2) == 2500
+    assert default_agents_per_process(10_000, cores=8) == 625
+    assert default_agents_per_process(201, cores=2) == 51
+    scen = load_scenario(PAPER)
+    plan = plan_run(LaunchConfig(scenario=scen, out_root=tmp_path, run_id="r2",
+                                 agents_per_process=None))
+    assert len(plan.groups) == 9 and "--agents-per-process" not in plan.common
