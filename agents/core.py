@@ -124,7 +124,42 @@ class TickGuard:
 
 
 class CrashDue(Exception):
-    """A crash fault is due: the hosting process is to be killed."""
+    """A crash fault is due: the agent stops (alone in its process: the process is killed)."""
+
+
+class History:
+    """The rows of the last ``HISTORY_S`` simulation seconds of states (for measurement
+    delays): only the rows some agent can see, not whole states (a 1,000-agent swarm
+    would keep 30 s x 100 Hz x 16 kB = 48 MB per agent).
+
+    Parameters
+    ----------
+    rows : ndarray of int, shape (r,)
+        Scenario indices kept, increasing (one agent's own row and its neighbours', or
+        the union of those of every agent of a hosting process).
+    """
+
+    def __init__(self, rows: NDArray[np.intp]) -> None:
+        self.rows = np.asarray(rows, dtype=np.intp)
+        self._states: collections.deque[tuple[float, FloatArray]] = collections.deque()
+
+    @property
+    def now(self) -> float:
+        """Simulation time of the newest state kept (0 before any)."""
+        return self._states[-1][0] if self._states else 0.0
+
+    def observe(self, st: State) -> None:
+        """Keep the rows of ``st`` and forget those older than ``HISTORY_S``."""
+        self._states.append((st.t, st.positions[self.rows]))
+        while self._states and self._states[0][0] < st.t - HISTORY_S:
+            self._states.popleft()
+
+    def at(self, t: float) -> FloatArray | None:
+        """The kept rows (r, m) of the newest state no newer than ``t`` (None: none)."""
+        for ts, rows in reversed(self._states):
+            if ts <= t + 1e-12:
+                return rows
+        return None
 
 
 class AgentController:
@@ -146,12 +181,16 @@ class AgentController:
         The control law (:func:`~driftswarm.theory.local.displacement_consensus`).
     view : callable, optional
         Called with what the sensor measured (at most every 0.05 s of simulation time).
+    history : History, optional
+        A history shared by the agents of one hosting process (it observes each state
+        once for all of them; its rows hold this agent's own and its neighbours'). None:
+        this agent keeps its own.
     """
 
     def __init__(self, law: LocalLaw, run_id: str, index_of: dict[int, int],
                  faults: list[FaultSpec], max_age: float | None = None,
-                 control: ControlLaw = displacement_consensus, view: ViewLog | None = None
-                 ) -> None:
+                 control: ControlLaw = displacement_consensus, view: ViewLog | None = None,
+                 history: History | None = None) -> None:
         self.law, self.run_id, self.max_age = law, run_id, max_age
         self.control, self.view = control, view
         self.id = law.agent
@@ -159,11 +198,19 @@ class AgentController:
         self.faults = AgentFaults(law, index_of, list(faults))
         self.seq = 0
         self.counts: collections.Counter[str] = collections.Counter()
-        # for measurement delays: (t, the rows this agent can see: itself, then its
-        # neighbours in law order), not whole states (a 1,000-agent swarm would keep
-        # 30 s x 100 Hz x 16 kB = 48 MB per agent)
-        self._history: collections.deque[tuple[float, FloatArray]] = collections.deque()
         self._rows = np.array([law.index, *law.neighbours], dtype=np.intp)
+        # for measurement delays: the rows this agent can see (itself, then its
+        # neighbours in law order), at self._local in the history's rows
+        self._own_history = history is None
+        if history is None:
+            self.history = History(self._rows)
+            self._local = np.arange(len(self._rows), dtype=np.intp)
+        else:
+            self.history = history
+            self._local = np.searchsorted(history.rows, self._rows).astype(np.intp)
+            if not np.array_equal(history.rows[np.minimum(self._local, len(history.rows) - 1)],
+                                  self._rows):
+                raise ValueError(f"agent {law.agent}: the shared history lacks its rows")
         self._row_of = {j: c + 1 for c, j in enumerate(law.neighbours)} | {law.index: 0}
         self._neighbours = self._rows[1:]  # the base law's neighbour indices
         self._cmd_queue: collections.deque[tuple[float, FloatArray]] = collections.deque()
@@ -175,25 +222,25 @@ class AgentController:
     @property
     def now(self) -> float:
         """Simulation time of the newest state observed (0 before any)."""
-        return self._history[-1][0] if self._history else 0.0
+        return self.history.now
 
     def add(self, fault: FaultSpec) -> None:
         """Add a live fault."""
         self.faults.add(fault)
 
     def observe(self, st: State) -> None:
-        """Keep what this agent sees of a state (for measurement delays)."""
-        self._history.append((st.t, st.positions[self._rows]))
-        while self._history and self._history[0][0] < st.t - HISTORY_S:
-            self._history.popleft()
+        """Keep what this agent sees of a state (for measurement delays; a shared history
+        is fed by its owner, once for all its agents)."""
+        if self._own_history:
+            self.history.observe(st)
 
     def _seen_at(self, t: float) -> FloatArray | None:
         """The rows this agent saw in the newest state no newer than ``t`` (own first,
         then neighbours in base-law order)."""
-        for ts, rows in reversed(self._history):
-            if ts <= t + 1e-12:
-                return rows
-        return None
+        rows = self.history.at(t)
+        if rows is None:
+            return None
+        return rows if self._own_history else rows[self._local]
 
     def _command(self, st: State, u: FloatArray, age: float) -> Command:
         self.seq += 1
@@ -282,3 +329,144 @@ class AgentController:
         while self._cmd_queue and self._cmd_queue[0][0] < ready[-1][0]:
             self._cmd_queue.popleft()
         return ready[-1][1]
+
+
+@dataclass
+class HostStep:
+    """What the agents of one hosting process send for one state.
+
+    Attributes
+    ----------
+    rows : ndarray of int, shape (r,)
+        Which hosted agents (positions in the host's order) send a command.
+    u : ndarray, shape (r, m)
+        Their commands (units / s).
+    garbage : list of (int, bytes)
+        Agent id and the malformed bytes a rogue ``malformed`` agent sends instead.
+    crashed : list of int
+        Ids of the agents whose crash fault came due now (they stop for good).
+    """
+
+    rows: NDArray[np.intp]
+    u: FloatArray
+    garbage: list[tuple[int, bytes]]
+    crashed: list[int]
+
+
+class HostController:
+    """The agents of one hosting process, computed as one (pure).
+
+    Every hosted agent keeps its own :class:`AgentController` (sensor, law, faults,
+    counters). Those with no fault scheduled or injected, no view and the default law
+    are evaluated together as one sparse product over the rows the host's agents sense::
+
+        u = G p[rows] + c,   G_ki = Σ_j H_kj,  G_kj = -H_kj,  H_kj = (κμ_kj - ω_kj I) D_k
+
+    (block rows k of the hosted agents, ``c_k = Σ_j ω_kj z*_kj``), which is each agent's
+    own law ``u_k = Σ_j (κμ_kj - ω_kj I) D_k (p_k - p_j) + c_k``. An agent with faults
+    steps through its own controller, so a fault changes that agent's commands only; a
+    crash stops that agent and no other.
+
+    Parameters
+    ----------
+    laws : list of LocalLaw
+        The hosted agents' laws without faults, in host order.
+    run_id : str
+    index_of : dict of int to int
+        Scenario id → index.
+    faults : list of FaultSpec
+        The scenario's faults (each agent takes its own).
+    max_age : float or None
+    control : callable
+        The control law; only :func:`~driftswarm.theory.local.displacement_consensus` is
+        evaluated as one product (another law steps each agent on its own).
+    """
+
+    def __init__(self, laws: list[LocalLaw], run_id: str, index_of: dict[int, int],
+                 faults: list[FaultSpec], max_age: float | None = None,
+                 control: ControlLaw = displacement_consensus) -> None:
+        import scipy.sparse as sp
+
+        self.m = laws[0].rotation.shape[0]
+        self.max_age = max_age
+        rows = np.unique(np.concatenate([[law.index, *law.neighbours] for law in laws]))
+        self.rows = rows.astype(np.intp)
+        self.history = History(self.rows)
+        self.ctls = [AgentController(law, run_id, index_of,
+                                     [f for f in faults if f.agent == law.agent], max_age,
+                                     control, history=self.history) for law in laws]
+        self.ids = np.array([law.agent for law in laws], dtype=np.int64)
+        self.batched = control is displacement_consensus
+        m, k = self.m, len(laws)
+        r_idx: list[NDArray[np.intp]] = []
+        c_idx: list[NDArray[np.intp]] = []
+        vals: list[FloatArray] = []
+        a_idx, b_idx = np.meshgrid(np.arange(m), np.arange(m), indexing="ij")
+        self.offset = np.zeros((k, m))
+        for h, law in enumerate(laws):
+            ci = int(np.searchsorted(rows, law.index))
+            diag = np.zeros((m, m))
+            for c, j in enumerate(law.neighbours):
+                blk = (law.kappa_mu[c] - law.weights[c] * np.eye(m)) @ law.sensor
+                diag += blk
+                r_idx.append((h * m + a_idx).ravel())
+                c_idx.append((int(np.searchsorted(rows, j)) * m + b_idx).ravel())
+                vals.append(-blk.ravel())
+            r_idx.append((h * m + a_idx).ravel())
+            c_idx.append((ci * m + b_idx).ravel())
+            vals.append(diag.ravel())
+            self.offset[h] = law.offset
+        self.gain = sp.csr_matrix(
+            (np.concatenate(vals), (np.concatenate(r_idx), np.concatenate(c_idx))),
+            shape=(k * m, len(rows) * m))
+        self.crashed = np.zeros(k, dtype=bool)
+        self.counts: collections.Counter[str] = collections.Counter()
+        self._started = False
+
+    def observe(self, st: State) -> None:
+        """Keep what the hosted agents see of a state (once for all of them)."""
+        self.history.observe(st)
+
+    def law_u(self, st: State) -> FloatArray:
+        """Every hosted agent's fault-free command at ``st``, shape (K, m), one product."""
+        p = st.positions[self.rows].ravel()
+        return np.asarray((self.gain @ p).reshape(-1, self.m) + self.offset, dtype=np.float64)
+
+    def step(self, st: State, age: float = 0.0) -> HostStep:
+        """The hosted agents' outputs for the newest state ``st``, data ``age`` old (sim s)."""
+        t = st.t
+        if not self._started:  # the first time each agent saw (a crash is never replayed)
+            self._started = True
+            for ctl in self.ctls:
+                ctl.faults.observe(t)
+        send = ~self.crashed
+        own = [h for h, c in enumerate(self.ctls)
+               if not self.crashed[h] and (c.faults.faults or c.view is not None
+                                           or not self.batched)]
+        if self.batched:
+            u = self.law_u(st)
+            if self.max_age is not None and age > self.max_age:
+                send = np.zeros_like(send)  # every agent's data is this old
+                self.counts["stale"] += 1
+        else:
+            u = np.zeros((len(self.ctls), self.m))
+        garbage: list[tuple[int, bytes]] = []
+        crashed: list[int] = []
+        for h in own:
+            ctl = self.ctls[h]
+            try:
+                out = ctl.step(st, age)
+            except CrashDue:
+                self.crashed[h] = True
+                send[h] = False
+                crashed.append(ctl.id)
+                continue
+            if isinstance(out, Command):
+                u[h] = out.u
+                send[h] = True
+            else:
+                send[h] = False
+                if isinstance(out, Garbage):
+                    garbage.append((ctl.id, out.payload))
+        rows = np.flatnonzero(send).astype(np.intp)
+        return HostStep(rows, u[rows], garbage, crashed)

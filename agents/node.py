@@ -34,12 +34,20 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from driftswarm.agents.core import AgentController, CrashDue, Garbage, TickGuard
+from driftswarm.agents.core import (
+    AgentController,
+    CrashDue,
+    Garbage,
+    HostController,
+    HostStep,
+    TickGuard,
+)
 from driftswarm.runtime.proc import RateLimitedLog, identity, setup_logging, versions
 from driftswarm.schema.faults import parse_fault
 from driftswarm.schema.scenario import Scenario, ScenarioError
 from driftswarm.schema.wire import (
     Ack,
+    Batch,
     Command,
     Control,
     DropCounter,
@@ -51,6 +59,7 @@ from driftswarm.schema.wire import (
     WireError,
     decode,
     encode,
+    host_blocks,
 )
 from driftswarm.theory.local import ControlLaw, LocalLaw, displacement_consensus, local_laws
 from driftswarm.theory.model import build_model
@@ -87,6 +96,9 @@ class AgentConfig:
     view : callable, optional
         ``view(agent_id) -> AgentView``: where each hosted agent logs what its own sensor
         measured (the entry point builds it; None: no such log).
+    agents_per_process : int
+        The run's hosting layout (:func:`~driftswarm.schema.wire.host_blocks`): a process
+        whose agents are one block sends their commands as one batch.
     """
 
     scenario: Scenario
@@ -97,6 +109,7 @@ class AgentConfig:
     on_world_loss: str = "exit"
     law: ControlLaw = field(default=displacement_consensus)
     view: Callable[[int], AgentView] | None = None
+    agents_per_process: int = 1
 
 
 class AgentNode:
@@ -109,10 +122,15 @@ class AgentNode:
     session : zenoh.Session
     stop : threading.Event
         Set when this node should end (shared by the nodes of a process).
+    ctl : AgentController, optional
+        The agent's controller, when a host built it (default: its own).
+    hosted : bool
+        Other agents share the process: a crash stops this agent only.
     """
 
     def __init__(self, local: LocalLaw, cfg: AgentConfig, session: Any,
-                 stop: threading.Event) -> None:
+                 stop: threading.Event, ctl: AgentController | None = None,
+                 hosted: bool = False) -> None:
         self.cfg, self.session, self.stop = cfg, session, stop
         self.keys = Keys(cfg.run_id)
         self.id = local.agent
@@ -123,10 +141,12 @@ class AgentNode:
         self.rlog = RateLimitedLog(self.log)
         self.drops = DropCounter()
         self._view: AgentView | None = None
-        self.ctl = AgentController(
+        self.ctl = ctl if ctl is not None else AgentController(
             local, cfg.run_id, {a: i for i, a in enumerate(self.ids)},
             [f for f in self.scen.faults if f.agent == self.id], self.scen.run.max_age,
             cfg.law)
+        self.hosted = hosted
+        self.crashed = False
         self._newest: tuple[State, float] | None = None
         self.guard = TickGuard(self.scen.run.dt, cfg.mode, cfg.speed)
         self._lock = threading.RLock()
@@ -140,14 +160,17 @@ class AgentNode:
         self.final_seen = threading.Event()
 
     # --- lifecycle ---------------------------------------------------------------------
-    def start(self, own_subscribers: bool = True) -> None:
+    def start(self, own_subscribers: bool = True, publisher: bool = True) -> None:
         """Declare subscribers, queryables and publisher, then the liveliness token.
 
         Parameters
         ----------
         own_subscribers : bool
-            False when a host process delivers the world's state and control messages to
-            several nodes from one subscriber each (see :func:`run`).
+            False when a host process delivers the world's state and control messages
+            (and the world's liveliness) to several nodes from one subscriber each (see
+            :func:`run`).
+        publisher : bool
+            False when the host publishes this agent's commands.
         """
         s, k = self.session, self.keys
         if self.cfg.view is not None:
@@ -157,21 +180,35 @@ class AgentNode:
 
         # BLOCK, not zenoh's default DROP: several agents of one process publish in a burst
         # each tick, and a dropped command costs the lockstep world a whole bounded wait
-        self._pub = s.declare_publisher(k.agent_cmd(self.id), express=True,
-                                        congestion_control=zenoh.CongestionControl.BLOCK)
+        if publisher:
+            self._pub = s.declare_publisher(k.agent_cmd(self.id), express=True,
+                                            congestion_control=zenoh.CongestionControl.BLOCK)
         subs = [s.declare_subscriber(k.world_state, self._on_state),
-                s.declare_subscriber(k.world_control, self._on_control)] if own_subscribers else []
+                s.declare_subscriber(k.world_control, self._on_control),
+                s.liveliness().declare_subscriber(k.world_alive, self._on_world_alive,
+                                                  history=True)] if own_subscribers else []
         self._decls = [
             *subs,
             s.declare_queryable(k.agent_info(self.id), self._on_info),
             s.declare_queryable(k.agent_inject(self.id), self._on_inject),
-            s.liveliness().declare_subscriber(k.world_alive, self._on_world_alive, history=True),
         ]
         if self.cfg.mode == "realtime":
             self._timer = threading.Thread(target=self._tick_loop, name=f"agent-{self.id}",
                                            daemon=True)
             self._timer.start()
         self._token = s.liveliness().declare_token(k.agent_alive(self.id))
+
+    def crash(self, why: str) -> None:
+        """A hosted agent's crash: it leaves (token first) and sends nothing more; the
+        process and its other agents go on."""
+        self.log.warning("%s: agent %d stops (its process goes on)", why, self.id)
+        self.crashed = True
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        for d in self._decls:
+            d.undeclare()
+        self._decls = []
 
     def close(self) -> None:
         """Undeclare everything (token first, so the world sees us leave)."""
@@ -190,9 +227,14 @@ class AgentNode:
     # --- control -------------------------------------------------------------------------
     def _step(self, newest: State, age: float) -> None:
         """One control step at the newest state's simulation time: publish its output."""
+        if self.crashed:
+            return
         try:
             out = self.ctl.step(newest, age)
         except CrashDue as exc:
+            if self.hosted:
+                self.crash(str(exc))
+                return
             self.log.warning("%s: SIGKILL to this process", exc)
             os.kill(os.getpid(), signal.SIGKILL)
             return
@@ -252,7 +294,7 @@ class AgentNode:
     def _tick_loop(self) -> None:
         period = 1.0 / (self.rate * self.cfg.speed)
         nxt = time.monotonic()
-        while not self.stop.is_set():
+        while not self.stop.is_set() and not self.crashed:
             nxt += period
             with self._lock:
                 newest = self._newest
@@ -333,16 +375,126 @@ class AgentNode:
         query.reply(key, encode(Ack(self.keys.run, now, True, text)))
 
 
+class Host:
+    """A lockstep process hosting several agents, computed as one (module docstring).
+
+    One subscriber each for the world's state, control and liveliness; one
+    :class:`~driftswarm.agents.core.TickGuard`; per agent an :class:`AgentNode` for its
+    token, info and inject queryables (sharing the host's lock, guard and drop counter).
+    """
+
+    def __init__(self, cfg: AgentConfig, laws: list[LocalLaw], session: Any,
+                 stop: threading.Event) -> None:
+        scen = cfg.scenario
+        self.cfg, self.session, self.stop = cfg, session, stop
+        self.keys = Keys(cfg.run_id)
+        self.ctl = HostController(laws, cfg.run_id, {a: i for i, a in enumerate(scen.ids)},
+                                  list(scen.faults), scen.run.max_age, cfg.law)
+        self.nodes = [AgentNode(law, cfg, session, stop, ctl=c, hosted=True)
+                      for law, c in zip(laws, self.ctl.ctls, strict=True)]
+        self.guard = TickGuard(scen.run.dt, cfg.mode, cfg.speed)
+        self.lock = threading.RLock()
+        first = self.nodes[0]
+        self.drops = first.drops
+        for node in self.nodes:
+            node.guard, node._lock, node.drops = self.guard, self.lock, self.drops
+        blocks = host_blocks(scen.ids, cfg.agents_per_process)
+        ids = tuple(cfg.agent_ids)
+        self.host = blocks.index(ids) if ids in blocks else None
+        """This process's block of the hosting layout (None: it sends per-agent commands)."""
+        self.seq = 0
+        self._pub: Any = None
+        self._agent_pubs: dict[int, Any] = {}
+        self._decls: list[Any] = []
+
+    def start(self) -> None:
+        """Subscribers and publisher(s), then every agent's queryables and token."""
+        import zenoh
+
+        versions()  # read once now, not by hundreds of info queries answered at once
+
+        s, k = self.session, self.keys
+        block = zenoh.CongestionControl.BLOCK
+        if self.host is not None:
+            self._pub = s.declare_publisher(k.host_cmd(self.host), express=True,
+                                            congestion_control=block)
+        else:
+            self._agent_pubs = {n.id: s.declare_publisher(k.agent_cmd(n.id), express=True,
+                                                          congestion_control=block)
+                                for n in self.nodes}
+        first = self.nodes[0]
+        self._decls = [s.declare_subscriber(k.world_state, self._on_state),
+                       s.declare_subscriber(k.world_control, first._on_control),
+                       s.liveliness().declare_subscriber(k.world_alive, first._on_world_alive,
+                                                         history=True)]
+        for node in self.nodes:
+            node.start(own_subscribers=False, publisher=False)
+
+    def close(self) -> None:
+        for node in self.nodes:
+            node.close()
+        for d in self._decls:
+            d.undeclare()
+        self._decls = []
+
+    def _on_state(self, sample: Any) -> None:
+        first = self.nodes[0]
+        st = first.decode_state(sample)
+        if st is None:
+            return
+        with self.lock:
+            why = self.guard.check(st.tick, st.t, time.monotonic())
+            if why is not None:
+                first._implausible(self.keys.world_state, why,
+                                   f"tick {st.tick} at t={st.t:g} after tick {self.guard.tick}")
+                return
+            if st.final:
+                first.final_seen.set()
+            self.ctl.observe(st)
+            if not st.final:
+                self._send(st, self.ctl.step(st, 0.0))
+
+    def _send(self, st: State, out: HostStep) -> None:
+        """Publish one tick's commands: one batch, or one command per agent."""
+        for node in self.nodes:
+            if node.id in out.crashed:
+                node.crash(f"crash fault at t={st.t:.3f}")
+        for aid, payload in out.garbage:
+            self.session.put(self.keys.agent_cmd(aid), payload)
+        ids = self.ctl.ids[out.rows]
+        if self.host is not None:
+            self.seq += 1
+            k = len(ids)
+            self._pub.put(encode(Batch(self.keys.run, self.host, st.t, ids,
+                                       np.full(k, st.tick, dtype=np.int64), np.full(k, st.t),
+                                       out.u, np.zeros(k), self.seq)))
+            return
+        for aid, u in zip(ids.tolist(), out.u, strict=True):
+            self.seq += 1
+            self._agent_pubs[aid].put(encode(Command(self.keys.run, aid, st.tick, st.t, u,
+                                                     0.0, self.seq)))
+
+
 def run(cfg: AgentConfig, session: Any, stop: threading.Event) -> int:
     """Host the configured agents on ``session`` until stopped."""
     laws = local_laws(build_model(cfg.scenario), cfg.scenario.ids)
-    nodes = [AgentNode(laws[cfg.scenario.index_of(aid)], cfg, session, stop)
-             for aid in cfg.agent_ids]
+    hosted_laws = [laws[cfg.scenario.index_of(aid)] for aid in cfg.agent_ids]
+    if len(hosted_laws) > 1 and cfg.mode == "lockstep":
+        host = Host(cfg, hosted_laws, session, stop)
+        try:
+            host.start()
+            stop.wait()
+        finally:
+            host.close()
+        return 0
+    nodes = [AgentNode(law, cfg, session, stop, hosted=len(hosted_laws) > 1)
+             for law in hosted_laws]
     keys = Keys(cfg.run_id)
     hosted: list[Any] = []
     if len(nodes) > 1:
-        # one subscriber per process for the world's broadcasts, handed to every node in
-        # turn (zenoh delivered to several same-key subscribers of one session unevenly)
+        # realtime: one subscriber per process for the world's broadcasts, handed to
+        # every node in turn (zenoh delivered to several same-key subscribers of one
+        # session unevenly); each node samples at its own rate
         def on_state(sample: Any) -> None:
             # decoded and validated once for the process; each agent counts a drop
             try:
@@ -358,8 +510,14 @@ def run(cfg: AgentConfig, session: Any, stop: threading.Event) -> int:
             for node in nodes:
                 node._on_control(sample)
 
+        def on_world_alive(sample: Any) -> None:
+            for node in nodes:
+                node._on_world_alive(sample)
+
         hosted = [session.declare_subscriber(keys.world_state, on_state),
-                  session.declare_subscriber(keys.world_control, on_control)]
+                  session.declare_subscriber(keys.world_control, on_control),
+                  session.liveliness().declare_subscriber(keys.world_alive, on_world_alive,
+                                                          history=True)]
     try:
         for node in nodes:
             node.start(own_subscribers=len(nodes) == 1)

@@ -1,0 +1,104 @@
+"""A process hosting many agents computes them as one, without a bus: the one sparse
+product equals every agent's own law, a fault on one hosted agent changes that agent's
+commands only, a crash stops that agent only, and a measurement delay still acts on
+what the faulted agent saw then."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench.runtime import grid_tree
+from driftswarm.agents.core import AgentController, HostController
+from driftswarm.schema.faults import FaultSpec
+from driftswarm.schema.scenario import Scenario, load_scenario
+from driftswarm.schema.wire import Command, State
+from driftswarm.theory.local import local_laws
+from driftswarm.theory.model import build_model
+from tests.procs import ROOT
+
+SCENARIOS = sorted((ROOT / "scenarios").glob("*.toml"))
+
+
+def states(scen: Scenario, count: int, seed: int) -> list[State]:
+    rng = np.random.default_rng(seed)
+    return [State("r", k, 0.01 * k, tuple(scen.ids), rng.normal(size=(scen.n, scen.dim)))
+            for k in range(count)]
+
+
+def host_of(scen: Scenario, ids: list[int], faults: list[FaultSpec]) -> HostController:
+    laws = local_laws(build_model(scen), scen.ids)
+    return HostController([laws[scen.index_of(a)] for a in ids], "r",
+                          {a: i for i, a in enumerate(scen.ids)}, faults)
+
+
+def run_host(host: HostController, sts: list[State]) -> list[dict[int, np.ndarray]]:
+    out = []
+    for st in sts:
+        host.observe(st)
+        step = host.step(st)
+        out.append(dict(zip(host.ids[step.rows].tolist(), step.u, strict=True)))
+    return out
+
+
+@pytest.mark.parametrize("path", SCENARIOS, ids=lambda p: p.stem)
+def test_one_product_equals_each_agents_own_law(path: Path) -> None:
+    scen = load_scenario(path)
+    laws = local_laws(build_model(scen), scen.ids)
+    sts = states(scen, 3, 1)
+    got = run_host(host_of(scen, list(scen.ids), list(scen.faults)), sts)
+    for law in laws:  # each agent on its own, through its own controller (independent)
+        ctl = AgentController(law, "r", {a: i for i, a in enumerate(scen.ids)},
+                              [f for f in scen.faults if f.agent == law.agent])
+        for k, st in enumerate(sts):
+            ctl.observe(st)
+            cmd = ctl.step(st, 0.0)
+            if isinstance(cmd, Command):
+                np.testing.assert_allclose(got[k][law.agent], cmd.u, rtol=1e-13, atol=1e-13)
+            else:
+                assert law.agent not in got[k]
+
+
+@pytest.fixture(scope="module")
+def tree625(tmp_path_factory: pytest.TempPathFactory) -> Scenario:
+    path = tmp_path_factory.mktemp("t") / "t.toml"
+    grid_tree(path, 625, duration=1.0)
+    return load_scenario(path)
+
+
+@pytest.mark.parametrize("kind", ["scale", "bias", "dropout", "noise", "delay", "freeze",
+                                  "rogue", "crash"])
+def test_a_fault_on_one_of_625_hosted_agents_changes_only_its_commands(
+        tree625: Scenario, kind: str) -> None:
+    scen, target = tree625, 312
+    law = local_laws(build_model(scen), scen.ids)[scen.index_of(target)]
+    extra = {"scale": {"value": 1.5}, "bias": {"value": [0.3, -0.2]},
+             "dropout": {"neighbour": scen.ids[law.neighbours[0]]}, "noise": {"std": 0.1},
+             "delay": {"value": 0.02}, "freeze": {}, "rogue": {"value": [1.0, 2.0]},
+             "crash": {}}[kind]
+    extra = {k: np.asarray(v, dtype=float) if k == "value" else v for k, v in extra.items()}
+    fault = FaultSpec(agent=target, kind=kind, at=0.03, **extra)  # type: ignore[arg-type]
+    sts = states(scen, 8, 2)
+    clean = run_host(host_of(scen, list(scen.ids), []), sts)
+    faulted_host = host_of(scen, list(scen.ids), [fault])
+    faulted = run_host(faulted_host, sts)
+    for k in range(len(sts)):
+        others = set(scen.ids) - {target}
+        assert others <= set(faulted[k])  # every other agent still sends
+        for a in others:  # and exactly what it sends without the fault
+            np.testing.assert_array_equal(faulted[k][a], clean[k][a])
+        if k < 3:  # before the fault, the target too
+            np.testing.assert_array_equal(faulted[k][target], clean[k][target])
+    after = [faulted[k].get(target) for k in range(3, len(sts))]
+    if kind in ("freeze", "crash"):
+        assert all(u is None for u in after)
+    elif kind == "rogue":
+        assert all(np.array_equal(u, [1.0, 2.0]) for u in after)  # type: ignore[arg-type]
+    else:
+        assert any(u is None or not np.allclose(u, clean[k + 3][target])
+                   for k, u in enumerate(after)), kind
+    if kind == "crash":
+        assert faulted_host.crashed.tolist().count(True) == 1
+        assert faulted_host.ids[faulted_host.crashed].tolist() == [target]
