@@ -39,7 +39,6 @@ import os
 import sys
 import threading
 import time
-from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,6 +51,7 @@ from numpy.typing import NDArray
 
 from driftswarm.schema.scenario import Scenario, load_scenario
 from driftswarm.schema.wire import (
+    Batch,
     Command,
     DropCounter,
     Event,
@@ -60,6 +60,8 @@ from driftswarm.schema.wire import (
     State,
     WireError,
     decode,
+    decode_batch,
+    host_blocks,
 )
 
 FloatArray = NDArray[np.float64]
@@ -449,8 +451,45 @@ class Samples:
                 self.truncated = True
 
 
+class _Commands:
+    """Commands gathered as arrays (one per sample: a version-1 command is one row, a
+    batch many), split per agent at the end."""
+
+    def __init__(self, m: int) -> None:
+        self.m = m
+        self.parts: list[tuple[NDArray[np.int64], NDArray[np.int64], FloatArray, FloatArray,
+                               FloatArray, FloatArray]] = []
+
+    def command(self, cmd: Command, wall: float) -> None:
+        self.parts.append((np.array([cmd.agent]), np.array([cmd.tick]), np.array([cmd.t]),
+                           cmd.u.reshape(1, self.m), np.array([cmd.age]), np.array([wall])))
+
+    def batch(self, b: Batch, wall: float) -> None:
+        if len(b):
+            self.parts.append((b.ids, b.ticks, b.ts, b.u, b.ages, np.full(len(b), wall)))
+
+    def logs(self) -> dict[int, CommandLog]:
+        """Each agent's commands in arrival order."""
+        if not self.parts:
+            return {}
+        ids, ticks, ts, u, ages, wall = (np.concatenate(c) for c in zip(*self.parts,
+                                                                       strict=True))
+        order = np.argsort(ids, kind="stable")  # arrival order kept within an agent
+        ids = ids[order]
+        cuts = np.flatnonzero(np.diff(ids)) + 1
+        out = {}
+        for sl in np.split(np.arange(len(ids)), cuts):
+            rows = order[sl]
+            out[int(ids[sl[0]])] = CommandLog(tick=ticks[rows], t=ts[rows],
+                                              u=u[rows].reshape(len(rows), self.m),
+                                              age=ages[rows], wall=wall[rows])
+        return out
+
+
 def load_run(path: str | Path) -> RunData:
-    """Read a run directory (or its ``run.mcap``)."""
+    """Read a run directory (or its ``run.mcap``): version-1 and version-2 recordings
+    alike (a batch's rows are each agent's commands; a batch is checked against the
+    hosting layout in ``meta.json``, ``agents_per_process``, 1 when absent)."""
     p = Path(path)
     run_dir = p.parent if p.suffix == ".mcap" else p
     scen = load_scenario(run_dir / "scenario.toml")
@@ -460,7 +499,9 @@ def load_run(path: str | Path) -> RunData:
     keys = Keys(run_id)
     ids = tuple(scen.ids)
     states: dict[int, State] = {}
-    cmds: dict[int, list[tuple[Command, float]]] = defaultdict(list)
+    cmds = _Commands(scen.dim)
+    owned = [np.array(b, dtype=np.int64)
+             for b in host_blocks(ids, int(meta.get("agents_per_process", 1)))]
     events: list[Event] = []
     bad = DropCounter()
     count = 0
@@ -479,7 +520,13 @@ def load_run(path: str | Path) -> RunData:
             elif kind == "cmd":
                 cmd = decode(data, run_id, Command, dim=scen.dim, ids=ids)
                 if cmd.agent == agent:
-                    cmds[cmd.agent].append((cmd, log_time))
+                    cmds.command(cmd, log_time)
+            elif kind == "batch" and agent is not None and agent < len(owned) and not origin:
+                batch, dropped = decode_batch(data, run_id, dim=scen.dim, owned=owned[agent])
+                if batch.host == agent:
+                    cmds.batch(batch, log_time)
+                for reason, c in dropped.items():
+                    bad.add(topic, "", reason, c)
             elif kind in ("world-events", "agent-events"):
                 events.append(decode(data, run_id, Event))
         except WireError as exc:
@@ -492,12 +539,7 @@ def load_run(path: str | Path) -> RunData:
         path=run_dir, scenario=scen, meta=meta,
         t=np.array([states[k].t for k in order], dtype=np.float64),
         ticks=np.array(order, dtype=np.int64), positions=pos,
-        commands={a: CommandLog(
-            tick=np.array([c.tick for c, _ in lst], dtype=np.int64),
-            t=np.array([c.t for c, _ in lst]),
-            u=np.array([c.u for c, _ in lst]).reshape(len(lst), m),
-            age=np.array([c.age for c, _ in lst]),
-            wall=np.array([w for _, w in lst])) for a, lst in cmds.items()},
+        commands=cmds.logs(),
         events=events, messages=count, truncated=truncated, undecodable=bad)
 
 

@@ -19,7 +19,18 @@ from typing import Any
 import numpy as np
 
 from driftswarm.schema.scenario import Scenario, load_scenario
-from driftswarm.schema.wire import Command, Control, Event, KeyRouter, Keys, State, WireError, decode
+from driftswarm.schema.wire import (
+    Batch,
+    Command,
+    Control,
+    Event,
+    KeyRouter,
+    Keys,
+    State,
+    WireError,
+    decode,
+    decode_batch,
+)
 from driftswarm.theory.fit import shape_error, velocity_error
 from driftswarm.theory.predict import predict
 
@@ -53,6 +64,9 @@ class SwarmView:
         self.ref_c = ref - ref.mean(axis=0)
         self.tails, self.heads = scen.edge_arrays()
         self.index = {a: i for i, a in enumerate(scen.ids)}
+        self._id_array = np.array(scen.ids, dtype=np.int64)
+        self._perm = np.argsort(self._id_array, kind="stable")
+        self._sorted_ids = self._id_array[self._perm]
         self.u = np.zeros((scen.n, scen.dim))
         self.age = np.zeros(scen.n)
         self.prev: State | None = None
@@ -86,6 +100,13 @@ class SwarmView:
             self.u[i] = cmd.u
             self.age[i] = cmd.age
 
+    def on_batch(self, b: Batch) -> None:
+        """A hosting process's commands (schema version 2): every row at once."""
+        known = np.isin(b.ids, self._id_array)
+        rows = self._perm[np.searchsorted(self._sorted_ids, b.ids[known])]
+        self.u[rows] = b.u[known]
+        self.age[rows] = b.ages[known]
+
     def on_event(self, ev: Event) -> None:
         level = "WARN" if ev.kind in ("left", "warning", "fault") else "INFO"
         self.sink.event(ev.t, f"[{ev.source}] {ev.text}", level)
@@ -99,6 +120,8 @@ class SwarmView:
                 self.on_state(decode(payload, run, State, dim=scen.dim, ids=self.ids))
             elif kind == "cmd":
                 self.on_command(decode(payload, run, Command, dim=scen.dim, ids=self.ids))
+            elif kind == "batch":
+                self.on_batch(decode_batch(payload, run, dim=scen.dim)[0])
             elif kind == "world-events":
                 self.on_event(decode(payload, run, Event))
         except WireError:
