@@ -6,9 +6,14 @@
   fan-out/fan-in to n echo processes that do no work (:func:`bench.pong.fan_out`);
   startup time (launch → all agents' tokens seen by the world);
 - realtime: the command rate each agent actually held and the p99 data age, n = 9, 50;
-- the resident memory (VmRSS) of one agent process.
+- the resident memory (VmRSS) of one agent process;
+- at scale (:func:`scale_table`): a 10,000-agent 2D tree in lockstep, 16 agent
+  processes (625 agents each, one batch per process per tick): ticks/s, all up after
+  launch, the world's CPU per tick, peak memory of the world and of one agent process,
+  the bytes of state each hosting process receives per tick and the bytes the world
+  writes per tick; then ``analyze`` of that recording (wall time, peak memory).
 
-Run: ``python -m bench.runtime [--sizes 9 25 50 100] [--ticks 500]``
+Run: ``python -m bench.runtime [--sizes 9 25 50 100] [--ticks 500] [--scale-n 10000]``
 """
 
 from __future__ import annotations
@@ -63,10 +68,12 @@ def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
            sample_rss: bool = False, per_process: int = 1) -> tuple[dict, Path, int | None]:
     """Run ``driftswarm run`` on ``scen``; return its meta.json (plus the start-up time
     and, in lockstep, ``cpu_per_tick_s``: CPU seconds per tick of the world and of the
-    mean agent process, sampled from /proc while the loop runs), the run directory and
-    the peak resident memory (KiB) of agent 1's process if asked."""
+    mean agent process, sampled from /proc while the loop runs; with ``sample_rss``,
+    ``world_rss_kib``: the world's peak sampled VmRSS), the run directory and the peak
+    resident memory (KiB) of agent 1's process if asked."""
     run_id = f"bench-{mode}-{os.getpid()}-{time.monotonic_ns() % 10**9}"
     rss: list[int] = []
+    world_rss: list[int] = []
     first: dict[str, tuple[float, float]] = {}
     last: dict[str, tuple[float, float]] = {}
     launched = time.time()
@@ -84,6 +91,9 @@ def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
                     val = vm_rss_kib(meta["processes"]["agent/1"]["pid"])
                     if val:
                         rss.append(val)
+                    val = vm_rss_kib(meta["processes"]["world"]["pid"])
+                    if val:
+                        world_rss.append(val)
                 if "startup_s" in meta and meta.get("exit_reason") == "running":
                     for name, info in meta["processes"].items():
                         c = cpu_seconds(info["pid"])
@@ -103,6 +113,8 @@ def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
     meta = json.loads((run_dir / "meta.json").read_text())
     meta["all_up_after_launch_s"] = meta["started"] + meta["startup_s"] - launched
     meta["first_tick_after_launch_s"] = meta["loop_started"] - launched
+    if world_rss:
+        meta["world_rss_kib"] = max(world_rss)
     lat = meta.get("tick_latency_s")
     if mode == "lockstep" and lat:
         tps = lat["count"] / meta["loop_wall_s"]
@@ -116,30 +128,49 @@ def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
     return meta, run_dir, max(rss) if rss else None
 
 
+TABLES = ("scale", "lockstep", "hosted", "realtime", "paper")
+
+
 def main() -> None:
     """Print every table (see the module docstring)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[9, 25, 50, 100])
     ap.add_argument("--realtime-sizes", type=int, nargs="+", default=[9, 50])
     ap.add_argument("--ticks", type=int, default=1000)
+    ap.add_argument("--scale-n", type=int, default=10_000,
+                    help="agents of the scale rows (0: skip them)")
+    ap.add_argument("--scale-processes", type=int, default=16)
+    ap.add_argument("--scale-ticks", type=int, default=300)
+    ap.add_argument("--tables", nargs="+", default=list(TABLES), choices=TABLES,
+                    help="which tables to run (default: all)")
     args = ap.parse_args()
+    want = set(args.tables)
     rtt = round_trip()
     print(f"# driftswarm runtime bench on {platform.machine()}, {os.cpu_count()} cores, "
           f"Python {platform.python_version()}; {time.strftime('%Y-%m-%d')}")
     print(f"# rerun: python -m bench.runtime --sizes {' '.join(map(str, args.sizes))} "
-          f"--ticks {args.ticks}")
+          f"--ticks {args.ticks} --scale-n {args.scale_n} --scale-processes "
+          f"{args.scale_processes} --scale-ticks {args.scale_ticks} "
+          f"--tables {' '.join(args.tables)}")
     print(f"# zenoh loopback round trip (2 processes, router <-> client): p50 {rtt['p50'] * 1e3:.3f} ms, "
           f"p99 {rtt['p99'] * 1e3:.3f} ms\n")
     print(f"# waking a process (pipe ping-pong between 2 processes): "
           f"{pipe_ping_pong(True) * 1e6:.1f} us on one core, "
           f"{pipe_ping_pong(False) * 1e6:.1f} us across two cores\n")
     with tempfile.TemporaryDirectory() as d:
-        rss_kib = lockstep_table(Path(d), args.sizes, args.ticks, rtt)
-        hosted_table(Path(d), args.ticks)
-        realtime_table(Path(d), args.realtime_sizes)
-        paper_realtime(Path(d))
-    print(f"resident memory of one agent process (VmRSS, peak sampled): "
-          f"{(rss_kib or 0) / 1024:.1f} MiB")
+        if "scale" in want and args.scale_n:
+            scale_table(Path(d), args.scale_n, args.scale_processes, args.scale_ticks)
+        rss_kib = lockstep_table(Path(d), args.sizes, args.ticks, rtt) \
+            if "lockstep" in want else None
+        if "hosted" in want:
+            hosted_table(Path(d), args.ticks)
+        if "realtime" in want:
+            realtime_table(Path(d), args.realtime_sizes)
+        if "paper" in want:
+            paper_realtime(Path(d))
+    if rss_kib:
+        print(f"resident memory of one agent process (VmRSS, peak sampled): "
+              f"{rss_kib / 1024:.1f} MiB")
 
 
 def lockstep_table(d: Path, sizes: list[int], ticks: int, rtt: dict[str, float]) -> int | None:
@@ -184,6 +215,47 @@ def hosted_table(d: Path, ticks: int) -> None:
               f"{meta['first_tick_after_launch_s']:.2f} | "
               f"{lat['count'] / meta['loop_wall_s']:.0f} | {lat['p50'] * 1e3:.2f} |",
               flush=True)
+
+
+def scale_table(d: Path, n: int, processes: int, ticks: int) -> None:
+    """Lockstep at scale: n agents of a 2D tree in ``processes`` agent processes, then
+    ``analyze`` of its recording in a process of its own (wall time, peak memory)."""
+    from driftswarm.runtime.recording import Samples
+    from driftswarm.schema.wire import Keys
+
+    k = -(-n // processes)
+    scen = d / f"scale{n}.toml"
+    grid_tree(scen, n, duration=ticks * 0.01)
+    meta, run_dir, agent_rss = launch(scen, d, "lockstep", sample_rss=True, per_process=k)
+    lat = meta["tick_latency_s"]
+    tps = lat["count"] / meta["loop_wall_s"]
+    keys = Keys(meta["run_id"])
+    state_bytes = [len(data) for key, data, _ in Samples(run_dir / "run.mcap")
+                   if key == keys.world_state]
+    mcap = (run_dir / "run.mcap").stat().st_size
+    cpu = meta.get("cpu_per_tick_s") or {}
+    print("| lockstep n | agent processes | all up / first tick after launch, s | ticks/s "
+          "| tick p50 / p99 ms | CPU us per tick: world, agent process (mean) "
+          "| peak RSS MiB: world, one agent process | state bytes each host receives "
+          "per tick | run.mcap bytes written per tick |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    print(f"| {n:,} | {-(-n // k)} ({k} agents each) | {meta['all_up_after_launch_s']:.1f} / "
+          f"{meta['first_tick_after_launch_s']:.1f} | {tps:.1f} | {lat['p50'] * 1e3:.1f} / "
+          f"{lat['p99'] * 1e3:.1f} | {cpu.get('world', float('nan')) * 1e6:.0f}, "
+          f"{cpu.get('agent_mean', float('nan')) * 1e6:.0f} | "
+          f"{meta.get('world_rss_kib', 0) / 1024:.0f}, {(agent_rss or 0) / 1024:.0f} | "
+          f"{np.mean(state_bytes):,.0f} (the whole swarm's state) | "
+          f"{mcap / max(1, len(state_bytes)):,.0f} |", flush=True)
+    code = ("import sys, time, resource; t=time.perf_counter(); "
+            "from driftswarm.analysis.analyze import analyze; "
+            "from driftswarm.runtime.recording import load_run; "
+            "analyze(load_run(sys.argv[1])); "
+            "print(time.perf_counter()-t, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    out = subprocess.run([sys.executable, "-c", code, str(run_dir)], cwd=ROOT, check=True,
+                         capture_output=True, text=True).stdout.split()
+    print(f"\nanalyze of that run ({ticks * 0.01:g} s simulated, {n:,} agents, "
+          f"{mcap / 1e6:.1f} MB run.mcap): {float(out[-2]):.1f} s, peak RSS "
+          f"{int(out[-1]) / 1024:.0f} MiB\n", flush=True)
 
 
 def realtime_table(d: Path, sizes: list[int]) -> None:

@@ -174,7 +174,7 @@ def test_agent_that_never_comes_up_is_named(
             started([*CLI, "agent", *common, "--id", "1", "--connect", ep], run_id):
         _, err = world.communicate(timeout=60)
     assert world.returncode == 3
-    assert "agents [2] did not come up" in err
+    assert "1 of 2 not up: 2, 2 s after the world started waiting" in err
     meta = json.loads((tmp_path / "r" / "meta.json").read_text())
     assert meta["missing_agents"] == [2] and meta["exit_reason"].startswith("agents not up")
 
