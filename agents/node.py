@@ -24,6 +24,7 @@ the info query reports as ``dropped``); they never become the agent's clock.
 
 from __future__ import annotations
 
+import functools
 import os
 import signal
 import threading
@@ -111,6 +112,16 @@ class AgentConfig:
     view: Callable[[int], AgentView] | None = None
     agents_per_process: int = 1
 
+    @functools.cached_property
+    def ids(self) -> tuple[int, ...]:
+        """The scenario's ids in order (built once for every agent of the process)."""
+        return tuple(self.scenario.ids)
+
+    @functools.cached_property
+    def index_of(self) -> dict[int, int]:
+        """Scenario id → index (built once for every agent of the process)."""
+        return {a: i for i, a in enumerate(self.ids)}
+
 
 class AgentNode:
     """One agent on a session.
@@ -136,13 +147,13 @@ class AgentNode:
         self.id = local.agent
         self.scen = cfg.scenario
         self.m = self.scen.dim
-        self.ids = tuple(self.scen.ids)
+        self.ids = cfg.ids
         self.log = setup_logging(f"agent[{self.id}]")
         self.rlog = RateLimitedLog(self.log)
         self.drops = DropCounter()
         self._view: AgentView | None = None
         self.ctl = ctl if ctl is not None else AgentController(
-            local, cfg.run_id, {a: i for i, a in enumerate(self.ids)},
+            local, cfg.run_id, cfg.index_of,
             [f for f in self.scen.faults if f.agent == self.id], self.scen.run.max_age,
             cfg.law)
         self.hosted = hosted
@@ -160,7 +171,8 @@ class AgentNode:
         self.final_seen = threading.Event()
 
     # --- lifecycle ---------------------------------------------------------------------
-    def start(self, own_subscribers: bool = True, publisher: bool = True) -> None:
+    def start(self, own_subscribers: bool = True, publisher: bool = True,
+              queryables: bool = True) -> None:
         """Declare subscribers, queryables and publisher, then the liveliness token.
 
         Parameters
@@ -171,6 +183,10 @@ class AgentNode:
             :func:`run`).
         publisher : bool
             False when the host publishes this agent's commands.
+        queryables : bool
+            False when the host answers this agent's info and inject queries (zenoh's
+            Python binding gives every callback a thread of its own: 625 agents with two
+            queryables each were 1,250 threads in one process).
         """
         s, k = self.session, self.keys
         if self.cfg.view is not None:
@@ -189,8 +205,9 @@ class AgentNode:
                                                   history=True)] if own_subscribers else []
         self._decls = [
             *subs,
-            s.declare_queryable(k.agent_info(self.id), self._on_info),
-            s.declare_queryable(k.agent_inject(self.id), self._on_inject),
+            *([s.declare_queryable(k.agent_info(self.id), self._on_info),
+               s.declare_queryable(k.agent_inject(self.id), self._on_inject)]
+              if queryables else []),
         ]
         if self.cfg.mode == "realtime":
             self._timer = threading.Thread(target=self._tick_loop, name=f"agent-{self.id}",
@@ -388,7 +405,7 @@ class Host:
         scen = cfg.scenario
         self.cfg, self.session, self.stop = cfg, session, stop
         self.keys = Keys(cfg.run_id)
-        self.ctl = HostController(laws, cfg.run_id, {a: i for i, a in enumerate(scen.ids)},
+        self.ctl = HostController(laws, cfg.run_id, cfg.index_of,
                                   list(scen.faults), scen.run.max_age, cfg.law)
         self.nodes = [AgentNode(law, cfg, session, stop, ctl=c, hosted=True)
                       for law, c in zip(laws, self.ctl.ctls, strict=True)]
@@ -398,11 +415,12 @@ class Host:
         self.drops = first.drops
         for node in self.nodes:
             node.guard, node._lock, node.drops = self.guard, self.lock, self.drops
-        blocks = host_blocks(scen.ids, cfg.agents_per_process)
+        blocks = host_blocks(cfg.ids, cfg.agents_per_process)
         ids = tuple(cfg.agent_ids)
         self.host = blocks.index(ids) if ids in blocks else None
         """This process's block of the hosting layout (None: it sends per-agent commands)."""
         self.seq = 0
+        self._by_inject = {self.keys.agent_inject(n.id): n for n in self.nodes}
         self._pub: Any = None
         self._agent_pubs: dict[int, Any] = {}
         self._decls: list[Any] = []
@@ -418,17 +436,37 @@ class Host:
         if self.host is not None:
             self._pub = s.declare_publisher(k.host_cmd(self.host), express=True,
                                             congestion_control=block)
+            self._decls.append(s.declare_queryable(k.host_info(self.host), self._on_info))
         else:
             self._agent_pubs = {n.id: s.declare_publisher(k.agent_cmd(n.id), express=True,
                                                           congestion_control=block)
                                 for n in self.nodes}
         first = self.nodes[0]
-        self._decls = [s.declare_subscriber(k.world_state, self._on_state),
-                       s.declare_subscriber(k.world_control, first._on_control),
-                       s.liveliness().declare_subscriber(k.world_alive, first._on_world_alive,
-                                                         history=True)]
+        self._decls += [s.declare_subscriber(k.world_state, self._on_state),
+                        s.declare_subscriber(k.world_control, first._on_control),
+                        s.liveliness().declare_subscriber(k.world_alive,
+                                                          first._on_world_alive, history=True),
+                        s.declare_queryable(f"{k.prefix}/agent/*/info", self._on_agent_info),
+                        s.declare_queryable(f"{k.prefix}/agent/*/inject", self._on_inject)]
         for node in self.nodes:
-            node.start(own_subscribers=False, publisher=False)
+            node.start(own_subscribers=False, publisher=False, queryables=False)
+
+    def _on_agent_info(self, query: Any) -> None:
+        """An info query on ``agent/<id>/info`` (or a wildcard): each hosted agent it
+        names answers for itself."""
+        import zenoh
+
+        asked = zenoh.KeyExpr(str(query.key_expr))
+        for node in self.nodes:
+            if not node.crashed and asked.intersects(zenoh.KeyExpr(self.keys.agent_info(node.id))):
+                node._on_info(query)
+
+    def _on_inject(self, query: Any) -> None:
+        """A live fault for one hosted agent (``agent/<id>/inject``; other agents' and
+        wildcard queries are not this process's to answer)."""
+        node = self._by_inject.get(str(query.key_expr))
+        if node is not None and not node.crashed:
+            node._on_inject(query)
 
     def close(self) -> None:
         for node in self.nodes:
@@ -436,6 +474,20 @@ class Host:
         for d in self._decls:
             d.undeclare()
         self._decls = []
+
+    def _on_info(self, query: Any) -> None:
+        """The process's identity and its agents' counters, in one reply."""
+        assert self.host is not None
+        counts: dict[str, int] = {}
+        for c in self.ctl.ctls:
+            for key, val in c.counts.items():
+                counts[key] = counts.get(key, 0) + val
+        info = Info(self.keys.run, "host", None, version=versions()["driftswarm"],
+                    extra={"mode": self.cfg.mode, "agents": list(self.cfg.agent_ids),
+                           "crashed": self.ctl.ids[self.ctl.crashed].tolist(),
+                           "dropped": self.drops.as_list(), "dropped_total": self.drops.total,
+                           "counts": counts}, **identity())
+        query.reply(self.keys.host_info(self.host), encode(info))
 
     def _on_state(self, sample: Any) -> None:
         first = self.nodes[0]
@@ -477,8 +529,8 @@ class Host:
 
 def run(cfg: AgentConfig, session: Any, stop: threading.Event) -> int:
     """Host the configured agents on ``session`` until stopped."""
-    laws = local_laws(build_model(cfg.scenario), cfg.scenario.ids)
-    hosted_laws = [laws[cfg.scenario.index_of(aid)] for aid in cfg.agent_ids]
+    laws = local_laws(build_model(cfg.scenario), list(cfg.ids))
+    hosted_laws = [laws[cfg.index_of[aid]] for aid in cfg.agent_ids]
     if len(hosted_laws) > 1 and cfg.mode == "lockstep":
         host = Host(cfg, hosted_laws, session, stop)
         try:

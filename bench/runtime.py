@@ -88,7 +88,9 @@ def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
             try:
                 meta = json.loads((run_dir / "meta.json").read_text())
                 if sample_rss:
-                    val = vm_rss_kib(meta["processes"]["agent/1"]["pid"])
+                    first_agent = meta["processes"].get("agent/1") \
+                        or meta["processes"]["host/0"]
+                    val = vm_rss_kib(first_agent["pid"])
                     if val:
                         rss.append(val)
                     val = vm_rss_kib(meta["processes"]["world"]["pid"])
@@ -111,7 +113,8 @@ def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
     if proc.returncode != 0:
         raise RuntimeError(f"run failed with {proc.returncode}")
     meta = json.loads((run_dir / "meta.json").read_text())
-    meta["all_up_after_launch_s"] = meta["started"] + meta["startup_s"] - launched
+    meta["all_up_after_launch_s"] = meta.get("all_up_wall", meta["started"] + meta["startup_s"]) \
+        - launched
     meta["first_tick_after_launch_s"] = meta["loop_started"] - launched
     if world_rss:
         meta["world_rss_kib"] = max(world_rss)
@@ -121,7 +124,7 @@ def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
         per_tick = {name: (last[name][1] - first[name][1]) / ((last[name][0] - first[name][0])
                                                              * tps)
                     for name in first if last[name][0] - first[name][0] > 0.5}
-        agents = [v for k, v in per_tick.items() if k.startswith("agent/")]
+        agents = [v for k, v in per_tick.items() if k.startswith(("agent/", "host/"))]
         if "world" in per_tick and agents:
             meta["cpu_per_tick_s"] = {"world": per_tick["world"],
                                       "agent_mean": float(np.mean(agents))}

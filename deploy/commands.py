@@ -84,8 +84,9 @@ def agent(argv: list[str]) -> int:
     _per_process_arg(ap)
     args = ap.parse_args(argv)
     scen = check_scenario(load_scenario(args.scenario))
+    known = set(scen.ids)
     for aid in args.ids:
-        if aid not in scen.ids:
+        if aid not in known:
             raise ScenarioError(scen.path, "agents", f"no agent with id {aid} (ids: {scen.ids})")
     cfg = AgentConfig(scenario=scen, agent_ids=tuple(args.ids), run_id=run_id_of(args, scen),
                       mode=args.mode, speed=check_speed(prog, args.speed),

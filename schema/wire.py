@@ -21,6 +21,7 @@ under the world's, so routers can confine each with access control)::
     driftswarm/<run>/agent/<id>/inject  queryable: live fault injection, acknowledged
     driftswarm/<run>/agent/<id>/events  agent → all: faults it applied live
     driftswarm/<run>/host/<h>/cmd       hosting process h → world: its agents' commands
+    driftswarm/<run>/host/<h>/info      queryable: pid, host, version, its agents
     driftswarm/<run>/viewer/alive       liveliness token of a live viewer
 
 Schema versions: version 1 has the message types ``state``, ``cmd``, ``control``,
@@ -140,6 +141,10 @@ class Keys:
 
     def agent_events(self, agent: int) -> str:
         return f"{self.agent_prefix(agent)}/events"
+
+    def host_info(self, host: int) -> str:
+        """Queryable of hosting process ``host``: pid, host, version, its agents."""
+        return f"{self.prefix}/host/{host}/info"
 
     def host_cmd(self, host: int) -> str:
         """Key of hosting process ``host``'s command batches."""

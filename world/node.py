@@ -70,6 +70,9 @@ from driftswarm.world.dynamics import INTEGRATORS
 FloatArray = NDArray[np.float64]
 
 EXIT_OK, EXIT_USAGE, EXIT_STARTUP, EXIT_SIGNAL = 0, 2, 3, 4
+JOIN_EVENTS_MAX = 100
+"""Up to this many agents, each join before the start is an event of its own; beyond,
+one ``joined`` event says how many joined (later joins and every leave stay per agent)."""
 
 
 @dataclass(frozen=True)
@@ -131,6 +134,7 @@ class World:
         self.cfg, self.scen, self.session, self.stop = cfg, cfg.scenario, session, stop
         self.keys = Keys(cfg.run_id)
         self.ids = tuple(self.scen.ids)
+        self.id_set = frozenset(self.ids)
         self.m, self.n = self.scen.dim, self.scen.n
         self.router = KeyRouter(self.keys, self.ids)
         self.log = setup_logging(f"world[{cfg.run_id}]")
@@ -148,6 +152,8 @@ class World:
         self.events: list[dict[str, Any]] = []
         self.meta: dict[str, Any] = {}
         self.closing = False
+        self._started = False
+        """The startup wait is over (joins are announced one by one from then on)."""
         self._session_lock = threading.Lock()
         self.t_created = time.monotonic()
         self._lock_fd = lock_run_dir(cfg.out_dir)  # before anything in it is opened
@@ -171,7 +177,7 @@ class World:
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
         kind, agent, src = self.router.route(key)
-        if kind in ("cmd", "agent-events", "agent-other") and agent not in self.ids:
+        if kind in ("cmd", "agent-events", "agent-other") and agent not in self.id_set:
             self.recorder.write(key, payload, origin=ORIGIN_OUTSIDE)
             self._drop(key, src, WireError("unknown-agent", f"no agent {src!r}"))
         elif kind == "cmd":
@@ -225,7 +231,8 @@ class World:
 
     def _on_cmd(self, key: str, src: int, payload: bytes) -> None:
         try:
-            cmd = decode(payload, self.keys.run, Command, dim=self.m, ids=self.ids)
+            # the key's agent is a scenario id (checked by the caller) and must be the sender
+            cmd = decode(payload, self.keys.run, Command, dim=self.m)
             if cmd.agent != src:
                 raise WireError("source", f"agent {cmd.agent} published under {src}")
         except WireError as exc:
@@ -254,9 +261,13 @@ class World:
         import zenoh
 
         agent = self.keys.agent_of(str(sample.key_expr))
-        if agent is None or agent not in self.ids:
+        if agent is None or agent not in self.id_set:
             return
         kind = self.inbox.liveliness(agent, sample.kind == zenoh.SampleKind.PUT)
+        if kind == "joined" and self.n > JOIN_EVENTS_MAX and not self._started:
+            # before the start a big swarm's joins are one summary event (a put per join
+            # from this callback held ten thousand agents to ~300 joins per second)
+            return
         self.event(kind, f"agent {agent} {kind}", {"agent": agent, "wall": time.time()})
 
     def _on_viewer(self, sample: Any) -> None:
@@ -316,37 +327,58 @@ class World:
         tmp.replace(self.cfg.out_dir / "meta.json")
 
     def _query_infos(self) -> None:
-        """Ask every agent for its pid, host, version and counters, in ONE query (the
-        agents answer in parallel; a hundred one-by-one queries cost seconds)."""
+        """Ask every process for its pid, host, version and counters: the hosting
+        processes of the layout first (one reply per process, ``host/<h>``, naming its
+        agents), then, in ONE query, every agent that no host reply covered (the agents
+        answer in parallel; a hundred one-by-one queries cost seconds)."""
+        covered: set[int] = set()
+        if len(self.blocks) < self.n:
+            for key, info in self._ask(f"{self.keys.prefix}/host/*/info"):
+                part = key[len(f"{self.keys.prefix}/host/"):].split("/")[0]
+                h = int(part) if part.isdigit() else -1
+                agents = info.extra.get("agents")
+                if not (0 <= h < len(self.blocks)) or agents != list(self.blocks[h]):
+                    self._drop(key, f"host/{part}", WireError("source", f"info of {key}"))
+                    continue
+                self.processes[f"host/{h}"] = {"pid": info.pid, "host": info.host,
+                                               "version": info.version, **info.extra}
+                covered.update(agents)
+        alive = self.inbox.alive
+        if alive - covered:
+            for key, info in self._ask(f"{self.keys.prefix}/agent/*/info"):
+                src = self.keys.agent_of(key)
+                if src not in self.id_set or info.agent != src:
+                    self._drop(key, str(src), WireError("source", f"info of agent "
+                                                                  f"{info.agent} under {key}"))
+                    continue
+                self.processes[f"agent/{src}"] = {"pid": info.pid, "host": info.host,
+                                                  "version": info.version, **info.extra}
+        silent = np.array([a in alive and a not in covered and f"agent/{a}" not in
+                           self.processes for a in self.ids], dtype=bool)
+        if silent.any():
+            self.log.warning("no info from %d agents: %s", int(silent.sum()),
+                             id_ranges(self.ids, silent))
+
+    def _ask(self, selector: str) -> list[tuple[str, Info]]:
+        """The decoded replies to one info query (bad ones dropped and counted)."""
         import zenoh
 
+        out = []
         try:
-            replies = self.session.get(f"{self.keys.prefix}/agent/*/info",
-                                       target=zenoh.QueryTarget.ALL,
+            replies = self.session.get(selector, target=zenoh.QueryTarget.ALL,
                                        consolidation=zenoh.ConsolidationMode.NONE,
                                        timeout=5.0)
             for reply in replies:
                 if reply.ok is None:
                     continue
                 key = str(reply.ok.key_expr)
-                src = self.keys.agent_of(key)
                 try:
-                    info = decode(reply.ok.payload.to_bytes(), self.keys.run, Info)
-                    if src not in self.ids or info.agent != src:
-                        raise WireError("source", f"info of agent {info.agent} under {key}")
+                    out.append((key, decode(reply.ok.payload.to_bytes(), self.keys.run, Info)))
                 except WireError as exc:
-                    self._drop(key, str(src), exc)
-                    continue
-                self.processes[f"agent/{src}"] = {"pid": info.pid, "host": info.host,
-                                                  "version": info.version, **info.extra}
+                    self._drop(key, "?", exc)
         except Exception as exc:  # a query failure is reported, never fatal
-            self.log.warning("info query to the agents failed: %s", exc)
-        alive = self.inbox.alive
-        silent = np.array([a in alive and f"agent/{a}" not in self.processes
-                           for a in self.ids], dtype=bool)
-        if silent.any():
-            self.log.warning("no info from %d agents: %s", int(silent.sum()),
-                             id_ranges(self.ids, silent))
+            self.log.warning("info query %s failed: %s", selector, exc)
+        return out
 
     # --- main ------------------------------------------------------------------------
     def run(self) -> int:
@@ -431,6 +463,11 @@ class World:
                   f"{timeout:g} s; the run did not start", file=sys.stderr)
             return EXIT_STARTUP, "viewer not up"
         self.meta["startup_s"] = time.monotonic() - self.t_created
+        self.meta["all_up_wall"] = time.time()
+        self._started = True
+        if self.n > JOIN_EVENTS_MAX:
+            self.event("joined", f"{self.n:,} agents joined", {"count": self.n,
+                                                               "wall": time.time()})
         self._query_infos()
         self.meta["loop_started"] = time.time()  # wall clock of tick 0
         self._write_meta()
