@@ -71,3 +71,66 @@ def test_a_hosted_crash_pins_one_agent_and_its_process_goes_on(
     np.testing.assert_allclose(run.positions, np.array(ref).reshape(run.positions.shape),
                                rtol=0, atol=1e-9)
     assert np.all(run.positions[50:, i5] == run.positions[50, i5])
+
+
+def test_a_live_fault_injected_into_one_hosted_agent_changes_only_its_law(
+        tmp_path: Path, run_id: str) -> None:
+    """``driftswarm inject`` reaches agent 15 of the process hosting 11-20 (one queryable
+    for the process answers it): the whole recorded run is the Euler of the intact system
+    until the fault's time, then of the system where only agent 15's sensor scale is
+    0.85 (every other agent, its process's included, runs its own law throughout)."""
+    import os
+    import signal
+
+    from driftswarm.schema.wire import Event
+    from tests.procs import CLI, started, wait_for, wait_for_recording
+
+    scen = tmp_path / "g30.toml"
+    grid_tree(scen, 30, duration=1000.0)
+    run_dir = tmp_path / run_id
+    with started([*CLI, "run", str(scen), "--run-id", run_id, "--out", str(tmp_path),
+                  "--agents-per-process", "10"], run_id) as proc:
+        wait_for_recording(run_dir, 120, "the run to get going", more_than=100_000)
+        res = run_cli(["inject", str(run_dir), "--agent", "15", "--kind", "scale",
+                       "--value", "0.85"], run_id + "-inj", timeout=60)
+        assert res.returncode == 0 and "acknowledged" in res.stdout, res.stderr
+        t_inj = float(res.stdout.split("t = ")[1].split(" s")[0])
+        wait_for(lambda: load_run(run_dir).t[-1] > t_inj + 1.0, 120, "a second more",
+                 interval=0.5)
+        os.kill(proc.pid, signal.SIGINT)
+        proc.communicate(timeout=30)
+    run = load_run(run_dir)
+    (ev,) = [e for e in run.events if isinstance(e, Event) and e.source == "agent/15"
+             and e.kind == "fault"]
+    at = float(ev.data["at"])
+    assert abs(at - t_inj) < 1e-9
+    laws = local_laws(build_model(run.scenario), run.scenario.ids)
+    i15 = run.scenario.index_of(15)
+    faulted = list(laws)
+    faulted[i15] = laws[i15].with_sensor(scale=0.85)
+    n, m = run.scenario.n, run.scenario.dim
+    before, after = closed_loop_from_laws(laws, n, m), closed_loop_from_laws(faulted, n, m)
+    # each recorded command against the laws, state by state: the other 29 agents run
+    # their own law throughout; agent 15 its own until it took the fault, the faulted
+    # one from then on (the fault is dated at the agent's newest state when the request
+    # arrived; the first state stepped after that is the first faulted one)
+    pos = run.positions.reshape(len(run.t), -1)
+    u = run.u[:-1].reshape(len(run.t) - 1, n, m)
+    law_before = np.array([before.rhs(q) for q in pos[:-1]]).reshape(u.shape)
+    law_after = np.array([after.rhs(q) for q in pos[:-1]]).reshape(u.shape)
+    others = [i for i in range(n) if i != i15]
+    np.testing.assert_allclose(u[:, others], law_before[:, others], rtol=0, atol=1e-9)
+    took = np.flatnonzero(np.abs(u[:, i15] - law_before[:, i15]).max(axis=1) > 1e-9)
+    k_switch = int(took[0])
+    assert at - 1e-9 <= run.t[k_switch] <= at + 0.1
+    np.testing.assert_allclose(u[:k_switch, i15], law_before[:k_switch, i15], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(u[k_switch:, i15], law_after[k_switch:, i15], rtol=0, atol=1e-9)
+    dt = run.scenario.run.dt
+    q = run.scenario.initial_positions().reshape(-1)
+    ref = [q]
+    for k in range(len(run.t) - 1):
+        q = q + dt * (before if k < k_switch else after).rhs(q)
+        ref.append(q)
+    assert run.t[-1] > at + 0.5
+    np.testing.assert_allclose(run.positions, np.array(ref).reshape(run.positions.shape),
+                               rtol=0, atol=1e-9)
