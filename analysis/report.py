@@ -24,6 +24,21 @@ from driftswarm.runtime.recording import RunData, load_run
 from driftswarm.theory.fit import error_norms
 
 WIDTH_IN, HEIGHT_IN, DPI = 14.0, 5.6, 100
+MAX_TRAJECTORIES = 400
+"""At most this many agents' trajectories are drawn (evenly spaced in scenario order);
+every agent's end point and the whole final graph are drawn."""
+MAX_POINTS = 400
+"""At most this many time samples of each drawn trajectory (evenly spaced, the first and
+the last included)."""
+MAX_LABELS = 50
+"""Agents are labelled with their ids up to this many agents."""
+
+
+def decimate(count: int, limit: int) -> np.ndarray:
+    """At most ``limit`` indices of ``range(count)``, evenly spaced, first and last kept."""
+    if count <= limit:
+        return np.arange(count)
+    return np.unique(np.linspace(0, count - 1, limit).round().astype(np.intp))
 
 
 SHAPE_LABEL = r"$\|z(t) - \tilde{z}\|$"
@@ -47,6 +62,7 @@ def build_figure(run: RunData, res: Analysis) -> Any:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
 
     scen = run.scenario
     pred = res.prediction
@@ -55,23 +71,32 @@ def build_figure(run: RunData, res: Analysis) -> Any:
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(WIDTH_IN, HEIGHT_IN), dpi=DPI)
     x = pos[..., 0]
     y = pos[..., 1] if scen.dim > 1 else np.zeros_like(x)
-    for i in range(scen.n):
-        ax1.plot(x[:, i], y[:, i], lw=1.0)
-    ax1.plot(x[0], y[0], "kx", ms=7, label="p(0)")
-    ax1.plot(x[-1], y[-1], "ko", ms=6, label=f"p({run.t[-1]:g})")
-    for t_, h_ in zip(tails, heads, strict=True):
-        ax1.plot([x[-1, t_], x[-1, h_]], [y[-1, t_], y[-1, h_]], "k-", lw=1.2)
+    # trajectories decimated (agents and samples), drawn as one collection
+    who, when = decimate(scen.n, MAX_TRAJECTORIES), decimate(len(run.t), MAX_POINTS)
+    paths = np.stack([x[np.ix_(when, who)], y[np.ix_(when, who)]], axis=-1).transpose(1, 0, 2)
+    colours = plt.get_cmap("tab10")(np.arange(len(who)) % 10)
+    ax1.add_collection(LineCollection(list(paths), colors=colours, linewidths=1.0))
+    shown = "" if len(who) == scen.n else f" ({len(who)} of {scen.n:,} agents' paths)"
+    ax1.plot(x[0], y[0], "kx", ms=7 if scen.n <= MAX_LABELS else 3, label="p(0)")
+    ax1.plot(x[-1], y[-1], "ko", ms=6 if scen.n <= MAX_LABELS else 2,
+             label=f"p({run.t[-1]:g}){shown}")
+    ax1.add_collection(LineCollection(
+        list(np.stack([np.stack([x[-1, tails], y[-1, tails]], -1),
+                       np.stack([x[-1, heads], y[-1, heads]], -1)], axis=1)),
+        colors="k", linewidths=1.2))
     shape = pred.shape
     if pred.stable and scen.dim > 1:
         c = pos[-1].mean(axis=0)
         ps = shape + c
-        for t_, h_ in zip(tails, heads, strict=True):
-            ax1.plot([ps[t_, 0], ps[h_, 0]], [ps[t_, 1], ps[h_, 1]], "--", color="tab:orange",
-                     lw=1.0)
+        ax1.add_collection(LineCollection(
+            list(np.stack([ps[tails, :2], ps[heads, :2]], axis=1)), colors="tab:orange",
+            linestyles="--", linewidths=1.0))
         ax1.plot([], [], "--", color="tab:orange", label=r"predicted $\tilde{p}$ (same centroid)")
-    for i, aid in enumerate(scen.ids):
-        ax1.annotate(str(aid), (x[-1, i], y[-1, i]), textcoords="offset points", xytext=(4, 4),
-                     fontsize=8)
+    if scen.n <= MAX_LABELS:
+        for i, aid in enumerate(scen.ids):
+            ax1.annotate(str(aid), (x[-1, i], y[-1, i]), textcoords="offset points",
+                         xytext=(4, 4), fontsize=8)
+    ax1.autoscale_view()
     ax1.set_title(f"{scen.name}: trajectories ({res.meta.get('mode')}"
                   + (f", {scen.dim}D shown in x-y" if scen.dim == 3 else "") + ")")
     ax1.set_xlabel("x")
