@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
 from driftswarm.agents.core import (
     AgentController,
@@ -57,7 +58,9 @@ from driftswarm.schema.wire import (
     Inject,
     Keys,
     State,
+    StateAssembler,
     WireError,
+    blocks_of_rows,
     decode,
     encode,
     host_blocks,
@@ -123,6 +126,82 @@ class AgentConfig:
         return {a: i for i, a in enumerate(self.ids)}
 
 
+class StateFeed:
+    """Where a process gets the world's state: the whole state on ``world/state`` when the
+    run hosts one agent per process, else only the state blocks holding the rows its
+    agents sense (``world/state/<b>``), put back together
+    (:class:`~driftswarm.schema.wire.StateAssembler`; rows nobody here senses are NaN).
+
+    Parameters
+    ----------
+    cfg : AgentConfig
+    rows : ndarray of int
+        The scenario indices this process's agents sense (their own included).
+    on_state : callable
+        Called with each whole (or assembled) valid state.
+    on_drop : callable
+        ``on_drop(key, error)`` for a message that failed to decode or assemble.
+    """
+
+    def __init__(self, cfg: AgentConfig, rows: NDArray[np.intp],
+                 on_state: Callable[[State], None],
+                 on_drop: Callable[[str, WireError], None]) -> None:
+        self.cfg, self.on_state, self.on_drop = cfg, on_state, on_drop
+        self.keys = Keys(cfg.run_id)
+        k = cfg.agents_per_process
+        self.blocks = host_blocks(cfg.ids, k) if k > 1 else None
+        self.needed = blocks_of_rows(rows, k) if self.blocks is not None else []
+        self._assembler = StateAssembler(cfg.run_id, cfg.ids, cfg.scenario.dim, rows) \
+            if self.blocks is not None else None
+        self._lock = threading.Lock()
+        self.bytes = 0
+        """Bytes of state messages received (the bench reports them per tick)."""
+        self.states = 0
+        """Whole states delivered."""
+
+    def declare(self, session: Any) -> list[Any]:
+        """The subscriber(s): one for the whole state, or one per needed block."""
+        if self.blocks is None:
+            return [session.declare_subscriber(self.keys.world_state, self._on_whole)]
+        return [session.declare_subscriber(self.keys.world_state_block(b),
+                                           functools.partial(self._on_block, b))
+                for b in self.needed]
+
+    def _on_whole(self, sample: Any) -> None:
+        payload = sample.payload.to_bytes()
+        try:
+            st = decode(payload, self.keys.run, State, dim=self.cfg.scenario.dim,
+                        ids=self.cfg.ids)
+        except WireError as exc:
+            self.on_drop(str(sample.key_expr), exc)
+            return
+        self.bytes += len(payload)
+        self.states += 1
+        self.on_state(st)
+
+    def _on_block(self, block: int, sample: Any) -> None:
+        assert self.blocks is not None and self._assembler is not None
+        payload = sample.payload.to_bytes()
+        try:
+            part = decode(payload, self.keys.run, State, dim=self.cfg.scenario.dim,
+                          ids=self.blocks[block])
+            with self._lock:
+                self.bytes += len(payload)
+                st = self._assembler.add(part)
+                if st is not None:
+                    self.states += 1
+        except WireError as exc:
+            self.on_drop(str(sample.key_expr), exc)
+            return
+        if st is not None:
+            self.on_state(st)
+
+    def stats(self) -> dict[str, Any]:
+        """``state_blocks`` subscribed (None: the whole state) and bytes per state."""
+        return {"state_blocks": None if self.blocks is None else self.needed,
+                "state_bytes_per_tick": self.bytes / self.states if self.states else None}
+
+
 class AgentNode:
     """One agent on a session.
 
@@ -167,6 +246,7 @@ class AgentNode:
         self._pub: Any = None
         self._token: Any = None
         self._timer: threading.Thread | None = None
+        self.feed: StateFeed | None = None
         self.world_seen = threading.Event()
         self.final_seen = threading.Event()
 
@@ -199,7 +279,9 @@ class AgentNode:
         if publisher:
             self._pub = s.declare_publisher(k.agent_cmd(self.id), express=True,
                                             congestion_control=zenoh.CongestionControl.BLOCK)
-        subs = [s.declare_subscriber(k.world_state, self._on_state),
+        self.feed = StateFeed(self.cfg, self.ctl._rows, self.on_state, self.drop) \
+            if own_subscribers else None
+        subs = [*(self.feed.declare(s) if self.feed is not None else []),
                 s.declare_subscriber(k.world_control, self._on_control),
                 s.liveliness().declare_subscriber(k.world_alive, self._on_world_alive,
                                                   history=True)] if own_subscribers else []
@@ -421,6 +503,7 @@ class Host:
         """This process's block of the hosting layout (None: it sends per-agent commands)."""
         self.seq = 0
         self._by_inject = {self.keys.agent_inject(n.id): n for n in self.nodes}
+        self.feed: StateFeed
         self._pub: Any = None
         self._agent_pubs: dict[int, Any] = {}
         self._decls: list[Any] = []
@@ -442,7 +525,8 @@ class Host:
                                                           congestion_control=block)
                                 for n in self.nodes}
         first = self.nodes[0]
-        self._decls += [s.declare_subscriber(k.world_state, self._on_state),
+        self.feed = StateFeed(self.cfg, self.ctl.rows, self._on_state, first.drop)
+        self._decls += [*self.feed.declare(s),
                         s.declare_subscriber(k.world_control, first._on_control),
                         s.liveliness().declare_subscriber(k.world_alive,
                                                           first._on_world_alive, history=True),
@@ -486,14 +570,11 @@ class Host:
                     extra={"mode": self.cfg.mode, "agents": list(self.cfg.agent_ids),
                            "crashed": self.ctl.ids[self.ctl.crashed].tolist(),
                            "dropped": self.drops.as_list(), "dropped_total": self.drops.total,
-                           "counts": counts}, **identity())
+                           "counts": counts, **self.feed.stats()}, **identity())
         query.reply(self.keys.host_info(self.host), encode(info))
 
-    def _on_state(self, sample: Any) -> None:
+    def _on_state(self, st: State) -> None:
         first = self.nodes[0]
-        st = first.decode_state(sample)
-        if st is None:
-            return
         with self.lock:
             why = self.guard.check(st.tick, st.t, time.monotonic())
             if why is not None:
@@ -547,16 +628,13 @@ def run(cfg: AgentConfig, session: Any, stop: threading.Event) -> int:
         # realtime: one subscriber per process for the world's broadcasts, handed to
         # every node in turn (zenoh delivered to several same-key subscribers of one
         # session unevenly); each node samples at its own rate
-        def on_state(sample: Any) -> None:
-            # decoded and validated once for the process; each agent counts a drop
-            try:
-                st = nodes[0].parse_state(sample)
-            except WireError as exc:
-                for node in nodes:
-                    node.drop(str(sample.key_expr), exc)
-                return
+        def on_state(st: State) -> None:  # decoded and validated once for the process
             for node in nodes:
                 node.on_state(st)
+
+        def on_drop(key: str, exc: WireError) -> None:  # each agent counts a drop
+            for node in nodes:
+                node.drop(key, exc)
 
         def on_control(sample: Any) -> None:
             for node in nodes:
@@ -566,7 +644,8 @@ def run(cfg: AgentConfig, session: Any, stop: threading.Event) -> int:
             for node in nodes:
                 node._on_world_alive(sample)
 
-        hosted = [session.declare_subscriber(keys.world_state, on_state),
+        rows = np.unique(np.concatenate([n.ctl._rows for n in nodes]))
+        hosted = [*StateFeed(cfg, rows, on_state, on_drop).declare(session),
                   session.declare_subscriber(keys.world_control, on_control),
                   session.liveliness().declare_subscriber(keys.world_alive, on_world_alive,
                                                           history=True)]

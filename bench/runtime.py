@@ -38,8 +38,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def grid_tree(path: Path, n: int, seed: int = 0, duration: float = 5.0,
-              rate: float = 50.0) -> None:
-    """A random tree on a 10-unit grid with mildly mismatched sensors."""
+              rate: float = 50.0, local: bool = False) -> None:
+    """A random tree on a 10-unit grid with mildly mismatched sensors (each agent's parent
+    drawn among the agents before it), or with ``local`` the grid's comb spanning tree in
+    row order (each agent's parent is its left neighbour, a row's first agent's the one
+    below it), so an agent's neighbours are within one grid row of it in scenario order."""
     rng = np.random.default_rng(seed)
     side = int(np.ceil(np.sqrt(n)))
     lines = [f'name = "bench-{n}"', "dim = 2", ""]
@@ -48,7 +51,8 @@ def grid_tree(path: Path, n: int, seed: int = 0, duration: float = 5.0,
                      f"{10.0 * (i // side)}]\nsensor = {{ scale = {rng.uniform(0.95, 1.05):.5f},"
                      f" rotation = {rng.uniform(-0.1, 0.1):.5f} }}\n")
     for i in range(1, n):
-        lines.append(f"[[edges]]\ntail = {int(rng.integers(0, i)) + 1}\nhead = {i + 1}\n")
+        parent = (i - 1 if i % side else i - side) if local else int(rng.integers(0, i))
+        lines.append(f"[[edges]]\ntail = {parent + 1}\nhead = {i + 1}\n")
     lines.append(f"[run]\ndt = 0.01\nduration = {duration}\nstartup_timeout = 120.0\n"
                  f"agent_rate = {rate}\ninitial_spread = 2.0\n")
     path.write_text("\n".join(lines))
@@ -221,20 +225,24 @@ def hosted_table(d: Path, ticks: int) -> None:
 
 
 def scale_table(d: Path, n: int, processes: int, ticks: int) -> None:
-    """Lockstep at scale: n agents of a 2D tree in ``processes`` agent processes, then
-    ``analyze`` of its recording in a process of its own (wall time, peak memory)."""
+    """Lockstep at scale: n agents of a 2D tree (the grid's comb spanning tree, row
+    order) in ``processes`` agent processes, then ``analyze`` of its recording in a
+    process of its own (wall time, peak memory). Bytes of state received per process per
+    tick are each hosting process's own count (in its info reply at the end)."""
     from driftswarm.runtime.recording import Samples
     from driftswarm.schema.wire import Keys
 
     k = -(-n // processes)
     scen = d / f"scale{n}.toml"
-    grid_tree(scen, n, duration=ticks * 0.01)
+    grid_tree(scen, n, duration=ticks * 0.01, local=True)
     meta, run_dir, agent_rss = launch(scen, d, "lockstep", sample_rss=True, per_process=k)
     lat = meta["tick_latency_s"]
     tps = lat["count"] / meta["loop_wall_s"]
-    keys = Keys(meta["run_id"])
-    state_bytes = [len(data) for key, data, _ in Samples(run_dir / "run.mcap")
-                   if key == keys.world_state]
+    hosts = [p for name, p in meta["processes"].items() if name.startswith("host/")]
+    per_host = [h["state_bytes_per_tick"] for h in hosts if h.get("state_bytes_per_tick")]
+    blocks = [len(h["state_blocks"]) for h in hosts if h.get("state_blocks")]
+    whole = sum(len(data) for key, data, _ in Samples(run_dir / "run.mcap")
+                if key.startswith(Keys(meta["run_id"]).world_state)) / (lat["count"] + 1)
     mcap = (run_dir / "run.mcap").stat().st_size
     cpu = meta.get("cpu_per_tick_s") or {}
     print("| lockstep n | agent processes | all up / first tick after launch, s | ticks/s "
@@ -247,8 +255,9 @@ def scale_table(d: Path, n: int, processes: int, ticks: int) -> None:
           f"{lat['p99'] * 1e3:.1f} | {cpu.get('world', float('nan')) * 1e6:.0f}, "
           f"{cpu.get('agent_mean', float('nan')) * 1e6:.0f} | "
           f"{meta.get('world_rss_kib', 0) / 1024:.0f}, {(agent_rss or 0) / 1024:.0f} | "
-          f"{np.mean(state_bytes):,.0f} (the whole swarm's state) | "
-          f"{mcap / max(1, len(state_bytes)):,.0f} |", flush=True)
+          f"{np.mean(per_host):,.0f} (mean over {len(per_host)} processes, "
+          f"{np.mean(blocks):.1f} of {-(-n // k)} blocks each; the whole state: {whole:,.0f}) | "
+          f"{mcap / (lat['count'] + 1):,.0f} |", flush=True)
     code = ("import sys, time, resource; t=time.perf_counter(); "
             "from driftswarm.analysis.analyze import analyze; "
             "from driftswarm.runtime.recording import load_run; "

@@ -58,6 +58,7 @@ from driftswarm.schema.wire import (
     KeyRouter,
     Keys,
     State,
+    StateAssembler,
     WireError,
     decode,
     decode_batch,
@@ -488,8 +489,9 @@ class _Commands:
 
 def load_run(path: str | Path) -> RunData:
     """Read a run directory (or its ``run.mcap``): version-1 and version-2 recordings
-    alike (a batch's rows are each agent's commands; a batch is checked against the
-    hosting layout in ``meta.json``, ``agents_per_process``, 1 when absent)."""
+    alike (a batch's rows are each agent's commands, the state blocks of a tick one
+    state; both are checked against the hosting layout in ``meta.json``,
+    ``agents_per_process``, 1 when absent)."""
     p = Path(path)
     run_dir = p.parent if p.suffix == ".mcap" else p
     scen = load_scenario(run_dir / "scenario.toml")
@@ -500,8 +502,9 @@ def load_run(path: str | Path) -> RunData:
     ids = tuple(scen.ids)
     states: dict[int, State] = {}
     cmds = _Commands(scen.dim)
-    owned = [np.array(b, dtype=np.int64)
-             for b in host_blocks(ids, int(meta.get("agents_per_process", 1)))]
+    blocks = host_blocks(ids, int(meta.get("agents_per_process", 1)))
+    owned = [np.array(b, dtype=np.int64) for b in blocks]
+    assembler = StateAssembler(run_id, ids, scen.dim, keep=8)
     events: list[Event] = []
     bad = DropCounter()
     count = 0
@@ -510,13 +513,18 @@ def load_run(path: str | Path) -> RunData:
     for topic, data, log_time, origin in samples.records():
         count += 1
         kind, agent, _src = router.route(topic)
-        if origin and kind in ("state", "control", "world-events"):
+        if origin and kind in ("state", "state-block", "control", "world-events"):
             bad.add(topic, origin, "foreign")  # never the world's: not part of the run
             continue
         try:
             if kind == "state":
                 st = decode(data, run_id, State, dim=scen.dim, ids=ids)
                 states.setdefault(st.tick, st)
+            elif kind == "state-block" and agent is not None and agent < len(blocks):
+                whole = assembler.add(decode(data, run_id, State, dim=scen.dim,
+                                             ids=blocks[agent]))
+                if whole is not None:
+                    states.setdefault(whole.tick, whole)
             elif kind == "cmd":
                 cmd = decode(data, run_id, Command, dim=scen.dim, ids=ids)
                 if cmd.agent == agent:

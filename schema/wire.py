@@ -11,6 +11,7 @@ Key layout (everything one agent may publish is under its own prefix, the world'
 under the world's, so routers can confine each with access control)::
 
     driftswarm/<run>/world/state        world → all: true positions at tick k
+    driftswarm/<run>/world/state/<b>    world → who senses them: the positions of block b
     driftswarm/<run>/world/control      world → all: start / stop
     driftswarm/<run>/world/alive        liveliness token of the world
     driftswarm/<run>/world/info         queryable: pid, host, version
@@ -33,7 +34,11 @@ version-1 type are unchanged; the decoder reads both versions.
 Hosting processes: with ``K`` agents per process, process ``h`` hosts the agents of
 block ``h`` of :func:`host_blocks` (the scenario's ids in order, ``K`` at a time). The
 world knows the blocks, so a batch on ``host/<h>/cmd`` may only carry rows of block
-``h``'s agents; other rows are dropped and counted (``not-owned``).
+``h``'s agents; other rows are dropped and counted (``not-owned``). With more than one
+agent per process the world also partitions its state by the same blocks: each tick it
+publishes block b's positions on ``world/state/<b>`` (a :class:`State` carrying that
+block's ids), and every process subscribes only to the blocks holding the agents its own
+agents sense (:class:`StateAssembler` puts them back together).
 """
 
 from __future__ import annotations
@@ -102,6 +107,10 @@ class Keys:
     @property
     def world_state(self) -> str:
         return f"{self.prefix}/world/state"
+
+    def world_state_block(self, block: int) -> str:
+        """Key of the positions of state block ``block`` (more than one agent per process)."""
+        return f"{self.prefix}/world/state/{block}"
 
     @property
     def world_control(self) -> str:
@@ -175,6 +184,76 @@ def host_blocks(ids: Iterable[int], per_process: int) -> list[tuple[int, ...]]:
     return [tuple(seq[i:i + k]) for i in range(0, len(seq), k)]
 
 
+def blocks_of_rows(rows: NDArray[np.intp], per_process: int) -> list[int]:
+    """The state blocks holding scenario indices ``rows`` (block b: indices b·K … b·K+K−1)."""
+    return sorted({int(r) // max(1, int(per_process)) for r in np.asarray(rows).ravel()})
+
+
+class StateAssembler:
+    """Whole states from the world's state blocks (pure).
+
+    Parameters
+    ----------
+    run : str
+    ids : sequence of int, length n
+        The scenario's ids in order.
+    m : int
+    needed : ndarray of int, optional
+        The scenario indices that must be filled before a state is complete (default:
+        all); rows outside it are NaN in the states returned.
+    keep : int
+        Incomplete ticks kept at most (the oldest is dropped first); a completed tick
+        drops every older incomplete one.
+    """
+
+    def __init__(self, run: str, ids: Iterable[int], m: int,
+                 needed: NDArray[np.intp] | None = None, keep: int = 4) -> None:
+        self.run, self.ids, self.m = run, tuple(ids), m
+        n = len(self.ids)
+        arr = np.array(self.ids, dtype=np.int64)
+        self._perm = np.argsort(arr, kind="stable")
+        self._sorted = arr[self._perm]
+        self.needed = np.zeros(n, dtype=bool)
+        self.needed[np.arange(n) if needed is None else np.asarray(needed, dtype=np.intp)] = True
+        self._n_needed = int(self.needed.sum())
+        self.keep = keep
+        self._pending: dict[int, tuple[FloatArray, NDArray[np.bool_], float, bool]] = {}
+
+    def add(self, st: State) -> State | None:
+        """Add one block (a :class:`State` with some of the ids); returns the whole state
+        of its tick once every needed row is in, else None.
+
+        Raises
+        ------
+        WireError
+            ``unknown-agent``: the block names an id outside the scenario;
+            ``time-mismatch``: it disagrees with its tick's other blocks on ``t``.
+        """
+        ids = np.array(st.ids, dtype=np.int64)
+        at = np.searchsorted(self._sorted, ids)
+        at = np.minimum(at, len(self._sorted) - 1)
+        if len(ids) and not np.array_equal(self._sorted[at], ids):
+            raise WireError("unknown-agent", "a state block names ids outside the scenario")
+        rows = self._perm[at]
+        entry = self._pending.get(st.tick)
+        if entry is None:
+            if len(self._pending) >= self.keep:
+                del self._pending[min(self._pending)]
+            entry = (np.full((len(self.ids), self.m), np.nan), np.zeros(len(self.ids), bool),
+                     st.t, st.final)
+            self._pending[st.tick] = entry
+        pos, got, t, final = entry
+        if st.t != t:
+            raise WireError("time-mismatch", f"block of tick {st.tick} at t={st.t!r}, not {t!r}")
+        pos[rows] = st.positions
+        got[rows] = True
+        if int((got & self.needed).sum()) < self._n_needed:
+            return None
+        for k in [k for k in self._pending if k <= st.tick]:
+            del self._pending[k]
+        return State(self.run, st.tick, t, self.ids, pos, final or st.final)
+
+
 class Route(NamedTuple):
     """What a key of the run carries, from :meth:`KeyRouter.route`.
 
@@ -183,10 +262,11 @@ class Route(NamedTuple):
     kind : str
         ``state``, ``control``, ``world-events`` (the world's keys), ``cmd``,
         ``agent-events`` (an agent's), ``agent-other`` (another key under ``agent/``),
-        ``batch`` (``host/<h>/cmd``) or ``unknown`` (anything else of the run).
+        ``batch`` (``host/<h>/cmd``), ``state-block`` (``world/state/<b>``) or
+        ``unknown`` (anything else of the run).
     agent : int or None
         The agent id of an ``agent/<id>/...`` key whose id is a number; for ``batch``,
-        the hosting process's index ``h``.
+        the hosting process's index ``h``; for ``state-block``, the block ``b``.
     source : str
         Who the key says sent it, for drop counts: the id segment of an agent key,
         ``world?`` for the world's keys, ``?`` otherwise.
@@ -214,6 +294,7 @@ class KeyRouter:
         self.keys = keys
         self._head = f"{keys.prefix}/agent/"
         self._host_head = f"{keys.prefix}/host/"
+        self._block_head = f"{keys.world_state}/"
         self._exact: dict[str, Route] = {
             keys.world_state: Route("state", None, "world?"),
             keys.world_control: Route("control", None, "world?"),
@@ -228,6 +309,11 @@ class KeyRouter:
         found = self._exact.get(key)
         if found is not None:
             return found
+        if key.startswith(self._block_head):
+            part = key[len(self._block_head):]
+            if part.isdigit():
+                return Route("state-block", int(part), "world?")
+            return Route("unknown", None, "?")
         if key.startswith(self._host_head):
             parts = key[len(self._host_head):].split("/")
             if len(parts) == 2 and parts[1] == "cmd" and parts[0].isdigit():

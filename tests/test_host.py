@@ -102,3 +102,18 @@ def test_a_fault_on_one_of_625_hosted_agents_changes_only_its_commands(
     if kind == "crash":
         assert faulted_host.crashed.tolist().count(True) == 1
         assert faulted_host.ids[faulted_host.crashed].tolist() == [target]
+
+
+def test_on_a_local_2d_tree_each_process_needs_its_neighbouring_blocks_only(
+        tmp_path: Path) -> None:
+    """The comb spanning tree of a 50 x 50 grid in row order, 250 agents (5 rows) per
+    process: what a process's agents sense lies in its own block and the two beside it,
+    so the state it receives does not grow with the swarm."""
+    from driftswarm.schema.wire import blocks_of_rows, host_blocks
+
+    path = tmp_path / "local.toml"
+    grid_tree(path, 2500, duration=1.0, local=True)
+    scen = load_scenario(path)
+    for h, block in enumerate(host_blocks(scen.ids, 250)):
+        needed = blocks_of_rows(host_of(scen, list(block), []).rows, 250)
+        assert h in needed and set(needed) <= {h - 1, h, h + 1}, (h, needed)

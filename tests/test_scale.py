@@ -33,6 +33,12 @@ def test_2000_agents_in_8_processes_equal_the_centralised_euler(
     assert set(run.commands) == set(run.scenario.ids)
     assert all(len(log.tick) == 20 for log in run.commands.values())
     assert len({p["pid"] for k, p in run.meta["processes"].items() if k != "world"}) == 8
+    # the state went out in 8 blocks; on this random tree every process senses agents of
+    # every block, so each subscribed to all 8 (and counted what it received)
+    assert run.meta["state_blocks"]
+    hosts = [p for k, p in run.meta["processes"].items() if k.startswith("host/")]
+    assert len(hosts) == 8 and all(h["state_blocks"] == list(range(8)) for h in hosts)
+    assert all(h["state_bytes_per_tick"] > 8 * 250 * 16 for h in hosts)
     np.testing.assert_allclose(run.positions, euler_reference(tmp_path / run_id),
                                rtol=0, atol=1e-9)
 

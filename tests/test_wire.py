@@ -21,7 +21,9 @@ from driftswarm.schema.wire import (
     KeyRouter,
     Keys,
     State,
+    StateAssembler,
     WireError,
+    blocks_of_rows,
     decode,
     decode_any,
     decode_batch,
@@ -180,3 +182,28 @@ def test_host_blocks_and_key() -> None:
     r = KeyRouter(k, [1, 2])
     assert r.route(k.host_cmd(3)) == ("batch", 3, "host/3")
     assert r.route("driftswarm/abc/host/x/cmd").kind == "unknown"
+
+
+def test_state_blocks_are_put_back_together() -> None:
+    ids = (10, 20, 30, 40, 50)
+    asm = StateAssembler(RUN, ids, 2, needed=np.array([1, 2, 3]))  # rows of 20, 30, 40
+    blk = [State(RUN, 4, 0.04, (10, 20), np.array([[1.0, 1.0], [2.0, 2.0]])),
+           State(RUN, 4, 0.04, (30, 40), np.array([[3.0, 3.0], [4.0, 4.0]])),
+           State(RUN, 4, 0.04, (50,), np.array([[5.0, 5.0]]))]
+    assert asm.add(blk[0]) is None  # 30 and 40 still missing
+    old = State(RUN, 3, 0.03, (30, 40), np.zeros((2, 2)))
+    assert asm.add(old) is None     # an older tick, incomplete, is forgotten below
+    whole = asm.add(blk[1])
+    assert whole is not None and whole.tick == 4 and whole.ids == ids
+    np.testing.assert_array_equal(whole.positions[:4], [[1, 1], [2, 2], [3, 3], [4, 4]])
+    assert np.isnan(whole.positions[4]).all()  # nobody here senses 50
+    assert asm.add(State(RUN, 3, 0.03, (10, 20), np.zeros((2, 2)))) is None  # tick 3 gone
+    with pytest.raises(WireError, match="unknown-agent"):
+        asm.add(State(RUN, 5, 0.05, (20, 99), np.zeros((2, 2))))
+    asm.add(State(RUN, 6, 0.06, (20,), np.zeros((1, 2))))
+    with pytest.raises(WireError, match="time-mismatch"):
+        asm.add(State(RUN, 6, 0.07, (30, 40), np.zeros((2, 2))))
+    assert blocks_of_rows(np.array([0, 3, 4, 9]), 4) == [0, 1, 2]
+    k = Keys("abc")
+    assert KeyRouter(k, ids).route(k.world_state_block(3)) == ("state-block", 3, "world?")
+    assert KeyRouter(k, ids).route(k.world_state + "/x").kind == "unknown"

@@ -15,7 +15,7 @@ import pytest
 
 from bench.runtime import grid_tree
 from driftswarm.schema.scenario import load_scenario
-from driftswarm.schema.wire import Batch, Keys, encode
+from driftswarm.schema.wire import Batch, Keys, State, encode
 from driftswarm.world.node import World, WorldConfig
 
 
@@ -89,3 +89,15 @@ def test_a_batch_with_bad_rows_loses_only_those(world: World) -> None:
     assert dropped(world) == {(keys.host_cmd(2), "host/2", "non-finite"): 1}
     world._on_any(FakeSample(keys.host_cmd(2), encode(good)[:-3]))  # cut short: malformed
     assert dropped(world)[(keys.host_cmd(2), "host/2", "msgpack")] == 1
+
+
+def test_a_state_block_from_another_session_is_foreign(world: World) -> None:
+    keys = Keys("r")
+    blk = State("r", 0, 0.0, (5, 6, 7, 8), np.zeros((4, 2)))
+    world._on_any(FakeSample(keys.world_state_block(1), encode(blk)))
+    world._on_any(FakeSample(keys.world_state_block(0), encode(blk)))  # not block 0's ids
+    world._on_any(FakeSample(keys.world_state_block(9), encode(blk)))
+    got = dropped(world)
+    assert got[(keys.world_state_block(1), "world?", "foreign")] == 1
+    assert got[(keys.world_state_block(0), "world?", "unknown-agent")] == 1
+    assert got[(keys.world_state_block(9), "world?", "unknown-key")] == 1

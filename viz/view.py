@@ -27,6 +27,7 @@ from driftswarm.schema.wire import (
     KeyRouter,
     Keys,
     State,
+    StateAssembler,
     WireError,
     decode,
     decode_batch,
@@ -64,6 +65,7 @@ class SwarmView:
         self.ref_c = ref - ref.mean(axis=0)
         self.tails, self.heads = scen.edge_arrays()
         self.index = {a: i for i, a in enumerate(scen.ids)}
+        self._assembler = StateAssembler(run_id, scen.ids, scen.dim)
         self._id_array = np.array(scen.ids, dtype=np.int64)
         self._perm = np.argsort(self._id_array, kind="stable")
         self._sorted_ids = self._id_array[self._perm]
@@ -120,6 +122,10 @@ class SwarmView:
                 self.on_state(decode(payload, run, State, dim=scen.dim, ids=self.ids))
             elif kind == "cmd":
                 self.on_command(decode(payload, run, Command, dim=scen.dim, ids=self.ids))
+            elif kind == "state-block":  # any block of the run: placed by its ids
+                whole = self._assembler.add(decode(payload, run, State, dim=scen.dim))
+                if whole is not None:
+                    self.on_state(whole)
             elif kind == "batch":
                 self.on_batch(decode_batch(payload, run, dim=scen.dim)[0])
             elif kind == "world-events":

@@ -23,6 +23,7 @@ as long as the world runs: a second world on the same directory refuses to start
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import sys
@@ -143,6 +144,10 @@ class World:
         self.inbox = Inbox(self.ids, self.m)
         self.blocks = host_blocks(self.ids, cfg.agents_per_process)
         self._owned = [np.array(b, dtype=np.int64) for b in self.blocks]
+        self.state_blocks = self.blocks if cfg.agents_per_process > 1 else None
+        """With several agents per process, the state is published per block."""
+        starts = [0, *np.cumsum([len(b) for b in self.blocks]).tolist()]
+        self._block_rows = [slice(a, b) for a, b in itertools.pairwise(starts)]
         self.policy = TickPolicy(self.ids, self.m, self.scen.run.missing_command == "hold",
                                  self.max_speed, INTEGRATORS[cfg.integrator])
         self.t = 0.0
@@ -194,6 +199,13 @@ class World:
         elif kind == "agent-events":
             self.recorder.write(key, payload)
             self._on_agent_event(key, src, payload)
+        elif kind == "state-block":
+            self.recorder.write(key, payload, origin=ORIGIN_FOREIGN)
+            blocks = self.state_blocks or []
+            if agent is not None and agent < len(blocks):
+                self._check(key, src, payload, State, tuple(blocks[agent]))
+            else:
+                self._drop(key, src, WireError("unknown-key", key))
         elif kind in _WORLD_KEYS:
             # the world's own samples never loop back: this one is someone else's
             self.recorder.write(key, payload, origin=ORIGIN_FOREIGN)
@@ -218,11 +230,12 @@ class World:
                 self.inbox.schedule_restart(float(d.get("at", ev.t)) + d["restart_after"],
                                             int(src))
 
-    def _check(self, key: str, src: str, payload: bytes, cls: Any) -> None:
+    def _check(self, key: str, src: str, payload: bytes, cls: Any,
+               ids: tuple[int, ...] | None = None) -> None:
         """A sample on one of the world's keys from another session: counted once, by
         the decode's reason, or as ``foreign`` when it decodes."""
         try:
-            decode(payload, self.keys.run, cls, dim=self.m, ids=self.ids)
+            decode(payload, self.keys.run, cls, dim=self.m, ids=ids or self.ids)
         except WireError as exc:
             self._drop(key, src, exc)
             return
@@ -395,8 +408,16 @@ class World:
         ]
         # the world records its own states as it publishes them, so they are not looped
         # back to its own subscriber (that cost a decode and a callback per tick)
-        pub_state = s.declare_publisher(keys.world_state, express=True,
-                                        allowed_destination=zenoh.Locality.REMOTE)
+        pub_state = [s.declare_publisher(keys.world_state, express=True,
+                                         allowed_destination=zenoh.Locality.REMOTE)] \
+            if self.state_blocks is None else \
+            [s.declare_publisher(keys.world_state_block(b), express=True,
+                                 allowed_destination=zenoh.Locality.REMOTE,
+                                 congestion_control=zenoh.CongestionControl.BLOCK)
+             for b in range(len(self.state_blocks))]
+        # BLOCK for the blocks: a tick's blocks leave in a burst, and zenoh's default
+        # (DROP) lost some under load, which cost the process that needed it a whole
+        # bounded wait
         token = s.liveliness().declare_token(keys.world_alive)
         code, reason = EXIT_OK, "completed"
         try:
@@ -432,6 +453,7 @@ class World:
             "exit_reason": "running", "ids": list(self.ids), "dim": self.m,
             "endpoints": list(cfg.endpoints),
             "wire_version": VERSION, "agents_per_process": cfg.agents_per_process,
+            "state_blocks": self.state_blocks is not None,
         }
         self.processes["world"] = identity()
         self._write_meta()
@@ -520,9 +542,7 @@ class World:
                 self.inbox.begin_tick(k)
                 self._announce_faults((k - 1) * dt, self.t)
                 t_pub = time.perf_counter()
-                payload = encode(State(self.keys.run, k, self.t, self.ids, p, k == n_ticks))
-                self.recorder.write(self.keys.world_state, payload)
-                pub_state.put(payload)
+                self._publish_state(pub_state, k, p, k == n_ticks)
                 if k == n_ticks:
                     return "completed"
                 snap = self._gather(k, t_pub)
@@ -539,6 +559,18 @@ class World:
             if bar is not None:
                 bar.close()
         return "completed"
+
+    def _publish_state(self, pubs: list[Any], k: int, p: FloatArray, final: bool) -> None:
+        """Tick k's positions: one state, or one per state block (each recorded on its key)."""
+        if self.state_blocks is None:
+            payload = encode(State(self.keys.run, k, self.t, self.ids, p, final))
+            self.recorder.write(self.keys.world_state, payload)
+            pubs[0].put(payload)
+            return
+        for b, (ids, rows) in enumerate(zip(self.state_blocks, self._block_rows, strict=True)):
+            payload = encode(State(self.keys.run, k, self.t, ids, p[rows], final))
+            self.recorder.write(self.keys.world_state_block(b), payload)
+            pubs[b].put(payload)
 
     def _gather(self, k: int, t_pub: float) -> Snapshot:
         """Tick k's commands: lockstep waits (bounded) for every live agent's answer;
