@@ -345,24 +345,6 @@ class AgentNode:
             self.rlog.warning("stale", f"neighbour data {age:.3f} s old > max_age "
                                        f"{self.scen.run.max_age:g}")
 
-    def _on_state(self, sample: Any) -> None:
-        st = self.decode_state(sample)
-        if st is not None:
-            self.on_state(st)
-
-    def decode_state(self, sample: Any) -> State | None:
-        """The world's state in ``sample``, or None (dropped and counted)."""
-        try:
-            return self.parse_state(sample)
-        except WireError as exc:
-            self.drop(str(sample.key_expr), exc)
-            return None
-
-    def parse_state(self, sample: Any) -> State:
-        """Decode and validate the world's state in ``sample`` (raises WireError)."""
-        return decode(sample.payload.to_bytes(), self.keys.run, State, dim=self.m,
-                      ids=self.ids)
-
     def drop(self, key: str, exc: WireError) -> None:
         """Count (and log, rate-limited) a malformed message from the world."""
         self.drops.add(key, "world", exc.reason)
