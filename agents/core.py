@@ -21,6 +21,7 @@ controller sees them, so a forged state far ahead never becomes the agent's cloc
 from __future__ import annotations
 
 import collections
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -218,6 +219,8 @@ class AgentController:
         self.skipped = ""
         """Why the last :meth:`step` sent nothing (``frozen``, ``stale``, ``no-data``,
         ``lost``), or empty."""
+        self.on_fault: Callable[[], None] | None = None
+        """Called after a live fault is added (a host then steps this agent on its own)."""
 
     @property
     def now(self) -> float:
@@ -227,6 +230,8 @@ class AgentController:
     def add(self, fault: FaultSpec) -> None:
         """Add a live fault."""
         self.faults.add(fault)
+        if self.on_fault is not None:
+            self.on_fault()
 
     def observe(self, st: State) -> None:
         """Keep what this agent sees of a state (for measurement delays; a shared history
@@ -422,6 +427,11 @@ class HostController:
         self.crashed = np.zeros(k, dtype=bool)
         self.counts: collections.Counter[str] = collections.Counter()
         self._started = False
+        self._own: set[int] = set()
+        """Hosted agents stepped through their own controllers (faults, a view, another
+        law), found at the first step and grown by live faults; not a loop per tick."""
+        for h, ctl in enumerate(self.ctls):
+            ctl.on_fault = functools.partial(self._own.add, h)
 
     def observe(self, st: State) -> None:
         """Keep what the hosted agents see of a state (once for all of them)."""
@@ -437,12 +447,12 @@ class HostController:
         t = st.t
         if not self._started:  # the first time each agent saw (a crash is never replayed)
             self._started = True
-            for ctl in self.ctls:
+            for h, ctl in enumerate(self.ctls):
                 ctl.faults.observe(t)
+                if ctl.faults.faults or ctl.view is not None or not self.batched:
+                    self._own.add(h)
         send = ~self.crashed
-        own = [h for h, c in enumerate(self.ctls)
-               if not self.crashed[h] and (c.faults.faults or c.view is not None
-                                           or not self.batched)]
+        own = sorted(h for h in self._own if not self.crashed[h])
         if self.batched:
             u = self.law_u(st)
             if self.max_age is not None and age > self.max_age:

@@ -117,3 +117,16 @@ def test_on_a_local_2d_tree_each_process_needs_its_neighbouring_blocks_only(
     for h, block in enumerate(host_blocks(scen.ids, 250)):
         needed = blocks_of_rows(host_of(scen, list(block), []).rows, 250)
         assert h in needed and set(needed) <= {h - 1, h, h + 1}, (h, needed)
+
+
+def test_a_live_fault_moves_one_hosted_agent_off_the_shared_product(tree625: Scenario) -> None:
+    sts = states(tree625, 4, 3)
+    host, clean = host_of(tree625, list(tree625.ids), []), host_of(tree625, list(tree625.ids), [])
+    a, b = run_host(host, sts[:2]), run_host(clean, sts[:2])
+    assert all(np.array_equal(a[k][i], b[k][i]) for k in range(2) for i in a[k])
+    host.ctls[100].add(FaultSpec(agent=tree625.ids[100], kind="freeze", at=0.0))
+    after, ref = run_host(host, sts[2:]), run_host(clean, sts[2:])
+    for k in range(2):
+        assert tree625.ids[100] not in after[k]
+        assert set(after[k]) == set(ref[k]) - {tree625.ids[100]}
+        assert all(np.array_equal(after[k][i], ref[k][i]) for i in after[k])
