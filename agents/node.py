@@ -24,6 +24,7 @@ the info query reports as ``dropped``); they never become the agent's clock.
 
 from __future__ import annotations
 
+import functools
 import os
 import signal
 import threading
@@ -33,13 +34,22 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
-from driftswarm.agents.core import AgentController, CrashDue, Garbage, TickGuard
+from driftswarm.agents.core import (
+    AgentController,
+    CrashDue,
+    Garbage,
+    HostController,
+    HostStep,
+    TickGuard,
+)
 from driftswarm.runtime.proc import RateLimitedLog, identity, setup_logging, versions
 from driftswarm.schema.faults import parse_fault
 from driftswarm.schema.scenario import Scenario, ScenarioError
 from driftswarm.schema.wire import (
     Ack,
+    Batch,
     Command,
     Control,
     DropCounter,
@@ -48,9 +58,12 @@ from driftswarm.schema.wire import (
     Inject,
     Keys,
     State,
+    StateAssembler,
     WireError,
+    blocks_of_rows,
     decode,
     encode,
+    host_blocks,
 )
 from driftswarm.theory.local import ControlLaw, LocalLaw, displacement_consensus, local_laws
 from driftswarm.theory.model import build_model
@@ -87,6 +100,9 @@ class AgentConfig:
     view : callable, optional
         ``view(agent_id) -> AgentView``: where each hosted agent logs what its own sensor
         measured (the entry point builds it; None: no such log).
+    agents_per_process : int
+        The run's hosting layout (:func:`~driftswarm.schema.wire.host_blocks`): a process
+        whose agents are one block sends their commands as one batch.
     """
 
     scenario: Scenario
@@ -97,6 +113,93 @@ class AgentConfig:
     on_world_loss: str = "exit"
     law: ControlLaw = field(default=displacement_consensus)
     view: Callable[[int], AgentView] | None = None
+    agents_per_process: int = 1
+
+    @functools.cached_property
+    def ids(self) -> tuple[int, ...]:
+        """The scenario's ids in order (built once for every agent of the process)."""
+        return tuple(self.scenario.ids)
+
+    @functools.cached_property
+    def index_of(self) -> dict[int, int]:
+        """Scenario id → index (built once for every agent of the process)."""
+        return {a: i for i, a in enumerate(self.ids)}
+
+
+class StateFeed:
+    """Where a process gets the world's state: the whole state on ``world/state`` when the
+    run hosts one agent per process, else only the state blocks holding the rows its
+    agents sense (``world/state/<b>``), put back together
+    (:class:`~driftswarm.schema.wire.StateAssembler`; rows nobody here senses are NaN).
+
+    Parameters
+    ----------
+    cfg : AgentConfig
+    rows : ndarray of int
+        The scenario indices this process's agents sense (their own included).
+    on_state : callable
+        Called with each whole (or assembled) valid state.
+    on_drop : callable
+        ``on_drop(key, error)`` for a message that failed to decode or assemble.
+    """
+
+    def __init__(self, cfg: AgentConfig, rows: NDArray[np.intp],
+                 on_state: Callable[[State], None],
+                 on_drop: Callable[[str, WireError], None]) -> None:
+        self.cfg, self.on_state, self.on_drop = cfg, on_state, on_drop
+        self.keys = Keys(cfg.run_id)
+        k = cfg.agents_per_process
+        self.blocks = host_blocks(cfg.ids, k) if k > 1 else None
+        self.needed = blocks_of_rows(rows, k) if self.blocks is not None else []
+        self._assembler = StateAssembler(cfg.run_id, cfg.ids, cfg.scenario.dim, rows) \
+            if self.blocks is not None else None
+        self._lock = threading.Lock()
+        self.bytes = 0
+        """Bytes of state messages received (the bench reports them per tick)."""
+        self.states = 0
+        """Whole states delivered."""
+
+    def declare(self, session: Any) -> list[Any]:
+        """The subscriber(s): one for the whole state, or one per needed block."""
+        if self.blocks is None:
+            return [session.declare_subscriber(self.keys.world_state, self._on_whole)]
+        return [session.declare_subscriber(self.keys.world_state_block(b),
+                                           functools.partial(self._on_block, b))
+                for b in self.needed]
+
+    def _on_whole(self, sample: Any) -> None:
+        payload = sample.payload.to_bytes()
+        try:
+            st = decode(payload, self.keys.run, State, dim=self.cfg.scenario.dim,
+                        ids=self.cfg.ids)
+        except WireError as exc:
+            self.on_drop(str(sample.key_expr), exc)
+            return
+        self.bytes += len(payload)
+        self.states += 1
+        self.on_state(st)
+
+    def _on_block(self, block: int, sample: Any) -> None:
+        assert self.blocks is not None and self._assembler is not None
+        payload = sample.payload.to_bytes()
+        try:
+            part = decode(payload, self.keys.run, State, dim=self.cfg.scenario.dim,
+                          ids=self.blocks[block])
+            with self._lock:
+                self.bytes += len(payload)
+                st = self._assembler.add(part)
+                if st is not None:
+                    self.states += 1
+        except WireError as exc:
+            self.on_drop(str(sample.key_expr), exc)
+            return
+        if st is not None:
+            self.on_state(st)
+
+    def stats(self) -> dict[str, Any]:
+        """``state_blocks`` subscribed (None: the whole state) and bytes per state."""
+        return {"state_blocks": None if self.blocks is None else self.needed,
+                "state_bytes_per_tick": self.bytes / self.states if self.states else None}
 
 
 class AgentNode:
@@ -109,24 +212,31 @@ class AgentNode:
     session : zenoh.Session
     stop : threading.Event
         Set when this node should end (shared by the nodes of a process).
+    ctl : AgentController, optional
+        The agent's controller, when a host built it (default: its own).
+    hosted : bool
+        Other agents share the process: a crash stops this agent only.
     """
 
     def __init__(self, local: LocalLaw, cfg: AgentConfig, session: Any,
-                 stop: threading.Event) -> None:
+                 stop: threading.Event, ctl: AgentController | None = None,
+                 hosted: bool = False) -> None:
         self.cfg, self.session, self.stop = cfg, session, stop
         self.keys = Keys(cfg.run_id)
         self.id = local.agent
         self.scen = cfg.scenario
         self.m = self.scen.dim
-        self.ids = tuple(self.scen.ids)
+        self.ids = cfg.ids
         self.log = setup_logging(f"agent[{self.id}]")
         self.rlog = RateLimitedLog(self.log)
         self.drops = DropCounter()
         self._view: AgentView | None = None
-        self.ctl = AgentController(
-            local, cfg.run_id, {a: i for i, a in enumerate(self.ids)},
+        self.ctl = ctl if ctl is not None else AgentController(
+            local, cfg.run_id, cfg.index_of,
             [f for f in self.scen.faults if f.agent == self.id], self.scen.run.max_age,
             cfg.law)
+        self.hosted = hosted
+        self.crashed = False
         self._newest: tuple[State, float] | None = None
         self.guard = TickGuard(self.scen.run.dt, cfg.mode, cfg.speed)
         self._lock = threading.RLock()
@@ -136,18 +246,27 @@ class AgentNode:
         self._pub: Any = None
         self._token: Any = None
         self._timer: threading.Thread | None = None
+        self.feed: StateFeed | None = None
         self.world_seen = threading.Event()
         self.final_seen = threading.Event()
 
     # --- lifecycle ---------------------------------------------------------------------
-    def start(self, own_subscribers: bool = True) -> None:
+    def start(self, own_subscribers: bool = True, publisher: bool = True,
+              queryables: bool = True) -> None:
         """Declare subscribers, queryables and publisher, then the liveliness token.
 
         Parameters
         ----------
         own_subscribers : bool
-            False when a host process delivers the world's state and control messages to
-            several nodes from one subscriber each (see :func:`run`).
+            False when a host process delivers the world's state and control messages
+            (and the world's liveliness) to several nodes from one subscriber each (see
+            :func:`run`).
+        publisher : bool
+            False when the host publishes this agent's commands.
+        queryables : bool
+            False when the host answers this agent's info and inject queries (zenoh's
+            Python binding gives every callback a thread of its own: 625 agents with two
+            queryables each were 1,250 threads in one process).
         """
         s, k = self.session, self.keys
         if self.cfg.view is not None:
@@ -163,21 +282,38 @@ class AgentNode:
         # the next
         cc = zenoh.CongestionControl.BLOCK if self.cfg.mode == "lockstep" \
             else zenoh.CongestionControl.DROP
-        self._pub = s.declare_publisher(k.agent_cmd(self.id), express=True,
-                                        congestion_control=cc)
-        subs = [s.declare_subscriber(k.world_state, self._on_state),
-                s.declare_subscriber(k.world_control, self._on_control)] if own_subscribers else []
+        if publisher:
+            self._pub = s.declare_publisher(k.agent_cmd(self.id), express=True,
+                                            congestion_control=cc)
+        self.feed = StateFeed(self.cfg, self.ctl._rows, self.on_state, self.drop) \
+            if own_subscribers else None
+        subs = [*(self.feed.declare(s) if self.feed is not None else []),
+                s.declare_subscriber(k.world_control, self._on_control),
+                s.liveliness().declare_subscriber(k.world_alive, self._on_world_alive,
+                                                  history=True)] if own_subscribers else []
         self._decls = [
             *subs,
-            s.declare_queryable(k.agent_info(self.id), self._on_info),
-            s.declare_queryable(k.agent_inject(self.id), self._on_inject),
-            s.liveliness().declare_subscriber(k.world_alive, self._on_world_alive, history=True),
+            *([s.declare_queryable(k.agent_info(self.id), self._on_info),
+               s.declare_queryable(k.agent_inject(self.id), self._on_inject)]
+              if queryables else []),
         ]
         if self.cfg.mode == "realtime":
             self._timer = threading.Thread(target=self._tick_loop, name=f"agent-{self.id}",
                                            daemon=True)
             self._timer.start()
         self._token = s.liveliness().declare_token(k.agent_alive(self.id))
+
+    def crash(self, why: str) -> None:
+        """A hosted agent's crash: it leaves (token first) and sends nothing more; the
+        process and its other agents go on."""
+        self.log.warning("%s: agent %d stops (its process goes on)", why, self.id)
+        self.crashed = True
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        for d in self._decls:
+            d.undeclare()
+        self._decls = []
 
     def close(self) -> None:
         """Undeclare everything (token first, so the world sees us leave)."""
@@ -196,9 +332,14 @@ class AgentNode:
     # --- control -------------------------------------------------------------------------
     def _step(self, newest: State, age: float) -> None:
         """One control step at the newest state's simulation time: publish its output."""
+        if self.crashed:
+            return
         try:
             out = self.ctl.step(newest, age)
         except CrashDue as exc:
+            if self.hosted:
+                self.crash(str(exc))
+                return
             self.log.warning("%s: SIGKILL to this process", exc)
             os.kill(os.getpid(), signal.SIGKILL)
             return
@@ -209,24 +350,6 @@ class AgentNode:
         elif self.ctl.skipped == "stale":
             self.rlog.warning("stale", f"neighbour data {age:.3f} s old > max_age "
                                        f"{self.scen.run.max_age:g}")
-
-    def _on_state(self, sample: Any) -> None:
-        st = self.decode_state(sample)
-        if st is not None:
-            self.on_state(st)
-
-    def decode_state(self, sample: Any) -> State | None:
-        """The world's state in ``sample``, or None (dropped and counted)."""
-        try:
-            return self.parse_state(sample)
-        except WireError as exc:
-            self.drop(str(sample.key_expr), exc)
-            return None
-
-    def parse_state(self, sample: Any) -> State:
-        """Decode and validate the world's state in ``sample`` (raises WireError)."""
-        return decode(sample.payload.to_bytes(), self.keys.run, State, dim=self.m,
-                      ids=self.ids)
 
     def drop(self, key: str, exc: WireError) -> None:
         """Count (and log, rate-limited) a malformed message from the world."""
@@ -258,7 +381,7 @@ class AgentNode:
     def _tick_loop(self) -> None:
         period = 1.0 / (self.rate * self.cfg.speed)
         nxt = time.monotonic()
-        while not self.stop.is_set():
+        while not self.stop.is_set() and not self.crashed:
             nxt += period
             with self._lock:
                 newest = self._newest
@@ -339,33 +462,181 @@ class AgentNode:
         query.reply(key, encode(Ack(self.keys.run, now, True, text)))
 
 
+class Host:
+    """A lockstep process hosting several agents, computed as one (module docstring).
+
+    One subscriber each for the world's state, control and liveliness; one
+    :class:`~driftswarm.agents.core.TickGuard`; per agent an :class:`AgentNode` for its
+    token, info and inject queryables (sharing the host's lock, guard and drop counter).
+    """
+
+    def __init__(self, cfg: AgentConfig, laws: list[LocalLaw], session: Any,
+                 stop: threading.Event) -> None:
+        scen = cfg.scenario
+        self.cfg, self.session, self.stop = cfg, session, stop
+        self.keys = Keys(cfg.run_id)
+        self.ctl = HostController(laws, cfg.run_id, cfg.index_of,
+                                  list(scen.faults), scen.run.max_age, cfg.law)
+        self.nodes = [AgentNode(law, cfg, session, stop, ctl=c, hosted=True)
+                      for law, c in zip(laws, self.ctl.ctls, strict=True)]
+        self.guard = TickGuard(scen.run.dt, cfg.mode, cfg.speed)
+        self.lock = threading.RLock()
+        first = self.nodes[0]
+        self.drops = first.drops
+        for node in self.nodes:
+            node.guard, node._lock, node.drops = self.guard, self.lock, self.drops
+        blocks = host_blocks(cfg.ids, cfg.agents_per_process)
+        ids = tuple(cfg.agent_ids)
+        self.host = blocks.index(ids) if ids in blocks else None
+        """This process's block of the hosting layout (None: it sends per-agent commands)."""
+        self.seq = 0
+        self._by_inject = {self.keys.agent_inject(n.id): n for n in self.nodes}
+        self.feed: StateFeed
+        self._pub: Any = None
+        self._agent_pubs: dict[int, Any] = {}
+        self._decls: list[Any] = []
+
+    def start(self) -> None:
+        """Subscribers and publisher(s), then every agent's queryables and token."""
+        import zenoh
+
+        versions()  # read once now, not by hundreds of info queries answered at once
+
+        s, k = self.session, self.keys
+        block = zenoh.CongestionControl.BLOCK
+        if self.host is not None:
+            self._pub = s.declare_publisher(k.host_cmd(self.host), express=True,
+                                            congestion_control=block)
+            self._decls.append(s.declare_queryable(k.host_info(self.host), self._on_info))
+        else:
+            self._agent_pubs = {n.id: s.declare_publisher(k.agent_cmd(n.id), express=True,
+                                                          congestion_control=block)
+                                for n in self.nodes}
+        first = self.nodes[0]
+        self.feed = StateFeed(self.cfg, self.ctl.rows, self._on_state, first.drop)
+        self._decls += [*self.feed.declare(s),
+                        s.declare_subscriber(k.world_control, first._on_control),
+                        s.liveliness().declare_subscriber(k.world_alive,
+                                                          first._on_world_alive, history=True),
+                        s.declare_queryable(f"{k.prefix}/agent/*/info", self._on_agent_info),
+                        s.declare_queryable(f"{k.prefix}/agent/*/inject", self._on_inject)]
+        for node in self.nodes:
+            node.start(own_subscribers=False, publisher=False, queryables=False)
+
+    def _on_agent_info(self, query: Any) -> None:
+        """An info query on ``agent/<id>/info`` (or a wildcard): each hosted agent it
+        names answers for itself."""
+        import zenoh
+
+        asked = zenoh.KeyExpr(str(query.key_expr))
+        for node in self.nodes:
+            if not node.crashed and asked.intersects(zenoh.KeyExpr(self.keys.agent_info(node.id))):
+                node._on_info(query)
+
+    def _on_inject(self, query: Any) -> None:
+        """A live fault for one hosted agent (``agent/<id>/inject``; other agents' and
+        wildcard queries are not this process's to answer)."""
+        node = self._by_inject.get(str(query.key_expr))
+        if node is not None and not node.crashed:
+            node._on_inject(query)
+
+    def close(self) -> None:
+        for node in self.nodes:
+            node.close()
+        for d in self._decls:
+            d.undeclare()
+        self._decls = []
+
+    def _on_info(self, query: Any) -> None:
+        """The process's identity and its agents' counters, in one reply."""
+        assert self.host is not None
+        counts: dict[str, int] = {}
+        for c in self.ctl.ctls:
+            for key, val in c.counts.items():
+                counts[key] = counts.get(key, 0) + val
+        info = Info(self.keys.run, "host", None, version=versions()["driftswarm"],
+                    extra={"mode": self.cfg.mode, "agents": list(self.cfg.agent_ids),
+                           "crashed": self.ctl.ids[self.ctl.crashed].tolist(),
+                           "dropped": self.drops.as_list(), "dropped_total": self.drops.total,
+                           "counts": counts, **self.feed.stats()}, **identity())
+        query.reply(self.keys.host_info(self.host), encode(info))
+
+    def _on_state(self, st: State) -> None:
+        first = self.nodes[0]
+        with self.lock:
+            why = self.guard.check(st.tick, st.t, time.monotonic())
+            if why is not None:
+                first._implausible(self.keys.world_state, why,
+                                   f"tick {st.tick} at t={st.t:g} after tick {self.guard.tick}")
+                return
+            if st.final:
+                first.final_seen.set()
+            self.ctl.observe(st)
+            if not st.final:
+                self._send(st, self.ctl.step(st, 0.0))
+
+    def _send(self, st: State, out: HostStep) -> None:
+        """Publish one tick's commands: one batch, or one command per agent."""
+        for node in self.nodes:
+            if node.id in out.crashed:
+                node.crash(f"crash fault at t={st.t:.3f}")
+        for aid, payload in out.garbage:
+            self.session.put(self.keys.agent_cmd(aid), payload)
+        ids = self.ctl.ids[out.rows]
+        if self.host is not None:
+            self.seq += 1
+            k = len(ids)
+            self._pub.put(encode(Batch(self.keys.run, self.host, st.t, ids,
+                                       np.full(k, st.tick, dtype=np.int64), np.full(k, st.t),
+                                       out.u, np.zeros(k), self.seq)))
+            return
+        for aid, u in zip(ids.tolist(), out.u, strict=True):
+            self.seq += 1
+            self._agent_pubs[aid].put(encode(Command(self.keys.run, aid, st.tick, st.t, u,
+                                                     0.0, self.seq)))
+
+
 def run(cfg: AgentConfig, session: Any, stop: threading.Event) -> int:
     """Host the configured agents on ``session`` until stopped."""
-    laws = local_laws(build_model(cfg.scenario), cfg.scenario.ids)
-    nodes = [AgentNode(laws[cfg.scenario.index_of(aid)], cfg, session, stop)
-             for aid in cfg.agent_ids]
+    laws = local_laws(build_model(cfg.scenario), list(cfg.ids))
+    hosted_laws = [laws[cfg.index_of[aid]] for aid in cfg.agent_ids]
+    if len(hosted_laws) > 1 and cfg.mode == "lockstep":
+        host = Host(cfg, hosted_laws, session, stop)
+        try:
+            host.start()
+            stop.wait()
+        finally:
+            host.close()
+        return 0
+    nodes = [AgentNode(law, cfg, session, stop, hosted=len(hosted_laws) > 1)
+             for law in hosted_laws]
     keys = Keys(cfg.run_id)
     hosted: list[Any] = []
     if len(nodes) > 1:
-        # one subscriber per process for the world's broadcasts, handed to every node in
-        # turn (zenoh delivered to several same-key subscribers of one session unevenly)
-        def on_state(sample: Any) -> None:
-            # decoded and validated once for the process; each agent counts a drop
-            try:
-                st = nodes[0].parse_state(sample)
-            except WireError as exc:
-                for node in nodes:
-                    node.drop(str(sample.key_expr), exc)
-                return
+        # realtime: one subscriber per process for the world's broadcasts, handed to
+        # every node in turn (zenoh delivered to several same-key subscribers of one
+        # session unevenly); each node samples at its own rate
+        def on_state(st: State) -> None:  # decoded and validated once for the process
             for node in nodes:
                 node.on_state(st)
+
+        def on_drop(key: str, exc: WireError) -> None:  # each agent counts a drop
+            for node in nodes:
+                node.drop(key, exc)
 
         def on_control(sample: Any) -> None:
             for node in nodes:
                 node._on_control(sample)
 
-        hosted = [session.declare_subscriber(keys.world_state, on_state),
-                  session.declare_subscriber(keys.world_control, on_control)]
+        def on_world_alive(sample: Any) -> None:
+            for node in nodes:
+                node._on_world_alive(sample)
+
+        rows = np.unique(np.concatenate([n.ctl._rows for n in nodes]))
+        hosted = [*StateFeed(cfg, rows, on_state, on_drop).declare(session),
+                  session.declare_subscriber(keys.world_control, on_control),
+                  session.liveliness().declare_subscriber(keys.world_alive, on_world_alive,
+                                                          history=True)]
     try:
         for node in nodes:
             node.start(own_subscribers=len(nodes) == 1)

@@ -6,9 +6,14 @@
   fan-out/fan-in to n echo processes that do no work (:func:`bench.pong.fan_out`);
   startup time (launch → all agents' tokens seen by the world);
 - realtime: the command rate each agent actually held and the p99 data age, n = 9, 50;
-- the resident memory (VmRSS) of one agent process.
+- the resident memory (VmRSS) of one agent process;
+- at scale (:func:`scale_table`): a 10,000-agent 2D tree in lockstep, 16 agent
+  processes (625 agents each, one batch per process per tick): ticks/s, all up after
+  launch, the world's CPU per tick, peak memory of the world and of one agent process,
+  the bytes of state each hosting process receives per tick and the bytes the world
+  writes per tick; then ``analyze`` of that recording (wall time, peak memory).
 
-Run: ``python -m bench.runtime [--sizes 9 25 50 100] [--ticks 500]``
+Run: ``python -m bench.runtime [--sizes 9 25 50 100] [--ticks 500] [--scale-n 10000]``
 """
 
 from __future__ import annotations
@@ -33,8 +38,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def grid_tree(path: Path, n: int, seed: int = 0, duration: float = 5.0,
-              rate: float = 50.0) -> None:
-    """A random tree on a 10-unit grid with mildly mismatched sensors."""
+              rate: float = 50.0, local: bool = False) -> None:
+    """A random tree on a 10-unit grid with mildly mismatched sensors (each agent's parent
+    drawn among the agents before it), or with ``local`` the grid's comb spanning tree in
+    row order (each agent's parent is its left neighbour, a row's first agent's the one
+    below it), so an agent's neighbours are within one grid row of it in scenario order."""
     rng = np.random.default_rng(seed)
     side = int(np.ceil(np.sqrt(n)))
     lines = [f'name = "bench-{n}"', "dim = 2", ""]
@@ -43,7 +51,8 @@ def grid_tree(path: Path, n: int, seed: int = 0, duration: float = 5.0,
                      f"{10.0 * (i // side)}]\nsensor = {{ scale = {rng.uniform(0.95, 1.05):.5f},"
                      f" rotation = {rng.uniform(-0.1, 0.1):.5f} }}\n")
     for i in range(1, n):
-        lines.append(f"[[edges]]\ntail = {int(rng.integers(0, i)) + 1}\nhead = {i + 1}\n")
+        parent = (i - 1 if i % side else i - side) if local else int(rng.integers(0, i))
+        lines.append(f"[[edges]]\ntail = {parent + 1}\nhead = {i + 1}\n")
     lines.append(f"[run]\ndt = 0.01\nduration = {duration}\nstartup_timeout = 120.0\n"
                  f"agent_rate = {rate}\ninitial_spread = 2.0\n")
     path.write_text("\n".join(lines))
@@ -63,10 +72,12 @@ def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
            sample_rss: bool = False, per_process: int = 1) -> tuple[dict, Path, int | None]:
     """Run ``driftswarm run`` on ``scen``; return its meta.json (plus the start-up time
     and, in lockstep, ``cpu_per_tick_s``: CPU seconds per tick of the world and of the
-    mean agent process, sampled from /proc while the loop runs), the run directory and
-    the peak resident memory (KiB) of agent 1's process if asked."""
+    mean agent process, sampled from /proc while the loop runs; with ``sample_rss``,
+    ``world_rss_kib``: the world's peak sampled VmRSS), the run directory and the peak
+    resident memory (KiB) of agent 1's process if asked."""
     run_id = f"bench-{mode}-{os.getpid()}-{time.monotonic_ns() % 10**9}"
     rss: list[int] = []
+    world_rss: list[int] = []
     first: dict[str, tuple[float, float]] = {}
     last: dict[str, tuple[float, float]] = {}
     launched = time.time()
@@ -81,9 +92,14 @@ def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
             try:
                 meta = json.loads((run_dir / "meta.json").read_text())
                 if sample_rss:
-                    val = vm_rss_kib(meta["processes"]["agent/1"]["pid"])
+                    first_agent = meta["processes"].get("agent/1") \
+                        or meta["processes"]["host/0"]
+                    val = vm_rss_kib(first_agent["pid"])
                     if val:
                         rss.append(val)
+                    val = vm_rss_kib(meta["processes"]["world"]["pid"])
+                    if val:
+                        world_rss.append(val)
                 if "startup_s" in meta and meta.get("exit_reason") == "running":
                     for name, info in meta["processes"].items():
                         c = cpu_seconds(info["pid"])
@@ -101,19 +117,25 @@ def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
     if proc.returncode != 0:
         raise RuntimeError(f"run failed with {proc.returncode}")
     meta = json.loads((run_dir / "meta.json").read_text())
-    meta["all_up_after_launch_s"] = meta["started"] + meta["startup_s"] - launched
+    meta["all_up_after_launch_s"] = meta.get("all_up_wall", meta["started"] + meta["startup_s"]) \
+        - launched
     meta["first_tick_after_launch_s"] = meta["loop_started"] - launched
+    if world_rss:
+        meta["world_rss_kib"] = max(world_rss)
     lat = meta.get("tick_latency_s")
     if mode == "lockstep" and lat:
         tps = lat["count"] / meta["loop_wall_s"]
         per_tick = {name: (last[name][1] - first[name][1]) / ((last[name][0] - first[name][0])
                                                              * tps)
                     for name in first if last[name][0] - first[name][0] > 0.5}
-        agents = [v for k, v in per_tick.items() if k.startswith("agent/")]
+        agents = [v for k, v in per_tick.items() if k.startswith(("agent/", "host/"))]
         if "world" in per_tick and agents:
             meta["cpu_per_tick_s"] = {"world": per_tick["world"],
                                       "agent_mean": float(np.mean(agents))}
     return meta, run_dir, max(rss) if rss else None
+
+
+TABLES = ("scale", "lockstep", "hosted", "realtime", "paper")
 
 
 def main() -> None:
@@ -122,24 +144,40 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[9, 25, 50, 100])
     ap.add_argument("--realtime-sizes", type=int, nargs="+", default=[9, 50])
     ap.add_argument("--ticks", type=int, default=1000)
+    ap.add_argument("--scale-n", type=int, default=10_000,
+                    help="agents of the scale rows (0: skip them)")
+    ap.add_argument("--scale-processes", type=int, default=16)
+    ap.add_argument("--scale-ticks", type=int, default=300)
+    ap.add_argument("--tables", nargs="+", default=list(TABLES), choices=TABLES,
+                    help="which tables to run (default: all)")
     args = ap.parse_args()
+    want = set(args.tables)
     rtt = round_trip()
     print(f"# driftswarm runtime bench on {platform.machine()}, {os.cpu_count()} cores, "
           f"Python {platform.python_version()}; {time.strftime('%Y-%m-%d')}")
     print(f"# rerun: python -m bench.runtime --sizes {' '.join(map(str, args.sizes))} "
-          f"--ticks {args.ticks}")
+          f"--ticks {args.ticks} --scale-n {args.scale_n} --scale-processes "
+          f"{args.scale_processes} --scale-ticks {args.scale_ticks} "
+          f"--tables {' '.join(args.tables)}")
     print(f"# zenoh loopback round trip (2 processes, router <-> client): p50 {rtt['p50'] * 1e3:.3f} ms, "
           f"p99 {rtt['p99'] * 1e3:.3f} ms\n")
     print(f"# waking a process (pipe ping-pong between 2 processes): "
           f"{pipe_ping_pong(True) * 1e6:.1f} us on one core, "
           f"{pipe_ping_pong(False) * 1e6:.1f} us across two cores\n")
     with tempfile.TemporaryDirectory() as d:
-        rss_kib = lockstep_table(Path(d), args.sizes, args.ticks, rtt)
-        hosted_table(Path(d), args.ticks)
-        realtime_table(Path(d), args.realtime_sizes)
-        paper_realtime(Path(d))
-    print(f"resident memory of one agent process (VmRSS, peak sampled): "
-          f"{(rss_kib or 0) / 1024:.1f} MiB")
+        if "scale" in want and args.scale_n:
+            scale_table(Path(d), args.scale_n, args.scale_processes, args.scale_ticks)
+        rss_kib = lockstep_table(Path(d), args.sizes, args.ticks, rtt) \
+            if "lockstep" in want else None
+        if "hosted" in want:
+            hosted_table(Path(d), args.ticks)
+        if "realtime" in want:
+            realtime_table(Path(d), args.realtime_sizes)
+        if "paper" in want:
+            paper_realtime(Path(d))
+    if rss_kib:
+        print(f"resident memory of one agent process (VmRSS, peak sampled): "
+              f"{rss_kib / 1024:.1f} MiB")
 
 
 def lockstep_table(d: Path, sizes: list[int], ticks: int, rtt: dict[str, float]) -> int | None:
@@ -184,6 +222,52 @@ def hosted_table(d: Path, ticks: int) -> None:
               f"{meta['first_tick_after_launch_s']:.2f} | "
               f"{lat['count'] / meta['loop_wall_s']:.0f} | {lat['p50'] * 1e3:.2f} |",
               flush=True)
+
+
+def scale_table(d: Path, n: int, processes: int, ticks: int) -> None:
+    """Lockstep at scale: n agents of a 2D tree (the grid's comb spanning tree, row
+    order) in ``processes`` agent processes, then ``analyze`` of its recording in a
+    process of its own (wall time, peak memory). Bytes of state received per process per
+    tick are each hosting process's own count (in its info reply at the end)."""
+    from driftswarm.runtime.recording import Samples
+    from driftswarm.schema.wire import Keys
+
+    k = -(-n // processes)
+    scen = d / f"scale{n}.toml"
+    grid_tree(scen, n, duration=ticks * 0.01, local=True)
+    meta, run_dir, agent_rss = launch(scen, d, "lockstep", sample_rss=True, per_process=k)
+    lat = meta["tick_latency_s"]
+    tps = lat["count"] / meta["loop_wall_s"]
+    hosts = [p for name, p in meta["processes"].items() if name.startswith("host/")]
+    per_host = [h["state_bytes_per_tick"] for h in hosts if h.get("state_bytes_per_tick")]
+    blocks = [len(h["state_blocks"]) for h in hosts if h.get("state_blocks")]
+    whole = sum(len(data) for key, data, _ in Samples(run_dir / "run.mcap")
+                if key.startswith(Keys(meta["run_id"]).world_state)) / (lat["count"] + 1)
+    mcap = (run_dir / "run.mcap").stat().st_size
+    cpu = meta.get("cpu_per_tick_s") or {}
+    print("| lockstep n | agent processes | all up / first tick after launch, s | ticks/s "
+          "| tick p50 / p99 ms | CPU us per tick: world, agent process (mean) "
+          "| peak RSS MiB: world, one agent process | state bytes each host receives "
+          "per tick | run.mcap bytes written per tick |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    print(f"| {n:,} | {-(-n // k)} ({k} agents each) | {meta['all_up_after_launch_s']:.1f} / "
+          f"{meta['first_tick_after_launch_s']:.1f} | {tps:.1f} | {lat['p50'] * 1e3:.1f} / "
+          f"{lat['p99'] * 1e3:.1f} | {cpu.get('world', float('nan')) * 1e6:.0f}, "
+          f"{cpu.get('agent_mean', float('nan')) * 1e6:.0f} | "
+          f"{meta.get('world_rss_kib', 0) / 1024:.0f}, {(agent_rss or 0) / 1024:.0f} | "
+          f"{np.mean(per_host):,.0f} (mean over {len(per_host)} processes, "
+          f"{np.mean(blocks):.1f} of {-(-n // k)} blocks each; the whole state: {whole:,.0f}) | "
+          f"{mcap / (lat['count'] + 1):,.0f} |", flush=True)
+    code = ("import sys, time, resource; t=time.perf_counter(); "
+            "from driftswarm.analysis.analyze import analyze; "
+            "from driftswarm.runtime.recording import load_run; "
+            "analyze(load_run(sys.argv[1])); "
+            "print(time.perf_counter()-t, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    out = subprocess.run([sys.executable, "-c", code, str(run_dir)], cwd=ROOT, check=True,
+                         capture_output=True, text=True).stdout.split()
+    print(f"\nanalyze of that run ({ticks * 0.01:g} s simulated, {n:,} agents, "
+          f"{mcap / 1e6:.1f} MB run.mcap): {float(out[-2]):.1f} s, peak RSS "
+          f"{int(out[-1]) / 1024:.0f} MiB\n", flush=True)
 
 
 def realtime_table(d: Path, sizes: list[int]) -> None:

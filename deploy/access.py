@@ -279,29 +279,45 @@ def access_control(grants: Sequence[Grant]) -> dict[str, Any]:
 def world_grant(keys: Keys, ids: Sequence[int], subject: Subject) -> Grant:
     """The world (needed when it joins a router as a client; as the router it is exempt)."""
     p = keys.prefix
-    put = [keys.world_state, keys.world_control, keys.world_events]
+    put = [keys.world_state, f"{keys.world_state}/*", keys.world_control, keys.world_events]
     return grant(subject, put=put, subscribers=[*put, keys.everything],
                  token=[keys.world_alive], subscribe=[keys.everything],
-                 receive=[k for a in ids for k in (keys.agent_cmd(a), keys.agent_events(a))],
+                 receive=[*(k for a in ids for k in (keys.agent_cmd(a), keys.agent_events(a))),
+                          f"{p}/host/*/cmd"],
                  watch=[keys.all_agent_alive, keys.viewer_alive], serve=[keys.world_info],
-                 query=[f"{p}/agent/*/info"])
+                 query=[f"{p}/agent/*/info", f"{p}/host/*/info"])
 
 
-def agent_grant(keys: Keys, hosted: Sequence[int], subject: Subject) -> Grant:
-    """An agent process hosting ``hosted``: its own agents' keys, and the world's."""
+def agent_grant(keys: Keys, hosted: Sequence[int], subject: Subject,
+                host: int | None = None) -> Grant:
+    """An agent process hosting ``hosted``: its own agents' keys, and the world's.
+
+    ``host``: the process's index among the run's hosting processes, whose
+    ``host/<h>/cmd`` batches and ``host/<h>/info`` are its own too. A process hosting
+    several agents serves one queryable on ``agent/*/info`` and one on ``agent/*/inject``
+    (one callback thread each instead of two per agent): it may declare those, but the
+    router forwards to it only the queries on its own agents' keys, and takes from it
+    only replies on those keys, so it can neither read nor answer another agent's.
+    """
     p = keys.prefix
-    world = [keys.world_state, keys.world_control]
-    serve = [k for a in hosted for k in (keys.agent_info(a), keys.agent_inject(a))]
+    world = [keys.world_state, f"{keys.world_state}/*", keys.world_control]
+    own = [k for a in hosted for k in (keys.agent_info(a), keys.agent_inject(a))]
     put = [k for a in hosted for k in (keys.agent_cmd(a), keys.agent_events(a))]
-    return grant(subject, put=put, subscribers=[*put, keys.everything],  # the world's P/**
-                 token=[keys.agent_alive(a) for a in hosted], subscribe=world,
-                 watch=[keys.world_alive], serve=serve,
-                 queried_on=[*serve, f"{p}/agent/*/info"])  # the world asks all at once
+    if host is not None:
+        put.append(keys.host_cmd(host))
+        own.append(keys.host_info(host))
+    declared = [*own, f"{p}/agent/*/info", f"{p}/agent/*/inject"] if len(hosted) > 1 else own
+    g = grant(subject, put=put, subscribers=[*put, keys.everything],  # the world's P/**
+              token=[keys.agent_alive(a) for a in hosted], subscribe=world,
+              watch=[keys.world_alive], serve=declared,
+              queried_on=[*own, f"{p}/agent/*/info", f"{p}/host/*/info"])  # the world asks all
+    return Grant(g.subject, {**g.ingress, "reply": tuple(own)}, g.egress)
 
 
 def viewer_grant(keys: Keys, ids: Sequence[int], subject: Subject) -> Grant:
     """A live viewer: reads every key of the layout, announces itself, sends nothing."""
-    layout = [keys.world_state, keys.world_control, keys.world_events,
+    layout = [keys.world_state, f"{keys.world_state}/*", keys.world_control,
+              keys.world_events, f"{keys.prefix}/host/*/cmd",
               *(k for a in ids for k in (keys.agent_cmd(a), keys.agent_events(a)))]
     return grant(subject, subscribe=[keys.everything], receive=layout, token=[keys.viewer_alive])
 
@@ -374,6 +390,11 @@ class RunAccess:
                 return ident
         raise KeyError(agent)
 
+    def host_of(self, ident: Identity) -> int | None:
+        """The hosting-process index of an ``agent`` identity (its group's position)."""
+        agents = [i for i in self.identities if i.role == "agent"]
+        return agents.index(ident) if ident in agents else None
+
     def grants(self) -> list[Grant]:
         """One grant per identity, in :attr:`identities` order."""
         out = []
@@ -382,7 +403,7 @@ class RunAccess:
             if ident.role == "world":
                 out.append(world_grant(self.keys, self.ids, subj))
             elif ident.role == "agent":
-                out.append(agent_grant(self.keys, ident.agents, subj))
+                out.append(agent_grant(self.keys, ident.agents, subj, self.host_of(ident)))
             elif ident.role == "viewer":
                 out.append(viewer_grant(self.keys, self.ids, subj))
             elif ident.role == "tool":

@@ -51,6 +51,7 @@ def world(argv: list[str]) -> int:
                     help="also wait at startup for a live viewer (driftswarm viz)")
     ap.add_argument("--insecure", action="store_true",
                     help="router without --zenoh-config: run open, without the warning")
+    _per_process_arg(ap)
     args = ap.parse_args(argv)
     scen = check_scenario(load_scenario(args.scenario))
     run_id = run_id_of(args, scen)
@@ -64,7 +65,8 @@ def world(argv: list[str]) -> int:
                       mode=args.mode, speed=check_speed(prog, args.speed),
                       duration=args.duration, max_speed=args.max_speed,
                       progress=args.progress, expect_viewer=args.expect_viewer,
-                      endpoints=endpoints_of(bus), argv=list(argv))
+                      endpoints=endpoints_of(bus), argv=list(argv),
+                      agents_per_process=args.agents_per_process)
     if bus.mode == "router" and not bus.config_file and not args.insecure:
         print(f"{prog}: warning: no --zenoh-config: this world's router has no "
               "authentication and no access control; any local process can join, steer "
@@ -87,17 +89,35 @@ def agent(argv: list[str]) -> int:
                     help="log this agent's own measurements to a .rrd ({id} is replaced)")
     ap.add_argument("--view-grpc", metavar="URL",
                     help="log this agent's own measurements to a rerun viewer (gRPC URL)")
+    _per_process_arg(ap)
     args = ap.parse_args(argv)
     scen = check_scenario(load_scenario(args.scenario))
+    known = set(scen.ids)
     for aid in args.ids:
-        if aid not in scen.ids:
+        if aid not in known:
             raise ScenarioError(scen.path, "agents", f"no agent with id {aid} (ids: {scen.ids})")
     cfg = AgentConfig(scenario=scen, agent_ids=tuple(args.ids), run_id=run_id_of(args, scen),
                       mode=args.mode, speed=check_speed(prog, args.speed),
                       on_world_loss=args.on_world_loss,
+                      agents_per_process=args.agents_per_process,
                       view=_agent_view(scen, run_id_of(args, scen), args.view_rrd,
                                        args.view_grpc))
     return role_main(prog, role_bus(args), lambda session, stop: run(cfg, session, stop))
+
+
+def _per_process_arg(ap: argparse.ArgumentParser) -> None:
+    """``--agents-per-process K``: the run's hosting layout (the world and its agents must
+    be told the same K)."""
+    def positive(text: str) -> int:
+        k = int(text)
+        if k < 1:
+            raise argparse.ArgumentTypeError("must be >= 1")
+        return k
+
+    ap.add_argument("--agents-per-process", type=positive, default=1, metavar="K",
+                    help="the run hosts K agents per process: process h hosts the scenario's "
+                         "agents h*K .. h*K+K-1 and sends their commands as one batch "
+                         "(default 1)")
 
 
 def _agent_view(scen: Scenario, run_id: str, rrd: str | None, grpc: str | None) -> Any:

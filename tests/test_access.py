@@ -108,10 +108,20 @@ def test_an_agent_process_puts_only_its_own_agents_keys(access) -> None:  # type
     for k in ("cmd", "events", "alive", "info"):
         assert not _allowed(pol, "agent-3", "ingress", "put", f"{P}/agent/5/{k}")
     puts = _rules_of(pol, "agent-3")[("ingress", "put")]
-    assert sorted(puts) == [f"{P}/agent/3/cmd", f"{P}/agent/3/events"]
+    # its agent's keys and its own process's batches (it is hosting process 1)
+    assert sorted(puts) == [f"{P}/agent/3/cmd", f"{P}/agent/3/events", f"{P}/host/1/cmd"]
+    assert not _allowed(pol, "agent-3", "ingress", "put", f"{P}/host/0/cmd")
     # it subscribes to the world's keys only: not to other agents' commands
     subs = _rules_of(pol, "agent-3")[("ingress", "declare_subscriber")]
-    assert sorted(subs) == [f"{P}/world/control", f"{P}/world/state"]
+    assert sorted(subs) == [f"{P}/world/control", f"{P}/world/state", f"{P}/world/state/*"]
+    # agent-1 hosts 1 and 2 behind one wildcard queryable: the router forwards it only
+    # their queries, and takes only their replies
+    assert _allowed(pol, "agent-1", "ingress", "declare_queryable", f"{P}/agent/*/inject")
+    assert _allowed(pol, "agent-1", "egress", "query", f"{P}/agent/2/inject")
+    assert not _allowed(pol, "agent-1", "egress", "query", f"{P}/agent/3/inject")
+    assert _allowed(pol, "agent-1", "ingress", "reply", f"{P}/agent/2/inject")
+    assert not _allowed(pol, "agent-1", "ingress", "reply", f"{P}/agent/3/inject")
+    assert not _allowed(pol, "agent-3", "ingress", "declare_queryable", f"{P}/agent/*/inject")
     assert not _allowed(pol, "agent-3", "egress", "put", f"{P}/agent/5/cmd")
     # nor may it query anyone
     assert ("ingress", "query") not in _rules_of(pol, "agent-3")

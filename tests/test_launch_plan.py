@@ -23,7 +23,7 @@ def test_private_bus_world_and_agents(tmp_path: Path) -> None:
                                  agents_per_process=4))
     assert plan.run_id == "r1" and plan.out == tmp_path / "r1"
     common = ["--scenario", str(PAPER.resolve()), "--run-id", "r1", "--mode", "realtime",
-              "--speed", "2.0"]
+              "--speed", "2.0", "--agents-per-process", "4"]  # the world checks the blocks
     assert plan.common == common
     (listen,) = [plan.world_argv[i + 1] for i, a in enumerate(plan.world_argv) if a == "--listen"]
     port = listen.rsplit(":", 1)[1]
@@ -101,3 +101,19 @@ def test_launch_plan_passes_credentials_by_file_only(tmp_path: Path) -> None:
     insecure = plan_run(LaunchConfig(scenario=scen, out_root=tmp_path, run_id="r-ins",
                                      insecure=True))
     assert insecure.access is None and "--zenoh-config" not in insecure.world_argv
+
+
+def test_many_agents_get_a_default_hosting_layout(tmp_path: Path) -> None:
+    """Up to 200 agents one process each; beyond, about two processes per core, unless
+    --agents-per-process says otherwise."""
+    from driftswarm.deploy.launch import default_agents_per_process
+
+    assert default_agents_per_process(9, cores=2) == 1
+    assert default_agents_per_process(200, cores=2) == 1
+    assert default_agents_per_process(10_000, cores=2) == 2500
+    assert default_agents_per_process(10_000, cores=8) == 625
+    assert default_agents_per_process(201, cores=2) == 51
+    scen = load_scenario(PAPER)
+    plan = plan_run(LaunchConfig(scenario=scen, out_root=tmp_path, run_id="r2",
+                                 agents_per_process=None))
+    assert len(plan.groups) == 9 and "--agents-per-process" not in plan.common

@@ -29,6 +29,7 @@ as long as the world runs: a second world on the same directory refuses to start
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import sys
@@ -53,6 +54,7 @@ from driftswarm.runtime.stats import summarize
 from driftswarm.schema.faults import FAULT_KINDS, Rule
 from driftswarm.schema.scenario import Scenario
 from driftswarm.schema.wire import (
+    VERSION,
     Command,
     Control,
     DropCounter,
@@ -63,16 +65,21 @@ from driftswarm.schema.wire import (
     State,
     WireError,
     decode,
+    decode_batch,
     encode,
+    host_blocks,
 )
 from driftswarm.theory.model import build_model
 from driftswarm.theory.predict import predict
-from driftswarm.world.core import Inbox, Silence, Snapshot, TickPolicy
+from driftswarm.world.core import Inbox, Silence, Snapshot, TickPolicy, id_ranges, missing_report
 from driftswarm.world.dynamics import INTEGRATORS
 
 FloatArray = NDArray[np.float64]
 
 EXIT_OK, EXIT_USAGE, EXIT_STARTUP, EXIT_SIGNAL, EXIT_RECORDING = 0, 2, 3, 4, 5
+JOIN_EVENTS_MAX = 100
+"""Up to this many agents, each join before the start is an event of its own; beyond,
+one ``joined`` event says how many joined (later joins and every leave stay per agent)."""
 
 
 @dataclass(frozen=True)
@@ -100,6 +107,9 @@ class WorldConfig:
     expect_viewer : bool
         Also wait (startup only) for a live viewer's liveliness token, so the view
         holds the whole run. The physics never waits for the viewer after that.
+    agents_per_process : int
+        How the agents are hosted (:func:`~driftswarm.schema.wire.host_blocks`): hosting
+        process h may send batches on ``host/<h>/cmd`` for the agents of block h only.
     argv : list of str
         The command line, for the metadata.
     """
@@ -116,6 +126,7 @@ class WorldConfig:
     expect_viewer: bool = False
     endpoints: tuple[str, ...] = ()
     argv: list[str] = field(default_factory=list)
+    agents_per_process: int = 1
 
 
 class World:
@@ -130,13 +141,20 @@ class World:
         self.cfg, self.scen, self.session, self.stop = cfg, cfg.scenario, session, stop
         self.keys = Keys(cfg.run_id)
         self.ids = tuple(self.scen.ids)
+        self.id_set = frozenset(self.ids)
         self.m, self.n = self.scen.dim, self.scen.n
         self.router = KeyRouter(self.keys, self.ids)
         self.log = setup_logging(f"world[{cfg.run_id}]")
         self.rlog = RateLimitedLog(self.log)
         self.drops = DropCounter()
-        self.inbox = Inbox(self.n)
+        self.inbox = Inbox(self.ids, self.m)
         self.silence = Silence()
+        self.blocks = host_blocks(self.ids, cfg.agents_per_process)
+        self._owned = [np.array(b, dtype=np.int64) for b in self.blocks]
+        self.state_blocks = self.blocks if cfg.agents_per_process > 1 else None
+        """With several agents per process, the state is published per block."""
+        starts = [0, *np.cumsum([len(b) for b in self.blocks]).tolist()]
+        self._block_rows = [slice(a, b) for a, b in itertools.pairwise(starts)]
         self.policy = TickPolicy(self.ids, self.m, self.scen.run.missing_command == "hold",
                                  self.max_speed, INTEGRATORS[cfg.integrator])
         self.t = 0.0
@@ -146,6 +164,8 @@ class World:
         self.events: list[dict[str, Any]] = []
         self.meta: dict[str, Any] = {}
         self.closing = False
+        self._started = False
+        """The startup wait is over (joins are announced one by one from then on)."""
         self._session_lock = threading.Lock()
         self.t_created = time.monotonic()
         self._lock_fd = lock_run_dir(cfg.out_dir)  # before anything in it is opened
@@ -169,15 +189,30 @@ class World:
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
         kind, agent, src = self.router.route(key)
-        if kind in ("cmd", "agent-events", "agent-other") and agent not in self.ids:
+        if kind in ("cmd", "agent-events", "agent-other") and agent not in self.id_set:
             self.recorder.write(key, payload, origin=ORIGIN_OUTSIDE)
             self._drop(key, src, WireError("unknown-agent", f"no agent {src!r}"))
         elif kind == "cmd":
             self.recorder.write(key, payload)
             self._on_cmd(key, agent, payload)  # type: ignore[arg-type]
+        elif kind == "batch":
+            assert agent is not None  # the host index
+            if agent >= len(self.blocks):
+                self.recorder.write(key, payload, origin=ORIGIN_OUTSIDE)
+                self._drop(key, src, WireError("unknown-host", f"no hosting process {agent}"))
+            else:
+                self.recorder.write(key, payload)
+                self._on_batch(key, agent, src, payload)
         elif kind == "agent-events":
             self.recorder.write(key, payload)
             self._on_agent_event(key, src, payload)
+        elif kind == "state-block":
+            self.recorder.write(key, payload, origin=ORIGIN_FOREIGN)
+            blocks = self.state_blocks or []
+            if agent is not None and agent < len(blocks):
+                self._check(key, src, payload, State, tuple(blocks[agent]))
+            else:
+                self._drop(key, src, WireError("unknown-key", key))
         elif kind in _WORLD_KEYS:
             # the world's own samples never loop back: this one is someone else's
             self.recorder.write(key, payload, origin=ORIGIN_FOREIGN)
@@ -202,11 +237,12 @@ class World:
                 self.inbox.schedule_restart(float(d.get("at", ev.t)) + d["restart_after"],
                                             int(src))
 
-    def _check(self, key: str, src: str, payload: bytes, cls: Any) -> None:
+    def _check(self, key: str, src: str, payload: bytes, cls: Any,
+               ids: tuple[int, ...] | None = None) -> None:
         """A sample on one of the world's keys from another session: counted once, by
         the decode's reason, or as ``foreign`` when it decodes."""
         try:
-            decode(payload, self.keys.run, cls, dim=self.m, ids=self.ids)
+            decode(payload, self.keys.run, cls, dim=self.m, ids=ids or self.ids)
         except WireError as exc:
             self._drop(key, src, exc)
             return
@@ -215,7 +251,8 @@ class World:
 
     def _on_cmd(self, key: str, src: int, payload: bytes) -> None:
         try:
-            cmd = decode(payload, self.keys.run, Command, dim=self.m, ids=self.ids)
+            # the key's agent is a scenario id (checked by the caller) and must be the sender
+            cmd = decode(payload, self.keys.run, Command, dim=self.m)
             if cmd.agent != src:
                 raise WireError("source", f"agent {cmd.agent} published under {src}")
         except WireError as exc:
@@ -223,13 +260,34 @@ class World:
             return
         self.inbox.command(cmd)
 
+    def _on_batch(self, key: str, host: int, src: str, payload: bytes) -> None:
+        """A hosting process's batch: its good rows go to the inbox at once; rows of
+        agents it does not host, and otherwise bad rows, are dropped and counted."""
+        try:
+            batch, dropped = decode_batch(payload, self.keys.run, dim=self.m,
+                                          owned=self._owned[host], dt=self.scen.run.dt)
+            if batch.host != host:
+                raise WireError("source", f"batch of host {batch.host} published under {host}")
+        except WireError as exc:
+            self._drop(key, src, exc)
+            return
+        for reason, count in dropped.items():
+            self.drops.add(key, src, reason, count)
+            self.rlog.warning(f"drop:{key}:{reason}", f"dropped {count} row(s) of a batch on "
+                                                      f"{key}: {reason}")
+        self.inbox.batch(batch)
+
     def _on_alive(self, sample: Any) -> None:
         import zenoh
 
         agent = self.keys.agent_of(str(sample.key_expr))
-        if agent is None or agent not in self.ids:
+        if agent is None or agent not in self.id_set:
             return
         kind = self.inbox.liveliness(agent, sample.kind == zenoh.SampleKind.PUT)
+        if kind == "joined" and self.n > JOIN_EVENTS_MAX and not self._started:
+            # before the start a big swarm's joins are one summary event (a put per join
+            # from this callback held ten thousand agents to ~300 joins per second)
+            return
         self.event(kind, f"agent {agent} {kind}", {"agent": agent, "wall": time.time()})
 
     def _on_viewer(self, sample: Any) -> None:
@@ -317,34 +375,58 @@ class World:
         return False
 
     def _query_infos(self) -> None:
-        """Ask every agent for its pid, host, version and counters, in ONE query (the
-        agents answer in parallel; a hundred one-by-one queries cost seconds)."""
+        """Ask every process for its pid, host, version and counters: the hosting
+        processes of the layout first (one reply per process, ``host/<h>``, naming its
+        agents), then, in ONE query, every agent that no host reply covered (the agents
+        answer in parallel; a hundred one-by-one queries cost seconds)."""
+        covered: set[int] = set()
+        if len(self.blocks) < self.n:
+            for key, info in self._ask(f"{self.keys.prefix}/host/*/info"):
+                part = key[len(f"{self.keys.prefix}/host/"):].split("/")[0]
+                h = int(part) if part.isdigit() else -1
+                agents = info.extra.get("agents")
+                if not (0 <= h < len(self.blocks)) or agents != list(self.blocks[h]):
+                    self._drop(key, f"host/{part}", WireError("source", f"info of {key}"))
+                    continue
+                self.processes[f"host/{h}"] = {"pid": info.pid, "host": info.host,
+                                               "version": info.version, **info.extra}
+                covered.update(agents)
+        alive = self.inbox.alive
+        if alive - covered:
+            for key, info in self._ask(f"{self.keys.prefix}/agent/*/info"):
+                src = self.keys.agent_of(key)
+                if src not in self.id_set or info.agent != src:
+                    self._drop(key, str(src), WireError("source", f"info of agent "
+                                                                  f"{info.agent} under {key}"))
+                    continue
+                self.processes[f"agent/{src}"] = {"pid": info.pid, "host": info.host,
+                                                  "version": info.version, **info.extra}
+        silent = np.array([a in alive and a not in covered and f"agent/{a}" not in
+                           self.processes for a in self.ids], dtype=bool)
+        if silent.any():
+            self.log.warning("no info from %d agents: %s", int(silent.sum()),
+                             id_ranges(self.ids, silent))
+
+    def _ask(self, selector: str) -> list[tuple[str, Info]]:
+        """The decoded replies to one info query (bad ones dropped and counted)."""
         import zenoh
 
+        out = []
         try:
-            replies = self.session.get(f"{self.keys.prefix}/agent/*/info",
-                                       target=zenoh.QueryTarget.ALL,
+            replies = self.session.get(selector, target=zenoh.QueryTarget.ALL,
                                        consolidation=zenoh.ConsolidationMode.NONE,
                                        timeout=5.0)
             for reply in replies:
                 if reply.ok is None:
                     continue
                 key = str(reply.ok.key_expr)
-                src = self.keys.agent_of(key)
                 try:
-                    info = decode(reply.ok.payload.to_bytes(), self.keys.run, Info)
-                    if src not in self.ids or info.agent != src:
-                        raise WireError("source", f"info of agent {info.agent} under {key}")
+                    out.append((key, decode(reply.ok.payload.to_bytes(), self.keys.run, Info)))
                 except WireError as exc:
-                    self._drop(key, str(src), exc)
-                    continue
-                self.processes[f"agent/{src}"] = {"pid": info.pid, "host": info.host,
-                                                  "version": info.version, **info.extra}
+                    self._drop(key, "?", exc)
         except Exception as exc:  # a query failure is reported, never fatal
-            self.log.warning("info query to the agents failed: %s", exc)
-        missing = sorted(a for a in self.inbox.alive if f"agent/{a}" not in self.processes)
-        if missing:
-            self.log.warning("no info from agents %s", missing)
+            self.log.warning("info query %s failed: %s", selector, exc)
+        return out
 
     # --- main ------------------------------------------------------------------------
     def run(self) -> int:
@@ -361,8 +443,16 @@ class World:
         ]
         # the world records its own states as it publishes them, so they are not looped
         # back to its own subscriber (that cost a decode and a callback per tick)
-        pub_state = s.declare_publisher(keys.world_state, express=True,
-                                        allowed_destination=zenoh.Locality.REMOTE)
+        pub_state = [s.declare_publisher(keys.world_state, express=True,
+                                         allowed_destination=zenoh.Locality.REMOTE)] \
+            if self.state_blocks is None else \
+            [s.declare_publisher(keys.world_state_block(b), express=True,
+                                 allowed_destination=zenoh.Locality.REMOTE,
+                                 congestion_control=zenoh.CongestionControl.BLOCK)
+             for b in range(len(self.state_blocks))]
+        # BLOCK for the blocks: a tick's blocks leave in a burst, and zenoh's default
+        # (DROP) lost some under load, which cost the process that needed it a whole
+        # bounded wait
         token = s.liveliness().declare_token(keys.world_alive)
         code, reason = EXIT_OK, "completed"
         try:
@@ -402,6 +492,8 @@ class World:
             "processes": self.processes, "started": time.time(), "ended": None,
             "exit_reason": "running", "ids": list(self.ids), "dim": self.m,
             "endpoints": list(cfg.endpoints),
+            "wire_version": VERSION, "agents_per_process": cfg.agents_per_process,
+            "state_blocks": self.state_blocks is not None,
         }
         self.processes["world"] = identity()
         self._write_meta()
@@ -410,15 +502,22 @@ class World:
         """Wait for every agent (and the viewer), then run the loop: (exit code, reason)."""
         scen, keys = self.scen, self.keys
         timeout = scen.run.startup_timeout
-        up = self.inbox.await_startup(self.stop, timeout, self.cfg.expect_viewer)
-        missing = sorted(set(self.ids) - set(up))
+        n = self.n
+
+        def progress(count: int) -> None:
+            print(f"driftswarm world: agents up {count:,}/{n:,}", file=sys.stderr, flush=True)
+
+        up = self.inbox.await_startup(self.stop, timeout, self.cfg.expect_viewer, progress)
+        upset = set(up)
+        missing = [a for a in self.ids if a not in upset]
         if self.stop.is_set():
             return EXIT_SIGNAL, "signal before start"
         if missing:
             reason = f"agents not up within {timeout:g} s"
-            self.log.error("%s: %s", reason, ", ".join(map(str, missing)))
-            print(f"driftswarm world: error: agents {missing} did not come up within "
-                  f"{timeout:g} s; the run did not start", file=sys.stderr)
+            text = missing_report(self.ids, upset, self.blocks)
+            self.log.error("%s: %s", reason, text)
+            print(f"driftswarm world: error: {text}, {timeout:g} s after the world started "
+                  f"waiting; the run did not start", file=sys.stderr)
             self.meta["missing_agents"] = missing
             return EXIT_STARTUP, reason
         if not self.inbox.ready(self.cfg.expect_viewer):
@@ -426,6 +525,11 @@ class World:
                   f"{timeout:g} s; the run did not start", file=sys.stderr)
             return EXIT_STARTUP, "viewer not up"
         self.meta["startup_s"] = time.monotonic() - self.t_created
+        self.meta["all_up_wall"] = time.time()
+        self._started = True
+        if self.n > JOIN_EVENTS_MAX:
+            self.event("joined", f"{self.n:,} agents joined", {"count": self.n,
+                                                               "wall": time.time()})
         self._query_infos()
         self.meta["loop_started"] = time.time()  # wall clock of tick 0
         self._write_meta()
@@ -478,9 +582,7 @@ class World:
                 self.inbox.begin_tick(k)
                 self._announce_faults((k - 1) * dt, self.t)
                 t_pub = time.perf_counter()
-                payload = encode(State(self.keys.run, k, self.t, self.ids, p, k == n_ticks))
-                self.recorder.write(self.keys.world_state, payload)
-                pub_state.put(payload)
+                self._publish_state(pub_state, k, p, k == n_ticks)
                 if k == n_ticks:
                     return "completed"
                 snap = self._gather(k, t_pub)
@@ -490,13 +592,25 @@ class World:
                 if bar is not None and (k % 20 == 0):
                     bar.update(k - bar.n)
                     bar.set_postfix_str(f"t = {self.t:.2f} s, agents alive "
-                                        f"{len(self.inbox.alive)}/{self.n}", refresh=False)
+                                        f"{self.inbox.n_alive}/{self.n}", refresh=False)
                 if cfg.mode != "lockstep" and self._pace(wall0 + (k + 1) * dt / cfg.speed):
                     return "signal"
         finally:
             if bar is not None:
                 bar.close()
         return "completed"
+
+    def _publish_state(self, pubs: list[Any], k: int, p: FloatArray, final: bool) -> None:
+        """Tick k's positions: one state, or one per state block (each recorded on its key)."""
+        if self.state_blocks is None:
+            payload = encode(State(self.keys.run, k, self.t, self.ids, p, final))
+            self.recorder.write(self.keys.world_state, payload)
+            pubs[0].put(payload)
+            return
+        for b, (ids, rows) in enumerate(zip(self.state_blocks, self._block_rows, strict=True)):
+            payload = encode(State(self.keys.run, k, self.t, ids, p[rows], final))
+            self.recorder.write(self.keys.world_state_block(b), payload)
+            pubs[b].put(payload)
 
     def _gather(self, k: int, t_pub: float) -> Snapshot:
         """Tick k's commands: lockstep waits (bounded) for every live agent's answer;
@@ -514,8 +628,9 @@ class World:
         snap = self.inbox.await_tick(self.stop, run.command_timeout)
         self.tick_wall.append(time.perf_counter() - t_pub)
         if not snap.complete:
-            self.rlog.warning("slow", f"tick {k}: no command from "
-                              f"{sorted(set(self.ids) - snap.fresh)} within "
+            late = ~snap.fresh
+            self.rlog.warning("slow", f"tick {k}: no command from {int(late.sum()):,} "
+                              f"agents ({id_ranges(self.ids, late)}) within "
                               f"{run.command_timeout:g} s; policy '{run.missing_command}'")
         return snap
 
