@@ -95,6 +95,9 @@ class AgentConfig:
         Realtime: simulation seconds per wall second.
     on_world_loss : str
         ``exit`` or ``wait`` when the world's liveliness token disappears.
+    world_loss_timeout : float
+        With ``wait``: exit after all if the world has not come back within this many
+        wall seconds (a world that ended while the link was down can never say stop).
     law : callable
         The control law (:func:`~driftswarm.theory.local.displacement_consensus` by default).
     view : callable, optional
@@ -111,6 +114,7 @@ class AgentConfig:
     mode: str = "lockstep"
     speed: float = 1.0
     on_world_loss: str = "exit"
+    world_loss_timeout: float = 30.0
     law: ControlLaw = field(default=displacement_consensus)
     view: Callable[[int], AgentView] | None = None
     agents_per_process: int = 1
@@ -421,7 +425,19 @@ class AgentNode:
             self.log.warning("the world disappeared; exiting")
             self.stop.set()
         else:
-            self.log.warning("the world disappeared; waiting for it to return")
+            self.world_seen.clear()
+            wait = self.cfg.world_loss_timeout
+            self.log.warning("the world disappeared; waiting up to %g s for it to return", wait)
+            timer = threading.Timer(wait, self._world_gone)
+            timer.daemon = True
+            timer.start()
+
+    def _world_gone(self) -> None:
+        """``wait``: the world did not come back in time; leave."""
+        if not self.world_seen.is_set() and not self.stop.is_set():
+            self.log.warning("the world did not return within %g s; exiting",
+                             self.cfg.world_loss_timeout)
+            self.stop.set()
 
     def _on_info(self, query: Any) -> None:
         info = Info(self.keys.run, "agent", self.id, version=versions()["driftswarm"],

@@ -34,7 +34,9 @@ such a subject matched nothing). So no host can speak for an identity it does no
 
 Lifecycle: the world waits for every agent on every host by liveliness, as in a
 single-host run. Agents are started with ``--on-world-loss wait`` (a link outage is not
-the end of the run) and end with the world's stop. Routers use a
+the end of the run) and end with the world's stop, or on their own when the world has
+not come back within 30 s (``--world-loss-timeout``: a world that ended while their
+link was down cannot tell them). Routers use a
 :data:`LEASE_MS` lease, so a link cut longer than that marks the agents behind it lost
 (the world applies the missing-command policy; they rejoin when the link returns).
 """

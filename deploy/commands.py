@@ -85,6 +85,8 @@ def agent(argv: list[str]) -> int:
     ap.add_argument("--id", dest="ids", type=int, action="append", required=True,
                     help="agent id from the scenario (repeatable: several agents, one process)")
     ap.add_argument("--on-world-loss", choices=("exit", "wait"), default="exit")
+    ap.add_argument("--world-loss-timeout", type=float, default=30.0, metavar="S",
+                    help="with --on-world-loss wait: exit if the world is not back within S s")
     ap.add_argument("--view-rrd", metavar="PATH",
                     help="log this agent's own measurements to a .rrd ({id} is replaced)")
     ap.add_argument("--view-grpc", metavar="URL",
@@ -99,6 +101,7 @@ def agent(argv: list[str]) -> int:
     cfg = AgentConfig(scenario=scen, agent_ids=tuple(args.ids), run_id=run_id_of(args, scen),
                       mode=args.mode, speed=check_speed(prog, args.speed),
                       on_world_loss=args.on_world_loss,
+                      world_loss_timeout=args.world_loss_timeout,
                       agents_per_process=args.agents_per_process,
                       view=_agent_view(scen, run_id_of(args, scen), args.view_rrd,
                                        args.view_grpc))

@@ -205,7 +205,7 @@ def test_a_cut_link_is_an_outage_segment_and_the_run_goes_on(net: Hosts, tmp_pat
     from driftswarm import load_run
 
     run_id = fresh_run_id("cut")
-    out = deploy(tmp_path, run_id, "--mode", "realtime", "--duration", "12")
+    out = deploy(tmp_path, run_id, "--mode", "realtime", "--duration", "16")
     procs = {h: start(net, out, h) for h in ("a", "b", "c")}
     # host c's tool bundle watches the run live (read-only viewer identity), into a .rrd
     viz = json.loads((out / "c" / "bundle.json").read_text())["tool"]["viz"]
@@ -237,7 +237,7 @@ def test_a_cut_link_is_an_outage_segment_and_the_run_goes_on(net: Hosts, tmp_pat
     # the run as seen from c (a viewer starts late and misses the cut: a few dozen steps)
     assert sum(1 for r in seen if r.get("Points2D:positions")) > 10
     run = load_run(out / "a" / "runs" / run_id)
-    assert np.all(np.diff(run.ticks) == 1) and run.t[-1] == pytest.approx(12.0), "lost ticks"
+    assert np.all(np.diff(run.ticks) == 1) and run.t[-1] == pytest.approx(16.0), "lost ticks"
     events = [(e.kind, e.data.get("agent")) for e in run.events]
     for aid in range(5, 10):  # lost while the link was down (token or commands), back after
         assert ("lost", aid) in events or ("left", aid) in events, events
