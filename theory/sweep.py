@@ -4,16 +4,30 @@ Each draw replaces every agent's sensor ``D_i = a_i R_i``: the scale ``a_i`` is 
 ``[1 − S, 1 + S]`` and the misalignment ``r_i`` uniform in ``[−R, R]`` radians (in 3D, the
 angle about an axis drawn uniformly on the sphere). For a batch of draws the closed
 loops ``A_b = D_x,b L̄ − κ Λ̂_D,b`` (blocks ``μ_ij D_i``, the agents' own law) are stacked
-as dense arrays of shape (B, n·m, n·m) and solved together:
+as dense arrays and solved together.
 
-- stability: every non-zero eigenvalue of ``A_b`` has positive real part (the m smallest
-  in modulus are the zero modes); with κ = 0 a draw whose angles are all below 90° is
-  stable by the cone certificate without an eigenvalue computation;
+In 2D, ``D_i = a_i R(r_i)`` acts on ``x + jy`` as multiplication by ``d_i = a_i e^{j r_i}``,
+and so does a scalar motion parameter ``μ_ij I``; when every μ block is of the form
+``[[α, −β], [β, α]]`` (no maneuver, or scalar μ everywhere), the real (2n × 2n) closed
+loop is the realification of the complex n × n matrix ``A_c = diag(d) L − κ Λ̂_c`` (entries
+``d_i L_ij`` and ``μ_ij d_i``), whose real spectrum is ``spec(A_c) ∪ conj(spec(A_c))``:
+the same real parts, from a matrix of half the size. Otherwise (3D, 1D, matrix μ) the
+real matrix of shape (B, n·m, n·m) is used.
+
+- stability: with κ = 0 a draw whose angles are all below 90° is stable by the cone
+  certificate, without computation. Otherwise the non-zero spectrum is that of
+  ``Y = A_FF − (1 ⊗ I) A_0F`` (agent 0 grounded), decided exactly by
+  :mod:`driftswarm.theory.hurwitz` (Cayley transform and repeated squaring, every
+  rounding error bounded; for a tree, ``(A + σI)⁻¹`` by elimination leaves first); the
+  few draws it leaves undecided (eigenvalues within about 1e-6 of the imaginary axis
+  in Cayley terms, or a failed residual check) are decided by the dense spectrum
+  (``numpy.linalg.eigvals``), as every draw was before;
 - drift and shape: one agent grounded, ``W_F = −A_FF⁻ᵀ A_PFᵀ`` spans the left null space,
   ``ṽ = (Wᵀ(1 ⊗ I))⁻¹ Wᵀ c`` and ``A_FF p̃_F = (c − 1 ⊗ ṽ)_F``; the shape error is
-  ``max_k |z̃_k − z*_k|``;
+  ``max_k |z̃_k − z*_k|`` (without a maneuver in closed form instead);
 - with a maneuver, κ_critical of each draw: a geometric scan of ``s`` over
-  ``[10⁻³, 10⁴]·|κ|`` and bisection to 1e-3 relative, batched over the draws.
+  ``[10⁻³, 10⁴]·|κ|`` and bisection to 1e-3 relative, batched over the draws, each step
+  decided as above.
 
 Pure numpy: no I/O.
 """
@@ -22,16 +36,35 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from driftswarm.theory.hurwitz import (
+    STABLE,
+    UNSTABLE,
+    TreeElimination,
+    hurwitz_dense,
+    hurwitz_tree,
+)
 from driftswarm.theory.model import Model
 
 FloatArray = NDArray[np.float64]
+Field = NDArray[np.inexact[Any]]
 
 DENSE_LIMIT = 600
 """Largest n·m evaluated by the batched dense path."""
+
+CHUNK_ENTRIES = 2_000_000
+"""Draws are evaluated in chunks whose matrices hold at most this many entries each."""
+
+BASIS_CERTIFICATE = 0
+"""``DrawResults.basis``: stable by the cone certificate (κ = 0, every angle < 90°)."""
+BASIS_CAYLEY = 1
+"""``DrawResults.basis``: decided by :mod:`driftswarm.theory.hurwitz`."""
+BASIS_SPECTRUM = 2
+"""``DrawResults.basis``: decided by the dense spectrum of Y."""
 
 
 @dataclass(frozen=True)
@@ -120,6 +153,9 @@ class DrawResults:
         ṽ (NaN where unstable).
     kappa_critical : ndarray, shape (B,) or None
         With a maneuver (``inf``: no crossing up to 10⁴ |κ|).
+    basis : ndarray of int8, shape (B,) or None
+        How each draw's stability was decided (:data:`BASIS_CERTIFICATE`,
+        :data:`BASIS_CAYLEY`, :data:`BASIS_SPECTRUM`).
     """
 
     stable: NDArray[np.bool_]
@@ -127,6 +163,16 @@ class DrawResults:
     shape_error: FloatArray
     velocity: FloatArray
     kappa_critical: FloatArray | None
+    basis: NDArray[np.int8] | None = None
+
+
+def _complex_blocks(blocks: FloatArray) -> NDArray[np.complex128] | None:
+    """``α + jβ`` for 2 × 2 blocks that are exactly ``[[α, −β], [β, α]]`` (shape (k, 2, 2)),
+    i.e. that commute with the rotation by 90°; None if any block is not of that form."""
+    a, b = blocks[:, 0, 0], blocks[:, 1, 0]
+    if not (np.array_equal(blocks[:, 1, 1], a) and np.array_equal(blocks[:, 0, 1], -b)):
+        return None
+    return np.asarray(a + 1j * b)
 
 
 class BatchModel:
@@ -135,6 +181,14 @@ class BatchModel:
     Parameters
     ----------
     model : Model
+
+    Attributes
+    ----------
+    complex_form : bool
+        Whether the draws are solved as complex n × n matrices (module docstring): 2D and
+        every μ block complex-linear.
+    tree : TreeElimination or None
+        For a tree in complex form: ``(A + σI)⁻¹`` by elimination instead of densely.
     """
 
     def __init__(self, model: Model) -> None:
@@ -146,10 +200,30 @@ class BatchModel:
         self.lap = g.laplacian().toarray()
         self.c = (np.kron(self.lap, np.eye(self.m)) @ p.reshape(-1))
         self.zstar = p[g.tails] - p[g.heads]
+        man = self.maneuver
+        self._mu_c: tuple[NDArray[np.complex128], NDArray[np.complex128]] | None = None
+        self.complex_form = False
+        if self.m == 2:
+            if man is None:
+                self.complex_form = True
+            else:
+                tl, hd = _complex_blocks(man.mu_tail), _complex_blocks(man.mu_head)
+                if tl is not None and hd is not None:
+                    self._mu_c = (tl, hd)
+                    self.complex_form = True
+        self.b = 1 if self.complex_form else self.m
+        """Rows per agent in the matrices solved (1 in complex form, else m)."""
+        self.tree = TreeElimination.of(g) if self.complex_form else None
+        if self.complex_form:
+            pc = p[:, 0] + 1j * p[:, 1]
+            self._c_field: Field = self.lap @ pc
+            self._zstar_field: Field = (pc[g.tails] - pc[g.heads])[:, None]
+        else:
+            self._c_field, self._zstar_field = self.c, self.zstar
 
     def parts(self, sensors: FloatArray) -> tuple[FloatArray, FloatArray | None]:
         """``D_x,b L̄`` and ``Λ̂_D,b`` (blocks ``μ_ij D_i``; None without a maneuver) for
-        every draw, each of shape (B, n·m, n·m)."""
+        every draw, each of shape (B, n·m, n·m), real."""
         n, m = self.n, self.m
         bsz = len(sensors)
         base = np.einsum("biac,ij->biajc", sensors, self.lap).reshape(bsz, n * m, n * m)
@@ -168,7 +242,7 @@ class BatchModel:
         return base, lam.reshape(bsz, n * m, n * m)
 
     def matrices(self, sensors: FloatArray, s: float | None = None) -> FloatArray:
-        """``A_b = D_x,b L̄ − s Λ̂_D,b`` for every draw, shape (B, n·m, n·m) (``s`` = κ
+        """``A_b = D_x,b L̄ − s Λ̂_D,b`` for every draw, shape (B, n·m, n·m), real (``s`` = κ
         when None)."""
         base, lam = self.parts(sensors)
         if lam is None:
@@ -176,32 +250,92 @@ class BatchModel:
         assert self.maneuver is not None
         return base - (self.maneuver.kappa if s is None else s) * lam
 
-    def rates(self, a: FloatArray) -> FloatArray:
-        """``min Re λ`` over the non-zero eigenvalues of each ``A_b``, shape (B,).
+    def field_parts(self, sensors: FloatArray) -> tuple[Field, Field | None]:
+        """As :meth:`parts`, in the form the draws are solved in: complex, shape
+        (B, n, n), when :attr:`complex_form` and the sensors are 2D rotations and scales
+        (``D_i = [[α, −β], [β, α]]``); else real, shape (B, n·m, n·m)."""
+        d = None
+        if self.complex_form:
+            flat = _complex_blocks(sensors.reshape(-1, 2, 2))
+            d = None if flat is None else flat.reshape(len(sensors), self.n)
+        if d is None:
+            return self.parts(sensors)
+        base = d[:, :, None] * self.lap[None]
+        if self.maneuver is None:
+            return base, None
+        assert self._mu_c is not None
+        g = self.graph
+        tl = self._mu_c[0][None] * d[:, g.tails]
+        hd = self._mu_c[1][None] * d[:, g.heads]
+        lam = np.zeros_like(base)
+        for k, (t, h) in enumerate(zip(g.tails.tolist(), g.heads.tolist(), strict=True)):
+            lam[:, t, t] += tl[:, k]
+            lam[:, t, h] -= tl[:, k]
+            lam[:, h, t] -= hd[:, k]
+            lam[:, h, h] += hd[:, k]
+        return base, lam
 
-        With ``A (1 ⊗ I) = 0``, the change of coordinates ``p_0 = q_0``,
-        ``p_F = 1 ⊗ q_0 + q_F`` makes A block triangular with a zero block for q_0, so the
-        non-zero spectrum is that of ``Y = A_FF − (1 ⊗ I) A_0F``, of size (n−1)·m: no
-        zero modes to single out."""
-        m = self.m
-        y = a[:, m:, m:] - np.tile(a[:, :m, m:], (1, self.n - 1, 1))
-        return np.asarray(np.linalg.eigvals(y).real.min(axis=1))
+    def _rows(self, a: Field) -> int:
+        """Rows per agent of a stack of closed loops (1 for complex form, else m)."""
+        return a.shape[1] // self.n
 
-    def steady(self, a: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Drift ṽ (B, m) and shape error (B,) of each ``A_b`` (agent 0 grounded)."""
-        m = self.m
-        a_ff = a[:, m:, m:]
-        a_pf = a[:, :m, m:]
-        w_f = np.linalg.solve(np.swapaxes(a_ff, 1, 2), -np.swapaxes(a_pf, 1, 2))  # (B, F, m)
-        gram = np.eye(m)[None] + np.swapaxes(w_f.reshape(len(a), -1, m, m).sum(axis=1), 1, 2)
-        wc = self.c[:m][None] + np.einsum("bfl,f->bl", w_f, self.c[m:])
-        v = np.linalg.solve(gram, wc[..., None])[..., 0]  # (B, m)
-        rhs = self.c[None, m:] - np.tile(v, (1, self.n - 1))
+    def deflated(self, a: Field) -> Field:
+        """``Y_b = A_FF − (1 ⊗ I) A_0F`` for each closed loop (agent 0 grounded), shape
+        (B, (n−1)·r, (n−1)·r) with r rows per agent: with ``A (1 ⊗ I) = 0``, the change
+        of coordinates ``p_0 = q_0``, ``p_F = 1 ⊗ q_0 + q_F`` makes A block triangular with
+        a zero block for q_0, so Y has exactly the non-zero spectrum."""
+        r = self._rows(a)
+        return np.asarray(a[:, r:, r:] - np.tile(a[:, :r, r:], (1, self.n - 1, 1)))
+
+    def rates(self, a: Field) -> FloatArray:
+        """``min Re λ`` over the non-zero eigenvalues of each ``A_b`` (real, or complex
+        form: the realification has the same real parts), shape (B,), from the dense
+        spectrum of :meth:`deflated`."""
+        return np.asarray(np.linalg.eigvals(self.deflated(a)).real.min(axis=1))
+
+    def stability(self, a: Field) -> tuple[NDArray[np.bool_], NDArray[np.int8]]:
+        """Whether each closed loop ``A_b`` is stable (every non-zero eigenvalue has
+        ``Re λ > 0``) and how it was decided (:data:`BASIS_CAYLEY`, or
+        :data:`BASIS_SPECTRUM` where the exact test left it undecided)."""
+        if self.tree is not None and np.iscomplexobj(a):
+            dec = hurwitz_tree(np.asarray(a, dtype=np.complex128), self.tree)
+        else:
+            dec = hurwitz_dense(self.deflated(a))
+        stable = dec == STABLE
+        basis = np.full(len(a), BASIS_CAYLEY, dtype=np.int8)
+        rest = np.flatnonzero((dec != STABLE) & (dec != UNSTABLE))
+        if len(rest):
+            stable[rest] = self.rates(a[rest]) > 0
+            basis[rest] = BASIS_SPECTRUM
+        return stable, basis
+
+    def chunk(self) -> int:
+        """Draws per chunk (:data:`CHUNK_ENTRIES`)."""
+        size = self.n * self.b
+        return max(1, CHUNK_ENTRIES // (size * size))
+
+    def steady(self, a: Field) -> tuple[FloatArray, FloatArray]:
+        """Drift ṽ (B, m) and shape error (B,) of each ``A_b`` (agent 0 grounded; real
+        or complex form)."""
+        r = self._rows(a)
+        complex_form = np.iscomplexobj(a) and r == 1 and self.m == 2
+        c = self._c_field if complex_form else self.c
+        zstar = self._zstar_field if complex_form else self.zstar
+        a_ff = a[:, r:, r:]
+        a_pf = a[:, :r, r:]
+        w_f = np.linalg.solve(np.swapaxes(a_ff, 1, 2), -np.swapaxes(a_pf, 1, 2))  # (B, F, r)
+        gram = np.eye(r)[None] + np.swapaxes(w_f.reshape(len(a), -1, r, r).sum(axis=1), 1, 2)
+        wc = c[:r][None] + np.einsum("bfl,f->bl", w_f, c[r:])
+        v = np.linalg.solve(gram, wc[..., None])[..., 0]  # (B, r)
+        rhs = c[None, r:] - np.tile(v, (1, self.n - 1))
         p_f = np.linalg.solve(a_ff, rhs[..., None])[..., 0]
-        p = np.concatenate([np.zeros((len(a), m)), p_f], axis=1).reshape(len(a), self.n, m)
+        p = np.concatenate([np.zeros((len(a), r), dtype=p_f.dtype), p_f], axis=1)
+        p = p.reshape(len(a), self.n, r)
         z = p[:, self.graph.tails] - p[:, self.graph.heads]
-        err = np.linalg.norm(z - self.zstar[None], axis=2).max(axis=1)
-        return v, err
+        err = np.linalg.norm(z - zstar[None], axis=2).max(axis=1)
+        if complex_form:
+            return np.stack([v[:, 0].real, v[:, 0].imag], axis=1), err
+        return np.asarray(v.real), err
 
     def steady_consensus(self, sensors: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Drift and shape error without a maneuver, in closed form (no solve per draw).
@@ -223,63 +357,88 @@ class BatchModel:
 
     def kappa_critical(self, sensors: FloatArray, rel_tol: float = 1e-3) -> FloatArray:
         """Each draw's κ_critical (``|κ|`` units; 0 if unstable at s → 0, inf if no
-        crossing up to 10⁴ |κ|), batched over the draws."""
+        crossing up to 10⁴ |κ|), batched over the draws (in chunks)."""
+        step = self.chunk()
+        return np.concatenate([self._kappa_critical(sensors[lo:lo + step], rel_tol)
+                               for lo in range(0, len(sensors), step)])
+
+    def _kappa_critical(self, sensors: FloatArray, rel_tol: float) -> FloatArray:
         assert self.maneuver is not None
         k0 = abs(self.maneuver.kappa)
         sign = math.copysign(1.0, self.maneuver.kappa)
         bsz = len(sensors)
-        base, lam = self.parts(sensors)  # built once; A(s) = base - sign·s·lam
+        base, lam = self.field_parts(sensors)  # built once; A(s) = base - sign·s·lam
         assert lam is not None
 
-        def rates_at(idx: NDArray[np.intp], s: FloatArray | float) -> FloatArray:
+        def unstable_at(idx: NDArray[np.intp], s: FloatArray | float) -> NDArray[np.bool_]:
             scale = sign * np.broadcast_to(np.asarray(s, dtype=np.float64), idx.shape)
-            return self.rates(base[idx] - scale[:, None, None] * lam[idx])
+            return ~self.stability(base[idx] - scale[:, None, None] * lam[idx])[0]
 
         out = np.full(bsz, np.inf)
         lo = np.zeros(bsz)
         hi = np.full(bsz, np.nan)
-        start = rates_at(np.arange(bsz), 1e-9 * k0) <= 0
+        start = unstable_at(np.arange(bsz), 1e-9 * k0)
         out[start] = 0.0
         open_ = ~start
         for s in k0 * np.geomspace(1e-3, 1e4, 61):
             idx = np.flatnonzero(open_)
             if not len(idx):
                 break
-            bad = rates_at(idx, s) <= 0
+            bad = unstable_at(idx, s)
             hi[idx[bad]] = s
             lo[idx[~bad]] = s
             open_[idx[bad]] = False
         todo = np.flatnonzero(np.isfinite(hi))
         while len(todo):
             mid = 0.5 * (lo[todo] + hi[todo])
-            rates = rates_at(todo, mid)
-            lo[todo[rates > 0]] = mid[rates > 0]
-            hi[todo[rates <= 0]] = mid[rates <= 0]
+            bad = unstable_at(todo, mid)
+            lo[todo[~bad]] = mid[~bad]
+            hi[todo[bad]] = mid[bad]
             todo = todo[hi[todo] - lo[todo] > rel_tol * hi[todo]]
         done = np.isfinite(hi)
         out[done] = 0.5 * (lo[done] + hi[done])
         return out
 
     def evaluate(self, draws: Draws) -> DrawResults:
-        """Stability, drift, shape error (and κ_critical) of every draw."""
+        """Stability, drift, shape error (and κ_critical) of every draw (in chunks)."""
+        step = self.chunk()
+        parts = [self._evaluate(draws[lo:lo + step]) for lo in range(0, len(draws), step)]
+        if len(parts) == 1:
+            return parts[0]
+        kc = None if parts[0].kappa_critical is None else np.concatenate(
+            [p.kappa_critical for p in parts if p.kappa_critical is not None])
+        return DrawResults(np.concatenate([p.stable for p in parts]),
+                           np.concatenate([p.speed for p in parts]),
+                           np.concatenate([p.shape_error for p in parts]),
+                           np.concatenate([p.velocity for p in parts]), kc,
+                           np.concatenate([p.basis for p in parts if p.basis is not None]))
+
+    def _evaluate(self, draws: Draws) -> DrawResults:
         sensors = draws.sensors
-        certified = np.zeros(len(draws), dtype=bool)
+        bsz = len(draws)
+        certified = np.zeros(bsz, dtype=bool)
         if self.maneuver is None:
             certified = np.all(np.abs(draws.angles) < np.pi / 2, axis=1)
         stable = certified.copy()
+        basis = np.full(bsz, BASIS_CERTIFICATE, dtype=np.int8)
         rest = np.flatnonzero(~certified)
-        a = self.matrices(sensors) if self.maneuver is not None or len(rest) else None
-        if len(rest):
-            assert a is not None
-            stable[rest] = self.rates(a[rest]) > 0
-        v = np.full((len(draws), self.m), np.nan)
-        err = np.full(len(draws), np.nan)
+        a: Field | None = None
+        if self.maneuver is not None:
+            base, lam = self.field_parts(sensors)
+            assert lam is not None
+            a = base - self.maneuver.kappa * lam
+            stable, basis = self.stability(a)
+        elif len(rest):
+            a_rest = self.field_parts(sensors[rest])[0]
+            stable[rest], basis[rest] = self.stability(a_rest)
+        v = np.full((bsz, self.m), np.nan)
+        err = np.full(bsz, np.nan)
         ok = np.flatnonzero(stable)
         if len(ok):
-            v[ok], err[ok] = (self.steady_consensus(sensors[ok]) if a is None or
-                              self.maneuver is None else self.steady(a[ok]))
+            v[ok], err[ok] = (self.steady_consensus(sensors[ok]) if a is None
+                              else self.steady(a[ok]))
         kc = self.kappa_critical(sensors) if self.maneuver is not None else None
-        return DrawResults(stable, np.linalg.norm(v, axis=1), err, v, kc)
+        return DrawResults(stable, np.linalg.norm(v, axis=1), err, v, kc, basis)
 
 
 def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
