@@ -74,6 +74,10 @@ GAMMA_PER_ROW = 4.0
 (the textbook bound is ``(N u)/(1 − N u)`` for real and about 2√2 times that for complex
 arithmetic)."""
 
+SIGMA_FACTOR = 0.5
+"""σ = SIGMA_FACTOR · ‖Y‖_F / √N (any σ > 0 is exact; this one needed the fewest
+squarings on random draws of the paper's tree and a 100-agent tree)."""
+
 UNIT_ROUNDOFF = float(np.finfo(np.float64).eps) / 2.0
 
 STABLE: int = 1
@@ -122,48 +126,56 @@ def decide_powers(t: Array, err: NDArray[np.float64], max_levels: int = MAX_LEVE
     act = np.flatnonzero(finite)
     x = t if finite.all() else t[act]
     log_scale = np.zeros(len(act))  # the power T^j is e^{log_scale} · x
+    f = frobenius(x)
     with np.errstate(divide="ignore", invalid="ignore"):
-        rel = np.asarray(err[act] / frobenius(x))  # ‖Δx‖_F ≤ rel ‖x‖_F
+        rel = np.asarray(err[act] / f)  # ‖Δx‖_F ≤ rel ‖x‖_F
     for level in range(max_levels + 1):
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            f = frobenius(x)
             e = rel * f
             log_f = np.log(f)
-            usable = np.isfinite(f) & (rel <= MAX_POWER_ERROR)
+            usable = np.isfinite(log_f) & (rel <= MAX_POWER_ERROR)
             # ‖T^j‖_F ≤ e^{log_scale} (f + e), f itself computed to (1 + γ)
             stable = usable & (log_scale + log_f + np.log1p(rel) + np.log1p(gam_sum) < -margin)
             # |tr T^j| ≥ e^{log_scale} (|tr x| − √N e − rounding of the sum), likewise for
             # tr T^{2j} = Σ x_il x_li with |tr(x + Δ)² − tr x²| ≤ 2 f e + e²
             low1 = np.abs(np.trace(x, axis1=1, axis2=2)) - sqrt_n * (e + gam_sum * f)
+            unstable = usable & ~stable & (log_scale + np.log(np.maximum(low1, 0.0))
+                                           > log_n + margin)
             # |tr x²| ≤ ‖x‖_F²: the O(N²) sum can only decide where that bound allows
-            low2 = np.zeros(len(x))
-            big = 2.0 * (log_scale + log_f) > log_n + margin
+            big = usable & ~stable & ~unstable & (2.0 * (log_scale + log_f) > log_n + margin)
             if big.any():
-                xb = x[big]
-                low2[big] = (np.abs(np.einsum("bij,bji->b", xb, xb))
-                             - (2.0 * e[big] * f[big] + e[big] ** 2 + gam_sum * f[big] ** 2))
-            unstable = usable & ~stable & (
-                (log_scale + np.log(np.maximum(low1, 0.0)) > log_n + margin)
-                | (2.0 * log_scale + np.log(np.maximum(low2, 0.0)) > log_n + margin))
+                xb = x if big.all() else x[big]
+                low2 = (np.abs(np.einsum("bij,bji->b", xb, xb))
+                        - (2.0 * e[big] * f[big] + e[big] ** 2 + gam_sum * f[big] ** 2))
+                unstable[big] = (2.0 * log_scale[big] + np.log(np.maximum(low2, 0.0))
+                                 > log_n + margin)
         out[act[stable]] = STABLE
         out[act[unstable]] = UNSTABLE
-        keep = usable & ~stable & ~unstable & (f > 0.0)
+        keep = usable & ~stable & ~unstable
         if level == max_levels or not keep.any():
             break
         if not keep.all():
             act, x, f, rel, log_scale = act[keep], x[keep], f[keep], rel[keep], log_scale[keep]
-        log_scale = 2.0 * (log_scale + np.log(f))
+        log_scale = 2.0 * log_scale
         x = x @ x
-        x *= (1.0 / (f * f))[:, None, None]  # the square of x / f, to 2u per entry
+        f_new = frobenius(x)
         with np.errstate(divide="ignore", invalid="ignore"):
-            # ‖x / f‖_F = 1: the product's error is ≤ rel (2 + rel) + γ, the scaling's 2u
-            rel = (rel * (2.0 + rel) + gam + 2.0 * UNIT_ROUNDOFF) / frobenius(x)
+            # relative to ‖x‖_F², the product's error is ≤ rel (2 + rel) + γ
+            rel = (rel * (2.0 + rel) + gam) * (f * f) / f_new
+        f = f_new
+        # rescale (by a power of two: exact) only where the powers would leave the range
+        far = np.abs(np.log2(np.where(f > 0.0, f, 1.0))) > 256.0
+        if far.any():
+            shift = -np.round(np.log2(f[far]))
+            x[far] *= np.exp2(shift)[:, None, None]
+            f[far] *= np.exp2(shift)
+            log_scale[far] -= shift * math.log(2.0)
     return out
 
 
 def cayley_dense(y: Array) -> tuple[Array, NDArray[np.float64]]:
     """The Cayley transforms ``T_b = I − 2σ_b (Y_b + σ_b I)⁻¹`` of a stack, with
-    ``σ_b = ‖Y_b‖_F / √N``, and a bound on each one's error.
+    ``σ_b = SIGMA_FACTOR · ‖Y_b‖_F / √N``, and a bound on each one's error.
 
     Parameters
     ----------
@@ -180,7 +192,7 @@ def cayley_dense(y: Array) -> tuple[Array, NDArray[np.float64]]:
     bsz, size, _ = y.shape
     eye = np.eye(size)
     norm_y = frobenius(y)
-    sigma = norm_y / math.sqrt(size)
+    sigma = SIGMA_FACTOR * norm_y / math.sqrt(size)
     sigma[sigma == 0.0] = 1.0
     shifted = y + sigma[:, None, None] * eye
     try:
@@ -196,20 +208,29 @@ def cayley_dense(y: Array) -> tuple[Array, NDArray[np.float64]]:
     return _transform(z, sigma, norm_r, norm_shift, norm_y)
 
 
-def _transform(z: Array, sigma: NDArray[np.float64], norm_r: NDArray[np.float64],
-               norm_shift: NDArray[np.float64], norm_y: NDArray[np.float64]
-               ) -> tuple[Array, NDArray[np.float64]]:
-    """``T = I − 2σZ`` and its error bound, given ``Z ≈ (Y + σI)⁻¹`` with residual norm
-    ``norm_r`` (upper bound), ``‖Y + σI‖_F ≤ norm_shift`` and ``‖Y‖_F = norm_y``."""
-    size = z.shape[1]
+def _transform_error(sigma: NDArray[np.float64], norm_z: NDArray[np.float64],
+                     norm_r: NDArray[np.float64], norm_shift: NDArray[np.float64],
+                     norm_y: NDArray[np.float64], size: int) -> NDArray[np.float64]:
+    """The error bound of ``T = I − 2σZ`` (rounding: at most 2u per entry of ``|I| + 2σ|Z|``),
+    or ``inf`` where ``Z ≈ (Y + σI)⁻¹`` (residual norm ``≤ norm_r``, ``‖Y + σI‖_F ≤
+    norm_shift``, ``‖Y‖_F = norm_y``, ``‖Z‖_F = norm_z``) is not the exact inverse of a
+    matrix within :data:`BACKWARD_TOL` of Y."""
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         backward = norm_r * norm_shift / (1.0 - norm_r)
         good = np.isfinite(backward) & (norm_r < 0.5) & (backward <= BACKWARD_TOL * norm_y)
-        # rounding of I − 2σZ: at most 2u per entry of |I| + 2σ|Z|
-        err = 2.0 * UNIT_ROUNDOFF * (math.sqrt(size) + 2.0 * sigma * frobenius(z))
-        t = z * (-2.0 * sigma)[:, None, None]
-        t[:, np.arange(size), np.arange(size)] += 1.0
-    return t, np.where(good, err, np.inf)
+        err = 2.0 * UNIT_ROUNDOFF * (math.sqrt(size) + 2.0 * sigma * norm_z)
+    return np.where(good & np.isfinite(err), err, np.inf)
+
+
+def _transform(z: Array, sigma: NDArray[np.float64], norm_r: NDArray[np.float64],
+               norm_shift: NDArray[np.float64], norm_y: NDArray[np.float64]
+               ) -> tuple[Array, NDArray[np.float64]]:
+    """``T = I − 2σZ`` and its error bound (:func:`_transform_error`)."""
+    size = z.shape[1]
+    err = _transform_error(sigma, frobenius(z), norm_r, norm_shift, norm_y, size)
+    t = z * (-2.0 * sigma)[:, None, None]
+    t[:, np.arange(size), np.arange(size)] += 1.0
+    return t, err
 
 
 def hurwitz_dense(y: Array) -> Int8Array:
@@ -239,6 +260,11 @@ class TreeElimination:
     ranks : tuple of (ndarray, ndarray)
         For k = 0, 1, ...: the nodes (other than the root) that have a k-th child, and
         those children (distinct parents within each pair of arrays).
+    leaves_first : tuple of ndarray
+        The non-root nodes in groups, deepest first, no two in a group sharing a parent
+        (an elimination step may treat a group at once).
+    parents_first : tuple of ndarray
+        The non-root nodes by depth, shallowest first.
     """
 
     n: int
@@ -247,6 +273,8 @@ class TreeElimination:
     rows: NDArray[np.int64]
     mask: NDArray[np.bool_]
     ranks: tuple[tuple[NDArray[np.int64], NDArray[np.int64]], ...]
+    leaves_first: tuple[NDArray[np.int64], ...]
+    parents_first: tuple[NDArray[np.int64], ...]
 
     @classmethod
     def of(cls, graph: Graph) -> TreeElimination | None:
@@ -280,61 +308,215 @@ class TreeElimination:
              np.array([children[p][k] for p in range(1, graph.n) if len(children[p]) > k],
                       dtype=np.int64))
             for k in range(max(len(c) for c in children[1:])))
-        return cls(graph.n, parent, np.asarray(order, dtype=np.int64), rows, mask, ranks)
+        depth = np.zeros(graph.n, dtype=np.int64)
+        for i in order[1:]:
+            depth[i] = depth[parent[i]] + 1
+        by_depth = [np.array([i for i in order if depth[i] == d], dtype=np.int64)
+                    for d in range(1, int(depth.max()) + 1)]
+        groups = []
+        for nodes in reversed(by_depth):
+            rank = np.zeros(len(nodes), dtype=np.int64)
+            seen_p: dict[int, int] = {}
+            for k, i in enumerate(nodes.tolist()):
+                rank[k] = seen_p.get(int(parent[i]), 0)
+                seen_p[int(parent[i])] = int(rank[k]) + 1
+            groups += [nodes[rank == r] for r in range(int(rank.max()) + 1)]
+        return cls(graph.n, parent, np.asarray(order, dtype=np.int64), rows, mask, ranks,
+                   tuple(groups), tuple(by_depth))
 
-    def inverse(self, m: NDArray[np.complex128], shift: NDArray[np.float64]
-                ) -> NDArray[np.complex128]:
-        """``(M_b + σ_b I)⁻¹`` for each tree-structured ``M_b`` (shape (B, n, n)), node-major:
-        ``out[i, b]`` is row i of draw b's inverse, shape (n, B, n).
-
-        ``M + σI = F Π G`` (F unit lower, G unit upper in leaves-first order, no pivoting),
-        then two triangular sweeps on the identity: O(n²) per matrix. Non-finite where a
-        pivot vanished; the caller checks the residual.
+    def factor(self, m: NDArray[np.complex128], shift: NDArray[np.complex128]
+               ) -> tuple[NDArray[np.complex128], NDArray[np.complex128], NDArray[np.complex128]]:
+        """``M_b + c_b I = F Π G`` for each tree-structured ``M_b`` (shape (B, n, n)): F unit
+        lower and G unit upper in leaves-first order, no pivoting (no fill-in: O(n)).
 
         Parameters
         ----------
         m : ndarray, shape (B, n, n), complex
             Only the diagonal and the tree's entries are read.
-        shift : ndarray, shape (B,)
-            σ_b.
+        shift : ndarray, shape (B,), complex
+            c_b.
+
+        Returns
+        -------
+        piv, down, up : ndarray, shape (n, B)
+            Π's diagonal, ``F[p(i), i]`` and ``G[i, p(i)]`` (row i for node i; non-finite
+            where a pivot vanished).
         """
         bsz, n = m.shape[0], self.n
         idx = np.arange(n)
-        piv = m[:, idx, idx] + shift[:, None]
-        down = np.zeros((n, bsz), dtype=m.dtype)  # F[p(i), i] = M[p(i), i] / π_i
-        up = np.zeros((n, bsz), dtype=m.dtype)  # G[i, p(i)] = M[i, p(i)] / π_i
-        kids = self.order[:0:-1].tolist()  # leaves first, the root (order[0]) last
+        piv = np.ascontiguousarray((m[:, idx, idx] + shift[:, None]).T)
+        down = np.zeros((n, bsz), dtype=np.complex128)
+        up = np.zeros((n, bsz), dtype=np.complex128)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            for i in kids:
-                p = int(self.parent[i])
-                down[i] = m[:, p, i] / piv[:, i]
-                up[i] = m[:, i, p] / piv[:, i]
-                piv[:, p] -= down[i] * m[:, i, p]
-            x = np.empty((n, bsz, n), dtype=m.dtype)
-            x.fill(0.0)
-            x[idx, :, idx] = 1.0
-            for i in kids:  # F W = I
-                p = int(self.parent[i])
-                x[p] -= down[i][:, None] * x[i]
-            x *= (1.0 / piv).T[:, :, None]
-            for i in reversed(kids):  # G X = Π⁻¹ W, parents first
-                x[i] -= up[i][:, None] * x[int(self.parent[i])]
-        return x
+            for kids in self.leaves_first:  # the root (no parent) last
+                par = self.parent[kids]
+                down[kids] = (m[:, par, kids] / piv[kids].T).T
+                up[kids] = (m[:, kids, par] / piv[kids].T).T
+                piv[par] -= down[kids] * m[:, kids, par].T
+        return piv, down, up
+
+    def solve(self, factors: tuple[NDArray[np.complex128], ...], rhs: NDArray[np.complex128]
+              ) -> NDArray[np.complex128]:
+        """``(M_b + c_b I)⁻¹ x_b`` from :meth:`factor`, for node-major right-hand sides
+        (shape (n, B, ...)); overwrites ``rhs``."""
+        piv, down, up = factors
+        extra = (None,) * (rhs.ndim - 2)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            if rhs.ndim == 2:  # vectors: a group of rows at once
+                for kids in self.leaves_first:  # F W = X
+                    rhs[self.parent[kids]] -= down[kids] * rhs[kids]
+                rhs *= 1.0 / piv
+                for kids in self.parents_first:  # G Z = Π⁻¹ W, parents first
+                    rhs[kids] -= up[kids] * rhs[self.parent[kids]]
+                return rhs
+            order = self.order[:0:-1].tolist()  # matrices: row by row, in place
+            for i in order:
+                rhs[int(self.parent[i])] -= down[i][(..., *extra)] * rhs[i]
+            rhs *= (1.0 / piv)[(..., *extra)]
+            for i in reversed(order):
+                rhs[i] -= up[i][(..., *extra)] * rhs[int(self.parent[i])]
+        return rhs
+
+    def inverse(self, m: NDArray[np.complex128], shift: NDArray[np.complex128]
+                ) -> NDArray[np.complex128]:
+        """``(M_b + c_b I)⁻¹`` for each tree-structured ``M_b`` (shape (B, n, n)),
+        node-major: ``out[i, b]`` is row i of draw b's inverse, shape (n, B, n); O(n²)
+        per matrix. Non-finite where a pivot vanished; the caller checks the residual."""
+        bsz, n = m.shape[0], self.n
+        idx = np.arange(n)
+        x = np.empty((n, bsz, n), dtype=np.complex128)
+        x.fill(0.0)
+        x[idx, :, idx] = 1.0
+        return self.solve(self.factor(m, shift), x)
+
+    def matvec(self, m: NDArray[np.complex128], x: NDArray[np.complex128]
+               ) -> NDArray[np.complex128]:
+        """``M_b x_b`` for node-major x (shape (n, B)), from the tree's entries: O(n)."""
+        n = self.n
+        idx = np.arange(n)
+        out = m[:, idx, idx].T * x
+        for i in range(1, n):
+            p = int(self.parent[i])
+            out[i] += m[:, i, p] * x[p]
+            out[p] += m[:, p, i] * x[i]
+        return out
 
 
 def _rows_norm(x: NDArray[np.complex128]) -> NDArray[np.float64]:
     """``‖X_b‖_F`` of a node-major stack (shape (N, B, N))."""
-    flat = x.view(np.float64)
-    return np.sqrt(np.vecdot(flat, flat).sum(axis=0))
+    re, im = x.real, x.imag
+    return np.sqrt((np.vecdot(re, re) + np.vecdot(im, im)).sum(axis=0))
+
+
+AIM_POWER_STEPS = 16
+"""Power iterations on ``T_σ`` before the Rayleigh-quotient steps of :func:`aim`."""
+
+AIM_RQI_STEPS = 3
+"""Rayleigh-quotient iterations of :func:`aim`."""
+
+AIM_MIN_NODES = 40
+"""Trees smaller than this are not aimed (:func:`aim` then costs more than the squarings
+it saves: measured on random trees of 16 to 100 nodes)."""
+
+AIM_OFFSET = 0.01
+"""The aimed shift is ``s = −conj(θ) (1 + AIM_OFFSET)``: close enough to the mirror image of
+θ that its eigenvalue maps to ``|μ| ≈ 2 |Re λ| / (AIM_OFFSET |λ|)``, far enough that
+``Y + s̄I`` stays well conditioned."""
+
+
+def aim(m: NDArray[np.complex128], tree: TreeElimination,
+        sigma: NDArray[np.float64]) -> NDArray[np.complex128]:
+    """A shift s for each draw's Cayley transform, aimed at an unstable eigenvalue.
+
+    Any s with ``Re s > 0`` gives an exact test (:func:`hurwitz_tree`); this one only
+    makes the unstable eigenvalue it finds dominate, so that the trace test proves
+    instability with few or no squarings. θ is sought for ``Y = M_FF − 1 M_0F`` by
+    power iteration on ``T_σ`` (its dominant eigenvalue is an unstable one when it
+    dominates at all) and Rayleigh-quotient iteration, each step one O(n) tree solve,
+    starting from the agents whose diagonal entry points left. Where θ has
+    ``Re θ < 0``, ``s = −conj(θ)(1 + AIM_OFFSET)`` (``|λ − s|`` large, ``|λ + s̄|`` small
+    for λ ≈ θ); elsewhere s = σ. Nothing here is trusted: θ need not be an eigenvalue.
+
+    Parameters
+    ----------
+    m : ndarray, shape (B, n, n), complex
+    tree : TreeElimination
+    sigma : ndarray, shape (B,)
+
+    Returns
+    -------
+    ndarray of complex, shape (B,)
+    """
+    bsz, n = m.shape[0], tree.n
+    idx = np.arange(1, n)
+    diag = m[:, idx, idx].T  # (N, B)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        v = np.maximum(-diag.real / np.abs(diag), 0.05).astype(np.complex128)
+
+        def normalized(u: NDArray[np.complex128]) -> NDArray[np.complex128]:
+            flat = u.T.copy().view(np.float64)
+            return u / np.sqrt(np.vecdot(flat, flat))[None, :]
+
+        def z_y(factors: tuple[NDArray[np.complex128], ...], u: NDArray[np.complex128]
+                ) -> NDArray[np.complex128]:
+            full = np.zeros((n, bsz), dtype=np.complex128)
+            full[1:] = u
+            w = tree.solve(factors, full)
+            return np.asarray(w[1:] - w[0])
+
+        def rayleigh(u: NDArray[np.complex128]) -> NDArray[np.complex128]:
+            full = np.zeros((n, bsz), dtype=np.complex128)
+            full[1:] = u
+            w = tree.matvec(m, full)
+            return np.asarray(np.sum(np.conj(u) * (w[1:] - w[0]), axis=0))
+
+        v = normalized(v)
+        fac = tree.factor(m, sigma.astype(np.complex128))
+        for _ in range(AIM_POWER_STEPS):
+            v = normalized(v - 2.0 * sigma[None, :] * z_y(fac, v))
+        theta = rayleigh(v)
+        for _ in range(AIM_RQI_STEPS):
+            v = normalized(z_y(tree.factor(m, -theta), v))
+            quotient = rayleigh(v)
+            theta = np.where(np.isfinite(quotient), quotient, theta)
+        aimed = np.isfinite(theta) & (theta.real < 0.0)
+    return np.where(aimed, -np.conj(theta) * (1.0 + AIM_OFFSET), sigma.astype(np.complex128))
 
 
 def hurwitz_tree(m: NDArray[np.complex128], tree: TreeElimination) -> Int8Array:
     """As :func:`hurwitz_dense` for ``Y_b = M_FF − 1 M_0F`` (the non-zero spectrum of a
     tree-structured ``M_b`` with ``M_b 1 = 0``, F = nodes 1..n−1), without forming Y
-    densely or inverting it densely.
+    densely or inverting it densely, with the shift of each draw aimed by :func:`aim`
+    from :data:`AIM_MIN_NODES` nodes on (the draws the aimed transform leaves undecided
+    are tried again with s = σ).
 
-    With ``Z = (M + σI)⁻¹`` (:meth:`TreeElimination.inverse`), ``Z_Y = Z_FF − 1 Z_0F`` is
-    ``(Y + σI)⁻¹`` when M 1 = 0 (the change of coordinates ``p_0 = q_0``,
+    Parameters
+    ----------
+    m : ndarray, shape (B, n, n), complex
+    tree : TreeElimination
+    """
+    sigma = SIGMA_FACTOR * frobenius(m) / math.sqrt(tree.n)
+    sigma[sigma == 0.0] = 1.0
+    if tree.n < AIM_MIN_NODES:
+        return cayley_tree(m, tree, sigma.astype(np.complex128))
+    shift = aim(m, tree, sigma)
+    out = cayley_tree(m, tree, shift)
+    again = np.flatnonzero((out == UNDECIDED) & (shift != sigma))
+    if len(again):
+        out[again] = cayley_tree(m[again], tree, sigma[again].astype(np.complex128))
+    return out
+
+
+def cayley_tree(m: NDArray[np.complex128], tree: TreeElimination,
+                shift: NDArray[np.complex128]) -> Int8Array:
+    """Decide, as :func:`hurwitz_dense`, ``Y_b = M_FF − 1 M_0F`` for tree-structured
+    ``M_b`` with ``M_b 1 = 0`` (F = nodes 1..n−1), through the Cayley transform with the
+    shift ``s_b`` (``Re s_b > 0``): ``T = (Y + s̄I)⁻¹ (Y − sI) = I − 2 Re(s) (Y + s̄I)⁻¹``,
+    whose eigenvalues ``μ = (λ − s)/(λ + s̄)`` satisfy ``|λ + s̄|² (|μ|² − 1) =
+    −4 Re(s) Re(λ)``, so ρ(T) < 1 exactly when Y is stable, whatever s.
+
+    With ``Z = (M + s̄I)⁻¹`` (:meth:`TreeElimination.inverse`), ``Z_Y = Z_FF − 1 Z_0F`` is
+    ``(Y + s̄I)⁻¹`` when M 1 = 0 (the change of coordinates ``p_0 = q_0``,
     ``p_F = 1 q_0 + q_F`` makes M and Z block triangular); its residual against Y is
     computed from M's tree entries, so :func:`decide_powers` rests on the same backward
     error check as the dense path.
@@ -343,19 +525,20 @@ def hurwitz_tree(m: NDArray[np.complex128], tree: TreeElimination) -> Int8Array:
     ----------
     m : ndarray, shape (B, n, n), complex
     tree : TreeElimination
+    shift : ndarray, shape (B,), complex
+        s_b, ``Re s_b > 0``.
     """
     bsz, n = m.shape[0], tree.n
     size = n - 1
-    sigma = frobenius(m) / math.sqrt(n)
-    sigma[sigma == 0.0] = 1.0
-    x = tree.inverse(m, sigma)
-    z_y = x[1:, :, 1:] - x[:1, :, 1:]  # node-major rows of Z_Y, shape (N, B, N)
-    del x
-    # Y + σI = P − 1 r: P = M_FF + σI on the tree's pattern, r = M_0F (children of 0)
+    cshift = np.conj(shift)
+    x = tree.inverse(m, cshift)
+    x[1:] -= x[0]
+    z_y = x[1:, :, 1:]  # node-major rows of Z_Y = Z_FF − 1 Z_0F, shape (N, B, N)
+    # Y + s̄I = P − 1 r: P = M_FF + s̄I on the tree's pattern, r = M_0F (children of 0)
     idx = np.arange(1, n)
     first = np.flatnonzero(tree.parent == 0)
     with np.errstate(invalid="ignore", over="ignore"):
-        res = z_y * (m[:, idx, idx] + sigma[:, None]).T[:, :, None]
+        res = z_y * (m[:, idx, idx] + cshift[:, None]).T[:, :, None]
         for i in range(2, n):  # the edges (i, p(i)) inside F
             p = int(tree.parent[i])
             if p > 0:
@@ -368,21 +551,25 @@ def hurwitz_tree(m: NDArray[np.complex128], tree: TreeElimination) -> Int8Array:
         res[np.arange(size), :, np.arange(size)] -= 1.0
         norm_res = _rows_norm(res)
         del res
-        norm_y, norm_shift = _deflated_norms(m, tree, sigma)
+        norm_y, norm_shift = _deflated_norms(m, tree, cshift)
+        norm_z = _rows_norm(z_y)
         # each residual entry sums the pattern terms of its row, those of r and the −1
         terms = tree.rows.shape[1] + len(first) + 1
-        norm_r = norm_res + _gamma(terms) * (norm_shift * _rows_norm(z_y) + math.sqrt(size))
-    z = np.empty((bsz, size, size), dtype=m.dtype)
-    z[...] = z_y.transpose(1, 0, 2)
-    del z_y
-    t, err = _transform(z, sigma, norm_r, norm_shift, norm_y)
+        norm_r = norm_res + _gamma(terms) * (norm_shift * norm_z + math.sqrt(size))
+    t = np.empty((bsz, size, size), dtype=m.dtype)
+    scale = 2.0 * shift.real
+    np.multiply(z_y.transpose(1, 0, 2), (-scale)[:, None, None], out=t)
+    del z_y, x
+    t[:, np.arange(size), np.arange(size)] += 1.0
+    err = _transform_error(0.5 * scale, norm_z, norm_r, norm_shift, norm_y, size)
+    err[~(shift.real > 0.0)] = np.inf
     return decide_powers(t, err)
 
 
 def _deflated_norms(m: NDArray[np.complex128], tree: TreeElimination,
-                    sigma: NDArray[np.float64]
+                    shift: NDArray[np.complex128]
                     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``‖Y‖_F`` and ``‖Y + σI‖_F`` for ``Y = M_FF − 1 M_0F`` (M tree-structured, shape
+    """``‖Y‖_F`` and ``‖Y + cI‖_F`` for ``Y = M_FF − 1 M_0F`` (M tree-structured, shape
     (B, n, n)), in O(n): the pattern entries are ``P_ij − r_j``, the others ``−r_j``."""
     n, size = tree.n, tree.n - 1
     rows, mask = tree.rows, tree.mask
@@ -395,6 +582,6 @@ def _deflated_norms(m: NDArray[np.complex128], tree: TreeElimination,
     off = size * np.sum(np.abs(r) ** 2, axis=1) - np.sum(np.where(mask, np.abs(r_cols) ** 2, 0.0),
                                                          axis=(1, 2))
     y2 = np.sum(np.where(mask, np.abs(pvals - r_cols) ** 2, 0.0), axis=(1, 2))
-    pvals[:, :, 0] += sigma[:, None]
+    pvals[:, :, 0] += shift[:, None]
     s2 = np.sum(np.where(mask, np.abs(pvals - r_cols) ** 2, 0.0), axis=(1, 2))
     return np.sqrt(np.maximum(y2 + off, 0.0)), np.sqrt(np.maximum(s2 + off, 0.0))
