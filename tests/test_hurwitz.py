@@ -1,0 +1,295 @@
+"""The sweep's stability decisions without a spectrum (``theory/hurwitz.py``) and its
+complex 2D form, each held against ``numpy.linalg.eigvals`` of a matrix assembled here
+or from the agents' own laws: random draws within and beyond the certificate, 2D and
+3D, with and without maneuvers, trees (aimed and not) and graphs with cycles, and draws
+placed within 1e-2 .. 1e-12 of the stability boundary."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from driftswarm.schema.scenario import ManeuverSpec, Scenario, load_scenario, with_sensors
+from driftswarm.theory.graph import Graph
+from driftswarm.theory.hurwitz import (
+    AIM_MIN_NODES,
+    STABLE,
+    UNDECIDED,
+    UNSTABLE,
+    TreeElimination,
+    decide_powers,
+    hurwitz_dense,
+    hurwitz_tree,
+)
+from driftswarm.theory.local import closed_loop_from_laws, local_laws
+from driftswarm.theory.model import build_model
+from driftswarm.theory.stability import kappa_critical
+from driftswarm.theory.sweep import (
+    BASIS_CAYLEY,
+    BASIS_CERTIFICATE,
+    BASIS_SPECTRUM,
+    BatchModel,
+    Draws,
+    draw_sensors,
+)
+from tests.procs import ROOT
+
+SCEN = ROOT / "scenarios"
+
+
+def running_matrix(scen: Scenario) -> np.ndarray:
+    """The real ``A`` of ``ṗ = −A p + c``, assembled agent by agent from the agents' laws."""
+    model = build_model(scen)
+    return closed_loop_from_laws(local_laws(model, scen.ids), scen.n, scen.dim).a.toarray()
+
+
+def slowest(a: np.ndarray, m: int) -> float:
+    """``min Re λ`` over the eigenvalues of A but the m nearest 0 (its zero modes)."""
+    ev = np.linalg.eigvals(a)
+    return float(ev[np.argsort(np.abs(ev))][m:].real.min())
+
+
+def drawn(scen: Scenario, draws: Draws, b: int, angle_factor: float = 1.0) -> Scenario:
+    return with_sensors(scen, draws.scales[b], draws.params[b] * angle_factor)
+
+
+def grid_tree(n: int, seed: int) -> Scenario:
+    """A random tree on a 10-unit grid, ideal sensors (the draws replace them)."""
+    rng = np.random.default_rng(seed)
+    side = int(np.ceil(np.sqrt(n)))
+    text = ['name = "grid-tree"', "dim = 2"]
+    for i in range(n):
+        text.append(f"[[agents]]\nid = {i + 1}\nreference = [{10.0 * (i % side)}, "
+                    f"{10.0 * (i // side)}]")
+    for i in range(1, n):
+        text.append(f"[[edges]]\ntail = {int(rng.integers(0, i)) + 1}\nhead = {i + 1}")
+    from driftswarm.schema.scenario import parse_scenario
+
+    return parse_scenario("\n".join(text) + "\n")
+
+
+def hexagon_maneuver() -> Scenario:
+    """The hexagon with cycles, moving: every agent's references span the plane, so every
+    motion parameter is a scalar (complex form with a maneuver)."""
+    return replace(load_scenario(SCEN / "hexagon_cycles.toml"),
+                   maneuver=ManeuverSpec(np.array([1.0, 0.5]), 0.2))
+
+
+def test_complex_form_is_the_realification_of_the_running_matrix() -> None:
+    """Where the sweep solves complex n × n matrices, their realification (blocks
+    [[Re, −Im], [Im, Re]]) is the real matrix the agents run; a matrix μ keeps it real."""
+    cases = [load_scenario(SCEN / "paper_tree9.toml"), hexagon_maneuver()]
+    for scen in cases:
+        bm = BatchModel(build_model(scen))
+        assert bm.complex_form
+        draws = draw_sensors(scen.n, 2, 3, 0.2, 2.5, np.random.default_rng(1))
+        base, lam = bm.field_parts(draws.sensors)
+        a_c = base if lam is None else base - scen.maneuver.kappa * lam
+        assert np.iscomplexobj(a_c) and a_c.shape == (3, scen.n, scen.n)
+        for b in range(3):
+            real = np.zeros((2 * scen.n, 2 * scen.n))
+            real[0::2, 0::2] = real[1::2, 1::2] = a_c[b].real
+            real[1::2, 0::2], real[0::2, 1::2] = a_c[b].imag, -a_c[b].imag
+            np.testing.assert_allclose(real, running_matrix(drawn(scen, draws, b)),
+                                       atol=1e-12)
+    for name in ("square_maneuver.toml", "tetra3d.toml"):
+        assert not BatchModel(build_model(load_scenario(SCEN / name))).complex_form
+
+
+def _cases() -> list[tuple[str, Scenario, float, int]]:
+    paper = load_scenario(SCEN / "paper_tree9.toml")
+    tetra = load_scenario(SCEN / "tetra3d.toml")
+    return [
+        ("paper tree, beyond", paper, 2.0, 60),
+        ("paper tree, within", paper, 1.2, 20),
+        ("hexagon (cycles), beyond", load_scenario(SCEN / "hexagon_cycles.toml"), 2.2, 40),
+        ("hexagon moving (complex, μ scalar)", hexagon_maneuver(), 1.5, 40),
+        ("square moving (real, μ matrix)", load_scenario(SCEN / "square_maneuver.toml"), 1.8,
+         40),
+        ("pyramid 3D moving", tetra, 1.5, 25),
+        ("pyramid 3D still, beyond", replace(tetra, maneuver=None), 2.2, 40),
+        (f"tree of {AIM_MIN_NODES + 4} (aimed), beyond", grid_tree(AIM_MIN_NODES + 4, 3), 2.0,
+         20),
+        (f"tree of {AIM_MIN_NODES + 4} (aimed), near the line", grid_tree(AIM_MIN_NODES + 4, 3),
+         1.65, 20),
+    ]
+
+
+@pytest.mark.parametrize(("label", "scen", "spread", "count"), _cases(),
+                         ids=[c[0] for c in _cases()])
+def test_stability_of_every_draw_is_that_of_the_dense_real_spectrum(
+        label: str, scen: Scenario, spread: float, count: int) -> None:
+    """Each draw's ``stable`` equals ``min Re λ > 0`` over the non-zero eigenvalues of the
+    real matrix the agents run (numpy.linalg.eigvals), and the exact test, not the
+    dense spectrum, decided nearly all of those beyond the certificate."""
+    bm = BatchModel(build_model(scen))
+    draws = draw_sensors(scen.n, scen.dim, count, 0.2, spread, np.random.default_rng(7))
+    res = bm.evaluate(draws)
+    assert res.basis is not None
+    rates = np.array([slowest(running_matrix(drawn(scen, draws, b)), scen.dim)
+                      for b in range(count)])
+    assert np.abs(rates).min() > 1e-9  # no draw on the line itself (would prove nothing)
+    np.testing.assert_array_equal(res.stable, rates > 0)
+    certified = res.basis == BASIS_CERTIFICATE
+    assert scen.maneuver is None or not certified.any()
+    assert np.all(rates[certified] > 0)
+    if (~certified).any():
+        assert np.mean(res.basis[~certified] == BASIS_CAYLEY) >= 0.9, label
+    if spread >= 1.8:
+        assert 0 < res.stable.sum() < count or not res.stable.any(), label
+
+
+def _boundary(scen: Scenario, draws: Draws, b: int) -> float:
+    """The factor t* on draw b's misalignments at which the dense spectrum crosses the
+    imaginary axis (bisection to 1e-12 of t*, well inside the 1e-8 the test relies on),
+    from stable at t = 0.05 to unstable at 1."""
+    lo, hi = 0.05, 1.0
+    assert slowest(running_matrix(drawn(scen, draws, b, lo)), scen.dim) > 0
+    assert slowest(running_matrix(drawn(scen, draws, b, hi)), scen.dim) < 0
+    while hi - lo > 1e-12 * hi:
+        mid = 0.5 * (lo + hi)
+        if slowest(running_matrix(drawn(scen, draws, b, mid)), scen.dim) > 0:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+@pytest.mark.parametrize("which", ["paper", "tree", "pyramid"])
+def test_near_the_boundary_the_fast_path_is_right_or_defers(which: str) -> None:
+    """Draws placed at t*(1 ± δ), δ = 1e-2 .. 1e-12, of a crossing: wherever the exact
+    test decides, it agrees with the dense real spectrum; down to δ = 1e-8 the final
+    answer is the dense one; from δ = 1e-10 on the exact test leaves it to the dense
+    spectrum."""
+    scen = {"paper": lambda: load_scenario(SCEN / "paper_tree9.toml"),
+            "tree": lambda: grid_tree(AIM_MIN_NODES + 4, 3),
+            "pyramid": lambda: replace(load_scenario(SCEN / "tetra3d.toml"), maneuver=None),
+            }[which]()
+    bm = BatchModel(build_model(scen))
+    pool = draw_sensors(scen.n, scen.dim, 40, 0.1, 2.5, np.random.default_rng(11))
+    b = next(i for i in range(40)
+             if slowest(running_matrix(drawn(scen, pool, i)), scen.dim) < -1e-3)
+    t_star = _boundary(scen, pool, b)
+    deltas = [1e-2, 1e-4, 1e-6, 1e-8, 1e-10, 1e-12]
+    factors = [t_star * (1 + sgn * d) for d in deltas for sgn in (-1, 1)]
+    sensors = np.stack([build_model(drawn(scen, pool, b, f)).sensors for f in factors])
+    rates = np.array([slowest(running_matrix(drawn(scen, pool, b, f)), scen.dim)
+                      for f in factors])
+    assert np.all(rates[0:8:2] > 0) and np.all(rates[1:8:2] < 0)  # δ ≥ 1e-8: a clean crossing
+    a = bm.field_parts(sensors)[0]
+    fast = (hurwitz_tree(a, bm.tree) if bm.tree is not None
+            else hurwitz_dense(bm.deflated(a)))
+    decided = fast != UNDECIDED
+    np.testing.assert_array_equal((fast == STABLE)[decided], rates[decided] > 0)
+    assert decided[:4].all()  # δ = 1e-2 and 1e-4, both sides, are decided fast
+    assert not decided[8:].any()  # δ ≤ 1e-10 is left to the dense spectrum
+    stable, basis = bm.stability(a)
+    np.testing.assert_array_equal(stable[:8], rates[:8] > 0)
+    assert np.all(basis[8:] == BASIS_SPECTRUM)
+
+
+def test_decide_powers_on_constructed_spectra() -> None:
+    """T = V diag(μ) V⁻¹ with ρ(T) chosen: 0.9 stable, 1.1 unstable, 1 ± 1e-9 undecided;
+    non-normal triangular T (distinct diagonal, ‖T‖ ≈ 5 ≫ ρ): decided; a defective
+    Jordan block (powers cancel, the rounding bound explodes): never decided wrongly,
+    here left undecided; an infinite error bound: undecided."""
+    rng = np.random.default_rng(3)
+    n = 12
+    v = np.eye(n) + 0.3 * rng.normal(size=(n, n))
+    phases = np.exp(2j * np.pi * rng.uniform(size=n))
+    mats, expect = [], []
+    for rho, want in ((0.9, STABLE), (1.1, UNSTABLE), (1 - 1e-9, UNDECIDED),
+                      (1 + 1e-9, UNDECIDED)):
+        mu = phases * rng.uniform(0.2, 0.8, n)
+        mu[0] = rho * phases[0]
+        mats.append(v @ np.diag(mu) @ np.linalg.inv(v))
+        expect.append(want)
+    for rho, want in ((0.9, STABLE), (1.1, UNSTABLE)):
+        mats.append(np.diag(np.linspace(0.2, rho, n) * phases) + 0.5 * np.triu(np.ones((n, n)), 1))
+        expect.append(want)
+    mats.append(np.diag(np.full(n, 0.9 + 0j)) + np.diag(np.full(n - 1, 0.5 + 0j), 1))
+    expect.append(UNDECIDED)
+    t = np.stack(mats)
+    err = np.full(len(t), 1e-14)
+    np.testing.assert_array_equal(decide_powers(t, err), expect)
+    err[0] = np.inf
+    assert decide_powers(t, err)[0] == UNDECIDED
+
+
+def test_dense_decisions_against_eigvals_of_random_matrices() -> None:
+    """300 random real and complex matrices shifted across the axis: every decision is
+    that of numpy.linalg.eigvals; only those within 1e-6 of it may stay undecided."""
+    rng = np.random.default_rng(4)
+    for dtype in (np.float64, np.complex128):
+        g = rng.normal(size=(150, 10, 10)).astype(dtype)
+        if dtype == np.complex128:
+            g = g + 1j * rng.normal(size=g.shape)
+        ev = np.linalg.eigvals(g)
+        shift = -ev.real.min(axis=1) + rng.uniform(-1.0, 1.0, 150)
+        y = g + shift[:, None, None] * np.eye(10)
+        rate = np.linalg.eigvals(y).real.min(axis=1)
+        dec = hurwitz_dense(y)
+        decided = dec != UNDECIDED
+        np.testing.assert_array_equal((dec == STABLE)[decided], rate[decided] > 0)
+        assert np.all(np.abs(rate[~decided]) < 1e-3 * np.abs(np.linalg.eigvals(y)).max(1)[~decided])
+        assert decided.mean() > 0.9
+
+
+def _tree_matrices(n: int, count: int, seed: int) -> tuple[Graph, np.ndarray]:
+    """Random tree-structured complex matrices with zero row sums (M 1 = 0), not
+    symmetric in pattern values (as a maneuver makes them)."""
+    rng = np.random.default_rng(seed)
+    parent = [int(rng.integers(0, i)) for i in range(1, n)]
+    graph = Graph.from_edges(n, [(p, i + 1) for i, p in enumerate(parent)])
+    m = np.zeros((count, n, n), dtype=np.complex128)
+    spread = np.linspace(0.2, 2.2, count)  # from nearly real (stable) to far off (unstable)
+    for i, p in enumerate(parent, start=1):
+        for a, b in ((i, p), (p, i)):
+            m[:, a, b] = -rng.uniform(0.5, 1.5, count) * np.exp(
+                1j * spread * rng.uniform(-1.0, 1.0, count))
+    m[:, np.arange(n), np.arange(n)] = -m.sum(axis=2)
+    return graph, m
+
+
+def test_tree_elimination_is_the_inverse() -> None:
+    graph, m = _tree_matrices(30, 5, 1)
+    tree = TreeElimination.of(graph)
+    assert tree is not None and TreeElimination.of(Graph.from_edges(3, [(0, 1), (1, 2), (2, 0)])) is None
+    shift = np.array([0.7, 1.1 + 0.3j, 2.0, 0.2 - 1.0j, 5.0])
+    inv = np.asarray(tree.inverse(m, shift)).transpose(1, 0, 2)
+    np.testing.assert_allclose(inv, np.linalg.inv(m + shift[:, None, None] * np.eye(30)),
+                               atol=1e-9)
+    x = np.random.default_rng(2).normal(size=(30, 5)) + 0j
+    np.testing.assert_allclose(tree.matvec(m, x).T, np.einsum("bij,jb->bi", m, x), atol=1e-12)
+
+
+@pytest.mark.parametrize("n", [12, AIM_MIN_NODES + 10])
+def test_tree_decisions_against_eigvals(n: int) -> None:
+    """Tree-structured matrices (not from a sweep): the decision on the non-zero spectrum
+    is that of numpy.linalg.eigvals of M with its zero eigenvalue removed."""
+    graph, m = _tree_matrices(n, 60, 5)
+    tree = TreeElimination.of(graph)
+    assert tree is not None
+    ev = np.linalg.eigvals(m)
+    rate = np.array([e[np.argsort(np.abs(e))][1:].real.min() for e in ev])
+    dec = hurwitz_tree(m, tree)
+    decided = dec != UNDECIDED
+    assert decided.mean() > 0.9 and (dec == STABLE).any() and (dec == UNSTABLE).any()
+    np.testing.assert_array_equal((dec == STABLE)[decided], rate[decided] > 0)
+
+
+def test_kappa_critical_per_draw_in_complex_form() -> None:
+    """The hexagon moving (complex form, scalar μ): each draw's κ_critical is that of the
+    single-system scan of the real matrix (theory.stability, dense eigenvalues)."""
+    scen = hexagon_maneuver()
+    model = build_model(scen)
+    assert model.maneuver is not None
+    draws = draw_sensors(scen.n, 2, 5, 0.1, 0.6, np.random.default_rng(8))
+    bm = BatchModel(model)
+    assert bm.complex_form
+    batch = bm.kappa_critical(draws.sensors)
+    for b in range(len(draws)):
+        one = kappa_critical(model.graph, model.p_star, model.maneuver, draws.sensors[b])
+        assert one is not None and np.isclose(batch[b], one, rtol=2e-3), (batch[b], one)
