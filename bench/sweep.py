@@ -1,42 +1,90 @@
 """Benchmark of ``driftswarm sweep``: random-sensor draws per second, stability included.
 
 Rows for the paper's tree (n = 9) and a 100-agent grid tree, with misalignments inside
-the cone certificate (R = 0.2 rad: no eigenvalue computation needed) and beyond it
-(R = 2 rad: every draw's spectrum is computed), and, measured in the same run, one draw
-integrated by ``scipy.integrate.odeint`` until it has settled, for scale.
+the cone certificate (R = 0.2 rad: no computation needed) and beyond it (R = 2 rad:
+nearly every draw unstable; R = 1.7 rad at n = 100: about half stable, the costly case
+for an exact test). Each row is timed ``--repeats`` times after a warm-up and shows the
+median and the best, and how the draws were decided: by the certificate, by the exact
+test of ``driftswarm.theory.hurwitz``, or by the dense spectrum. Beside them, measured in
+the same run: the same draws with stability from the dense spectrum of the real
+matrix, as every draw beyond the certificate was decided before the exact test, and one
+draw integrated by ``scipy.integrate.odeint`` until it has settled, for scale.
 
-Run: ``python -m bench.sweep [--draws 20000]``
+Run: ``python -m bench.sweep [--draws 20000] [--repeats 3]``. BLAS runs single-threaded
+unless the environment says otherwise, as ``driftswarm sweep`` does
+(``OPENBLAS_NUM_THREADS=2 python -m bench.sweep`` to compare).
 """
 
 from __future__ import annotations
 
-import argparse
 import os
-import platform
-import tempfile
-import time
-from pathlib import Path
 
-import numpy as np
-from scipy.integrate import odeint
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # before numpy loads, as driftswarm sweep
 
-from bench.runtime import grid_tree
-from driftswarm.schema.scenario import Scenario, load_scenario
-from driftswarm.theory.model import build_model
-from driftswarm.theory.sweep import BatchModel, draw_sensors
+import argparse  # noqa: E402
+import platform  # noqa: E402
+import statistics  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+from scipy.integrate import odeint  # noqa: E402
+
+from bench.runtime import grid_tree  # noqa: E402
+from driftswarm.schema.scenario import Scenario, load_scenario  # noqa: E402
+from driftswarm.theory.model import build_model  # noqa: E402
+from driftswarm.theory.sweep import (  # noqa: E402
+    BASIS_CAYLEY,
+    BASIS_CERTIFICATE,
+    BASIS_SPECTRUM,
+    BatchModel,
+    Draws,
+    draw_sensors,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
+BATCH = 2000
+"""Draws per ``evaluate`` call, as ``driftswarm sweep`` hands them over."""
 
 
-def draws_per_s(scen: Scenario, count: int, rotation_spread: float) -> tuple[float, float]:
-    """(draws/s, P(unstable)) of ``count`` draws at S = 0.1 and the given R."""
+def _draws(scen: Scenario, count: int, rotation_spread: float) -> Draws:
+    return draw_sensors(scen.n, scen.dim, count, 0.1, rotation_spread, np.random.default_rng(0))
+
+
+def timed(scen: Scenario, count: int, rotation_spread: float, repeats: int
+          ) -> tuple[list[float], float, dict[int, float]]:
+    """Draws/s of each of ``repeats`` timings of ``count`` draws at S = 0.1 and the given
+    R (after one warm-up batch), P(unstable), and the fraction decided by each basis."""
     bm = BatchModel(build_model(scen))
-    draws = draw_sensors(scen.n, scen.dim, count, 0.1, rotation_spread,
-                         np.random.default_rng(0))
+    draws = _draws(scen, count, rotation_spread)
+    bm.evaluate(draws[:min(count, 50)])
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        parts = [bm.evaluate(draws[lo:lo + BATCH]) for lo in range(0, count, BATCH)]
+        rates.append(count / (time.perf_counter() - t0))
+    stable = np.concatenate([p.stable for p in parts])
+    basis = np.concatenate([p.basis for p in parts if p.basis is not None])
+    share = {k: float(np.mean(basis == k)) for k in (BASIS_CERTIFICATE, BASIS_CAYLEY,
+                                                     BASIS_SPECTRUM)}
+    return rates, float(1.0 - stable.mean()), share
+
+
+def dense_reference(scen: Scenario, count: int, rotation_spread: float) -> float:
+    """Draws/s with every draw's stability from the dense spectrum of the real deflated
+    matrix (``numpy.linalg.eigvals``, shape (n·m − m)²) and the drift of the stable ones
+    in closed form: the sweep as it was before the exact test."""
+    bm = BatchModel(build_model(scen))
+    draws = _draws(scen, count, rotation_spread)
     t0 = time.perf_counter()
-    stable = np.concatenate([bm.evaluate(draws[lo:lo + 2000]).stable
-                             for lo in range(0, count, 2000)])
-    return count / (time.perf_counter() - t0), float(1.0 - stable.mean())
+    for lo in range(0, count, 200):
+        sensors = draws[lo:lo + 200].sensors
+        stable = bm.rates(bm.matrices(sensors)) > 0
+        if stable.any():
+            bm.steady_consensus(sensors[stable])
+    return count / (time.perf_counter() - t0)
 
 
 def odeint_one_draw(scen: Scenario, horizon: float = 100.0) -> float:
@@ -54,22 +102,31 @@ def main() -> None:
     """Print the table."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--draws", type=int, default=20000)
+    ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     paper = load_scenario(ROOT / "scenarios" / "paper_tree9.toml")
     with tempfile.TemporaryDirectory() as d:
         grid_tree(Path(d) / "g100.toml", 100)
         big = load_scenario(Path(d) / "g100.toml")
+    threads = os.environ["OPENBLAS_NUM_THREADS"]
     print(f"# driftswarm sweep bench on {platform.machine()}, {os.cpu_count()} cores, "
-          f"Python {platform.python_version()}; {time.strftime('%Y-%m-%d')}")
-    print(f"# rerun: python -m bench.sweep --draws {args.draws}\n")
-    print("| scenario | R (rad) | draws | draws/s | P(unstable) | target |")
-    print("|---|---|---|---|---|---|")
-    rows = ((paper, 0.2, args.draws, ">= 20,000"), (paper, 2.0, args.draws, ""),
-            (big, 0.2, max(1000, args.draws // 10), ">= 1,000"), (big, 2.0, 200, ""))
+          f"Python {platform.python_version()}, OPENBLAS_NUM_THREADS={threads}; "
+          f"{time.strftime('%Y-%m-%d %H:%M')}, load average {os.getloadavg()[0]:.1f}")
+    print(f"# rerun: python -m bench.sweep --draws {args.draws} --repeats {args.repeats}\n")
+    print("| scenario | R (rad) | draws | draws/s, median (best) | P(unstable) | decided by "
+          "certificate / exact test / dense spectrum | dense spectrum only | target |")
+    print("|---|---|---|---|---|---|---|---|")
+    small = max(1000, args.draws // 10)
+    rows = ((paper, 0.2, args.draws, ">= 20,000"), (paper, 2.0, args.draws, ">= 20,000"),
+            (big, 0.2, small, ">= 1,000"), (big, 2.0, small, ">= 1,000"),
+            (big, 1.7, small // 2, ">= 1,000"))
     for scen, r, count, target in rows:
-        rate, p_un = draws_per_s(scen, count, r)
-        print(f"| {scen.name} (n = {scen.n}) | {r:g} | {count} | {rate:,.0f} | {p_un:.3f} | "
-              f"{target} |", flush=True)
+        rates, p_un, share = timed(scen, count, r, args.repeats)
+        ref = "" if r < 1.0 else f"{dense_reference(scen, min(count, 100 if scen.n > 50 else 4000), r):,.0f}"
+        print(f"| {scen.name} (n = {scen.n}) | {r:g} | {count} | {statistics.median(rates):,.0f} "
+              f"({max(rates):,.0f}) | {p_un:.3f} | {share[BASIS_CERTIFICATE]:.0%} / "
+              f"{share[BASIS_CAYLEY]:.0%} / {share[BASIS_SPECTRUM]:.1%} | {ref} | {target} |",
+              flush=True)
     for scen in (paper, big):
         wall = odeint_one_draw(scen)
         print(f"\none draw by odeint, {scen.name} (n = {scen.n}), 100 s simulated: "

@@ -56,7 +56,7 @@ Field = NDArray[np.inexact[Any]]
 DENSE_LIMIT = 600
 """Largest n·m evaluated by the batched dense path."""
 
-CHUNK_ENTRIES = 2_000_000
+CHUNK_ENTRIES = 1_000_000
 """Draws are evaluated in chunks whose matrices hold at most this many entries each."""
 
 BASIS_CERTIFICATE = 0
