@@ -10,13 +10,17 @@ from __future__ import annotations
 import os
 import sys
 
-RUNTIME_COMMANDS = ("run", "world", "agent", "viz")
+SINGLE_THREAD_COMMANDS = ("run", "world", "agent", "viz", "sweep")
 """Commands whose BLAS runs single-threaded: agents and viewers do small-vector algebra,
 the world one prediction at start-up (of a scenario small enough to run as processes),
-and ``run`` passes the setting on to the processes it starts. OpenBLAS reads it when
-numpy loads, so it is set before any import below; a value the user set wins. Measured:
-a 2-core machine spent 0.25 s of CPU per agent process starting BLAS threads."""
-if len(sys.argv) > 1 and sys.argv[1] in RUNTIME_COMMANDS:
+and ``run`` passes the setting on to the processes it starts; ``sweep`` multiplies and
+inverts stacks of matrices of at most a few hundred rows. OpenBLAS reads it when numpy
+loads, so it is set before any import below; a value the user set wins. Measured: a
+2-core machine spent 0.25 s of CPU per agent process starting BLAS threads; a sweep of
+a 100-agent tree ran, in three alternating pairs, 188 / 319 / 563 draws/s single-threaded
+against 42 / 352 / 162 with two threads (and 68 / 94 / 273 against 7 / 184 / 82 with half
+the draws stable beyond the certificate), on a machine shared with other work."""
+if len(sys.argv) > 1 and sys.argv[1] in SINGLE_THREAD_COMMANDS:
     for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(_var, "1")
 
