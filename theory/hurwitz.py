@@ -16,13 +16,12 @@ Two facts about any N × N matrix X and integer j ≥ 1 decide it from the power
 - ``|tr X^j| = |Σ μ_i^j| ≤ N ρ(X)^j``: ``|tr T^j| > N e^{c}`` (or the same for
   ``tr T^{2j} = Σ_{il} (T^j)_{il} (T^j)_{li}``, an O(N²) sum) proves ``ρ(T) > e^{c/j}``.
 
-Nothing is taken on trust from floating point:
+Nothing is taken on trust from floating point, and every decision is about Y itself:
 
-- the computed ``Z ≈ (Y + σI)⁻¹`` has the residual ``R = (Y + σI) Z − I``; Z is then
-  exactly ``(Ỹ + σI)⁻¹`` with ``‖Ỹ − Y‖ ≤ ‖R‖ ‖Y + σI‖ / (1 − ‖R‖)``, and a draw is decided
-  here only when that backward error is below :data:`BACKWARD_TOL` ``· ‖Y‖_F``, i.e. the
-  decision is exact for a matrix as close to Y as a dense eigenvalue solver's own
-  backward error allows for;
+- the computed ``Z ≈ (Y + σI)⁻¹`` has the residual ``R = (Y + σI) Z − I`` (computed, plus
+  a bound on its own rounding); ``(Y + σI)⁻¹ = Z (I + R)⁻¹``, so the computed
+  ``T̃ = fl(I − 2σZ)`` is within ``2σ ‖Z‖_F ‖R‖_F / (1 − ‖R‖_F)`` (plus the rounding of
+  forming it) of the exact ``T``, and that is the error the powers start from;
 - each squaring ``fl(X X) = X X + E`` with ``‖E‖_F ≤ γ ‖X‖_F²`` (γ = :data:`GAMMA_PER_ROW`
   · (N + 2) · u); the bound ``e_k`` on the error of the k-th power is carried along,
   ``e_k ≤ e_{k−1} (2 ‖X_{k−1}‖ + e_{k−1}) + γ ‖X_{k−1}‖²``, and subtracted from (or added
@@ -59,12 +58,6 @@ MARGIN = 1.0
 
 MAX_LEVELS = 20
 """Squarings tried (``j ≤ 2^20``) before a matrix is left undecided."""
-
-BACKWARD_TOL = 1e-9
-"""Largest backward error ``‖Ỹ − Y‖_F / ‖Y‖_F`` of the computed Cayley transform. The
-bound is the rigorous worst case (the residual plus ``γ ‖Y + σI‖_F ‖Z‖_F`` for its own
-rounding), which at N = 99 comes to about 1e-11 where the computed residual alone gives
-about 3e-15."""
 
 MAX_POWER_ERROR = 1e-2
 """Largest relative error bound of a computed power that a decision may rest on."""
@@ -185,9 +178,8 @@ def cayley_dense(y: Array) -> tuple[Array, NDArray[np.float64]]:
     -------
     t : ndarray, shape (B, N, N)
     err : ndarray, shape (B,)
-        A bound on ``‖T_b − T(Ỹ_b)‖_F`` where ``T(Ỹ_b)`` is the exact transform of a
-        matrix within :data:`BACKWARD_TOL` · ‖Y_b‖_F of ``Y_b``; ``inf`` where no such
-        matrix was found (the residual was too large or the inversion failed).
+        A bound on ``‖T_b − T_b,exact‖_F`` (:func:`_transform_error`); ``inf`` where the
+        inversion failed or its residual is too large to bound anything.
     """
     bsz, size, _ = y.shape
     eye = np.eye(size)
@@ -203,31 +195,29 @@ def cayley_dense(y: Array) -> tuple[Array, NDArray[np.float64]]:
     res[:, np.arange(size), np.arange(size)] -= 1.0
     norm_shift = frobenius(shifted)
     norm_z = frobenius(z)
-    norm_r = frobenius(res) + _gamma(size) * (norm_shift * norm_z
-                                                                 + math.sqrt(size))
-    return _transform(z, sigma, norm_r, norm_shift, norm_y)
+    norm_r = frobenius(res) + _gamma(size) * (norm_shift * norm_z + math.sqrt(size))
+    return _transform(z, sigma, norm_r)
 
 
 def _transform_error(sigma: NDArray[np.float64], norm_z: NDArray[np.float64],
-                     norm_r: NDArray[np.float64], norm_shift: NDArray[np.float64],
-                     norm_y: NDArray[np.float64], size: int) -> NDArray[np.float64]:
-    """The error bound of ``T = I − 2σZ`` (rounding: at most 2u per entry of ``|I| + 2σ|Z|``),
-    or ``inf`` where ``Z ≈ (Y + σI)⁻¹`` (residual norm ``≤ norm_r``, ``‖Y + σI‖_F ≤
-    norm_shift``, ``‖Y‖_F = norm_y``, ``‖Z‖_F = norm_z``) is not the exact inverse of a
-    matrix within :data:`BACKWARD_TOL` of Y."""
+                     norm_r: NDArray[np.float64], size: int) -> NDArray[np.float64]:
+    """A bound on ``‖fl(I − 2σZ) − (I − 2σ (Y + s̄I)⁻¹)‖_F`` (σ = Re s > 0) for a computed
+    ``Z`` with ``‖Z‖_F = norm_z`` whose residual ``R = (Y + s̄I) Z − I`` has
+    ``‖R‖_F ≤ norm_r``: ``(Y + s̄I)⁻¹ − Z = −Z R (I + R)⁻¹`` gives
+    ``2σ ‖Z‖_F ‖R‖_F / (1 − ‖R‖_F)``, and forming ``I − 2σZ`` rounds at most 2u per entry
+    of ``|I| + 2σ|Z|``; ``inf`` where ``‖R‖_F ≥ 1/2`` (or anything is not finite)."""
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        backward = norm_r * norm_shift / (1.0 - norm_r)
-        good = np.isfinite(backward) & (norm_r < 0.5) & (backward <= BACKWARD_TOL * norm_y)
-        err = 2.0 * UNIT_ROUNDOFF * (math.sqrt(size) + 2.0 * sigma * norm_z)
-    return np.where(good & np.isfinite(err), err, np.inf)
+        err = (2.0 * sigma * norm_z * norm_r / (1.0 - norm_r)
+               + 2.0 * UNIT_ROUNDOFF * (math.sqrt(size) + 2.0 * sigma * norm_z))
+        good = np.isfinite(err) & (norm_r < 0.5) & (sigma > 0.0)
+    return np.where(good, err, np.inf)
 
 
-def _transform(z: Array, sigma: NDArray[np.float64], norm_r: NDArray[np.float64],
-               norm_shift: NDArray[np.float64], norm_y: NDArray[np.float64]
+def _transform(z: Array, sigma: NDArray[np.float64], norm_r: NDArray[np.float64]
                ) -> tuple[Array, NDArray[np.float64]]:
     """``T = I − 2σZ`` and its error bound (:func:`_transform_error`)."""
     size = z.shape[1]
-    err = _transform_error(sigma, frobenius(z), norm_r, norm_shift, norm_y, size)
+    err = _transform_error(sigma, frobenius(z), norm_r, size)
     t = z * (-2.0 * sigma)[:, None, None]
     t[:, np.arange(size), np.arange(size)] += 1.0
     return t, err
@@ -518,8 +508,8 @@ def cayley_tree(m: NDArray[np.complex128], tree: TreeElimination,
     With ``Z = (M + s̄I)⁻¹`` (:meth:`TreeElimination.inverse`), ``Z_Y = Z_FF − 1 Z_0F`` is
     ``(Y + s̄I)⁻¹`` when M 1 = 0 (the change of coordinates ``p_0 = q_0``,
     ``p_F = 1 q_0 + q_F`` makes M and Z block triangular); its residual against Y is
-    computed from M's tree entries, so :func:`decide_powers` rests on the same backward
-    error check as the dense path.
+    computed from M's tree entries, so :func:`decide_powers` starts from the same
+    rigorous error bound as the dense path.
 
     Parameters
     ----------
@@ -551,7 +541,7 @@ def cayley_tree(m: NDArray[np.complex128], tree: TreeElimination,
         res[np.arange(size), :, np.arange(size)] -= 1.0
         norm_res = _rows_norm(res)
         del res
-        norm_y, norm_shift = _deflated_norms(m, tree, cshift)
+        norm_shift = _deflated_norm(m, tree, cshift)
         norm_z = _rows_norm(z_y)
         # each residual entry sums the pattern terms of its row, those of r and the −1
         terms = tree.rows.shape[1] + len(first) + 1
@@ -561,27 +551,25 @@ def cayley_tree(m: NDArray[np.complex128], tree: TreeElimination,
     np.multiply(z_y.transpose(1, 0, 2), (-scale)[:, None, None], out=t)
     del z_y, x
     t[:, np.arange(size), np.arange(size)] += 1.0
-    err = _transform_error(0.5 * scale, norm_z, norm_r, norm_shift, norm_y, size)
-    err[~(shift.real > 0.0)] = np.inf
+    err = _transform_error(0.5 * scale, norm_z, norm_r, size)
     return decide_powers(t, err)
 
 
-def _deflated_norms(m: NDArray[np.complex128], tree: TreeElimination,
-                    shift: NDArray[np.complex128]
-                    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``‖Y‖_F`` and ``‖Y + cI‖_F`` for ``Y = M_FF − 1 M_0F`` (M tree-structured, shape
-    (B, n, n)), in O(n): the pattern entries are ``P_ij − r_j``, the others ``−r_j``."""
+def _deflated_norm(m: NDArray[np.complex128], tree: TreeElimination,
+                   shift: NDArray[np.complex128]) -> NDArray[np.float64]:
+    """``‖Y + cI‖_F`` for ``Y = M_FF − 1 M_0F`` (M tree-structured, shape (B, n, n)), in
+    O(n): the entries on the tree's pattern are ``P_ij − r_j`` (P = M_FF + cI,
+    r = M_0F), those off it ``−r_j``."""
     n, size = tree.n, tree.n - 1
     rows, mask = tree.rows, tree.mask
     src = np.broadcast_to(np.arange(1, n)[:, None], rows.shape)
     pvals = np.where(mask, m[:, src, rows + 1], 0.0)  # (B, n − 1, K)
+    pvals[:, :, 0] += shift[:, None]
     first = np.flatnonzero(tree.parent == 0)
     r = np.zeros((m.shape[0], size), dtype=m.dtype)
     r[:, first - 1] = m[:, 0, first]
     r_cols = r[:, rows]
     off = size * np.sum(np.abs(r) ** 2, axis=1) - np.sum(np.where(mask, np.abs(r_cols) ** 2, 0.0),
                                                          axis=(1, 2))
-    y2 = np.sum(np.where(mask, np.abs(pvals - r_cols) ** 2, 0.0), axis=(1, 2))
-    pvals[:, :, 0] += shift[:, None]
-    s2 = np.sum(np.where(mask, np.abs(pvals - r_cols) ** 2, 0.0), axis=(1, 2))
-    return np.sqrt(np.maximum(y2 + off, 0.0)), np.sqrt(np.maximum(s2 + off, 0.0))
+    on = np.sum(np.where(mask, np.abs(pvals - r_cols) ** 2, 0.0), axis=(1, 2))
+    return np.asarray(np.sqrt(np.maximum(on + off, 0.0)))
