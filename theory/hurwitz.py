@@ -3,11 +3,17 @@ right half-plane?
 
 For a stack of square matrices ``Y_b`` (real or complex, shape (B, N, N)) this decides,
 without computing a spectrum, whether ``ρ(T_b) < 1`` or ``ρ(T_b) > 1`` for the Cayley
-transform ``T = (Y + σI)⁻¹ (Y − σI) = I − 2σ (Y + σI)⁻¹`` (σ > 0). It maps an eigenvalue
-λ of Y to ``μ = (λ − σ)/(λ + σ)``, and ``|λ + σ|² (|μ|² − 1) = −4σ Re λ``, so
+transform with a shift s, ``Re s > 0``: ``T = (Y + s̄I)⁻¹ (Y − sI) = I − 2 Re(s) (Y + s̄I)⁻¹``.
+It maps an eigenvalue λ of Y to ``μ = (λ − s)/(λ + s̄)``, and
+``|λ + s̄|² (|μ|² − 1) = −4 Re(s) Re(λ)``, so for any such s
 
 - every ``Re λ > 0`` (stable) exactly when ``ρ(T) < 1``;
 - some ``Re λ < 0`` (unstable) exactly when ``ρ(T) > 1``.
+
+The shift is real, ``σ = SIGMA_FACTOR · ‖Y‖_F / √N``, or, for large trees, aimed at the
+mirror image ``−conj(θ)`` of an unstable eigenvalue θ found cheaply (:func:`aim`), which
+makes that eigenvalue's μ large and the trace test below conclusive without squaring;
+the choice of s affects only how fast a draw is decided, never the decision.
 
 Two facts about any N × N matrix X and integer j ≥ 1 decide it from the powers
 ``T^j``, ``j = 2^k``, computed by k repeated squarings:
@@ -18,10 +24,11 @@ Two facts about any N × N matrix X and integer j ≥ 1 decide it from the power
 
 Nothing is taken on trust from floating point, and every decision is about Y itself:
 
-- the computed ``Z ≈ (Y + σI)⁻¹`` has the residual ``R = (Y + σI) Z − I`` (computed, plus
-  a bound on its own rounding); ``(Y + σI)⁻¹ = Z (I + R)⁻¹``, so the computed
-  ``T̃ = fl(I − 2σZ)`` is within ``2σ ‖Z‖_F ‖R‖_F / (1 − ‖R‖_F)`` (plus the rounding of
-  forming it) of the exact ``T``, and that is the error the powers start from;
+- the computed ``Z ≈ (Y + s̄I)⁻¹`` has the residual ``R = (Y + s̄I) Z − I`` (computed, plus
+  a bound on its own rounding); ``(Y + s̄I)⁻¹ = Z (I + R)⁻¹``, so the computed
+  ``T̃ = fl(I − 2 Re(s) Z)`` is within ``2 Re(s) ‖Z‖_F ‖R‖_F / (1 − ‖R‖_F)`` (plus the
+  rounding of forming it) of the exact ``T``, and that is the error the powers start
+  from;
 - each squaring ``fl(X X) = X X + E`` with ``‖E‖_F ≤ γ ‖X‖_F²`` (γ = :data:`GAMMA_PER_ROW`
   · (N + 2) · u); the bound ``e_k`` on the error of the k-th power is carried along,
   ``e_k ≤ e_{k−1} (2 ‖X_{k−1}‖ + e_{k−1}) + γ ‖X_{k−1}‖²``, and subtracted from (or added
@@ -31,10 +38,10 @@ Nothing is taken on trust from floating point, and every decision is about Y its
   that of the imaginary axis, a failed residual, a grown error bound) are returned
   undecided (0), for a dense spectrum to decide.
 
-For a tree-structured matrix ``M = Y``'s undeflated form (one zero mode, right
-eigenvector ``1``), :class:`TreeElimination` computes ``(M + σI)⁻¹`` by Gaussian
-elimination leaves first (no fill-in, O(n²) per matrix for the dense inverse) instead
-of a dense O(n³) inversion.
+When Y is the deflation ``M_FF − 1 M_0F`` of a tree-structured M with ``M 1 = 0`` (a
+tree's closed loop in complex form), :class:`TreeElimination` computes ``(M + s̄I)⁻¹`` by
+Gaussian elimination leaves first (no fill-in: O(n²) per matrix for the dense inverse,
+O(n) per solve) instead of a dense O(n³) inversion.
 
 Pure numpy: no I/O.
 """
