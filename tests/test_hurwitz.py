@@ -19,6 +19,7 @@ from driftswarm.theory.hurwitz import (
     UNDECIDED,
     UNSTABLE,
     TreeElimination,
+    TreeMatrix,
     decide_powers,
     hurwitz_dense,
     hurwitz_tree,
@@ -96,6 +97,13 @@ def test_complex_form_is_the_realification_of_the_running_matrix() -> None:
                                        atol=1e-12)
     for name in ("square_maneuver.toml", "tetra3d.toml"):
         assert not BatchModel(build_model(load_scenario(SCEN / name))).complex_form
+    # a tree's loops by their entries, straight from the draws: those of the same matrices
+    paper = cases[0]
+    bm = BatchModel(build_model(paper))
+    draws = draw_sensors(paper.n, 2, 3, 0.2, 2.5, np.random.default_rng(1))
+    tm = bm.tree_loops(draws.sensors)
+    assert tm is not None and bm.tree is not None
+    np.testing.assert_array_equal(tm.dense(bm.tree), bm.field_parts(draws.sensors)[0])
 
 
 def _cases() -> list[tuple[str, Scenario, float, int]]:
@@ -179,7 +187,7 @@ def test_near_the_boundary_the_fast_path_is_right_or_defers(which: str) -> None:
                       for f in factors])
     assert np.all(rates[0:8:2] > 0) and np.all(rates[1:8:2] < 0)  # δ ≥ 1e-8: a clean crossing
     a = bm.field_parts(sensors)[0]
-    fast = (hurwitz_tree(a, bm.tree) if bm.tree is not None
+    fast = (hurwitz_tree(TreeMatrix.of_dense(a, bm.tree), bm.tree) if bm.tree is not None
             else hurwitz_dense(bm.deflated(a)))
     decided = fast != UNDECIDED
     np.testing.assert_array_equal((fast == STABLE)[decided], rates[decided] > 0)
@@ -257,12 +265,15 @@ def test_tree_elimination_is_the_inverse() -> None:
     graph, m = _tree_matrices(30, 5, 1)
     tree = TreeElimination.of(graph)
     assert tree is not None and TreeElimination.of(Graph.from_edges(3, [(0, 1), (1, 2), (2, 0)])) is None
+    tm = TreeMatrix.of_dense(m, tree)
+    np.testing.assert_array_equal(tm.dense(tree), m)
     shift = np.array([0.7, 1.1 + 0.3j, 2.0, 0.2 - 1.0j, 5.0])
-    inv = np.asarray(tree.inverse(m, shift)).transpose(1, 0, 2)
+    inv = np.asarray(tree.inverse(tm, shift)).transpose(1, 0, 2)
     np.testing.assert_allclose(inv, np.linalg.inv(m + shift[:, None, None] * np.eye(30)),
                                atol=1e-9)
     x = np.random.default_rng(2).normal(size=(30, 5)) + 0j
-    np.testing.assert_allclose(tree.matvec(m, x).T, np.einsum("bij,jb->bi", m, x), atol=1e-12)
+    np.testing.assert_allclose(tree.matvec(tm, x).T, np.einsum("bij,jb->bi", m, x), atol=1e-12)
+    np.testing.assert_allclose(tm.frobenius(), np.linalg.norm(m, axis=(1, 2)), rtol=1e-12)
 
 
 @pytest.mark.parametrize("n", [12, AIM_MIN_NODES + 10])
@@ -274,7 +285,7 @@ def test_tree_decisions_against_eigvals(n: int) -> None:
     assert tree is not None
     ev = np.linalg.eigvals(m)
     rate = np.array([e[np.argsort(np.abs(e))][1:].real.min() for e in ev])
-    dec = hurwitz_tree(m, tree)
+    dec = hurwitz_tree(TreeMatrix.of_dense(m, tree), tree, chunk=25)
     decided = dec != UNDECIDED
     assert decided.mean() > 0.9 and (dec == STABLE).any() and (dec == UNSTABLE).any()
     np.testing.assert_array_equal((dec == STABLE)[decided], rate[decided] > 0)

@@ -321,15 +321,14 @@ class TreeElimination:
         return cls(graph.n, parent, np.asarray(order, dtype=np.int64), rows, mask, ranks,
                    tuple(groups), tuple(by_depth))
 
-    def factor(self, m: NDArray[np.complex128], shift: NDArray[np.complex128]
+    def factor(self, tm: TreeMatrix, shift: NDArray[np.complex128]
                ) -> tuple[NDArray[np.complex128], NDArray[np.complex128], NDArray[np.complex128]]:
-        """``M_b + c_b I = F Π G`` for each tree-structured ``M_b`` (shape (B, n, n)): F unit
-        lower and G unit upper in leaves-first order, no pivoting (no fill-in: O(n)).
+        """``M_b + c_b I = F Π G`` for each matrix of a :class:`TreeMatrix`: F unit lower and
+        G unit upper in leaves-first order, no pivoting (no fill-in: O(n)).
 
         Parameters
         ----------
-        m : ndarray, shape (B, n, n), complex
-            Only the diagonal and the tree's entries are read.
+        tm : TreeMatrix
         shift : ndarray, shape (B,), complex
             c_b.
 
@@ -339,17 +338,15 @@ class TreeElimination:
             Π's diagonal, ``F[p(i), i]`` and ``G[i, p(i)]`` (row i for node i; non-finite
             where a pivot vanished).
         """
-        bsz, n = m.shape[0], self.n
-        idx = np.arange(n)
-        piv = np.ascontiguousarray((m[:, idx, idx] + shift[:, None]).T)
-        down = np.zeros((n, bsz), dtype=np.complex128)
-        up = np.zeros((n, bsz), dtype=np.complex128)
+        piv = tm.diag + shift[None, :]
+        down = np.zeros_like(piv)
+        up = np.zeros_like(piv)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             for kids in self.leaves_first:  # the root (no parent) last
                 par = self.parent[kids]
-                down[kids] = (m[:, par, kids] / piv[kids].T).T
-                up[kids] = (m[:, kids, par] / piv[kids].T).T
-                piv[par] -= down[kids] * m[:, kids, par].T
+                down[kids] = tm.down[kids] / piv[kids]
+                up[kids] = tm.up[kids] / piv[kids]
+                piv[par] -= down[kids] * tm.up[kids]
         return piv, down, up
 
     def solve(self, factors: tuple[NDArray[np.complex128], ...], rhs: NDArray[np.complex128]
@@ -374,29 +371,83 @@ class TreeElimination:
                 rhs[i] -= up[i][(..., *extra)] * rhs[int(self.parent[i])]
         return rhs
 
-    def inverse(self, m: NDArray[np.complex128], shift: NDArray[np.complex128]
-                ) -> NDArray[np.complex128]:
-        """``(M_b + c_b I)⁻¹`` for each tree-structured ``M_b`` (shape (B, n, n)),
-        node-major: ``out[i, b]`` is row i of draw b's inverse, shape (n, B, n); O(n²)
-        per matrix. Non-finite where a pivot vanished; the caller checks the residual."""
-        bsz, n = m.shape[0], self.n
+    def inverse(self, tm: TreeMatrix, shift: NDArray[np.complex128]) -> NDArray[np.complex128]:
+        """``(M_b + c_b I)⁻¹`` for each matrix of ``tm``, node-major: ``out[i, b]`` is row i
+        of draw b's inverse, shape (n, B, n); O(n²) per matrix. Non-finite where a pivot
+        vanished; the caller checks the residual."""
+        n, bsz = tm.diag.shape
         idx = np.arange(n)
         x = np.empty((n, bsz, n), dtype=np.complex128)
         x.fill(0.0)
         x[idx, :, idx] = 1.0
-        return self.solve(self.factor(m, shift), x)
+        return self.solve(self.factor(tm, shift), x)
 
-    def matvec(self, m: NDArray[np.complex128], x: NDArray[np.complex128]
-               ) -> NDArray[np.complex128]:
-        """``M_b x_b`` for node-major x (shape (n, B)), from the tree's entries: O(n)."""
-        n = self.n
-        idx = np.arange(n)
-        out = m[:, idx, idx].T * x
-        for i in range(1, n):
-            p = int(self.parent[i])
-            out[i] += m[:, i, p] * x[p]
-            out[p] += m[:, p, i] * x[i]
+    def matvec(self, tm: TreeMatrix, x: NDArray[np.complex128]) -> NDArray[np.complex128]:
+        """``M_b x_b`` for node-major x (shape (n, B)): O(n)."""
+        out = tm.diag * x
+        out[1:] += tm.up[1:] * x[self.parent[1:]]
+        for kids in self.leaves_first:  # distinct parents within a group
+            out[self.parent[kids]] += tm.down[kids] * x[kids]
         return out
+
+
+@dataclass(frozen=True)
+class TreeMatrix:
+    """A stack of B matrices whose off-diagonal pattern is a tree (a
+    :class:`TreeElimination`'s), by their entries, node-major.
+
+    Attributes
+    ----------
+    diag : ndarray, shape (n, B), complex
+        ``M_ii``.
+    down : ndarray, shape (n, B), complex
+        ``M[p(i), i]`` in row i (row 0, the root's, is zero).
+    up : ndarray, shape (n, B), complex
+        ``M[i, p(i)]`` in row i (row 0 is zero).
+    """
+
+    diag: NDArray[np.complex128]
+    down: NDArray[np.complex128]
+    up: NDArray[np.complex128]
+
+    @classmethod
+    def of_dense(cls, m: NDArray[np.complex128], tree: TreeElimination) -> TreeMatrix:
+        """The tree's entries of dense matrices (shape (B, n, n)); the others are not read."""
+        n, bsz = tree.n, m.shape[0]
+        idx = np.arange(n)
+        down = np.zeros((n, bsz), dtype=np.complex128)
+        up = np.zeros((n, bsz), dtype=np.complex128)
+        kids = idx[1:]
+        par = tree.parent[kids]
+        down[kids] = m[:, par, kids].T
+        up[kids] = m[:, kids, par].T
+        return cls(np.ascontiguousarray(m[:, idx, idx].T, dtype=np.complex128), down, up)
+
+    def __len__(self) -> int:
+        return int(self.diag.shape[1])
+
+    def take(self, idx: slice | NDArray[np.intp]) -> TreeMatrix:
+        """The matrices ``idx`` of the stack."""
+        return TreeMatrix(np.ascontiguousarray(self.diag[:, idx]),
+                          np.ascontiguousarray(self.down[:, idx]),
+                          np.ascontiguousarray(self.up[:, idx]))
+
+    def dense(self, tree: TreeElimination) -> NDArray[np.complex128]:
+        """The matrices, shape (B, n, n)."""
+        n, bsz = self.diag.shape
+        m = np.zeros((bsz, n, n), dtype=np.complex128)
+        idx = np.arange(n)
+        m[:, idx, idx] = self.diag.T
+        kids = idx[1:]
+        par = tree.parent[kids]
+        m[:, par, kids] = self.down[kids].T
+        m[:, kids, par] = self.up[kids].T
+        return m
+
+    def frobenius(self) -> NDArray[np.float64]:
+        """``‖M_b‖_F``, shape (B,)."""
+        return np.asarray(np.sqrt((np.abs(self.diag) ** 2 + np.abs(self.down) ** 2
+                                   + np.abs(self.up) ** 2).sum(axis=0)))
 
 
 def _rows_norm(x: NDArray[np.complex128]) -> NDArray[np.float64]:
@@ -421,11 +472,11 @@ AIM_OFFSET = 0.01
 ``Y + s̄I`` stays well conditioned."""
 
 
-def aim(m: NDArray[np.complex128], tree: TreeElimination,
+def aim(tm: TreeMatrix, tree: TreeElimination,
         sigma: NDArray[np.float64]) -> NDArray[np.complex128]:
     """A shift s for each draw's Cayley transform, aimed at an unstable eigenvalue.
 
-    Any s with ``Re s > 0`` gives an exact test (:func:`hurwitz_tree`); this one only
+    Any s with ``Re s > 0`` gives an exact test (:func:`cayley_tree`); this one only
     makes the unstable eigenvalue it finds dominate, so that the trace test proves
     instability with few or no squarings. θ is sought for ``Y = M_FF − 1 M_0F`` by
     power iteration on ``T_σ`` (its dominant eigenvalue is an unstable one when it
@@ -436,7 +487,7 @@ def aim(m: NDArray[np.complex128], tree: TreeElimination,
 
     Parameters
     ----------
-    m : ndarray, shape (B, n, n), complex
+    tm : TreeMatrix
     tree : TreeElimination
     sigma : ndarray, shape (B,)
 
@@ -444,15 +495,13 @@ def aim(m: NDArray[np.complex128], tree: TreeElimination,
     -------
     ndarray of complex, shape (B,)
     """
-    bsz, n = m.shape[0], tree.n
-    idx = np.arange(1, n)
-    diag = m[:, idx, idx].T  # (N, B)
+    n, bsz = tm.diag.shape
+    diag = tm.diag[1:]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         v = np.maximum(-diag.real / np.abs(diag), 0.05).astype(np.complex128)
 
         def normalized(u: NDArray[np.complex128]) -> NDArray[np.complex128]:
-            flat = u.T.copy().view(np.float64)
-            return u / np.sqrt(np.vecdot(flat, flat))[None, :]
+            return u / np.sqrt((u.real ** 2 + u.imag ** 2).sum(axis=0))[None, :]
 
         def z_y(factors: tuple[NDArray[np.complex128], ...], u: NDArray[np.complex128]
                 ) -> NDArray[np.complex128]:
@@ -464,53 +513,63 @@ def aim(m: NDArray[np.complex128], tree: TreeElimination,
         def rayleigh(u: NDArray[np.complex128]) -> NDArray[np.complex128]:
             full = np.zeros((n, bsz), dtype=np.complex128)
             full[1:] = u
-            w = tree.matvec(m, full)
+            w = tree.matvec(tm, full)
             return np.asarray(np.sum(np.conj(u) * (w[1:] - w[0]), axis=0))
 
         v = normalized(v)
-        fac = tree.factor(m, sigma.astype(np.complex128))
+        fac = tree.factor(tm, sigma.astype(np.complex128))
         for _ in range(AIM_POWER_STEPS):
             v = normalized(v - 2.0 * sigma[None, :] * z_y(fac, v))
         theta = rayleigh(v)
         for _ in range(AIM_RQI_STEPS):
-            v = normalized(z_y(tree.factor(m, -theta), v))
+            v = normalized(z_y(tree.factor(tm, -theta), v))
             quotient = rayleigh(v)
             theta = np.where(np.isfinite(quotient), quotient, theta)
         aimed = np.isfinite(theta) & (theta.real < 0.0)
     return np.where(aimed, -np.conj(theta) * (1.0 + AIM_OFFSET), sigma.astype(np.complex128))
 
 
-def hurwitz_tree(m: NDArray[np.complex128], tree: TreeElimination) -> Int8Array:
-    """As :func:`hurwitz_dense` for ``Y_b = M_FF − 1 M_0F`` (the non-zero spectrum of a
-    tree-structured ``M_b`` with ``M_b 1 = 0``, F = nodes 1..n−1), without forming Y
-    densely or inverting it densely, with the shift of each draw aimed by :func:`aim`
-    from :data:`AIM_MIN_NODES` nodes on (the draws the aimed transform leaves undecided
-    are tried again with s = σ).
+def hurwitz_tree(tm: TreeMatrix, tree: TreeElimination, chunk: int | None = None) -> Int8Array:
+    """As :func:`hurwitz_dense` for ``Y_b = M_FF − 1 M_0F`` (the non-zero spectrum of each
+    tree-structured ``M_b`` of ``tm`` with ``M_b 1 = 0``, F = nodes 1..n−1), without
+    forming Y densely or inverting it densely, with the shift of each draw aimed by
+    :func:`aim` from :data:`AIM_MIN_NODES` nodes on (the draws the aimed transform leaves
+    undecided are tried again with s = σ).
 
     Parameters
     ----------
-    m : ndarray, shape (B, n, n), complex
+    tm : TreeMatrix
     tree : TreeElimination
+    chunk : int, optional
+        At most this many matrices at once in the O(n²)-per-matrix stage (all at once
+        when None); the O(n) aiming treats the whole stack together.
     """
-    sigma = SIGMA_FACTOR * frobenius(m) / math.sqrt(tree.n)
+    bsz = len(tm)
+    step = bsz if chunk is None else max(1, chunk)
+    sigma = SIGMA_FACTOR * tm.frobenius() / math.sqrt(tree.n)
     sigma[sigma == 0.0] = 1.0
-    if tree.n < AIM_MIN_NODES:
-        return cayley_tree(m, tree, sigma.astype(np.complex128))
-    shift = aim(m, tree, sigma)
-    out = cayley_tree(m, tree, shift)
-    again = np.flatnonzero((out == UNDECIDED) & (shift != sigma))
+    plain = sigma.astype(np.complex128)
+    shift = plain if tree.n < AIM_MIN_NODES else aim(tm, tree, sigma)
+
+    def decide(idx: NDArray[np.intp], s: NDArray[np.complex128]) -> Int8Array:
+        parts = [cayley_tree(tm.take(idx[lo:lo + step]), tree, s[idx[lo:lo + step]])
+                 for lo in range(0, len(idx), step)]
+        return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int8)
+
+    out = decide(np.arange(bsz), shift)
+    again = np.flatnonzero((out == UNDECIDED) & (shift != plain))
     if len(again):
-        out[again] = cayley_tree(m[again], tree, sigma[again].astype(np.complex128))
+        out[again] = decide(again, plain)
     return out
 
 
-def cayley_tree(m: NDArray[np.complex128], tree: TreeElimination,
+def cayley_tree(tm: TreeMatrix, tree: TreeElimination,
                 shift: NDArray[np.complex128]) -> Int8Array:
-    """Decide, as :func:`hurwitz_dense`, ``Y_b = M_FF − 1 M_0F`` for tree-structured
-    ``M_b`` with ``M_b 1 = 0`` (F = nodes 1..n−1), through the Cayley transform with the
-    shift ``s_b`` (``Re s_b > 0``): ``T = (Y + s̄I)⁻¹ (Y − sI) = I − 2 Re(s) (Y + s̄I)⁻¹``,
-    whose eigenvalues ``μ = (λ − s)/(λ + s̄)`` satisfy ``|λ + s̄|² (|μ|² − 1) =
-    −4 Re(s) Re(λ)``, so ρ(T) < 1 exactly when Y is stable, whatever s.
+    """Decide, as :func:`hurwitz_dense`, ``Y_b = M_FF − 1 M_0F`` for the tree-structured
+    ``M_b`` of ``tm`` with ``M_b 1 = 0`` (F = nodes 1..n−1), through the Cayley transform
+    with the shift ``s_b`` (``Re s_b > 0``): ``T = (Y + s̄I)⁻¹ (Y − sI) = I − 2 Re(s)
+    (Y + s̄I)⁻¹``, whose eigenvalues ``μ = (λ − s)/(λ + s̄)`` satisfy ``|λ + s̄|² (|μ|² − 1)
+    = −4 Re(s) Re(λ)``, so ρ(T) < 1 exactly when Y is stable, whatever s.
 
     With ``Z = (M + s̄I)⁻¹`` (:meth:`TreeElimination.inverse`), ``Z_Y = Z_FF − 1 Z_0F`` is
     ``(Y + s̄I)⁻¹`` when M 1 = 0 (the change of coordinates ``p_0 = q_0``,
@@ -520,40 +579,39 @@ def cayley_tree(m: NDArray[np.complex128], tree: TreeElimination,
 
     Parameters
     ----------
-    m : ndarray, shape (B, n, n), complex
+    tm : TreeMatrix
     tree : TreeElimination
     shift : ndarray, shape (B,), complex
         s_b, ``Re s_b > 0``.
     """
-    bsz, n = m.shape[0], tree.n
+    n, bsz = tm.diag.shape
     size = n - 1
     cshift = np.conj(shift)
-    x = tree.inverse(m, cshift)
+    x = tree.inverse(tm, cshift)
     x[1:] -= x[0]
     z_y = x[1:, :, 1:]  # node-major rows of Z_Y = Z_FF − 1 Z_0F, shape (N, B, N)
     # Y + s̄I = P − 1 r: P = M_FF + s̄I on the tree's pattern, r = M_0F (children of 0)
-    idx = np.arange(1, n)
     first = np.flatnonzero(tree.parent == 0)
     with np.errstate(invalid="ignore", over="ignore"):
-        res = z_y * (m[:, idx, idx] + cshift[:, None]).T[:, :, None]
+        res = z_y * (tm.diag[1:] + cshift[None, :])[:, :, None]
         for i in range(2, n):  # the edges (i, p(i)) inside F
             p = int(tree.parent[i])
             if p > 0:
-                res[i - 1] += m[:, i, p][:, None] * z_y[p - 1]
-                res[p - 1] += m[:, p, i][:, None] * z_y[i - 1]
-        row0 = np.zeros((bsz, size), dtype=m.dtype)
+                res[i - 1] += tm.up[i][:, None] * z_y[p - 1]
+                res[p - 1] += tm.down[i][:, None] * z_y[i - 1]
+        row0 = np.zeros((bsz, size), dtype=np.complex128)
         for c in first.tolist():
-            row0 += m[:, 0, c][:, None] * z_y[c - 1]
+            row0 += tm.down[c][:, None] * z_y[c - 1]
         res -= row0[None]
         res[np.arange(size), :, np.arange(size)] -= 1.0
         norm_res = _rows_norm(res)
         del res
-        norm_shift = _deflated_norm(m, tree, cshift)
+        norm_shift = _deflated_norm(tm, tree, cshift)
         norm_z = _rows_norm(z_y)
         # each residual entry sums the pattern terms of its row, those of r and the −1
         terms = tree.rows.shape[1] + len(first) + 1
         norm_r = norm_res + _gamma(terms) * (norm_shift * norm_z + math.sqrt(size))
-    t = np.empty((bsz, size, size), dtype=m.dtype)
+    t = np.empty((bsz, size, size), dtype=np.complex128)
     scale = 2.0 * shift.real
     np.multiply(z_y.transpose(1, 0, 2), (-scale)[:, None, None], out=t)
     del z_y, x
@@ -562,21 +620,24 @@ def cayley_tree(m: NDArray[np.complex128], tree: TreeElimination,
     return decide_powers(t, err)
 
 
-def _deflated_norm(m: NDArray[np.complex128], tree: TreeElimination,
+def _deflated_norm(tm: TreeMatrix, tree: TreeElimination,
                    shift: NDArray[np.complex128]) -> NDArray[np.float64]:
-    """``‖Y + cI‖_F`` for ``Y = M_FF − 1 M_0F`` (M tree-structured, shape (B, n, n)), in
-    O(n): the entries on the tree's pattern are ``P_ij − r_j`` (P = M_FF + cI,
-    r = M_0F), those off it ``−r_j``."""
-    n, size = tree.n, tree.n - 1
-    rows, mask = tree.rows, tree.mask
-    src = np.broadcast_to(np.arange(1, n)[:, None], rows.shape)
-    pvals = np.where(mask, m[:, src, rows + 1], 0.0)  # (B, n − 1, K)
-    pvals[:, :, 0] += shift[:, None]
+    """``‖Y + cI‖_F`` for ``Y = M_FF − 1 M_0F`` (M of ``tm``), in O(n): with
+    ``P = M_FF + cI`` and ``r = M_0F``, the entries on the tree's pattern are
+    ``P_ij − r_j``, those off it ``−r_j``."""
+    n, bsz = tm.diag.shape
+    size = n - 1
     first = np.flatnonzero(tree.parent == 0)
-    r = np.zeros((m.shape[0], size), dtype=m.dtype)
-    r[:, first - 1] = m[:, 0, first]
-    r_cols = r[:, rows]
-    off = size * np.sum(np.abs(r) ** 2, axis=1) - np.sum(np.where(mask, np.abs(r_cols) ** 2, 0.0),
-                                                         axis=(1, 2))
-    on = np.sum(np.where(mask, np.abs(pvals - r_cols) ** 2, 0.0), axis=(1, 2))
-    return np.asarray(np.sqrt(np.maximum(on + off, 0.0)))
+    r = np.zeros((n, bsz), dtype=np.complex128)  # r_j in row j (node j), 0 in row 0
+    r[first] = tm.down[first]
+    r2 = np.abs(r) ** 2
+    on = np.abs(tm.diag[1:] + shift[None, :] - r[1:]) ** 2  # the diagonal of F
+    covered = r2[1:].sum(axis=0)
+    kids = np.flatnonzero(tree.parent > 0)
+    par = tree.parent[kids]
+    # entries (i, p(i)) = up_i − r_p and (p(i), i) = down_i − r_i, for edges inside F
+    on_sum = (on.sum(axis=0) + (np.abs(tm.up[kids] - r[par]) ** 2).sum(axis=0)
+              + (np.abs(tm.down[kids] - r[kids]) ** 2).sum(axis=0))
+    covered = covered + r2[par].sum(axis=0) + r2[kids].sum(axis=0)
+    off = size * r2.sum(axis=0) - covered
+    return np.asarray(np.sqrt(np.maximum(on_sum + off, 0.0)))

@@ -45,6 +45,7 @@ from driftswarm.theory.hurwitz import (
     STABLE,
     UNSTABLE,
     TreeElimination,
+    TreeMatrix,
     hurwitz_dense,
     hurwitz_tree,
 )
@@ -250,14 +251,19 @@ class BatchModel:
         assert self.maneuver is not None
         return base - (self.maneuver.kappa if s is None else s) * lam
 
+    def _gains(self, sensors: FloatArray) -> NDArray[np.complex128] | None:
+        """``d_i = a_i e^{j r_i}`` of each draw (shape (B, n)) in complex form, if every
+        ``D_i`` is ``[[α, −β], [β, α]]``; else None."""
+        if not self.complex_form:
+            return None
+        flat = _complex_blocks(sensors.reshape(-1, 2, 2))
+        return None if flat is None else flat.reshape(len(sensors), self.n)
+
     def field_parts(self, sensors: FloatArray) -> tuple[Field, Field | None]:
         """As :meth:`parts`, in the form the draws are solved in: complex, shape
         (B, n, n), when :attr:`complex_form` and the sensors are 2D rotations and scales
         (``D_i = [[α, −β], [β, α]]``); else real, shape (B, n·m, n·m)."""
-        d = None
-        if self.complex_form:
-            flat = _complex_blocks(sensors.reshape(-1, 2, 2))
-            d = None if flat is None else flat.reshape(len(sensors), self.n)
+        d = self._gains(sensors)
         if d is None:
             return self.parts(sensors)
         base = d[:, :, None] * self.lap[None]
@@ -293,19 +299,48 @@ class BatchModel:
         spectrum of :meth:`deflated`."""
         return np.asarray(np.linalg.eigvals(self.deflated(a)).real.min(axis=1))
 
+    def tree_loops(self, sensors: FloatArray) -> TreeMatrix | None:
+        """The complex closed loops ``diag(d) L`` of a tree without a maneuver by their tree
+        entries (O(n) per draw, no dense matrix), or None where the draws are not solved
+        that way."""
+        d = self._gains(sensors)
+        if d is None or self.tree is None or self.maneuver is not None:
+            return None
+        tree = self.tree
+        idx = np.arange(self.n)
+        kids = idx[1:]
+        par = tree.parent[kids]
+        down = np.zeros((self.n, len(d)), dtype=np.complex128)
+        up = np.zeros_like(down)
+        down[kids] = (d[:, par] * self.lap[par, kids]).T  # M[p(i), i] = d_p L_pi
+        up[kids] = (d[:, kids] * self.lap[kids, par]).T  # M[i, p(i)] = d_i L_ip
+        return TreeMatrix(np.ascontiguousarray((d * np.diag(self.lap)).T), down, up)
+
     def stability(self, a: Field) -> tuple[NDArray[np.bool_], NDArray[np.int8]]:
         """Whether each closed loop ``A_b`` is stable (every non-zero eigenvalue has
         ``Re λ > 0``) and how it was decided (:data:`BASIS_CAYLEY`, or
         :data:`BASIS_SPECTRUM` where the exact test left it undecided)."""
         if self.tree is not None and np.iscomplexobj(a):
-            dec = hurwitz_tree(np.asarray(a, dtype=np.complex128), self.tree)
-        else:
-            dec = hurwitz_dense(self.deflated(a))
+            return self.stability_tree(TreeMatrix.of_dense(np.asarray(a), self.tree))
+        dec = hurwitz_dense(self.deflated(a))
+        return self._settle(dec, lambda idx: a[idx])
+
+    def stability_tree(self, tm: TreeMatrix) -> tuple[NDArray[np.bool_], NDArray[np.int8]]:
+        """As :meth:`stability`, for closed loops given by their tree entries."""
+        assert self.tree is not None
+        tree = self.tree
+        dec = hurwitz_tree(tm, tree, chunk=self.chunk())
+        return self._settle(dec, lambda idx: tm.take(idx).dense(tree))
+
+    def _settle(self, dec: NDArray[np.int8], dense: Any
+                ) -> tuple[NDArray[np.bool_], NDArray[np.int8]]:
+        """Decisions of the exact test, with the undecided ones taken from the dense
+        spectrum of ``dense(idx)`` (the closed loops ``idx``, shape (k, n·r, n·r))."""
         stable = dec == STABLE
-        basis = np.full(len(a), BASIS_CAYLEY, dtype=np.int8)
+        basis = np.full(len(dec), BASIS_CAYLEY, dtype=np.int8)
         rest = np.flatnonzero((dec != STABLE) & (dec != UNSTABLE))
         if len(rest):
-            stable[rest] = self.rates(a[rest]) > 0
+            stable[rest] = self.rates(dense(rest)) > 0
             basis[rest] = BASIS_SPECTRUM
         return stable, basis
 
@@ -400,8 +435,11 @@ class BatchModel:
         return out
 
     def evaluate(self, draws: Draws) -> DrawResults:
-        """Stability, drift, shape error (and κ_critical) of every draw (in chunks)."""
-        step = self.chunk()
+        """Stability, drift, shape error (and κ_critical) of every draw (in chunks, but for
+        trees without a maneuver, which hold no dense matrix but per chunk inside the
+        exact test)."""
+        step = len(draws) if self.tree is not None and self.maneuver is None else self.chunk()
+        step = max(step, 1)
         parts = [self._evaluate(draws[lo:lo + step]) for lo in range(0, len(draws), step)]
         if len(parts) == 1:
             return parts[0]
@@ -429,8 +467,11 @@ class BatchModel:
             a = base - self.maneuver.kappa * lam
             stable, basis = self.stability(a)
         elif len(rest):
-            a_rest = self.field_parts(sensors[rest])[0]
-            stable[rest], basis[rest] = self.stability(a_rest)
+            tm = self.tree_loops(sensors[rest])
+            if tm is not None:
+                stable[rest], basis[rest] = self.stability_tree(tm)
+            else:
+                stable[rest], basis[rest] = self.stability(self.field_parts(sensors[rest])[0])
         v = np.full((bsz, self.m), np.nan)
         err = np.full(bsz, np.nan)
         ok = np.flatnonzero(stable)
