@@ -4,7 +4,10 @@ Rows for the paper's tree (n = 9) and a 100-agent grid tree, with misalignments 
 the cone certificate (R = 0.2 rad: no computation needed) and beyond it (R = 2 rad:
 nearly every draw unstable; R = 1.7 rad at n = 100: about half stable, the costly case
 for an exact test). Each row is timed ``--repeats`` times after a warm-up and shows the
-median and the best, and how the draws were decided: by the certificate, by the exact
+median and the best wall-clock rate, the median rate per CPU second of this process
+(single-threaded BLAS: what an otherwise idle core gives; on a machine shared with other
+work the wall-clock rate is lower by the share of a core this process got), and how the
+draws were decided: by the certificate, by the exact
 test of ``driftswarm.theory.hurwitz``, or by the dense spectrum. Beside them, measured in
 the same run: the same draws with stability from the dense spectrum of the real
 matrix, as every draw beyond the certificate was decided before the exact test, and one
@@ -54,48 +57,52 @@ def _draws(scen: Scenario, count: int, rotation_spread: float) -> Draws:
 
 
 def timed(scen: Scenario, count: int, rotation_spread: float, repeats: int
-          ) -> tuple[list[float], float, dict[int, float]]:
-    """Draws/s of each of ``repeats`` timings of ``count`` draws at S = 0.1 and the given
-    R (after one warm-up batch), P(unstable), and the fraction decided by each basis."""
+          ) -> tuple[list[float], list[float], float, dict[int, float]]:
+    """Draws per wall-clock second and per CPU second of each of ``repeats`` timings of
+    ``count`` draws at S = 0.1 and the given R (after one warm-up batch), P(unstable),
+    and the fraction decided by each basis."""
     bm = BatchModel(build_model(scen))
     draws = _draws(scen, count, rotation_spread)
     bm.evaluate(draws[:min(count, 50)])
-    rates = []
+    rates, cpu_rates = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         parts = [bm.evaluate(draws[lo:lo + BATCH]) for lo in range(0, count, BATCH)]
         rates.append(count / (time.perf_counter() - t0))
+        cpu_rates.append(count / (time.process_time() - c0))
     stable = np.concatenate([p.stable for p in parts])
     basis = np.concatenate([p.basis for p in parts if p.basis is not None])
     share = {k: float(np.mean(basis == k)) for k in (BASIS_CERTIFICATE, BASIS_CAYLEY,
                                                      BASIS_SPECTRUM)}
-    return rates, float(1.0 - stable.mean()), share
+    return rates, cpu_rates, float(1.0 - stable.mean()), share
 
 
-def dense_reference(scen: Scenario, count: int, rotation_spread: float) -> float:
-    """Draws/s with every draw's stability from the dense spectrum of the real deflated
-    matrix (``numpy.linalg.eigvals``, shape (n·m − m)²) and the drift of the stable ones
-    in closed form: the sweep as it was before the exact test."""
+def dense_reference(scen: Scenario, count: int, rotation_spread: float) -> tuple[float, float]:
+    """Draws per wall-clock and per CPU second with every draw's stability from the dense
+    spectrum of the real deflated matrix (``numpy.linalg.eigvals``, shape (n·m − m)²) and
+    the drift of the stable ones in closed form: the sweep as it was before the exact
+    test."""
     bm = BatchModel(build_model(scen))
     draws = _draws(scen, count, rotation_spread)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for lo in range(0, count, 200):
         sensors = draws[lo:lo + 200].sensors
         stable = bm.rates(bm.matrices(sensors)) > 0
         if stable.any():
             bm.steady_consensus(sensors[stable])
-    return count / (time.perf_counter() - t0)
+    return count / (time.perf_counter() - t0), count / (time.process_time() - c0)
 
 
-def odeint_one_draw(scen: Scenario, horizon: float = 100.0) -> float:
-    """Wall seconds for odeint to integrate one draw's closed loop over ``horizon``."""
+def odeint_one_draw(scen: Scenario, horizon: float = 100.0) -> tuple[float, float]:
+    """Wall and CPU seconds for odeint to integrate one draw's closed loop over
+    ``horizon``."""
     model = build_model(scen)
     system = model.system()
     a, c = system.a.toarray(), system.c
     t = np.linspace(0.0, horizon, 1001)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     odeint(lambda p, _t: -a @ p + c, scen.initial_positions().reshape(-1), t)
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
 def main() -> None:
@@ -113,24 +120,28 @@ def main() -> None:
           f"Python {platform.python_version()}, OPENBLAS_NUM_THREADS={threads}; "
           f"{time.strftime('%Y-%m-%d %H:%M')}, load average {os.getloadavg()[0]:.1f}")
     print(f"# rerun: python -m bench.sweep --draws {args.draws} --repeats {args.repeats}\n")
-    print("| scenario | R (rad) | draws | draws/s, median (best) | P(unstable) | decided by "
-          "certificate / exact test / dense spectrum | dense spectrum only | target |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| scenario | R (rad) | draws | draws/s, median (best) | per CPU second | P(unstable) "
+          "| decided by certificate / exact test / dense spectrum | dense spectrum only: "
+          "draws/s, per CPU second | target |")
+    print("|---|---|---|---|---|---|---|---|---|")
     small = max(1000, args.draws // 10)
     rows = ((paper, 0.2, args.draws, ">= 20,000"), (paper, 2.0, args.draws, ">= 20,000"),
             (big, 0.2, small, ">= 1,000"), (big, 2.0, small, ">= 1,000"),
             (big, 1.7, small // 2, ">= 1,000"))
     for scen, r, count, target in rows:
-        rates, p_un, share = timed(scen, count, r, args.repeats)
-        ref = "" if r < 1.0 else f"{dense_reference(scen, min(count, 100 if scen.n > 50 else 4000), r):,.0f}"
+        rates, cpu_rates, p_un, share = timed(scen, count, r, args.repeats)
+        ref = ""
+        if r >= 1.0:
+            wall, cpu = dense_reference(scen, min(count, 100 if scen.n > 50 else 4000), r)
+            ref = f"{wall:,.0f}, {cpu:,.0f}"
         print(f"| {scen.name} (n = {scen.n}) | {r:g} | {count} | {statistics.median(rates):,.0f} "
-              f"({max(rates):,.0f}) | {p_un:.3f} | {share[BASIS_CERTIFICATE]:.0%} / "
-              f"{share[BASIS_CAYLEY]:.0%} / {share[BASIS_SPECTRUM]:.1%} | {ref} | {target} |",
-              flush=True)
+              f"({max(rates):,.0f}) | {statistics.median(cpu_rates):,.0f} | {p_un:.3f} | "
+              f"{share[BASIS_CERTIFICATE]:.0%} / {share[BASIS_CAYLEY]:.0%} / "
+              f"{share[BASIS_SPECTRUM]:.1%} | {ref} | {target} |", flush=True)
     for scen in (paper, big):
-        wall = odeint_one_draw(scen)
+        wall, cpu = odeint_one_draw(scen)
         print(f"\none draw by odeint, {scen.name} (n = {scen.n}), 100 s simulated: "
-              f"{wall * 1e3:.1f} ms ({1 / wall:,.1f} draws/s)")
+              f"{wall * 1e3:.1f} ms ({1 / wall:,.1f} draws/s; {cpu * 1e3:.1f} ms of CPU)")
 
 
 if __name__ == "__main__":
