@@ -60,6 +60,11 @@ DENSE_LIMIT = 600
 CHUNK_ENTRIES = 1_000_000
 """Draws are evaluated in chunks whose matrices hold at most this many entries each."""
 
+SMALL_BISECTION = 6
+"""κ_critical's bisection steps decide reduced matrices of at most this many rows by the
+dense spectrum: within 1e-3 of the boundary LAPACK is then faster than the squarings
+(15 µs against 17 µs for 6 × 6 real matrices; from 8 rows on the exact test is faster)."""
+
 BASIS_CERTIFICATE = 0
 """``DrawResults.basis``: stable by the cone certificate (κ = 0, every angle < 90°)."""
 BASIS_CAYLEY = 1
@@ -405,9 +410,15 @@ class BatchModel:
         base, lam = self.field_parts(sensors)  # built once; A(s) = base - sign·s·lam
         assert lam is not None
 
-        def unstable_at(idx: NDArray[np.intp], s: FloatArray | float) -> NDArray[np.bool_]:
+        small = (self.n - 1) * self._rows(base) <= SMALL_BISECTION
+
+        def unstable_at(idx: NDArray[np.intp], s: FloatArray | float,
+                        near: bool = False) -> NDArray[np.bool_]:
             scale = sign * np.broadcast_to(np.asarray(s, dtype=np.float64), idx.shape)
-            return ~self.stability(base[idx] - scale[:, None, None] * lam[idx])[0]
+            a = base[idx] - scale[:, None, None] * lam[idx]
+            if near and small:
+                return np.asarray(self.rates(a) <= 0)
+            return ~self.stability(a)[0]
 
         out = np.full(bsz, np.inf)
         lo = np.zeros(bsz)
@@ -426,7 +437,7 @@ class BatchModel:
         todo = np.flatnonzero(np.isfinite(hi))
         while len(todo):
             mid = 0.5 * (lo[todo] + hi[todo])
-            bad = unstable_at(todo, mid)
+            bad = unstable_at(todo, mid, near=True)
             lo[todo[~bad]] = mid[~bad]
             hi[todo[bad]] = mid[bad]
             todo = todo[hi[todo] - lo[todo] > rel_tol * hi[todo]]
