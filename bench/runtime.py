@@ -69,7 +69,8 @@ def vm_rss_kib(pid: int) -> int | None:
 
 
 def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
-           sample_rss: bool = False, per_process: int = 1) -> tuple[dict, Path, int | None]:
+           sample_rss: bool = False, per_process: int = 1, insecure: bool = False
+           ) -> tuple[dict, Path, int | None]:
     """Run ``driftswarm run`` on ``scen``; return its meta.json (plus the start-up time
     and, in lockstep, ``cpu_per_tick_s``: CPU seconds per tick of the world and of the
     mean agent process, sampled from /proc while the loop runs; with ``sample_rss``,
@@ -83,7 +84,8 @@ def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
     launched = time.time()
     proc = subprocess.Popen([sys.executable, "-m", "driftswarm", "run", str(scen), "--mode", mode,
                              "--speed", str(speed), "--out", str(out), "--run-id", run_id,
-                             "--no-progress", "--agents-per-process", str(per_process)],
+                             "--no-progress", "--agents-per-process", str(per_process),
+                             *(["--insecure"] if insecure else [])],
                             cwd=ROOT, stderr=subprocess.DEVNULL)
     run_dir = out / run_id
 
@@ -135,7 +137,7 @@ def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
     return meta, run_dir, max(rss) if rss else None
 
 
-TABLES = ("scale", "lockstep", "hosted", "realtime", "paper")
+TABLES = ("scale", "lockstep", "hosted", "realtime", "paper", "security")
 
 
 def main() -> None:
@@ -175,6 +177,8 @@ def main() -> None:
             realtime_table(Path(d), args.realtime_sizes)
         if "paper" in want:
             paper_realtime(Path(d))
+        if "security" in want:
+            security_table(Path(d), args.ticks)
     if rss_kib:
         print(f"resident memory of one agent process (VmRSS, peak sampled): "
               f"{rss_kib / 1024:.1f} MiB")
@@ -303,6 +307,31 @@ def paper_realtime(d: Path) -> None:
     print(f"\npaper scenario, realtime --speed 5, 100 s simulated: drift error "
           f"{res.measured.velocity_error:.2e} (target < 2e-2), shape error "
           f"{res.measured.shape_error_relative:.2e} relative")
+
+
+def security_table(d: Path, ticks: int, pairs: int = 5) -> None:
+    """What the default security costs: lockstep n = 9 runs with credentials and the
+    router's ACL (``driftswarm run``) and without (``--insecure``), alternating, pair by
+    pair, so both see the same load."""
+    scen = d / "sec9.toml"
+    grid_tree(scen, 9, duration=ticks * 0.01)
+    print("| lockstep n = 9, pair | secure: tick p50 ms, ticks/s | insecure: tick p50 ms, "
+          "ticks/s | p50 secure / insecure |")
+    print("|---|---|---|---|")
+    ratios = []
+    for k in range(pairs):
+        row = []
+        for insecure in (False, True) if k % 2 == 0 else (True, False):
+            meta, _, _ = launch(scen, d, "lockstep", insecure=insecure)
+            lat = meta["tick_latency_s"]
+            row.append((insecure, lat["p50"], lat["count"] / meta["loop_wall_s"]))
+        sec = next(r for r in row if not r[0])
+        ins = next(r for r in row if r[0])
+        ratios.append(sec[1] / ins[1])
+        print(f"| {k + 1} | {sec[1] * 1e3:.3f}, {sec[2]:.0f} | {ins[1] * 1e3:.3f}, "
+              f"{ins[2]:.0f} | {ratios[-1]:.2f} |")
+    print(f"\nmedian p50 ratio secure / insecure over {pairs} pairs: "
+          f"{float(np.median(ratios)):.2f}\n")
 
 
 if __name__ == "__main__":
