@@ -17,6 +17,7 @@ import json
 import os
 import random
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -130,6 +131,17 @@ def test_three_hosts_lockstep_is_bit_identical_to_one_host(net: Hosts, tmp_path:
     # nothing but the bundles' own processes: no namespace process outlives its host
     for h in ("a", "b", "c"):
         assert procs[h].poll() is not None
+    # analyze works on another host given the run directory (copied there from a's bundle)
+    copy = out / "b" / "runs" / run_id
+    shutil.copytree(out / "a" / "runs" / run_id, copy)
+    there = subprocess.run(["ip", "netns", "exec", net.ns["b"], *CLI, "analyze", str(copy),
+                            "--json"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    here = subprocess.run([*CLI, "analyze", str(single / run_id), "--json"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert there.returncode == here.returncode == 0, there.stderr + here.stderr
+    a, b = json.loads(there.stdout), json.loads(here.stdout)
+    for key in ("velocity", "relative_positions", "shape_error", "convergence_rate"):
+        assert a[key] == b[key], key  # bit-identical runs, the same numbers
 
 
 def _probe(net: Hosts, host: str, *args: str, log: Path) -> subprocess.Popen[bytes]:
