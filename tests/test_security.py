@@ -127,23 +127,32 @@ def test_an_attacker_with_run_credentials_changes_nothing(
         viewer.declare_subscriber(keys.everything, obs)
         wait_for(lambda: obs.tick >= 1, 60, "the lockstep loop to start")
         u = np.array([50.0, -50.0])
+        # BLOCK: under load a DROP put may be discarded in the attacker's own queue; every
+        # forged message must reach the router (to be refused there), every probe arrive
+        block = zenoh.CongestionControl.BLOCK
         for i in range(1000):  # agent 3's identity on agent 5's command key
             a3.put(keys.agent_cmd(5), encode(Command(rid, 5, obs.tick, 0.0, u, 0.0,
-                                                     FORGED_SEQ + i)))
+                                                     FORGED_SEQ + i)), congestion_control=block)
         for i in range(10):
             a3.put(keys.world_state, encode(State(rid, FORGED_TICK + i, 1e7, (3, 5),
-                                                  np.zeros((2, 2)))))
-            a3.put(keys.world_control, encode(Control(rid, "stop", 0.0, "forged")))
-            a3.put(f"{keys.prefix}/junk/{i}", b"x" * 1024)
-            a3.put(f"elsewhere/junk/{i}", b"x" * 1024)
+                                                  np.zeros((2, 2)))), congestion_control=block)
+            a3.put(keys.world_control, encode(Control(rid, "stop", 0.0, "forged")),
+                   congestion_control=block)
+            a3.put(f"{keys.prefix}/junk/{i}", b"x" * 1024, congestion_control=block)
+            a3.put(f"elsewhere/junk/{i}", b"x" * 1024, congestion_control=block)
             tool.put(keys.agent_cmd(3), encode(Command(rid, 3, obs.tick, 0.0, u, 0.0,
-                                                       FORGED_SEQ + i)))
+                                                       FORGED_SEQ + i)), congestion_control=block)
         for i in range(10):  # allowed to agent 3, last on its link: a barrier
-            a3.put(keys.agent_events(3), encode(Event(rid, "agent/3", "probe", 0.0, str(i))))
+            a3.put(keys.agent_events(3), encode(Event(rid, "agent/3", "probe", 0.0, str(i))),
+                   congestion_control=block)
         replies = tool.get(keys.agent_inject(3), timeout=10.0, payload=encode(
             Inject(rid, 0.0, {"kind": "scale", "value": 1.1, "at": 1000.0})))
         acks = [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
-        wait_for(lambda: obs.probes == 10, 30, "agent 3's probe events")
+        try:
+            wait_for(lambda: obs.probes == 10, 30, "agent 3's probe events")
+        except AssertionError as e:  # say whether the run had already ended
+            raise AssertionError(f"{e}: {obs.probes} probes, last tick {obs.tick}, "
+                                 f"launcher exit {launcher.poll()}, acks {acks}") from None
         tick_after = obs.tick
         # the attack was over while the loop still ran (else the run was too short)
         wait_for(lambda: obs.tick > tick_after, 30, "a state after the attack")
