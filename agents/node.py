@@ -360,6 +360,16 @@ class AgentNode:
         self.drops.add(key, "world", exc.reason)
         self.rlog.warning(f"drop:{exc.reason}", f"dropped message on {key}: {exc}")
 
+    def admit(self, guard: TickGuard, st: State) -> bool:
+        """Whether ``guard`` finds the state's tick plausible now; an implausible state is
+        dropped, counted and logged (rate-limited) here."""
+        why = guard.check(st.tick, st.t, time.monotonic())
+        if why is None:
+            return True
+        self._implausible(self.keys.world_state, why,
+                          f"tick {st.tick} at t={st.t:g} after tick {guard.tick}")
+        return False
+
     def _implausible(self, key: str, why: str, text: str) -> None:
         self.drops.add(key, "world", why)
         self.rlog.warning(f"drop:{why}", f"dropped message on {key}: {why}: {text}")
@@ -368,10 +378,7 @@ class AgentNode:
         """A valid state arrived: unless its tick is implausible (dropped and counted),
         keep what this agent sees; in lockstep, answer it."""
         with self._lock:
-            why = self.guard.check(st.tick, st.t, time.monotonic())
-            if why is not None:
-                self._implausible(self.keys.world_state, why,
-                                  f"tick {st.tick} at t={st.t:g} after tick {self.guard.tick}")
+            if not self.admit(self.guard, st):
                 return
             if st.final:
                 self.final_seen.set()
@@ -580,10 +587,7 @@ class Host:
     def _on_state(self, st: State) -> None:
         first = self.nodes[0]
         with self.lock:
-            why = self.guard.check(st.tick, st.t, time.monotonic())
-            if why is not None:
-                first._implausible(self.keys.world_state, why,
-                                   f"tick {st.tick} at t={st.t:g} after tick {self.guard.tick}")
+            if not first.admit(self.guard, st):
                 return
             if st.final:
                 first.final_seen.set()
