@@ -303,9 +303,10 @@ def test_every_fault_kind_has_its_effect(tmp_path: Path, hex_scenario: HexScenar
 
     scen_path = hex_scenario(KINDS, "duration = 10.0\ncommand_timeout = 0.3\n")
     runs = []
-    for _ in range(2):
+    for extra in ([], ["--duration", "2.5"]):  # the second run only checks the noise
         rid = fresh_run_id("kinds")
-        res = run_cli(["run", str(scen_path), "--run-id", rid, "--out", str(tmp_path)], rid, 240)
+        res = run_cli(["run", str(scen_path), "--run-id", rid, "--out", str(tmp_path), *extra],
+                      rid, 240)
         assert res.returncode == 0, res.stderr[-3000:]
         runs.append(load_run(tmp_path / rid))
     run = runs[0]
@@ -391,11 +392,17 @@ def paper_with(faults: str, duration: float) -> str:
 def test_split_sensing_graph_is_measured_group_by_group(
         tmp_path: Path, run_id: str, scenario_file: Callable[..., Path]) -> None:
     """Agents 4 and 5 stop seeing each other from t = 10 to 160 s: the run's two halves
-    drift apart, each as its own group's prediction says (and not as one swarm)."""
+    drift apart, each as its own group's prediction says (and not as one swarm).
+
+    The nine agents run hosted in one process (``--agents-per-process 9``): the same laws,
+    faults and wire per agent (issue 12), at a third of the wall time of ten processes
+    for these 18,000 ticks; one process per agent is covered by the paper run in
+    test_runtime."""
     scen = scenario_file(paper_with("".join(
         f'\n[[faults]]\nagent = {a}\nkind = "dropout"\nat = 10.0\nuntil = 160.0\n'
         f"neighbour = {b}\n" for a, b in ((4, 5), (5, 4))), 180.0))
-    res = run_cli(["run", str(scen), "--run-id", run_id, "--out", str(tmp_path)], run_id, 300)
+    res = run_cli(["run", str(scen), "--run-id", run_id, "--out", str(tmp_path),
+                   "--agents-per-process", "9"], run_id, 300)
     assert res.returncode == 0, res.stderr[-3000:]
     out = analyze(load_run(tmp_path / run_id)).to_json()
     split = [s for s in out["segments"] if s["predicted"].get("split")]
@@ -414,12 +421,14 @@ def test_two_crashed_bodies_settle_where_the_recorded_resting_places_say(
         tmp_path: Path, run_id: str, scenario_file: Callable[..., Path]) -> None:
     """Agents 1 and 9 crash at t = 30 and stay down: predict leaves the shape to the run;
     analyze predicts it from where the two bodies stopped, and the free agents settle
-    there to 1e-3."""
+    there to 1e-3. Hosted in one process, as the split-graph run above: a hosted crash
+    stops only its own agent."""
     scen = scenario_file(paper_with("".join(
         f'\n[[faults]]\nagent = {a}\nkind = "crash"\nat = 30.0\n' for a in (1, 9)), 130.0))
     pred = predict(load_scenario(scen)).to_json()
     assert "relative_positions" not in pred["segments"][-1]
-    res = run_cli(["run", str(scen), "--run-id", run_id, "--out", str(tmp_path)], run_id, 300)
+    res = run_cli(["run", str(scen), "--run-id", run_id, "--out", str(tmp_path),
+                   "--agents-per-process", "9"], run_id, 300)
     assert res.returncode == 0, res.stderr[-3000:]
     out = analyze(load_run(tmp_path / run_id)).to_json()
     last = out["segments"][-1]
