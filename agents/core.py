@@ -442,8 +442,13 @@ class HostController:
         p = st.positions[self.rows].ravel()
         return np.asarray((self.gain @ p).reshape(-1, self.m) + self.offset, dtype=np.float64)
 
-    def step(self, st: State, age: float = 0.0) -> HostStep:
-        """The hosted agents' outputs for the newest state ``st``, data ``age`` old (sim s)."""
+    def step(self, st: State, age: float = 0.0, due: NDArray[np.bool_] | None = None
+             ) -> HostStep:
+        """The hosted agents' outputs for the newest state ``st``, data ``age`` old (sim s).
+
+        ``due`` (shape (K,), realtime): only these agents compute now; the others are not
+        stepped at all (their faults, counters and delay queues stay as they are).
+        Default: every hosted agent (lockstep)."""
         t = st.t
         if not self._started:  # the first time each agent saw (a crash is never replayed)
             self._started = True
@@ -451,11 +456,11 @@ class HostController:
                 ctl.faults.observe(t)
                 if ctl.faults.faults or ctl.view is not None or not self.batched:
                     self._own.add(h)
-        send = ~self.crashed
-        own = sorted(h for h in self._own if not self.crashed[h])
+        send = ~self.crashed if due is None else due & ~self.crashed
+        own = sorted(h for h in self._own if send[h])
         if self.batched:
             u = self.law_u(st)
-            if self.max_age is not None and age > self.max_age:
+            if self.max_age is not None and age > self.max_age and send.any():
                 send = np.zeros_like(send)  # every agent's data is this old
                 self.counts["stale"] += 1
         else:
@@ -480,3 +485,51 @@ class HostController:
                     garbage.append((ctl.id, out.payload))
         rows = np.flatnonzero(send).astype(np.intp)
         return HostStep(rows, u[rows], garbage, crashed)
+
+
+class Schedule:
+    """When each agent of a realtime hosting process computes next (pure; wall seconds
+    of a monotonic clock handed in).
+
+    Agent k computes every ``period[k]`` wall seconds, its own rate, from a phase of
+    ``k / K`` of its period after ``start`` (the hosted agents spread over the period,
+    as independent processes would be). One thread serves them all: it wakes at the
+    earliest due time, but at most once per ``resolution`` (default a tenth of the
+    shortest period), and every agent due by then computes, so an agent computes at most
+    ``resolution`` late and never more often than its rate. An agent that fell a whole
+    period behind (a stalled process) skips to ``now + period`` instead of bursting.
+
+    Parameters
+    ----------
+    period : ndarray, shape (K,)
+        Each agent's wall period (s), > 0.
+    start : float
+        Monotonic wall time (s) of the schedule's origin.
+    resolution : float, optional
+        Shortest wall time between two wakes (s).
+    """
+
+    def __init__(self, period: FloatArray, start: float, resolution: float | None = None
+                 ) -> None:
+        self.period = np.asarray(period, dtype=np.float64)
+        k = len(self.period)
+        self.next = start + self.period * (np.arange(k) / max(k, 1))
+        self.resolution = float(self.period.min()) / 10.0 if resolution is None \
+            else resolution
+        self.active = np.ones(k, dtype=bool)
+        self._last = -np.inf
+
+    def due(self, now: float) -> NDArray[np.bool_]:
+        """The active agents due at ``now`` (shape (K,)); their next times move on."""
+        self._last = now
+        d = self.active & (self.next <= now)
+        self.next[d] += self.period[d]
+        behind = d & (self.next <= now)
+        self.next[behind] = now + self.period[behind]
+        return d
+
+    def wake(self) -> float:
+        """When to wake next (monotonic s; inf when no agent is active)."""
+        if not self.active.any():
+            return np.inf
+        return max(float(self.next[self.active].min()), self._last + self.resolution)

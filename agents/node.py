@@ -42,6 +42,7 @@ from driftswarm.agents.core import (
     Garbage,
     HostController,
     HostStep,
+    Schedule,
     TickGuard,
 )
 from driftswarm.runtime.proc import RateLimitedLog, identity, setup_logging, versions
@@ -256,7 +257,7 @@ class AgentNode:
 
     # --- lifecycle ---------------------------------------------------------------------
     def start(self, own_subscribers: bool = True, publisher: bool = True,
-              queryables: bool = True) -> None:
+              queryables: bool = True, timer: bool = True) -> None:
         """Declare subscribers, queryables and publisher, then the liveliness token.
 
         Parameters
@@ -271,6 +272,8 @@ class AgentNode:
             False when the host answers this agent's info and inject queries (zenoh's
             Python binding gives every callback a thread of its own: 625 agents with two
             queryables each were 1,250 threads in one process).
+        timer : bool
+            Realtime: False when the host's one thread computes this agent at its rate.
         """
         s, k = self.session, self.keys
         if self.cfg.view is not None:
@@ -301,7 +304,7 @@ class AgentNode:
                s.declare_queryable(k.agent_inject(self.id), self._on_inject)]
               if queryables else []),
         ]
-        if self.cfg.mode == "realtime":
+        if self.cfg.mode == "realtime" and timer:
             self._timer = threading.Thread(target=self._tick_loop, name=f"agent-{self.id}",
                                            daemon=True)
             self._timer.start()
@@ -486,11 +489,15 @@ class AgentNode:
 
 
 class Host:
-    """A lockstep process hosting several agents, computed as one (module docstring).
+    """A process hosting several agents, computed as one (module docstring).
 
     One subscriber each for the world's state, control and liveliness; one
     :class:`~driftswarm.agents.core.TickGuard`; per agent an :class:`AgentNode` for its
     token, info and inject queryables (sharing the host's lock, guard and drop counter).
+    Lockstep: every state is answered at once. Realtime: one thread serves every
+    agent's own rate (:class:`~driftswarm.agents.core.Schedule`), each due agent
+    computing from the newest state, and the due agents' commands leave as one batch
+    (with their data age); no thread per agent.
     """
 
     def __init__(self, cfg: AgentConfig, laws: list[LocalLaw], session: Any,
@@ -518,6 +525,8 @@ class Host:
         self._pub: Any = None
         self._agent_pubs: dict[int, Any] = {}
         self._decls: list[Any] = []
+        self._newest: tuple[State, float] | None = None
+        self._timer: threading.Thread | None = None
 
     def start(self) -> None:
         """Subscribers and publisher(s), then every agent's queryables and token."""
@@ -526,7 +535,9 @@ class Host:
         versions()  # read once now, not by hundreds of info queries answered at once
 
         s, k = self.session, self.keys
-        block = zenoh.CongestionControl.BLOCK
+        # as AgentNode.start: BLOCK in lockstep, DROP in realtime
+        block = zenoh.CongestionControl.BLOCK if self.cfg.mode == "lockstep" \
+            else zenoh.CongestionControl.DROP
         if self.host is not None:
             self._pub = s.declare_publisher(k.host_cmd(self.host), express=True,
                                             congestion_control=block)
@@ -544,7 +555,30 @@ class Host:
                         s.declare_queryable(f"{k.prefix}/agent/*/info", self._on_agent_info),
                         s.declare_queryable(f"{k.prefix}/agent/*/inject", self._on_inject)]
         for node in self.nodes:
-            node.start(own_subscribers=False, publisher=False, queryables=False)
+            node.start(own_subscribers=False, publisher=False, queryables=False, timer=False)
+        if self.cfg.mode == "realtime":
+            self._timer = threading.Thread(target=self._tick_loop, name="host-agents",
+                                           daemon=True)
+            self._timer.start()
+
+    def _tick_loop(self) -> None:
+        """Realtime: every hosted agent at its own rate, served by this one thread."""
+        speed = self.cfg.speed
+        sched = Schedule(np.array([1.0 / (n.rate * speed) for n in self.nodes]),
+                         time.monotonic())
+        while not self.stop.is_set():
+            with self.lock:
+                now = time.monotonic()  # inside: no state arrives after it before the step
+                sched.active = ~self.ctl.crashed
+                due = sched.due(now)
+                newest = self._newest
+                if newest is not None and not newest[0].final and due.any():
+                    st, arrived = newest
+                    age = (now - arrived) * speed
+                    self._send(st, self.ctl.step(st, age, due), age)
+            left = sched.wake() - time.monotonic()
+            if left > 0 and self.stop.wait(min(left, 1.0)):
+                return
 
     def _on_agent_info(self, query: Any) -> None:
         """An info query on ``agent/<id>/info`` (or a wildcard): each hosted agent it
@@ -569,6 +603,8 @@ class Host:
         for d in self._decls:
             d.undeclare()
         self._decls = []
+        if self._timer is not None:
+            self._timer.join(timeout=1.0)
 
     def _on_info(self, query: Any) -> None:
         """The process's identity and its agents' counters, in one reply."""
@@ -592,11 +628,19 @@ class Host:
             if st.final:
                 first.final_seen.set()
             self.ctl.observe(st)
-            if not st.final:
+            if self.cfg.mode != "lockstep":
+                if self._newest is None or st.tick > self._newest[0].tick:
+                    self._newest = (st, time.monotonic())
+            elif not st.final:
                 self._send(st, self.ctl.step(st, 0.0))
 
-    def _send(self, st: State, out: HostStep) -> None:
-        """Publish one tick's commands: one batch, or one command per agent."""
+    def _send(self, st: State, out: HostStep, age: float = 0.0) -> None:
+        """Publish one step's commands (computed from ``st``, data ``age`` old, sim s): one
+        batch, or one command per agent."""
+        max_age = self.cfg.scenario.run.max_age
+        if max_age is not None and age > max_age:
+            self.nodes[0].rlog.warning("stale", f"neighbour data {age:.3f} s old > max_age "
+                                                f"{max_age:g}")
         for node in self.nodes:
             if node.id in out.crashed:
                 node.crash(f"crash fault at t={st.t:.3f}")
@@ -606,21 +650,24 @@ class Host:
         if self.host is not None:
             self.seq += 1
             k = len(ids)
-            self._pub.put(encode(Batch(self.keys.run, self.host, st.t, ids,
-                                       np.full(k, st.tick, dtype=np.int64), np.full(k, st.t),
-                                       out.u, np.zeros(k), self.seq)))
+            if k:
+                self._pub.put(encode(Batch(self.keys.run, self.host, st.t, ids,
+                                           np.full(k, st.tick, dtype=np.int64),
+                                           np.full(k, st.t), out.u, np.full(k, age),
+                                           self.seq)))
             return
         for aid, u in zip(ids.tolist(), out.u, strict=True):
             self.seq += 1
             self._agent_pubs[aid].put(encode(Command(self.keys.run, aid, st.tick, st.t, u,
-                                                     0.0, self.seq)))
+                                                     age, self.seq)))
 
 
 def run(cfg: AgentConfig, session: Any, stop: threading.Event) -> int:
-    """Host the configured agents on ``session`` until stopped."""
+    """Host the configured agents on ``session`` until stopped: one agent as an
+    :class:`AgentNode`, several as one :class:`Host`."""
     laws = local_laws(build_model(cfg.scenario), list(cfg.ids))
     hosted_laws = [laws[cfg.index_of[aid]] for aid in cfg.agent_ids]
-    if len(hosted_laws) > 1 and cfg.mode == "lockstep":
+    if len(hosted_laws) > 1:
         host = Host(cfg, hosted_laws, session, stop)
         try:
             host.start()
@@ -628,42 +675,10 @@ def run(cfg: AgentConfig, session: Any, stop: threading.Event) -> int:
         finally:
             host.close()
         return 0
-    nodes = [AgentNode(law, cfg, session, stop, hosted=len(hosted_laws) > 1)
-             for law in hosted_laws]
-    keys = Keys(cfg.run_id)
-    hosted: list[Any] = []
-    if len(nodes) > 1:
-        # realtime: one subscriber per process for the world's broadcasts, handed to
-        # every node in turn (zenoh delivered to several same-key subscribers of one
-        # session unevenly); each node samples at its own rate
-        def on_state(st: State) -> None:  # decoded and validated once for the process
-            for node in nodes:
-                node.on_state(st)
-
-        def on_drop(key: str, exc: WireError) -> None:  # each agent counts a drop
-            for node in nodes:
-                node.drop(key, exc)
-
-        def on_control(sample: Any) -> None:
-            for node in nodes:
-                node._on_control(sample)
-
-        def on_world_alive(sample: Any) -> None:
-            for node in nodes:
-                node._on_world_alive(sample)
-
-        rows = np.unique(np.concatenate([n.ctl._rows for n in nodes]))
-        hosted = [*StateFeed(cfg, rows, on_state, on_drop).declare(session),
-                  session.declare_subscriber(keys.world_control, on_control),
-                  session.liveliness().declare_subscriber(keys.world_alive, on_world_alive,
-                                                          history=True)]
+    node = AgentNode(hosted_laws[0], cfg, session, stop)
     try:
-        for node in nodes:
-            node.start(own_subscribers=len(nodes) == 1)
+        node.start()
         stop.wait()
     finally:
-        for node in nodes:
-            node.close()
-        for sub in hosted:
-            sub.undeclare()
+        node.close()
     return 0

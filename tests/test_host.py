@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from bench.runtime import grid_tree
-from driftswarm.agents.core import AgentController, HostController
+from driftswarm.agents.core import AgentController, HostController, Schedule
 from driftswarm.schema.faults import FaultSpec
 from driftswarm.schema.scenario import Scenario, load_scenario
 from driftswarm.schema.wire import Command, State
@@ -130,3 +130,76 @@ def test_a_live_fault_moves_one_hosted_agent_off_the_shared_product(tree625: Sce
         assert tree625.ids[100] not in after[k]
         assert set(after[k]) == set(ref[k]) - {tree625.ids[100]}
         assert all(np.array_equal(after[k][i], ref[k][i]) for i in after[k])
+
+
+def test_only_the_due_agents_compute_and_a_faulted_one_is_not_stepped_out_of_turn(
+        tree625: Scenario) -> None:
+    """Realtime hosting: ``step(st, age, due)`` returns the due agents' commands (each
+    its own law's, from an agent controller of its own) and leaves the others untouched:
+    a noisy agent that is not due draws no noise, so its later commands are the ones it
+    computes when stepped on its own schedule alone."""
+    scen = tree625
+    noisy = scen.ids[7]
+    fault = FaultSpec(agent=noisy, kind="noise", at=0.0, std=0.1, seed=5)
+    sts = states(scen, 6, 4)
+    host = host_of(scen, list(scen.ids), [fault])
+    index_of = {a: i for i, a in enumerate(scen.ids)}
+    laws = local_laws(build_model(scen), scen.ids)
+    alone = AgentController(laws[7], "r", index_of, [fault])  # stepped at ticks 0, 3 only
+    rng = np.random.default_rng(9)
+    for k, st in enumerate(sts):
+        host.observe(st)
+        alone.observe(st)
+        due = rng.random(len(scen.ids)) < 0.3
+        due[7] = k in (0, 3)
+        step = host.step(st, 0.002, due)
+        got = dict(zip(host.ids[step.rows].tolist(), step.u, strict=True))
+        assert set(got) == {scen.ids[i] for i in np.flatnonzero(due)}
+        for i in np.flatnonzero(due)[:20]:
+            if i == 7:
+                continue
+            ref = AgentController(laws[i], "r", index_of, []).step(st, 0.002)
+            assert isinstance(ref, Command)
+            np.testing.assert_allclose(got[scen.ids[i]], ref.u, rtol=1e-13, atol=1e-13)
+        if due[7]:
+            cmd = alone.step(st, 0.002)
+            assert isinstance(cmd, Command)
+            np.testing.assert_array_equal(got[noisy], cmd.u)
+
+
+def serve(sched: Schedule, until: float, stall: tuple[float, float] | None = None
+          ) -> list[list[float]]:
+    """Run a schedule against a simulated clock: the times each agent computed."""
+    out: list[list[float]] = [[] for _ in sched.period]
+    now = 0.0
+    while now < until:
+        for i in np.flatnonzero(sched.due(now)):
+            out[i].append(now)
+        now = sched.wake()
+        if stall is not None and stall[0] <= now < stall[1]:
+            now = stall[1]  # the process was not scheduled for a while
+    return out
+
+
+def test_one_thread_serves_every_hosted_agent_at_its_own_rate() -> None:
+    period = np.array([0.1, 0.05, 0.1, 0.02, 0.1 / 3])
+    times = serve(Schedule(period, 0.0), 10.0)
+    res = period.min() / 10.0
+    for p, ts in zip(period, times, strict=True):
+        assert abs(len(ts) - 10.0 / p) <= 1  # its own rate over 10 s
+        gaps = np.diff(ts)
+        assert gaps.min() >= p - res - 1e-9 and gaps.max() <= p + res + 1e-9
+    starts = [ts[0] for ts in times]
+    assert len(set(starts)) == len(starts)  # phases spread over the period
+    # a one-second stall: each agent computes once when the process runs again (no
+    # burst of the missed steps), then keeps its rate
+    stalled = serve(Schedule(period, 0.0), 4.0, stall=(1.0, 2.0))
+    for p, ts in zip(period, stalled, strict=True):
+        t = np.asarray(ts)
+        assert ((t > 1.0) & (t < 2.0)).sum() == 0
+        assert ((t >= 2.0) & (t < 2.0 + p - res)).sum() == 1
+        assert abs(((t >= 2.0 + p) & (t < 4.0)).sum() - (2.0 - p) / p) <= 1.5
+    # a crashed agent is no longer served
+    sched = Schedule(period, 0.0)
+    sched.active[1] = False
+    assert not any(sched.due(t)[1] for t in np.arange(0.0, 1.0, 0.001))

@@ -4,6 +4,7 @@ pins that agent while the others of its process go on."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,7 @@ from bench.runtime import grid_tree
 from driftswarm.runtime.recording import load_run
 from driftswarm.theory.local import closed_loop_from_laws, local_laws
 from driftswarm.theory.model import build_model
-from tests.procs import run_cli
+from tests.procs import CLI, ProcessGroup, pids_with, run_cli
 from tests.test_runtime import euler_reference
 
 pytestmark = pytest.mark.multiprocess
@@ -140,3 +141,43 @@ def test_a_live_fault_injected_into_one_hosted_agent_changes_only_its_law(
     assert run.t[-1] > at + 0.5
     np.testing.assert_allclose(run.positions, np.array(ref).reshape(run.positions.shape),
                                rtol=0, atol=1e-9)
+
+
+def _threads(pid: int) -> int:
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return 0
+    return int(next(line.split()[1] for line in status.splitlines()
+                    if line.startswith("Threads:")))
+
+
+def test_realtime_hosting_serves_every_agent_at_its_rate_from_one_thread(
+        tmp_path: Path, run_id: str, procs: ProcessGroup) -> None:
+    """Realtime, 400 agents at 10 Hz in 2 processes: every agent sends at its own rate
+    (never faster; with its data age), and a hosting process keeps a few dozen threads,
+    not one (or three) per agent."""
+    scen = tmp_path / "g400.toml"
+    rate, duration = 10.0, 6.0
+    grid_tree(scen, 400, duration=duration, rate=rate, local=True)
+    launcher = procs([*CLI, "run", str(scen), "--mode", "realtime", "--run-id", run_id,
+                      "--out", str(tmp_path), "--agents-per-process", "200"], run_id)
+    most = 0
+    while launcher.poll() is None:  # sampled while the run is on (tests only)
+        hosts = [p for p in pids_with(run_id)
+                 if b" agent " in Path(f"/proc/{p}/cmdline").read_bytes().replace(b"\0", b" ")]
+        most = max([most, *(_threads(p) for p in hosts)])
+        time.sleep(0.2)
+    _, err = launcher.communicate(timeout=120)
+    assert launcher.returncode == 0, err[-3000:]
+    assert 0 < most < 100, most  # a thread per agent would be more than 200
+    run = load_run(tmp_path / run_id)
+    assert set(run.commands) == set(run.scenario.ids)
+    span = run.t[-1] - run.t[0]
+    for aid, log in run.commands.items():
+        assert len(log.t) <= rate * span + 2, aid  # its own rate, never a burst
+        assert len(log.t) >= 0.5 * rate * (span - 1.0), aid  # served all along
+        assert log.age.min() >= 0 and log.age.max() > 0
+    # the world's view of each agent: at most one command per period of simulation time
+    gaps = np.concatenate([np.diff(log.wall) for log in run.commands.values()])
+    assert np.median(gaps) == pytest.approx(1.0 / rate, rel=0.2)
