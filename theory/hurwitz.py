@@ -33,10 +33,11 @@ Nothing is taken on trust from floating point, and every decision is about Y its
   · (N + 2) · u); the bound ``e_k`` on the error of the k-th power is carried along,
   ``e_k ≤ e_{k−1} (2 ‖X_{k−1}‖ + e_{k−1}) + γ ‖X_{k−1}‖²``, and subtracted from (or added
   to) every norm and trace a decision rests on (``|tr Δ| ≤ √N ‖Δ‖_F``);
-- a decision needs the margin c = :data:`MARGIN` within :data:`MAX_LEVELS` squarings, so
-  every decided matrix has ``|log ρ(T)| ≥ c / 2^MAX_LEVELS``; the rest (eigenvalues within
-  that of the imaginary axis, a failed residual, a grown error bound) are returned
-  undecided (0), for a dense spectrum to decide.
+- a decision needs the margin c = :data:`MARGIN` within :data:`MAX_LEVELS` squarings
+  (c only covers the rounding of the comparison itself: a proof needs no more than
+  ``‖T^j‖_F < 1`` or ``|tr T^j| > N``); the rest (eigenvalues too near the imaginary axis
+  for ``2^MAX_LEVELS`` powers to tell, a failed residual, a grown error bound) are
+  returned undecided (0), for a dense spectrum to decide.
 
 When Y is the deflation ``M_FF − 1 M_0F`` of a tree-structured M with ``M 1 = 0`` (a
 tree's closed loop in complex form), :class:`TreeElimination` computes ``(M + s̄I)⁻¹`` by
@@ -60,8 +61,13 @@ from driftswarm.theory.graph import Graph
 Array = NDArray[np.inexact[Any]]
 Int8Array = NDArray[np.int8]
 
-MARGIN = 1.0
-"""c: a decision needs ``‖T^j‖_F < e^{−c}`` or ``|tr T^j| > N e^{c}``."""
+MARGIN = 1e-6
+"""c: a decision needs ``‖T^j‖_F < e^{−c}`` or ``|tr T^j| > N e^{c}``, every rounding
+bound included. ``ρ(T)^j ≤ ‖T^j‖_F < 1`` (or ``N ρ(T)^j ≥ |tr T^j| > N``) is already a
+proof; c only has to exceed the rounding of the few logarithms the comparison adds up,
+each at most ~400 in magnitude (a power is rescaled before its norm leaves
+``2^±256``), i.e. ~1e-13. It was 1 (``‖T^j‖_F < e^{−1}``): about one squaring more per
+stable draw (100-agent tree at R = 1.7: 7.4 against 6.3 on average)."""
 
 MAX_LEVELS = 20
 """Squarings tried (``j ≤ 2^20``) before a matrix is left undecided."""
