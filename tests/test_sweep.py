@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,7 @@ from scipy.linalg import expm
 
 from driftswarm.analysis.sweep import main, parse_map
 from driftswarm.deploy.cli import main as cli
-from driftswarm.schema.scenario import Scenario, load_scenario, with_sensors
+from driftswarm.schema.scenario import ManeuverSpec, Scenario, load_scenario, with_sensors
 from driftswarm.theory.local import closed_loop_from_laws, local_laws
 from driftswarm.theory.model import build_model
 from driftswarm.theory.stability import kappa_critical
@@ -87,6 +88,30 @@ def test_kappa_critical_per_draw_matches_the_single_system_scan() -> None:
     for b in range(len(draws)):
         one = kappa_critical(model.graph, model.p_star, model.maneuver, draws.sensors[b])
         assert one is not None and math.isclose(batch[b], one, rel_tol=1e-3)
+
+
+def test_square_maneuver_kappa_critical_is_the_sensor_free_zero_crossing() -> None:
+    """The square maneuver's κ_critical is the same 10 κ for every draw (not a bug): the
+    loop the agents run with v* scaled by 10 (μ scaled by 10, the same as κ → 10 κ with μ
+    held) has a third zero eigenvalue whatever the sensors, is stable at 9.9 and unstable
+    at 10.1 (numpy.linalg.eigvals of the matrix assembled from the agents' laws)."""
+    scen = load_scenario(SQUARE)
+    assert scen.maneuver is not None and scen.maneuver.kappa == 0.1
+    draws = draw_sensors(scen.n, 2, 8, 0.2, 1.0, np.random.default_rng(4))
+    batch = BatchModel(build_model(scen)).kappa_critical(draws.sensors)
+    np.testing.assert_allclose(batch, 1.0, rtol=1e-3)
+    for b in range(len(draws)):
+        rates = {}
+        for factor in (9.9, 10.0, 10.1):
+            moved = replace(with_sensors(scen, draws.scales[b], draws.params[b]),
+                            maneuver=ManeuverSpec(scen.maneuver.velocity * factor, 0.1))
+            ev = np.linalg.eigvals(closed_loop_from_laws(
+                local_laws(build_model(moved), moved.ids), moved.n, moved.dim).a.toarray())
+            ev = ev[np.argsort(np.abs(ev))]
+            rates[factor] = ev[2:].real.min()
+            if factor == 10.0:
+                assert np.abs(ev[:3]).max() < 1e-9  # the third zero, any sensors
+        assert rates[9.9] > 1e-4 and rates[10.1] < -1e-4, rates
 
 
 def test_draws_are_seeded_and_within_their_spreads() -> None:

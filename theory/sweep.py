@@ -397,7 +397,17 @@ class BatchModel:
 
     def kappa_critical(self, sensors: FloatArray, rel_tol: float = 1e-3) -> FloatArray:
         """Each draw's κ_critical (``|κ|`` units; 0 if unstable at s → 0, inf if no
-        crossing up to 10⁴ |κ|), batched over the draws (in chunks)."""
+        crossing up to 10⁴ |κ|), batched over the draws (in chunks): the midpoint of the
+        last bracket ``[lo, hi]`` with ``hi − lo ≤ rel_tol · hi``.
+
+        Where the crossing is through 0, κ_critical does not depend on the sensors:
+        ``A(s) = D_x (L̄ − sΛ̂)`` with ``D_x`` invertible, so A(s) gains a zero eigenvalue
+        (beyond its m structural ones) exactly where ``L̄ − sΛ̂`` does, whatever D. In
+        the square maneuver (``square_maneuver.toml``, κ = 0.1) that is at s = 1 = 10 κ:
+        ``L̄ − sΛ̂ = (B̄ − sM̂) B̄ᵀ`` and at s = 1 the x columns of ``B̄ − sM̂`` of the
+        edges (2, 3), (1, 4) (``μ = −I`` at the tail, ``diag(1, 0)`` at the head) and
+        (1, 2) (μ = 0) become dependent. Every draw that stays stable up to there (all
+        draws up to R ≈ 1.5 rad) reports the same bracket's midpoint, 0.99998 for 1."""
         step = self.chunk()
         return np.concatenate([self._kappa_critical(sensors[lo:lo + step], rel_tol)
                                for lo in range(0, len(sensors), step)])
