@@ -226,6 +226,26 @@ def test_decide_powers_on_constructed_spectra() -> None:
     assert decide_powers(t, err)[0] == UNDECIDED
 
 
+def test_a_decision_needs_no_more_than_norm_below_one_or_trace_above_n() -> None:
+    """T = Q diag(μ) Qᴴ (Q unitary) with known spectra: ρ = 0.99 and the other eleven
+    |μ| = 0.5 is proved stable at j = 4, where ‖T⁴‖_F ≈ 0.98 (< 1, not < e⁻¹: that
+    needed j = 128); ρ = 1.01 (μ real, the others 0.5) unstable from T¹²⁸ on, whose
+    square has the trace ≈ 12.7 (> N = 12, not > N e: that needed one squaring more)."""
+    rng = np.random.default_rng(6)
+    n = 12
+    q, _ = np.linalg.qr(rng.normal(size=(n, n)) + 1j * rng.normal(size=(n, n)))
+    others = 0.5 * np.exp(2j * np.pi * rng.uniform(size=n - 1))
+    stable = q @ np.diag(np.append(0.99, others)) @ q.conj().T
+    unstable = q @ np.diag(np.append(1.01, others)) @ q.conj().T
+    err = np.full(1, 1e-14)
+    assert np.linalg.norm(np.linalg.matrix_power(stable, 4)) < 1.0
+    assert decide_powers(stable[None], err, max_levels=2)[0] == STABLE
+    assert decide_powers(stable[None], err, max_levels=1)[0] == UNDECIDED
+    assert n < abs(np.trace(np.linalg.matrix_power(unstable, 256))) < n * np.e
+    assert decide_powers(unstable[None], err, max_levels=7)[0] == UNSTABLE
+    assert decide_powers(unstable[None], err, max_levels=6)[0] == UNDECIDED
+
+
 def test_dense_decisions_against_eigvals_of_random_matrices() -> None:
     """300 random real and complex matrices shifted across the axis: every decision is
     that of numpy.linalg.eigvals; only those within 1e-6 of it may stay undecided."""
