@@ -38,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def grid_tree(path: Path, n: int, seed: int = 0, duration: float = 5.0,
-              rate: float = 50.0, local: bool = False) -> None:
+              rate: float = 50.0, local: bool = False, dt: float = 0.01) -> None:
     """A random tree on a 10-unit grid with mildly mismatched sensors (each agent's parent
     drawn among the agents before it), or with ``local`` the grid's comb spanning tree in
     row order (each agent's parent is its left neighbour, a row's first agent's the one
@@ -53,7 +53,7 @@ def grid_tree(path: Path, n: int, seed: int = 0, duration: float = 5.0,
     for i in range(1, n):
         parent = (i - 1 if i % side else i - side) if local else int(rng.integers(0, i))
         lines.append(f"[[edges]]\ntail = {parent + 1}\nhead = {i + 1}\n")
-    lines.append(f"[run]\ndt = 0.01\nduration = {duration}\nstartup_timeout = 120.0\n"
+    lines.append(f"[run]\ndt = {dt}\nduration = {duration}\nstartup_timeout = 120.0\n"
                  f"agent_rate = {rate}\ninitial_spread = 2.0\n")
     path.write_text("\n".join(lines))
 
@@ -137,7 +137,7 @@ def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
     return meta, run_dir, max(rss) if rss else None
 
 
-TABLES = ("scale", "lockstep", "hosted", "realtime", "paper", "security")
+TABLES = ("scale", "scale-realtime", "lockstep", "hosted", "realtime", "paper", "security")
 
 
 def main() -> None:
@@ -169,6 +169,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         if "scale" in want and args.scale_n:
             scale_table(Path(d), args.scale_n, args.scale_processes, args.scale_ticks)
+        if "scale-realtime" in want and args.scale_n:
+            scale_realtime(Path(d), args.scale_n, args.scale_processes)
         rss_kib = lockstep_table(Path(d), args.sizes, args.ticks, rtt) \
             if "lockstep" in want else None
         if "hosted" in want:
@@ -272,6 +274,35 @@ def scale_table(d: Path, n: int, processes: int, ticks: int) -> None:
     print(f"\nanalyze of that run ({ticks * 0.01:g} s simulated, {n:,} agents, "
           f"{mcap / 1e6:.1f} MB run.mcap): {float(out[-2]):.1f} s, peak RSS "
           f"{int(out[-1]) / 1024:.0f} MiB\n", flush=True)
+
+
+def scale_realtime(d: Path, n: int, processes: int, duration: float = 20.0) -> None:
+    """Realtime at scale: the swarm of :func:`scale_table` with agents at 10 Hz and the
+    world at 20 Hz (dt = 0.05 s), ``duration`` simulated seconds at speed 1: the rate each
+    agent held (its recorded commands over their wall span) and the p99 age of the data
+    its commands were computed from."""
+    from driftswarm.runtime.recording import load_run
+
+    k = -(-n // processes)
+    scen = d / f"scale-rt{n}.toml"
+    grid_tree(scen, n, duration=duration, rate=10.0, local=True, dt=0.05)
+    meta, run_dir, agent_rss = launch(scen, d, "realtime", sample_rss=True, per_process=k)
+    run = load_run(run_dir)
+    rates = np.array([(len(log.wall) - 1) / (log.wall[-1] - log.wall[0])
+                      for log in run.commands.values() if len(log.wall) > 1])
+    age99 = float(np.percentile(np.concatenate([log.age for log in run.commands.values()]),
+                                99))
+    rt = meta.get("realtime") or {}
+    print("\n| realtime n | agent processes | all up after launch, s | agents sending "
+          "| held Hz (target 10): min / median | p99 data age ms | world: achieved speed, "
+          "late ticks | peak RSS MiB: world, one agent process |")
+    print("|---|---|---|---|---|---|---|---|")
+    print(f"| {n:,} | {-(-n // k)} ({k} agents each) | {meta['all_up_after_launch_s']:.1f} | "
+          f"{len(rates):,} of {n:,} | {rates.min():.2f} / {np.median(rates):.2f} | "
+          f"{age99 * 1e3:.0f} | {rt.get('achieved_speed', float('nan')):.3f}, "
+          f"{rt.get('late_ticks', 'n/a')} of {round(duration / 0.05)} | "
+          f"{meta.get('world_rss_kib', 0) / 1024:.0f}, {(agent_rss or 0) / 1024:.0f} |",
+          flush=True)
 
 
 def realtime_table(d: Path, sizes: list[int]) -> None:
