@@ -217,7 +217,7 @@ class StateAssembler:
         self.needed[np.arange(n) if needed is None else np.asarray(needed, dtype=np.intp)] = True
         self._n_needed = int(self.needed.sum())
         self.keep = keep
-        self._pending: dict[int, tuple[FloatArray, NDArray[np.bool_], float, bool]] = {}
+        self._pending: dict[int, _Pending] = {}
 
     def add(self, st: State) -> State | None:
         """Add one block (a :class:`State` with some of the ids); returns the whole state
@@ -239,19 +239,34 @@ class StateAssembler:
         if entry is None:
             if len(self._pending) >= self.keep:
                 del self._pending[min(self._pending)]
-            entry = (np.full((len(self.ids), self.m), np.nan), np.zeros(len(self.ids), bool),
-                     st.t, st.final)
+            entry = _Pending(np.full((len(self.ids), self.m), np.nan),
+                             np.zeros(len(self.ids), bool), st.t, st.final)
             self._pending[st.tick] = entry
-        pos, got, t, final = entry
-        if st.t != t:
-            raise WireError("time-mismatch", f"block of tick {st.tick} at t={st.t!r}, not {t!r}")
-        pos[rows] = st.positions
-        got[rows] = True
-        if int((got & self.needed).sum()) < self._n_needed:
+        if st.t != entry.t:
+            raise WireError("time-mismatch",
+                            f"block of tick {st.tick} at t={st.t!r}, not {entry.t!r}")
+        entry.pos[rows] = st.positions
+        new = rows[~entry.got[rows]]
+        entry.got[new] = True
+        entry.filled += int(np.count_nonzero(self.needed[new]))
+        if entry.filled < self._n_needed:
             return None
         for k in [k for k in self._pending if k <= st.tick]:
             del self._pending[k]
-        return State(self.run, st.tick, t, self.ids, pos, final or st.final)
+        return State(self.run, st.tick, entry.t, self.ids, entry.pos, entry.final or st.final)
+
+
+@dataclass
+class _Pending:
+    """An incomplete tick of :class:`StateAssembler`: its positions so far, which rows
+    are in, its time and ``final`` flag (of its first block), and how many needed rows
+    are in."""
+
+    pos: FloatArray
+    got: NDArray[np.bool_]
+    t: float
+    final: bool
+    filled: int = 0
 
 
 class Route(NamedTuple):
@@ -718,17 +733,28 @@ def _batch(d: dict[str, Any], run: str, t: float, dim: int | None,
             rule("time-mismatch", ~(np.abs(ts - ticks * dt)
                                     <= BATCH_TIME_TOL * np.maximum(1.0, np.abs(ts))))
     if owned is not None:
-        rule("not-owned", ~np.isin(ids, owned))
+        rule("not-owned", ~_member(ids, np.asarray(owned, dtype=np.int64)))
     if k > 1:
-        first = np.zeros(k, dtype=bool)
         keep = np.flatnonzero(~bad)
-        _, at = np.unique(ids[keep], return_index=True)
-        first[keep[at]] = True
-        rule("duplicate", ~first)
+        kept = ids[keep]
+        if not bool(np.all(kept[1:] > kept[:-1])):  # increasing ids: no duplicate
+            first = np.zeros(k, dtype=bool)
+            _, at = np.unique(kept, return_index=True)
+            first[keep[at]] = True
+            rule("duplicate", ~first)
     if dropped:
         ok = ~bad
         ids, ticks, ts, u, ages = ids[ok], ticks[ok], ts[ok], u[ok], ages[ok]
     return Batch(run, host, t, ids, ticks, ts, u, ages, seq), dropped
+
+
+def _member(ids: NDArray[np.int64], owned: NDArray[np.int64]) -> NDArray[np.bool_]:
+    """``numpy.isin(ids, owned)``, by a binary search in ``owned`` sorted."""
+    if len(owned) == 0:
+        return np.zeros(len(ids), dtype=bool)
+    srt = np.sort(owned)
+    at = np.minimum(np.searchsorted(srt, ids), len(srt) - 1)
+    return np.asarray(srt[at] == ids)
 
 
 def _state(d: dict[str, Any], run: str, t: float, dim: int | None,
@@ -738,7 +764,7 @@ def _state(d: dict[str, Any], run: str, t: float, dim: int | None,
     raw_ids = _get(d, "ids", list)
     if mm < 1 or (dim is not None and mm != dim):
         raise WireError("shape", f"dimension {mm}, expected {dim}")
-    if not all(type(i) is int for i in raw_ids):  # bool is not an id
+    if not set(map(type, raw_ids)) <= {int}:  # bool is not an id
         raise WireError("schema", "ids must be integers")
     sid = tuple(raw_ids)
     if ids is not None and sid != ids:
