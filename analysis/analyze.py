@@ -23,7 +23,13 @@ from driftswarm.runtime.stats import summarize
 from driftswarm.schema.faults import FaultSpec, parse_fault
 from driftswarm.schema.scenario import ScenarioError
 from driftswarm.theory.faults import SegmentPrediction, predict_segment, segments
-from driftswarm.theory.fit import convergence_rate, edge_vectors, error_norms, fit_velocity, settle_time
+from driftswarm.theory.fit import (
+    convergence_rate,
+    error_norms,
+    fit_velocity,
+    mean_edge_vectors,
+    settle_time,
+)
 from driftswarm.theory.model import build_model
 from driftswarm.theory.predict import Prediction, predict
 
@@ -112,7 +118,7 @@ def measure(t: np.ndarray, pos: np.ndarray, tails: np.ndarray, heads: np.ndarray
     z_pred : ndarray, shape (|E|, m)
     v_pred : ndarray, shape (m,)
     """
-    inside = (t >= start - 1e-9) & (t <= end + 1e-9)
+    inside = _rows((t >= start - 1e-9) & (t <= end + 1e-9))
     ts, ps = t[inside], pos[inside]
     length = float(ts[-1] - ts[0]) if len(ts) > 1 else 0.0
     rel_settle, settled = settle_time(rate, length)
@@ -120,8 +126,9 @@ def measure(t: np.ndarray, pos: np.ndarray, tails: np.ndarray, heads: np.ndarray
     if tail.sum() < 5:
         tail = ts >= ts[max(0, len(ts) - 5)]
         settled = False
+    tail = _rows(tail)
     v, v_rms = fit_velocity(ts[tail], ps[tail])
-    z_meas = edge_vectors(ps[tail], tails, heads).mean(axis=0)
+    z_meas = mean_edge_vectors(ps[tail], tails, heads)
     v_norm = float(np.linalg.norm(v_pred))
     v_abs = float(np.linalg.norm(v - v_pred))
     shape_abs = float(np.max(np.linalg.norm(z_meas - z_pred, axis=1)))
@@ -137,6 +144,15 @@ def measure(t: np.ndarray, pos: np.ndarray, tails: np.ndarray, heads: np.ndarray
         convergence_rate=convergence_rate(ts - ts[0], e_shape),
         transient=Transient(float(e_shape[0]), float(e_shape[-1]),
                             float(e_vel[-1]) if len(e_vel) else None))
+
+
+def _rows(mask: np.ndarray) -> slice | np.ndarray:
+    """The rows ``mask`` selects: a slice when they are consecutive (the times are in
+    order), so that the positions are viewed, not copied; else the mask itself."""
+    idx = np.flatnonzero(mask)
+    if len(idx) and int(idx[-1]) - int(idx[0]) + 1 == len(idx):
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return mask
 
 
 @dataclass(frozen=True)

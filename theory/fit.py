@@ -54,10 +54,47 @@ def fit_velocity(t: FloatArray, positions: FloatArray) -> tuple[FloatArray, floa
     return np.asarray(coef[1], dtype=np.float64), float(np.sqrt(np.mean(resid**2)))
 
 
+BLOCK_BYTES = 1 << 26
+"""The estimators over all times (:func:`mean_edge_vectors`, :func:`shape_error`,
+:func:`velocity_error`) work through the times a block at a time, at most about this many
+bytes of intermediate values each (the results are the same as in one go)."""
+
+
+def _block(row_values: int) -> int:
+    """Times per block when each time holds ``row_values`` float64 intermediates."""
+    return max(1, BLOCK_BYTES // (8 * max(1, row_values)))
+
+
 def edge_vectors(positions: FloatArray, tails: NDArray[np.int64],
                  heads: NDArray[np.int64]) -> FloatArray:
     """``z_k(t) = p_tail(t) - p_head(t)``, shape (K, |E|, m)."""
     return np.asarray(positions[:, tails] - positions[:, heads], dtype=np.float64)
+
+
+def mean_edge_vectors(positions: FloatArray, tails: NDArray[np.int64],
+                      heads: NDArray[np.int64]) -> FloatArray:
+    """The time mean of :func:`edge_vectors`, shape (|E|, m): the same numbers as
+    ``edge_vectors(positions, tails, heads).mean(axis=0)`` (summed in time order), without
+    holding every ``z_k(t)`` at once.
+
+    Parameters
+    ----------
+    positions : ndarray, shape (K, n, m)
+    tails, heads : ndarray of int, shape (|E|,)
+    """
+    K = len(positions)
+    if K == 0:
+        return edge_vectors(positions, tails, heads).mean(axis=0)
+    step = _block(len(tails) * positions.shape[2])
+    acc: FloatArray | None = None
+    for k0 in range(0, K, step):
+        for z in edge_vectors(positions[k0:k0 + step], tails, heads):
+            if acc is None:
+                acc = z.copy()
+            else:
+                acc += z
+    assert acc is not None
+    return np.asarray(acc / K, dtype=np.float64)
 
 
 def shape_error(positions: FloatArray, tails: NDArray[np.int64], heads: NDArray[np.int64],
@@ -70,8 +107,13 @@ def shape_error(positions: FloatArray, tails: NDArray[np.int64], heads: NDArray[
     tails, heads : ndarray of int, shape (|E|,)
     z_tilde : ndarray, shape (|E|, m)
     """
-    z = edge_vectors(positions, tails, heads)
-    return np.asarray(np.linalg.norm((z - z_tilde[None]).reshape(len(positions), -1), axis=1))
+    K = len(positions)
+    out = np.empty(K)
+    step = _block(2 * z_tilde.size)
+    for k0 in range(0, K, step):
+        z = edge_vectors(positions[k0:k0 + step], tails, heads)
+        out[k0:k0 + len(z)] = np.linalg.norm((z - z_tilde[None]).reshape(len(z), -1), axis=1)
+    return out
 
 
 def velocity_error(t: FloatArray, positions: FloatArray, v_tilde: FloatArray) -> FloatArray:
@@ -85,9 +127,14 @@ def velocity_error(t: FloatArray, positions: FloatArray, v_tilde: FloatArray) ->
     """
     if len(t) < 2:
         return np.zeros(0)
-    pdot = np.diff(positions, axis=0) / np.diff(t)[:, None, None]
-    return np.asarray(np.linalg.norm((pdot - v_tilde[None, None, :]).reshape(len(t) - 1, -1),
-                                     axis=1))
+    K = len(t) - 1
+    out = np.empty(K)
+    step = _block(2 * positions[0].size)
+    for k0 in range(0, K, step):
+        k1 = min(K, k0 + step)
+        pdot = np.diff(positions[k0:k1 + 1], axis=0) / np.diff(t[k0:k1 + 1])[:, None, None]
+        out[k0:k1] = np.linalg.norm((pdot - v_tilde[None, None, :]).reshape(k1 - k0, -1), axis=1)
+    return out
 
 
 def error_norms(t: FloatArray, positions: FloatArray, tails: NDArray[np.int64],
