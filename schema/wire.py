@@ -189,6 +189,10 @@ def blocks_of_rows(rows: NDArray[np.intp], per_process: int) -> list[int]:
     return sorted({int(r) // max(1, int(per_process)) for r in np.asarray(rows).ravel()})
 
 
+ROWS_REMEMBERED = 4096
+"""Distinct blocks whose rows a :class:`StateAssembler` remembers (then it starts over)."""
+
+
 class StateAssembler:
     """Whole states from the world's state blocks (pure).
 
@@ -218,6 +222,7 @@ class StateAssembler:
         self._n_needed = int(self.needed.sum())
         self.keep = keep
         self._pending: dict[int, _Pending] = {}
+        self._rows: dict[tuple[int, ...], NDArray[np.intp] | slice] = {}
 
     def add(self, st: State) -> State | None:
         """Add one block (a :class:`State` with some of the ids); returns the whole state
@@ -229,12 +234,9 @@ class StateAssembler:
             ``unknown-agent``: the block names an id outside the scenario;
             ``time-mismatch``: it disagrees with its tick's other blocks on ``t``.
         """
-        ids = np.array(st.ids, dtype=np.int64)
-        at = np.searchsorted(self._sorted, ids)
-        at = np.minimum(at, len(self._sorted) - 1)
-        if len(ids) and not np.array_equal(self._sorted[at], ids):
-            raise WireError("unknown-agent", "a state block names ids outside the scenario")
-        rows = self._perm[at]
+        rows = self._rows.get(st.ids)
+        if rows is None:
+            rows = self._rows_of(st.ids)
         entry = self._pending.get(st.tick)
         if entry is None:
             if len(self._pending) >= self.keep:
@@ -246,14 +248,30 @@ class StateAssembler:
             raise WireError("time-mismatch",
                             f"block of tick {st.tick} at t={st.t!r}, not {entry.t!r}")
         entry.pos[rows] = st.positions
-        new = rows[~entry.got[rows]]
-        entry.got[new] = True
-        entry.filled += int(np.count_nonzero(self.needed[new]))
+        fresh = ~entry.got[rows]
+        entry.filled += int(np.count_nonzero(fresh & self.needed[rows]))
+        entry.got[rows] = True
         if entry.filled < self._n_needed:
             return None
         for k in [k for k in self._pending if k <= st.tick]:
             del self._pending[k]
         return State(self.run, st.tick, entry.t, self.ids, entry.pos, entry.final or st.final)
+
+    def _rows_of(self, block: tuple[int, ...]) -> NDArray[np.intp] | slice:
+        """The scenario indices of a block's ids (remembered: blocks recur every tick)."""
+        ids = np.array(block, dtype=np.int64)
+        at = np.searchsorted(self._sorted, ids)
+        at = np.minimum(at, len(self._sorted) - 1)
+        if len(ids) and not np.array_equal(self._sorted[at], ids):
+            raise WireError("unknown-agent", "a state block names ids outside the scenario")
+        if len(self._rows) >= ROWS_REMEMBERED:
+            self._rows.clear()
+        idx: NDArray[np.intp] = self._perm[at]
+        rows: NDArray[np.intp] | slice = idx
+        if len(idx) and np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
+            rows = slice(int(idx[0]), int(idx[0]) + len(idx))  # a run of the scenario
+        self._rows[block] = rows
+        return rows
 
 
 @dataclass
@@ -726,14 +744,19 @@ def _batch(d: dict[str, Any], run: str, t: float, dim: int | None,
             dropped[reason] += count
             bad[new] = True
 
-    rule("non-finite", ~(np.isfinite(u).all(axis=1) & np.isfinite(ts) & np.isfinite(ages)))
-    rule("tick", ticks < 0)
+    # each rule is first checked on the whole batch, cheaply: most batches pass them all
+    if not (np.isfinite(u).all() and np.isfinite(ts).all() and np.isfinite(ages).all()):
+        rule("non-finite", ~(np.isfinite(u).all(axis=1) & np.isfinite(ts) & np.isfinite(ages)))
+    if k and int(ticks.min()) < 0:
+        rule("tick", ticks < 0)
     if dt is not None:
         with np.errstate(invalid="ignore"):
             rule("time-mismatch", ~(np.abs(ts - ticks * dt)
                                     <= BATCH_TIME_TOL * np.maximum(1.0, np.abs(ts))))
     if owned is not None:
-        rule("not-owned", ~_member(ids, np.asarray(owned, dtype=np.int64)))
+        own = np.asarray(owned, dtype=np.int64)
+        if not (len(own) == k and bool((own == ids).all())):  # else: exactly its own ids
+            rule("not-owned", ~_member(ids, own))
     if k > 1:
         keep = np.flatnonzero(~bad)
         kept = ids[keep]
