@@ -25,10 +25,11 @@ from driftswarm.schema.scenario import ScenarioError
 from driftswarm.theory.faults import SegmentPrediction, predict_segment, segments
 from driftswarm.theory.fit import (
     convergence_rate,
-    error_norms,
     fit_velocity,
     mean_edge_vectors,
     settle_time,
+    shape_error,
+    velocity_error,
 )
 from driftswarm.theory.model import build_model
 from driftswarm.theory.predict import Prediction, predict
@@ -133,7 +134,8 @@ def measure(t: np.ndarray, pos: np.ndarray, tails: np.ndarray, heads: np.ndarray
     v_abs = float(np.linalg.norm(v - v_pred))
     shape_abs = float(np.max(np.linalg.norm(z_meas - z_pred, axis=1)))
     z_scale = float(np.max(np.linalg.norm(z_pred, axis=1)))
-    e_shape, e_vel = error_norms(ts, ps, tails, heads, z_pred, v_pred)
+    e_shape = shape_error(ps, tails, heads, z_pred)
+    e_vel = velocity_error(ts[-2:], ps[-2:], v_pred)  # only its last value is reported
     return Measurement(
         start=float(ts[0]), end=float(ts[-1]), settle_time=float(ts[0] + rel_settle),
         settled=settled, velocity=v, velocity_fit_rms=v_rms, relative_positions=z_meas,

@@ -68,7 +68,9 @@ def _block(row_values: int) -> int:
 def edge_vectors(positions: FloatArray, tails: NDArray[np.int64],
                  heads: NDArray[np.int64]) -> FloatArray:
     """``z_k(t) = p_tail(t) - p_head(t)``, shape (K, |E|, m)."""
-    return np.asarray(positions[:, tails] - positions[:, heads], dtype=np.float64)
+    z = np.take(np.asarray(positions, dtype=np.float64), tails, axis=1)
+    z -= np.take(positions, heads, axis=1)
+    return z
 
 
 def mean_edge_vectors(positions: FloatArray, tails: NDArray[np.int64],
@@ -112,7 +114,9 @@ def shape_error(positions: FloatArray, tails: NDArray[np.int64], heads: NDArray[
     step = _block(2 * z_tilde.size)
     for k0 in range(0, K, step):
         z = edge_vectors(positions[k0:k0 + step], tails, heads)
-        out[k0:k0 + len(z)] = np.linalg.norm((z - z_tilde[None]).reshape(len(z), -1), axis=1)
+        z -= z_tilde[None]
+        z *= z  # numpy.linalg.norm's sum of squares, in place
+        out[k0:k0 + len(z)] = np.sqrt(np.add.reduce(z.reshape(len(z), -1), axis=1))
     return out
 
 
