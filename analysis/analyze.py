@@ -447,8 +447,15 @@ def measure_groups(run: RunData, sp: SegmentPrediction) -> list[Measurement | No
 
 
 def command_stats(run: RunData) -> dict[str, dict[str, Any]]:
-    """Per agent id: how many commands, their norms and data ages, and the wall rate."""
+    """Per agent id: how many commands, their norms and data ages, and the wall rate
+    (from :attr:`RunData.command_summary` when the reader gathered it, else from
+    :attr:`RunData.commands`)."""
     out: dict[str, dict[str, Any]] = {}
+    if run.command_summary is not None:
+        for aid in run.scenario.ids:
+            s = run.command_summary.get(aid)
+            out[str(aid)] = {"count": 0} if s is None else s.to_json()
+        return out
     for aid in run.scenario.ids:
         log = run.commands.get(aid)
         if log is None:

@@ -35,20 +35,22 @@ import collections
 import fcntl
 import functools
 import json
+import math
 import os
 import struct
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, Protocol
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
 
+from driftswarm.runtime.stats import summarize_by
 from driftswarm.schema.scenario import Scenario, load_scenario
 from driftswarm.schema.wire import (
     Batch,
@@ -267,6 +269,78 @@ class CommandLog:
     wall: FloatArray
 
 
+@dataclass(frozen=True)
+class CommandSummary:
+    """One agent's commands, summarized (exactly what its :class:`CommandLog` gives).
+
+    Attributes
+    ----------
+    count : int
+        Commands received.
+    norm : dict
+        :func:`~driftswarm.runtime.stats.summarize` of ``|u|`` (units / s).
+    age : dict
+        :func:`~driftswarm.runtime.stats.summarize` of the data ages (simulation s).
+    wall_first, wall_last : float
+        Reception wall time of the first and of the last command, in arrival order (s
+        since the epoch).
+    """
+
+    count: int
+    norm: dict[str, float | int]
+    age: dict[str, float | int]
+    wall_first: float
+    wall_last: float
+
+    @property
+    def wall_rate_hz(self) -> float | None:
+        """``(count - 1) / (wall_last - wall_first)``, commands per wall second (None
+        with fewer than two commands or no wall time between them)."""
+        if self.count > 1 and self.wall_last > self.wall_first:
+            return (self.count - 1) / (self.wall_last - self.wall_first)
+        return None
+
+    def to_json(self) -> dict[str, Any]:
+        """``{"count", "norm", "age", "wall_rate_hz"}`` (``analyze --json`` ``commands``)."""
+        return {"count": self.count, "norm": self.norm, "age": self.age,
+                "wall_rate_hz": self.wall_rate_hz}
+
+
+class LazyCommands(Mapping[int, CommandLog]):
+    """Agent id → :class:`CommandLog`, read from the recording on first use.
+
+    ``load`` is called once, at the first look inside (a key, the length, iteration);
+    until then nothing of the commands is held.
+    """
+
+    def __init__(self, load: Callable[[], dict[int, CommandLog]]) -> None:
+        self._load: Callable[[], dict[int, CommandLog]] | None = load
+        self._logs: dict[int, CommandLog] | None = None
+
+    @property
+    def loaded(self) -> bool:
+        """Whether the commands have been read."""
+        return self._logs is not None
+
+    def _get(self) -> dict[int, CommandLog]:
+        if self._logs is None:
+            assert self._load is not None
+            self._logs, self._load = self._load(), None
+        return self._logs
+
+    def __getitem__(self, agent: int) -> CommandLog:
+        return self._get()[agent]
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self._get())
+
+    def __len__(self) -> int:
+        return len(self._get())
+
+    def __repr__(self) -> str:
+        return f"LazyCommands({len(self)} agents)" if self.loaded else "LazyCommands(not read)"
+
+
 @dataclass
 class RunData:
     """A recorded run, decoded: what :func:`driftswarm.load_run` returns.
@@ -284,9 +358,10 @@ class RunData:
     ticks : ndarray of int, shape (T,)
     positions : ndarray, shape (T, n, m)
         True positions (units), agents in scenario order (:attr:`ids`).
-    commands : dict of int to CommandLog
+    commands : mapping of int to CommandLog
         Each agent's commands in arrival order; :attr:`u` and :attr:`ages` put them on
-        the states' time base.
+        the states' time base. From :func:`load_run` a :class:`LazyCommands`: read from
+        the file (the samples :func:`load_run` read) on first use.
     events : list of Event
         World events and agents' live-fault events, in arrival order (:attr:`faults`
         holds the fault events; :meth:`events_table` all of them as columns).
@@ -294,6 +369,12 @@ class RunData:
         Samples in ``run.mcap``.
     truncated : bool
         The file ended in a partial chunk (its writer was killed).
+    undecodable : DropCounter
+        Samples (and rows of batches) the reader refused, by key, origin and reason.
+    command_summary : dict of int to CommandSummary, optional
+        Per agent id with commands, their count, norm and age summaries and wall times,
+        gathered while reading (:func:`load_run`), so that they need no
+        :attr:`commands`; None when the RunData was made otherwise.
 
     Examples
     --------
@@ -309,12 +390,13 @@ class RunData:
     t: FloatArray
     ticks: NDArray[np.int64]
     positions: FloatArray
-    commands: dict[int, CommandLog]
+    commands: Mapping[int, CommandLog]
     events: list[Event]
     """World events and agents' live-fault events, in arrival order."""
     messages: int
     truncated: bool
     undecodable: DropCounter = field(default_factory=DropCounter)
+    command_summary: dict[int, CommandSummary] | None = None
 
     @property
     def times(self) -> FloatArray:
@@ -585,7 +667,7 @@ class _Commands:
         self.parts.append((np.array([cmd.agent]), np.array([cmd.tick]), np.array([cmd.t]),
                            cmd.u.reshape(1, self.m), np.array([cmd.age]), np.array([wall])))
 
-    def batch(self, b: Batch, wall: float) -> None:
+    def batch(self, b: Batch, wall: float, host: int = 0) -> None:
         if len(b):
             self.parts.append((b.ids, b.ticks, b.ts, b.u, b.ages, np.full(len(b), wall)))
 
@@ -607,30 +689,160 @@ class _Commands:
         return out
 
 
-def load_run(path: str | Path) -> RunData:
-    """Read a run directory (or its ``run.mcap``): version-1 and version-2 recordings
-    alike (a batch's rows are each agent's commands, the state blocks of a tick one
-    state; both are checked against the hosting layout in ``meta.json``,
-    ``agents_per_process``, 1 when absent)."""
-    p = Path(path)
-    run_dir = p.parent if p.suffix == ".mcap" else p
-    scen = load_scenario(run_dir / "scenario.toml")
-    meta_path = run_dir / "meta.json"
-    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-    run_id = meta.get("run_id") or _guess_run_id(run_dir / "run.mcap")
-    keys = Keys(run_id)
-    ids = tuple(scen.ids)
-    states: dict[int, State] = {}
-    cmds = _Commands(scen.dim)
-    blocks = host_blocks(ids, int(meta.get("agents_per_process", 1)))
-    owned = [np.array(b, dtype=np.int64) for b in blocks]
-    assembler = StateAssembler(run_id, ids, scen.dim, keep=8)
-    events: list[Event] = []
-    bad = DropCounter()
+class _States:
+    """The first state of each tick, in arrival order, in arrays that grow in place."""
+
+    def __init__(self, n: int, m: int, capacity: int) -> None:
+        cap = max(1, min(capacity, STATES_INITIAL_BYTES // max(1, 8 * n * m)))
+        self.pos = np.empty((cap, n, m))
+        self.t = np.empty(cap)
+        self.tick = np.empty(cap, dtype=np.int64)
+        self.size = 0
+        self._seen: set[int] = set()
+
+    def add(self, st: State) -> None:
+        if st.tick in self._seen:
+            return
+        self._seen.add(st.tick)
+        k = self.size
+        if k == len(self.t):
+            cap = 2 * k
+            for a in (self.pos, self.t, self.tick):
+                a.resize((cap, *a.shape[1:]), refcheck=False)
+        self.pos[k] = st.positions
+        self.t[k], self.tick[k] = st.t, st.tick
+        self.size = k + 1
+
+    def arrays(self) -> tuple[FloatArray, NDArray[np.int64], FloatArray]:
+        """``(t, ticks, positions)`` in tick order (the buffers themselves, trimmed)."""
+        k = self.size
+        for a in (self.pos, self.t, self.tick):
+            a.resize((k, *a.shape[1:]), refcheck=False)
+        if k > 1 and bool(np.any(self.tick[1:] < self.tick[:-1])):
+            order = np.argsort(self.tick, kind="stable")
+            return self.t[order], self.tick[order], self.pos[order]
+        return self.t, self.tick, self.pos
+
+
+class _CommandRows:
+    """What :class:`CommandSummary` needs of each command row (its agent, ``|u|``, age)
+    in arrays that grow in place, and per agent the count and the first and last
+    reception wall times; nothing else of a command is kept."""
+
+    def __init__(self, ids: tuple[int, ...], capacity: int) -> None:
+        self.ids = ids
+        n = len(ids)
+        arr = np.array(ids, dtype=np.int64)
+        self._perm = np.argsort(arr, kind="stable")
+        self._sorted = arr[self._perm]
+        self._index = {a: i for i, a in enumerate(ids)}
+        cap = max(16, min(capacity, ROWS_INITIAL))
+        self.agent = np.empty(cap, dtype=np.uint16 if n <= 1 << 16 else np.int64)
+        self.norm = np.empty(cap)
+        self.age = np.empty(cap)
+        self.size = 0
+        self.seen = np.zeros(n, dtype=bool)
+        self.first = np.zeros(n)
+        self.last = np.zeros(n)
+        self._hosts: dict[int, tuple[NDArray[np.int64], NDArray[np.intp]]] = {}
+        """Hosting process → the ids of its newest batch and their scenario indices."""
+
+    def _room(self, k: int) -> int:
+        j = self.size
+        if j + k > len(self.norm):
+            cap = max(j + k, 2 * len(self.norm))
+            for a in (self.agent, self.norm, self.age):
+                a.resize(cap, refcheck=False)
+        self.size = j + k
+        return j
+
+    def command(self, cmd: Command, wall: float) -> None:
+        i = self._index[cmd.agent]
+        j = self._room(1)
+        self.agent[j] = i
+        self.norm[j] = np.linalg.norm(cmd.u.reshape(1, -1), axis=1)[0]
+        self.age[j] = cmd.age
+        if not self.seen[i]:
+            self.seen[i] = True
+            self.first[i] = wall
+        self.last[i] = wall
+
+    def batch(self, b: Batch, wall: float, host: int) -> None:
+        """A batch of hosting process ``host`` (each row a scenario id, once)."""
+        k = len(b)
+        if not k:
+            return
+        known = self._hosts.get(host)
+        if known is not None and len(known[0]) == k and bool((known[0] == b.ids).all()):
+            rows, fresh = known[1], False  # the same agents as its previous batch
+        else:
+            rows = self._perm[np.searchsorted(self._sorted, b.ids)]
+            self._hosts[host] = (b.ids, rows)
+            fresh = True
+        j = self._room(k)
+        self.agent[j:j + k] = rows
+        self.norm[j:j + k] = np.sqrt(np.add.reduce(b.u * b.u, axis=1))  # numpy.linalg.norm's
+        self.age[j:j + k] = b.ages
+        if fresh:
+            new = rows[~self.seen[rows]]
+            self.seen[new] = True
+            self.first[new] = wall
+        self.last[rows] = wall
+
+    def summaries(self) -> dict[int, CommandSummary]:
+        """Per agent id with commands, its summary (scenario order)."""
+        k = self.size
+        agent = self.agent[:k]
+        count = np.bincount(agent, minlength=len(self.ids))
+        norms, ages = summarize_by(agent, len(self.ids), self.norm[:k], self.age[:k])
+        return {self.ids[i]: CommandSummary(int(count[i]), norms[i], ages[i],
+                                            float(self.first[i]), float(self.last[i]))
+                for i in np.flatnonzero(count).tolist()}
+
+
+STATES_INITIAL_BYTES = 1 << 31
+"""At most this much is set aside for positions before the first state (the arrays
+grow, in place, beyond it)."""
+ROWS_INITIAL = 1 << 27
+"""At most this many command rows are set aside before the first command."""
+
+
+class _CommandSink(Protocol):
+    def command(self, cmd: Command, wall: float) -> None: ...
+
+    def batch(self, b: Batch, wall: float, host: int) -> None: ...
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """What reading a run's samples needs of it."""
+
+    mcap: Path
+    run_id: str
+    ids: tuple[int, ...]
+    dim: int
+    blocks: list[tuple[int, ...]]
+
+    @functools.cached_property
+    def owned(self) -> list[NDArray[np.int64]]:
+        return [np.array(b, dtype=np.int64) for b in self.blocks]
+
+
+def _scan(lay: _Layout, commands: _CommandSink, states: _States | None = None,
+          events: list[Event] | None = None, bad: DropCounter | None = None,
+          limit: int | None = None) -> tuple[int, bool]:
+    """Read the run's samples in file order (the first ``limit``), handing each valid
+    state, command, batch and event on; skip the kinds without a sink. Returns the
+    samples read and whether the file was truncated."""
+    ids, dim, run_id, blocks, owned = lay.ids, lay.dim, lay.run_id, lay.blocks, lay.owned
+    bad = DropCounter() if bad is None else bad
+    assembler = StateAssembler(run_id, ids, dim, keep=8)
+    router = KeyRouter(Keys(run_id), ids)
+    samples = Samples(lay.mcap)
     count = 0
-    samples = Samples(run_dir / "run.mcap")
-    router = KeyRouter(keys, ids)
     for topic, data, log_time, origin in samples.records():
+        if limit is not None and count >= limit:
+            break
         count += 1
         kind, agent, _src = router.route(topic)
         if origin and kind in ("state", "state-block", "control", "world-events"):
@@ -638,37 +850,83 @@ def load_run(path: str | Path) -> RunData:
             continue
         try:
             if kind == "state":
-                st = decode(data, run_id, State, dim=scen.dim, ids=ids)
-                states.setdefault(st.tick, st)
+                if states is not None:
+                    states.add(decode(data, run_id, State, dim=dim, ids=ids))
             elif kind == "state-block" and agent is not None and agent < len(blocks):
-                whole = assembler.add(decode(data, run_id, State, dim=scen.dim,
-                                             ids=blocks[agent]))
-                if whole is not None:
-                    states.setdefault(whole.tick, whole)
+                if states is not None:
+                    whole = assembler.add(decode(data, run_id, State, dim=dim,
+                                                 ids=blocks[agent]))
+                    if whole is not None:
+                        states.add(whole)
             elif kind == "cmd":
-                cmd = decode(data, run_id, Command, dim=scen.dim, ids=ids)
+                cmd = decode(data, run_id, Command, dim=dim, ids=ids)
                 if cmd.agent == agent:
-                    cmds.command(cmd, log_time)
+                    commands.command(cmd, log_time)
             elif kind == "batch" and agent is not None and agent < len(owned) and not origin:
-                batch, dropped = decode_batch(data, run_id, dim=scen.dim, owned=owned[agent])
+                batch, dropped = decode_batch(data, run_id, dim=dim, owned=owned[agent])
                 if batch.host == agent:
-                    cmds.batch(batch, log_time)
+                    commands.batch(batch, log_time, agent)
                 for reason, c in dropped.items():
                     bad.add(topic, "", reason, c)
             elif kind in ("world-events", "agent-events"):
-                events.append(decode(data, run_id, Event))
+                if events is not None:
+                    events.append(decode(data, run_id, Event))
         except WireError as exc:
             bad.add(topic, "", exc.reason)
-    truncated = samples.truncated
-    order = sorted(states)
-    n, m = scen.n, scen.dim
-    pos = np.array([states[k].positions for k in order]).reshape(len(order), n, m)
+    return count, samples.truncated
+
+
+def _read_commands(lay: _Layout, limit: int) -> dict[int, CommandLog]:
+    """Every agent's commands among the first ``limit`` samples (:attr:`RunData.commands`)."""
+    cmds = _Commands(lay.dim)
+    _scan(lay, cmds, limit=limit)
+    return cmds.logs()
+
+
+def _ticks_expected(scen: Scenario, meta: dict[str, Any]) -> int:
+    """States a run of this duration records (``duration / dt + 1``; 1 if unknown)."""
+    try:
+        duration = float(meta.get("duration") or scen.run.duration)
+        ticks = round(duration / scen.run.dt) + 1
+    except (TypeError, ValueError, ZeroDivisionError, OverflowError):
+        return 1
+    return max(1, ticks) if math.isfinite(ticks) else 1
+
+
+def load_run(path: str | Path) -> RunData:
+    """Read a run directory (or its ``run.mcap``): version-1 and version-2 recordings
+    alike (a batch's rows are each agent's commands, the state blocks of a tick one
+    state; both are checked against the hosting layout in ``meta.json``,
+    ``agents_per_process``, 1 when absent).
+
+    One pass over the file, which keeps the positions (growing arrays, filled state by
+    state) and, of the commands, what :attr:`RunData.command_summary` needs (an agent
+    index, ``|u|`` and the age per row: 18 bytes); :attr:`RunData.commands` reads the
+    commands in a second pass, on first use.
+    """
+    p = Path(path)
+    run_dir = p.parent if p.suffix == ".mcap" else p
+    scen = load_scenario(run_dir / "scenario.toml")
+    meta_path = run_dir / "meta.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    run_id = meta.get("run_id") or _guess_run_id(run_dir / "run.mcap")
+    ids = tuple(scen.ids)
+    lay = _Layout(run_dir / "run.mcap", run_id, ids, scen.dim,
+                  host_blocks(ids, int(meta.get("agents_per_process", 1))))
+    ticks = _ticks_expected(scen, meta)
+    states = _States(scen.n, scen.dim, ticks)
+    rows = _CommandRows(ids, ticks * scen.n)
+    events: list[Event] = []
+    bad = DropCounter()
+    count, truncated = _scan(lay, rows, states, events, bad)
+    t, tick, pos = states.arrays()
+    summary = rows.summaries()
+    del rows
     return RunData(
-        path=run_dir, scenario=scen, meta=meta,
-        t=np.array([states[k].t for k in order], dtype=np.float64),
-        ticks=np.array(order, dtype=np.int64), positions=pos,
-        commands=cmds.logs(),
-        events=events, messages=count, truncated=truncated, undecodable=bad)
+        path=run_dir, scenario=scen, meta=meta, t=t, ticks=tick, positions=pos,
+        commands=LazyCommands(functools.partial(_read_commands, lay, count)),
+        events=events, messages=count, truncated=truncated, undecodable=bad,
+        command_summary=summary)
 
 
 def _guess_run_id(mcap_path: Path) -> str:
