@@ -11,9 +11,12 @@
   processes (625 agents each, one batch per process per tick): ticks/s, all up after
   launch, the world's CPU per tick, peak memory of the world and of one agent process,
   the bytes of state each hosting process receives per tick and the bytes the world
-  writes per tick; then ``analyze`` of that recording (wall time, peak memory).
+  writes per tick; then ``analyze`` of that recording (wall time, peak memory);
+- ``analyze`` of a 60 s recording of the same swarm (:func:`analyze_table`, the
+  recording written by :mod:`bench.recording`): wall and CPU time, peak memory.
 
-Run: ``python -m bench.runtime [--sizes 9 25 50 100] [--ticks 500] [--scale-n 10000]``
+Run: ``python -m bench.runtime [--sizes 9 25 50 100] [--ticks 500] [--scale-n 10000]
+[--analyze-ticks 6000] [--tables scale analyze ...]``
 """
 
 from __future__ import annotations
@@ -137,7 +140,7 @@ def launch(scen: Path, out: Path, mode: str, speed: float = 1.0,
     return meta, run_dir, max(rss) if rss else None
 
 
-TABLES = ("scale", "lockstep", "hosted", "realtime", "paper", "security")
+TABLES = ("scale", "analyze", "lockstep", "hosted", "realtime", "paper", "security")
 
 
 def main() -> None:
@@ -150,6 +153,8 @@ def main() -> None:
                     help="agents of the scale rows (0: skip them)")
     ap.add_argument("--scale-processes", type=int, default=16)
     ap.add_argument("--scale-ticks", type=int, default=300)
+    ap.add_argument("--analyze-ticks", type=int, default=6000,
+                    help="ticks of the recording the analyze row reads (6000: 60 s)")
     ap.add_argument("--tables", nargs="+", default=list(TABLES), choices=TABLES,
                     help="which tables to run (default: all)")
     args = ap.parse_args()
@@ -160,7 +165,7 @@ def main() -> None:
     print(f"# rerun: python -m bench.runtime --sizes {' '.join(map(str, args.sizes))} "
           f"--ticks {args.ticks} --scale-n {args.scale_n} --scale-processes "
           f"{args.scale_processes} --scale-ticks {args.scale_ticks} "
-          f"--tables {' '.join(args.tables)}")
+          f"--analyze-ticks {args.analyze_ticks} --tables {' '.join(args.tables)}")
     print(f"# zenoh loopback round trip (2 processes, router <-> client): p50 {rtt['p50'] * 1e3:.3f} ms, "
           f"p99 {rtt['p99'] * 1e3:.3f} ms\n")
     print(f"# waking a process (pipe ping-pong between 2 processes): "
@@ -169,6 +174,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         if "scale" in want and args.scale_n:
             scale_table(Path(d), args.scale_n, args.scale_processes, args.scale_ticks)
+        if "analyze" in want and args.scale_n and args.analyze_ticks:
+            analyze_table(Path(d), args.scale_n, args.scale_processes, args.analyze_ticks)
         rss_kib = lockstep_table(Path(d), args.sizes, args.ticks, rtt) \
             if "lockstep" in want else None
         if "hosted" in want:
@@ -262,16 +269,49 @@ def scale_table(d: Path, n: int, processes: int, ticks: int) -> None:
           f"{np.mean(per_host):,.0f} (mean over {len(per_host)} processes, "
           f"{np.mean(blocks):.1f} of {-(-n // k)} blocks each; the whole state: {whole:,.0f}) | "
           f"{mcap / (lat['count'] + 1):,.0f} |", flush=True)
-    code = ("import sys, time, resource; t=time.perf_counter(); "
+    cost = analyze_cost(run_dir)
+    print(f"\nanalyze of that run ({ticks * 0.01:g} s simulated, {n:,} agents, "
+          f"{mcap / 1e6:.1f} MB run.mcap): {cost['wall_s']:.1f} s, peak RSS "
+          f"{cost['peak_mib']:.0f} MiB\n", flush=True)
+
+
+def analyze_cost(run_dir: Path) -> dict[str, float]:
+    """``analyze(load_run(run_dir))`` in a Python process of its own: ``wall_s`` (from
+    the process's start to its end, as seen from here), ``cpu_s`` (its user + system
+    time) and ``peak_mib`` (its peak resident memory, ``ru_maxrss``)."""
+    code = ("import sys, resource; "
             "from driftswarm.analysis.analyze import analyze; "
             "from driftswarm.runtime.recording import load_run; "
             "analyze(load_run(sys.argv[1])); "
-            "print(time.perf_counter()-t, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+            "r = resource.getrusage(resource.RUSAGE_SELF); "
+            "print(r.ru_utime + r.ru_stime, r.ru_maxrss)")
+    t0 = time.perf_counter()
     out = subprocess.run([sys.executable, "-c", code, str(run_dir)], cwd=ROOT, check=True,
                          capture_output=True, text=True).stdout.split()
-    print(f"\nanalyze of that run ({ticks * 0.01:g} s simulated, {n:,} agents, "
-          f"{mcap / 1e6:.1f} MB run.mcap): {float(out[-2]):.1f} s, peak RSS "
-          f"{int(out[-1]) / 1024:.0f} MiB\n", flush=True)
+    return {"wall_s": time.perf_counter() - t0, "cpu_s": float(out[-2]),
+            "peak_mib": int(out[-1]) / 1024}
+
+
+def analyze_table(d: Path, n: int, processes: int, ticks: int) -> None:
+    """``analyze`` of a long hosted lockstep recording: ``ticks`` ticks of n agents in
+    ``processes`` hosting processes, written by :func:`bench.recording.synth_run` (the
+    bytes a real run of that length records, without running the swarm), then analysed
+    in a process of its own (:func:`analyze_cost`)."""
+    from bench.recording import synth_run
+
+    t0 = time.perf_counter()
+    run_dir = synth_run(d / f"synth{n}-{ticks}", n, processes, ticks)
+    written = time.perf_counter() - t0
+    mcap = (run_dir / "run.mcap").stat().st_size
+    cost = analyze_cost(run_dir)
+    print("| analyze of a hosted lockstep run | run.mcap | wall s | CPU s | peak RSS MiB |")
+    print("|---|---|---|---|---|")
+    print(f"| {ticks * 0.01:g} s simulated ({ticks:,} ticks), {n:,} agents in {processes} "
+          f"processes | {mcap / 1e6:,.0f} MB (written in {written:.0f} s by "
+          f"bench.recording) | {cost['wall_s']:.1f} | {cost['cpu_s']:.1f} | "
+          f"{cost['peak_mib']:,.0f} |")
+    print(f"\n# rerun this row: python -m bench.runtime --tables analyze --scale-n {n} "
+          f"--scale-processes {processes} --analyze-ticks {ticks}\n", flush=True)
 
 
 def realtime_table(d: Path, sizes: list[int]) -> None:
