@@ -22,9 +22,13 @@ What differs from a real run: ``log_time`` is a synthetic wall clock (a tick eve
 has the world's clock; batches are recorded in host order where a real run records them
 in arrival order; there are no malformed samples and no info replies in ``meta.json``
 (``processes`` lists the hosting processes by index only). The state, the commands and
-so the positions are those of a fault-free run of the same scenario.
+so the positions are those of a fault-free run of the same scenario: beside a real run
+of 2,000 agents in 8 processes for 100 ticks (``driftswarm run --mode lockstep
+--agents-per-process 250``), :func:`check_against` found the same samples per kind and
+key, of the same sizes, and every state block and batch byte for byte the same.
 
-Run: ``python -m bench.recording OUT_DIR [--n 10000] [--processes 16] [--ticks 6000]``
+Run: ``python -m bench.recording OUT_DIR [--n 10000] [--processes 16] [--ticks 6000]``, or
+``python -m bench.recording OUT_DIR --check REAL_RUN`` to compare with a real run.
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ import numpy as np
 
 from bench.runtime import grid_tree
 from driftswarm.agents.core import HostController
-from driftswarm.runtime.recording import Recorder
+from driftswarm.runtime.recording import Recorder, Samples
 from driftswarm.schema.scenario import load_scenario
 from driftswarm.schema.wire import (
     VERSION,
@@ -163,14 +167,70 @@ def synth_run(run_dir: Path, n: int = 10_000, processes: int = 16, ticks: int = 
     return run_dir
 
 
+def check_against(real: Path, out: Path) -> dict[str, Any]:
+    """Write the synthetic twin of a real hosted lockstep run of ``grid_tree(local=True)``
+    (same agents, processes, ticks and run id) to ``out`` and compare the two recordings.
+
+    Returns
+    -------
+    dict
+        ``kinds``: samples per kind of key (``world/state/<b>``, ``host/<b>/cmd``, …),
+        real and synthetic; ``sizes``: (min, max) payload bytes per kind, real and
+        synthetic; ``identical`` / ``different``: state-block and batch payloads, key by
+        key in order, that are byte for byte the same / not; ``keys_only_real``,
+        ``keys_only_synthetic``.
+    """
+    meta = json.loads((real / "meta.json").read_text())
+    scen = load_scenario(real / "scenario.toml")
+    per = int(meta["agents_per_process"])
+    ticks = round(float(meta["final_time"]) / scen.run.dt)
+    synth_run(out, scen.n, -(-scen.n // per), ticks, run_id=meta["run_id"])
+
+    def kind(key: str) -> str:
+        parts = key.split("/")[2:]
+        return "/".join("<b>" if part.isdigit() else part for part in parts)
+
+    def by_key(d: Path) -> dict[str, list[bytes]]:
+        got: dict[str, list[bytes]] = {}
+        for key, data, _t, _origin in Samples(d / "run.mcap").records():
+            got.setdefault(key, []).append(data)
+        return got
+
+    a, b = by_key(real), by_key(out)
+    report: dict[str, Any] = {"kinds": {}, "sizes": {}, "identical": 0, "different": 0}
+    for name, got in (("real", a), ("synthetic", b)):
+        kinds: dict[str, int] = {}
+        sizes: dict[str, tuple[int, int]] = {}
+        for key, payloads in got.items():
+            k = kind(key)
+            kinds[k] = kinds.get(k, 0) + len(payloads)
+            lo, hi = sizes.get(k, (1 << 62, 0))
+            sizes[k] = (min(lo, *map(len, payloads)), max(hi, *map(len, payloads)))
+        report["kinds"][name], report["sizes"][name] = kinds, sizes
+    for key, payloads in a.items():
+        if kind(key) in ("world/state/<b>", "host/<b>/cmd"):
+            for x, y in zip(payloads, b.get(key, []), strict=False):
+                report["identical" if x == y else "different"] += 1
+    report["keys_only_real"] = sorted(set(a) - set(b))
+    report["keys_only_synthetic"] = sorted(set(b) - set(a))
+    return report
+
+
 def main() -> None:
-    """``python -m bench.recording OUT_DIR``: write one synthetic run directory."""
+    """``python -m bench.recording OUT_DIR``: write one synthetic run directory (with
+    ``--check REAL_RUN``, the twin of a real run, compared with it)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out", type=Path, help="the run directory to create")
     ap.add_argument("--n", type=int, default=10_000)
     ap.add_argument("--processes", type=int, default=16)
     ap.add_argument("--ticks", type=int, default=6_000)
+    ap.add_argument("--check", type=Path, metavar="REAL_RUN",
+                    help="a real hosted lockstep run of grid_tree(local=True): write its "
+                         "twin and compare the recordings (--n, --processes, --ticks unused)")
     args = ap.parse_args()
+    if args.check is not None:
+        print(json.dumps(check_against(args.check, args.out), indent=1))
+        return
     t0 = time.perf_counter()
     synth_run(args.out, args.n, args.processes, args.ticks)
     size = (args.out / "run.mcap").stat().st_size
