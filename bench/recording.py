@@ -22,10 +22,11 @@ What differs from a real run: ``log_time`` is a synthetic wall clock (a tick eve
 has the world's clock; batches are recorded in host order where a real run records them
 in arrival order; there are no malformed samples and no info replies in ``meta.json``
 (``processes`` lists the hosting processes by index only). The state, the commands and
-so the positions are those of a fault-free run of the same scenario: beside a real run
-of 2,000 agents in 8 processes for 100 ticks (``driftswarm run --mode lockstep
---agents-per-process 250``), :func:`check_against` found the same samples per kind and
-key, of the same sizes, and every state block and batch byte for byte the same.
+so the positions are those of a fault-free run of the same scenario: beside real runs
+(``driftswarm run --mode lockstep --agents-per-process K``) of 2,000 agents in 8
+processes for 100 ticks and of 10,000 agents in 16 processes for 50 ticks,
+:func:`check_against` found the same samples per kind and key, of the same sizes, and
+every state block and batch byte for byte the same.
 
 Run: ``python -m bench.recording OUT_DIR [--n 10000] [--processes 16] [--ticks 6000]``, or
 ``python -m bench.recording OUT_DIR --check REAL_RUN`` to compare with a real run.
