@@ -189,6 +189,9 @@ def test_a_cut_recording_loads_its_complete_chunks(tmp_path: Path) -> None:
         run = load_run(d)
         assert run.truncated and 0 < len(run.t) < 201
         np.testing.assert_array_equal(run.positions, truth["positions"][: len(run.t)])
+        # the file grows on (a world still recording): the commands read later are
+        # those of the samples load_run read, so they agree with its summary
+        (d / "run.mcap").write_bytes(whole)
         stats = command_stats(run)
         assert command_stats(replace(run, command_summary=None)) == stats
         assert sum(s["count"] for s in stats.values()) == sum(len(c.tick) for c in
@@ -225,3 +228,17 @@ def test_blockwise_estimators_equal_the_one_go_formulas(monkeypatch: pytest.Monk
         np.testing.assert_array_equal(fit.mean_edge_vectors(p, tails, heads), z.mean(axis=0))
         np.testing.assert_array_equal(fit.shape_error(p, tails, heads, zt), shape)
         np.testing.assert_array_equal(fit.velocity_error(t, p, vt), vel)
+
+
+def test_the_synthetic_recording_reads_as_a_hosted_lockstep_run(tmp_path: Path) -> None:
+    from bench.recording import synth_run
+
+    run = load_run(synth_run(tmp_path / "synth", n=40, processes=4, ticks=20))
+    assert run.meta["agents_per_process"] == 10 and not run.truncated
+    assert len(run.t) == 21 and run.messages == 21 * 4 + 20 * 4 + 3
+    assert {s.count for s in (run.command_summary or {}).values()} == {20}
+    assert len(run.command_summary or {}) == 40
+    # lockstep Euler of the commands recorded: p(k+1) = p(k) + dt u(k)
+    np.testing.assert_allclose(run.positions[1:], run.positions[:-1] + DT * run.u[:-1],
+                               rtol=0, atol=1e-12)
+    assert [e.kind for e in run.events] == ["joined"]
