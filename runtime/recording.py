@@ -572,6 +572,8 @@ def read_mcap(f: BinaryIO) -> Iterator[tuple[str, bytes, int, str]]:
         if op not in (_OP_CHUNK, _OP_CHANNEL, _OP_MESSAGE):
             f.seek(length, os.SEEK_CUR)
             continue
+        if length > _BIG_RECORD and not _fits(f, length):
+            raise ValueError("a record longer than the rest of the file")
         body = f.read(length)
         if len(body) < length:
             raise ValueError("the file ends inside a record")
@@ -581,6 +583,19 @@ def read_mcap(f: BinaryIO) -> Iterator[tuple[str, bytes, int, str]]:
             _channel(body, channels)
         else:
             yield _message(body, channels)
+
+
+_BIG_RECORD = 1 << 20
+"""Records longer than this are checked against the file's size before they are read."""
+
+
+def _fits(f: BinaryIO, length: int) -> bool:
+    """Whether ``length`` bytes are left in ``f`` (for a stream without a size: whether
+    ``length`` is within the mcap library's own record limit, 4 GiB)."""
+    try:
+        return f.tell() + length <= os.fstat(f.fileno()).st_size
+    except (OSError, AttributeError, ValueError):
+        return length <= 1 << 32
 
 
 def _string(buf: bytes, at: int) -> tuple[str, int]:

@@ -242,3 +242,14 @@ def test_the_synthetic_recording_reads_as_a_hosted_lockstep_run(tmp_path: Path) 
     np.testing.assert_allclose(run.positions[1:], run.positions[:-1] + DT * run.u[:-1],
                                rtol=0, atol=1e-12)
     assert [e.kind for e in run.events] == ["joined"]
+
+
+def test_a_record_claiming_more_than_the_file_is_a_cut_not_an_allocation(tmp_path: Path) -> None:
+    import struct
+
+    write_run(tmp_path / "run", 4, 5, None, False)
+    whole = (tmp_path / "run" / "run.mcap").read_bytes()
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(whole[:8] + struct.pack("<BQ", 0x06, 1 << 44) + whole[17:])
+    samples = Samples(bad)
+    assert list(samples.records()) == [] and samples.truncated
