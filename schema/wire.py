@@ -189,6 +189,10 @@ def blocks_of_rows(rows: NDArray[np.intp], per_process: int) -> list[int]:
     return sorted({int(r) // max(1, int(per_process)) for r in np.asarray(rows).ravel()})
 
 
+ROWS_REMEMBERED = 4096
+"""Distinct blocks whose rows a :class:`StateAssembler` remembers (then it starts over)."""
+
+
 class StateAssembler:
     """Whole states from the world's state blocks (pure).
 
@@ -217,7 +221,8 @@ class StateAssembler:
         self.needed[np.arange(n) if needed is None else np.asarray(needed, dtype=np.intp)] = True
         self._n_needed = int(self.needed.sum())
         self.keep = keep
-        self._pending: dict[int, tuple[FloatArray, NDArray[np.bool_], float, bool]] = {}
+        self._pending: dict[int, _Pending] = {}
+        self._rows: dict[tuple[int, ...], NDArray[np.intp] | slice] = {}
 
     def add(self, st: State) -> State | None:
         """Add one block (a :class:`State` with some of the ids); returns the whole state
@@ -229,29 +234,57 @@ class StateAssembler:
             ``unknown-agent``: the block names an id outside the scenario;
             ``time-mismatch``: it disagrees with its tick's other blocks on ``t``.
         """
-        ids = np.array(st.ids, dtype=np.int64)
-        at = np.searchsorted(self._sorted, ids)
-        at = np.minimum(at, len(self._sorted) - 1)
-        if len(ids) and not np.array_equal(self._sorted[at], ids):
-            raise WireError("unknown-agent", "a state block names ids outside the scenario")
-        rows = self._perm[at]
+        rows = self._rows.get(st.ids)
+        if rows is None:
+            rows = self._rows_of(st.ids)
         entry = self._pending.get(st.tick)
         if entry is None:
             if len(self._pending) >= self.keep:
                 del self._pending[min(self._pending)]
-            entry = (np.full((len(self.ids), self.m), np.nan), np.zeros(len(self.ids), bool),
-                     st.t, st.final)
+            entry = _Pending(np.full((len(self.ids), self.m), np.nan),
+                             np.zeros(len(self.ids), bool), st.t, st.final)
             self._pending[st.tick] = entry
-        pos, got, t, final = entry
-        if st.t != t:
-            raise WireError("time-mismatch", f"block of tick {st.tick} at t={st.t!r}, not {t!r}")
-        pos[rows] = st.positions
-        got[rows] = True
-        if int((got & self.needed).sum()) < self._n_needed:
+        if st.t != entry.t:
+            raise WireError("time-mismatch",
+                            f"block of tick {st.tick} at t={st.t!r}, not {entry.t!r}")
+        entry.pos[rows] = st.positions
+        fresh = ~entry.got[rows]
+        entry.filled += int(np.count_nonzero(fresh & self.needed[rows]))
+        entry.got[rows] = True
+        if entry.filled < self._n_needed:
             return None
         for k in [k for k in self._pending if k <= st.tick]:
             del self._pending[k]
-        return State(self.run, st.tick, t, self.ids, pos, final or st.final)
+        return State(self.run, st.tick, entry.t, self.ids, entry.pos, entry.final or st.final)
+
+    def _rows_of(self, block: tuple[int, ...]) -> NDArray[np.intp] | slice:
+        """The scenario indices of a block's ids (remembered: blocks recur every tick)."""
+        ids = np.array(block, dtype=np.int64)
+        at = np.searchsorted(self._sorted, ids)
+        at = np.minimum(at, len(self._sorted) - 1)
+        if len(ids) and not np.array_equal(self._sorted[at], ids):
+            raise WireError("unknown-agent", "a state block names ids outside the scenario")
+        if len(self._rows) >= ROWS_REMEMBERED:
+            self._rows.clear()
+        idx: NDArray[np.intp] = self._perm[at]
+        rows: NDArray[np.intp] | slice = idx
+        if len(idx) and np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
+            rows = slice(int(idx[0]), int(idx[0]) + len(idx))  # a run of the scenario
+        self._rows[block] = rows
+        return rows
+
+
+@dataclass
+class _Pending:
+    """An incomplete tick of :class:`StateAssembler`: its positions so far, which rows
+    are in, its time and ``final`` flag (of its first block), and how many needed rows
+    are in."""
+
+    pos: FloatArray
+    got: NDArray[np.bool_]
+    t: float
+    final: bool
+    filled: int = 0
 
 
 class Route(NamedTuple):
@@ -711,24 +744,40 @@ def _batch(d: dict[str, Any], run: str, t: float, dim: int | None,
             dropped[reason] += count
             bad[new] = True
 
-    rule("non-finite", ~(np.isfinite(u).all(axis=1) & np.isfinite(ts) & np.isfinite(ages)))
-    rule("tick", ticks < 0)
+    # each rule is first checked on the whole batch, cheaply: most batches pass them all
+    if not (np.isfinite(u).all() and np.isfinite(ts).all() and np.isfinite(ages).all()):
+        rule("non-finite", ~(np.isfinite(u).all(axis=1) & np.isfinite(ts) & np.isfinite(ages)))
+    if k and int(ticks.min()) < 0:
+        rule("tick", ticks < 0)
     if dt is not None:
         with np.errstate(invalid="ignore"):
             rule("time-mismatch", ~(np.abs(ts - ticks * dt)
                                     <= BATCH_TIME_TOL * np.maximum(1.0, np.abs(ts))))
     if owned is not None:
-        rule("not-owned", ~np.isin(ids, owned))
+        own = np.asarray(owned, dtype=np.int64)
+        if not (len(own) == k and bool((own == ids).all())):  # else: exactly its own ids
+            rule("not-owned", ~_member(ids, own))
     if k > 1:
-        first = np.zeros(k, dtype=bool)
         keep = np.flatnonzero(~bad)
-        _, at = np.unique(ids[keep], return_index=True)
-        first[keep[at]] = True
-        rule("duplicate", ~first)
+        kept = ids[keep]
+        if not bool(np.all(kept[1:] > kept[:-1])):  # increasing ids: no duplicate
+            first = np.zeros(k, dtype=bool)
+            _, at = np.unique(kept, return_index=True)
+            first[keep[at]] = True
+            rule("duplicate", ~first)
     if dropped:
         ok = ~bad
         ids, ticks, ts, u, ages = ids[ok], ticks[ok], ts[ok], u[ok], ages[ok]
     return Batch(run, host, t, ids, ticks, ts, u, ages, seq), dropped
+
+
+def _member(ids: NDArray[np.int64], owned: NDArray[np.int64]) -> NDArray[np.bool_]:
+    """``numpy.isin(ids, owned)``, by a binary search in ``owned`` sorted."""
+    if len(owned) == 0:
+        return np.zeros(len(ids), dtype=bool)
+    srt = np.sort(owned)
+    at = np.minimum(np.searchsorted(srt, ids), len(srt) - 1)
+    return np.asarray(srt[at] == ids)
 
 
 def _state(d: dict[str, Any], run: str, t: float, dim: int | None,
@@ -738,7 +787,7 @@ def _state(d: dict[str, Any], run: str, t: float, dim: int | None,
     raw_ids = _get(d, "ids", list)
     if mm < 1 or (dim is not None and mm != dim):
         raise WireError("shape", f"dimension {mm}, expected {dim}")
-    if not all(type(i) is int for i in raw_ids):  # bool is not an id
+    if not set(map(type, raw_ids)) <= {int}:  # bool is not an id
         raise WireError("schema", "ids must be integers")
     sid = tuple(raw_ids)
     if ids is not None and sid != ids:
