@@ -202,11 +202,12 @@ def test_garbage_flood_changes_nothing_and_is_counted(
     out_json = tmp_path / "sent.json"
     common = ["--scenario", str(scen), "--run-id", rid]
     count = 12_000
-    # the flooded run is longer than the clean one (4x), so that the flood, which starts
-    # when the run does, is over long before the world stops listening; its first 25 s
-    # must equal the clean run bit for bit (lockstep)
+    # the flooded run is longer than the clean one (40 s), so that the flood, which starts
+    # when the run does, is over long before the world stops listening (it took about 1 s
+    # of the run's 17 s of wall time here); its first 25 s must equal the clean run bit
+    # for bit (lockstep)
     world = procs([*CLI, "world", *common, "--listen", ep, "--out", str(tmp_path / rid),
-                   "--duration", "100"], rid)
+                   "--duration", "40"], rid)
     flooder = procs([*CLI[:1], "-m", "tests.flood", ep, rid, "1,2,3,4,5,6", str(count),
                      str(out_json)], rid)
     agents = [procs([*CLI, "agent", *common, "--id", str(a), "--connect", ep], rid)
@@ -226,7 +227,7 @@ def test_garbage_flood_changes_nothing_and_is_counted(
     assert report["finished_wall"] < flooded.meta["ended"] - 1.0, \
         "the flood outlasted the run: make the flooded run longer"
     k = len(clean.positions)
-    assert k == 2501 and len(flooded.positions) == 10001
+    assert k == 2501 and len(flooded.positions) == 4001
     assert np.array_equal(clean.positions, flooded.positions[:k])  # bit-identical
     mal = flooded.meta["malformed"]
     assert mal["total"] == count
@@ -383,10 +384,15 @@ def test_stale_data_counts_as_missing(tmp_path: Path, run_id: str, hex_scenario:
     assert run.meta["missing_commands"] > 0
 
 
-def paper_with(faults: str, duration: float) -> str:
-    """The paper scenario with extra ``[[faults]]`` and another duration."""
+def paper_with(faults: str, duration: float, dt: float = 0.01) -> str:
+    """The paper scenario with extra ``[[faults]]``, another duration and time step.
+
+    A longer step changes no prediction (forward Euler of ``ṗ = -A p + b`` drifts at the
+    same ``P b`` and settles to the same shape as the flow), only how a transient dies."""
     text = (ROOT / "scenarios" / "paper_tree9.toml").read_text() + faults
-    return text.replace("duration = 100.0", f"duration = {duration}")
+    assert "dt = 0.01\n" in text
+    return text.replace("duration = 100.0", f"duration = {duration}").replace(
+        "dt = 0.01\n", f"dt = {dt}\n")
 
 
 def test_split_sensing_graph_is_measured_group_by_group(
@@ -395,12 +401,12 @@ def test_split_sensing_graph_is_measured_group_by_group(
     drift apart, each as its own group's prediction says (and not as one swarm).
 
     The nine agents run hosted in one process (``--agents-per-process 9``): the same laws,
-    faults and wire per agent (issue 12), at a third of the wall time of ten processes
-    for these 18,000 ticks; one process per agent is covered by the paper run in
-    test_runtime."""
+    faults and wire per agent (issue 12), at a third of the wall time of ten processes;
+    one process per agent is covered by the paper run in test_runtime. dt = 0.02 s
+    halves the ticks (9,000) and changes no prediction (:func:`paper_with`)."""
     scen = scenario_file(paper_with("".join(
         f'\n[[faults]]\nagent = {a}\nkind = "dropout"\nat = 10.0\nuntil = 160.0\n'
-        f"neighbour = {b}\n" for a, b in ((4, 5), (5, 4))), 180.0))
+        f"neighbour = {b}\n" for a, b in ((4, 5), (5, 4))), 180.0, dt=0.02))
     res = run_cli(["run", str(scen), "--run-id", run_id, "--out", str(tmp_path),
                    "--agents-per-process", "9"], run_id, 300)
     assert res.returncode == 0, res.stderr[-3000:]
@@ -424,7 +430,8 @@ def test_two_crashed_bodies_settle_where_the_recorded_resting_places_say(
     there to 1e-3. Hosted in one process, as the split-graph run above: a hosted crash
     stops only its own agent."""
     scen = scenario_file(paper_with("".join(
-        f'\n[[faults]]\nagent = {a}\nkind = "crash"\nat = 30.0\n' for a in (1, 9)), 130.0))
+        f'\n[[faults]]\nagent = {a}\nkind = "crash"\nat = 30.0\n' for a in (1, 9)), 130.0,
+        dt=0.02))
     pred = predict(load_scenario(scen)).to_json()
     assert "relative_positions" not in pred["segments"][-1]
     res = run_cli(["run", str(scen), "--run-id", run_id, "--out", str(tmp_path),
