@@ -390,8 +390,6 @@ class HostController:
     def __init__(self, laws: list[LocalLaw], run_id: str, index_of: dict[int, int],
                  faults: list[FaultSpec], max_age: float | None = None,
                  control: ControlLaw = displacement_consensus) -> None:
-        import scipy.sparse as sp
-
         self.m = laws[0].rotation.shape[0]
         self.max_age = max_age
         rows = np.unique(np.concatenate([[law.index, *law.neighbours] for law in laws]))
@@ -421,9 +419,12 @@ class HostController:
             c_idx.append((ci * m + b_idx).ravel())
             vals.append(diag.ravel())
             self.offset[h] = law.offset
-        self.gain = sp.csr_matrix(
-            (np.concatenate(vals), (np.concatenate(r_idx), np.concatenate(c_idx))),
-            shape=(k * m, len(rows) * m))
+        # G in coordinate form, summed by np.bincount: a few lines where scipy.sparse
+        # would cost every hosting process half a second of imports at startup
+        self._g_rows = np.concatenate(r_idx).astype(np.intp)
+        self._g_cols = np.concatenate(c_idx).astype(np.intp)
+        self._g_vals = np.concatenate(vals)
+        self._g_len = k * m
         self.crashed = np.zeros(k, dtype=bool)
         self.counts: collections.Counter[str] = collections.Counter()
         self._started = False
@@ -440,7 +441,9 @@ class HostController:
     def law_u(self, st: State) -> FloatArray:
         """Every hosted agent's fault-free command at ``st``, shape (K, m), one product."""
         p = st.positions[self.rows].ravel()
-        return np.asarray((self.gain @ p).reshape(-1, self.m) + self.offset, dtype=np.float64)
+        u = np.bincount(self._g_rows, weights=self._g_vals * p[self._g_cols],
+                        minlength=self._g_len)
+        return u.reshape(-1, self.m) + self.offset
 
     def step(self, st: State, age: float = 0.0, due: NDArray[np.bool_] | None = None
              ) -> HostStep:

@@ -89,8 +89,10 @@ def test_a_fault_on_one_of_625_hosted_agents_changes_only_its_commands(
         assert others <= set(faulted[k])  # every other agent still sends
         for a in others:  # and exactly what it sends without the fault
             np.testing.assert_array_equal(faulted[k][a], clean[k][a])
-        if k < 3:  # before the fault, the target too
-            np.testing.assert_array_equal(faulted[k][target], clean[k][target])
+        if k < 3:  # before the fault, the target too (through its own controller, the
+            # same law in another order of the sums: equal to rounding)
+            np.testing.assert_allclose(faulted[k][target], clean[k][target],
+                                       rtol=0, atol=1e-12)
     after = [faulted[k].get(target) for k in range(3, len(sts))]
     if kind in ("freeze", "crash"):
         assert all(u is None for u in after)
