@@ -244,3 +244,55 @@ def test_report_shades_fault_segments_and_tables_them(tmp_path: Path) -> None:
     for seg, row in zip(result.segments, rows, strict=True):
         assert seg.measured is not None
         assert repr(seg.measured.velocity_error) in row and repr(seg.measured.shape_error) in row
+
+
+class _Sink:
+    """Records what the view hands to its sink (no rerun); every other call is a no-op."""
+
+    def __init__(self) -> None:
+        self.names: list[str] = []
+        self.logged: list[tuple[float, np.ndarray, np.ndarray]] = []
+
+    def static(self, names: list[str]) -> None:
+        self.names = names
+
+    def commands(self, t: float, norms: np.ndarray, ages: np.ndarray) -> None:
+        self.logged.append((t, np.asarray(norms), np.asarray(ages)))
+
+    def __getattr__(self, name: str) -> Any:
+        return lambda *a, **k: None
+
+
+@pytest.mark.parametrize("n", [9, 400])
+def test_a_big_swarm_plots_the_min_median_and_max_of_its_agents(tmp_path: Path, n: int) -> None:
+    """Up to 64 agents one series per agent; beyond, three (min, median, max), the values
+    computed here from the batch the view was given."""
+    from bench.runtime import grid_tree
+    from driftswarm.schema.scenario import load_scenario
+    from driftswarm.schema.wire import Batch, State
+    from driftswarm.viz.view import SwarmView
+
+    path = tmp_path / "g.toml"
+    grid_tree(path, n, duration=1.0)
+    scen = load_scenario(path)
+    sink = _Sink()
+    view = SwarmView(scen, "r", sink, every=0.0)
+    rng = np.random.default_rng(1)
+    ids = np.array(scen.ids, dtype=np.int64)
+    u, ages = rng.normal(size=(n, 2)), rng.uniform(0.0, 0.1, n)
+    view.on_batch(Batch("r", 0, 0.0, ids, np.zeros(n, dtype=np.int64), np.zeros(n), u, ages, 1))
+    view.on_state(State("r", 0, 0.0, tuple(scen.ids), rng.normal(size=(n, 2))))
+    ((_t, norms, logged_ages),) = sink.logged
+    expect = np.sqrt(u[:, 0] ** 2 + u[:, 1] ** 2)
+    if n <= 64:
+        assert sink.names == [str(i) for i in scen.ids]
+        np.testing.assert_allclose(norms, expect, rtol=1e-15)
+        np.testing.assert_array_equal(logged_ages, ages)
+    else:
+        assert sink.names == ["min", "median", "max"]
+        srt, sa = np.sort(expect), np.sort(ages)
+        mid = n // 2  # n even: the median is the mean of the two middle values
+        np.testing.assert_allclose(norms, [srt[0], (srt[mid - 1] + srt[mid]) / 2, srt[-1]],
+                                   rtol=1e-15)
+        np.testing.assert_allclose(logged_ages, [sa[0], (sa[mid - 1] + sa[mid]) / 2, sa[-1]],
+                                   rtol=1e-15)

@@ -8,7 +8,9 @@ Entities (batched: one entity per kind, never one per agent):
 - ``errors/shape`` log10 ``‖z(t) − z̃‖`` and ``errors/velocity`` log10 ``‖ṗ(t) − 1⊗ṽ‖``
   (the paper's Figure 3, right, which has a log axis; Rerun 0.41's plots have no log
   scale, so the series hold the base-10 logarithm, norms below ``ERROR_FLOOR`` shown at
-  the floor); ``commands/norm`` and ``commands/age`` one series per agent;
+  the floor); ``commands/norm`` and ``commands/age`` one series per agent (above
+  ``SERIES_MAX`` agents of :mod:`driftswarm.viz.view`, the swarm's min, median and max);
+  points are labelled with their ids up to ``LABELS_MAX`` agents;
 - ``events`` a text log of joins, losses, faults and warnings.
 
 Everything is on the ``sim_time`` timeline (seconds of simulation time). Analytics are
@@ -192,6 +194,11 @@ def _url_host(host: str) -> str:
     return f"[{host}]" if ":" in host else host
 
 
+LABELS_MAX = 200
+"""Points are labelled with their agent ids up to this many agents (beyond, labels are
+unreadable, and would be ten thousand strings per logged step)."""
+
+
 class RerunSink:
     """A rerun recording for one run.
 
@@ -216,6 +223,7 @@ class RerunSink:
         self.dim = 3 if dim == 3 else 2
         self.m = dim
         self.ids = ids
+        self._labels = [str(a) for a in ids] if len(ids) <= LABELS_MAX else None
         self.tails, self.heads = tails, heads
         self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
         self.url: str | None = None
@@ -286,8 +294,7 @@ class RerunSink:
               predicted: FloatArray | None) -> None:
         """One logged step of the spatial view (positions (n, m), commands (n, m))."""
         self.time(t)
-        labels = [str(i) for i in self.ids]
-        self.rec.log("swarm/agents", self._points(p, labels=labels, colors=AGENT_COLOR,
+        self.rec.log("swarm/agents", self._points(p, labels=self._labels, colors=AGENT_COLOR,
                                                    radii=0.6))
         self.rec.log("swarm/edges", self._strips(p, colors=AGENT_COLOR, radii=0.1))
         arrows: Any = rr.Arrows3D if self.dim == 3 else rr.Arrows2D

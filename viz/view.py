@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from driftswarm.schema.scenario import Scenario, load_scenario
 from driftswarm.schema.wire import (
@@ -37,6 +38,20 @@ from driftswarm.theory.predict import predict
 
 DEFAULT_EVERY = 0.05
 """Simulation seconds between logged steps (downsampling)."""
+
+SERIES_MAX = 64
+"""Above this many agents the command-norm and data-age plots show the swarm's minimum,
+median and maximum (:data:`SUMMARY_SERIES`) instead of one series per agent: ten
+thousand lines are no plot, and cost the viewer memory per logged step."""
+SUMMARY_SERIES = ("min", "median", "max")
+
+
+def series_values(x: NDArray[np.float64], summarize: bool) -> NDArray[np.float64]:
+    """What a per-agent plot logs for the values ``x`` (shape (n,)): each agent's, or
+    with ``summarize`` their minimum, median and maximum (shape (3,))."""
+    if not summarize:
+        return x
+    return np.array([x.min(), np.median(x), x.max()]) if len(x) else np.full(3, np.nan)
 
 
 class SwarmView:
@@ -74,7 +89,8 @@ class SwarmView:
         self.prev: State | None = None
         self.last_logged = -np.inf
         self.logged = 0
-        sink.static([str(i) for i in scen.ids])
+        self.summarize = scen.n > SERIES_MAX
+        sink.static(list(SUMMARY_SERIES) if self.summarize else [str(i) for i in scen.ids])
         sink.event(0.0, f"scenario {scen.name}: predicted drift {self.v_tilde.round(6).tolist()}"
                    f", {'stable' if self.stable else 'UNSTABLE'}")
 
@@ -93,7 +109,8 @@ class SwarmView:
             vel_err = float(velocity_error(np.array([prev.t, st.t]),
                                            np.stack([prev.positions, p]), self.v_tilde)[0])
         self.sink.errors(st.t, shape_err, vel_err)
-        self.sink.commands(st.t, np.linalg.norm(self.u, axis=1), self.age)
+        self.sink.commands(st.t, series_values(np.linalg.norm(self.u, axis=1), self.summarize),
+                           series_values(self.age, self.summarize))
         self.logged += 1
 
     def on_command(self, cmd: Command) -> None:
