@@ -29,6 +29,7 @@ import fcntl
 import os
 import random
 import secrets
+import shlex
 import signal
 import socket
 import subprocess
@@ -96,6 +97,10 @@ class LaunchConfig:
         the .rrd as ``<stem>.agent-<id>.rrd``, or to the live viewer.
     insecure : bool
         On the private network: no credentials and no access control.
+    print_commands : bool
+        Plan the run and write its credentials, print every process's command line (one
+        per line, shell-quoted: the world first) and start nothing: to start the run by
+        hand, on this host, exactly as the launcher would.
     """
 
     scenario: Scenario
@@ -112,6 +117,7 @@ class LaunchConfig:
     agent_views: bool = False
     agents_per_process: int | None = 1
     insecure: bool = False
+    print_commands: bool = False
 
 
 MANY_AGENTS = 200
@@ -453,6 +459,13 @@ def run(cfg: LaunchConfig) -> int:
         print("driftswarm run: warning: --insecure: the run's bus has no authentication and "
               "no access control; any local process can join it, steer the agents and stop "
               "the run", file=sys.stderr)
+    if cfg.print_commands:
+        if launch_lock is not None:
+            os.close(launch_lock)
+        for argv in (plan.world_argv, *(plan.agent_argv(g) for g in plan.groups),
+                     *([plan.viz_argv] if plan.viz_argv else [])):
+            print(shlex.join(argv))
+        return 0
     try:
         code = _supervise(cfg, plan)
     finally:
@@ -593,6 +606,9 @@ def add_run_args(ap: argparse.ArgumentParser) -> None:
                          f"up to {MANY_AGENTS} agents; beyond, about 2 processes per core)")
     ap.add_argument("--agent-views", action="store_true",
                     help="agents log their own sensor's view into the same recording")
+    ap.add_argument("--print-commands", action="store_true",
+                    help="write the run's credentials, print each process's command line "
+                         "(the world first) and start nothing: to start the run by hand")
 
 
 def main(argv: list[str]) -> int:
@@ -628,4 +644,4 @@ def main(argv: list[str]) -> int:
                             duration=args.duration, progress=args.progress, viz=args.viz,
                             bind=args.bind, rrd=args.rrd, agent_views=args.agent_views,
                             agents_per_process=args.agents_per_process,
-                            insecure=args.insecure))
+                            insecure=args.insecure, print_commands=args.print_commands))

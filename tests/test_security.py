@@ -209,3 +209,32 @@ def test_processes_started_by_hand_with_their_files_alone(
     run = load_run(run_dir)
     assert len(run.t) == 201 and set(run.commands) == {3, 5}
     assert run.meta["endpoints"] == [ep] and run.meta["malformed"]["total"] == 0
+
+
+def test_print_commands_starts_a_secure_run_by_hand(
+        tmp_path: Path, run_id: str, scenario_file: Any, procs: ProcessGroup) -> None:
+    """``run --print-commands`` writes the credentials and prints the command lines; the
+    processes started from those lines alone (agents first) make a secure run that
+    equals the launcher's own run of the same scenario bit for bit."""
+    import shlex
+    import subprocess
+
+    scen = scenario_file(SCENARIO.replace("duration = 15.0", "duration = 2.0"))
+    res = subprocess.run([*CLI, "run", str(scen), "--print-commands", "--run-id", run_id,
+                          "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    assert len(lines) == 3 and " world " in lines[0] and "--insecure" not in res.stdout
+    assert (tmp_path / run_id / "secrets" / "world.json5").exists()
+    assert not (tmp_path / run_id / "run.mcap").exists()  # nothing started
+    started = [procs(shlex.split(line), run_id) for line in (*lines[1:], lines[0])]
+    for p in started:
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 0, err[-2000:]
+        assert "warning" not in err, err[-2000:]  # credentials in place: no insecure warning
+    ref = fresh_run_id("launched")
+    assert run_cli(["run", str(scen), "--run-id", ref, "--out", str(tmp_path)], ref,
+                   timeout=120).returncode == 0
+    by_hand, launched = load_run(tmp_path / run_id), load_run(tmp_path / ref)
+    assert by_hand.meta["exit_reason"] == "completed" and len(by_hand.t) == 201
+    assert np.array_equal(by_hand.positions, launched.positions)
