@@ -38,9 +38,14 @@ def _delay(text: str) -> float:
     return val
 
 
-async def _pump(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, delay: float
-                ) -> None:
-    """Copy ``reader`` to ``writer``, each chunk ``delay`` s after it was read."""
+CLOSE_GRACE_S = 0.5
+"""Wall seconds beyond the delay that data in flight gets once one side has closed."""
+
+
+async def _pump(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, delay: float,
+                ended: asyncio.Event | None = None) -> None:
+    """Copy ``reader`` to ``writer``, each chunk ``delay`` s after it was read; ``ended``
+    is set when ``reader`` ends."""
     queue: deque[tuple[float, bytes]] = deque()
     ready = asyncio.Event()
     done = False
@@ -69,6 +74,8 @@ async def _pump(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, dela
     finally:
         done = True
         ready.set()
+        if ended is not None:
+            ended.set()
     try:
         await sender
     except (ConnectionError, OSError):
@@ -89,7 +96,21 @@ async def serve(listen: tuple[str, int], to: tuple[str, int], delay: float,
         except OSError:
             cw.close()
             return
-        await asyncio.gather(_pump(cr, uw, delay), _pump(ur, cw, delay))
+        ended = asyncio.Event()
+        pumps = [asyncio.create_task(_pump(cr, uw, delay, ended)),
+                 asyncio.create_task(_pump(ur, cw, delay, ended))]
+        await ended.wait()
+        # one side is gone: what is in flight gets its delay (and a little more) to
+        # arrive, then the connection ends for both sides at once, as a TCP connection
+        # through a router would. Waiting for the other direction to drain could wait
+        # forever: a peer that is not reading blocks our writes, and its Zenoh link
+        # would outlive the far end (seen: a host's agents never saw the world leave)
+        _, pending = await asyncio.wait(pumps, timeout=delay + CLOSE_GRACE_S)
+        for w in (uw, cw):
+            w.transport.abort()
+        for t in pending:
+            t.cancel()
+        await asyncio.gather(*pending, return_exceptions=True)
 
     server = await asyncio.start_server(on_client, *listen)
     print(f"driftswarm delay-proxy: up, {listen[0]}:{listen[1]} -> {to[0]}:{to[1]}, "

@@ -199,3 +199,55 @@ def test_delay_proxy_holds_each_direction_for_the_delay() -> None:
 
     rtts = asyncio.run(scenario())
     assert all(2 * delay <= x < 2 * delay + 0.5 for x in rtts), rtts
+
+
+def test_delay_proxy_closes_both_sides_when_one_goes_even_if_the_other_is_not_reading() -> None:
+    """The far end sends 16 MB and is gone; the client reads nothing for 2 s. By then the
+    proxy has closed the client's side too (after the delay and its grace), dropping
+    what was still queued, instead of holding the connection until the client drains
+    all of it: so a Zenoh peer behind the proxy sees its link to a vanished router end."""
+    import socket
+
+    from driftswarm.deploy.delay import CLOSE_GRACE_S, serve
+    from driftswarm.deploy.launch import free_port
+
+    delay, total = 0.05, 16 << 20
+    assert delay + CLOSE_GRACE_S < 2.0
+
+    async def scenario() -> tuple[int, bool]:
+        async def flood(r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
+            w.write(b"x" * total)
+            await w.drain()
+            w.close()
+
+        up, front = free_port(), free_port()
+        server = await asyncio.start_server(flood, "127.0.0.1", up)
+        stop = asyncio.Event()
+        task = asyncio.create_task(serve(("127.0.0.1", front), ("127.0.0.1", up), delay, stop))
+        sock = socket.socket()
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        for _ in range(100):
+            try:
+                sock.connect(("127.0.0.1", front))
+                break
+            except OSError:
+                await asyncio.sleep(0.02)
+        await asyncio.sleep(2.0)  # not reading
+        sock.settimeout(0.5)
+        got, ended = 0, False
+        try:
+            while data := sock.recv(1 << 16):
+                got += len(data)
+            ended = True
+        except ConnectionResetError:
+            ended = True
+        except TimeoutError:  # still open: the proxy is still draining
+            pass
+        sock.close()
+        stop.set()
+        await task
+        server.close()
+        return got, ended
+
+    got, ended = asyncio.run(scenario())
+    assert ended and got < total // 2, (got, ended)
