@@ -315,6 +315,10 @@ class AgentNode:
         process and its other agents go on."""
         self.log.warning("%s: agent %d stops (its process goes on)", why, self.id)
         self.crashed = True
+        self._leave()
+
+    def _leave(self) -> None:
+        """Undeclare the token first (the world sees us leave), then everything else."""
         if self._token is not None:
             self._token.undeclare()
             self._token = None
@@ -324,12 +328,7 @@ class AgentNode:
 
     def close(self) -> None:
         """Undeclare everything (token first, so the world sees us leave)."""
-        if self._token is not None:
-            self._token.undeclare()
-            self._token = None
-        for d in self._decls:
-            d.undeclare()
-        self._decls = []
+        self._leave()
         if self._timer is not None:
             self._timer.join(timeout=1.0)
         if self._view is not None:

@@ -241,8 +241,8 @@ def test_delay_proxy_closes_both_sides_when_one_goes_even_if_the_other_is_not_re
             ended = True
         except ConnectionResetError:
             ended = True
-        except TimeoutError:  # still open: the proxy is still draining
-            pass
+        except TimeoutError:
+            ended = False  # still open: the proxy is still draining
         sock.close()
         stop.set()
         await task
