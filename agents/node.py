@@ -131,6 +131,21 @@ class AgentConfig:
         return {a: i for i, a in enumerate(self.ids)}
 
 
+def command_congestion(mode: str) -> Any:
+    """Zenoh congestion control of agent commands in ``mode``.
+
+    Lockstep: BLOCK, not zenoh's default DROP: several agents of one process publish in a
+    burst each tick, and a dropped command costs the lockstep world a whole bounded wait.
+    Realtime: DROP, as the world's states: a blocked command would stall every router
+    queue it shares, so one subscriber behind a cut link (a viewer on another host)
+    froze the whole swarm; a dropped one is replaced by the next.
+    """
+    import zenoh
+
+    return zenoh.CongestionControl.BLOCK if mode == "lockstep" \
+        else zenoh.CongestionControl.DROP
+
+
 class StateFeed:
     """Where a process gets the world's state: the whole state on ``world/state`` when the
     run hosts one agent per process, else only the state blocks holding the rows its
@@ -279,16 +294,8 @@ class AgentNode:
         if self.cfg.view is not None:
             view = self._view = self.cfg.view(self.id)
             self.ctl.view = lambda t, own, measured: view.agent_view(self.id, t, own, measured)
-        import zenoh
 
-        # lockstep: BLOCK, not zenoh's default DROP: several agents of one process publish
-        # in a burst each tick, and a dropped command costs the lockstep world a whole
-        # bounded wait. Realtime: DROP, as the world's states: a blocked command would
-        # stall every router queue it shares, so one subscriber behind a cut link (a
-        # viewer on another host) froze the whole swarm; a dropped one is replaced by
-        # the next
-        cc = zenoh.CongestionControl.BLOCK if self.cfg.mode == "lockstep" \
-            else zenoh.CongestionControl.DROP
+        cc = command_congestion(self.cfg.mode)
         if publisher:
             self._pub = s.declare_publisher(k.agent_cmd(self.id), express=True,
                                             congestion_control=cc)
@@ -354,8 +361,12 @@ class AgentNode:
         elif isinstance(out, Garbage):
             self._pub.put(out.payload)
         elif self.ctl.skipped == "stale":
-            self.rlog.warning("stale", f"neighbour data {age:.3f} s old > max_age "
-                                       f"{self.scen.run.max_age:g}")
+            self.warn_stale(age)
+
+    def warn_stale(self, age: float) -> None:
+        """Say (rate-limited) that a step's neighbour data was older than ``max_age``."""
+        self.rlog.warning("stale", f"neighbour data {age:.3f} s old > max_age "
+                                   f"{self.scen.run.max_age:g}")
 
     def drop(self, key: str, exc: WireError) -> None:
         """Count (and log, rate-limited) a malformed message from the world."""
@@ -529,14 +540,11 @@ class Host:
 
     def start(self) -> None:
         """Subscribers and publisher(s), then every agent's queryables and token."""
-        import zenoh
 
         versions()  # read once now, not by hundreds of info queries answered at once
 
         s, k = self.session, self.keys
-        # as AgentNode.start: BLOCK in lockstep, DROP in realtime
-        block = zenoh.CongestionControl.BLOCK if self.cfg.mode == "lockstep" \
-            else zenoh.CongestionControl.DROP
+        block = command_congestion(self.cfg.mode)
         if self.host is not None:
             self._pub = s.declare_publisher(k.host_cmd(self.host), express=True,
                                             congestion_control=block)
@@ -638,8 +646,7 @@ class Host:
         batch, or one command per agent."""
         max_age = self.cfg.scenario.run.max_age
         if max_age is not None and age > max_age:
-            self.nodes[0].rlog.warning("stale", f"neighbour data {age:.3f} s old > max_age "
-                                                f"{max_age:g}")
+            self.nodes[0].warn_stale(age)
         for node in self.nodes:
             if node.id in out.crashed:
                 node.crash(f"crash fault at t={st.t:.3f}")
