@@ -43,7 +43,7 @@ CLOSE_GRACE_S = 0.5
 
 
 async def _pump(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, delay: float,
-                ended: asyncio.Event | None = None) -> None:
+                ended: asyncio.Event) -> None:
     """Copy ``reader`` to ``writer``, each chunk ``delay`` s after it was read; ``ended``
     is set when ``reader`` ends."""
     queue: deque[tuple[float, bytes]] = deque()
@@ -74,8 +74,7 @@ async def _pump(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, dela
     finally:
         done = True
         ready.set()
-        if ended is not None:
-            ended.set()
+        ended.set()
     try:
         await sender
     except (ConnectionError, OSError):
