@@ -148,6 +148,8 @@ def test_crash_with_restart_rejoins_and_drift_returns(tmp_path: Path, hex_scenar
     out = run_and_analyze(tmp_path, scen, "--mode", "realtime", "--speed", "2")
     kinds = [(e["kind"], e["text"]) for e in out["events"]]
     assert ("left", "agent 3 left") in kinds and ("rejoined", "agent 3 rejoined") in kinds
+    # a restarted agent is not "lost" while it has said nothing since it rejoined
+    assert not [k for k in kinds if k[0] in ("lost", "found")], kinds
     base = predict(load_scenario(scen))
     last = out["segments"][-1]
     assert last["predicted"]["dead"] == []

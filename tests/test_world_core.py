@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from driftswarm.schema.wire import Batch, Command, KeyRouter, Keys
-from driftswarm.world.core import Inbox, Snapshot, TickPolicy, id_ranges, missing_report, spoken_list
+from driftswarm.world.core import Inbox, Silence, Snapshot, TickPolicy, id_ranges, missing_report, spoken_list
 from driftswarm.world.dynamics import euler_single_integrator
 
 IDS = (4, 7, 9)
@@ -96,6 +96,34 @@ def test_startup_wait_and_realtime_freshness() -> None:
     box.schedule_restart(5.0, 7)
     assert box.due_restarts(4.9) == [] and box.due_restarts(5.0) == [7]
     assert box.due_restarts(6.0) == []
+
+
+def test_a_quiet_agent_is_lost_and_found_and_a_restarted_one_is_neither() -> None:
+    box, silence = Inbox((4, 7), 2), Silence()
+    box.liveliness(4, True)
+    box.liveliness(7, True)
+    box.command(cmd(4, 1, [0, 0]), now=10.0)
+    box.command(cmd(7, 1, [0, 0]), now=10.0)
+    assert silence.update(box.snapshot(timeout=1.0, now=10.5)) == ([], [])
+    # 7 goes quiet with its token up (a cut link): lost, then found by its next command
+    box.command(cmd(4, 2, [0, 0]), now=11.0)
+    assert silence.update(box.snapshot(timeout=1.0, now=11.5)) == ([7], [])
+    box.command(cmd(4, 3, [0, 0]), now=12.0)
+    box.command(cmd(7, 3, [0, 0]), now=12.0)
+    assert silence.update(box.snapshot(timeout=1.0, now=12.1)) == ([], [7])
+    # 4 crashes (its token goes) and is restarted (its token is back) long after its last
+    # command: it has sent nothing since it rejoined, so it is not lost meanwhile
+    assert box.liveliness(4, False) == "left"
+    box.command(cmd(7, 4, [0, 0]), now=13.4)
+    assert silence.update(box.snapshot(timeout=1.0, now=13.5)) == ([], [])
+    assert box.liveliness(4, True) == "rejoined"
+    box.command(cmd(7, 5, [0, 0]), now=20.0)
+    snap = box.snapshot(timeout=1.0, now=20.1)
+    assert silence.update(snap) == ([], []) and 4 not in snap.where(snap.has)
+    box.command(cmd(4, 6, [0, 0]), now=20.2)
+    assert silence.update(box.snapshot(timeout=1.0, now=20.3)) == ([], [])
+    # and once it has spoken, going quiet again is losing it
+    assert silence.update(box.snapshot(timeout=1.0, now=21.5)) == ([4, 7], [])
 
 
 def test_key_router_names_every_key_of_the_run() -> None:

@@ -274,6 +274,10 @@ class Inbox:
         with self.cond:
             if up:
                 kind = "rejoined" if self.ever_alive[i] else "joined"
+                if self.ever_alive[i]:
+                    # a restarted agent has said nothing yet: its command from before
+                    # is no longer its own (the policy's hold keeps the applied one)
+                    self.has[i] = False
                 self.alive_rows[i] = self.ever_alive[i] = True
                 if self.stalled_rows[i]:
                     self.stalled_rows[i] = False
@@ -414,7 +418,8 @@ class Silence:
     command timeout), and when they speak again.
 
     An agent is *lost* while its liveliness token is up but no command of its has
-    arrived within the command timeout, after it had sent at least one (a link outage
+    arrived within the command timeout, after it had sent at least one since its token
+    last appeared (a restarted agent is not lost before it speaks; a link outage
     that has not yet cost the agent its token, a frozen process); the world applies the
     missing-command policy to it meanwhile. It is *found* again with its next fresh
     command. A dead agent is neither: its token's DELETE says more.
