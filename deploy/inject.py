@@ -7,7 +7,10 @@ and replies. Exit codes: 0 acknowledged, 2 refused or bad arguments, 3 no answer
 
 Given a run directory, the agent id and the fault are first checked against the run's
 ``scenario.toml`` (:func:`check_locally`): an unknown agent or an out-of-range value is
-refused at once, before anything is sent.
+refused at once, before anything is sent. So is a run whose world has ended (its
+run directory's lock file is no longer held). A router that is up but does not admit
+inject's session (the credentials of another run) ends the wait after the first attempt
+instead of the whole ``--connect-timeout``.
 
 Identity: a run started by ``driftswarm run`` (secure by default) admits only its own
 identities; given its run directory, ``inject`` joins as the run's ``tool`` identity,
@@ -25,6 +28,7 @@ from typing import Any
 
 from driftswarm.deploy.access import config_path
 from driftswarm.runtime.bus import BusOptions, add_bus_args, bus_options, open_session
+from driftswarm.runtime.recording import LOCK_NAME, run_dir_locked
 from driftswarm.schema.faults import FAULT_KINDS
 from driftswarm.schema.wire import Ack, Inject, Keys, WireError, check_run_id, decode, encode
 
@@ -122,6 +126,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"driftswarm inject: error: {meta_path}: {exc}", file=sys.stderr)
             return 2
         run_id = run_id or meta.get("run_id")
+        if (run_dir / LOCK_NAME).exists() and not run_dir_locked(run_dir):
+            print(f"driftswarm inject: error: run {run_id} in {run_dir} has ended (its world "
+                  f"no longer holds {LOCK_NAME}; meta.json: exit_reason "
+                  f"{meta.get('exit_reason')!r}): inject reaches a running run only",
+                  file=sys.stderr)
+            return 2
         why = check_locally(run_dir, args.agent, fault_fields(args))
         if why is not None:
             print(f"driftswarm inject: refused: {why}", file=sys.stderr)
@@ -140,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     keys = Keys(check_run_id(run_id))
     req = Inject(keys.run, 0.0, fault_fields(args))
-    with open_session(bus, "driftswarm inject") as session:
+    with open_session(bus, "driftswarm inject", refused_fast=True) as session:
         replies = session.get(keys.agent_inject(args.agent), payload=encode(req),
                               timeout=args.timeout)
         for reply in replies:

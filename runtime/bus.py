@@ -139,23 +139,26 @@ def checked_config(opts: BusOptions, prog: str):  # type: ignore[no-untyped-def]
 
 
 @contextlib.contextmanager
-def open_session(opts: BusOptions, prog: str) -> Iterator[Any]:
+def open_session(opts: BusOptions, prog: str, refused_fast: bool = False) -> Iterator[Any]:
     """A zenoh session as a context manager.
 
     A bad configuration is one line and exit code 2 (:func:`checked_config`); a client
     with ``connect`` endpoints tries for ``opts.connect_timeout`` seconds in attempts of
     at most :data:`PROGRESS_S`, with a line on stderr after each failed one; joining
-    fails with one clear line and exit code 3. Closing goes through
-    :func:`close_session`, so a finished run never ends in a traceback.
+    fails with one clear line and exit code 3. With ``refused_fast`` (a tool, which
+    joins a router that is already up) a failed attempt while an endpoint accepts TCP
+    connections ends the wait at once: a router is there and did not admit this
+    session, which waiting does not change. Closing goes through :func:`close_session`,
+    so a finished run never ends in a traceback.
     """
-    session = join(opts, prog)
+    session = join(opts, prog, refused_fast)
     try:
         yield session
     finally:
         close_session(session, prog)
 
 
-def join(opts: BusOptions, prog: str) -> Any:
+def join(opts: BusOptions, prog: str, refused_fast: bool = False) -> Any:
     """Open a zenoh session as :func:`open_session` does (the caller closes it)."""
     import sys
     import time
@@ -178,6 +181,15 @@ def join(opts: BusOptions, prog: str) -> Any:
             return zenoh.open(zenoh_config(opts, min(left, PROGRESS_S) if sliced else None))
         except zenoh.ZError as exc:
             waited = time.monotonic() - t0
+            up = listening(connects) if sliced and refused_fast else None
+            if up is not None:
+                whose = f"the credentials in {opts.config_file}" if opts.config_file \
+                    else "a session without credentials"
+                print(f"{prog}: error: the router at {up} is up but did not admit this "
+                      f"session within {waited:.0f} s: it refused {whose} (a run's "
+                      "credentials belong to that run only), or its TLS settings differ",
+                      file=sys.stderr)
+                raise SystemExit(EXIT_UNREACHABLE) from None
             if not sliced or deadline - time.monotonic() < 0.05:
                 within = f" within {opts.connect_timeout:g} s" if sliced else ""
                 print(f"{prog}: error: cannot join the zenoh network at {where} as "
@@ -185,6 +197,24 @@ def join(opts: BusOptions, prog: str) -> Any:
                 raise SystemExit(EXIT_UNREACHABLE) from None
             print(f"{prog}: waiting for the zenoh network at {where} ({waited:.0f} s of "
                   f"{opts.connect_timeout:g} s)", file=sys.stderr)
+
+
+def listening(endpoints: tuple[str, ...], timeout: float = 1.0) -> str | None:
+    """The first of the zenoh ``endpoints`` (``tcp/HOST:PORT``, ``tls/HOST:PORT``) that
+    accepts a TCP connection now, or None."""
+    import socket
+
+    for ep in endpoints:
+        proto, _, addr = ep.partition("/")
+        host, _, port = addr.split("#")[0].rpartition(":")
+        if proto not in ("tcp", "tls") or not port.isdigit():
+            continue
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+                return ep
+        except OSError:
+            continue
+    return None
 
 
 CLOSE_RETRY_S = 0.05

@@ -72,6 +72,48 @@ def test_inject_refuses_an_unknown_agent_at_once(run_dir: Path,
     assert len(err) == 1 and "no such agent 999" in err[0]
 
 
+def test_inject_into_an_ended_run_is_refused_at_once(run_dir: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    os.close(lock_run_dir(run_dir))  # a world held it and is gone
+    t0 = time.monotonic()
+    code = inject.main([str(run_dir), "--agent", "1", "--kind", "freeze", "--timeout", "5"])
+    assert code == 2 and time.monotonic() - t0 < 2.0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "has ended" in err[0] and "t-inject" in err[0]
+
+
+def test_inject_with_credentials_a_router_refuses_stops_waiting(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A router that is up and refuses the session ends inject's wait after one attempt
+    (5 s), not after the whole --connect-timeout (60 s here)."""
+    import zenoh
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    users = tmp_path / "users.txt"
+    users.write_text("tool:right\n")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("router"))
+    conf.insert_json5("listen/endpoints", json.dumps([ep]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("transport/auth/usrpwd", json.dumps(
+        {"user": "router", "password": "r", "dictionary_file": str(users)}))
+    wrong = tmp_path / "tool.json5"
+    wrong.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [ep]},
+                                 "scouting": {"multicast": {"enabled": False}},
+                                 "transport": {"auth": {"usrpwd": {"user": "tool",
+                                                                   "password": "wrong"}}}}))
+    with zenoh.open(conf):
+        t0 = time.monotonic()
+        with pytest.raises(SystemExit) as ended:
+            inject.main(["--run-id", "t-refused", "--agent", "1", "--kind", "freeze",
+                         "--zenoh-config", str(wrong), "--connect-timeout", "60"])
+        took = time.monotonic() - t0
+    assert ended.value.code == 3 and took < 30.0, took
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"the router at {ep} is up but did not admit" in err[0], err
+    assert str(wrong) in err[0]
+
+
 def test_inject_refuses_an_absurd_value_before_sending(run_dir: Path,
                                                        capsys: pytest.CaptureFixture[str]) -> None:
     agent = load_scenario(TWO).ids[0]
