@@ -11,6 +11,10 @@ Each host of ``HOSTS.toml`` (:mod:`driftswarm.deploy.hosts`) gets ``DIR/<host>/`
     secrets/users.txt     user:password of every identity this router admits
     secrets/<who>.json5   one client config per process of this host (its user/password)
 
+A host with agents also runs ``driftswarm restarter`` (:mod:`driftswarm.deploy.restarter`),
+which restarts its crashed agents when the world announces it (crash faults with
+``restart_after``), as the launcher does in a single-host run.
+
 Topology: a star of routers. Every host runs ``driftswarm router``, listening with mutual
 TLS on ``tls/<address>:<router_port>`` for other routers and on
 ``tcp/127.0.0.1:<client_port>`` for its own processes, which join as clients with their
@@ -63,6 +67,7 @@ from driftswarm.deploy.access import (
     agent_grant,
     agent_identity_name,
     client_config,
+    restarter_grant,
     tool_grant,
     union,
     viewer_grant,
@@ -92,7 +97,8 @@ class Deployment:
     duration : float or None
     identities : dict of str to tuple of Identity
         Host name → the identities of the processes it runs (``world``,
-        ``agent-<first id>`` per agent process, ``viewer-<host>``, ``tool-<host>``).
+        ``agent-<first id>`` per agent process, ``restarter-<host>`` where it runs
+        agents, ``viewer-<host>``, ``tool-<host>``).
     routers : dict of str to Identity
         Host name → the identity its router shows to the router it dials.
     """
@@ -119,6 +125,8 @@ class Deployment:
             return agent_grant(k, ident.agents, ident.subject)
         if ident.role == "viewer":
             return viewer_grant(k, ids, ident.subject)
+        if ident.role == "restarter":
+            return restarter_grant(k, ident.subject)
         return tool_grant(k, ids, ident.subject)
 
     def router_subject(self, host: Host) -> Subject:
@@ -178,6 +186,8 @@ def plan_deployment(scen: Scenario, hosts: Hosts, run_id: str, mode: str = "lock
     for h in hosts.hosts:
         mine = [Identity("world", "world", pw())] if h.world else []
         mine += [Identity(agent_identity_name(g), "agent", pw(), tuple(g)) for g in h.groups]
+        if h.groups:
+            mine.append(Identity(f"restarter-{h.name}", "restarter", pw()))
         mine += [Identity(f"viewer-{h.name}", "viewer", pw()),
                  Identity(f"tool-{h.name}", "tool", pw())]
         idents[h.name] = tuple(mine)
@@ -231,7 +241,8 @@ def dictionary(dep: Deployment, host: Host) -> str:
 
 def commands(dep: Deployment, host: Host) -> dict[str, list[str]]:
     """Every command ``start.sh`` runs on ``host`` (``driftswarm`` as ``$DS``), by name:
-    ``router``, then ``world`` (world host), then ``agent-<first id>`` per process."""
+    ``router``, then ``world`` (world host), then ``agent-<first id>`` per process, then
+    ``restarter`` (a host with agents)."""
     common = ["--scenario", "scenario.toml", "--run-id", dep.run_id, "--mode", dep.mode,
               "--speed", repr(dep.speed)]
     client = ["--zenoh-mode", "client", "--connect", host.client_endpoint]
@@ -246,12 +257,17 @@ def commands(dep: Deployment, host: Host) -> dict[str, list[str]]:
         name = agent_identity_name(g)
         out[name] = ["agent", *common, *(x for a in g for x in ("--id", str(a))), *client,
                      "--zenoh-config", f"secrets/{name}.json5", "--on-world-loss", "wait"]
+    if host.groups:
+        out["restarter"] = ["restarter", "--bundle", "bundle.json", "--run-id", dep.run_id,
+                            *client, "--zenoh-config", f"secrets/restarter-{host.name}.json5"]
     return out
 
 
 def start_script(dep: Deployment, host: Host) -> str:
     """``start.sh``: the router, then this host's processes; ends with them (exit code
-    of the world on the world host), stopping the router last. SIGINT/SIGTERM stop all."""
+    of the world on the world host; elsewhere the first agent process that failed, where
+    SIGKILL, a crash fault's way of ending its agent, is not a failure), stopping the
+    restarter and then the router last. SIGINT/SIGTERM stop all."""
     cmds = commands(dep, host)
     q = shlex.join
     lines = [
@@ -262,7 +278,8 @@ def start_script(dep: Deployment, host: Host) -> str:
         "cd \"$(dirname \"$0\")\" || exit 2",
         'DS="${DS:-driftswarm}"',
         "pids=''",
-        "stop() { for p in $pids $router; do kill \"$p\" 2>/dev/null; done; }",
+        "restarter=''",
+        "stop() { for p in $pids $restarter $router; do kill \"$p\" 2>/dev/null; done; }",
         "trap 'stop; wait; exit 130' INT TERM",
         f"$DS {q(cmds['router'])} &",
         "router=$!",
@@ -270,12 +287,23 @@ def start_script(dep: Deployment, host: Host) -> str:
     for name, argv in cmds.items():
         if name == "router":
             continue
-        lines += [f"$DS {q(argv)} &", "pids=\"$pids $!\"" if name != "world" else "world=$!"]
+        var = {"world": "world=$!", "restarter": "restarter=$!"}.get(name, "pids=\"$pids $!\"")
+        lines += [f"$DS {q(argv)} &", var]
     if host.world:
         lines += ["wait \"$world\"", "code=$?", "for p in $pids; do wait \"$p\"; done"]
     else:
-        lines += ["code=0", "for p in $pids; do wait \"$p\" || code=$?; done"]
-    lines += ["kill \"$router\" 2>/dev/null", "wait \"$router\"", "exit $code", ""]
+        # a crash fault SIGKILLs its agent's process (137): planned, and in the world's
+        # events; any other failure is this host's exit code
+        lines += ["code=0", "for p in $pids; do",
+                  "  wait \"$p\"; c=$?",
+                  "  if [ \"$c\" -eq 137 ]; then",
+                  "    echo \"driftswarm start.sh: agent process $p ended by SIGKILL (what a crash "
+                  "fault does; the world's events say which agent)\" >&2",
+                  "  elif [ \"$c\" -ne 0 ]; then code=$c; fi",
+                  "done"]
+    # the restarter last but the router: the agents it restarted end with the world's stop
+    lines += ["[ -n \"$restarter\" ] && kill \"$restarter\" 2>/dev/null && wait \"$restarter\"",
+              "kill \"$router\" 2>/dev/null", "wait \"$router\"", "exit $code", ""]
     return "\n".join(lines)
 
 

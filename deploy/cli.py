@@ -46,6 +46,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                "PNG after the paper's Figure 3 and a Markdown summary"),
     "inject": ("driftswarm.deploy.inject:main", "inject a fault into a running agent (acknowledged)"),
     "router": ("driftswarm.deploy.router:main", "a Zenoh router for one host of a deployment"),
+    "restarter": ("driftswarm.deploy.restarter:main",
+                  "restarts one host's crashed agents in a deployed run"),
     "deploy": ("driftswarm.deploy.bundle:main",
                "one bundle per host: router config, ACL, credentials, certificates, start.sh"),
     "delay-proxy": ("driftswarm.deploy.delay:main",

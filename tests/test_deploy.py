@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 
-from driftswarm.deploy.bundle import commands, plan_deployment, write_bundles
+from driftswarm.deploy.bundle import commands, plan_deployment, start_script, write_bundles
 from driftswarm.deploy.hosts import parse_hosts
 from driftswarm.schema.scenario import ScenarioError, load_scenario
 from tests.procs import CLI, ROOT
@@ -115,6 +115,46 @@ def test_bundle_commands_are_the_launchers(bundles: tuple[Any, Path]) -> None:
     assert mine[mine.index("--zenoh-config") + 1] == "secrets/agent-5.json5"
 
 
+def test_a_hosts_restarter_starts_a_crashed_agent_alone_as_its_process_started_it(
+        tmp_path: Path) -> None:
+    """``restarter`` restarts agent 6 of the process hosting 5-9 with that process's
+    command and credentials and ``--id 6`` only; start.sh runs it, stops it before the
+    router, and a host without agents has none."""
+    from driftswarm.deploy.restarter import restart_commands
+
+    doc = three()
+    doc["hosts"][2]["agents_per_process"] = 5
+    dep = plan_deployment(SCEN, parse_hosts(doc, SCEN), "t-restart", "realtime", 1.0, 5.0)
+    c = dep.hosts.hosts[2]
+    cmds = commands(dep, c)
+    group = cmds["agent-5"]
+    assert [group[i + 1] for i, a in enumerate(group) if a == "--id"] == ["5", "6", "7", "8", "9"]
+    again = restart_commands({k: ["driftswarm", *v] for k, v in cmds.items()})
+    assert sorted(again) == [5, 6, 7, 8, 9]
+    six = again[6]
+    assert [six[i + 1] for i, a in enumerate(six) if a == "--id"] == ["6"]
+    def without_ids(argv: list[str]) -> list[str]:
+        return [a for i, a in enumerate(argv) if a != "--id" and argv[i - 1] != "--id"]
+
+    assert without_ids(six) == without_ids(group) and six.index("--id") == group.index("--id")
+    assert six[six.index("--zenoh-config") + 1] == "secrets/agent-5.json5"
+    r = cmds["restarter"]
+    assert r[:3] == ["restarter", "--bundle", "bundle.json"]
+    assert r[r.index("--zenoh-config") + 1] == "secrets/restarter-c.json5"
+    assert "restarter" not in commands(dep, dep.hosts.hosts[0])  # a: the world only
+    script = start_script(dep, c).splitlines()
+    at = {name: next(i for i, ln in enumerate(script) if ln.startswith(f"$DS {name} "))
+          for name in ("router", "agent", "restarter")}
+    assert at["router"] < at["agent"] < at["restarter"]
+    assert script.index('kill "$router" 2>/dev/null') > next(
+        i for i, ln in enumerate(script) if 'kill "$restarter"' in ln and "wait" in ln)
+    # what it runs is what restart_commands derives from the bundle it is given
+    write_bundles(dep, tmp_path)
+    bundle = json.loads((tmp_path / "c" / "bundle.json").read_text())
+    assert restart_commands(bundle["commands"]) == again
+    assert "restarter-c" in bundle["identities"]
+
+
 def rules(policy: dict[str, Any], subject: str, flow: str, message: str) -> set[str]:
     out: set[str] = set()
     mine = next(p for p in policy["policies"] if subject in p["subjects"])["rules"]
@@ -142,6 +182,11 @@ def test_no_host_can_speak_for_an_identity_it_does_not_run(bundles: tuple[Any, P
     assert not any(f"/agent/{i}/" in k for i in range(1, 5) for k in from_a), from_a
     # b's agent processes only under their own keys
     assert rules(pb, "agent-3", "ingress", "put") == {f"{p}/agent/3/cmd", f"{p}/agent/3/events"}
+    # b's restarter reads the world's events and does nothing else
+    assert rules(pb, "restarter-b", "egress", "put") == {f"{p}/world/events"}
+    assert rules(pb, "restarter-b", "ingress", "put") == set()
+    assert rules(pb, "restarter-b", "ingress", "query") == set()
+    assert f"{p}/world/events" in rules(pa, "router-b", "egress", "put")
 
 
 def test_certificates_chain_to_their_own_ca_only(tmp_path: Path) -> None:

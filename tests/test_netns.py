@@ -81,10 +81,10 @@ def hosts_toml(tmp_path: Path, extra: dict[str, str] | None = None,
 
 
 def deploy(tmp_path: Path, run_id: str, *args: str, extra: dict[str, str] | None = None,
-           ports: list[int] | None = None) -> Path:
+           ports: list[int] | None = None, scenario: Path = SCENARIO) -> Path:
     out = tmp_path / "bundles"
     hosts = hosts_toml(tmp_path, extra, ports)
-    subprocess.run([*CLI, "deploy", str(SCENARIO), "--hosts", str(hosts),
+    subprocess.run([*CLI, "deploy", str(scenario), "--hosts", str(hosts),
                     "--out", str(out), "--run-id", run_id, *args],
                    check=True, cwd=ROOT, capture_output=True, timeout=60)
     return out
@@ -275,6 +275,44 @@ def test_a_cut_link_is_an_outage_segment_and_the_run_goes_on(net: Hosts, tmp_pat
         gap = float(np.max(np.diff(run.commands[aid].t)))
         assert 4.5 < gap < 12.0 and t_on < t_off, (aid, gap)
     assert all(not out_of_touch(s) & set(range(1, 5)) for s in segs), segs
+
+
+def test_crashed_agents_are_restarted_on_their_own_hosts(net: Hosts, tmp_path: Path) -> None:
+    """Realtime: agent 2 (hosted with 1-4 in one process on b) and agent 7 (a process of
+    its own on c) crash at t = 3 s with ``restart_after = 3``. Each host's restarter
+    (its start.sh runs one) starts its own agent again, alone, and both rejoin; the run
+    ends with exit 0 everywhere and its last segment has no dead agent."""
+    from driftswarm import load_run
+
+    faults = "".join(f'\n[[faults]]\nagent = {a}\nkind = "crash"\nat = 3.0\nrestart_after = 3.0\n'
+                     for a in (2, 7))
+    scen = tmp_path / "crashes.toml"
+    scen.write_text(SCENARIO.read_text() + faults)
+    run_id = fresh_run_id("restart")
+    out = deploy(tmp_path, run_id, "--mode", "realtime", "--duration", "12",
+                 extra={"b": "agents_per_process = 4"}, scenario=scen)
+    procs = {h: start(net, out, h) for h in ("a", "b", "c")}
+    codes = wait_all(procs, out)
+    logs = {h: (out / f"{h}.log").read_text() for h in procs}
+    assert codes == {"a": 0, "b": 0, "c": 0}, {h: t[-1500:] for h, t in logs.items()}
+    assert "restarter: restarting agent 2" in logs["b"], logs["b"][-1500:]
+    assert "restarter: restarting agent 7" in logs["c"], logs["c"][-1500:]
+    assert "restarting agent 7" not in logs["b"] and "restarting agent 2" not in logs["c"]
+    run = load_run(out / "a" / "runs" / run_id)
+    assert np.all(np.diff(run.ticks) == 1) and run.t[-1] == pytest.approx(12.0), "lost ticks"
+    events = [(e.kind, e.data.get("agent")) for e in run.events]
+    for aid in (2, 7):
+        assert ("left", aid) in events and ("rejoined", aid) in events, events
+        t = run.commands[aid].t
+        assert t.min() < 3.0 and t.max() > 11.0, (aid, t.min(), t.max())  # back after
+        assert np.max(np.diff(np.sort(t))) > 2.5, aid  # and silent while it was down
+    assert not [e for e in events if e[1] in (1, 3, 4, 5, 6, 8, 9) and e[0] == "left"], events
+    res = subprocess.run([*CLI, "analyze", str(out / "a" / "runs" / run_id), "--json"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    segs = json.loads(res.stdout)["segments"]
+    assert any(set(s["predicted"]["dead"]) == {2, 7} for s in segs), segs
+    assert segs[-1]["predicted"]["dead"] == [], segs[-1]
 
 
 SPEED = 2.0
