@@ -11,7 +11,8 @@ Two long-format tables (:meth:`driftswarm.runtime.recording.RunData.states_table
   ``text``.
 
 ``csv`` writes ``states.csv`` and ``events.csv``; ``parquet`` writes ``states.parquet``
-and ``events.parquet`` (needs pyarrow, the ``data`` extra); ``npz`` writes one
+and ``events.parquet`` (needs pyarrow, the ``data`` extra), the states table a piece of
+:data:`CHUNK_ROWS` rows at a time (one Parquet row group each); ``npz`` writes one
 ``run.npz`` with the arrays on the states' time base (``times`` (T,), ``ids`` (n,),
 ``positions`` (T, n, m), ``u`` (T, n, m), ``ages`` (T, n)) and the events' columns as
 ``events_<column>``.
@@ -23,6 +24,7 @@ import argparse
 import csv
 import math
 import sys
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +34,8 @@ from numpy.typing import NDArray
 from driftswarm.runtime.recording import RunData, load_run
 
 FORMATS = ("csv", "parquet", "npz", "foxglove")
+CHUNK_ROWS = 1 << 18
+"""Rows of the states table written at a time (whole states each)."""
 
 Table = dict[str, NDArray[Any]]
 
@@ -40,28 +44,41 @@ class ExportError(Exception):
     """A format's library is missing; the message says how to get it."""
 
 
-def write_csv(table: Table, path: Path) -> None:
-    """Write columns as CSV with a header; floats as ``repr`` (round-trip exact), NaN
-    as an empty field."""
-    names = list(table)
-    cols = [table[n].tolist() for n in names]
+def write_csv(tables: Iterable[Table], path: Path) -> None:
+    """Write columns as CSV with a header, piece by piece (each piece a table with the
+    same columns); floats as ``repr`` (round-trip exact), NaN as an empty field."""
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(names)
-        for row in zip(*cols, strict=True):
-            w.writerow(["" if isinstance(v, float) and math.isnan(v) else
-                        repr(v) if isinstance(v, float) else v for v in row])
+        header = False
+        for table in tables:
+            names = list(table)
+            if not header:
+                w.writerow(names)
+                header = True
+            cols = [table[n].tolist() for n in names]
+            w.writerows(["" if isinstance(v, float) and math.isnan(v) else
+                         repr(v) if isinstance(v, float) else v for v in row]
+                        for row in zip(*cols, strict=True))
 
 
-def write_parquet(table: Table, path: Path) -> None:
-    """Write columns as one Parquet file (pyarrow)."""
+def write_parquet(tables: Iterable[Table], path: Path) -> None:
+    """Write columns as one Parquet file (pyarrow), one row group per piece."""
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq
     except ImportError as exc:
         raise ExportError("--to parquet needs pyarrow: pip install pyarrow "
                           "(or pip install 'driftswarm[data]')") from exc
-    pq.write_table(pa.table({k: pa.array(v) for k, v in table.items()}), str(path))
+    writer = None
+    try:
+        for table in tables:
+            t = pa.table({k: pa.array(v) for k, v in table.items()})
+            if writer is None:
+                writer = pq.ParquetWriter(str(path), t.schema)
+            writer.write_table(t)
+    finally:
+        if writer is not None:
+            writer.close()
 
 
 def write_npz(run: RunData, path: Path) -> None:
@@ -91,8 +108,9 @@ def export(run: RunData, fmt: str, out: Path) -> list[Path]:
         return [path]
     writer = write_csv if fmt == "csv" else write_parquet
     paths = [out / f"states.{fmt}", out / f"events.{fmt}"]
-    writer(run.states_table(), paths[0])
-    writer(run.events_table(), paths[1])
+    # the states in pieces: a 10,000-agent run has tens of millions of rows
+    writer(run.states_tables(CHUNK_ROWS), paths[0])
+    writer([run.events_table()], paths[1])
     return paths
 
 

@@ -451,25 +451,40 @@ class RunData:
 
         return predict(self.scenario)
 
-    def states_table(self) -> dict[str, NDArray[Any]]:
+    def states_table(self, states: slice = slice(None)) -> dict[str, NDArray[Any]]:
         """One row per (state, agent), long format, as columns of equal length T·n.
 
         Columns: ``time`` (s), ``tick``, ``agent`` (id), ``x``, ``y``, ``z`` (as many as
         the scenario has dimensions, units), ``ux``, ``uy``, ``uz`` (the command in effect,
         units/s, NaN before the first) and ``age`` (simulation s).
+
+        Parameters
+        ----------
+        states : slice
+            Only these states (rows of :attr:`positions`), e.g. to write a long run's
+            table in pieces (:meth:`states_tables`).
         """
-        T, n, m = self.positions.shape
+        pos, u, ages = self.positions[states], self.u[states], self.ages[states]
+        T, n, m = pos.shape
         cols: dict[str, NDArray[Any]] = {
-            "time": np.repeat(self.t, n),
-            "tick": np.repeat(self.ticks, n),
+            "time": np.repeat(self.t[states], n),
+            "tick": np.repeat(self.ticks[states], n),
             "agent": np.tile(np.array(self.ids, dtype=np.int64), T),
         }
         for j, axis in enumerate("xyz"[:m]):
-            cols[axis] = self.positions[:, :, j].reshape(-1)
+            cols[axis] = pos[:, :, j].reshape(-1)
         for j, axis in enumerate("xyz"[:m]):
-            cols[f"u{axis}"] = self.u[:, :, j].reshape(-1)
-        cols["age"] = self.ages.reshape(-1)
+            cols[f"u{axis}"] = u[:, :, j].reshape(-1)
+        cols["age"] = ages.reshape(-1)
         return cols
+
+    def states_tables(self, rows: int = 1 << 20) -> Iterator[dict[str, NDArray[Any]]]:
+        """:meth:`states_table` in consecutive pieces of about ``rows`` rows (whole
+        states each, at least one), in order; their concatenation is the whole table."""
+        T, n = self.positions.shape[:2]
+        step = max(1, rows // max(n, 1))
+        for k in range(0, max(T, 1), step):  # a run without states: one empty table
+            yield self.states_table(slice(k, k + step))
 
     def events_table(self) -> dict[str, NDArray[Any]]:
         """One row per event: ``time`` (simulation s), ``source``, ``kind``, ``agent``

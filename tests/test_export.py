@@ -93,6 +93,32 @@ def test_export_csv_npz_parquet(run_dir: Path, tmp_path: Path) -> None:
     assert pq.read_table(out / "events.parquet").column("agent").to_pylist() == [2, -1]
 
 
+def test_export_in_pieces_writes_the_whole_table(run_dir: Path, tmp_path: Path,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    """Written a state (2 rows) at a time, the CSV and the Parquet file hold exactly the
+    rows of the whole table, in order (the Parquet file in 5 row groups)."""
+    import pyarrow.parquet as pq
+
+    from driftswarm.analysis import export
+
+    run = driftswarm.load_run(run_dir)
+    whole = run.states_table()
+    monkeypatch.setattr(export, "CHUNK_ROWS", 3)
+    export.export(run, "csv", tmp_path / "csv")
+    export.export(run, "parquet", tmp_path / "pq")
+    with open(tmp_path / "csv" / "states.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == len(whole["time"]) == 10
+    for name, col in whole.items():
+        got = np.array([float(r[name]) if r[name] else np.nan for r in rows])
+        np.testing.assert_array_equal(got, col.astype(np.float64), err_msg=name)
+    pf = pq.ParquetFile(tmp_path / "pq" / "states.parquet")
+    assert pf.metadata.num_row_groups == 5
+    table = pf.read()
+    for name, col in whole.items():
+        np.testing.assert_array_equal(table.column(name).to_numpy(), col, err_msg=name)
+
+
 def test_export_bad_input_exits_2_with_one_line(tmp_path: Path) -> None:
     res = run_cli(["export", str(tmp_path), "--to", "csv"], "t-export-bad", 60)
     assert res.returncode == 2 and res.stderr.count("\n") == 1
