@@ -5,7 +5,9 @@ agents), with the runtime's settings (express publishers, callback subscribers).
 - :func:`round_trip`: one echo process, one message there and back;
 - :func:`fan_out`: ``n`` echo processes answer one message each, and the measuring side
   waits for all ``n`` answers: a lockstep tick with agents that do no work at all, i.e.
-  the floor that Zenoh and Python set for a tick on this machine.
+  the floor that Zenoh and Python set for a tick on this machine; given a scenario, each
+  echo process first does one agent's own work of a tick (:func:`agent_work`), so the
+  floor plus what the agents' computation costs in the same conditions.
 
 ``python -m bench.pong serve ENDPOINT INDEX`` answers pings; ``python -m bench.pong [N]``
 measures.
@@ -18,6 +20,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -42,18 +45,57 @@ def _conf(listen: str | None = None, connect: str | None = None):  # type: ignor
                                    connect=(connect,) if connect else ()))
 
 
-def serve(endpoint: str, index: int) -> None:
-    """Echo ``bench/ping`` to ``bench/pong/<index>`` until stdin closes."""
+def agent_work(scenario: str, index: int) -> Callable[[], None]:
+    """What one agent computes per lockstep tick, without its node: decode and validate
+    a state of the scenario's n agents, check its tick, observe it, step the agent's
+    law, encode the command (agent ``index mod n``, random positions)."""
+    from driftswarm.agents.core import AgentController, TickGuard
+    from driftswarm.schema.scenario import load_scenario
+    from driftswarm.schema.wire import State, decode, encode
+    from driftswarm.theory.local import local_laws
+    from driftswarm.theory.model import build_model
+
+    scen = load_scenario(scenario)
+    ids = tuple(scen.ids)
+    laws = local_laws(build_model(scen), list(ids))
+    ctl = AgentController(laws[index % len(ids)], "bench", {a: i for i, a in enumerate(ids)},
+                          [])
+    guard = TickGuard(scen.run.dt)
+    state = encode(State("bench", 0, 0.0, ids,
+                         np.random.default_rng(index).normal(size=(len(ids), scen.dim))))
+
+    def work() -> None:
+        st = decode(state, "bench", State, dim=scen.dim, ids=ids)
+        guard.check(st.tick, st.t, time.monotonic())
+        ctl.observe(st)
+        out = ctl.step(st, 0.0)
+        assert out is not None
+        encode(out)  # type: ignore[arg-type]
+
+    return work
+
+
+def serve(endpoint: str, index: int, scenario: str | None = None) -> None:
+    """Echo ``bench/ping`` to ``bench/pong/<index>`` until stdin closes; with
+    ``scenario``, do one agent's work (:func:`agent_work`) before each echo."""
     import zenoh
 
+    work = agent_work(scenario, index) if scenario else None
     with zenoh.open(_conf(connect=endpoint)) as s:
         pub = s.declare_publisher(f"bench/pong/{index}", express=True)
-        s.declare_subscriber("bench/ping", lambda smp: pub.put(smp.payload.to_bytes()))
+
+        def echo(smp: object) -> None:
+            payload = smp.payload.to_bytes()  # type: ignore[attr-defined]
+            if work is not None:
+                work()
+            pub.put(payload)
+
+        s.declare_subscriber("bench/ping", echo)
         s.liveliness().declare_token(f"bench/ponger/{index}")
         sys.stdin.read()
 
 
-def fan_out(n: int, count: int = 2000) -> dict[str, float]:
+def fan_out(n: int, count: int = 2000, scenario: str | None = None) -> dict[str, float]:
     """Median and p99 (s) of: publish one 100-byte message, receive all ``n`` echoes;
     ``echo_cpu``: CPU time (s) one echo process spends per message, mean over them;
     ``timeouts``: rounds not complete within 2 s (left out of the quantiles).
@@ -91,7 +133,8 @@ def fan_out(n: int, count: int = 2000) -> dict[str, float]:
 
         s.declare_subscriber("bench/pong/*", on_pong)
         s.liveliness().declare_subscriber("bench/ponger/*", on_up, history=True)
-        procs = [subprocess.Popen([sys.executable, "-m", "bench.pong", "serve", ep, str(i)],
+        procs = [subprocess.Popen([sys.executable, "-m", "bench.pong", "serve", ep, str(i),
+                                   *([scenario] if scenario else [])],
                                   stdin=subprocess.PIPE) for i in range(n)]
         lat: list[float] = []
         timeouts = 0
@@ -164,7 +207,7 @@ def round_trip(count: int = 2000) -> dict[str, float]:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) == 4 and sys.argv[1] == "serve":
-        serve(sys.argv[2], int(sys.argv[3]))
+    if len(sys.argv) in (4, 5) and sys.argv[1] == "serve":
+        serve(sys.argv[2], int(sys.argv[3]), *sys.argv[4:])
     else:
         print(fan_out(int(sys.argv[1]) if len(sys.argv) > 1 else 1))

@@ -198,8 +198,9 @@ def lockstep_table(d: Path, sizes: list[int], ticks: int, rtt: dict[str, float])
     """Lockstep, one process per agent, beside the echo floor; returns an agent's RSS (KiB)."""
     print("| lockstep n | all up / first tick after launch, s | ticks/s | tick p50 ms "
           "| tick p99 ms | p50 / RTT | floor p50 ms (n echo processes) | floor / RTT "
-          "| CPU us per tick: world, agent (mean), echo process |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "| CPU us per tick: world, agent (mean), echo process "
+          "| echo + the agent's work: p50 ms, CPU us per tick (that work alone, hot) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     rss_kib = None
     for n in sizes:
         scen = d / f"s{n}.toml"
@@ -209,6 +210,8 @@ def lockstep_table(d: Path, sizes: list[int], ticks: int, rtt: dict[str, float])
         lat = meta["tick_latency_s"]
         tps = lat["count"] / meta["loop_wall_s"]
         floor = fan_out(n, count=1000)
+        worked = fan_out(n, count=1000, scenario=str(scen))
+        hot = _hot_work_s(scen)
         cpu = meta.get("cpu_per_tick_s")
         cpu_txt = (f"{cpu['world'] * 1e6:.0f}, {cpu['agent_mean'] * 1e6:.0f}, "
                    if cpu else "n/a, n/a, ")
@@ -218,8 +221,23 @@ def lockstep_table(d: Path, sizes: list[int], ticks: int, rtt: dict[str, float])
               f"{floor['p50'] * 1e3:.2f}"
               + (f" ({floor['timeouts']} rounds timed out)" if floor["timeouts"] else "")
               + f" | {floor['p50'] / rtt['p50']:.1f} | "
-              f"{cpu_txt}{floor['echo_cpu'] * 1e6:.0f} |", flush=True)
+              f"{cpu_txt}{floor['echo_cpu'] * 1e6:.0f} | {worked['p50'] * 1e3:.2f}, "
+              f"{worked['echo_cpu'] * 1e6:.0f} ({hot * 1e6:.0f}) |", flush=True)
     return rss_kib
+
+
+def _hot_work_s(scen: Path, count: int = 2000) -> float:
+    """Seconds one agent's work of a tick (:func:`bench.pong.agent_work`) takes in a
+    loop in this process: its cost with warm caches, nothing else running."""
+    from bench.pong import agent_work
+
+    work = agent_work(str(scen), 1)
+    for _ in range(count // 10):
+        work()
+    t0 = time.perf_counter()
+    for _ in range(count):
+        work()
+    return (time.perf_counter() - t0) / count
 
 
 def hosted_table(d: Path, ticks: int) -> None:
