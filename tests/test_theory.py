@@ -280,6 +280,52 @@ def test_certificate_agrees_with_full_spectrum() -> None:
     assert st.max_euler_step >= step * (1 - 1e-9)
 
 
+@given(cases(tree=False, dims=(1, 2, 3)))
+@SETTINGS
+def test_the_reduced_matrix_has_the_nonzero_spectrum(case: Case) -> None:
+    """``Y = A_FF − 1 A_rF`` has A's eigenvalues less its m zeros (numpy eigvals of both,
+    with a maneuver so that Λ̂_D is in A too)."""
+    from driftswarm.theory.stability import reduced_matrix
+
+    v = np.linspace(0.2, -0.3, case.m)
+    man = design_maneuver(case.graph, case.p_star, v, kappa=0.5)
+    system = closed_loop(case.graph, case.p_star, case.sensors, man)
+    n, m = case.graph.n, case.m
+    y, r = reduced_matrix(system.a, n, m)
+    assert y.shape == ((n - 1) * m, (n - 1) * m) and 0 <= r < n
+    full = np.linalg.eigvals(system.a.toarray())
+    full = full[np.argsort(np.abs(full))][m:]
+    red = np.linalg.eigvals(y.toarray())
+    scale = max(1.0, float(np.abs(full).max()))
+    np.testing.assert_allclose(np.sort_complex(red), np.sort_complex(full), atol=1e-8 * scale)
+
+
+def test_large_systems_find_their_slowest_modes_on_the_reduced_matrix() -> None:
+    """Above the dense limit (set low here) the near-zero end comes from shift-invert at 0
+    on the reduced matrix: the 4 slowest non-zero eigenvalues of a 300-agent 2D tree
+    with distorted sensors, as numpy's dense eigvals of A give them; a split sensing
+    graph (more than m zero eigenvalues, Y singular) falls back to the shifted full A."""
+    from driftswarm.theory.stability import _near_zero_reduced
+
+    rng = np.random.default_rng(11)
+    n = 300
+    g = Graph.from_edges(n, [(int(rng.integers(0, i)), i) for i in range(1, n)])
+    d = sensor_blocks(rng.uniform(0.8, 1.2, n),
+                      [rotation_matrix(r, 2) for r in rng.uniform(-1.0, 1.0, n)])
+    system = closed_loop(g, rng.normal(size=(n, 2)) * 10, d)
+    dense = np.linalg.eigvals(system.a.toarray())
+    dense = dense[np.argsort(np.abs(dense))][2:]
+    got = nonzero_spectrum(system, dense_limit=100, far=False).eigenvalues
+    assert len(got) == 4
+    want = dense[:4]
+    np.testing.assert_allclose(np.sort_complex(got), np.sort_complex(want),
+                               rtol=1e-6, atol=1e-10)
+    # two components: 0 has multiplicity 2m, the reduced matrix is singular
+    split = Graph.from_edges(6, [(0, 1), (1, 2), (3, 4), (4, 5)])
+    two = closed_loop(split, rng.normal(size=(6, 2)))
+    assert _near_zero_reduced(two.a, 6, 2, 2) is None
+
+
 def test_forward_euler_keeps_the_steady_state_exactly() -> None:
     g = Graph.from_edges(3, [(0, 1), (1, 2)])
     p = np.array([[0.0, 0.0], [5.0, 0.0], [5.0, 5.0]])

@@ -133,14 +133,64 @@ def nonzero_spectrum(system: LinearSwarm, dense_limit: int = DENSE_LIMIT, k: int
         return Spectrum(_sort(ev[order[n_zero:]]), True)
     kk = min(k, size - 2)
     scale = float(abs(a).sum(axis=1).max())
-    shift = -1e-6 * scale
-    near = spla.eigs(sp.csc_matrix(a), k=min(kk + n_zero, size - 2), sigma=shift,
-                     which="LM", return_eigenvectors=False, tol=1e-8)
-    near = near[np.argsort(np.abs(near))][n_zero:]
+    near = _near_zero_reduced(a, n, m, kk) if n_zero else None
+    if near is None:
+        shift = -1e-6 * scale
+        near = spla.eigs(sp.csc_matrix(a), k=min(kk + n_zero, size - 2), sigma=shift,
+                         which="LM", return_eigenvectors=False, tol=1e-8)
+        near = near[np.argsort(np.abs(near))][n_zero:]
     if not far:
         return Spectrum(_sort(near), False)
     big = spla.eigs(a, k=kk, which="LM", return_eigenvectors=False, tol=1e-6)
     return Spectrum(_sort(np.concatenate([near, big])), False)
+
+
+def reduced_matrix(a: sp.csr_matrix, n: int, m: int) -> tuple[sp.csc_matrix, int]:
+    """``Y = A_FF − (1_{n−1} ⊗ I_m) A_rF`` and the reference agent r, for an ``A`` with
+    ``A (1_n ⊗ I_m) = 0``; the spectrum of A is that of Y and m zeros.
+
+    In the coordinates ``y_i = p_i − p_r`` (i ≠ r), ``ẏ = −Y y + const``: the common
+    motion, A's m zero modes, is gone, and Y (shape ((n−1)m, (n−1)m)) is invertible
+    exactly when A's zero eigenvalue has multiplicity m. r is the agent with the fewest
+    entries in its block row (a leaf of a tree), so subtracting its row from every
+    other adds only ``(n − 1)·nnz(A_rF)`` entries.
+
+    Parameters
+    ----------
+    a : sparse matrix, shape (n·m, n·m)
+    n, m : int
+        Agents and dimension.
+    """
+    a = sp.csr_matrix(a)
+    r = int(np.argmin(np.diff(a.indptr)[::m]))
+    free = np.setdiff1d(np.arange(n * m), np.arange(r * m, (r + 1) * m))
+    a_rf = a[r * m:(r + 1) * m][:, free]
+    y = a[free][:, free] - sp.kron(np.ones((n - 1, 1)), a_rf, format="csr")
+    return sp.csc_matrix(y), r
+
+
+def _near_zero_reduced(a: sp.csr_matrix, n: int, m: int, k: int) -> ComplexArray | None:
+    """The ``k`` non-zero eigenvalues of A nearest zero, by shift-invert at 0 on the
+    reduced matrix (:func:`reduced_matrix`); None where that does not apply (A's rows do
+    not sum to zero blockwise, Y is singular: more than m zero eigenvalues) or ARPACK
+    fails, for the caller to use a shift instead.
+
+    On the full A a shift is needed (A is singular), and the clustered slowest modes of
+    a large graph then sit far closer to each other than to the shift: on a 10⁵-agent
+    tree Arnoldi needed three times the solves.
+    """
+    ones = sp.kron(np.ones((n, 1)), sp.identity(m), format="csr")
+    scale = float(abs(a).sum(axis=1).max()) or 1.0
+    if abs(a @ ones).max() > 1e-12 * scale:
+        return None
+    y, _ = reduced_matrix(a, n, m)
+    if k >= y.shape[0] - 1:
+        return None
+    try:
+        near = spla.eigs(y, k=k, sigma=0.0, which="LM", return_eigenvectors=False, tol=1e-8)
+    except (RuntimeError, spla.ArpackNoConvergence, spla.ArpackError):
+        return None  # SuperLU: "Factor is exactly singular"
+    return np.asarray(near[np.argsort(np.abs(near))], dtype=np.complex128)
 
 
 def limits(eigenvalues: NDArray[np.complex128]) -> tuple[float, float, float]:
