@@ -83,6 +83,25 @@ CASES = [
     ("id not int", BASE.replace("id = 2", 'id = "two"'), "agents[1].id", "integer"),
     ("initial wrong length", BASE.replace("id = 2\n", "id = 2\ninitial = [1.0, 2.0, 3.0]\n"),
      "agents[1].initial", "must have 2 numbers"),
+    # what the bulk reading of a well-formed file must not let through either
+    ("id a boolean", BASE.replace("id = 2", "id = true"), "agents[1].id", "integer"),
+    ("negative id", BASE.replace("id = 2", "id = -2"), "agents[1].id", ">= 0"),
+    ("reference a boolean", BASE.replace("reference = [1.0, 0.0]", "reference = [true, 0.0]"),
+     "agents[1].reference[0]", "must be a number"),
+    ("reference a string", BASE.replace("reference = [1.0, 0.0]", 'reference = ["1", 0.0]'),
+     "agents[1].reference[0]", "must be a number"),
+    ("scale a boolean", BASE.replace("id = 2\n", "id = 2\nsensor = { scale = true }\n"),
+     "agents[1].sensor.scale", "must be a number"),
+    ("rotation nan", BASE.replace("id = 2\n", "id = 2\nsensor = { rotation = nan }\n"),
+     "agents[1].sensor.rotation", "finite"),
+    ("rate zero", BASE.replace("id = 2\n", "id = 2\nrate = 0.0\n"), "agents[1].rate", "> 0"),
+    ("initial inf", BASE.replace("id = 2\n", "id = 2\ninitial = [inf, 0.0]\n"),
+     "agents[1].initial[0]", "finite"),
+    ("1D rotation", BASE.replace("dim = 2", "dim = 1").replace("[0.0, 0.0]", "[0.0]")
+     .replace("[1.0, 0.0]", "[1.0]").replace("id = 2\n", "id = 2\nsensor = { rotation = 0.1 }\n"),
+     "agents[1].sensor.rotation", "in 1D the only rotation is 0"),
+    ("weight a boolean", BASE + "weight = true\n", "edges[0].weight", "must be a number"),
+    ("edge end a float", BASE.replace("head = 2", "head = 2.0"), "edges[0].head", "integer"),
 ]
 
 
@@ -98,6 +117,66 @@ def test_rule(scenario_file: Callable[..., Path], capsys: pytest.CaptureFixture[
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1
     assert str(path) in err[0] and fld in err[0] and msg in err[0]
+
+
+def _agents_and_edges_by_the_slow_path(text: str, path: str) -> tuple[list, list]:
+    from driftswarm.schema.scenario import _parse_toml, _read_agents, _read_edges
+    from driftswarm.schema.validate import Reader
+
+    doc = _parse_toml(text, path)
+    agents, index = _read_agents(Reader(path), doc["agents"], doc["dim"])
+    return agents, _read_edges(Reader(path), doc["edges"], index)
+
+
+def _generated(tmp_path: Path) -> list[Path]:
+    """Large files of the benches, and one with initial positions, rates and weights."""
+    import numpy as np
+
+    from bench.runtime import grid_tree
+
+    out = [tmp_path / "grid.toml"]
+    grid_tree(out[0], 500)
+    rng = np.random.default_rng(3)
+    lines = ['name = "mixed"', "dim = 2"]
+    for i in range(60):
+        lines += ["[[agents]]", f"id = {3 * i + 7}", f"reference = [{i}, {rng.normal():.17g}]"]
+        if i % 3 == 0:
+            lines.append(f"initial = [{rng.normal():.17g}, {i}]")
+        if i % 4 == 0:
+            lines.append(f"rate = {20 + i}")
+        if i % 5:
+            lines.append(f"sensor = {{ scale = {rng.uniform(0.5, 2):.17g}, rotation = {i % 3} }}")
+    for i in range(1, 60):
+        lines += ["[[edges]]", f"tail = {3 * int(rng.integers(0, i)) + 7}", f"head = {3 * i + 7}"]
+        if i % 2:
+            lines.append(f"weight = {rng.uniform(0.1, 3):.17g}")
+    out.append(tmp_path / "mixed.toml")
+    out[1].write_text("\n".join(lines) + "\n")
+    return out
+
+
+def test_well_formed_files_read_in_bulk_as_agent_by_agent(tmp_path: Path) -> None:
+    """The bulk reading of a well-formed file gives exactly what reading it agent by agent
+    and edge by edge gives (every shipped scenario and generated ones)."""
+    import numpy as np
+
+    from driftswarm.schema.scenario import _agents_fast, _parse_toml
+
+    for path in [*SCENARIOS, *_generated(tmp_path)]:
+        scen = load_scenario(path)
+        doc = _parse_toml(path.read_text(), str(path))
+        assert (_agents_fast(doc["agents"], scen.dim) is None) == (scen.dim == 3), path
+        agents, edges = _agents_and_edges_by_the_slow_path(path.read_text(), str(path))
+        assert list(scen.edges) == edges, path
+        assert len(scen.agents) == len(agents), path
+        for got, want in zip(scen.agents, agents, strict=True):
+            assert (got.id, got.scale, got.rate) == (want.id, want.scale, want.rate), path
+            for name in ("reference", "rotation", "initial"):
+                g, w = getattr(got, name), getattr(want, name)
+                assert (g is None) == (w is None), (path, name)
+                if g is not None:
+                    assert g.dtype == w.dtype and g.shape == w.shape, (path, name)
+                    np.testing.assert_array_equal(g, w)
 
 
 def test_missing_file(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
