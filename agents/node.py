@@ -265,6 +265,8 @@ class AgentNode:
         self._decls: list[Any] = []
         self._pub: Any = None
         self._token: Any = None
+        self.alive_key = self.keys.agent_alive(self.id)
+        """Its liveliness token's key (a host puts a hosted agent's under its block)."""
         self._timer: threading.Thread | None = None
         self.feed: StateFeed | None = None
         self.world_seen = threading.Event()
@@ -315,7 +317,7 @@ class AgentNode:
             self._timer = threading.Thread(target=self._tick_loop, name=f"agent-{self.id}",
                                            daemon=True)
             self._timer.start()
-        self._token = s.liveliness().declare_token(k.agent_alive(self.id))
+        self._token = s.liveliness().declare_token(self.alive_key)
 
     def crash(self, why: str) -> None:
         """A hosted agent's crash: it leaves (token first) and sends nothing more; the
@@ -562,6 +564,8 @@ class Host:
                         s.declare_queryable(f"{k.prefix}/agent/*/info", self._on_agent_info),
                         s.declare_queryable(f"{k.prefix}/agent/*/inject", self._on_inject)]
         for node in self.nodes:
+            if self.host is not None:  # one key per block: see the wire's key layout
+                node.alive_key = k.host_alive(self.host, node.id)
             node.start(own_subscribers=False, publisher=False, queryables=False, timer=False)
         if self.cfg.mode == "realtime":
             self._timer = threading.Thread(target=self._tick_loop, name="host-agents",

@@ -25,10 +25,12 @@ identity    may
 =========== ================================================================================
 world       put ``P/world/{state,control,events}``; token ``P/world/alive``; subscribe ``P/**``
             (delivered: the agents' ``cmd``/``events``); watch ``P/agent/*/alive``,
-            ``P/viewer/alive``; serve ``P/world/info``; query ``P/agent/*/info``
+            ``P/host/*/alive/*``, ``P/viewer/alive``; serve ``P/world/info``; query
+            ``P/agent/*/info``
 agent-<i>   for each hosted agent a: put ``P/agent/a/{cmd,events}``; token
-            ``P/agent/a/alive``; serve ``P/agent/a/{info,inject}``; subscribe
-            ``P/world/state``, ``P/world/control``; watch ``P/world/alive``
+            ``P/agent/a/alive`` (and, as hosting process h, ``P/host/h/alive/a``); serve
+            ``P/agent/a/{info,inject}``; subscribe ``P/world/state``, ``P/world/control``;
+            watch ``P/world/alive``
 viewer      subscribe ``P/**`` (delivered: every key of the layout); token
             ``P/viewer/alive``; nothing else (read-only)
 tool        query ``P/agent/a/inject`` for every agent a, and receive the replies
@@ -284,7 +286,8 @@ def world_grant(keys: Keys, ids: Sequence[int], subject: Subject) -> Grant:
                  token=[keys.world_alive], subscribe=[keys.everything],
                  receive=[*(k for a in ids for k in (keys.agent_cmd(a), keys.agent_events(a))),
                           f"{p}/host/*/cmd"],
-                 watch=[keys.all_agent_alive, keys.viewer_alive], serve=[keys.world_info],
+                 watch=[keys.all_agent_alive, keys.all_host_alive, keys.viewer_alive],
+                 serve=[keys.world_info],
                  query=[f"{p}/agent/*/info", f"{p}/host/*/info"])
 
 
@@ -308,7 +311,9 @@ def agent_grant(keys: Keys, hosted: Sequence[int], subject: Subject,
         own.append(keys.host_info(host))
     declared = [*own, f"{p}/agent/*/info", f"{p}/agent/*/inject"] if len(hosted) > 1 else own
     g = grant(subject, put=put, subscribers=[*put, keys.everything],  # the world's P/**
-              token=[keys.agent_alive(a) for a in hosted], subscribe=world,
+              token=[*(keys.agent_alive(a) for a in hosted),  # alone, or restarted alone
+                     *(keys.host_alive(host, a) for a in hosted if host is not None)],
+              subscribe=world,
               watch=[keys.world_alive], serve=declared,
               queried_on=[*own, f"{p}/agent/*/info", f"{p}/host/*/info"])  # the world asks all
     return Grant(g.subject, {**g.ingress, "reply": tuple(own)}, g.egress)

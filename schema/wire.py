@@ -23,6 +23,7 @@ under the world's, so routers can confine each with access control)::
     driftswarm/<run>/agent/<id>/events  agent → all: faults it applied live
     driftswarm/<run>/host/<h>/cmd       hosting process h → world: its agents' commands
     driftswarm/<run>/host/<h>/info      queryable: pid, host, version, its agents
+    driftswarm/<run>/host/<h>/alive/<id>  liveliness token of agent <id>, hosted in block h
     driftswarm/<run>/viewer/alive       liveliness token of a live viewer
 
 Schema versions: version 1 has the message types ``state``, ``cmd``, ``control``,
@@ -38,7 +39,12 @@ world knows the blocks, so a batch on ``host/<h>/cmd`` may only carry rows of bl
 agent per process the world also partitions its state by the same blocks: each tick it
 publishes block b's positions on ``world/state/<b>`` (a :class:`State` carrying that
 block's ids), and every process subscribes only to the blocks holding the agents its own
-agents sense (:class:`StateAssembler` puts them back together).
+agents sense (:class:`StateAssembler` puts them back together). Each agent of block h
+keeps its own liveliness token, under ``host/<h>/alive/<id>``: Zenoh 1.10.2's router
+spends time proportional to a key's siblings on each token that a wildcard liveliness
+subscriber matches, so 10⁴ tokens side by side under ``agent/`` took 7.4 s to reach the
+world and the same tokens in blocks of 625 took 2.1 s (measured with zenoh alone). An
+agent alone in its process (or restarted alone) uses ``agent/<id>/alive``.
 """
 
 from __future__ import annotations
@@ -163,9 +169,30 @@ class Keys:
     def all_agent_cmds(self) -> str:
         return f"{self.prefix}/agent/*/cmd"
 
+    def host_alive(self, host: int, agent: int) -> str:
+        """Liveliness token of agent ``agent`` hosted in block ``host``."""
+        return f"{self.prefix}/host/{host}/alive/{agent}"
+
     @property
     def all_agent_alive(self) -> str:
         return f"{self.prefix}/agent/*/alive"
+
+    @property
+    def all_host_alive(self) -> str:
+        return f"{self.prefix}/host/*/alive/*"
+
+    def alive_of(self, key: str) -> tuple[int, int | None] | None:
+        """(agent, hosting block or None) of a liveliness token key of this run
+        (``agent/<id>/alive`` or ``host/<h>/alive/<id>``), else None."""
+        rest = key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else ""
+        parts = rest.split("/")
+        if len(parts) == 3 and parts[0] == "agent" and parts[2] == "alive" \
+                and parts[1].isdigit():
+            return int(parts[1]), None
+        if len(parts) == 4 and parts[0] == "host" and parts[2] == "alive" \
+                and parts[1].isdigit() and parts[3].isdigit():
+            return int(parts[3]), int(parts[1])
+        return None
 
     def agent_of(self, key: str) -> int | None:
         """The agent id in an ``agent/<id>/...`` key of this run, else None."""

@@ -66,13 +66,16 @@ def main() -> None:
         alive: set[str] = set()
 
         def on_token(smp: zenoh.Sample) -> None:
-            alive.add(str(smp.key_expr))
-            if keys.world_alive in alive and all(keys.agent_alive(a) in alive for a in ids):
+            key = str(smp.key_expr)
+            found = keys.alive_of(key)
+            alive.add(key if found is None else str(found[0]))
+            if keys.world_alive in alive and all(str(a) in alive for a in ids):
                 up.set()
 
         # flood once the world and every agent are up, so every listener sees it all
         s.liveliness().declare_subscriber(keys.world_alive, on_token, history=True)
         s.liveliness().declare_subscriber(keys.all_agent_alive, on_token, history=True)
+        s.liveliness().declare_subscriber(keys.all_host_alive, on_token, history=True)
         if not up.wait(120):
             raise SystemExit("the run never came up")
         pubs = {k: s.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)

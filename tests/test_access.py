@@ -104,7 +104,14 @@ def test_an_agent_process_puts_only_its_own_agents_keys(access) -> None:  # type
         for k in ("cmd", "events"):
             assert _allowed(pol, "agent-1", "ingress", "put", f"{P}/agent/{a}/{k}")
         assert _allowed(pol, "agent-1", "ingress", "liveliness_token", f"{P}/agent/{a}/alive")
+        # as hosting process 0 its agents' tokens go under its block, not another's
+        assert _allowed(pol, "agent-1", "ingress", "liveliness_token", f"{P}/host/0/alive/{a}")
+        assert not _allowed(pol, "agent-1", "ingress", "liveliness_token", f"{P}/host/1/alive/{a}")
+        assert _allowed(pol, "world", "ingress", "declare_liveliness_subscriber",
+                        f"{P}/host/*/alive/*")
         assert _allowed(pol, "agent-1", "ingress", "declare_queryable", f"{P}/agent/{a}/inject")
+    assert not _allowed(pol, "agent-1", "ingress", "liveliness_token", f"{P}/host/0/alive/3")
+    assert not _allowed(pol, "agent-1", "ingress", "liveliness_token", f"{P}/agent/3/alive")
     for k in ("cmd", "events", "alive", "info"):
         assert not _allowed(pol, "agent-3", "ingress", "put", f"{P}/agent/5/{k}")
     puts = _rules_of(pol, "agent-3")[("ingress", "put")]

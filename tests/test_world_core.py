@@ -144,6 +144,17 @@ def test_key_router_names_every_key_of_the_run() -> None:
         assert router.route(key).agent == keys.agent_of(key)
 
 
+def test_liveliness_keys_name_their_agent_and_block() -> None:
+    keys = Keys("r")
+    assert keys.alive_of(keys.agent_alive(7)) == (7, None)
+    assert keys.alive_of(keys.host_alive(3, 1250)) == (1250, 3)
+    assert keys.host_alive(3, 1250) == "driftswarm/r/host/3/alive/1250"
+    for bad in ("driftswarm/r/agent/x/alive", "driftswarm/r/host/3/alive", "driftswarm/r2/agent/7/alive",
+                "driftswarm/r/host/x/alive/7", "driftswarm/r/agent/7/alive/8", keys.world_alive,
+                "driftswarm/r/host/3/cmd/7"):
+        assert keys.alive_of(bad) is None, bad
+
+
 def test_a_batch_answers_its_rows_at_once_and_wakes_the_wait() -> None:
     box = Inbox(IDS, 2)
     for a in IDS:

@@ -280,8 +280,16 @@ class World:
     def _on_alive(self, sample: Any) -> None:
         import zenoh
 
-        agent = self.keys.agent_of(str(sample.key_expr))
-        if agent is None or agent not in self.id_set:
+        key = str(sample.key_expr)
+        found = self.keys.alive_of(key)
+        if found is None or found[0] not in self.id_set:
+            return
+        agent, host = found
+        if host is not None and (host >= len(self.blocks) or agent not in self.blocks[host]):
+            # the router's ACL confines a process to its own agents' tokens; this is the
+            # world's own check (an insecure run, a hand-made configuration)
+            self.rlog.warning(f"alive:{key}", f"ignored token {key}: agent {agent} is not "
+                                              f"in hosting block {host}")
             return
         kind = self.inbox.liveliness(agent, sample.kind == zenoh.SampleKind.PUT)
         if kind == "joined" and self.n > JOIN_EVENTS_MAX and not self._started:
@@ -438,6 +446,7 @@ class World:
         subs = [
             s.declare_subscriber(keys.everything, self._on_any),
             s.liveliness().declare_subscriber(keys.all_agent_alive, self._on_alive, history=True),
+            s.liveliness().declare_subscriber(keys.all_host_alive, self._on_alive, history=True),
             s.liveliness().declare_subscriber(keys.viewer_alive, self._on_viewer, history=True),
             s.declare_queryable(keys.world_info, self._on_info_query),
         ]
