@@ -9,19 +9,33 @@ p05/p50/p95 of the drift speed and shape error over the stable draws. ``--map`` 
 same over a grid of (S, R) and draws the two heat maps; ``--check K`` runs K of the
 draws as real distributed lockstep runs and puts the measured drift beside the
 predicted one.
+
+The draws are evaluated in units (:func:`unit_size`, fixed by the model alone) by
+``--workers`` processes (default: the cores this process may run on), each with
+single-threaded BLAS; the draws are made in this process from the seed, and the units'
+results are put back in order, so the same seed gives the same results whatever the
+number of workers (``--workers 1`` evaluates them in this process).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import ctypes
 import json
 import math
+import multiprocessing
+import os
+import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 import numpy as np
@@ -40,7 +54,15 @@ from driftswarm.theory.sweep import (
 )
 
 BATCH = 2000
-"""Draws evaluated together (bounded memory: B·(n·m)² floats)."""
+"""Most draws in one unit of work (bounded memory: B·(n·m)² floats)."""
+
+UNIT_ENTRIES = 2_500_000
+"""A unit of work holds at most this many matrix entries over its draws (B·(n·r)², r rows
+per agent): 250 draws of a 100-agent tree in complex form, so that a few hundred ms of
+work go to a worker at a time (and the progress bar moves that often), 2,000 (the cap,
+:data:`BATCH`) of the paper's tree."""
+
+BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 @dataclass(frozen=True)
@@ -65,6 +87,12 @@ class SweepSummary:
         p05/p50/p95 of κ_critical over the draws where it is finite.
     draws_per_s : float
         Wall-clock throughput of the evaluation.
+    workers : int
+        Processes that evaluated the draws (1: this one).
+    draws_per_cpu_s : float
+        Draws per CPU second of the evaluation: the workers' CPU time in their units plus
+        this process's over the evaluation (dispatch, progress; all of it with one
+        worker).
     check : list of dict
         ``--check``: per distributed run, the predicted and the measured drift.
     """
@@ -80,6 +108,8 @@ class SweepSummary:
     kappa_exceeds_critical: float | None
     kappa_critical: dict[str, float] | None
     draws_per_s: float
+    workers: int = 1
+    draws_per_cpu_s: float = math.nan
     check: list[dict[str, Any]] = field(default_factory=list)
 
     @property
@@ -101,36 +131,217 @@ class SweepSummary:
                        kappa_critical=self.kappa_critical)
         if self.check:
             out["check"] = self.check
+        out["workers"] = self.workers
+        out["draws_per_cpu_s"] = self.draws_per_cpu_s
         out["draws_per_s"] = self.draws_per_s
         return out
 
 
-def run_draws(bm: BatchModel, n: int, m: int, count: int, scale_spread: float,
-              rotation_spread: float, seed: int, progress: Any = None
-              ) -> tuple[Draws, DrawResults, float]:
-    """Draw and evaluate ``count`` sensors sets in batches; returns the draws, results
-    and the wall seconds the evaluation took."""
-    draws = draw_sensors(n, m, count, scale_spread, rotation_spread,
-                         np.random.default_rng(seed))
-    parts: list[DrawResults] = []
-    t0 = time.perf_counter()
-    for lo in range(0, count, BATCH):
-        parts.append(bm.evaluate(draws[lo:lo + BATCH]))
-        if progress is not None:
-            progress.update(min(BATCH, count - lo))
+def unit_size(bm: BatchModel) -> int:
+    """Draws per unit of work for this model (:data:`UNIT_ENTRIES`, at most :data:`BATCH`):
+    it depends on the model only, never on the number of workers."""
+    size = bm.n * bm.b
+    return max(1, min(BATCH, UNIT_ENTRIES // (size * size)))
+
+
+def default_workers() -> int:
+    """The cores this process may run on (``os.sched_getaffinity``, else ``os.cpu_count``)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+_WORKER_MODEL: BatchModel | None = None
+
+
+def _worker_start(bm: BatchModel, parent: int) -> None:
+    """Initializer of a worker process: keep the model, leave Ctrl-C to the parent (which
+    terminates the pool), and die with the parent even if it is killed outright (Linux)."""
+    global _WORKER_MODEL
+    _WORKER_MODEL = bm
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PDEATHSIG
+    if os.getppid() != parent:  # the parent died before the prctl
+        os._exit(1)
+
+
+def _worker_evaluate(job: tuple[int, Draws]) -> tuple[int, DrawResults, float]:
+    """Evaluate one unit in a worker: its index, its results and the CPU seconds it took."""
+    assert _WORKER_MODEL is not None, "worker not initialised"
+    k, draws = job
+    c0 = time.process_time()
+    res = _WORKER_MODEL.evaluate(draws)
+    return k, res, time.process_time() - c0
+
+
+@contextlib.contextmanager
+def _single_threaded_blas() -> Iterator[None]:
+    """The BLAS thread variables set to 1 while worker processes start (they read them
+    when numpy loads), whatever this process runs with."""
+    saved = {v: os.environ.get(v) for v in BLAS_THREAD_VARS}
+    os.environ.update(dict.fromkeys(BLAS_THREAD_VARS, "1"))
+    try:
+        yield
+    finally:
+        for v, old in saved.items():
+            if old is None:
+                os.environ.pop(v, None)
+            else:
+                os.environ[v] = old
+
+
+class SweepPool:
+    """Worker processes (``spawn``, single-threaded BLAS) that evaluate units of draws of
+    one model; use :func:`worker_pool`, which also ends them.
+
+    Parameters
+    ----------
+    bm : BatchModel
+    workers : int
+        Processes, >= 2.
+    """
+
+    def __init__(self, bm: BatchModel, workers: int) -> None:
+        self.workers = workers
+        ctx = multiprocessing.get_context("spawn")
+        with _single_threaded_blas():
+            self._pool = ctx.Pool(workers, initializer=_worker_start, initargs=(bm, os.getpid()))
+
+    def evaluate(self, units: list[Draws]) -> Iterator[tuple[int, DrawResults, float]]:
+        """``(k, results, cpu seconds)`` of each unit ``units[k]``, as they finish."""
+        yield from self._pool.imap_unordered(_worker_evaluate, enumerate(units))
+
+    def close(self) -> None:
+        """Let the workers finish and wait for them."""
+        self._pool.close()
+        self._pool.join()
+
+    def terminate(self) -> None:
+        """Stop the workers now (SIGTERM) and wait for them."""
+        self._pool.terminate()
+        self._pool.join()
+
+
+def _raise_exit(signum: int, _frame: FrameType | None) -> None:
+    raise SystemExit(128 + signum)
+
+
+@contextlib.contextmanager
+def worker_pool(bm: BatchModel, workers: int, units: int) -> Iterator[SweepPool | None]:
+    """A :class:`SweepPool` of ``min(workers, units)`` processes, or None when that is 1
+    (evaluate in this process).
+
+    The workers are terminated if anything interrupts the sweep: an exception, Ctrl-C
+    (the workers ignore SIGINT; this process gets KeyboardInterrupt) or SIGTERM (turned
+    into ``SystemExit(143)`` while the pool lives, when this is the main thread); and on
+    Linux they get SIGTERM if this process dies without a word (``PR_SET_PDEATHSIG``).
+    """
+    count = min(workers, units)
+    if count <= 1:
+        yield None
+        return
+    main = threading.current_thread() is threading.main_thread()
+    old = signal.signal(signal.SIGTERM, _raise_exit) if main else None
+    pool = None
+    try:
+        pool = SweepPool(bm, count)
+        yield pool
+    except BaseException:
+        if pool is not None:
+            pool.terminate()
+            pool = None
+        raise
+    finally:
+        if pool is not None:
+            pool.close()
+        if main:
+            signal.signal(signal.SIGTERM, old)
+
+
+def make_draws(n: int, m: int, count: int, scale_spread: float, rotation_spread: float,
+               seed: int) -> Draws:
+    """The ``count`` draws of a seed (all made here, in one stream: the same seed gives
+    the same draws whatever the workers)."""
+    return draw_sensors(n, m, count, scale_spread, rotation_spread, np.random.default_rng(seed))
+
+
+def evaluate_draws(bm: BatchModel, draws: Draws, pool: SweepPool | None = None,
+                   progress: Any = None, unit: int | None = None
+                   ) -> tuple[DrawResults, float, float]:
+    """Evaluate draws unit by unit (:func:`unit_size`), in ``pool``'s workers or here.
+
+    Parameters
+    ----------
+    bm : BatchModel
+    draws : Draws
+        B draws.
+    pool : SweepPool, optional
+        Workers of the same model (None: this process).
+    progress : tqdm-like, optional
+        ``update(k)`` as each unit is done.
+    unit : int, optional
+        Draws per unit (default :func:`unit_size`).
+
+    Returns
+    -------
+    results : DrawResults
+        Of shape (B,) each, in the order of ``draws`` (the units' results put back in
+        order: identical whatever the pool).
+    wall : float
+        Seconds of wall clock.
+    cpu : float
+        CPU seconds: the workers' in their units plus this process's.
+    """
+    step = unit_size(bm) if unit is None else max(1, unit)
+    units = [draws[lo:lo + step] for lo in range(0, len(draws), step)]
+    parts: list[DrawResults | None] = [None] * len(units)
+    t0, c0 = time.perf_counter(), time.process_time()
+    worker_cpu = 0.0
+    if pool is None:
+        for k, part in enumerate(units):
+            parts[k] = bm.evaluate(part)
+            if progress is not None:
+                progress.update(len(part))
+    else:
+        for k, res, cpu in pool.evaluate(units):
+            parts[k] = res
+            worker_cpu += cpu
+            if progress is not None:
+                progress.update(len(units[k]))
     wall = time.perf_counter() - t0
-    kc = None if parts[0].kappa_critical is None else np.concatenate(
-        [p.kappa_critical for p in parts if p.kappa_critical is not None])
-    res = DrawResults(np.concatenate([p.stable for p in parts]),
-                      np.concatenate([p.speed for p in parts]),
-                      np.concatenate([p.shape_error for p in parts]),
-                      np.concatenate([p.velocity for p in parts]), kc)
-    return draws, res, wall
+    cpu_total = time.process_time() - c0 + worker_cpu
+    done = [p for p in parts if p is not None]
+    assert len(done) == len(units)
+    kc = None if done[0].kappa_critical is None else np.concatenate(
+        [p.kappa_critical for p in done if p.kappa_critical is not None])
+    basis = None if done[0].basis is None else np.concatenate(
+        [p.basis for p in done if p.basis is not None])
+    res = DrawResults(np.concatenate([p.stable for p in done]),
+                      np.concatenate([p.speed for p in done]),
+                      np.concatenate([p.shape_error for p in done]),
+                      np.concatenate([p.velocity for p in done]), kc, basis)
+    return res, wall, cpu_total
+
+
+def run_draws(bm: BatchModel, n: int, m: int, count: int, scale_spread: float,
+              rotation_spread: float, seed: int, progress: Any = None,
+              pool: SweepPool | None = None) -> tuple[Draws, DrawResults, float, float]:
+    """Draw and evaluate ``count`` sensor sets (:func:`make_draws`,
+    :func:`evaluate_draws`); returns the draws, the results, and the wall and CPU seconds
+    the evaluation took."""
+    draws = make_draws(n, m, count, scale_spread, rotation_spread, seed)
+    res, wall, cpu = evaluate_draws(bm, draws, pool, progress)
+    return draws, res, wall, cpu
 
 
 def summarize_draws(scen: Scenario, res: DrawResults, scale_spread: float,
-                    rotation_spread: float, seed: int, wall: float) -> SweepSummary:
-    """The statistics of a set of evaluated draws."""
+                    rotation_spread: float, seed: int, wall: float, cpu: float = math.nan,
+                    workers: int = 1) -> SweepSummary:
+    """The statistics of a set of evaluated draws (``wall`` and ``cpu`` seconds of the
+    evaluation by ``workers`` processes)."""
     ok = res.stable
     kappa = kexc = kcq = None
     if res.kappa_critical is not None and scen.maneuver is not None:
@@ -143,7 +354,8 @@ def summarize_draws(scen: Scenario, res: DrawResults, scale_spread: float,
         seed=seed, unstable=int((~ok).sum()), speed=quantiles(res.speed[ok]),
         shape_error=quantiles(res.shape_error[ok]), kappa=kappa,
         kappa_exceeds_critical=kexc, kappa_critical=kcq,
-        draws_per_s=len(ok) / wall if wall > 0 else math.inf)
+        draws_per_s=len(ok) / wall if wall > 0 else math.inf, workers=workers,
+        draws_per_cpu_s=len(ok) / cpu if cpu > 0 else math.nan)
 
 
 def check_runs(scen: Scenario, draws: Draws, res: DrawResults, count: int,
@@ -209,14 +421,17 @@ def _check_spreads(ss: list[float], rs: list[float]) -> None:
 
 
 def sweep_map(scen: Scenario, bm: BatchModel, ss: list[float], rs: list[float], count: int,
-              seed: int, progress: Any = None) -> list[SweepSummary]:
+              seed: int, progress: Any = None, pool: SweepPool | None = None
+              ) -> list[SweepSummary]:
     """One summary per grid cell, row-major over S then R (cell k uses seed + k)."""
     out = []
+    workers = 1 if pool is None else pool.workers
     for i, s in enumerate(ss):
         for j, r in enumerate(rs):
             k = i * len(rs) + j
-            _, res, wall = run_draws(bm, scen.n, scen.dim, count, s, r, seed + k, progress)
-            out.append(summarize_draws(scen, res, s, r, seed + k, wall))
+            _, res, wall, cpu = run_draws(bm, scen.n, scen.dim, count, s, r, seed + k,
+                                          progress, pool)
+            out.append(summarize_draws(scen, res, s, r, seed + k, wall, cpu, workers))
     return out
 
 
@@ -278,7 +493,8 @@ def text_summary(scen: Scenario, s: SweepSummary) -> str:
 
     lines = [f"scenario      {scen.name}  (n = {scen.n}, dim = {scen.dim})",
              f"draws         {s.draws}  (S = {s.scale_spread:g}, R = {s.rotation_spread:g} rad, "
-             f"seed {s.seed}; {s.draws_per_s:,.0f} draws/s)",
+             f"seed {s.seed}; {s.draws_per_s:,.0f} draws/s, {s.draws_per_cpu_s:,.0f} per CPU "
+             f"second, {s.workers} worker{'s' if s.workers != 1 else ''})",
              f"P(unstable)   {s.p_unstable:.4f}  (95 % Wilson interval {lo:.4f} .. {hi:.4f})",
              f"drift speed   {q(s.speed, 'units/s')}  (stable draws)",
              f"shape error   {q(s.shape_error, 'units')}  (max over edges of |z~ - z*|)"]
@@ -309,6 +525,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="sweep a grid of (S, R) and draw the heat maps")
     ap.add_argument("--check", type=int, default=0, metavar="K",
                     help="run K draws as real distributed lockstep runs")
+    ap.add_argument("--workers", type=int, default=None, metavar="N",
+                    help="processes evaluating the draws, each with single-threaded BLAS "
+                    "(default: the cores available; 1: in this process); the results do "
+                    "not depend on it")
     ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                     help="progress bar (default: when stderr is a terminal)")
     return ap
@@ -322,6 +542,9 @@ def main(argv: list[str]) -> int:
         ap.error("--draws must be >= 1")
     if args.check < 0:
         ap.error("--check must be >= 0")
+    if args.workers is not None and args.workers < 1:
+        ap.error("--workers must be >= 1")
+    workers = default_workers() if args.workers is None else args.workers
     try:
         grid = parse_map(args.map) if args.map else None
         _check_spreads([args.scale_spread], [args.rotation_spread])
@@ -332,28 +555,36 @@ def main(argv: list[str]) -> int:
         bm = BatchModel(build_model(scen))
     except ValueError as exc:
         raise ScenarioError(scen.path, "agents", f"too large for a sweep: {exc}") from None
-    total = args.draws * (len(grid[0]) * len(grid[1]) if grid else 1)
+    cells = len(grid[0]) * len(grid[1]) if grid else 1
+    total = args.draws * cells
+    units = cells * math.ceil(args.draws / unit_size(bm))
     bar = _progress(args.progress, total)
     try:
-        if grid is not None:
-            cells = sweep_map(scen, bm, grid[0], grid[1], args.draws, args.seed, bar)
-            doc: dict[str, Any] = {"scenario": scen.name, "grid": [c.to_json() for c in cells],
-                                   "scale_spreads": grid[0], "rotation_spreads": grid[1]}
-            out = Path(args.out or ".")
-            out.mkdir(parents=True, exist_ok=True)
-            (out / "sweep.json").write_text(json.dumps(doc, indent=1))
-            map_figure(scen, grid[0], grid[1], cells, out / "sweep.png")
-            print(json.dumps(doc) if args.json else "\n\n".join(text_summary(scen, c)
-                                                                 for c in cells))
-            print(f"driftswarm sweep: wrote {out / 'sweep.json'} and {out / 'sweep.png'}",
-                  file=sys.stderr)
-            return 0
-        draws, res, wall = run_draws(bm, scen.n, scen.dim, args.draws, args.scale_spread,
-                                     args.rotation_spread, args.seed, bar)
+        with worker_pool(bm, workers, units) as pool:
+            used = 1 if pool is None else pool.workers
+            if grid is not None:
+                maps = sweep_map(scen, bm, grid[0], grid[1], args.draws, args.seed, bar, pool)
+            else:
+                draws, res, wall, cpu = run_draws(bm, scen.n, scen.dim, args.draws,
+                                                  args.scale_spread, args.rotation_spread,
+                                                  args.seed, bar, pool)
     finally:
         if bar is not None:
             bar.close()
-    summ = summarize_draws(scen, res, args.scale_spread, args.rotation_spread, args.seed, wall)
+    if grid is not None:
+        doc: dict[str, Any] = {"scenario": scen.name, "grid": [c.to_json() for c in maps],
+                               "scale_spreads": grid[0], "rotation_spreads": grid[1]}
+        out = Path(args.out or ".")
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "sweep.json").write_text(json.dumps(doc, indent=1))
+        map_figure(scen, grid[0], grid[1], maps, out / "sweep.png")
+        print(json.dumps(doc) if args.json else "\n\n".join(text_summary(scen, c)
+                                                             for c in maps))
+        print(f"driftswarm sweep: wrote {out / 'sweep.json'} and {out / 'sweep.png'}",
+              file=sys.stderr)
+        return 0
+    summ = summarize_draws(scen, res, args.scale_spread, args.rotation_spread, args.seed, wall,
+                           cpu, used)
     if args.check:
         summ = SweepSummary(**{**vars(summ), "check": check_runs(scen, draws, res, args.check)})
     if args.out:

@@ -1,0 +1,180 @@
+"""``driftswarm sweep --workers``: the draws split over worker processes give exactly the
+results of one process (same seed, any worker count), the progress bar counts every
+draw, and the workers never outlive the command (Ctrl-C, SIGTERM, SIGKILL)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from driftswarm.analysis.sweep import (
+    evaluate_draws,
+    main,
+    make_draws,
+    unit_size,
+    worker_pool,
+)
+from driftswarm.schema.scenario import load_scenario
+from driftswarm.theory.model import build_model
+from driftswarm.theory.sweep import BatchModel, DrawResults
+from tests.procs import ROOT
+from tests.test_hurwitz import grid_tree
+
+SCEN = ROOT / "scenarios"
+FIELDS = ("stable", "speed", "shape_error", "velocity", "kappa_critical", "basis")
+
+
+def assert_same(a: DrawResults, b: DrawResults) -> None:
+    """Bit for bit (NaN where NaN)."""
+    for name in FIELDS:
+        x, y = getattr(a, name), getattr(b, name)
+        assert (x is None) == (y is None), name
+        if x is not None:
+            assert x.dtype == y.dtype and x.shape == y.shape, name
+            np.testing.assert_array_equal(x, y, err_msg=name)
+
+
+@pytest.mark.parametrize(("label", "scen", "spread", "count", "unit"), [
+    ("paper tree beyond the certificate", load_scenario(SCEN / "paper_tree9.toml"), 2.0, 700,
+     150),
+    ("tree of 60 (aimed)", grid_tree(60, 4), 1.7, 90, 20),
+    ("square moving (real, κ_critical)", load_scenario(SCEN / "square_maneuver.toml"), 1.8,
+     60, 25),
+    ("pyramid 3D still (real)", replace(load_scenario(SCEN / "tetra3d.toml"), maneuver=None),
+     2.2, 50, 12),
+], ids=lambda v: v if isinstance(v, str) else "")
+def test_workers_give_the_results_of_one_process(label: str, scen: object, spread: float,
+                                                 count: int, unit: int) -> None:
+    """The same draws evaluated in this process and by 2 and 3 workers (units of ``unit``
+    draws, the last one shorter, finishing in any order): identical arrays."""
+    bm = BatchModel(build_model(scen))  # type: ignore[arg-type]
+    draws = make_draws(bm.n, bm.m, count, 0.1, spread, 5)
+    alone, _, _ = evaluate_draws(bm, draws, None, unit=unit)
+    assert len(alone.stable) == count
+    assert 0 < alone.stable.sum() < count, label  # both kinds of draws in the comparison
+    for workers in (2, 3):
+        with worker_pool(bm, workers, units=99) as pool:
+            assert pool is not None and pool.workers == workers
+            split, wall, cpu = evaluate_draws(bm, draws, pool, unit=unit)
+        assert wall > 0 and cpu > 0
+        assert_same(alone, split)
+
+
+def test_one_unit_or_one_worker_stays_in_process() -> None:
+    bm = BatchModel(build_model(load_scenario(SCEN / "paper_tree9.toml")))
+    for workers, units in ((1, 10), (4, 1)):
+        with worker_pool(bm, workers, units) as pool:
+            assert pool is None
+    assert unit_size(bm) == 2000
+    assert unit_size(BatchModel(build_model(grid_tree(100, 1)))) == 250
+
+
+def test_cli_same_summary_whatever_the_workers(tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    """``--workers 1`` and ``--workers 2`` print the same summary (but for the rates and
+    the worker count); the progress bar, forced on, counts every draw."""
+    path = tmp_path / "tree100.toml"
+    path.write_text(grid_tree_text(100))
+    docs = []
+    for workers in ("1", "2"):
+        assert main([str(path), "--draws", "600", "--rotation-spread", "1.7", "--seed", "3",
+                     "--workers", workers, "--json", "--progress"]) == 0
+        captured = capsys.readouterr()
+        docs.append(json.loads(captured.out))
+        assert "600/600" in captured.err
+    assert [d.pop("workers") for d in docs] == [1, 2]
+    for d in docs:
+        assert d.pop("draws_per_s") > 0 and d.pop("draws_per_cpu_s") > 0
+    assert docs[0] == docs[1]
+    assert 0.2 < docs[0]["p_unstable"] < 0.8
+
+
+def grid_tree_text(n: int) -> str:
+    """The TOML of :func:`tests.test_hurwitz.grid_tree`'s tree (seed 1)."""
+    rng = np.random.default_rng(1)
+    side = int(np.ceil(np.sqrt(n)))
+    text = ['name = "grid-tree"', "dim = 2"]
+    for i in range(n):
+        text.append(f"[[agents]]\nid = {i + 1}\nreference = [{10.0 * (i % side)}, "
+                    f"{10.0 * (i // side)}]")
+    for i in range(1, n):
+        text.append(f"[[edges]]\ntail = {int(rng.integers(0, i)) + 1}\nhead = {i + 1}")
+    return "\n".join(text) + "\n"
+
+
+def children(pid: int) -> list[int]:
+    """Live (not zombie) processes whose parent is ``pid``."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()
+        if fields[0] != "Z" and int(fields[1]) == pid:
+            out.append(int(d.name))
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat[stat.rindex(")") + 2] != "Z"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL],
+                         ids=["SIGINT", "SIGTERM", "SIGKILL"])
+def test_workers_die_with_the_command(tmp_path: Path, sig: signal.Signals) -> None:
+    """A long sweep by 2 workers; the signal goes to the parent alone: the parent ends
+    (with SIGINT and SIGTERM without the workers' tracebacks) and every process it
+    started is gone within seconds."""
+    path = tmp_path / "tree100.toml"
+    path.write_text(grid_tree_text(100))
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "driftswarm", "sweep", str(path), "--draws", "200000",
+         "--rotation-spread", "1.7", "--workers", "2", "--no-progress"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    kids: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            kids = children(proc.pid)
+            busy = [k for k in kids if "multiprocessing-fork" in
+                    Path(f"/proc/{k}/cmdline").read_bytes().decode(errors="replace")]
+            if len(busy) >= 2:
+                break
+            time.sleep(0.1)
+        assert len(busy) >= 2, kids
+        time.sleep(1.0)  # the workers have the model and are evaluating
+        assert proc.poll() is None
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode != 0
+        deadline = time.monotonic() + 15
+        while any(alive(k) for k in kids) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not [k for k in kids if alive(k)]
+        if sig != signal.SIGKILL:
+            assert err.count("Traceback") <= 1, err  # the parent's own, if any
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for k in kids:
+            if alive(k):
+                os.kill(k, signal.SIGKILL)
