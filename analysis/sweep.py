@@ -10,11 +10,12 @@ same over a grid of (S, R) and draws the two heat maps; ``--check K`` runs K of 
 draws as real distributed lockstep runs and puts the measured drift beside the
 predicted one.
 
-The draws are evaluated in units (:func:`unit_size`, fixed by the model alone) by
+The draws are evaluated in units (:func:`unit_size`, fixed by the model alone), in this
+process until the units left would take :data:`PARALLEL_MIN_SECONDS` here, then by
 ``--workers`` processes (default: the cores this process may run on), each with
 single-threaded BLAS; the draws are made in this process from the seed, and the units'
 results are put back in order, so the same seed gives the same results whatever the
-number of workers (``--workers 1`` evaluates them in this process).
+number of workers (``--workers 1`` evaluates them all in this process).
 """
 
 from __future__ import annotations
@@ -88,7 +89,8 @@ class SweepSummary:
     draws_per_s : float
         Wall-clock throughput of the evaluation.
     workers : int
-        Processes that evaluated the draws (1: this one).
+        Processes that evaluated the draws (1: this one; workers are started only where
+        the work is long enough to gain from them, :data:`PARALLEL_MIN_SECONDS`).
     draws_per_cpu_s : float
         Draws per CPU second of the evaluation: the workers' CPU time in their units plus
         this process's over the evaluation (dispatch, progress; all of it with one
@@ -195,7 +197,7 @@ def _single_threaded_blas() -> Iterator[None]:
 
 class SweepPool:
     """Worker processes (``spawn``, single-threaded BLAS) that evaluate units of draws of
-    one model; use :func:`worker_pool`, which also ends them.
+    one model; :class:`Workers` starts them and :func:`sweep_workers` ends them.
 
     Parameters
     ----------
@@ -225,38 +227,90 @@ class SweepPool:
         self._pool.join()
 
 
+PARALLEL_MIN_SECONDS = 1.0
+"""Workers are started once the units still to do would take this long in this process
+(estimated from the units done here so far): starting two takes about 0.3 to 0.5 s of
+wall clock on a 2-core machine, so below this one process is as fast (measured: 20,000
+draws of the paper's tree, 0.1 to 0.2 s in one process, took 0.4 s with 2 workers)."""
+
+
+class Workers:
+    """Up to ``workers`` processes for the units of one sweep, started only when the work
+    left is worth it (:data:`PARALLEL_MIN_SECONDS`; at once with ``eager``).
+
+    Parameters
+    ----------
+    bm : BatchModel
+    workers : int
+        At most this many processes (>= 2).
+    units : int
+        Units in the whole sweep (all cells of a map).
+    eager : bool
+        Start the processes at the first unit.
+    """
+
+    def __init__(self, bm: BatchModel, workers: int, units: int, eager: bool = False) -> None:
+        self.bm, self.count, self.left, self.eager = bm, min(workers, units), units, eager
+        self.pool: SweepPool | None = None
+        self._spent = 0.0
+        self._done = 0
+
+    @property
+    def used(self) -> int:
+        """Processes that evaluated draws so far (1: only this one)."""
+        return 1 if self.pool is None else self.pool.workers
+
+    def start(self) -> SweepPool | None:
+        """The pool, if started or worth starting now."""
+        if self.pool is None and self.count >= 2 and self.left >= 2 and (
+                self.eager or (self._done and self._spent / self._done * self.left
+                               >= PARALLEL_MIN_SECONDS)):
+            self.pool = SweepPool(self.bm, self.count)
+        return self.pool
+
+    def note(self, units: int, seconds: float) -> None:
+        """``units`` units done in this process in ``seconds`` of wall clock."""
+        self._done += units
+        self._spent += seconds
+        self.left -= units
+
+    def noted_elsewhere(self, units: int) -> None:
+        """``units`` units done by the pool."""
+        self.left -= units
+
+
 def _raise_exit(signum: int, _frame: FrameType | None) -> None:
     raise SystemExit(128 + signum)
 
 
 @contextlib.contextmanager
-def worker_pool(bm: BatchModel, workers: int, units: int) -> Iterator[SweepPool | None]:
-    """A :class:`SweepPool` of ``min(workers, units)`` processes, or None when that is 1
-    (evaluate in this process).
+def sweep_workers(bm: BatchModel, workers: int, units: int, eager: bool = False
+                  ) -> Iterator[Workers | None]:
+    """:class:`Workers` for a sweep of ``units`` units, or None when ``min(workers, units)``
+    is 1 (everything in this process).
 
-    The workers are terminated if anything interrupts the sweep: an exception, Ctrl-C
-    (the workers ignore SIGINT; this process gets KeyboardInterrupt) or SIGTERM (turned
-    into ``SystemExit(143)`` while the pool lives, when this is the main thread); and on
-    Linux they get SIGTERM if this process dies without a word (``PR_SET_PDEATHSIG``).
+    Whatever started, the workers are terminated if anything interrupts the sweep: an
+    exception, Ctrl-C (the workers ignore SIGINT; this process gets KeyboardInterrupt)
+    or SIGTERM (turned into ``SystemExit(143)`` meanwhile, when this is the main
+    thread); on Linux they get SIGTERM if this process dies without a word
+    (``PR_SET_PDEATHSIG``). Otherwise they are let finish and waited for.
     """
-    count = min(workers, units)
-    if count <= 1:
+    if min(workers, units) <= 1:
         yield None
         return
     main = threading.current_thread() is threading.main_thread()
     old = signal.signal(signal.SIGTERM, _raise_exit) if main else None
-    pool = None
+    w = Workers(bm, workers, units, eager)
     try:
-        pool = SweepPool(bm, count)
-        yield pool
+        yield w
     except BaseException:
-        if pool is not None:
-            pool.terminate()
-            pool = None
+        if w.pool is not None:
+            w.pool.terminate()
+            w.pool = None
         raise
     finally:
-        if pool is not None:
-            pool.close()
+        if w.pool is not None:
+            w.pool.close()
         if main:
             signal.signal(signal.SIGTERM, old)
 
@@ -268,18 +322,21 @@ def make_draws(n: int, m: int, count: int, scale_spread: float, rotation_spread:
     return draw_sensors(n, m, count, scale_spread, rotation_spread, np.random.default_rng(seed))
 
 
-def evaluate_draws(bm: BatchModel, draws: Draws, pool: SweepPool | None = None,
+def evaluate_draws(bm: BatchModel, draws: Draws, workers: Workers | None = None,
                    progress: Any = None, unit: int | None = None
                    ) -> tuple[DrawResults, float, float]:
-    """Evaluate draws unit by unit (:func:`unit_size`), in ``pool``'s workers or here.
+    """Evaluate draws unit by unit (:func:`unit_size`), here or by ``workers``.
+
+    Units are evaluated in this process until ``workers`` starts its pool
+    (:meth:`Workers.start`); the pool takes all the units after that.
 
     Parameters
     ----------
     bm : BatchModel
     draws : Draws
         B draws.
-    pool : SweepPool, optional
-        Workers of the same model (None: this process).
+    workers : Workers, optional
+        Of the same model (None: this process only).
     progress : tqdm-like, optional
         ``update(k)`` as each unit is done.
     unit : int, optional
@@ -289,7 +346,7 @@ def evaluate_draws(bm: BatchModel, draws: Draws, pool: SweepPool | None = None,
     -------
     results : DrawResults
         Of shape (B,) each, in the order of ``draws`` (the units' results put back in
-        order: identical whatever the pool).
+        order: identical whatever the workers).
     wall : float
         Seconds of wall clock.
     cpu : float
@@ -300,17 +357,25 @@ def evaluate_draws(bm: BatchModel, draws: Draws, pool: SweepPool | None = None,
     parts: list[DrawResults | None] = [None] * len(units)
     t0, c0 = time.perf_counter(), time.process_time()
     worker_cpu = 0.0
-    if pool is None:
-        for k, part in enumerate(units):
-            parts[k] = bm.evaluate(part)
-            if progress is not None:
-                progress.update(len(part))
-    else:
-        for k, res, cpu in pool.evaluate(units):
-            parts[k] = res
+    k = 0
+    pool = None if workers is None else workers.start()
+    while k < len(units) and pool is None:
+        t1 = time.perf_counter()
+        parts[k] = bm.evaluate(units[k])
+        if progress is not None:
+            progress.update(len(units[k]))
+        k += 1
+        if workers is not None:
+            workers.note(1, time.perf_counter() - t1)
+            pool = workers.start()
+    if pool is not None and k < len(units):
+        assert workers is not None
+        for j, res, cpu in pool.evaluate(units[k:]):
+            parts[k + j] = res
             worker_cpu += cpu
+            workers.noted_elsewhere(1)
             if progress is not None:
-                progress.update(len(units[k]))
+                progress.update(len(units[k + j]))
     wall = time.perf_counter() - t0
     cpu_total = time.process_time() - c0 + worker_cpu
     done = [p for p in parts if p is not None]
@@ -328,12 +393,12 @@ def evaluate_draws(bm: BatchModel, draws: Draws, pool: SweepPool | None = None,
 
 def run_draws(bm: BatchModel, n: int, m: int, count: int, scale_spread: float,
               rotation_spread: float, seed: int, progress: Any = None,
-              pool: SweepPool | None = None) -> tuple[Draws, DrawResults, float, float]:
+              workers: Workers | None = None) -> tuple[Draws, DrawResults, float, float]:
     """Draw and evaluate ``count`` sensor sets (:func:`make_draws`,
     :func:`evaluate_draws`); returns the draws, the results, and the wall and CPU seconds
     the evaluation took."""
     draws = make_draws(n, m, count, scale_spread, rotation_spread, seed)
-    res, wall, cpu = evaluate_draws(bm, draws, pool, progress)
+    res, wall, cpu = evaluate_draws(bm, draws, workers, progress)
     return draws, res, wall, cpu
 
 
@@ -421,17 +486,17 @@ def _check_spreads(ss: list[float], rs: list[float]) -> None:
 
 
 def sweep_map(scen: Scenario, bm: BatchModel, ss: list[float], rs: list[float], count: int,
-              seed: int, progress: Any = None, pool: SweepPool | None = None
+              seed: int, progress: Any = None, workers: Workers | None = None
               ) -> list[SweepSummary]:
     """One summary per grid cell, row-major over S then R (cell k uses seed + k)."""
     out = []
-    workers = 1 if pool is None else pool.workers
     for i, s in enumerate(ss):
         for j, r in enumerate(rs):
             k = i * len(rs) + j
             _, res, wall, cpu = run_draws(bm, scen.n, scen.dim, count, s, r, seed + k,
-                                          progress, pool)
-            out.append(summarize_draws(scen, res, s, r, seed + k, wall, cpu, workers))
+                                          progress, workers)
+            used = 1 if workers is None else workers.used
+            out.append(summarize_draws(scen, res, s, r, seed + k, wall, cpu, used))
     return out
 
 
@@ -526,9 +591,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--check", type=int, default=0, metavar="K",
                     help="run K draws as real distributed lockstep runs")
     ap.add_argument("--workers", type=int, default=None, metavar="N",
-                    help="processes evaluating the draws, each with single-threaded BLAS "
-                    "(default: the cores available; 1: in this process); the results do "
-                    "not depend on it")
+                    help="at most N processes evaluate the draws, each with single-threaded "
+                    "BLAS, started once the work left would take over "
+                    f"{PARALLEL_MIN_SECONDS:g} s in one (default: the cores available; 1: "
+                    "all in this process); the results do not depend on it")
     ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                     help="progress bar (default: when stderr is a terminal)")
     return ap
@@ -560,14 +626,14 @@ def main(argv: list[str]) -> int:
     units = cells * math.ceil(args.draws / unit_size(bm))
     bar = _progress(args.progress, total)
     try:
-        with worker_pool(bm, workers, units) as pool:
-            used = 1 if pool is None else pool.workers
+        with sweep_workers(bm, workers, units) as procs:
             if grid is not None:
-                maps = sweep_map(scen, bm, grid[0], grid[1], args.draws, args.seed, bar, pool)
+                maps = sweep_map(scen, bm, grid[0], grid[1], args.draws, args.seed, bar, procs)
             else:
                 draws, res, wall, cpu = run_draws(bm, scen.n, scen.dim, args.draws,
                                                   args.scale_spread, args.rotation_spread,
-                                                  args.seed, bar, pool)
+                                                  args.seed, bar, procs)
+            used = 1 if procs is None else procs.used
     finally:
         if bar is not None:
             bar.close()

@@ -16,12 +16,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from driftswarm.analysis import sweep
 from driftswarm.analysis.sweep import (
     evaluate_draws,
     main,
     make_draws,
+    sweep_workers,
     unit_size,
-    worker_pool,
 )
 from driftswarm.schema.scenario import load_scenario
 from driftswarm.theory.model import build_model
@@ -53,35 +54,49 @@ def assert_same(a: DrawResults, b: DrawResults) -> None:
      2.2, 50, 12),
 ], ids=lambda v: v if isinstance(v, str) else "")
 def test_workers_give_the_results_of_one_process(label: str, scen: object, spread: float,
-                                                 count: int, unit: int) -> None:
+                                                 count: int, unit: int,
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
     """The same draws evaluated in this process and by 2 and 3 workers (units of ``unit``
-    draws, the last one shorter, finishing in any order): identical arrays."""
+    draws, the last one shorter, finishing in any order), the workers started at once or
+    after a first unit here: identical arrays."""
     bm = BatchModel(build_model(scen))  # type: ignore[arg-type]
     draws = make_draws(bm.n, bm.m, count, 0.1, spread, 5)
     alone, _, _ = evaluate_draws(bm, draws, None, unit=unit)
     assert len(alone.stable) == count
     assert 0 < alone.stable.sum() < count, label  # both kinds of draws in the comparison
-    for workers in (2, 3):
-        with worker_pool(bm, workers, units=99) as pool:
-            assert pool is not None and pool.workers == workers
-            split, wall, cpu = evaluate_draws(bm, draws, pool, unit=unit)
+    monkeypatch.setattr(sweep, "PARALLEL_MIN_SECONDS", 0.0)
+    for workers, eager in ((2, True), (3, False)):
+        with sweep_workers(bm, workers, units=99, eager=eager) as procs:
+            assert procs is not None
+            split, wall, cpu = evaluate_draws(bm, draws, procs, unit=unit)
+            assert procs.used == workers
         assert wall > 0 and cpu > 0
         assert_same(alone, split)
 
 
-def test_one_unit_or_one_worker_stays_in_process() -> None:
+def test_short_work_stays_in_process() -> None:
+    """One worker or one unit: no workers; 3 units of the paper's tree (6,000 draws,
+    milliseconds each): no worker is started."""
     bm = BatchModel(build_model(load_scenario(SCEN / "paper_tree9.toml")))
     for workers, units in ((1, 10), (4, 1)):
-        with worker_pool(bm, workers, units) as pool:
-            assert pool is None
+        with sweep_workers(bm, workers, units) as procs:
+            assert procs is None
+    draws = make_draws(bm.n, bm.m, 6000, 0.1, 2.0, 1)
+    with sweep_workers(bm, 2, 3) as procs:
+        assert procs is not None
+        evaluate_draws(bm, draws, procs)
+        assert procs.pool is None and procs.used == 1
     assert unit_size(bm) == 2000
     assert unit_size(BatchModel(build_model(grid_tree(100, 1)))) == 250
 
 
 def test_cli_same_summary_whatever_the_workers(tmp_path: Path,
-                                               capsys: pytest.CaptureFixture[str]) -> None:
-    """``--workers 1`` and ``--workers 2`` print the same summary (but for the rates and
-    the worker count); the progress bar, forced on, counts every draw."""
+                                               capsys: pytest.CaptureFixture[str],
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--workers 1`` and ``--workers 2`` (started after the first unit) print the same
+    summary (but for the rates and the worker count); the progress bar, forced on,
+    counts every draw."""
+    monkeypatch.setattr(sweep, "PARALLEL_MIN_SECONDS", 0.0)
     path = tmp_path / "tree100.toml"
     path.write_text(grid_tree_text(100))
     docs = []
