@@ -21,8 +21,10 @@ from driftswarm.theory.hurwitz import (
     TreeElimination,
     TreeMatrix,
     decide_powers,
+    gamma_3m,
     hurwitz_dense,
     hurwitz_tree,
+    square_3m,
 )
 from driftswarm.theory.local import closed_loop_from_laws, local_laws
 from driftswarm.theory.model import build_model
@@ -324,3 +326,65 @@ def test_kappa_critical_per_draw_in_complex_form() -> None:
     for b in range(len(draws)):
         one = kappa_critical(model.graph, model.p_star, model.maneuver, draws.sensors[b])
         assert one is not None and np.isclose(batch[b], one, rtol=2e-3), (batch[b], one)
+
+
+def test_square_3m_within_its_rounding_bound() -> None:
+    """The 3M square of complex matrices against the square in extended precision
+    (numpy.longdouble, 64-bit significand): its error stays within ``gamma_3m(N) ‖X‖_F²``
+    for random matrices, for parts of very different size (where 3M's imaginary part is
+    least accurate: its error scales with ``|A + B|²``) and for ``X = (1 + i) Z``."""
+    rng = np.random.default_rng(12)
+    n = 40
+    cases = [rng.normal(size=(6, n, n)) + 1j * rng.normal(size=(6, n, n)),
+             1e8 * rng.normal(size=(3, n, n)) + 1j * rng.normal(size=(3, n, n)),
+             (1 + 1j) * rng.normal(size=(3, n, n))]
+    for x in cases:
+        re, im = square_3m(np.ascontiguousarray(x.real), np.ascontiguousarray(x.imag))
+        a, b = x.real.astype(np.longdouble), x.imag.astype(np.longdouble)
+        exact_re, exact_im = a @ a - b @ b, a @ b + b @ a
+        err = np.sqrt(((re - exact_re) ** 2 + (im - exact_im) ** 2).sum(axis=(1, 2)))
+        bound = gamma_3m(n) * np.linalg.norm(x, axis=(1, 2)) ** 2
+        assert np.all(err.astype(np.float64) <= bound)
+        np.testing.assert_allclose(re + 1j * im, x @ x, rtol=0,
+                                   atol=float(bound.max()))
+
+
+def test_complex_decisions_near_the_boundary_against_eigvals() -> None:
+    """Decisions on complex matrices (the powers squared by 3M) whose rightmost eigenvalue
+    is within 1e-6 .. 1e-2 of the largest one's modulus from the imaginary axis, either
+    side, and 200 draws of a 100-agent tree at R = 1.7 rad (half stable, many with a slow
+    mode or eigenvalues near the imaginary axis): wherever the exact test decides, it
+    says what numpy.linalg.eigvals says; from 1e-4 on nearly all are decided (closer, a
+    random non-normal 30 × 30 matrix needs more squarings than allowed: 18 % are decided
+    at 1e-6, 67 % at 1e-5, the same with the complex product before 3M)."""
+    rng = np.random.default_rng(21)
+    count, n = 240, 30
+    g = rng.normal(size=(count, n, n)) + 1j * rng.normal(size=(count, n, n))
+    ev = np.linalg.eigvals(g)
+    scale = np.abs(ev).max(axis=1)
+    side = rng.choice([-1.0, 1.0], count)
+    decade = rng.uniform(-6.0, -2.0, count)
+    delta = side * 10.0 ** decade * scale
+    y = g + (delta - ev.real.min(axis=1))[:, None, None] * np.eye(n)
+    rate = np.linalg.eigvals(y).real.min(axis=1)
+    assert np.all(np.sign(rate) == side)  # the spectra where they were placed
+    dec = hurwitz_dense(y)
+    decided = dec != UNDECIDED
+    np.testing.assert_array_equal((dec == STABLE)[decided], rate[decided] > 0)
+    assert decided[decade >= -4].mean() > 0.9 and decided[decade >= -3].all()
+    for want in (STABLE, UNSTABLE):
+        assert (dec[decade < -4] == want).sum() >= 5  # decisions close to the line, both ways
+    # a 100-agent tree's draws as the sweep makes them (complex, aimed shifts)
+    scen = grid_tree(100, 1)
+    bm = BatchModel(build_model(scen))
+    assert bm.tree is not None
+    draws = draw_sensors(scen.n, 2, 200, 0.1, 1.7, np.random.default_rng(5))
+    tm = bm.tree_loops(draws.sensors)
+    assert tm is not None
+    dec = hurwitz_tree(tm, bm.tree, chunk=bm.chunk())
+    ev = np.linalg.eigvals(tm.dense(bm.tree))
+    rate = np.array([e[np.argsort(np.abs(e))][1:].real.min() for e in ev])
+    decided = dec != UNDECIDED
+    np.testing.assert_array_equal((dec == STABLE)[decided], rate[decided] > 0)
+    assert decided.mean() > 0.95 and 0.2 < (dec == STABLE).mean() < 0.8
+    assert np.abs(rate).min() < 1e-3  # some draws near the boundary
