@@ -229,7 +229,8 @@ class SweepPool:
 
 PARALLEL_MIN_SECONDS = 1.0
 """Workers are started once the units still to do would take this long in this process
-(estimated from the units done here so far): starting two takes about 0.3 to 0.5 s of
+(each as long as the last one done here; in a map the cells differ): starting two takes
+about 0.3 to 0.5 s of
 wall clock on a 2-core machine, so below this one process is as fast (measured: 20,000
 draws of the paper's tree, 0.1 to 0.2 s in one process, took 0.4 s with 2 workers)."""
 
@@ -252,8 +253,7 @@ class Workers:
     def __init__(self, bm: BatchModel, workers: int, units: int, eager: bool = False) -> None:
         self.bm, self.count, self.left, self.eager = bm, min(workers, units), units, eager
         self.pool: SweepPool | None = None
-        self._spent = 0.0
-        self._done = 0
+        self._last: float | None = None
 
     @property
     def used(self) -> int:
@@ -263,16 +263,15 @@ class Workers:
     def start(self) -> SweepPool | None:
         """The pool, if started or worth starting now."""
         if self.pool is None and self.count >= 2 and self.left >= 2 and (
-                self.eager or (self._done and self._spent / self._done * self.left
-                               >= PARALLEL_MIN_SECONDS)):
+                self.eager or (self._last is not None
+                               and self._last * self.left >= PARALLEL_MIN_SECONDS)):
             self.pool = SweepPool(self.bm, self.count)
         return self.pool
 
-    def note(self, units: int, seconds: float) -> None:
-        """``units`` units done in this process in ``seconds`` of wall clock."""
-        self._done += units
-        self._spent += seconds
-        self.left -= units
+    def note(self, seconds: float) -> None:
+        """One unit done in this process in ``seconds`` of wall clock."""
+        self._last = seconds
+        self.left -= 1
 
     def noted_elsewhere(self, units: int) -> None:
         """``units`` units done by the pool."""
@@ -366,7 +365,7 @@ def evaluate_draws(bm: BatchModel, draws: Draws, workers: Workers | None = None,
             progress.update(len(units[k]))
         k += 1
         if workers is not None:
-            workers.note(1, time.perf_counter() - t1)
+            workers.note(time.perf_counter() - t1)
             pool = workers.start()
     if pool is not None and k < len(units):
         assert workers is not None
