@@ -13,7 +13,15 @@ the same run: the same draws with stability from the dense spectrum of the real
 matrix, as every draw beyond the certificate was decided before the exact test, and one
 draw integrated by ``scipy.integrate.odeint`` until it has settled, for scale.
 
-Run: ``python -m bench.sweep [--draws 20000] [--repeats 3]``. BLAS runs single-threaded
+Each row is also run through the command itself, ``driftswarm sweep ... --json`` in a
+subprocess with its default worker count (the cores available; ``--workers`` to choose):
+its ``draws_per_s`` (wall clock of the evaluation, the workers' start-up included as far
+as it overlaps it), its ``draws_per_cpu_s`` (the workers' CPU and the command's own),
+and the whole command's wall time (imports, model, workers' start-up, evaluation), the
+median of ``--repeats`` runs. The same seed and spreads give the same draws as the rows
+timed in this process. The load average (1 minute) is printed with each row.
+
+Run: ``python -m bench.sweep [--draws 20000] [--repeats 3] [--workers N]``. BLAS runs single-threaded
 unless the environment says otherwise, as ``driftswarm sweep`` does
 (``OPENBLAS_NUM_THREADS=2 python -m bench.sweep`` to compare).
 """
@@ -26,11 +34,15 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # before numpy loads, as driftswarm sweep
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import platform  # noqa: E402
 import statistics  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 from scipy.integrate import odeint  # noqa: E402
@@ -93,6 +105,27 @@ def dense_reference(scen: Scenario, count: int, rotation_spread: float) -> tuple
     return count / (time.perf_counter() - t0), count / (time.process_time() - c0)
 
 
+def command(path: Path, count: int, rotation_spread: float, repeats: int,
+            workers: int | None) -> tuple[dict[str, Any], float]:
+    """``driftswarm sweep`` run ``repeats`` times in a subprocess on ``count`` draws at
+    S = 0.1, seed 0 (the draws of :func:`timed`): the run with the median ``draws_per_s``
+    (its JSON) and the median wall seconds of the whole command."""
+    argv = [sys.executable, "-m", "driftswarm", "sweep", str(path), "--draws", str(count),
+            "--scale-spread", "0.1", "--rotation-spread", str(rotation_spread), "--seed", "0",
+            "--json", "--no-progress"]
+    if workers is not None:
+        argv += ["--workers", str(workers)]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    runs, walls = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = subprocess.run(argv, capture_output=True, text=True, check=True, env=env).stdout
+        walls.append(time.perf_counter() - t0)
+        runs.append(json.loads(out))
+    runs.sort(key=lambda d: d["draws_per_s"])
+    return runs[len(runs) // 2], statistics.median(walls)
+
+
 def odeint_one_draw(scen: Scenario, horizon: float = 100.0) -> tuple[float, float]:
     """Wall and CPU seconds for odeint to integrate one draw's closed loop over
     ``horizon``."""
@@ -110,34 +143,51 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--draws", type=int, default=20000)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--workers", type=int, default=None,
+                    help="driftswarm sweep --workers (default: its own, the cores available)")
     args = ap.parse_args()
-    paper = load_scenario(ROOT / "scenarios" / "paper_tree9.toml")
     with tempfile.TemporaryDirectory() as d:
-        grid_tree(Path(d) / "g100.toml", 100)
-        big = load_scenario(Path(d) / "g100.toml")
+        table(args, Path(d))
+
+
+def table(args: argparse.Namespace, tmp: Path) -> None:
+    """Print the table (the 100-agent tree's scenario file written to ``tmp``)."""
+    paper_path = ROOT / "scenarios" / "paper_tree9.toml"
+    paper = load_scenario(paper_path)
+    big_path = tmp / "g100.toml"
+    grid_tree(big_path, 100)
+    big = load_scenario(big_path)
+    paths = {paper.name: paper_path, big.name: big_path}
     threads = os.environ["OPENBLAS_NUM_THREADS"]
     print(f"# driftswarm sweep bench on {platform.machine()}, {os.cpu_count()} cores, "
           f"Python {platform.python_version()}, OPENBLAS_NUM_THREADS={threads}; "
           f"{time.strftime('%Y-%m-%d %H:%M')}, load average {os.getloadavg()[0]:.1f}")
-    print(f"# rerun: python -m bench.sweep --draws {args.draws} --repeats {args.repeats}\n")
-    print("| scenario | R (rad) | draws | draws/s, median (best) | per CPU second | P(unstable) "
-          "| decided by certificate / exact test / dense spectrum | dense spectrum only: "
-          "draws/s, per CPU second | target |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    extra = "" if args.workers is None else f" --workers {args.workers}"
+    print(f"# rerun: python -m bench.sweep --draws {args.draws} --repeats {args.repeats}{extra}\n")
+    print("| scenario | R (rad) | draws | in this process, 1 thread: draws/s, median (best) "
+          "| per CPU second | `driftswarm sweep`: workers, draws/s | per CPU second | whole "
+          "command (s) | P(unstable) | decided by certificate / exact test / dense spectrum "
+          "| dense spectrum only: draws/s, per CPU second | load average | target |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     small = max(1000, args.draws // 10)
     rows = ((paper, 0.2, args.draws, ">= 20,000"), (paper, 2.0, args.draws, ">= 20,000"),
             (big, 0.2, small, ">= 1,000"), (big, 2.0, small, ">= 1,000"),
-            (big, 1.7, small // 2, ">= 1,000"))
+            (big, 1.7, small, ">= 1,000"))
     for scen, r, count, target in rows:
+        load0 = os.getloadavg()[0]
         rates, cpu_rates, p_un, share = timed(scen, count, r, args.repeats)
+        cli, cli_wall = command(paths[scen.name], count, r, args.repeats, args.workers)
+        assert abs(cli["p_unstable"] - p_un) < 1e-12, "the command drew other draws"
         ref = ""
         if r >= 1.0:
             wall, cpu = dense_reference(scen, min(count, 100 if scen.n > 50 else 4000), r)
             ref = f"{wall:,.0f}, {cpu:,.0f}"
         print(f"| {scen.name} (n = {scen.n}) | {r:g} | {count} | {statistics.median(rates):,.0f} "
-              f"({max(rates):,.0f}) | {statistics.median(cpu_rates):,.0f} | {p_un:.3f} | "
-              f"{share[BASIS_CERTIFICATE]:.0%} / {share[BASIS_CAYLEY]:.0%} / "
-              f"{share[BASIS_SPECTRUM]:.1%} | {ref} | {target} |", flush=True)
+              f"({max(rates):,.0f}) | {statistics.median(cpu_rates):,.0f} | {cli['workers']}, "
+              f"{cli['draws_per_s']:,.0f} | {cli['draws_per_cpu_s']:,.0f} | {cli_wall:.2f} | "
+              f"{p_un:.3f} | {share[BASIS_CERTIFICATE]:.0%} / {share[BASIS_CAYLEY]:.0%} / "
+              f"{share[BASIS_SPECTRUM]:.1%} | {ref} | {load0:.1f} to {os.getloadavg()[0]:.1f} "
+              f"| {target} |", flush=True)
     for scen in (paper, big):
         wall, cpu = odeint_one_draw(scen)
         print(f"\none draw by odeint, {scen.name} (n = {scen.n}), 100 s simulated: "
