@@ -11,11 +11,12 @@ draws as real distributed lockstep runs and puts the measured drift beside the
 predicted one.
 
 The draws are evaluated in units (:func:`unit_size`, fixed by the model alone), in this
-process until the units left would take :data:`PARALLEL_MIN_SECONDS` here, then by
-``--workers`` processes (default: the cores this process may run on), each with
-single-threaded BLAS; the draws are made in this process from the seed, and the units'
-results are put back in order, so the same seed gives the same results whatever the
-number of workers (``--workers 1`` evaluates them all in this process).
+process until the units left would take :data:`PARALLEL_MIN_SECONDS` here and a core
+was left idle meanwhile (:data:`IDLE_MIN_CORES`), then by ``--workers`` processes
+(default: the cores this process may run on), each with single-threaded BLAS; the draws
+are made in this process from the seed, and the units' results are put back in order,
+so the same seed gives the same results whatever the number of workers (``--workers 1``
+evaluates them all in this process).
 """
 
 from __future__ import annotations
@@ -234,10 +235,21 @@ about 0.3 to 0.5 s of
 wall clock on a 2-core machine, so below this one process is as fast (measured: 20,000
 draws of the paper's tree, 0.1 to 0.2 s in one process, took 0.4 s with 2 workers)."""
 
+IDLE_MIN_CORES = 0.5
+"""Workers are started only if the cores this process may use were idle for at least this
+many cores' worth of time while the last unit ran here (``/proc/stat``; not checked where
+it cannot be read): a worker on a core that other work keeps busy adds no throughput.
+Measured on a 2-core machine whose other work used about one core (45 alternating runs
+of 2,000 draws of a 100-agent tree at R = 1.7): 2 workers gave a median 480 draws/s of
+wall clock against 540 in one process (the two together got the one core left, and each
+draw took more CPU); with the second core free they gave 1,013 to 1,410 against 815 to
+860."""
+
 
 class Workers:
     """Up to ``workers`` processes for the units of one sweep, started only when the work
-    left is worth it (:data:`PARALLEL_MIN_SECONDS`; at once with ``eager``).
+    left is worth it (:data:`PARALLEL_MIN_SECONDS`) and a core is free for them
+    (:data:`IDLE_MIN_CORES`); at once with ``eager``.
 
     Parameters
     ----------
@@ -254,6 +266,7 @@ class Workers:
         self.bm, self.count, self.left, self.eager = bm, min(workers, units), units, eager
         self.pool: SweepPool | None = None
         self._last: float | None = None
+        self._idle: float | None = None
 
     @property
     def used(self) -> int:
@@ -264,18 +277,48 @@ class Workers:
         """The pool, if started or worth starting now."""
         if self.pool is None and self.count >= 2 and self.left >= 2 and (
                 self.eager or (self._last is not None
-                               and self._last * self.left >= PARALLEL_MIN_SECONDS)):
+                               and self._last * self.left >= PARALLEL_MIN_SECONDS
+                               and (self._idle is None or self._idle >= IDLE_MIN_CORES))):
             self.pool = SweepPool(self.bm, self.count)
         return self.pool
 
-    def note(self, seconds: float) -> None:
-        """One unit done in this process in ``seconds`` of wall clock."""
+    def note(self, seconds: float, idle: float | None = None) -> None:
+        """One unit done in this process in ``seconds`` of wall clock, while the cores this
+        process may use were ``idle`` cores' worth idle (None: unknown)."""
         self._last = seconds
+        self._idle = idle
         self.left -= 1
 
     def noted_elsewhere(self, units: int) -> None:
         """``units`` units done by the pool."""
         self.left -= units
+
+
+def cpu_idle_times() -> tuple[float, float, int] | None:
+    """Idle and total time (``/proc/stat`` ticks) summed over the cores this process may
+    use, and their number; None where ``/proc/stat`` cannot be read (not Linux)."""
+    try:
+        cores = os.sched_getaffinity(0)
+        with open("/proc/stat") as fh:
+            lines = fh.readlines()
+    except (OSError, AttributeError):
+        return None
+    idle = total = 0.0
+    for line in lines:
+        name, _, rest = line.partition(" ")
+        if name.startswith("cpu") and name[3:].isdigit() and int(name[3:]) in cores:
+            ticks = [float(v) for v in rest.split()[:8]]  # user nice system idle iowait ...
+            idle += ticks[3] + ticks[4]
+            total += sum(ticks)
+    return (idle, total, len(cores)) if total > 0 else None
+
+
+def idle_cores(before: tuple[float, float, int] | None,
+               after: tuple[float, float, int] | None) -> float | None:
+    """Cores' worth of idle time between two :func:`cpu_idle_times` (None if unknown)."""
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return after[2] * (after[0] - before[0]) / (after[1] - before[1])
 
 
 def _raise_exit(signum: int, _frame: FrameType | None) -> None:
@@ -359,13 +402,13 @@ def evaluate_draws(bm: BatchModel, draws: Draws, workers: Workers | None = None,
     k = 0
     pool = None if workers is None else workers.start()
     while k < len(units) and pool is None:
-        t1 = time.perf_counter()
+        t1, s1 = time.perf_counter(), cpu_idle_times()
         parts[k] = bm.evaluate(units[k])
         if progress is not None:
             progress.update(len(units[k]))
         k += 1
         if workers is not None:
-            workers.note(time.perf_counter() - t1)
+            workers.note(time.perf_counter() - t1, idle_cores(s1, cpu_idle_times()))
             pool = workers.start()
     if pool is not None and k < len(units):
         assert workers is not None
@@ -592,8 +635,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--workers", type=int, default=None, metavar="N",
                     help="at most N processes evaluate the draws, each with single-threaded "
                     "BLAS, started once the work left would take over "
-                    f"{PARALLEL_MIN_SECONDS:g} s in one (default: the cores available; 1: "
-                    "all in this process); the results do not depend on it")
+                    f"{PARALLEL_MIN_SECONDS:g} s in one and a core is idle (default: the "
+                    "cores available; 1: all in this process); the results do not depend "
+                    "on it")
     ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                     help="progress bar (default: when stderr is a terminal)")
     return ap

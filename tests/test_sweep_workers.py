@@ -65,6 +65,7 @@ def test_workers_give_the_results_of_one_process(label: str, scen: object, sprea
     assert len(alone.stable) == count
     assert 0 < alone.stable.sum() < count, label  # both kinds of draws in the comparison
     monkeypatch.setattr(sweep, "PARALLEL_MIN_SECONDS", 0.0)
+    monkeypatch.setattr(sweep, "IDLE_MIN_CORES", -1.0)
     for workers, eager in ((2, True), (3, False)):
         with sweep_workers(bm, workers, units=99, eager=eager) as procs:
             assert procs is not None
@@ -90,6 +91,28 @@ def test_short_work_stays_in_process() -> None:
     assert unit_size(BatchModel(build_model(grid_tree(100, 1)))) == 250
 
 
+def test_workers_wait_for_an_idle_core(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Long enough work (threshold 0 s) on a machine whose cores were never idle: no
+    workers; the same with one core's worth idle: workers from the second unit on."""
+    monkeypatch.setattr(sweep, "PARALLEL_MIN_SECONDS", 0.0)
+    bm = BatchModel(build_model(load_scenario(SCEN / "paper_tree9.toml")))
+    draws = make_draws(bm.n, bm.m, 200, 0.1, 2.0, 1)
+    ticks = iter(range(10**6))
+    for idle_share, want in ((0.0, 1), (0.5, 2)):
+        def fake(share: float = idle_share) -> tuple[float, float, int]:
+            t = float(next(ticks)) * 100.0
+            return share * t, t, 2
+        monkeypatch.setattr(sweep, "cpu_idle_times", fake)
+        with sweep_workers(bm, 2, 4) as procs:
+            assert procs is not None
+            evaluate_draws(bm, draws, procs, unit=50)
+            assert procs.used == want
+    a, b = (10.0, 100.0, 2), (60.0, 200.0, 2)
+    assert sweep.idle_cores(a, b) == 1.0 and sweep.idle_cores(None, b) is None
+    now = sweep.cpu_idle_times()
+    assert now is None or (now[2] >= 1 and 0 <= now[0] <= now[1])
+
+
 def test_cli_same_summary_whatever_the_workers(tmp_path: Path,
                                                capsys: pytest.CaptureFixture[str],
                                                monkeypatch: pytest.MonkeyPatch) -> None:
@@ -97,6 +120,7 @@ def test_cli_same_summary_whatever_the_workers(tmp_path: Path,
     summary (but for the rates and the worker count); the progress bar, forced on,
     counts every draw."""
     monkeypatch.setattr(sweep, "PARALLEL_MIN_SECONDS", 0.0)
+    monkeypatch.setattr(sweep, "IDLE_MIN_CORES", -1.0)
     path = tmp_path / "tree100.toml"
     path.write_text(grid_tree_text(100))
     docs = []
