@@ -172,7 +172,9 @@ def table(args: argparse.Namespace, tmp: Path) -> None:
     small = max(1000, args.draws // 10)
     rows = ((paper, 0.2, args.draws, ">= 20,000"), (paper, 2.0, args.draws, ">= 20,000"),
             (big, 0.2, small, ">= 1,000"), (big, 2.0, small, ">= 1,000"),
-            (big, 1.7, small, ">= 1,000"))
+            # the costly case on a sweep's usual size (a map's cell, --check's source):
+            # at 2,000 draws the workers' start-up is a third of the command's time
+            (big, 1.7, max(small, args.draws // 2), ">= 1,000"))
     for scen, r, count, target in rows:
         load0 = os.getloadavg()[0]
         rates, cpu_rates, p_un, share = timed(scen, count, r, args.repeats)
