@@ -58,8 +58,8 @@ def drawn(scen: Scenario, draws: Draws, b: int, angle_factor: float = 1.0) -> Sc
     return with_sensors(scen, draws.scales[b], draws.params[b] * angle_factor)
 
 
-def grid_tree(n: int, seed: int) -> Scenario:
-    """A random tree on a 10-unit grid, ideal sensors (the draws replace them)."""
+def grid_tree_text(n: int, seed: int) -> str:
+    """The TOML of a random tree on a 10-unit grid, ideal sensors (the draws replace them)."""
     rng = np.random.default_rng(seed)
     side = int(np.ceil(np.sqrt(n)))
     text = ['name = "grid-tree"', "dim = 2"]
@@ -68,9 +68,14 @@ def grid_tree(n: int, seed: int) -> Scenario:
                     f"{10.0 * (i // side)}]")
     for i in range(1, n):
         text.append(f"[[edges]]\ntail = {int(rng.integers(0, i)) + 1}\nhead = {i + 1}")
+    return "\n".join(text) + "\n"
+
+
+def grid_tree(n: int, seed: int) -> Scenario:
+    """:func:`grid_tree_text`'s tree, parsed."""
     from driftswarm.schema.scenario import parse_scenario
 
-    return parse_scenario("\n".join(text) + "\n")
+    return parse_scenario(grid_tree_text(n, seed))
 
 
 def hexagon_maneuver() -> Scenario:

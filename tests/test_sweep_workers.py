@@ -28,7 +28,7 @@ from driftswarm.schema.scenario import load_scenario
 from driftswarm.theory.model import build_model
 from driftswarm.theory.sweep import BatchModel, DrawResults
 from tests.procs import ROOT
-from tests.test_hurwitz import grid_tree
+from tests.test_hurwitz import grid_tree, grid_tree_text
 
 SCEN = ROOT / "scenarios"
 FIELDS = ("stable", "speed", "shape_error", "velocity", "kappa_critical", "basis")
@@ -122,7 +122,7 @@ def test_cli_same_summary_whatever_the_workers(tmp_path: Path,
     monkeypatch.setattr(sweep, "PARALLEL_MIN_SECONDS", 0.0)
     monkeypatch.setattr(sweep, "IDLE_MIN_CORES", -1.0)
     path = tmp_path / "tree100.toml"
-    path.write_text(grid_tree_text(100))
+    path.write_text(grid_tree_text(100, 1))
     docs = []
     for workers in ("1", "2"):
         assert main([str(path), "--draws", "600", "--rotation-spread", "1.7", "--seed", "3",
@@ -135,19 +135,6 @@ def test_cli_same_summary_whatever_the_workers(tmp_path: Path,
         assert d.pop("draws_per_s") > 0 and d.pop("draws_per_cpu_s") > 0
     assert docs[0] == docs[1]
     assert 0.2 < docs[0]["p_unstable"] < 0.8
-
-
-def grid_tree_text(n: int) -> str:
-    """The TOML of :func:`tests.test_hurwitz.grid_tree`'s tree (seed 1)."""
-    rng = np.random.default_rng(1)
-    side = int(np.ceil(np.sqrt(n)))
-    text = ['name = "grid-tree"', "dim = 2"]
-    for i in range(n):
-        text.append(f"[[agents]]\nid = {i + 1}\nreference = [{10.0 * (i % side)}, "
-                    f"{10.0 * (i // side)}]")
-    for i in range(1, n):
-        text.append(f"[[edges]]\ntail = {int(rng.integers(0, i)) + 1}\nhead = {i + 1}")
-    return "\n".join(text) + "\n"
 
 
 def children(pid: int) -> list[int]:
@@ -182,7 +169,7 @@ def test_workers_die_with_the_command(tmp_path: Path, sig: signal.Signals) -> No
     (with SIGINT and SIGTERM without the workers' tracebacks) and every process it
     started is gone within seconds."""
     path = tmp_path / "tree100.toml"
-    path.write_text(grid_tree_text(100))
+    path.write_text(grid_tree_text(100, 1))
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(
         [sys.executable, "-m", "driftswarm", "sweep", str(path), "--draws", "200000",
