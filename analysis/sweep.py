@@ -196,9 +196,50 @@ def _single_threaded_blas() -> Iterator[None]:
                 os.environ[v] = old
 
 
+@contextlib.contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """SIGINT and SIGTERM held back while worker processes start (main thread only): a
+    start interrupted half-way would leave a process that this one cannot stop yet, which
+    then reads half its bootstrap and dies with a traceback. A signal that came meanwhile
+    is raised again at the end."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    came: list[int] = []
+    sigs = (signal.SIGINT, signal.SIGTERM)
+    old = {sig: signal.signal(sig, lambda signum, _frame: came.append(signum)) for sig in sigs}
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        if came:
+            signal.raise_signal(came[0])
+
+
+def _worker_main(conn: Any, bm: BatchModel, parent: int) -> None:
+    """A worker process: evaluate the units that come down ``conn`` until ``None`` or the
+    end of the pipe."""
+    _worker_start(bm, parent)
+    while True:
+        try:
+            job = conn.recv()
+        except (EOFError, OSError):
+            return
+        if job is None:
+            return
+        conn.send(_worker_evaluate(job))
+
+
 class SweepPool:
     """Worker processes (``spawn``, single-threaded BLAS) that evaluate units of draws of
     one model; :class:`Workers` starts them and :func:`sweep_workers` ends them.
+
+    Each worker has a pipe of its own (a unit goes down it, its results come back), so
+    no lock is shared between processes: stopping the workers, even by SIGKILL in the
+    middle of a unit, can leave nothing held that this process would then wait for
+    (``multiprocessing.Pool.terminate`` waits for a lock that an idle worker holds while
+    it waits for a task, and a Ctrl-C under load once hung there).
 
     Parameters
     ----------
@@ -210,22 +251,71 @@ class SweepPool:
     def __init__(self, bm: BatchModel, workers: int) -> None:
         self.workers = workers
         ctx = multiprocessing.get_context("spawn")
-        with _single_threaded_blas():
-            self._pool = ctx.Pool(workers, initializer=_worker_start, initargs=(bm, os.getpid()))
+        self._procs: list[Any] = []
+        self._conns: list[Any] = []
+        try:
+            with _single_threaded_blas(), _signals_deferred():
+                for _ in range(workers):
+                    here, there = ctx.Pipe()
+                    proc = ctx.Process(target=_worker_main, args=(there, bm, os.getpid()),
+                                       daemon=True)
+                    self._procs.append(proc)
+                    self._conns.append(here)
+                    proc.start()
+                    there.close()
+        except BaseException:
+            self.terminate()
+            raise
 
     def evaluate(self, units: list[Draws]) -> Iterator[tuple[int, DrawResults, float]]:
-        """``(k, results, cpu seconds)`` of each unit ``units[k]``, as they finish."""
-        yield from self._pool.imap_unordered(_worker_evaluate, enumerate(units))
+        """``(k, results, cpu seconds)`` of each unit ``units[k]``, as they finish (each
+        worker is given the next unit as soon as it returns one)."""
+        from multiprocessing.connection import wait
+
+        jobs = iter(enumerate(units))
+        busy: list[Any] = []
+        for conn in self._conns:
+            job = next(jobs, None)
+            if job is None:
+                break
+            conn.send(job)
+            busy.append(conn)
+        while busy:
+            ready: list[Any] = wait(busy)
+            for conn in ready:
+                try:
+                    out: tuple[int, DrawResults, float] = conn.recv()
+                except (EOFError, OSError):
+                    raise RuntimeError("a sweep worker process ended before its unit "
+                                       "was done") from None
+                busy.remove(conn)
+                job = next(jobs, None)
+                if job is not None:
+                    conn.send(job)
+                    busy.append(conn)
+                yield out
 
     def close(self) -> None:
         """Let the workers finish and wait for them."""
-        self._pool.close()
-        self._pool.join()
+        for conn in self._conns:
+            with contextlib.suppress(OSError):
+                conn.send(None)
+        for proc in self._procs:
+            proc.join()
+        for conn in self._conns:
+            conn.close()
 
     def terminate(self) -> None:
-        """Stop the workers now (SIGTERM) and wait for them."""
-        self._pool.terminate()
-        self._pool.join()
+        """Stop the workers now (SIGKILL: they hold nothing of this process's) and wait
+        for them."""
+        for proc in self._procs:
+            if proc.pid is not None and proc.exitcode is None:
+                proc.kill()
+        for proc in self._procs:
+            if proc.pid is not None:
+                proc.join(timeout=10.0)
+        for conn in self._conns:
+            conn.close()
 
 
 PARALLEL_MIN_SECONDS = 1.0
@@ -248,8 +338,8 @@ draw took more CPU); with the second core free they gave 1,013 to 1,410 against 
 
 class Workers:
     """Up to ``workers`` processes for the units of one sweep, started only when the work
-    left is worth it (:data:`PARALLEL_MIN_SECONDS`) and a core is free for them
-    (:data:`IDLE_MIN_CORES`); at once with ``eager``.
+    left is worth it (:data:`PARALLEL_MIN_SECONDS`) and, with ``wait_idle``, a core is
+    free for them (:data:`IDLE_MIN_CORES`); at once with ``eager``.
 
     Parameters
     ----------
@@ -260,10 +350,15 @@ class Workers:
         Units in the whole sweep (all cells of a map).
     eager : bool
         Start the processes at the first unit.
+    wait_idle : bool
+        Start them only while a core is idle (the default worker count); False when the
+        count was asked for (``--workers N``).
     """
 
-    def __init__(self, bm: BatchModel, workers: int, units: int, eager: bool = False) -> None:
+    def __init__(self, bm: BatchModel, workers: int, units: int, eager: bool = False,
+                 wait_idle: bool = True) -> None:
         self.bm, self.count, self.left, self.eager = bm, min(workers, units), units, eager
+        self.wait_idle = wait_idle
         self.pool: SweepPool | None = None
         self._last: float | None = None
         self._idle: float | None = None
@@ -278,7 +373,8 @@ class Workers:
         if self.pool is None and self.count >= 2 and self.left >= 2 and (
                 self.eager or (self._last is not None
                                and self._last * self.left >= PARALLEL_MIN_SECONDS
-                               and (self._idle is None or self._idle >= IDLE_MIN_CORES))):
+                               and (not self.wait_idle or self._idle is None
+                                    or self._idle >= IDLE_MIN_CORES))):
             self.pool = SweepPool(self.bm, self.count)
         return self.pool
 
@@ -326,8 +422,8 @@ def _raise_exit(signum: int, _frame: FrameType | None) -> None:
 
 
 @contextlib.contextmanager
-def sweep_workers(bm: BatchModel, workers: int, units: int, eager: bool = False
-                  ) -> Iterator[Workers | None]:
+def sweep_workers(bm: BatchModel, workers: int, units: int, eager: bool = False,
+                  wait_idle: bool = True) -> Iterator[Workers | None]:
     """:class:`Workers` for a sweep of ``units`` units, or None when ``min(workers, units)``
     is 1 (everything in this process).
 
@@ -342,7 +438,7 @@ def sweep_workers(bm: BatchModel, workers: int, units: int, eager: bool = False
         return
     main = threading.current_thread() is threading.main_thread()
     old = signal.signal(signal.SIGTERM, _raise_exit) if main else None
-    w = Workers(bm, workers, units, eager)
+    w = Workers(bm, workers, units, eager, wait_idle)
     try:
         yield w
     except BaseException:
@@ -635,9 +731,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--workers", type=int, default=None, metavar="N",
                     help="at most N processes evaluate the draws, each with single-threaded "
                     "BLAS, started once the work left would take over "
-                    f"{PARALLEL_MIN_SECONDS:g} s in one and a core is idle (default: the "
-                    "cores available; 1: all in this process); the results do not depend "
-                    "on it")
+                    f"{PARALLEL_MIN_SECONDS:g} s in one (default: the cores available, "
+                    "started only while a core is idle; 1: all in this process); the "
+                    "results do not depend on it")
     ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                     help="progress bar (default: when stderr is a terminal)")
     return ap
@@ -669,7 +765,7 @@ def main(argv: list[str]) -> int:
     units = cells * math.ceil(args.draws / unit_size(bm))
     bar = _progress(args.progress, total)
     try:
-        with sweep_workers(bm, workers, units) as procs:
+        with sweep_workers(bm, workers, units, wait_idle=args.workers is None) as procs:
             if grid is not None:
                 maps = sweep_map(scen, bm, grid[0], grid[1], args.draws, args.seed, bar, procs)
             else:

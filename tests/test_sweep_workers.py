@@ -137,6 +137,15 @@ def test_cli_same_summary_whatever_the_workers(tmp_path: Path,
     assert 0.2 < docs[0]["p_unstable"] < 0.8
 
 
+def cpu_s(pid: int) -> float:
+    """CPU seconds process ``pid`` has used (0 once it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def children(pid: int) -> list[int]:
     """Live (not zombie) processes whose parent is ``pid``."""
     out = []
@@ -186,7 +195,11 @@ def test_workers_die_with_the_command(tmp_path: Path, sig: signal.Signals) -> No
                 break
             time.sleep(0.1)
         assert len(busy) >= 2, kids
-        time.sleep(1.0)  # the workers have the model and are evaluating
+        # the workers have the model and are evaluating: past their start-up (imports and
+        # the model, ~0.5 s of CPU), whatever the machine's load
+        while time.monotonic() < deadline and min(cpu_s(k) for k in busy[:2]) < 1.5:
+            time.sleep(0.1)
+        assert min(cpu_s(k) for k in busy[:2]) >= 1.5, "the workers never got going"
         assert proc.poll() is None
         proc.send_signal(sig)
         _, err = proc.communicate(timeout=30)
