@@ -750,6 +750,11 @@ def main(argv: list[str]) -> int:
     if args.workers is not None and args.workers < 1:
         ap.error("--workers must be >= 1")
     workers = default_workers() if args.workers is None else args.workers
+    if threading.current_thread() is threading.main_thread():
+        # Ctrl-C is KeyboardInterrupt even when this process was started with SIGINT
+        # ignored (a background job of a shell script, nohup ... &: Python then keeps the
+        # ignore, and the sweep could not be interrupted), as every role's entry point does
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         grid = parse_map(args.map) if args.map else None
         _check_spreads([args.scale_spread], [args.rotation_spread])

@@ -201,8 +201,15 @@ def test_workers_die_with_the_command(tmp_path: Path, sig: signal.Signals) -> No
             time.sleep(0.1)
         assert min(cpu_s(k) for k in busy[:2]) >= 1.5, "the workers never got going"
         assert proc.poll() is None
+        masks = {ln.split(":")[0]: ln.split()[1] for ln in
+                 Path(f"/proc/{proc.pid}/status").read_text().splitlines()
+                 if ln.startswith(("SigBlk", "SigIgn", "SigCgt"))}
         proc.send_signal(sig)
-        _, err = proc.communicate(timeout=30)
+        try:
+            _, err = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"the command outlived {sig.name} by 30 s; its signal masks "
+                                 f"then: {masks}") from None
         assert proc.returncode != 0
         deadline = time.monotonic() + 15
         while any(alive(k) for k in kids) and time.monotonic() < deadline:
