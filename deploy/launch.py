@@ -54,6 +54,7 @@ from driftswarm.runtime.bus import (
     close_session,
     join,
 )
+from driftswarm.runtime.proc import wait_all
 from driftswarm.runtime.recording import run_dir_locked
 from driftswarm.schema.scenario import Scenario
 from driftswarm.schema.wire import host_blocks
@@ -196,16 +197,9 @@ class Supervisor:
             pass
 
     def wait_all(self, timeout: float) -> bool:
-        deadline = time.monotonic() + timeout
         with self._lock:
             procs = list(self.procs)
-        for p in procs:
-            left = deadline - time.monotonic()
-            try:
-                p.wait(timeout=max(left, 0.0))
-            except subprocess.TimeoutExpired:
-                return False
-        return True
+        return wait_all(procs, timeout)
 
     def stop(self) -> None:
         """SIGTERM the group, then SIGKILL after the grace period; reap everything."""

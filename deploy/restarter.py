@@ -25,13 +25,13 @@ import json
 import subprocess
 import sys
 import threading
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from driftswarm.runtime.bus import add_bus_args, bus_options
+from driftswarm.runtime.proc import wait_all
 from driftswarm.runtime.roles import role_main
 from driftswarm.schema.wire import check_run_id
 
@@ -120,28 +120,17 @@ class Restarts:
         with self._lock:
             self._closed = True
             procs = list(self.procs)
-        if _ended(procs, GRACE_S):
+        if wait_all(procs, GRACE_S):
             return
         for p in procs:
             if p.poll() is None:
                 p.terminate()
-        if _ended(procs, KILL_S):
+        if wait_all(procs, KILL_S):
             return
         for p in procs:
             if p.poll() is None:
                 p.kill()
-        _ended(procs, KILL_S)
-
-
-def _ended(procs: list[subprocess.Popen[bytes]], timeout: float) -> bool:
-    """Wait up to ``timeout`` s in all for ``procs`` to end; whether they all did."""
-    deadline = time.monotonic() + timeout
-    for p in procs:
-        try:
-            p.wait(timeout=max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            return False
-    return True
+        wait_all(procs, KILL_S)
 
 
 def run(cfg: RestarterConfig, session: Any, stop: threading.Event) -> int:

@@ -7,8 +7,11 @@ import logging
 import os
 import signal
 import socket
+import subprocess
 import sys
 import threading
+import time
+from collections.abc import Sequence
 from typing import Any
 
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -46,6 +49,17 @@ def _versions() -> dict[str, str]:
 def identity() -> dict[str, Any]:
     """pid and host of this process."""
     return {"pid": os.getpid(), "host": socket.gethostname()}
+
+
+def wait_all(procs: Sequence[subprocess.Popen[Any]], timeout: float) -> bool:
+    """Wait up to ``timeout`` seconds in all for ``procs`` to end; whether they all did."""
+    deadline = time.monotonic() + timeout
+    for p in procs:
+        try:
+            p.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            return False
+    return True
 
 
 def stop_on_signals() -> threading.Event:
