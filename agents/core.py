@@ -28,9 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from driftswarm.agents.faults import AgentFaults
-from driftswarm.schema.faults import FaultSpec
-from driftswarm.schema.wire import Command, State
+from driftswarm.agents.fault_state import AgentFaults
+from driftswarm.schema.fault_kinds import FaultSpec
+from driftswarm.schema.messages import Command, State
 from driftswarm.theory.local import ControlLaw, LocalLaw, displacement_consensus, sense
 
 FloatArray = NDArray[np.float64]

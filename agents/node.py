@@ -46,26 +46,12 @@ from driftswarm.agents.core import (
     TickGuard,
 )
 from driftswarm.runtime.proc import RateLimitedLog, identity, setup_logging, versions
-from driftswarm.schema.faults import parse_fault
+from driftswarm.schema.assembly import StateAssembler
+from driftswarm.schema.codec import DropCounter, decode, encode
+from driftswarm.schema.fault_kinds import parse_fault
+from driftswarm.schema.keys import Keys, blocks_of_rows, host_blocks
+from driftswarm.schema.messages import Ack, Batch, Command, Control, Event, Info, Inject, State, WireError
 from driftswarm.schema.scenario import Scenario, ScenarioError
-from driftswarm.schema.wire import (
-    Ack,
-    Batch,
-    Command,
-    Control,
-    DropCounter,
-    Event,
-    Info,
-    Inject,
-    Keys,
-    State,
-    StateAssembler,
-    WireError,
-    blocks_of_rows,
-    decode,
-    encode,
-    host_blocks,
-)
 from driftswarm.theory.local import ControlLaw, LocalLaw, displacement_consensus, local_laws
 from driftswarm.theory.model import build_model
 
@@ -105,7 +91,7 @@ class AgentConfig:
         ``view(agent_id) -> AgentView``: where each hosted agent logs what its own sensor
         measured (the entry point builds it; None: no such log).
     agents_per_process : int
-        The run's hosting layout (:func:`~driftswarm.schema.wire.host_blocks`): a process
+        The run's hosting layout (:func:`~driftswarm.schema.keys.host_blocks`): a process
         whose agents are one block sends their commands as one batch.
     """
 
@@ -150,7 +136,7 @@ class StateFeed:
     """Where a process gets the world's state: the whole state on ``world/state`` when the
     run hosts one agent per process, else only the state blocks holding the rows its
     agents sense (``world/state/<b>``), put back together
-    (:class:`~driftswarm.schema.wire.StateAssembler`; rows nobody here senses are NaN).
+    (:class:`~driftswarm.schema.assembly.StateAssembler`; rows nobody here senses are NaN).
 
     Parameters
     ----------

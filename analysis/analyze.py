@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from driftswarm.runtime.recording import RunData, load_run
+from driftswarm.runtime.run_data import RunData, load_run
 from driftswarm.runtime.stats import summarize
-from driftswarm.schema.faults import FaultSpec, parse_fault
+from driftswarm.schema.fault_kinds import FaultSpec, parse_fault
 from driftswarm.schema.scenario import ScenarioError
 from driftswarm.theory.faults import SegmentPrediction, predict_segment, segments
 from driftswarm.theory.fit import (

@@ -1,8 +1,8 @@
 """``driftswarm export RUN --to csv|parquet|npz|foxglove``: a recorded run as plain tables,
 or as an MCAP with Foxglove's schemas (:mod:`driftswarm.analysis.foxglove`).
 
-Two long-format tables (:meth:`driftswarm.runtime.recording.RunData.states_table` and
-:meth:`~driftswarm.runtime.recording.RunData.events_table`):
+Two long-format tables (:meth:`driftswarm.runtime.run_data.RunData.states_table` and
+:meth:`~driftswarm.runtime.run_data.RunData.events_table`):
 
 - ``states``: one row per (state, agent): ``time`` (simulation s), ``tick``, ``agent``
   (id), ``x``, ``y``[, ``z``] (units), ``ux``, ``uy``[, ``uz``] (the command in effect,
@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from driftswarm.runtime.recording import RunData, load_run
+from driftswarm.runtime.run_data import RunData, load_run
 
 FORMATS = ("csv", "parquet", "npz", "foxglove")
 CHUNK_ROWS = 1 << 18

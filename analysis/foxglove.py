@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from driftswarm.runtime.recording import RunData
+from driftswarm.runtime.run_data import RunData
 from driftswarm.theory.fit import shape_error, velocity_error
 from driftswarm.theory.predict import predict
 

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from driftswarm.analysis.analyze import Analysis, analyze
-from driftswarm.runtime.recording import RunData, load_run
+from driftswarm.runtime.run_data import RunData, load_run
 from driftswarm.theory.fit import error_norms
 
 WIDTH_IN, HEIGHT_IN, DPI = 14.0, 5.6, 100

@@ -50,8 +50,9 @@ def agent_work(scenario: str, index: int) -> Callable[[], None]:
     a state of the scenario's n agents, check its tick, observe it, step the agent's
     law, encode the command (agent ``index mod n``, random positions)."""
     from driftswarm.agents.core import AgentController, TickGuard
+    from driftswarm.schema.codec import decode, encode
+    from driftswarm.schema.messages import State
     from driftswarm.schema.scenario import load_scenario
-    from driftswarm.schema.wire import State, decode, encode
     from driftswarm.theory.local import local_laws
     from driftswarm.theory.model import build_model
 

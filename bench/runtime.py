@@ -13,7 +13,7 @@
   the bytes of state each hosting process receives per tick and the bytes the world
   writes per tick; then ``analyze`` of that recording (wall time, peak memory);
 - ``analyze`` of a 60 s recording of the same swarm (:func:`analyze_table`, the
-  recording written by :mod:`bench.recording`): wall and CPU time, peak memory.
+  recording written by :mod:`bench.synthetic_run`): wall and CPU time, peak memory.
 
 Run: ``python -m bench.runtime [--sizes 9 25 50 100] [--ticks 500] [--scale-n 10000]
 [--analyze-ticks 6000] [--tables scale analyze ...]``
@@ -36,29 +36,9 @@ import numpy as np
 
 from bench.pong import cpu_seconds, fan_out, pipe_ping_pong, round_trip
 from driftswarm.runtime.stats import summarize
+from driftswarm.schema.formations import write_grid_tree
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def grid_tree(path: Path, n: int, seed: int = 0, duration: float = 5.0,
-              rate: float = 50.0, local: bool = False, dt: float = 0.01) -> None:
-    """A random tree on a 10-unit grid with mildly mismatched sensors (each agent's parent
-    drawn among the agents before it), or with ``local`` the grid's comb spanning tree in
-    row order (each agent's parent is its left neighbour, a row's first agent's the one
-    below it), so an agent's neighbours are within one grid row of it in scenario order."""
-    rng = np.random.default_rng(seed)
-    side = int(np.ceil(np.sqrt(n)))
-    lines = [f'name = "bench-{n}"', "dim = 2", ""]
-    for i in range(n):
-        lines.append(f"[[agents]]\nid = {i + 1}\nreference = [{10.0 * (i % side)}, "
-                     f"{10.0 * (i // side)}]\nsensor = {{ scale = {rng.uniform(0.95, 1.05):.5f},"
-                     f" rotation = {rng.uniform(-0.1, 0.1):.5f} }}\n")
-    for i in range(1, n):
-        parent = (i - 1 if i % side else i - side) if local else int(rng.integers(0, i))
-        lines.append(f"[[edges]]\ntail = {parent + 1}\nhead = {i + 1}\n")
-    lines.append(f"[run]\ndt = {dt}\nduration = {duration}\nstartup_timeout = 120.0\n"
-                 f"agent_rate = {rate}\ninitial_spread = 2.0\n")
-    path.write_text("\n".join(lines))
 
 
 def vm_rss_kib(pid: int) -> int | None:
@@ -204,7 +184,7 @@ def lockstep_table(d: Path, sizes: list[int], ticks: int, rtt: dict[str, float])
     rss_kib = None
     for n in sizes:
         scen = d / f"s{n}.toml"
-        grid_tree(scen, n, duration=ticks * 0.01)
+        write_grid_tree(scen, n, duration=ticks * 0.01)
         meta, _, rss = launch(scen, d, "lockstep", sample_rss=rss_kib is None)
         rss_kib = rss_kib or rss
         lat = meta["tick_latency_s"]
@@ -247,7 +227,7 @@ def hosted_table(d: Path, ticks: int) -> None:
     print("|---|---|---|---|---|")
     for n, k in ((100, 10),):
         scen = d / f"g{n}.toml"
-        grid_tree(scen, n, duration=ticks * 0.01)
+        write_grid_tree(scen, n, duration=ticks * 0.01)
         meta, _, _ = launch(scen, d, "lockstep", per_process=k)
         lat = meta["tick_latency_s"]
         print(f"| {n}, {k} | {n // k + 1} | {meta['all_up_after_launch_s']:.2f} / "
@@ -261,12 +241,12 @@ def scale_table(d: Path, n: int, processes: int, ticks: int) -> None:
     order) in ``processes`` agent processes, then ``analyze`` of its recording in a
     process of its own (wall time, peak memory). Bytes of state received per process per
     tick are each hosting process's own count (in its info reply at the end)."""
-    from driftswarm.runtime.recording import Samples
-    from driftswarm.schema.wire import Keys
+    from driftswarm.runtime.run_data import Samples
+    from driftswarm.schema.keys import Keys
 
     k = -(-n // processes)
     scen = d / f"scale{n}.toml"
-    grid_tree(scen, n, duration=ticks * 0.01, local=True)
+    write_grid_tree(scen, n, duration=ticks * 0.01, local=True)
     meta, run_dir, agent_rss = launch(scen, d, "lockstep", sample_rss=True, per_process=k)
     lat = meta["tick_latency_s"]
     tps = lat["count"] / meta["loop_wall_s"]
@@ -302,7 +282,7 @@ def analyze_cost(run_dir: Path) -> dict[str, float]:
     time) and ``peak_mib`` (its peak resident memory, ``ru_maxrss``)."""
     code = ("import sys, resource; "
             "from driftswarm.analysis.analyze import analyze; "
-            "from driftswarm.runtime.recording import load_run; "
+            "from driftswarm.runtime.run_data import load_run; "
             "analyze(load_run(sys.argv[1])); "
             "r = resource.getrusage(resource.RUSAGE_SELF); "
             "print(r.ru_utime + r.ru_stime, r.ru_maxrss)")
@@ -315,10 +295,10 @@ def analyze_cost(run_dir: Path) -> dict[str, float]:
 
 def analyze_table(d: Path, n: int, processes: int, ticks: int) -> None:
     """``analyze`` of a long hosted lockstep recording: ``ticks`` ticks of n agents in
-    ``processes`` hosting processes, written by :func:`bench.recording.synth_run` (the
+    ``processes`` hosting processes, written by :func:`bench.synthetic_run.synth_run` (the
     bytes a real run of that length records, without running the swarm), then analysed
     in a process of its own (:func:`analyze_cost`)."""
-    from bench.recording import synth_run
+    from bench.synthetic_run import synth_run
 
     t0 = time.perf_counter()
     run_dir = synth_run(d / f"synth{n}-{ticks}", n, processes, ticks)
@@ -329,7 +309,7 @@ def analyze_table(d: Path, n: int, processes: int, ticks: int) -> None:
     print("|---|---|---|---|---|")
     print(f"| {ticks * 0.01:g} s simulated ({ticks:,} ticks), {n:,} agents in {processes} "
           f"processes | {mcap / 1e6:,.0f} MB (written in {written:.0f} s by "
-          f"bench.recording) | {cost['wall_s']:.1f} | {cost['cpu_s']:.1f} | "
+          f"bench.synthetic_run) | {cost['wall_s']:.1f} | {cost['cpu_s']:.1f} | "
           f"{cost['peak_mib']:,.0f} |")
     print(f"\n# rerun this row: python -m bench.runtime --tables analyze --scale-n {n} "
           f"--scale-processes {processes} --analyze-ticks {ticks}\n", flush=True)
@@ -340,11 +320,11 @@ def scale_realtime(d: Path, n: int, processes: int, duration: float = 20.0) -> N
     world at 20 Hz (dt = 0.05 s), ``duration`` simulated seconds at speed 1: the rate each
     agent held (its recorded commands over their wall span) and the p99 age of the data
     its commands were computed from."""
-    from driftswarm.runtime.recording import load_run
+    from driftswarm.runtime.run_data import load_run
 
     k = -(-n // processes)
     scen = d / f"scale-rt{n}.toml"
-    grid_tree(scen, n, duration=duration, rate=10.0, local=True, dt=0.05)
+    write_grid_tree(scen, n, duration=duration, rate=10.0, local=True, dt=0.05)
     meta, run_dir, agent_rss = launch(scen, d, "realtime", sample_rss=True, per_process=k)
     run = load_run(run_dir)
     rates = np.array([(len(log.wall) - 1) / (log.wall[-1] - log.wall[0])
@@ -366,14 +346,14 @@ def scale_realtime(d: Path, n: int, processes: int, duration: float = 20.0) -> N
 
 def realtime_table(d: Path, sizes: list[int]) -> None:
     """Realtime at 50 Hz: the rate each agent held and the p99 age of its data."""
-    from driftswarm.runtime.recording import load_run
+    from driftswarm.runtime.run_data import load_run
 
     print("\n| realtime n | speed | target Hz (sim) | held Hz (sim), min / median | "
           "p99 data age ms (sim) |")
     print("|---|---|---|---|---|")
     for n in sizes:
         scen = d / f"r{n}.toml"
-        grid_tree(scen, n, duration=10.0)
+        write_grid_tree(scen, n, duration=10.0)
         _, run_dir, _ = launch(scen, d, "realtime", speed=1.0)
         run = load_run(run_dir)
         rates = []
@@ -390,7 +370,7 @@ def realtime_table(d: Path, sizes: list[int]) -> None:
 def paper_realtime(d: Path) -> None:
     """The paper scenario in realtime at --speed 5: its drift error against the target."""
     from driftswarm.analysis.analyze import analyze
-    from driftswarm.runtime.recording import load_run
+    from driftswarm.runtime.run_data import load_run
 
     _, run_dir, _ = launch(ROOT / "scenarios" / "paper_tree9.toml", d, "realtime", speed=5.0)
     res = analyze(load_run(run_dir))
@@ -404,7 +384,7 @@ def security_table(d: Path, ticks: int, pairs: int = 5) -> None:
     router's ACL (``driftswarm run``) and without (``--insecure``), alternating, pair by
     pair, so both see the same load."""
     scen = d / "sec9.toml"
-    grid_tree(scen, 9, duration=ticks * 0.01)
+    write_grid_tree(scen, 9, duration=ticks * 0.01)
     print("| lockstep n = 9, pair | secure: tick p50 ms, ticks/s | insecure: tick p50 ms, "
           "ticks/s | p50 secure / insecure |")
     print("|---|---|---|---|")

@@ -18,24 +18,15 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
+from driftswarm.schema.formations import to_toml, tree, with_mismatched_sensors
 
 
 def write_tree_scenario(path: Path, n: int, seed: int = 0) -> None:
-    """A random recursive tree on a jittered grid with mildly mismatched sensors."""
-    rng = np.random.default_rng(seed)
-    side = int(np.ceil(np.sqrt(n)))
-    ref = np.stack([np.arange(n) % side, np.arange(n) // side], axis=1) * 10.0
-    scales = rng.uniform(0.95, 1.05, n)
-    rots = rng.uniform(-0.17, 0.17, n)
-    parents = [int(rng.integers(max(0, i - 3 * side), i)) for i in range(1, n)]
-    lines = [f'name = "tree-{n}"', "dim = 2", ""]
-    for i in range(n):
-        lines.append(f"[[agents]]\nid = {i}\nreference = [{ref[i, 0]:.1f}, {ref[i, 1]:.1f}]\n"
-                     f"sensor = {{ scale = {scales[i]:.6f}, rotation = {rots[i]:.6f} }}\n")
-    for i, p in enumerate(parents, start=1):
-        lines.append(f"[[edges]]\ntail = {p}\nhead = {i}\n")
-    path.write_text("\n".join(lines))
+    """A random tree on the grid (each parent within the last three rows) with mildly
+    mismatched sensors (±5 %, ±0.17 rad), ids from 0."""
+    f = with_mismatched_sensors(tree(n, seed=seed, attach="window"), seed=seed,
+                                rotation_spread=0.17)
+    path.write_text(to_toml(f, first_id=0))
 
 
 def main() -> None:

@@ -76,8 +76,8 @@ from driftswarm.deploy.access import (
 )
 from driftswarm.deploy.certs import Authority, tls_config
 from driftswarm.deploy.hosts import Host, Hosts, load_hosts
+from driftswarm.schema.keys import Keys
 from driftswarm.schema.scenario import Scenario
-from driftswarm.schema.wire import Keys
 
 LEASE_MS = 3000
 """Routers' link lease (ms): a link silent this long is closed and its tokens dropped."""
@@ -360,8 +360,8 @@ def summary(dep: Deployment, host: Host) -> dict[str, Any]:
 def main(argv: list[str]) -> int:
     """``driftswarm deploy SCENARIO --hosts HOSTS.toml --out DIR [--mode ...]``."""
     from driftswarm.deploy.launch import fresh_run_id
+    from driftswarm.schema.keys import check_run_id
     from driftswarm.schema.scenario import load_scenario
-    from driftswarm.schema.wire import check_run_id
     from driftswarm.theory.model import check_scenario
 
     ap = argparse.ArgumentParser(prog="driftswarm deploy",

@@ -28,9 +28,11 @@ from typing import Any
 
 from driftswarm.deploy.access import config_path
 from driftswarm.runtime.bus import BusOptions, add_bus_args, bus_options, open_session
-from driftswarm.runtime.recording import LOCK_NAME, run_dir_locked
-from driftswarm.schema.faults import FAULT_KINDS
-from driftswarm.schema.wire import Ack, Inject, Keys, WireError, check_run_id, decode, encode
+from driftswarm.runtime.run_dir import LOCK_NAME, run_dir_locked
+from driftswarm.schema.codec import decode, encode
+from driftswarm.schema.fault_kinds import FAULT_KINDS
+from driftswarm.schema.keys import Keys, check_run_id
+from driftswarm.schema.messages import Ack, Inject, WireError
 
 
 def _value(text: str) -> float | list[float]:
@@ -83,7 +85,7 @@ def check_locally(run_dir: Path, agent: int, fields: dict[str, Any]) -> str | No
     same rules the agent applies (``at`` defaults to 0 and ``--for`` is taken from it).
     A run directory without a readable scenario is not checked.
     """
-    from driftswarm.schema.faults import parse_fault
+    from driftswarm.schema.fault_kinds import parse_fault
     from driftswarm.schema.scenario import ScenarioError, load_scenario
 
     try:

@@ -55,9 +55,9 @@ from driftswarm.runtime.bus import (
     join,
 )
 from driftswarm.runtime.proc import wait_all
-from driftswarm.runtime.recording import run_dir_locked
+from driftswarm.runtime.run_dir import run_dir_locked
+from driftswarm.schema.keys import host_blocks
 from driftswarm.schema.scenario import Scenario
-from driftswarm.schema.wire import host_blocks
 
 GRACE_S = 1.5
 RESTARTER_ATTEMPT_MS = 300
@@ -137,7 +137,7 @@ def default_agents_per_process(n: int, cores: int | None = None) -> int:
 
 def fresh_run_id(name: str) -> str:
     """``<name>-<UTC time>-<random>``: unique across concurrent runs."""
-    from driftswarm.schema.wire import run_id_from_name
+    from driftswarm.schema.keys import run_id_from_name
 
     return f"{run_id_from_name(name)[:24]}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}-" \
            f"{secrets.token_hex(3)}"
@@ -241,7 +241,9 @@ class Restarter:
         import zenoh
 
         from driftswarm.runtime.bus import zenoh_config
-        from driftswarm.schema.wire import Event, Keys, WireError, decode
+        from driftswarm.schema.codec import decode
+        from driftswarm.schema.keys import Keys
+        from driftswarm.schema.messages import Event, WireError
 
         keys = Keys(self.keys_run)
 
@@ -619,7 +621,7 @@ def main(argv: list[str]) -> int:
     if args.agents_per_process is not None and args.agents_per_process < 1:
         ap.error("--agents-per-process must be >= 1")
     if args.run_id:
-        from driftswarm.schema.wire import check_run_id
+        from driftswarm.schema.keys import check_run_id
 
         try:
             check_run_id(args.run_id)

@@ -33,7 +33,7 @@ from typing import Any
 from driftswarm.runtime.bus import add_bus_args, bus_options
 from driftswarm.runtime.proc import wait_all
 from driftswarm.runtime.roles import role_main
-from driftswarm.schema.wire import check_run_id
+from driftswarm.schema.keys import check_run_id
 
 GRACE_S = 2.0
 """Seconds restarted agents get to end on their own once the restarter is stopped."""
@@ -135,7 +135,9 @@ class Restarts:
 
 def run(cfg: RestarterConfig, session: Any, stop: threading.Event) -> int:
     """Restart this host's agents when the world says so, until ``stop``; exit code 0."""
-    from driftswarm.schema.wire import Event, Keys, WireError, decode
+    from driftswarm.schema.codec import decode
+    from driftswarm.schema.keys import Keys
+    from driftswarm.schema.messages import Event, WireError
 
     keys = Keys(cfg.run_id)
     restarts = Restarts(cfg)

@@ -23,8 +23,8 @@ from driftswarm.runtime.bus import (
     open_session,
 )
 from driftswarm.runtime.proc import stop_on_signals
+from driftswarm.schema.keys import check_run_id, run_id_from_name
 from driftswarm.schema.scenario import Scenario
-from driftswarm.schema.wire import check_run_id, run_id_from_name
 
 EXIT_USAGE = 2
 

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from driftswarm.schema.faults import FaultSpec, check_overlaps, read_fault
+from driftswarm.schema.fault_kinds import FaultSpec, check_overlaps, read_fault
 from driftswarm.schema.validate import Reader, ScenarioError
 
 FloatArray = NDArray[np.float64]

@@ -48,7 +48,7 @@ def main() -> None:
     import zenoh
 
     from driftswarm.runtime.bus import BusOptions, zenoh_config
-    from driftswarm.schema.wire import Keys
+    from driftswarm.schema.keys import Keys
 
     endpoint, run, ids_s, count_s, out = sys.argv[1:6]
     ids = [int(x) for x in ids_s.split(",")]

@@ -29,7 +29,7 @@ from driftswarm.deploy.access import (
     write_run_secrets,
 )
 from driftswarm.deploy.launch import free_port
-from driftswarm.schema.wire import Keys
+from driftswarm.schema.keys import Keys
 from tests.procs import fresh_run_id, wait_for
 
 pytestmark = pytest.mark.multiprocess

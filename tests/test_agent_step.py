@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 from driftswarm.agents.core import AgentController
-from driftswarm.schema.faults import FaultSpec
+from driftswarm.schema.codec import encode
+from driftswarm.schema.fault_kinds import FaultSpec
+from driftswarm.schema.messages import Command, State
 from driftswarm.schema.scenario import Scenario, load_scenario
-from driftswarm.schema.wire import Command, State, encode
 from driftswarm.theory.local import LocalLaw, local_laws
 from driftswarm.theory.model import build_model
 from tests.procs import ROOT

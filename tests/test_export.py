@@ -11,8 +11,10 @@ import numpy as np
 import pytest
 
 import driftswarm
-from driftswarm.runtime.recording import Recorder
-from driftswarm.schema.wire import Command, Event, Keys, State, encode
+from driftswarm.runtime.recorder import Recorder
+from driftswarm.schema.codec import encode
+from driftswarm.schema.keys import Keys
+from driftswarm.schema.messages import Command, Event, State
 from tests.procs import ROOT, run_cli
 
 TWO = ROOT / "scenarios" / "two_agent_scale.toml"

@@ -15,7 +15,7 @@ import pytest
 
 from driftswarm.analysis.analyze import analyze
 from driftswarm.deploy.launch import free_port
-from driftswarm.runtime.recording import load_run
+from driftswarm.runtime.run_data import load_run
 from driftswarm.schema.scenario import load_scenario
 from driftswarm.theory.model import build_model
 from driftswarm.theory.predict import predict

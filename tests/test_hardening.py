@@ -18,16 +18,19 @@ import pytest
 from driftswarm.analysis.analyze import main as analyze_main
 from driftswarm.deploy import inject
 from driftswarm.deploy.launch import free_port
-from driftswarm.runtime.recording import Recorder, RunDirBusy, lock_run_dir, run_dir_locked
-from driftswarm.schema.faults import (
+from driftswarm.runtime.recorder import Recorder
+from driftswarm.runtime.run_dir import RunDirBusy, lock_run_dir, run_dir_locked
+from driftswarm.schema.codec import encode
+from driftswarm.schema.fault_kinds import (
     DELAY_MAX_S,
     NOISE_STD_MAX,
     SCALE_MAX,
     VALUE_MAX,
     parse_fault,
 )
+from driftswarm.schema.keys import Keys
+from driftswarm.schema.messages import State
 from driftswarm.schema.scenario import ScenarioError, load_scenario
-from driftswarm.schema.wire import Keys, State, encode
 from tests.procs import ROOT, run_cli
 
 TWO = ROOT / "scenarios" / "two_agent_scale.toml"

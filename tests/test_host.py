@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench.runtime import grid_tree
 from driftswarm.agents.core import AgentController, HostController, Schedule
-from driftswarm.schema.faults import FaultSpec
+from driftswarm.schema.fault_kinds import FaultSpec
+from driftswarm.schema.formations import write_grid_tree
+from driftswarm.schema.messages import Command, State
 from driftswarm.schema.scenario import Scenario, load_scenario
-from driftswarm.schema.wire import Command, State
 from driftswarm.theory.local import local_laws
 from driftswarm.theory.model import build_model
 from tests.procs import ROOT
@@ -64,7 +64,7 @@ def test_one_product_equals_each_agents_own_law(path: Path) -> None:
 @pytest.fixture(scope="module")
 def tree625(tmp_path_factory: pytest.TempPathFactory) -> Scenario:
     path = tmp_path_factory.mktemp("t") / "t.toml"
-    grid_tree(path, 625, duration=1.0)
+    write_grid_tree(path, 625, duration=1.0)
     return load_scenario(path)
 
 
@@ -111,10 +111,10 @@ def test_on_a_local_2d_tree_each_process_needs_its_neighbouring_blocks_only(
     """The comb spanning tree of a 50 x 50 grid in row order, 250 agents (5 rows) per
     process: what a process's agents sense lies in its own block and the two beside it,
     so the state it receives does not grow with the swarm."""
-    from driftswarm.schema.wire import blocks_of_rows, host_blocks
+    from driftswarm.schema.keys import blocks_of_rows, host_blocks
 
     path = tmp_path / "local.toml"
-    grid_tree(path, 2500, duration=1.0, local=True)
+    write_grid_tree(path, 2500, duration=1.0, local=True)
     scen = load_scenario(path)
     for h, block in enumerate(host_blocks(scen.ids, 250)):
         needed = blocks_of_rows(host_of(scen, list(block), []).rows, 250)

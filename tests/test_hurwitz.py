@@ -11,6 +11,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from driftswarm.schema.formations import to_toml, tree
 from driftswarm.schema.scenario import ManeuverSpec, Scenario, load_scenario, with_sensors
 from driftswarm.theory.graph import Graph
 from driftswarm.theory.hurwitz import (
@@ -60,15 +61,7 @@ def drawn(scen: Scenario, draws: Draws, b: int, angle_factor: float = 1.0) -> Sc
 
 def grid_tree_text(n: int, seed: int) -> str:
     """The TOML of a random tree on a 10-unit grid, ideal sensors (the draws replace them)."""
-    rng = np.random.default_rng(seed)
-    side = int(np.ceil(np.sqrt(n)))
-    text = ['name = "grid-tree"', "dim = 2"]
-    for i in range(n):
-        text.append(f"[[agents]]\nid = {i + 1}\nreference = [{10.0 * (i % side)}, "
-                    f"{10.0 * (i // side)}]")
-    for i in range(1, n):
-        text.append(f"[[edges]]\ntail = {int(rng.integers(0, i)) + 1}\nhead = {i + 1}")
-    return "\n".join(text) + "\n"
+    return to_toml(tree(n, seed=seed))
 
 
 def grid_tree(n: int, seed: int) -> Scenario:

@@ -15,6 +15,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tomllib
 import venv
 from pathlib import Path
 
@@ -23,15 +24,15 @@ import pytest
 from tests.procs import ROOT
 
 FLOORS = {"schema": 1, "theory": 2, "runtime": 3, "agents": 4, "world": 4,
-          "analysis": 5, "viz": 5, "deploy": 6}
+          "analysis": 5, "viz": 5, "deploy": 6, "cli": 7}
 """Package → floor: a package may import its own modules and those of lower floors."""
 
 ROLE_LIBRARIES = {
-    "msgpack": {"schema.wire"},
-    "mcap": {"runtime.recording"},
+    "msgpack": {"schema.codec"},
+    "mcap": {"runtime.recorder"},
     "rerun": {"viz.rerun_sink"},
-    "matplotlib": {"analysis.report", "analysis.sweep"},
-    "pandas": {"runtime.recording"},
+    "matplotlib": {"analysis.report", "analysis.robustness_map"},
+    "pandas": {"runtime.run_data"},
     "pyarrow": {"analysis.export"},
     "foxglove": {"analysis.foxglove"},
     "cryptography": {"deploy.certs"},
@@ -70,11 +71,45 @@ def imports_of(path: Path) -> list[tuple[str, int]]:
 
 
 def test_every_package_is_on_the_floor_plan() -> None:
-    found = {p.parent.name for p in ROOT.glob("*/__init__.py")} - {"tests", "bench", "driftswarm"}
+    found = {p.parent.name for p in ROOT.glob("*/__init__.py")} - {"tests", "bench", "api"}
     assert found == set(FLOORS), "a package is missing from (or not on) the floor plan"
-    for pkg in FLOORS:
-        link = ROOT / "driftswarm" / pkg
-        assert link.is_symlink() and link.resolve() == (ROOT / pkg).resolve(), link
+
+
+def test_each_folder_is_installed_under_the_one_namespace() -> None:
+    """pyproject maps ``driftswarm`` to ``api/`` and ``driftswarm.<pkg>`` to ``<pkg>/``."""
+    conf = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    want = {"driftswarm": "api", **{f"driftswarm.{p}": p for p in FLOORS}}
+    assert conf["package-dir"] == want
+    assert sorted(conf["packages"]) == sorted(want)
+
+
+def test_no_tracked_symlinks() -> None:
+    """Every module exists at one path under one name."""
+    out = subprocess.run(["git", "ls-files", "-s"], cwd=ROOT, capture_output=True, text=True,
+                         check=True).stdout
+    links = [line.split("\t", 1)[1] for line in out.splitlines() if line.startswith("120000")]
+    assert not links, f"tracked symlinks: {links}"
+
+
+@pytest.mark.parametrize("pkg", [*FLOORS, "api"])
+def test_a_folder_imported_by_its_own_name_is_refused(pkg: str) -> None:
+    """From the repository root, ``import agents.node`` would give a second module object
+    beside ``driftswarm.agents.node``: it raises ImportError naming the right import."""
+    stems = [p.stem for p in sorted((ROOT / pkg).glob("*.py"))]
+    module = next((s for s in stems if s not in ("__init__", "__main__")), "__init__")
+    right = "driftswarm" if pkg == "api" else f"driftswarm.{pkg}"
+    own, good = ((pkg, right) if module == "__init__"
+                 else (f"{pkg}.{module}", f"{right}.{module}"))
+    res = subprocess.run([sys.executable, "-c", f"import {own}"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode != 0
+    last = res.stderr.strip().splitlines()[-1]
+    assert last.startswith("ImportError:") and f"import {right}" in last, last
+    # and the right import works from the same place, to the one file
+    res = subprocess.run([sys.executable, "-c", f"import {good} as m; print(m.__file__)"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert Path(res.stdout.strip()).resolve() == (ROOT / pkg / f"{module}.py").resolve()
 
 
 def test_imports_point_down_the_floor_plan() -> None:
@@ -102,17 +137,29 @@ def test_imports_point_down_the_floor_plan() -> None:
     assert not bad, "\n".join(bad)
 
 
+def all_modules() -> dict[str, Path]:
+    """Full dotted name → file, for every module of the installed namespace and of bench."""
+    out = {("driftswarm" if mod == "__init__" else f"driftswarm.{mod}"): path
+           for mod, path in [("__init__", ROOT / "api" / "__init__.py")]}
+    out |= {f"driftswarm.{mod}": path for mod, path in project_modules().items()}
+    for path in sorted((ROOT / "bench").glob("*.py")):
+        out["bench" if path.stem == "__init__" else f"bench.{path.stem}"] = path
+    return out
+
+
 def test_no_import_cycle() -> None:
-    modules = project_modules()
+    """No circle of imports anywhere, bench included, counting imports inside functions
+    (``imports_of`` walks the whole tree of each module)."""
+    modules = all_modules()
     graph: dict[str, set[str]] = {m: set() for m in modules}
     for mod, path in modules.items():
         for name, _ in imports_of(path):
             parts = name.split(".")
-            if parts[0] == "driftswarm" and len(parts) > 1:
-                target = ".".join(parts[1:3])
-                target = target if target in modules else parts[1]
-                if target in modules and target != mod:
-                    graph[mod].add(target)
+            # the module itself if it is one, else the package it names
+            target = next((".".join(parts[:k]) for k in range(len(parts), 0, -1)
+                           if ".".join(parts[:k]) in modules), None)
+            if target is not None and target != mod and not mod.startswith(target + "."):
+                graph[mod].add(target)
     state: dict[str, int] = {}
 
     def visit(node: str, trail: list[str]) -> None:
@@ -154,12 +201,10 @@ def test_wheel_installs_one_top_level_name(tmp_path: Path) -> None:
     what landed in site-packages."""
     src = tmp_path / "src"
     src.mkdir()
-    for name in ("pyproject.toml", "README.md", "driftswarm", *FLOORS):
+    for name in ("pyproject.toml", "README.md", "api", *FLOORS):
         item = ROOT / name
-        if item.is_dir() and not item.is_symlink():
+        if item.is_dir():
             shutil.copytree(item, src / name, ignore=shutil.ignore_patterns("__pycache__"))
-        elif item.is_symlink():
-            (src / name).symlink_to(os.readlink(item))
         else:
             shutil.copy2(item, src / name)
     wheels = tmp_path / "wheels"

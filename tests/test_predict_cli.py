@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from driftswarm.deploy.cli import main
+from driftswarm.cli.main import main
 from driftswarm.schema.scenario import load_scenario
 from driftswarm.theory.predict import build_model, predict
 from driftswarm.theory.steady import steady_state

@@ -13,10 +13,10 @@ def test_agent_start_up_path_stays_light() -> None:
     no world or recorder, no viewer or plotting, and no package metadata scan."""
     heavy = ("scipy", "mcap", "rerun", "matplotlib", "tqdm", "importlib.metadata",
              "driftswarm.world", "driftswarm.viz", "driftswarm.analysis",
-             "driftswarm.runtime.recording")
+             "driftswarm.runtime.recorder", "driftswarm.runtime.run_data")
     code = (
         "import sys\n"
-        "import driftswarm.deploy.cli as cli\n"
+        "import driftswarm.cli.main as cli\n"
         "from driftswarm.agents.node import AgentConfig, AgentNode\n"
         "from driftswarm.runtime.roles import add_role_args, run_id_of\n"
         "from driftswarm.schema.scenario import load_scenario\n"

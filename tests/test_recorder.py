@@ -11,18 +11,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from driftswarm.runtime.recording import (
+from driftswarm.runtime.recorder import (
     DRAIN_S,
     FLUSH_S,
     ORIGIN_FOREIGN,
     ORIGIN_OUTSIDE,
     OUTSIDE_BYTES,
     Recorder,
-    Samples,
-    load_run,
 )
+from driftswarm.runtime.run_data import Samples, load_run
+from driftswarm.schema.codec import encode
+from driftswarm.schema.keys import Keys
+from driftswarm.schema.messages import State
 from driftswarm.schema.scenario import load_scenario
-from driftswarm.schema.wire import Keys, State, encode
 from tests.procs import ROOT, wait_for
 
 

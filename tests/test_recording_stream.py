@@ -16,18 +16,15 @@ import numpy as np
 import pytest
 from mcap.reader import NonSeekingReader
 
-from bench.runtime import grid_tree
 from driftswarm.analysis.analyze import analyze, command_stats
-from driftswarm.runtime.recording import (
-    ORIGIN_FOREIGN,
-    LazyCommands,
-    Recorder,
-    Samples,
-    load_run,
-)
+from driftswarm.runtime.recorder import ORIGIN_FOREIGN, Recorder
+from driftswarm.runtime.run_data import LazyCommands, Samples, load_run
 from driftswarm.runtime.stats import summarize, summarize_by
+from driftswarm.schema.codec import encode
+from driftswarm.schema.formations import write_grid_tree
+from driftswarm.schema.keys import Keys, host_blocks
+from driftswarm.schema.messages import Batch, Command, State
 from driftswarm.schema.scenario import load_scenario
-from driftswarm.schema.wire import Batch, Command, Keys, State, encode, host_blocks
 from driftswarm.theory import fit
 
 RID = "t-stream"
@@ -36,7 +33,7 @@ DT = 0.01
 
 def write_run(d: Path, n: int, ticks: int, per_process: int | None, blocks: bool,
               seed: int = 0) -> dict[str, object]:
-    """A run directory of ``grid_tree(n)`` with made-up positions and commands (random,
+    """A run directory of ``write_grid_tree(n)`` with made-up positions and commands (random,
     so that nothing lines up by chance), recorded as the world records: whole states or
     (``blocks``) state blocks, version-1 commands (``per_process`` None) or batches.
 
@@ -47,7 +44,7 @@ def write_run(d: Path, n: int, ticks: int, per_process: int | None, blocks: bool
     """
     rng = np.random.default_rng(seed)
     d.mkdir()
-    grid_tree(d / "scenario.toml", n, duration=ticks * DT)
+    write_grid_tree(d / "scenario.toml", n, duration=ticks * DT)
     scen = load_scenario(d / "scenario.toml")
     ids = list(scen.ids)
     k = per_process or 1
@@ -231,7 +228,7 @@ def test_blockwise_estimators_equal_the_one_go_formulas(monkeypatch: pytest.Monk
 
 
 def test_the_synthetic_recording_reads_as_a_hosted_lockstep_run(tmp_path: Path) -> None:
-    from bench.recording import synth_run
+    from bench.synthetic_run import synth_run
 
     run = load_run(synth_run(tmp_path / "synth", n=40, processes=4, ticks=20))
     assert run.meta["agents_per_process"] == 10 and not run.truncated

@@ -9,24 +9,27 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.runtime import grid_tree
 from driftswarm.analysis.analyze import analyze
 from driftswarm.analysis.report import MAX_POINTS, MAX_TRAJECTORIES, build_figure
-from driftswarm.runtime.recording import Recorder, load_run
+from driftswarm.runtime.recorder import Recorder
+from driftswarm.runtime.run_data import load_run
+from driftswarm.schema.codec import encode
+from driftswarm.schema.formations import write_grid_tree
+from driftswarm.schema.keys import Keys
+from driftswarm.schema.messages import Batch, Command, State
 from driftswarm.schema.scenario import load_scenario
-from driftswarm.schema.wire import Batch, Command, Keys, State, encode
 from driftswarm.theory.model import build_model
 
 RID = "t-rec"
 
 
 def record(tmp_path: Path, name: str, n: int, ticks: int, per_process: int | None) -> Path:
-    """A lockstep run of ``grid_tree(n)`` integrated here (forward Euler of the agents'
+    """A lockstep run of ``write_grid_tree(n)`` integrated here (forward Euler of the agents'
     own closed loop), recorded as the world records it: version-1 commands
     (``per_process`` None) or version-2 batches of ``per_process`` agents."""
     d = tmp_path / name
     d.mkdir()
-    grid_tree(d / "scenario.toml", n, duration=ticks * 0.01)
+    write_grid_tree(d / "scenario.toml", n, duration=ticks * 0.01)
     scen = load_scenario(d / "scenario.toml")
     meta = {"run_id": RID, "mode": "lockstep"}
     if per_process is not None:

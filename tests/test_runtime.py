@@ -18,7 +18,7 @@ import pytest
 
 from driftswarm.analysis.analyze import analyze
 from driftswarm.deploy.launch import free_port
-from driftswarm.runtime.recording import load_run
+from driftswarm.runtime.run_data import load_run
 from driftswarm.theory.predict import build_model
 from tests.procs import (
     CLI,
@@ -253,10 +253,10 @@ def test_agents_wait_for_a_lost_world_when_told_to(tmp_path: Path, run_id: str) 
 def test_many_agents_per_process_lose_no_command(tmp_path: Path, run_id: str) -> None:
     """30 agents in 3 processes: every command of every tick arrives (no congestion
     drops), so lockstep still equals the centralised Euler integration."""
-    from bench.runtime import grid_tree
+    from driftswarm.schema.formations import write_grid_tree
 
     scen = tmp_path / "g30.toml"
-    grid_tree(scen, 30, duration=2.0)
+    write_grid_tree(scen, 30, duration=2.0)
     res = run_cli(["run", str(scen), "--run-id", run_id, "--out", str(tmp_path),
                    "--agents-per-process", "10"], run_id, timeout=180)
     assert res.returncode == 0, res.stderr[-2000:]

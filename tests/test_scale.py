@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench.runtime import grid_tree
-from driftswarm.runtime.recording import load_run
+from driftswarm.runtime.run_data import load_run
+from driftswarm.schema.formations import write_grid_tree
 from driftswarm.theory.local import closed_loop_from_laws, local_laws
 from driftswarm.theory.model import build_model
 from tests.procs import CLI, ProcessGroup, pids_with, run_cli
@@ -23,7 +23,7 @@ pytestmark = pytest.mark.multiprocess
 def test_2000_agents_in_8_processes_equal_the_centralised_euler(
         tmp_path: Path, run_id: str) -> None:
     scen = tmp_path / "g2000.toml"
-    grid_tree(scen, 2000, duration=0.2)
+    write_grid_tree(scen, 2000, duration=0.2)
     res = run_cli(["run", str(scen), "--run-id", run_id, "--out", str(tmp_path),
                    "--agents-per-process", "250"], run_id, timeout=120)
     assert res.returncode == 0, res.stderr[-3000:]
@@ -47,7 +47,7 @@ def test_2000_agents_in_8_processes_equal_the_centralised_euler(
 def test_a_hosted_crash_pins_one_agent_and_its_process_goes_on(
         tmp_path: Path, run_id: str) -> None:
     scen = tmp_path / "g30.toml"
-    grid_tree(scen, 30, duration=1.0)
+    write_grid_tree(scen, 30, duration=1.0)
     with scen.open("a") as f:
         f.write('\n[[faults]]\nagent = 5\nkind = "crash"\nat = 0.5\n')
     res = run_cli(["run", str(scen), "--run-id", run_id, "--out", str(tmp_path),
@@ -89,11 +89,11 @@ def test_a_live_fault_injected_into_one_hosted_agent_changes_only_its_law(
     import os
     import signal
 
-    from driftswarm.schema.wire import Event
+    from driftswarm.schema.messages import Event
     from tests.procs import CLI, started, wait_for, wait_for_recording
 
     scen = tmp_path / "g30.toml"
-    grid_tree(scen, 30, duration=1000.0)
+    write_grid_tree(scen, 30, duration=1000.0)
     run_dir = tmp_path / run_id
     with started([*CLI, "run", str(scen), "--run-id", run_id, "--out", str(tmp_path),
                   "--agents-per-process", "10"], run_id) as proc:
@@ -159,7 +159,7 @@ def test_realtime_hosting_serves_every_agent_at_its_rate_from_one_thread(
     not one (or three) per agent."""
     scen = tmp_path / "g400.toml"
     rate, duration = 10.0, 6.0
-    grid_tree(scen, 400, duration=duration, rate=rate, local=True)
+    write_grid_tree(scen, 400, duration=duration, rate=rate, local=True)
     launcher = procs([*CLI, "run", str(scen), "--mode", "realtime", "--run-id", run_id,
                       "--out", str(tmp_path), "--agents-per-process", "200"], run_id)
     most = 0

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 import driftswarm
-from driftswarm.deploy.cli import main
+from driftswarm.cli.main import main
 from driftswarm.schema.scenario import ScenarioError, load_scenario
 from tests.procs import ROOT
 
@@ -132,10 +132,10 @@ def _generated(tmp_path: Path) -> list[Path]:
     """Large files of the benches, and one with initial positions, rates and weights."""
     import numpy as np
 
-    from bench.runtime import grid_tree
+    from driftswarm.schema.formations import write_grid_tree
 
     out = [tmp_path / "grid.toml"]
-    grid_tree(out[0], 500)
+    write_grid_tree(out[0], 500)
     rng = np.random.default_rng(3)
     lines = ['name = "mixed"', "dim = 2"]
     for i in range(60):
@@ -270,7 +270,7 @@ def test_overlapping_faults_rejected(scenario_file: Callable[..., Path]) -> None
 
 
 def test_valid_faults_round_trip(scenario_file: Callable[..., Path]) -> None:
-    from driftswarm.schema.faults import parse_fault
+    from driftswarm.schema.fault_kinds import parse_fault
 
     path = scenario_file(BASE + '[[faults]]\nkind = "bias"\nagent = 2\nat = 1.0\nuntil = 4.0\n'
                          'value = [0.5, -0.5]\n[[faults]]\nkind = "crash"\nagent = 1\nat = 3.0\n'

@@ -20,18 +20,10 @@ import pytest
 
 from driftswarm.deploy.access import client_config, config_path, plan_access, write_run_secrets
 from driftswarm.deploy.launch import free_port
-from driftswarm.runtime.recording import Samples, load_run
-from driftswarm.schema.wire import (
-    Command,
-    Control,
-    Event,
-    Inject,
-    Keys,
-    State,
-    WireError,
-    decode,
-    encode,
-)
+from driftswarm.runtime.run_data import Samples, load_run
+from driftswarm.schema.codec import decode, encode
+from driftswarm.schema.keys import Keys
+from driftswarm.schema.messages import Command, Control, Event, Inject, State, WireError
 from tests.procs import CLI, ProcessGroup, fresh_run_id, run_cli, wait_for
 
 pytestmark = pytest.mark.multiprocess

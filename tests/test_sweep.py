@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from driftswarm.analysis.sweep import main, parse_map
-from driftswarm.deploy.cli import main as cli
+from driftswarm.analysis.robustness_map import parse_map
+from driftswarm.cli.main import main as cli
+from driftswarm.cli.sweep import main
 from driftswarm.schema.scenario import ManeuverSpec, Scenario, load_scenario, with_sensors
 from driftswarm.theory.local import closed_loop_from_laws, local_laws
 from driftswarm.theory.model import build_model

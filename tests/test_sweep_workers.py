@@ -16,14 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from driftswarm.analysis import sweep
-from driftswarm.analysis.sweep import (
-    evaluate_draws,
-    main,
-    make_draws,
-    sweep_workers,
-    unit_size,
-)
+from driftswarm.analysis import robustness_map as map_mod
+from driftswarm.analysis import sweep_workers as workers_mod
+from driftswarm.analysis.robustness_map import evaluate_draws, make_draws
+from driftswarm.analysis.sweep_workers import sweep_workers, unit_size
+from driftswarm.cli.sweep import main
 from driftswarm.schema.scenario import load_scenario
 from driftswarm.theory.model import build_model
 from driftswarm.theory.sweep import BatchModel, DrawResults
@@ -64,8 +61,8 @@ def test_workers_give_the_results_of_one_process(label: str, scen: object, sprea
     alone, _, _ = evaluate_draws(bm, draws, None, unit=unit)
     assert len(alone.stable) == count
     assert 0 < alone.stable.sum() < count, label  # both kinds of draws in the comparison
-    monkeypatch.setattr(sweep, "PARALLEL_MIN_SECONDS", 0.0)
-    monkeypatch.setattr(sweep, "IDLE_MIN_CORES", -1.0)
+    monkeypatch.setattr(workers_mod, "PARALLEL_MIN_SECONDS", 0.0)
+    monkeypatch.setattr(workers_mod, "IDLE_MIN_CORES", -1.0)
     for workers, eager in ((2, True), (3, False)):
         with sweep_workers(bm, workers, units=99, eager=eager) as procs:
             assert procs is not None
@@ -94,7 +91,7 @@ def test_short_work_stays_in_process() -> None:
 def test_workers_wait_for_an_idle_core(monkeypatch: pytest.MonkeyPatch) -> None:
     """Long enough work (threshold 0 s) on a machine whose cores were never idle: no
     workers; the same with one core's worth idle: workers from the second unit on."""
-    monkeypatch.setattr(sweep, "PARALLEL_MIN_SECONDS", 0.0)
+    monkeypatch.setattr(workers_mod, "PARALLEL_MIN_SECONDS", 0.0)
     bm = BatchModel(build_model(load_scenario(SCEN / "paper_tree9.toml")))
     draws = make_draws(bm.n, bm.m, 200, 0.1, 2.0, 1)
     ticks = iter(range(10**6))
@@ -102,14 +99,14 @@ def test_workers_wait_for_an_idle_core(monkeypatch: pytest.MonkeyPatch) -> None:
         def fake(share: float = idle_share) -> tuple[float, float, int]:
             t = float(next(ticks)) * 100.0
             return share * t, t, 2
-        monkeypatch.setattr(sweep, "cpu_idle_times", fake)
+        monkeypatch.setattr(map_mod, "cpu_idle_times", fake)
         with sweep_workers(bm, 2, 4) as procs:
             assert procs is not None
             evaluate_draws(bm, draws, procs, unit=50)
             assert procs.used == want
     a, b = (10.0, 100.0, 2), (60.0, 200.0, 2)
-    assert sweep.idle_cores(a, b) == 1.0 and sweep.idle_cores(None, b) is None
-    now = sweep.cpu_idle_times()
+    assert workers_mod.idle_cores(a, b) == 1.0 and workers_mod.idle_cores(None, b) is None
+    now = workers_mod.cpu_idle_times()
     assert now is None or (now[2] >= 1 and 0 <= now[0] <= now[1])
 
 
@@ -119,8 +116,8 @@ def test_cli_same_summary_whatever_the_workers(tmp_path: Path,
     """``--workers 1`` and ``--workers 2`` (started after the first unit) print the same
     summary (but for the rates and the worker count); the progress bar, forced on,
     counts every draw."""
-    monkeypatch.setattr(sweep, "PARALLEL_MIN_SECONDS", 0.0)
-    monkeypatch.setattr(sweep, "IDLE_MIN_CORES", -1.0)
+    monkeypatch.setattr(workers_mod, "PARALLEL_MIN_SECONDS", 0.0)
+    monkeypatch.setattr(workers_mod, "IDLE_MIN_CORES", -1.0)
     path = tmp_path / "tree100.toml"
     path.write_text(grid_tree_text(100, 1))
     docs = []

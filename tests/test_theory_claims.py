@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
 
-from driftswarm.schema.faults import FaultSpec
+from driftswarm.schema.fault_kinds import FaultSpec
 from driftswarm.schema.scenario import Scenario, load_scenario, parse_scenario
 from driftswarm.theory import stability
 from driftswarm.theory.faults import Segment, predict_segment, segment_laws

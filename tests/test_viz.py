@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from driftswarm.analysis.analyze import analyze
-from driftswarm.runtime.recording import load_run
+from driftswarm.runtime.run_data import load_run
 from tests.procs import (
     CLI,
     ROOT,
@@ -277,13 +277,13 @@ class _Sink:
 def test_a_big_swarm_plots_the_min_median_and_max_of_its_agents(tmp_path: Path, n: int) -> None:
     """Up to 64 agents one series per agent; beyond, three (min, median, max), the values
     computed here from the batch the view was given."""
-    from bench.runtime import grid_tree
+    from driftswarm.schema.formations import write_grid_tree
+    from driftswarm.schema.messages import Batch, State
     from driftswarm.schema.scenario import load_scenario
-    from driftswarm.schema.wire import Batch, State
     from driftswarm.viz.view import SwarmView
 
     path = tmp_path / "g.toml"
-    grid_tree(path, n, duration=1.0)
+    write_grid_tree(path, n, duration=1.0)
     scen = load_scenario(path)
     sink = _Sink()
     view = SwarmView(scen, "r", sink, every=0.0)

@@ -11,25 +11,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from driftswarm.schema.wire import (
-    Batch,
-    Command,
-    Control,
-    DropCounter,
-    Event,
-    Info,
-    KeyRouter,
-    Keys,
-    State,
-    StateAssembler,
-    WireError,
-    blocks_of_rows,
-    decode,
-    decode_any,
-    decode_batch,
-    encode,
-    host_blocks,
-)
+from driftswarm.schema.assembly import StateAssembler
+from driftswarm.schema.codec import DropCounter, decode, decode_any, decode_batch, encode
+from driftswarm.schema.keys import KeyRouter, Keys, blocks_of_rows, host_blocks
+from driftswarm.schema.messages import Batch, Command, Control, Event, Info, State, WireError
 
 RUN = "r1"
 IDS = (1, 2, 3)

@@ -13,9 +13,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from bench.runtime import grid_tree
+from driftswarm.schema.codec import encode
+from driftswarm.schema.formations import write_grid_tree
+from driftswarm.schema.keys import Keys
+from driftswarm.schema.messages import Batch, State
 from driftswarm.schema.scenario import load_scenario
-from driftswarm.schema.wire import Batch, Keys, State, encode
 from driftswarm.world.node import World, WorldConfig
 
 
@@ -32,7 +34,7 @@ class FakeSample:
 @pytest.fixture
 def world(tmp_path: Path) -> Any:
     path = tmp_path / "s.toml"
-    grid_tree(path, 12, duration=1.0)
+    write_grid_tree(path, 12, duration=1.0)
     cfg = WorldConfig(scenario=load_scenario(path), run_id="r", out_dir=tmp_path / "run",
                       agents_per_process=4)  # hosts 0, 1, 2: agents 1-4, 5-8, 9-12
     w = World(cfg, session=None, stop=threading.Event())

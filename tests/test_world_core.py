@@ -8,7 +8,8 @@ import threading
 import numpy as np
 import pytest
 
-from driftswarm.schema.wire import Batch, Command, KeyRouter, Keys
+from driftswarm.schema.keys import KeyRouter, Keys
+from driftswarm.schema.messages import Batch, Command
 from driftswarm.world.core import Inbox, Silence, Snapshot, TickPolicy, id_ranges, missing_report, spoken_list
 from driftswarm.world.dynamics import euler_single_integrator
 

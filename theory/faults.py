@@ -32,7 +32,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from driftswarm.schema.faults import FaultSpec, Rule
+from driftswarm.schema.fault_kinds import FaultSpec, Rule
 from driftswarm.schema.scenario import Scenario
 from driftswarm.theory.local import LocalLaw, closed_loop_from_laws, faulted_law, local_laws
 from driftswarm.theory.model import Model

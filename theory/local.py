@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 if TYPE_CHECKING:
-    from driftswarm.schema.faults import FaultSpec
+    from driftswarm.schema.fault_kinds import FaultSpec
     from driftswarm.theory.model import Model
     from driftswarm.theory.system import LinearSwarm
 
@@ -184,7 +184,7 @@ def faulted_law(base: LocalLaw, active: list[FaultSpec], index_of: dict[int, int
     """The law an agent runs while ``active`` faults are on (the one place this is decided,
     used by the agent itself and by the per-segment predictions).
 
-    Each fault acts through its kind's :class:`~driftswarm.schema.faults.LawEffect`: a new
+    Each fault acts through its kind's :class:`~driftswarm.schema.fault_kinds.LawEffect`: a new
     scale ``a_i`` or misalignment ``R_i`` (the newest of each wins; the other part of the
     sensor stays nominal), a measurement bias, or a neighbour no longer seen (one-way
     dropout). Other kinds do not change the law.
@@ -198,7 +198,7 @@ def faulted_law(base: LocalLaw, active: list[FaultSpec], index_of: dict[int, int
     index_of : dict of int to int
         Scenario id → index (for dropout neighbours).
     """
-    from driftswarm.schema.faults import LawEffect
+    from driftswarm.schema.fault_kinds import LawEffect
     from driftswarm.theory.sensors import rotation_matrix
 
     law = base

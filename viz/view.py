@@ -19,20 +19,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from driftswarm.schema.assembly import StateAssembler
+from driftswarm.schema.codec import decode, decode_batch
+from driftswarm.schema.keys import KeyRouter, Keys
+from driftswarm.schema.messages import Batch, Command, Control, Event, State, WireError
 from driftswarm.schema.scenario import Scenario, load_scenario
-from driftswarm.schema.wire import (
-    Batch,
-    Command,
-    Control,
-    Event,
-    KeyRouter,
-    Keys,
-    State,
-    StateAssembler,
-    WireError,
-    decode,
-    decode_batch,
-)
 from driftswarm.theory.fit import shape_error, velocity_error
 from driftswarm.theory.predict import predict
 
@@ -166,7 +157,7 @@ def replay(run_dir: Path, spec: Any, every: float = DEFAULT_EVERY) -> SwarmView:
     """
     import json
 
-    from driftswarm.runtime.recording import Samples
+    from driftswarm.runtime.run_data import Samples
 
     scen = load_scenario(run_dir / "scenario.toml")
     meta = json.loads((run_dir / "meta.json").read_text())

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from driftswarm.schema.wire import Batch, Command
+from driftswarm.schema.messages import Batch, Command
 from driftswarm.world.dynamics import Integrator, saturate
 
 FloatArray = NDArray[np.float64]

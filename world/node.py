@@ -15,7 +15,7 @@ channel marked ``{"origin": "foreign"}`` and counted in meta.json's ``malformed`
 (reason ``foreign`` when it decodes, else the decode's reason). A sample on a key
 outside the run's layout (unknown key, unknown agent) is counted per key and reason
 and recorded on a channel marked ``{"origin": "outside-layout"}`` with its payload cut
-to a few bytes (:mod:`driftswarm.runtime.recording`).
+to a few bytes (:mod:`driftswarm.runtime.recorder`).
 
 Exit codes: 0 the run completed and was recorded; 2 bad usage or a run directory in use;
 3 the agents (or the viewer) did not come up; 4 stopped by a signal; 5 the recording
@@ -23,7 +23,7 @@ stopped early (a full disk, say): the run still went on to its end, the recorder
 why, and meta.json holds ``recording_error`` (or, when not even meta.json can be
 written, one line on stderr says so).
 
-The run directory is locked (:func:`~driftswarm.runtime.recording.lock_run_dir`) for
+The run directory is locked (:func:`~driftswarm.runtime.run_dir.lock_run_dir`) for
 as long as the world runs: a second world on the same directory refuses to start.
 """
 
@@ -43,32 +43,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from driftswarm.runtime.proc import RateLimitedLog, identity, setup_logging, versions
-from driftswarm.runtime.recording import (
-    ORIGIN_FOREIGN,
-    ORIGIN_OUTSIDE,
-    Recorder,
-    RunDirBusy,
-    lock_run_dir,
-)
+from driftswarm.runtime.recorder import ORIGIN_FOREIGN, ORIGIN_OUTSIDE, Recorder
+from driftswarm.runtime.run_dir import RunDirBusy, lock_run_dir
 from driftswarm.runtime.stats import summarize
-from driftswarm.schema.faults import FAULT_KINDS, Rule
+from driftswarm.schema.codec import DropCounter, decode, decode_batch, encode
+from driftswarm.schema.fault_kinds import FAULT_KINDS, Rule
+from driftswarm.schema.keys import KeyRouter, Keys, host_blocks
+from driftswarm.schema.messages import VERSION, Command, Control, Event, Info, State, WireError
 from driftswarm.schema.scenario import Scenario
-from driftswarm.schema.wire import (
-    VERSION,
-    Command,
-    Control,
-    DropCounter,
-    Event,
-    Info,
-    KeyRouter,
-    Keys,
-    State,
-    WireError,
-    decode,
-    decode_batch,
-    encode,
-    host_blocks,
-)
 from driftswarm.theory.model import build_model
 from driftswarm.theory.predict import predict
 from driftswarm.world.core import Inbox, Silence, Snapshot, TickPolicy, id_ranges, missing_report
@@ -108,7 +90,7 @@ class WorldConfig:
         Also wait (startup only) for a live viewer's liveliness token, so the view
         holds the whole run. The physics never waits for the viewer after that.
     agents_per_process : int
-        How the agents are hosted (:func:`~driftswarm.schema.wire.host_blocks`): hosting
+        How the agents are hosted (:func:`~driftswarm.schema.keys.host_blocks`): hosting
         process h may send batches on ``host/<h>/cmd`` for the agents of block h only.
     argv : list of str
         The command line, for the metadata.

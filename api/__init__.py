@@ -9,7 +9,11 @@ ground floor up (each imports only from the floors below it):
 3. ``runtime``: the bus, process lifecycle, and the recording format (writer, reader);
 4. ``agents``, ``world``: a pure core each, and a thin Zenoh node around it;
 5. ``analysis`` (analyzer, report) and ``viz`` (the only importer of rerun);
-6. ``deploy``: the ``driftswarm`` command, the launcher, inject.
+6. ``deploy``: the launcher, routers, deployment bundles, inject;
+7. ``cli``: the ``driftswarm`` command.
+
+Each package is a top-level folder of the repository, installed under this one name
+(this file is the folder ``api/``).
 
 The public API is exported here, loaded on first use so that ``import driftswarm.<x>``
 stays as light as ``x`` itself (an agent process must not pay for scipy):
@@ -25,8 +29,12 @@ import importlib
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+if __name__ != "driftswarm":  # the folder imported by its own name
+    raise ImportError(f"import driftswarm, not {__name__}: the folder api/ is the package "
+                      "driftswarm itself (pip install -e .)")
+
 if TYPE_CHECKING:
-    from driftswarm.runtime.recording import RunData, load_run
+    from driftswarm.runtime.run_data import RunData, load_run
     from driftswarm.schema.scenario import Scenario, ScenarioError
     from driftswarm.theory.predict import Prediction, predict
 
@@ -38,8 +46,8 @@ _EXPORTS = {
     "ScenarioError": "driftswarm.schema.scenario",
     "predict": "driftswarm.theory.predict",
     "Prediction": "driftswarm.theory.predict",
-    "load_run": "driftswarm.runtime.recording",
-    "RunData": "driftswarm.runtime.recording",
+    "load_run": "driftswarm.runtime.run_data",
+    "RunData": "driftswarm.runtime.run_data",
 }
 
 

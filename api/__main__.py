@@ -2,6 +2,6 @@
 
 import sys
 
-from driftswarm.deploy.cli import main
+from driftswarm.cli.main import main
 
 sys.exit(main())

@@ -32,15 +32,15 @@ from driftswarm.schema.scenario import ScenarioError  # noqa: E402
 EXIT_USAGE = 2
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "predict": ("driftswarm.deploy.commands:predict", "what the theory says about a scenario"),
+    "predict": ("driftswarm.cli.roles:predict", "what the theory says about a scenario"),
     "run": ("driftswarm.deploy.launch:main",
             "launch and supervise a world and one process per agent"),
-    "world": ("driftswarm.deploy.commands:world", "run the world process by hand"),
-    "agent": ("driftswarm.deploy.commands:agent", "run agent process(es) by hand"),
+    "world": ("driftswarm.cli.roles:world", "run the world process by hand"),
+    "agent": ("driftswarm.cli.roles:agent", "run agent process(es) by hand"),
     "analyze": ("driftswarm.analysis.analyze:main", "compare a recorded run with the prediction"),
     "viz": ("driftswarm.viz.view:main_viz", "live rerun view of a running swarm (its own process)"),
     "view": ("driftswarm.viz.view:main_view", "replay a recorded run into the rerun view"),
-    "sweep": ("driftswarm.analysis.sweep:main",
+    "sweep": ("driftswarm.cli.sweep:main",
               "Monte-Carlo robustness: random sensors, P(unstable), drift, maps"),
     "report": ("driftswarm.analysis.report:main",
                "PNG after the paper's Figure 3 and a Markdown summary"),

@@ -1,248 +1,34 @@
-"""The recording format of a run: its writer and its reader.
+"""A recorded run read back: :func:`load_run` and the :class:`RunData` model.
 
-A run directory holds ``scenario.toml`` (as it ran), ``meta.json`` (run id, seed,
-versions, mode, processes, start/end, exit reason, malformed-message counts),
-``prediction.json`` and ``run.mcap``.
-
-``run.mcap`` holds every sample that crossed the run's keys: each key is an MCAP channel
-(``message_encoding = "msgpack"``, the bytes exactly as they crossed the bus, malformed
-ones included), in zstd-compressed chunks (``COMPRESSION``; MCAP readers decompress
-them, the ``mcap`` package with ``zstandard`` installed). ``log_time`` is the wall clock
-(ns) when the world received the sample, or published it (its own states), and so is
-``publish_time``: the simulation time is inside each message. Chunks are small; the
-writer thread finishes the chunk in progress and flushes the file about every ``FLUSH_S``
-(at most ``FLUSH_S + DRAIN_S`` plus the encoding time after a sample arrived), so a
-killed writer leaves a file that reads back up to its last flush: a file without a
-summary is read sequentially up to its last complete chunk and flagged ``truncated``.
-
-Origin of a sample, as far as the world can tell: the world publishes its own states,
-control messages and events so that they never loop back to its own subscriber, and
-records them as it publishes them, on channels without metadata. A sample that
-*arrives* at the world on one of its own keys (``world/state``, ``world/control``,
-``world/events``) therefore came from another session: it is recorded on a channel of
-the same topic with metadata ``{"origin": "foreign"}`` (:data:`ORIGIN_FOREIGN`). A sample
-on a key outside the run's key layout (not a world key, nor a known agent's ``cmd`` or
-``events``) is recorded on a channel with metadata ``{"origin": "outside-layout"}``
-(:data:`ORIGIN_OUTSIDE`) and only its first :data:`OUTSIDE_BYTES` bytes are kept, so
-junk cannot inflate the recording. Samples on the agents' keys are recorded as they
-arrived, on channels without metadata. :func:`load_run` never takes a state, control or
-event from a channel with an origin: the world's own state for each tick stands.
+Reads ``scenario.toml``, ``meta.json`` and ``run.mcap`` of a run directory in one pass
+(positions into growing arrays, commands as per-agent summaries; the full command logs
+on first use). Samples on channels with an origin (foreign, or outside the layout: see
+:mod:`driftswarm.runtime.recorder`) are never taken as truth: the world's own state for
+each tick stands.
 """
 
 from __future__ import annotations
 
-import collections
-import fcntl
 import functools
 import json
 import math
-import os
-import struct
-import sys
-import threading
-import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO, Protocol
+from typing import Any, Protocol
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
 
+from driftswarm.runtime.mcap_reader import read_mcap
 from driftswarm.runtime.stats import summarize_by
+from driftswarm.schema.assembly import StateAssembler
+from driftswarm.schema.codec import DropCounter, decode, decode_batch
+from driftswarm.schema.keys import KeyRouter, Keys, host_blocks
+from driftswarm.schema.messages import Batch, Command, Event, State, WireError
 from driftswarm.schema.scenario import Scenario, load_scenario
-from driftswarm.schema.wire import (
-    Batch,
-    Command,
-    DropCounter,
-    Event,
-    KeyRouter,
-    Keys,
-    State,
-    StateAssembler,
-    WireError,
-    decode,
-    decode_batch,
-    host_blocks,
-)
 
 FloatArray = NDArray[np.float64]
-
-CHUNK_BYTES = 32 * 1024
-COMPRESSION = CompressionType.ZSTD
-"""Chunk compression of ``run.mcap`` (each chunk compressed on its own)."""
-FLUSH_S = 0.5
-"""The file is flushed this often (wall s) while samples arrive."""
-DRAIN_S = 0.05
-"""The writer thread takes the queued samples this often (wall s)."""
-ORIGIN_FOREIGN = "foreign"
-"""Channel origin of samples that arrived at the world on its own keys."""
-ORIGIN_OUTSIDE = "outside-layout"
-"""Channel origin of samples on keys outside the run's key layout (payloads truncated)."""
-OUTSIDE_BYTES = 64
-"""Bytes kept of each sample recorded with origin :data:`ORIGIN_OUTSIDE`."""
-
-
-LOCK_NAME = ".lock"
-"""The lock file of a run directory (held by its world for the whole run)."""
-
-
-class RunDirBusy(Exception):
-    """The run directory is locked by a running world."""
-
-
-def lock_run_dir(run_dir: Path) -> int:
-    """Create ``run_dir`` and take its exclusive lock (``fcntl.flock`` on ``.lock``).
-
-    Returns
-    -------
-    int
-        The file descriptor that holds the lock (closing it releases the lock; the lock
-        also ends with the process).
-
-    Raises
-    ------
-    RunDirBusy
-        Another process holds the lock: a world is recording there now.
-    """
-    run_dir.mkdir(parents=True, exist_ok=True)
-    fd = os.open(run_dir / LOCK_NAME, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        os.close(fd)
-        raise RunDirBusy(f"{run_dir} is in use by a running world (its {LOCK_NAME} is "
-                         "locked); choose another --run-id or --out") from None
-    os.ftruncate(fd, 0)
-    os.write(fd, f"{os.getpid()}\n".encode())
-    return fd
-
-
-def run_dir_locked(run_dir: Path) -> bool:
-    """Whether a running world holds ``run_dir``'s lock (False if there is no lock file)."""
-    try:
-        fd = os.open(run_dir / LOCK_NAME, os.O_RDWR | os.O_CLOEXEC)
-    except OSError:
-        return False
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        return True
-    finally:
-        os.close(fd)
-    return False
-
-
-class Recorder:
-    """Thread-safe MCAP writer for raw bus samples.
-
-    :meth:`write` only queues (it runs on zenoh's callback threads, on the lockstep
-    tick's critical path); a writer thread of its own encodes the queue into MCAP every
-    ``DRAIN_S`` and flushes the file at least every ``FLUSH_S``, in arrival order.
-
-    Parameters
-    ----------
-    path : str or Path
-        The ``.mcap`` file to create.
-    """
-
-    def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
-        self._file = open(self.path, "wb")
-        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=COMPRESSION)
-        self._writer.start(profile="driftswarm", library="driftswarm")
-        self._channels: dict[tuple[str, str], int] = {}
-        self._queue: collections.deque[tuple[str, bytes, int, str]] = collections.deque()
-        self._lock = threading.Lock()
-        self._closed = False
-        self._stop = threading.Event()
-        self._last_flush = time.monotonic()
-        self._unflushed = False
-        self.count = 0
-        self.error: str | None = None
-        """Why recording stopped early (None while all is well)."""
-        self._thread = threading.Thread(target=self._drain_loop, name="recorder", daemon=True)
-        self._thread.start()
-
-    def write(self, key: str, payload: bytes, wall_ns: int | None = None,
-              origin: str = "") -> None:
-        """Queue one sample; its ``log_time`` is now (or ``wall_ns``), ns since the epoch.
-
-        ``origin`` (empty, :data:`ORIGIN_FOREIGN` or :data:`ORIGIN_OUTSIDE`) selects a
-        channel of the topic with that ``origin`` metadata; an ``ORIGIN_OUTSIDE`` payload
-        is cut to :data:`OUTSIDE_BYTES` bytes.
-        """
-        if not self._closed:
-            if origin == ORIGIN_OUTSIDE:
-                payload = payload[:OUTSIDE_BYTES]
-            self._queue.append((key, payload, wall_ns or time.time_ns(), origin))
-
-    def _drain_loop(self) -> None:
-        while not self._stop.wait(DRAIN_S):
-            try:
-                with self._lock:
-                    self._drain_locked()
-            except Exception as exc:  # a full disk, say: say so once, stop recording
-                self._fail(exc)
-                return
-
-    def _fail(self, exc: Exception) -> None:
-        with self._lock:
-            if self.error is None:
-                self.error = f"{type(exc).__name__}: {exc}"
-                print(f"driftswarm world: error: recording to {self.path} stopped: "
-                      f"{self.error}", file=sys.stderr)
-            self._closed = True
-            self._queue.clear()
-
-    def _drain_locked(self) -> None:
-        """Encode every queued sample, in arrival order; flush when ``FLUSH_S`` is due."""
-        if self._closed:
-            return
-        q = self._queue
-        while q:
-            key, payload, wall, origin = q.popleft()
-            ch = self._channels.get((key, origin))
-            if ch is None:
-                ch = self._writer.register_channel(
-                    key, "msgpack", 0, metadata={"origin": origin} if origin else {})
-                self._channels[key, origin] = ch
-            self._writer.add_message(ch, wall, payload, wall, self.count)
-            self.count += 1
-            self._unflushed = True
-        now = time.monotonic()
-        if self._unflushed and now - self._last_flush >= FLUSH_S:
-            self._writer.flush()
-            self._last_flush = now
-            self._unflushed = False
-
-    def close(self, metadata: dict[str, Any] | None = None) -> None:
-        """Write what is queued, the metadata record and the summary; close the file.
-
-        Safe to call twice; after a recording error it only closes the file.
-        """
-        self._stop.set()
-        if self._thread is not threading.current_thread():
-            self._thread.join(timeout=5.0)
-        try:
-            with self._lock:
-                if self._closed:
-                    if self.error is not None and not self._file.closed:
-                        self._file.close()
-                    return
-                self._drain_locked()  # under the same lock that ends writing
-                self._closed = True
-                if metadata is not None:
-                    self._writer.add_metadata(
-                        "run", {k: v if isinstance(v, str) else json.dumps(v)
-                                for k, v in metadata.items()})
-                self._writer.finish()
-                self._file.close()
-        except Exception as exc:
-            self._fail(exc)
-            if not self._file.closed:
-                self._file.close()
 
 
 
@@ -545,143 +331,6 @@ class Samples:
                     yield topic, data, log_ns / 1e9, origin
             except Exception:  # a killed writer leaves a partial last chunk
                 self.truncated = True
-
-
-_MAGIC = b"\x89MCAP0\r\n"
-_OP_FOOTER, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x04, 0x05, 0x06
-_RECORD = struct.Struct("<BQ")
-_CHUNK_HEAD = struct.Struct("<QQQII")
-_MESSAGE_HEAD = struct.Struct("<HIQQ")
-_U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
-
-
-def read_mcap(f: BinaryIO) -> Iterator[tuple[str, bytes, int, str]]:
-    """Every message of an MCAP stream in file order: ``(topic, payload, log_time_ns,
-    origin)``, ``origin`` the channel's ``origin`` metadata (empty if none).
-
-    A sequential reader of the records this module writes (chunks compressed with zstd,
-    lz4 or not at all, channels and messages inside or outside chunks; other records are
-    skipped), one chunk in memory at a time; each chunk is decoded whole before its
-    messages are given.
-
-    Raises
-    ------
-    ValueError
-        Not an MCAP stream, or the stream ends before its footer (a killed writer: the
-        messages of every complete chunk before the cut have been given), or a record
-        is malformed.
-    """
-    if f.read(len(_MAGIC)) != _MAGIC:
-        raise ValueError("not an MCAP file (bad magic)")
-    channels: dict[int, tuple[str, str]] = {}
-    zstd: list[Any] = []  # the decompressor of this stream, made at its first chunk
-    while True:
-        head = f.read(_RECORD.size)
-        if len(head) < _RECORD.size:
-            raise ValueError("the file ends before its footer")
-        op, length = _RECORD.unpack(head)
-        if op == _OP_FOOTER:
-            if len(f.read(length)) < length or f.read(len(_MAGIC)) != _MAGIC:
-                raise ValueError("the file ends inside its footer")
-            return
-        if op not in (_OP_CHUNK, _OP_CHANNEL, _OP_MESSAGE):
-            f.seek(length, os.SEEK_CUR)
-            continue
-        if length > _BIG_RECORD and not _fits(f, length):
-            raise ValueError("a record longer than the rest of the file")
-        body = f.read(length)
-        if len(body) < length:
-            raise ValueError("the file ends inside a record")
-        if op == _OP_CHUNK:
-            yield from _chunk_messages(body, channels, zstd)
-        elif op == _OP_CHANNEL:
-            _channel(body, channels)
-        else:
-            yield _message(body, channels)
-
-
-_BIG_RECORD = 1 << 20
-"""Records longer than this are checked against the file's size before they are read."""
-
-
-def _fits(f: BinaryIO, length: int) -> bool:
-    """Whether ``length`` bytes are left in ``f`` (for a stream without a size: whether
-    ``length`` is within the mcap library's own record limit, 4 GiB)."""
-    try:
-        return f.tell() + length <= os.fstat(f.fileno()).st_size
-    except (OSError, AttributeError, ValueError):
-        return length <= 1 << 32
-
-
-def _string(buf: bytes, at: int) -> tuple[str, int]:
-    (size,) = _U32.unpack_from(buf, at)
-    end = at + 4 + size
-    if end > len(buf):
-        raise ValueError("string past its record")
-    return buf[at + 4:end].decode(), end
-
-
-def _channel(body: bytes, channels: dict[int, tuple[str, str]]) -> None:
-    """A channel record: its id → (topic, origin metadata)."""
-    (cid,) = _U16.unpack_from(body, 0)
-    topic, at = _string(body, 4)
-    _encoding, at = _string(body, at)
-    (size,) = _U32.unpack_from(body, at)
-    at, end = at + 4, at + 4 + size
-    meta: dict[str, str] = {}
-    while at < end:
-        key, at = _string(body, at)
-        meta[key], at = _string(body, at)
-    channels[cid] = (topic, meta.get("origin", ""))
-
-
-def _message(body: bytes, channels: dict[int, tuple[str, str]]) -> tuple[str, bytes, int, str]:
-    cid, _seq, log_time, _pub = _MESSAGE_HEAD.unpack_from(body, 0)
-    topic, origin = channels[cid]  # a message before its channel: malformed
-    return topic, body[_MESSAGE_HEAD.size:], log_time, origin
-
-
-def _chunk_messages(body: bytes, channels: dict[int, tuple[str, str]], zstd: list[Any]
-                    ) -> list[tuple[str, bytes, int, str]]:
-    """The messages of one chunk record (its channel records registered on the way);
-    ``zstd`` holds the stream's zstd decompressor once made."""
-    *_times, raw_size, _crc, clen = _CHUNK_HEAD.unpack_from(body, 0)
-    at = _CHUNK_HEAD.size
-    compression = body[at:at + clen].decode()
-    at += clen
-    (size,) = _U64.unpack_from(body, at)
-    if at + 8 + size > len(body):
-        raise ValueError("chunk records past the chunk")
-    packed = memoryview(body)[at + 8:at + 8 + size]
-    data: bytes
-    if compression == "zstd":
-        if not zstd:
-            import zstandard
-
-            zstd.append(zstandard.ZstdDecompressor())
-        data = zstd[0].decompress(packed, max_output_size=raw_size)
-    elif compression == "lz4":
-        import lz4.frame
-
-        data = lz4.frame.decompress(packed)
-    elif compression:
-        raise ValueError(f"unsupported chunk compression {compression!r}")
-    else:
-        data = bytes(packed)
-    out = []
-    at, end = 0, len(data)
-    while at < end:
-        op, length = _RECORD.unpack_from(data, at)
-        at += _RECORD.size
-        rec = data[at:at + length]
-        if len(rec) < length:
-            raise ValueError("record past its chunk")
-        at += length
-        if op == _OP_MESSAGE:
-            out.append(_message(rec, channels))
-        elif op == _OP_CHANNEL:
-            _channel(rec, channels)
-    return out
 
 
 class _Commands:

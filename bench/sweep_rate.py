@@ -21,9 +21,9 @@ and the whole command's wall time (imports, model, workers' start-up, evaluation
 median of ``--repeats`` runs. The same seed and spreads give the same draws as the rows
 timed in this process. The load average (1 minute) is printed with each row.
 
-Run: ``python -m bench.sweep [--draws 20000] [--repeats 3] [--workers N]``. BLAS runs single-threaded
+Run: ``python -m bench.sweep_rate [--draws 20000] [--repeats 3] [--workers N]``. BLAS runs single-threaded
 unless the environment says otherwise, as ``driftswarm sweep`` does
-(``OPENBLAS_NUM_THREADS=2 python -m bench.sweep`` to compare).
+(``OPENBLAS_NUM_THREADS=2 python -m bench.sweep_rate`` to compare).
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ from typing import Any  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.integrate import odeint  # noqa: E402
 
-from bench.runtime import grid_tree  # noqa: E402
+from driftswarm.schema.formations import write_grid_tree  # noqa: E402
 from driftswarm.schema.scenario import Scenario, load_scenario  # noqa: E402
 from driftswarm.theory.model import build_model  # noqa: E402
 from driftswarm.theory.sweep import (  # noqa: E402
@@ -155,7 +155,7 @@ def table(args: argparse.Namespace, tmp: Path) -> None:
     paper_path = ROOT / "scenarios" / "paper_tree9.toml"
     paper = load_scenario(paper_path)
     big_path = tmp / "g100.toml"
-    grid_tree(big_path, 100)
+    write_grid_tree(big_path, 100)
     big = load_scenario(big_path)
     paths = {paper.name: paper_path, big.name: big_path}
     threads = os.environ["OPENBLAS_NUM_THREADS"]
@@ -163,7 +163,7 @@ def table(args: argparse.Namespace, tmp: Path) -> None:
           f"Python {platform.python_version()}, OPENBLAS_NUM_THREADS={threads}; "
           f"{time.strftime('%Y-%m-%d %H:%M')}, load average {os.getloadavg()[0]:.1f}")
     extra = "" if args.workers is None else f" --workers {args.workers}"
-    print(f"# rerun: python -m bench.sweep --draws {args.draws} --repeats {args.repeats}{extra}\n")
+    print(f"# rerun: python -m bench.sweep_rate --draws {args.draws} --repeats {args.repeats}{extra}\n")
     print("| scenario | R (rad) | draws | in this process, 1 thread: draws/s, median (best) "
           "| per CPU second | `driftswarm sweep`: workers, draws/s | per CPU second | whole "
           "command (s) | P(unstable) | decided by certificate / exact test / dense spectrum "

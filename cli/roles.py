@@ -36,7 +36,7 @@ def predict(argv: list[str]) -> int:
 
 def world(argv: list[str]) -> int:
     """``driftswarm world --scenario S [...]``: the world process, by hand."""
-    from driftswarm.runtime.recording import run_dir_locked
+    from driftswarm.runtime.run_dir import run_dir_locked
     from driftswarm.world.node import WorldConfig, run
 
     prog = "driftswarm world"

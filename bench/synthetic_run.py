@@ -2,8 +2,8 @@
 
 :func:`synth_run` writes a run directory (``scenario.toml``, ``meta.json``,
 ``prediction.json``, ``run.mcap``) of a hosted lockstep run: ``n`` agents of
-:func:`bench.runtime.grid_tree` (``local``) in ``processes`` hosting processes. It runs the
-same code a real run does, in one process and without the bus:
+:func:`~driftswarm.schema.formations.write_grid_tree` (``local``) in ``processes`` hosting
+processes. It runs the same code a real run does, in one process and without the bus:
 
 - each hosting process's commands come from its own
   :class:`~driftswarm.agents.core.HostController` (the product a ``Host`` evaluates for
@@ -12,7 +12,7 @@ same code a real run does, in one process and without the bus:
 - the world's side is its :class:`~driftswarm.world.core.Inbox` (each batch decoded with
   ``decode_batch`` as the world decodes it) and :class:`~driftswarm.world.core.TickPolicy`
   (forward Euler, the missing-command policy, saturation);
-- the recording goes through :class:`~driftswarm.runtime.recording.Recorder`, in the
+- the recording goes through :class:`~driftswarm.runtime.recorder.Recorder`, in the
   world's order: the ``joined`` summary event and the ``start`` control, then per tick
   the state blocks ``world/state/<b>`` (the world's own encoding, ``final`` on the last),
   then that tick's batches, and the ``stop`` control at the end.
@@ -28,8 +28,8 @@ processes for 100 ticks and of 10,000 agents in 16 processes for 50 ticks,
 :func:`check_against` found the same samples per kind and key, of the same sizes, and
 every state block and batch byte for byte the same.
 
-Run: ``python -m bench.recording OUT_DIR [--n 10000] [--processes 16] [--ticks 6000]``, or
-``python -m bench.recording OUT_DIR --check REAL_RUN`` to compare with a real run.
+Run: ``python -m bench.synthetic_run OUT_DIR [--n 10000] [--processes 16] [--ticks 6000]``, or
+``python -m bench.synthetic_run OUT_DIR --check REAL_RUN`` to compare with a real run.
 """
 
 from __future__ import annotations
@@ -42,21 +42,14 @@ from typing import Any
 
 import numpy as np
 
-from bench.runtime import grid_tree
 from driftswarm.agents.core import HostController
-from driftswarm.runtime.recording import Recorder, Samples
+from driftswarm.runtime.recorder import Recorder
+from driftswarm.runtime.run_data import Samples
+from driftswarm.schema.codec import decode_batch, encode
+from driftswarm.schema.formations import write_grid_tree
+from driftswarm.schema.keys import Keys, host_blocks
+from driftswarm.schema.messages import VERSION, Batch, Control, Event, State
 from driftswarm.schema.scenario import load_scenario
-from driftswarm.schema.wire import (
-    VERSION,
-    Batch,
-    Control,
-    Event,
-    Keys,
-    State,
-    decode_batch,
-    encode,
-    host_blocks,
-)
 from driftswarm.theory.local import local_laws
 from driftswarm.theory.model import build_model
 from driftswarm.theory.predict import predict
@@ -76,7 +69,7 @@ def synth_run(run_dir: Path, n: int = 10_000, processes: int = 16, ticks: int = 
     run_dir : Path
         Created; must not hold a run already.
     n : int
-        Agents (scenario ids 1 … n, ``grid_tree(local=True)``, dt = 0.01 s).
+        Agents (scenario ids 1 … n, ``write_grid_tree(local=True)``, dt = 0.01 s).
     processes : int
         Hosting processes; each hosts ``ceil(n / processes)`` agents (the last fewer).
     ticks : int
@@ -93,7 +86,7 @@ def synth_run(run_dir: Path, n: int = 10_000, processes: int = 16, ticks: int = 
         ``run_dir``.
     """
     run_dir.mkdir(parents=True)
-    grid_tree(run_dir / "scenario.toml", n, seed=seed, duration=ticks * 0.01, local=True)
+    write_grid_tree(run_dir / "scenario.toml", n, seed=seed, duration=ticks * 0.01, local=True)
     scen = load_scenario(run_dir / "scenario.toml")
     model = build_model(scen)
     (run_dir / "prediction.json").write_text(json.dumps(predict(scen, model).to_json()))
@@ -122,7 +115,7 @@ def synth_run(run_dir: Path, n: int = 10_000, processes: int = 16, ticks: int = 
         "integrator": "euler", "started": wall0, "exit_reason": "completed",
         "ids": list(ids), "dim": m, "wire_version": VERSION, "agents_per_process": per,
         "state_blocks": True, "processes": {f"host/{h}": {} for h in range(len(blocks))},
-        "synthetic": "bench.recording.synth_run"}
+        "synthetic": "bench.synthetic_run.synth_run"}
     rec = Recorder(run_dir / "run.mcap")
 
     def write(key: str, payload: bytes, wall: float) -> None:
@@ -169,7 +162,7 @@ def synth_run(run_dir: Path, n: int = 10_000, processes: int = 16, ticks: int = 
 
 
 def check_against(real: Path, out: Path) -> dict[str, Any]:
-    """Write the synthetic twin of a real hosted lockstep run of ``grid_tree(local=True)``
+    """Write the synthetic twin of a real hosted lockstep run of ``write_grid_tree(local=True)``
     (same agents, processes, ticks and run id) to ``out`` and compare the two recordings.
 
     Returns
@@ -218,7 +211,7 @@ def check_against(real: Path, out: Path) -> dict[str, Any]:
 
 
 def main() -> None:
-    """``python -m bench.recording OUT_DIR``: write one synthetic run directory (with
+    """``python -m bench.synthetic_run OUT_DIR``: write one synthetic run directory (with
     ``--check REAL_RUN``, the twin of a real run, compared with it)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out", type=Path, help="the run directory to create")
@@ -226,7 +219,7 @@ def main() -> None:
     ap.add_argument("--processes", type=int, default=16)
     ap.add_argument("--ticks", type=int, default=6_000)
     ap.add_argument("--check", type=Path, metavar="REAL_RUN",
-                    help="a real hosted lockstep run of grid_tree(local=True): write its "
+                    help="a real hosted lockstep run of write_grid_tree(local=True): write its "
                          "twin and compare the recordings (--n, --processes, --ticks unused)")
     args = ap.parse_args()
     if args.check is not None:

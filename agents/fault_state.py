@@ -2,7 +2,7 @@
 
 :class:`AgentFaults` holds an agent's scheduled and injected faults and answers, for a
 simulation time t, how its law, measurements and commands are changed. It acts on each
-kind's effects (:class:`~driftswarm.schema.faults.AgentEffect` and, for the law,
+kind's effects (:class:`~driftswarm.schema.fault_kinds.AgentEffect` and, for the law,
 :func:`~driftswarm.theory.local.faulted_law`), never on kind names. The controller
 (:mod:`driftswarm.agents.core`) asks and obeys; the world and the theory never see this
 object.
@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from driftswarm.schema.faults import AgentEffect, FaultSpec
+from driftswarm.schema.fault_kinds import AgentEffect, FaultSpec
 from driftswarm.theory.local import LocalLaw, faulted_law
 
 FloatArray = NDArray[np.float64]

@@ -1,0 +1,141 @@
+"""``driftswarm sweep SCENARIO``: how robust a formation is to sensors drawn at random.
+
+The summary gives ``P(unstable)`` with its 95 % Wilson interval and the p05/p50/p95 of
+the drift speed and shape error over the stable draws
+(:mod:`driftswarm.analysis.robustness_map`); ``--map`` does the same over a grid of
+(S, R) and draws the two heat maps; ``--check K`` runs K of the draws as real
+distributed lockstep runs. ``--workers`` bounds the worker processes
+(:mod:`driftswarm.analysis.sweep_workers`); results do not depend on it.
+"""
+
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+from driftswarm.analysis.robustness_map import (
+    SweepSummary,
+    check_runs,
+    check_spreads,
+    map_figure,
+    parse_map,
+    run_draws,
+    summarize_draws,
+    sweep_map,
+    text_summary,
+)
+from driftswarm.analysis.sweep_workers import PARALLEL_MIN_SECONDS, default_workers, sweep_workers, unit_size
+from driftswarm.schema.scenario import ScenarioError, load_scenario
+from driftswarm.theory.model import build_model, check_scenario
+from driftswarm.theory.sweep import (
+    BatchModel,
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The options of ``driftswarm sweep``."""
+    ap = argparse.ArgumentParser(prog="driftswarm sweep", description=__doc__.splitlines()[0])
+    ap.add_argument("scenario", help="scenario TOML file")
+    ap.add_argument("--draws", type=int, default=1000, help="draws (per grid cell with --map)")
+    ap.add_argument("--scale-spread", type=float, default=0.1, metavar="S",
+                    help="a_i uniform in [1-S, 1+S] (default 0.1)")
+    ap.add_argument("--rotation-spread", type=float, default=0.2, metavar="R",
+                    help="r_i uniform in [-R, R] radians (default 0.2)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--out", help="directory for sweep.json (and sweep.png with --map)")
+    ap.add_argument("--map", metavar="S1,S2,... x R1,R2,...",
+                    help="sweep a grid of (S, R) and draw the heat maps")
+    ap.add_argument("--check", type=int, default=0, metavar="K",
+                    help="run K draws as real distributed lockstep runs")
+    ap.add_argument("--workers", type=int, default=None, metavar="N",
+                    help="at most N processes evaluate the draws, each with single-threaded "
+                    "BLAS, started once the work left would take over "
+                    f"{PARALLEL_MIN_SECONDS:g} s in one (default: the cores available, "
+                    "started only while a core is idle; 1: all in this process); the "
+                    "results do not depend on it")
+    ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                    help="progress bar (default: when stderr is a terminal)")
+    return ap
+
+
+def main(argv: list[str]) -> int:
+    """``driftswarm sweep SCENARIO --draws N [...]``."""
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    if args.draws < 1:
+        ap.error("--draws must be >= 1")
+    if args.check < 0:
+        ap.error("--check must be >= 0")
+    if args.workers is not None and args.workers < 1:
+        ap.error("--workers must be >= 1")
+    workers = default_workers() if args.workers is None else args.workers
+    if threading.current_thread() is threading.main_thread():
+        # Ctrl-C is KeyboardInterrupt even when this process was started with SIGINT
+        # ignored (a background job of a shell script, nohup ... &: Python then keeps the
+        # ignore, and the sweep could not be interrupted), as every role's entry point does
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        grid = parse_map(args.map) if args.map else None
+        check_spreads([args.scale_spread], [args.rotation_spread])
+    except ValueError as exc:
+        ap.error(str(exc))
+    scen = check_scenario(load_scenario(args.scenario))
+    try:
+        bm = BatchModel(build_model(scen))
+    except ValueError as exc:
+        raise ScenarioError(scen.path, "agents", f"too large for a sweep: {exc}") from None
+    cells = len(grid[0]) * len(grid[1]) if grid else 1
+    total = args.draws * cells
+    units = cells * math.ceil(args.draws / unit_size(bm))
+    bar = _progress(args.progress, total)
+    try:
+        with sweep_workers(bm, workers, units, wait_idle=args.workers is None) as procs:
+            if grid is not None:
+                maps = sweep_map(scen, bm, grid[0], grid[1], args.draws, args.seed, bar, procs)
+            else:
+                draws, res, wall, cpu = run_draws(bm, scen.n, scen.dim, args.draws,
+                                                  args.scale_spread, args.rotation_spread,
+                                                  args.seed, bar, procs)
+            used = 1 if procs is None else procs.used
+    finally:
+        if bar is not None:
+            bar.close()
+    if grid is not None:
+        doc: dict[str, Any] = {"scenario": scen.name, "grid": [c.to_json() for c in maps],
+                               "scale_spreads": grid[0], "rotation_spreads": grid[1]}
+        out = Path(args.out or ".")
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "sweep.json").write_text(json.dumps(doc, indent=1))
+        map_figure(scen, grid[0], grid[1], maps, out / "sweep.png")
+        print(json.dumps(doc) if args.json else "\n\n".join(text_summary(scen, c)
+                                                             for c in maps))
+        print(f"driftswarm sweep: wrote {out / 'sweep.json'} and {out / 'sweep.png'}",
+              file=sys.stderr)
+        return 0
+    summ = summarize_draws(scen, res, args.scale_spread, args.rotation_spread, args.seed, wall,
+                           cpu, used)
+    if args.check:
+        summ = SweepSummary(**{**vars(summ), "check": check_runs(scen, draws, res, args.check)})
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "sweep.json").write_text(json.dumps(summ.to_json(), indent=1))
+    print(json.dumps(summ.to_json()) if args.json else text_summary(scen, summ))
+    return 0
+
+
+def _progress(enabled: bool | None, total: int) -> Any:
+    if enabled is None:
+        enabled = sys.stderr.isatty()
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="draw", file=sys.stderr, dynamic_ncols=True, desc="sweep")
