@@ -362,8 +362,9 @@ class HostController:
     """The agents of one hosting process, computed as one (pure).
 
     Every hosted agent keeps its own :class:`AgentController` (sensor, law, faults,
-    counters). Those with no fault scheduled or injected, no view and the default law
-    are evaluated together as one sparse product over the rows the host's agents sense::
+    counters). With several agents, those with no fault scheduled or injected, no view
+    and the default law are evaluated together as one sparse product over the rows the
+    host's agents sense (an agent alone steps through its own controller)::
 
         u = G p[rows] + c,   G_ki = Σ_j H_kj,  G_kj = -H_kj,  H_kj = (κμ_kj - ω_kj I) D_k
 
@@ -399,7 +400,7 @@ class HostController:
                                      [f for f in faults if f.agent == law.agent], max_age,
                                      control, history=self.history) for law in laws]
         self.ids = np.array([law.agent for law in laws], dtype=np.int64)
-        self.batched = control is displacement_consensus
+        self.batched = control is displacement_consensus and len(laws) > 1
         m, k = self.m, len(laws)
         r_idx: list[NDArray[np.intp]] = []
         c_idx: list[NDArray[np.intp]] = []

@@ -1,16 +1,27 @@
-"""The agent node: one agent's controller on the bus.
+"""The agent process: its agents' controllers on the bus, one or many, by one path.
 
-It subscribes to the world's state, hands each one to the agent's pure controller
-(:class:`~driftswarm.agents.core.AgentController`: its own sensor ``D_i``, control law and
-faults) and publishes what comes back under its own key prefix. It knows nothing of the
-others beyond what arrives on the bus. Several nodes may share one process and one
-session: a node owns no process state (a ``crash`` fault is the exception: it kills the
-hosting process, by design).
+A :class:`Host` holds the agents of one process (one, usually; a block of the hosting
+layout with ``--agents-per-process``). It subscribes once to the world's state, hands
+each one to its agents' pure controllers
+(:class:`~driftswarm.agents.core.HostController`: each agent's own sensor ``D_i``, control
+law and faults) and publishes what comes back under their own keys. Each agent keeps its
+own presence (:class:`HostedAgent`: liveliness token, info and inject answers). The
+agents know nothing of the others beyond what arrives on the bus.
 
-- lockstep: answer every state (tick k) with the command for tick k;
-- realtime: a timer at the agent's own rate uses the newest state it has and reports
-  how old it is (``age``, simulation seconds); data older than ``run.max_age`` counts
-  as missing: no command is sent, and it is counted.
+- lockstep: answer every state (tick k) with the commands for tick k;
+- realtime: one thread serves every agent at its own rate
+  (:class:`~driftswarm.agents.core.Schedule`), each due agent computing from the newest
+  state and reporting how old it is (``age``, simulation seconds); data older than
+  ``run.max_age`` counts as missing: no command is sent, and it is counted.
+
+An agent alone in its process sends :class:`~driftswarm.schema.messages.Command` on
+``agent/<id>/cmd``, keeps its token on ``agent/<id>/alive`` and answers on its own
+``agent/<id>/info`` and ``/inject``; a block of several sends one
+:class:`~driftswarm.schema.messages.Batch` per step on ``host/<h>/cmd``, keeps the tokens
+under ``host/<h>/alive/`` and answers on ``agent/*/info`` and ``agent/*/inject`` (what
+the run's access control allows each: :mod:`driftswarm.deploy.access`). A crash fault
+kills an agent alone in its process with SIGKILL; in a block, that agent leaves and the
+others go on.
 
 Faults come from the scenario's ``[[faults]]`` and from live ``driftswarm inject``
 requests, which are acknowledged and announced as events.
@@ -36,15 +47,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from driftswarm.agents.core import (
-    AgentController,
-    CrashDue,
-    Garbage,
-    HostController,
-    HostStep,
-    Schedule,
-    TickGuard,
-)
+from driftswarm.agents.core import AgentController, HostController, HostStep, Schedule, TickGuard
 from driftswarm.runtime.proc import RateLimitedLog, identity, setup_logging, versions
 from driftswarm.schema.assembly import StateAssembler
 from driftswarm.schema.codec import DropCounter, decode, encode
@@ -52,8 +55,7 @@ from driftswarm.schema.fault_kinds import parse_fault
 from driftswarm.schema.keys import Keys, blocks_of_rows, host_blocks
 from driftswarm.schema.messages import Ack, Batch, Command, Control, Event, Info, Inject, State, WireError
 from driftswarm.schema.scenario import Scenario, ScenarioError
-from driftswarm.theory.local import ControlLaw, LocalLaw, displacement_consensus, local_laws
-from driftswarm.theory.model import build_model
+from driftswarm.theory.local import ControlLaw, LocalLaw, displacement_consensus
 
 
 class AgentView(Protocol):
@@ -75,6 +77,9 @@ class AgentConfig:
     scenario : Scenario
     agent_ids : tuple of int
         Scenario ids hosted by this process (one, usually).
+    laws : tuple of LocalLaw
+        Their laws, in ``agent_ids`` order (built for them alone:
+        :func:`~driftswarm.theory.local.laws_for`).
     run_id : str
     mode : str
         ``lockstep`` or ``realtime``.
@@ -97,6 +102,7 @@ class AgentConfig:
 
     scenario: Scenario
     agent_ids: tuple[int, ...]
+    laws: tuple[LocalLaw, ...]
     run_id: str
     mode: str = "lockstep"
     speed: float = 1.0
@@ -105,6 +111,10 @@ class AgentConfig:
     law: ControlLaw = field(default=displacement_consensus)
     view: Callable[[int], AgentView] | None = None
     agents_per_process: int = 1
+
+    def __post_init__(self) -> None:
+        if tuple(law.agent for law in self.laws) != tuple(self.agent_ids):
+            raise ValueError("laws must be the hosted agents' own, in agent_ids order")
 
     @functools.cached_property
     def ids(self) -> tuple[int, ...]:
@@ -208,203 +218,281 @@ class StateFeed:
                 "state_bytes_per_tick": self.bytes / self.states if self.states else None}
 
 
-class AgentNode:
-    """One agent on a session.
+class HostedAgent:
+    """One hosted agent's own presence on the bus: its liveliness token, its rate, and
+    its answers to info and inject queries (the :class:`Host` holds the subscribers,
+    publishers and the lock).
 
     Parameters
     ----------
-    local : LocalLaw
-    cfg : AgentConfig
-    session : zenoh.Session
-    stop : threading.Event
-        Set when this node should end (shared by the nodes of a process).
-    ctl : AgentController, optional
-        The agent's controller, when a host built it (default: its own).
-    hosted : bool
-        Other agents share the process: a crash stops this agent only.
+    host : Host
+    ctl : AgentController
+        The agent's controller (one of the host's :class:`HostController`).
+    alive_key : str
+        Its liveliness token's key.
     """
 
-    def __init__(self, local: LocalLaw, cfg: AgentConfig, session: Any,
-                 stop: threading.Event, ctl: AgentController | None = None,
-                 hosted: bool = False) -> None:
-        self.cfg, self.session, self.stop = cfg, session, stop
-        self.keys = Keys(cfg.run_id)
-        self.id = local.agent
-        self.scen = cfg.scenario
-        self.m = self.scen.dim
-        self.ids = cfg.ids
+    def __init__(self, host: Host, ctl: AgentController, alive_key: str) -> None:
+        self.host, self.ctl, self.alive_key = host, ctl, alive_key
+        self.id = ctl.id
+        scen = host.cfg.scenario
+        spec = scen.agents[scen.index_of(self.id)]
+        self.rate = spec.rate or scen.run.agent_rate  # Hz of simulation time
         self.log = setup_logging(f"agent[{self.id}]")
-        self.rlog = RateLimitedLog(self.log)
-        self.drops = DropCounter()
-        self._view: AgentView | None = None
-        self.ctl = ctl if ctl is not None else AgentController(
-            local, cfg.run_id, cfg.index_of,
-            [f for f in self.scen.faults if f.agent == self.id], self.scen.run.max_age,
-            cfg.law)
-        self.hosted = hosted
         self.crashed = False
-        self._newest: tuple[State, float] | None = None
-        self.guard = TickGuard(self.scen.run.dt, cfg.mode, cfg.speed)
-        self._lock = threading.RLock()
-        spec = self.scen.agents[local.index]
-        self.rate = spec.rate or self.scen.run.agent_rate  # Hz of simulation time
-        self._decls: list[Any] = []
-        self._pub: Any = None
         self._token: Any = None
-        self.alive_key = self.keys.agent_alive(self.id)
-        """Its liveliness token's key (a host puts a hosted agent's under its block)."""
-        self._timer: threading.Thread | None = None
-        self.feed: StateFeed | None = None
-        self.world_seen = threading.Event()
-        self.final_seen = threading.Event()
+        self._view: AgentView | None = None
 
-    # --- lifecycle ---------------------------------------------------------------------
-    def start(self, own_subscribers: bool = True, publisher: bool = True,
-              queryables: bool = True, timer: bool = True) -> None:
-        """Declare subscribers, queryables and publisher, then the liveliness token.
-
-        Parameters
-        ----------
-        own_subscribers : bool
-            False when a host process delivers the world's state and control messages
-            (and the world's liveliness) to several nodes from one subscriber each (see
-            :func:`run`).
-        publisher : bool
-            False when the host publishes this agent's commands.
-        queryables : bool
-            False when the host answers this agent's info and inject queries (zenoh's
-            Python binding gives every callback a thread of its own: 625 agents with two
-            queryables each were 1,250 threads in one process).
-        timer : bool
-            Realtime: False when the host's one thread computes this agent at its rate.
-        """
-        s, k = self.session, self.keys
-        if self.cfg.view is not None:
-            view = self._view = self.cfg.view(self.id)
+    def start(self) -> None:
+        """Open its view (if the run logs agents' views), then declare its token."""
+        cfg = self.host.cfg
+        if cfg.view is not None:
+            view = self._view = cfg.view(self.id)
             self.ctl.view = lambda t, own, measured: view.agent_view(self.id, t, own, measured)
+        self._token = self.host.session.liveliness().declare_token(self.alive_key)
 
-        cc = command_congestion(self.cfg.mode)
-        if publisher:
-            self._pub = s.declare_publisher(k.agent_cmd(self.id), express=True,
-                                            congestion_control=cc)
-        self.feed = StateFeed(self.cfg, self.ctl._rows, self.on_state, self.drop) \
-            if own_subscribers else None
-        subs = [*(self.feed.declare(s) if self.feed is not None else []),
-                s.declare_subscriber(k.world_control, self._on_control),
-                s.liveliness().declare_subscriber(k.world_alive, self._on_world_alive,
-                                                  history=True)] if own_subscribers else []
-        self._decls = [
-            *subs,
-            *([s.declare_queryable(k.agent_info(self.id), self._on_info),
-               s.declare_queryable(k.agent_inject(self.id), self._on_inject)]
-              if queryables else []),
-        ]
-        if self.cfg.mode == "realtime" and timer:
-            self._timer = threading.Thread(target=self._tick_loop, name=f"agent-{self.id}",
-                                           daemon=True)
-            self._timer.start()
-        self._token = s.liveliness().declare_token(self.alive_key)
-
-    def crash(self, why: str) -> None:
-        """A hosted agent's crash: it leaves (token first) and sends nothing more; the
-        process and its other agents go on."""
-        self.log.warning("%s: agent %d stops (its process goes on)", why, self.id)
-        self.crashed = True
-        self._leave()
-
-    def _leave(self) -> None:
-        """Undeclare the token first (the world sees us leave), then everything else."""
+    def leave(self, why: str | None = None) -> None:
+        """Undeclare its token (the world sees it leave); with ``why``, it crashed: it
+        sends nothing more, and the process's other agents go on."""
+        if why is not None:
+            self.log.warning("%s: agent %d stops (its process goes on)", why, self.id)
+            self.crashed = True
         if self._token is not None:
             self._token.undeclare()
             self._token = None
-        for d in self._decls:
-            d.undeclare()
-        self._decls = []
 
     def close(self) -> None:
-        """Undeclare everything (token first, so the world sees us leave)."""
-        self._leave()
-        if self._timer is not None:
-            self._timer.join(timeout=1.0)
+        self.leave()
         if self._view is not None:
             self._view.close()
             self._view = None
 
-    # --- control -------------------------------------------------------------------------
-    def _step(self, newest: State, age: float) -> None:
-        """One control step at the newest state's simulation time: publish its output."""
-        if self.crashed:
-            return
+    def on_info(self, query: Any) -> None:
+        host = self.host
+        info = Info(host.keys.run, "agent", self.id, version=versions()["driftswarm"],
+                    extra={"mode": host.cfg.mode, "rate_hz": self.rate,
+                           "dropped": host.drops.as_list(), "dropped_total": host.drops.total,
+                           "counts": dict(self.ctl.counts)}, **identity())
+        query.reply(host.keys.agent_info(self.id), encode(info))
+
+    def on_inject(self, query: Any) -> None:
+        """Apply a live fault and acknowledge it (or say why not)."""
+        host = self.host
+        keys, scen = host.keys, host.cfg.scenario
+        key = keys.agent_inject(self.id)
+        with host.lock:
+            now = self.ctl.now
         try:
-            out = self.ctl.step(newest, age)
-        except CrashDue as exc:
-            if self.hosted:
-                self.crash(str(exc))
-                return
-            self.log.warning("%s: SIGKILL to this process", exc)
-            os.kill(os.getpid(), signal.SIGKILL)
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            req = decode(payload, keys.run, Inject)
+            raw = dict(req.fault)
+            raw["agent"] = self.id
+            raw.setdefault("at", now)
+            duration = raw.pop("duration", None)
+            if duration is not None:
+                raw["until"] = float(raw["at"]) + float(duration)
+            fault = parse_fault(raw, scen, source="inject", fld="fault")
+        except (WireError, ScenarioError, TypeError, ValueError) as exc:
+            if isinstance(exc, WireError):
+                host.drops.add(key, "inject", exc.reason)
+            query.reply(key, encode(Ack(keys.run, now, False, str(exc))))
             return
-        if isinstance(out, Command):
-            self._pub.put(encode(out))
-        elif isinstance(out, Garbage):
-            self._pub.put(out.payload)
-        elif self.ctl.skipped == "stale":
+        with host.lock:
+            self.ctl.add(fault)
+        text = f"injected: {fault.describe()}"
+        self.log.info("%s", text)
+        if host.stop.is_set():
+            return
+        host.session.put(keys.agent_events(self.id),
+                         encode(Event(keys.run, f"agent/{self.id}", "fault", now, text,
+                                      {**fault.to_dict(), "phase": "start", "live": True})))
+        query.reply(key, encode(Ack(keys.run, now, True, text)))
+
+
+class Host:
+    """The agents of one process on a session (module docstring): one subscriber each
+    for the world's state, control and liveliness, one
+    :class:`~driftswarm.agents.core.TickGuard`, one lock, one drop counter; per agent a
+    :class:`HostedAgent`.
+
+    Parameters
+    ----------
+    cfg : AgentConfig
+    laws : list of LocalLaw
+        The hosted agents' laws, in ``cfg.agent_ids`` order.
+    session : zenoh.Session
+    stop : threading.Event
+        Set when the process should end.
+    """
+
+    def __init__(self, cfg: AgentConfig, laws: list[LocalLaw], session: Any,
+                 stop: threading.Event) -> None:
+        scen = cfg.scenario
+        self.cfg, self.session, self.stop = cfg, session, stop
+        self.keys = Keys(cfg.run_id)
+        self.ctl = HostController(laws, cfg.run_id, cfg.index_of,
+                                  list(scen.faults), scen.run.max_age, cfg.law)
+        self.guard = TickGuard(scen.run.dt, cfg.mode, cfg.speed)
+        self.lock = threading.RLock()
+        self.drops = DropCounter()
+        self.log = setup_logging(f"agent[{laws[0].agent}]" if len(laws) == 1
+                                 else f"host[{laws[0].agent}..{laws[-1].agent}]")
+        self.rlog = RateLimitedLog(self.log)
+        ids = tuple(cfg.agent_ids)
+        blocks = host_blocks(cfg.ids, cfg.agents_per_process)
+        self.host = blocks.index(ids) if cfg.agents_per_process > 1 and ids in blocks else None
+        """This process's block of the hosting layout (None: it sends per-agent commands)."""
+        self.agents = [HostedAgent(self, c, self.keys.agent_alive(c.id) if self.host is None
+                                   else self.keys.host_alive(self.host, c.id))
+                       for c in self.ctl.ctls]
+        self._by_inject = {self.keys.agent_inject(a.id): a for a in self.agents}
+        self.seq = 0
+        self.feed = StateFeed(cfg, self.ctl.rows, self._on_state, self.drop)
+        self.world_seen = threading.Event()
+        self.final_seen = threading.Event()
+        self._pub: Any = None
+        self._agent_pubs: dict[int, Any] = {}
+        self._decls: list[Any] = []
+        self._newest: tuple[State, float] | None = None
+        self._timer: threading.Thread | None = None
+
+    # --- lifecycle ---------------------------------------------------------------------
+    def start(self) -> None:
+        """Publisher(s), subscribers and queryables, then every agent's token."""
+        versions()  # read once now, not by hundreds of info queries answered at once
+        s, k = self.session, self.keys
+        cc = command_congestion(self.cfg.mode)
+        if self.host is not None:
+            self._pub = s.declare_publisher(k.host_cmd(self.host), express=True,
+                                            congestion_control=cc)
+            self._decls.append(s.declare_queryable(k.host_info(self.host), self._on_info))
+        else:
+            self._agent_pubs = {a.id: s.declare_publisher(k.agent_cmd(a.id), express=True,
+                                                          congestion_control=cc)
+                                for a in self.agents}
+        # one agent answers on its own keys; a block on the wildcards its grant allows
+        # (zenoh's Python binding gives every queryable callback a thread of its own)
+        single = len(self.agents) == 1
+        info_keys = [k.agent_info(self.agents[0].id)] if single else [f"{k.prefix}/agent/*/info"]
+        inject_keys = [k.agent_inject(self.agents[0].id)] if single \
+            else [f"{k.prefix}/agent/*/inject"]
+        self._decls += [*self.feed.declare(s),
+                        s.declare_subscriber(k.world_control, self._on_control),
+                        s.liveliness().declare_subscriber(k.world_alive, self._on_world_alive,
+                                                          history=True),
+                        *(s.declare_queryable(q, self._on_agent_info) for q in info_keys),
+                        *(s.declare_queryable(q, self._on_inject) for q in inject_keys)]
+        if self.cfg.mode == "realtime":
+            self._timer = threading.Thread(target=self._tick_loop, name="host-agents",
+                                           daemon=True)
+            self._timer.start()
+        for agent in self.agents:
+            agent.start()
+
+    def close(self) -> None:
+        """Every agent's token first (the world sees them leave), then everything else."""
+        for agent in self.agents:
+            agent.close()
+        for d in self._decls:
+            d.undeclare()
+        self._decls = []
+        if self._timer is not None:
+            self._timer.join(timeout=1.0)
+
+    # --- control -------------------------------------------------------------------------
+    def _on_state(self, st: State) -> None:
+        """A valid state arrived: unless its tick is implausible (dropped and counted),
+        keep what the agents see; in lockstep, answer it."""
+        with self.lock:
+            if not self.admit(st):
+                return
+            if st.final:
+                self.final_seen.set()
+            self.ctl.observe(st)
+            if self.cfg.mode != "lockstep":
+                if self._newest is None or st.tick > self._newest[0].tick:
+                    self._newest = (st, time.monotonic())
+            elif not st.final:
+                self._send(st, self.ctl.step(st, 0.0))
+
+    def _tick_loop(self) -> None:
+        """Realtime: every hosted agent at its own rate, served by this one thread."""
+        speed = self.cfg.speed
+        sched = Schedule(np.array([1.0 / (a.rate * speed) for a in self.agents]),
+                         time.monotonic())
+        while not self.stop.is_set():
+            with self.lock:
+                now = time.monotonic()  # inside: no state arrives after it before the step
+                sched.active = ~self.ctl.crashed
+                due = sched.due(now)
+                newest = self._newest
+                if newest is not None and not newest[0].final and due.any():
+                    st, arrived = newest
+                    age = (now - arrived) * speed
+                    self._send(st, self.ctl.step(st, age, due), age)
+            left = sched.wake() - time.monotonic()
+            if left > 0 and self.stop.wait(min(left, 1.0)):
+                return
+
+    def _send(self, st: State, out: HostStep, age: float = 0.0) -> None:
+        """Publish one step's commands (computed from ``st``, data ``age`` old, sim s): one
+        batch, or one command per agent. An agent alone in its process that reached its
+        crash fault is killed with the process."""
+        max_age = self.cfg.scenario.run.max_age
+        if max_age is not None and age > max_age:
             self.warn_stale(age)
+        for agent in self.agents:
+            if agent.id in out.crashed:
+                why = f"crash fault at t={st.t:.3f}"
+                if len(self.agents) == 1:
+                    self.log.warning("%s: SIGKILL to this process", why)
+                    os.kill(os.getpid(), signal.SIGKILL)
+                    return
+                agent.leave(why)
+        for aid, payload in out.garbage:
+            pub = self._agent_pubs.get(aid)
+            if pub is not None:
+                pub.put(payload)
+            else:
+                self.session.put(self.keys.agent_cmd(aid), payload)
+        ids = self.ctl.ids[out.rows]
+        if self.host is not None:
+            self.seq += 1
+            k = len(ids)
+            if k:
+                self._pub.put(encode(Batch(self.keys.run, self.host, st.t, ids,
+                                           np.full(k, st.tick, dtype=np.int64),
+                                           np.full(k, st.t), out.u, np.full(k, age),
+                                           self.seq)))
+            return
+        for aid, u in zip(ids.tolist(), out.u, strict=True):
+            self.seq += 1
+            self._agent_pubs[aid].put(encode(Command(self.keys.run, aid, st.tick, st.t, u,
+                                                     age, self.seq)))
 
     def warn_stale(self, age: float) -> None:
         """Say (rate-limited) that a step's neighbour data was older than ``max_age``."""
         self.rlog.warning("stale", f"neighbour data {age:.3f} s old > max_age "
-                                   f"{self.scen.run.max_age:g}")
+                                   f"{self.cfg.scenario.run.max_age:g}")
 
     def drop(self, key: str, exc: WireError) -> None:
         """Count (and log, rate-limited) a malformed message from the world."""
         self.drops.add(key, "world", exc.reason)
         self.rlog.warning(f"drop:{exc.reason}", f"dropped message on {key}: {exc}")
 
-    def admit(self, guard: TickGuard, st: State) -> bool:
-        """Whether ``guard`` finds the state's tick plausible now; an implausible state is
-        dropped, counted and logged (rate-limited) here."""
-        why = guard.check(st.tick, st.t, time.monotonic())
+    def admit(self, st: State) -> bool:
+        """Whether the guard finds the state's tick plausible now; an implausible state
+        is dropped, counted and logged (rate-limited) here."""
+        why = self.guard.check(st.tick, st.t, time.monotonic())
         if why is None:
             return True
         self._implausible(self.keys.world_state, why,
-                          f"tick {st.tick} at t={st.t:g} after tick {guard.tick}")
+                          f"tick {st.tick} at t={st.t:g} after tick {self.guard.tick}")
         return False
 
     def _implausible(self, key: str, why: str, text: str) -> None:
         self.drops.add(key, "world", why)
         self.rlog.warning(f"drop:{why}", f"dropped message on {key}: {why}: {text}")
-
-    def on_state(self, st: State) -> None:
-        """A valid state arrived: unless its tick is implausible (dropped and counted),
-        keep what this agent sees; in lockstep, answer it."""
-        with self._lock:
-            if not self.admit(self.guard, st):
-                return
-            if st.final:
-                self.final_seen.set()
-            self.ctl.observe(st)
-            if self.cfg.mode == "lockstep":
-                if not st.final:
-                    self._step(st, 0.0)
-            elif self._newest is None or st.tick > self._newest[0].tick:
-                self._newest = (st, time.monotonic())
-
-    def _tick_loop(self) -> None:
-        period = 1.0 / (self.rate * self.cfg.speed)
-        nxt = time.monotonic()
-        while not self.stop.is_set() and not self.crashed:
-            nxt += period
-            with self._lock:
-                newest = self._newest
-                if newest is not None and not newest[0].final:
-                    st, arrived = newest
-                    self._step(st, (time.monotonic() - arrived) * self.cfg.speed)
-            left = nxt - time.monotonic()
-            if left < -period:  # fell behind: skip, do not burst
-                nxt = time.monotonic()
-            elif left > 0 and self.stop.wait(left):
-                return
 
     # --- control plane -----------------------------------------------------------------
     def _on_control(self, sample: Any) -> None:
@@ -413,7 +501,7 @@ class AgentNode:
         except WireError as exc:
             self.drops.add(str(sample.key_expr), "world", exc.reason)
             return
-        with self._lock:
+        with self.lock:
             why = self.guard.check_time(msg.t, time.monotonic())
         if why is not None:
             self._implausible(str(sample.key_expr), why, f"{msg.action} at t={msg.t:g}")
@@ -447,161 +535,22 @@ class AgentNode:
                              self.cfg.world_loss_timeout)
             self.stop.set()
 
-    def _on_info(self, query: Any) -> None:
-        info = Info(self.keys.run, "agent", self.id, version=versions()["driftswarm"],
-                    extra={"mode": self.cfg.mode, "rate_hz": self.rate,
-                           "dropped": self.drops.as_list(), "dropped_total": self.drops.total,
-                           "counts": dict(self.ctl.counts)}, **identity())
-        query.reply(self.keys.agent_info(self.id), encode(info))
-
-    def _on_inject(self, query: Any) -> None:
-        """Apply a live fault and acknowledge it (or say why not)."""
-        key = self.keys.agent_inject(self.id)
-        with self._lock:
-            now = self.ctl.now
-        try:
-            payload = query.payload.to_bytes() if query.payload is not None else b""
-            req = decode(payload, self.keys.run, Inject)
-            raw = dict(req.fault)
-            raw["agent"] = self.id
-            raw.setdefault("at", now)
-            duration = raw.pop("duration", None)
-            if duration is not None:
-                raw["until"] = float(raw["at"]) + float(duration)
-            fault = parse_fault(raw, self.scen, source="inject", fld="fault")
-        except (WireError, ScenarioError, TypeError, ValueError) as exc:
-            if isinstance(exc, WireError):
-                self.drops.add(key, "inject", exc.reason)
-            query.reply(key, encode(Ack(self.keys.run, now, False, str(exc))))
-            return
-        with self._lock:
-            self.ctl.add(fault)
-        text = f"injected: {fault.describe()}"
-        self.log.info("%s", text)
-        if self.stop.is_set():
-            return
-        self.session.put(self.keys.agent_events(self.id),
-                         encode(Event(self.keys.run, f"agent/{self.id}", "fault", now, text,
-                                      {**fault.to_dict(), "phase": "start", "live": True})))
-        query.reply(key, encode(Ack(self.keys.run, now, True, text)))
-
-
-class Host:
-    """A process hosting several agents, computed as one (module docstring).
-
-    One subscriber each for the world's state, control and liveliness; one
-    :class:`~driftswarm.agents.core.TickGuard`; per agent an :class:`AgentNode` for its
-    token, info and inject queryables (sharing the host's lock, guard and drop counter).
-    Lockstep: every state is answered at once. Realtime: one thread serves every
-    agent's own rate (:class:`~driftswarm.agents.core.Schedule`), each due agent
-    computing from the newest state, and the due agents' commands leave as one batch
-    (with their data age); no thread per agent.
-    """
-
-    def __init__(self, cfg: AgentConfig, laws: list[LocalLaw], session: Any,
-                 stop: threading.Event) -> None:
-        scen = cfg.scenario
-        self.cfg, self.session, self.stop = cfg, session, stop
-        self.keys = Keys(cfg.run_id)
-        self.ctl = HostController(laws, cfg.run_id, cfg.index_of,
-                                  list(scen.faults), scen.run.max_age, cfg.law)
-        self.nodes = [AgentNode(law, cfg, session, stop, ctl=c, hosted=True)
-                      for law, c in zip(laws, self.ctl.ctls, strict=True)]
-        self.guard = TickGuard(scen.run.dt, cfg.mode, cfg.speed)
-        self.lock = threading.RLock()
-        first = self.nodes[0]
-        self.drops = first.drops
-        for node in self.nodes:
-            node.guard, node._lock, node.drops = self.guard, self.lock, self.drops
-        blocks = host_blocks(cfg.ids, cfg.agents_per_process)
-        ids = tuple(cfg.agent_ids)
-        self.host = blocks.index(ids) if ids in blocks else None
-        """This process's block of the hosting layout (None: it sends per-agent commands)."""
-        self.seq = 0
-        self._by_inject = {self.keys.agent_inject(n.id): n for n in self.nodes}
-        self.feed: StateFeed
-        self._pub: Any = None
-        self._agent_pubs: dict[int, Any] = {}
-        self._decls: list[Any] = []
-        self._newest: tuple[State, float] | None = None
-        self._timer: threading.Thread | None = None
-
-    def start(self) -> None:
-        """Subscribers and publisher(s), then every agent's queryables and token."""
-
-        versions()  # read once now, not by hundreds of info queries answered at once
-
-        s, k = self.session, self.keys
-        block = command_congestion(self.cfg.mode)
-        if self.host is not None:
-            self._pub = s.declare_publisher(k.host_cmd(self.host), express=True,
-                                            congestion_control=block)
-            self._decls.append(s.declare_queryable(k.host_info(self.host), self._on_info))
-        else:
-            self._agent_pubs = {n.id: s.declare_publisher(k.agent_cmd(n.id), express=True,
-                                                          congestion_control=block)
-                                for n in self.nodes}
-        first = self.nodes[0]
-        self.feed = StateFeed(self.cfg, self.ctl.rows, self._on_state, first.drop)
-        self._decls += [*self.feed.declare(s),
-                        s.declare_subscriber(k.world_control, first._on_control),
-                        s.liveliness().declare_subscriber(k.world_alive,
-                                                          first._on_world_alive, history=True),
-                        s.declare_queryable(f"{k.prefix}/agent/*/info", self._on_agent_info),
-                        s.declare_queryable(f"{k.prefix}/agent/*/inject", self._on_inject)]
-        for node in self.nodes:
-            if self.host is not None:  # one key per block: see the wire's key layout
-                node.alive_key = k.host_alive(self.host, node.id)
-            node.start(own_subscribers=False, publisher=False, queryables=False, timer=False)
-        if self.cfg.mode == "realtime":
-            self._timer = threading.Thread(target=self._tick_loop, name="host-agents",
-                                           daemon=True)
-            self._timer.start()
-
-    def _tick_loop(self) -> None:
-        """Realtime: every hosted agent at its own rate, served by this one thread."""
-        speed = self.cfg.speed
-        sched = Schedule(np.array([1.0 / (n.rate * speed) for n in self.nodes]),
-                         time.monotonic())
-        while not self.stop.is_set():
-            with self.lock:
-                now = time.monotonic()  # inside: no state arrives after it before the step
-                sched.active = ~self.ctl.crashed
-                due = sched.due(now)
-                newest = self._newest
-                if newest is not None and not newest[0].final and due.any():
-                    st, arrived = newest
-                    age = (now - arrived) * speed
-                    self._send(st, self.ctl.step(st, age, due), age)
-            left = sched.wake() - time.monotonic()
-            if left > 0 and self.stop.wait(min(left, 1.0)):
-                return
-
     def _on_agent_info(self, query: Any) -> None:
         """An info query on ``agent/<id>/info`` (or a wildcard): each hosted agent it
         names answers for itself."""
         import zenoh
 
         asked = zenoh.KeyExpr(str(query.key_expr))
-        for node in self.nodes:
-            if not node.crashed and asked.intersects(zenoh.KeyExpr(self.keys.agent_info(node.id))):
-                node._on_info(query)
+        for agent in self.agents:
+            if not agent.crashed and asked.intersects(zenoh.KeyExpr(self.keys.agent_info(agent.id))):
+                agent.on_info(query)
 
     def _on_inject(self, query: Any) -> None:
         """A live fault for one hosted agent (``agent/<id>/inject``; other agents' and
         wildcard queries are not this process's to answer)."""
-        node = self._by_inject.get(str(query.key_expr))
-        if node is not None and not node.crashed:
-            node._on_inject(query)
-
-    def close(self) -> None:
-        for node in self.nodes:
-            node.close()
-        for d in self._decls:
-            d.undeclare()
-        self._decls = []
-        if self._timer is not None:
-            self._timer.join(timeout=1.0)
+        agent = self._by_inject.get(str(query.key_expr))
+        if agent is not None and not agent.crashed:
+            agent.on_inject(query)
 
     def _on_info(self, query: Any) -> None:
         """The process's identity and its agents' counters, in one reply."""
@@ -617,64 +566,13 @@ class Host:
                            "counts": counts, **self.feed.stats()}, **identity())
         query.reply(self.keys.host_info(self.host), encode(info))
 
-    def _on_state(self, st: State) -> None:
-        first = self.nodes[0]
-        with self.lock:
-            if not first.admit(self.guard, st):
-                return
-            if st.final:
-                first.final_seen.set()
-            self.ctl.observe(st)
-            if self.cfg.mode != "lockstep":
-                if self._newest is None or st.tick > self._newest[0].tick:
-                    self._newest = (st, time.monotonic())
-            elif not st.final:
-                self._send(st, self.ctl.step(st, 0.0))
-
-    def _send(self, st: State, out: HostStep, age: float = 0.0) -> None:
-        """Publish one step's commands (computed from ``st``, data ``age`` old, sim s): one
-        batch, or one command per agent."""
-        max_age = self.cfg.scenario.run.max_age
-        if max_age is not None and age > max_age:
-            self.nodes[0].warn_stale(age)
-        for node in self.nodes:
-            if node.id in out.crashed:
-                node.crash(f"crash fault at t={st.t:.3f}")
-        for aid, payload in out.garbage:
-            self.session.put(self.keys.agent_cmd(aid), payload)
-        ids = self.ctl.ids[out.rows]
-        if self.host is not None:
-            self.seq += 1
-            k = len(ids)
-            if k:
-                self._pub.put(encode(Batch(self.keys.run, self.host, st.t, ids,
-                                           np.full(k, st.tick, dtype=np.int64),
-                                           np.full(k, st.t), out.u, np.full(k, age),
-                                           self.seq)))
-            return
-        for aid, u in zip(ids.tolist(), out.u, strict=True):
-            self.seq += 1
-            self._agent_pubs[aid].put(encode(Command(self.keys.run, aid, st.tick, st.t, u,
-                                                     age, self.seq)))
-
 
 def run(cfg: AgentConfig, session: Any, stop: threading.Event) -> int:
-    """Host the configured agents on ``session`` until stopped: one agent as an
-    :class:`AgentNode`, several as one :class:`Host`."""
-    laws = local_laws(build_model(cfg.scenario), list(cfg.ids))
-    hosted_laws = [laws[cfg.index_of[aid]] for aid in cfg.agent_ids]
-    if len(hosted_laws) > 1:
-        host = Host(cfg, hosted_laws, session, stop)
-        try:
-            host.start()
-            stop.wait()
-        finally:
-            host.close()
-        return 0
-    node = AgentNode(hosted_laws[0], cfg, session, stop)
+    """Host the configured agents on ``session`` until stopped."""
+    host = Host(cfg, list(cfg.laws), session, stop)
     try:
-        node.start()
+        host.start()
         stop.wait()
     finally:
-        node.close()
+        host.close()
     return 0

@@ -222,20 +222,14 @@ class SweepPool:
 
 PARALLEL_MIN_SECONDS = 1.0
 """Workers are started once the units still to do would take this long in this process
-(each as long as the last one done here; in a map the cells differ): starting two takes
-about 0.3 to 0.5 s of
-wall clock on a 2-core machine, so below this one process is as fast (measured: 20,000
-draws of the paper's tree, 0.1 to 0.2 s in one process, took 0.4 s with 2 workers)."""
+(each as long as the last one done here; in a map the cells differ): below it, starting
+the workers costs more wall clock than they save (docs: benchmarks)."""
 
 IDLE_MIN_CORES = 0.5
 """Workers are started only if the cores this process may use were idle for at least this
 many cores' worth of time while the last unit ran here (``/proc/stat``; not checked where
-it cannot be read): a worker on a core that other work keeps busy adds no throughput.
-Measured on a 2-core machine whose other work used about one core (45 alternating runs
-of 2,000 draws of a 100-agent tree at R = 1.7): 2 workers gave a median 480 draws/s of
-wall clock against 540 in one process (the two together got the one core left, and each
-draw took more CPU); with the second core free they gave 1,013 to 1,410 against 815 to
-860."""
+it cannot be read): a worker on a core that other work keeps busy adds no throughput
+(docs: benchmarks)."""
 
 
 class Workers:

@@ -114,7 +114,8 @@ def synth_run(run_dir: Path, n: int = 10_000, processes: int = 16, ticks: int = 
         "command_timeout": scen.run.command_timeout, "max_speed": scen.run.max_speed,
         "integrator": "euler", "started": wall0, "exit_reason": "completed",
         "ids": list(ids), "dim": m, "wire_version": VERSION, "agents_per_process": per,
-        "state_blocks": True, "processes": {f"host/{h}": {} for h in range(len(blocks))},
+        "state_blocks": True, "blocks": [list(b) for b in blocks],
+        "processes": {f"host/{h}": {} for h in range(len(blocks))},
         "synthetic": "bench.synthetic_run.synth_run"}
     rec = Recorder(run_dir / "run.mcap")
 

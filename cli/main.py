@@ -15,11 +15,8 @@ SINGLE_THREAD_COMMANDS = ("run", "world", "agent", "viz", "sweep")
 the world one prediction at start-up (of a scenario small enough to run as processes),
 and ``run`` passes the setting on to the processes it starts; ``sweep`` multiplies and
 inverts stacks of matrices of at most a few hundred rows. OpenBLAS reads it when numpy
-loads, so it is set before any import below; a value the user set wins. Measured: a
-2-core machine spent 0.25 s of CPU per agent process starting BLAS threads; a sweep of
-a 100-agent tree ran, in three alternating pairs, 188 / 319 / 563 draws/s single-threaded
-against 42 / 352 / 162 with two threads (and 68 / 94 / 273 against 7 / 184 / 82 with half
-the draws stable beyond the certificate), on a machine shared with other work."""
+loads, so it is set before any import below; a value the user set wins (why, measured:
+docs, benchmarks)."""
 if len(sys.argv) > 1 and sys.argv[1] in SINGLE_THREAD_COMMANDS:
     for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(_var, "1")
@@ -100,10 +97,9 @@ ENDS_WITHOUT_FINALIZATION = ("run", "world", "agent")
 
 Zenoh's native threads may still call into Python while the interpreter finalizes;
 CPython then ends such a thread with ``pthread_exit``, and that unwinding through Rust
-frames aborts the whole process ("FATAL: exception not rethrown", exit -6: seen at the
-end of ``driftswarm run`` in two test runs of many). These commands have closed their
-sessions, recordings and files when they return, so skipping finalization loses
-nothing and leaves no exit-time race. The viewer is not among them: rerun flushes at
+frames aborts the whole process ("FATAL: exception not rethrown", exit -6). These
+commands have closed their sessions, recordings and files when they return, so skipping
+finalization loses nothing and leaves no exit-time race. The viewer is not among them: rerun flushes at
 interpreter exit."""
 
 

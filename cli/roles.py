@@ -78,6 +78,7 @@ def world(argv: list[str]) -> int:
 def agent(argv: list[str]) -> int:
     """``driftswarm agent --scenario S --id I [--id J ...]``: agent process(es), by hand."""
     from driftswarm.agents.node import AgentConfig, run
+    from driftswarm.theory.local import laws_for
 
     prog = "driftswarm agent"
     ap = argparse.ArgumentParser(prog=prog, description="run agent process(es)")
@@ -93,12 +94,13 @@ def agent(argv: list[str]) -> int:
                     help="log this agent's own measurements to a rerun viewer (gRPC URL)")
     _per_process_arg(ap)
     args = ap.parse_args(argv)
-    scen = check_scenario(load_scenario(args.scenario))
+    scen = load_scenario(args.scenario)
     known = set(scen.ids)
     for aid in args.ids:
         if aid not in known:
             raise ScenarioError(scen.path, "agents", f"no agent with id {aid} (ids: {scen.ids})")
-    cfg = AgentConfig(scenario=scen, agent_ids=tuple(args.ids), run_id=run_id_of(args, scen),
+    cfg = AgentConfig(scenario=scen, agent_ids=tuple(args.ids),
+                      laws=tuple(laws_for(scen, args.ids)), run_id=run_id_of(args, scen),
                       mode=args.mode, speed=check_speed(prog, args.speed),
                       on_world_loss=args.on_world_loss,
                       world_loss_timeout=args.world_loss_timeout,

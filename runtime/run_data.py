@@ -562,6 +562,15 @@ def _read_commands(lay: _Layout, limit: int) -> dict[int, CommandLog]:
     return cmds.logs()
 
 
+def recorded_blocks(meta: dict[str, Any], ids: tuple[int, ...]) -> list[tuple[int, ...]]:
+    """The run's hosting layout as its ``meta.json`` records it (``blocks``: the agent ids
+    of each hosting process's batch); a recording made before ``blocks`` was written
+    gives its ``agents_per_process`` to :func:`~driftswarm.schema.keys.host_blocks`."""
+    if "blocks" in meta:
+        return [tuple(int(a) for a in b) for b in meta["blocks"]]
+    return host_blocks(ids, int(meta.get("agents_per_process", 1)))
+
+
 def _ticks_expected(scen: Scenario, meta: dict[str, Any]) -> int:
     """States a run of this duration records (``duration / dt + 1``; 1 if unknown)."""
     try:
@@ -575,8 +584,8 @@ def _ticks_expected(scen: Scenario, meta: dict[str, Any]) -> int:
 def load_run(path: str | Path) -> RunData:
     """Read a run directory (or its ``run.mcap``): version-1 and version-2 recordings
     alike (a batch's rows are each agent's commands, the state blocks of a tick one
-    state; both are checked against the hosting layout in ``meta.json``,
-    ``agents_per_process``, 1 when absent).
+    state; both are checked against the hosting layout the run recorded:
+    :func:`recorded_blocks`).
 
     One pass over the file, which keeps the positions (growing arrays, filled state by
     state) and, of the commands, what :attr:`RunData.command_summary` needs (an agent
@@ -590,8 +599,7 @@ def load_run(path: str | Path) -> RunData:
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     run_id = meta.get("run_id") or _guess_run_id(run_dir / "run.mcap")
     ids = tuple(scen.ids)
-    lay = _Layout(run_dir / "run.mcap", run_id, ids, scen.dim,
-                  host_blocks(ids, int(meta.get("agents_per_process", 1))))
+    lay = _Layout(run_dir / "run.mcap", run_id, ids, scen.dim, recorded_blocks(meta, ids))
     ticks = _ticks_expected(scen, meta)
     states = _States(scen.n, scen.dim, ticks)
     rows = _CommandRows(ids, ticks * scen.n)

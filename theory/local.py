@@ -15,7 +15,7 @@ with ``G_ij = (ω_ij I - κμ_ij) D_i``. :func:`closed_loop_from_laws` assembles
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 if TYPE_CHECKING:
     from driftswarm.schema.fault_kinds import FaultSpec
+    from driftswarm.schema.scenario import Scenario
     from driftswarm.theory.model import Model
     from driftswarm.theory.system import LinearSwarm
 
@@ -177,6 +178,65 @@ def local_laws(model: Model, ids: list[int] | None = None) -> list[LocalLaw]:
         out.append(LocalLaw(agent=i if ids is None else ids[i], index=i, neighbours=js,
                             zstar=zstar, weights=w, kappa_mu=km,
                             rotation=np.array(rotations[i]), scale=float(scales[i])))
+    return out
+
+
+def laws_for(scen: Scenario, ids: Sequence[int]) -> list[LocalLaw]:
+    """The :class:`LocalLaw` of the agents ``ids`` only, from the scenario: what
+    :func:`local_laws` gives for them (the same numbers, bit for bit), without building the
+    whole formation's matrices or designing every other agent's maneuver.
+
+    Parameters
+    ----------
+    scen : Scenario
+    ids : sequence of int
+        Scenario ids of the agents wanted, in the order wanted.
+
+    Raises
+    ------
+    ScenarioError
+        ``maneuver.velocity`` when one of these agents' maneuver cannot be designed.
+    """
+    from driftswarm.schema.validate import ScenarioError
+    from driftswarm.theory.maneuver import ManeuverError, design_agent
+    from driftswarm.theory.model import _kappa, sensor_factors_of
+
+    want = [scen.index_of(a) for a in ids]
+    wanted = set(want)
+    p_star = scen.reference()
+    tails, heads = scen.edge_arrays()
+    nbrs: dict[int, list[tuple[int, int, int]]] = {i: [] for i in wanted}
+    for k, (t, h) in enumerate(zip(tails.tolist(), heads.tolist(), strict=True)):
+        if t in wanted:
+            nbrs[t].append((h, k, +1))
+        if h in wanted:
+            nbrs[h].append((t, k, -1))
+    scales, rotations = sensor_factors_of(scen)
+    m = scen.dim
+    weights = [e.weight for e in scen.edges]
+    w = None if scen.maneuver is None else scen.maneuver.velocity / _kappa(scen)
+    zs = p_star[tails] - p_star[heads] if w is not None else None
+    out = []
+    for aid, i in zip(ids, want, strict=True):
+        js = tuple(j for j, _, _ in nbrs[i])
+        zstar = np.array([p_star[i] - p_star[j] for j in js]).reshape(len(js), m)
+        wts = np.array([weights[k] for _, k, _ in nbrs[i]], dtype=np.float64)
+        if w is None:
+            km = np.zeros((len(js), m, m))
+        else:
+            try:
+                if not js:
+                    raise ManeuverError(f"agent index {i} has no neighbours")
+                assert zs is not None
+                zi = np.stack([sign * zs[k] for _, k, sign in nbrs[i]], axis=1)
+                blocks, _ = design_agent(zi, w, i)
+            except ManeuverError as exc:
+                raise ScenarioError(scen.path, "maneuver.velocity",
+                                    f"cannot be designed: {exc}") from exc
+            km = np.array([_kappa(scen) * blk for blk in blocks])
+        out.append(LocalLaw(agent=aid, index=i, neighbours=js, zstar=zstar, weights=wts,
+                            kappa_mu=km, rotation=np.array(rotations[i]),
+                            scale=float(scales[i])))
     return out
 
 

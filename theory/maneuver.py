@@ -96,32 +96,56 @@ def design_maneuver(
     mu_tail = np.zeros((graph.n_edges, m, m))
     mu_head = np.zeros((graph.n_edges, m, m))
     scalar = np.zeros(n, dtype=bool)
-    eye = np.eye(m)
     for i, nbrs in enumerate(graph.neighbours()):
         if not nbrs:
             raise ManeuverError(f"agent index {i} has no neighbours")
         zi = np.stack([sign * zs[k] for _, k, sign in nbrs], axis=1)  # (m, d_i)
-        if np.linalg.matrix_rank(zi) == m:
-            mus = np.linalg.pinv(zi) @ w
-            scalar[i] = True
-            blocks = [mu * eye for mu in mus]
-        else:
-            total = float(np.sum(zi * zi))
-            if total == 0.0:
-                if np.any(w != 0.0):
-                    raise ManeuverError(
-                        f"agent index {i}: all its reference vectors are zero, "
-                        "so no velocity can be designed"
-                    )
-                blocks = [np.zeros((m, m)) for _ in nbrs]
-            else:
-                blocks = [np.outer(w, zi[:, c]) / total for c in range(zi.shape[1])]
+        blocks, scalar[i] = design_agent(zi, w, i)
         for (_, k, sign), blk in zip(nbrs, blocks, strict=True):
             if sign > 0:
                 mu_tail[k] = blk
             else:
                 mu_head[k] = blk
     return Maneuver(velocity=v, kappa=float(kappa), mu_tail=mu_tail, mu_head=mu_head, scalar=scalar)
+
+
+def design_agent(zi: NDArray[np.float64], w: NDArray[np.float64], index: int
+                 ) -> tuple[list[FloatArray], bool]:
+    """One agent's motion parameters: blocks ``μ_ij`` with ``Σ_j μ_ij z*_ij = w = v*/κ``.
+
+    Parameters
+    ----------
+    zi : ndarray, shape (m, d_i)
+        The agent's reference vectors ``z*_ij`` as columns, in neighbour order.
+    w : ndarray, shape (m,)
+        ``v* / κ``.
+    index : int
+        The agent's index (for the error message).
+
+    Returns
+    -------
+    blocks : list of d_i arrays of shape (m, m)
+        ``μ_ij I_m`` with the minimum-norm scalars when the ``z*_ij`` span R^m, else
+        ``w z*_ijᵀ / Σ_j |z*_ij|²``.
+    scalar : bool
+        Whether the parameters are scalars.
+
+    Raises
+    ------
+    ManeuverError
+        All of the agent's reference vectors are zero while ``w != 0``.
+    """
+    m = zi.shape[0]
+    eye = np.eye(m)
+    if np.linalg.matrix_rank(zi) == m:
+        return [mu * eye for mu in np.linalg.pinv(zi) @ w], True
+    total = float(np.sum(zi * zi))
+    if total == 0.0:
+        if np.any(w != 0.0):
+            raise ManeuverError(f"agent index {index}: all its reference vectors are zero, "
+                                "so no velocity can be designed")
+        return [np.zeros((m, m)) for _ in range(zi.shape[1])], False
+    return [np.outer(w, zi[:, c]) / total for c in range(zi.shape[1])], False
 
 
 def m_hat(graph: Graph, man: Maneuver) -> sp.csr_matrix:

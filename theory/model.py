@@ -107,6 +107,14 @@ def build_model(scen: Scenario) -> Model:
     """
     graph = _graph(scen)
     p_star = scen.reference()
+    scales, rots = sensor_factors_of(scen)
+    sensors = sensor_blocks(scales, rots)
+    return Model(graph, p_star, sensors, _design(scen, graph, p_star), scales, rots)
+
+
+def sensor_factors_of(scen: Scenario) -> tuple[FloatArray, FloatArray]:
+    """Every agent's sensor factors: scales ``a_i``, shape (n,), and rotations ``R_i``,
+    shape (n, m, m)."""
     m = scen.dim
     if m == 2:
         r = np.array([float(a.rotation) for a in scen.agents])
@@ -115,6 +123,4 @@ def build_model(scen: Scenario) -> Model:
     else:
         rots = np.array([rotation_matrix(a.rotation, m) for a in scen.agents]).reshape(-1, m, m)
     scales = np.array([a.scale for a in scen.agents], dtype=np.float64)
-    sensors = sensor_blocks(scales, rots)
-    return Model(graph, p_star, sensors, _design(scen, graph, p_star), scales,
-                 np.asarray(rots, dtype=np.float64))
+    return scales, np.asarray(rots, dtype=np.float64)

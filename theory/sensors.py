@@ -78,7 +78,7 @@ def rotation_angle(rmat: NDArray[np.float64]) -> float:
 
 
 def sensor_blocks(
-    scales: NDArray[np.float64], rotations: Sequence[NDArray[np.float64]]
+    scales: NDArray[np.float64], rotations: Sequence[NDArray[np.float64]] | NDArray[np.float64]
 ) -> FloatArray:
     """Per-agent distortion blocks ``D_i = a_i R_i``.
 

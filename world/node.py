@@ -485,6 +485,7 @@ class World:
             "endpoints": list(cfg.endpoints),
             "wire_version": VERSION, "agents_per_process": cfg.agents_per_process,
             "state_blocks": self.state_blocks is not None,
+            "blocks": [list(b) for b in self.blocks],
         }
         self.processes["world"] = identity()
         self._write_meta()
