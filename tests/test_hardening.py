@@ -85,6 +85,7 @@ def test_inject_into_an_ended_run_is_refused_at_once(run_dir: Path,
     assert len(err) == 1 and "has ended" in err[0] and "t-inject" in err[0]
 
 
+@pytest.mark.slow
 def test_inject_with_credentials_a_router_refuses_stops_waiting(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """A router that is up and refuses the session ends inject's wait after one attempt

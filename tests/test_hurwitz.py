@@ -347,6 +347,7 @@ def test_square_3m_within_its_rounding_bound() -> None:
                                    atol=float(bound.max()))
 
 
+@pytest.mark.slow
 def test_complex_decisions_near_the_boundary_against_eigvals() -> None:
     """Decisions on complex matrices (the powers squared by 3M) whose rightmost eigenvalue
     is within 1e-6 .. 1e-2 of the largest one's modulus from the imaginary axis, either

@@ -195,6 +195,7 @@ def test_theory_package_walked_whole_loads_no_io_library() -> None:
     assert bad.strip() == "", f"the theory package pulled in: {bad}"
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_wheel_installs_one_top_level_name(tmp_path: Path) -> None:
     """Build the wheel from a copy of the tree, install it into a fresh venv, and list

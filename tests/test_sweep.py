@@ -42,6 +42,7 @@ def integrated(scen: Scenario, horizon: float) -> tuple[np.ndarray, np.ndarray]:
     return at_t[:size].reshape(scen.n, -1), at_t1[:size].reshape(scen.n, -1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("path", "spread"),
                          [(PAPER, 2.2), (ROOT / "scenarios" / "hexagon_cycles.toml", 2.0)])
 def test_draws_agree_with_an_integration_of_each_draw(path: Path, spread: float) -> None:

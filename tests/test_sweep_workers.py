@@ -41,6 +41,7 @@ def assert_same(a: DrawResults, b: DrawResults) -> None:
             np.testing.assert_array_equal(x, y, err_msg=name)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("label", "scen", "spread", "count", "unit"), [
     ("paper tree beyond the certificate", load_scenario(SCEN / "paper_tree9.toml"), 2.0, 700,
      150),
@@ -110,6 +111,7 @@ def test_workers_wait_for_an_idle_core(monkeypatch: pytest.MonkeyPatch) -> None:
     assert now is None or (now[2] >= 1 and 0 <= now[0] <= now[1])
 
 
+@pytest.mark.slow
 def test_cli_same_summary_whatever_the_workers(tmp_path: Path,
                                                capsys: pytest.CaptureFixture[str],
                                                monkeypatch: pytest.MonkeyPatch) -> None:
@@ -167,6 +169,7 @@ def alive(pid: int) -> bool:
     return stat[stat.rindex(")") + 2] != "Z"
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL],
                          ids=["SIGINT", "SIGTERM", "SIGKILL"])

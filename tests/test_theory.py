@@ -300,6 +300,7 @@ def test_the_reduced_matrix_has_the_nonzero_spectrum(case: Case) -> None:
     np.testing.assert_allclose(np.sort_complex(red), np.sort_complex(full), atol=1e-8 * scale)
 
 
+@pytest.mark.slow
 def test_large_systems_find_their_slowest_modes_on_the_reduced_matrix() -> None:
     """Above the dense limit (set low here) the near-zero end comes from shift-invert at 0
     on the reduced matrix: the 4 slowest non-zero eigenvalues of a 300-agent 2D tree

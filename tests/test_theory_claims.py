@@ -53,6 +53,7 @@ def agentwise(scen: Scenario) -> LinearSwarm:
 
 # --- stability of large systems -------------------------------------------------------
 
+@pytest.mark.slow
 def test_large_path_with_two_bad_sensors_is_unstable_not_guessed_stable() -> None:
     """The issue's repro: 1,501 agents, rotation 2.0 on agents 500 and 1,000. Its dense
     spectrum has eigenvalues with real part -0.107 (the same layout at 1,500 agents,
@@ -63,6 +64,7 @@ def test_large_path_with_two_bad_sensors_is_unstable_not_guessed_stable() -> Non
     assert pred.delay_margin == 0.0 and pred.max_euler_step == 0.0
 
 
+@pytest.mark.slow
 def test_large_path_with_milder_sensors_is_proved_stable_without_the_certificate() -> None:
     pred = predict(path_scenario(1501, 1.7))  # above 90 degrees: no certificate
     assert pred.stable is True and pred.stability_basis == "rightmost eigenvalues"
