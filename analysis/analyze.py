@@ -22,7 +22,6 @@ from driftswarm.runtime.recording import RunData, load_run
 from driftswarm.runtime.stats import summarize
 from driftswarm.schema.faults import FaultSpec, parse_fault
 from driftswarm.schema.scenario import ScenarioError
-from driftswarm.theory.faults import SegmentPrediction, predict_segment, segments
 from driftswarm.theory.fit import (
     convergence_rate,
     fit_velocity,
@@ -33,6 +32,7 @@ from driftswarm.theory.fit import (
 )
 from driftswarm.theory.model import build_model
 from driftswarm.theory.predict import Prediction, predict
+from driftswarm.theory.segments import SegmentPrediction, predict_segment, segments
 
 EXIT_MISMATCH = 1
 

@@ -2,7 +2,7 @@
 
 Each draw replaces every agent's sensor (scale uniform in ``[1 − S, 1 + S]``, misalignment
 uniform in ``[−R, R]`` radians, about a random axis in 3D) and the theory engine says,
-for all draws at once (:mod:`driftswarm.theory.sweep`), whether the formation is stable,
+for all draws at once (:mod:`driftswarm.theory.robustness`), whether the formation is stable,
 how fast it drifts and how far its shape is distorted (and, with a maneuver, its
 κ_critical). The summary gives ``P(unstable)`` with its 95 % Wilson interval and the
 p05/p50/p95 of the drift speed and shape error over the stable draws. ``--map`` does the
@@ -46,7 +46,7 @@ from numpy.typing import NDArray
 from driftswarm.schema.scenario import Scenario, ScenarioError, load_scenario, scenario_to_toml
 from driftswarm.schema.scenario import with_sensors as scenario_with_sensors
 from driftswarm.theory.model import build_model, check_scenario
-from driftswarm.theory.sweep import (
+from driftswarm.theory.robustness import (
     BatchModel,
     DrawResults,
     Draws,

@@ -8,7 +8,7 @@ median and the best wall-clock rate, the median rate per CPU second of this proc
 (single-threaded BLAS: what an otherwise idle core gives; on a machine shared with other
 work the wall-clock rate is lower by the share of a core this process got), and how the
 draws were decided: by the certificate, by the exact
-test of ``driftswarm.theory.hurwitz``, or by the dense spectrum. Beside them, measured in
+test of ``driftswarm.theory.cayley_powers``, or by the dense spectrum. Beside them, measured in
 the same run: the same draws with stability from the dense spectrum of the real
 matrix, as every draw beyond the certificate was decided before the exact test, and one
 draw integrated by ``scipy.integrate.odeint`` until it has settled, for scale.
@@ -50,7 +50,7 @@ from scipy.integrate import odeint  # noqa: E402
 from bench.runtime import grid_tree  # noqa: E402
 from driftswarm.schema.scenario import Scenario, load_scenario  # noqa: E402
 from driftswarm.theory.model import build_model  # noqa: E402
-from driftswarm.theory.sweep import (  # noqa: E402
+from driftswarm.theory.robustness import (  # noqa: E402
     BASIS_CAYLEY,
     BASIS_CERTIFICATE,
     BASIS_SPECTRUM,

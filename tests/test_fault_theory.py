@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from driftswarm.schema.scenario import load_scenario
-from driftswarm.theory.faults import Segment, predict_segment
 from driftswarm.theory.model import build_model
+from driftswarm.theory.segments import Segment, predict_segment
 from tests.procs import ROOT
 
 
@@ -19,8 +19,8 @@ def test_pinning_prediction_matches_integration() -> None:
     seg = Segment(0.0, 1e9, [], {5})
     p0 = scen.initial_positions()
     pred = predict_segment(model, scen, seg, p0)
-    from driftswarm.theory.faults import segment_laws
     from driftswarm.theory.local import closed_loop_from_laws
+    from driftswarm.theory.segments import segment_laws
 
     laws, pinned, leaders, _ = segment_laws(model, scen, seg)
     system = closed_loop_from_laws(laws, scen.n, scen.dim, tuple(sorted(pinned)), leaders)

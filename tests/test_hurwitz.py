@@ -1,8 +1,9 @@
-"""The sweep's stability decisions without a spectrum (``theory/hurwitz.py``) and its
-complex 2D form, each held against ``numpy.linalg.eigvals`` of a matrix assembled here
-or from the agents' own laws: random draws within and beyond the certificate, 2D and
-3D, with and without maneuvers, trees (aimed and not) and graphs with cycles, and draws
-placed within 1e-2 .. 1e-12 of the stability boundary."""
+"""The sweep's stability decisions without a spectrum (``theory/cayley_powers.py``,
+``theory/tree_elimination.py``) and its complex 2D form, each held against
+``numpy.linalg.eigvals`` of a matrix assembled here or from the agents' own laws: random
+draws within and beyond the certificate, 2D and 3D, with and without maneuvers, trees
+(aimed and not) and graphs with cycles, and draws placed within 1e-2 .. 1e-12 of the
+stability boundary."""
 
 from __future__ import annotations
 
@@ -12,24 +13,19 @@ import numpy as np
 import pytest
 
 from driftswarm.schema.scenario import ManeuverSpec, Scenario, load_scenario, with_sensors
-from driftswarm.theory.graph import Graph
-from driftswarm.theory.hurwitz import (
-    AIM_MIN_NODES,
+from driftswarm.theory.cayley_powers import (
     STABLE,
     UNDECIDED,
     UNSTABLE,
-    TreeElimination,
-    TreeMatrix,
     decide_powers,
     gamma_3m,
     hurwitz_dense,
-    hurwitz_tree,
     square_3m,
 )
+from driftswarm.theory.graph import Graph
 from driftswarm.theory.local import closed_loop_from_laws, local_laws
 from driftswarm.theory.model import build_model
-from driftswarm.theory.stability import kappa_critical
-from driftswarm.theory.sweep import (
+from driftswarm.theory.robustness import (
     BASIS_CAYLEY,
     BASIS_CERTIFICATE,
     BASIS_SPECTRUM,
@@ -37,6 +33,8 @@ from driftswarm.theory.sweep import (
     Draws,
     draw_sensors,
 )
+from driftswarm.theory.stability import kappa_critical
+from driftswarm.theory.tree_elimination import AIM_MIN_NODES, TreeElimination, TreeMatrix, hurwitz_tree
 from tests.procs import ROOT
 
 SCEN = ROOT / "scenarios"

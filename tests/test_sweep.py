@@ -17,8 +17,8 @@ from driftswarm.deploy.cli import main as cli
 from driftswarm.schema.scenario import ManeuverSpec, Scenario, load_scenario, with_sensors
 from driftswarm.theory.local import closed_loop_from_laws, local_laws
 from driftswarm.theory.model import build_model
+from driftswarm.theory.robustness import BatchModel, draw_sensors, wilson_interval
 from driftswarm.theory.stability import kappa_critical
-from driftswarm.theory.sweep import BatchModel, draw_sensors, wilson_interval
 from tests.procs import ROOT
 
 PAPER = ROOT / "scenarios" / "paper_tree9.toml"

@@ -26,7 +26,7 @@ from driftswarm.analysis.sweep import (
 )
 from driftswarm.schema.scenario import load_scenario
 from driftswarm.theory.model import build_model
-from driftswarm.theory.sweep import BatchModel, DrawResults
+from driftswarm.theory.robustness import BatchModel, DrawResults
 from tests.procs import ROOT
 from tests.test_hurwitz import grid_tree, grid_tree_text
 

@@ -16,11 +16,11 @@ import scipy.sparse.linalg as spla
 from driftswarm.schema.faults import FaultSpec
 from driftswarm.schema.scenario import Scenario, load_scenario, parse_scenario
 from driftswarm.theory import stability
-from driftswarm.theory.faults import Segment, predict_segment, segment_laws
 from driftswarm.theory.graph import Graph
 from driftswarm.theory.local import closed_loop_from_laws, local_laws
 from driftswarm.theory.model import build_model
 from driftswarm.theory.predict import predict
+from driftswarm.theory.segments import Segment, predict_segment, segment_laws
 from driftswarm.theory.stability import analyse_stability
 from driftswarm.theory.system import LinearSwarm, closed_loop
 from tests.procs import ROOT

@@ -21,7 +21,7 @@ from driftswarm.theory.stability import Stability, analyse_stability, kappa_crit
 from driftswarm.theory.steady import SteadyState, steady_state, steady_state_tree
 
 if TYPE_CHECKING:
-    from driftswarm.theory.faults import SegmentPrediction
+    from driftswarm.theory.segments import SegmentPrediction
 
 FloatArray = NDArray[np.float64]
 
@@ -202,7 +202,7 @@ def predict(scen: Scenario, model: Model | None = None) -> Prediction:
         gap = float(max(np.max(np.abs(zt - z)), np.max(np.abs(vt - ss.velocity))))
     segs = None
     if scen.faults:
-        from driftswarm.theory.faults import predict_faults
+        from driftswarm.theory.segments import predict_faults
 
         segs = predict_faults(model, scen)
     return Prediction(

@@ -17,7 +17,7 @@ real matrix of shape (B, n·m, n·m) is used.
 - stability: with κ = 0 a draw whose angles are all below 90° is stable by the cone
   certificate, without computation. Otherwise the non-zero spectrum is that of
   ``Y = A_FF − (1 ⊗ I) A_0F`` (agent 0 grounded), decided exactly by
-  :mod:`driftswarm.theory.hurwitz` (Cayley transform and repeated squaring, every
+  :mod:`driftswarm.theory.cayley_powers` (Cayley transform and repeated squaring, every
   rounding error bounded; for a tree, ``(A + σI)⁻¹`` by elimination leaves first); the
   few draws it leaves undecided (eigenvalues within about 1e-6 of the imaginary axis
   in Cayley terms, or a failed residual check) are decided by the dense spectrum
@@ -41,15 +41,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from driftswarm.theory.hurwitz import (
-    STABLE,
-    UNSTABLE,
-    TreeElimination,
-    TreeMatrix,
-    hurwitz_dense,
-    hurwitz_tree,
-)
+from driftswarm.theory.cayley_powers import STABLE, UNSTABLE, hurwitz_dense
 from driftswarm.theory.model import Model
+from driftswarm.theory.tree_elimination import TreeElimination, TreeMatrix, hurwitz_tree
 
 FloatArray = NDArray[np.float64]
 Field = NDArray[np.inexact[Any]]
@@ -68,7 +62,7 @@ dense spectrum: within 1e-3 of the boundary LAPACK is then faster than the squar
 BASIS_CERTIFICATE = 0
 """``DrawResults.basis``: stable by the cone certificate (κ = 0, every angle < 90°)."""
 BASIS_CAYLEY = 1
-"""``DrawResults.basis``: decided by :mod:`driftswarm.theory.hurwitz`."""
+"""``DrawResults.basis``: decided by :mod:`driftswarm.theory.cayley_powers`."""
 BASIS_SPECTRUM = 2
 """``DrawResults.basis``: decided by the dense spectrum of Y."""
 
