@@ -426,7 +426,7 @@ def measure_groups(run: RunData, sp: SegmentPrediction) -> list[Measurement | No
     """Each group of a split segment measured beside its own drift and shape: its
     agents' centroid velocity and the relative positions of the edges inside it (None
     for a segment that is not split; None for a group not stable or without an edge)."""
-    if sp.groups is None or sp.spectrum is None:
+    if not sp.split or sp.spectrum is None:
         return None
     scen = run.scenario
     tails, heads = scen.edge_arrays()
@@ -436,7 +436,7 @@ def measure_groups(run: RunData, sp: SegmentPrediction) -> list[Measurement | No
         local = {int(i): c for c, i in enumerate(members)}
         inside = [k for k in range(len(tails)) if int(tails[k]) in local
                   and int(heads[k]) in local]
-        if not g.stable or not inside:
+        if not g.stable or not inside or g.shape is None:
             out.append(None)
             continue
         lt = np.array([local[int(tails[k])] for k in inside])
@@ -508,7 +508,7 @@ def _segment_line(s: SegmentResult) -> str:
     p = s.predicted
     head = f"segment {p.start:8.3f} .. {p.end:8.3f} s  " + (
         "; ".join(p.faults) or "no faults") + (f"; dead {p.dead}" if p.dead else "")
-    if s.groups and p.groups is not None:
+    if s.groups and p.split:
         return head + "".join(
             f"\n    group {g.agents}: velocity measured {np.round(m.velocity, 6).tolist()} "
             f"predicted {np.round(g.velocity, 6).tolist()}  error {m.velocity_error:.2e}; "

@@ -15,9 +15,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from driftswarm.schema.scenario import Scenario
+from driftswarm.theory.condensation import Decomposition, decompose
 from driftswarm.theory.maneuver import Maneuver, designed_velocities, ideal_sensors, kappa_bound
 from driftswarm.theory.model import Model, build_model
-from driftswarm.theory.stability import Stability, analyse_stability, kappa_critical
+from driftswarm.theory.stability import Spectrum, Stability, kappa_critical
 from driftswarm.theory.steady import SteadyState, steady_state, steady_state_tree
 
 if TYPE_CHECKING:
@@ -99,6 +100,9 @@ class Prediction:
     spectrum_complete : bool
     slowest_rate, time_constant, delay_margin, max_euler_step : float or None
         1/s, s, s, s (None where infinite).
+    slowest_rate_basis : str
+        ``computed: ...`` (the smallest real part over the whole spectrum) or
+        ``upper bound: ...`` (over the eigenvalues computed of a partial spectrum).
     is_tree : bool
     initial : ndarray, shape (n, m)
         p(0).
@@ -129,6 +133,7 @@ class Prediction:
     eigenvalues: NDArray[np.complex128]
     spectrum_complete: bool
     slowest_rate: float | None
+    slowest_rate_basis: str
     time_constant: float | None
     delay_margin: float | None
     max_euler_step: float | None
@@ -157,6 +162,7 @@ class Prediction:
             "stability_basis": self.stability_basis,
             "eigenvalues": [[float(e.real), float(e.imag)] for e in self.eigenvalues],
             "spectrum_complete": self.spectrum_complete, "slowest_rate": self.slowest_rate,
+            "slowest_rate_basis": self.slowest_rate_basis,
             "time_constant": self.time_constant, "delay_margin": self.delay_margin,
             "max_euler_step": self.max_euler_step, "is_tree": self.is_tree,
             "initial": self.initial.tolist(), "asymptote_offset": self.asymptote_offset.tolist(),
@@ -193,9 +199,11 @@ def predict(scen: Scenario, model: Model | None = None) -> Prediction:
     t_steady = time.perf_counter() - t0
     z = ss.relative_positions(model.graph)
     zstar = model.p_star[model.graph.tails] - model.p_star[model.graph.heads]
-    st: Stability = analyse_stability(system, model.graph, model.sensors,
-                                      kappa_is_zero=model.maneuver is None,
-                                      left_null=ss.left_null)
+    dec = decompose(system, whole=dict(graph=model.graph, sensors=model.sensors,
+                                       kappa_is_zero=model.maneuver is None,
+                                       left_null=ss.left_null), steady=ss)
+    st = _stability_of(dec)
+    rate_basis = dec.slowest_rate()[1]
     gap = None
     if model.graph.is_tree() and scen.n <= 5000:
         zt, vt = steady_state_tree(model.graph, model.p_star, model.sensors, model.maneuver)
@@ -212,12 +220,31 @@ def predict(scen: Scenario, model: Model | None = None) -> Prediction:
         shape_error=float(np.max(np.linalg.norm(z - zstar, axis=1))),
         steady_residual=ss.residual, stable=st.stable, stability_basis=st.basis,
         eigenvalues=st.spectrum.eigenvalues, spectrum_complete=st.spectrum.complete,
-        slowest_rate=_f(st.slowest_rate), time_constant=_f(st.time_constant),
+        slowest_rate=_f(st.slowest_rate), slowest_rate_basis=rate_basis,
+        time_constant=_f(st.time_constant),
         delay_margin=_f(st.delay_margin), max_euler_step=_f(st.max_euler_step),
         is_tree=model.graph.is_tree(), initial=scen.initial_positions(),
         asymptote_offset=ss.asymptote_offset(scen.initial_positions()),
         tree_formula_gap=gap, maneuver=_maneuver(scen, model), segments=segs,
         timing={"steady_s": t_steady, "total_s": time.perf_counter() - t0})
+
+
+def _stability_of(dec: Decomposition) -> Stability:
+    """The whole system's stability from its decomposition: a connected swarm is one
+    block (decided as any closed component); otherwise the union of the blocks."""
+    if len(dec.blocks) == 1:
+        b = dec.blocks[0]
+        slowest = b.slowest_rate
+        spectrum = Spectrum(b.eigenvalues, b.complete)
+        return Stability(b.stable, b.basis, slowest,
+                         1.0 / slowest if b.stable and slowest > 0 else math.inf,
+                         b.delay_margin, b.max_euler_step, spectrum)
+    rate, _ = dec.slowest_rate()
+    delay, euler = dec.margins()
+    slowest = math.inf if rate is None else rate
+    return Stability(dec.stable, dec.basis(), slowest,
+                     1.0 / slowest if dec.stable and slowest > 0 else math.inf,
+                     delay, euler, Spectrum(dec.eigenvalues, dec.complete))
 
 
 def _maneuver(scen: Scenario, model: Model) -> ManeuverPrediction | None:

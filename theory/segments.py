@@ -29,16 +29,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from driftswarm.schema.faults import FaultSpec, Rule
 from driftswarm.schema.scenario import Scenario
+from driftswarm.theory.condensation import Decomposition, decompose
 from driftswarm.theory.local import LocalLaw, closed_loop_from_laws, faulted_law, local_laws
 from driftswarm.theory.model import Model
-from driftswarm.theory.stability import analyse_stability
-from driftswarm.theory.steady import SteadyState, SteadyStateError, anchored_equilibrium, steady_state
-from driftswarm.theory.system import LinearSwarm
 
 FloatArray = NDArray[np.float64]
 
@@ -139,105 +136,59 @@ def segment_laws(model: Model, scen: Scenario, seg: Segment
     return laws, pinned, leaders, notes
 
 
-def sensing_groups(laws: list[LocalLaw], n: int) -> tuple[list[list[int]], list[int]]:
-    """The parts of a directed sensing graph that move on their own.
-
-    Agent i senses j when j is among ``laws[i].neighbours``; i's motion then depends on
-    j's. A closed strongly connected component (agents that sense each other and nobody
-    outside) drifts on its own; an agent all of whose sensing paths end in one such
-    component follows it.
-
-    Parameters
-    ----------
-    laws : list of LocalLaw
-        ``laws[i].index == i``.
-    n : int
-
-    Returns
-    -------
-    groups : list of list of int
-        Per closed component (ordered by its smallest index), its agents and those that
-        follow it alone (indices, ascending).
-    torn : list of int
-        Agents whose sensing reaches several closed components: no steady motion of theirs.
-    """
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-
-    rows = [law.index for law in laws for _ in law.neighbours]
-    cols = [j for law in laws for j in law.neighbours]
-    adj = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
-    ncomp, label = connected_components(adj, directed=True, connection="strong")
-    # condensation: component a -> b when some agent of a senses some agent of b
-    out: list[set[int]] = [set() for _ in range(ncomp)]
-    for i, j in zip(rows, cols, strict=True):
-        if label[i] != label[j]:
-            out[label[i]].add(int(label[j]))
-    sinks = sorted({int(c) for c in range(ncomp) if not out[c]},
-                   key=lambda c: int(np.flatnonzero(label == c)[0]))
-    reach: dict[int, frozenset[int]] = {}
-
-    def sinks_of(c: int) -> frozenset[int]:
-        if c not in reach:
-            reach[c] = frozenset([c]) if not out[c] else frozenset().union(
-                *(sinks_of(d) for d in out[c]))
-        return reach[c]
-
-    import sys
-
-    limit = sys.getrecursionlimit()
-    sys.setrecursionlimit(max(limit, 10 * ncomp + 100))
-    try:
-        per_agent = [sinks_of(int(label[i])) for i in range(n)]
-    finally:
-        sys.setrecursionlimit(limit)
-    groups = [[i for i in range(n) if per_agent[i] == frozenset([c])] for c in sinks]
-    torn = [i for i in range(n) if len(per_agent[i]) > 1]
-    return groups, torn
-
-
 @dataclass(frozen=True)
 class GroupPrediction:
-    """One part of a split sensing graph: it drifts on its own.
+    """Agents that move together in a segment (:class:`~driftswarm.theory.condensation.Group`).
 
     Attributes
     ----------
     agents : list of int
-        Its agent ids (a closed component and those that follow it alone).
+        Its agent ids (its closed components and those that follow only them).
     velocity : ndarray, shape (m,)
-        Its drift ṽ (units / s).
-    shape : ndarray, shape (len(agents), m)
-        Its p̃, centred on the origin.
+        Its drift ṽ (units / s); NaN where it has none.
+    shape : ndarray, shape (len(agents), m) or None
+        Its p̃, centred on the origin (None: several roots whose places only the run
+        knows).
     stable : bool or None
-        Whether it gets there (its own block's spectrum).
+        Whether it gets there (its own blocks' spectra).
+    roots : list of int
+        Agent ids of its closed components (those that hear nobody outside).
     """
 
     agents: list[int]
     velocity: FloatArray
-    shape: FloatArray
+    shape: FloatArray | None
     stable: bool | None
+    roots: list[int] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
-        """``{"agents", "velocity", "shape", "stable"}``."""
-        return {"agents": self.agents, "velocity": self.velocity.tolist(),
-                "shape": self.shape.tolist(), "stable": self.stable}
+        """``{"agents", "roots", "velocity", "shape", "stable"}`` (null where unknown)."""
+        return {"agents": self.agents, "roots": self.roots,
+                "velocity": [float(x) if math.isfinite(x) else None for x in self.velocity],
+                "shape": None if self.shape is None else self.shape.tolist(),
+                "stable": self.stable}
 
 
 @dataclass(frozen=True)
 class SegmentSpectrum:
-    """Stability of a segment's closed loop (the free agents' block when some are anchored).
+    """Stability of a segment's closed loop: the union of its diagonal blocks' spectra
+    (:mod:`driftswarm.theory.condensation`), the groups' own translations left out.
 
     Attributes
     ----------
     stable : bool or None
         None when it cannot be decided (``basis`` says why).
     slowest_rate : float or None
-        ``min Re λ`` (1/s); None when there is no free mode.
+        ``min Re λ`` (1/s); None when there is no mode besides the groups' translations.
     eigenvalues : ndarray of complex, shape (k,)
     delay_margin, max_euler_step : float or None
         Seconds (0 when unstable; None when only part of a large spectrum is known).
     basis : str
-        How stability was decided (:class:`~driftswarm.theory.stability.Stability`).
+        How stability was decided.
+    slowest_rate_basis : str
+        ``computed: ...`` (over the whole spectrum) or ``upper bound: ...``.
+    complete : bool
+        Every block's spectrum is complete.
     """
 
     stable: bool | None
@@ -246,6 +197,20 @@ class SegmentSpectrum:
     delay_margin: float | None
     max_euler_step: float | None
     basis: str = "full spectrum"
+    slowest_rate_basis: str = "computed: smallest real part over the whole spectrum"
+    complete: bool = True
+
+    @classmethod
+    def of(cls, dec: Decomposition) -> SegmentSpectrum:
+        """The spectrum a decomposition gives."""
+        rate, rate_basis = dec.slowest_rate()
+        delay, euler = dec.margins()
+        return cls(dec.stable, rate, dec.eigenvalues, _finite(delay), _finite(euler),
+                   dec.basis(), rate_basis, dec.complete)
+
+
+def _finite(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
 
 
 @dataclass(frozen=True)
@@ -261,22 +226,23 @@ class SegmentPrediction:
     dead, pinned, leaders : list of int
         Agent ids: down, held still (u = 0), moving at a constant rogue command.
     notes : list of str
-        What could not be predicted, or holds with a caveat.
+        What could not be predicted, or holds with a caveat (one wherever a field is
+        null).
     predicted : bool
         Whether there is a linear prediction.
     spectrum : SegmentSpectrum or None
         None when the segment has no linear prediction.
     velocity : ndarray, shape (m,), or None
-        Common steady velocity ṽ (units / s).
+        Common steady velocity ṽ (units / s): only when everybody is in one group.
     relative_positions : ndarray, shape (|E|, m), or None
-        z̃ per edge, tail − head (None when the shape is decided at run time: several
-        anchored bodies whose resting places only the run knows).
+        z̃ per edge, tail − head (one group whose shape is known).
     shape : ndarray, shape (n, m), or None
-        p̃, centred on the origin (with anchored agents: where everybody settles around
-        them, centred).
-    groups : list of GroupPrediction or None
-        When dropouts split the sensing graph: each part's own drift and shape (then
-        there is no single ``velocity``, ``relative_positions`` or ``shape``).
+        p̃, centred on the origin.
+    groups : list of GroupPrediction
+        Every group (a closed component and its followers), with its own drift,
+        shape and stability.
+    torn : list of int
+        Agent ids that hear groups moving differently: no steady motion of theirs.
     """
 
     start: float
@@ -291,12 +257,13 @@ class SegmentPrediction:
     velocity: FloatArray | None = None
     relative_positions: FloatArray | None = None
     shape: FloatArray | None = None
-    groups: list[GroupPrediction] | None = None
+    groups: list[GroupPrediction] = field(default_factory=list)
+    torn: list[int] = field(default_factory=list)
 
     @property
     def split(self) -> bool:
-        """The sensing graph is split: no one drift, one per group (:attr:`groups`)."""
-        return self.groups is not None
+        """The swarm does not move as one: several groups, or torn agents."""
+        return len(self.groups) > 1 or bool(self.torn)
 
     @property
     def stable(self) -> bool | None:
@@ -319,21 +286,24 @@ class SegmentPrediction:
         if self.spectrum is not None:
             sp = self.spectrum
             out.update(stable=sp.stable, slowest_rate=sp.slowest_rate,
+                       slowest_rate_basis=sp.slowest_rate_basis,
                        eigenvalues=[[float(e.real), float(e.imag)] for e in sp.eigenvalues],
+                       spectrum_complete=sp.complete,
                        delay_margin=sp.delay_margin, max_euler_step=sp.max_euler_step,
                        stability_basis=sp.basis)
         for key in ("velocity", "relative_positions", "shape"):
             value = getattr(self, key)
             if value is not None:
                 out[key] = value.tolist()
-        if self.groups is not None:
-            out.update(split=True, groups=[g.to_json() for g in self.groups])
+        out.update(split=self.split, groups=[g.to_json() for g in self.groups],
+                   torn=self.torn)
         return out
 
 
 def predict_segment(model: Model, scen: Scenario, seg: Segment,
                     anchored_positions: FloatArray | None = None) -> SegmentPrediction:
-    """The prediction of one segment.
+    """The prediction of one segment, by one decomposition of its sensing digraph
+    (:func:`~driftswarm.theory.condensation.decompose`).
 
     Parameters
     ----------
@@ -341,9 +311,10 @@ def predict_segment(model: Model, scen: Scenario, seg: Segment,
     scen : Scenario
     seg : Segment
     anchored_positions : ndarray, shape (n, m), optional
-        Positions at the segment start, used for pinned and leader bodies (they fix the
-        absolute placement; with one anchored agent the relative positions do not
-        depend on it).
+        Positions at the segment start (a recording's). They fix where each group's
+        roots are (an anchored body's position, a drifting root's asymptote), so that a
+        group with several roots (several pinned bodies, say) has a known shape; one
+        root's group does not depend on them.
     """
     n, m = scen.n, scen.dim
     laws, pinned, leaders, notes = segment_laws(model, scen, seg)
@@ -356,82 +327,57 @@ def predict_segment(model: Model, scen: Scenario, seg: Segment,
     if notes:
         return SegmentPrediction(**head, notes=shown, predicted=False)  # type: ignore[arg-type]
     system = closed_loop_from_laws(laws, n, m, tuple(sorted(pinned)), leaders)
-    anchors = sorted(pinned | set(leaders))
-    if not anchors:
-        groups, torn = sensing_groups(laws, n)
-        if len(groups) > 1:
-            return _split_segment(scen, system, groups, torn, head, shown)
-    st = analyse_stability(system)
-    spectrum = SegmentSpectrum(st.stable, st.slowest_rate if math.isfinite(st.slowest_rate)
-                               else None, st.spectrum.eigenvalues, st.delay_margin,
-                               st.max_euler_step, st.basis)
-    try:
-        ss = _steady(system, anchors, leaders, anchored_positions)
-    except SteadyStateError as exc:
-        shown.append(str(exc))
-        return SegmentPrediction(**head, notes=shown, predicted=False,  # type: ignore[arg-type]
-                                 spectrum=spectrum)
-    if len(anchors) > 1 and anchored_positions is None:
-        shown.append("several anchored agents: the shape depends on where they stopped, so "
-                     "it is decided at run time (analyze uses the recorded positions)")
+    dec = decompose(system, anchored_positions)
+    spectrum = SegmentSpectrum.of(dec)
+    ids = scen.ids
+    groups = [GroupPrediction([ids[i] for i in g.agents], g.velocity, g.shape, g.stable,
+                              sorted(ids[i] for r in g.roots for i in dec.blocks[r].agents))
+              for g in dec.groups]
+    torn = [ids[i] for i in dec.torn]
+    shown += _notes(groups, torn, spectrum)
+    if len(dec.groups) == 1 and not dec.torn:
+        g = dec.groups[0]
+        v = np.asarray(g.velocity)
+        if g.shape is None or not np.all(np.isfinite(v)):
+            return SegmentPrediction(**head, notes=shown, predicted=True,  # type: ignore[arg-type]
+                                     spectrum=spectrum,
+                                     velocity=v if np.all(np.isfinite(v)) else None,
+                                     groups=groups)
+        tails, heads = scen.edge_arrays()
         return SegmentPrediction(**head, notes=shown, predicted=True,  # type: ignore[arg-type]
-                                 spectrum=spectrum, velocity=np.asarray(ss.velocity))
-    tails, heads = scen.edge_arrays()
+                                 spectrum=spectrum, velocity=v,
+                                 relative_positions=g.shape[tails] - g.shape[heads],
+                                 shape=g.shape, groups=groups)
     return SegmentPrediction(**head, notes=shown, predicted=True,  # type: ignore[arg-type]
-                             spectrum=spectrum, velocity=np.asarray(ss.velocity),
-                             relative_positions=ss.shape[tails] - ss.shape[heads],
-                             shape=ss.shape - ss.shape.mean(axis=0) if anchors else ss.shape)
+                             spectrum=spectrum, groups=groups, torn=torn)
 
 
-def _split_segment(scen: Scenario, system: LinearSwarm, groups: list[list[int]],
-                   torn: list[int], head: dict[str, Any], notes: list[str]
-                   ) -> SegmentPrediction:
-    """A segment whose sensing graph fell apart: each group's own drift and shape."""
-    m = system.m
-    preds, stabs = [], []
-    for members in groups:
-        rows = np.concatenate([np.arange(i * m, (i + 1) * m) for i in members])
-        sub = LinearSwarm(a=sp.csr_matrix(system.a[rows][:, rows]), c=system.c[rows],
-                          n=len(members), m=m)
-        st = analyse_stability(sub)
-        ss = steady_state(sub)
-        stabs.append(st)
-        preds.append(GroupPrediction([scen.ids[i] for i in members], ss.velocity, ss.shape,
-                                     st.stable))
-    notes = [*notes, f"the sensing graph is split into {len(groups)} groups, each with its "
-             "own drift"]
+def _notes(groups: list[GroupPrediction], torn: list[int],
+           spectrum: SegmentSpectrum) -> list[str]:
+    """A note for every field a segment leaves null, and for the decomposition itself."""
+    out = []
+    if len(groups) > 1:
+        out.append(f"the sensing graph is split into {len(groups)} groups, each with its "
+                   "own drift")
     if torn:
-        notes.append(f"agents {[scen.ids[i] for i in torn]} follow several groups: no "
-                     "steady motion of theirs")
-    flags = [st.stable for st in stabs]
-    stable = None if None in flags else all(flags)
-    rates = [st.slowest_rate for st in stabs]
-    delays = [st.delay_margin for st in stabs]
-    eulers = [st.max_euler_step for st in stabs]
-    spectrum = SegmentSpectrum(
-        stable, min(rates) if math.isfinite(min(rates)) else None,
-        np.concatenate([st.spectrum.eigenvalues for st in stabs]),
-        None if None in delays else min(delays),  # type: ignore[type-var]
-        None if None in eulers else min(eulers),  # type: ignore[type-var]
-        "per group: " + ", ".join(sorted({st.basis for st in stabs})))
-    return SegmentPrediction(**head, notes=notes, predicted=True,
-                             spectrum=spectrum, groups=preds)
-
-
-def _steady(system: LinearSwarm, anchors: list[int], leaders: dict[int, FloatArray],
-            anchored_positions: FloatArray | None) -> SteadyState:
-    """The segment's steady motion: the free swarm's drift, or where the free agents
-    settle around anchored bodies (that must all move at one velocity)."""
-    if not anchors:
-        return steady_state(system)
-    m = system.m
-    vels = {tuple(np.round(leaders.get(i, np.zeros(m)), 12)) for i in anchors}
-    if len(vels) > 1:
-        raise SteadyStateError("anchored agents move at different velocities: no common "
-                               "steady motion")
-    p0 = (np.zeros((system.n, m)) if anchored_positions is None
-          else np.asarray(anchored_positions, dtype=np.float64))
-    return anchored_equilibrium(system, p0[anchors], np.array(next(iter(vels))))
+        out.append(f"agents {torn} hear groups that move differently: no steady motion of "
+                   "theirs (their own modes still decide stability)")
+    for g in groups:
+        if g.shape is None:
+            out.append(f"group {g.agents}: several anchored roots {g.roots}: the shape "
+                       "depends on where they stopped, so it is decided at run time "
+                       "(analyze uses the recorded positions)")
+        if not np.all(np.isfinite(g.velocity)):
+            out.append(f"group {g.agents}: a closed component with more zero modes than "
+                       "its translations: no steady drift")
+    if spectrum.stable is None:
+        out.append(f"stability undecided: {spectrum.basis}")
+    if spectrum.slowest_rate is None:
+        out.append("slowest_rate is null: no mode besides the groups' own translations")
+    if spectrum.delay_margin is None or spectrum.max_euler_step is None:
+        out.append("delay_margin / max_euler_step null: no mode to limit them, or only "
+                   "part of a large spectrum is known")
+    return out
 
 
 def predict_faults(model: Model, scen: Scenario) -> list[SegmentPrediction]:
