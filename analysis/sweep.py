@@ -47,6 +47,7 @@ from driftswarm.schema.scenario import Scenario, ScenarioError, load_scenario, s
 from driftswarm.schema.scenario import with_sensors as scenario_with_sensors
 from driftswarm.theory.model import build_model, check_scenario
 from driftswarm.theory.robustness import (
+    KAPPA_CRITICAL_BASIS,
     BatchModel,
     DrawResults,
     Draws,
@@ -131,7 +132,8 @@ class SweepSummary:
         }
         if self.kappa is not None:
             out.update(kappa=self.kappa, kappa_exceeds_critical=self.kappa_exceeds_critical,
-                       kappa_critical=self.kappa_critical)
+                       kappa_critical=self.kappa_critical,
+                       kappa_critical_basis=KAPPA_CRITICAL_BASIS)
         if self.check:
             out["check"] = self.check
         out["workers"] = self.workers

@@ -18,7 +18,7 @@ from driftswarm.schema.scenario import Scenario
 from driftswarm.theory.condensation import Decomposition, decompose
 from driftswarm.theory.maneuver import Maneuver, designed_velocities, ideal_sensors, kappa_bound
 from driftswarm.theory.model import Model, build_model
-from driftswarm.theory.stability import Spectrum, Stability, kappa_critical
+from driftswarm.theory.stability import Spectrum, Stability, kappa_critical_with_basis
 from driftswarm.theory.steady import SteadyState, steady_state, steady_state_tree
 
 if TYPE_CHECKING:
@@ -50,9 +50,13 @@ class ManeuverPrediction:
         Proposition 1's sufficient bound on |κ| (None where it does not apply:
         ``kappa_bound_note`` says why).
     kappa_critical : float or None
-        Where the spectrum first reaches the imaginary axis (None: too large to scan, or
-        no crossing up to 10⁴ |κ|; ``kappa_critical_note`` says which).
+        Where the spectrum first reaches the imaginary axis (None: never, or undecided;
+        ``kappa_critical_note`` says which).
     kappa_critical_note : str or None
+    kappa_critical_basis : str or None
+        How it was found: ``exact: ...`` (the pencils of
+        :mod:`~driftswarm.theory.crossing`), ``certified lower bound: ...`` or
+        ``undecided: ...``.
     """
 
     velocity: FloatArray
@@ -64,6 +68,7 @@ class ManeuverPrediction:
     kappa_critical: float | None
     kappa_critical_note: str | None = None
     kappa_bound_note: str | None = None
+    kappa_critical_basis: str | None = None
 
 
 @dataclass(frozen=True)
@@ -175,7 +180,8 @@ class Prediction:
                                "scalar_mu_agents": man.scalar_mu_agents,
                                "matrix_mu_agents": man.matrix_mu_agents}
             out.update(kappa=man.kappa, kappa_bound=man.kappa_bound,
-                       kappa_critical=man.kappa_critical)
+                       kappa_critical=man.kappa_critical,
+                       kappa_critical_basis=man.kappa_critical_basis)
             if man.kappa_critical_note is not None:
                 out["kappa_critical_note"] = man.kappa_critical_note
             if man.kappa_bound_note is not None:
@@ -225,7 +231,7 @@ def predict(scen: Scenario, model: Model | None = None) -> Prediction:
         delay_margin=_f(st.delay_margin), max_euler_step=_f(st.max_euler_step),
         is_tree=model.graph.is_tree(), initial=scen.initial_positions(),
         asymptote_offset=ss.asymptote_offset(scen.initial_positions()),
-        tree_formula_gap=gap, maneuver=_maneuver(scen, model), segments=segs,
+        tree_formula_gap=gap, maneuver=_maneuver(scen, model, st.stable), segments=segs,
         timing={"steady_s": t_steady, "total_s": time.perf_counter() - t0})
 
 
@@ -247,24 +253,39 @@ def _stability_of(dec: Decomposition) -> Stability:
                      delay, euler, Spectrum(dec.eigenvalues, dec.complete))
 
 
-def _maneuver(scen: Scenario, model: Model) -> ManeuverPrediction | None:
+def _maneuver(scen: Scenario, model: Model, stable: bool | None) -> ManeuverPrediction | None:
     man = model.maneuver
     if man is None:
         return None
     vi = designed_velocities(model.graph, model.p_star, man)
-    kc = kappa_critical(model.graph, model.p_star, man, model.sensors)
+    kc, kc_basis = kappa_critical_with_basis(model.graph, model.p_star, man, model.sensors)
     note = None
-    if kc is not None and not math.isfinite(kc):
-        note = "no crossing found up to 1e4*|kappa|"
+    k0 = abs(man.kappa)
+    if kc is not None and stable is False and kc > k0:
+        note = (f"the crossing found ({kc:.6g}) is above |kappa| = {k0:g}, at which the "
+                "system is unstable: no kappa_critical is claimed")
+        kc, kc_basis = None, f"undecided: {note}"
+    elif kc is not None and stable is True and kc < k0 and "exact" in kc_basis:
+        note = (f"the crossing found ({kc:.6g}) is below |kappa| = {k0:g}, at which the "
+                "system is stable: no kappa_critical is claimed")
+        kc, kc_basis = None, f"undecided: {note}"
+    elif kc is not None and not math.isfinite(kc):
+        note = "no eigenvalue reaches the imaginary axis for any kappa > 0"
     elif kc is None:
-        note = "system too large for the dense scan"
+        note = kc_basis
+    kb = kappa_bound(model.graph, man, model.sensors)
+    bound_note = _bound_note(model, man)
+    if kb is not None and not math.isfinite(kb):
+        bound_note = ("Proposition 1 needs no bound here: B^T M_hat = 0 (the maneuver term "
+                      "does not act on the relative positions), so its condition holds for "
+                      "every kappa")
     return ManeuverPrediction(
         velocity=man.velocity, designed_velocity_gap=float(np.max(np.abs(vi - man.velocity))),
         scalar_mu_agents=[scen.ids[i] for i in np.flatnonzero(man.scalar)],
         matrix_mu_agents=[scen.ids[i] for i in np.flatnonzero(~man.scalar)],
-        kappa=man.kappa, kappa_bound=_f(kappa_bound(model.graph, man, model.sensors)),
+        kappa=man.kappa, kappa_bound=_f(kb),
         kappa_critical=_f(kc), kappa_critical_note=note,
-        kappa_bound_note=_bound_note(model, man))
+        kappa_bound_note=bound_note, kappa_critical_basis=kc_basis)
 
 
 def _bound_note(model: Model, man: Maneuver) -> str | None:

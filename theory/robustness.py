@@ -27,7 +27,9 @@ real matrix of shape (B, n·m, n·m) is used.
   ``max_k |z̃_k − z*_k|`` (without a maneuver in closed form instead);
 - with a maneuver, κ_critical of each draw: a geometric scan of ``s`` over
   ``[10⁻³, 10⁴]·|κ|`` and bisection to 1e-3 relative, batched over the draws, each step
-  decided as above.
+  decided as above; a window of instability narrower than one step (factor 1.31) can be
+  missed (:data:`KAPPA_CRITICAL_BASIS`; ``predict``'s exact crossing,
+  :mod:`driftswarm.theory.crossing`, costs a pencil of order N(N − 1)/2 per draw).
 
 Pure numpy: no I/O.
 """
@@ -58,6 +60,15 @@ SMALL_BISECTION = 6
 """κ_critical's bisection steps decide reduced matrices of at most this many rows by the
 dense spectrum: within 1e-3 of the boundary LAPACK is then faster than the squarings
 (15 µs against 17 µs for 6 × 6 real matrices; from 8 rows on the exact test is faster)."""
+
+KAPPA_CRITICAL_BASIS = (
+    "grid scan, not exact: geometric steps of factor 10^(7/60) = 1.31 over "
+    "[1e-3, 1e4] |kappa|, then bisection to 1e-3 relative, each point decided exactly; a "
+    "window of instability narrower than one step can be stepped over, so a draw's "
+    "kappa_critical can be too high (and kappa_exceeds_critical too low). Each draw's "
+    "stability at kappa itself (p_unstable) is decided exactly. predict's kappa_critical "
+    "is exact (driftswarm.theory.crossing)")
+"""How the sweep's per-draw κ_critical is found, and how far it can be off."""
 
 BASIS_CERTIFICATE = 0
 """``DrawResults.basis``: stable by the cone certificate (κ = 0, every angle < 90°)."""

@@ -421,50 +421,53 @@ def kappa_critical(
     p_star: NDArray[np.float64],
     maneuver: Maneuver,
     sensors: NDArray[np.float64] | None = None,
-    dense_limit: int = 600,
-    rel_tol: float = 1e-10,
 ) -> float | None:
-    """Exact critical gain of the system that runs: the smallest ``s > 0`` at which
-    ``D_x L̄ - s·sign(κ)·Λ̂_D`` has a non-zero eigenvalue reaching the imaginary axis, for
-    the designed μ held fixed (``Λ̂_D`` has the blocks ``μ_ij D_i`` of the agents' law).
+    """The critical gain of the system that runs (:func:`kappa_critical_with_basis`):
+    ``0.0`` if unstable already at s → 0 (sensors alone), ``inf`` if no eigenvalue ever
+    reaches the imaginary axis, None if undecided."""
+    return kappa_critical_with_basis(graph, p_star, maneuver, sensors)[0]
 
-    Found by a geometric scan of ``s`` over ``[10⁻³, 10⁴]·|κ|`` and bisection of the first
-    crossing to ``rel_tol``; a window of instability narrower than the scan's step
-    (a factor 1.12) could be missed.
+
+def kappa_critical_with_basis(
+    graph: Graph,
+    p_star: NDArray[np.float64],
+    maneuver: Maneuver,
+    sensors: NDArray[np.float64] | None = None,
+) -> tuple[float | None, str]:
+    """The smallest ``s > 0`` at which ``D_x L̄ − s·sign(κ)·Λ̂_D`` has a non-zero eigenvalue
+    reaching the imaginary axis, for the designed μ held fixed (``Λ̂_D`` has the blocks
+    ``μ_ij D_i`` of the agents' law), and how it was found.
+
+    Both matrices are deflated of their m zero modes (:func:`reduced_matrix`, the same
+    reference agent for both) and the crossing found without a grid
+    (:func:`driftswarm.theory.crossing.first_crossing`: generalised eigenvalues of the
+    reduced pencil and of its bialternate product, or a Lyapunov-certified lower bound).
 
     Returns
     -------
-    float or None
-        ``|κ|`` units; ``0.0`` if unstable already at ``s → 0`` (sensors alone);
-        ``inf`` if no crossing up to ``10⁴ |κ|``; ``None`` if the system is too large for
-        the dense scan.
+    value : float or None
+        ``|κ|`` units; ``0.0``, ``inf`` or None as :func:`kappa_critical`.
+    basis : str
     """
+    from driftswarm.theory.crossing import CERTIFIED_LIMIT, first_crossing
+
     p = np.asarray(p_star, dtype=np.float64)
     n, m = p.shape
-    if n * m > dense_limit:
-        return None
-    base = sensed_laplacian(graph, m, sensors).toarray()
-    lam = np.sign(maneuver.kappa) * sensed_lambda_hat(graph, maneuver, sensors).toarray()
+    if (n - 1) * m > CERTIFIED_LIMIT:
+        return None, (f"undecided: the reduced system ((n - 1) m = {(n - 1) * m}) is too "
+                      "large for the bialternate pencil and the certified scan")
+    base = sp.csr_matrix(sensed_laplacian(graph, m, sensors))
+    lam = sp.csr_matrix(np.sign(maneuver.kappa) * sensed_lambda_hat(graph, maneuver, sensors))
+    r = int(np.argmin(np.diff(base.indptr)[::m]))
+    y_b = _reduced_at(base, n, m, r)
+    y_l = _reduced_at(lam, n, m, r)
+    found = first_crossing(y_b, y_l)
+    return found.value, found.basis
 
-    def rate(s: float) -> float:
-        ev = np.linalg.eigvals(base - s * lam)
-        ev = ev[np.argsort(np.abs(ev))][m:]
-        return float(ev.real.min())
 
-    k0 = abs(maneuver.kappa)
-    if rate(1e-9 * k0) <= 0.0:
-        return 0.0
-    grid = k0 * np.geomspace(1e-3, 1e4, 141)
-    lo = 0.0
-    for s in grid:
-        if rate(float(s)) <= 0.0:
-            hi = float(s)
-            while hi - lo > rel_tol * hi:
-                mid = 0.5 * (lo + hi)
-                if rate(mid) > 0.0:
-                    lo = mid
-                else:
-                    hi = mid
-            return 0.5 * (lo + hi)
-        lo = float(s)
-    return math.inf
+def _reduced_at(a: sp.csr_matrix, n: int, m: int, r: int) -> NDArray[np.float64]:
+    """``A_FF − (1 ⊗ I_m) A_rF`` for the reference agent r, dense."""
+    free = np.setdiff1d(np.arange(n * m), np.arange(r * m, (r + 1) * m))
+    dense = a.toarray()
+    return np.asarray(dense[np.ix_(free, free)]
+                      - np.tile(dense[r * m:(r + 1) * m][:, free], (n - 1, 1)))
