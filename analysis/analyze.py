@@ -129,12 +129,17 @@ def measure(t: np.ndarray, pos: np.ndarray, tails: np.ndarray, heads: np.ndarray
         settled = False
     tail = _rows(tail)
     v, v_rms = fit_velocity(ts[tail], ps[tail])
-    z_meas = mean_edge_vectors(ps[tail], tails, heads)
     v_norm = float(np.linalg.norm(v_pred))
     v_abs = float(np.linalg.norm(v - v_pred))
-    shape_abs = float(np.max(np.linalg.norm(z_meas - z_pred, axis=1)))
-    z_scale = float(np.max(np.linalg.norm(z_pred, axis=1)))
-    e_shape = shape_error(ps, tails, heads, z_pred)
+    if len(tails):
+        z_meas = mean_edge_vectors(ps[tail], tails, heads)
+        shape_abs = float(np.max(np.linalg.norm(z_meas - z_pred, axis=1)))
+        z_scale = float(np.max(np.linalg.norm(z_pred, axis=1)))
+        e_shape = shape_error(ps, tails, heads, z_pred)
+    else:  # a group of one body (or without an edge inside): its drift only
+        z_meas = np.zeros((0, ps.shape[2]))
+        shape_abs = z_scale = 0.0
+        e_shape = np.zeros(len(ts))
     e_vel = velocity_error(ts[-2:], ps[-2:], v_pred)  # only its last value is reported
     return Measurement(
         start=float(ts[0]), end=float(ts[-1]), settle_time=float(ts[0] + rel_settle),
@@ -157,6 +162,48 @@ def _rows(mask: np.ndarray) -> slice | np.ndarray:
     return mask
 
 
+CONTRADICTION_TOL = 0.05
+"""A settled measurement contradicts its prediction when its relative velocity error
+(absolute, units / s, where the predicted drift is 0: then against
+:data:`CONTRADICTION_ABS_VELOCITY`) or its relative shape error exceeds this."""
+
+CONTRADICTION_ABS_VELOCITY = 1e-3
+"""Units / s: the largest drift measured where none is predicted that is no contradiction."""
+
+DIVERGING = 10.0
+"""A predicted-stable interval is diverging when ``||z(t) − z̃||`` ends more than this many
+times above both its start and the largest ``|z̃_k|``."""
+
+
+def contradictions_of(what: str, m: Measurement, z_scale: float) -> list[str]:
+    """Where a settled measurement contradicts its prediction (:data:`CONTRADICTION_TOL`).
+
+    Parameters
+    ----------
+    what : str
+        What was measured (``segment 10 .. 20 s``, ``group [1, 2]``), for the text.
+    m : Measurement
+    z_scale : float
+        ``max_k |z̃_k|`` of the prediction (units).
+    """
+    out = []
+    tr = m.transient
+    if tr.shape_error_at_end > DIVERGING * max(tr.shape_error_at_start, z_scale, 1e-9):
+        out.append(f"{what}: predicted stable, but ||z - z~|| grew from "
+                   f"{tr.shape_error_at_start:.3g} to {tr.shape_error_at_end:.3g}")
+    if not m.settled:
+        return out
+    limit = CONTRADICTION_TOL if m.velocity_error_kind == "relative" \
+        else CONTRADICTION_ABS_VELOCITY
+    if not m.velocity_error <= limit:
+        out.append(f"{what}: velocity error {m.velocity_error:.3g} "
+                   f"({m.velocity_error_kind}) exceeds {limit:g}")
+    if z_scale > 0 and not m.shape_error_relative <= CONTRADICTION_TOL:
+        out.append(f"{what}: relative shape error {m.shape_error_relative:.3g} exceeds "
+                   f"{CONTRADICTION_TOL:g}")
+    return out
+
+
 @dataclass(frozen=True)
 class SegmentResult:
     """One segment between fault events: its prediction and, where it can be compared
@@ -167,15 +214,22 @@ class SegmentResult:
     groups: list[Measurement | None] | None = None
     """A split segment: each group measured beside its own prediction (same order as
     ``predicted.groups``; None for a group that cannot be measured)."""
+    not_compared: list[str] = field(default_factory=list)
+    """Why the segment (or a group of it) was not measured: never skipped silently."""
+    contradictions: list[str] = field(default_factory=list)
+    """Where what was measured contradicts the prediction (:func:`contradictions_of`)."""
 
     def to_json(self) -> dict[str, Any]:
         """``{"predicted": ..., "measured": ...}`` (``measured`` only where measured;
-        ``measured_groups`` for a split segment)."""
+        ``measured_groups`` for a split segment; ``not_compared`` and
+        ``contradictions`` always)."""
         out: dict[str, Any] = {"predicted": self.predicted.to_json()}
         if self.measured is not None:
             out["measured"] = self.measured.to_json()
         if self.groups is not None:
             out["measured_groups"] = [None if g is None else g.to_json() for g in self.groups]
+        out["not_compared"] = self.not_compared
+        out["contradictions"] = self.contradictions
         return out
 
 
@@ -220,6 +274,9 @@ class Analysis:
         The top-level results that came out non-finite (data too large to measure),
         reported as null in the JSON; and ``states-dropped:<reason>`` for states the
         reader refused (non-finite positions, say).
+    contradictions : list of str
+        Every place where a measurement contradicts its prediction (the segments', each
+        group's, or the whole run's; :func:`contradictions_of`).
     """
 
     run: str
@@ -240,6 +297,7 @@ class Analysis:
     messages: int
     cut_short: bool = False
     nonfinite: list[str] = field(default_factory=list)
+    contradictions: list[str] = field(default_factory=list)
 
     @property
     def malformed(self) -> dict[str, Any]:
@@ -280,6 +338,7 @@ class Analysis:
                                     if k.startswith("agent/")},
             "messages": self.messages,
             "cut_short": self.cut_short, "nonfinite": self.nonfinite,
+            "contradictions": self.contradictions,
             "predicted": self.prediction.to_json(),
         })
 
@@ -393,13 +452,7 @@ def _analyze(run: RunData) -> Analysis:
         for seg in segments(scen, faults, float(t[-1]), down):
             k0 = int(np.searchsorted(t, seg.start - 1e-9))
             sp = predict_segment(model, scen, seg, pos[min(k0, len(t) - 1)])
-            measured = None
-            if sp.measurable:
-                assert sp.spectrum is not None and sp.velocity is not None
-                measured = measure(t, pos, tails, heads, seg.start, seg.end,
-                                   sp.spectrum.slowest_rate, sp.relative_positions,  # type: ignore[arg-type]
-                                   sp.velocity)
-            results.append(SegmentResult(sp, measured, measure_groups(run, sp)))
+            results.append(compare_segment(run, sp))
     last = next((s for s in reversed(results) if s.measured is not None), None)
     if last is not None:
         assert last.measured is not None and last.predicted.velocity is not None
@@ -410,6 +463,10 @@ def _analyze(run: RunData) -> Analysis:
         ref_v, ref_z = pred.velocity, pred.relative_positions
         main = measure(t, pos, tails, heads, 0.0, float(t[-1]), pred.slowest_rate, ref_z, ref_v)
         compared = "whole run"
+    contra = [c for r in results for c in r.contradictions]
+    if not results and pred.stable:
+        contra = contradictions_of("whole run", main,
+                                   float(np.max(np.linalg.norm(np.asarray(ref_z), axis=1))))
     return Analysis(
         run=str(run.path), meta=run.meta, states=len(t), t_end=float(t[-1]),
         truncated=run.truncated, compared_with=compared, compared_velocity=ref_v,
@@ -419,31 +476,83 @@ def _analyze(run: RunData) -> Analysis:
         events=[{"t": ev.t, "source": ev.source, "kind": ev.kind, "text": ev.text}
                 for ev in run.events],
         commands=command_stats(run), messages=run.messages, cut_short=cut_short(run.meta),
-        nonfinite=_nonfinite(main, run))
+        nonfinite=_nonfinite(main, run), contradictions=contra)
 
 
-def measure_groups(run: RunData, sp: SegmentPrediction) -> list[Measurement | None] | None:
+def compare_segment(run: RunData, sp: SegmentPrediction) -> SegmentResult:
+    """A segment measured beside its prediction: as a whole when everybody is in one
+    group, else each group beside its own drift and shape; every part not measured
+    says why, and every measured part is checked for contradictions."""
+    tails, heads = run.scenario.edge_arrays()
+    t, pos = run.t, run.positions
+    inside = int(np.sum((t >= sp.start - 1e-9) & (t <= sp.end + 1e-9)))
+    span = f"segment {sp.start:g} .. {sp.end:g} s"
+    if inside < 2:
+        return SegmentResult(sp, not_compared=[f"{span}: fewer than 2 recorded states"])
+    if not sp.predicted:
+        return SegmentResult(sp, not_compared=[f"{span}: no linear prediction: "
+                                               + "; ".join(sp.notes)])
+    if sp.stable is None:
+        return SegmentResult(sp, not_compared=[f"{span}: stability undecided "
+                                               f"({sp.spectrum.basis if sp.spectrum else ''})"])
+    if sp.measurable:
+        assert sp.spectrum is not None and sp.velocity is not None
+        assert sp.relative_positions is not None
+        m = measure(t, pos, tails, heads, sp.start, sp.end, sp.spectrum.slowest_rate,
+                    sp.relative_positions, sp.velocity)
+        z_scale = float(np.max(np.linalg.norm(sp.relative_positions, axis=1))) \
+            if len(sp.relative_positions) else 0.0
+        return SegmentResult(sp, m, contradictions=contradictions_of(span, m, z_scale))
+    if not sp.split:
+        why = "predicted unstable: no steady state to compare" if sp.stable is False else \
+            "; ".join(sp.notes) or "no steady shape predicted"
+        return SegmentResult(sp, not_compared=[f"{span}: {why}"])
+    groups, why_not, contra = measure_groups(run, sp)
+    if sp.torn:
+        why_not.append(f"{span}: torn agents {sp.torn}: no steady motion predicted")
+    return SegmentResult(sp, None, groups, why_not, contra)
+
+
+def measure_groups(run: RunData, sp: SegmentPrediction
+                   ) -> tuple[list[Measurement | None], list[str], list[str]]:
     """Each group of a split segment measured beside its own drift and shape: its
-    agents' centroid velocity and the relative positions of the edges inside it (None
-    for a segment that is not split; None for a group not stable or without an edge)."""
-    if not sp.split or sp.spectrum is None:
-        return None
+    agents' centroid velocity and the relative positions of the edges inside it.
+
+    Returns
+    -------
+    measured : list of Measurement or None
+        Per group (None where it cannot be measured).
+    not_compared : list of str
+        Why each unmeasured group was not.
+    contradictions : list of str
+    """
     scen = run.scenario
     tails, heads = scen.edge_arrays()
+    rate = sp.spectrum.slowest_rate if sp.spectrum is not None else None
     out: list[Measurement | None] = []
+    why_not: list[str] = []
+    contra: list[str] = []
     for g in sp.groups:
+        what = f"segment {sp.start:g} .. {sp.end:g} s, group {g.agents}"
         members = np.array([scen.index_of(a) for a in g.agents])
         local = {int(i): c for c, i in enumerate(members)}
         inside = [k for k in range(len(tails)) if int(tails[k]) in local
                   and int(heads[k]) in local]
-        if not g.stable or not inside or g.shape is None:
+        if g.stable is not True or g.shape is None or not np.all(np.isfinite(g.velocity)):
             out.append(None)
+            why_not.append(f"{what}: " + ("predicted unstable" if g.stable is False else
+                                          "stability undecided" if g.stable is None else
+                                          "no steady shape or drift predicted"))
             continue
-        lt = np.array([local[int(tails[k])] for k in inside])
-        lh = np.array([local[int(heads[k])] for k in inside])
-        out.append(measure(run.t, run.positions[:, members], lt, lh, sp.start, sp.end,
-                           sp.spectrum.slowest_rate, g.shape[lt] - g.shape[lh], g.velocity))
-    return out
+        lt = np.array([local[int(tails[k])] for k in inside], dtype=np.int64)
+        lh = np.array([local[int(heads[k])] for k in inside], dtype=np.int64)
+        z_pred = g.shape[lt] - g.shape[lh] if inside else np.zeros((0, scen.dim))
+        m = measure(run.t, run.positions[:, members], lt, lh, sp.start, sp.end, rate,
+                    z_pred, g.velocity)
+        out.append(m)
+        z_scale = float(np.max(np.linalg.norm(z_pred, axis=1))) if inside else 0.0
+        contra += contradictions_of(what, m, z_scale)
+    return out, why_not, contra
 
 
 def command_stats(run: RunData) -> dict[str, dict[str, Any]]:
@@ -500,6 +609,8 @@ def summary(res: Analysis) -> str:
         *(["WARNING: the run was cut short: meta.json still says 'running' and has no end "
            "(the world was killed, or is still running)"] if res.cut_short else []),
         *([f"WARNING: non-finite data: {', '.join(res.nonfinite)}"] if res.nonfinite else []),
+        *(["CONTRADICTIONS with the prediction:", *(f"  {c}" for c in res.contradictions)]
+          if res.contradictions else ["contradictions none"]),
     ]
     return "\n".join(lines)
 
@@ -508,19 +619,22 @@ def _segment_line(s: SegmentResult) -> str:
     p = s.predicted
     head = f"segment {p.start:8.3f} .. {p.end:8.3f} s  " + (
         "; ".join(p.faults) or "no faults") + (f"; dead {p.dead}" if p.dead else "")
-    if s.groups and p.split:
-        return head + "".join(
-            f"\n    group {g.agents}: velocity measured {np.round(m.velocity, 6).tolist()} "
+    lines = [head]
+    if s.groups is not None:
+        lines += [
+            f"    group {g.agents}: velocity measured {np.round(m.velocity, 6).tolist()} "
             f"predicted {np.round(g.velocity, 6).tolist()}  error {m.velocity_error:.2e}; "
             f"shape error {m.shape_error:.2e}" + ("" if m.settled else "  (not settled)")
-            for g, m in zip(p.groups, s.groups, strict=True) if m is not None)
-    if s.measured is None:
-        why = "; ".join(p.notes) or ("unstable" if not p.stable else "")
-        return f"{head}\n    no comparison: {why}"
-    m = s.measured
-    return (f"{head}\n    velocity measured {np.round(m.velocity, 6).tolist()} predicted "
+            for g, m in zip(p.groups, s.groups, strict=True) if m is not None]
+    elif s.measured is not None:
+        m = s.measured
+        lines.append(
+            f"    velocity measured {np.round(m.velocity, 6).tolist()} predicted "
             f"{np.round(p.velocity, 6).tolist()}  error {m.velocity_error:.2e}; shape "  # type: ignore[arg-type]
             f"error {m.shape_error:.2e}" + ("" if m.settled else "  (not settled)"))
+    lines += [f"    no comparison: {why}" for why in s.not_compared]
+    lines += [f"    CONTRADICTION: {c}" for c in s.contradictions]
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -230,3 +230,29 @@ def test_predict_never_claims_kappa_critical_above_an_unstable_kappa() -> None:
                 assert kc >= f * k0 * (1 - 1e-9)
             seen += 1
     assert seen >= 5
+
+
+def test_certified_scan_is_a_lower_bound_close_to_the_exact_crossing(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the bialternate pencil switched off, the Lyapunov-certified scan proves
+    stability on (0, κ] for a κ below the exact crossing and within 2 % of it."""
+    import driftswarm.theory.crossing as crossing
+
+    rng = np.random.default_rng(11)
+    cases = [random_maneuver(rng) for _ in range(4)]
+    exact = []
+    for scen in cases:
+        model = build_model(scen)
+        assert model.maneuver is not None
+        exact.append(kappa_critical_with_basis(model.graph, model.p_star, model.maneuver,
+                                               model.sensors)[0])
+    monkeypatch.setattr(crossing, "BIALTERNATE_LIMIT", 0)
+    for scen, ex in zip(cases, exact, strict=True):
+        model = build_model(scen)
+        assert model.maneuver is not None and ex is not None
+        low, basis = kappa_critical_with_basis(model.graph, model.p_star, model.maneuver,
+                                               model.sensors)
+        assert low is not None and basis.startswith("certified lower bound")
+        assert low <= ex
+        if math.isfinite(ex):
+            assert low >= 0.98 * ex

@@ -49,7 +49,7 @@ CERTIFIED_LIMIT = 600
 CERTIFIED_TOL = 1e-3
 """The certified scan stops where a step is below this fraction of s."""
 
-CERTIFIED_STEPS = 400
+CERTIFIED_STEPS = 200
 """Most Lyapunov steps of the certified scan."""
 
 AXIS_TOL = 1e-6
