@@ -12,13 +12,14 @@ from each agent's law as the faults change it:
   ``zero`` policy: its body stays where it is, a pinned row (``u = 0``);
 - ``rogue`` constant: the agent is a leader moving at that command.
 
-Pinned bodies stop the drift: with anchored agents A_PP moving at a common velocity v
-(0 when pinned), the free agents settle to ``p_F = q + 1 ⊗ v t`` with
-``A_FF q = c_F - A_FP p_P(0) - 1 ⊗ v`` — and pinning cures no instability: the free
-block's eigenvalues decide. ``noise``, ``delay`` and ``loss`` leave the prediction as it
-was (zero-mean noise; a uniform delay and forward-Euler sampling leave ṽ and p̃
-unchanged while the loop stays stable);
-``freeze`` or ``malformed`` under ``hold``, ``rogue`` random: no linear prediction.
+Every segment is then decided by one decomposition of its sensing digraph
+(:func:`driftswarm.theory.condensation.decompose`): a pinned body or a leader is a closed
+component of one agent (drift 0 or its command), those that follow it settle around it
+(``A_FF q = c_F - A_FP p_P(0) - 1 ⊗ v``), a split graph gives one group per closed
+component, and pinning cures no instability: every block's eigenvalues decide.
+``noise``, ``delay`` and ``loss`` leave the prediction as it was (zero-mean noise; a
+uniform delay and forward-Euler sampling leave ṽ and p̃ unchanged while the loop stays
+stable); ``freeze`` or ``malformed`` under ``hold``, ``rogue`` random: no linear prediction.
 """
 
 from __future__ import annotations
