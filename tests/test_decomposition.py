@@ -180,6 +180,7 @@ def test_cut_off_leaf_stays_put_and_the_rest_drift_on_their_own() -> None:
     check_against_own_laws(scen, seg, pred)
 
 
+@pytest.mark.slow
 def test_cut_off_leaf_through_the_large_system_path() -> None:
     """Class 1 above the dense limit: a path of 1,600 agents (3,200 rows) whose end leaf
     is cut off both ways. The leaf stays put; agents 2..1600 are a path with ideal
@@ -263,13 +264,17 @@ def test_directed_chain_has_the_closed_form_slowest_rate(dim: int) -> None:
 
 
 def test_two_agents_with_a_maneuver_say_why_kappa_bound_is_null() -> None:
-    """Class 5: wherever predict leaves a κ field null, a note says why."""
+    """Class 5: two ideal agents with a maneuver. ``μ_12 = w z*ᵀ/|z*|²`` and
+    ``μ_21 = −w z*ᵀ/|z*|²`` make ``B̄ᵀM̂ = μ_12 + μ_21 = 0``: Proposition 1 holds for every
+    κ, so there is no finite bound (null), and a note says so; the reduced loop
+    ``Y(s) = 2 I`` never moves, so κ_critical is null (never), with a note too."""
     text = (ROOT / "scenarios" / "two_agent_scale.toml").read_text()
+    text = text.replace("sensor = { scale = 1.2 }", "")
     text = text.replace("[run]", "[maneuver]\nvelocity = [1.0, 0.0]\nkappa = 0.1\n\n[run]")
     out = predict(parse_scenario(text)).to_json()
-    for key in ("kappa_bound", "kappa_critical"):
-        if out[key] is None:
-            assert out.get(f"{key}_note"), key
+    assert out["kappa_bound"] is None and "every kappa" in out["kappa_bound_note"]
+    assert out["kappa_critical"] is None and out["kappa_critical_note"]
+    assert out["kappa_critical_basis"].startswith("exact")
 
 
 # --- random fault segments against the agents' own laws -------------------------------

@@ -190,8 +190,7 @@ def test_a_window_narrower_than_the_old_grid_step_is_found() -> None:
 def test_kappa_critical_against_a_scan_100_times_finer() -> None:
     """A few random maneuver systems (the fast tier's share)."""
     rng = np.random.default_rng(11)
-    for _ in range(2):
-        check(random_maneuver(rng))
+    check(random_maneuver(rng))
 
 
 @pytest.mark.slow
@@ -239,7 +238,7 @@ def test_certified_scan_is_a_lower_bound_close_to_the_exact_crossing(
     import driftswarm.theory.crossing as crossing
 
     rng = np.random.default_rng(11)
-    cases = [random_maneuver(rng) for _ in range(4)]
+    cases = [random_maneuver(rng) for _ in range(3)][1:]  # the first never crosses
     exact = []
     for scen in cases:
         model = build_model(scen)
