@@ -8,7 +8,9 @@ one-way cuts, frozen and crashed agents, constant rogues, torn agents, chains; 2
 ``closed_loop_from_laws``), its full dense spectrum is compared with the union of the
 blocks' spectra, each group's drift with the exact velocity ``e^{−At} ṗ(0)`` at a time
 where every stable mode has died out, and each group's shape with the agents' own laws
-(at the predicted places every member moves at the group's velocity).
+(at the predicted places every member moves at the group's velocity). The spectra are
+also compared block by block (the dense spectrum of each strongly connected component's
+block of the same matrix, found here with scipy) to 1e-9.
 """
 
 from __future__ import annotations
@@ -82,16 +84,33 @@ def own_laws(scen: Scenario, seg: Segment) -> tuple[np.ndarray, np.ndarray]:
     return a, c
 
 
-def closed_components(a: np.ndarray, n: int, m: int) -> int:
-    """How many strongly connected components of "i hears j" hear nobody outside."""
+def components(a: np.ndarray, n: int, m: int) -> list[tuple[list[int], bool]]:
+    """The strongly connected components of "i hears j" (agent indices) and whether each
+    is closed (hears nobody outside)."""
     h = np.abs(a).reshape(n, m, n, m).sum(axis=(1, 3)) > 0
     np.fill_diagonal(h, False)
     k, label = connected_components(h, directed=True, connection="strong")
-    out = np.zeros(k, dtype=bool)
+    hears_out = np.zeros(k, dtype=bool)
     for i, j in zip(*np.nonzero(h), strict=True):
         if label[i] != label[j]:
-            out[label[i]] = True
-    return int((~out).sum())
+            hears_out[label[i]] = True
+    return [([i for i in range(n) if label[i] == c], not hears_out[c]) for c in range(k)]
+
+
+def closed_components(a: np.ndarray, n: int, m: int) -> int:
+    """How many strongly connected components of "i hears j" hear nobody outside."""
+    return sum(closed for _, closed in components(a, n, m))
+
+
+def blockwise_spectrum(a: np.ndarray, n: int, m: int) -> np.ndarray:
+    """The union of the dense spectra of A's diagonal blocks, one per component, less
+    each closed component's m eigenvalues nearest zero (its translations)."""
+    out = []
+    for agents, closed in components(a, n, m):
+        rows = (np.array(agents)[:, None] * m + np.arange(m)).ravel()
+        ev = np.linalg.eigvals(a[np.ix_(rows, rows)])
+        out.append(ev[np.argsort(np.abs(ev))][m:] if closed else ev)
+    return np.concatenate(out)
 
 
 def match_spectra(got: np.ndarray, want: np.ndarray) -> float:
@@ -114,7 +133,9 @@ def check_against_own_laws(scen: Scenario, seg: Segment, pred: SegmentPrediction
     want = np.linalg.eigvals(a)
     got = np.concatenate([pred.spectrum.eigenvalues, np.zeros(k * m)])
     assert match_spectra(got, want) < 1e-7  # LAPACK's own error on the full A
-    truth = [float(x) for x in want[np.argsort(np.abs(want))][k * m:].real]
+    blocks = blockwise_spectrum(a, n, m)
+    assert match_spectra(pred.spectrum.eigenvalues, blocks) < tol
+    truth = [float(x) for x in blocks.real]
     if truth and min(truth) < -1e-6:
         assert pred.stable is False
     if not pred.stable:
