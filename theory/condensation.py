@@ -202,6 +202,19 @@ class Decomposition:
             [x for x in eulers if x is not None], default=math.inf)
         return d, e
 
+    def margins_basis(self) -> str:
+        """The basis of :meth:`margins` (``delay_margin_basis``, ``max_euler_step_basis``)."""
+        if self.stable is False:
+            return "exact: 0, the system is unstable"
+        if self.complete:
+            return ("computed from the whole spectrum (the uniform-delay and forward-Euler "
+                    "conditions per eigenvalue)")
+        partial = [b for b in self.blocks if not b.complete]
+        if all(b.basis == "certificate" for b in partial):
+            return ("certified lower bound: the cone certificate bounds every eigenvalue's "
+                    "angle and modulus")
+        return "null: only part of a large spectrum is known and no certificate holds"
+
     def group_of(self) -> dict[int, int]:
         """Agent index → group index (torn agents are in none)."""
         return {i: g for g, grp in enumerate(self.groups) for i in grp.agents}

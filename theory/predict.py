@@ -108,6 +108,9 @@ class Prediction:
     slowest_rate_basis : str
         ``computed: ...`` (the smallest real part over the whole spectrum) or
         ``upper bound: ...`` (over the eigenvalues computed of a partial spectrum).
+    margins_basis : str
+        The basis of ``delay_margin`` and ``max_euler_step`` (JSON
+        ``delay_margin_basis``, ``max_euler_step_basis``).
     is_tree : bool
     initial : ndarray, shape (n, m)
         p(0).
@@ -139,6 +142,7 @@ class Prediction:
     spectrum_complete: bool
     slowest_rate: float | None
     slowest_rate_basis: str
+    margins_basis: str
     time_constant: float | None
     delay_margin: float | None
     max_euler_step: float | None
@@ -168,6 +172,8 @@ class Prediction:
             "eigenvalues": [[float(e.real), float(e.imag)] for e in self.eigenvalues],
             "spectrum_complete": self.spectrum_complete, "slowest_rate": self.slowest_rate,
             "slowest_rate_basis": self.slowest_rate_basis,
+            "delay_margin_basis": self.margins_basis,
+            "max_euler_step_basis": self.margins_basis,
             "time_constant": self.time_constant, "delay_margin": self.delay_margin,
             "max_euler_step": self.max_euler_step, "is_tree": self.is_tree,
             "initial": self.initial.tolist(), "asymptote_offset": self.asymptote_offset.tolist(),
@@ -227,6 +233,7 @@ def predict(scen: Scenario, model: Model | None = None) -> Prediction:
         steady_residual=ss.residual, stable=st.stable, stability_basis=st.basis,
         eigenvalues=st.spectrum.eigenvalues, spectrum_complete=st.spectrum.complete,
         slowest_rate=_f(st.slowest_rate), slowest_rate_basis=rate_basis,
+        margins_basis=dec.margins_basis(),
         time_constant=_f(st.time_constant),
         delay_margin=_f(st.delay_margin), max_euler_step=_f(st.max_euler_step),
         is_tree=model.graph.is_tree(), initial=scen.initial_positions(),

@@ -190,6 +190,8 @@ class SegmentSpectrum:
         ``computed: ...`` (over the whole spectrum) or ``upper bound: ...``.
     complete : bool
         Every block's spectrum is complete.
+    margins_basis : str
+        The basis of ``delay_margin`` and ``max_euler_step``.
     """
 
     stable: bool | None
@@ -200,6 +202,7 @@ class SegmentSpectrum:
     basis: str = "full spectrum"
     slowest_rate_basis: str = "computed: smallest real part over the whole spectrum"
     complete: bool = True
+    margins_basis: str = "computed from the whole spectrum"
 
     @classmethod
     def of(cls, dec: Decomposition) -> SegmentSpectrum:
@@ -207,7 +210,7 @@ class SegmentSpectrum:
         rate, rate_basis = dec.slowest_rate()
         delay, euler = dec.margins()
         return cls(dec.stable, rate, dec.eigenvalues, _finite(delay), _finite(euler),
-                   dec.basis(), rate_basis, dec.complete)
+                   dec.basis(), rate_basis, dec.complete, dec.margins_basis())
 
 
 def _finite(x: float | None) -> float | None:
@@ -291,7 +294,8 @@ class SegmentPrediction:
                        eigenvalues=[[float(e.real), float(e.imag)] for e in sp.eigenvalues],
                        spectrum_complete=sp.complete,
                        delay_margin=sp.delay_margin, max_euler_step=sp.max_euler_step,
-                       stability_basis=sp.basis)
+                       delay_margin_basis=sp.margins_basis,
+                       max_euler_step_basis=sp.margins_basis, stability_basis=sp.basis)
         for key in ("velocity", "relative_positions", "shape"):
             value = getattr(self, key)
             if value is not None:
