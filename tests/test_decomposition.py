@@ -377,3 +377,29 @@ def test_random_fault_segments_agree_with_the_agents_own_laws() -> None:
 def test_many_random_fault_segments_agree_with_the_agents_own_laws() -> None:
     """240 random segments of every class, 2D and 3D."""
     _random_segments(240, 2019)
+
+
+@pytest.mark.parametrize("a", [0.02, 0.005, -0.005])
+def test_a_defective_block_is_never_read_off_scattered_eigenvalues(a: float) -> None:
+    """A block with one Jordan block of order 8 for the pair ``a ± i`` (2 × 2 rotation
+    blocks coupled by −I below the diagonal, hidden by an orthogonal similarity): its
+    true slowest rate is ``a``, but rounding scatters the eigenvalues by about
+    ``u^{1/8} ≈ 0.01``, so LAPACK's smallest real part can have the wrong sign (a =
+    0.005). The block is decided unstable only when it is (a < 0, by the exact test) and
+    is otherwise stable or undecided, never unstable."""
+    from driftswarm.theory.condensation import _decided
+
+    k = 8
+    y = np.zeros((2 * k, 2 * k))
+    for i in range(k):
+        y[2 * i:2 * i + 2, 2 * i:2 * i + 2] = [[a, -1.0], [1.0, a]]
+        if i:
+            y[2 * i:2 * i + 2, 2 * i - 2:2 * i] = -np.eye(2)
+    q, _ = np.linalg.qr(np.random.default_rng(0).normal(size=(2 * k, 2 * k)))
+    z = q @ y @ q.T
+    stable, basis = _decided(z, np.linalg.eigvals(z))
+    if a < 0:
+        assert stable is False and basis == "exact Hurwitz test"
+    else:
+        assert stable is not False, basis
+        assert stable is True or basis.startswith("undecided")

@@ -20,8 +20,9 @@ the union of the diagonal blocks' spectra, and each block is decided on its own:
 A single agent's block (m × m) is decided in closed form for m ≤ 2 (``λ = t/2 ±
 sqrt(t²/4 − d)``); a larger block by its dense spectrum where the smallest real part
 clears :data:`JORDAN_ORDER`-th root scatter (``(u ‖Y‖)^{1/k}``, the worst a Jordan block
-of order k can be moved by rounding), else by the exact Hurwitz test of
-:mod:`driftswarm.theory.cayley_powers`, else undecided (``stable = None`` with the
+of order k can be moved by rounding) or every eigenvalue near the axis is farther from
+it than its condition number allows rounding to move it, else by the exact Hurwitz test
+of :mod:`driftswarm.theory.cayley_powers`, else undecided (``stable = None`` with the
 reason); blocks above the dense limit by :func:`~driftswarm.theory.stability.analyse_stability`
 (certificate or verified rightmost eigenvalues). Pure numpy/scipy: no I/O.
 """
@@ -33,6 +34,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 from numpy.typing import NDArray
 from scipy.sparse.csgraph import connected_components
@@ -45,15 +47,20 @@ from driftswarm.theory.system import LinearSwarm
 FloatArray = NDArray[np.float64]
 ComplexArray = NDArray[np.complex128]
 
-JORDAN_ORDER = 4
-"""A dense spectrum decides a block only where its smallest real part exceeds
+JORDAN_ORDER = 8
+"""A dense spectrum decides a block outright only where its smallest real part exceeds
 ``(u ‖Y‖_F)^{1/JORDAN_ORDER} ‖Y‖_F^{1 − 1/JORDAN_ORDER}`` (u the unit roundoff): rounding
 moves a Jordan block of order k by about ``(u‖Y‖)^{1/k}``, so up to this order a sign
-read from LAPACK is right. Nearer the axis the exact Hurwitz test decides."""
+read from LAPACK is right. Nearer the axis every eigenvalue there must clear its own
+condition-number bound, else the exact Hurwitz test decides. (A Jordan block of higher
+order inside one strongly connected component is the case this does not cover; a
+directed chain is one component per agent, each decided in closed form.)"""
 
 EXACT_LIMIT = 600
 """Largest block (rows) given to the exact Hurwitz test when the spectrum is too near
 the imaginary axis to be read."""
+
+UNIT_ROUNDOFF = float(np.finfo(np.float64).eps) / 2.0
 
 SAME_VELOCITY = 1e-9
 """Groups whose drifts differ by less than this (relative to the larger, or absolutely
@@ -273,11 +280,14 @@ def _decided(y: FloatArray, ev: ComplexArray) -> tuple[bool | None, str]:
     if ev.size == 0:
         return True, "full spectrum"
     norm = float(np.linalg.norm(y)) or 1.0
-    u = float(np.finfo(np.float64).eps) / 2.0
+    u = UNIT_ROUNDOFF
     scatter = (u * norm) ** (1.0 / JORDAN_ORDER) * norm ** (1.0 - 1.0 / JORDAN_ORDER)
     low = float(ev.real.min())
     if abs(low) > scatter:
         return low > 0.0, "full spectrum"
+    conditioned = _well_conditioned(y, scatter)
+    if conditioned is not None:
+        return conditioned, "full spectrum"
     if y.shape[0] > EXACT_LIMIT:
         return None, (f"undecided: the smallest real part {low:.3g} is within the rounding "
                       f"scatter {scatter:.2g} of a possibly defective spectrum, and the block "
@@ -289,6 +299,23 @@ def _decided(y: FloatArray, ev: ComplexArray) -> tuple[bool | None, str]:
         return False, "exact Hurwitz test"
     return None, (f"undecided: eigenvalues within {scatter:.2g} of the imaginary axis "
                   "(the exact Hurwitz test cannot tell)")
+
+
+def _well_conditioned(y: FloatArray, scatter: float) -> bool | None:
+    """Stability read from the eigenvalues where each one near the axis (``|Re λ| ≤
+    scatter``) is farther from it than its first-order error bound ``10 N u ‖Y‖_F κ_i``
+    (κ_i the eigenvalue's condition number ``‖x_i‖ ‖y_i‖ / |y_iᴴ x_i|``, from its left and
+    right eigenvectors); None where one is not (a defective or clustered eigenvalue)."""
+    n = y.shape[0]
+    w, vl, vr = sla.eig(y, left=True, right=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cond = (np.linalg.norm(vl, axis=0) * np.linalg.norm(vr, axis=0)
+                / np.abs(np.einsum("ij,ij->j", np.conj(vl), vr)))
+    bound = 10.0 * n * UNIT_ROUNDOFF * float(np.linalg.norm(y)) * cond
+    near = np.abs(w.real) <= scatter
+    if not np.all(np.isfinite(bound[near])) or np.any(np.abs(w.real[near]) <= bound[near]):
+        return None
+    return bool(w.real.min() > 0.0)
 
 
 def block_spectrum(system: LinearSwarm, agents: list[int], closed: bool,
