@@ -172,15 +172,17 @@ class Decomposition:
         """Whether every block's spectrum is complete."""
         return all(b.complete for b in self.blocks)
 
-    def basis(self) -> str:
-        """How stability was decided: one block's basis, or ``per block: ...``."""
+    def basis(self, ids: list[int] | None = None) -> str:
+        """How stability was decided: one block's basis, or ``per block: ...`` (an
+        undecided block named by its agents: ``ids`` maps indices to scenario ids)."""
         kinds = sorted({b.basis for b in self.blocks if b.eigenvalues.size or not b.closed})
         undecided = [b for b in self.blocks if b.stable is None]
         if len(self.blocks) == 1:
             return self.blocks[0].basis
         text = "per block: " + ", ".join(kinds) if kinds else "per block: no mode"
         if undecided:
-            text = f"undecided: a block of agents {undecided[0].agents} ({undecided[0].basis})"
+            who = [ids[i] for i in undecided[0].agents] if ids else undecided[0].agents
+            text = f"undecided: the block of agents {who} ({undecided[0].basis})"
         return text
 
     def slowest_rate(self) -> tuple[float | None, str]:

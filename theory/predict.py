@@ -214,7 +214,7 @@ def predict(scen: Scenario, model: Model | None = None) -> Prediction:
     dec = decompose(system, whole=dict(graph=model.graph, sensors=model.sensors,
                                        kappa_is_zero=model.maneuver is None,
                                        left_null=ss.left_null), steady=ss)
-    st = _stability_of(dec)
+    st = _stability_of(dec, scen.ids)
     rate_basis = dec.slowest_rate()[1]
     gap = None
     if model.graph.is_tree() and scen.n <= 5000:
@@ -242,7 +242,7 @@ def predict(scen: Scenario, model: Model | None = None) -> Prediction:
         timing={"steady_s": t_steady, "total_s": time.perf_counter() - t0})
 
 
-def _stability_of(dec: Decomposition) -> Stability:
+def _stability_of(dec: Decomposition, ids: list[int]) -> Stability:
     """The whole system's stability from its decomposition: a connected swarm is one
     block (decided as any closed component); otherwise the union of the blocks."""
     if len(dec.blocks) == 1:
@@ -255,7 +255,7 @@ def _stability_of(dec: Decomposition) -> Stability:
     rate, _ = dec.slowest_rate()
     delay, euler = dec.margins()
     slowest = math.inf if rate is None else rate
-    return Stability(dec.stable, dec.basis(), slowest,
+    return Stability(dec.stable, dec.basis(ids), slowest,
                      1.0 / slowest if dec.stable and slowest > 0 else math.inf,
                      delay, euler, Spectrum(dec.eigenvalues, dec.complete))
 

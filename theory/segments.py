@@ -205,12 +205,12 @@ class SegmentSpectrum:
     margins_basis: str = "computed from the whole spectrum"
 
     @classmethod
-    def of(cls, dec: Decomposition) -> SegmentSpectrum:
-        """The spectrum a decomposition gives."""
+    def of(cls, dec: Decomposition, ids: list[int] | None = None) -> SegmentSpectrum:
+        """The spectrum a decomposition gives (``ids``: scenario ids by index)."""
         rate, rate_basis = dec.slowest_rate()
         delay, euler = dec.margins()
         return cls(dec.stable, rate, dec.eigenvalues, _finite(delay), _finite(euler),
-                   dec.basis(), rate_basis, dec.complete, dec.margins_basis())
+                   dec.basis(ids), rate_basis, dec.complete, dec.margins_basis())
 
 
 def _finite(x: float | None) -> float | None:
@@ -333,8 +333,8 @@ def predict_segment(model: Model, scen: Scenario, seg: Segment,
         return SegmentPrediction(**head, notes=shown, predicted=False)  # type: ignore[arg-type]
     system = closed_loop_from_laws(laws, n, m, tuple(sorted(pinned)), leaders)
     dec = decompose(system, anchored_positions)
-    spectrum = SegmentSpectrum.of(dec)
     ids = scen.ids
+    spectrum = SegmentSpectrum.of(dec, ids)
     groups = [GroupPrediction([ids[i] for i in g.agents], g.velocity, g.shape, g.stable,
                               sorted(ids[i] for r in g.roots for i in dec.blocks[r].agents))
               for g in dec.groups]
