@@ -545,6 +545,8 @@ def _group_shape(system: LinearSwarm, agents: list[int], root_members: list[list
             return None
         pos[follow] = q.reshape(-1, m)
     out = pos[agents]
+    if not np.all(np.isfinite(out)):
+        return None
     if len(root_members) == 1 and len(root_members[0]) > 1 and not follow:
         return out  # a root's shape from steady_state is centred already
     return out - out.mean(axis=0)
