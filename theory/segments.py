@@ -368,10 +368,13 @@ def _notes(groups: list[GroupPrediction], torn: list[int],
         out.append(f"agents {torn} hear groups that move differently: no steady motion of "
                    "theirs (their own modes still decide stability)")
     for g in groups:
-        if g.shape is None:
+        if g.shape is None and len(g.roots) > 1:
             out.append(f"group {g.agents}: several anchored roots {g.roots}: the shape "
                        "depends on where they stopped, so it is decided at run time "
                        "(analyze uses the recorded positions)")
+        elif g.shape is None:
+            out.append(f"group {g.agents}: no settled shape (its followers' block is "
+                       "singular, or its root has no steady drift)")
         if not np.all(np.isfinite(g.velocity)):
             out.append(f"group {g.agents}: a closed component with more zero modes than "
                        "its translations: no steady drift")
