@@ -154,6 +154,8 @@ class GroupPrediction:
         Whether it gets there (its own blocks' spectra).
     roots : list of int
         Agent ids of its closed components (those that hear nobody outside).
+    closed_parts : int
+        How many closed components it has.
     """
 
     agents: list[int]
@@ -161,6 +163,7 @@ class GroupPrediction:
     shape: FloatArray | None
     stable: bool | None
     roots: list[int] = field(default_factory=list)
+    closed_parts: int = 1
 
     def to_json(self) -> dict[str, Any]:
         """``{"agents", "roots", "velocity", "shape", "stable"}`` (null where unknown)."""
@@ -336,7 +339,8 @@ def predict_segment(model: Model, scen: Scenario, seg: Segment,
     ids = scen.ids
     spectrum = SegmentSpectrum.of(dec, ids)
     groups = [GroupPrediction([ids[i] for i in g.agents], g.velocity, g.shape, g.stable,
-                              sorted(ids[i] for r in g.roots for i in dec.blocks[r].agents))
+                              sorted(ids[i] for r in g.roots for i in dec.blocks[r].agents),
+                              len(g.roots))
               for g in dec.groups]
     torn = [ids[i] for i in dec.torn]
     shown += _notes(groups, torn, spectrum)
@@ -368,7 +372,7 @@ def _notes(groups: list[GroupPrediction], torn: list[int],
         out.append(f"agents {torn} hear groups that move differently: no steady motion of "
                    "theirs (their own modes still decide stability)")
     for g in groups:
-        if g.shape is None and len(g.roots) > 1:
+        if g.shape is None and g.closed_parts > 1:
             out.append(f"group {g.agents}: several anchored roots {g.roots}: the shape "
                        "depends on where they stopped, so it is decided at run time "
                        "(analyze uses the recorded positions)")
