@@ -181,6 +181,7 @@ def test_cut_off_leaf_stays_put_and_the_rest_drift_on_their_own() -> None:
     assert pred.stable is True and pred.split
     assert pred.spectrum is not None and (pred.spectrum.delay_margin or 0.0) > 0.0
     assert [g.agents for g in pred.groups] == [[1], [2, 3, 4, 5, 6, 7, 8, 9]]
+    assert [g.roots for g in pred.groups] == [[1], [2, 3, 4, 5, 6, 7, 8, 9]]
     lone, rest = pred.groups
     assert lone.velocity.tolist() == [0.0, 0.0] and lone.stable is True
     model = build_model(scen)
@@ -242,6 +243,7 @@ def test_torn_agent_decides_stability_with_its_own_modes(angle: float, stable: b
     pred = predict_segment(build_model(scen), scen, seg)
     assert pred.torn == [3] and pred.stable is stable
     assert [g.agents for g in pred.groups] == [[1, 2], [4, 5]]
+    assert [g.roots for g in pred.groups] == [[1, 2], [4, 5]]
     a = 1.5
     np.testing.assert_allclose(pred.groups[0].velocity, (a - 1) / (a + 1) * np.array([-10.0, 0.0]),
                                atol=1e-12)

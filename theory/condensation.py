@@ -470,6 +470,7 @@ def decompose(system: LinearSwarm, positions: FloatArray | None = None,
     clusters: dict[int, list[int]] = {}
     for r in roots:
         clusters.setdefault(find(r), []).append(r)
+    position = {c: k for k, c in enumerate(order)}  # component -> index in blocks
     groups: list[Group] = []
     for rs in clusters.values():
         comps = [c for c in order if c not in torn_comps and sinks[c] <= set(rs)]
@@ -481,7 +482,7 @@ def decompose(system: LinearSwarm, positions: FloatArray | None = None,
         flags = [blocks[c].stable for c in comps]
         stable = False if any(f is False for f in flags) else (
             None if any(f is None for f in flags) else True)
-        groups.append(Group(sorted(rs), agents, v, shape, stable))
+        groups.append(Group(sorted(position[r] for r in rs), agents, v, shape, stable))
     groups.sort(key=lambda g: g.agents[0])
     torn = sorted(i for c in torn_comps for i in members[c])
     return Decomposition([blocks[c] for c in order], groups, torn, anchored)
