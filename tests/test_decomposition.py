@@ -275,6 +275,7 @@ def test_directed_chain_has_the_closed_form_slowest_rate(dim: int) -> None:
     seg = Segment(0.0, 1e9, [drop(i, i + 1) for i in range(1, n)], set())
     pred = predict_segment(build_model(scen), scen, seg)
     assert pred.stable is True and not pred.split
+    assert pred.groups[0].roots == [1] and pred.groups[0].agents == list(range(1, n + 1))
     assert pred.spectrum is not None and pred.spectrum.slowest_rate is not None
     want = math.cos(1.35)  # 3D: the axis mode (1) is slower than none of these
     assert abs(pred.spectrum.slowest_rate - want) < 1e-12
