@@ -29,7 +29,8 @@ from numpy.typing import NDArray
 from driftswarm.analysis.sweep_workers import Workers, cpu_idle_times, idle_cores, unit_size
 from driftswarm.schema.scenario import Scenario, scenario_to_toml
 from driftswarm.schema.scenario import with_sensors as scenario_with_sensors
-from driftswarm.theory.sweep import (
+from driftswarm.theory.robustness import (
+    KAPPA_CRITICAL_BASIS,
     BatchModel,
     DrawResults,
     Draws,
@@ -103,7 +104,8 @@ class SweepSummary:
         }
         if self.kappa is not None:
             out.update(kappa=self.kappa, kappa_exceeds_critical=self.kappa_exceeds_critical,
-                       kappa_critical=self.kappa_critical)
+                       kappa_critical=self.kappa_critical,
+                       kappa_critical_basis=KAPPA_CRITICAL_BASIS)
         if self.check:
             out["check"] = self.check
         out["workers"] = self.workers

@@ -23,7 +23,7 @@ from collections.abc import Iterator
 from types import FrameType
 from typing import Any
 
-from driftswarm.theory.sweep import (
+from driftswarm.theory.robustness import (
     BatchModel,
     DrawResults,
     Draws,

@@ -15,13 +15,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from driftswarm.schema.scenario import Scenario
+from driftswarm.theory.condensation import Decomposition, decompose
 from driftswarm.theory.maneuver import Maneuver, designed_velocities, ideal_sensors, kappa_bound
 from driftswarm.theory.model import Model, build_model
-from driftswarm.theory.stability import Stability, analyse_stability, kappa_critical
+from driftswarm.theory.stability import Spectrum, Stability, kappa_critical_with_basis
 from driftswarm.theory.steady import SteadyState, steady_state, steady_state_tree
 
 if TYPE_CHECKING:
-    from driftswarm.theory.faults import SegmentPrediction
+    from driftswarm.theory.segments import SegmentPrediction
 
 FloatArray = NDArray[np.float64]
 
@@ -49,9 +50,13 @@ class ManeuverPrediction:
         Proposition 1's sufficient bound on |κ| (None where it does not apply:
         ``kappa_bound_note`` says why).
     kappa_critical : float or None
-        Where the spectrum first reaches the imaginary axis (None: too large to scan, or
-        no crossing up to 10⁴ |κ|; ``kappa_critical_note`` says which).
+        Where the spectrum first reaches the imaginary axis (None: never, or undecided;
+        ``kappa_critical_note`` says which).
     kappa_critical_note : str or None
+    kappa_critical_basis : str or None
+        How it was found: ``exact: ...`` (the pencils of
+        :mod:`~driftswarm.theory.crossing`), ``certified lower bound: ...`` or
+        ``undecided: ...``.
     """
 
     velocity: FloatArray
@@ -63,6 +68,7 @@ class ManeuverPrediction:
     kappa_critical: float | None
     kappa_critical_note: str | None = None
     kappa_bound_note: str | None = None
+    kappa_critical_basis: str | None = None
 
 
 @dataclass(frozen=True)
@@ -99,6 +105,12 @@ class Prediction:
     spectrum_complete : bool
     slowest_rate, time_constant, delay_margin, max_euler_step : float or None
         1/s, s, s, s (None where infinite).
+    slowest_rate_basis : str
+        ``computed: ...`` (the smallest real part over the whole spectrum) or
+        ``upper bound: ...`` (over the eigenvalues computed of a partial spectrum).
+    margins_basis : str
+        The basis of ``delay_margin`` and ``max_euler_step`` (JSON
+        ``delay_margin_basis``, ``max_euler_step_basis``).
     is_tree : bool
     initial : ndarray, shape (n, m)
         p(0).
@@ -129,6 +141,8 @@ class Prediction:
     eigenvalues: NDArray[np.complex128]
     spectrum_complete: bool
     slowest_rate: float | None
+    slowest_rate_basis: str
+    margins_basis: str
     time_constant: float | None
     delay_margin: float | None
     max_euler_step: float | None
@@ -157,6 +171,9 @@ class Prediction:
             "stability_basis": self.stability_basis,
             "eigenvalues": [[float(e.real), float(e.imag)] for e in self.eigenvalues],
             "spectrum_complete": self.spectrum_complete, "slowest_rate": self.slowest_rate,
+            "slowest_rate_basis": self.slowest_rate_basis,
+            "delay_margin_basis": self.margins_basis,
+            "max_euler_step_basis": self.margins_basis,
             "time_constant": self.time_constant, "delay_margin": self.delay_margin,
             "max_euler_step": self.max_euler_step, "is_tree": self.is_tree,
             "initial": self.initial.tolist(), "asymptote_offset": self.asymptote_offset.tolist(),
@@ -169,7 +186,8 @@ class Prediction:
                                "scalar_mu_agents": man.scalar_mu_agents,
                                "matrix_mu_agents": man.matrix_mu_agents}
             out.update(kappa=man.kappa, kappa_bound=man.kappa_bound,
-                       kappa_critical=man.kappa_critical)
+                       kappa_critical=man.kappa_critical,
+                       kappa_critical_basis=man.kappa_critical_basis)
             if man.kappa_critical_note is not None:
                 out["kappa_critical_note"] = man.kappa_critical_note
             if man.kappa_bound_note is not None:
@@ -193,16 +211,18 @@ def predict(scen: Scenario, model: Model | None = None) -> Prediction:
     t_steady = time.perf_counter() - t0
     z = ss.relative_positions(model.graph)
     zstar = model.p_star[model.graph.tails] - model.p_star[model.graph.heads]
-    st: Stability = analyse_stability(system, model.graph, model.sensors,
-                                      kappa_is_zero=model.maneuver is None,
-                                      left_null=ss.left_null)
+    dec = decompose(system, whole=dict(graph=model.graph, sensors=model.sensors,
+                                       kappa_is_zero=model.maneuver is None,
+                                       left_null=ss.left_null), steady=ss)
+    st = _stability_of(dec, scen.ids)
+    rate_basis = dec.slowest_rate()[1]
     gap = None
     if model.graph.is_tree() and scen.n <= 5000:
         zt, vt = steady_state_tree(model.graph, model.p_star, model.sensors, model.maneuver)
         gap = float(max(np.max(np.abs(zt - z)), np.max(np.abs(vt - ss.velocity))))
     segs = None
     if scen.faults:
-        from driftswarm.theory.faults import predict_faults
+        from driftswarm.theory.segments import predict_faults
 
         segs = predict_faults(model, scen)
     return Prediction(
@@ -212,32 +232,67 @@ def predict(scen: Scenario, model: Model | None = None) -> Prediction:
         shape_error=float(np.max(np.linalg.norm(z - zstar, axis=1))),
         steady_residual=ss.residual, stable=st.stable, stability_basis=st.basis,
         eigenvalues=st.spectrum.eigenvalues, spectrum_complete=st.spectrum.complete,
-        slowest_rate=_f(st.slowest_rate), time_constant=_f(st.time_constant),
+        slowest_rate=_f(st.slowest_rate), slowest_rate_basis=rate_basis,
+        margins_basis=dec.margins_basis(),
+        time_constant=_f(st.time_constant),
         delay_margin=_f(st.delay_margin), max_euler_step=_f(st.max_euler_step),
         is_tree=model.graph.is_tree(), initial=scen.initial_positions(),
         asymptote_offset=ss.asymptote_offset(scen.initial_positions()),
-        tree_formula_gap=gap, maneuver=_maneuver(scen, model), segments=segs,
+        tree_formula_gap=gap, maneuver=_maneuver(scen, model, st.stable), segments=segs,
         timing={"steady_s": t_steady, "total_s": time.perf_counter() - t0})
 
 
-def _maneuver(scen: Scenario, model: Model) -> ManeuverPrediction | None:
+def _stability_of(dec: Decomposition, ids: list[int]) -> Stability:
+    """The whole system's stability from its decomposition: a connected swarm is one
+    block (decided as any closed component); otherwise the union of the blocks."""
+    if len(dec.blocks) == 1:
+        b = dec.blocks[0]
+        slowest = b.slowest_rate
+        spectrum = Spectrum(b.eigenvalues, b.complete)
+        return Stability(b.stable, b.basis, slowest,
+                         1.0 / slowest if b.stable and slowest > 0 else math.inf,
+                         b.delay_margin, b.max_euler_step, spectrum)
+    rate, _ = dec.slowest_rate()
+    delay, euler = dec.margins()
+    slowest = math.inf if rate is None else rate
+    return Stability(dec.stable, dec.basis(ids), slowest,
+                     1.0 / slowest if dec.stable and slowest > 0 else math.inf,
+                     delay, euler, Spectrum(dec.eigenvalues, dec.complete))
+
+
+def _maneuver(scen: Scenario, model: Model, stable: bool | None) -> ManeuverPrediction | None:
     man = model.maneuver
     if man is None:
         return None
     vi = designed_velocities(model.graph, model.p_star, man)
-    kc = kappa_critical(model.graph, model.p_star, man, model.sensors)
+    kc, kc_basis = kappa_critical_with_basis(model.graph, model.p_star, man, model.sensors)
     note = None
-    if kc is not None and not math.isfinite(kc):
-        note = "no crossing found up to 1e4*|kappa|"
+    k0 = abs(man.kappa)
+    if kc is not None and stable is False and kc > k0:
+        note = (f"the crossing found ({kc:.6g}) is above |kappa| = {k0:g}, at which the "
+                "system is unstable: no kappa_critical is claimed")
+        kc, kc_basis = None, f"undecided: {note}"
+    elif kc is not None and stable is True and kc < k0 and "exact" in kc_basis:
+        note = (f"the crossing found ({kc:.6g}) is below |kappa| = {k0:g}, at which the "
+                "system is stable: no kappa_critical is claimed")
+        kc, kc_basis = None, f"undecided: {note}"
+    elif kc is not None and not math.isfinite(kc):
+        note = "no eigenvalue reaches the imaginary axis for any kappa > 0"
     elif kc is None:
-        note = "system too large for the dense scan"
+        note = kc_basis
+    kb = kappa_bound(model.graph, man, model.sensors)
+    bound_note = _bound_note(model, man)
+    if kb is not None and not math.isfinite(kb):
+        bound_note = ("Proposition 1 needs no bound here: B^T M_hat = 0 (the maneuver term "
+                      "does not act on the relative positions), so its condition holds for "
+                      "every kappa")
     return ManeuverPrediction(
         velocity=man.velocity, designed_velocity_gap=float(np.max(np.abs(vi - man.velocity))),
         scalar_mu_agents=[scen.ids[i] for i in np.flatnonzero(man.scalar)],
         matrix_mu_agents=[scen.ids[i] for i in np.flatnonzero(~man.scalar)],
-        kappa=man.kappa, kappa_bound=_f(kappa_bound(model.graph, man, model.sensors)),
+        kappa=man.kappa, kappa_bound=_f(kb),
         kappa_critical=_f(kc), kappa_critical_note=note,
-        kappa_bound_note=_bound_note(model, man))
+        kappa_bound_note=bound_note, kappa_critical_basis=kc_basis)
 
 
 def _bound_note(model: Model, man: Maneuver) -> str | None:
