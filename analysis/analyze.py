@@ -31,7 +31,7 @@ from driftswarm.theory.fit import (
     velocity_error,
 )
 from driftswarm.theory.model import build_model
-from driftswarm.theory.predict import Prediction, predict
+from driftswarm.theory.predict import Prediction
 from driftswarm.theory.segments import SegmentPrediction, predict_segment, segments
 
 EXIT_MISMATCH = 1
@@ -258,6 +258,9 @@ class Analysis:
     shape : ndarray, shape (n, m)
         The last recorded positions, centred.
     prediction : Prediction
+    prediction_source : str
+        ``recorded`` (the run's own prediction) or ``recomputed: <why>``
+        (:attr:`~driftswarm.runtime.run_data.RunData.prediction_source`).
     segments : list of SegmentResult
     faults : list of str
         Scheduled and live faults, described.
@@ -298,6 +301,7 @@ class Analysis:
     cut_short: bool = False
     nonfinite: list[str] = field(default_factory=list)
     contradictions: list[str] = field(default_factory=list)
+    prediction_source: str = "recorded"
 
     @property
     def malformed(self) -> dict[str, Any]:
@@ -340,6 +344,7 @@ class Analysis:
             "cut_short": self.cut_short, "nonfinite": self.nonfinite,
             "contradictions": self.contradictions,
             "predicted": self.prediction.to_json(),
+            "prediction_source": self.prediction_source,
         })
 
 
@@ -441,7 +446,7 @@ def analyze(run: RunData) -> Analysis:
 def _analyze(run: RunData) -> Analysis:
     scen = run.scenario
     model = build_model(scen)
-    pred = predict(scen, model)
+    pred = run.prediction
     if len(run.t) < 10:
         raise ValueError(f"{run.path}: only {len(run.t)} states recorded; nothing to analyse")
     tails, heads = scen.edge_arrays()
@@ -469,7 +474,8 @@ def _analyze(run: RunData) -> Analysis:
                                    float(np.max(np.linalg.norm(np.asarray(ref_z), axis=1))))
     return Analysis(
         run=str(run.path), meta=run.meta, states=len(t), t_end=float(t[-1]),
-        truncated=run.truncated, compared_with=compared, compared_velocity=ref_v,
+        truncated=run.truncated, prediction_source=run.prediction_source,
+        compared_with=compared, compared_velocity=ref_v,
         compared_relative_positions=ref_z, measured=main,  # type: ignore[arg-type]
         shape=pos[-1] - pos[-1].mean(axis=0), prediction=pred, segments=results,
         faults=[f.describe() for f in faults],
@@ -592,7 +598,8 @@ def summary(res: Analysis) -> str:
         f"t_end = {res.t_end:g} s, {res.meta.get('exit_reason')})",
         f"settled tail  t >= {m.settle_time:.3g} s"
         + ("" if m.settled else "  (WARNING: run may be too short to have settled)"),
-        f"compared with {res.compared_with}",
+        f"compared with {res.compared_with}"
+        + ("" if res.prediction_source == "recorded" else f"  (prediction {res.prediction_source})"),
         f"{'':14}{'measured':<40}{'predicted':<40}error",
         f"{'velocity':<14}{vec(m.velocity):<40}{vec(res.compared_velocity):<40}"
         f"{m.velocity_error:.3e} ({m.velocity_error_kind})",

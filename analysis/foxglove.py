@@ -24,7 +24,6 @@ import numpy as np
 
 from driftswarm.runtime.run_data import RunData
 from driftswarm.theory.fit import shape_error, velocity_error
-from driftswarm.theory.predict import predict
 
 ERRORS_SCHEMA: dict[str, Any] = {
     "title": "driftswarm.ErrorNorms", "type": "object",
@@ -66,7 +65,7 @@ def write_foxglove(run: RunData, path: Path, every: float = 0.05) -> int:
         raise FoxgloveMissing("--to foxglove needs foxglove-sdk: pip install foxglove-sdk "
                               "(or pip install 'driftswarm[foxglove]')") from exc
     scen = run.scenario
-    pred = predict(scen)
+    pred = run.prediction
     tails, heads = scen.edge_arrays()
     ctx = foxglove.Context()
     count = 0

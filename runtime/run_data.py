@@ -229,13 +229,22 @@ class RunData:
         """The fault events (starts and ends, scenario and live), in arrival order."""
         return [ev for ev in self.events if ev.kind == "fault"]
 
-    @functools.cached_property
+    @property
     def prediction(self) -> Any:
         """What the theory predicts for the scenario (a
-        :class:`driftswarm.theory.predict.Prediction`), computed on first use."""
-        from driftswarm.theory.predict import predict
+        :class:`driftswarm.theory.predict.Prediction`): the one the run recorded
+        (``prediction.json``) when the installed theory made it, else computed now
+        (:attr:`prediction_source` says which)."""
+        return self._prediction[0]
 
-        return predict(self.scenario)
+    @property
+    def prediction_source(self) -> str:
+        """``recorded`` (the run's own ``prediction.json``), or ``recomputed: <why>``."""
+        return self._prediction[1]
+
+    @functools.cached_property
+    def _prediction(self) -> tuple[Any, str]:
+        return recorded_prediction(self.path, self.scenario)
 
     def states_table(self, states: slice = slice(None)) -> dict[str, NDArray[Any]]:
         """One row per (state, agent), long format, as columns of equal length T·n.
@@ -560,6 +569,29 @@ def _read_commands(lay: _Layout, limit: int) -> dict[int, CommandLog]:
     cmds = _Commands(lay.dim)
     _scan(lay, cmds, limit=limit)
     return cmds.logs()
+
+
+def recorded_prediction(run_dir: Path, scen: Scenario) -> tuple[Any, str]:
+    """A run's prediction and where it came from: the run's own ``prediction.json`` when
+    the installed theory made it (``recorded``), else computed now from ``scen``
+    (``recomputed: <why>``)."""
+    from driftswarm.theory.predict import THEORY_VERSION, Prediction, predict
+
+    path = run_dir / "prediction.json"
+    if not path.exists():
+        return predict(scen), "recomputed: the run recorded no prediction"
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        return predict(scen), f"recomputed: prediction.json unreadable ({exc})"
+    version = doc.get("theory_version") if isinstance(doc, dict) else None
+    if version != THEORY_VERSION:
+        return predict(scen), (f"recomputed: recorded by theory version {version}, "
+                               f"installed {THEORY_VERSION}")
+    try:
+        return Prediction.from_json(doc), "recorded"
+    except (KeyError, TypeError, ValueError) as exc:
+        return predict(scen), f"recomputed: prediction.json malformed ({exc!r})"
 
 
 def recorded_blocks(meta: dict[str, Any], ids: tuple[int, ...]) -> list[tuple[int, ...]]:

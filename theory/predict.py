@@ -26,6 +26,23 @@ if TYPE_CHECKING:
 
 FloatArray = NDArray[np.float64]
 
+THEORY_VERSION = 3
+"""Revision of what :func:`predict` computes: raised whenever a prediction's numbers or
+keys change, so that a run's recorded prediction is used only by the theory that made it
+(``prediction.json``'s ``theory_version``)."""
+
+def _arr(x: Any, m: int | None = None) -> FloatArray:
+    """A JSON list as a float array (shape (k, m) with ``m``, even when empty)."""
+    a = np.array(x, dtype=np.float64)
+    return a.reshape(-1, m) if m is not None else a
+
+
+def complex_array(pairs: Any) -> NDArray[np.complex128]:
+    """``[[re, im], ...]`` (the JSON form of eigenvalues) as a complex array."""
+    a = np.array(pairs, dtype=np.float64).reshape(-1, 2)
+    return a[:, 0] + 1j * a[:, 1]
+
+
 def _f(x: float | None) -> float | None:
     """Finite float, or None (JSON has no infinity)."""
     if x is None or not math.isfinite(x):
@@ -160,8 +177,10 @@ class Prediction:
         return float(np.linalg.norm(self.velocity))
 
     def to_json(self) -> dict[str, Any]:
-        """The JSON of ``driftswarm predict --json`` (and the run's ``prediction.json``)."""
+        """The JSON of ``driftswarm predict --json`` (and the run's ``prediction.json``),
+        with the :data:`THEORY_VERSION` that made it."""
         out: dict[str, Any] = {
+            "theory_version": THEORY_VERSION,
             "scenario": self.scenario, "n": self.n, "dim": self.dim, "ids": self.ids,
             "edges": self.edges, "velocity": self.velocity.tolist(), "speed": self.speed,
             "relative_positions": self.relative_positions.tolist(),
@@ -196,6 +215,38 @@ class Prediction:
             out["segments"] = [seg.to_json() for seg in self.segments]
         out["timing"] = self.timing
         return out
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> Prediction:
+        """The prediction whose :meth:`to_json` is ``d`` (a run's ``prediction.json``)."""
+        from driftswarm.theory.segments import SegmentPrediction
+
+        man = None
+        if "maneuver" in d:
+            md = d["maneuver"]
+            man = ManeuverPrediction(
+                _arr(md["velocity"]), md["designed_velocity_gap"], list(md["scalar_mu_agents"]),
+                list(md["matrix_mu_agents"]), d["kappa"], d["kappa_bound"], d["kappa_critical"],
+                d.get("kappa_critical_note"), d.get("kappa_bound_note"),
+                d.get("kappa_critical_basis"))
+        m = int(d["dim"])
+        return cls(
+            scenario=d["scenario"], n=int(d["n"]), dim=m, ids=list(d["ids"]),
+            edges=[list(e) for e in d["edges"]], velocity=_arr(d["velocity"]),
+            relative_positions=_arr(d["relative_positions"], m),
+            reference_relative_positions=_arr(d["reference_relative_positions"], m),
+            shape=_arr(d["shape"], m), shape_error=d["shape_error"],
+            steady_residual=d["steady_residual"], stable=d["stable"],
+            stability_basis=d["stability_basis"], eigenvalues=complex_array(d["eigenvalues"]),
+            spectrum_complete=d["spectrum_complete"], slowest_rate=d["slowest_rate"],
+            slowest_rate_basis=d["slowest_rate_basis"], margins_basis=d["delay_margin_basis"],
+            time_constant=d["time_constant"], delay_margin=d["delay_margin"],
+            max_euler_step=d["max_euler_step"], is_tree=d["is_tree"],
+            initial=_arr(d["initial"], m), asymptote_offset=_arr(d["asymptote_offset"]),
+            tree_formula_gap=d.get("tree_formula_gap"), maneuver=man,
+            segments=None if "segments" not in d
+            else [SegmentPrediction.from_json(x, m) for x in d["segments"]],
+            timing=dict(d.get("timing", {})))
 
     def summary(self) -> str:
         """A readable multi-line summary (``driftswarm predict``)."""

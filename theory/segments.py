@@ -165,6 +165,14 @@ class GroupPrediction:
     roots: list[int] = field(default_factory=list)
     closed_parts: int = 1
 
+    @classmethod
+    def from_json(cls, d: dict[str, Any], m: int) -> GroupPrediction:
+        """The group whose :meth:`to_json` is ``d`` (``m``: the dimension)."""
+        v = np.array([np.nan if x is None else x for x in d["velocity"]], dtype=np.float64)
+        shape = None if d["shape"] is None else np.array(d["shape"], dtype=np.float64).reshape(-1, m)
+        return cls(list(d["agents"]), v, shape, d["stable"], list(d["roots"]),
+                   int(d.get("closed_parts", 1)))
+
     def to_json(self) -> dict[str, Any]:
         """``{"agents", "roots", "velocity", "shape", "stable"}`` (null where unknown)."""
         return {"agents": self.agents, "roots": self.roots,
@@ -282,6 +290,28 @@ class SegmentPrediction:
         """Predicted, stable and with a steady state: a run can be measured against it."""
         return self.predicted and bool(self.stable) and self.velocity is not None \
             and self.relative_positions is not None
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any], m: int) -> SegmentPrediction:
+        """The segment whose :meth:`to_json` is ``d`` (``m``: the dimension)."""
+        from driftswarm.theory.predict import complex_array
+
+        spectrum = None
+        if "stable" in d:
+            spectrum = SegmentSpectrum(
+                d["stable"], d["slowest_rate"], complex_array(d["eigenvalues"]),
+                d["delay_margin"], d["max_euler_step"], d["stability_basis"],
+                d["slowest_rate_basis"], d["spectrum_complete"], d["delay_margin_basis"])
+
+        def arr(key: str) -> FloatArray | None:
+            return None if key not in d else np.array(d[key], dtype=np.float64).reshape(-1, m)
+
+        v = None if "velocity" not in d else np.array(d["velocity"], dtype=np.float64)
+        return cls(d["start"], d["end"], list(d["faults"]), list(d["dead"]), list(d["pinned"]),
+                   list(d["leaders"]), list(d["notes"]), d["predicted"], spectrum, v,
+                   arr("relative_positions"), arr("shape"),
+                   [GroupPrediction.from_json(g, m) for g in d.get("groups", [])],
+                   list(d.get("torn", [])))
 
     def to_json(self) -> dict[str, Any]:
         """The JSON form (``predict --json`` ``segments``, ``analyze --json``)."""

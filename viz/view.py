@@ -25,7 +25,7 @@ from driftswarm.schema.keys import KeyRouter, Keys
 from driftswarm.schema.messages import Batch, Command, Control, Event, State, WireError
 from driftswarm.schema.scenario import Scenario, load_scenario
 from driftswarm.theory.fit import shape_error, velocity_error
-from driftswarm.theory.predict import predict
+from driftswarm.theory.predict import Prediction, predict
 
 DEFAULT_EVERY = 0.05
 """Simulation seconds between logged steps (downsampling)."""
@@ -56,14 +56,17 @@ class SwarmView:
     sink : driftswarm.viz.rerun_sink.RerunSink
     every : float
         Log a step at most every ``every`` simulation seconds (and always the final one).
+    prediction : Prediction, optional
+        What the shape and drift are drawn against (default: computed from ``scen``; a
+        replay passes the run's own, :func:`~driftswarm.runtime.run_data.recorded_prediction`).
     """
 
-    def __init__(self, scen: Scenario, run_id: str, sink: Any, every: float = DEFAULT_EVERY
-                 ) -> None:
+    def __init__(self, scen: Scenario, run_id: str, sink: Any, every: float = DEFAULT_EVERY,
+                 prediction: Prediction | None = None) -> None:
         self.scen, self.sink, self.every = scen, sink, every
         self.ids = tuple(scen.ids)
         self.router = KeyRouter(Keys(run_id), self.ids)
-        pred = predict(scen)
+        pred = prediction if prediction is not None else predict(scen)
         self.z_tilde, self.v_tilde = pred.relative_positions, pred.velocity
         self.p_tilde, self.offset = pred.shape, pred.asymptote_offset
         self.stable = pred.stable
@@ -157,14 +160,14 @@ def replay(run_dir: Path, spec: Any, every: float = DEFAULT_EVERY) -> SwarmView:
     """
     import json
 
-    from driftswarm.runtime.run_data import Samples
+    from driftswarm.runtime.run_data import Samples, recorded_prediction
 
     scen = load_scenario(run_dir / "scenario.toml")
     meta = json.loads((run_dir / "meta.json").read_text())
     keys = Keys(meta["run_id"])
     sink = _make_sink(spec, scen, meta["run_id"])
     try:
-        view = SwarmView(scen, keys.run, sink, every)
+        view = SwarmView(scen, keys.run, sink, every, recorded_prediction(run_dir, scen)[0])
         for key, payload, _t in Samples(run_dir / "run.mcap"):  # up to a truncated end
             view.dispatch(key, payload)
         sink.close()
