@@ -37,12 +37,6 @@ def _arr(x: Any, m: int | None = None) -> FloatArray:
     return a.reshape(-1, m) if m is not None else a
 
 
-def complex_array(pairs: Any) -> NDArray[np.complex128]:
-    """``[[re, im], ...]`` (the JSON form of eigenvalues) as a complex array."""
-    a = np.array(pairs, dtype=np.float64).reshape(-1, 2)
-    return a[:, 0] + 1j * a[:, 1]
-
-
 def _f(x: float | None) -> float | None:
     """Finite float, or None (JSON has no infinity)."""
     if x is None or not math.isfinite(x):
@@ -219,7 +213,7 @@ class Prediction:
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> Prediction:
         """The prediction whose :meth:`to_json` is ``d`` (a run's ``prediction.json``)."""
-        from driftswarm.theory.segments import SegmentPrediction
+        from driftswarm.theory.segments import SegmentPrediction, complex_array
 
         man = None
         if "maneuver" in d:

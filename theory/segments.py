@@ -224,6 +224,12 @@ class SegmentSpectrum:
                    dec.basis(ids), rate_basis, dec.complete, dec.margins_basis())
 
 
+def complex_array(pairs: Any) -> NDArray[np.complex128]:
+    """``[[re, im], ...]`` (the JSON form of eigenvalues) as a complex array."""
+    a = np.array(pairs, dtype=np.float64).reshape(-1, 2)
+    return a[:, 0] + 1j * a[:, 1]
+
+
 def _finite(x: float | None) -> float | None:
     return None if x is None or not math.isfinite(x) else float(x)
 
@@ -294,8 +300,6 @@ class SegmentPrediction:
     @classmethod
     def from_json(cls, d: dict[str, Any], m: int) -> SegmentPrediction:
         """The segment whose :meth:`to_json` is ``d`` (``m``: the dimension)."""
-        from driftswarm.theory.predict import complex_array
-
         spectrum = None
         if "stable" in d:
             spectrum = SegmentSpectrum(
