@@ -9,10 +9,8 @@ new kind whose effects exist already is one new entry here.
 
 A fault is scheduled in a scenario's ``[[faults]]`` or injected live; both are validated
 by :func:`parse_fault` with the same rules. Finite but absurd values are refused, with
-the limit in the message: ``scale`` value ≤ :data:`SCALE_MAX`, ``rotation`` magnitude ≤
-:data:`ROTATION_MAX` rad, ``bias`` and ``rogue`` components within ±:data:`VALUE_MAX`,
-``noise`` std ≤ :data:`NOISE_STD_MAX`, ``delay`` ≤ :data:`DELAY_MAX_S` s, ``crash``
-restart_after ≤ :data:`RESTART_MAX_S` s.
+the limit in the message. Each kind's keys, with their units, defaults and limits, are
+data in :data:`driftswarm.schema.fields.FAULT_KINDS`, which the parsers here read.
 """
 
 from __future__ import annotations
@@ -27,26 +25,22 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from driftswarm.schema import fields
+from driftswarm.schema.fields import (
+    DELAY_MAX_S,
+    DELAY_TARGETS,
+    NOISE_STD_MAX,
+    RESTART_MAX_S,
+    ROGUE_MODES,
+    ROTATION_MAX,
+    SCALE_MAX,
+    VALUE_MAX,
+)
 from driftswarm.schema.validate import Reader, ScenarioError
 
 FloatArray = NDArray[np.float64]
 
-FAULT_COMMON = ("agent", "kind", "at", "until")
-
-SCALE_MAX = 1e3
-"""``scale``: the largest new gain a_i (finite but absurd values are refused)."""
-ROTATION_MAX = 100.0
-"""``rotation``: the largest misalignment (radians, or the rotation vector's norm)."""
-VALUE_MAX = 1e6
-"""``bias`` and ``rogue``: the largest magnitude of each component (units or units/s)."""
-NOISE_STD_MAX = 1e3
-"""``noise``: the largest standard deviation."""
-DELAY_MAX_S = 30.0
-"""``delay``: the longest delay (simulation s; an agent keeps 30 s of states)."""
-RESTART_MAX_S = 1e6
-"""``crash``: the longest ``restart_after`` (simulation s)."""
-DELAY_TARGETS = ("measurements", "commands")
-ROGUE_MODES = ("constant", "random", "malformed")
+FAULT_COMMON = fields.names(fields.FAULT)
 
 
 class _Edge(Protocol):
@@ -217,59 +211,51 @@ def _need(rd: Reader, raw: dict[str, Any], fld: str, key: str) -> Any:
     return raw[key]
 
 
-def _at_most(rd: Reader, val: float, fld: str, limit: float) -> float:
-    """``val`` (a magnitude), or a ScenarioError naming the limit."""
-    if not val <= limit:
-        raise rd.fail(fld, f"must be at most {limit:g}, got {val:g}")
-    return val
+def _key(raw: dict[str, Any], name: str) -> fields.Key:
+    """The table's entry for one key of this fault's kind."""
+    return fields.FAULT_KINDS[raw["kind"]][name]
 
 
-def _each_at_most(rd: Reader, vec: FloatArray, fld: str, limit: float) -> FloatArray:
-    """``vec`` when every component's magnitude is at most ``limit``."""
-    for i, x in enumerate(vec):
-        if not abs(x) <= limit:
-            raise rd.fail(f"{fld}[{i}]", f"must be within ±{limit:g}, got {x:g}")
-    return vec
+def _read(rd: Reader, raw: dict[str, Any], f: str, name: str, length: int = 0) -> Any:
+    """One key of this fault's kind, read as the table says (required or defaulted)."""
+    key = _key(raw, name)
+    obj = _need(rd, raw, f, name) if key.required else raw.get(name, key.default)
+    return rd.read(key, obj, f"{f}.{name}", length)
 
 
 def _scale(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
-    """``value`` in (0, :data:`SCALE_MAX`]."""
-    val = rd.number(_need(rd, raw, f, "value"), f"{f}.value", positive=True)
-    return {"value": np.array(_at_most(rd, val, f"{f}.value", SCALE_MAX))}
+    return {"value": np.array(_read(rd, raw, f, "value"))}
 
 
 def _rotation(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str,
               agent: int) -> dict[str, Any]:
-    """An angle (2D) or rotation vector (3D) of magnitude at most :data:`ROTATION_MAX`."""
+    """An angle (2D) or rotation vector (3D) of magnitude at most the key's ``high``."""
     val = _need(rd, raw, f, "value")
+    high = _key(raw, "value").high
     if scen.dim == 3:
         vec = rd.vector(val, f"{f}.value", 3)
-        _at_most(rd, float(np.linalg.norm(vec)), f"{f}.value (its norm)", ROTATION_MAX)
+        rd.at_most(float(np.linalg.norm(vec)), f"{f}.value (its norm)", high)
         return {"value": vec}
     if scen.dim != 2:
         raise rd.fail(f"{f}.kind", f"rotation faults need dim 2 or 3 (dim is {scen.dim})")
     if isinstance(val, list):
         raise rd.fail(f"{f}.value", "in 2D the rotation is one angle in radians")
     angle = rd.number(val, f"{f}.value")
-    _at_most(rd, abs(angle), f"{f}.value (its magnitude)", ROTATION_MAX)
+    rd.at_most(abs(angle), f"{f}.value (its magnitude)", high)
     return {"value": np.array(angle)}
 
 
 def _bias(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
-    """``value``: dim components within ±:data:`VALUE_MAX`."""
-    return {"value": _each_at_most(rd, rd.vector(_need(rd, raw, f, "value"), f"{f}.value",
-                                                 scen.dim), f"{f}.value", VALUE_MAX)}
+    return {"value": _read(rd, raw, f, "value", scen.dim)}
 
 
 def _noise(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
-    """``std`` in (0, :data:`NOISE_STD_MAX`]."""
-    std = rd.number(_need(rd, raw, f, "std"), f"{f}.std", positive=True)
-    return {"std": _at_most(rd, std, f"{f}.std", NOISE_STD_MAX)}
+    return {"std": _read(rd, raw, f, "std")}
 
 
 def _dropout(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str,
              agent: int) -> dict[str, Any]:
-    nb = rd.integer(_need(rd, raw, f, "neighbour"), f"{f}.neighbour")
+    nb = _read(rd, raw, f, "neighbour")
     nbrs = {e.head if e.tail == agent else e.tail for e in scen.edges
             if agent in (e.tail, e.head)}
     if nb not in nbrs:
@@ -279,20 +265,11 @@ def _dropout(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str,
 
 
 def _delay(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
-    """``value`` in [0, :data:`DELAY_MAX_S`] seconds, on ``target``."""
-    value = np.array(_at_most(rd, rd.number(_need(rd, raw, f, "value"), f"{f}.value",
-                                            nonneg=True), f"{f}.value", DELAY_MAX_S))
-    target = raw.get("target", "measurements")
-    if target not in DELAY_TARGETS:
-        raise rd.fail(f"{f}.target", f"must be one of {', '.join(DELAY_TARGETS)}")
-    return {"value": value, "target": target}
+    return {"value": np.array(_read(rd, raw, f, "value")), "target": _read(rd, raw, f, "target")}
 
 
 def _loss(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
-    p = rd.number(_need(rd, raw, f, "probability"), f"{f}.probability")
-    if not 0.0 <= p <= 1.0:
-        raise rd.fail(f"{f}.probability", f"must be within [0, 1], got {p:g}")
-    return {"probability": p}
+    return {"probability": _read(rd, raw, f, "probability")}
 
 
 def _nothing(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str,
@@ -305,49 +282,42 @@ def _crash(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) 
         raise rd.fail(f"{f}.until", "a crash has no 'until': use restart_after (s) instead")
     if "restart_after" not in raw:
         return {}
-    return {"restart_after": _at_most(rd, rd.number(raw["restart_after"], f"{f}.restart_after",
-                                                    positive=True), f"{f}.restart_after",
-                                      RESTART_MAX_S)}
+    return {"restart_after": _read(rd, raw, f, "restart_after")}
 
 
 def _rogue(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
-    """``mode``, and ``value`` (the command or its scale) within ±:data:`VALUE_MAX`."""
-    mode = raw.get("mode", "constant")
-    if mode not in ROGUE_MODES:
-        raise rd.fail(f"{f}.mode", f"must be one of {', '.join(ROGUE_MODES)}")
+    """``mode``, and ``value`` (the command, required when constant, or its scale)."""
+    mode = _read(rd, raw, f, "mode")
     out: dict[str, Any] = {"mode": mode}
     if mode == "constant":
-        out["value"] = rd.vector(_need(rd, raw, f, "value"), f"{f}.value", scen.dim)
-    elif "value" in raw:
-        out["value"] = rd.vector(raw["value"], f"{f}.value", scen.dim)
-    if "value" in out:
-        _each_at_most(rd, out["value"], f"{f}.value", VALUE_MAX)
+        _need(rd, raw, f, "value")
+    if "value" in raw:
+        out["value"] = _read(rd, raw, f, "value", scen.dim)
     return out
 
 
+def _kind(name: str, parse: Parse, describe: Callable[[FaultSpec], str],
+          **effects: Any) -> FaultKind:
+    """A registry entry whose own keys are those of the table."""
+    return FaultKind(name, fields.names(fields.FAULT_KINDS[name]), parse, describe, **effects)
+
+
 FAULT_KINDS: dict[str, FaultKind] = {k.name: k for k in (
-    FaultKind("scale", ("value",), _scale, lambda f: f"value={f.value_text()}",
-              law=LawEffect.SCALE),
-    FaultKind("rotation", ("value",), _rotation, lambda f: f"value={f.value_text()}",
-              law=LawEffect.ROTATION),
-    FaultKind("bias", ("value",), _bias, lambda f: f"value={f.value_text()}",
-              law=LawEffect.BIAS),
-    FaultKind("noise", ("std", "seed"), _noise, lambda f: f"std={f.std:g}",
-              agent=AgentEffect.NOISE, rule=Rule.UNCHANGED),
-    FaultKind("dropout", ("neighbour",), _dropout, lambda f: f"neighbour={f.neighbour}",
-              law=LawEffect.DROP_LINK),
-    FaultKind("delay", ("value", "target"), _delay,
-              lambda f: f"{f.value_text()} s on {f.target}", agent=AgentEffect.DELAY,
-              rule=Rule.UNCHANGED),
-    FaultKind("loss", ("probability", "seed"), _loss, lambda f: f"p={f.probability:g}",
-              agent=AgentEffect.LOSS, rule=Rule.UNCHANGED),
-    FaultKind("freeze", (), _nothing, lambda f: "", agent=AgentEffect.SILENT,
-              rule=Rule.SILENT),
-    FaultKind("crash", ("restart_after",), _crash,
-              lambda f: f"restart_after={f.restart_after}", agent=AgentEffect.CRASH,
-              rule=Rule.DOWN),
-    FaultKind("rogue", ("mode", "value", "seed"), _rogue, lambda f: f"mode={f.mode}",
-              agent=AgentEffect.ROGUE, rule=Rule.ROGUE),
+    _kind("scale", _scale, lambda f: f"value={f.value_text()}", law=LawEffect.SCALE),
+    _kind("rotation", _rotation, lambda f: f"value={f.value_text()}", law=LawEffect.ROTATION),
+    _kind("bias", _bias, lambda f: f"value={f.value_text()}", law=LawEffect.BIAS),
+    _kind("noise", _noise, lambda f: f"std={f.std:g}", agent=AgentEffect.NOISE,
+          rule=Rule.UNCHANGED),
+    _kind("dropout", _dropout, lambda f: f"neighbour={f.neighbour}", law=LawEffect.DROP_LINK),
+    _kind("delay", _delay, lambda f: f"{f.value_text()} s on {f.target}",
+          agent=AgentEffect.DELAY, rule=Rule.UNCHANGED),
+    _kind("loss", _loss, lambda f: f"p={f.probability:g}", agent=AgentEffect.LOSS,
+          rule=Rule.UNCHANGED),
+    _kind("freeze", _nothing, lambda f: "", agent=AgentEffect.SILENT, rule=Rule.SILENT),
+    _kind("crash", _crash, lambda f: f"restart_after={f.restart_after}",
+          agent=AgentEffect.CRASH, rule=Rule.DOWN),
+    _kind("rogue", _rogue, lambda f: f"mode={f.mode}", agent=AgentEffect.ROGUE,
+          rule=Rule.ROGUE),
 )}
 """Every fault kind, by name."""
 
@@ -387,19 +357,19 @@ def read_fault(rd: Reader, raw: Any, scen: Scenario, f: str) -> FaultSpec:
     rd.table(raw, f, FAULT_COMMON + info.fields)
     if "agent" not in raw:
         raise rd.fail(f"{f}.agent", "is required: an agent id")
-    agent = rd.integer(raw["agent"], f"{f}.agent")
+    agent = int(rd.read(fields.FAULT["agent"], raw["agent"], f"{f}.agent"))
     if agent not in scen.ids:
         raise rd.fail(f"{f}.agent", f"names unknown agent id {agent}")
     if "at" not in raw:
         raise rd.fail(f"{f}.at", "is required: the simulation time (s) the fault starts")
-    at = rd.number(raw["at"], f"{f}.at", nonneg=True)
-    until = rd.number(raw["until"], f"{f}.until") if "until" in raw else None
+    at = float(rd.read(fields.FAULT["at"], raw["at"], f"{f}.at"))
+    until = rd.read(fields.FAULT["until"], raw["until"], f"{f}.until") if "until" in raw else None
     if until is not None and until <= at:
         raise rd.fail(f"{f}.until", f"must be later than at ({at:g}), got {until:g}")
-    fields = info.parse(rd, raw, scen, f, agent)
+    params = info.parse(rd, raw, scen, f, agent)
     if "seed" in raw:
-        fields["seed"] = rd.integer(raw["seed"], f"{f}.seed", minimum=0)
-    return FaultSpec(agent=agent, kind=kind, at=at, until=until, **fields)
+        params["seed"] = int(_read(rd, raw, f, "seed"))
+    return FaultSpec(agent=agent, kind=kind, at=at, until=until, **params)
 
 
 def check_overlaps(rd: Reader, faults: tuple[FaultSpec, ...]) -> None:
@@ -424,5 +394,6 @@ def check_overlaps(rd: Reader, faults: tuple[FaultSpec, ...]) -> None:
         seen.setdefault((flt.agent, flt.kind), []).append((k, flt))
 
 
-__all__ = ["FAULT_KINDS", "AgentEffect", "FaultKind", "FaultSpec", "LawEffect", "Rule",
-           "ScenarioError", "parse_fault"]
+__all__ = ["DELAY_MAX_S", "DELAY_TARGETS", "FAULT_KINDS", "NOISE_STD_MAX", "RESTART_MAX_S",
+           "ROGUE_MODES", "ROTATION_MAX", "SCALE_MAX", "VALUE_MAX", "AgentEffect", "FaultKind",
+           "FaultSpec", "LawEffect", "Rule", "ScenarioError", "parse_fault"]

@@ -20,29 +20,20 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from driftswarm.schema import fields
 from driftswarm.schema.faults import FaultSpec, check_overlaps, read_fault
+from driftswarm.schema.fields import names
 from driftswarm.schema.validate import Reader, ScenarioError
 
 FloatArray = NDArray[np.float64]
 
-TOP_KEYS = ("name", "dim", "description", "agents", "edges", "maneuver", "run", "faults")
-AGENT_KEYS = ("id", "reference", "sensor", "initial", "rate")
-SENSOR_KEYS = ("scale", "rotation")
-EDGE_KEYS = ("tail", "head", "weight")
-MANEUVER_KEYS = ("velocity", "kappa")
-RUN_KEYS = (
-    "dt",
-    "duration",
-    "seed",
-    "initial_spread",
-    "agent_rate",
-    "command_timeout",
-    "startup_timeout",
-    "missing_command",
-    "max_age",
-    "max_speed",
-)
-MISSING_POLICIES = ("hold", "zero")
+TOP_KEYS = names(fields.TOP)
+AGENT_KEYS = names(fields.AGENT)
+SENSOR_KEYS = names(fields.SENSOR)
+EDGE_KEYS = names(fields.EDGE)
+MANEUVER_KEYS = names(fields.MANEUVER)
+RUN_KEYS = names(fields.RUN)
+MISSING_POLICIES = fields.MISSING_POLICIES
 
 
 @dataclass(frozen=True)
@@ -91,7 +82,8 @@ class ManeuverSpec:
 
 @dataclass(frozen=True)
 class RunSpec:
-    """Runtime settings.
+    """Runtime settings: the ``[run]`` table (defaults, units and limits in
+    :data:`driftswarm.schema.fields.RUN`).
 
     Attributes
     ----------
@@ -119,16 +111,16 @@ class RunSpec:
         Commands are saturated at this norm by the world (counted).
     """
 
-    dt: float = 0.01
-    duration: float = 100.0
-    seed: int = 0
-    initial_spread: float = 5.0
-    agent_rate: float = 50.0
-    command_timeout: float = 2.0
-    startup_timeout: float = 30.0
-    missing_command: str = "hold"
-    max_age: float | None = None
-    max_speed: float | None = None
+    dt: float = fields.RUN["dt"].default
+    duration: float = fields.RUN["duration"].default
+    seed: int = fields.RUN["seed"].default
+    initial_spread: float = fields.RUN["initial_spread"].default
+    agent_rate: float = fields.RUN["agent_rate"].default
+    command_timeout: float = fields.RUN["command_timeout"].default
+    startup_timeout: float = fields.RUN["startup_timeout"].default
+    missing_command: str = fields.RUN["missing_command"].default
+    max_age: float | None = fields.RUN["max_age"].default
+    max_speed: float | None = fields.RUN["max_speed"].default
 
 
 @dataclass(frozen=True)
@@ -303,7 +295,7 @@ def _read_header(rd: Reader, doc: dict[str, Any]) -> tuple[str, str, int]:
     description = doc.get("description", "")
     if not isinstance(description, str):
         raise rd.fail("description", "must be a string")
-    dim = rd.integer(doc["dim"], "dim", minimum=1)
+    dim = int(rd.read(fields.TOP["dim"], doc["dim"], "dim"))
     return name, description, dim
 
 
@@ -324,6 +316,7 @@ def _agents_fast(raw_agents: Any, dim: int) -> tuple[list[AgentSpec], dict[int, 
     if type(raw_agents) is not list or len(raw_agents) < 2 or dim not in (1, 2):
         return None
     allowed, sensor_keys = frozenset(AGENT_KEYS), frozenset(SENSOR_KEYS)
+    min_id = fields.AGENT["id"].low or 0
     ids: list[int] = []
     refs: list[Any] = []
     scales: list[Any] = []
@@ -333,11 +326,12 @@ def _agents_fast(raw_agents: Any, dim: int) -> tuple[list[AgentSpec], dict[int, 
         if type(ra) is not dict or not allowed.issuperset(ra):
             return None
         aid, ref, sensor = ra.get("id"), ra.get("reference"), ra.get("sensor", {})
-        if type(aid) is not int or aid < 0 or type(ref) is not list or len(ref) != dim:
+        if type(aid) is not int or aid < min_id or type(ref) is not list or len(ref) != dim:
             return None
         if type(sensor) is not dict or not sensor_keys.issuperset(sensor):
             return None
-        scale, rot = sensor.get("scale", 1.0), sensor.get("rotation", 0.0)
+        scale = sensor.get("scale", fields.SENSOR["scale"].default)
+        rot = sensor.get("rotation", fields.SENSOR["rotation"].default)
         if type(scale) not in _NUMBER or type(rot) not in _NUMBER:
             return None
         if "initial" in ra or "rate" in ra:
@@ -365,8 +359,9 @@ def _agents_fast(raw_agents: Any, dim: int) -> tuple[list[AgentSpec], dict[int, 
         return None
     n = len(ids)
     sc, rt, ra_ = nums[:n], nums[n:2 * n], nums[2 * n:]
-    if not (np.isfinite(ref_arr).all() and np.isfinite(nums).all() and (sc > 0).all()
-            and (ra_ > 0).all() and all(np.isfinite(v).all() for v in inis.values())):
+    if not (np.isfinite(ref_arr).all() and np.isfinite(nums).all()
+            and fields.SENSOR["scale"].admits(sc) and fields.AGENT["rate"].admits(ra_)
+            and all(np.isfinite(v).all() for v in inis.values())):
         return None
     if dim == 1 and np.any(rt != 0.0):
         return None
@@ -390,7 +385,7 @@ def _edges_fast(raw_edges: Any, index: dict[int, int]) -> list[EdgeSpec] | None:
     for re_ in raw_edges:
         if type(re_) is not dict or not allowed.issuperset(re_):
             return None
-        t, h, w = re_.get("tail"), re_.get("head"), re_.get("weight", 1.0)
+        t, h, w = re_.get("tail"), re_.get("head"), re_.get("weight", fields.EDGE["weight"].default)
         if type(t) is not int or type(h) is not int or t == h or type(w) not in _NUMBER:
             return None
         if t not in index or h not in index:
@@ -405,7 +400,7 @@ def _edges_fast(raw_edges: Any, index: dict[int, int]) -> list[EdgeSpec] | None:
         warr = np.array(weights, dtype=np.float64)
     except OverflowError:
         return None
-    if not (np.isfinite(warr).all() and (warr > 0).all()):
+    if not fields.EDGE["weight"].admits(warr):
         return None
     return [EdgeSpec(t, h, float(w)) for (t, h), w in zip(ends, warr, strict=True)]
 
@@ -428,17 +423,19 @@ def _read_agent(rd: Reader, ra: Any, f: str, dim: int, index: dict[int, int]) ->
     rd.table(ra, f, AGENT_KEYS)
     if "id" not in ra:
         raise rd.fail(f"{f}.id", "is required")
-    aid = rd.integer(ra["id"], f"{f}.id", minimum=0)
+    aid = int(rd.read(fields.AGENT["id"], ra["id"], f"{f}.id"))
     if aid in index:
         raise rd.fail(f"{f}.id", f"duplicate id {aid} (also agents[{index[aid]}])")
     if "reference" not in ra:
         raise rd.fail(f"{f}.reference", f"is required: a list of {dim} numbers")
     ref = rd.vector(ra["reference"], f"{f}.reference", dim)
     sensor = rd.table(ra.get("sensor", {}), f"{f}.sensor", SENSOR_KEYS)
-    scale = rd.number(sensor.get("scale", 1.0), f"{f}.sensor.scale", positive=True)
-    rot = _read_rotation(rd, sensor.get("rotation", 0.0), f"{f}.sensor.rotation", dim)
+    scale_key = fields.SENSOR["scale"]
+    scale = rd.read(scale_key, sensor.get("scale", scale_key.default), f"{f}.sensor.scale")
+    rot = _read_rotation(rd, sensor.get("rotation", fields.SENSOR["rotation"].default),
+                         f"{f}.sensor.rotation", dim)
     initial = rd.vector(ra["initial"], f"{f}.initial", dim) if "initial" in ra else None
-    rate = rd.number(ra["rate"], f"{f}.rate", positive=True) if "rate" in ra else None
+    rate = rd.read(fields.AGENT["rate"], ra["rate"], f"{f}.rate") if "rate" in ra else None
     return AgentSpec(aid, ref, scale, rot, initial, rate)
 
 
@@ -484,7 +481,8 @@ def _read_edges(rd: Reader, raw_edges: Any, index: dict[int, int]) -> list[EdgeS
         if key in seen:
             raise rd.fail(f, f"duplicate edge {ends[0]}-{ends[1]} (also edges[{seen[key]}])")
         seen[key] = k
-        w = rd.number(re_.get("weight", 1.0), f"{f}.weight", positive=True)
+        weight = fields.EDGE["weight"]
+        w = rd.read(weight, re_.get("weight", weight.default), f"{f}.weight")
         edges.append(EdgeSpec(ends[0], ends[1], w))
     return edges
 
@@ -502,29 +500,13 @@ def _read_maneuver(rd: Reader, raw: Any, dim: int) -> ManeuverSpec:
 
 
 def _read_run(rd: Reader, raw: Any) -> RunSpec:
-    """``[run]``, every setting defaulting to :class:`RunSpec`'s."""
+    """``[run]``, every setting read as :data:`driftswarm.schema.fields.RUN` says (its
+    default when absent)."""
     rr = rd.table(raw, "run", RUN_KEYS)
-    run = RunSpec(
-        dt=rd.number(rr.get("dt", RunSpec.dt), "run.dt", positive=True),
-        duration=rd.number(rr.get("duration", RunSpec.duration), "run.duration", positive=True),
-        seed=rd.integer(rr.get("seed", RunSpec.seed), "run.seed", minimum=0),
-        initial_spread=rd.number(rr.get("initial_spread", RunSpec.initial_spread),
-                                 "run.initial_spread", nonneg=True),
-        agent_rate=rd.number(rr.get("agent_rate", RunSpec.agent_rate), "run.agent_rate",
-                             positive=True),
-        command_timeout=rd.number(rr.get("command_timeout", RunSpec.command_timeout),
-                                  "run.command_timeout", positive=True),
-        startup_timeout=rd.number(rr.get("startup_timeout", RunSpec.startup_timeout),
-                                  "run.startup_timeout", positive=True),
-        missing_command=str(rr.get("missing_command", RunSpec.missing_command)),
-        max_age=(rd.number(rr["max_age"], "run.max_age", positive=True)
-                 if "max_age" in rr else None),
-        max_speed=(rd.number(rr["max_speed"], "run.max_speed", positive=True)
-                   if "max_speed" in rr else None),
-    )
-    if run.missing_command not in MISSING_POLICIES:
-        raise rd.fail("run.missing_command",
-                      f"must be one of {', '.join(MISSING_POLICIES)}, got {run.missing_command!r}")
+    values: dict[str, Any] = {name: None if name not in rr and key.default is None
+              else rd.read(key, rr.get(name, key.default), f"run.{name}")
+              for name, key in fields.RUN.items()}
+    run = RunSpec(**values)
     if run.dt > run.duration:
         raise rd.fail("run.dt", f"must not exceed run.duration ({run.duration})")
     return run

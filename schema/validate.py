@@ -13,6 +13,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from driftswarm.schema.fields import Key
+
 FloatArray = NDArray[np.float64]
 
 
@@ -147,6 +149,70 @@ class Reader:
             raise self.fail(fld, f"must be > 0, got {obj!r}")
         if nonneg and val < 0:
             raise self.fail(fld, f"must be >= 0, got {obj!r}")
+        return val
+
+    def read(self, key: Key, obj: Any, fld: str, length: int = 0) -> Any:
+        """Read a value as its :class:`~driftswarm.schema.fields.Key` says: its type, then
+        its bounds and choices.
+
+        Parameters
+        ----------
+        key : Key
+            The key's entry in :mod:`driftswarm.schema.fields`; only ``number``,
+            ``integer``, ``choice`` and ``vector`` keys are read here (the others are
+            tables, or need the scenario's dimension rules).
+        obj : Any
+            The parsed TOML value.
+        fld : str
+            Its dotted field name.
+        length : int, optional
+            A vector's required length.
+
+        Returns
+        -------
+        float, int, str or ndarray of float64
+            The value.
+
+        Raises
+        ------
+        ScenarioError
+            ``must be > L`` / ``must be >= L`` below the lower bound, ``must be at most
+            H`` above the upper one (for a vector: a component's magnitude, naming
+            ``fld[i]``), ``must be one of ...`` for a choice.
+        """
+        if key.type == "choice":
+            if not isinstance(obj, str) or obj not in key.choices:
+                raise self.fail(fld, f"must be one of {', '.join(key.choices)}, got {obj!r}")
+            return obj
+        if key.type == "vector":
+            vec = self.vector(obj, fld, length)
+            if key.high is not None:
+                for i, x in enumerate(vec):
+                    if not abs(x) <= key.high:
+                        raise self.fail(f"{fld}[{i}]", f"must be within ±{key.high:g}, got {x:g}")
+            return vec
+        if key.type == "integer":
+            val: float = self.integer(obj, fld)
+        elif key.type == "number":
+            val = self.number(obj, fld)
+        else:
+            raise TypeError(f"{fld}: a {key.type} key is not read by Reader.read")
+        if key.low is not None and (val <= key.low if key.low_open else val < key.low):
+            raise self.fail(fld, f"must be {'>' if key.low_open else '>='} {key.low:g}, "
+                                 f"got {obj!r}")
+        self.at_most(val, fld, key.high)
+        return val
+
+    def at_most(self, val: float, fld: str, high: float | None) -> float:
+        """``val`` if it is at most ``high`` (no bound when ``high`` is None).
+
+        Raises
+        ------
+        ScenarioError
+            ``must be at most H, got V``.
+        """
+        if high is not None and not val <= high:
+            raise self.fail(fld, f"must be at most {high:g}, got {val:g}")
         return val
 
     def integer(self, obj: Any, fld: str, *, minimum: int | None = None) -> int:

@@ -241,7 +241,7 @@ FAULT_CASES = [
     ("delay bad target", 'kind = "delay"\nagent = 1\nat = 1.0\nvalue = 0.1\ntarget = "x"',
      "faults[0].target", "measurements, commands"),
     ("loss probability", 'kind = "loss"\nagent = 1\nat = 1.0\nprobability = 1.5',
-     "faults[0].probability", "within [0, 1]"),
+     "faults[0].probability", "at most 1"),
     ("crash with until", 'kind = "crash"\nagent = 1\nat = 1.0\nuntil = 3.0', "faults[0].until",
      "restart_after"),
     ("rogue bad mode", 'kind = "rogue"\nagent = 1\nat = 1.0\nmode = "evil"', "faults[0].mode",

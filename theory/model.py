@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from driftswarm.schema.fields import MANEUVER
 from driftswarm.schema.scenario import Scenario, ScenarioError
 from driftswarm.theory.graph import Graph
 from driftswarm.theory.maneuver import Maneuver, ManeuverError, design_maneuver
@@ -22,8 +23,9 @@ if TYPE_CHECKING:
 
 FloatArray = NDArray[np.float64]
 
-DEFAULT_KAPPA = 1.0
-"""κ when the scenario gives none. κ only normalises μ (see driftswarm.theory.maneuver)."""
+DEFAULT_KAPPA: float = MANEUVER["kappa"].default
+"""κ when the scenario gives none (the key's default). κ only normalises μ (see
+driftswarm.theory.maneuver)."""
 
 
 @dataclass(frozen=True)
