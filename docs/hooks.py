@@ -1,16 +1,23 @@
-"""mkdocs hook: the scenario format reference, generated from the schema's key table.
+"""mkdocs hook: the pages' generated parts.
 
 ``docs/scenario-format.md`` holds the marker ``<!-- scenario-keys -->``; at build time it
 is replaced by one table per section of a scenario file, read from
 :mod:`driftswarm.schema.fields` (the table the reader validates with) and the fault
 registry :data:`driftswarm.schema.faults.FAULT_KINDS`. A key added there appears here.
+The faults page's ``<!-- fault-kinds -->`` gets the kinds' part of it, and the
+quickstart's ``<!-- readme-python -->`` the README's Python example.
 """
 
 from __future__ import annotations
 
+import re
+from pathlib import Path
 from typing import Any
 
 MARKER = "<!-- scenario-keys -->"
+FAULTS_MARKER = "<!-- fault-kinds -->"
+README_PYTHON_MARKER = "<!-- readme-python -->"
+ROOT = Path(__file__).resolve().parents[1]
 
 SECTION_TITLES = {
     "": ("Top level", ""),
@@ -72,18 +79,39 @@ def reference() -> str:
         parts += [f"## {title}", "", key_table(keys, prefix), ""]
         if section == "faults":
             parts += ["`kind` is one of: " + ", ".join(f"`{k}`" for k in FAULT_KINDS) + ".", ""]
-    parts += ["## Each fault kind's own keys", ""]
+    parts += ["## Each fault kind's own keys", "", fault_kinds("###")]
+    return "\n".join(parts)
+
+
+def fault_kinds(level: str = "###") -> str:
+    """Each fault kind: its effects and its own keys (Markdown, headings at ``level``)."""
+    from driftswarm.schema import fields
+    from driftswarm.schema.faults import FAULT_KINDS
+
+    parts = []
     for kind, info in FAULT_KINDS.items():
         own = fields.FAULT_KINDS[kind]
         effects = (f"law: {info.law.value}; agent process: {info.agent.value}; "
                    f"prediction: {info.rule.value}")
-        parts += [f"### `{kind}`", "", f"Effects ({effects}).", ""]
+        parts += [f"{level} `{kind}`", "", f"Effects ({effects}).", ""]
         parts += [key_table(own, "faults") if own else "No keys of its own.", ""]
     return "\n".join(parts)
 
 
+def readme_python() -> str:
+    """The README's Python example, as a fenced block (the one a test runs)."""
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    (block,) = re.findall(r"^```python\n.*?^```$", readme, flags=re.S | re.M)
+    return block
+
+
 def on_page_markdown(markdown: str, page: Any, config: Any, files: Any) -> str:
-    """Replace the marker of the scenario format page with the generated reference."""
+    """Replace the markers of the scenario format and faults pages with the generated
+    reference."""
     if MARKER in markdown:
-        return markdown.replace(MARKER, reference())
+        markdown = markdown.replace(MARKER, reference())
+    if README_PYTHON_MARKER in markdown:
+        markdown = markdown.replace(README_PYTHON_MARKER, readme_python())
+    if FAULTS_MARKER in markdown:
+        markdown = markdown.replace(FAULTS_MARKER, fault_kinds("###"))
     return markdown

@@ -119,6 +119,10 @@ class Key:
         Parameters
         ----------
         values : ndarray of float64, any shape
+
+        Returns
+        -------
+        bool
         """
         ok = bool(np.isfinite(values).all())
         if self.low is not None:
