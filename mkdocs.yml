@@ -35,6 +35,7 @@ hooks:
 
 exclude_docs: |
   hooks.py
+  griffe_roles.py
 
 markdown_extensions:
   - admonition
@@ -50,8 +51,13 @@ plugins:
       default_handler: python
       handlers:
         python:
+          # static analysis (griffe) finds the package here; it must see every
+          # subpackage under driftswarm/ (with a package-dir mapping: the strict
+          # editable install's link tree under build/)
           paths: [.]
           options:
+            extensions:
+              - docs/griffe_roles.py:SphinxRoles
             docstring_style: numpy
             show_source: false
             show_root_heading: true

@@ -89,6 +89,16 @@ def test_ci_runs_exactly_the_readme_test_command() -> None:
     assert 'pytest -m "not multiprocess and not slow"' in README
 
 
+def test_the_demo_steps_are_the_demo_command() -> None:
+    """Each step of the demo's table is a step of the one demo command, in its order."""
+    demo = _blocks(_section(README, "Two commands"), "sh")[0].replace("\\\n", " ")
+    steps = re.findall(r"^\| `(\.venv/bin/driftswarm [^`]+)` \|", _section(README, "The demo, step by step"),
+                       flags=re.M)
+    assert len(steps) == 4
+    chained = [part.strip() for part in demo.split("&&")]
+    assert [p for p in chained if p.startswith(".venv/bin/driftswarm")] == steps
+
+
 def test_scenario_reference_documents_every_key_of_every_table() -> None:
     text = _hooks().reference()
     for section, keys in fields.SECTIONS.items():
