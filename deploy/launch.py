@@ -486,7 +486,7 @@ replacing credentials that the first run's processes are reading."""
 def _hold_launch_lock(run_dir: Path) -> int | None:
     """Create ``run_dir`` and lock its :data:`LAUNCH_LOCK`: the descriptor, or None when
     another launcher holds it."""
-    run_dir.mkdir(parents=True, exist_ok=True)
+    run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
     fd = os.open(run_dir / LAUNCH_LOCK, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

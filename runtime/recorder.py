@@ -20,8 +20,12 @@ the same topic with metadata ``{"origin": "foreign"}`` (:data:`ORIGIN_FOREIGN`).
 on a key outside the run's key layout (not a world key, nor a known agent's ``cmd`` or
 ``events``) is recorded on a channel with metadata ``{"origin": "outside-layout"}``
 (:data:`ORIGIN_OUTSIDE`) and only its first :data:`OUTSIDE_BYTES` bytes are kept, so
-junk cannot inflate the recording. Samples on the agents' keys are recorded as they
-arrived, on channels without metadata. :func:`~driftswarm.runtime.run_data.load_run`
+junk cannot inflate the recording. Samples on the agents' keys that the world took are
+recorded as they arrived, on channels without metadata; those it dropped (malformed, a
+claim to be another identity, a replay, over its budget:
+:mod:`driftswarm.world.ingest`) on a channel with metadata ``{"origin": "dropped"}``
+(:data:`ORIGIN_DROPPED`), cut like junk, or, when they claim another identity, as
+foreign. :func:`~driftswarm.runtime.run_data.load_run`
 never takes a state, control or event from a channel with an origin: the world's own
 state for each tick stands.
 """
@@ -30,6 +34,7 @@ from __future__ import annotations
 
 import collections
 import json
+import os
 import sys
 import threading
 import time
@@ -49,8 +54,12 @@ ORIGIN_FOREIGN = "foreign"
 """Channel origin of samples that arrived at the world on its own keys."""
 ORIGIN_OUTSIDE = "outside-layout"
 """Channel origin of samples on keys outside the run's key layout (payloads truncated)."""
+ORIGIN_DROPPED = "dropped"
+"""Channel origin of samples on a process's own keys that the world dropped (malformed,
+a claim of another identity's, a replay, over budget): payloads truncated."""
 OUTSIDE_BYTES = 64
-"""Bytes kept of each sample recorded with origin :data:`ORIGIN_OUTSIDE`."""
+"""Bytes kept of each sample recorded with origin :data:`ORIGIN_OUTSIDE` or
+:data:`ORIGIN_DROPPED`."""
 
 
 
@@ -69,7 +78,10 @@ class Recorder:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        self._file = open(self.path, "wb")
+        # not world-readable: the recording holds every message of the run
+        fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o600)
+        os.fchmod(fd, 0o600)
+        self._file = os.fdopen(fd, "wb")
         self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=COMPRESSION)
         self._writer.start(profile="driftswarm", library="driftswarm")
         self._channels: dict[tuple[str, str], int] = {}
@@ -89,12 +101,13 @@ class Recorder:
               origin: str = "") -> None:
         """Queue one sample; its ``log_time`` is now (or ``wall_ns``), ns since the epoch.
 
-        ``origin`` (empty, :data:`ORIGIN_FOREIGN` or :data:`ORIGIN_OUTSIDE`) selects a
-        channel of the topic with that ``origin`` metadata; an ``ORIGIN_OUTSIDE`` payload
-        is cut to :data:`OUTSIDE_BYTES` bytes.
+        ``origin`` (empty, :data:`ORIGIN_FOREIGN`, :data:`ORIGIN_OUTSIDE` or
+        :data:`ORIGIN_DROPPED`) selects a channel of the topic with that ``origin``
+        metadata; an ``ORIGIN_OUTSIDE`` or ``ORIGIN_DROPPED`` payload is cut to
+        :data:`OUTSIDE_BYTES` bytes.
         """
         if not self._closed:
-            if origin == ORIGIN_OUTSIDE:
+            if origin in (ORIGIN_OUTSIDE, ORIGIN_DROPPED):
                 payload = payload[:OUTSIDE_BYTES]
             self._queue.append((key, payload, wall_ns or time.time_ns(), origin))
 

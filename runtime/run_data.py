@@ -524,8 +524,8 @@ def _scan(lay: _Layout, commands: _CommandSink, states: _States | None = None,
             break
         count += 1
         kind, agent, _src = router.route(topic)
-        if origin and kind in ("state", "state-block", "control", "world-events"):
-            bad.add(topic, origin, "foreign")  # never the world's: not part of the run
+        if origin:  # foreign, dropped by the world, or junk: never part of the run
+            bad.add(topic, origin, "foreign" if kind in _WORLD_KINDS else origin)
             continue
         try:
             if kind == "state":
@@ -549,10 +549,26 @@ def _scan(lay: _Layout, commands: _CommandSink, states: _States | None = None,
                     bad.add(topic, "", reason, c)
             elif kind in ("world-events", "agent-events"):
                 if events is not None:
-                    events.append(decode(data, run_id, Event))
+                    ev = decode(data, run_id, Event)
+                    if not _event_of_its_key(ev, kind, agent):
+                        raise WireError("source", f"{ev.source[:40]!r} on {topic}")
+                    events.append(ev)
         except WireError as exc:
             bad.add(topic, "", exc.reason)
     return count, samples.truncated
+
+
+_WORLD_KINDS = ("state", "state-block", "control", "world-events")
+"""Route kinds of the world's own keys."""
+
+
+def _event_of_its_key(ev: Event, kind: str, agent: int | None) -> bool:
+    """Whether an event says what its key may: the world's events are the world's; an
+    agent's are its own (``source = "agent/<id>"``, about no other agent)."""
+    if kind == "world-events":
+        return ev.source == "world"
+    claimed = ev.data.get("agent", agent)
+    return ev.source == f"agent/{agent}" and type(claimed) is int and claimed == agent
 
 
 def _read_commands(lay: _Layout, limit: int) -> dict[int, CommandLog]:

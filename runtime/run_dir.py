@@ -21,7 +21,8 @@ class RunDirBusy(Exception):
 
 
 def lock_run_dir(run_dir: Path) -> int:
-    """Create ``run_dir`` and take its exclusive lock (``fcntl.flock`` on ``.lock``).
+    """Create ``run_dir`` (mode 0700) and take its exclusive lock (``fcntl.flock`` on
+    ``.lock``).
 
     Returns
     -------
@@ -34,8 +35,9 @@ def lock_run_dir(run_dir: Path) -> int:
     RunDirBusy
         Another process holds the lock: a world is recording there now.
     """
-    run_dir.mkdir(parents=True, exist_ok=True)
-    fd = os.open(run_dir / LOCK_NAME, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+    os.chmod(run_dir, 0o700)  # its recording and metadata are for its owner
+    fd = os.open(run_dir / LOCK_NAME, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:

@@ -17,7 +17,7 @@ IDS = (4, 7, 9)
 
 
 def cmd(agent: int, tick: int, u: list[float]) -> Command:
-    return Command("r", agent, tick, 0.01 * tick, np.array(u))
+    return Command("r", agent, tick, 0.01 * tick, np.array(u), seq=tick)
 
 
 @pytest.mark.parametrize("hold", [True, False])
@@ -81,7 +81,7 @@ def test_lockstep_wait_is_woken_by_a_command_from_another_thread() -> None:
 
 
 def test_startup_wait_and_realtime_freshness() -> None:
-    box = Inbox((4, 7), 2)
+    box = Inbox((4, 7), 2, lockstep=False)
     stop = threading.Event()
     box.liveliness(4, True)
     assert box.await_startup(stop, 0.05, viewer=False) == [4]
@@ -94,13 +94,10 @@ def test_startup_wait_and_realtime_freshness() -> None:
     box.command(cmd(7, 3, [0, 0]), now=101.5)
     snap = box.snapshot(timeout=1.0, now=102.0)
     assert snap.fresh_ids == {7} and snap.where(snap.has) == {4, 7}
-    box.schedule_restart(5.0, 7)
-    assert box.due_restarts(4.9) == [] and box.due_restarts(5.0) == [7]
-    assert box.due_restarts(6.0) == []
 
 
 def test_a_quiet_agent_is_lost_and_found_and_a_restarted_one_is_neither() -> None:
-    box, silence = Inbox((4, 7), 2), Silence()
+    box, silence = Inbox((4, 7), 2, lockstep=False), Silence()
     box.liveliness(4, True)
     box.liveliness(7, True)
     box.command(cmd(4, 1, [0, 0]), now=10.0)
@@ -164,7 +161,8 @@ def test_a_batch_answers_its_rows_at_once_and_wakes_the_wait() -> None:
     box.command(cmd(9, 3, [5, 5]))
     rows = Batch("r", 0, 0.03, np.array([7, 4]), np.array([3, 2]), np.array([0.03, 0.02]),
                  np.array([[1.0, 2.0], [3.0, 4.0]]), np.zeros(2))
-    box.batch(rows)  # agent 4 answered an older tick: its command is kept, not counted
+    # agent 4 answered an older tick: that row is not taken (no replays), only counted
+    assert box.batch(rows) == {"stale": 1}
     assert not box.all_answered()
     box.batch(Batch("r", 0, 0.03, np.array([4]), np.array([3]), np.array([0.03]),
                     np.array([[6.0, 6.0]]), np.zeros(1)))

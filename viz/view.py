@@ -137,7 +137,9 @@ class SwarmView:
             elif kind == "batch":
                 self.on_batch(decode_batch(payload, run, dim=scen.dim)[0])
             elif kind == "world-events":
-                self.on_event(decode(payload, run, Event))
+                ev = decode(payload, run, Event)
+                if ev.source == "world":  # what the world's key may carry
+                    self.on_event(ev)
         except WireError:
             pass
 
@@ -165,8 +167,9 @@ def replay(run_dir: Path, spec: Any, every: float = DEFAULT_EVERY) -> SwarmView:
     sink = _make_sink(spec, scen, meta["run_id"])
     try:
         view = SwarmView(scen, keys.run, sink, every)
-        for key, payload, _t in Samples(run_dir / "run.mcap"):  # up to a truncated end
-            view.dispatch(key, payload)
+        for key, payload, _t, origin in Samples(run_dir / "run.mcap").records():
+            if not origin:  # up to a truncated end; foreign or dropped samples are not the run
+                view.dispatch(key, payload)
         sink.close()
     except BaseException:
         sink.stop_serving()

@@ -173,8 +173,9 @@ class Inbox:
         Dimension of a command.
     """
 
-    def __init__(self, ids: Sequence[int], m: int) -> None:
+    def __init__(self, ids: Sequence[int], m: int, lockstep: bool = True) -> None:
         self.ids = tuple(ids)
+        self.lockstep = lockstep
         self.n, self.m = len(self.ids), m
         self.row_of = {a: i for i, a in enumerate(self.ids)}
         arr = np.array(self.ids, dtype=np.int64)
@@ -192,8 +193,12 @@ class Inbox:
         self._n_alive = self._n_answered = self._n_stalled = 0
         self.current_tick = -1
         self.viewer_up = False
-        self.restarts: list[tuple[float, int]] = []
-        """Live crash faults with ``restart_after``: (simulation time due, agent)."""
+        self.last_seq = np.full(self.n, -1, dtype=np.int64)
+        """Realtime: the newest command sequence number applied per agent."""
+        self.last_t = np.full(self.n, -np.inf)
+        """Realtime: the simulation time of the newest command applied per agent."""
+        self.host_seq: dict[int, int] = {}
+        """Realtime: the newest batch sequence number applied per hosting process."""
 
     @property
     def alive(self) -> set[int]:
@@ -215,28 +220,31 @@ class Inbox:
         """Rows of ``ids`` (every one a scenario id)."""
         return self._perm[np.searchsorted(self._sorted, ids)]
 
-    def schedule_restart(self, t: float, agent: int) -> None:
-        """A live crash announced a restart of ``agent`` at simulation time ``t``."""
-        with self.cond:
-            self.restarts.append((t, agent))
-
-    def due_restarts(self, t: float) -> list[int]:
-        """The agents whose restart is due by simulation time ``t`` (removed)."""
-        with self.cond:
-            due = [a for tr, a in self.restarts if tr <= t]
-            self.restarts = [(tr, a) for tr, a in self.restarts if tr > t]
-        return due
-
     def _unstall(self, rows: NDArray[np.intp]) -> None:
         hit = rows[self.stalled_rows[rows]]
         if len(hit):
             self.stalled_rows[hit] = False
             self._n_stalled = int(self.stalled_rows.sum())
 
-    def command(self, cmd: Command, now: float | None = None) -> None:
-        """A valid command arrived (``now``: its monotonic arrival time)."""
+    def command(self, cmd: Command, now: float | None = None) -> str | None:
+        """A valid command arrived (``now``: its monotonic arrival time); None if it was
+        taken, else why not (it is then dropped and counted).
+
+        No replays: in lockstep a command counts only for the tick the world is on, and
+        only its first answer to that tick (``stale``, ``duplicate``); in realtime only
+        a command newer than the last one taken from that agent, by sequence number and
+        by time (``replay``).
+        """
         i = self.row_of[cmd.agent]
         with self.cond:
+            if self.lockstep:
+                if cmd.tick != self.current_tick:
+                    return "stale"
+                if self.answered[i]:
+                    return "duplicate"
+            elif cmd.seq <= self.last_seq[i] or cmd.t < self.last_t[i]:
+                return "replay"
+            self.last_seq[i], self.last_t[i] = cmd.seq, cmd.t
             self.u[i] = cmd.u
             self.has[i] = True
             self.received_at[i] = time.monotonic() if now is None else now
@@ -249,17 +257,47 @@ class Inbox:
                     self._n_stalled -= 1
                 if self.all_answered():
                     self.cond.notify_all()
+        return None
 
-    def batch(self, b: Batch, now: float | None = None) -> None:
-        """A valid batch arrived (its rows already checked: scenario ids, each once)."""
+    def batch(self, b: Batch, now: float | None = None) -> dict[str, int]:
+        """A valid batch arrived (its rows already checked: scenario ids, each once).
+
+        Returns the rows not taken, by reason (the rules of :meth:`command`: lockstep
+        rows for another tick, ``stale``, or answering it again, ``duplicate``;
+        realtime: a batch whose sequence number is not newer than the host's last, or
+        rows older than the agent's last command, ``replay``).
+        """
         if len(b) == 0:
-            return
+            return {}
         rows = self.rows(b.ids)
+        dropped: dict[str, int] = {}
         with self.cond:
-            self.u[rows] = b.u
+            if self.lockstep:
+                ok = b.ticks == self.current_tick
+                if not ok.all():
+                    dropped["stale"] = int((~ok).sum())
+                again = ok & self.answered[rows]
+                if again.any():
+                    dropped["duplicate"] = int(again.sum())
+                    ok &= ~again
+            else:
+                if b.seq <= self.host_seq.get(b.host, -1):
+                    return {"replay": len(b)}
+                self.host_seq[b.host] = b.seq
+                ok = b.ts >= self.last_t[rows]
+                if not ok.all():
+                    dropped["replay"] = int((~ok).sum())
+            if not ok.all():
+                rows, b_u, ticks, ts = rows[ok], b.u[ok], b.ticks[ok], b.ts[ok]
+            else:
+                b_u, ticks, ts = b.u, b.ticks, b.ts
+            if not len(rows):
+                return dropped
+            self.last_t[rows] = ts
+            self.u[rows] = b_u
             self.has[rows] = True
             self.received_at[rows] = time.monotonic() if now is None else now
-            cur = rows[b.ticks == self.current_tick]
+            cur = rows[ticks == self.current_tick]
             if len(cur):
                 new = cur[~self.answered[cur]]
                 self.answered[new] = True
@@ -267,6 +305,7 @@ class Inbox:
                 self._unstall(cur)
                 if self.all_answered():
                     self.cond.notify_all()
+        return dropped
 
     def liveliness(self, agent: int, up: bool) -> str:
         """An agent's token appeared or went; returns ``joined``, ``rejoined`` or ``left``."""
@@ -278,6 +317,8 @@ class Inbox:
                     # a restarted agent has said nothing yet: its command from before
                     # is no longer its own (the policy's hold keeps the applied one)
                     self.has[i] = False
+                    # and it counts its commands from the start again
+                    self.last_seq[i], self.last_t[i] = -1, -np.inf
                 self.alive_rows[i] = self.ever_alive[i] = True
                 if self.stalled_rows[i]:
                     self.stalled_rows[i] = False

@@ -29,6 +29,7 @@ as long as the world runs: a second world on the same directory refuses to start
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import os
@@ -43,18 +44,23 @@ import numpy as np
 from numpy.typing import NDArray
 
 from driftswarm.runtime.proc import RateLimitedLog, identity, setup_logging, versions
-from driftswarm.runtime.recorder import ORIGIN_FOREIGN, ORIGIN_OUTSIDE, Recorder
+from driftswarm.runtime.recorder import Recorder
 from driftswarm.runtime.run_dir import RunDirBusy, lock_run_dir
 from driftswarm.runtime.stats import summarize
-from driftswarm.schema.codec import DropCounter, decode, decode_batch, encode
-from driftswarm.schema.fault_kinds import FAULT_KINDS, Rule
-from driftswarm.schema.keys import KeyRouter, Keys, host_blocks
-from driftswarm.schema.messages import VERSION, Command, Control, Event, Info, State, WireError
+from driftswarm.schema.codec import encode
+from driftswarm.schema.fault_kinds import Rule
+from driftswarm.schema.keys import Keys, host_blocks
+from driftswarm.schema.messages import VERSION, Control, Event, Info, State, WireError
 from driftswarm.schema.scenario import Scenario
 from driftswarm.theory.model import build_model
 from driftswarm.theory.predict import predict
+from driftswarm.world.budget import BUDGETS
 from driftswarm.world.core import Inbox, Silence, Snapshot, TickPolicy, id_ranges, missing_report
+from driftswarm.world.crashes import CrashLedger
 from driftswarm.world.dynamics import INTEGRATORS
+from driftswarm.world.handshake import check_reply, query_infos
+from driftswarm.world.ingest import Ingest
+from driftswarm.world.metadata import MetaFile, write_private
 
 FloatArray = NDArray[np.float64]
 
@@ -114,8 +120,9 @@ class WorldConfig:
 class World:
     """The world on a given session (it does not own the process).
 
-    Its callbacks record every sample, validate it and hand commands and liveliness to
-    the :class:`~driftswarm.world.core.Inbox`; its loop runs the
+    Its callbacks (:class:`~driftswarm.world.ingest.Ingest`) record every sample,
+    validate it and hand commands and liveliness to the
+    :class:`~driftswarm.world.core.Inbox`; its loop runs the
     :class:`~driftswarm.world.core.TickPolicy` once per tick and publishes the state.
     """
 
@@ -123,16 +130,13 @@ class World:
         self.cfg, self.scen, self.session, self.stop = cfg, cfg.scenario, session, stop
         self.keys = Keys(cfg.run_id)
         self.ids = tuple(self.scen.ids)
-        self.id_set = frozenset(self.ids)
         self.m, self.n = self.scen.dim, self.scen.n
-        self.router = KeyRouter(self.keys, self.ids)
         self.log = setup_logging(f"world[{cfg.run_id}]")
         self.rlog = RateLimitedLog(self.log)
-        self.drops = DropCounter()
-        self.inbox = Inbox(self.ids, self.m)
+        self.inbox = Inbox(self.ids, self.m, lockstep=cfg.mode == "lockstep")
+        self.crashes = CrashLedger()
         self.silence = Silence()
         self.blocks = host_blocks(self.ids, cfg.agents_per_process)
-        self._owned = [np.array(b, dtype=np.int64) for b in self.blocks]
         self.state_blocks = self.blocks if cfg.agents_per_process > 1 else None
         """With several agents per process, the state is published per block."""
         starts = [0, *np.cumsum([len(b) for b in self.blocks]).tolist()]
@@ -143,11 +147,8 @@ class World:
         self.late_ticks = 0
         self.tick_wall: list[float] = []
         self.processes: dict[str, Any] = {}
-        self.events: list[dict[str, Any]] = []
-        self.meta: dict[str, Any] = {}
+        self.metafile = MetaFile(cfg.out_dir)
         self.closing = False
-        self._started = False
-        """The startup wait is over (joins are announced one by one from then on)."""
         self._session_lock = threading.Lock()
         self.t_created = time.monotonic()
         self._lock_fd = lock_run_dir(cfg.out_dir)  # before anything in it is opened
@@ -156,138 +157,29 @@ class World:
         except BaseException:
             os.close(self._lock_fd)
             raise
+        self.ingest = Ingest(self.scen, self.keys, self.blocks, self.inbox, self.crashes,
+                             self.recorder, self.log, self.event, self.duration,
+                             JOIN_EVENTS_MAX)
+        self.ingest.state_blocks = self.state_blocks
+        self.drops = self.ingest.drops
+        self.events = self.ingest.events
+
+    @property
+    def meta(self) -> dict[str, Any]:
+        return self.metafile.meta
+
+    @property
+    def duration(self) -> float:
+        """The run's duration (s): the option, else the scenario's."""
+        return float(self.cfg.duration or self.scen.run.duration)
 
     @property
     def max_speed(self) -> float | None:
         """The command saturation in force (the option, else the scenario's)."""
         return self.cfg.max_speed if self.cfg.max_speed is not None else self.scen.run.max_speed
 
-    # --- callbacks (zenoh threads) ----------------------------------------------------
-    def _on_any(self, sample: Any) -> None:
-        """Every sample of the run: record it, validate it, take commands from cmd keys.
-
-        Nothing that fails validation is used; it is counted per key, source and reason.
-        """
-        key = str(sample.key_expr)
-        payload = sample.payload.to_bytes()
-        kind, agent, src = self.router.route(key)
-        if kind in ("cmd", "agent-events", "agent-other") and agent not in self.id_set:
-            self.recorder.write(key, payload, origin=ORIGIN_OUTSIDE)
-            self._drop(key, src, WireError("unknown-agent", f"no agent {src!r}"))
-        elif kind == "cmd":
-            self.recorder.write(key, payload)
-            self._on_cmd(key, agent, payload)  # type: ignore[arg-type]
-        elif kind == "batch":
-            assert agent is not None  # the host index
-            if agent >= len(self.blocks):
-                self.recorder.write(key, payload, origin=ORIGIN_OUTSIDE)
-                self._drop(key, src, WireError("unknown-host", f"no hosting process {agent}"))
-            else:
-                self.recorder.write(key, payload)
-                self._on_batch(key, agent, src, payload)
-        elif kind == "agent-events":
-            self.recorder.write(key, payload)
-            self._on_agent_event(key, src, payload)
-        elif kind == "state-block":
-            self.recorder.write(key, payload, origin=ORIGIN_FOREIGN)
-            blocks = self.state_blocks or []
-            if agent is not None and agent < len(blocks):
-                self._check(key, src, payload, State, tuple(blocks[agent]))
-            else:
-                self._drop(key, src, WireError("unknown-key", key))
-        elif kind in _WORLD_KEYS:
-            # the world's own samples never loop back: this one is someone else's
-            self.recorder.write(key, payload, origin=ORIGIN_FOREIGN)
-            self._check(key, src, payload, _WORLD_KEYS[kind])
-        else:
-            self.recorder.write(key, payload, origin=ORIGIN_OUTSIDE)
-            self._drop(key, src, WireError("unknown-key", key))
-
-    def _on_agent_event(self, key: str, src: str, payload: bytes) -> None:
-        """Agents announce live faults; a live crash with restart_after is scheduled here."""
-        try:
-            ev = decode(payload, self.keys.run, Event)
-        except WireError as exc:
-            self._drop(key, src, exc)
-            return
-        d = ev.data
-        if ev.kind == "fault":
-            self.events.append({"t": ev.t, "kind": "fault", "text": ev.text, **d})
-            kind = FAULT_KINDS.get(str(d.get("kind")))
-            if kind is not None and kind.rule is Rule.DOWN \
-                    and isinstance(d.get("restart_after"), int | float):
-                self.inbox.schedule_restart(float(d.get("at", ev.t)) + d["restart_after"],
-                                            int(src))
-
-    def _check(self, key: str, src: str, payload: bytes, cls: Any,
-               ids: tuple[int, ...] | None = None) -> None:
-        """A sample on one of the world's keys from another session: counted once, by
-        the decode's reason, or as ``foreign`` when it decodes."""
-        try:
-            decode(payload, self.keys.run, cls, dim=self.m, ids=ids or self.ids)
-        except WireError as exc:
-            self._drop(key, src, exc)
-            return
-        self._drop(key, src, WireError(ORIGIN_FOREIGN, "a valid message on the world's key "
-                                                       "from another session"))
-
-    def _on_cmd(self, key: str, src: int, payload: bytes) -> None:
-        try:
-            # the key's agent is a scenario id (checked by the caller) and must be the sender
-            cmd = decode(payload, self.keys.run, Command, dim=self.m)
-            if cmd.agent != src:
-                raise WireError("source", f"agent {cmd.agent} published under {src}")
-        except WireError as exc:
-            self._drop(key, str(src), exc)
-            return
-        self.inbox.command(cmd)
-
-    def _on_batch(self, key: str, host: int, src: str, payload: bytes) -> None:
-        """A hosting process's batch: its good rows go to the inbox at once; rows of
-        agents it does not host, and otherwise bad rows, are dropped and counted."""
-        try:
-            batch, dropped = decode_batch(payload, self.keys.run, dim=self.m,
-                                          owned=self._owned[host], dt=self.scen.run.dt)
-            if batch.host != host:
-                raise WireError("source", f"batch of host {batch.host} published under {host}")
-        except WireError as exc:
-            self._drop(key, src, exc)
-            return
-        for reason, count in dropped.items():
-            self.drops.add(key, src, reason, count)
-            self.rlog.warning(f"drop:{key}:{reason}", f"dropped {count} row(s) of a batch on "
-                                                      f"{key}: {reason}")
-        self.inbox.batch(batch)
-
-    def _on_alive(self, sample: Any) -> None:
-        import zenoh
-
-        key = str(sample.key_expr)
-        found = self.keys.alive_of(key)
-        if found is None or found[0] not in self.id_set:
-            return
-        agent, host = found
-        if host is not None and (host >= len(self.blocks) or agent not in self.blocks[host]):
-            # the router's ACL confines a process to its own agents' tokens; this is the
-            # world's own check (an insecure run, a hand-made configuration)
-            self.rlog.warning(f"alive:{key}", f"ignored token {key}: agent {agent} is not "
-                                              f"in hosting block {host}")
-            return
-        kind = self.inbox.liveliness(agent, sample.kind == zenoh.SampleKind.PUT)
-        if kind == "joined" and self.n > JOIN_EVENTS_MAX and not self._started:
-            # before the start a big swarm's joins are one summary event (a put per join
-            # from this callback held ten thousand agents to ~300 joins per second)
-            return
-        self.event(kind, f"agent {agent} {kind}", {"agent": agent, "wall": time.time()})
-
-    def _on_viewer(self, sample: Any) -> None:
-        import zenoh
-
-        self.inbox.viewer(sample.kind == zenoh.SampleKind.PUT)
-
     def _drop(self, key: str, src: str, exc: WireError) -> None:
-        self.drops.add(key, src, exc.reason)
-        self.rlog.warning(f"drop:{key}:{exc.reason}", f"dropped message on {key}: {exc}")
+        self.ingest._drop(key, src, exc)
 
     def _on_info_query(self, query: Any) -> None:
         info = Info(self.keys.run, "world", None, t=self.t, version=versions()["driftswarm"],
@@ -311,91 +203,33 @@ class World:
         self.session.put(key, payload, allowed_destination=zenoh.Locality.REMOTE)
 
     def _announce_faults(self, t_prev: float, t: float) -> None:
-        """Publish the scheduled faults that start or end in (t_prev, t], and restarts."""
-        if not self.scen.faults and not self.inbox.restarts:
-            return
+        """Publish the scheduled faults that start or end in (t_prev, t], and the
+        restarts that are due (:mod:`driftswarm.world.crashes`: only of agents the world
+        has seen go down after a crash that was scheduled)."""
         for f in self.scen.faults:
             if t_prev < f.at <= t:
                 self.event("fault", f"{f.describe()} starts", {**f.to_dict(), "phase": "start"})
-                if f.info.rule is Rule.DOWN and f.restart_after is None:
-                    self.event("fault", f"agent {f.agent} stays down (pinned, u = 0)",
-                               {"agent": f.agent, "phase": "pinned"})
+                if f.info.rule is Rule.DOWN:
+                    if f.restart_after is None:
+                        self.event("fault", f"agent {f.agent} stays down (pinned, u = 0)",
+                                   {"agent": f.agent, "phase": "pinned"})
+                    else:
+                        self.crashes.expect(f.agent, f.at, f.restart_after)
             if f.until is not None and t_prev < f.until <= t:
                 self.event("fault", f"{f.describe()} ends", {**f.to_dict(), "phase": "end"})
-            if f.info.rule is Rule.DOWN and f.restart_after is not None \
-                    and t_prev < f.at + f.restart_after <= t:
-                self.event("restart", f"agent {f.agent} to be restarted",
-                           {"agent": f.agent, "fault_at": f.at})
-        for agent in self.inbox.due_restarts(t):
-            self.event("restart", f"agent {agent} to be restarted", {"agent": agent})
+        for agent, crash, fault_at in self.crashes.due(t):
+            self.event("restart", f"agent {agent} to be restarted",
+                       {"agent": agent, "crash": crash, "fault_at": fault_at})
 
     def _write_meta(self, **extra: Any) -> bool:
-        """Write meta.json (atomically, through a temporary file); True if written.
-
-        On a full disk (or any OSError) the file is rewritten in place instead, which
-        frees its old blocks first: the whole metadata, else its essentials (run id,
-        exit reason, recording error, end) with ``meta_error`` saying what was lost.
-        If even that fails, one line on stderr says why; never a traceback.
-        """
-        self.meta.update(extra)
-        self.meta["malformed"] = {"total": self.drops.total, "by_key": self.drops.as_list()}
-        final, tmp = self.cfg.out_dir / "meta.json", self.cfg.out_dir / "meta.json.tmp"
-        try:
-            tmp.write_text(json.dumps(self.meta, indent=2))
-            tmp.replace(final)
-            return True
-        except OSError as exc:
-            first = exc
-            tmp.unlink(missing_ok=True)
-        why = first.strerror or str(first)
-        essentials = {k: self.meta.get(k) for k in (
-            "run_id", "scenario", "mode", "started", "ended", "exit_reason", "final_time",
-            "recording_error")}
-        essentials["meta_error"] = f"the full metadata could not be written: {why}"
-        for doc in (self.meta, essentials):
-            try:
-                with open(final, "w", encoding="utf-8") as f:
-                    f.write(json.dumps(doc))
-                return True
-            except OSError:
-                continue
-        print(f"driftswarm world: error: cannot write {final}: {why} (exit reason "
-              f"{self.meta.get('exit_reason')!r}, recording error "
-              f"{self.meta.get('recording_error')!r})", file=sys.stderr)
-        return False
+        """Write meta.json (:class:`~driftswarm.world.metadata.MetaFile`); True if written."""
+        return self.metafile.write({"total": self.drops.total,
+                                    "by_key": self.drops.as_list()}, **extra)
 
     def _query_infos(self) -> None:
-        """Ask every process for its pid, host, version and counters: the hosting
-        processes of the layout first (one reply per process, ``host/<h>``, naming its
-        agents), then, in ONE query, every agent that no host reply covered (the agents
-        answer in parallel; a hundred one-by-one queries cost seconds)."""
-        covered: set[int] = set()
-        if len(self.blocks) < self.n:
-            for key, info in self._ask(f"{self.keys.prefix}/host/*/info"):
-                part = key[len(f"{self.keys.prefix}/host/"):].split("/")[0]
-                h = int(part) if part.isdigit() else -1
-                agents = info.extra.get("agents")
-                if not (0 <= h < len(self.blocks)) or agents != list(self.blocks[h]):
-                    self._drop(key, f"host/{part}", WireError("source", f"info of {key}"))
-                    continue
-                self.processes[f"host/{h}"] = {"pid": info.pid, "host": info.host,
-                                               "version": info.version, **info.extra}
-                covered.update(agents)
-        alive = self.inbox.alive
-        if alive - covered:
-            for key, info in self._ask(f"{self.keys.prefix}/agent/*/info"):
-                src = self.keys.agent_of(key)
-                if src not in self.id_set or info.agent != src:
-                    self._drop(key, str(src), WireError("source", f"info of agent "
-                                                                  f"{info.agent} under {key}"))
-                    continue
-                self.processes[f"agent/{src}"] = {"pid": info.pid, "host": info.host,
-                                                  "version": info.version, **info.extra}
-        silent = np.array([a in alive and a not in covered and f"agent/{a}" not in
-                           self.processes for a in self.ids], dtype=bool)
-        if silent.any():
-            self.log.warning("no info from %d agents: %s", int(silent.sum()),
-                             id_ranges(self.ids, silent))
+        """Every process's pid, host, version and counters (:mod:`driftswarm.world.handshake`)."""
+        query_infos(self._ask, self.keys, self.ids, self.blocks, self.inbox.alive,
+                    self.processes, self._drop, self.log)
 
     def _ask(self, selector: str) -> list[tuple[str, Info]]:
         """The decoded replies to one info query (bad ones dropped and counted)."""
@@ -411,12 +245,23 @@ class World:
                     continue
                 key = str(reply.ok.key_expr)
                 try:
-                    out.append((key, decode(reply.ok.payload.to_bytes(), self.keys.run, Info)))
+                    out.append((key, check_reply(key, reply.ok.payload.to_bytes(),
+                                                 self.keys.run)))
                 except WireError as exc:
                     self._drop(key, "?", exc)
         except Exception as exc:  # a query failure is reported, never fatal
             self.log.warning("info query %s failed: %s", selector, exc)
         return out
+
+    def _on_alive(self, sample: Any) -> None:
+        import zenoh
+
+        self.ingest.on_alive(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+    def _on_viewer(self, sample: Any) -> None:
+        import zenoh
+
+        self.inbox.viewer(sample.kind == zenoh.SampleKind.PUT)
 
     # --- main ------------------------------------------------------------------------
     def run(self) -> int:
@@ -426,10 +271,13 @@ class World:
         keys, s = self.keys, self.session
         self._begin_meta()
         subs = [
-            s.declare_subscriber(keys.everything, self._on_any),
-            s.liveliness().declare_subscriber(keys.all_agent_alive, self._on_alive, history=True),
-            s.liveliness().declare_subscriber(keys.all_host_alive, self._on_alive, history=True),
-            s.liveliness().declare_subscriber(keys.viewer_alive, self._on_viewer, history=True),
+            s.declare_subscriber(keys.everything, self.ingest.on_any),
+            s.liveliness().declare_subscriber(keys.all_agent_alive, self._on_alive,
+                                              history=True),
+            s.liveliness().declare_subscriber(keys.all_host_alive, self._on_alive,
+                                              history=True),
+            s.liveliness().declare_subscriber(keys.viewer_alive, self._on_viewer,
+                                              history=True),
             s.declare_queryable(keys.world_info, self._on_info_query),
         ]
         # the world records its own states as it publishes them, so they are not looped
@@ -469,10 +317,11 @@ class World:
     def _begin_meta(self) -> None:
         """Write the scenario as it runs, the prediction and the first metadata."""
         cfg, scen, keys = self.cfg, self.scen, self.keys
-        (cfg.out_dir / "scenario.toml").write_text(scen.source)
+        write_private(cfg.out_dir / "scenario.toml", scen.source)
         model = build_model(scen)
-        (cfg.out_dir / "prediction.json").write_text(json.dumps(predict(scen, model).to_json()))
-        self.meta = {
+        write_private(cfg.out_dir / "prediction.json",
+                      json.dumps(predict(scen, model).to_json()))
+        self.meta.update({
             "run_id": keys.run, "scenario": scen.name, "scenario_path": scen.path,
             "seed": scen.run.seed, "mode": cfg.mode, "speed": cfg.speed,
             "dt": scen.run.dt, "duration": cfg.duration or scen.run.duration,
@@ -485,7 +334,8 @@ class World:
             "endpoints": list(cfg.endpoints),
             "wire_version": VERSION, "agents_per_process": cfg.agents_per_process,
             "state_blocks": self.state_blocks is not None,
-        }
+            "budgets": {k: dataclasses.asdict(v) for k, v in BUDGETS.items()},
+        })
         self.processes["world"] = identity()
         self._write_meta()
 
@@ -517,7 +367,7 @@ class World:
             return EXIT_STARTUP, "viewer not up"
         self.meta["startup_s"] = time.monotonic() - self.t_created
         self.meta["all_up_wall"] = time.time()
-        self._started = True
+        self.ingest.started = True
         if self.n > JOIN_EVENTS_MAX:
             self.event("joined", f"{self.n:,} agents joined", {"count": self.n,
                                                                "wall": time.time()})
@@ -632,10 +482,6 @@ class World:
             self.late_ticks += 1  # behind the wall clock: no wait this tick
             return False
         return self.stop.wait(left)
-
-
-_WORLD_KEYS = {"state": State, "control": Control, "world-events": Event}
-"""Route kind → message class of the world's own keys (validated when others use them)."""
 
 
 def _progress(enabled: bool | None, n_ticks: int) -> Any:
