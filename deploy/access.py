@@ -96,6 +96,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from driftswarm.runtime.bus import ROUTER_REACHABLE
 from driftswarm.schema.keys import Keys
 
 MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
@@ -463,11 +464,13 @@ def _no_scouting() -> dict[str, Any]:
 def router_config(listen: Sequence[str], dictionary_file: Path | None,
                   policy: Mapping[str, Any] | None) -> dict[str, Any]:
     """A router's zenoh configuration: ``listen``, scouting off, the ``usrpwd``
-    dictionary and the ACL (either may be None: not enforced)."""
+    dictionary and the ACL (either may be None: not enforced), and
+    :data:`~driftswarm.runtime.bus.ROUTER_REACHABLE`."""
     conf: dict[str, Any] = {"mode": "router", "listen": {"endpoints": list(listen)},
-                            "scouting": _no_scouting()}
+                            "scouting": _no_scouting(),
+                            "transport": {"unicast": dict(ROUTER_REACHABLE)}}
     if dictionary_file is not None:
-        conf["transport"] = {"auth": {"usrpwd": {"dictionary_file": str(dictionary_file)}}}
+        conf["transport"]["auth"] = {"usrpwd": {"dictionary_file": str(dictionary_file)}}
     if policy is not None:
         conf["access_control"] = dict(policy)
     return conf

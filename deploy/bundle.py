@@ -50,6 +50,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shlex
 import shutil
 import sys
@@ -76,6 +77,7 @@ from driftswarm.deploy.access import (
 )
 from driftswarm.deploy.certs import Authority, tls_config
 from driftswarm.deploy.hosts import Host, Hosts, load_hosts
+from driftswarm.runtime.bus import ROUTER_REACHABLE
 from driftswarm.schema.keys import Keys
 from driftswarm.schema.scenario import Scenario
 
@@ -215,6 +217,7 @@ def router_document(dep: Deployment, host: Host) -> dict[str, Any]:
         "connect": {"endpoints": upstream},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {
+            "unicast": dict(ROUTER_REACHABLE),
             "auth": {"usrpwd": usrpwd},
             "link": {"tls": tls_config_relative(host), "tx": {"lease": LEASE_MS}},
         },
@@ -263,17 +266,46 @@ def commands(dep: Deployment, host: Host) -> dict[str, list[str]]:
     return out
 
 
+SCRIPT_TOKEN = re.compile(r"[A-Za-z0-9_@%+=:,./\[\]-]{1,512}")
+"""The grammar of every value ``start.sh`` holds: run ids, host names, paths, numbers and
+endpoints match it whole (``re.fullmatch``), so no value carries a space, a quote, a
+``$``, a backtick or a control character; each is quoted besides."""
+
+
+class ScriptTokenError(ValueError):
+    """A value that would enter ``start.sh`` is not a token of :data:`SCRIPT_TOKEN`."""
+
+
+def script_token(value: str) -> str:
+    """``value``, quoted for ``sh``, if it is a token of :data:`SCRIPT_TOKEN`; else
+    :class:`ScriptTokenError`."""
+    if not isinstance(value, str) or not SCRIPT_TOKEN.fullmatch(value):
+        raise ScriptTokenError(f"{value!r} may not enter start.sh: only letters, digits "
+                               "and _@%+=:,./[]- are allowed")
+    return shlex.quote(value)
+
+
+def comment_text(text: str, limit: int = 80) -> str:
+    """Free text (a scenario's name) for a ``#`` comment of a script: printable ASCII
+    only (anything else, a newline or a carriage return above all, becomes ``?``)."""
+    return "".join(c if " " <= c <= "~" else "?" for c in str(text)[:limit])
+
+
 def start_script(dep: Deployment, host: Host) -> str:
     """``start.sh``: the router, then this host's processes; ends with them (exit code
     of the world on the world host; elsewhere the first agent process that failed, where
     SIGKILL, a crash fault's way of ending its agent, is not a failure), stopping the
     restarter and then the router last. SIGINT/SIGTERM stop all."""
     cmds = commands(dep, host)
-    q = shlex.join
+
+    def q(argv: list[str]) -> str:
+        return " ".join(script_token(a) for a in argv)
+
     lines = [
         "#!/bin/sh",
-        f"# driftswarm deploy: host {host.name} of run {dep.run_id} "
-        f"(scenario {dep.scenario.name}); written by driftswarm deploy",
+        f"# driftswarm deploy: host {script_token(host.name)} of run "
+        f"{script_token(dep.run_id)} (scenario {comment_text(dep.scenario.name)}); "
+        "written by driftswarm deploy",
         "# DS: how to call driftswarm (default: driftswarm on PATH)",
         "cd \"$(dirname \"$0\")\" || exit 2",
         'DS="${DS:-driftswarm}"',
@@ -390,6 +422,12 @@ def main(argv: list[str]) -> int:
               file=sys.stderr)
         return 2
     dep = plan_deployment(scen, hosts, run_id, args.mode, args.speed, args.duration)
+    try:
+        for h in hosts.hosts:  # every start.sh is made of tokens: checked before writing
+            start_script(dep, h)
+    except ScriptTokenError as exc:
+        print(f"driftswarm deploy: error: {exc}", file=sys.stderr)
+        return 2
     dirs = write_bundles(dep, out)
     for name, d in dirs.items():
         h = next(x for x in hosts.hosts if x.name == name)

@@ -45,7 +45,7 @@ ROUTER_PORT = 7447
 CLIENT_PORT = 7448
 """Default loopback port on which a host's router serves that host's processes."""
 
-_NAME = re.compile(r"^[a-z][a-z0-9-]{0,30}$")
+_NAME = re.compile(r"[a-z][a-z0-9-]{0,30}")
 _TOP = ("world", "router_port", "client_port", "hosts")
 _HOST = ("name", "address", "agents", "agents_per_process", "router_port", "client_port",
          "connect")
@@ -138,16 +138,19 @@ def _address(r: Reader, obj: Any, fld: str) -> str:
         raise r.fail(fld, 'must be an IP address or host name string, e.g. "10.0.0.2"')
     text = obj.strip()
     try:
-        ipaddress.ip_address(text)
+        ip = ipaddress.ip_address(text)
     except ValueError:
         if not re.fullmatch(r"[A-Za-z0-9.-]{1,253}", text):
             raise r.fail(fld, f"{text!r} is neither an IP address nor a host name") from None
+        return text
+    if not re.fullmatch(r"[0-9A-Fa-f.:]{2,45}", text):  # no IPv6 scope (free text)
+        raise r.fail(fld, f"{text!r}: give the address without a scope ({ip.compressed})")
     return text
 
 
 def _endpoints(r: Reader, obj: Any, fld: str) -> tuple[str, ...]:
     if not isinstance(obj, list) or not all(isinstance(e, str) and re.fullmatch(
-            r"tls/[^\s]+:\d{1,5}", e) for e in obj):
+            r"tls/(\[[0-9A-Fa-f:.]{2,45}\]|[A-Za-z0-9.-]{1,253}):\d{1,5}", e) for e in obj):
         raise r.fail(fld, 'must be a list of TLS endpoints, e.g. ["tls/10.0.0.1:7449"]')
     return tuple(obj)
 
@@ -185,7 +188,7 @@ def parse_hosts(doc: Any, scen: Scenario, path: str = "HOSTS.toml") -> Hosts:
             if need not in h:
                 raise r.fail(f"{fld}.{need}", f"missing; every host needs a {need}")
         name = h["name"]
-        if not isinstance(name, str) or not _NAME.match(name):
+        if not isinstance(name, str) or not _NAME.fullmatch(name):
             raise r.fail(f"{fld}.name", "must be lower-case letters, digits and '-', "
                                         f"starting with a letter (at most 31), got {name!r}")
         if name in names:

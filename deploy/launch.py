@@ -47,6 +47,7 @@ from driftswarm.deploy.access import (
     plan_access,
     write_run_secrets,
 )
+from driftswarm.deploy.restarter import Restarter
 from driftswarm.runtime.bus import (
     BusOptions,
     add_connect_timeout_arg,
@@ -212,21 +213,17 @@ class Supervisor:
         self.signal_group(signal.SIGKILL)
 
 
-class Restarter:
-    """Listens to the world's events and restarts crashed agents when told to.
-
-    Crash faults SIGKILL the agent's process; the world announces ``restart`` events at
-    ``at + restart_after`` simulation seconds; this restarts the process the same way
-    the launcher first started it. It is the launcher's only Zenoh session.
+class RestarterSession:
+    """The launcher's only Zenoh session: joins the run's bus in the background and
+    hands the world's events to the one :class:`~driftswarm.deploy.restarter.Restarter`,
+    which restarts crashed agents the way the launcher first started them.
     """
 
-    def __init__(self, run_id: str, bus: BusOptions, spawn: Any) -> None:
-        self.keys_run = run_id
+    def __init__(self, run_id: str, bus: BusOptions, spawn: Any,
+                 agents: Any = ()) -> None:
         self.bus = bus
-        self.spawn = spawn
-        self.restarted: list[int] = []
+        self.restarter = Restarter(run_id, agents, spawn)
         self._session: Any = None
-        self._sub: Any = None
         self._lock = threading.Lock()
         self._closed = False
         self._thread: threading.Thread | None = None
@@ -241,22 +238,6 @@ class Restarter:
         import zenoh
 
         from driftswarm.runtime.bus import zenoh_config
-        from driftswarm.schema.codec import decode
-        from driftswarm.schema.keys import Keys
-        from driftswarm.schema.messages import Event, WireError
-
-        keys = Keys(self.keys_run)
-
-        def on_event(sample: Any) -> None:
-            try:
-                ev = decode(sample.payload.to_bytes(), keys.run, Event)
-            except WireError:
-                return
-            agent = ev.data.get("agent")
-            if ev.kind == "restart" and isinstance(agent, int):
-                print(f"driftswarm: restarting agent {agent} (t = {ev.t:g} s)", file=sys.stderr)
-                self.restarted.append(agent)
-                self.spawn(agent)
 
         # short attempts, so close() never waits long for a thread inside zenoh.open (a
         # thread still in zenoh's code when the interpreter exits aborts the process);
@@ -288,7 +269,7 @@ class Restarter:
                 session.close()
                 return
             self._session = session
-            self._sub = session.declare_subscriber(keys.world_events, on_event)
+            self.restarter.attach(session)
 
     def close(self) -> None:
         """Stop: wait for the joining thread (one short attempt at most), leave the bus."""
@@ -297,10 +278,9 @@ class Restarter:
         self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout=RESTARTER_ATTEMPT_MS / 1000 + 5.0)
+        self.restarter.close(stop_children=False)  # the supervisor stops every child
         with self._lock:
-            if self._sub is not None:
-                self._sub.undeclare()
-            session, self._session, self._sub = self._session, None, None
+            session, self._session = self._session, None
         if session is not None:
             close_session(session, None)  # no warning: the launcher reports the run itself
 
@@ -502,9 +482,10 @@ def _supervise(cfg: LaunchConfig, plan: LaunchPlan) -> int:
     group_of = {aid: g for g in plan.groups for aid in g}
     # a crash stops one agent, hosted or not: its restart hosts that agent alone, with the
     # credentials of the process that hosted it
-    restarter = Restarter(plan.run_id, plan.bus_for("restarter"),
-                          lambda aid: sup.spawn(plan.agent_argv(
-                              [aid], agent_identity_name(group_of[aid]))))
+    restarter = RestarterSession(plan.run_id, plan.bus_for("restarter"),
+                                 lambda aid: sup.spawn(plan.agent_argv(
+                                     [aid], agent_identity_name(group_of[aid]))),
+                                 agents=group_of)
     interrupted = False
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -531,7 +512,7 @@ def _supervise(cfg: LaunchConfig, plan: LaunchPlan) -> int:
 
 
 def _start_and_wait(cfg: LaunchConfig, plan: LaunchPlan, sup: Supervisor,
-                    restarter: Restarter, ended: list[int]) -> int:
+                    restarter: RestarterSession, ended: list[int]) -> int:
     """World, viewer, agents, then the restarter; wait for the world, give the agents 2 s
     to leave, then wait for a web viewer (it serves until Ctrl-C). Returns the world's
     exit code, also put in ``ended`` when the world ends."""

@@ -2,7 +2,9 @@
 
 A crash fault with ``restart_after`` SIGKILLs the agent (a hosted agent leaves its
 process); the world announces a ``restart`` event for it at ``at + restart_after``
-simulation seconds. In a single-host run the launcher restarts the agent. In a
+simulation seconds once it has seen the agent go down (:mod:`driftswarm.world.crashes`).
+:class:`Restarter` is the one restarter that obeys such events, once per crash: the
+launcher's (in a single-host run, on the launcher's own session) and, in a
 deployment (``driftswarm deploy``) every host with agents runs one restarter from its
 ``start.sh``::
 
@@ -33,7 +35,9 @@ from typing import Any
 from driftswarm.runtime.bus import add_bus_args, bus_options
 from driftswarm.runtime.proc import wait_all
 from driftswarm.runtime.roles import role_main
-from driftswarm.schema.keys import check_run_id
+from driftswarm.schema.codec import decode
+from driftswarm.schema.keys import Keys, check_run_id
+from driftswarm.schema.messages import Event, WireError
 
 GRACE_S = 2.0
 """Seconds restarted agents get to end on their own once the restarter is stopped."""
@@ -92,35 +96,106 @@ class RestarterConfig:
     cli: list[str] = field(default_factory=lambda: [sys.executable, "-m", "driftswarm"])
 
 
-class Restarts:
-    """The agents restarted so far and their processes (the restarter's state)."""
+class Restarter:
+    """The one restarter, of the launcher and of every deployed host: it obeys the
+    world's ``restart`` events, and only as facts allow.
 
-    def __init__(self, cfg: RestarterConfig) -> None:
-        self.cfg = cfg
-        self.procs: list[subprocess.Popen[bytes]] = []
+    The world announces a restart only for an agent it has seen go down after a crash
+    that was scheduled (:mod:`driftswarm.world.crashes`), with ``crash``, the number of
+    times it has seen that agent go down. This starts the agent (``spawn(agent)``) at
+    most once per crash number (a repeated or replayed event does nothing), only for
+    the agents it serves, only from an event whose source is the world, and never while
+    a process it started for that agent still runs.
+
+    Parameters
+    ----------
+    run_id : str
+    agents : iterable of int
+        The agents this restarter may start.
+    spawn : callable
+        ``spawn(agent)`` starts the agent alone and returns its process.
+    say : callable, optional
+        One line of news (default: stderr).
+    """
+
+    def __init__(self, run_id: str, agents: Any, spawn: Any, say: Any = None) -> None:
+        self.keys = Keys(run_id)
+        self.agents = frozenset(int(a) for a in agents)
+        self.spawn = spawn
+        self.say = say or (lambda text: print(text, file=sys.stderr, flush=True))
+        self.procs: dict[int, list[subprocess.Popen[bytes]]] = {}
         self.restarted: list[int] = []
+        self.crash_seen: dict[int, int] = {}
+        """Agent → the newest crash number acted on."""
+        self.ignored: dict[str, int] = {}
+        """Events not acted on, by reason."""
         self._lock = threading.Lock()
         self._closed = False
+        self._sub: Any = None
 
-    def on_event(self, kind: str, agent: Any, t: float) -> None:
-        """A world event: start the agent if it is a restart of one of this host's."""
-        if kind != "restart" or not isinstance(agent, int) or agent not in self.cfg.commands:
+    def attach(self, session: Any) -> None:
+        """Listen to the world's events on ``session``."""
+        with self._lock:
+            if not self._closed:
+                self._sub = session.declare_subscriber(self.keys.world_events, self.on_sample)
+
+    def on_sample(self, sample: Any) -> None:
+        """One sample of the world's events (malformed ones are counted)."""
+        try:
+            ev = decode(sample.payload.to_bytes(), self.keys.run, Event)
+        except WireError as exc:
+            self._ignore(exc.reason)
             return
+        except Exception:  # never out of a callback
+            self._ignore("internal")
+            return
+        self.on_event(ev)
+
+    def _ignore(self, reason: str) -> None:
+        with self._lock:
+            self.ignored[reason] = self.ignored.get(reason, 0) + 1
+
+    def on_event(self, ev: Event) -> bool:
+        """A world event: True if it started an agent."""
+        if ev.kind != "restart":
+            return False
+        agent, crash = ev.data.get("agent"), ev.data.get("crash")
+        if ev.source != "world":
+            self._ignore("source")
+            return False
+        if type(agent) is not int or type(crash) is not int or crash < 1:
+            self._ignore("schema")
+            return False
+        if agent not in self.agents:
+            return False  # another host's business
         with self._lock:
             if self._closed:
-                return
-            print(f"driftswarm restarter: restarting agent {agent} (t = {t:g} s)",
-                  file=sys.stderr, flush=True)
+                return False
+            if crash <= self.crash_seen.get(agent, 0):
+                self.ignored["replay"] = self.ignored.get("replay", 0) + 1
+                return False
+            if any(p.poll() is None for p in self.procs.get(agent, [])):
+                self.ignored["running"] = self.ignored.get("running", 0) + 1
+                return False
+            self.crash_seen[agent] = crash
+            self.say(f"driftswarm: restarting agent {agent} (crash {crash}, "
+                     f"t = {ev.t:g} s)")
             self.restarted.append(agent)
-            self.procs.append(subprocess.Popen([*self.cfg.cli, *self.cfg.commands[agent]],
-                                               cwd=self.cfg.cwd, stdin=subprocess.DEVNULL))
+            proc = self.spawn(agent)
+            if proc is not None:
+                self.procs.setdefault(agent, []).append(proc)
+        return True
 
-    def close(self) -> None:
-        """No more restarts; the restarted agents end (:data:`GRACE_S`, then signals)."""
+    def close(self, stop_children: bool = True) -> None:
+        """No more restarts; with ``stop_children`` the restarted agents end
+        (:data:`GRACE_S`, then signals)."""
         with self._lock:
             self._closed = True
-            procs = list(self.procs)
-        if wait_all(procs, GRACE_S):
+            sub, self._sub = self._sub, None
+            procs = [p for ps in self.procs.values() for p in ps]
+        if sub is not None:
+            sub.undeclare()
+        if not stop_children or wait_all(procs, GRACE_S):
             return
         for p in procs:
             if p.poll() is None:
@@ -135,34 +210,24 @@ class Restarts:
 
 def run(cfg: RestarterConfig, session: Any, stop: threading.Event) -> int:
     """Restart this host's agents when the world says so, until ``stop``; exit code 0."""
-    from driftswarm.schema.codec import decode
-    from driftswarm.schema.keys import Keys
-    from driftswarm.schema.messages import Event, WireError
+    def spawn(agent: int) -> subprocess.Popen[bytes]:
+        return subprocess.Popen([*cfg.cli, *cfg.commands[agent]], cwd=cfg.cwd,
+                                stdin=subprocess.DEVNULL)
 
-    keys = Keys(cfg.run_id)
-    restarts = Restarts(cfg)
-    dropped = 0
-
-    def on_sample(sample: Any) -> None:
-        nonlocal dropped
-        try:
-            ev = decode(sample.payload.to_bytes(), keys.run, Event)
-        except WireError:
-            dropped += 1  # the world's router admits only the world here; counted anyway
-            return
-        restarts.on_event(ev.kind, ev.data.get("agent"), ev.t)
-
-    sub = session.declare_subscriber(keys.world_events, on_sample)
+    restarter = Restarter(cfg.run_id, cfg.commands, spawn,
+                          say=lambda text: print(text.replace("driftswarm:",
+                                                              "driftswarm restarter:"),
+                                                 file=sys.stderr, flush=True))
+    restarter.attach(session)
     print(f"driftswarm restarter: run {cfg.run_id}: restarts agents "
           f"{sorted(cfg.commands)} of this host when the world says so", file=sys.stderr,
           flush=True)
     try:
         stop.wait()
     finally:
-        sub.undeclare()
-        restarts.close()
-    if dropped:
-        print(f"driftswarm restarter: dropped {dropped} malformed event(s)", file=sys.stderr)
+        restarter.close()
+    if restarter.ignored:
+        print(f"driftswarm restarter: ignored events: {restarter.ignored}", file=sys.stderr)
     return 0
 
 

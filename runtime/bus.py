@@ -288,8 +288,23 @@ def endpoints_of(opts: BusOptions) -> tuple[str, ...]:
     return file_endpoints(conf, "listen") + file_endpoints(conf, "connect")
 
 
+ACCEPT_TIMEOUT_MS = 2000
+"""A router drops a connection that has not authenticated within this many ms (zenoh's
+default is 10 s: 100 idle sockets without credentials, reopened as they time out, kept
+every new session out)."""
+ACCEPT_PENDING = 4096
+"""Connections a router holds while they authenticate (zenoh's default is 100); well
+above what a run opens at once (one session per process)."""
+MAX_SESSIONS = 16384
+"""Sessions a router admits (zenoh's default is 1000)."""
+ROUTER_REACHABLE = {"accept_timeout": ACCEPT_TIMEOUT_MS, "accept_pending": ACCEPT_PENDING,
+                    "max_sessions": MAX_SESSIONS}
+"""``transport/unicast`` settings of every router of a run (the world's own, ``driftswarm
+router``, every deployment's): a router stays reachable under idle connections."""
+
+
 def zenoh_config(opts: BusOptions, attempt_s: float | None = None):  # type: ignore[no-untyped-def]
-    """A ``zenoh.Config`` for these options.
+    """A ``zenoh.Config`` for these options (a router's with :data:`ROUTER_REACHABLE`).
 
     A client with ``connect`` endpoints (given, or listed in the configuration file)
     gives up joining after ``attempt_s`` seconds
@@ -319,6 +334,9 @@ def zenoh_config(opts: BusOptions, attempt_s: float | None = None):  # type: ign
             conf.insert_json5("connect/timeout_ms", str(max(1, round(wait * 1000))))
             conf.insert_json5("connect/retry", json.dumps(
                 {"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 1.5}))
+    if opts.mode == "router":
+        for name, limit in ROUTER_REACHABLE.items():
+            conf.insert_json5(f"transport/unicast/{name}", str(limit))
     for key, value in opts.extra:
         conf.insert_json5(key, value)
     return conf

@@ -45,12 +45,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 ROOT = "driftswarm"
-_RUN_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+_RUN_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 
 def check_run_id(run_id: str) -> str:
-    """Validate a run id (1-64 of ``[A-Za-z0-9_-]``) and return it."""
-    if not _RUN_RE.match(run_id):
+    """Validate a run id (1-64 of ``[A-Za-z0-9_-]``, the whole string: no trailing
+    newline) and return it."""
+    if not isinstance(run_id, str) or not _RUN_RE.fullmatch(run_id):
         raise ValueError(f"run id {run_id!r} must be 1-64 characters of A-Z a-z 0-9 _ -")
     return run_id
 

@@ -17,11 +17,11 @@ def test_launcher_session_stops_promptly_when_the_world_never_listens() -> None:
     when the interpreter exits aborts the launcher ("FATAL: exception not rethrown")."""
     import threading
 
-    from driftswarm.deploy.launch import RESTARTER_ATTEMPT_MS, Restarter
+    from driftswarm.deploy.launch import RESTARTER_ATTEMPT_MS, RestarterSession
     from driftswarm.runtime.bus import BusOptions
 
     bus = BusOptions(mode="client", connect=(f"tcp/127.0.0.1:{free_port()}",))
-    r = Restarter("t-restarter", bus, lambda _aid: None)
+    r = RestarterSession("t-restarter", bus, lambda _aid: None)
     r.start()
     time.sleep(2 * RESTARTER_ATTEMPT_MS / 1000)  # let it fail at least once (not coordination)
     t0 = time.monotonic()
@@ -36,7 +36,7 @@ def test_launcher_session_does_not_spin_on_an_error_that_fails_at_once(
     still take one attempt per RESTARTER_ATTEMPT_MS, not thousands per second."""
     import zenoh
 
-    from driftswarm.deploy.launch import RESTARTER_ATTEMPT_MS, Restarter
+    from driftswarm.deploy.launch import RESTARTER_ATTEMPT_MS, RestarterSession
     from driftswarm.runtime.bus import BusOptions
 
     conf = tmp_path / "noendpoint.json5"
@@ -49,7 +49,7 @@ def test_launcher_session_does_not_spin_on_an_error_that_fails_at_once(
         return real_open(c)
 
     monkeypatch.setattr(zenoh, "open", counting_open)
-    r = Restarter("t-restarter", BusOptions(mode="client", config_file=str(conf)),
+    r = RestarterSession("t-restarter", BusOptions(mode="client", config_file=str(conf)),
                   lambda _aid: None)
     r.start()
     time.sleep(1.0)  # observe the thread for a second (measuring, not coordinating)
