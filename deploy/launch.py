@@ -12,7 +12,8 @@ identity and the world's router a default-deny access-control policy
 0600) before any child starts; each child gets its own file with ``--zenoh-config``
 (endpoints stay on argv, credentials never do). ``--insecure`` skips this (no
 credentials, no ACL) and says so. ``--connect``/``--zenoh-config`` join your network
-with your configuration instead, for every process alike.
+with your configuration instead, for every process alike; without credentials in it
+(a network that admits anyone) only with ``--insecure``.
 
 Before any process starts, the launcher refuses (one line, exit 2) a run directory
 that a running world or another launcher holds locked, and a missing or invalid
@@ -51,6 +52,7 @@ from driftswarm.deploy.restarter import Restarter
 from driftswarm.runtime.bus import (
     BusOptions,
     add_connect_timeout_arg,
+    anonymous,
     checked_config,
     close_session,
     join,
@@ -570,7 +572,8 @@ def add_run_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--zenoh-config", metavar="FILE")
     add_connect_timeout_arg(ap)
     ap.add_argument("--insecure", action="store_true",
-                    help="private network without credentials or access control (debugging)")
+                    help="private network without credentials or access control, or "
+                         "--connect to a network without credentials (debugging)")
     ap.add_argument("--viz", nargs="?", const="native", choices=("native", "web"),
                     help="live rerun view: the native viewer (default) or 'web' (served on "
                          "127.0.0.1, and after the run until Ctrl-C)")
@@ -613,9 +616,16 @@ def main(argv: list[str]) -> int:
     if args.connect or args.zenoh_config:
         bus = BusOptions(connect=tuple(args.connect), config_file=args.zenoh_config,
                          connect_timeout=args.connect_timeout)  # checked by run()
-        if args.insecure:
-            print("driftswarm run: warning: --insecure does nothing with --connect/"
-                  "--zenoh-config: your network's own configuration applies", file=sys.stderr)
+        if anonymous(bus):
+            if not args.insecure:
+                print("driftswarm run: error: --connect/--zenoh-config joins without "
+                      "credentials (no transport/auth/usrpwd user, no TLS certificate), so "
+                      "that network admits anyone: give credentials in --zenoh-config, or "
+                      "--insecure to run on it anyway", file=sys.stderr)
+                return 2
+            print("driftswarm run: warning: --insecure: joining a network without "
+                  "credentials; any process on it can steer the agents and stop the run",
+                  file=sys.stderr)
     return run(LaunchConfig(scenario=scen, mode=args.mode, speed=args.speed,
                             out_root=Path(args.out), run_id=args.run_id, bus=bus,
                             duration=args.duration, progress=args.progress, viz=args.viz,

@@ -17,7 +17,9 @@ or by hand, piece by piece::
 
 ``--acl`` is the ``access_control`` section, ``--users`` a ``user:password`` file (one
 per line, mode 0600: the identities this router admits), and the ``--tls-*`` files make
-every TLS link mutual (both ends show a certificate from the same CA). Without any
+every TLS link mutual (both ends show a certificate from the same CA). A router without
+users or without an ACL admits anyone: it refuses to start (one line, exit 2) unless
+``--insecure`` is given. Without any
 ``--listen`` the router listens on nothing but what its file says (never zenoh's default
 ``tcp/[::]:7447``). The router prints one line once it is up and stops on SIGINT or
 SIGTERM. A bad file or option is one line on stderr and exit 2.
@@ -30,7 +32,7 @@ import json
 import sys
 from pathlib import Path
 
-from driftswarm.runtime.bus import BusOptions, add_connect_timeout_arg, open_session
+from driftswarm.runtime.bus import BusOptions, add_connect_timeout_arg, open_parts, open_session
 from driftswarm.runtime.proc import stop_on_signals
 
 
@@ -98,8 +100,17 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--tls-cert", metavar="PEM", help="this router's certificate")
     ap.add_argument("--tls-key", metavar="PEM", help="this router's private key")
     add_connect_timeout_arg(ap)
+    ap.add_argument("--insecure", action="store_true",
+                    help="run without users or without an ACL (an open router)")
     args = ap.parse_args(argv)
     opts = router_options(args)
+    if not args.insecure:
+        missing = open_parts(opts)
+        if missing:
+            print(f"driftswarm router: error: no {' and no '.join(missing)}: an open router "
+                  "admits anyone; give --users and --acl (or both in --zenoh-config), or "
+                  "--insecure to run it open anyway", file=sys.stderr)
+            return 2
     stop = stop_on_signals()
     with open_session(opts, "driftswarm router"):
         where = ", ".join(opts.listen) or f"the endpoints of {opts.config_file}"

@@ -303,6 +303,40 @@ ROUTER_REACHABLE = {"accept_timeout": ACCEPT_TIMEOUT_MS, "accept_pending": ACCEP
 router``, every deployment's): a router stays reachable under idle connections."""
 
 
+def anonymous(opts: BusOptions) -> bool:
+    """Whether a session with these options joins without credentials: no ``usrpwd``
+    user (a client) or dictionary (a router), and no TLS certificate of its own. A
+    network such a session joins admits anyone. False when the configuration does not
+    load (joining says why, in one line)."""
+    import zenoh
+
+    try:
+        conf = zenoh_config(opts)
+    except (zenoh.ZError, OSError, ValueError):
+        return False
+    return not any(_json(conf, key) for key in (
+        "transport/auth/usrpwd/user", "transport/auth/usrpwd/dictionary_file",
+        "transport/link/tls/connect_certificate", "transport/link/tls/listen_certificate"))
+
+
+def open_parts(opts: BusOptions) -> list[str]:
+    """What a router with these options lacks of a closed one: ``users`` (a ``usrpwd``
+    dictionary) and ``ACL`` (an enabled ``access_control`` section); empty when it has
+    both (or its configuration does not load: opening it says why)."""
+    import zenoh
+
+    try:
+        conf = zenoh_config(opts)
+    except (zenoh.ZError, OSError, ValueError):
+        return []
+    missing = []
+    if not _json(conf, "transport/auth/usrpwd/dictionary_file"):
+        missing.append("users")
+    if _json(conf, "access_control/enabled") is not True:
+        missing.append("ACL")
+    return missing
+
+
 def zenoh_config(opts: BusOptions, attempt_s: float | None = None):  # type: ignore[no-untyped-def]
     """A ``zenoh.Config`` for these options (a router's with :data:`ROUTER_REACHABLE`).
 

@@ -217,7 +217,8 @@ def test_connect_to_nothing_waits_bounded_and_says_so(tmp_path: Path, run_id: st
     port = free_port()  # nothing listens there
     t0 = time.monotonic()
     res = run_cli(["run", str(TWO), "--run-id", run_id, "--out", str(tmp_path),
-                   "--connect", f"tcp/127.0.0.1:{port}", "--connect-timeout", "6"], run_id,
+                   "--connect", f"tcp/127.0.0.1:{port}", "--connect-timeout", "6",
+                   "--insecure"], run_id,
                   timeout=60)
     assert time.monotonic() - t0 < 30
     assert res.returncode == 3, res.stderr

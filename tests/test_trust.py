@@ -442,3 +442,27 @@ def test_every_start_sh_of_a_hostile_scenario_name_runs_nothing_else(
     # by start.sh before they log: it kills them once the world and agents are done)
     assert set(calls) <= {"router", "world", "agent", "restarter"}, calls
     assert calls.count("world") == 1 and calls.count("agent") == 2, calls
+
+
+# --- insecure only on purpose ------------------------------------------------------------
+
+def test_an_open_router_and_a_run_on_an_anonymous_network_refuse_without_insecure(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from driftswarm.deploy import launch, router
+    from driftswarm.deploy.launch import free_port
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    assert router.main(["--listen", ep]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no users and no ACL" in err[0] and "--insecure" in err[0], err
+    users = tmp_path / "users.txt"
+    users.write_text("a:b\n")
+    assert router.main(["--listen", ep, "--users", str(users)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no ACL" in err[0] and "users" not in err[0].split(":")[2], err
+    scen = tmp_path / "s.toml"
+    scen.write_text(SCENARIO)
+    assert launch.main([str(scen), "--connect", ep, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "without credentials" in err[0] and "--insecure" in err[0], err
+    assert not list(tmp_path.glob("trust*"))  # nothing started, nothing written
