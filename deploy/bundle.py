@@ -129,7 +129,15 @@ class Deployment:
             return viewer_grant(k, ids, ident.subject)
         if ident.role == "restarter":
             return restarter_grant(k, ident.subject)
-        return tool_grant(k, ids, ident.subject)
+        return tool_grant(k, self.tool_reach(ident), ident.subject)
+
+    def tool_reach(self, ident: Identity) -> tuple[int, ...]:
+        """The agents a ``tool-<host>`` identity may inject into: every agent for the
+        world host's (the operator's), else that host's own agents."""
+        for h in self.hosts.hosts:
+            if ident.name == f"tool-{h.name}":
+                return tuple(self.scenario.ids) if h.world else h.agents
+        return ()
 
     def router_subject(self, host: Host) -> Subject:
         """``host``'s router, as the router it dials sees it: by its certificate's common

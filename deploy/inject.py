@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -78,6 +79,22 @@ def fault_fields(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
+def check_bounds(fields: dict[str, Any], duration: Any) -> str | None:
+    """Why ``at``, ``until`` or ``--for`` fall outside a run of ``duration`` seconds
+    (None: inside, or the duration is not known)."""
+    if not isinstance(duration, int | float) or isinstance(duration, bool):
+        return None
+    for name in ("at", "until", "duration"):
+        val = fields.get(name)
+        if val is None:
+            continue
+        if not 0.0 <= float(val) <= float(duration):
+            flag = {"duration": "--for"}.get(name, f"--{name}")
+            return (f"{flag} {val:g} is outside the run (0 to its duration, "
+                    f"{float(duration):g} s)")
+    return None
+
+
 def check_locally(run_dir: Path, agent: int, fields: dict[str, Any]) -> str | None:
     """Why the run's agents would refuse this fault (None: no reason known here).
 
@@ -124,17 +141,28 @@ def main(argv: list[str] | None = None) -> int:
         meta_path = run_dir / "meta.json"
         try:
             meta = json.loads(meta_path.read_text())
+        except PermissionError:
+            print(f"driftswarm inject: error: permission denied: {meta_path} is its run "
+                  "owner's (the run directory is private): inject as that user, or give "
+                  "--zenoh-config with a tool identity of the run", file=sys.stderr)
+            return 2
         except (OSError, ValueError) as exc:
             print(f"driftswarm inject: error: {meta_path}: {exc}", file=sys.stderr)
             return 2
         run_id = run_id or meta.get("run_id")
+        lock = run_dir / LOCK_NAME
+        if lock.exists() and not os.access(lock, os.R_OK | os.W_OK):
+            print(f"driftswarm inject: error: permission denied: {lock} is its run owner's: "
+                  "inject as that user", file=sys.stderr)
+            return 2
         if (run_dir / LOCK_NAME).exists() and not run_dir_locked(run_dir):
             print(f"driftswarm inject: error: run {run_id} in {run_dir} has ended (its world "
                   f"no longer holds {LOCK_NAME}; meta.json: exit_reason "
                   f"{meta.get('exit_reason')!r}): inject reaches a running run only",
                   file=sys.stderr)
             return 2
-        why = check_locally(run_dir, args.agent, fault_fields(args))
+        why = check_bounds(fault_fields(args), meta.get("duration")) \
+            or check_locally(run_dir, args.agent, fault_fields(args))
         if why is not None:
             print(f"driftswarm inject: refused: {why}", file=sys.stderr)
             return 2

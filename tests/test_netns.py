@@ -230,12 +230,18 @@ def test_a_cut_link_is_an_outage_segment_and_the_run_goes_on(net: Hosts, tmp_pat
         assert time.monotonic() < deadline, "the run did not start"
         assert all(p.poll() is None for p in procs.values())
         time.sleep(0.2)
-    # host b's tool bundle reaches agent 7 on host c, through both routers
+    # the operator's tool bundle (the world host's) reaches agent 7 on host c, through
+    # both routers; host b's tool may inject only into host b's own agents
+    tool = json.loads((out / "a" / "bundle.json").read_text())["tool"]["inject"]
+    inj = net.start("a", [*CLI, *tool[1:], "--agent", "7", "--kind", "scale", "--value", "1",
+                          "--for", "1", "--timeout", "20"], log=out / "inject.log",
+                    cwd=out / "a")
+    assert inj.wait(timeout=60) == 0, (out / "inject.log").read_text()
     tool = json.loads((out / "b" / "bundle.json").read_text())["tool"]["inject"]
     inj = net.start("b", [*CLI, *tool[1:], "--agent", "7", "--kind", "scale", "--value", "1",
-                          "--for", "1", "--timeout", "20"], log=out / "inject.log",
+                          "--for", "1", "--timeout", "5"], log=out / "inject-b.log",
                     cwd=out / "b")
-    assert inj.wait(timeout=60) == 0, (out / "inject.log").read_text()
+    assert inj.wait(timeout=60) != 0, (out / "inject-b.log").read_text()
     net.link("c", up=False)
     time.sleep(5.0)  # the outage itself
     net.link("c", up=True)
