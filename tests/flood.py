@@ -1,4 +1,5 @@
-"""A garbage flooder for tests: malformed messages on every key of a run.
+"""A garbage flooder for tests: malformed messages on every key of a run; and
+:class:`IdleConnections`, unauthenticated TCP connections held open to a router.
 
 ``python -m tests.flood ENDPOINT RUN_ID IDS COUNT OUT_JSON`` waits for the world's and
 every agent's liveliness token, publishes COUNT malformed messages spread over every key of the run,
@@ -42,6 +43,72 @@ def garbage(kind: int, run: str, rng: np.random.Generator, dim: int) -> bytes:
         lambda: msgpack.packb([1, 2, 3]),  # wrong schema
     ]
     return bytes(flavours[kind % len(flavours)]())
+
+
+class IdleConnections:
+    """``count`` TCP connections to ``host:port`` that never say anything (no zenoh
+    handshake, no credentials), each reopened as soon as the router drops it: what an
+    attacker without credentials can hold against a router.
+
+    A thread keeps them open until :meth:`close`; :attr:`reopened` counts the
+    connections the router dropped (and that were opened again).
+    """
+
+    def __init__(self, host: str, port: int, count: int) -> None:
+        import selectors
+        import socket
+
+        self.addr, self.count = (host, port), count
+        self.reopened = 0
+        self.refused = 0
+        self._socket = socket
+        self._sel = selectors.DefaultSelector()
+        self._stop = threading.Event()
+        for _ in range(count):
+            self._open()
+        self._thread = threading.Thread(target=self._hold, name="idle-conns", daemon=True)
+        self._thread.start()
+
+    def _open(self) -> None:
+        import selectors
+
+        s = self._socket.socket(self._socket.AF_INET, self._socket.SOCK_STREAM)
+        try:
+            s.connect(self.addr)
+        except OSError:
+            self.refused += 1
+            s.close()
+            return
+        s.setblocking(False)
+        self._sel.register(s, selectors.EVENT_READ)
+
+    @property
+    def open(self) -> int:
+        return len(self._sel.get_map())
+
+    def _hold(self) -> None:
+        while not self._stop.is_set():
+            for key, _ in self._sel.select(timeout=0.05):
+                sock = key.fileobj
+                try:
+                    data = sock.recv(4096)  # type: ignore[union-attr]
+                except OSError:
+                    data = b""
+                if not data:  # dropped by the router: open another one
+                    self._sel.unregister(sock)
+                    sock.close()  # type: ignore[union-attr]
+                    self.reopened += 1
+            while self.open < self.count and not self._stop.is_set():
+                self._open()
+                if self.refused > 10 * self.count:
+                    return
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        for key in list(self._sel.get_map().values()):
+            key.fileobj.close()  # type: ignore[union-attr]
+        self._sel.close()
 
 
 def main() -> None:

@@ -11,7 +11,9 @@ for it, and the attacked trajectory must equal the reference bit for bit.
 
 from __future__ import annotations
 
+import itertools
 import json
+import time
 from pathlib import Path
 from typing import Any
 
@@ -166,14 +168,19 @@ def test_an_attacker_with_run_credentials_changes_nothing(
 
     attacked, reference = load_run(run_dir), load_run(tmp_path / ref)
     assert attacked.meta["exit_reason"] == "completed"
-    assert attacked.meta["malformed"]["total"] == 0  # nothing forged reached the world
+    # nothing forged reached the world; the one drop is the tool's own injection, which
+    # starts after the run's end (t = 1000 s): the agent took it, the world's record not
+    by_key = attacked.meta["malformed"]["by_key"]
+    assert [(r["key"], r["reason"], r["count"]) for r in by_key] == [
+        (keys.agent_events(3), "schema", 1)], by_key
     assert attacked.meta["missing_commands"] == reference.meta["missing_commands"] == 0
     assert len(attacked.t) == len(reference.t) == 1501
     assert np.array_equal(attacked.positions, reference.positions)  # bit-identical
     recorded = list(Samples(run_dir / "run.mcap").records())
     assert all(key.startswith(keys.prefix + "/agent/") or key.startswith(keys.prefix + "/world/")
                for key, *_ in recorded)
-    assert all(origin == "" for *_, origin in recorded)  # nothing foreign, no junk
+    origins = [(key, origin) for key, *_, origin in recorded if origin]
+    assert origins == [(keys.agent_events(3), "dropped")], origins  # nothing foreign, no junk
     cmds = [decode(d, rid, Command) for key, d, *_ in recorded if key.endswith("/cmd")]
     assert cmds and max(c.seq for c in cmds) < FORGED_SEQ
     probes = [key for key, d, *_ in recorded
@@ -230,3 +237,234 @@ def test_print_commands_starts_a_secure_run_by_hand(
     by_hand, launched = load_run(tmp_path / run_id), load_run(tmp_path / ref)
     assert by_hand.meta["exit_reason"] == "completed" and len(by_hand.t) == 201
     assert np.array_equal(by_hand.positions, launched.positions)
+
+
+# --- trust the content: every attack of one identity's own keys, on one shared live run --------
+
+ATTACK_SCENARIO = SCENARIO.replace('name = "sec-pair"', 'name = "sec-content"').replace(
+    "duration = 15.0", "duration = 12.0")
+REPLAY_TICK = 17
+IDLE = 100
+"""Idle unauthenticated TCP connections held to the run's router while a tool injects."""
+
+
+def _rss_mib(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _agent_processes(run_id: str, agent: int) -> int:
+    from tests.procs import pids_with
+
+    n = 0
+    for pid in pids_with(run_id):
+        try:
+            argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"agent" in argv and any(a == b"--id" and b == str(agent).encode()
+                                    for a, b in itertools.pairwise(argv)):
+            n += 1
+    return n
+
+
+class Watch(Observer):
+    """The viewer's identity: the state's tick, agent 5's command of REPLAY_TICK, and how
+    many samples of each key arrived (the router delivered them: a barrier)."""
+
+    def __init__(self, keys: Keys) -> None:
+        super().__init__(keys)
+        self.arrived: dict[str, int] = {}
+        self.captured: bytes | None = None
+
+    def __call__(self, sample: Any) -> None:
+        key, data = str(sample.key_expr), sample.payload.to_bytes()
+        self.arrived[key] = self.arrived.get(key, 0) + 1
+        if key == self.keys.world_state:
+            try:
+                self.tick = max(self.tick, decode(data, self.keys.run, State).tick)
+            except WireError:
+                pass
+        elif key == self.keys.agent_cmd(5) and self.captured is None:
+            try:
+                if decode(data, self.keys.run, Command).tick == REPLAY_TICK:
+                    self.captured = data
+            except WireError:
+                pass
+
+
+@pytest.fixture(scope="module")
+def content_attack(tmp_path_factory: pytest.TempPathFactory) -> Any:
+    """A clean lockstep run, and one attacked through agent 3's and agent 5's own keys
+    with their own credentials (the rows of the issue's table), measured as it runs."""
+    import os
+
+    import zenoh
+
+    from tests.flood import IdleConnections
+
+    root = tmp_path_factory.mktemp("content")
+    scen = root / "s.toml"
+    scen.write_text(ATTACK_SCENARIO)
+    ref = fresh_run_id("clean")
+    res = run_cli(["run", str(scen), "--run-id", ref, "--out", str(root)], ref, timeout=180)
+    assert res.returncode == 0, res.stderr[-2000:]
+    rid = fresh_run_id("content")
+    run_dir, keys = root / rid, Keys(rid)
+    seen: dict[str, Any] = {"ref": root / ref, "run": run_dir, "keys": keys}
+    block = zenoh.CongestionControl.BLOCK
+    with ProcessGroup() as group:
+        launcher = group([*CLI, "run", str(scen), "--run-id", rid, "--out", str(root)], rid)
+        wait_for(lambda: config_path(run_dir, "tool").exists(), 60, "the run's credentials")
+        obs = Watch(keys)
+        with _session(config_path(run_dir, "viewer")) as viewer, \
+                _session(config_path(run_dir, "agent-3")) as a3, \
+                _session(config_path(run_dir, "agent-5")) as a5, \
+                _session(config_path(run_dir, "tool")) as tool:
+            viewer.declare_subscriber(keys.everything, obs)
+            wait_for(lambda: obs.captured is not None and obs.tick >= REPLAY_TICK + 5, 90,
+                     "the loop past the tick whose command is replayed")
+            meta = json.loads((run_dir / "meta.json").read_text())
+            world_pid = int(meta["processes"]["world"]["pid"])
+            seen["rss_before"] = _rss_mib(world_pid)
+            ev3 = keys.agent_events(3)
+
+            def put3(key: str, payload: bytes) -> None:
+                a3.put(key, payload, congestion_control=block)
+
+            # forged world events and a live freeze of another agent, on its own key
+            put3(ev3, encode(Event(rid, "world", "left", 0.5, "agent 5 left", {"agent": 5})))
+            put3(ev3, encode(Event(rid, "world", "rejoined", 0.6, "", {"agent": 5})))
+            put3(ev3, encode(Event(rid, "agent/3", "fault", 0.5, "freeze 5", {
+                "agent": 5, "kind": "freeze", "at": 0.5, "phase": "start", "live": True})))
+            # three crashes of itself with restart_after = 0
+            for _ in range(3):
+                put3(ev3, encode(Event(rid, "agent/3", "fault", 0.5, "crash", {
+                    "agent": 3, "kind": "crash", "at": 0.5, "restart_after": 0,
+                    "phase": "start", "live": True})))
+            # fault events whose at is a string, a list, a map
+            for at in ("0.5", [0.5], {"t": 0.5}):
+                put3(ev3, encode(Event(rid, "agent/3", "fault", 0.5, "", {
+                    "agent": 3, "kind": "freeze", "at": at, "phase": "start", "live": True})))
+            # 50 fault events of ~1 MiB
+            pad = "x" * (1 << 20)
+            for _ in range(50):
+                put3(ev3, encode(Event(rid, "agent/3", "fault", 0.5, pad, {
+                    "agent": 3, "kind": "freeze", "at": 0.5, "phase": "start", "live": True})))
+            # 32 x 1 MiB of random bytes on its own command key
+            for _ in range(32):
+                put3(keys.agent_cmd(3), os.urandom(1 << 20))
+            # agent 5's own command of tick 17, replayed 2,000 times
+            assert obs.captured is not None
+            for _ in range(2000):
+                a5.put(keys.agent_cmd(5), obs.captured, congestion_control=block)
+            wait_for(lambda: obs.arrived.get(ev3, 0) >= 59, 60, "agent 3's events at the router")
+            wait_for(lambda: obs.arrived.get(keys.agent_cmd(3), 0) >= 32, 60, "its junk")
+            tick_attacked = obs.tick
+            # the router stays reachable: idle unauthenticated connections while a tool injects
+            endpoint = json.loads(config_path(run_dir, "tool").read_text())["connect"][
+                "endpoints"][0]
+            host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+            idle = IdleConnections(host, int(port), IDLE)
+            try:
+                wait_for(lambda: idle.open >= IDLE, 30, "the idle connections")
+                t0 = time.monotonic()
+                replies = tool.get(keys.agent_inject(3), timeout=10.0, payload=encode(
+                    Inject(rid, 0.0, {"kind": "scale", "value": 1.1, "at": 1000.0})))
+                acks = [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
+                seen["inject_s"] = time.monotonic() - t0
+                # and a new session (a restarted agent, say) still joins
+                a3_conf = json.loads(config_path(run_dir, "agent-3").read_text())
+                t0 = time.monotonic()
+                c = zenoh.Config.from_json5(json.dumps(a3_conf))
+                c.insert_json5("connect/timeout_ms", "10000")
+                with zenoh.open(c):
+                    seen["join_s"] = time.monotonic() - t0
+                seen["idle_open"], seen["idle_reopened"] = idle.open, idle.reopened
+            finally:
+                idle.close()
+            seen["acks"] = acks
+            # restart_after would be long due: no agent-3 process was started
+            wait_for(lambda: obs.tick > tick_attacked + 100, 60, "100 ticks after the attack")
+            seen["agent3_processes"] = _agent_processes(rid, 3)
+            seen["rss_after"] = _rss_mib(world_pid)
+            _, err = launcher.communicate(timeout=180)
+        seen["code"], seen["stderr"] = launcher.returncode, err
+    return seen
+
+
+@pytest.fixture(scope="module")
+def clean_and_attacked(content_attack: Any) -> Any:
+    from driftswarm.analysis.analyze import analyze
+
+    assert content_attack["code"] == 0, content_attack["stderr"][-3000:]
+    runs = load_run(content_attack["ref"]), load_run(content_attack["run"])
+    return runs, [analyze(r).to_json() for r in runs]
+
+
+RUN_SPECIFIC = ("run", "run_id", "malformed", "malformed_at_agents", "messages")
+
+
+def test_attacks_on_its_own_keys_leave_positions_and_analysis_as_a_clean_runs(
+        content_attack: Any, clean_and_attacked: Any) -> None:
+    (clean, attacked), (a_clean, a_attacked) = clean_and_attacked
+    assert "Traceback" not in content_attack["stderr"]
+    assert attacked.meta["exit_reason"] == clean.meta["exit_reason"] == "completed"
+    assert len(attacked.t) == len(clean.t) == 1201
+    assert np.array_equal(attacked.positions, clean.positions)  # bit for bit: no replay took
+    assert attacked.events == [e for e in attacked.events if e.source == "world"]
+    for key in RUN_SPECIFIC:
+        a_clean.pop(key), a_attacked.pop(key)
+    assert a_attacked == a_clean  # analyze --json: no segment, fault or event was forged
+    assert [e["kind"] for e in attacked.meta["events"]] == \
+        [e["kind"] for e in clean.meta["events"]]  # no leave, no fault, no restart
+
+
+def test_each_attack_is_dropped_and_counted_by_its_reason(content_attack: Any,
+                                                          clean_and_attacked: Any) -> None:
+    (_clean, attacked), _ = clean_and_attacked
+    keys = content_attack["keys"]
+    got: dict[tuple[str, str], int] = {}
+    for r in attacked.meta["malformed"]["by_key"]:
+        got[r["key"], r["reason"]] = got.get((r["key"], r["reason"]), 0) + r["count"]
+    ev3 = keys.agent_events(3)
+    assert got[ev3, "source"] == 3  # world x 2, the freeze of agent 5
+    assert got[ev3, "schema"] == 3 + 3 + 1  # restart_after = 0, bad at, inject at 1000 s
+    assert got[ev3, "oversize"] == 50
+    assert got[keys.agent_cmd(3), "oversize"] == 32
+    assert got[keys.agent_cmd(5), "stale"] == 2000  # tick 17's command, replayed
+    assert not any(reason == "internal" for _k, reason in got)
+
+
+def test_crash_claims_start_no_process(content_attack: Any, clean_and_attacked: Any) -> None:
+    (_clean, attacked), _ = clean_and_attacked
+    assert content_attack["agent3_processes"] == 1
+    assert not [e for e in attacked.meta["events"] if e["kind"] == "restart"]
+
+
+def test_attacker_bytes_do_not_grow_the_recording_metadata_or_memory(
+        content_attack: Any, clean_and_attacked: Any) -> None:
+    ref, run = content_attack["ref"], content_attack["run"]
+    extra_meta = (run / "meta.json").stat().st_size - (ref / "meta.json").stat().st_size
+    extra_mcap = (run / "run.mcap").stat().st_size - (ref / "run.mcap").stat().st_size
+    grew = content_attack["rss_after"] - content_attack["rss_before"]
+    print(f"attacked run: meta.json +{extra_meta} B, run.mcap +{extra_mcap} B, "
+          f"world RSS {content_attack['rss_before']:.0f} -> {content_attack['rss_after']:.0f} "
+          f"MiB (82 MiB of attack)")
+    assert extra_meta < 16_000  # the drop counts (and the secure run's processes)
+    assert extra_mcap < 1 << 20  # 82 MiB sent; dropped samples are recorded cut and bounded
+    assert grew < 40, grew
+    for name in ("run.mcap", "meta.json"):
+        assert (run / name).stat().st_mode & 0o077 == 0
+    assert run.stat().st_mode & 0o077 == 0
+
+
+def test_the_router_stays_reachable_under_idle_connections(content_attack: Any) -> None:
+    print(f"{IDLE} idle connections (reopened {content_attack['idle_reopened']} times): "
+          f"inject acknowledged in {content_attack['inject_s']:.2f} s, a new session "
+          f"joined in {content_attack['join_s']:.2f} s")
+    assert len(content_attack["acks"]) == 1 and b"injected" in content_attack["acks"][0]
+    assert content_attack["inject_s"] < 10.0 and content_attack["join_s"] < 10.0
+    assert content_attack["idle_open"] >= IDLE - 5
