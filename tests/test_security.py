@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -242,10 +243,10 @@ def test_print_commands_starts_a_secure_run_by_hand(
 # --- trust the content: every attack of one identity's own keys, on one shared live run --------
 
 ATTACK_SCENARIO = SCENARIO.replace('name = "sec-pair"', 'name = "sec-content"').replace(
-    "duration = 15.0", "duration = 12.0")
-REPLAY_TICK = 17
-IDLE = 100
-"""Idle unauthenticated TCP connections held to the run's router while a tool injects."""
+    "duration = 15.0", "duration = 30.0")
+IDLE = int(os.environ.get("DRIFTSWARM_TEST_IDLE", "100"))
+"""Idle unauthenticated TCP connections held to the run's router while a tool injects
+(``DRIFTSWARM_TEST_IDLE=300`` to measure more)."""
 
 
 def _rss_mib(pid: int) -> float:
@@ -271,13 +272,15 @@ def _agent_processes(run_id: str, agent: int) -> int:
 
 
 class Watch(Observer):
-    """The viewer's identity: the state's tick, agent 5's command of REPLAY_TICK, and how
-    many samples of each key arrived (the router delivered them: a barrier)."""
+    """The viewer's identity: the state's tick, agent 5's first command it sees (to be
+    replayed), and how many samples of each key arrived (the router delivered them: a
+    barrier)."""
 
     def __init__(self, keys: Keys) -> None:
         super().__init__(keys)
         self.arrived: dict[str, int] = {}
         self.captured: bytes | None = None
+        self.captured_tick = -1
 
     def __call__(self, sample: Any) -> None:
         key, data = str(sample.key_expr), sample.payload.to_bytes()
@@ -289,8 +292,8 @@ class Watch(Observer):
                 pass
         elif key == self.keys.agent_cmd(5) and self.captured is None:
             try:
-                if decode(data, self.keys.run, Command).tick == REPLAY_TICK:
-                    self.captured = data
+                self.captured_tick = decode(data, self.keys.run, Command).tick
+                self.captured = data
             except WireError:
                 pass
 
@@ -299,8 +302,6 @@ class Watch(Observer):
 def content_attack(tmp_path_factory: pytest.TempPathFactory) -> Any:
     """A clean lockstep run, and one attacked through agent 3's and agent 5's own keys
     with their own credentials (the rows of the issue's table), measured as it runs."""
-    import os
-
     import zenoh
 
     from tests.flood import IdleConnections
@@ -324,8 +325,8 @@ def content_attack(tmp_path_factory: pytest.TempPathFactory) -> Any:
                 _session(config_path(run_dir, "agent-5")) as a5, \
                 _session(config_path(run_dir, "tool")) as tool:
             viewer.declare_subscriber(keys.everything, obs)
-            wait_for(lambda: obs.captured is not None and obs.tick >= REPLAY_TICK + 5, 90,
-                     "the loop past the tick whose command is replayed")
+            wait_for(lambda: obs.captured is not None and obs.tick >= obs.captured_tick + 5,
+                     90, "the loop past the tick whose command is replayed")
             meta = json.loads((run_dir / "meta.json").read_text())
             world_pid = int(meta["processes"]["world"]["pid"])
             seen["rss_before"] = _rss_mib(world_pid)
@@ -356,7 +357,7 @@ def content_attack(tmp_path_factory: pytest.TempPathFactory) -> Any:
             # 32 x 1 MiB of random bytes on its own command key
             for _ in range(32):
                 put3(keys.agent_cmd(3), os.urandom(1 << 20))
-            # agent 5's own command of tick 17, replayed 2,000 times
+            # agent 5's own command of a past tick, replayed 2,000 times
             assert obs.captured is not None
             for _ in range(2000):
                 a5.put(keys.agent_cmd(5), obs.captured, congestion_control=block)
@@ -412,11 +413,15 @@ def test_attacks_on_its_own_keys_leave_positions_and_analysis_as_a_clean_runs(
     (clean, attacked), (a_clean, a_attacked) = clean_and_attacked
     assert "Traceback" not in content_attack["stderr"]
     assert attacked.meta["exit_reason"] == clean.meta["exit_reason"] == "completed"
-    assert len(attacked.t) == len(clean.t) == 1201
+    assert len(attacked.t) == len(clean.t) == 3001
     assert np.array_equal(attacked.positions, clean.positions)  # bit for bit: no replay took
     assert attacked.events == [e for e in attacked.events if e.source == "world"]
-    for key in RUN_SPECIFIC:
-        a_clean.pop(key), a_attacked.pop(key)
+    for doc in (a_clean, a_attacked):  # the run's name, its drops, and wall clocks
+        for key in RUN_SPECIFIC:
+            doc.pop(key)
+        doc["predicted"].pop("timing")
+        for c in doc["commands"].values():
+            c.pop("wall_rate_hz")
     assert a_attacked == a_clean  # analyze --json: no segment, fault or event was forged
     assert [e["kind"] for e in attacked.meta["events"]] == \
         [e["kind"] for e in clean.meta["events"]]  # no leave, no fault, no restart
@@ -434,7 +439,7 @@ def test_each_attack_is_dropped_and_counted_by_its_reason(content_attack: Any,
     assert got[ev3, "schema"] == 3 + 3 + 1  # restart_after = 0, bad at, inject at 1000 s
     assert got[ev3, "oversize"] == 50
     assert got[keys.agent_cmd(3), "oversize"] == 32
-    assert got[keys.agent_cmd(5), "stale"] == 2000  # tick 17's command, replayed
+    assert got[keys.agent_cmd(5), "stale"] == 2000  # a past tick's command, replayed
     assert not any(reason == "internal" for _k, reason in got)
 
 

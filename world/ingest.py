@@ -46,7 +46,7 @@ from driftswarm.schema.fault_kinds import FAULT_KINDS, Rule, parse_fault
 from driftswarm.schema.keys import KeyRouter, Keys
 from driftswarm.schema.messages import Command, Control, Event, State, WireError
 from driftswarm.schema.scenario import Scenario, ScenarioError
-from driftswarm.world.budget import DROPS_RECORDED, EVENTS_KEPT, Buckets
+from driftswarm.world.budget import BUDGETS, DROPS_RECORDED, EVENTS_KEPT, Buckets
 from driftswarm.world.core import Inbox
 from driftswarm.world.crashes import CrashLedger
 
@@ -107,14 +107,33 @@ class Ingest:
 
     # --- samples -----------------------------------------------------------------------
     def on_any(self, sample: Any) -> None:
-        """Every sample of the run (a zenoh sample): :meth:`take`."""
+        """Every sample of the run (a zenoh sample): :meth:`take`; one larger than any
+        message of the run could be is dropped before its bytes are copied."""
         key = str(sample.key_expr)
         try:
+            size = len(sample.payload)
+            if size > self.sample_cap:
+                self._too_big(key, size)
+                return
             payload = sample.payload.to_bytes()
         except Exception:  # a payload zenoh cannot hand over: nothing to record
             self.drops.add(key, "?", "internal")
             return
         self.take(key, payload)
+
+    @property
+    def sample_cap(self) -> int:
+        """The largest sample of this run's layout (bytes): a batch of the largest block,
+        a state of every agent, or the largest single message."""
+        rows = max((len(b) for b in self.blocks), default=1)
+        return max(BUDGETS["batch"].cap(rows), BUDGETS["event"].cap(),
+                   BUDGETS["cmd"].cap(), 1024 + 8 * (self.m + 2) * self.n)
+
+    def _too_big(self, key: str, size: int) -> None:
+        """A sample too big for any message of the run: counted as ``oversize`` against
+        the identity its key names; what is recorded of it is nothing but its key."""
+        _kind, _agent, src = self.router.route(key)
+        self._refuse(key, src, b"", WireError("oversize", f"{size} bytes"))
 
     def take(self, key: str, payload: bytes) -> None:
         """One sample of the run: checked, recorded, commands taken (module docstring)."""
