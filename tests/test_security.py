@@ -349,20 +349,29 @@ def content_attack(tmp_path_factory: pytest.TempPathFactory) -> Any:
             for at in ("0.5", [0.5], {"t": 0.5}):
                 put3(ev3, encode(Event(rid, "agent/3", "fault", 0.5, "", {
                     "agent": 3, "kind": "freeze", "at": at, "phase": "start", "live": True})))
-            # 50 fault events of ~1 MiB
+            # 50 fault events of ~1 MiB and 32 x 1 MiB of random bytes on its own command
+            # key, twice: what the world kept of the first round would grow again with the
+            # second (what the allocator holds from the first, its high-water mark, not)
             pad = "x" * (1 << 20)
-            for _ in range(50):
-                put3(ev3, encode(Event(rid, "agent/3", "fault", 0.5, pad, {
-                    "agent": 3, "kind": "freeze", "at": 0.5, "phase": "start", "live": True})))
-            # 32 x 1 MiB of random bytes on its own command key
-            for _ in range(32):
-                put3(keys.agent_cmd(3), os.urandom(1 << 20))
+            for rnd in range(2):
+                for _ in range(50):
+                    put3(ev3, encode(Event(rid, "agent/3", "fault", 0.5, pad, {
+                        "agent": 3, "kind": "freeze", "at": 0.5, "phase": "start",
+                        "live": True})))
+                for _ in range(32):
+                    put3(keys.agent_cmd(3), os.urandom(1 << 20))
+                wait_for(lambda n=rnd: obs.arrived.get(keys.agent_cmd(3), 0) >= 32 * (n + 1),
+                         60, "its junk at the router")
+                # the router has passed it on; the world's (and the viewer's) share arrive
+                # together: a state after it says the world's loop went on
+                tick = obs.tick
+                wait_for(lambda t=tick: obs.tick > t + 20, 60, "the loop after the junk")
+                seen[f"rss_round{rnd}"] = _rss_mib(world_pid)
             # agent 5's own command of a past tick, replayed 2,000 times
             assert obs.captured is not None
             for _ in range(2000):
                 a5.put(keys.agent_cmd(5), obs.captured, congestion_control=block)
-            wait_for(lambda: obs.arrived.get(ev3, 0) >= 59, 60, "agent 3's events at the router")
-            wait_for(lambda: obs.arrived.get(keys.agent_cmd(3), 0) >= 32, 60, "its junk")
+            wait_for(lambda: obs.arrived.get(ev3, 0) >= 109, 60, "agent 3's events at the router")
             tick_attacked = obs.tick
             # the router stays reachable: idle unauthenticated connections while a tool injects
             endpoint = json.loads(config_path(run_dir, "tool").read_text())["connect"][
@@ -371,6 +380,10 @@ def content_attack(tmp_path_factory: pytest.TempPathFactory) -> Any:
             idle = IdleConnections(host, int(port), IDLE)
             try:
                 wait_for(lambda: idle.open >= IDLE, 30, "the idle connections")
+                t_open = time.monotonic()
+                # the router drops each after accept_timeout (2 s); they are reopened
+                wait_for(lambda: idle.reopened >= IDLE, 30, "the router to drop them")
+                seen["dropped_after_s"] = time.monotonic() - t_open
                 t0 = time.monotonic()
                 replies = tool.get(keys.agent_inject(3), timeout=10.0, payload=encode(
                     Inject(rid, 0.0, {"kind": "scale", "value": 1.1, "at": 1000.0})))
@@ -390,7 +403,6 @@ def content_attack(tmp_path_factory: pytest.TempPathFactory) -> Any:
             # restart_after would be long due: no agent-3 process was started
             wait_for(lambda: obs.tick > tick_attacked + 100, 60, "100 ticks after the attack")
             seen["agent3_processes"] = _agent_processes(rid, 3)
-            seen["rss_after"] = _rss_mib(world_pid)
             _, err = launcher.communicate(timeout=180)
         seen["code"], seen["stderr"] = launcher.returncode, err
     return seen
@@ -422,6 +434,8 @@ def test_attacks_on_its_own_keys_leave_positions_and_analysis_as_a_clean_runs(
         doc["predicted"].pop("timing")
         for c in doc["commands"].values():
             c.pop("wall_rate_hz")
+    for doc in (a_clean, a_attacked):  # the agents' joins arrive in either order
+        doc["events"].sort(key=lambda e: (e["t"], e["text"]))
     assert a_attacked == a_clean  # analyze --json: no segment, fault or event was forged
     assert [e["kind"] for e in attacked.meta["events"]] == \
         [e["kind"] for e in clean.meta["events"]]  # no leave, no fault, no restart
@@ -437,8 +451,8 @@ def test_each_attack_is_dropped_and_counted_by_its_reason(content_attack: Any,
     ev3 = keys.agent_events(3)
     assert got[ev3, "source"] == 3  # world x 2, the freeze of agent 5
     assert got[ev3, "schema"] == 3 + 3 + 1  # restart_after = 0, bad at, inject at 1000 s
-    assert got[ev3, "oversize"] == 50
-    assert got[keys.agent_cmd(3), "oversize"] == 32
+    assert got[ev3, "oversize"] == 100
+    assert got[keys.agent_cmd(3), "oversize"] == 64
     assert got[keys.agent_cmd(5), "stale"] == 2000  # a past tick's command, replayed
     assert not any(reason == "internal" for _k, reason in got)
 
@@ -454,22 +468,25 @@ def test_attacker_bytes_do_not_grow_the_recording_metadata_or_memory(
     ref, run = content_attack["ref"], content_attack["run"]
     extra_meta = (run / "meta.json").stat().st_size - (ref / "meta.json").stat().st_size
     extra_mcap = (run / "run.mcap").stat().st_size - (ref / "run.mcap").stat().st_size
-    grew = content_attack["rss_after"] - content_attack["rss_before"]
-    print(f"attacked run: meta.json +{extra_meta} B, run.mcap +{extra_mcap} B, "
-          f"world RSS {content_attack['rss_before']:.0f} -> {content_attack['rss_after']:.0f} "
-          f"MiB (82 MiB of attack)")
+    rss = [content_attack[k] for k in ("rss_before", "rss_round0", "rss_round1")]
+    print(f"attacked run: meta.json +{extra_meta} B, run.mcap +{extra_mcap} B; world RSS "
+          f"{rss[0]:.0f} MiB before, {rss[1]:.0f} after 82 MiB of attack, {rss[2]:.0f} after "
+          f"82 MiB more")
     assert extra_meta < 16_000  # the drop counts (and the secure run's processes)
-    assert extra_mcap < 1 << 20  # 82 MiB sent; dropped samples are recorded cut and bounded
-    assert grew < 40, grew
+    assert extra_mcap < 1 << 20  # 164 MiB sent; dropped samples are recorded cut and bounded
+    assert rss[2] - rss[1] < 16, rss  # nothing of the first round was kept
     for name in ("run.mcap", "meta.json"):
         assert (run / name).stat().st_mode & 0o077 == 0
     assert run.stat().st_mode & 0o077 == 0
 
 
 def test_the_router_stays_reachable_under_idle_connections(content_attack: Any) -> None:
-    print(f"{IDLE} idle connections (reopened {content_attack['idle_reopened']} times): "
+    print(f"{IDLE} idle connections, all dropped by the router within "
+          f"{content_attack['dropped_after_s']:.1f} s and reopened "
+          f"({content_attack['idle_reopened']} reopenings in all): "
           f"inject acknowledged in {content_attack['inject_s']:.2f} s, a new session "
           f"joined in {content_attack['join_s']:.2f} s")
     assert len(content_attack["acks"]) == 1 and b"injected" in content_attack["acks"][0]
     assert content_attack["inject_s"] < 10.0 and content_attack["join_s"] < 10.0
     assert content_attack["idle_open"] >= IDLE - 5
+    assert content_attack["dropped_after_s"] < 2.0 + 3.0  # accept_timeout, not zenoh's 10 s
