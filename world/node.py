@@ -17,6 +17,13 @@ outside the run's layout (unknown key, unknown agent) is counted per key and rea
 and recorded on a channel marked ``{"origin": "outside-layout"}`` with its payload cut
 to a few bytes (:mod:`driftswarm.runtime.recorder`).
 
+The world is split by subject: :mod:`~driftswarm.world.ingest` (the callbacks: every
+sample checked against the key it came on, replays, budgets), :mod:`~driftswarm.world.crashes`
+(restarts follow what the world saw), :mod:`~driftswarm.world.budget` (per-identity
+budgets), :mod:`~driftswarm.world.handshake` (the processes' infos),
+:mod:`~driftswarm.world.metadata` (``meta.json``) and :mod:`~driftswarm.world.core` (the
+inbox and one tick's policy); this module runs the loop.
+
 Exit codes: 0 the run completed and was recorded; 2 bad usage or a run directory in use;
 3 the agents (or the viewer) did not come up; 4 stopped by a signal; 5 the recording
 stopped early (a full disk, say): the run still went on to its end, the recorder said
