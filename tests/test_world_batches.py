@@ -30,6 +30,9 @@ class FakeSample:
     def to_bytes(self) -> bytes:
         return self._bytes
 
+    def __len__(self) -> int:  # zenoh's ZBytes has a length
+        return len(self._bytes)
+
 
 @pytest.fixture
 def world(tmp_path: Path) -> Any:
