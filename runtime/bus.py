@@ -288,8 +288,57 @@ def endpoints_of(opts: BusOptions) -> tuple[str, ...]:
     return file_endpoints(conf, "listen") + file_endpoints(conf, "connect")
 
 
+ACCEPT_TIMEOUT_MS = 2000
+"""A router drops a connection that has not authenticated within this many ms (zenoh's
+default is 10 s: 100 idle sockets without credentials, reopened as they time out, kept
+every new session out)."""
+ACCEPT_PENDING = 4096
+"""Connections a router holds while they authenticate (zenoh's default is 100); well
+above what a run opens at once (one session per process)."""
+MAX_SESSIONS = 16384
+"""Sessions a router admits (zenoh's default is 1000)."""
+ROUTER_REACHABLE = {"accept_timeout": ACCEPT_TIMEOUT_MS, "accept_pending": ACCEPT_PENDING,
+                    "max_sessions": MAX_SESSIONS}
+"""``transport/unicast`` settings of every router of a run (the world's own, ``driftswarm
+router``, every deployment's): a router stays reachable under idle connections."""
+
+
+def anonymous(opts: BusOptions) -> bool:
+    """Whether a session with these options joins without credentials: no ``usrpwd``
+    user (a client) or dictionary (a router), and no TLS certificate of its own. A
+    network such a session joins admits anyone. False when the configuration does not
+    load (joining says why, in one line)."""
+    import zenoh
+
+    try:
+        conf = zenoh_config(opts)
+    except (zenoh.ZError, OSError, ValueError):
+        return False
+    return not any(_json(conf, key) for key in (
+        "transport/auth/usrpwd/user", "transport/auth/usrpwd/dictionary_file",
+        "transport/link/tls/connect_certificate", "transport/link/tls/listen_certificate"))
+
+
+def open_parts(opts: BusOptions) -> list[str]:
+    """What a router with these options lacks of a closed one: ``users`` (a ``usrpwd``
+    dictionary) and ``ACL`` (an enabled ``access_control`` section); empty when it has
+    both (or its configuration does not load: opening it says why)."""
+    import zenoh
+
+    try:
+        conf = zenoh_config(opts)
+    except (zenoh.ZError, OSError, ValueError):
+        return []
+    missing = []
+    if not _json(conf, "transport/auth/usrpwd/dictionary_file"):
+        missing.append("users")
+    if _json(conf, "access_control/enabled") is not True:
+        missing.append("ACL")
+    return missing
+
+
 def zenoh_config(opts: BusOptions, attempt_s: float | None = None):  # type: ignore[no-untyped-def]
-    """A ``zenoh.Config`` for these options.
+    """A ``zenoh.Config`` for these options (a router's with :data:`ROUTER_REACHABLE`).
 
     A client with ``connect`` endpoints (given, or listed in the configuration file)
     gives up joining after ``attempt_s`` seconds
@@ -319,6 +368,9 @@ def zenoh_config(opts: BusOptions, attempt_s: float | None = None):  # type: ign
             conf.insert_json5("connect/timeout_ms", str(max(1, round(wait * 1000))))
             conf.insert_json5("connect/retry", json.dumps(
                 {"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 1.5}))
+    if opts.mode == "router":
+        for name, limit in ROUTER_REACHABLE.items():
+            conf.insert_json5(f"transport/unicast/{name}", str(limit))
     for key, value in opts.extra:
         conf.insert_json5(key, value)
     return conf
