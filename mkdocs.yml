@@ -26,6 +26,7 @@ nav:
   - Viewing: viewing.md
   - Runs as data: runs.md
   - Deployment and security: deployment.md
+  - Security model: security.md
   - Benchmarks: benchmarks.md
   - Architecture: architecture.md
   - API reference: api.md
