@@ -11,10 +11,8 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
-
-LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 
 def package_version() -> str:
@@ -62,8 +60,27 @@ def wait_all(procs: Sequence[subprocess.Popen[Any]], timeout: float) -> bool:
     return True
 
 
-def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM (installed on the main thread only)."""
+EXIT_INTERRUPTED = 130
+"""Exit code of a process ended by SIGINT or SIGTERM."""
+
+
+def stop_on_signals(*, hard_exit_after: float | None = None,
+                    before_hard_exit: Callable[[], None] | None = None) -> threading.Event:
+    """An event set by SIGINT or SIGTERM (installed on the main thread only).
+
+    Parameters
+    ----------
+    hard_exit_after : float or None
+        Wall seconds after the first SIGINT/SIGTERM after which the process ends with
+        ``os._exit(130)`` if it has not ended by itself. A watchdog thread learns of the
+        signal through :func:`signal.set_wakeup_fd`, which the interpreter writes from
+        its C-level handler: it fires even while the main thread is blocked in native
+        code (a flush to a viewer that is gone), where a Python-level handler never
+        runs. None: no watchdog.
+    before_hard_exit : callable or None
+        Called by the watchdog just before ``os._exit`` (end child processes here: they
+        would outlive the exit).
+    """
     stop = threading.Event()
 
     def handler(signum: int, _frame: object) -> None:
@@ -72,13 +89,74 @@ def stop_on_signals() -> threading.Event:
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)
+        if hard_exit_after is not None:
+            _hard_exit_watchdog(stop, hard_exit_after, before_hard_exit)
     return stop
 
 
-def setup_logging(name: str, level: str = "INFO") -> logging.Logger:
-    """Standard log lines on stderr."""
-    logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO), format=LOG_FORMAT,
-                        stream=sys.stderr)
+def _hard_exit_watchdog(stop: threading.Event, after: float,
+                        before: Callable[[], None] | None) -> None:
+    """Start the watchdog of :func:`stop_on_signals` (main thread only)."""
+    rfd, wfd = socket.socketpair()
+    wfd.setblocking(False)
+    signal.set_wakeup_fd(wfd.fileno(), warn_on_full_buffer=False)
+    wanted = {int(signal.SIGINT), int(signal.SIGTERM)}
+
+    def watch() -> None:
+        while True:
+            data = rfd.recv(64)
+            if not data or wanted & set(data):
+                break
+        stop.set()
+        time.sleep(after)
+        try:
+            if before is not None:
+                before()
+        finally:
+            for stream in (sys.stdout, sys.stderr):
+                try:
+                    stream.flush()
+                except (OSError, ValueError):
+                    pass
+            os._exit(EXIT_INTERRUPTED)
+
+    threading.Thread(target=watch, name="hard-exit", daemon=True).start()
+    _WATCHDOG_SOCKETS.append((rfd, wfd))
+
+
+_WATCHDOG_SOCKETS: list[tuple[socket.socket, socket.socket]] = []
+"""Keeps the watchdog's socket pair open for the life of the process."""
+
+
+LOG_LEVEL_ENV = "DRIFTSWARM_LOG_LEVEL"
+"""Environment variable with the log level (``WARNING`` for ``driftswarm -q``, ``DEBUG``
+for ``-v``): set by the command line, inherited by every process a command starts."""
+
+
+class _Formatter(logging.Formatter):
+    """The command line's one format: ``driftswarm NAME: message``, with ``warning: ``
+    or ``error: `` before the message of those levels (as the commands print them)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        level = "" if record.levelno < logging.WARNING else f"{record.levelname.lower()}: "
+        return f"driftswarm {record.name}: {level}{record.getMessage()}"
+
+
+def log_level() -> int:
+    """The level from :data:`LOG_LEVEL_ENV` (INFO if unset or unknown)."""
+    level = getattr(logging, os.environ.get(LOG_LEVEL_ENV, "INFO").upper(), logging.INFO)
+    return level if isinstance(level, int) else logging.INFO
+
+
+def setup_logging(name: str, level: str | None = None) -> logging.Logger:
+    """Log lines on stderr in the command line's one format, at ``level`` (default: the
+    level of :func:`log_level`)."""
+    if not logging.getLogger().handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(_Formatter())
+        logging.getLogger().addHandler(handler)
+    logging.getLogger().setLevel(log_level() if level is None
+                                 else getattr(logging, level.upper(), logging.INFO))
     return logging.getLogger(name)
 
 

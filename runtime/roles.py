@@ -66,7 +66,8 @@ def role_bus(args: argparse.Namespace, *, listen: bool = False) -> BusOptions:
     return bus_options(args, default_connect=(DEFAULT_ENDPOINT,))
 
 
-def role_main(prog: str, bus: BusOptions, run: Callable[[Any, threading.Event], int]) -> int:
+def role_main(prog: str, bus: BusOptions, run: Callable[[Any, threading.Event], int],
+              **signals: Any) -> int:
     """Stop on SIGINT/SIGTERM, join the bus, run the role, close the session.
 
     Parameters
@@ -77,7 +78,9 @@ def role_main(prog: str, bus: BusOptions, run: Callable[[Any, threading.Event], 
         From :func:`role_bus`.
     run : callable
         ``run(session, stop) -> exit code``.
+    **signals
+        Passed to :func:`~driftswarm.runtime.proc.stop_on_signals` (a viewer's hard exit).
     """
-    stop = stop_on_signals()
+    stop = stop_on_signals(**signals)
     with open_session(bus, prog) as session:
         return run(session, stop)

@@ -66,11 +66,12 @@ def test_given_bus_and_rrd_viewer_with_agent_views(tmp_path: Path) -> None:
 def test_viewer_without_display_serves_web_and_drops_views_unless_asked(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
     monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     scen = load_scenario(PAPER)
     plan = plan_run(LaunchConfig(scenario=scen, out_root=tmp_path, run_id="r3", viz="native"))
     assert plan.viz_argv is not None and "--web" in plan.viz_argv
     assert plan.view_args == []
-    assert "no display for the native viewer" in capsys.readouterr().err
+    assert "no display (DISPLAY and WAYLAND_DISPLAY unset)" in capsys.readouterr().err
     assert plan.world_argv[-1] == "--expect-viewer"
 
 

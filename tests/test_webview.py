@@ -112,7 +112,8 @@ def test_error_series_are_log10_with_the_papers_labels(tmp_path: Path) -> None:
 
 
 def test_view_for_needs_web(tmp_path: Path) -> None:
-    res = run_cli(["view", str(tmp_path), "--for", "3"], fresh_run_id("vfor"), 60)
+    res = run_cli(["view", str(tmp_path), "--rrd", str(tmp_path / "x.rrd"), "--for", "3"],
+                  fresh_run_id("vfor"), 60)
     assert res.returncode == 2
     assert "--for" in res.stderr and "Traceback" not in res.stderr
 
@@ -120,7 +121,7 @@ def test_view_for_needs_web(tmp_path: Path) -> None:
 def test_view_of_a_directory_without_a_run_exits_2(tmp_path: Path) -> None:
     res = run_cli(["view", str(tmp_path), "--web"], fresh_run_id("vnone"), 60)
     assert res.returncode == 2
-    assert res.stderr.count("\n") == 1 and "no run.mcap" in res.stderr
+    assert res.stderr.count("\n") == 1 and "not a run directory" in res.stderr
 
 
 @pytest.fixture(scope="module")

@@ -61,6 +61,11 @@ DEFAULT_GRPC_PORT = 9876
 DEFAULT_WEB_PORT = 9090
 SERVER_START_S = 30.0
 """Wall seconds the rerun server may take to report both ports listening."""
+STOP_S = 1.0
+"""Wall seconds a stopped rerun server gets after SIGTERM before SIGKILL."""
+FLUSH_S = 10.0
+"""Wall seconds :meth:`RerunSink.close` waits for logged data to leave (a viewer that
+died never takes it)."""
 
 
 @dataclass(frozen=True)
@@ -90,17 +95,103 @@ class SinkSpec:
     bind: str = DEFAULT_BIND
 
 
-class WebServerError(RuntimeError):
+class ViewerError(RuntimeError):
+    """A viewer did not start; the message says why and what to do instead."""
+
+
+class WebServerError(ViewerError):
     """The rerun server did not start (a port taken, say); the message says why."""
 
 
+SPAWN_PORT = 9876
+"""The port a spawned native viewer listens on (rerun's default)."""
+
+
 def rerun_program() -> str:
-    """Path of the ``rerun`` program bundled with rerun-sdk (``RERUN_CLI_PATH`` wins)."""
+    """Path of the ``rerun`` program bundled with rerun-sdk, in the running interpreter's
+    own packages (``RERUN_CLI_PATH`` wins): found without ``PATH``, so
+    ``.venv/bin/driftswarm view RUN`` works from outside the virtual environment."""
     if "RERUN_CLI_PATH" in os.environ:
         return os.environ["RERUN_CLI_PATH"]
     import rerun_cli
 
     return str(Path(rerun_cli.__file__).parent / "rerun")
+
+
+_SERVERS: set[WebServer] = set()
+"""Rerun server processes this process started and has not stopped."""
+
+
+def kill_servers() -> None:
+    """SIGKILL every rerun server this process started (for an exit that cannot wait)."""
+    for server in list(_SERVERS):
+        if server.proc.poll() is None:
+            server.proc.kill()
+        _SERVERS.discard(server)
+
+
+SPAWN_START_S = 20.0
+"""Wall seconds a native viewer may take to listen on :data:`SPAWN_PORT`."""
+
+
+def spawn_viewer() -> None:
+    """Start the native viewer (its own session: the window outlives this process) and
+    wait until it listens on :data:`SPAWN_PORT`; a viewer already listening there is
+    used as it is.
+
+    Raises
+    ------
+    ViewerError
+        The viewer exited (no window could be opened) or did not listen within
+        ``SPAWN_START_S``.
+    """
+    import time
+
+    from driftswarm.viz.display import port_taken
+
+    if port_taken("127.0.0.1", SPAWN_PORT):
+        return
+    argv = [rerun_program(), "--port", str(SPAWN_PORT), "--expect-data-soon"]
+    proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True,
+                            env=dict(os.environ, RERUN_APP_ONLY="true"))
+    deadline = time.monotonic() + SPAWN_START_S
+    while not port_taken("127.0.0.1", SPAWN_PORT):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            if proc.poll() is None:
+                proc.kill()
+            shown = ", ".join(f"{v}={os.environ.get(v, '')!r}"
+                              for v in ("DISPLAY", "WAYLAND_DISPLAY"))
+            raise ViewerError(f"the native viewer did not start (no window on {shown}?): "
+                              "use --web (the web viewer) or --rrd FILE")
+        time.sleep(0.1)
+
+
+def check_ports(bind: str, grpc_port: int | None, web_port: int | None) -> None:
+    """Raise :class:`WebServerError` if a port asked for is taken on ``bind`` (before
+    anything starts; :class:`WebServer` checks again)."""
+    _pick_port(bind, grpc_port, DEFAULT_GRPC_PORT, "--grpc-port")
+    _pick_port(bind, web_port, DEFAULT_WEB_PORT, "--web-port")
+
+
+def _pick_port(bind: str, asked: int | None, default: int, option: str,
+               avoid: int | None = None) -> int:
+    """``asked`` if free on ``bind``; with nothing asked, ``default`` if free, else a
+    free port. A taken port that was asked for is a :class:`WebServerError`."""
+    from driftswarm.viz.display import free_port, port_taken
+
+    if asked is not None:
+        if port_taken(bind, asked):
+            raise WebServerError(f"port {asked} on {bind} is taken by another program "
+                                 f"(another viewer?): choose another {option}, or leave it "
+                                 "out for a free one")
+        return asked
+    if default != avoid and not port_taken(bind, default):
+        return default
+    port = free_port(bind)
+    while port == avoid:
+        port = free_port(bind)
+    return port
 
 
 class WebServer:
@@ -115,7 +206,8 @@ class WebServer:
     bind : str
         IP address both ports listen on.
     grpc_port, web_port : int or None
-        None: rerun's defaults, 9876 and 9090.
+        None: rerun's defaults, 9876 and 9090, or a free port where those are taken.
+        A port asked for that is taken is an error: never another server's URL.
 
     Attributes
     ----------
@@ -127,14 +219,16 @@ class WebServer:
     Raises
     ------
     WebServerError
-        The program exited or stayed silent for ``SERVER_START_S``; its last line says why.
+        A port asked for is taken, or the program exited, reported a taken port or stayed
+        silent for ``SERVER_START_S``; the message says why.
     """
 
     def __init__(self, bind: str = DEFAULT_BIND, grpc_port: int | None = None,
                  web_port: int | None = None) -> None:
         self.bind = bind
-        self.grpc_port = grpc_port or DEFAULT_GRPC_PORT
-        self.web_port = web_port or DEFAULT_WEB_PORT
+        self.grpc_port = _pick_port(bind, grpc_port, DEFAULT_GRPC_PORT, "--grpc-port")
+        self.web_port = _pick_port(bind, web_port, DEFAULT_WEB_PORT, "--web-port",
+                                   avoid=self.grpc_port)
         wildcard = bind in ("0.0.0.0", "::", "")
         local = "127.0.0.1" if wildcard or bind.startswith("127.") else bind
         host = _url_host(_public_host() if wildcard else local)
@@ -149,13 +243,17 @@ class WebServer:
         env = dict(os.environ, NO_COLOR="1", RUST_LOG_STYLE="never")
         self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                      stderr=subprocess.PIPE, text=True, env=env)
+        _SERVERS.add(self)
         self._up = threading.Event()
         self._last = ""
+        self._taken = False
         threading.Thread(target=self._watch, name="rerun-server", daemon=True).start()
-        if not self._up.wait(SERVER_START_S) or self.proc.poll() is not None:
+        if not self._up.wait(SERVER_START_S) or self.proc.poll() is not None or self._taken:
             self.stop()
+            why = ("a port was taken by another program as it started (choose others with "
+                   "--web-port/--grpc-port)" if self._taken else self._last or "no output")
             raise WebServerError(f"the rerun web server ({bind}, ports {self.grpc_port} and "
-                                 f"{self.web_port}) did not start: {self._last or 'no output'}")
+                                 f"{self.web_port}) did not start: {why}")
 
     def _watch(self) -> None:
         """Wait for both "listening" lines, then pass on rerun's warnings and errors."""
@@ -164,6 +262,10 @@ class WebServer:
         for line in self.proc.stderr:
             text = line.strip()
             self._last = text or self._last
+            if "already in use" in text.lower():
+                # rerun then points at whoever holds the port: that is not our server
+                self._taken = True
+                self._up.set()
             for mark in ("Listening for gRPC", "Hosting a web-viewer"):
                 if mark in text:
                     seen.add(mark)
@@ -174,14 +276,16 @@ class WebServer:
         self._up.set()  # the program ended: the constructor looks at its exit
 
     def stop(self) -> None:
-        """End the server process (SIGTERM, then SIGKILL after 5 s); both ports close."""
+        """End the server process (SIGTERM, then SIGKILL after ``STOP_S``); both ports
+        close."""
         if self.proc.poll() is None:
             self.proc.terminate()
             try:
-                self.proc.wait(timeout=5.0)
+                self.proc.wait(timeout=STOP_S)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
-                self.proc.wait(timeout=5.0)
+                self.proc.wait(timeout=STOP_S)
+        _SERVERS.discard(self)
 
 
 def _public_host() -> str:
@@ -232,7 +336,9 @@ class RerunSink:
         if spec.kind == "rrd":
             self.rec.save(spec.target, default_blueprint=bp)
         elif spec.kind == "spawn":
-            self.rec.spawn(default_blueprint=bp)
+            spawn_viewer()
+            self.rec.connect_grpc(f"rerun+http://127.0.0.1:{SPAWN_PORT}/proxy",
+                                  default_blueprint=bp)
         elif spec.kind == "web":
             self.server = WebServer(spec.bind, spec.grpc_port, spec.web_port)
             self.rec.connect_grpc(self.server.grpc_url, default_blueprint=bp)
@@ -334,12 +440,14 @@ class RerunSink:
                                                      vectors=-self._pts(measured)))
 
     def flush(self) -> None:
-        """Block until everything logged so far has left for the sink."""
-        self.rec.flush()
+        """Block until everything logged so far has left for the sink (at most
+        ``FLUSH_S``)."""
+        self.rec.flush(timeout_sec=FLUSH_S)
 
     def close(self) -> None:
-        """Flush and disconnect. A web sink's server keeps serving until :meth:`stop_serving`."""
-        self.rec.flush()
+        """Flush (at most ``FLUSH_S``) and disconnect. A web sink's server keeps serving
+        until :meth:`stop_serving`."""
+        self.rec.flush(timeout_sec=FLUSH_S)
         self.rec.disconnect()
 
     def stop_serving(self) -> None:

@@ -9,7 +9,6 @@ Replay feeds the same class from ``run.mcap``, so both give the same entities.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import sys
 import threading
@@ -149,11 +148,13 @@ def _make_sink(spec: Any, scen: Scenario, recording_id: str) -> Any:
     return RerunSink(spec, recording_id, scen.dim, scen.ids, tails, heads)
 
 
-def replay(run_dir: Path, spec: Any, every: float = DEFAULT_EVERY) -> SwarmView:
+def replay(run_dir: Path, spec: Any, every: float = DEFAULT_EVERY,
+           stop: threading.Event | None = None) -> SwarmView:
     """Replay a recorded run into a sink; returns the view (for its counters).
 
     The sink is flushed and disconnected; a web sink's server still serves what it
-    received (``view.sink.url``) until ``view.sink.stop_serving()``.
+    received (``view.sink.url``) until ``view.sink.stop_serving()``. Once ``stop`` is
+    set, the replay ends early (what was logged stays logged).
     """
     import json
 
@@ -166,6 +167,8 @@ def replay(run_dir: Path, spec: Any, every: float = DEFAULT_EVERY) -> SwarmView:
     try:
         view = SwarmView(scen, keys.run, sink, every)
         for key, payload, _t in Samples(run_dir / "run.mcap"):  # up to a truncated end
+            if stop is not None and stop.is_set():
+                break
             view.dispatch(key, payload)
         sink.close()
     except BaseException:
@@ -238,93 +241,3 @@ def _follow(scen: Scenario, keys: Keys, sink: Any, session: Any, stop: threading
         token.undeclare()
         sub.undeclare()
         sink.close()
-
-
-def sink_spec(args: argparse.Namespace) -> Any:
-    """A :class:`SinkSpec` from ``--rrd`` / ``--web`` / ``--spawn``."""
-    from driftswarm.viz.rerun_sink import SinkSpec
-
-    if args.rrd:
-        return SinkSpec("rrd", args.rrd)
-    if args.web:
-        return SinkSpec("web", web_port=args.web_port, grpc_port=args.grpc_port,
-                        bind=args.bind)
-    return SinkSpec("spawn")
-
-
-def add_sink_args(ap: argparse.ArgumentParser) -> None:
-    g = ap.add_mutually_exclusive_group()
-    g.add_argument("--rrd", metavar="FILE", help="save a .rrd recording, no viewer")
-    g.add_argument("--web", action="store_true",
-                   help="serve the web viewer (on 127.0.0.1 unless --bind)")
-    g.add_argument("--spawn", action="store_true", help="open the native viewer (default)")
-    ap.add_argument("--web-port", type=int, help="web viewer port (with --web; default 9090)")
-    ap.add_argument("--grpc-port", type=int, help="rerun gRPC port (with --web; default 9876)")
-    ap.add_argument("--bind", metavar="ADDR", default="127.0.0.1",
-                    help="IP address the web viewer's ports listen on (default 127.0.0.1; "
-                         "0.0.0.0 opens them to every host that can reach this one)")
-    ap.add_argument("--every", type=float, default=DEFAULT_EVERY,
-                    help="simulation seconds between logged steps")
-
-
-def main_viz(argv: list[str]) -> int:
-    """``driftswarm viz``: the live view as its own process."""
-    from driftswarm.runtime.roles import add_role_args, role_bus, role_main, run_id_of
-
-    prog = "driftswarm viz"
-    ap = argparse.ArgumentParser(prog=prog, description="live rerun view of a run")
-    add_role_args(ap, timing=False)
-    add_sink_args(ap)
-    args = ap.parse_args(argv)
-    scen = load_scenario(args.scenario)
-    run_id, spec = run_id_of(args, scen), sink_spec(args)
-
-    def follow(session: Any, stop: threading.Event) -> int:
-        from driftswarm.viz.rerun_sink import WebServerError
-
-        try:
-            return live(scen, run_id, spec, session, stop, args.every)
-        except WebServerError as exc:
-            print(f"{prog}: error: {exc}", file=sys.stderr)
-            return 2
-
-    return role_main(prog, role_bus(args), follow)
-
-
-def main_view(argv: list[str]) -> int:
-    """``driftswarm view RUN``: replay a recorded run into the same view."""
-    from driftswarm.runtime.proc import stop_on_signals
-    from driftswarm.viz.rerun_sink import WebServerError
-
-    prog = "driftswarm view"
-    ap = argparse.ArgumentParser(prog=prog, description="replay a run into rerun")
-    ap.add_argument("run", help="run directory")
-    add_sink_args(ap)
-    ap.add_argument("--for", dest="serve_for", type=float, metavar="SECONDS",
-                    help="with --web: stop serving after SECONDS (default: until Ctrl-C)")
-    args = ap.parse_args(argv)
-    if args.serve_for is not None and (not args.web or args.serve_for < 0):
-        ap.error("--for takes seconds >= 0 and needs --web")
-    spec = sink_spec(args)
-    run_dir = Path(args.run)
-    if not (run_dir / "run.mcap").exists():
-        print(f"{prog}: error: {run_dir}: no run.mcap here (give a run directory)",
-              file=sys.stderr)
-        return 2
-    stop = stop_on_signals()
-    try:
-        view = replay(run_dir, spec, args.every)
-    except WebServerError as exc:
-        print(f"{prog}: error: {exc} (choose others with --web-port/--grpc-port)",
-              file=sys.stderr)
-        return 2
-    print(f"{prog}: replayed {view.logged} steps", file=sys.stderr, flush=True)
-    if spec.kind == "web":
-        until = "Ctrl-C" if args.serve_for is None else f"{args.serve_for:g} s pass or Ctrl-C"
-        print(f"{prog}: web viewer at {view.sink.url}", file=sys.stderr)
-        print(f"{prog}: serving until {until}", file=sys.stderr, flush=True)
-        try:
-            stop.wait(args.serve_for)
-        finally:
-            view.sink.stop_serving()
-    return 0

@@ -1,0 +1,266 @@
+"""Viewing never hangs: no display, no venv on PATH, taken ports, and every viewing
+command ends within 2 s of SIGINT or SIGTERM in every state it can be in."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from tests.procs import ROOT, fresh_run_id, pids_with, reap, run_cli, wait_for
+
+SQUARE = str(ROOT / "scenarios" / "square_maneuver.toml")
+DRIFTSWARM = str(Path(sys.executable).parent / "driftswarm")
+"""The console script of this interpreter's environment, called by path."""
+SIGNAL_DEADLINE_S = 2.0
+
+
+def headless_env(**extra: str) -> dict[str, str]:
+    """The environment of a newcomer's shell: no display, the venv not on PATH."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("DISPLAY", "WAYLAND_DISPLAY", "VIRTUAL_ENV")}
+    env.update(PATH="/usr/bin:/bin", CI="1", PYTHONUNBUFFERED="1", **extra)
+    return env
+
+
+class Proc:
+    """A command in its own session, its stderr collected; killed by group on exit."""
+
+    def __init__(self, argv: list[str], env: dict[str, str], cwd: Path = ROOT) -> None:
+        self.proc = subprocess.Popen(argv, cwd=cwd, env=env, text=True, start_new_session=True,
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.PIPE)
+        self.lines: list[str] = []
+        stream = self.proc.stderr
+        assert stream is not None
+
+        def pump() -> None:
+            for line in stream:
+                self.lines.append(line)
+
+        threading.Thread(target=pump, daemon=True).start()
+
+    def wait_line(self, text: str, timeout: float) -> str:
+        wait_for(lambda: any(text in ln for ln in self.lines) or self.proc.poll() is not None,
+                 timeout, repr(text))
+        found = [ln for ln in self.lines if text in ln]
+        assert found, f"{text!r} never came; stderr: {''.join(self.lines)[-2000:]}"
+        return found[0]
+
+    def signal_and_time(self, sig: int) -> float:
+        """Send ``sig`` to the command (not its group); seconds until it exited."""
+        t0 = time.monotonic()
+        os.kill(self.proc.pid, sig)
+        try:
+            self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            return float("inf")
+        return time.monotonic() - t0
+
+    def kill(self) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.proc.wait(timeout=10)
+
+
+@contextlib.contextmanager
+def started(argv: list[str], env: dict[str, str], token: str) -> Iterator[Proc]:
+    p = Proc(argv, env)
+    try:
+        yield p
+    finally:
+        p.kill()
+        reap(token)
+
+
+@pytest.fixture(scope="module")
+def square_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    tmp = tmp_path_factory.mktemp("viewing")
+    rid = fresh_run_id("vw")
+    res = run_cli(["run", SQUARE, "--run-id", rid, "--out", str(tmp), "--duration", "3",
+                   "--no-progress"], rid, timeout=180)
+    assert res.returncode == 0, res.stderr[-2000:]
+    return tmp / rid
+
+
+def occupied_port() -> socket.socket:
+    """A socket listening on a fresh loopback port (another program's server)."""
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen()
+    return s
+
+
+@pytest.fixture
+def fake_rerun(tmp_path: Path) -> Path:
+    """A ``rerun`` program that never reports listening and ignores SIGTERM and SIGINT:
+    a server stuck in start-up, for ``RERUN_CLI_PATH``."""
+    token = fresh_run_id("fakererun")
+    path = tmp_path / f"{token}.sh"
+    path.write_text("#!/bin/sh\ntrap '' TERM INT\nwhile :; do sleep 0.1; done\n")
+    path.chmod(0o755)
+    return path
+
+
+# --- without a display, without the venv on PATH ----------------------------------------
+
+@pytest.mark.multiprocess
+def test_view_without_display_serves_the_web_viewer(square_run: Path) -> None:
+    """``.venv/bin/driftswarm view RUN`` from a shell with no display and no venv on PATH:
+    one line says so, then the web viewer serves (rerun found beside the interpreter)."""
+    token = f"--web-viewer-port-{fresh_run_id('nodisp')}"
+    argv = [DRIFTSWARM, "view", str(square_run), "--for", "1"]
+    with started(argv, headless_env(), token) as p:
+        p.proc.wait(timeout=120)
+        err = "".join(p.lines)
+    assert p.proc.returncode == 0, err[-2000:]
+    assert "Traceback" not in err
+    assert "no display (DISPLAY and WAYLAND_DISPLAY unset): serving the web viewer" in err
+    assert "web viewer at http://127.0.0.1:" in err
+
+
+def test_spawn_without_display_exits_2_with_the_fix(square_run: Path) -> None:
+    res = subprocess.run([DRIFTSWARM, "view", str(square_run), "--spawn"], env=headless_env(),
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2
+    assert res.stderr.count("\n") == 1, res.stderr
+    assert "no display" in res.stderr and "--web" in res.stderr and "--rrd" in res.stderr
+
+
+@pytest.mark.multiprocess
+def test_a_native_viewer_that_cannot_open_a_window_is_one_line(square_run: Path) -> None:
+    """A display that is set but not there (a stale ``DISPLAY``): the viewer dies; the
+    command says so and exits 2, instead of waiting on a viewer that is gone."""
+    env = headless_env(DISPLAY=":97")
+    res = subprocess.run([DRIFTSWARM, "view", str(square_run)], env=env, capture_output=True,
+                         text=True, timeout=60)
+    assert res.returncode == 2, res.stderr[-2000:]
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith("driftswarm")]
+    assert lines == [lines[0]] and "native viewer did not start" in lines[0], res.stderr
+
+
+# --- taken ports ------------------------------------------------------------------------
+
+def test_a_port_asked_for_that_is_taken_exits_2(square_run: Path) -> None:
+    with occupied_port() as s:
+        port = s.getsockname()[1]
+        res = subprocess.run([DRIFTSWARM, "view", str(square_run), "--web", "--web-port",
+                              str(port), "--for", "0"], env=headless_env(),
+                             capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2
+    assert res.stderr.count("\n") == 1, res.stderr
+    assert f"port {port} on 127.0.0.1 is taken" in res.stderr and "http" not in res.stderr
+
+
+def test_a_taken_default_port_gives_a_free_one() -> None:
+    from driftswarm.viz.display import port_taken
+    from driftswarm.viz.rerun_sink import WebServerError, _pick_port
+
+    with occupied_port() as s:
+        taken = s.getsockname()[1]
+        assert port_taken("127.0.0.1", taken)
+        other = _pick_port("127.0.0.1", None, taken, "--web-port")
+        assert other != taken and not port_taken("127.0.0.1", other)
+        with pytest.raises(WebServerError, match="taken"):
+            _pick_port("127.0.0.1", taken, 1, "--web-port")
+
+
+@pytest.mark.multiprocess
+def test_a_second_viewer_gets_its_own_url_not_the_first_ones(square_run: Path) -> None:
+    """Two ``view --web`` with default ports at once: each its own ports."""
+    token = fresh_run_id("twoview")
+    env = headless_env()
+    argv = [DRIFTSWARM, "view", str(square_run), "--web", "--for", "20"]
+    with started(argv, env, token) as first, started(argv, env, token) as second:
+        urls = [p.wait_line("web viewer at", 120).split(" at ", 1)[1].strip()
+                for p in (first, second)]
+    assert urls[0] != urls[1], urls
+
+
+# --- signals in every state -------------------------------------------------------------
+
+@pytest.mark.multiprocess
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize("state", ["importing", "starting", "serving"])
+def test_view_web_ends_within_2_s_of_a_signal(square_run: Path, sig: int, state: str) -> None:
+    token = fresh_run_id(f"vsig{state}")
+    argv = [DRIFTSWARM, "view", str(square_run), "--web"]
+    with started(argv, headless_env(), token) as p:
+        if state == "starting":  # the rerun server starting up
+            p.wait_line("starting the web viewer", 60)
+        elif state == "serving":
+            p.wait_line("serving until", 120)
+        else:
+            time.sleep(0.3)
+        took = p.signal_and_time(sig)
+        err = "".join(p.lines)
+    assert took < SIGNAL_DEADLINE_S, (took, err[-2000:])
+    assert "Traceback" not in err
+
+
+@pytest.mark.multiprocess
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_server_stuck_in_startup_does_not_hold_the_viewer(square_run: Path, fake_rerun: Path,
+                                                           sig: int) -> None:
+    """The rerun server never comes up and ignores SIGTERM: the command still ends
+    within 2 s and takes the server with it."""
+    token = fake_rerun.stem
+    env = headless_env(RERUN_CLI_PATH=str(fake_rerun))
+    with started([DRIFTSWARM, "view", str(square_run), "--web"], env, token) as p:
+        p.wait_line("starting the web viewer", 60)
+        wait_for(lambda: bool(pids_with(token)), 30, "the stuck server")
+        took = p.signal_and_time(sig)
+        assert took < SIGNAL_DEADLINE_S, (took, "".join(p.lines)[-2000:])
+        wait_for(lambda: not pids_with(token), 2.0, "the stuck server to be gone")
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.mark.multiprocess
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize("state", ["joining", "server-starting"])
+def test_live_viz_ends_within_2_s_of_a_signal(fake_rerun: Path, sig: int, state: str) -> None:
+    """``driftswarm viz`` waiting to join a network nobody is on, or (a peer on its own
+    port) waiting for a web server that never starts: ends within 2 s either way."""
+    token = fake_rerun.stem
+    port = free_tcp_port()
+    bus = (["--connect", f"tcp/127.0.0.1:{port}"] if state == "joining"
+           else ["--zenoh-mode", "peer", "--listen", f"tcp/127.0.0.1:{port}"])
+    argv = [DRIFTSWARM, "viz", "--scenario", SQUARE, "--run-id", token, *bus, "--web"]
+    with started(argv, headless_env(RERUN_CLI_PATH=str(fake_rerun)), token) as p:
+        if state == "joining":
+            p.wait_line("waiting for the zenoh network", 60)
+        else:
+            wait_for(lambda: bool(pids_with(str(fake_rerun))), 60, "the stuck server")
+        took = p.signal_and_time(sig)
+        assert took < SIGNAL_DEADLINE_S, (took, "".join(p.lines)[-2000:])
+        wait_for(lambda: not pids_with(str(fake_rerun)), 2.0, "the stuck server to be gone")
+
+
+@pytest.mark.multiprocess
+def test_run_viz_without_display_ends_within_2_s_of_sigterm(tmp_path: Path) -> None:
+    """``run --viz`` with no display serves the web viewer; SIGTERM while it serves the
+    finished run ends the launcher and every child within 2 s."""
+    rid = fresh_run_id("rviz")
+    argv = [DRIFTSWARM, "run", SQUARE, "--run-id", rid, "--out", str(tmp_path), "--duration",
+            "1", "--viz", "--no-progress"]
+    with started(argv, headless_env(), rid) as p:
+        p.wait_line("no display (DISPLAY and WAYLAND_DISPLAY unset): serving the web", 60)
+        p.wait_line("keeps serving until Ctrl-C", 180)
+        took = p.signal_and_time(signal.SIGTERM)
+        assert took < SIGNAL_DEADLINE_S, (took, "".join(p.lines)[-2000:])
+        wait_for(lambda: not pids_with(rid), 2.0, "every process of the run to exit")
