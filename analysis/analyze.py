@@ -9,16 +9,13 @@ numbers agree is reported, and only encoded in the exit code with ``--tolerance`
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import sys
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
 
-from driftswarm.runtime.run_data import RunData, load_run
+from driftswarm.runtime.run_data import RunData
 from driftswarm.runtime.stats import summarize
 from driftswarm.schema.fault_kinds import FaultSpec, parse_fault
 from driftswarm.schema.scenario import ScenarioError
@@ -250,6 +247,38 @@ class Analysis:
     def worst_error(self) -> float:
         """The larger of the relative velocity and shape errors (for ``--tolerance``)."""
         return max(self.measured.velocity_error, self.measured.shape_error_relative)
+
+    def _summary_rows(self) -> tuple[str, list[tuple[str, str]]]:
+        from driftswarm.schema.notebook import num
+
+        m, meta = self.measured, self.meta
+        title = (f"Analysis of {self.run} (run {meta.get('run_id', '?')}, "
+                 f"{meta.get('mode', '?')}): {self.states:,} states to t = {num(self.t_end)} s")
+        rows = [("compared with", self.compared_with),
+                ("velocity (units/s)", f"measured {num(m.velocity)}, predicted "
+                 f"{num(self.compared_velocity)}: error {num(m.velocity_error, 3)} "
+                 f"({m.velocity_error_kind})"),
+                ("shape error (units)", f"{num(m.shape_error, 3)} (relative "
+                 f"{num(m.shape_error_relative, 3)})"),
+                ("convergence rate (1/s)", f"measured {num(m.convergence_rate)}, predicted "
+                 f"{num(self.prediction.slowest_rate)}"),
+                ("settled", "yes" if m.settled else "no (tail cut short)")]
+        if self.faults:
+            rows.append(("faults", f"{len(self.faults)}, {len(self.segments)} segments"))
+        if self.cut_short or self.truncated:
+            rows.append(("recording", "cut short" if self.cut_short else "truncated"))
+        return title, rows
+
+    def __repr__(self) -> str:
+        """A few lines: measured beside predicted (never the arrays)."""
+        from driftswarm.schema.notebook import text
+
+        return text(*self._summary_rows())
+
+    def _repr_html_(self) -> str:
+        from driftswarm.schema.notebook import html
+
+        return html(*self._summary_rows())
 
     def to_json(self) -> dict[str, Any]:
         """The JSON of ``driftswarm analyze --json``."""
@@ -521,29 +550,6 @@ def _segment_line(s: SegmentResult) -> str:
     return (f"{head}\n    velocity measured {np.round(m.velocity, 6).tolist()} predicted "
             f"{np.round(p.velocity, 6).tolist()}  error {m.velocity_error:.2e}; shape "  # type: ignore[arg-type]
             f"error {m.shape_error:.2e}" + ("" if m.settled else "  (not settled)"))
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``driftswarm analyze RUN [--json] [--tolerance X]``."""
-    ap = argparse.ArgumentParser(prog="driftswarm analyze", description=__doc__.splitlines()[0])
-    ap.add_argument("run", help="run directory (or its run.mcap)")
-    ap.add_argument("--json", action="store_true", help="print one JSON object")
-    ap.add_argument("--tolerance", type=float,
-                    help="exit 1 if the relative velocity or shape error exceeds this")
-    args = ap.parse_args(argv)
-    try:
-        res = analyze(load_run(args.run))
-    except (OSError, ValueError) as exc:
-        print(f"driftswarm analyze: error: {exc}", file=sys.stderr)
-        return 2
-    print(json.dumps(res.to_json(), default=_json_default) if args.json else summary(res))
-    if args.tolerance is not None:
-        worst = res.worst_error
-        if not math.isfinite(worst) or worst > args.tolerance:
-            print(f"driftswarm analyze: mismatch: error {worst:.3e} > tolerance "
-                  f"{args.tolerance:g}", file=sys.stderr)
-            return EXIT_MISMATCH
-    return 0
 
 
 def _json_default(o: object) -> object:

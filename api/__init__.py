@@ -34,12 +34,12 @@ if __name__ != "driftswarm":  # the folder imported by its own name
                       "driftswarm itself (pip install -e .)")
 
 if TYPE_CHECKING:
-    from driftswarm.runtime.run_data import RunData, load_run
+    from driftswarm.runtime.run_data import RunData, RunTables, load_run
     from driftswarm.schema.scenario import Scenario, ScenarioError
     from driftswarm.theory.predict import Prediction, predict
 
-__all__ = ["Prediction", "RunData", "Scenario", "ScenarioError", "load_run", "load_scenario",
-           "predict"]
+__all__ = ["Prediction", "RunData", "RunTables", "Scenario", "ScenarioError", "load_run",
+           "load_scenario", "predict"]
 
 _EXPORTS = {
     "Scenario": "driftswarm.schema.scenario",
@@ -48,6 +48,7 @@ _EXPORTS = {
     "Prediction": "driftswarm.theory.predict",
     "load_run": "driftswarm.runtime.run_data",
     "RunData": "driftswarm.runtime.run_data",
+    "RunTables": "driftswarm.runtime.run_data",
 }
 
 
@@ -70,6 +71,12 @@ def load_scenario(path: str | Path) -> Scenario:
 
 def __getattr__(name: str) -> Any:
     """Load a public name from its module on first use (PEP 562)."""
+    if name in _SUBPACKAGES:
+        return importlib.import_module(f"driftswarm.{name}")
+    if name == "__version__":
+        from driftswarm.runtime.proc import package_version
+
+        return package_version()
     module = _EXPORTS.get(name)
     if module is None:
         raise AttributeError(f"module 'driftswarm' has no attribute {name!r}")
@@ -77,4 +84,9 @@ def __getattr__(name: str) -> Any:
 
 
 def __dir__() -> list[str]:
-    return sorted([*globals(), *__all__])
+    """The public names only (``dir(driftswarm)`` in a notebook), and the subpackages."""
+    return sorted([*__all__, *_SUBPACKAGES])
+
+
+_SUBPACKAGES = ("schema", "theory", "runtime", "agents", "world", "analysis", "viz", "deploy",
+                "cli")

@@ -15,7 +15,7 @@ import math
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -287,9 +287,36 @@ class RunData:
             "text": np.array([ev.text for ev in self.events], dtype=str),
         }
 
-    def to_pandas(self) -> tuple[Any, Any]:
-        """``(states, events)`` as pandas DataFrames (:meth:`states_table`,
-        :meth:`events_table`).
+    def _summary_rows(self) -> tuple[str, list[tuple[str, str]]]:
+        from driftswarm.schema.notebook import num
+
+        scen, meta = self.scenario, self.meta
+        title = (f"RunData {meta.get('run_id', self.path.name)!r} of {scen.name!r}: "
+                 f"{scen.n} agents, {scen.dim}D, {meta.get('mode', 'mode unknown')}")
+        span = f"{num(self.t[0])} .. {num(self.t[-1])}" if len(self.t) else "none"
+        rows = [("path", str(self.path)),
+                ("states", f"{len(self.t):,} (simulation time {span} s)"),
+                ("messages", f"{self.messages:,}"
+                 f"{', truncated' if self.truncated else ''}"),
+                ("events", f"{len(self.events):,}"),
+                ("exit", str(meta.get("exit_reason", "unknown (no meta.json)")))]
+        return title, rows
+
+    def __repr__(self) -> str:
+        """A few lines: run, scenario, counts and time span (never the arrays)."""
+        from driftswarm.schema.notebook import text
+
+        return text(*self._summary_rows())
+
+    def _repr_html_(self) -> str:
+        from driftswarm.schema.notebook import html
+
+        return html(*self._summary_rows())
+
+    def to_pandas(self) -> RunTables:
+        """``states`` and ``events`` as pandas DataFrames (:meth:`states_table`,
+        :meth:`events_table`), by name (``.states``) or unpacked
+        (``states, events = run.to_pandas()``).
 
         Raises
         ------
@@ -301,7 +328,22 @@ class RunData:
         except ImportError as exc:
             raise ImportError("RunData.to_pandas needs pandas: pip install pandas "
                               "(or 'driftswarm[data]')") from exc
-        return pd.DataFrame(self.states_table()), pd.DataFrame(self.events_table())
+        return RunTables(pd.DataFrame(self.states_table()), pd.DataFrame(self.events_table()))
+
+
+class RunTables(NamedTuple):
+    """A run as tables (:meth:`RunData.to_pandas`).
+
+    Attributes
+    ----------
+    states : pandas.DataFrame
+        One row per (state, agent): time, tick, agent, position, command, age.
+    events : pandas.DataFrame
+        One row per event: time, source, kind, agent, text.
+    """
+
+    states: Any
+    events: Any
 
 
 @dataclass
@@ -572,6 +614,26 @@ def _ticks_expected(scen: Scenario, meta: dict[str, Any]) -> int:
     return max(1, ticks) if math.isfinite(ticks) else 1
 
 
+class NotARunError(ValueError):
+    """A path that is not a run directory (nor a run's ``run.mcap``)."""
+
+
+def run_dir_of(path: str | Path) -> Path:
+    """The run directory of ``path`` (a run directory or its ``run.mcap``).
+
+    Raises
+    ------
+    NotARunError
+        ``path`` holds no ``run.mcap`` (a run without ``meta.json`` still reads: a world
+        killed mid-run leaves one behind).
+    """
+    p = Path(path)
+    run_dir = p.parent if p.suffix == ".mcap" else p
+    if not (run_dir / "run.mcap").is_file():
+        raise NotARunError(f"{path}: not a run directory (no meta.json / run.mcap)")
+    return run_dir
+
+
 def load_run(path: str | Path) -> RunData:
     """Read a run directory (or its ``run.mcap``): version-1 and version-2 recordings
     alike (a batch's rows are each agent's commands, the state blocks of a tick one
@@ -582,9 +644,13 @@ def load_run(path: str | Path) -> RunData:
     state) and, of the commands, what :attr:`RunData.command_summary` needs (an agent
     index, ``|u|`` and the age per row: 18 bytes); :attr:`RunData.commands` reads the
     commands in a second pass, on first use.
+
+    Raises
+    ------
+    NotARunError
+        ``path`` is not a run (:func:`run_dir_of`).
     """
-    p = Path(path)
-    run_dir = p.parent if p.suffix == ".mcap" else p
+    run_dir = run_dir_of(path)
     scen = load_scenario(run_dir / "scenario.toml")
     meta_path = run_dir / "meta.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}

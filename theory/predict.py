@@ -145,6 +145,32 @@ class Prediction:
         """``|ṽ|`` (units / s)."""
         return float(np.linalg.norm(self.velocity))
 
+    def _summary_rows(self) -> tuple[str, list[tuple[str, str]]]:
+        from driftswarm.schema.notebook import num
+
+        title = (f"Prediction for {self.scenario!r}: {self.n} agents, {self.dim}D, "
+                 f"{len(self.edges)} edges{' (a tree)' if self.is_tree else ''}")
+        stable = {True: "yes", False: "NO", None: "undecided"}[self.stable]
+        rows = [("drift velocity ṽ (units/s)", f"{num(self.velocity)} (|ṽ| = {num(self.speed)})"),
+                ("stable", f"{stable} ({self.stability_basis})"),
+                ("slowest rate (1/s)", num(self.slowest_rate)),
+                ("time constant (s)", num(self.time_constant)),
+                ("shape error max|z̃ − z*| (units)", num(self.shape_error))]
+        if self.segments:
+            rows.append(("fault segments", str(len(self.segments))))
+        return title, rows
+
+    def __repr__(self) -> str:
+        """A few lines: the scenario, ṽ, stability and rates (never the arrays)."""
+        from driftswarm.schema.notebook import text
+
+        return text(*self._summary_rows())
+
+    def _repr_html_(self) -> str:
+        from driftswarm.schema.notebook import html
+
+        return html(*self._summary_rows())
+
     def to_json(self) -> dict[str, Any]:
         """The JSON of ``driftswarm predict --json`` (and the run's ``prediction.json``)."""
         out: dict[str, Any] = {
