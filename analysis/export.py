@@ -20,10 +20,8 @@ and ``events.parquet`` (needs pyarrow, the ``data`` extra), the states table a p
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
-import sys
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -31,7 +29,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from driftswarm.runtime.run_data import RunData, load_run
+from driftswarm.runtime.run_data import RunData
 
 FORMATS = ("csv", "parquet", "npz", "foxglove")
 CHUNK_ROWS = 1 << 18
@@ -112,26 +110,3 @@ def export(run: RunData, fmt: str, out: Path) -> list[Path]:
     writer(run.states_tables(CHUNK_ROWS), paths[0])
     writer([run.events_table()], paths[1])
     return paths
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``driftswarm export RUN --to FORMAT [--out DIR]``."""
-    prog = "driftswarm export"
-    ap = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
-    ap.add_argument("run", help="run directory")
-    ap.add_argument("--to", required=True, choices=FORMATS, help="output format")
-    ap.add_argument("--out", metavar="DIR", help="directory for the files (default: RUN)")
-    args = ap.parse_args(argv)
-    run_dir = Path(args.run)
-    if not (run_dir / "run.mcap").is_file():
-        print(f"{prog}: error: {run_dir}: no run.mcap here (give a run directory)",
-              file=sys.stderr)
-        return 2
-    try:
-        run = load_run(run_dir)
-        paths = export(run, args.to, Path(args.out) if args.out else run_dir)
-    except (OSError, ValueError, ExportError) as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
-    print(f"{prog}: wrote {', '.join(str(p) for p in paths)}", file=sys.stderr)
-    return 0

@@ -12,15 +12,13 @@ prediction), faults and malformed-message counts — the same numbers as
 
 from __future__ import annotations
 
-import argparse
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from driftswarm.analysis.analyze import Analysis, analyze
-from driftswarm.runtime.run_data import RunData, load_run
+from driftswarm.analysis.analyze import Analysis
+from driftswarm.runtime.run_data import RunData
 from driftswarm.theory.fit import error_norms
 
 WIDTH_IN, HEIGHT_IN, DPI = 14.0, 5.6, 100
@@ -187,24 +185,3 @@ def segment_table(res: Analysis) -> list[str]:
                         f"{m.velocity.tolist()!r} | {m.velocity_error!r} | {m.shape_error!r}"
                         + ("" if m.settled else " (not settled)") + " |")
     return rows
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``driftswarm report RUN [--out DIR]``."""
-    ap = argparse.ArgumentParser(prog="driftswarm report", description=__doc__.splitlines()[0])
-    ap.add_argument("run", help="run directory")
-    ap.add_argument("--out", help="directory for report.png and report.md (default: RUN)")
-    args = ap.parse_args(argv)
-    try:
-        run = load_run(args.run)
-        res = analyze(run)
-    except (OSError, ValueError) as exc:
-        print(f"driftswarm report: error: {exc}", file=sys.stderr)
-        return 2
-    out = Path(args.out) if args.out else Path(args.run)
-    out.mkdir(parents=True, exist_ok=True)
-    figure(run, res, out / "report.png")
-    (out / "report.md").write_text(markdown(res, run))
-    print(f"driftswarm report: wrote {out / 'report.png'} and {out / 'report.md'}",
-          file=sys.stderr)
-    return 0

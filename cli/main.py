@@ -8,7 +8,13 @@ the field and the fix, never a traceback.
 from __future__ import annotations
 
 import os
+import signal
 import sys
+
+if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+    # Ctrl-C while the modules load (a second or two): a quiet exit, not a traceback
+    # from the console script's import; main() gives SIGINT back to the commands
+    signal.signal(signal.SIGINT, lambda *_: os._exit(130))
 
 SINGLE_THREAD_COMMANDS = ("run", "world", "agent", "viz", "sweep")
 """Commands whose BLAS runs single-threaded: agents and viewers do small-vector algebra,
@@ -20,7 +26,7 @@ loads, so it is set before any import below; a value the user set wins. Measured
 a 100-agent tree ran, in three alternating pairs, 188 / 319 / 563 draws/s single-threaded
 against 42 / 352 / 162 with two threads (and 68 / 94 / 273 against 7 / 184 / 82 with half
 the draws stable beyond the certificate), on a machine shared with other work."""
-if len(sys.argv) > 1 and sys.argv[1] in SINGLE_THREAD_COMMANDS:
+if next((a for a in sys.argv[1:] if not a.startswith("-")), "") in SINGLE_THREAD_COMMANDS:
     for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(_var, "1")
 
@@ -30,20 +36,29 @@ from collections.abc import Callable, Sequence  # noqa: E402
 from driftswarm.schema.scenario import ScenarioError  # noqa: E402
 
 EXIT_USAGE = 2
+EXIT_BROKEN_PIPE = 141
+"""Exit code when the reader of stdout went away (``| head``): 128 + SIGPIPE, as a
+program killed by SIGPIPE reports it, but without the signal (a child process would
+inherit SIGPIPE's default action and die of a closed socket)."""
 
 COMMANDS: dict[str, tuple[str, str]] = {
+    "new": ("driftswarm.cli.new:main",
+            "write a scenario to start from: tree, grid, path, cycle or random graph"),
     "predict": ("driftswarm.cli.roles:predict", "what the theory says about a scenario"),
     "run": ("driftswarm.deploy.launch:main",
             "launch and supervise a world and one process per agent"),
-    "world": ("driftswarm.cli.roles:world", "run the world process by hand"),
-    "agent": ("driftswarm.cli.roles:agent", "run agent process(es) by hand"),
-    "analyze": ("driftswarm.analysis.analyze:main", "compare a recorded run with the prediction"),
-    "viz": ("driftswarm.viz.view:main_viz", "live rerun view of a running swarm (its own process)"),
-    "view": ("driftswarm.viz.view:main_view", "replay a recorded run into the rerun view"),
+    "analyze": ("driftswarm.cli.analysis:analyze", "compare a recorded run with the prediction"),
+    "report": ("driftswarm.cli.analysis:report",
+               "PNG after the paper's Figure 3 and a Markdown summary"),
+    "export": ("driftswarm.cli.analysis:export",
+               "a recorded run as tables (csv, parquet, npz) or as an MCAP for Foxglove "
+               "(--to foxglove)"),
+    "view": ("driftswarm.cli.view:view", "replay a recorded run into the rerun viewer"),
+    "viz": ("driftswarm.cli.view:viz", "live rerun view of a running swarm (its own process)"),
     "sweep": ("driftswarm.cli.sweep:main",
               "Monte-Carlo robustness: random sensors, P(unstable), drift, maps"),
-    "report": ("driftswarm.analysis.report:main",
-               "PNG after the paper's Figure 3 and a Markdown summary"),
+    "world": ("driftswarm.cli.roles:world", "run the world process by hand"),
+    "agent": ("driftswarm.cli.roles:agent", "run agent process(es) by hand"),
     "inject": ("driftswarm.deploy.inject:main", "inject a fault into a running agent (acknowledged)"),
     "router": ("driftswarm.deploy.router:main", "a Zenoh router for one host of a deployment"),
     "restarter": ("driftswarm.deploy.restarter:main",
@@ -52,8 +67,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
                "one bundle per host: router config, ACL, credentials, certificates, start.sh"),
     "delay-proxy": ("driftswarm.deploy.delay:main",
                     "a TCP relay that adds a fixed delay each way (a slow link)"),
-    "export": ("driftswarm.analysis.export:main",
-               "a recorded run as tables: csv, parquet or npz"),
 }
 """Sub-command → (``module:function`` of its entry point, help line). Each entry point
 takes the sub-command's arguments and returns the exit code; its module is imported only
@@ -68,31 +81,87 @@ def entry_point(name: str) -> Callable[[list[str]], int]:
 
 
 def usage() -> str:
-    lines = ["usage: driftswarm COMMAND [options]", "", "commands:"]
+    """The top-level help: global options and every command."""
+    lines = ["usage: driftswarm [-q | -v] COMMAND [options]", "       driftswarm --version",
+             "", "Displacement-consensus formation control: one OS process per agent over "
+             "Zenoh,", "checked against closed-form theory.", "", "commands:"]
     lines += [f"  {name:<12} {helptext}" for name, (_, helptext) in COMMANDS.items()]
-    lines += ["", "driftswarm COMMAND --help for a command's options"]
+    lines += ["", "options (before COMMAND):",
+              "  -h, --help     show this help and exit",
+              "  --version      show the version and exit",
+              "  -q, --quiet    log warnings and errors only (every process the command starts)",
+              "  -v, --verbose  log debug messages too", "",
+              "driftswarm COMMAND --help for a command's options"]
     return "\n".join(lines)
+
+
+def _global_options(args: list[str]) -> tuple[list[str], int | None]:
+    """Consume the options before COMMAND; (the rest, an exit code if already done)."""
+    from driftswarm.runtime.proc import LOG_LEVEL_ENV, package_version
+
+    while args and args[0].startswith("-"):
+        opt = args.pop(0)
+        if opt in ("-h", "--help"):
+            print(usage())
+            return args, 0
+        if opt == "--version":
+            print(f"driftswarm {package_version()}")
+            return args, 0
+        if opt in ("-q", "--quiet"):
+            os.environ[LOG_LEVEL_ENV] = "WARNING"
+        elif opt in ("-v", "--verbose"):
+            os.environ[LOG_LEVEL_ENV] = "DEBUG"
+        else:
+            print(f"driftswarm: error: unknown option {opt!r} (driftswarm --help)",
+                  file=sys.stderr)
+            return args, EXIT_USAGE
+    if not args:
+        print(usage(), file=sys.stderr)
+        return args, EXIT_USAGE
+    return args, None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``driftswarm`` console script."""
     args = list(sys.argv[1:] if argv is None else argv)
-    if not args or args[0] in ("-h", "--help"):
-        print(usage())
-        return 0 if args else EXIT_USAGE
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        code = _dispatch(args)
+        sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
+    except BrokenPipeError:
+        _stdout_to_devnull()
+        code = EXIT_BROKEN_PIPE
+    if argv is None and args and args[0] in ENDS_WITHOUT_FINALIZATION:
+        _exit_now(code)
+    return code
+
+
+def _dispatch(args: list[str]) -> int:
+    """Run the command in ``args`` (global options first); its exit code."""
+    args, done = _global_options(args)
+    if done is not None:
+        return done
     if args[0] not in COMMANDS:
         print(f"driftswarm: error: unknown command {args[0]!r}\n{usage()}", file=sys.stderr)
         return EXIT_USAGE
     try:
-        code = int(entry_point(args[0])(args[1:]))
+        return int(entry_point(args[0])(args[1:]))
     except ScenarioError as exc:
         print(f"driftswarm: error: {exc}", file=sys.stderr)
-        code = EXIT_USAGE
+        return EXIT_USAGE
     except KeyboardInterrupt:
-        code = 130
-    if argv is None and args[0] in ENDS_WITHOUT_FINALIZATION:
-        _exit_now(code)
-    return code
+        return 130
+
+
+def _stdout_to_devnull() -> None:
+    """Point stdout at /dev/null: what is still buffered for a reader that left is
+    dropped, not reported again at exit."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
 
 
 ENDS_WITHOUT_FINALIZATION = ("run", "world", "agent")

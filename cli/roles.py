@@ -15,8 +15,9 @@ from pathlib import Path
 from typing import Any
 
 from driftswarm.runtime.bus import endpoints_of
+from driftswarm.runtime.helptext import HelpFormatter
 from driftswarm.runtime.roles import add_role_args, check_speed, role_bus, role_main, run_id_of
-from driftswarm.schema.scenario import Scenario, ScenarioError, load_scenario
+from driftswarm.schema.scenario import Scenario, ScenarioError, load_scenario, override_run
 from driftswarm.theory.model import check_scenario
 
 
@@ -24,7 +25,7 @@ def predict(argv: list[str]) -> int:
     """``driftswarm predict SCENARIO [--json]``: what the theory says, before anything runs."""
     from driftswarm.theory.predict import predict as predict_scenario
 
-    ap = argparse.ArgumentParser(prog="driftswarm predict",
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="driftswarm predict",
                                  description="what the theory says about a scenario")
     ap.add_argument("scenario", help="scenario TOML file")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
@@ -40,7 +41,8 @@ def world(argv: list[str]) -> int:
     from driftswarm.world.node import WorldConfig, run
 
     prog = "driftswarm world"
-    ap = argparse.ArgumentParser(prog=prog, description="run the world process")
+    ap = argparse.ArgumentParser(prog=prog, formatter_class=HelpFormatter,
+                                 description="run the world process")
     add_role_args(ap)
     ap.add_argument("--duration", type=float, help="override run.duration (s)")
     ap.add_argument("--max-speed", type=float, help="saturate commands at this norm")
@@ -53,7 +55,8 @@ def world(argv: list[str]) -> int:
                     help="router without --zenoh-config: run open, without the warning")
     _per_process_arg(ap)
     args = ap.parse_args(argv)
-    scen = check_scenario(load_scenario(args.scenario))
+    scen = check_scenario(override_run(load_scenario(args.scenario), duration=args.duration,
+                                       max_speed=args.max_speed))
     run_id = run_id_of(args, scen)
     bus = role_bus(args, listen=True)
     out_dir = Path(args.out) if args.out else Path("runs") / run_id
@@ -80,7 +83,8 @@ def agent(argv: list[str]) -> int:
     from driftswarm.agents.node import AgentConfig, run
 
     prog = "driftswarm agent"
-    ap = argparse.ArgumentParser(prog=prog, description="run agent process(es)")
+    ap = argparse.ArgumentParser(prog=prog, formatter_class=HelpFormatter,
+                                 description="run agent process(es)")
     add_role_args(ap)
     ap.add_argument("--id", dest="ids", type=int, action="append", required=True,
                     help="agent id from the scenario (repeatable: several agents, one process)")

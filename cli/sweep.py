@@ -32,6 +32,7 @@ from driftswarm.analysis.robustness_map import (
     text_summary,
 )
 from driftswarm.analysis.sweep_workers import PARALLEL_MIN_SECONDS, default_workers, sweep_workers, unit_size
+from driftswarm.runtime.helptext import HelpFormatter, description
 from driftswarm.schema.scenario import ScenarioError, load_scenario
 from driftswarm.theory.model import build_model, check_scenario
 from driftswarm.theory.sweep import (
@@ -41,7 +42,8 @@ from driftswarm.theory.sweep import (
 
 def build_parser() -> argparse.ArgumentParser:
     """The options of ``driftswarm sweep``."""
-    ap = argparse.ArgumentParser(prog="driftswarm sweep", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="driftswarm sweep", formatter_class=HelpFormatter,
+                                 description=description(__doc__))
     ap.add_argument("scenario", help="scenario TOML file")
     ap.add_argument("--draws", type=int, default=1000, help="draws (per grid cell with --map)")
     ap.add_argument("--scale-spread", type=float, default=0.1, metavar="S",

@@ -76,6 +76,7 @@ from driftswarm.deploy.access import (
 )
 from driftswarm.deploy.certs import Authority, tls_config
 from driftswarm.deploy.hosts import Host, Hosts, load_hosts
+from driftswarm.runtime.helptext import HelpFormatter
 from driftswarm.schema.keys import Keys
 from driftswarm.schema.scenario import Scenario
 
@@ -361,10 +362,10 @@ def main(argv: list[str]) -> int:
     """``driftswarm deploy SCENARIO --hosts HOSTS.toml --out DIR [--mode ...]``."""
     from driftswarm.deploy.launch import fresh_run_id
     from driftswarm.schema.keys import check_run_id
-    from driftswarm.schema.scenario import load_scenario
+    from driftswarm.schema.scenario import load_scenario, override_run
     from driftswarm.theory.model import check_scenario
 
-    ap = argparse.ArgumentParser(prog="driftswarm deploy",
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="driftswarm deploy",
                                  description="write one bundle per host of a deployment")
     ap.add_argument("scenario", help="scenario TOML file")
     ap.add_argument("--hosts", required=True, metavar="HOSTS.toml",
@@ -377,7 +378,7 @@ def main(argv: list[str]) -> int:
     args = ap.parse_args(argv)
     if not args.speed > 0:
         ap.error("--speed must be > 0")
-    scen = check_scenario(load_scenario(args.scenario))
+    scen = check_scenario(override_run(load_scenario(args.scenario), duration=args.duration))
     hosts = load_hosts(args.hosts, scen)
     try:
         run_id = check_run_id(args.run_id) if args.run_id else fresh_run_id(scen.name)

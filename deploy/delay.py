@@ -21,6 +21,8 @@ import sys
 import time
 from collections import deque
 
+from driftswarm.runtime.helptext import HelpFormatter
+
 CHUNK = 65536
 
 
@@ -120,7 +122,7 @@ async def serve(listen: tuple[str, int], to: tuple[str, int], delay: float,
 
 def main(argv: list[str]) -> int:
     """``driftswarm delay-proxy --listen HOST:PORT --to HOST:PORT --delay S``."""
-    ap = argparse.ArgumentParser(prog="driftswarm delay-proxy",
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="driftswarm delay-proxy",
                                  description="TCP relay adding a fixed delay each way")
     ap.add_argument("--listen", type=_hostport, required=True, metavar="HOST:PORT")
     ap.add_argument("--to", type=_hostport, required=True, metavar="HOST:PORT")

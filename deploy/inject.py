@@ -28,6 +28,7 @@ from typing import Any
 
 from driftswarm.deploy.access import config_path
 from driftswarm.runtime.bus import BusOptions, add_bus_args, bus_options, open_session
+from driftswarm.runtime.helptext import HelpFormatter, description
 from driftswarm.runtime.run_dir import LOCK_NAME, run_dir_locked
 from driftswarm.schema.codec import decode, encode
 from driftswarm.schema.fault_kinds import FAULT_KINDS
@@ -43,7 +44,8 @@ def _value(text: str) -> float | list[float]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The options of ``driftswarm inject``: the target, the fault's fields, the bus."""
-    ap = argparse.ArgumentParser(prog="driftswarm inject", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="driftswarm inject", formatter_class=HelpFormatter,
+                                 description=description(__doc__))
     ap.add_argument("run", nargs="?", help="run directory, or a run id under runs/ (reads the "
                                           "run id and endpoint from meta.json, the credentials "
                                           "from secrets/tool.json5); or give --run-id and "

@@ -54,10 +54,12 @@ from driftswarm.runtime.bus import (
     close_session,
     join,
 )
+from driftswarm.runtime.helptext import HelpFormatter
 from driftswarm.runtime.proc import wait_all
 from driftswarm.runtime.run_dir import run_dir_locked
 from driftswarm.schema.keys import host_blocks
 from driftswarm.schema.scenario import Scenario
+from driftswarm.viz.display import NO_DISPLAY, has_display
 
 GRACE_S = 1.5
 RESTARTER_ATTEMPT_MS = 300
@@ -102,6 +104,9 @@ class LaunchConfig:
         Plan the run and write its credentials, print every process's command line (one
         per line, shell-quoted: the world first) and start nothing: to start the run by
         hand, on this host, exactly as the launcher would.
+    strict : bool
+        Exit 1 when the end-of-run summary lists a warning (a realtime speed missed,
+        missing commands, ...) and the run itself ended well.
     """
 
     scenario: Scenario
@@ -119,6 +124,7 @@ class LaunchConfig:
     agents_per_process: int | None = 1
     insecure: bool = False
     print_commands: bool = False
+    strict: bool = False
 
 
 MANY_AGENTS = 200
@@ -408,10 +414,10 @@ def _viewer_argv(cfg: LaunchConfig, scen_path: str, run_id: str, agent_bus: BusO
         rrd = Path(cfg.rrd).resolve()
         viz_argv += ["--rrd", str(rrd)]
         view_args = ["--view-rrd", str(rrd.with_name(rrd.stem + ".agent-{id}.rrd"))]
-    elif cfg.viz == "web" or not os.environ.get("DISPLAY"):
+    elif cfg.viz == "web" or not has_display():
         if cfg.viz != "web":
-            print("driftswarm: no display for the native viewer; serving the web viewer "
-                  "instead (use --rrd FILE to save without a viewer)", file=sys.stderr)
+            print(f"driftswarm run: {NO_DISPLAY}: serving the web viewer instead (--rrd "
+                  "FILE saves without a viewer)", file=sys.stderr)
         grpc_port = free_port()
         viz_argv += ["--web", "--web-port", str(free_port()), "--grpc-port", str(grpc_port),
                      "--bind", cfg.bind]
@@ -468,12 +474,30 @@ def run(cfg: LaunchConfig) -> int:
         if launch_lock is not None:
             os.close(launch_lock)
     _point_latest(cfg.out_root, plan.run_id)
+    code = _summarize(cfg, plan.out, code)
     if (plan.out / "run.mcap").is_file():
         print(f"driftswarm: run {plan.run_id} ended (exit {code}); analyse with: "
               f"driftswarm analyze {plan.out}", file=sys.stderr)
     else:
         print(f"driftswarm: run {plan.run_id} ended (exit {code}); nothing was recorded",
               file=sys.stderr)
+    return code
+
+
+def _summarize(cfg: LaunchConfig, run_dir: Path, code: int) -> int:
+    """Say the speed the run held and its warnings; with ``cfg.strict`` a run that ended
+    well but has warnings exits 1."""
+    from driftswarm.runtime.run_summary import summarize_run_dir
+
+    summary = summarize_run_dir(run_dir)
+    if summary is None:
+        return code
+    print(f"driftswarm run: {summary.speed}", file=sys.stderr)
+    for warning in summary.warnings:
+        print(f"driftswarm run: warning: {warning}", file=sys.stderr)
+    if cfg.strict and summary.warnings and code == 0:
+        print("driftswarm run: --strict: exit 1 for the warning(s) above", file=sys.stderr)
+        return 1
     return code
 
 
@@ -577,16 +601,21 @@ def _point_latest(root: Path, run_id: str) -> None:
 def add_run_args(ap: argparse.ArgumentParser) -> None:
     """Options of ``driftswarm run``."""
     ap.add_argument("scenario", help="scenario TOML file")
-    ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                    help="lockstep: the world waits for every agent's command each tick "
+                         "(deterministic); realtime: it steps on the wall clock with the "
+                         "newest commands")
     ap.add_argument("--speed", type=float, default=1.0,
                     help="realtime: simulation seconds per wall second")
     ap.add_argument("--out", default="runs", help="directory for run directories (runs/)")
     ap.add_argument("--run-id", default="", help="run id (default: fresh)")
     ap.add_argument("--duration", type=float, help="override run.duration (s)")
-    ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None)
+    ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                    help="show a progress bar (default: when stderr is a terminal)")
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="join an existing zenoh network instead of a private one")
-    ap.add_argument("--zenoh-config", metavar="FILE")
+    ap.add_argument("--zenoh-config", metavar="FILE",
+                    help="JSON5 zenoh configuration for every process of the run")
     add_connect_timeout_arg(ap)
     ap.add_argument("--insecure", action="store_true",
                     help="private network without credentials or access control (debugging)")
@@ -602,6 +631,9 @@ def add_run_args(ap: argparse.ArgumentParser) -> None:
                          f"up to {MANY_AGENTS} agents; beyond, about 2 processes per core)")
     ap.add_argument("--agent-views", action="store_true",
                     help="agents log their own sensor's view into the same recording")
+    ap.add_argument("--strict", action="store_true",
+                    help="exit 1 if the end-of-run summary lists a warning (a realtime "
+                         "speed missed, missing commands, malformed messages, ...)")
     ap.add_argument("--print-commands", action="store_true",
                     help="write the run's credentials, print each process's command line "
                          "(the world first) and start nothing: to start the run by hand")
@@ -609,10 +641,10 @@ def add_run_args(ap: argparse.ArgumentParser) -> None:
 
 def main(argv: list[str]) -> int:
     """``driftswarm run SCENARIO [--mode ...] [--speed X] [--out DIR]``."""
-    from driftswarm.schema.scenario import load_scenario
+    from driftswarm.schema.scenario import load_scenario, override_run
     from driftswarm.theory.model import check_scenario
 
-    ap = argparse.ArgumentParser(prog="driftswarm run",
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="driftswarm run",
                                  description="launch a world and one process per agent")
     add_run_args(ap)
     args = ap.parse_args(argv)
@@ -627,7 +659,7 @@ def main(argv: list[str]) -> int:
             check_run_id(args.run_id)
         except ValueError as exc:
             ap.error(str(exc))
-    scen = check_scenario(load_scenario(args.scenario))
+    scen = check_scenario(override_run(load_scenario(args.scenario), duration=args.duration))
     bus = None
     if args.connect or args.zenoh_config:
         bus = BusOptions(connect=tuple(args.connect), config_file=args.zenoh_config,
@@ -640,4 +672,5 @@ def main(argv: list[str]) -> int:
                             duration=args.duration, progress=args.progress, viz=args.viz,
                             bind=args.bind, rrd=args.rrd, agent_views=args.agent_views,
                             agents_per_process=args.agents_per_process,
-                            insecure=args.insecure, print_commands=args.print_commands))
+                            insecure=args.insecure, print_commands=args.print_commands,
+                            strict=args.strict))

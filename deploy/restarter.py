@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from driftswarm.runtime.bus import add_bus_args, bus_options
+from driftswarm.runtime.helptext import HelpFormatter
 from driftswarm.runtime.proc import wait_all
 from driftswarm.runtime.roles import role_main
 from driftswarm.schema.keys import check_run_id
@@ -169,8 +170,9 @@ def run(cfg: RestarterConfig, session: Any, stop: threading.Event) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """``driftswarm restarter --bundle bundle.json [--run-id R] [bus options]``."""
     prog = "driftswarm restarter"
-    ap = argparse.ArgumentParser(prog=prog, description="restart this host's crashed agents "
-                                                        "in a deployed run")
+    ap = argparse.ArgumentParser(prog=prog, formatter_class=HelpFormatter,
+                                 description="restart this host's crashed agents "
+                                             "in a deployed run")
     ap.add_argument("--bundle", required=True, metavar="bundle.json",
                     help="this host's bundle.json (its agents' commands)")
     ap.add_argument("--run-id", help="run id (default: the bundle's)")

@@ -31,6 +31,7 @@ import sys
 from pathlib import Path
 
 from driftswarm.runtime.bus import BusOptions, add_connect_timeout_arg, open_session
+from driftswarm.runtime.helptext import HelpFormatter
 from driftswarm.runtime.proc import stop_on_signals
 
 
@@ -84,7 +85,7 @@ def router_options(args: argparse.Namespace) -> BusOptions:
 
 def main(argv: list[str]) -> int:
     """``driftswarm router [--zenoh-config FILE] [--listen EP] [--connect EP] ...``."""
-    ap = argparse.ArgumentParser(prog="driftswarm router",
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="driftswarm router",
                                  description="a Zenoh router for one host of a deployment")
     ap.add_argument("--zenoh-config", metavar="FILE",
                     help="JSON5 zenoh configuration (listen, connect, ACL, auth, TLS)")

@@ -15,6 +15,7 @@ This module is pure (numpy) and imports nothing else of the project.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -138,9 +139,11 @@ def with_mismatched_sensors(f: Formation, *, seed: int = 0, scale_spread: float 
 
 
 def to_toml(f: Formation, *, run: dict[str, Any] | None = None, first_id: int = 1,
-            description: str | None = None) -> str:
+            description: str | None = None, maneuver: dict[str, Any] | None = None,
+            faults: Sequence[dict[str, Any]] = ()) -> str:
     """The scenario file of ``f``: agent ids ``first_id`` … in order, the ``[run]`` table
-    from ``run`` (keys as in a scenario file)."""
+    from ``run``, the ``[maneuver]`` table from ``maneuver`` and one ``[[faults]]`` entry
+    per dict of ``faults`` (keys as in a scenario file; agents by their ids)."""
     m = f.references.shape[1]
     lines = [f"name = {_toml(f.name)}", f"dim = {m}"]
     if description is not None:
@@ -159,10 +162,16 @@ def to_toml(f: Formation, *, run: dict[str, Any] | None = None, first_id: int = 
         lines.append("")
     for tail, head in f.edges:
         lines += ["[[edges]]", f"tail = {first_id + tail}", f"head = {first_id + head}", ""]
-    if run:
-        lines.append("[run]")
-        lines += [f"{key} = {_toml(value)}" for key, value in run.items()]
-    return "\n".join(lines) + "\n"
+    for title, table in (("[maneuver]", maneuver), ("[run]", run)):
+        if table:
+            lines.append(title)
+            lines += [f"{key} = {_toml(value)}" for key, value in table.items()]
+            lines.append("")
+    for fault in faults:
+        lines.append("[[faults]]")
+        lines += [f"{key} = {_toml(value)}" for key, value in fault.items()]
+        lines.append("")
+    return "\n".join(lines).rstrip("\n") + "\n"
 
 
 def write_grid_tree(path: str | Path, n: int, *, seed: int = 0, local: bool = False,
@@ -181,8 +190,12 @@ def _toml(value: Any) -> str:
     """A TOML value: strings with every control character escaped."""
     if isinstance(value, bool):
         return "true" if value else "false"
-    if isinstance(value, int | float):
-        return repr(value)
+    if isinstance(value, int):
+        return repr(int(value))
+    if isinstance(value, float):
+        return repr(float(value))
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
     if isinstance(value, str):
         out = value.replace("\\", "\\\\").replace('"', '\\"')
         out = "".join(c if c.isprintable() else f"\\u{ord(c):04x}" for c in out)

@@ -250,20 +250,63 @@ def scenario_to_toml(scen: Scenario) -> str:
     return str(rtoml.dumps(doc))
 
 
+MAX_SCENARIO_BYTES = 256 * 1024 * 1024
+"""Largest scenario file read (256 MiB, about 1.5 million agents with their edges and
+sensors); checked before parsing, so that a wrong file is refused without reading it."""
+
+
 def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario file.
+    """Read and validate a scenario file (at most :data:`MAX_SCENARIO_BYTES`).
 
     Raises
     ------
     ScenarioError
-        On any problem, including a missing or unreadable file and TOML syntax errors.
+        On any problem, including a missing, unreadable or too large file and TOML
+        syntax errors.
     """
     p = str(path)
+    too_big = ScenarioError(p, "(file)", f"larger than {MAX_SCENARIO_BYTES // 2**20} MiB, the "
+                            "limit of a scenario file: is this the right file?")
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        with Path(path).open("rb") as fh:
+            if Path(path).is_file() and Path(path).stat().st_size > MAX_SCENARIO_BYTES:
+                raise too_big
+            raw = fh.read(MAX_SCENARIO_BYTES + 1)  # bounded: a pipe or a growing file too
     except OSError as exc:
         raise ScenarioError(p, "(file)", f"cannot read: {exc.strerror or exc}") from exc
+    if len(raw) > MAX_SCENARIO_BYTES:
+        raise too_big
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(p, "(file)", f"not UTF-8 text (byte {exc.start}): a scenario is "
+                            "a TOML file") from exc
     return parse_scenario(text, p)
+
+
+def override_run(scen: Scenario, **values: Any) -> Scenario:
+    """``scen`` with ``[run]`` settings given on the command line (None: not given),
+    checked by the same rules as the file's ``[run]`` table.
+
+    Parameters
+    ----------
+    scen : Scenario
+    **values
+        ``[run]`` keys (``duration=5.0``, ``max_speed=...``).
+
+    Raises
+    ------
+    ScenarioError
+        Naming the command-line option, the field and the rule, e.g.
+        ``--duration -5: run.duration: must be > 0, got -5.0``.
+    """
+    given = {k: v for k, v in values.items() if v is not None}
+    if not given:
+        return scen
+    raw = {k: v for k, v in vars(scen.run).items() if v is not None}
+    raw.update(given)
+    options = " ".join(f"--{k.replace('_', '-')} {v!r}" for k, v in given.items())
+    return replace(scen, run=_read_run(Reader(options), raw))
 
 
 def parse_scenario(text: str, path: str = "<string>") -> Scenario:

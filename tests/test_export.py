@@ -124,7 +124,7 @@ def test_export_in_pieces_writes_the_whole_table(run_dir: Path, tmp_path: Path,
 def test_export_bad_input_exits_2_with_one_line(tmp_path: Path) -> None:
     res = run_cli(["export", str(tmp_path), "--to", "csv"], "t-export-bad", 60)
     assert res.returncode == 2 and res.stderr.count("\n") == 1
-    assert "no run.mcap" in res.stderr
+    assert "not a run directory (no meta.json / run.mcap)" in res.stderr
 
 
 def test_parquet_without_pyarrow_says_how_to_get_it(run_dir: Path,

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from driftswarm.analysis.analyze import main as analyze_main
+from driftswarm.cli.analysis import analyze as analyze_main
 from driftswarm.deploy import inject
 from driftswarm.deploy.launch import free_port
 from driftswarm.runtime.recorder import Recorder
