@@ -20,7 +20,7 @@ from driftswarm.runtime.run_data import NotARunError, run_dir_of
 from driftswarm.schema.scenario import load_scenario
 from driftswarm.viz.view import DEFAULT_EVERY, live, replay
 
-HARD_EXIT_S = 1.5
+HARD_EXIT_S = 1.0
 """Wall seconds a viewing command may take to end in order after SIGINT/SIGTERM; then it
 stops its rerun server and exits at once (:func:`~driftswarm.runtime.proc.stop_on_signals`)."""
 

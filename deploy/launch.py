@@ -569,7 +569,7 @@ def _start_and_wait(cfg: LaunchConfig, plan: LaunchPlan, sup: Supervisor,
           f"recording to {plan.out}", file=sys.stderr)
     code = world.wait()
     ended.append(code)
-    web = viewer is not None and cfg.viz == "web"
+    web = viewer is not None and "--web" in (plan.viz_argv or [])  # asked, or no display
     deadline = time.monotonic() + 2.0
     for p in [p for p in sup.alive() if not (web and p is viewer)]:
         try:

@@ -103,6 +103,15 @@ class WebServerError(ViewerError):
     """The rerun server did not start (a port taken, say); the message says why."""
 
 
+class _PortRace(Exception):
+    """A port found free was taken by the time rerun bound it (another server starting
+    at the same moment)."""
+
+
+START_ATTEMPTS = 3
+"""Starts of the rerun server tried when ports found free are taken as it starts (only
+for ports not asked for: each new attempt picks them again)."""
+
 SPAWN_PORT = 9876
 """The port a spawned native viewer listens on (rerun's default)."""
 
@@ -225,6 +234,21 @@ class WebServer:
 
     def __init__(self, bind: str = DEFAULT_BIND, grpc_port: int | None = None,
                  web_port: int | None = None) -> None:
+        for attempt in range(START_ATTEMPTS):
+            try:
+                self._start(bind, grpc_port, web_port)
+                return
+            except _PortRace:
+                if (grpc_port is not None and web_port is not None) or \
+                        attempt == START_ATTEMPTS - 1:
+                    raise WebServerError(
+                        f"the rerun web server ({bind}, ports {self.grpc_port} and "
+                        f"{self.web_port}) did not start: a port was taken by another "
+                        "program as it started (choose others with --web-port/--grpc-port)"
+                    ) from None
+
+    def _start(self, bind: str, grpc_port: int | None, web_port: int | None) -> None:
+        """One attempt; :class:`_PortRace` if rerun found a port taken as it started."""
         self.bind = bind
         self.grpc_port = _pick_port(bind, grpc_port, DEFAULT_GRPC_PORT, "--grpc-port")
         self.web_port = _pick_port(bind, web_port, DEFAULT_WEB_PORT, "--web-port",
@@ -250,10 +274,10 @@ class WebServer:
         threading.Thread(target=self._watch, name="rerun-server", daemon=True).start()
         if not self._up.wait(SERVER_START_S) or self.proc.poll() is not None or self._taken:
             self.stop()
-            why = ("a port was taken by another program as it started (choose others with "
-                   "--web-port/--grpc-port)" if self._taken else self._last or "no output")
+            if self._taken:
+                raise _PortRace
             raise WebServerError(f"the rerun web server ({bind}, ports {self.grpc_port} and "
-                                 f"{self.web_port}) did not start: {why}")
+                                 f"{self.web_port}) did not start: {self._last or 'no output'}")
 
     def _watch(self) -> None:
         """Wait for both "listening" lines, then pass on rerun's warnings and errors."""
@@ -266,6 +290,7 @@ class WebServer:
                 # rerun then points at whoever holds the port: that is not our server
                 self._taken = True
                 self._up.set()
+                continue
             for mark in ("Listening for gRPC", "Hosting a web-viewer"):
                 if mark in text:
                     seen.add(mark)
