@@ -127,7 +127,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
         signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        code = _dispatch(args)
+        try:
+            code = _dispatch(args)
+        except SystemExit as exc:  # argparse: --help, or a usage error (said already)
+            code = _exit_code(exc)
         sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
     except BrokenPipeError:
         _stdout_to_devnull()
@@ -152,6 +155,14 @@ def _dispatch(args: list[str]) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt:
         return 130
+
+
+def _exit_code(exc: SystemExit) -> int:
+    """The exit code a :class:`SystemExit` asks for (a message is printed, then 1)."""
+    if exc.code is None or isinstance(exc.code, int):
+        return int(exc.code or 0)
+    print(exc.code, file=sys.stderr)
+    return 1
 
 
 def _stdout_to_devnull() -> None:

@@ -88,7 +88,8 @@ def agent(argv: list[str]) -> int:
     add_role_args(ap)
     ap.add_argument("--id", dest="ids", type=int, action="append", required=True,
                     help="agent id from the scenario (repeatable: several agents, one process)")
-    ap.add_argument("--on-world-loss", choices=("exit", "wait"), default="exit")
+    ap.add_argument("--on-world-loss", choices=("exit", "wait"), default="exit",
+                    help="when the world goes away: exit, or wait for it to come back")
     ap.add_argument("--world-loss-timeout", type=float, default=30.0, metavar="S",
                     help="with --on-world-loss wait: exit if the world is not back within S s")
     ap.add_argument("--view-rrd", metavar="PATH",

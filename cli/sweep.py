@@ -50,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a_i uniform in [1-S, 1+S] (default 0.1)")
     ap.add_argument("--rotation-spread", type=float, default=0.2, metavar="R",
                     help="r_i uniform in [-R, R] radians (default 0.2)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="seed of the random draws")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--out", help="directory for sweep.json (and sweep.png with --map)")
     ap.add_argument("--map", metavar="S1,S2,... x R1,R2,...",

@@ -372,8 +372,11 @@ def main(argv: list[str]) -> int:
                     help="which host runs the world and which agents")
     ap.add_argument("--out", required=True, metavar="DIR", help="bundles go to DIR/<host>/")
     ap.add_argument("--run-id", default="", help="run id (default: fresh)")
-    ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
-    ap.add_argument("--speed", type=float, default=1.0)
+    ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                    help="lockstep: the world waits for every agent's command each tick; "
+                         "realtime: it steps on the wall clock")
+    ap.add_argument("--speed", type=float, default=1.0,
+                    help="realtime: simulation seconds per wall second")
     ap.add_argument("--duration", type=float, help="override run.duration (s)")
     args = ap.parse_args(argv)
     if not args.speed > 0:

@@ -124,8 +124,10 @@ def main(argv: list[str]) -> int:
     """``driftswarm delay-proxy --listen HOST:PORT --to HOST:PORT --delay S``."""
     ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="driftswarm delay-proxy",
                                  description="TCP relay adding a fixed delay each way")
-    ap.add_argument("--listen", type=_hostport, required=True, metavar="HOST:PORT")
-    ap.add_argument("--to", type=_hostport, required=True, metavar="HOST:PORT")
+    ap.add_argument("--listen", type=_hostport, required=True, metavar="HOST:PORT",
+                    help="address to accept connections on")
+    ap.add_argument("--to", type=_hostport, required=True, metavar="HOST:PORT",
+                    help="address each connection is relayed to")
     ap.add_argument("--delay", type=_delay, required=True, metavar="S",
                     help="seconds each chunk is held, in each direction")
     args = ap.parse_args(argv)

@@ -50,17 +50,22 @@ def build_parser() -> argparse.ArgumentParser:
                                           "run id and endpoint from meta.json, the credentials "
                                           "from secrets/tool.json5); or give --run-id and "
                                           "--connect")
-    ap.add_argument("--run-id")
-    ap.add_argument("--agent", type=int, required=True)
-    ap.add_argument("--kind", required=True, choices=tuple(FAULT_KINDS))
+    ap.add_argument("--run-id", help="the run's id (without RUN; with --connect)")
+    ap.add_argument("--agent", type=int, required=True, help="the agent's id")
+    ap.add_argument("--kind", required=True, choices=tuple(FAULT_KINDS),
+                    help="the fault's kind (as in a scenario's [[faults]])")
     ap.add_argument("--value", type=_value, help="number, or comma-separated vector")
-    ap.add_argument("--std", type=float)
-    ap.add_argument("--seed", type=int)
-    ap.add_argument("--neighbour", type=int)
-    ap.add_argument("--target", choices=("measurements", "commands"))
-    ap.add_argument("--probability", type=float)
-    ap.add_argument("--restart-after", type=float)
-    ap.add_argument("--mode", choices=("constant", "random", "malformed"))
+    ap.add_argument("--std", type=float, help="noise: standard deviation")
+    ap.add_argument("--seed", type=int, help="noise, loss, rogue: random stream seed")
+    ap.add_argument("--neighbour", type=int, help="dropout: the neighbour's id")
+    ap.add_argument("--target", choices=("measurements", "commands"),
+                    help="delay: what is delayed")
+    ap.add_argument("--probability", type=float,
+                    help="loss: probability that each outgoing command is dropped")
+    ap.add_argument("--restart-after", type=float,
+                    help="crash: restart after this many simulation seconds")
+    ap.add_argument("--mode", choices=("constant", "random", "malformed"),
+                    help="rogue: what the agent sends")
     ap.add_argument("--at", type=float, help="simulation time to start (default: now)")
     ap.add_argument("--until", type=float, help="simulation time to end")
     ap.add_argument("--for", dest="duration", type=float, help="duration (s) instead of --until")

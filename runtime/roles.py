@@ -35,7 +35,10 @@ def add_role_args(ap: argparse.ArgumentParser, *, timing: bool = True) -> None:
     ap.add_argument("--scenario", required=True, help="scenario TOML file")
     ap.add_argument("--run-id", help="run namespace (default: the scenario name)")
     if timing:
-        ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+        ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                        help="lockstep: the world waits for every agent's command each tick; "
+                             "realtime: it steps on the wall clock (every process of a run "
+                             "must be told the same)")
         ap.add_argument("--speed", type=float, default=1.0,
                         help="realtime: sim seconds per wall s")
     add_bus_args(ap)
