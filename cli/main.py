@@ -126,17 +126,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
         signal.signal(signal.SIGINT, signal.default_int_handler)
+    exiting = False  # argparse's --help or usage error: SystemExit, raised again below
     try:
         try:
             code = _dispatch(args)
-        except SystemExit as exc:  # argparse: --help, or a usage error (said already)
-            code = _exit_code(exc)
+        except SystemExit as exc:
+            code, exiting = _exit_code(exc), True
         sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
     except BrokenPipeError:
         _stdout_to_devnull()
         code = EXIT_BROKEN_PIPE
     if argv is None and args and args[0] in ENDS_WITHOUT_FINALIZATION:
         _exit_now(code)
+    if exiting:
+        raise SystemExit(code)
     return code
 
 

@@ -185,6 +185,8 @@ def live(scen: Scenario, run_id: str, spec: Any, session: Any, stop: threading.E
     SIGTERM); every other sink is closed when the run ends.
     """
     keys = Keys(run_id)
+    if spec.kind == "web":
+        print("driftswarm viz: starting the web viewer ...", file=sys.stderr, flush=True)
     sink = _make_sink(spec, scen, run_id)
     if getattr(sink, "url", None):
         print(f"driftswarm viz: web viewer at {sink.url}", file=sys.stderr, flush=True)
