@@ -98,7 +98,9 @@ def viz(argv: list[str]) -> int:
 
     prog = "driftswarm viz"
     ap = argparse.ArgumentParser(prog=prog, formatter_class=HelpFormatter,
-                                 description="live rerun view of a run")
+                                 description="A live rerun view of a running swarm, as its own process "
+                                             "on the run's bus. Without a display the web viewer is "
+                                             "served instead.")
     add_role_args(ap, timing=False)
     add_sink_args(ap)
     args = ap.parse_args(argv)
@@ -123,11 +125,14 @@ def view(argv: list[str]) -> int:
 
     prog = "driftswarm view"
     ap = argparse.ArgumentParser(prog=prog, formatter_class=HelpFormatter,
-                                 description="replay a run into rerun")
+                                 description="Replay a recorded run into the rerun viewer: the swarm, the "
+                                             "predicted shape, the error norms and the events. Without "
+                                             "a display the web viewer is served instead.")
     ap.add_argument("run", help="run directory")
     add_sink_args(ap)
     ap.add_argument("--for", dest="serve_for", type=float, metavar="SECONDS",
-                    help="with --web: stop serving after SECONDS (default: until Ctrl-C)")
+                    help="with the web viewer: stop serving after SECONDS (default: "
+                         "until Ctrl-C)")
     args = ap.parse_args(argv)
     from driftswarm.viz.display import has_display
 
