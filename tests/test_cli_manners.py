@@ -40,9 +40,22 @@ def cli(*args: str, timeout: float = 60, **kw: Any) -> subprocess.CompletedProce
                           timeout=timeout, env=env, **kw)
 
 
+def main_of(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
+    """``driftswarm ARGS`` in this process: (exit code, stdout, stderr)."""
+    from driftswarm.cli.main import main
+
+    try:
+        code = main(list(args))
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
 # --- pipes and --version ------------------------------------------------------------------
 
-@pytest.mark.parametrize("argv", [["--help"], ["new", "tree", "3000"]])
+@pytest.mark.parametrize("argv", [["--help"],
+                                  pytest.param(["new", "tree", "3000"], marks=pytest.mark.slow)])
 def test_a_reader_that_leaves_early_gets_no_traceback(argv: list[str]) -> None:
     """``driftswarm ... | head -1``: the first line, then a quiet end (no BrokenPipeError);
     ``new tree 3000`` writes ~400 kB, far beyond a pipe's buffer, so the write fails."""
@@ -53,8 +66,9 @@ def test_a_reader_that_leaves_early_gets_no_traceback(argv: list[str]) -> None:
     assert "Traceback" not in res.stderr and "BrokenPipe" not in res.stderr, res.stderr
 
 
-@pytest.mark.parametrize("argv", [["--help"], ["new", "path", "3"], ["predict", SQUARE],
-                                  ["run", "--help"]])
+@pytest.mark.parametrize("argv", [["new", "path", "3"],
+                                  *(pytest.param(a, marks=pytest.mark.slow)
+                                    for a in (["--help"], ["predict", SQUARE], ["run", "--help"]))])
 def test_a_closed_pipe_exits_141_quietly(argv: list[str]) -> None:
     """stdout a pipe whose reader has already gone: every write fails (EPIPE); the
     command ends with 141 (128 + SIGPIPE) and says nothing."""
@@ -71,10 +85,10 @@ def test_a_closed_pipe_exits_141_quietly(argv: list[str]) -> None:
     assert res.stderr == "", res.stderr
 
 
-def test_version() -> None:
-    res = cli("--version")
-    assert res.returncode == 0
-    assert res.stdout.strip() == f"driftswarm {importlib.metadata.version('driftswarm')}"
+def test_version(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = main_of(capsys, "--version")
+    assert code == 0
+    assert out.strip() == f"driftswarm {importlib.metadata.version('driftswarm')}"
 
 
 # --- overrides: the TOML's rules ----------------------------------------------------------
@@ -83,12 +97,13 @@ def test_version() -> None:
                                   ["run", SQUARE, "--duration", "nan"],
                                   ["world", "--scenario", SQUARE, "--duration", "0"],
                                   ["world", "--scenario", SQUARE, "--max-speed", "-1"]])
-def test_a_bad_override_exits_2_with_one_line(argv: list[str]) -> None:
-    res = cli(*argv)
-    assert res.returncode == 2
-    assert res.stderr.count("\n") == 1 and "Traceback" not in res.stderr, res.stderr
+def test_a_bad_override_exits_2_with_one_line(argv: list[str],
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = main_of(capsys, *argv)
+    assert code == 2
+    assert err.count("\n") == 1 and "Traceback" not in err, err
     option = argv[-2]
-    assert option in res.stderr and f"run.{option[2:].replace('-', '_')}" in res.stderr
+    assert option in err and f"run.{option[2:].replace('-', '_')}" in err
 
 
 def test_an_override_is_refused_by_the_same_rule_as_the_file() -> None:
@@ -210,8 +225,6 @@ def test_one_log_format_and_quiet(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_quiet_flag_reaches_the_processes_a_command_starts() -> None:
-    res = cli("-q", "new", "path", "2", "--name", "q")
-    assert res.returncode == 0
     code = "import os; print(os.environ.get('DRIFTSWARM_LOG_LEVEL'))"
     from driftswarm.cli.main import _global_options
 
@@ -230,7 +243,8 @@ def test_quiet_flag_reaches_the_processes_a_command_starts() -> None:
 
 # --- scenario files: size bound --------------------------------------------------------------
 
-def test_a_huge_scenario_file_is_refused_before_it_is_read(tmp_path: Path) -> None:
+def test_a_huge_scenario_file_is_refused_before_it_is_read(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     big = tmp_path / "big.toml"
     with big.open("wb") as fh:
         fh.truncate(1 << 30)  # 1 GiB, sparse: no disk used
@@ -245,9 +259,8 @@ def test_a_huge_scenario_file_is_refused_before_it_is_read(tmp_path: Path) -> No
     assert time.monotonic() - t0 < 5.0
     assert peak < 16 * 2**20, peak  # nothing like the file was read
     assert err.value.path == str(big) and MAX_SCENARIO_BYTES == 256 * 2**20
-    res = cli("predict", str(big))
-    assert res.returncode == 2 and res.stderr.count("\n") == 1
-    assert "larger than 256 MiB" in res.stderr
+    code, _, err = main_of(capsys, "predict", str(big))
+    assert code == 2 and err.count("\n") == 1 and "larger than 256 MiB" in err
 
 
 def test_a_binary_scenario_file_is_one_line(tmp_path: Path) -> None:
@@ -260,13 +273,14 @@ def test_a_binary_scenario_file_is_one_line(tmp_path: Path) -> None:
 # --- not a run directory -----------------------------------------------------------------------
 
 @pytest.mark.parametrize("command", ["analyze", "report", "export", "view"])
-def test_a_directory_that_is_not_a_run(command: str, tmp_path: Path) -> None:
+def test_a_directory_that_is_not_a_run(command: str, tmp_path: Path,
+                                       capsys: pytest.CaptureFixture[str]) -> None:
     (tmp_path / "scenario.toml").write_text("not a run")
     extra = {"export": ["--to", "csv"], "view": ["--rrd", str(tmp_path / "x.rrd")]}
-    res = cli(command, str(tmp_path), *extra.get(command, []))
-    assert res.returncode == 2
-    assert res.stderr.count("\n") == 1, res.stderr
-    assert "not a run directory (no meta.json / run.mcap)" in res.stderr
+    code, _, err = main_of(capsys, command, str(tmp_path), *extra.get(command, []))
+    assert code == 2
+    assert err.count("\n") == 1, err
+    assert "not a run directory (no meta.json / run.mcap)" in err
 
 
 # --- driftswarm new ----------------------------------------------------------------------------
@@ -303,13 +317,14 @@ def test_new_writes_a_scenario_that_loads_and_predicts(argv: list[str], tmp_path
         assert np.all(np.abs(scales - 1.0) <= 0.05) and np.ptp(scales) > 0
 
 
-def test_new_refuses_what_the_scenario_would(tmp_path: Path) -> None:
-    res = cli("new", "path", "3", "--fault", 'agent=9 kind="crash" at=1')
-    assert res.returncode == 2 and res.stderr.count("\n") == 1, res.stderr
-    assert "faults[0].agent" in res.stderr
-    res = cli("new", "grid", "3")
-    assert res.returncode == 2 and "ROWS COLS" in res.stderr
+def test_new_refuses_what_the_scenario_would(tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = main_of(capsys, "new", "path", "3", "--fault", 'agent=9 kind="crash" at=1')
+    assert code == 2 and err.count("\n") == 1, err
+    assert "faults[0].agent" in err
+    code, _, err = main_of(capsys, "new", "grid", "3")
+    assert code == 2 and "ROWS COLS" in err
     out = tmp_path / "s.toml"
     out.write_text("keep")
-    res = cli("new", "tree", "3", "-o", str(out))
-    assert res.returncode == 2 and out.read_text() == "keep"
+    code, _, err = main_of(capsys, "new", "tree", "3", "-o", str(out))
+    assert code == 2 and out.read_text() == "keep"

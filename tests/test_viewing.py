@@ -129,12 +129,33 @@ def test_view_without_display_serves_the_web_viewer(square_run: Path) -> None:
     assert "web viewer at http://127.0.0.1:" in err
 
 
-def test_spawn_without_display_exits_2_with_the_fix(square_run: Path) -> None:
-    res = subprocess.run([DRIFTSWARM, "view", str(square_run), "--spawn"], env=headless_env(),
-                         capture_output=True, text=True, timeout=60)
-    assert res.returncode == 2
-    assert res.stderr.count("\n") == 1, res.stderr
-    assert "no display" in res.stderr and "--web" in res.stderr and "--rrd" in res.stderr
+@pytest.fixture
+def fake_run(tmp_path: Path) -> Path:
+    """A directory that passes for a run until its recording is read."""
+    (tmp_path / "run.mcap").write_bytes(b"")
+    return tmp_path
+
+
+def main_of(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str]:
+    """``driftswarm ARGS`` in this process: (exit code, stderr)."""
+    from driftswarm.cli.main import main
+
+    try:
+        code = main(list(args))
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    return code, capsys.readouterr().err
+
+
+def test_spawn_without_display_exits_2_with_the_fix(fake_run: Path,
+                                                    monkeypatch: pytest.MonkeyPatch,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    code, err = main_of(capsys, "view", str(fake_run), "--spawn")
+    assert code == 2
+    assert err.count("\n") == 1, err
+    assert "no display" in err and "--web" in err and "--rrd" in err
 
 
 @pytest.mark.multiprocess
@@ -151,15 +172,15 @@ def test_a_native_viewer_that_cannot_open_a_window_is_one_line(square_run: Path)
 
 # --- taken ports ------------------------------------------------------------------------
 
-def test_a_port_asked_for_that_is_taken_exits_2(square_run: Path) -> None:
+def test_a_port_asked_for_that_is_taken_exits_2(fake_run: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
     with occupied_port() as s:
         port = s.getsockname()[1]
-        res = subprocess.run([DRIFTSWARM, "view", str(square_run), "--web", "--web-port",
-                              str(port), "--for", "0"], env=headless_env(),
-                             capture_output=True, text=True, timeout=60)
-    assert res.returncode == 2
-    assert res.stderr.count("\n") == 1, res.stderr
-    assert f"port {port} on 127.0.0.1 is taken" in res.stderr and "http" not in res.stderr
+        code, err = main_of(capsys, "view", str(fake_run), "--web", "--web-port", str(port),
+                            "--for", "0")
+    assert code == 2
+    assert err.count("\n") == 1, err
+    assert f"port {port} on 127.0.0.1 is taken" in err and "http" not in err
 
 
 def test_a_taken_default_port_gives_a_free_one() -> None:
