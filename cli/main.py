@@ -11,7 +11,10 @@ import os
 import signal
 import sys
 
-if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+AS_COMMAND = os.path.basename(sys.argv[0]) in ("driftswarm", "__main__.py")
+"""Imported by the ``driftswarm`` console script or ``python -m driftswarm`` (not by a
+test or a notebook)."""
+if AS_COMMAND and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
     # Ctrl-C while the modules load (a second or two): a quiet exit, not a traceback
     # from the console script's import; main() gives SIGINT back to the commands
     signal.signal(signal.SIGINT, lambda *_: os._exit(130))
