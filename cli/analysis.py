@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from driftswarm.runtime.helptext import HelpFormatter
+from driftswarm.runtime.proc import say
 from driftswarm.runtime.run_data import NotARunError, RunData, load_run, run_dir_of
 
 
@@ -24,7 +25,7 @@ def _load(prog: str, run: str) -> RunData | None:
     except NotARunError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return None
-    print(f"{prog}: reading {run_dir / 'run.mcap'} ...", file=sys.stderr, flush=True)
+    say(f"{prog}: reading {run_dir / 'run.mcap'} ...")
     return load_run(run_dir)
 
 
@@ -88,7 +89,7 @@ def report(argv: list[str]) -> int:
         return 2
     out = Path(args.out) if args.out else run.path
     out.mkdir(parents=True, exist_ok=True)
-    print(f"{prog}: drawing {out / 'report.png'} ...", file=sys.stderr, flush=True)
+    say(f"{prog}: drawing {out / 'report.png'} ...")
     figure(run, res, out / "report.png")
     (out / "report.md").write_text(markdown(res, run))
     print(f"{prog}: wrote {out / 'report.png'} and {out / 'report.md'}", file=sys.stderr)
@@ -120,7 +121,7 @@ def export(argv: list[str]) -> int:
         if run is None:
             return 2
         out = Path(args.out) if args.out else run.path
-        print(f"{prog}: writing {args.to} to {out} ...", file=sys.stderr, flush=True)
+        say(f"{prog}: writing {args.to} to {out} ...")
         paths = export_run(run, args.to, out)
     except (OSError, ValueError, ExportError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)

@@ -15,7 +15,7 @@ import threading
 from typing import Any
 
 from driftswarm.runtime.helptext import HelpFormatter
-from driftswarm.runtime.proc import stop_on_signals
+from driftswarm.runtime.proc import say, stop_on_signals
 from driftswarm.runtime.run_data import NotARunError, run_dir_of
 from driftswarm.schema.scenario import load_scenario
 from driftswarm.viz.view import DEFAULT_EVERY, live, replay
@@ -48,8 +48,8 @@ def sink_spec(prog: str, args: argparse.Namespace) -> Any:
             print(f"{prog}: error: --spawn: {NO_DISPLAY}; use --web (the web viewer) or "
                   "--rrd FILE", file=sys.stderr)
             raise SystemExit(2)
-        print(f"{prog}: {NO_DISPLAY}: serving the web viewer instead (--rrd FILE saves "
-              "without a viewer)", file=sys.stderr, flush=True)
+        say(f"{prog}: {NO_DISPLAY}: serving the web viewer instead (--rrd FILE saves "
+            "without a viewer)")
         args.web = True
     if args.web:
         return SinkSpec("web", web_port=args.web_port, grpc_port=args.grpc_port,
@@ -148,8 +148,7 @@ def view(argv: list[str]) -> int:
     spec = checked_sink_spec(prog, args)
     stop = stop_on_signals(**viewer_signals())
     if spec.kind == "web":
-        print(f"{prog}: starting the web viewer and replaying {run_dir} ...", file=sys.stderr,
-              flush=True)
+        say(f"{prog}: starting the web viewer and replaying {run_dir} ...")
     try:
         view = replay(run_dir, spec, args.every, stop)
     except ViewerError as exc:
@@ -158,7 +157,7 @@ def view(argv: list[str]) -> int:
     if stop.is_set():
         view.sink.stop_serving()
         return 130
-    print(f"{prog}: replayed {view.logged} steps", file=sys.stderr, flush=True)
+    say(f"{prog}: replayed {view.logged} steps")
     if spec.kind == "web":
         until = "Ctrl-C" if args.serve_for is None else f"{args.serve_for:g} s pass or Ctrl-C"
         print(f"{prog}: web viewer at {view.sink.url}", file=sys.stderr)

@@ -148,6 +148,13 @@ def log_level() -> int:
     return level if isinstance(level, int) else logging.INFO
 
 
+def say(text: str) -> None:
+    """A progress or info line on stderr, left out under ``driftswarm -q`` (the level of
+    :func:`log_level` above INFO)."""
+    if log_level() <= logging.INFO:
+        print(text, file=sys.stderr, flush=True)
+
+
 def setup_logging(name: str, level: str | None = None) -> logging.Logger:
     """Log lines on stderr in the command line's one format, at ``level`` (default: the
     level of :func:`log_level`)."""

@@ -210,7 +210,8 @@ def test_export_description_is_whole(monkeypatch: pytest.MonkeyPatch) -> None:
 
 # --- logging --------------------------------------------------------------------------------
 
-def test_one_log_format_and_quiet(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_one_log_format_and_quiet(monkeypatch: pytest.MonkeyPatch,
+                                  capsys: pytest.CaptureFixture[str]) -> None:
     from driftswarm.runtime import proc
 
     fmt = proc._Formatter()
@@ -220,8 +221,12 @@ def test_one_log_format_and_quiet(monkeypatch: pytest.MonkeyPatch) -> None:
     assert fmt.format(rec) == "driftswarm agent[2]: up"
     monkeypatch.setenv(proc.LOG_LEVEL_ENV, "WARNING")
     assert proc.log_level() == logging.WARNING
+    proc.say("driftswarm export: writing ...")  # a progress line: left out under -q
+    assert capsys.readouterr().err == ""
     monkeypatch.setenv(proc.LOG_LEVEL_ENV, "DEBUG")
     assert proc.log_level() == logging.DEBUG
+    proc.say("driftswarm export: writing ...")
+    assert capsys.readouterr().err == "driftswarm export: writing ...\n"
 
 
 def test_quiet_flag_reaches_the_processes_a_command_starts() -> None:

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from driftswarm.runtime.proc import say
 from driftswarm.schema.assembly import StateAssembler
 from driftswarm.schema.codec import decode, decode_batch
 from driftswarm.schema.keys import KeyRouter, Keys
@@ -186,7 +187,7 @@ def live(scen: Scenario, run_id: str, spec: Any, session: Any, stop: threading.E
     """
     keys = Keys(run_id)
     if spec.kind == "web":
-        print("driftswarm viz: starting the web viewer ...", file=sys.stderr, flush=True)
+        say("driftswarm viz: starting the web viewer ...")
     sink = _make_sink(spec, scen, run_id)
     if getattr(sink, "url", None):
         print(f"driftswarm viz: web viewer at {sink.url}", file=sys.stderr, flush=True)
