@@ -32,6 +32,7 @@ from driftswarm.analysis.robustness_map import (
     text_summary,
 )
 from driftswarm.analysis.sweep_workers import PARALLEL_MIN_SECONDS, default_workers, sweep_workers, unit_size
+from driftswarm.runtime.helptext import HelpFormatter, description
 from driftswarm.schema.scenario import ScenarioError, load_scenario
 from driftswarm.theory.model import build_model, check_scenario
 from driftswarm.theory.robustness import (
@@ -41,14 +42,15 @@ from driftswarm.theory.robustness import (
 
 def build_parser() -> argparse.ArgumentParser:
     """The options of ``driftswarm sweep``."""
-    ap = argparse.ArgumentParser(prog="driftswarm sweep", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="driftswarm sweep", formatter_class=HelpFormatter,
+                                 description=description(__doc__))
     ap.add_argument("scenario", help="scenario TOML file")
     ap.add_argument("--draws", type=int, default=1000, help="draws (per grid cell with --map)")
     ap.add_argument("--scale-spread", type=float, default=0.1, metavar="S",
                     help="a_i uniform in [1-S, 1+S] (default 0.1)")
     ap.add_argument("--rotation-spread", type=float, default=0.2, metavar="R",
                     help="r_i uniform in [-R, R] radians (default 0.2)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="seed of the random draws")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--out", help="directory for sweep.json (and sweep.png with --map)")
     ap.add_argument("--map", metavar="S1,S2,... x R1,R2,...",

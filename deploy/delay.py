@@ -21,6 +21,8 @@ import sys
 import time
 from collections import deque
 
+from driftswarm.runtime.helptext import HelpFormatter
+
 CHUNK = 65536
 
 
@@ -120,10 +122,12 @@ async def serve(listen: tuple[str, int], to: tuple[str, int], delay: float,
 
 def main(argv: list[str]) -> int:
     """``driftswarm delay-proxy --listen HOST:PORT --to HOST:PORT --delay S``."""
-    ap = argparse.ArgumentParser(prog="driftswarm delay-proxy",
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="driftswarm delay-proxy",
                                  description="TCP relay adding a fixed delay each way")
-    ap.add_argument("--listen", type=_hostport, required=True, metavar="HOST:PORT")
-    ap.add_argument("--to", type=_hostport, required=True, metavar="HOST:PORT")
+    ap.add_argument("--listen", type=_hostport, required=True, metavar="HOST:PORT",
+                    help="address to accept connections on")
+    ap.add_argument("--to", type=_hostport, required=True, metavar="HOST:PORT",
+                    help="address each connection is relayed to")
     ap.add_argument("--delay", type=_delay, required=True, metavar="S",
                     help="seconds each chunk is held, in each direction")
     args = ap.parse_args(argv)

@@ -35,7 +35,10 @@ def add_role_args(ap: argparse.ArgumentParser, *, timing: bool = True) -> None:
     ap.add_argument("--scenario", required=True, help="scenario TOML file")
     ap.add_argument("--run-id", help="run namespace (default: the scenario name)")
     if timing:
-        ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+        ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                        help="lockstep: the world waits for every agent's command each tick; "
+                             "realtime: it steps on the wall clock (every process of a run "
+                             "must be told the same)")
         ap.add_argument("--speed", type=float, default=1.0,
                         help="realtime: sim seconds per wall s")
     add_bus_args(ap)
@@ -66,7 +69,8 @@ def role_bus(args: argparse.Namespace, *, listen: bool = False) -> BusOptions:
     return bus_options(args, default_connect=(DEFAULT_ENDPOINT,))
 
 
-def role_main(prog: str, bus: BusOptions, run: Callable[[Any, threading.Event], int]) -> int:
+def role_main(prog: str, bus: BusOptions, run: Callable[[Any, threading.Event], int],
+              **signals: Any) -> int:
     """Stop on SIGINT/SIGTERM, join the bus, run the role, close the session.
 
     Parameters
@@ -77,7 +81,9 @@ def role_main(prog: str, bus: BusOptions, run: Callable[[Any, threading.Event], 
         From :func:`role_bus`.
     run : callable
         ``run(session, stop) -> exit code``.
+    **signals
+        Passed to :func:`~driftswarm.runtime.proc.stop_on_signals` (a viewer's hard exit).
     """
-    stop = stop_on_signals()
+    stop = stop_on_signals(**signals)
     with open_session(bus, prog) as session:
         return run(session, stop)
