@@ -91,6 +91,20 @@ def test_no_tracked_symlinks() -> None:
     assert not links, f"tracked symlinks: {links}"
 
 
+PAIRED_NAMES = {"__init__", "__main__", "core", "node"}
+"""Names more than one package may use: the package files, and agents'/world's "a pure
+core each, and a thin Zenoh node around it" (one floor, one pattern)."""
+
+
+def test_no_two_modules_share_a_name() -> None:
+    """A module's file name says what it holds, once in the whole tree (bench included)."""
+    seen: dict[str, list[str]] = {}
+    for mod, path in all_modules().items():
+        seen.setdefault(path.stem, []).append(mod)
+    dup = {k: v for k, v in seen.items() if len(v) > 1 and k not in PAIRED_NAMES}
+    assert not dup, f"modules sharing a name: {dup}"
+
+
 @pytest.mark.parametrize("pkg", [*FLOORS, "api"])
 def test_a_folder_imported_by_its_own_name_is_refused(pkg: str) -> None:
     """From the repository root, ``import agents.node`` would give a second module object
