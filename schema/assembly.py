@@ -67,11 +67,19 @@ class StateAssembler:
                 del self._pending[min(self._pending)]
             entry = _Pending(np.full((len(self.ids), self.m), np.nan),
                              np.zeros(len(self.ids), bool), st.t, st.final)
+            if st.headings is not None:
+                entry.headings = np.full(len(self.ids), np.nan)
+            if st.velocities is not None:
+                entry.velocities = np.full((len(self.ids), self.m), np.nan)
             self._pending[st.tick] = entry
         if st.t != entry.t:
             raise WireError("time-mismatch",
                             f"block of tick {st.tick} at t={st.t!r}, not {entry.t!r}")
         entry.pos[rows] = st.positions
+        if entry.headings is not None and st.headings is not None:
+            entry.headings[rows] = st.headings
+        if entry.velocities is not None and st.velocities is not None:
+            entry.velocities[rows] = st.velocities
         fresh = ~entry.got[rows]
         entry.filled += int(np.count_nonzero(fresh & self.needed[rows]))
         entry.got[rows] = True
@@ -79,7 +87,8 @@ class StateAssembler:
             return None
         for k in [k for k in self._pending if k <= st.tick]:
             del self._pending[k]
-        return State(self.run, st.tick, entry.t, self.ids, entry.pos, entry.final or st.final)
+        return State(self.run, st.tick, entry.t, self.ids, entry.pos, entry.final or st.final,
+                     entry.headings, entry.velocities)
 
     def _rows_of(self, block: tuple[int, ...]) -> NDArray[np.intp] | slice:
         """The scenario indices of a block's ids (remembered: blocks recur every tick)."""
@@ -109,4 +118,6 @@ class _Pending:
     t: float
     final: bool
     filled: int = 0
+    headings: FloatArray | None = None
+    velocities: FloatArray | None = None
 

@@ -64,6 +64,10 @@ def encode(msg: Message) -> bytes:
         pos = np.asarray(msg.positions, dtype=np.float64)
         base.update(tick=int(msg.tick), ids=list(msg.ids), m=int(pos.shape[1]),
                     p=_vec(pos), final=bool(msg.final))
+        if msg.headings is not None:
+            base["h"] = _vec(msg.headings)
+        if msg.velocities is not None:
+            base["vel"] = _vec(msg.velocities)
     elif isinstance(msg, Command):
         base.update(agent=int(msg.agent), tick=int(msg.tick), u=_vec(msg.u),
                     age=float(msg.age), seq=int(msg.seq))
@@ -315,7 +319,9 @@ def _state(d: dict[str, Any], run: str, t: float, dim: int | None,
     if ids is not None and sid != ids:
         raise WireError("unknown-agent", "state ids differ from the scenario's")
     pos = _array(d, "p", len(sid) * mm).reshape(len(sid), mm)
-    return State(run, tick, t, sid, pos, bool(_get(d, "final", bool)))
+    heads = _array(d, "h", len(sid)) if "h" in d else None
+    vel = _array(d, "vel", len(sid) * mm).reshape(len(sid), mm) if "vel" in d else None
+    return State(run, tick, t, sid, pos, bool(_get(d, "final", bool)), heads, vel)
 
 
 def _command(d: dict[str, Any], run: str, t: float, dim: int | None,

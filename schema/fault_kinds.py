@@ -12,7 +12,14 @@ by :func:`parse_fault` with the same rules. Finite but absurd values are refused
 the limit in the message: ``scale`` value ≤ :data:`SCALE_MAX`, ``rotation`` magnitude ≤
 :data:`ROTATION_MAX` rad, ``bias`` and ``rogue`` components within ±:data:`VALUE_MAX`,
 ``noise`` std ≤ :data:`NOISE_STD_MAX`, ``delay`` ≤ :data:`DELAY_MAX_S` s, ``crash``
-restart_after ≤ :data:`RESTART_MAX_S` s.
+restart_after ≤ :data:`RESTART_MAX_S` s, ``heading_bias`` magnitude ≤ :data:`ROTATION_MAX`
+rad, ``saturation`` and ``gain`` values in (0, :data:`BODY_PARAM_MAX`].
+
+Body faults (:mod:`driftswarm.schema.bodies`): ``heading_bias`` sets a unicycle's heading
+bias b while it is on (the agent's estimate is θ + value; a law effect); ``saturation``
+switches one of its body's limits on (``limit = "max_speed"``, ``"max_turn_rate"`` or
+``"max_accel"``, at ``value``) and ``gain`` steps a velocity-tracking body's inner-loop
+gain to ``value``: both act in the world (:class:`BodyEffect`), on scheduled faults.
 """
 
 from __future__ import annotations
@@ -76,6 +83,15 @@ class LawEffect(enum.Enum):
     ROTATION = "rotation"      # R_i := R(value)
     BIAS = "bias"              # every measurement + value
     DROP_LINK = "drop-link"    # the agent stops seeing one neighbour (directed graph)
+    HEADING_BIAS = "heading-bias"  # a unicycle's heading estimate is θ + value
+
+
+class BodyEffect(enum.Enum):
+    """What a fault changes in the world's body while it is on."""
+
+    NONE = "none"
+    LIMIT = "limit"            # a body limit (speed, turn rate, acceleration) := value
+    GAIN = "gain"              # the inner loop's gain := value
 
 
 class AgentEffect(enum.Enum):
@@ -130,6 +146,7 @@ class FaultKind:
     law: LawEffect = LawEffect.NONE
     agent: AgentEffect = AgentEffect.NONE
     rule: Rule = Rule.LAW
+    body: BodyEffect = BodyEffect.NONE
 
 
 @dataclass(frozen=True)
@@ -164,6 +181,9 @@ class FaultSpec:
         ``crash``: simulation seconds until the agent is restarted; None: it stays down.
     mode : str
         ``rogue``: ``constant``, ``random`` or ``malformed``.
+    limit : str
+        ``saturation``: which body limit is switched on (``max_speed``,
+        ``max_turn_rate`` or ``max_accel``), to ``value``.
     """
 
     agent: int
@@ -178,6 +198,7 @@ class FaultSpec:
     probability: float = 0.0
     restart_after: float | None = None
     mode: str = "constant"
+    limit: str = ""
 
     @property
     def info(self) -> FaultKind:
@@ -295,6 +316,57 @@ def _loss(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -
     return {"probability": p}
 
 
+BODY_LIMITS = {"max_speed": "unicycle", "max_turn_rate": "unicycle",
+               "max_accel": "velocity_tracking"}
+"""``saturation``: the limits that can be switched on, and the body model each is for."""
+BODY_PARAM_MAX = 1e6
+"""``saturation`` and ``gain``: the largest value (as the scenario's body limits)."""
+
+
+def _body_model(scen: Scenario, agent: int) -> str | None:
+    """The agent's body model, when the scenario says (a full scenario does)."""
+    agents = getattr(scen, "agents", None)
+    if agents is None:
+        return None
+    return str(agents[scen.ids.index(agent)].body.model)
+
+
+def _heading_bias(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str,
+                  agent: int) -> dict[str, Any]:
+    """``value``: the new heading bias b (rad) of a unicycle, magnitude ≤ ROTATION_MAX."""
+    model = _body_model(scen, agent)
+    if model is not None and model != "unicycle":
+        raise rd.fail(f"{f}.kind", f"a heading_bias fault needs a unicycle body (agent "
+                                   f"{agent}'s is {model})")
+    val = rd.number(_need(rd, raw, f, "value"), f"{f}.value")
+    _at_most(rd, abs(val), f"{f}.value (its magnitude)", ROTATION_MAX)
+    return {"value": np.array(val)}
+
+
+def _saturation(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str,
+                agent: int) -> dict[str, Any]:
+    """``limit`` (one of :data:`BODY_LIMITS`, for the agent's body) and its ``value`` > 0."""
+    limit = _need(rd, raw, f, "limit")
+    if limit not in BODY_LIMITS:
+        raise rd.fail(f"{f}.limit", f"must be one of {', '.join(BODY_LIMITS)}, got {limit!r}")
+    model = _body_model(scen, agent)
+    if model is not None and model != BODY_LIMITS[limit]:
+        raise rd.fail(f"{f}.limit", f"{limit} is a limit of {BODY_LIMITS[limit]} bodies; "
+                                    f"agent {agent}'s body is {model}")
+    val = rd.number(_need(rd, raw, f, "value"), f"{f}.value", positive=True)
+    return {"limit": limit, "value": np.array(_at_most(rd, val, f"{f}.value", BODY_PARAM_MAX))}
+
+
+def _gain(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
+    """``value``: the new inner-loop gain (1/s) of a velocity-tracking body, > 0."""
+    model = _body_model(scen, agent)
+    if model is not None and model != "velocity_tracking":
+        raise rd.fail(f"{f}.kind", f"a gain fault needs a velocity_tracking body (agent "
+                                   f"{agent}'s is {model})")
+    val = rd.number(_need(rd, raw, f, "value"), f"{f}.value", positive=True)
+    return {"value": np.array(_at_most(rd, val, f"{f}.value", BODY_PARAM_MAX))}
+
+
 def _nothing(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str,
              agent: int) -> dict[str, Any]:
     return {}
@@ -348,6 +420,13 @@ FAULT_KINDS: dict[str, FaultKind] = {k.name: k for k in (
               rule=Rule.DOWN),
     FaultKind("rogue", ("mode", "value", "seed"), _rogue, lambda f: f"mode={f.mode}",
               agent=AgentEffect.ROGUE, rule=Rule.ROGUE),
+    FaultKind("heading_bias", ("value",), _heading_bias, lambda f: f"value={f.value_text()}",
+              law=LawEffect.HEADING_BIAS),
+    FaultKind("saturation", ("limit", "value"), _saturation,
+              lambda f: f"{f.limit}={f.value_text()}", body=BodyEffect.LIMIT,
+              rule=Rule.UNCHANGED),
+    FaultKind("gain", ("value",), _gain, lambda f: f"value={f.value_text()}",
+              body=BodyEffect.GAIN, rule=Rule.UNCHANGED),
 )}
 """Every fault kind, by name."""
 
@@ -424,5 +503,5 @@ def check_overlaps(rd: Reader, faults: tuple[FaultSpec, ...]) -> None:
         seen.setdefault((flt.agent, flt.kind), []).append((k, flt))
 
 
-__all__ = ["FAULT_KINDS", "AgentEffect", "FaultKind", "FaultSpec", "LawEffect", "Rule",
+__all__ = ["FAULT_KINDS", "AgentEffect", "BodyEffect", "FaultKind", "FaultSpec", "LawEffect", "Rule",
            "ScenarioError", "parse_fault"]

@@ -8,7 +8,9 @@ Schema versions: version 1 has the message types ``state``, ``cmd``, ``control``
 ``info``, ``event``, ``inject`` and ``ack``; version 2 (:data:`VERSION`) adds ``batch``
 (:class:`Batch`: the commands of every agent of one hosting process for one tick, as
 arrays). Each message carries the version that introduced its type, so the bytes of a
-version-1 type are unchanged; the decoder reads both versions.
+version-1 type are unchanged; the decoder reads both versions. A state's body fields
+(``headings``, ``velocities``) are optional keys of the same version: absent when None,
+so a run of integrators sends the bytes it always sent.
 """
 
 from __future__ import annotations
@@ -47,8 +49,15 @@ class State:
     ids : tuple of int
         Agent ids, in scenario order.
     positions : ndarray, shape (n, m)
+        Each agent's formation point (a unicycle's offset point).
     final : bool
         True on the last state of the run.
+    headings : ndarray, shape (n,), or None
+        Each body's heading θ (rad; 0 for bodies without one), when some body is a
+        unicycle (an optional field: absent from the bytes when None).
+    velocities : ndarray, shape (n, m), or None
+        Each velocity-tracking body's inner-loop velocity v (units / s; zero rows for
+        other bodies), when some body tracks velocity (optional, as ``headings``).
     """
 
     run: str
@@ -57,6 +66,8 @@ class State:
     ids: tuple[int, ...]
     positions: FloatArray
     final: bool = False
+    headings: FloatArray | None = None
+    velocities: FloatArray | None = None
 
 
 @dataclass(frozen=True)

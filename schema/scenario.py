@@ -20,13 +20,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from driftswarm.schema.bodies import INTEGRATOR, SENSING_FRAMES, BodySpec, read_bodies
 from driftswarm.schema.fault_kinds import FaultSpec, check_overlaps, read_fault
 from driftswarm.schema.validate import Reader, ScenarioError
 
 FloatArray = NDArray[np.float64]
 
-TOP_KEYS = ("name", "dim", "description", "agents", "edges", "maneuver", "run", "faults")
-AGENT_KEYS = ("id", "reference", "sensor", "initial", "rate")
+TOP_KEYS = ("name", "dim", "description", "agents", "edges", "maneuver", "run", "faults",
+            "bodies")
+AGENT_KEYS = ("id", "reference", "sensor", "initial", "rate", "body")
 SENSOR_KEYS = ("scale", "rotation")
 EDGE_KEYS = ("tail", "head", "weight")
 MANEUVER_KEYS = ("velocity", "kappa")
@@ -62,6 +64,9 @@ class AgentSpec:
     initial : ndarray, shape (m,) or None
     rate : float or None
         Control rate override (Hz) for realtime mode.
+    body : BodySpec
+        The agent's body (:mod:`driftswarm.schema.bodies`; an ideal integrator unless
+        ``[bodies]`` or its own ``body`` says otherwise).
     """
 
     id: int
@@ -70,6 +75,7 @@ class AgentSpec:
     rotation: FloatArray
     initial: FloatArray | None
     rate: float | None
+    body: BodySpec = INTEGRATOR
 
 
 @dataclass(frozen=True)
@@ -152,6 +158,9 @@ class Scenario:
         Where it was read from.
     source : str
         The TOML text as read.
+    sensing : str
+        ``"world"`` (default) or ``"body"``: the frame a unicycle's sensor works in
+        (:mod:`driftswarm.schema.bodies`).
     """
 
     name: str
@@ -164,6 +173,7 @@ class Scenario:
     path: str = ""
     source: str = ""
     description: str = ""
+    sensing: str = "world"
     _index: dict[int, int] = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -175,6 +185,11 @@ class Scenario:
     def ids(self) -> list[int]:
         """Agent ids in file order."""
         return [a.id for a in self.agents]
+
+    @property
+    def has_bodies(self) -> bool:
+        """Some agent's body is not an ideal integrator."""
+        return any(a.body.model != "integrator" for a in self.agents)
 
     def index_of(self, agent_id: int) -> int:
         """Position of an agent id in file order (KeyError if unknown)."""
@@ -237,6 +252,8 @@ def scenario_to_toml(scen: Scenario) -> str:
             entry["initial"] = a.initial.tolist()
         if a.rate is not None:
             entry["rate"] = a.rate
+        if a.body != INTEGRATOR:
+            entry["body"] = a.body.to_dict()
         agents.append(entry)
     doc["agents"] = agents
     doc["edges"] = [{"tail": e.tail, "head": e.head, "weight": e.weight} for e in scen.edges]
@@ -247,6 +264,8 @@ def scenario_to_toml(scen: Scenario) -> str:
     doc["run"] = {k: v for k, v in vars(scen.run).items() if v is not None}
     if scen.faults:
         doc["faults"] = [f.to_dict() for f in scen.faults]
+    if scen.sensing != SENSING_FRAMES[0]:
+        doc["bodies"] = {"sensing": scen.sensing}
     return str(rtoml.dumps(doc))
 
 
@@ -271,7 +290,8 @@ def parse_scenario(text: str, path: str = "<string>") -> Scenario:
 
     Sections are checked in this order, each stopping at its first problem: the top-level
     keys, ``name``/``description``/``dim``, ``[[agents]]``, ``[[edges]]`` (and that they
-    connect every agent), ``[maneuver]``, ``[run]``, ``[[faults]]``.
+    connect every agent), ``[maneuver]``, ``[run]``, ``[bodies]`` and each agent's
+    ``body``, ``[[faults]]``.
     """
     rd = Reader(path)
     doc = _parse_toml(text, path)
@@ -285,9 +305,14 @@ def parse_scenario(text: str, path: str = "<string>") -> Scenario:
                      [a.id for a in agents])
     maneuver = _read_maneuver(rd, doc["maneuver"], dim) if "maneuver" in doc else None
     run = _read_run(rd, doc.get("run", {}))
+    sensing = "world"
+    if "bodies" in doc or any(type(ra) is dict and "body" in ra for ra in doc["agents"]):
+        bodies, sensing = read_bodies(rd, doc.get("bodies", {}), doc["agents"], dim)
+        agents = [replace(a, body=b) if b is not a.body else a
+                  for a, b in zip(agents, bodies, strict=True)]
     scen = Scenario(name=name, dim=dim, agents=tuple(agents), edges=tuple(edges),
                     maneuver=maneuver, run=run, path=path, source=text,
-                    description=description, _index=index)
+                    description=description, sensing=sensing, _index=index)
     return replace(scen, faults=_read_faults(rd, doc.get("faults", []), scen))
 
 

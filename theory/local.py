@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 if TYPE_CHECKING:
     from driftswarm.schema.fault_kinds import FaultSpec
+    from driftswarm.theory.bodies import BodyLaw
     from driftswarm.theory.model import Model
     from driftswarm.theory.system import LinearSwarm
 
@@ -54,6 +55,9 @@ class LocalLaw:
         ``a_i > 0``, the sensor's scale.
     bias : ndarray, shape (m,)
         Constant offset added to every measurement (a ``bias`` fault; zeros normally).
+    body : BodyLaw or None
+        What the agent knows of its body when it is not an integrator
+        (:mod:`driftswarm.theory.bodies`); None: ``ṗ_i = u_i``.
     """
 
     agent: int
@@ -65,6 +69,7 @@ class LocalLaw:
     rotation: FloatArray
     scale: float = 1.0
     bias: FloatArray = field(default_factory=lambda: np.zeros(0))
+    body: BodyLaw | None = None
 
     def __post_init__(self) -> None:
         if self.bias.size == 0:
@@ -161,6 +166,8 @@ def local_laws(model: Model, ids: list[int] | None = None) -> list[LocalLaw]:
     ids : list of int, optional
         Scenario ids in scenario order (default: the indices).
     """
+    from driftswarm.theory.bodies import body_law
+
     graph, p_star, man = model.graph, model.p_star, model.maneuver
     scales, rotations = model.sensor_factors()
     m = p_star.shape[1]
@@ -176,7 +183,9 @@ def local_laws(model: Model, ids: list[int] | None = None) -> list[LocalLaw]:
                            for _, k, s in nbrs])
         out.append(LocalLaw(agent=i if ids is None else ids[i], index=i, neighbours=js,
                             zstar=zstar, weights=w, kappa_mu=km,
-                            rotation=np.array(rotations[i]), scale=float(scales[i])))
+                            rotation=np.array(rotations[i]), scale=float(scales[i]),
+                            body=None if model.bodies is None
+                            else body_law(model.bodies[i], model.sensing)))
     return out
 
 
@@ -186,8 +195,8 @@ def faulted_law(base: LocalLaw, active: list[FaultSpec], index_of: dict[int, int
 
     Each fault acts through its kind's :class:`~driftswarm.schema.fault_kinds.LawEffect`: a new
     scale ``a_i`` or misalignment ``R_i`` (the newest of each wins; the other part of the
-    sensor stays nominal), a measurement bias, or a neighbour no longer seen (one-way
-    dropout). Other kinds do not change the law.
+    sensor stays nominal), a measurement bias, a neighbour no longer seen (one-way
+    dropout), or a unicycle's heading bias. Other kinds do not change the law.
 
     Parameters
     ----------
@@ -218,6 +227,9 @@ def faulted_law(base: LocalLaw, active: list[FaultSpec], index_of: dict[int, int
     for f in by_effect.get(LawEffect.DROP_LINK, []):
         if f.neighbour is not None:
             law = law.without(index_of[f.neighbour])
+    hb = [f for f in by_effect.get(LawEffect.HEADING_BIAS, []) if f.value is not None]
+    if hb and law.body is not None:
+        law = replace(law, body=replace(law.body, heading_bias=float(hb[-1].value)))  # type: ignore[arg-type]
     return law
 
 

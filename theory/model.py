@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from driftswarm.schema.bodies import BodySpec
 from driftswarm.schema.scenario import Scenario, ScenarioError
 from driftswarm.theory.graph import Graph
 from driftswarm.theory.maneuver import Maneuver, ManeuverError, design_maneuver
@@ -41,6 +42,10 @@ class Model:
         ``a_i``; recovered from ``sensors`` as ``|det D_i|^(1/m)`` when not given.
     rotations : ndarray, shape (n, m, m), optional
         ``R_i``; ``D_i / a_i`` when not given.
+    bodies : tuple of BodySpec, optional
+        Every agent's body when some body is not an integrator (None: all integrators).
+    sensing : str
+        The frame unicycles sense in (``world`` or ``body``).
     """
 
     graph: Graph
@@ -49,6 +54,8 @@ class Model:
     maneuver: Maneuver | None
     scales: FloatArray | None = None
     rotations: FloatArray | None = None
+    bodies: tuple[BodySpec, ...] | None = None
+    sensing: str = "world"
 
     def system(self, pinned: tuple[int, ...] = ()) -> LinearSwarm:
         """The closed loop ``ṗ = -A p + c``."""
@@ -117,4 +124,6 @@ def build_model(scen: Scenario) -> Model:
     scales = np.array([a.scale for a in scen.agents], dtype=np.float64)
     sensors = sensor_blocks(scales, rots)
     return Model(graph, p_star, sensors, _design(scen, graph, p_star), scales,
-                 np.asarray(rots, dtype=np.float64))
+                 np.asarray(rots, dtype=np.float64),
+                 tuple(a.body for a in scen.agents) if scen.has_bodies else None,
+                 scen.sensing)

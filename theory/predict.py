@@ -21,6 +21,7 @@ from driftswarm.theory.stability import Stability, analyse_stability, kappa_crit
 from driftswarm.theory.steady import SteadyState, steady_state, steady_state_tree
 
 if TYPE_CHECKING:
+    from driftswarm.theory.bodies import BodiesPrediction
     from driftswarm.theory.faults import SegmentPrediction
 
 FloatArray = NDArray[np.float64]
@@ -109,6 +110,10 @@ class Prediction:
     maneuver : ManeuverPrediction or None
     segments : list of SegmentPrediction or None
         With scheduled faults: one prediction per segment between fault events.
+    bodies : BodiesPrediction or None
+        When some body is not an integrator (:mod:`driftswarm.theory.bodies`): every
+        other field is then about the formation points' closed loop ``(A_b, c_b)``, and
+        ``stable`` of velocity-tracking bodies is the augmented system's.
     timing : dict of str to float
         ``steady_s`` and ``total_s``: wall seconds spent.
     """
@@ -139,6 +144,7 @@ class Prediction:
     maneuver: ManeuverPrediction | None = None
     segments: list[SegmentPrediction] | None = None
     timing: dict[str, float] = field(default_factory=dict)
+    bodies: BodiesPrediction | None = None
 
     @property
     def speed(self) -> float:
@@ -176,6 +182,8 @@ class Prediction:
                 out["kappa_bound_note"] = man.kappa_bound_note
         if self.segments is not None:
             out["segments"] = [seg.to_json() for seg in self.segments]
+        if self.bodies is not None:
+            out["bodies"] = self.bodies.to_json()
         out["timing"] = self.timing
         return out
 
@@ -188,20 +196,28 @@ def predict(scen: Scenario, model: Model | None = None) -> Prediction:
     """The prediction of a scenario (see :class:`Prediction`)."""
     t0 = time.perf_counter()
     model = model or build_model(scen)
-    system = model.system()
+    system, sensors, bodies = model.system(), model.sensors, None
+    if model.bodies is not None:
+        from driftswarm.theory.bodies import body_system, predict_bodies
+
+        system, sensors = body_system(model)
+        bodies = predict_bodies(model, system, bool(scen.faults))
     ss: SteadyState = steady_state(system)
     t_steady = time.perf_counter() - t0
     z = ss.relative_positions(model.graph)
     zstar = model.p_star[model.graph.tails] - model.p_star[model.graph.heads]
-    st: Stability = analyse_stability(system, model.graph, model.sensors,
+    st: Stability = analyse_stability(system, model.graph, sensors,
                                       kappa_is_zero=model.maneuver is None,
                                       left_null=ss.left_null)
     gap = None
-    if model.graph.is_tree() and scen.n <= 5000:
+    if model.graph.is_tree() and scen.n <= 5000 and sensors is model.sensors:
         zt, vt = steady_state_tree(model.graph, model.p_star, model.sensors, model.maneuver)
         gap = float(max(np.max(np.abs(zt - z)), np.max(np.abs(vt - ss.velocity))))
+    stable, basis = st.stable, st.basis
+    if bodies is not None and bodies.stability_basis is not None:  # velocity tracking
+        stable, basis = bodies.stable, bodies.stability_basis
     segs = None
-    if scen.faults:
+    if scen.faults and bodies is None:
         from driftswarm.theory.faults import predict_faults
 
         segs = predict_faults(model, scen)
@@ -210,14 +226,14 @@ def predict(scen: Scenario, model: Model | None = None) -> Prediction:
         edges=[[e.tail, e.head] for e in scen.edges], velocity=ss.velocity,
         relative_positions=z, reference_relative_positions=zstar, shape=ss.shape,
         shape_error=float(np.max(np.linalg.norm(z - zstar, axis=1))),
-        steady_residual=ss.residual, stable=st.stable, stability_basis=st.basis,
+        steady_residual=ss.residual, stable=stable, stability_basis=basis,
         eigenvalues=st.spectrum.eigenvalues, spectrum_complete=st.spectrum.complete,
         slowest_rate=_f(st.slowest_rate), time_constant=_f(st.time_constant),
         delay_margin=_f(st.delay_margin), max_euler_step=_f(st.max_euler_step),
         is_tree=model.graph.is_tree(), initial=scen.initial_positions(),
         asymptote_offset=ss.asymptote_offset(scen.initial_positions()),
         tree_formula_gap=gap, maneuver=_maneuver(scen, model), segments=segs,
-        timing={"steady_s": t_steady, "total_s": time.perf_counter() - t0})
+        timing={"steady_s": t_steady, "total_s": time.perf_counter() - t0}, bodies=bodies)
 
 
 def _maneuver(scen: Scenario, model: Model) -> ManeuverPrediction | None:

@@ -1,0 +1,397 @@
+r"""Bodies that are not integrators: unicycles and velocity-tracking bodies (pure math).
+
+Agent i's law (:mod:`driftswarm.theory.local`) gives a velocity ``u_i``; its body decides
+how its formation point moves. Two models besides ``ṗ_i = u_i``
+(:mod:`driftswarm.schema.bodies` for the scenario keys):
+
+**Unicycle** ``(x, y, θ)``, inputs ``(v, ω)``, offset point
+``q = (x, y) + ℓ (cos θ, sin θ)``, heading estimate ``θ̂ = θ + b`` (heading bias ``b``).
+The agent maps ``u`` to its inputs by the offset-point linearisation with its estimate
+(:func:`unicycle_inputs`)::
+
+    v = (cos θ̂, sin θ̂) · u,   ω = (-sin θ̂, cos θ̂) · u / ℓ
+
+and the point moves as ``q̇ = v e(θ) + ℓ ω e⊥(θ) = R(θ) [v, ℓω]ᵀ = R(θ) R(θ̂)ᵀ u``, so,
+without limits, **exactly** ``q̇_i = R(-b_i) u_i``: the bias rotates the whole command.
+With the law ``u_i = -Σ_j G_ij (q_i - q_j) + c_i`` (``G_ij = (ω_ij I - κμ_ij) S_i D_i``)
+the offset points obey ``q̇ = -R_b A_S q + R_b c`` with ``R_b = blockdiag(R(-b_i))``:
+an integrator swarm with per-agent *actuation* rotations. It is not a sensor rotation:
+a sensor ``R(-b_i)`` would give ``-Σ ω (R(-b) D z - z*)``, while the actuation also
+turns the reference term, ``-Σ ω R(-b)(D z - z*)``. ``S_i`` is the sensing frame's
+factor:
+
+- ``sensing = "world"``: ``S_i = I`` (the sensor works on world-frame displacements, as
+  in the paper), so ``A_b = R_b A``, ``c_b = R_b L̄ p*``. With κ = 0 this is the
+  integrator swarm with sensors ``R(-b_i) D_i`` and reference term ``R_b L̄ p*``.
+- ``sensing = "body"``: the agent measures in its body frame and turns the reading into
+  the world frame with ``θ̂``: ``R(θ̂) R(θ)ᵀ D_i z = R(b_i) D_i z`` (2D rotations commute),
+  so ``S_i = R(b_i)``. In the closed loop ``R(-b) (ωI - κμ) R(b) D_i``; for scalar μ
+  the rotations cancel and only the reference term stays rotated: ``A_b = A``,
+  ``c_b = R_b L̄ p*``.
+
+Either way the drift and shape follow from ``(A_b, c_b)`` by the general steady state
+(:func:`driftswarm.theory.steady.steady_state`), exactly as for integrators.
+
+**Velocity tracking** ``ṗ = v``, ``v̇ = k (u - v)``: at an equilibrium of the formation
+``v = u``, so the drift ``ṽ`` and shape ``p̃`` are the integrator's. Stability changes.
+With ``u = -A p + c`` and a gain k shared by all agents, the augmented system
+``[ṗ; v̇] = [[0, I], [-kA, -kI]] [p; v] + [0; kc]`` has, for each eigenvalue μ of A
+(eigenvector w), the eigenvectors ``[w; λw]`` with ``λ² + kλ + kμ = 0``. For μ = 0 the
+roots are 0 (the drift) and -k. For μ = α + iβ ≠ 0 the roots are
+``λ = (-k ± s)/2`` with ``s² = k² - 4kμ``, ``Re s ≥ 0``; both lie in the open left
+half-plane iff ``x = Re s < k``. Write ``s = x + iy``: ``x² - y² = k² - 4kα`` and
+``xy = -2kβ``, so ``X = x²`` solves ``f(X) = X - 4k²β²/X = k² - 4kα``. ``f`` increases on
+``X > 0``, hence ``x < k ⇔ f(X) < f(k²) ⇔ k² - 4kα < k² - 4β² ⇔ kα > β²``, i.e.::
+
+    stable  ⇔  Re μ > 0  and  k > (Im μ)² / Re μ    for every non-zero μ
+
+(for ``Re μ ≤ 0`` no gain helps). The **critical gain** is therefore
+``k_c = max_μ (Im μ)² / Re μ`` (:func:`critical_gain`): real spectra (undistorted or
+equally rotated sensors) give ``k_c = 0``, misaligned sensors give complex μ and a
+finite bandwidth the inner loop needs. With per-agent gains (or after a ``gain``
+fault) the eigenvectors no longer pair up: ``stable`` comes from the augmented matrix's
+dense spectrum (:func:`augmented_matrix`) and no single critical gain exists.
+
+Limits (speed, turn rate, acceleration) make the bodies nonlinear: outside this theory.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from driftswarm.schema.bodies import BodySpec
+    from driftswarm.theory.model import Model
+    from driftswarm.theory.system import LinearSwarm
+
+FloatArray = NDArray[np.float64]
+
+DENSE_MAX = 4000
+"""Largest augmented state (rows) whose spectrum is computed densely."""
+ZERO_TOL = 1e-9
+"""Relative tolerance (of the spectral radius) below which an eigenvalue counts as zero."""
+LIMITS_NOTE = ("body limits (speed, turn rate or acceleration) are outside the linear "
+               "theory: the prediction is the unlimited bodies'; analyze measures the "
+               "departure")
+
+
+@dataclass(frozen=True)
+class BodyLaw:
+    """What agent i knows of its body (beyond an integrator).
+
+    Attributes
+    ----------
+    model : str
+        ``unicycle`` or ``velocity_tracking``.
+    offset : float
+        Unicycle: ``ℓ > 0`` (units).
+    heading_bias : float
+        Unicycle: ``b`` (rad); its heading estimate is ``θ + b``.
+    sensing : str
+        ``world`` or ``body``: the frame a unicycle's sensor works in.
+    """
+
+    model: str
+    offset: float = 0.5
+    heading_bias: float = 0.0
+    sensing: str = "world"
+
+    @property
+    def maps_inputs(self) -> bool:
+        """The agent sends body inputs ``(v, ω)``, not a velocity (a unicycle)."""
+        return self.model == "unicycle"
+
+    @property
+    def measurement_rotation(self) -> FloatArray | None:
+        """``R(b)`` when a unicycle senses in its body frame (None: the reading is the
+        world-frame one)."""
+        if self.model != "unicycle" or self.sensing != "body":
+            return None
+        return rot2(self.heading_bias)
+
+
+def body_law(spec: BodySpec, sensing: str = "world") -> BodyLaw | None:
+    """The agent's :class:`BodyLaw` for its body (None for an integrator)."""
+    if spec.model == "integrator":
+        return None
+    return BodyLaw(spec.model, spec.offset, spec.heading_bias, sensing)
+
+
+def rot2(angle: float) -> FloatArray:
+    """``R(angle)``, shape (2, 2), counter-clockwise."""
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s], [s, c]])
+
+
+def unicycle_inputs(u: FloatArray, heading_est: FloatArray, offset: FloatArray) -> FloatArray:
+    """The offset-point linearisation: ``(v, ω)`` for velocities ``u`` of the offset points.
+
+    Parameters
+    ----------
+    u : ndarray, shape (k, 2)
+        Desired velocities of the offset points (units / s).
+    heading_est : ndarray, shape (k,)
+        Heading estimates ``θ + b`` (rad).
+    offset : ndarray, shape (k,)
+        ``ℓ > 0`` (units).
+
+    Returns
+    -------
+    ndarray, shape (k, 2)
+        ``v = (cos θ̂, sin θ̂)·u`` (units / s) and ``ω = (-sin θ̂, cos θ̂)·u / ℓ`` (rad / s).
+    """
+    c, s = np.cos(heading_est), np.sin(heading_est)
+    out = np.empty_like(u)
+    out[:, 0] = c * u[:, 0] + s * u[:, 1]
+    out[:, 1] = (-s * u[:, 0] + c * u[:, 1]) / offset
+    return out
+
+
+def heading_biases(bodies: tuple[BodySpec, ...] | None, n: int) -> FloatArray:
+    """Every agent's heading bias ``b_i`` (rad; 0 for bodies that are not unicycles)."""
+    if bodies is None:
+        return np.zeros(n)
+    return np.array([b.heading_bias if b.model == "unicycle" else 0.0 for b in bodies])
+
+
+def _blockdiag_rot(angles: FloatArray) -> Any:
+    """``blockdiag(R(angle_i))`` as a sparse matrix, shape (2n, 2n)."""
+    import scipy.sparse as sp
+
+    return sp.block_diag([rot2(float(a)) for a in angles], format="csr")
+
+
+def body_system(model: Model) -> tuple[LinearSwarm, FloatArray]:
+    """The closed loop of the formation points, ``q̇ = -A_b q + c_b`` (module docstring).
+
+    Integrator and velocity-tracking rows are the integrator's (a velocity-tracking body's
+    equilibrium is the integrator's); unicycle rows carry the actuation rotation
+    ``R(-b_i)`` and, with ``sensing = "body"``, the measurement rotation ``R(b_i)``.
+
+    Parameters
+    ----------
+    model : Model
+        With ``bodies`` (and ``sensing``).
+
+    Returns
+    -------
+    system : LinearSwarm
+        ``(A_b, c_b)``.
+    sensors : ndarray, shape (n, m, m)
+        The effective sensors ``R(-b_i) S_i D_i``: with κ = 0, ``A_b = blockdiag(them) L̄``
+        (what a stability certificate may use).
+    """
+    from driftswarm.theory.local import closed_loop_from_laws, local_laws
+    from driftswarm.theory.system import LinearSwarm
+
+    n, m = model.p_star.shape
+    b = heading_biases(model.bodies, n)
+    if not np.any(b):
+        return model.system(), model.sensors
+    laws = local_laws(model)
+    sensors = model.sensors.copy()
+    if model.sensing == "body":
+        laws = [replace(law, rotation=rot2(b[law.index]) @ law.rotation) if b[law.index]
+                else law for law in laws]
+        sensors = np.einsum("iab,ibc->iac", np.array([rot2(x) for x in b]), sensors)
+    sys0 = closed_loop_from_laws(laws, n, m)
+    rb = _blockdiag_rot(-b)
+    sensors = np.einsum("iab,ibc->iac", np.array([rot2(-x) for x in b]), sensors)
+    return LinearSwarm(a=(rb @ sys0.a).tocsr(), c=np.asarray(rb @ sys0.c), n=n, m=m), sensors
+
+
+def nonzero_eigenvalues(a: FloatArray, m: int) -> NDArray[np.complex128]:
+    """The eigenvalues of ``A`` (dense, (nm, nm)) without the ``m`` of smallest modulus
+    (the drift's zero eigenvalues), by real part."""
+    ev = np.asarray(np.linalg.eigvals(a), dtype=np.complex128)
+    keep = np.argsort(np.abs(ev))[m:]
+    out = ev[keep]
+    return out[np.argsort(out.real)]
+
+
+def critical_gain(mu: NDArray[np.complex128]) -> float:
+    """``max (Im μ)² / Re μ`` over non-zero eigenvalues μ of A (1/s): a shared inner-loop
+    gain above it is stable, below it unstable (module docstring).
+
+    Returns
+    -------
+    float
+        ``inf`` when some ``Re μ ≤ 0`` (no gain stabilises), 0 for an empty spectrum.
+    """
+    if len(mu) == 0:
+        return 0.0
+    if np.any(mu.real <= 0):
+        return math.inf
+    return float(np.max(mu.imag ** 2 / mu.real))
+
+
+def augmented_matrix(a: FloatArray, c: FloatArray, gains: FloatArray, tracking: NDArray[np.bool_],
+                     m: int) -> tuple[FloatArray, FloatArray]:
+    """``ẋ = F x + g`` for positions of every body and inner-loop velocities of the
+    velocity-tracking ones: ``x = [p; v_T]``.
+
+    Rows: ``ṗ_i = (-A p + c)_i`` for the others, ``ṗ_T = v_T``,
+    ``v̇_T = K_T ((-A p + c)_T - v_T)``.
+
+    Parameters
+    ----------
+    a : ndarray, shape (nm, nm)
+    c : ndarray, shape (nm,)
+    gains : ndarray, shape (n,)
+        Inner-loop gains (used on tracking rows).
+    tracking : ndarray of bool, shape (n,)
+    m : int
+
+    Returns
+    -------
+    F : ndarray, shape (nm + t m, nm + t m)
+    g : ndarray, shape (nm + t m,)
+    """
+    nm = a.shape[0]
+    rows = np.flatnonzero(np.repeat(tracking, m))
+    t = len(rows)
+    f = np.zeros((nm + t, nm + t))
+    g = np.zeros(nm + t)
+    other = np.flatnonzero(~np.repeat(tracking, m))
+    f[other, :nm] = -a[other]
+    g[other] = c[other]
+    f[rows, nm + np.arange(t)] = 1.0
+    k = np.repeat(gains, m)[rows]
+    f[nm:, :nm] = -k[:, None] * a[rows]
+    f[nm + np.arange(t), nm + np.arange(t)] = -k
+    g[nm:] = k * c[rows]
+    return f, g
+
+
+@dataclass(frozen=True)
+class BodiesPrediction:
+    """What the theory says of a scenario's bodies.
+
+    Attributes
+    ----------
+    models : dict of str to int
+        How many agents have each body model.
+    sensing : str
+        ``world`` or ``body`` (the frame unicycles sense in).
+    heading_biases : list of float or None
+        Per agent (rad), when some body is a unicycle.
+    actuation : str or None
+        How the unicycle rows enter the prediction.
+    critical_gain : float or None
+        ``max (Im μ)² / Re μ`` (1/s) when every body tracks velocity with one shared gain;
+        None otherwise (``critical_gain_note`` says why).
+    gain : float or None
+        That shared gain.
+    stable : bool or None
+        For velocity tracking: from the augmented system's spectrum (None: too large).
+    stability_basis : str or None
+    notes : list of str
+        What the prediction does not cover (limits, faulted segments).
+    """
+
+    models: dict[str, int]
+    sensing: str
+    heading_biases: list[float] | None
+    actuation: str | None
+    critical_gain: float | None
+    gain: float | None
+    stable: bool | None
+    stability_basis: str | None
+    critical_gain_note: str | None = None
+    notes: tuple[str, ...] = ()
+
+    def to_json(self) -> dict[str, Any]:
+        """The ``bodies`` entry of ``driftswarm predict --json``."""
+        out: dict[str, Any] = {"models": self.models, "sensing": self.sensing,
+                               "critical_gain": self.critical_gain}
+        if self.heading_biases is not None:
+            out["heading_biases"] = self.heading_biases
+        if self.actuation is not None:
+            out["actuation"] = self.actuation
+        if self.gain is not None:
+            out["gain"] = self.gain
+        if self.critical_gain_note is not None:
+            out["critical_gain_note"] = self.critical_gain_note
+        if self.stable is not None or self.stability_basis is not None:
+            out["tracking_stable"] = self.stable
+            out["tracking_stability_basis"] = self.stability_basis
+        out["notes"] = list(self.notes)
+        return out
+
+
+def predict_bodies(model: Model, system: LinearSwarm, has_faults: bool = False
+                   ) -> BodiesPrediction:
+    """The bodies' part of a prediction, given the formation points' closed loop.
+
+    Parameters
+    ----------
+    model : Model
+        With ``bodies``.
+    system : LinearSwarm
+        ``(A_b, c_b)`` from :func:`body_system`.
+    has_faults : bool
+        The scenario schedules faults (their segments are not predicted for bodies).
+    """
+    bodies = model.bodies
+    assert bodies is not None
+    n, m = system.n, system.m
+    names = [b.model for b in bodies]
+    models = {k: names.count(k) for k in dict.fromkeys(names)}
+    uni = "unicycle" in models
+    notes: list[str] = []
+    if any(b.limited for b in bodies):
+        notes.append(LIMITS_NOTE)
+    if has_faults:
+        notes.append("faulted segments are not predicted for these bodies yet: "
+                     "segments omitted")
+    actuation = None
+    if uni:
+        actuation = ("offset points: q' = R(-b_i) u_i (exact without limits)"
+                     + ("; body-frame sensing adds R(b_i) to the measurement"
+                        if model.sensing == "body" else ""))
+    tracking = np.array([x == "velocity_tracking" for x in names])
+    kc: float | None = None
+    gain: float | None = None
+    stable: bool | None = None
+    basis: str | None = None
+    note: str | None = None
+    if tracking.any():
+        gains = np.array([b.gain for b in bodies])
+        if n * m + int(tracking.sum()) * m > DENSE_MAX:
+            basis = f"undecided: augmented system larger than {DENSE_MAX} (dense spectrum)"
+            note = "system too large for the dense spectrum"
+        else:
+            a = system.a.toarray()
+            f, _ = augmented_matrix(a, system.c, gains, tracking, m)
+            ev = np.linalg.eigvals(f)
+            rho = max(float(np.max(np.abs(ev))), 1.0)
+            order = np.argsort(np.abs(ev))
+            rest = ev[order[m:]]
+            stable = bool(np.all(rest.real < -ZERO_TOL * rho))
+            basis = "augmented system's full spectrum"
+            shared = bool(tracking.all() and np.all(gains == gains[0]))
+            if shared:
+                kc_ = critical_gain(nonzero_eigenvalues(a, m))
+                gain = float(gains[0])
+                if math.isfinite(kc_):
+                    kc = kc_
+                else:
+                    note = "unstable at every gain: A has a non-zero eigenvalue with Re <= 0"
+            elif tracking.all():
+                note = ("per-agent gains: no single critical gain; stable comes from the "
+                        "augmented system's spectrum")
+            else:
+                note = ("mixed body models: no single critical gain; stable comes from the "
+                        "augmented system's spectrum")
+    if has_faults and tracking.any():
+        notes.append("a gain fault changes stability only: drift and shape stay as "
+                     "predicted while the run is stable")
+    return BodiesPrediction(models=models, sensing=model.sensing,
+                            heading_biases=heading_biases(bodies, n).tolist() if uni else None,
+                            actuation=actuation, critical_gain=kc, gain=gain, stable=stable,
+                            stability_basis=basis, critical_gain_note=note, notes=tuple(notes))
