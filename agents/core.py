@@ -9,7 +9,15 @@ command is due, returns it (:meth:`~AgentController.step`)::
 
 with whatever its active faults change: the law (sensor, bias, dropped links), noise on
 the measurements, measurement or command delays, lost commands, silence, a rogue command
-or garbage, a crash. The node (:mod:`driftswarm.agents.node`) decides when to step
+or garbage, a crash.
+
+A unicycle body (``law.body``, :mod:`driftswarm.theory.bodies`) sends its inputs
+``(v, ω)`` instead of ``u``: the offset-point linearisation with its heading estimate
+``θ + b`` (θ from the state's ``headings``, b its heading bias in force); with body-frame
+sensing its measurements are first turned by ``R(b)``. Velocity-tracking bodies send
+``u`` as integrators do (their inner loop is the world's).
+
+The node (:mod:`driftswarm.agents.node`) decides when to step
 (every state in lockstep, its own rate in realtime), publishes what comes back and acts
 on :class:`CrashDue`.
 
@@ -31,6 +39,7 @@ from numpy.typing import NDArray
 from driftswarm.agents.fault_state import AgentFaults
 from driftswarm.schema.fault_kinds import FaultSpec
 from driftswarm.schema.messages import Command, State
+from driftswarm.theory.bodies import unicycle_inputs
 from driftswarm.theory.local import ControlLaw, LocalLaw, displacement_consensus, sense
 
 FloatArray = NDArray[np.float64]
@@ -280,8 +289,11 @@ class AgentController:
         if not f.faults and self.view is None:
             # no fault scheduled or injected: the general path below, without its checks
             law, pos = self.law, st.positions
-            u = self.control(law, sense(law, pos[law.index], pos[self._neighbours]))
-            return self._command(st, u, age)
+            measured = sense(law, pos[law.index], pos[self._neighbours])
+            if law.body is None:
+                return self._command(st, self.control(law, measured), age)
+            inputs = self._inputs(st, law, self.control(law, _body_frame(law, measured)))
+            return None if inputs is None else self._command(st, inputs, age)
         rogue = f.rogue(t, self.m)
         if rogue is not None:
             self.counts["rogue"] += 1
@@ -298,7 +310,26 @@ class AgentController:
         if f.lose(t):
             self._skip("lost")
             return None
+        law = f.law(t) if self.law.body is not None else self.law
+        if law.body is not None:
+            inputs = self._inputs(st, law, u)
+            if inputs is None:
+                return None
+            u = inputs
         return self._command(st, u, age)
+
+    def _inputs(self, st: State, law: LocalLaw, u: FloatArray) -> FloatArray | None:
+        """What the body takes for the law's ``u``: a unicycle's ``(v, ω)`` from its
+        heading estimate (None, counted ``no-heading``, when the state has no headings),
+        else ``u`` itself."""
+        body = law.body
+        if body is None or not body.maps_inputs:
+            return u
+        if st.headings is None:
+            self._skip("no-heading")
+            return None
+        est = np.array([st.headings[law.index] + body.heading_bias])
+        return unicycle_inputs(u[None, :], est, np.array([body.offset]))[0]
 
     def _skip(self, why: str) -> None:
         self.counts[why] += 1
@@ -319,7 +350,7 @@ class AgentController:
         else:
             own = st.positions[law.index]
             others = st.positions[list(law.neighbours)]
-        measured = f.noisy(t, sense(law, own, others))
+        measured = _body_frame(law, f.noisy(t, sense(law, own, others)))
         if self.view is not None and t - self._view_last >= 0.05 - 1e-12:
             self._view_last = t
             self.view(t, own, measured)
@@ -334,6 +365,13 @@ class AgentController:
         while self._cmd_queue and self._cmd_queue[0][0] < ready[-1][0]:
             self._cmd_queue.popleft()
         return ready[-1][1]
+
+
+def _body_frame(law: LocalLaw, measured: FloatArray) -> FloatArray:
+    """The measurements as the agent turns them into the world frame: ``R(b) ẑ`` for a
+    unicycle sensing in its body frame (heading bias b), else as they are."""
+    rot = None if law.body is None else law.body.measurement_rotation
+    return measured if rot is None else np.asarray(measured @ rot.T, dtype=np.float64)
 
 
 @dataclass
@@ -368,7 +406,9 @@ class HostController:
         u = G p[rows] + c,   G_ki = Σ_j H_kj,  G_kj = -H_kj,  H_kj = (κμ_kj - ω_kj I) D_k
 
     (block rows k of the hosted agents, ``c_k = Σ_j ω_kj z*_kj``), which is each agent's
-    own law ``u_k = Σ_j (κμ_kj - ω_kj I) D_k (p_k - p_j) + c_k``. An agent with faults
+    own law ``u_k = Σ_j (κμ_kj - ω_kj I) D_k (p_k - p_j) + c_k`` (``D_k`` turned by
+    ``R(b_k)`` for a unicycle sensing in its body frame); the unicycles' rows are then
+    mapped to their inputs ``(v, ω)`` at once. An agent with faults
     steps through its own controller, so a fault changes that agent's commands only; a
     crash stops that agent and no other.
 
@@ -409,8 +449,10 @@ class HostController:
         for h, law in enumerate(laws):
             ci = int(np.searchsorted(rows, law.index))
             diag = np.zeros((m, m))
+            mrot = None if law.body is None else law.body.measurement_rotation
+            sensor = law.sensor if mrot is None else mrot @ law.sensor
             for c, j in enumerate(law.neighbours):
-                blk = (law.kappa_mu[c] - law.weights[c] * np.eye(m)) @ law.sensor
+                blk = (law.kappa_mu[c] - law.weights[c] * np.eye(m)) @ sensor
                 diag += blk
                 r_idx.append((h * m + a_idx).ravel())
                 c_idx.append((int(np.searchsorted(rows, j)) * m + b_idx).ravel())
@@ -426,6 +468,14 @@ class HostController:
         self._g_vals = np.concatenate(vals)
         self._g_len = k * m
         self.crashed = np.zeros(k, dtype=bool)
+        self._uni = np.array([law.body is not None and law.body.maps_inputs for law in laws],
+                             dtype=bool)
+        """Hosted unicycles: their batched commands are mapped to ``(v, ω)``."""
+        self._uni_index = np.array([law.index for law in laws], dtype=np.intp)[self._uni]
+        self._uni_bias = np.array([law.body.heading_bias for law in laws
+                                   if law.body is not None and law.body.maps_inputs])
+        self._uni_offset = np.array([law.body.offset for law in laws
+                                     if law.body is not None and law.body.maps_inputs])
         self.counts: collections.Counter[str] = collections.Counter()
         self._started = False
         self._own: set[int] = set()
@@ -463,6 +513,14 @@ class HostController:
         own = sorted(h for h in self._own if send[h])
         if self.batched:
             u = self.law_u(st)
+            if self._uni.any():
+                if st.headings is None:
+                    send = send & ~self._uni
+                    self.counts["no-heading"] += 1
+                else:
+                    u[self._uni] = unicycle_inputs(
+                        u[self._uni], st.headings[self._uni_index] + self._uni_bias,
+                        self._uni_offset)
             if self.max_age is not None and age > self.max_age and send.any():
                 send = np.zeros_like(send)  # every agent's data is this old
                 self.counts["stale"] += 1

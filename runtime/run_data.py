@@ -161,6 +161,12 @@ class RunData:
         Per agent id with commands, their count, norm and age summaries and wall times,
         gathered while reading (:func:`load_run`), so that they need no
         :attr:`commands`; None when the RunData was made otherwise.
+    headings : ndarray, shape (T, n), or None
+        Each body's heading θ (rad; 0 for bodies without one) when some body is a
+        unicycle; :attr:`positions` are then the unicycles' offset points and
+        :attr:`axles` their axles.
+    body_velocities : ndarray, shape (T, n, m), or None
+        Inner-loop velocities (units / s) when some body tracks velocity.
 
     Examples
     --------
@@ -183,6 +189,19 @@ class RunData:
     truncated: bool
     undecodable: DropCounter = field(default_factory=DropCounter)
     command_summary: dict[int, CommandSummary] | None = None
+    headings: FloatArray | None = None
+    body_velocities: FloatArray | None = None
+
+    @property
+    def axles(self) -> FloatArray | None:
+        """Each unicycle's axle position ``q - ℓ (cos θ, sin θ)``, shape (T, n, 2) (other
+        bodies' rows are their positions); None without headings."""
+        if self.headings is None:
+            return None
+        ell = np.array([a.body.offset if a.body.model == "unicycle" else 0.0
+                        for a in self.scenario.agents])
+        e = np.stack([np.cos(self.headings), np.sin(self.headings)], axis=-1)
+        return np.asarray(self.positions - ell[None, :, None] * e, dtype=np.float64)
 
     @property
     def times(self) -> FloatArray:
@@ -242,7 +261,9 @@ class RunData:
 
         Columns: ``time`` (s), ``tick``, ``agent`` (id), ``x``, ``y``, ``z`` (as many as
         the scenario has dimensions, units), ``ux``, ``uy``, ``uz`` (the command in effect,
-        units/s, NaN before the first) and ``age`` (simulation s).
+        units/s, NaN before the first) and ``age`` (simulation s); with unicycles
+        ``heading`` (rad), with velocity-tracking bodies ``vx``, ``vy``, ``vz`` (the
+        inner loop's velocity, units/s).
 
         Parameters
         ----------
@@ -262,6 +283,12 @@ class RunData:
         for j, axis in enumerate("xyz"[:m]):
             cols[f"u{axis}"] = u[:, :, j].reshape(-1)
         cols["age"] = ages.reshape(-1)
+        if self.headings is not None:
+            cols["heading"] = self.headings[states].reshape(-1)
+        if self.body_velocities is not None:
+            vel = self.body_velocities[states]
+            for j, axis in enumerate("xyz"[:m]):
+                cols[f"v{axis}"] = vel[:, :, j].reshape(-1)
         return cols
 
     def states_tables(self, rows: int = 1 << 20) -> Iterator[dict[str, NDArray[Any]]]:
@@ -378,6 +405,14 @@ class _States:
         self.tick = np.empty(cap, dtype=np.int64)
         self.size = 0
         self._seen: set[int] = set()
+        self.heads: FloatArray | None = None
+        """Headings (cap, n), from the first state that carries them (NaN before)."""
+        self.vels: FloatArray | None = None
+        """Inner-loop velocities (cap, n, m), likewise."""
+
+    def _grown(self) -> list[Any]:
+        return [a for a in (self.pos, self.t, self.tick, self.heads, self.vels)
+                if a is not None]
 
     def add(self, st: State) -> None:
         if st.tick in self._seen:
@@ -386,19 +421,32 @@ class _States:
         k = self.size
         if k == len(self.t):
             cap = 2 * k
-            for a in (self.pos, self.t, self.tick):
+            for a in self._grown():
                 a.resize((cap, *a.shape[1:]), refcheck=False)
         self.pos[k] = st.positions
         self.t[k], self.tick[k] = st.t, st.tick
+        if st.headings is not None:
+            if self.heads is None:
+                self.heads = np.full(self.t.shape + st.headings.shape, np.nan)
+            self.heads[k] = st.headings
+        if st.velocities is not None:
+            if self.vels is None:
+                self.vels = np.full(self.t.shape + st.velocities.shape, np.nan)
+            self.vels[k] = st.velocities
         self.size = k + 1
 
     def arrays(self) -> tuple[FloatArray, NDArray[np.int64], FloatArray]:
-        """``(t, ticks, positions)`` in tick order (the buffers themselves, trimmed)."""
+        """``(t, ticks, positions)`` in tick order (the buffers themselves, trimmed);
+        :attr:`heads` and :attr:`vels` are put in the same order."""
         k = self.size
-        for a in (self.pos, self.t, self.tick):
+        for a in self._grown():
             a.resize((k, *a.shape[1:]), refcheck=False)
         if k > 1 and bool(np.any(self.tick[1:] < self.tick[:-1])):
             order = np.argsort(self.tick, kind="stable")
+            if self.heads is not None:
+                self.heads = self.heads[order]
+            if self.vels is not None:
+                self.vels = self.vels[order]
             return self.t[order], self.tick[order], self.pos[order]
         return self.t, self.tick, self.pos
 
@@ -605,7 +653,7 @@ def load_run(path: str | Path) -> RunData:
         path=run_dir, scenario=scen, meta=meta, t=t, ticks=tick, positions=pos,
         commands=LazyCommands(functools.partial(_read_commands, lay, count)),
         events=events, messages=count, truncated=truncated, undecodable=bad,
-        command_summary=summary)
+        command_summary=summary, headings=states.heads, body_velocities=states.vels)
 
 
 def _guess_run_id(mcap_path: Path) -> str:

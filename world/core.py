@@ -380,6 +380,9 @@ class TickPolicy:
         ``step(p, u, dt) -> p_next``.
     missing, dead_ticks, saturated : int
         Counters: live agents without a fresh command, dead agent-ticks, clipped commands.
+    raw_rows : ndarray of bool, shape (n,), or None
+        Rows whose command is a body's inputs, not a velocity (unicycles' ``(v, ω)``):
+        ``max_speed`` does not clip them (their bodies' own limits do).
     """
 
     ids: tuple[int, ...]
@@ -390,6 +393,7 @@ class TickPolicy:
     missing: int = 0
     dead_ticks: int = 0
     saturated: int = 0
+    raw_rows: BoolArray | None = None
     u_last: FloatArray = field(init=False)
 
     def __post_init__(self) -> None:
@@ -404,7 +408,11 @@ class TickPolicy:
         u[dead] = 0.0  # a dead agent's body stays where it is
         self.dead_ticks += int(dead.sum())
         self.missing += int((snap.alive & ~use).sum())
-        u, nsat = saturate(u, self.max_speed)
+        if self.raw_rows is None:
+            u, nsat = saturate(u, self.max_speed)
+        else:
+            vel = ~self.raw_rows
+            u[vel], nsat = saturate(u[vel], self.max_speed)
         self.saturated += nsat
         self.u_last = u
         return u

@@ -54,7 +54,7 @@ from driftswarm.schema.scenario import Scenario
 from driftswarm.theory.model import build_model
 from driftswarm.theory.predict import predict
 from driftswarm.world.core import Inbox, Silence, Snapshot, TickPolicy, id_ranges, missing_report
-from driftswarm.world.dynamics import INTEGRATORS
+from driftswarm.world.dynamics import INTEGRATORS, BodyDynamics
 
 FloatArray = NDArray[np.float64]
 
@@ -137,8 +137,12 @@ class World:
         """With several agents per process, the state is published per block."""
         starts = [0, *np.cumsum([len(b) for b in self.blocks]).tolist()]
         self._block_rows = [slice(a, b) for a, b in itertools.pairwise(starts)]
+        self.bodies = BodyDynamics([a.body for a in self.scen.agents], self.m,
+                                   self.scen.faults, self.scen._index) \
+            if self.scen.has_bodies else None
         self.policy = TickPolicy(self.ids, self.m, self.scen.run.missing_command == "hold",
-                                 self.max_speed, INTEGRATORS[cfg.integrator])
+                                 self.max_speed, self.bodies or INTEGRATORS[cfg.integrator],
+                                 raw_rows=None if self.bodies is None else self.bodies.raw_rows)
         self.t = 0.0
         self.late_ticks = 0
         self.tick_wall: list[float] = []
@@ -554,6 +558,8 @@ class World:
                          dead_agent_ticks=p.dead_ticks, events=self.events,
                          faults=[f.to_dict() for f in self.scen.faults],
                          recording_error=self.recorder.error)
+        if self.bodies is not None:
+            self.meta["body_limited"] = self.bodies.saturated
         self._write_meta()
         self.recorder.close(self.meta)
         if self.recorder.error is not None and self.meta["recording_error"] is None:
@@ -592,14 +598,19 @@ class World:
         return "completed"
 
     def _publish_state(self, pubs: list[Any], k: int, p: FloatArray, final: bool) -> None:
-        """Tick k's positions: one state, or one per state block (each recorded on its key)."""
+        """Tick k's positions: one state, or one per state block (each recorded on its key),
+        with the bodies' headings and inner-loop velocities when there are any."""
+        bd = self.bodies
+        heads, vel = (None, None) if bd is None else (bd.headings(), bd.velocities())
         if self.state_blocks is None:
-            payload = encode(State(self.keys.run, k, self.t, self.ids, p, final))
+            payload = encode(State(self.keys.run, k, self.t, self.ids, p, final, heads, vel))
             self.recorder.write(self.keys.world_state, payload)
             pubs[0].put(payload)
             return
         for b, (ids, rows) in enumerate(zip(self.state_blocks, self._block_rows, strict=True)):
-            payload = encode(State(self.keys.run, k, self.t, ids, p[rows], final))
+            payload = encode(State(self.keys.run, k, self.t, ids, p[rows], final,
+                                   None if heads is None else heads[rows],
+                                   None if vel is None else vel[rows]))
             self.recorder.write(self.keys.world_state_block(b), payload)
             pubs[b].put(payload)
 
