@@ -39,7 +39,7 @@ from numpy.typing import NDArray
 from driftswarm.agents.fault_state import AgentFaults
 from driftswarm.schema.fault_kinds import FaultSpec
 from driftswarm.schema.messages import Command, State
-from driftswarm.theory.bodies import unicycle_inputs
+from driftswarm.theory.body_law import unicycle_inputs
 from driftswarm.theory.local import ControlLaw, LocalLaw, displacement_consensus, sense
 
 FloatArray = NDArray[np.float64]

@@ -31,7 +31,7 @@ from driftswarm.theory.fit import (
     shape_error,
     velocity_error,
 )
-from driftswarm.theory.model import build_model
+from driftswarm.theory.model import Model, build_model
 from driftswarm.theory.predict import Prediction, predict
 
 EXIT_MISMATCH = 1
@@ -240,6 +240,9 @@ class Analysis:
     messages: int
     cut_short: bool = False
     nonfinite: list[str] = field(default_factory=list)
+    bodies: dict[str, Any] | None = None
+    """With bodies that are not integrators: how far the run departs from the unlimited
+    bodies' linear model (:func:`body_departure`)."""
 
     @property
     def malformed(self) -> dict[str, Any]:
@@ -280,6 +283,7 @@ class Analysis:
                                     if k.startswith("agent/")},
             "messages": self.messages,
             "cut_short": self.cut_short, "nonfinite": self.nonfinite,
+            **({"bodies": self.bodies} if self.bodies is not None else {}),
             "predicted": self.prediction.to_json(),
         })
 
@@ -389,7 +393,7 @@ def _analyze(run: RunData) -> Analysis:
     t, pos = run.t, run.positions
     faults, down = fault_history(run)
     results: list[SegmentResult] = []
-    if faults or down:
+    if (faults or down) and not scen.has_bodies:  # bodies' segments: not predicted yet
         for seg in segments(scen, faults, float(t[-1]), down):
             k0 = int(np.searchsorted(t, seg.start - 1e-9))
             sp = predict_segment(model, scen, seg, pos[min(k0, len(t) - 1)])
@@ -419,7 +423,37 @@ def _analyze(run: RunData) -> Analysis:
         events=[{"t": ev.t, "source": ev.source, "kind": ev.kind, "text": ev.text}
                 for ev in run.events],
         commands=command_stats(run), messages=run.messages, cut_short=cut_short(run.meta),
-        nonfinite=_nonfinite(main, run))
+        nonfinite=_nonfinite(main, run),
+        bodies=body_departure(run, model) if scen.has_bodies else None)
+
+
+def body_departure(run: RunData, model: Model) -> dict[str, Any]:
+    """How far a run's formation points depart from the unlimited bodies' linear model
+    (:func:`driftswarm.theory.bodies.linear_trajectory`) started at the run's first
+    recorded state: ``departure_max`` and ``departure_final`` (units, the largest
+    distance of one agent from its modelled point), the inputs the world clipped
+    (``limited_inputs``), and the prediction's notes. With limits that bind this is the
+    price of the limits; without, it is the sampling of the commands (one tick of
+    constant inputs), first order in ``dt``."""
+    from driftswarm.theory.bodies import body_system, linear_trajectory
+
+    system, _ = body_system(model)
+    t = run.t
+    dt = float(run.scenario.run.dt)
+    uniform = len(t) > 1 and bool(np.allclose(np.diff(t), dt, rtol=1e-6, atol=1e-9))
+    ref = linear_trajectory(model, system, run.positions[0], dt, len(t) - 1) \
+        if uniform else None
+    out: dict[str, Any] = {"limited_inputs": run.meta.get("body_limited"),
+                           "departure_basis": "exact solution of the unlimited bodies' "
+                           "linear model from the first recorded state"}
+    if ref is None:
+        out.update(departure_max=None, departure_final=None,
+                   departure_note="not computed: states not evenly spaced or system too "
+                                  "large for the dense model")
+    else:
+        dist = np.linalg.norm(run.positions - ref, axis=2).max(axis=1)
+        out.update(departure_max=float(dist.max()), departure_final=float(dist[-1]))
+    return out
 
 
 def measure_groups(run: RunData, sp: SegmentPrediction) -> list[Measurement | None] | None:

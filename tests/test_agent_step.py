@@ -40,7 +40,9 @@ def outputs(ctl: AgentController, states: list[State], ages: list[float]) -> lis
 
 def random_states(scen: Scenario, count: int, seed: int) -> list[State]:
     rng = np.random.default_rng(seed)
-    return [State("r", k, 0.01 * k, tuple(scen.ids), rng.normal(size=(scen.n, scen.dim)))
+    # headings (for the unicycle scenarios) are drawn after each state's positions
+    return [State("r", k, 0.01 * k, tuple(scen.ids), rng.normal(size=(scen.n, scen.dim)),
+                  headings=rng.normal(size=scen.n) if scen.has_bodies else None)
             for k in range(count)]
 
 

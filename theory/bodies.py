@@ -64,6 +64,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from driftswarm.theory.body_law import BodyLaw, body_law, rot2, unicycle_inputs
+
 if TYPE_CHECKING:
     from driftswarm.schema.bodies import BodySpec
     from driftswarm.theory.model import Model
@@ -75,81 +77,12 @@ DENSE_MAX = 4000
 """Largest augmented state (rows) whose spectrum is computed densely."""
 ZERO_TOL = 1e-9
 """Relative tolerance (of the spectral radius) below which an eigenvalue counts as zero."""
+__all__ = ["BodiesPrediction", "BodyLaw", "augmented_matrix", "body_law", "body_system",
+           "critical_gain", "linear_trajectory", "nonzero_eigenvalues", "predict_bodies",
+           "rot2", "unicycle_inputs"]
 LIMITS_NOTE = ("body limits (speed, turn rate or acceleration) are outside the linear "
                "theory: the prediction is the unlimited bodies'; analyze measures the "
                "departure")
-
-
-@dataclass(frozen=True)
-class BodyLaw:
-    """What agent i knows of its body (beyond an integrator).
-
-    Attributes
-    ----------
-    model : str
-        ``unicycle`` or ``velocity_tracking``.
-    offset : float
-        Unicycle: ``ℓ > 0`` (units).
-    heading_bias : float
-        Unicycle: ``b`` (rad); its heading estimate is ``θ + b``.
-    sensing : str
-        ``world`` or ``body``: the frame a unicycle's sensor works in.
-    """
-
-    model: str
-    offset: float = 0.5
-    heading_bias: float = 0.0
-    sensing: str = "world"
-
-    @property
-    def maps_inputs(self) -> bool:
-        """The agent sends body inputs ``(v, ω)``, not a velocity (a unicycle)."""
-        return self.model == "unicycle"
-
-    @property
-    def measurement_rotation(self) -> FloatArray | None:
-        """``R(b)`` when a unicycle senses in its body frame (None: the reading is the
-        world-frame one)."""
-        if self.model != "unicycle" or self.sensing != "body":
-            return None
-        return rot2(self.heading_bias)
-
-
-def body_law(spec: BodySpec, sensing: str = "world") -> BodyLaw | None:
-    """The agent's :class:`BodyLaw` for its body (None for an integrator)."""
-    if spec.model == "integrator":
-        return None
-    return BodyLaw(spec.model, spec.offset, spec.heading_bias, sensing)
-
-
-def rot2(angle: float) -> FloatArray:
-    """``R(angle)``, shape (2, 2), counter-clockwise."""
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, -s], [s, c]])
-
-
-def unicycle_inputs(u: FloatArray, heading_est: FloatArray, offset: FloatArray) -> FloatArray:
-    """The offset-point linearisation: ``(v, ω)`` for velocities ``u`` of the offset points.
-
-    Parameters
-    ----------
-    u : ndarray, shape (k, 2)
-        Desired velocities of the offset points (units / s).
-    heading_est : ndarray, shape (k,)
-        Heading estimates ``θ + b`` (rad).
-    offset : ndarray, shape (k,)
-        ``ℓ > 0`` (units).
-
-    Returns
-    -------
-    ndarray, shape (k, 2)
-        ``v = (cos θ̂, sin θ̂)·u`` (units / s) and ``ω = (-sin θ̂, cos θ̂)·u / ℓ`` (rad / s).
-    """
-    c, s = np.cos(heading_est), np.sin(heading_est)
-    out = np.empty_like(u)
-    out[:, 0] = c * u[:, 0] + s * u[:, 1]
-    out[:, 1] = (-s * u[:, 0] + c * u[:, 1]) / offset
-    return out
 
 
 def heading_biases(bodies: tuple[BodySpec, ...] | None, n: int) -> FloatArray:
@@ -395,3 +328,49 @@ def predict_bodies(model: Model, system: LinearSwarm, has_faults: bool = False
                             heading_biases=heading_biases(bodies, n).tolist() if uni else None,
                             actuation=actuation, critical_gain=kc, gain=gain, stable=stable,
                             stability_basis=basis, critical_gain_note=note, notes=tuple(notes))
+
+
+def linear_trajectory(model: Model, system: LinearSwarm, p0: FloatArray, dt: float,
+                      steps: int) -> FloatArray | None:
+    """The unlimited bodies' formation points from ``p0``, sampled every ``dt``: the
+    exact solution of the linear model (``q̇ = -A_b q + c_b``; velocity-tracking rows
+    with their inner loop, ``v(0) = 0``), continuous in time.
+
+    Parameters
+    ----------
+    model : Model
+    system : LinearSwarm
+        ``(A_b, c_b)`` (:func:`body_system`).
+    p0 : ndarray, shape (n, m)
+    dt : float
+        Sampling step (s).
+    steps : int
+        Samples after ``p0``.
+
+    Returns
+    -------
+    ndarray, shape (steps + 1, n, m), or None
+        None when the augmented state is larger than :data:`DENSE_MAX`.
+    """
+    import scipy.linalg as sla
+
+    n, m = system.n, system.m
+    tracking = np.array([b.model == "velocity_tracking" for b in model.bodies]) \
+        if model.bodies is not None else np.zeros(n, dtype=bool)
+    gains = np.array([b.gain for b in model.bodies]) if model.bodies is not None \
+        else np.zeros(n)
+    size = n * m + int(tracking.sum()) * m
+    if size + 1 > DENSE_MAX:
+        return None
+    f, g = augmented_matrix(system.a.toarray(), system.c, gains, tracking, m)
+    big = np.zeros((size + 1, size + 1))
+    big[:size, :size], big[:size, size] = f, g
+    phi = sla.expm(big * dt)
+    x = np.zeros(size + 1)
+    x[:n * m], x[size] = np.ravel(p0), 1.0
+    out = np.empty((steps + 1, n * m))
+    out[0] = x[:n * m]
+    for k in range(steps):
+        x = phi @ x
+        out[k + 1] = x[:n * m]
+    return out.reshape(steps + 1, n, m)

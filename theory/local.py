@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 if TYPE_CHECKING:
     from driftswarm.schema.fault_kinds import FaultSpec
-    from driftswarm.theory.bodies import BodyLaw
+    from driftswarm.theory.body_law import BodyLaw
     from driftswarm.theory.model import Model
     from driftswarm.theory.system import LinearSwarm
 
@@ -166,7 +166,7 @@ def local_laws(model: Model, ids: list[int] | None = None) -> list[LocalLaw]:
     ids : list of int, optional
         Scenario ids in scenario order (default: the indices).
     """
-    from driftswarm.theory.bodies import body_law
+    from driftswarm.theory.body_law import body_law
 
     graph, p_star, man = model.graph, model.p_star, model.maneuver
     scales, rotations = model.sensor_factors()
