@@ -6,7 +6,10 @@ Two long-format tables (:meth:`driftswarm.runtime.run_data.RunData.states_table`
 
 - ``states``: one row per (state, agent): ``time`` (simulation s), ``tick``, ``agent``
   (id), ``x``, ``y``[, ``z``] (units), ``ux``, ``uy``[, ``uz``] (the command in effect,
-  units/s, empty/NaN before the agent's first command), ``age`` (simulation s);
+  units/s, empty/NaN before the agent's first command; a unicycle's command is its
+  inputs ``(v, ω)``), ``age`` (simulation s), and with bodies (:mod:`driftswarm.schema.bodies`)
+  ``heading`` (rad, when some body is a unicycle; ``x``, ``y`` are then its offset point)
+  and ``vx``, ``vy``[, ``vz``] (the inner loop's velocity, when some body tracks velocity);
 - ``events``: one row per event: ``time``, ``source``, ``kind``, ``agent`` (-1: none),
   ``text``.
 
@@ -14,7 +17,8 @@ Two long-format tables (:meth:`driftswarm.runtime.run_data.RunData.states_table`
 and ``events.parquet`` (needs pyarrow, the ``data`` extra), the states table a piece of
 :data:`CHUNK_ROWS` rows at a time (one Parquet row group each); ``npz`` writes one
 ``run.npz`` with the arrays on the states' time base (``times`` (T,), ``ids`` (n,),
-``positions`` (T, n, m), ``u`` (T, n, m), ``ages`` (T, n)) and the events' columns as
+``positions`` (T, n, m), ``u`` (T, n, m), ``ages`` (T, n), with bodies ``headings``
+(T, n), ``axles`` (T, n, 2) and ``body_velocities`` (T, n, m)) and the events' columns as
 ``events_<column>``.
 """
 
@@ -86,6 +90,10 @@ def write_npz(run: RunData, path: Path) -> None:
     arrays: dict[str, Any] = {"times": run.times, "ticks": run.ticks,
                               "ids": np.array(run.ids, dtype=np.int64),
                               "positions": run.positions, "u": run.u, "ages": run.ages}
+    if run.headings is not None:
+        arrays.update(headings=run.headings, axles=run.axles)
+    if run.body_velocities is not None:
+        arrays["body_velocities"] = run.body_velocities
     arrays.update({f"events_{k}": v for k, v in run.events_table().items()})
     np.savez_compressed(path, **arrays)
 

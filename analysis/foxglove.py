@@ -17,6 +17,7 @@ simulation clock. Steps are logged at most every ``every`` simulation seconds.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -77,12 +78,15 @@ def write_foxglove(run: RunData, path: Path, every: float = 0.05) -> int:
         events = foxglove.Channel("/events", schema=EVENTS_SCHEMA, message_encoding="json",
                                   context=ctx)
         last, prev = -np.inf, None
+        axles = run.axles
         for k, t in enumerate(run.t):
             final = k == len(run.t) - 1
             if t - last < every - 1e-12 and not final:
                 continue
             p = run.positions[k]
-            ents = [_entity(fm, tails, heads, "agents", float(t), p, AGENT_RGBA)]
+            ents = [_entity(fm, tails, heads, "agents", float(t), p, AGENT_RGBA,
+                            None if run.headings is None else run.headings[k],
+                            None if axles is None else axles[k])]
             if pred.stable:
                 ents.append(_entity(fm, tails, heads, "predicted", float(t), pred.shape
                                     + pred.velocity * t + pred.asymptote_offset, PRED_RGBA))
@@ -109,15 +113,34 @@ def _xyz(p: np.ndarray) -> tuple[float, float, float]:
     return float(q[0]), float(q[1]), float(q[2])
 
 
+def _yaw(fm: Any, theta: float) -> Any:
+    """The orientation of heading ``theta`` (rad, about z) as a quaternion."""
+    return fm.Quaternion(x=0.0, y=0.0, z=math.sin(theta / 2), w=math.cos(theta / 2))
+
+
 def _entity(fm: Any, tails: np.ndarray, heads: np.ndarray, name: str, t: float,
-            p: np.ndarray, rgba: tuple[float, ...]) -> Any:
-    """One ``SceneEntity``: a sphere per agent at ``p`` (n, m), the edges as a line list."""
+            p: np.ndarray, rgba: tuple[float, ...], headings: np.ndarray | None = None,
+            axles: np.ndarray | None = None) -> Any:
+    """One ``SceneEntity``: a sphere per agent at ``p`` (n, m), the edges as a line list;
+    with ``headings`` (n,) every sphere's pose carries its heading and, with ``axles``
+    (n, 2), an arrow from each axle along its heading (the unicycles' bodies)."""
     color = fm.Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
     spheres = []
-    for x in p:
+    arrows = []
+    for i, x in enumerate(p):
         cx, cy, cz = _xyz(x)
-        spheres.append(fm.SpherePrimitive(pose=fm.Pose(position=fm.Vector3(x=cx, y=cy, z=cz)),
-                                          size=fm.Vector3(x=0.8, y=0.8, z=0.8), color=color))
+        pose = fm.Pose(position=fm.Vector3(x=cx, y=cy, z=cz)) if headings is None else \
+            fm.Pose(position=fm.Vector3(x=cx, y=cy, z=cz),
+                    orientation=_yaw(fm, float(headings[i])))
+        spheres.append(fm.SpherePrimitive(pose=pose, size=fm.Vector3(x=0.8, y=0.8, z=0.8),
+                                          color=color))
+        if headings is not None and axles is not None:
+            ax, ay, _ = _xyz(axles[i])
+            arrows.append(fm.ArrowPrimitive(
+                pose=fm.Pose(position=fm.Vector3(x=ax, y=ay, z=0.0),
+                             orientation=_yaw(fm, float(headings[i]))),
+                shaft_length=0.6, shaft_diameter=0.12, head_length=0.3, head_diameter=0.3,
+                color=color))
     edges = []
     for k in range(len(tails)):
         for x in (p[tails[k]], p[heads[k]]):
@@ -126,4 +149,4 @@ def _entity(fm: Any, tails: np.ndarray, heads: np.ndarray, name: str, t: float,
     line = fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, thickness=0.15,
                             points=edges, color=color)
     return fm.SceneEntity(timestamp=fm.Timestamp.from_epoch_secs(t), frame_id="world", id=name,
-                          spheres=spheres, lines=[line])
+                          spheres=spheres, lines=[line], arrows=arrows)

@@ -140,6 +140,40 @@ def test_unicycle_lockstep_equals_central_bodies_within_the_sampling_bound(
     assert js["bodies"]["limited_inputs"] == 0 and js["bodies"]["departure_max"] is not None
     pred = json.loads((tmp_path / run_id / "prediction.json").read_text())
     assert pred["bodies"]["heading_biases"][2] == 0.05
+    # the view draws each heading: an arrow from the axle to the offset point
+    from tests.test_viz import column, rrd_entities
+
+    rrd = tmp_path / "replay.rrd"
+    res = run_cli(["view", str(tmp_path / run_id), "--rrd", str(rrd)], "view-" + run_id, 120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    ents = rrd_entities(rrd)
+    origins = column(ents["/swarm/bodies/heading"], "Arrows2D:origins")
+    vectors = column(ents["/swarm/bodies/heading"], "Arrows2D:vectors")
+    agents = column(ents["/swarm/agents"], "Points2D:positions")
+    assert len(origins) == len(agents) and all(len(o) == 9 for o in origins)
+    np.testing.assert_allclose(np.array(origins[-1]) + np.array(vectors[-1]),
+                               np.array(agents[-1]), atol=1e-4)
+    np.testing.assert_allclose(np.linalg.norm(np.array(vectors[-1]), axis=1), 0.5, atol=1e-5)
+    # the exports carry the headings: a CSV column, Foxglove orientations and arrows
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    from driftswarm.analysis.export import export
+
+    (csv_path, _) = export(run, "csv", tmp_path / "csv")
+    header = csv_path.read_text().splitlines()[0].split(",")
+    assert "heading" in header
+    row = csv_path.read_text().splitlines()[-1].split(",")
+    assert float(row[header.index("heading")]) == pytest.approx(run.headings[-1, -1], abs=1e-12)
+    (fox,) = export(run, "foxglove", tmp_path / "fox")
+    with open(fox, "rb") as f:
+        msgs = [(s_, m) for s_, ch, m in make_reader(f).iter_messages() if ch.topic == "/swarm"]
+    schema, msg = msgs[-1]
+    update = DecoderFactory().decoder_for("protobuf", schema)(msg.data)  # type: ignore[misc]
+    agents = update.entities[0]
+    assert len(agents.arrows) == 9
+    q = agents.spheres[-1].pose.orientation
+    assert 2 * math.atan2(q.z, q.w) == pytest.approx(run.headings[-1, -1], abs=1e-9)
 
 
 TRACK2 = """name = "tracking-pair"

@@ -308,6 +308,37 @@ class RerunSink:
             self.rec.log("swarm/predicted/points", self._points(predicted, colors=PRED_COLOR,
                                                                  radii=0.3))
 
+    def headings(self, t: float, p: FloatArray, u: FloatArray, headings: FloatArray,
+                 offsets: FloatArray) -> None:
+        """The unicycles' bodies at ``t``: an arrow from each axle along its heading to its
+        offset point (the agent's dot), a small dot at the axle, and the velocity arrows
+        redrawn as the offset points' velocities (a unicycle's command is ``(v, ω)``).
+
+        Parameters
+        ----------
+        p : ndarray, shape (n, 2)
+            Offset points (units).
+        u : ndarray, shape (n, 2)
+            Commands: ``(v, ω)`` on unicycle rows (units/s, rad/s), velocities elsewhere.
+        headings : ndarray, shape (n,)
+            θ (rad).
+        offsets : ndarray, shape (n,)
+            ``ℓ`` of each unicycle, 0 for other bodies (drawn without a heading).
+        """
+        uni = offsets > 0
+        if self.m != 2 or not uni.any():
+            return
+        self.time(t)
+        e = np.stack([np.cos(headings), np.sin(headings)], axis=1)
+        axle = p[uni] - offsets[uni, None] * e[uni]
+        self.rec.log("swarm/bodies/heading", rr.Arrows2D(
+            origins=axle, vectors=offsets[uni, None] * e[uni], colors=AGENT_COLOR, radii=0.08))
+        self.rec.log("swarm/bodies/axle", rr.Points2D(axle, colors=AGENT_COLOR, radii=0.25))
+        vel = np.array(u, dtype=np.float64)
+        perp = np.stack([-e[:, 1], e[:, 0]], axis=1)
+        vel[uni] = u[uni, :1] * e[uni] + offsets[uni, None] * u[uni, 1:2] * perp[uni]
+        self.rec.log("swarm/velocity", rr.Arrows2D(origins=p, vectors=vel))
+
     def errors(self, t: float, shape_err: float, vel_err: float | None) -> None:
         """The two error norms at ``t`` (s), logged as log10 (floored at ``ERROR_FLOOR``)."""
         self.time(t)

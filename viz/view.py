@@ -76,6 +76,8 @@ class SwarmView:
         self._perm = np.argsort(self._id_array, kind="stable")
         self._sorted_ids = self._id_array[self._perm]
         self.u = np.zeros((scen.n, scen.dim))
+        self.offsets = np.array([a.body.offset if a.body.model == "unicycle" else 0.0
+                                 for a in scen.agents]) if scen.has_bodies else None
         self.age = np.zeros(scen.n)
         self.prev: State | None = None
         self.last_logged = -np.inf
@@ -94,6 +96,8 @@ class SwarmView:
         c = p.mean(axis=0)
         predicted = self.p_tilde + self.v_tilde * st.t + self.offset if self.stable else None
         self.sink.swarm(st.t, p, self.u, self.ref_c + c, predicted)
+        if st.headings is not None and self.offsets is not None:
+            self.sink.headings(st.t, p, self.u, st.headings, self.offsets)
         shape_err = float(shape_error(p[None], self.tails, self.heads, self.z_tilde)[0])
         vel_err = None
         if prev is not None and st.t > prev.t:
