@@ -84,6 +84,18 @@ def build_figure(run: RunData, res: Analysis) -> Any:
         list(np.stack([np.stack([x[-1, tails], y[-1, tails]], -1),
                        np.stack([x[-1, heads], y[-1, heads]], -1)], axis=1)),
         colors="k", linewidths=1.2))
+    if run.headings is not None and scen.n <= MAX_LABELS:
+        # each unicycle's heading at the end: an arrow from its axle through its offset
+        # point, at least 5 % of the plot's extent long (an offset is often too short)
+        uni = np.array([a.body.model == "unicycle" for a in scen.agents])
+        ell = np.array([a.body.offset for a in scen.agents])[uni]
+        th = run.headings[-1, uni]
+        span = float(max(np.ptp(x), np.ptp(y), 1e-9))
+        arrow = np.maximum(ell, 0.05 * span)
+        ax1.quiver(x[-1, uni] - ell * np.cos(th), y[-1, uni] - ell * np.sin(th),
+                   arrow * np.cos(th), arrow * np.sin(th), angles="xy", scale_units="xy",
+                   scale=1.0, color="tab:green", width=0.004, zorder=3,
+                   label="final heading (from the axle)")
     shape = pred.shape
     if pred.stable and scen.dim > 1:
         c = pos[-1].mean(axis=0)
@@ -156,6 +168,18 @@ def markdown(res: Analysis, run: RunData) -> str:
     for e, zp, zm in zip(run.scenario.edges, pred.relative_positions.tolist(),
                          m.relative_positions.tolist(), strict=True):
         lines.append(f"| {e.tail}-{e.head} | {zp!r} | {zm!r} |")
+    if res.bodies is not None and pred.bodies is not None:
+        bp, bm = pred.bodies, res.bodies
+        lines += ["", "## Bodies", "",
+                  f"- models: {bp.models!r}, sensing: {bp.sensing}",
+                  f"- critical inner-loop gain: {bp.critical_gain!r}"
+                  + (f" ({bp.critical_gain_note})" if bp.critical_gain_note else ""),
+                  f"- departure from the unlimited bodies' model: max "
+                  f"{bm.get('departure_max')!r}, final {bm.get('departure_final')!r} "
+                  f"(inputs clipped by limits: {bm.get('limited_inputs')!r})"]
+        if run.headings is not None:
+            lines.append(f"- final headings (rad): {run.headings[-1].tolist()!r}")
+        lines += [f"- note: {x}" for x in bp.notes]
     lines += ["", "## Segments", ""]
     lines += segment_table(res)
     lines += ["", "## Faults", ""]
