@@ -447,8 +447,16 @@ def parse_fault(raw: dict[str, Any], scen: Scenario, source: str = "<inject>",
     Raises
     ------
     ScenarioError
+        Also for a live injection (``source == "inject"``) of a kind that acts on the
+        world's bodies (``saturation``, ``gain``): the world applies scheduled ones only.
     """
-    return read_fault(Reader(source), raw, scen, fld)
+    fault = read_fault(Reader(source), raw, scen, fld)
+    if source == "inject" and fault.info.body is not BodyEffect.NONE:
+        raise ScenarioError(source, f"{fld}.kind", f"a {fault.kind} fault acts on the world's "
+                                                   "bodies: schedule it in the scenario's "
+                                                   "[[faults]] (a live injection reaches only "
+                                                   "the agent)")
+    return fault
 
 
 def read_fault(rd: Reader, raw: Any, scen: Scenario, f: str) -> FaultSpec:

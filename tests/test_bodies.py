@@ -228,6 +228,11 @@ def test_body_faults_switch_limits_and_gains_in_the_world() -> None:
         with pytest.raises(ScenarioError) as exc:
             parse_fault(raw, scen)
         assert exc.value.field == field
+    # the world applies scheduled body faults only: a live one is refused, not acked
+    live = {"agent": 1, "kind": "gain", "value": 3.0, "at": 0}
+    assert parse_fault(live, scen).kind == "gain"
+    with pytest.raises(ScenarioError, match="schedule it"):
+        parse_fault(live, scen, source="inject")
 
 
 # --- the agent's mapping ------------------------------------------------------------

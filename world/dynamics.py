@@ -146,6 +146,17 @@ def tracking_step(p: FloatArray, vel: FloatArray, u: FloatArray, gain: FloatArra
     return p, vel
 
 
+def _rows(mask: BoolArray) -> slice | NDArray[np.intp] | None:
+    """The rows where ``mask`` holds: a slice when they are one run (no gather), an index
+    array otherwise, None when there are none."""
+    idx = np.flatnonzero(mask)
+    if len(idx) == 0:
+        return None
+    if idx[-1] - idx[0] + 1 == len(idx):
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
+
+
 class BodyDynamics:
     """The world's bodies: an :data:`Integrator` with state (headings, inner-loop
     velocities), stepping every body of each model at once (array operations).
@@ -214,9 +225,9 @@ class BodyDynamics:
         self._now = dict(self._base)
         self.t = 0.0
         self.saturated = 0
-        self._uni_rows = np.flatnonzero(self.uni)
-        self._track_rows = np.flatnonzero(self.track)
-        self._int_rows = np.flatnonzero(~(self.uni | self.track))
+        self._uni_rows = _rows(self.uni)
+        self._track_rows = _rows(self.track)
+        self._int_rows = _rows(~(self.uni | self.track))
 
     @property
     def raw_rows(self) -> BoolArray:
@@ -249,10 +260,10 @@ class BodyDynamics:
         prm = self.params(self.t)
         out = np.empty_like(p)
         r = self._int_rows
-        if len(r):
+        if r is not None:
             out[r] = p[r] + dt * u[r]
         r = self._uni_rows
-        if len(r):
+        if r is not None:
             lim_v, lim_w = prm["max_speed"][r], prm["max_turn_rate"][r]
             v, w = u[r, 0], u[r, 1]
             self.saturated += int(np.count_nonzero(np.abs(v) > lim_v)
@@ -261,7 +272,7 @@ class BodyDynamics:
             out[r], self.theta[r] = unicycle_step(p[r], self.theta[r], v, w,
                                                   self.offset[r], dt)
         r = self._track_rows
-        if len(r):
+        if r is not None:
             gain, acc = prm["gain"][r], prm["max_accel"][r]
             over = gain * np.linalg.norm(u[r] - self.vel[r], axis=1) > acc
             self.saturated += int(np.count_nonzero(over))
