@@ -442,3 +442,30 @@ def test_tracking_prediction_per_agent_gains_and_limits() -> None:
                                               for x in limited.bodies.notes)
     js = limited.to_json()
     assert js["bodies"]["notes"] and js["bodies"]["models"] == {"unicycle": 9}
+
+
+def test_gain_map_verdicts_equal_the_augmented_spectrum() -> None:
+    """Every draw's verdict at every gain, from its critical gain, equals the sign of its
+    augmented system's spectrum; the heading-bias map's speeds equal body_system's."""
+    from driftswarm.theory.bodies import gain_map, heading_bias_map
+    from driftswarm.theory.sweep import draw_sensors
+    from driftswarm.theory.system import closed_loop
+
+    model = build_model(parse_scenario((ROOT / "scenarios" / "two_agent_scale.toml")
+                                       .read_text()))
+    gains, spreads = np.array([0.05, 0.3, 2.0]), np.array([0.3, 1.2])
+    gm = gain_map(model, gains, spreads, 6, 0.2, seed=5)
+    rng = np.random.default_rng(5)
+    for r, spread in enumerate(spreads):
+        ds = draw_sensors(2, 2, 6, 0.2, float(spread), rng)
+        for d in range(6):
+            a = closed_loop(model.graph, model.p_star, ds.sensors[d]).a.toarray()
+            for g, k in enumerate(gains):
+                unstable = _max_re(a, np.full(2, k), 2) >= 0
+                assert unstable == (k <= gm.critical_gain[r, d])
+        for g in range(len(gains)):
+            assert gm.p_unstable[r, g] == np.mean(gains[g] <= gm.critical_gain[r])
+    hb = heading_bias_map(build_model(parse_scenario(PAPER)), np.array([0.0, 0.3]), 3)
+    plain = predict(parse_scenario(PAPER))
+    np.testing.assert_allclose(hb.speed[0], plain.speed, rtol=1e-12)
+    assert hb.p_unstable.tolist() == [0.0, 0.0] and np.all(hb.speed[1] != plain.speed)

@@ -374,3 +374,138 @@ def linear_trajectory(model: Model, system: LinearSwarm, p0: FloatArray, dt: flo
         x = phi @ x
         out[k + 1] = x[:n * m]
     return out.reshape(steps + 1, n, m)
+
+
+@dataclass(frozen=True)
+class GainMap:
+    """P(unstable) of velocity-tracking bodies over inner-loop gain × misalignment spread.
+
+    Attributes
+    ----------
+    gains : ndarray, shape (G,)
+        Shared inner-loop gains (1 / s).
+    rotation_spreads : ndarray, shape (R,)
+        Misalignment spreads (rad): ``r_i ~ U[-R, R]``.
+    p_unstable : ndarray, shape (R, G)
+        Fraction of draws unstable at each gain.
+    critical_gain : ndarray, shape (R, D)
+        Every draw's critical gain (``inf``: unstable at every gain).
+    scale_spread : float
+    draws : int
+    basis : str
+    """
+
+    gains: FloatArray
+    rotation_spreads: FloatArray
+    p_unstable: FloatArray
+    critical_gain: FloatArray
+    scale_spread: float
+    draws: int
+    basis: str = ("per draw, the critical gain from A's dense spectrum (exact): a shared "
+                  "gain k is unstable iff k <= k_c")
+
+    def needed_gain(self, q: float = 0.95) -> FloatArray:
+        """The gain that makes a fraction ``q`` of the draws stable, per spread (1 / s;
+        ``inf`` when more than ``1 - q`` of them are unstable at every gain)."""
+        return np.asarray(np.quantile(self.critical_gain, q, axis=1))
+
+
+def gain_map(model: Model, gains: FloatArray, rotation_spreads: FloatArray, draws: int,
+             scale_spread: float = 0.0, seed: int = 0) -> GainMap:
+    """Monte-Carlo map of the inner-loop gain a formation needs (random sensors as
+    :func:`driftswarm.theory.sweep.draw_sensors` draws them): one dense spectrum per draw
+    gives its critical gain, hence its verdict at every gain at once.
+
+    Parameters
+    ----------
+    model : Model
+        The formation (graph, references, maneuver); its sensors are replaced.
+    gains : ndarray, shape (G,)
+    rotation_spreads : ndarray, shape (R,)
+    draws : int
+        Per spread.
+    scale_spread : float
+        ``a_i ~ U[1 - S, 1 + S]``.
+    seed : int
+
+    Returns
+    -------
+    GainMap
+    """
+    from driftswarm.theory.sweep import draw_sensors
+    from driftswarm.theory.system import closed_loop
+
+    n, m = model.p_star.shape
+    if n * m > DENSE_MAX:
+        raise ValueError(f"gain_map is dense: n*m = {n * m} > {DENSE_MAX}")
+    rng = np.random.default_rng(seed)
+    spreads = np.asarray(rotation_spreads, dtype=np.float64)
+    gains = np.asarray(gains, dtype=np.float64)
+    kc = np.empty((len(spreads), draws))
+    for r, spread in enumerate(spreads):
+        ds = draw_sensors(n, m, draws, scale_spread, float(spread), rng)
+        for d in range(draws):
+            a = closed_loop(model.graph, model.p_star, ds.sensors[d], model.maneuver).a
+            kc[r, d] = critical_gain(nonzero_eigenvalues(a.toarray(), m))
+    p = (gains[None, None, :] <= kc[:, :, None]).mean(axis=1)
+    return GainMap(gains, spreads, p, kc, scale_spread, draws)
+
+
+@dataclass(frozen=True)
+class HeadingBiasMap:
+    """Unicycles with random heading biases ``b_i ~ U[-B, B]``: stability and drift.
+
+    Attributes
+    ----------
+    spreads : ndarray, shape (R,)
+        ``B`` (rad).
+    p_unstable : ndarray, shape (R,)
+    speed : ndarray, shape (R, D)
+        ``|ṽ|`` of each draw (units / s; NaN where unstable).
+    basis : str
+    """
+
+    spreads: FloatArray
+    p_unstable: FloatArray
+    speed: FloatArray
+    basis: str = ("per draw, the offset points' closed loop (R_b A, R_b c): dense spectrum "
+                  "and general steady state")
+
+
+def heading_bias_map(model: Model, spreads: FloatArray, draws: int, seed: int = 0,
+                     sensing: str = "world") -> HeadingBiasMap:
+    """Monte-Carlo map of unicycles' heading biases on the model's own sensors (every
+    agent a unicycle without limits; :func:`body_system` per draw).
+
+    Parameters
+    ----------
+    model : Model
+    spreads : ndarray, shape (R,)
+        Heading-bias spreads ``B`` (rad).
+    draws : int
+        Per spread.
+    seed : int
+    sensing : str
+        ``world`` or ``body``.
+    """
+    from driftswarm.schema.bodies import BodySpec
+    from driftswarm.theory.steady import steady_state
+
+    n, m = model.p_star.shape
+    if m != 2:
+        raise ValueError("unicycles move in the plane: the model must be 2D")
+    rng = np.random.default_rng(seed)
+    spreads = np.asarray(spreads, dtype=np.float64)
+    unstable = np.zeros(len(spreads))
+    speed = np.full((len(spreads), draws), np.nan)
+    for r, spread in enumerate(spreads):
+        for d in range(draws):
+            b = rng.uniform(-spread, spread, n)
+            bodies = tuple(BodySpec("unicycle", heading_bias=float(x)) for x in b)
+            system, _ = body_system(replace(model, bodies=bodies, sensing=sensing))
+            mu = nonzero_eigenvalues(system.a.toarray(), m)
+            if np.any(mu.real <= 0):
+                unstable[r] += 1
+                continue
+            speed[r, d] = float(np.linalg.norm(steady_state(system).velocity))
+    return HeadingBiasMap(spreads, unstable / draws, speed)
