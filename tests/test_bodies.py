@@ -460,7 +460,7 @@ def test_gain_map_verdicts_equal_the_augmented_spectrum() -> None:
         ds = draw_sensors(2, 2, 6, 0.2, float(spread), rng)
         for d in range(6):
             a = closed_loop(model.graph, model.p_star, ds.sensors[d]).a.toarray()
-            for g, k in enumerate(gains):
+            for k in gains:
                 unstable = _max_re(a, np.full(2, k), 2) >= 0
                 assert unstable == (k <= gm.critical_gain[r, d])
         for g in range(len(gains)):
