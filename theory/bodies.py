@@ -225,6 +225,9 @@ class BodiesPrediction:
     stability_basis : str or None
     notes : list of str
         What the prediction does not cover (limits, faulted segments).
+    slowest_rate : float or None
+        For velocity tracking: ``-max Re λ`` over the augmented system's non-zero
+        eigenvalues (1/s; negative when unstable).
     """
 
     models: dict[str, int]
@@ -237,6 +240,7 @@ class BodiesPrediction:
     stability_basis: str | None
     critical_gain_note: str | None = None
     notes: tuple[str, ...] = ()
+    slowest_rate: float | None = None
 
     def to_json(self) -> dict[str, Any]:
         """The ``bodies`` entry of ``driftswarm predict --json``."""
@@ -293,6 +297,7 @@ def predict_bodies(model: Model, system: LinearSwarm, has_faults: bool = False
     stable: bool | None = None
     basis: str | None = None
     note: str | None = None
+    slowest: float | None = None
     if tracking.any():
         gains = np.array([b.gain for b in bodies])
         if n * m + int(tracking.sum()) * m > DENSE_MAX:
@@ -307,6 +312,10 @@ def predict_bodies(model: Model, system: LinearSwarm, has_faults: bool = False
             rest = ev[order[m:]]
             stable = bool(np.all(rest.real < -ZERO_TOL * rho))
             basis = "augmented system's full spectrum"
+            slowest = float(-np.max(rest.real)) if len(rest) else None
+            notes.append("slowest_rate and time_constant are the augmented system's; "
+                         "delay_margin and max_euler_step are the first-order closed "
+                         "loop's (A)")
             shared = bool(tracking.all() and np.all(gains == gains[0]))
             if shared:
                 kc_ = critical_gain(nonzero_eigenvalues(a, m))
@@ -327,7 +336,8 @@ def predict_bodies(model: Model, system: LinearSwarm, has_faults: bool = False
     return BodiesPrediction(models=models, sensing=model.sensing,
                             heading_biases=heading_biases(bodies, n).tolist() if uni else None,
                             actuation=actuation, critical_gain=kc, gain=gain, stable=stable,
-                            stability_basis=basis, critical_gain_note=note, notes=tuple(notes))
+                            stability_basis=basis, critical_gain_note=note, notes=tuple(notes),
+                            slowest_rate=slowest)
 
 
 def linear_trajectory(model: Model, system: LinearSwarm, p0: FloatArray, dt: float,

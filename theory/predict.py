@@ -214,8 +214,11 @@ def predict(scen: Scenario, model: Model | None = None) -> Prediction:
         zt, vt = steady_state_tree(model.graph, model.p_star, model.sensors, model.maneuver)
         gap = float(max(np.max(np.abs(zt - z)), np.max(np.abs(vt - ss.velocity))))
     stable, basis = st.stable, st.basis
+    rate, tau = _f(st.slowest_rate), _f(st.time_constant)
     if bodies is not None and bodies.stability_basis is not None:  # velocity tracking
         stable, basis = bodies.stable, bodies.stability_basis
+        rate = bodies.slowest_rate
+        tau = 1.0 / rate if rate is not None and rate > 0 else None
     segs = None
     if scen.faults and bodies is None:
         from driftswarm.theory.faults import predict_faults
@@ -228,7 +231,7 @@ def predict(scen: Scenario, model: Model | None = None) -> Prediction:
         shape_error=float(np.max(np.linalg.norm(z - zstar, axis=1))),
         steady_residual=ss.residual, stable=stable, stability_basis=basis,
         eigenvalues=st.spectrum.eigenvalues, spectrum_complete=st.spectrum.complete,
-        slowest_rate=_f(st.slowest_rate), time_constant=_f(st.time_constant),
+        slowest_rate=rate, time_constant=tau,
         delay_margin=_f(st.delay_margin), max_euler_step=_f(st.max_euler_step),
         is_tree=model.graph.is_tree(), initial=scen.initial_positions(),
         asymptote_offset=ss.asymptote_offset(scen.initial_positions()),
@@ -298,6 +301,10 @@ def summary(pred: Prediction) -> str:
                      f"{man.kappa:.6g}, Prop. 1 bound = "
                      f"{'n/a' if kb is None else f'{kb:.6g}'}, critical = "
                      f"{'n/a' if kc is None else f'{kc:.6g}'}")
+    if (bd := pred.bodies) is not None:
+        kct = "n/a" if bd.critical_gain is None else f"{bd.critical_gain:.6g} 1/s"
+        lines.append(f"bodies        {bd.models} (sensing {bd.sensing}), critical gain {kct}")
+        lines += [f"  note: {x}" for x in bd.notes]
     if pred.tree_formula_gap is not None:
         lines.append(f"tree check    paper eqs. ztilde/vtilde agree to {pred.tree_formula_gap:.2e}")
     lines.append("relative positions z~ (tail - head):")
