@@ -88,6 +88,9 @@ def main(argv: list[str]) -> int:
     except ValueError as exc:
         ap.error(str(exc))
     scen = check_scenario(load_scenario(args.scenario))
+    if scen.has_bodies:  # the batched sweep assumes integrator bodies
+        raise ScenarioError(scen.path, "bodies", "sweep draws sensors for integrator bodies "
+                            "only; remove [bodies] (see docs/bodies.md for the gain maps)")
     try:
         bm = BatchModel(build_model(scen))
     except ValueError as exc:

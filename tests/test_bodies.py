@@ -112,6 +112,11 @@ def test_cli_exits_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture
         assert main(["predict", str(path)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and str(path) in err[0] and "bodies." in err[0]
+    # the batched sweep assumes integrators: a scenario with bodies is refused, not swept
+    uni = str(ROOT / "scenarios" / "paper_tree9_unicycles.toml")
+    assert main(["sweep", uni, "--draws", "4"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bodies: sweep draws sensors for integrator bodies only" in err[0]
 
 
 def test_defaults_overrides_and_round_trip() -> None:
