@@ -297,7 +297,6 @@ def _real_unicycles(scen_text: str, t_end: float) -> tuple[np.ndarray, np.ndarra
     reference as the paper's), with the body-frame reading built by hand."""
     scen = parse_scenario(scen_text)
     sys0 = build_model(parse_scenario(PAPER)).system()
-    laws0 = local_laws(build_model(parse_scenario(PAPER)))
     a, c = sys0.a.toarray(), sys0.c
     n = scen.n
     b = np.array([ag.body.heading_bias for ag in scen.agents])
@@ -308,15 +307,21 @@ def _real_unicycles(scen_text: str, t_end: float) -> tuple[np.ndarray, np.ndarra
         x, th = s[:2 * n].reshape(n, 2), s[2 * n:]
         return x + ell[:, None] * np.stack([np.cos(th), np.sin(th)], axis=1)
 
+    model0 = build_model(parse_scenario(PAPER))
+    lbar = np.kron(model0.graph.laplacian().toarray(), np.eye(2))
+    sensors = model0.sensors
+
     def law(q: np.ndarray, th: np.ndarray) -> np.ndarray:
         if not body:
             return (-(a @ q.ravel()) + c).reshape(n, 2)
-        out = np.zeros((n, 2))
-        for i, lw in enumerate(laws0):
-            z = q[i] - q[list(lw.neighbours)]
-            meas = np.array([rot(th[i] + b[i]) @ lw.sensor @ rot(th[i]).T @ zz for zz in z])
-            out[i] = lw.gain @ meas.ravel() + lw.offset
-        return out
+        # no maneuver: u_i = -M_i (L̄ q)_i + (L̄ p*)_i with the body-frame reading turned
+        # back, M_i = R(θ_i + b_i) D_i R(θ_i)ᵀ
+        cs, sn, ce, se = np.cos(th), np.sin(th), np.cos(th + b), np.sin(th + b)
+        r_t = np.stack([np.stack([cs, sn], -1), np.stack([-sn, cs], -1)], -2)  # R(θ)ᵀ
+        r_e = np.stack([np.stack([ce, -se], -1), np.stack([se, ce], -1)], -2)  # R(θ+b)
+        mats = r_e @ sensors @ r_t
+        lq = (lbar @ q.ravel()).reshape(n, 2)
+        return -np.einsum("iab,ib->ia", mats, lq) + c.reshape(n, 2)
 
     def rhs(_t: float, s: np.ndarray) -> np.ndarray:
         th = s[2 * n:]
