@@ -29,7 +29,8 @@ from numpy.typing import NDArray
 from driftswarm.analysis.sweep_workers import Workers, cpu_idle_times, idle_cores, unit_size
 from driftswarm.schema.scenario import Scenario, scenario_to_toml
 from driftswarm.schema.scenario import with_sensors as scenario_with_sensors
-from driftswarm.theory.sweep import (
+from driftswarm.theory.robustness import (
+    KAPPA_CRITICAL_BASIS,
     BatchModel,
     DrawResults,
     Draws,
@@ -103,7 +104,8 @@ class SweepSummary:
         }
         if self.kappa is not None:
             out.update(kappa=self.kappa, kappa_exceeds_critical=self.kappa_exceeds_critical,
-                       kappa_critical=self.kappa_critical)
+                       kappa_critical=self.kappa_critical,
+                       kappa_critical_basis=KAPPA_CRITICAL_BASIS)
         if self.check:
             out["check"] = self.check
         out["workers"] = self.workers
@@ -370,3 +372,32 @@ def text_summary(scen: Scenario, s: SweepSummary) -> str:
                      f", measured {'n/a' if meas is None else np.round(meas, 6)}"
                      + (f" (error {row['velocity_error']:.2e})" if meas is not None else ""))
     return "\n".join(lines)
+
+
+def gain_map_figure(gm: Any, path: Path, title: str) -> None:
+    """Write a :class:`driftswarm.theory.bodies.GainMap` (velocity-tracking bodies) as a
+    PNG: P(unstable) in colour (log gain axis), the 95 % gain as a
+    line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=110)
+    mesh = ax.pcolormesh(gm.gains, np.degrees(gm.rotation_spreads), gm.p_unstable,
+                         shading="nearest", cmap="magma_r", vmin=0.0, vmax=1.0)
+    need = gm.needed_gain(0.95)
+    ok = np.isfinite(need)
+    ax.plot(need[ok], np.degrees(gm.rotation_spreads[ok]), "c.-",
+            label="gain 95 % of draws need")
+    ax.set_xscale("log")
+    ax.set_xlabel("inner-loop gain k (1/s)")
+    ax.set_ylabel("misalignment spread R (degrees)")
+    ax.set_title(title, fontsize=10)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.colorbar(mesh, ax=ax, label="P(unstable)")
+    fig.text(0.01, 0.01, f"{gm.draws} draws per spread, scales U[1±{gm.scale_spread:g}]; "
+             + gm.basis, fontsize=6)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    fig.savefig(path)
+    plt.close(fig)

@@ -34,7 +34,7 @@ from driftswarm.analysis.robustness_map import (
 from driftswarm.analysis.sweep_workers import PARALLEL_MIN_SECONDS, default_workers, sweep_workers, unit_size
 from driftswarm.schema.scenario import ScenarioError, load_scenario
 from driftswarm.theory.model import build_model, check_scenario
-from driftswarm.theory.sweep import (
+from driftswarm.theory.robustness import (
     BatchModel,
 )
 

@@ -248,13 +248,22 @@ class RunData:
         """The fault events (starts and ends, scenario and live), in arrival order."""
         return [ev for ev in self.events if ev.kind == "fault"]
 
-    @functools.cached_property
+    @property
     def prediction(self) -> Any:
         """What the theory predicts for the scenario (a
-        :class:`driftswarm.theory.predict.Prediction`), computed on first use."""
-        from driftswarm.theory.predict import predict
+        :class:`driftswarm.theory.predict.Prediction`): the one the run recorded
+        (``prediction.json``) when the installed theory made it, else computed now
+        (:attr:`prediction_source` says which)."""
+        return self._prediction[0]
 
-        return predict(self.scenario)
+    @property
+    def prediction_source(self) -> str:
+        """``recorded`` (the run's own ``prediction.json``), or ``recomputed: <why>``."""
+        return self._prediction[1]
+
+    @functools.cached_property
+    def _prediction(self) -> tuple[Any, str]:
+        return recorded_prediction(self.path, self.scenario)
 
     def states_table(self, states: slice = slice(None)) -> dict[str, NDArray[Any]]:
         """One row per (state, agent), long format, as columns of equal length T·n.
@@ -610,6 +619,38 @@ def _read_commands(lay: _Layout, limit: int) -> dict[int, CommandLog]:
     return cmds.logs()
 
 
+def recorded_prediction(run_dir: Path, scen: Scenario) -> tuple[Any, str]:
+    """A run's prediction and where it came from: the run's own ``prediction.json`` when
+    the installed theory made it (``recorded``), else computed now from ``scen``
+    (``recomputed: <why>``)."""
+    from driftswarm.theory.predict import THEORY_VERSION, Prediction, predict
+
+    path = run_dir / "prediction.json"
+    if not path.exists():
+        return predict(scen), "recomputed: the run recorded no prediction"
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        return predict(scen), f"recomputed: prediction.json unreadable ({exc})"
+    version = doc.get("theory_version") if isinstance(doc, dict) else None
+    if version != THEORY_VERSION:
+        return predict(scen), (f"recomputed: recorded by theory version {version}, "
+                               f"installed {THEORY_VERSION}")
+    try:
+        return Prediction.from_json(doc), "recorded"
+    except (KeyError, TypeError, ValueError) as exc:
+        return predict(scen), f"recomputed: prediction.json malformed ({exc!r})"
+
+
+def recorded_blocks(meta: dict[str, Any], ids: tuple[int, ...]) -> list[tuple[int, ...]]:
+    """The run's hosting layout as its ``meta.json`` records it (``blocks``: the agent ids
+    of each hosting process's batch); a recording made before ``blocks`` was written
+    gives its ``agents_per_process`` to :func:`~driftswarm.schema.keys.host_blocks`."""
+    if "blocks" in meta:
+        return [tuple(int(a) for a in b) for b in meta["blocks"]]
+    return host_blocks(ids, int(meta.get("agents_per_process", 1)))
+
+
 def _ticks_expected(scen: Scenario, meta: dict[str, Any]) -> int:
     """States a run of this duration records (``duration / dt + 1``; 1 if unknown)."""
     try:
@@ -623,8 +664,8 @@ def _ticks_expected(scen: Scenario, meta: dict[str, Any]) -> int:
 def load_run(path: str | Path) -> RunData:
     """Read a run directory (or its ``run.mcap``): version-1 and version-2 recordings
     alike (a batch's rows are each agent's commands, the state blocks of a tick one
-    state; both are checked against the hosting layout in ``meta.json``,
-    ``agents_per_process``, 1 when absent).
+    state; both are checked against the hosting layout the run recorded:
+    :func:`recorded_blocks`).
 
     One pass over the file, which keeps the positions (growing arrays, filled state by
     state) and, of the commands, what :attr:`RunData.command_summary` needs (an agent
@@ -638,8 +679,7 @@ def load_run(path: str | Path) -> RunData:
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     run_id = meta.get("run_id") or _guess_run_id(run_dir / "run.mcap")
     ids = tuple(scen.ids)
-    lay = _Layout(run_dir / "run.mcap", run_id, ids, scen.dim,
-                  host_blocks(ids, int(meta.get("agents_per_process", 1))))
+    lay = _Layout(run_dir / "run.mcap", run_id, ids, scen.dim, recorded_blocks(meta, ids))
     ticks = _ticks_expected(scen, meta)
     states = _States(scen.n, scen.dim, ticks)
     rows = _CommandRows(ids, ticks * scen.n)

@@ -458,7 +458,7 @@ def test_gain_map_verdicts_equal_the_augmented_spectrum() -> None:
     """Every draw's verdict at every gain, from its critical gain, equals the sign of its
     augmented system's spectrum; the heading-bias map's speeds equal body_system's."""
     from driftswarm.theory.bodies import gain_map, heading_bias_map
-    from driftswarm.theory.sweep import draw_sensors
+    from driftswarm.theory.robustness import draw_sensors
     from driftswarm.theory.system import closed_loop
 
     model = build_model(parse_scenario((ROOT / "scenarios" / "two_agent_scale.toml")

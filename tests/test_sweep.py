@@ -18,8 +18,8 @@ from driftswarm.cli.sweep import main
 from driftswarm.schema.scenario import ManeuverSpec, Scenario, load_scenario, with_sensors
 from driftswarm.theory.local import closed_loop_from_laws, local_laws
 from driftswarm.theory.model import build_model
+from driftswarm.theory.robustness import BatchModel, draw_sensors, wilson_interval
 from driftswarm.theory.stability import kappa_critical
-from driftswarm.theory.sweep import BatchModel, draw_sensors, wilson_interval
 from tests.procs import ROOT
 
 PAPER = ROOT / "scenarios" / "paper_tree9.toml"
@@ -42,6 +42,7 @@ def integrated(scen: Scenario, horizon: float) -> tuple[np.ndarray, np.ndarray]:
     return at_t[:size].reshape(scen.n, -1), at_t1[:size].reshape(scen.n, -1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("path", "spread"),
                          [(PAPER, 2.2), (ROOT / "scenarios" / "hexagon_cycles.toml", 2.0)])
 def test_draws_agree_with_an_integration_of_each_draw(path: Path, spread: float) -> None:

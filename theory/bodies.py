@@ -257,8 +257,22 @@ class BodiesPrediction:
         if self.stable is not None or self.stability_basis is not None:
             out["tracking_stable"] = self.stable
             out["tracking_stability_basis"] = self.stability_basis
+            out["tracking_slowest_rate"] = self.slowest_rate
         out["notes"] = list(self.notes)
         return out
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> BodiesPrediction:
+        """The prediction whose :meth:`to_json` is ``d``."""
+        hb = d.get("heading_biases")
+        return cls(models=dict(d["models"]), sensing=str(d["sensing"]),
+                   heading_biases=None if hb is None else [float(x) for x in hb],
+                   actuation=d.get("actuation"), critical_gain=d.get("critical_gain"),
+                   gain=d.get("gain"), stable=d.get("tracking_stable"),
+                   stability_basis=d.get("tracking_stability_basis"),
+                   critical_gain_note=d.get("critical_gain_note"),
+                   notes=tuple(d.get("notes", ())),
+                   slowest_rate=d.get("tracking_slowest_rate"))
 
 
 def predict_bodies(model: Model, system: LinearSwarm, has_faults: bool = False
@@ -423,7 +437,7 @@ class GainMap:
 def gain_map(model: Model, gains: FloatArray, rotation_spreads: FloatArray, draws: int,
              scale_spread: float = 0.0, seed: int = 0) -> GainMap:
     """Monte-Carlo map of the inner-loop gain a formation needs (random sensors as
-    :func:`driftswarm.theory.sweep.draw_sensors` draws them): one dense spectrum per draw
+    :func:`driftswarm.theory.robustness.draw_sensors` draws them): one dense spectrum per draw
     gives its critical gain, hence its verdict at every gain at once.
 
     Parameters
@@ -442,7 +456,7 @@ def gain_map(model: Model, gains: FloatArray, rotation_spreads: FloatArray, draw
     -------
     GainMap
     """
-    from driftswarm.theory.sweep import draw_sensors
+    from driftswarm.theory.robustness import draw_sensors
     from driftswarm.theory.system import closed_loop
 
     n, m = model.p_star.shape

@@ -15,16 +15,28 @@ import numpy as np
 from numpy.typing import NDArray
 
 from driftswarm.schema.scenario import Scenario
+from driftswarm.theory.condensation import Decomposition, decompose
 from driftswarm.theory.maneuver import Maneuver, designed_velocities, ideal_sensors, kappa_bound
 from driftswarm.theory.model import Model, build_model
-from driftswarm.theory.stability import Stability, analyse_stability, kappa_critical
+from driftswarm.theory.stability import Spectrum, Stability, kappa_critical_with_basis
 from driftswarm.theory.steady import SteadyState, steady_state, steady_state_tree
 
 if TYPE_CHECKING:
     from driftswarm.theory.bodies import BodiesPrediction
-    from driftswarm.theory.faults import SegmentPrediction
+    from driftswarm.theory.segments import SegmentPrediction
 
 FloatArray = NDArray[np.float64]
+
+THEORY_VERSION = 3
+"""Revision of what :func:`predict` computes: raised whenever a prediction's numbers or
+keys change, so that a run's recorded prediction is used only by the theory that made it
+(``prediction.json``'s ``theory_version``)."""
+
+def _arr(x: Any, m: int | None = None) -> FloatArray:
+    """A JSON list as a float array (shape (k, m) with ``m``, even when empty)."""
+    a = np.array(x, dtype=np.float64)
+    return a.reshape(-1, m) if m is not None else a
+
 
 def _f(x: float | None) -> float | None:
     """Finite float, or None (JSON has no infinity)."""
@@ -50,9 +62,13 @@ class ManeuverPrediction:
         Proposition 1's sufficient bound on |κ| (None where it does not apply:
         ``kappa_bound_note`` says why).
     kappa_critical : float or None
-        Where the spectrum first reaches the imaginary axis (None: too large to scan, or
-        no crossing up to 10⁴ |κ|; ``kappa_critical_note`` says which).
+        Where the spectrum first reaches the imaginary axis (None: never, or undecided;
+        ``kappa_critical_note`` says which).
     kappa_critical_note : str or None
+    kappa_critical_basis : str or None
+        How it was found: ``exact: ...`` (the pencils of
+        :mod:`~driftswarm.theory.crossing`), ``certified lower bound: ...`` or
+        ``undecided: ...``.
     """
 
     velocity: FloatArray
@@ -64,6 +80,7 @@ class ManeuverPrediction:
     kappa_critical: float | None
     kappa_critical_note: str | None = None
     kappa_bound_note: str | None = None
+    kappa_critical_basis: str | None = None
 
 
 @dataclass(frozen=True)
@@ -100,6 +117,12 @@ class Prediction:
     spectrum_complete : bool
     slowest_rate, time_constant, delay_margin, max_euler_step : float or None
         1/s, s, s, s (None where infinite).
+    slowest_rate_basis : str
+        ``computed: ...`` (the smallest real part over the whole spectrum) or
+        ``upper bound: ...`` (over the eigenvalues computed of a partial spectrum).
+    margins_basis : str
+        The basis of ``delay_margin`` and ``max_euler_step`` (JSON
+        ``delay_margin_basis``, ``max_euler_step_basis``).
     is_tree : bool
     initial : ndarray, shape (n, m)
         p(0).
@@ -134,6 +157,8 @@ class Prediction:
     eigenvalues: NDArray[np.complex128]
     spectrum_complete: bool
     slowest_rate: float | None
+    slowest_rate_basis: str
+    margins_basis: str
     time_constant: float | None
     delay_margin: float | None
     max_euler_step: float | None
@@ -152,8 +177,10 @@ class Prediction:
         return float(np.linalg.norm(self.velocity))
 
     def to_json(self) -> dict[str, Any]:
-        """The JSON of ``driftswarm predict --json`` (and the run's ``prediction.json``)."""
+        """The JSON of ``driftswarm predict --json`` (and the run's ``prediction.json``),
+        with the :data:`THEORY_VERSION` that made it."""
         out: dict[str, Any] = {
+            "theory_version": THEORY_VERSION,
             "scenario": self.scenario, "n": self.n, "dim": self.dim, "ids": self.ids,
             "edges": self.edges, "velocity": self.velocity.tolist(), "speed": self.speed,
             "relative_positions": self.relative_positions.tolist(),
@@ -163,6 +190,9 @@ class Prediction:
             "stability_basis": self.stability_basis,
             "eigenvalues": [[float(e.real), float(e.imag)] for e in self.eigenvalues],
             "spectrum_complete": self.spectrum_complete, "slowest_rate": self.slowest_rate,
+            "slowest_rate_basis": self.slowest_rate_basis,
+            "delay_margin_basis": self.margins_basis,
+            "max_euler_step_basis": self.margins_basis,
             "time_constant": self.time_constant, "delay_margin": self.delay_margin,
             "max_euler_step": self.max_euler_step, "is_tree": self.is_tree,
             "initial": self.initial.tolist(), "asymptote_offset": self.asymptote_offset.tolist(),
@@ -175,7 +205,8 @@ class Prediction:
                                "scalar_mu_agents": man.scalar_mu_agents,
                                "matrix_mu_agents": man.matrix_mu_agents}
             out.update(kappa=man.kappa, kappa_bound=man.kappa_bound,
-                       kappa_critical=man.kappa_critical)
+                       kappa_critical=man.kappa_critical,
+                       kappa_critical_basis=man.kappa_critical_basis)
             if man.kappa_critical_note is not None:
                 out["kappa_critical_note"] = man.kappa_critical_note
             if man.kappa_bound_note is not None:
@@ -187,9 +218,48 @@ class Prediction:
         out["timing"] = self.timing
         return out
 
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> Prediction:
+        """The prediction whose :meth:`to_json` is ``d`` (a run's ``prediction.json``)."""
+        from driftswarm.theory.segments import SegmentPrediction, complex_array
+
+        man = None
+        if "maneuver" in d:
+            md = d["maneuver"]
+            man = ManeuverPrediction(
+                _arr(md["velocity"]), md["designed_velocity_gap"], list(md["scalar_mu_agents"]),
+                list(md["matrix_mu_agents"]), d["kappa"], d["kappa_bound"], d["kappa_critical"],
+                d.get("kappa_critical_note"), d.get("kappa_bound_note"),
+                d.get("kappa_critical_basis"))
+        m = int(d["dim"])
+        return cls(
+            scenario=d["scenario"], n=int(d["n"]), dim=m, ids=list(d["ids"]),
+            edges=[list(e) for e in d["edges"]], velocity=_arr(d["velocity"]),
+            relative_positions=_arr(d["relative_positions"], m),
+            reference_relative_positions=_arr(d["reference_relative_positions"], m),
+            shape=_arr(d["shape"], m), shape_error=d["shape_error"],
+            steady_residual=d["steady_residual"], stable=d["stable"],
+            stability_basis=d["stability_basis"], eigenvalues=complex_array(d["eigenvalues"]),
+            spectrum_complete=d["spectrum_complete"], slowest_rate=d["slowest_rate"],
+            slowest_rate_basis=d["slowest_rate_basis"], margins_basis=d["delay_margin_basis"],
+            time_constant=d["time_constant"], delay_margin=d["delay_margin"],
+            max_euler_step=d["max_euler_step"], is_tree=d["is_tree"],
+            initial=_arr(d["initial"], m), asymptote_offset=_arr(d["asymptote_offset"]),
+            tree_formula_gap=d.get("tree_formula_gap"), maneuver=man,
+            segments=None if "segments" not in d
+            else [SegmentPrediction.from_json(x, m) for x in d["segments"]],
+            timing=dict(d.get("timing", {})),
+            bodies=None if "bodies" not in d else _bodies_from_json(d["bodies"]))
+
     def summary(self) -> str:
         """A readable multi-line summary (``driftswarm predict``)."""
         return summary(self)
+
+
+def _bodies_from_json(d: dict[str, Any]) -> BodiesPrediction:
+    from driftswarm.theory.bodies import BodiesPrediction
+
+    return BodiesPrediction.from_json(d)
 
 
 def predict(scen: Scenario, model: Model | None = None) -> Prediction:
@@ -206,9 +276,11 @@ def predict(scen: Scenario, model: Model | None = None) -> Prediction:
     t_steady = time.perf_counter() - t0
     z = ss.relative_positions(model.graph)
     zstar = model.p_star[model.graph.tails] - model.p_star[model.graph.heads]
-    st: Stability = analyse_stability(system, model.graph, sensors,
-                                      kappa_is_zero=model.maneuver is None,
-                                      left_null=ss.left_null)
+    dec = decompose(system, whole=dict(graph=model.graph, sensors=sensors,
+                                       kappa_is_zero=model.maneuver is None,
+                                       left_null=ss.left_null), steady=ss)
+    st = _stability_of(dec, scen.ids)
+    rate_basis = dec.slowest_rate()[1]
     gap = None
     if model.graph.is_tree() and scen.n <= 5000 and sensors is model.sensors:
         zt, vt = steady_state_tree(model.graph, model.p_star, model.sensors, model.maneuver)
@@ -221,7 +293,7 @@ def predict(scen: Scenario, model: Model | None = None) -> Prediction:
         tau = 1.0 / rate if rate is not None and rate > 0 else None
     segs = None
     if scen.faults and bodies is None:
-        from driftswarm.theory.faults import predict_faults
+        from driftswarm.theory.segments import predict_faults
 
         segs = predict_faults(model, scen)
     return Prediction(
@@ -231,32 +303,68 @@ def predict(scen: Scenario, model: Model | None = None) -> Prediction:
         shape_error=float(np.max(np.linalg.norm(z - zstar, axis=1))),
         steady_residual=ss.residual, stable=stable, stability_basis=basis,
         eigenvalues=st.spectrum.eigenvalues, spectrum_complete=st.spectrum.complete,
-        slowest_rate=rate, time_constant=tau,
+        slowest_rate=rate, slowest_rate_basis=rate_basis if bodies is None
+        or bodies.stability_basis is None else "augmented system's full spectrum",
+        margins_basis=dec.margins_basis(),
+        time_constant=tau,
         delay_margin=_f(st.delay_margin), max_euler_step=_f(st.max_euler_step),
         is_tree=model.graph.is_tree(), initial=scen.initial_positions(),
         asymptote_offset=ss.asymptote_offset(scen.initial_positions()),
-        tree_formula_gap=gap, maneuver=_maneuver(scen, model), segments=segs,
+        tree_formula_gap=gap, maneuver=_maneuver(scen, model, st.stable), segments=segs,
         timing={"steady_s": t_steady, "total_s": time.perf_counter() - t0}, bodies=bodies)
 
 
-def _maneuver(scen: Scenario, model: Model) -> ManeuverPrediction | None:
+def _stability_of(dec: Decomposition, ids: list[int]) -> Stability:
+    """The whole system's stability from its decomposition: a connected swarm is one
+    block (decided as any closed component); otherwise the union of the blocks."""
+    if len(dec.blocks) == 1:
+        b = dec.blocks[0]
+        slowest = b.slowest_rate
+        spectrum = Spectrum(b.eigenvalues, b.complete)
+        return Stability(b.stable, b.basis, slowest,
+                         1.0 / slowest if b.stable and slowest > 0 else math.inf,
+                         b.delay_margin, b.max_euler_step, spectrum)
+    rate, _ = dec.slowest_rate()
+    delay, euler = dec.margins()
+    slowest = math.inf if rate is None else rate
+    return Stability(dec.stable, dec.basis(ids), slowest,
+                     1.0 / slowest if dec.stable and slowest > 0 else math.inf,
+                     delay, euler, Spectrum(dec.eigenvalues, dec.complete))
+
+
+def _maneuver(scen: Scenario, model: Model, stable: bool | None) -> ManeuverPrediction | None:
     man = model.maneuver
     if man is None:
         return None
     vi = designed_velocities(model.graph, model.p_star, man)
-    kc = kappa_critical(model.graph, model.p_star, man, model.sensors)
+    kc, kc_basis = kappa_critical_with_basis(model.graph, model.p_star, man, model.sensors)
     note = None
-    if kc is not None and not math.isfinite(kc):
-        note = "no crossing found up to 1e4*|kappa|"
+    k0 = abs(man.kappa)
+    if kc is not None and stable is False and kc > k0:
+        note = (f"the crossing found ({kc:.6g}) is above |kappa| = {k0:g}, at which the "
+                "system is unstable: no kappa_critical is claimed")
+        kc, kc_basis = None, f"undecided: {note}"
+    elif kc is not None and stable is True and kc < k0 and "exact" in kc_basis:
+        note = (f"the crossing found ({kc:.6g}) is below |kappa| = {k0:g}, at which the "
+                "system is stable: no kappa_critical is claimed")
+        kc, kc_basis = None, f"undecided: {note}"
+    elif kc is not None and not math.isfinite(kc):
+        note = "no eigenvalue reaches the imaginary axis for any kappa > 0"
     elif kc is None:
-        note = "system too large for the dense scan"
+        note = kc_basis
+    kb = kappa_bound(model.graph, man, model.sensors)
+    bound_note = _bound_note(model, man)
+    if kb is not None and not math.isfinite(kb):
+        bound_note = ("Proposition 1 needs no bound here: B^T M_hat = 0 (the maneuver term "
+                      "does not act on the relative positions), so its condition holds for "
+                      "every kappa")
     return ManeuverPrediction(
         velocity=man.velocity, designed_velocity_gap=float(np.max(np.abs(vi - man.velocity))),
         scalar_mu_agents=[scen.ids[i] for i in np.flatnonzero(man.scalar)],
         matrix_mu_agents=[scen.ids[i] for i in np.flatnonzero(~man.scalar)],
-        kappa=man.kappa, kappa_bound=_f(kappa_bound(model.graph, man, model.sensors)),
+        kappa=man.kappa, kappa_bound=_f(kb),
         kappa_critical=_f(kc), kappa_critical_note=note,
-        kappa_bound_note=_bound_note(model, man))
+        kappa_bound_note=bound_note, kappa_critical_basis=kc_basis)
 
 
 def _bound_note(model: Model, man: Maneuver) -> str | None:
