@@ -372,3 +372,32 @@ def text_summary(scen: Scenario, s: SweepSummary) -> str:
                      f", measured {'n/a' if meas is None else np.round(meas, 6)}"
                      + (f" (error {row['velocity_error']:.2e})" if meas is not None else ""))
     return "\n".join(lines)
+
+
+def gain_map_figure(gm: Any, path: Path, title: str) -> None:
+    """Write a :class:`driftswarm.theory.body_loops.GainMap` (velocity-tracking bodies) as a
+    PNG: P(unstable) in colour (log gain axis), the 95 % gain as a
+    line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=110)
+    mesh = ax.pcolormesh(gm.gains, np.degrees(gm.rotation_spreads), gm.p_unstable,
+                         shading="nearest", cmap="magma_r", vmin=0.0, vmax=1.0)
+    need = gm.needed_gain(0.95)
+    ok = np.isfinite(need)
+    ax.plot(need[ok], np.degrees(gm.rotation_spreads[ok]), "c.-",
+            label="gain 95 % of draws need")
+    ax.set_xscale("log")
+    ax.set_xlabel("inner-loop gain k (1/s)")
+    ax.set_ylabel("misalignment spread R (degrees)")
+    ax.set_title(title, fontsize=10)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.colorbar(mesh, ax=ax, label="P(unstable)")
+    fig.text(0.01, 0.01, f"{gm.draws} draws per spread, scales U[1±{gm.scale_spread:g}]; "
+             + gm.basis, fontsize=6)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    fig.savefig(path)
+    plt.close(fig)

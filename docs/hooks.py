@@ -27,6 +27,8 @@ SECTION_TITLES = {
     "maneuver": ("`[maneuver]`", "maneuver"),
     "run": ("`[run]`", "run"),
     "faults": ("`[[faults]]`: every kind", "faults"),
+    "bodies": ("`[bodies]` (and an agent's own `body = { ... }`, the same keys but `sensing`)",
+               "bodies"),
 }
 
 
@@ -92,7 +94,7 @@ def fault_kinds(level: str = "###") -> str:
     for kind, info in FAULT_KINDS.items():
         own = fields.FAULT_KINDS[kind]
         effects = (f"law: {info.law.value}; agent process: {info.agent.value}; "
-                   f"prediction: {info.rule.value}")
+                   f"world: {info.body.value}; prediction: {info.rule.value}")
         parts += [f"{level} `{kind}`", "", f"Effects ({effects}).", ""]
         parts += [key_table(own, "faults") if own else "No keys of its own.", ""]
     return "\n".join(parts)

@@ -11,6 +11,12 @@ A fault is scheduled in a scenario's ``[[faults]]`` or injected live; both are v
 by :func:`parse_fault` with the same rules. Finite but absurd values are refused, with
 the limit in the message. Each kind's keys, with their units, defaults and limits, are
 data in :data:`driftswarm.schema.fields.FAULT_KINDS`, which the parsers here read.
+
+Body faults (:mod:`driftswarm.schema.bodies`): ``heading_bias`` sets a unicycle's heading
+bias b while it is on (the agent's estimate is θ + value; a law effect); ``saturation``
+switches one of its body's limits on (``limit = "max_speed"``, ``"max_turn_rate"`` or
+``"max_accel"``, at ``value``) and ``gain`` steps a velocity-tracking body's inner-loop
+gain to ``value``: both act in the world (:class:`BodyEffect`), on scheduled faults.
 """
 
 from __future__ import annotations
@@ -70,6 +76,15 @@ class LawEffect(enum.Enum):
     ROTATION = "rotation"      # R_i := R(value)
     BIAS = "bias"              # every measurement + value
     DROP_LINK = "drop-link"    # the agent stops seeing one neighbour (directed graph)
+    HEADING_BIAS = "heading-bias"  # a unicycle's heading estimate is θ + value
+
+
+class BodyEffect(enum.Enum):
+    """What a fault changes in the world's body while it is on."""
+
+    NONE = "none"
+    LIMIT = "limit"            # a body limit (speed, turn rate, acceleration) := value
+    GAIN = "gain"              # the inner loop's gain := value
 
 
 class AgentEffect(enum.Enum):
@@ -124,6 +139,7 @@ class FaultKind:
     law: LawEffect = LawEffect.NONE
     agent: AgentEffect = AgentEffect.NONE
     rule: Rule = Rule.LAW
+    body: BodyEffect = BodyEffect.NONE
 
 
 @dataclass(frozen=True)
@@ -158,6 +174,9 @@ class FaultSpec:
         ``crash``: simulation seconds until the agent is restarted; None: it stays down.
     mode : str
         ``rogue``: ``constant``, ``random`` or ``malformed``.
+    limit : str
+        ``saturation``: which body limit is switched on (``max_speed``,
+        ``max_turn_rate`` or ``max_accel``), to ``value``.
     """
 
     agent: int
@@ -172,6 +191,7 @@ class FaultSpec:
     probability: float = 0.0
     restart_after: float | None = None
     mode: str = "constant"
+    limit: str = ""
 
     @property
     def info(self) -> FaultKind:
@@ -272,6 +292,48 @@ def _loss(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -
     return {"probability": _read(rd, raw, f, "probability")}
 
 
+BODY_LIMITS = fields.BODY_LIMITS
+"""``saturation``: the limits that can be switched on, and the body model each is for."""
+
+
+def _body_model(scen: Scenario, agent: int) -> str | None:
+    """The agent's body model, when the scenario says (a full scenario does)."""
+    agents = getattr(scen, "agents", None)
+    if agents is None:
+        return None
+    return str(agents[scen.ids.index(agent)].body.model)
+
+
+def _heading_bias(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str,
+                  agent: int) -> dict[str, Any]:
+    """``value``: the new heading bias b (rad) of a unicycle."""
+    model = _body_model(scen, agent)
+    if model is not None and model != "unicycle":
+        raise rd.fail(f"{f}.kind", f"a heading_bias fault needs a unicycle body (agent "
+                                   f"{agent}'s is {model})")
+    return {"value": np.array(_read(rd, raw, f, "value"))}
+
+
+def _saturation(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str,
+                agent: int) -> dict[str, Any]:
+    """``limit`` (one of :data:`BODY_LIMITS`, for the agent's body) and its ``value`` > 0."""
+    limit = _read(rd, raw, f, "limit")
+    model = _body_model(scen, agent)
+    if model is not None and model != BODY_LIMITS[limit]:
+        raise rd.fail(f"{f}.limit", f"{limit} is a limit of {BODY_LIMITS[limit]} bodies; "
+                                    f"agent {agent}'s body is {model}")
+    return {"limit": limit, "value": np.array(_read(rd, raw, f, "value"))}
+
+
+def _gain(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
+    """``value``: the new inner-loop gain (1/s) of a velocity-tracking body, > 0."""
+    model = _body_model(scen, agent)
+    if model is not None and model != "velocity_tracking":
+        raise rd.fail(f"{f}.kind", f"a gain fault needs a velocity_tracking body (agent "
+                                   f"{agent}'s is {model})")
+    return {"value": np.array(_read(rd, raw, f, "value"))}
+
+
 def _nothing(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str,
              agent: int) -> dict[str, Any]:
     return {}
@@ -318,6 +380,12 @@ FAULT_KINDS: dict[str, FaultKind] = {k.name: k for k in (
           agent=AgentEffect.CRASH, rule=Rule.DOWN),
     _kind("rogue", _rogue, lambda f: f"mode={f.mode}", agent=AgentEffect.ROGUE,
           rule=Rule.ROGUE),
+    _kind("heading_bias", _heading_bias, lambda f: f"value={f.value_text()}",
+          law=LawEffect.HEADING_BIAS),
+    _kind("saturation", _saturation, lambda f: f"{f.limit}={f.value_text()}",
+          body=BodyEffect.LIMIT, rule=Rule.UNCHANGED),
+    _kind("gain", _gain, lambda f: f"value={f.value_text()}", body=BodyEffect.GAIN,
+          rule=Rule.UNCHANGED),
 )}
 """Every fault kind, by name."""
 
@@ -338,8 +406,16 @@ def parse_fault(raw: dict[str, Any], scen: Scenario, source: str = "<inject>",
     Raises
     ------
     ScenarioError
+        Also for a live injection (``source == "inject"``) of a kind that acts on the
+        world's bodies (``saturation``, ``gain``): the world applies scheduled ones only.
     """
-    return read_fault(Reader(source), raw, scen, fld)
+    fault = read_fault(Reader(source), raw, scen, fld)
+    if source == "inject" and fault.info.body is not BodyEffect.NONE:
+        raise ScenarioError(source, f"{fld}.kind", f"a {fault.kind} fault acts on the world's "
+                                                   "bodies: schedule it in the scenario's "
+                                                   "[[faults]] (a live injection reaches only "
+                                                   "the agent)")
+    return fault
 
 
 def read_fault(rd: Reader, raw: Any, scen: Scenario, f: str) -> FaultSpec:
@@ -395,5 +471,5 @@ def check_overlaps(rd: Reader, faults: tuple[FaultSpec, ...]) -> None:
 
 
 __all__ = ["DELAY_MAX_S", "DELAY_TARGETS", "FAULT_KINDS", "NOISE_STD_MAX", "RESTART_MAX_S",
-           "ROGUE_MODES", "ROTATION_MAX", "SCALE_MAX", "VALUE_MAX", "AgentEffect", "FaultKind",
+           "ROGUE_MODES", "ROTATION_MAX", "SCALE_MAX", "VALUE_MAX", "AgentEffect", "BodyEffect", "FaultKind",
            "FaultSpec", "LawEffect", "Rule", "ScenarioError", "parse_fault"]

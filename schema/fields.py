@@ -150,6 +150,8 @@ TOP = _table(
         "none, the formation holds its shape."),
     Key("run", "table", "How the run is integrated and timed (below).", default={}),
     Key("faults", "array of tables", "Scheduled faults, `[[faults]]` (below).", default=[]),
+    Key("bodies", "table", "What every agent's command drives (below); absent: the ideal "
+        "integrator ṗ = u of the paper.", default={}),
 )
 """The top level of a scenario file."""
 
@@ -164,6 +166,8 @@ AGENT = _table(
         "standard deviation `run.initial_spread`.", unit="units"),
     Key("rate", "number", "The agent's control rate in realtime mode; absent: "
         "`run.agent_rate`.", unit="Hz (simulation time)", low=0.0, low_open=True),
+    Key("body", "table", "The agent's own body: the keys of `[bodies]` but `sensing`, over "
+        "the scenario's (a different `model` starts from that model's defaults)."),
 )
 """One ``[[agents]]`` entry."""
 
@@ -250,6 +254,11 @@ RESTART_MAX_S = 1e6
 """``crash``: the longest ``restart_after`` (simulation s)."""
 DELAY_TARGETS = ("measurements", "commands")
 ROGUE_MODES = ("constant", "random", "malformed")
+BODY_LIMITS = {"max_speed": "unicycle", "max_turn_rate": "unicycle",
+               "max_accel": "velocity_tracking"}
+"""``saturation``: the limits that can be switched on, and the body model each is for."""
+BODY_PARAM_MAX = 1e6
+"""``saturation`` and ``gain``: the largest value (as the scenario's body limits)."""
 
 _SEED = Key("seed", "integer", "The fault's random stream (with the agent id).", default=0,
             low=0)
@@ -286,13 +295,52 @@ FAULT_KINDS: dict[str, dict[str, Key]] = {
                     Key("value", "vector", "The command (`constant`: required) or the random "
                         "commands' scale (`random`).", unit="units/s", high=VALUE_MAX),
                     _SEED),
+    "heading_bias": _table(Key("value", "number", "A unicycle's new heading bias b: its "
+                               "heading estimate is θ + b.", unit="rad", default=REQUIRED,
+                               low=-ROTATION_MAX, high=ROTATION_MAX)),
+    "saturation": _table(Key("limit", "choice", "The body limit switched on (`max_speed` and "
+                             "`max_turn_rate`: unicycles; `max_accel`: velocity tracking).",
+                             default=REQUIRED, choices=tuple(BODY_LIMITS)),
+                         Key("value", "number", "The limit's value (units/s, rad/s or "
+                             "units/s²).", default=REQUIRED, low=0.0, low_open=True,
+                             high=BODY_PARAM_MAX)),
+    "gain": _table(Key("value", "number", "A velocity-tracking body's new inner-loop gain.",
+                       unit="1/s", default=REQUIRED, low=0.0, low_open=True,
+                       high=BODY_PARAM_MAX)),
 }
 """Each fault kind's own keys, beyond :data:`FAULT`'s (the kinds' effects are in
 :data:`driftswarm.schema.fault_kinds.FAULT_KINDS`)."""
 
+BODY_MODELS = ("integrator", "unicycle", "velocity_tracking")
+SENSING_FRAMES = ("world", "body")
+
+BODIES = _table(
+    Key("model", "choice", "`integrator`: ṗ = u; `unicycle` (2D): drives forward and turns, "
+        "its formation point `offset` ahead of the axle; `velocity_tracking`: ṗ = v, "
+        "v̇ = gain (u − v).", default="integrator", choices=BODY_MODELS),
+    Key("sensing", "choice", "The frame a unicycle's sensor works in: `world` (the heading "
+        "bias enters the actuation only) or `body` (it also rotates what it senses).",
+        default="world", choices=SENSING_FRAMES),
+    Key("offset", "number", "unicycle: how far ahead of the axle the formation point is.",
+        unit="units", default=0.5, low=0.0, low_open=True, high=BODY_PARAM_MAX),
+    Key("max_speed", "number", "unicycle: the |v| limit; absent: none.", unit="units/s",
+        low=0.0, low_open=True, high=BODY_PARAM_MAX),
+    Key("max_turn_rate", "number", "unicycle: the |ω| limit; absent: none.", unit="rad/s",
+        low=0.0, low_open=True, high=BODY_PARAM_MAX),
+    Key("gain", "number", "velocity_tracking: the inner loop's gain (required for that "
+        "model).", unit="1/s", low=0.0, low_open=True, high=BODY_PARAM_MAX),
+    Key("max_accel", "number", "velocity_tracking: the |v̇| limit; absent: none.",
+        unit="units/s²", low=0.0, low_open=True, high=BODY_PARAM_MAX),
+    Key("heading", "number", "unicycle: the initial heading θ(0).", unit="rad", default=0.0,
+        low=-ROTATION_MAX, high=ROTATION_MAX),
+    Key("heading_bias", "number", "unicycle: the heading estimate's bias b (the agent "
+        "estimates θ + b).", unit="rad", default=0.0, low=-ROTATION_MAX, high=ROTATION_MAX),
+)
+"""``[bodies]``: every agent's body (an agent's ``body`` overrides it key by key)."""
+
 SECTIONS: dict[str, dict[str, Key]] = {
     "": TOP, "agents": AGENT, "agents.sensor": SENSOR, "edges": EDGE, "maneuver": MANEUVER,
-    "run": RUN, "faults": FAULT,
+    "run": RUN, "faults": FAULT, "bodies": BODIES,
 }
 """Every table of a scenario file by its dotted name (``""``: the top level)."""
 

@@ -142,11 +142,14 @@ def test_the_reader_enforces_each_documented_lower_bound(name: str) -> None:
 @pytest.mark.parametrize("kind", [k for k, keys in fields.FAULT_KINDS.items()
                                   if any(key.high is not None for key in keys.values())])
 def test_the_reader_enforces_each_documented_fault_limit(kind: str) -> None:
-    scen = parse_scenario(BASE)
+    body = {"heading_bias": 'model = "unicycle"', "saturation": 'model = "unicycle"',
+            "gain": 'model = "velocity_tracking"\ngain = 2.0'}.get(kind)
+    scen = parse_scenario(BASE + (f"[bodies]\n{body}\n" if body else ""))
     for name, key in fields.FAULT_KINDS[kind].items():
         if key.high is None:
             continue
-        extra: dict[str, Any] = {"mode": "constant"} if kind == "rogue" else {}
+        extra: dict[str, Any] = {"mode": "constant"} if kind == "rogue" else \
+            {"limit": "max_speed"} if kind == "saturation" else {}
 
         def value(x: float, key: fields.Key = key) -> Any:
             return [x, 0.0] if key.type == "vector" else x

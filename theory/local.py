@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 if TYPE_CHECKING:
     from driftswarm.schema.fault_kinds import FaultSpec
     from driftswarm.schema.scenario import Scenario
+    from driftswarm.theory.body_law import BodyLaw
     from driftswarm.theory.model import Model
     from driftswarm.theory.system import LinearSwarm
 
@@ -55,6 +56,9 @@ class LocalLaw:
         ``a_i > 0``, the sensor's scale.
     bias : ndarray, shape (m,)
         Constant offset added to every measurement (a ``bias`` fault; zeros normally).
+    body : BodyLaw or None
+        What the agent knows of its body when it is not an integrator
+        (:mod:`driftswarm.theory.body_loops`); None: ``ṗ_i = u_i``.
     """
 
     agent: int
@@ -66,6 +70,7 @@ class LocalLaw:
     rotation: FloatArray
     scale: float = 1.0
     bias: FloatArray = field(default_factory=lambda: np.zeros(0))
+    body: BodyLaw | None = None
 
     def __post_init__(self) -> None:
         if self.bias.size == 0:
@@ -162,6 +167,8 @@ def local_laws(model: Model, ids: list[int] | None = None) -> list[LocalLaw]:
     ids : list of int, optional
         Scenario ids in scenario order (default: the indices).
     """
+    from driftswarm.theory.body_law import body_law
+
     graph, p_star, man = model.graph, model.p_star, model.maneuver
     scales, rotations = model.sensor_factors()
     m = p_star.shape[1]
@@ -177,7 +184,9 @@ def local_laws(model: Model, ids: list[int] | None = None) -> list[LocalLaw]:
                            for _, k, s in nbrs])
         out.append(LocalLaw(agent=i if ids is None else ids[i], index=i, neighbours=js,
                             zstar=zstar, weights=w, kappa_mu=km,
-                            rotation=np.array(rotations[i]), scale=float(scales[i])))
+                            rotation=np.array(rotations[i]), scale=float(scales[i]),
+                            body=None if model.bodies is None
+                            else body_law(model.bodies[i], model.sensing)))
     return out
 
 
@@ -198,6 +207,7 @@ def laws_for(scen: Scenario, ids: Sequence[int]) -> list[LocalLaw]:
         ``maneuver.velocity`` when one of these agents' maneuver cannot be designed.
     """
     from driftswarm.schema.validate import ScenarioError
+    from driftswarm.theory.body_law import body_law
     from driftswarm.theory.maneuver import ManeuverError, design_agent
     from driftswarm.theory.model import _kappa, sensor_factors_of
 
@@ -236,7 +246,8 @@ def laws_for(scen: Scenario, ids: Sequence[int]) -> list[LocalLaw]:
             km = np.array([_kappa(scen) * blk for blk in blocks])
         out.append(LocalLaw(agent=aid, index=i, neighbours=js, zstar=zstar, weights=wts,
                             kappa_mu=km, rotation=np.array(rotations[i]),
-                            scale=float(scales[i])))
+                            scale=float(scales[i]),
+                            body=body_law(scen.agents[i].body, scen.sensing)))
     return out
 
 
@@ -246,8 +257,8 @@ def faulted_law(base: LocalLaw, active: list[FaultSpec], index_of: dict[int, int
 
     Each fault acts through its kind's :class:`~driftswarm.schema.fault_kinds.LawEffect`: a new
     scale ``a_i`` or misalignment ``R_i`` (the newest of each wins; the other part of the
-    sensor stays nominal), a measurement bias, or a neighbour no longer seen (one-way
-    dropout). Other kinds do not change the law.
+    sensor stays nominal), a measurement bias, a neighbour no longer seen (one-way
+    dropout), or a unicycle's heading bias. Other kinds do not change the law.
 
     Parameters
     ----------
@@ -278,6 +289,9 @@ def faulted_law(base: LocalLaw, active: list[FaultSpec], index_of: dict[int, int
     for f in by_effect.get(LawEffect.DROP_LINK, []):
         if f.neighbour is not None:
             law = law.without(index_of[f.neighbour])
+    hb = [f for f in by_effect.get(LawEffect.HEADING_BIAS, []) if f.value is not None]
+    if hb and law.body is not None:
+        law = replace(law, body=replace(law.body, heading_bias=float(hb[-1].value)))  # type: ignore[arg-type]
     return law
 
 

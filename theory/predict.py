@@ -22,6 +22,7 @@ from driftswarm.theory.stability import Spectrum, Stability, kappa_critical_with
 from driftswarm.theory.steady import SteadyState, steady_state, steady_state_tree
 
 if TYPE_CHECKING:
+    from driftswarm.theory.body_loops import BodiesPrediction
     from driftswarm.theory.segments import SegmentPrediction
 
 FloatArray = NDArray[np.float64]
@@ -132,6 +133,10 @@ class Prediction:
     maneuver : ManeuverPrediction or None
     segments : list of SegmentPrediction or None
         With scheduled faults: one prediction per segment between fault events.
+    bodies : BodiesPrediction or None
+        When some body is not an integrator (:mod:`driftswarm.theory.body_loops`): every
+        other field is then about the formation points' closed loop ``(A_b, c_b)``, and
+        ``stable`` of velocity-tracking bodies is the augmented system's.
     timing : dict of str to float
         ``steady_s`` and ``total_s``: wall seconds spent.
     """
@@ -164,6 +169,7 @@ class Prediction:
     maneuver: ManeuverPrediction | None = None
     segments: list[SegmentPrediction] | None = None
     timing: dict[str, float] = field(default_factory=dict)
+    bodies: BodiesPrediction | None = None
 
     @property
     def speed(self) -> float:
@@ -233,6 +239,8 @@ class Prediction:
                 out["kappa_bound_note"] = man.kappa_bound_note
         if self.segments is not None:
             out["segments"] = [seg.to_json() for seg in self.segments]
+        if self.bodies is not None:
+            out["bodies"] = self.bodies.to_json()
         out["timing"] = self.timing
         return out
 
@@ -266,33 +274,51 @@ class Prediction:
             tree_formula_gap=d.get("tree_formula_gap"), maneuver=man,
             segments=None if "segments" not in d
             else [SegmentPrediction.from_json(x, m) for x in d["segments"]],
-            timing=dict(d.get("timing", {})))
+            timing=dict(d.get("timing", {})),
+            bodies=None if "bodies" not in d else _bodies_from_json(d["bodies"]))
 
     def summary(self) -> str:
         """A readable multi-line summary (``driftswarm predict``)."""
         return summary(self)
 
 
+def _bodies_from_json(d: dict[str, Any]) -> BodiesPrediction:
+    from driftswarm.theory.body_loops import BodiesPrediction
+
+    return BodiesPrediction.from_json(d)
+
+
 def predict(scen: Scenario, model: Model | None = None) -> Prediction:
     """The prediction of a scenario (see :class:`Prediction`)."""
     t0 = time.perf_counter()
     model = model or build_model(scen)
-    system = model.system()
+    system, sensors, bodies = model.system(), model.sensors, None
+    if model.bodies is not None:
+        from driftswarm.theory.body_loops import body_system, predict_bodies
+
+        system, sensors = body_system(model)
+        bodies = predict_bodies(model, system, bool(scen.faults))
     ss: SteadyState = steady_state(system)
     t_steady = time.perf_counter() - t0
     z = ss.relative_positions(model.graph)
     zstar = model.p_star[model.graph.tails] - model.p_star[model.graph.heads]
-    dec = decompose(system, whole=dict(graph=model.graph, sensors=model.sensors,
+    dec = decompose(system, whole=dict(graph=model.graph, sensors=sensors,
                                        kappa_is_zero=model.maneuver is None,
                                        left_null=ss.left_null), steady=ss)
     st = _stability_of(dec, scen.ids)
     rate_basis = dec.slowest_rate()[1]
     gap = None
-    if model.graph.is_tree() and scen.n <= 5000:
+    if model.graph.is_tree() and scen.n <= 5000 and sensors is model.sensors:
         zt, vt = steady_state_tree(model.graph, model.p_star, model.sensors, model.maneuver)
         gap = float(max(np.max(np.abs(zt - z)), np.max(np.abs(vt - ss.velocity))))
+    stable, basis = st.stable, st.basis
+    rate, tau = _f(st.slowest_rate), _f(st.time_constant)
+    if bodies is not None and bodies.stability_basis is not None:  # velocity tracking
+        stable, basis = bodies.stable, bodies.stability_basis
+        rate = bodies.slowest_rate
+        tau = 1.0 / rate if rate is not None and rate > 0 else None
     segs = None
-    if scen.faults:
+    if scen.faults and bodies is None:
         from driftswarm.theory.segments import predict_faults
 
         segs = predict_faults(model, scen)
@@ -301,16 +327,17 @@ def predict(scen: Scenario, model: Model | None = None) -> Prediction:
         edges=[[e.tail, e.head] for e in scen.edges], velocity=ss.velocity,
         relative_positions=z, reference_relative_positions=zstar, shape=ss.shape,
         shape_error=float(np.max(np.linalg.norm(z - zstar, axis=1))),
-        steady_residual=ss.residual, stable=st.stable, stability_basis=st.basis,
+        steady_residual=ss.residual, stable=stable, stability_basis=basis,
         eigenvalues=st.spectrum.eigenvalues, spectrum_complete=st.spectrum.complete,
-        slowest_rate=_f(st.slowest_rate), slowest_rate_basis=rate_basis,
+        slowest_rate=rate, slowest_rate_basis=rate_basis if bodies is None
+        or bodies.stability_basis is None else "augmented system's full spectrum",
         margins_basis=dec.margins_basis(),
-        time_constant=_f(st.time_constant),
+        time_constant=tau,
         delay_margin=_f(st.delay_margin), max_euler_step=_f(st.max_euler_step),
         is_tree=model.graph.is_tree(), initial=scen.initial_positions(),
         asymptote_offset=ss.asymptote_offset(scen.initial_positions()),
         tree_formula_gap=gap, maneuver=_maneuver(scen, model, st.stable), segments=segs,
-        timing={"steady_s": t_steady, "total_s": time.perf_counter() - t0})
+        timing={"steady_s": t_steady, "total_s": time.perf_counter() - t0}, bodies=bodies)
 
 
 def _stability_of(dec: Decomposition, ids: list[int]) -> Stability:
@@ -408,6 +435,10 @@ def summary(pred: Prediction) -> str:
                      f"{man.kappa:.6g}, Prop. 1 bound = "
                      f"{'n/a' if kb is None else f'{kb:.6g}'}, critical = "
                      f"{'n/a' if kc is None else f'{kc:.6g}'}")
+    if (bd := pred.bodies) is not None:
+        kct = "n/a" if bd.critical_gain is None else f"{bd.critical_gain:.6g} 1/s"
+        lines.append(f"bodies        {bd.models} (sensing {bd.sensing}), critical gain {kct}")
+        lines += [f"  note: {x}" for x in bd.notes]
     if pred.tree_formula_gap is not None:
         lines.append(f"tree check    paper eqs. ztilde/vtilde agree to {pred.tree_formula_gap:.2e}")
     lines.append("relative positions z~ (tail - head):")
