@@ -66,8 +66,7 @@ MARGIN = 1e-6
 bound included. ``ρ(T)^j ≤ ‖T^j‖_F < 1`` (or ``N ρ(T)^j ≥ |tr T^j| > N``) is already a
 proof; c only has to exceed the rounding of the few logarithms the comparison adds up,
 each at most ~400 in magnitude (a power is rescaled before its norm leaves
-``2^±256``), i.e. ~1e-13. It was 1 (``‖T^j‖_F < e^{−1}``): about one squaring more per
-stable draw (100-agent tree at R = 1.7: 7.4 against 6.3 on average)."""
+``2^±256``), i.e. ~1e-13: a larger c costs squarings (docs: benchmarks)."""
 
 MAX_LEVELS = 20
 """Squarings tried (``j ≤ 2^20``) before a matrix is left undecided."""
@@ -82,11 +81,8 @@ of N or N² terms below (norms, traces). A complex square is bounded by :func:`g
 
 SQUARE_GROUP_ENTRIES = 20_000
 """:func:`square_3m` squares ``max(1, SQUARE_GROUP_ENTRIES // N²)`` matrices at a time (2 of
-99 × 99, 312 of 8 × 8), so that their three products and four sums stay in cache.
-Measured (single-threaded OpenBLAS, medians of 15 to 40 alternating timings): 3M took
-12 to 15 % less time than ``zgemm`` for 99 × 99 matrices by 1 or 2 (the whole stack of
-96 at once was slower than ``zgemm``), and 10 to 29 % less from 8 × 8 to 64 × 64 with
-this group size."""
+99 × 99, 312 of 8 × 8), so that their three products and four sums stay in cache (the
+timings behind the size: docs, benchmarks)."""
 
 SIGMA_FACTOR = 0.5
 """σ = SIGMA_FACTOR · ‖Y‖_F / √N (any σ > 0 is exact; this one needed the fewest

@@ -261,10 +261,7 @@ AIM_OFFSET = 1e-3
 """The aimed shift is ``s = −conj(θ) (1 + AIM_OFFSET)``: close enough to the mirror image of
 θ that its eigenvalue maps to ``|μ| ≈ 2 |Re λ| / (AIM_OFFSET |λ|)``, far enough that
 ``Y + s̄I`` stays well conditioned (``‖(Y + s̄I)⁻¹‖ ~ 1 / (AIM_OFFSET |θ|)``, the residual
-check bounds what that costs). It was 0.01: on a 100-agent tree at R = 1.7 the unstable
-draws the aim found were decided after 2.6 squarings on average instead of 3.3 (93 of
-153 with none, against 28), 382-391 -> 411-441 draws per CPU second (alternating pairs,
-same decisions); 1e-4 and 1e-5 gained nothing more."""
+check bounds what that costs; the comparison with other offsets: docs, benchmarks)."""
 
 
 def aim(tm: TreeMatrix, tree: TreeElimination,
