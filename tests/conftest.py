@@ -1,5 +1,6 @@
-"""Shared fixtures: a fresh run id, a process group stopped at teardown, and scenario
-files written into the test's ``tmp_path``.
+"""Shared fixtures: a fresh run id, a process group stopped at teardown, scenario files
+written into the test's ``tmp_path``, and recorded runs shared by the whole session where
+the run itself is not what a test checks (:func:`paper_run`).
 
 The repository root is :data:`tests.procs.ROOT` (defined there once; modules that need it
 at import time import it from there).
@@ -13,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.procs import ProcessGroup, fresh_run_id
+from tests.procs import ROOT, ProcessGroup, fresh_run_id, run_cli
 
 
 @pytest.fixture
@@ -41,3 +42,18 @@ def scenario_file(tmp_path: Path) -> Callable[..., Path]:
         return path
 
     return write
+
+
+@pytest.fixture(scope="session")
+def paper_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One lockstep run of the paper's scenario (100 s, 10,001 states), made once for the
+    session: ``runs/<run-id>`` under a temporary directory, with ``runs/latest`` pointing
+    at it as ``driftswarm run`` leaves it, and the launcher's stderr beside them in
+    ``launcher.stderr``. Tests read it; none may change it."""
+    out = tmp_path_factory.mktemp("paper") / "runs"
+    rid = fresh_run_id("paper")
+    res = run_cli(["run", str(ROOT / "scenarios" / "paper_tree9.toml"), "--run-id", rid,
+                   "--out", str(out)], rid, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    (out.parent / "launcher.stderr").write_text(res.stderr)
+    return out / rid

@@ -25,7 +25,7 @@ from driftswarm.schema import fields
 from driftswarm.schema.fault_kinds import FAULT_KINDS, parse_fault
 from driftswarm.schema.scenario import parse_scenario
 from driftswarm.schema.validate import ScenarioError
-from tests.procs import ROOT, fresh_run_id, run_cli
+from tests.procs import ROOT
 
 README = (ROOT / "README.md").read_text()
 
@@ -170,17 +170,14 @@ def test_the_scenario_page_is_generated_at_build() -> None:
 
 @pytest.mark.multiprocess
 @pytest.mark.timeout(240)
-def test_readme_python_example_runs_against_a_real_run(tmp_path: Path) -> None:
-    """The README's Python block, executed where a run of the paper scenario is
-    ``runs/latest``; its measured drift is the predicted one (the lockstep run is the
+def test_readme_python_example_runs_against_a_real_run(tmp_path: Path, paper_run: Path) -> None:
+    """The README's Python block, executed where the session's run of the paper scenario
+    is ``runs/latest``; its measured drift is the predicted one (the lockstep run is the
     forward-Euler of the same system, whose settled drift is ṽ)."""
     (code,) = _blocks(README, "python")
     (tmp_path / "scenarios").symlink_to(ROOT / "scenarios")
-    rid = fresh_run_id("readme")
-    res = run_cli(["run", str(ROOT / "scenarios" / "paper_tree9.toml"), "--run-id", rid,
-                   "--out", str(tmp_path / "runs"), "--duration", "60", "--no-progress"],
-                  rid, 180)
-    assert res.returncode == 0, res.stderr
+    (tmp_path / "runs").mkdir()
+    (tmp_path / "runs" / "latest").symlink_to(paper_run)
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
                          text=True, timeout=60)
     assert out.returncode == 0, out.stderr

@@ -50,11 +50,12 @@ def euler_reference(run_dir: Path) -> np.ndarray:
     return np.array(out).reshape(run.positions.shape)
 
 
-def test_lockstep_paper_end_to_end(tmp_path: Path, run_id: str) -> None:
-    res = run_cli(["run", PAPER, "--run-id", run_id, "--out", str(tmp_path)], run_id, timeout=240)
-    assert res.returncode == 0, res.stderr[-2000:]
-    assert "sim" not in res.stderr.split("recording to")[0]  # no progress bar off a terminal
-    run_dir = tmp_path / run_id
+def test_lockstep_paper_end_to_end(paper_run: Path) -> None:
+    """The session's paper run (:func:`tests.conftest.paper_run`), checked whole."""
+    run_dir, run_id = paper_run, paper_run.name
+    assert (run_dir.parent / "latest").resolve() == run_dir.resolve()
+    stderr = (run_dir.parent.parent / "launcher.stderr").read_text()
+    assert "sim" not in stderr.split("recording to")[0]  # no progress bar off a terminal
     run = load_run(run_dir)
     assert not run.truncated and len(run.t) == 10001
     # the distributed trajectory IS the centralised forward-Euler one
