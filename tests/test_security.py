@@ -184,8 +184,8 @@ def test_an_attacker_with_run_credentials_changes_nothing(
     assert origins == [(keys.agent_events(3), "dropped")], origins  # nothing foreign, no junk
     cmds = [decode(d, rid, Command) for key, d, *_ in recorded if key.endswith("/cmd")]
     assert cmds and max(c.seq for c in cmds) < FORGED_SEQ
-    probes = [key for key, d, *_ in recorded
-              if key == keys.agent_events(3) and decode(d, rid, Event).kind == "probe"]
+    probes = [key for key, d, *_, origin in recorded if key == keys.agent_events(3)
+              and not origin and decode(d, rid, Event).kind == "probe"]
     assert len(probes) == 10  # what agent 3 may send is recorded
 
 

@@ -325,6 +325,9 @@ class Inbox:
                     self._n_stalled -= 1
             else:
                 self.alive_rows[i] = False
+                # whatever comes next under its key is a new process's: it counts its
+                # commands from the start (its first may arrive before its token does)
+                self.last_seq[i], self.last_t[i] = -1, -np.inf
                 kind = "left"
             self._n_alive = int(self.alive_rows.sum())
             self.cond.notify_all()

@@ -1,0 +1,91 @@
+"""A deployment's TLS router stays reachable while idle unauthenticated connections are
+held to its router port: another host's router links to it over mutual TLS, and a
+message of that host's agent reaches the world's host, within 10 s.
+
+Two hosts of one deployment on loopback (each its own ports), each router started from
+its bundle (``driftswarm router --zenoh-config secrets/router.json5``) exactly as
+``start.sh`` starts it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from driftswarm.deploy.bundle import plan_deployment, write_bundles
+from driftswarm.deploy.hosts import parse_hosts
+from driftswarm.deploy.launch import free_port
+from driftswarm.schema.codec import encode
+from driftswarm.schema.messages import Command
+from driftswarm.schema.scenario import load_scenario
+from tests.flood import IdleConnections
+from tests.procs import CLI, ROOT, ProcessGroup, fresh_run_id, wait_for
+
+pytestmark = pytest.mark.multiprocess
+IDLE = int(os.environ.get("DRIFTSWARM_TEST_IDLE", "100"))
+
+
+def _session(path: Path) -> Any:
+    import zenoh
+
+    conf = zenoh.Config.from_file(str(path))
+    conf.insert_json5("connect/timeout_ms", "30000")
+    return zenoh.open(conf)
+
+
+def _router(bundle: Path, run_id: str) -> list[str]:
+    """``driftswarm router`` started in its bundle directory, as start.sh starts it (the
+    group is killed with the test; ``run_id`` names the shell for the record)."""
+    return ["sh", "-c", 'cd "$1" && shift && exec "$@"', run_id, str(bundle), *CLI,
+            "router", "--zenoh-config", "secrets/router.json5"]
+
+
+def test_a_tls_router_links_and_delivers_under_idle_connections(tmp_path: Path) -> None:
+    scen = load_scenario(ROOT / "scenarios" / "paper_tree9.toml")
+    ports = [free_port() for _ in range(4)]
+    hosts = parse_hosts({"world": "a", "hosts": [
+        {"name": "a", "address": "127.0.0.1", "router_port": ports[0], "client_port": ports[1]},
+        {"name": "b", "address": "127.0.0.1", "router_port": ports[2], "client_port": ports[3],
+         "agents": list(scen.ids)}]}, scen)
+    run_id = fresh_run_id("tlsreach")
+    dep = plan_deployment(scen, hosts, run_id)
+    dirs = write_bundles(dep, tmp_path / "out")
+    got = threading.Event()
+    keys = dep.keys
+    with ProcessGroup() as group:
+        group(_router(dirs["a"], run_id), run_id)
+        with _session(dirs["a"] / "secrets" / "world.json5") as world:
+            world.declare_subscriber(keys.agent_cmd(scen.ids[0]), lambda _s: got.set())
+            idle = IdleConnections("127.0.0.1", ports[0], IDLE)
+            try:
+                wait_for(lambda: idle.open >= IDLE, 30, "the idle connections")
+                t0 = time.monotonic()
+                wait_for(lambda: idle.reopened >= IDLE, 30, "the router to drop them")
+                dropped_after = time.monotonic() - t0
+                t0 = time.monotonic()
+                group(_router(dirs["b"], run_id), run_id)
+                name = next(i.name for i in dep.identities["b"] if i.role == "agent")
+                with _session(dirs["b"] / "secrets" / f"{name}.json5") as agent:
+                    cmd = encode(Command(run_id, scen.ids[0], 0, 0.0, np.zeros(scen.dim)))
+                    deadline = time.monotonic() + 10.0
+                    while not got.is_set() and time.monotonic() < deadline:
+                        agent.put(keys.agent_cmd(scen.ids[0]), cmd)
+                        got.wait(0.1)
+                    delivered = time.monotonic() - t0
+                reopened = idle.reopened
+            finally:
+                idle.close()
+    print(f"{IDLE} idle connections to the TLS router port, dropped after "
+          f"{dropped_after:.1f} s ({reopened} reopenings): another host's router linked and "
+          f"delivered in {delivered:.2f} s")
+    assert got.is_set() and delivered < 10.0, delivered
+    assert dropped_after < 5.0
+    assert json.loads((dirs["a"] / "secrets" / "router.json5").read_text())["transport"][
+        "unicast"]["accept_timeout"] == 2000
