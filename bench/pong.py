@@ -110,7 +110,7 @@ def fan_out(n: int, count: int = 2000, scenario: str | None = None) -> dict[str,
     """
     import zenoh
 
-    from driftswarm.deploy.launch import free_port
+    from driftswarm.deploy.launch_plan import free_port
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     with zenoh.open(_conf(listen=ep)) as s:

@@ -400,7 +400,7 @@ def summary(dep: Deployment, host: Host) -> dict[str, Any]:
 
 def main(argv: list[str]) -> int:
     """``driftswarm deploy SCENARIO --hosts HOSTS.toml --out DIR [--mode ...]``."""
-    from driftswarm.deploy.launch import fresh_run_id
+    from driftswarm.deploy.launch_plan import fresh_run_id
     from driftswarm.schema.keys import check_run_id
     from driftswarm.schema.scenario import load_scenario, override_run
     from driftswarm.theory.model import check_scenario

@@ -28,7 +28,7 @@ from driftswarm.deploy.access import (
     router_config,
     write_run_secrets,
 )
-from driftswarm.deploy.launch import free_port
+from driftswarm.deploy.launch_plan import free_port
 from driftswarm.schema.keys import Keys
 from tests.procs import fresh_run_id, wait_for
 

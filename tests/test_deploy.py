@@ -103,7 +103,7 @@ def test_bundle_secrets_are_private_and_never_on_a_command_line(bundles: tuple[A
 def test_bundle_commands_are_the_launchers(bundles: tuple[Any, Path]) -> None:
     """Each agent is started with the launcher's options (scenario, run id, mode, speed,
     ids, client mode) plus its own credentials file."""
-    from driftswarm.deploy.launch import LaunchConfig, plan_run
+    from driftswarm.deploy.launch_plan import LaunchConfig, plan_run
 
     dep, _ = bundles
     plan = plan_run(LaunchConfig(scenario=SCEN, run_id="t-deploy", mode="lockstep"))
@@ -209,7 +209,7 @@ def test_certificates_chain_to_their_own_ca_only(tmp_path: Path) -> None:
 
 def test_delay_proxy_holds_each_direction_for_the_delay() -> None:
     from driftswarm.deploy.delay import serve
-    from driftswarm.deploy.launch import free_port
+    from driftswarm.deploy.launch_plan import free_port
 
     delay = 0.15
 
@@ -254,7 +254,7 @@ def test_delay_proxy_closes_both_sides_when_one_goes_even_if_the_other_is_not_re
     import socket
 
     from driftswarm.deploy.delay import CLOSE_GRACE_S, serve
-    from driftswarm.deploy.launch import free_port
+    from driftswarm.deploy.launch_plan import free_port
 
     delay, total = 0.05, 16 << 20
     assert delay + CLOSE_GRACE_S < 2.0

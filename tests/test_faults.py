@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from driftswarm.analysis.analyze import analyze
-from driftswarm.deploy.launch import free_port
+from driftswarm.deploy.launch_plan import free_port
 from driftswarm.runtime.run_data import load_run
 from driftswarm.schema.scenario import load_scenario
 from driftswarm.theory.model import build_model

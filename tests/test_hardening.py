@@ -17,7 +17,7 @@ import pytest
 
 from driftswarm.cli.analysis import analyze as analyze_main
 from driftswarm.deploy import inject
-from driftswarm.deploy.launch import free_port
+from driftswarm.deploy.launch_plan import free_port
 from driftswarm.runtime.recorder import Recorder
 from driftswarm.runtime.run_dir import RunDirBusy, lock_run_dir, run_dir_locked
 from driftswarm.schema.codec import encode

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from driftswarm.deploy.launch import LaunchConfig, plan_run
+from driftswarm.deploy.launch_plan import LaunchConfig, plan_run
 from driftswarm.runtime.bus import BusOptions
 from driftswarm.schema.scenario import load_scenario
 
@@ -107,7 +107,7 @@ def test_launch_plan_passes_credentials_by_file_only(tmp_path: Path) -> None:
 def test_many_agents_get_a_default_hosting_layout(tmp_path: Path) -> None:
     """Up to 200 agents one process each; beyond, about two processes per core, unless
     --agents-per-process says otherwise."""
-    from driftswarm.deploy.launch import default_agents_per_process
+    from driftswarm.deploy.launch_plan import default_agents_per_process
 
     assert default_agents_per_process(9, cores=2) == 1
     assert default_agents_per_process(200, cores=2) == 1

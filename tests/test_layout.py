@@ -36,7 +36,7 @@ ROLE_LIBRARIES = {
     "pyarrow": {"analysis.export"},
     "foxglove": {"analysis.foxglove"},
     "cryptography": {"deploy.certs"},
-    "zenoh": {"runtime.bus", "agents.node", "world.node", "viz.view", "deploy.launch",
+    "zenoh": {"runtime.bus", "agents.node", "world.node", "viz.view", "deploy.supervisor",
               "deploy.inject"},
 }
 """Library → the only modules allowed to import it."""

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from driftswarm.deploy.launch import free_port
+from driftswarm.deploy.launch_plan import free_port
 
 
 def test_launcher_session_stops_promptly_when_the_world_never_listens() -> None:
@@ -17,7 +17,7 @@ def test_launcher_session_stops_promptly_when_the_world_never_listens() -> None:
     when the interpreter exits aborts the launcher ("FATAL: exception not rethrown")."""
     import threading
 
-    from driftswarm.deploy.launch import RESTARTER_ATTEMPT_MS, RestarterSession
+    from driftswarm.deploy.supervisor import RESTARTER_ATTEMPT_MS, RestarterSession
     from driftswarm.runtime.bus import BusOptions
 
     bus = BusOptions(mode="client", connect=(f"tcp/127.0.0.1:{free_port()}",))
@@ -36,7 +36,7 @@ def test_launcher_session_does_not_spin_on_an_error_that_fails_at_once(
     still take one attempt per RESTARTER_ATTEMPT_MS, not thousands per second."""
     import zenoh
 
-    from driftswarm.deploy.launch import RESTARTER_ATTEMPT_MS, RestarterSession
+    from driftswarm.deploy.supervisor import RESTARTER_ATTEMPT_MS, RestarterSession
     from driftswarm.runtime.bus import BusOptions
 
     conf = tmp_path / "noendpoint.json5"

@@ -23,7 +23,7 @@ import pytest
 
 from driftswarm.deploy.bundle import plan_deployment, write_bundles
 from driftswarm.deploy.hosts import parse_hosts
-from driftswarm.deploy.launch import free_port
+from driftswarm.deploy.launch_plan import free_port
 from driftswarm.schema.codec import encode
 from driftswarm.schema.messages import Command
 from driftswarm.schema.scenario import load_scenario

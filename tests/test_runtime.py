@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from driftswarm.analysis.analyze import analyze
-from driftswarm.deploy.launch import free_port
+from driftswarm.deploy.launch_plan import free_port
 from driftswarm.runtime.run_data import load_run
 from driftswarm.theory.predict import build_model
 from tests.procs import (

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from driftswarm.deploy.access import client_config, config_path, plan_access, write_run_secrets
-from driftswarm.deploy.launch import free_port
+from driftswarm.deploy.launch_plan import free_port
 from driftswarm.runtime.run_data import Samples, load_run
 from driftswarm.schema.codec import decode, encode
 from driftswarm.schema.keys import Keys

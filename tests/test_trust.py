@@ -449,7 +449,7 @@ def test_every_start_sh_of_a_hostile_scenario_name_runs_nothing_else(
 def test_an_open_router_and_a_run_on_an_anonymous_network_refuse_without_insecure(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from driftswarm.deploy import launch, router
-    from driftswarm.deploy.launch import free_port
+    from driftswarm.deploy.launch_plan import free_port
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     assert router.main(["--listen", ep]) == 2

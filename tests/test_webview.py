@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from driftswarm.deploy.launch import free_port
+from driftswarm.deploy.launch_plan import free_port
 from tests.browser import (
     Page,
     chromium,
