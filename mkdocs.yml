@@ -20,9 +20,11 @@ nav:
   - Home: index.md
   - Quickstart: quickstart.md
   - Commands: commands.md
+  - Command line: cli.md
   - Scenario format: scenario-format.md
   - Theory: theory.md
   - Faults: faults.md
+  - Bodies: bodies.md
   - Viewing: viewing.md
   - Runs as data: runs.md
   - Deployment and security: deployment.md

@@ -1,5 +1,6 @@
-"""``driftswarm export RUN --to csv|parquet|npz|foxglove``: a recorded run as plain tables,
-or as an MCAP with Foxglove's schemas (:mod:`driftswarm.analysis.foxglove`).
+"""``driftswarm export RUN --to csv|parquet|npz|foxglove|ros2bag``: a recorded run as plain
+tables, as an MCAP with Foxglove's schemas (:mod:`driftswarm.analysis.foxglove`) or as a
+ROS 2 bag (:mod:`driftswarm.analysis.ros2bag`).
 
 Two long-format tables (:meth:`driftswarm.runtime.run_data.RunData.states_table` and
 :meth:`~driftswarm.runtime.run_data.RunData.events_table`):
@@ -35,7 +36,7 @@ from numpy.typing import NDArray
 
 from driftswarm.runtime.run_data import RunData
 
-FORMATS = ("csv", "parquet", "npz", "foxglove")
+FORMATS = ("csv", "parquet", "npz", "foxglove", "ros2bag")
 CHUNK_ROWS = 1 << 18
 """Rows of the states table written at a time (whole states each)."""
 
@@ -108,6 +109,16 @@ def export(run: RunData, fmt: str, out: Path) -> list[Path]:
         except FoxgloveMissing as exc:
             raise ExportError(str(exc)) from None
         return [path]
+    if fmt == "ros2bag":
+        from driftswarm.analysis.ros2bag import RosbagsMissing, write_ros2bag
+
+        path = out / "ros2bag"
+        _clear_bag(path)
+        try:
+            write_ros2bag(run, path)
+        except RosbagsMissing as exc:
+            raise ExportError(str(exc)) from None
+        return [path]
     if fmt == "npz":
         path = out / "run.npz"
         write_npz(run, path)
@@ -118,3 +129,17 @@ def export(run: RunData, fmt: str, out: Path) -> list[Path]:
     writer(run.states_tables(CHUNK_ROWS), paths[0])
     writer([run.events_table()], paths[1])
     return paths
+
+
+def _clear_bag(path: Path) -> None:
+    """Remove an earlier export's bag folder (only a folder holding nothing but a bag's
+    ``metadata.yaml`` and ``.mcap``), so that an export overwrites as the others do."""
+    if not path.exists():
+        return
+    names = {p.name for p in path.iterdir()} if path.is_dir() else None
+    if names is None or not names <= {"metadata.yaml", f"{path.name}.mcap"}:
+        raise ExportError(f"{path}: exists and is not a bag this export wrote; "
+                          "move it or give another --out")
+    for name in names:
+        (path / name).unlink()
+    path.rmdir()

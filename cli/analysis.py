@@ -109,7 +109,9 @@ def export(argv: list[str]) -> int:
                     "(needs pyarrow: pip install 'driftswarm[data]'); npz: one run.npz with "
                     "the arrays on the states' time base; foxglove: foxglove.mcap with "
                     "Foxglove's own schemas (needs foxglove-sdk: pip install "
-                    "'driftswarm[foxglove]'). The states table has one row per state and "
+                    "'driftswarm[foxglove]'); ros2bag: a ROS 2 bag folder ros2bag/ (MCAP storage, "
+                    "CDR: poses, markers, events, /clock; needs rosbags: pip install "
+                    "'driftswarm[ros2]'). The states table has one row per state and "
                     "agent (time, tick, agent, position, command, data age); the events "
                     "table one row per event.")
     ap.add_argument("run", help="run directory")
