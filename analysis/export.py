@@ -97,15 +97,16 @@ def write_npz(run: RunData, path: Path) -> None:
     np.savez_compressed(path, **arrays)
 
 
-def export(run: RunData, fmt: str, out: Path) -> list[Path]:
-    """Write ``run`` in format ``fmt`` (one of ``FORMATS``) under ``out``; the files."""
+def export(run: RunData, fmt: str, out: Path, every: int = 1) -> list[Path]:
+    """Write ``run`` in format ``fmt`` (one of ``FORMATS``) under ``out``; the files.
+    ``every``: with ``foxglove``, every ``every``-th state (and the last)."""
     out.mkdir(parents=True, exist_ok=True)
     if fmt == "foxglove":
         from driftswarm.analysis.foxglove import FoxgloveMissing, write_foxglove
 
         path = out / "foxglove.mcap"
         try:
-            write_foxglove(run, path)
+            write_foxglove(run, path, every)
         except FoxgloveMissing as exc:
             raise ExportError(str(exc)) from None
         return [path]

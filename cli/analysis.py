@@ -117,14 +117,18 @@ def export(argv: list[str]) -> int:
     ap.add_argument("run", help="run directory")
     ap.add_argument("--to", required=True, choices=FORMATS, help="output format")
     ap.add_argument("--out", metavar="DIR", help="directory for the files (default: RUN)")
+    ap.add_argument("--every", metavar="K", type=int, default=1,
+                    help="foxglove: every K-th state (and the last)")
     args = ap.parse_args(argv)
+    if args.every < 1:
+        ap.error(f"--every must be >= 1, not {args.every}")
     try:
         run = _load(prog, args.run)
         if run is None:
             return 2
         out = Path(args.out) if args.out else run.path
         say(f"{prog}: writing {args.to} to {out} ...")
-        paths = export_run(run, args.to, out)
+        paths = export_run(run, args.to, out, args.every)
     except (OSError, ValueError, ExportError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2

@@ -19,6 +19,7 @@ from tests.procs import ROOT, run_cli
 
 TWO = ROOT / "scenarios" / "two_agent_scale.toml"
 RID = "t-export-run"
+EPOCH = 1_766_400_000.125  # the fixture's tick-0 wall clock, s since 1970 UTC
 
 
 @pytest.fixture()
@@ -28,7 +29,8 @@ def run_dir(tmp_path: Path) -> Path:
     d = tmp_path / RID
     d.mkdir()
     shutil.copy(TWO, d / "scenario.toml")
-    (d / "meta.json").write_text(json.dumps({"run_id": RID, "mode": "lockstep"}))
+    (d / "meta.json").write_text(json.dumps({"run_id": RID, "mode": "lockstep",
+                                             "loop_started": EPOCH}))
     keys = Keys(RID)
     rec = Recorder(d / "run.mcap")
     for k in range(5):
@@ -138,40 +140,106 @@ def test_parquet_without_pyarrow_says_how_to_get_it(run_dir: Path,
         export.export(driftswarm.load_run(run_dir), "parquet", run_dir / "x")
 
 
-def test_export_foxglove_every_message_decodes_against_its_schema(run_dir: Path,
-                                                                   tmp_path: Path) -> None:
-    """``--to foxglove``: the swarm as foxglove.SceneUpdate (protobuf, decoded with the
-    schema the file carries), the error norms and events as JSON validated against the
-    JSON schemas the file carries; the agents and the predicted shape as two entities."""
+def _read_foxglove(path: Path) -> tuple[dict[str, list[tuple[int, object]]], dict[str, str]]:
+    """Every message of a Foxglove export decoded against the schema the file carries
+    (protobuf through mcap-protobuf-support; JSON validated against its JSON schema), by
+    topic as ``(log_time, message)``, and the ``driftswarm`` metadata record."""
     import jsonschema
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory
 
-    out = tmp_path / "fox"
-    assert run_cli(["export", str(run_dir), "--to", "foxglove", "--out", str(out)],
-                   RID, 120).returncode == 0
-    counts: dict[str, int] = {}
+    msgs: dict[str, list[tuple[int, object]]] = {}
     decoder = DecoderFactory()
-    with open(out / "foxglove.mcap", "rb") as f:
+    with open(path, "rb") as f:
         reader = make_reader(f)
         for schema, channel, message in reader.iter_messages():
-            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            assert schema is not None
             if channel.message_encoding == "protobuf":
-                assert schema is not None and schema.name == "foxglove.SceneUpdate"
+                assert schema.name == "foxglove.SceneUpdate"
                 decode = decoder.decoder_for(channel.message_encoding, schema)
                 assert decode is not None
-                update = decode(message.data)
-                ids = [e.id for e in update.entities]
-                assert ids[0] == "agents" and len(update.entities[0].spheres) == 2
-                assert len(update.entities[0].lines[0].points) == 2  # one edge, two ends
-                assert ids[1:] in ([], ["predicted"])
+                value: object = decode(message.data)
             else:
-                assert channel.message_encoding == "json" and schema is not None
-                assert schema.encoding == "jsonschema"
-                jsonschema.validate(json.loads(message.data), json.loads(schema.data))
-    # states every 0.01 s for 0.04 s, logged at most every 0.05 s: the first and the last
-    events = len(driftswarm.load_run(run_dir).events)
-    assert counts == {"/swarm": 2, "/errors": 2, "/events": events} and events >= 1
+                assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
+                value = json.loads(message.data)
+                jsonschema.validate(value, json.loads(schema.data))
+            msgs.setdefault(channel.topic, []).append((message.log_time, value))
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    return msgs, meta["driftswarm"]
+
+
+def test_export_foxglove_every_message_decodes_against_its_schema(run_dir: Path,
+                                                                   tmp_path: Path) -> None:
+    """``--to foxglove``: every state, on the run's own clock (epoch: tick 0's wall
+    clock); labelled agents in colours of their own, the graph's edges and the predicted
+    shape as lines; per-agent numeric topics held against ``load_run``; the scenario and
+    the prediction in the file's metadata."""
+    out = tmp_path / "fox"
+    res = run_cli(["export", str(run_dir), "--to", "foxglove", "--out", str(out)], RID, 120)
+    assert res.returncode == 0, res.stderr
+    run = driftswarm.load_run(run_dir)
+    msgs, meta = _read_foxglove(out / "foxglove.mcap")
+    stamps = [round(EPOCH * 1e9) + round(t * 1e9) for t in run.t]
+    assert set(msgs) == {"/swarm", "/errors", "/events", "/agents/1", "/agents/2"}
+    assert [t for t, _ in msgs["/swarm"]] == stamps == [t for t, _ in msgs["/errors"]]
+    for k, (_, update) in enumerate(msgs["/swarm"]):
+        ents = {e.id: e for e in update.entities}  # type: ignore[attr-defined]
+        assert set(ents) == {"agents", "predicted"}  # this prediction is stable
+        agents = ents["agents"]
+        assert agents.timestamp.seconds * 10**9 + agents.timestamp.nanos == stamps[k]
+        assert [tx.text for tx in agents.texts] == ["1", "2"]
+        assert [(s.pose.position.x, s.pose.position.y) for s in agents.spheres] == [
+            tuple(x) for x in run.positions[k]]
+        c = [(s.color.r, s.color.g, s.color.b) for s in agents.spheres]
+        assert c[0] != c[1]
+        assert [(q.x, q.y) for q in agents.lines[0].points] == [
+            tuple(run.positions[k, 0]), tuple(run.positions[k, 1])]  # edge 1 -> 2
+        pred = run.prediction
+        want = pred.shape + pred.velocity * run.t[k] + pred.asymptote_offset
+        got = [(s.pose.position.x, s.pose.position.y) for s in ents["predicted"].spheres]
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+        assert len(ents["predicted"].lines[0].points) == 2
+    for i, aid in enumerate(run.ids):
+        rows = msgs[f"/agents/{aid}"]
+        assert [t for t, _ in rows] == stamps
+        for k, (_, r) in enumerate(rows):
+            assert isinstance(r, dict)
+            assert (r["t"], r["x"], r["y"]) == (run.t[k], *run.positions[k, i])
+            if np.isnan(run.ages[k, i]):
+                assert r["ux"] is None and r["age"] is None  # agent 2 before it answered
+            else:
+                assert (r["ux"], r["uy"], r["age"]) == (*run.u[k, i], run.ages[k, i])
+    assert len(msgs["/events"]) == len(run.events) >= 1
+    assert meta["driftswarm.scenario_toml"] == (run_dir / "scenario.toml").read_text()
+    assert json.loads(meta["driftswarm.prediction_json"])["velocity"] == \
+        run.prediction.velocity.tolist()
+    assert meta["driftswarm.epoch_ns"] == str(round(EPOCH * 1e9))
+    # --every 3: states 0 and 3, and the last (4)
+    from driftswarm.analysis.export import export
+
+    export(run, "foxglove", out, every=3)
+    msgs, _ = _read_foxglove(out / "foxglove.mcap")
+    assert [t for t, _ in msgs["/swarm"]] == [stamps[0], stamps[3], stamps[4]]
+
+
+def test_foxglove_headings_as_orientation_and_labels(tmp_path: Path) -> None:
+    """A unicycle's sphere carries its heading and an arrow from its axle; an integrator's
+    none; ``/agents/<id>`` of the unicycle has its ``heading``."""
+    from driftswarm.analysis.export import export
+    from tests.test_ros2bag import unicycle_run
+
+    d = unicycle_run(tmp_path)
+    run = driftswarm.load_run(d)
+    export(run, "foxglove", tmp_path / "fox")
+    msgs, _ = _read_foxglove(tmp_path / "fox" / "foxglove.mcap")
+    for k, (_, update) in enumerate(msgs["/swarm"]):
+        agents = next(e for e in update.entities if e.id == "agents")  # type: ignore[attr-defined]
+        o0, o1 = (s.pose.orientation for s in agents.spheres)
+        assert (o0.z, o0.w) in ((0.0, 1.0), (0.0, 0.0))  # identity (or unset)
+        assert 2 * np.arctan2(o1.z, o1.w) == pytest.approx(run.headings[k, 1], abs=1e-12)
+        assert len(agents.arrows) == 1
+    assert [r["heading"] for _, r in msgs["/agents/2"]] == list(run.headings[:, 1])  # type: ignore[index]
+    assert all("heading" not in r for _, r in msgs["/agents/1"])  # type: ignore[operator]
 
 
 def test_foxglove_without_the_sdk_says_how_to_get_it(run_dir: Path, tmp_path: Path,

@@ -25,6 +25,11 @@ EPOCH = 1_766_000_000.25  # the fixture's tick-0 wall clock, s since 1970 UTC
 
 @pytest.fixture()
 def run_dir(tmp_path: Path) -> Path:
+    """:func:`unicycle_run` in ``tmp_path``."""
+    return unicycle_run(tmp_path)
+
+
+def unicycle_run(tmp_path: Path) -> Path:
     """A recorded run: 4 states of 2 agents, agent 2 a unicycle (headings recorded, agent
     1's row 0 as the world records a body without one), commands, two events."""
     d = tmp_path / RID
