@@ -8,7 +8,9 @@ Entities (batched: one entity per kind, never one per agent):
 - ``errors/shape`` log10 ``‖z(t) − z̃‖`` and ``errors/velocity`` log10 ``‖ṗ(t) − 1⊗ṽ‖``
   (the paper's Figure 3, right, which has a log axis; Rerun 0.41's plots have no log
   scale, so the series hold the base-10 logarithm, norms below ``ERROR_FLOOR`` shown at
-  the floor); ``commands/norm`` and ``commands/age`` one series per agent (above
+  the floor), and beside them ``error_norms/shape`` and ``error_norms/velocity``, the same
+  norms as computed (units, units/s; no floor, no logarithm), to read back as values;
+  ``commands/norm`` and ``commands/age`` one series per agent (above
   ``SERIES_MAX`` agents of :mod:`driftswarm.viz.view`, the swarm's min, median and max);
   points are labelled with their ids up to ``LABELS_MAX`` agents;
 - ``events`` a text log of joins, losses, faults and warnings.
@@ -55,6 +57,8 @@ ERROR_FLOOR = 1e-16
 """Error norms below this are shown at ``log10(ERROR_FLOOR)`` (an exact zero has no log)."""
 SHAPE_ERROR_LABEL = "log₁₀ ‖z(t) − z̃‖"
 VELOCITY_ERROR_LABEL = "log₁₀ ‖ṗ(t) − 1⊗ṽ‖"
+SHAPE_NORM_LABEL = "‖z(t) − z̃‖"
+VELOCITY_NORM_LABEL = "‖ṗ(t) − 1⊗ṽ‖"
 
 DEFAULT_BIND = "127.0.0.1"
 DEFAULT_GRPC_PORT = 9876
@@ -418,6 +422,11 @@ class RerunSink:
         self.rec.log("errors/velocity", rr.SeriesLines(names=[VELOCITY_ERROR_LABEL],
                                                        colors=[VELOCITY_ERROR_COLOR]),
                      static=True)
+        self.rec.log("error_norms/shape", rr.SeriesLines(names=[SHAPE_NORM_LABEL],
+                                                         colors=[SHAPE_ERROR_COLOR]), static=True)
+        self.rec.log("error_norms/velocity", rr.SeriesLines(names=[VELOCITY_NORM_LABEL],
+                                                            colors=[VELOCITY_ERROR_COLOR]),
+                     static=True)
         self.rec.log("commands/norm", rr.SeriesLines(names=names), static=True)
         self.rec.log("commands/age", rr.SeriesLines(names=names), static=True)
 
@@ -471,11 +480,14 @@ class RerunSink:
         self.rec.log("swarm/velocity", rr.Arrows2D(origins=p, vectors=vel))
 
     def errors(self, t: float, shape_err: float, vel_err: float | None) -> None:
-        """The two error norms at ``t`` (s), logged as log10 (floored at ``ERROR_FLOOR``)."""
+        """The two error norms at ``t`` (s), logged as log10 (floored at ``ERROR_FLOOR``),
+        for the plot, and as they are (``error_norms/*``)."""
         self.time(t)
         self.rec.log("errors/shape", rr.Scalars([log10_error(shape_err)]))
+        self.rec.log("error_norms/shape", rr.Scalars([float(shape_err)]))
         if vel_err is not None:
             self.rec.log("errors/velocity", rr.Scalars([log10_error(vel_err)]))
+            self.rec.log("error_norms/velocity", rr.Scalars([float(vel_err)]))
 
     def commands(self, t: float, norms: FloatArray, ages: FloatArray) -> None:
         self.time(t)
