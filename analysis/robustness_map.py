@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from driftswarm.analysis.sweep_workers import Workers, cpu_idle_times, idle_cores, unit_size
+from driftswarm.analysis.sweep_workers import AnyWorkers, cpu_idle_times, idle_cores, unit_size
 from driftswarm.schema.scenario import Scenario, scenario_to_toml
 from driftswarm.schema.scenario import with_sensors as scenario_with_sensors
 from driftswarm.theory.robustness import (
@@ -122,7 +122,7 @@ def make_draws(n: int, m: int, count: int, scale_spread: float, rotation_spread:
     return draw_sensors(n, m, count, scale_spread, rotation_spread, np.random.default_rng(seed))
 
 
-def evaluate_draws(bm: BatchModel, draws: Draws, workers: Workers | None = None,
+def evaluate_draws(bm: BatchModel, draws: Draws, workers: AnyWorkers | None = None,
                    progress: Any = None, unit: int | None = None
                    ) -> tuple[DrawResults, float, float]:
     """Evaluate draws unit by unit (:func:`unit_size`), here or by ``workers``.
@@ -135,7 +135,7 @@ def evaluate_draws(bm: BatchModel, draws: Draws, workers: Workers | None = None,
     bm : BatchModel
     draws : Draws
         B draws.
-    workers : Workers, optional
+    workers : Workers or DaskWorkers, optional
         Of the same model (None: this process only).
     progress : tqdm-like, optional
         ``update(k)`` as each unit is done.
@@ -193,7 +193,7 @@ def evaluate_draws(bm: BatchModel, draws: Draws, workers: Workers | None = None,
 
 def run_draws(bm: BatchModel, n: int, m: int, count: int, scale_spread: float,
               rotation_spread: float, seed: int, progress: Any = None,
-              workers: Workers | None = None) -> tuple[Draws, DrawResults, float, float]:
+              workers: AnyWorkers | None = None) -> tuple[Draws, DrawResults, float, float]:
     """Draw and evaluate ``count`` sensor sets (:func:`make_draws`,
     :func:`evaluate_draws`); returns the draws, the results, and the wall and CPU seconds
     the evaluation took."""
@@ -286,7 +286,7 @@ def check_spreads(ss: list[float], rs: list[float]) -> None:
 
 
 def sweep_map(scen: Scenario, bm: BatchModel, ss: list[float], rs: list[float], count: int,
-              seed: int, progress: Any = None, workers: Workers | None = None
+              seed: int, progress: Any = None, workers: AnyWorkers | None = None
               ) -> list[SweepSummary]:
     """One summary per grid cell, row-major over S then R (cell k uses seed + k)."""
     out = []

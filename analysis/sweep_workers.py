@@ -6,6 +6,11 @@ a core was left idle meanwhile (:data:`IDLE_MIN_CORES`), then by worker processe
 with single-threaded BLAS, each with a pipe of its own. The draws are made in the calling
 process from the seed and the units' results are put back in order, so the same seed
 gives the same results whatever the number of workers.
+
+With a Dask distributed scheduler (:class:`DaskPool`, ``driftswarm sweep --scheduler
+ADDRESS``, the ``dask`` extra) the same units go to the cluster's workers instead, the
+model sent to each worker once; the draws are still made here and the results put back in
+order, so the same seed gives the same results as a local sweep.
 """
 
 
@@ -13,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import itertools
 import multiprocessing
 import os
 import signal
@@ -220,6 +226,129 @@ class SweepPool:
             conn.close()
 
 
+def _dask_evaluate(bm: BatchModel, job: tuple[int, Draws]) -> tuple[int, DrawResults, float]:
+    """Evaluate one unit on a Dask worker: its index, its results and the CPU seconds it
+    took (the worker's thread)."""
+    k, draws = job
+    c0 = time.thread_time()
+    res = bm.evaluate(draws)
+    return k, res, time.thread_time() - c0
+
+
+class SchedulerError(Exception):
+    """The Dask scheduler cannot be used: the message says why (and what to do)."""
+
+
+class DaskMissing(SchedulerError):
+    """``dask[distributed]`` is not installed; the message says how to get it."""
+
+
+class DaskPool:
+    """The workers of a Dask distributed cluster, evaluating units of draws of one model
+    (the interface of :class:`SweepPool`).
+
+    The model is scattered to every worker once; at most ``2 × threads`` units are in
+    flight at a time, each submitted as its predecessor returns (bounded memory here).
+
+    Parameters
+    ----------
+    bm : BatchModel
+    address : str
+        The scheduler's address, e.g. ``tcp://10.0.0.5:8786``.
+    timeout : float
+        Seconds to wait for the scheduler and for a first worker.
+
+    Raises
+    ------
+    DaskMissing
+        Without ``distributed``.
+    SchedulerError
+        The scheduler cannot be reached, or has no worker, within ``timeout``.
+    """
+
+    def __init__(self, bm: BatchModel, address: str, timeout: float = 30.0) -> None:
+        try:
+            from distributed import Client
+        except ImportError as exc:
+            raise DaskMissing("--scheduler needs dask distributed: pip install "
+                              "'dask[distributed]' (or pip install 'driftswarm[dask]')") from exc
+        try:
+            self.client = Client(address, timeout=timeout, set_as_default=False)
+        except (OSError, TimeoutError) as exc:
+            raise SchedulerError(f"--scheduler {address}: cannot reach the scheduler "
+                                 f"({exc})") from None
+        try:
+            self.client.wait_for_workers(1, timeout=timeout)
+            threads = self.client.nthreads()
+            self.workers = max(1, sum(threads.values()))
+            self._model = self.client.scatter(bm, broadcast=True, hash=False)
+        except BaseException as exc:
+            self.client.close()
+            if isinstance(exc, TimeoutError):
+                raise SchedulerError(f"--scheduler {address}: no worker joined within "
+                                     f"{timeout:g} s") from None
+            raise
+        self._futures: list[Any] = []
+
+    def evaluate(self, units: list[Draws]) -> Iterator[tuple[int, DrawResults, float]]:
+        """``(k, results, cpu seconds)`` of each unit ``units[k]``, as they finish."""
+        from distributed import as_completed
+
+        jobs = iter(enumerate(units))
+        self._futures = [self.client.submit(_dask_evaluate, self._model, job, pure=False)
+                         for job in itertools.islice(jobs, 2 * self.workers)]
+        if not self._futures:
+            return
+        ac = as_completed(self._futures, loop=self.client.loop)
+        for fut in ac:
+            out: tuple[int, DrawResults, float] = fut.result()
+            job = next(jobs, None)
+            if job is not None:
+                nxt = self.client.submit(_dask_evaluate, self._model, job, pure=False)
+                self._futures.append(nxt)
+                ac.add(nxt)
+            yield out
+        self._futures = []
+
+    def close(self) -> None:
+        """Disconnect from the scheduler (the cluster keeps running)."""
+        self.client.close()
+
+    def terminate(self) -> None:
+        """Cancel the units still in flight and disconnect."""
+        with contextlib.suppress(Exception):
+            if self._futures:
+                self.client.cancel(self._futures)
+        self.client.close()
+
+
+SCHEDULER_TIMEOUT = 30.0
+"""Seconds ``--scheduler`` waits for the scheduler, and for a first worker to join it."""
+
+
+class DaskWorkers:
+    """A :class:`Workers` whose pool is a Dask cluster (:class:`DaskPool`), used from the
+    first unit on."""
+
+    def __init__(self, bm: BatchModel, address: str, timeout: float | None = None) -> None:
+        self.pool: DaskPool | None = DaskPool(
+            bm, address, SCHEDULER_TIMEOUT if timeout is None else timeout)
+
+    @property
+    def used(self) -> int:
+        """The cluster's worker threads."""
+        return 1 if self.pool is None else self.pool.workers
+
+    def start(self) -> DaskPool | None:
+        return self.pool
+
+    def note(self, seconds: float, idle: float | None = None) -> None:
+        """Unused: every unit goes to the cluster."""
+
+    def noted_elsewhere(self, units: int) -> None:
+        """Unused: every unit goes to the cluster."""
+
+
 PARALLEL_MIN_SECONDS = 1.0
 """Workers are started once the units still to do would take this long in this process
 (each as long as the last one done here; in a map the cells differ): below it, starting
@@ -286,6 +415,10 @@ class Workers:
         self.left -= units
 
 
+AnyWorkers = Workers | DaskWorkers
+"""The workers a sweep's units go to: processes here, or a Dask cluster."""
+
+
 def cpu_idle_times() -> tuple[float, float, int] | None:
     """Idle and total time (``/proc/stat`` ticks) summed over the cores this process may
     use, and their number; None where ``/proc/stat`` cannot be read (not Linux)."""
@@ -319,9 +452,11 @@ def _raise_exit(signum: int, _frame: FrameType | None) -> None:
 
 @contextlib.contextmanager
 def sweep_workers(bm: BatchModel, workers: int, units: int, eager: bool = False,
-                  wait_idle: bool = True) -> Iterator[Workers | None]:
+                  wait_idle: bool = True, scheduler: str | None = None
+                  ) -> Iterator[AnyWorkers | None]:
     """:class:`Workers` for a sweep of ``units`` units, or None when ``min(workers, units)``
-    is 1 (everything in this process).
+    is 1 (everything in this process); with ``scheduler`` (a Dask scheduler's address)
+    :class:`DaskWorkers` on that cluster, whatever ``workers``.
 
     Whatever started, the workers are terminated if anything interrupts the sweep: an
     exception, Ctrl-C (the workers ignore SIGINT; this process gets KeyboardInterrupt)
@@ -329,12 +464,19 @@ def sweep_workers(bm: BatchModel, workers: int, units: int, eager: bool = False,
     thread); on Linux they get SIGTERM if this process dies without a word
     (``PR_SET_PDEATHSIG``). Otherwise they are let finish and waited for.
     """
-    if min(workers, units) <= 1:
+    if scheduler is None and min(workers, units) <= 1:
         yield None
         return
     main = threading.current_thread() is threading.main_thread()
     old = signal.signal(signal.SIGTERM, _raise_exit) if main else None
-    w = Workers(bm, workers, units, eager, wait_idle)
+    w: AnyWorkers
+    try:
+        w = Workers(bm, workers, units, eager, wait_idle) if scheduler is None \
+            else DaskWorkers(bm, scheduler)
+    except BaseException:
+        if main:
+            signal.signal(signal.SIGTERM, old)
+        raise
     try:
         yield w
     except BaseException:

@@ -31,7 +31,13 @@ from driftswarm.analysis.robustness_map import (
     sweep_map,
     text_summary,
 )
-from driftswarm.analysis.sweep_workers import PARALLEL_MIN_SECONDS, default_workers, sweep_workers, unit_size
+from driftswarm.analysis.sweep_workers import (
+    PARALLEL_MIN_SECONDS,
+    SchedulerError,
+    default_workers,
+    sweep_workers,
+    unit_size,
+)
 from driftswarm.runtime.helptext import HelpFormatter, description
 from driftswarm.schema.scenario import ScenarioError, load_scenario
 from driftswarm.theory.model import build_model, check_scenario
@@ -63,6 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
                     f"{PARALLEL_MIN_SECONDS:g} s in one (default: the cores available, "
                     "started only while a core is idle; 1: all in this process); the "
                     "results do not depend on it")
+    ap.add_argument("--scheduler", metavar="ADDRESS",
+                    help="send the draws' units to this Dask distributed scheduler (e.g. "
+                    "tcp://10.0.0.5:8786; needs pip install 'driftswarm[dask]'); the same "
+                    "seed gives the same results as here")
     ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                     help="progress bar (default: when stderr is a terminal)")
     return ap
@@ -102,7 +112,8 @@ def main(argv: list[str]) -> int:
     units = cells * math.ceil(args.draws / unit_size(bm))
     bar = _progress(args.progress, total)
     try:
-        with sweep_workers(bm, workers, units, wait_idle=args.workers is None) as procs:
+        with sweep_workers(bm, workers, units, wait_idle=args.workers is None,
+                           scheduler=args.scheduler) as procs:
             if grid is not None:
                 maps = sweep_map(scen, bm, grid[0], grid[1], args.draws, args.seed, bar, procs)
             else:
@@ -110,6 +121,9 @@ def main(argv: list[str]) -> int:
                                                   args.scale_spread, args.rotation_spread,
                                                   args.seed, bar, procs)
             used = 1 if procs is None else procs.used
+    except SchedulerError as exc:
+        print(f"driftswarm sweep: error: {exc}", file=sys.stderr)
+        return 2
     finally:
         if bar is not None:
             bar.close()
