@@ -21,6 +21,13 @@ and ``events.parquet`` (needs pyarrow, the ``data`` extra), the states table a p
 ``positions`` (T, n, m), ``u`` (T, n, m), ``ages`` (T, n), with bodies ``headings``
 (T, n), ``axles`` (T, n, 2) and ``body_velocities`` (T, n, m)) and the events' columns as
 ``events_<column>``.
+
+Each file says what it is (:func:`~driftswarm.analysis.provenance.provenance`: the run
+id, the scenario's TOML, the prediction's JSON it was compared with, where that came from,
+the clock's epoch): in the Parquet files' schema metadata and as 0-d string arrays of
+``run.npz`` (keys ``driftswarm.scenario_toml``, ``driftswarm.prediction_json``, ...);
+CSV has no place for it, so ``scenario.toml`` and ``prediction.json`` are written beside
+the tables (unless they go into the run directory itself, which has them).
 """
 
 from __future__ import annotations
@@ -64,8 +71,10 @@ def write_csv(tables: Iterable[Table], path: Path) -> None:
                         for row in zip(*cols, strict=True))
 
 
-def write_parquet(tables: Iterable[Table], path: Path) -> None:
-    """Write columns as one Parquet file (pyarrow), one row group per piece."""
+def write_parquet(tables: Iterable[Table], path: Path,
+                  metadata: dict[str, str] | None = None) -> None:
+    """Write columns as one Parquet file (pyarrow), one row group per piece, with
+    ``metadata`` as the schema's key-value metadata."""
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq
@@ -76,6 +85,8 @@ def write_parquet(tables: Iterable[Table], path: Path) -> None:
     try:
         for table in tables:
             t = pa.table({k: pa.array(v) for k, v in table.items()})
+            if metadata:
+                t = t.replace_schema_metadata(metadata)
             if writer is None:
                 writer = pq.ParquetWriter(str(path), t.schema)
             writer.write_table(t)
@@ -84,8 +95,9 @@ def write_parquet(tables: Iterable[Table], path: Path) -> None:
             writer.close()
 
 
-def write_npz(run: RunData, path: Path) -> None:
-    """The arrays on the states' time base and the events' columns, in one ``.npz``."""
+def write_npz(run: RunData, path: Path, metadata: dict[str, str] | None = None) -> None:
+    """The arrays on the states' time base, the events' columns and each ``metadata``
+    text as a 0-d string array, in one ``.npz``."""
     arrays: dict[str, Any] = {"times": run.times, "ticks": run.ticks,
                               "ids": np.array(run.ids, dtype=np.int64),
                               "positions": run.positions, "u": run.u, "ages": run.ages}
@@ -94,6 +106,7 @@ def write_npz(run: RunData, path: Path) -> None:
     if run.body_velocities is not None:
         arrays["body_velocities"] = run.body_velocities
     arrays.update({f"events_{k}": v for k, v in run.events_table().items()})
+    arrays.update({k: np.array(v) for k, v in (metadata or {}).items()})
     np.savez_compressed(path, **arrays)
 
 
@@ -120,15 +133,25 @@ def export(run: RunData, fmt: str, out: Path, every: int = 1) -> list[Path]:
         except RosbagsMissing as exc:
             raise ExportError(str(exc)) from None
         return [path]
+    from driftswarm.analysis.provenance import clock_epoch, provenance
+
+    info = provenance(run, *clock_epoch(run))
     if fmt == "npz":
         path = out / "run.npz"
-        write_npz(run, path)
+        write_npz(run, path, info)
         return [path]
-    writer = write_csv if fmt == "csv" else write_parquet
     paths = [out / f"states.{fmt}", out / f"events.{fmt}"]
     # the states in pieces: a 10,000-agent run has tens of millions of rows
-    writer(run.states_tables(CHUNK_ROWS), paths[0])
-    writer([run.events_table()], paths[1])
+    if fmt == "parquet":
+        write_parquet(run.states_tables(CHUNK_ROWS), paths[0], info)
+        write_parquet([run.events_table()], paths[1], info)
+        return paths
+    write_csv(run.states_tables(CHUNK_ROWS), paths[0])
+    write_csv([run.events_table()], paths[1])
+    if out.resolve() != run.path.resolve():  # CSV has no metadata: the run's own files beside
+        (out / "scenario.toml").write_text(info["driftswarm.scenario_toml"])
+        (out / "prediction.json").write_text(info["driftswarm.prediction_json"])
+        paths += [out / "scenario.toml", out / "prediction.json"]
     return paths
 
 

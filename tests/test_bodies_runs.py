@@ -160,7 +160,7 @@ def test_unicycle_lockstep_equals_central_bodies_within_the_sampling_bound(
 
     from driftswarm.analysis.export import export
 
-    (csv_path, _) = export(run, "csv", tmp_path / "csv")
+    csv_path = export(run, "csv", tmp_path / "csv")[0]  # states.csv, then events.csv ...
     header = csv_path.read_text().splitlines()[0].split(",")
     assert "heading" in header
     row = csv_path.read_text().splitlines()[-1].split(",")

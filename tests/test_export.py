@@ -95,6 +95,17 @@ def test_export_csv_npz_parquet(run_dir: Path, tmp_path: Path) -> None:
     table = pq.read_table(out / "states.parquet")
     np.testing.assert_array_equal(table.column("y").to_numpy(), run.positions[:, :, 1].ravel())
     assert pq.read_table(out / "events.parquet").column("agent").to_pylist() == [2, -1]
+    # each file says what it is: the scenario and the prediction it was compared with
+    scenario = (run_dir / "scenario.toml").read_text()
+    pred = json.loads(json.dumps(run.prediction.to_json()))
+    for name in ("states.parquet", "events.parquet"):
+        meta = pq.read_schema(out / name).metadata
+        assert meta[b"driftswarm.scenario_toml"].decode() == scenario
+        assert json.loads(meta[b"driftswarm.prediction_json"])["velocity"] == pred["velocity"]
+    assert str(z["driftswarm.scenario_toml"]) == scenario
+    assert json.loads(str(z["driftswarm.prediction_json"]))["shape"] == pred["shape"]
+    assert (out / "scenario.toml").read_text() == scenario  # beside the CSV tables
+    assert json.loads((out / "prediction.json").read_text())["edges"] == pred["edges"]
 
 
 def test_export_in_pieces_writes_the_whole_table(run_dir: Path, tmp_path: Path,
