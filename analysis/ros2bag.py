@@ -12,6 +12,9 @@ scenarios are padded with zeros to 3-D. Topics:
 - ``/swarm/agent_<id>/pose`` (``geometry_msgs/msg/PoseStamped``): the same pose, one topic
   per agent;
 - ``/swarm/markers`` (``visualization_msgs/msg/MarkerArray``): per state, namespace
+  ``agents`` (a SPHERE_LIST, id 0, a colour per agent as in the Foxglove export:
+  :func:`~driftswarm.analysis.foxglove.agent_rgba`), namespace ``labels`` (each agent's
+  id as a TEXT_VIEW_FACING above it, marker id = agent id), namespace
   ``graph`` (the graph's edges as a LINE_LIST, tail then head per edge, at the agents'
   positions) and, when the prediction is stable, namespace ``predicted`` (the predicted
   shape on its asymptote ``p̃ + 1 ⊗ (ṽ t + b)``: its edges as a LINE_LIST, id 0, and its
@@ -37,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from driftswarm.analysis.foxglove import agent_rgba
 from driftswarm.analysis.provenance import clock_epoch, provenance, stamp_ns
 from driftswarm.runtime.run_data import RunData
 
@@ -128,6 +132,8 @@ def write_ros2bag(run: RunData, path: Path) -> int:
     def edges_of(q: np.ndarray) -> np.ndarray:
         return np.stack([q[tails], q[heads]], axis=1).reshape(-1, 3)
 
+    colors_rgba = [agent_rgba(i) for i in range(n)]
+    colors = [Color(r=c[0], g=c[1], b=c[2], a=c[3]) for c in colors_rgba]
     count = 0
     with Writer(path, version=8, storage_plugin=StoragePlugin.MCAP) as bag:
         info = provenance(run, epoch_ns, basis)
@@ -170,7 +176,17 @@ def write_ros2bag(run: RunData, path: Path) -> int:
             for i in range(n):
                 put(agent_c[i], t_ns, T["geometry_msgs/msg/PoseStamped"](header=header,
                                                                          pose=poses[i]))
-            marks = [marker(header, "graph", 0, Marker.LINE_LIST, edges_of(q), GRAPH_RGBA, 0.1)]
+            spheres = marker(header, "agents", 0, Marker.SPHERE_LIST, q, GRAPH_RGBA, 0.5)
+            spheres.colors = colors
+            marks = [spheres, marker(header, "graph", 0, Marker.LINE_LIST, edges_of(q),
+                                     GRAPH_RGBA, 0.1)]
+            for i, aid in enumerate(scen.ids):
+                label = marker(header, "labels", aid, Marker.TEXT_VIEW_FACING, q[:0],
+                               colors_rgba[i], 0.4)
+                label.pose = Pose(position=Point(x=float(q[i, 0]), y=float(q[i, 1]),
+                                                 z=float(q[i, 2]) + 0.5), orientation=ident)
+                label.text = str(aid)
+                marks.append(label)
             if pred.stable:
                 pq = pad(pred.shape + pred.velocity * float(t) + pred.asymptote_offset)
                 marks += [marker(header, "predicted", 0, Marker.LINE_LIST, edges_of(pq),

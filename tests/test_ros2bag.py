@@ -98,7 +98,16 @@ def _check(run: driftswarm.RunData, msgs: dict[str, list[tuple[int, object]]],
     assert pred.stable is True
     for k, (_, ma) in enumerate(msgs["/swarm/markers"]):
         by = {(mk.ns, mk.id): mk for mk in ma.markers}
-        assert set(by) == {("graph", 0), ("predicted", 0), ("predicted", 1)}
+        assert set(by) == {("agents", 0), ("labels", 1), ("labels", 2), ("graph", 0),
+                           ("predicted", 0), ("predicted", 1)}
+        assert [(pt.x, pt.y) for pt in by["agents", 0].points] == [
+            tuple(x) for x in run.positions[k]]
+        c = [(col.r, col.g, col.b) for col in by["agents", 0].colors]
+        assert len(c) == 2 and c[0] != c[1]
+        for i, aid in enumerate(run.ids):
+            lab = by["labels", aid]
+            assert lab.text == str(aid) and lab.type == 9  # TEXT_VIEW_FACING
+            assert (lab.pose.position.x, lab.pose.position.y) == tuple(run.positions[k, i])
         ends = [(pt.x, pt.y) for pt in by["graph", 0].points]
         assert ends == [tuple(run.positions[k, 0]), tuple(run.positions[k, 1])]  # 1 -> 2
         want = pred.shape + pred.velocity * run.t[k] + pred.asymptote_offset
