@@ -28,7 +28,8 @@ class RunSummary:
         speed asked and the ticks that were late.
     warnings : tuple of str
         What went wrong without stopping the run: a realtime speed missed, commands
-        missing, malformed messages, a recording error, a run that did not complete.
+        missing in lockstep, agents that went silent in realtime, malformed messages, a
+        recording error, a run that did not complete.
     """
 
     speed: str
@@ -55,9 +56,17 @@ def summarize_run(meta: dict[str, Any]) -> RunSummary:
                  f"{wall:.3g} s, as fast as every agent answered)")
     if meta.get("exit_reason") not in (None, "completed"):
         warnings.append(f"the run did not complete: {meta['exit_reason']}")
-    if meta.get("missing_commands"):
+    if meta.get("missing_commands") and meta.get("mode") != "realtime":
+        # lockstep: an agent did not answer a tick within command_timeout (in realtime a
+        # tick without a fresh command is the normal case at the start: not a warning)
         warnings.append(f"{meta['missing_commands']} missing commands (policy "
                         f"'{meta.get('missing_command_policy', '?')}')")
+    events = meta.get("events") if isinstance(meta.get("events"), list) else []
+    lost = sorted({e.get("agent") for e in events
+                   if isinstance(e, dict) and e.get("kind") == "lost"}, key=str)
+    if lost:
+        warnings.append(f"agents went silent during the run (no command for "
+                        f"{meta.get('command_timeout', '?')} s): {', '.join(map(str, lost))}")
     malformed = (meta.get("malformed") or {}).get("total", 0)
     if malformed:
         warnings.append(f"{malformed} malformed messages dropped")

@@ -137,8 +137,14 @@ def test_summary_states_the_speed_and_lists_warnings() -> None:
     s = summarize_run(rt)
     assert s.speed.startswith("speed held: 0.5x of the 5x asked")
     assert s.warnings == ("realtime speed missed: 0.5x of the 5x asked",)
-    held = summarize_run({**rt, "realtime": {"speed": 0.5, "achieved_speed": 0.499}})
+    held = summarize_run({**rt, "realtime": {"speed": 0.5, "achieved_speed": 0.499},
+                          "missing_commands": 7})  # realtime: the first ticks have none
     assert held.warnings == ()
+    silent = summarize_run({**rt, "realtime": {"speed": 0.5, "achieved_speed": 0.5},
+                            "command_timeout": 2.0,
+                            "events": [{"kind": "lost", "agent": 3}, {"kind": "found",
+                                                                      "agent": 3}]})
+    assert silent.warnings == ("agents went silent during the run (no command for 2.0 s): 3",)
     lock = summarize_run({"mode": "lockstep", "loop_wall_s": 2.0, "final_time": 5.0,
                           "exit_reason": "completed", "missing_commands": 3,
                           "missing_command_policy": "hold", "malformed": {"total": 2}})
