@@ -61,7 +61,8 @@ def summarize_run(meta: dict[str, Any]) -> RunSummary:
         # tick without a fresh command is the normal case at the start: not a warning)
         warnings.append(f"{meta['missing_commands']} missing commands (policy "
                         f"'{meta.get('missing_command_policy', '?')}')")
-    events = meta.get("events") if isinstance(meta.get("events"), list) else []
+    events = meta.get("events")
+    events = events if isinstance(events, list) else []
     lost = sorted({e.get("agent") for e in events
                    if isinstance(e, dict) and e.get("kind") == "lost"}, key=str)
     if lost:

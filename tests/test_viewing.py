@@ -196,6 +196,20 @@ def test_a_taken_default_port_gives_a_free_one() -> None:
             _pick_port("127.0.0.1", taken, 1, "--web-port")
 
 
+def test_a_missing_rerun_program_is_one_error_with_the_fix(monkeypatch: pytest.MonkeyPatch
+                                                          ) -> None:
+    from driftswarm.viz.rerun_sink import ViewerError, WebServer, spawn_viewer
+
+    monkeypatch.setenv("RERUN_CLI_PATH", "/nonexistent/rerun")
+    with pytest.raises(ViewerError, match="RERUN_CLI_PATH"):
+        WebServer(grpc_port=free_tcp_port(), web_port=free_tcp_port())
+    from driftswarm.viz.display import port_taken
+
+    if not port_taken("127.0.0.1", 9876):  # else a viewer runs there and would be used
+        with pytest.raises(ViewerError, match="No such file"):
+            spawn_viewer()
+
+
 @pytest.mark.multiprocess
 def test_a_second_viewer_gets_its_own_url_not_the_first_ones(square_run: Path) -> None:
     """Two ``view --web`` with default ports at once: each its own ports."""

@@ -103,6 +103,16 @@ class WebServerError(ViewerError):
     """The rerun server did not start (a port taken, say); the message says why."""
 
 
+def _popen(argv: list[str], **kw: Any) -> subprocess.Popen[Any]:
+    """Start the rerun program; a missing or unusable one is a :class:`ViewerError`."""
+    try:
+        return subprocess.Popen(argv, **kw)
+    except OSError as exc:
+        raise ViewerError(f"cannot start the rerun program {argv[0]}: "
+                          f"{exc.strerror or exc} (reinstall rerun-sdk, or point "
+                          "RERUN_CLI_PATH at a rerun program)") from exc
+
+
 class _PortRace(Exception):
     """A port found free was taken by the time rerun bound it (another server starting
     at the same moment)."""
@@ -161,9 +171,9 @@ def spawn_viewer() -> None:
     if port_taken("127.0.0.1", SPAWN_PORT):
         return
     argv = [rerun_program(), "--port", str(SPAWN_PORT), "--expect-data-soon"]
-    proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True,
-                            env=dict(os.environ, RERUN_APP_ONLY="true"))
+    proc = _popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                  stderr=subprocess.DEVNULL, start_new_session=True,
+                  env=dict(os.environ, RERUN_APP_ONLY="true"))
     deadline = time.monotonic() + SPAWN_START_S
     while not port_taken("127.0.0.1", SPAWN_PORT):
         if proc.poll() is not None or time.monotonic() > deadline:
@@ -265,8 +275,8 @@ class WebServer:
             # a browser on another host loads the viewer from an origin that is not localhost
             argv += ["--cors-allow-origin", f"http://*:{self.web_port}"]
         env = dict(os.environ, NO_COLOR="1", RUST_LOG_STYLE="never")
-        self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                     stderr=subprocess.PIPE, text=True, env=env)
+        self.proc = _popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE, text=True, env=env)
         _SERVERS.add(self)
         self._up = threading.Event()
         self._last = ""
