@@ -299,3 +299,10 @@ def test_run_viz_without_display_ends_within_2_s_of_sigterm(tmp_path: Path) -> N
         took = p.signal_and_time(signal.SIGTERM)
         assert took < SIGNAL_DEADLINE_S, (took, "".join(p.lines)[-2000:])
         wait_for(lambda: not pids_with(rid), 2.0, "every process of the run to exit")
+
+
+def test_rerun_log_lines_take_the_one_log_format() -> None:
+    from driftswarm.viz.rerun_sink import _RUST_LOG
+
+    m = _RUST_LOG.match("2026-12-22T01:03:33.692096Z  WARN re_grpc_server: slow client")
+    assert m is not None and (m["level"], m["msg"]) == ("WARN", "slow client")

@@ -27,6 +27,7 @@ is stopped.
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -306,8 +307,10 @@ class WebServer:
                     seen.add(mark)
             if len(seen) == 2:
                 self._up.set()
-            if " WARN " in text or " ERROR " in text:
-                print(f"rerun: {text}", file=sys.stderr, flush=True)
+            m = _RUST_LOG.match(text)
+            if m and m["level"] in ("WARN", "ERROR"):
+                level = "warning" if m["level"] == "WARN" else "error"
+                print(f"driftswarm rerun: {level}: {m['msg']}", file=sys.stderr, flush=True)
         self._up.set()  # the program ended: the constructor looks at its exit
 
     def stop(self) -> None:
@@ -321,6 +324,10 @@ class WebServer:
                 self.proc.kill()
                 self.proc.wait(timeout=STOP_S)
         _SERVERS.discard(self)
+
+
+_RUST_LOG = re.compile(r"^\S+\s+(?P<level>TRACE|DEBUG|INFO|WARN|ERROR)\s+(?:\S+:\s+)?(?P<msg>.*)$")
+"""A line of the rerun program's log: ``<time> <LEVEL> <target>: <message>``."""
 
 
 def _public_host() -> str:
