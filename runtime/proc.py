@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import atexit
 import functools
 import logging
 import os
@@ -105,7 +106,9 @@ def _hard_exit_watchdog(stop: threading.Event, after: float,
     def watch() -> None:
         while True:
             data = rfd.recv(64)
-            if not data or wanted & set(data):
+            if not data or _QUIT in data:
+                return  # the process is ending by itself
+            if wanted & set(data):
                 break
         stop.set()
         time.sleep(after)
@@ -120,10 +123,25 @@ def _hard_exit_watchdog(stop: threading.Event, after: float,
                     pass
             os._exit(EXIT_INTERRUPTED)
 
-    threading.Thread(target=watch, name="hard-exit", daemon=True).start()
+    thread = threading.Thread(target=watch, name="hard-exit", daemon=True)
+    thread.start()
     _WATCHDOG_SOCKETS.append((rfd, wfd))
 
+    def disarm() -> None:
+        """At a normal exit: end the watchdog thread before the interpreter finalizes (a
+        thread still blocked in ``recv`` then kept a viewer from exiting)."""
+        try:
+            signal.set_wakeup_fd(-1)
+            wfd.send(bytes([_QUIT]))
+        except (OSError, ValueError):
+            return
+        thread.join(timeout=0.5)
 
+    atexit.register(disarm)
+
+
+_QUIT = 0
+"""Byte that tells the watchdog thread to end (no signal is numbered 0)."""
 _WATCHDOG_SOCKETS: list[tuple[socket.socket, socket.socket]] = []
 """Keeps the watchdog's socket pair open for the life of the process."""
 
