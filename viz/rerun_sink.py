@@ -29,6 +29,7 @@ is stopped.
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -107,6 +108,16 @@ class WebServerError(ViewerError):
     """The rerun server did not start (a port taken, say); the message says why."""
 
 
+def _popen(argv: list[str], **kw: Any) -> subprocess.Popen[Any]:
+    """Start the rerun program; a missing or unusable one is a :class:`ViewerError`."""
+    try:
+        return subprocess.Popen(argv, **kw)
+    except OSError as exc:
+        raise ViewerError(f"cannot start the rerun program {argv[0]}: "
+                          f"{exc.strerror or exc} (reinstall rerun-sdk, or point "
+                          "RERUN_CLI_PATH at a rerun program)") from exc
+
+
 class _PortRace(Exception):
     """A port found free was taken by the time rerun bound it (another server starting
     at the same moment)."""
@@ -165,9 +176,9 @@ def spawn_viewer() -> None:
     if port_taken("127.0.0.1", SPAWN_PORT):
         return
     argv = [rerun_program(), "--port", str(SPAWN_PORT), "--expect-data-soon"]
-    proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True,
-                            env=dict(os.environ, RERUN_APP_ONLY="true"))
+    proc = _popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                  stderr=subprocess.DEVNULL, start_new_session=True,
+                  env=dict(os.environ, RERUN_APP_ONLY="true"))
     deadline = time.monotonic() + SPAWN_START_S
     while not port_taken("127.0.0.1", SPAWN_PORT):
         if proc.poll() is not None or time.monotonic() > deadline:
@@ -269,8 +280,8 @@ class WebServer:
             # a browser on another host loads the viewer from an origin that is not localhost
             argv += ["--cors-allow-origin", f"http://*:{self.web_port}"]
         env = dict(os.environ, NO_COLOR="1", RUST_LOG_STYLE="never")
-        self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                     stderr=subprocess.PIPE, text=True, env=env)
+        self.proc = _popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE, text=True, env=env)
         _SERVERS.add(self)
         self._up = threading.Event()
         self._last = ""
@@ -300,8 +311,10 @@ class WebServer:
                     seen.add(mark)
             if len(seen) == 2:
                 self._up.set()
-            if " WARN " in text or " ERROR " in text:
-                print(f"rerun: {text}", file=sys.stderr, flush=True)
+            m = _RUST_LOG.match(text)
+            if m and m["level"] in ("WARN", "ERROR"):
+                level = "warning" if m["level"] == "WARN" else "error"
+                print(f"driftswarm rerun: {level}: {m['msg']}", file=sys.stderr, flush=True)
         self._up.set()  # the program ended: the constructor looks at its exit
 
     def stop(self) -> None:
@@ -315,6 +328,10 @@ class WebServer:
                 self.proc.kill()
                 self.proc.wait(timeout=STOP_S)
         _SERVERS.discard(self)
+
+
+_RUST_LOG = re.compile(r"^\S+\s+(?P<level>TRACE|DEBUG|INFO|WARN|ERROR)\s+(?:\S+:\s+)?(?P<msg>.*)$")
+"""A line of the rerun program's log: ``<time> <LEVEL> <target>: <message>``."""
 
 
 def _public_host() -> str:
