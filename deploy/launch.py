@@ -50,6 +50,7 @@ from driftswarm.runtime.bus import (
     join,
 )
 from driftswarm.runtime.helptext import HelpFormatter
+from driftswarm.runtime.proc import say
 from driftswarm.runtime.run_dir import run_dir_locked
 
 
@@ -99,11 +100,10 @@ def run(cfg: LaunchConfig) -> int:
     _point_latest(cfg.out_root, plan.run_id)
     code = _summarize(cfg, plan.out, code)
     if (plan.out / "run.mcap").is_file():
-        print(f"driftswarm: run {plan.run_id} ended (exit {code}); analyse with: "
-              f"driftswarm analyze {plan.out}", file=sys.stderr)
+        say(f"driftswarm: run {plan.run_id} ended (exit {code}); analyse with: "
+            f"driftswarm analyze {plan.out}")
     else:
-        print(f"driftswarm: run {plan.run_id} ended (exit {code}); nothing was recorded",
-              file=sys.stderr)
+        say(f"driftswarm: run {plan.run_id} ended (exit {code}); nothing was recorded")
     return code
 
 
@@ -188,9 +188,8 @@ def _start_and_wait(cfg: LaunchConfig, plan: LaunchPlan, sup: Supervisor,
     for group in plan.groups:
         sup.spawn(plan.agent_argv(group))
     restarter.start()
-    print(f"driftswarm: run {plan.run_id}: world + {cfg.scenario.n} agents in "
-          f"{len(plan.groups)} processes ({cfg.mode}); "
-          f"recording to {plan.out}", file=sys.stderr)
+    say(f"driftswarm: run {plan.run_id}: world + {cfg.scenario.n} agents in "
+        f"{len(plan.groups)} processes ({cfg.mode}); recording to {plan.out}")
     code = world.wait()
     ended.append(code)
     web = viewer is not None and "--web" in (plan.viz_argv or [])  # asked, or no display
@@ -199,8 +198,7 @@ def _start_and_wait(cfg: LaunchConfig, plan: LaunchPlan, sup: Supervisor,
         try:
             p.wait(timeout=max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
-            print("driftswarm: agents still up 2 s after the world ended; stopping them",
-                  file=sys.stderr)
+            say("driftswarm: agents still up 2 s after the world ended; stopping them")
             break
     if web and viewer is not None and viewer.poll() is None:
         print(f"driftswarm: run {plan.run_id} finished (exit {code}); the web viewer keeps "

@@ -252,6 +252,23 @@ def test_quiet_flag_reaches_the_processes_a_command_starts() -> None:
             os.environ["DRIFTSWARM_LOG_LEVEL"] = saved
 
 
+@pytest.mark.multiprocess
+def test_a_quiet_run_says_only_its_summary(tmp_path: Path) -> None:
+    """``driftswarm -q run``: no start, progress or end lines from the launcher, the world
+    or the agents; the speed summary (the run's result) stays."""
+    rid = fresh_run_id("quiet")
+    res = run_cli(["-q", "run", str(ROOT / "scenarios" / "two_agent_scale.toml"), "--run-id",
+                   rid, "--out", str(tmp_path), "--duration", "2"], rid, 120)
+    assert res.returncode == 0, res.stderr
+    lines = [x for x in res.stderr.splitlines() if x.strip()]
+    assert not [x for x in lines if "ended (exit" in x or "recording to" in x
+                or "agents up" in x], lines
+    assert any(x.startswith("driftswarm run: ") for x in lines), lines
+    loud = run_cli(["run", str(ROOT / "scenarios" / "two_agent_scale.toml"), "--run-id",
+                    rid + "-v", "--out", str(tmp_path), "--duration", "2"], rid + "-v", 120)
+    assert "recording to" in loud.stderr and "ended (exit 0)" in loud.stderr
+
+
 # --- scenario files: size bound --------------------------------------------------------------
 
 def test_a_huge_scenario_file_is_refused_before_it_is_read(

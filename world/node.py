@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from driftswarm.runtime.proc import RateLimitedLog, identity, setup_logging, versions
+from driftswarm.runtime.proc import RateLimitedLog, identity, say, setup_logging, versions
 from driftswarm.runtime.recorder import Recorder
 from driftswarm.runtime.run_dir import RunDirBusy, lock_run_dir
 from driftswarm.runtime.stats import summarize
@@ -358,7 +358,7 @@ class World:
         n = self.n
 
         def progress(count: int) -> None:
-            print(f"driftswarm world: agents up {count:,}/{n:,}", file=sys.stderr, flush=True)
+            say(f"driftswarm world: agents up {count:,}/{n:,}")
 
         up = self.inbox.await_startup(self.stop, timeout, self.cfg.expect_viewer, progress)
         upset = set(up)
