@@ -207,6 +207,7 @@ def test_certificates_chain_to_their_own_ca_only(tmp_path: Path) -> None:
     assert [str(a) for a in san.get_values_for_type(x509.IPAddress)] == ["10.0.0.2"]
 
 
+@pytest.mark.slow
 def test_delay_proxy_holds_each_direction_for_the_delay() -> None:
     from driftswarm.deploy.delay import serve
     from driftswarm.deploy.launch_plan import free_port
@@ -246,6 +247,7 @@ def test_delay_proxy_holds_each_direction_for_the_delay() -> None:
     assert all(2 * delay <= x < 2 * delay + 0.5 for x in rtts), rtts
 
 
+@pytest.mark.slow
 def test_delay_proxy_closes_both_sides_when_one_goes_even_if_the_other_is_not_reading() -> None:
     """The far end sends 16 MB and is gone; the client reads nothing for 2 s. By then the
     proxy has closed the client's side too (after the delay and its grace), dropping
