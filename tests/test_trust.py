@@ -466,3 +466,16 @@ def test_an_open_router_and_a_run_on_an_anonymous_network_refuse_without_insecur
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "without credentials" in err[0] and "--insecure" in err[0], err
     assert not list(tmp_path.glob("trust*"))  # nothing started, nothing written
+
+
+def test_leaves_after_the_final_state_are_the_shutdown_not_the_runs(world: World) -> None:
+    """An agent that exits on the final state drops its token while the world is still
+    closing: whether that reaches the world first is a race, so it is not recorded."""
+    joins = [e["kind"] for e in world.events]
+    assert joins == ["joined"] * len(world.ids)
+    world.ingest.on_alive(KEYS.agent_alive(5), False)  # during the run: a leave
+    assert [e["kind"] for e in world.events] == [*joins, "left"]
+    world.ended = True  # as _loop sets it with the final state
+    world.ingest.on_alive(KEYS.agent_alive(7), False)
+    assert [e["kind"] for e in world.events] == [*joins, "left"]
+    assert [k for k, _d, _o in recorded(world)].count(KEYS.world_events) == len(joins) + 1

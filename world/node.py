@@ -160,6 +160,7 @@ class World:
         self.processes: dict[str, Any] = {}
         self.metafile = MetaFile(cfg.out_dir)
         self.closing = False
+        self.ended = False  # the final state is out: membership changes are the shutdown
         self._session_lock = threading.Lock()
         self.t_created = time.monotonic()
         self._lock_fd = lock_run_dir(cfg.out_dir)  # before anything in it is opened
@@ -199,12 +200,18 @@ class World:
 
     # --- helpers ---------------------------------------------------------------------
     def event(self, kind: str, text: str, data: dict[str, Any] | None = None) -> None:
-        """Publish (and so record) an event."""
+        """Publish (and so record) an event; none once the run has ended.
+
+        With the final state (or the ``stop`` control) the agents exit and their tokens
+        go: those leaves are the shutdown, not the run's, and whether one reaches the
+        world before its subscribers close is a race, so none is recorded.
+        """
         ev = Event(self.keys.run, "world", kind, self.t, text, data or {})
-        self.events.append({"t": self.t, "kind": kind, "text": text, **(data or {})})
         with self._session_lock:
-            if not self.closing:
-                self._publish(self.keys.world_events, encode(ev))
+            if self.closing or self.ended:
+                return
+            self.events.append({"t": self.t, "kind": kind, "text": text, **(data or {})})
+            self._publish(self.keys.world_events, encode(ev))
 
     def _publish(self, key: str, payload: bytes) -> None:
         """Record, then put to the other sessions only (never back to this one)."""
@@ -437,8 +444,9 @@ class World:
                 self.inbox.begin_tick(k)
                 self._announce_faults((k - 1) * dt, self.t)
                 t_pub = time.perf_counter()
-                self._publish_state(pub_state, k, p, k == n_ticks)
-                if k == n_ticks:
+                self.ended = k == n_ticks
+                self._publish_state(pub_state, k, p, self.ended)
+                if self.ended:
                     return "completed"
                 snap = self._gather(k, t_pub)
                 if self.stop.is_set():
