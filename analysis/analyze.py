@@ -486,7 +486,7 @@ def _analyze(run: RunData) -> Analysis:
     t, pos = run.t, run.positions
     faults, down = fault_history(run)
     results: list[SegmentResult] = []
-    if (faults or down) and not scen.has_bodies:  # bodies' segments: not predicted yet
+    if faults or down:
         for seg in segments(scen, faults, float(t[-1]), down):
             k0 = int(np.searchsorted(t, seg.start - 1e-9))
             sp = predict_segment(model, scen, seg, pos[min(k0, len(t) - 1)])
@@ -502,7 +502,7 @@ def _analyze(run: RunData) -> Analysis:
         main = measure(t, pos, tails, heads, 0.0, float(t[-1]), pred.slowest_rate, ref_z, ref_v)
         compared = "whole run"
     contra = [c for r in results for c in r.contradictions]
-    if not results and pred.stable and not (scen.has_bodies and (faults or down)):
+    if not results and pred.stable:
         contra = contradictions_of("whole run", main,
                                    float(np.max(np.linalg.norm(np.asarray(ref_z), axis=1))))
     return Analysis(

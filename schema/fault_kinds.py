@@ -108,6 +108,8 @@ class Rule(enum.Enum):
     ROGUE = "rogue"            # constant: a leader at that command; random: none;
                                # malformed: as SILENT
     DOWN = "down"              # acts through the interval the agent is dead
+    BODY = "body"              # acts on the world's body: a gain enters the augmented
+                               # system, a limit has no linear prediction
 
 
 Parse = Callable[[Reader, dict[str, Any], Scenario, str, int], dict[str, Any]]
@@ -383,9 +385,9 @@ FAULT_KINDS: dict[str, FaultKind] = {k.name: k for k in (
     _kind("heading_bias", _heading_bias, lambda f: f"value={f.value_text()}",
           law=LawEffect.HEADING_BIAS),
     _kind("saturation", _saturation, lambda f: f"{f.limit}={f.value_text()}",
-          body=BodyEffect.LIMIT, rule=Rule.UNCHANGED),
+          body=BodyEffect.LIMIT, rule=Rule.BODY),
     _kind("gain", _gain, lambda f: f"value={f.value_text()}", body=BodyEffect.GAIN,
-          rule=Rule.UNCHANGED),
+          rule=Rule.BODY),
 )}
 """Every fault kind, by name."""
 

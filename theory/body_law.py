@@ -56,6 +56,14 @@ class BodyLaw:
             return None
         return rot2(self.heading_bias)
 
+    @property
+    def actuation_rotation(self) -> FloatArray | None:
+        """``R(-b)`` for a unicycle with a heading bias: its offset point moves as
+        ``q̇ = R(-b) u`` (None: ``q̇ = u``, or no heading)."""
+        if self.model != "unicycle" or self.heading_bias == 0.0:
+            return None
+        return rot2(-self.heading_bias)
+
 
 def body_law(spec: BodySpec, sensing: str = "world") -> BodyLaw | None:
     """The agent's :class:`BodyLaw` for its body (None for an integrator)."""

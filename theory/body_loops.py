@@ -77,9 +77,9 @@ DENSE_MAX = 4000
 """Largest augmented state (rows) whose spectrum is computed densely."""
 ZERO_TOL = 1e-9
 """Relative tolerance (of the spectral radius) below which an eigenvalue counts as zero."""
-__all__ = ["BodiesPrediction", "BodyLaw", "augmented_matrix", "body_law", "body_system",
-           "critical_gain", "linear_trajectory", "nonzero_eigenvalues", "predict_bodies",
-           "rot2", "unicycle_inputs"]
+__all__ = ["BodiesPrediction", "BodyLaw", "TrackingVerdict", "augmented_matrix", "body_law",
+           "body_system", "critical_gain", "linear_trajectory", "nonzero_eigenvalues",
+           "predict_bodies", "rot2", "tracking_verdict", "unicycle_inputs"]
 LIMITS_NOTE = ("body limits (speed, turn rate or acceleration) are outside the linear "
                "theory: the prediction is the unlimited bodies'; analyze measures the "
                "departure")
@@ -90,13 +90,6 @@ def heading_biases(bodies: tuple[BodySpec, ...] | None, n: int) -> FloatArray:
     if bodies is None:
         return np.zeros(n)
     return np.array([b.heading_bias if b.model == "unicycle" else 0.0 for b in bodies])
-
-
-def _blockdiag_rot(angles: FloatArray) -> Any:
-    """``blockdiag(R(angle_i))`` as a sparse matrix, shape (2n, 2n)."""
-    import scipy.sparse as sp
-
-    return sp.block_diag([rot2(float(a)) for a in angles], format="csr")
 
 
 def body_system(model: Model) -> tuple[LinearSwarm, FloatArray]:
@@ -120,22 +113,16 @@ def body_system(model: Model) -> tuple[LinearSwarm, FloatArray]:
         (what a stability certificate may use).
     """
     from driftswarm.theory.local import closed_loop_from_laws, local_laws
-    from driftswarm.theory.system import LinearSwarm
 
     n, m = model.p_star.shape
     b = heading_biases(model.bodies, n)
     if not np.any(b):
         return model.system(), model.sensors
-    laws = local_laws(model)
-    sensors = model.sensors.copy()
+    sensors = model.sensors
     if model.sensing == "body":
-        laws = [replace(law, rotation=rot2(b[law.index]) @ law.rotation) if b[law.index]
-                else law for law in laws]
         sensors = np.einsum("iab,ibc->iac", np.array([rot2(x) for x in b]), sensors)
-    sys0 = closed_loop_from_laws(laws, n, m)
-    rb = _blockdiag_rot(-b)
     sensors = np.einsum("iab,ibc->iac", np.array([rot2(-x) for x in b]), sensors)
-    return LinearSwarm(a=(rb @ sys0.a).tocsr(), c=np.asarray(rb @ sys0.c), n=n, m=m), sensors
+    return closed_loop_from_laws(local_laws(model), n, m), sensors
 
 
 def nonzero_eigenvalues(a: FloatArray, m: int) -> NDArray[np.complex128]:
@@ -286,7 +273,7 @@ def predict_bodies(model: Model, system: LinearSwarm, has_faults: bool = False
     system : LinearSwarm
         ``(A_b, c_b)`` from :func:`body_system`.
     has_faults : bool
-        The scenario schedules faults (their segments are not predicted for bodies).
+        The scenario schedules faults (predicted per segment: a note says where).
     """
     bodies = model.bodies
     assert bodies is not None
@@ -297,9 +284,6 @@ def predict_bodies(model: Model, system: LinearSwarm, has_faults: bool = False
     notes: list[str] = []
     if any(b.limited for b in bodies):
         notes.append(LIMITS_NOTE)
-    if has_faults:
-        notes.append("faulted segments are not predicted for these bodies yet: "
-                     "segments omitted")
     actuation = None
     if uni:
         actuation = ("offset points: q' = R(-b_i) u_i (exact without limits)"
@@ -344,14 +328,154 @@ def predict_bodies(model: Model, system: LinearSwarm, has_faults: bool = False
             else:
                 note = ("mixed body models: no single critical gain; stable comes from the "
                         "augmented system's spectrum")
-    if has_faults and tracking.any():
-        notes.append("a gain fault changes stability only: drift and shape stay as "
-                     "predicted while the run is stable")
+    if has_faults:
+        notes.append("fault segments: predicted per segment (segments), the bodies' "
+                     "verdict per segment in each segment's bodies entry")
     return BodiesPrediction(models=models, sensing=model.sensing,
                             heading_biases=heading_biases(bodies, n).tolist() if uni else None,
                             actuation=actuation, critical_gain=kc, gain=gain, stable=stable,
                             stability_basis=basis, critical_gain_note=note, notes=tuple(notes),
                             slowest_rate=slowest)
+
+
+@dataclass(frozen=True)
+class TrackingVerdict:
+    """Velocity-tracking bodies in one segment (or the whole run): the augmented
+    system's verdict beside the first-order closed loop's decomposition.
+
+    Attributes
+    ----------
+    stable : bool or None
+        Every mode of the augmented system but the groups' translations decays (None:
+        too large for the dense spectrum, or its zero modes are not where the
+        decomposition puts them).
+    basis : str
+    slowest_rate : float or None
+        ``-max Re λ`` over those modes (1/s; negative when unstable).
+    eigenvalues : ndarray of complex, shape (k,)
+        ``-λ`` for those modes (so that stable means ``Re > 0``, as for A), by real part.
+    gains : list of float
+        Each agent's inner-loop gain in force (1/s; 0 for other bodies).
+    critical_gain : float or None
+        ``max (Im μ)² / Re μ`` over the decomposition's counted eigenvalues μ of A, when
+        every body tracks velocity with one shared gain (None otherwise: ``note``).
+    gain : float or None
+        That shared gain.
+    note : str or None
+        Why ``critical_gain`` is null.
+    group_stable : list of bool or None
+        Per group of the decomposition, from its own augmented sub-system.
+    """
+
+    stable: bool | None
+    basis: str
+    slowest_rate: float | None
+    eigenvalues: NDArray[np.complex128]
+    gains: list[float]
+    critical_gain: float | None
+    gain: float | None
+    note: str | None
+    group_stable: list[bool | None]
+
+    def to_json(self) -> dict[str, Any]:
+        """The ``bodies`` entry of a segment's JSON."""
+        return {"tracking_stable": self.stable, "tracking_stability_basis": self.basis,
+                "tracking_slowest_rate": self.slowest_rate, "gains": self.gains,
+                "critical_gain": self.critical_gain, "gain": self.gain,
+                "critical_gain_note": self.note, "group_stable": self.group_stable,
+                "eigenvalues": [[float(e.real), float(e.imag)] for e in self.eigenvalues]}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> TrackingVerdict:
+        """The verdict whose :meth:`to_json` is ``d``."""
+        ev = np.array(d["eigenvalues"], dtype=np.float64).reshape(-1, 2)
+        return cls(d["tracking_stable"], d["tracking_stability_basis"],
+                   d["tracking_slowest_rate"], ev[:, 0] + 1j * ev[:, 1],
+                   [float(x) for x in d["gains"]], d["critical_gain"], d["gain"],
+                   d["critical_gain_note"], list(d["group_stable"]))
+
+
+def _augmented_modes(f: FloatArray, zeros: int
+                     ) -> tuple[bool | None, NDArray[np.complex128], str]:
+    """The dense spectrum of ``F`` without its ``zeros`` structural zero modes: whether
+    the rest decays, the rest (as ``-λ``), and the basis."""
+    ev = np.asarray(np.linalg.eigvals(f), dtype=np.complex128) if f.size else \
+        np.zeros(0, np.complex128)
+    if ev.size == 0:
+        return True, ev, "augmented system's full spectrum"
+    rho = max(float(np.max(np.abs(ev))), 1.0)
+    order = np.argsort(np.abs(ev))
+    gone, rest = ev[order[:zeros]], ev[order[zeros:]]
+    out = -rest[np.lexsort((rest.imag, rest.real))] if rest.size else rest
+    if gone.size and float(np.max(np.abs(gone))) > 1e-6 * rho:
+        return None, out, ("undecided: the augmented system has fewer zero modes than the "
+                           "groups' translations")
+    return bool(np.all(rest.real < -ZERO_TOL * rho)), out, "augmented system's full spectrum"
+
+
+def tracking_verdict(system: LinearSwarm, dec: Any, gains: FloatArray,
+                     tracking: NDArray[np.bool_]) -> TrackingVerdict:
+    """The augmented system's verdict for a closed loop with velocity-tracking bodies,
+    given its decomposition (:func:`driftswarm.theory.condensation.decompose`).
+
+    Every closed component of ``A`` (pinned bodies and leaders included) contributes its
+    m translation modes to the kernel of ``F`` (:func:`augmented_matrix`; a tracking
+    body's inner loop adds ``-k`` for each); the rest of ``F``'s dense spectrum decides.
+    A group's agents hear only each other, so its own rows of ``F`` are an invariant
+    sub-system: its verdict is that sub-system's. With one shared gain the critical
+    gain comes from the decomposition's eigenvalues μ (module docstring).
+
+    Parameters
+    ----------
+    system : LinearSwarm
+        The first-order closed loop ``(A, c)`` (pinned and leader rows zero).
+    dec : Decomposition
+    gains : ndarray, shape (n,)
+        Inner-loop gains in force (1/s).
+    tracking : ndarray of bool, shape (n,)
+
+    Returns
+    -------
+    TrackingVerdict
+    """
+    n, m = system.n, system.m
+    gains = np.asarray(gains, dtype=np.float64)
+    shown = [float(g) if t else 0.0 for g, t in zip(gains, tracking, strict=True)]
+    shared = bool(tracking.all() and np.all(gains == gains[0]))
+    kc: float | None = None
+    note: str | None = None
+    if not tracking.all():
+        note = ("mixed body models: no single critical gain; stable comes from the "
+                "augmented system's spectrum")
+    elif not shared:
+        note = ("per-agent gains: no single critical gain; stable comes from the "
+                "augmented system's spectrum")
+    elif not dec.complete:
+        note = "only part of A's spectrum is known: no critical gain"
+    else:
+        kc_ = critical_gain(dec.eigenvalues)
+        if math.isfinite(kc_):
+            kc = kc_
+        else:
+            note = "unstable at every gain: A has a non-zero eigenvalue with Re <= 0"
+    gain = float(gains[0]) if shared else None
+    size = n * m + int(tracking.sum()) * m
+    if size > DENSE_MAX:
+        why = f"undecided: augmented system larger than {DENSE_MAX} (dense spectrum)"
+        return TrackingVerdict(None, why, None, np.zeros(0, np.complex128), shown, kc, gain,
+                               note, [None] * len(dec.groups))
+    a = system.a.toarray()
+    closed = sum(1 for b in dec.blocks if b.closed)
+    f, _ = augmented_matrix(a, system.c, gains, tracking, m)
+    stable, ev, basis = _augmented_modes(f, m * closed)
+    rate = float(ev.real.min()) if ev.size else None
+    per_group: list[bool | None] = []
+    for g in dec.groups:
+        rows = (np.asarray(g.agents)[:, None] * m + np.arange(m)[None]).ravel()
+        fg, _ = augmented_matrix(a[np.ix_(rows, rows)], system.c[rows], gains[g.agents],
+                                 tracking[g.agents], m)
+        per_group.append(_augmented_modes(fg, m * len(g.roots))[0])
+    return TrackingVerdict(stable, basis, rate, ev, shown, kc, gain, note, per_group)
 
 
 def linear_trajectory(model: Model, system: LinearSwarm, p0: FloatArray, dt: float,

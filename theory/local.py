@@ -300,6 +300,12 @@ def closed_loop_from_laws(laws: list[LocalLaw], n: int, m: int,
                           leaders: dict[int, NDArray[np.float64]] | None = None) -> LinearSwarm:
     """``ṗ = -A p + c`` assembled agent by agent from local laws.
 
+    A law's body (:class:`~driftswarm.theory.body_law.BodyLaw`) enters its row: a
+    unicycle sensing in its body frame reads ``R(b) ẑ`` (sensor ``R(b) D_i``, bias
+    ``R(b) b_i``), and a unicycle's offset point moves as ``R(-b) u`` (the whole row,
+    and a leader's command, turned by its actuation rotation); other bodies' rows are
+    the integrator's (the formation points' equilibrium).
+
     Parameters
     ----------
     laws : list of LocalLaw
@@ -329,23 +335,28 @@ def closed_loop_from_laws(laws: list[LocalLaw], n: int, m: int,
         i = law.index
         if i in pinned:
             continue
+        act = None if law.body is None else law.body.actuation_rotation
         if i in leaders:
-            c[i * m:(i + 1) * m] = leaders[i]
+            lead = np.asarray(leaders[i], dtype=np.float64)
+            c[i * m:(i + 1) * m] = lead if act is None else act @ lead
             continue
+        mrot = None if law.body is None else law.body.measurement_rotation
+        sensor = law.sensor if mrot is None else mrot @ law.sensor
+        bias = law.bias if mrot is None else mrot @ law.bias
         diag = np.zeros((m, m))
         ci = np.zeros(m)
         for c_, j in enumerate(law.neighbours):
             pre = law.weights[c_] * eye - law.kappa_mu[c_]
-            g = pre @ law.sensor
+            g = pre @ sensor if act is None else act @ pre @ sensor
             diag += g
             rows.extend((i * m + a_idx).ravel())
             cols.extend((j * m + b_idx).ravel())
             vals.extend((-g).ravel())
-            ci += law.weights[c_] * law.zstar[c_] - pre @ law.bias
+            ci += law.weights[c_] * law.zstar[c_] - pre @ bias
         rows.extend((i * m + a_idx).ravel())
         cols.extend((i * m + b_idx).ravel())
         vals.extend(diag.ravel())
-        c[i * m:(i + 1) * m] = ci
+        c[i * m:(i + 1) * m] = ci if act is None else act @ ci
     a = sp.csr_matrix((vals, (rows, cols)), shape=(n * m, n * m))
     a.sum_duplicates()
     return LinearSwarm(a=a, c=c, n=n, m=m, pinned=tuple(sorted(set(pinned) | set(leaders))))

@@ -27,7 +27,7 @@ if TYPE_CHECKING:
 
 FloatArray = NDArray[np.float64]
 
-THEORY_VERSION = 3
+THEORY_VERSION = 4
 """Revision of what :func:`predict` computes: raised whenever a prediction's numbers or
 keys change, so that a run's recorded prediction is used only by the theory that made it
 (``prediction.json``'s ``theory_version``)."""
@@ -318,7 +318,7 @@ def predict(scen: Scenario, model: Model | None = None) -> Prediction:
         rate = bodies.slowest_rate
         tau = 1.0 / rate if rate is not None and rate > 0 else None
     segs = None
-    if scen.faults and bodies is None:
+    if scen.faults:
         from driftswarm.theory.segments import predict_faults
 
         segs = predict_faults(model, scen)

@@ -20,20 +20,31 @@ component, and pinning cures no instability: every block's eigenvalues decide.
 ``noise``, ``delay`` and ``loss`` leave the prediction as it was (zero-mean noise; a
 uniform delay and forward-Euler sampling leave ṽ and p̃ unchanged while the loop stays
 stable); ``freeze`` or ``malformed`` under ``hold``, ``rogue`` random: no linear prediction.
+
+Bodies (:mod:`driftswarm.theory.body_loops`) enter through the same laws: a unicycle's
+law carries its heading bias (a ``heading_bias`` fault steps it), and its row of the
+closed loop is turned by its actuation rotation ``R(-b_i)`` (and ``R(b_i)`` on the
+measurement when it senses in its body frame), so its offset points' segments are the
+integrator segments of that actuated law. Velocity-tracking bodies settle where
+integrators do (same drift and shape per group); their stability is the augmented
+system's per segment (:func:`~driftswarm.theory.body_loops.tracking_verdict`), with the
+inner-loop gains a ``gain`` fault sets. A ``saturation`` fault (a limit switched on) is
+outside the linear theory: no linear prediction for its segments.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from driftswarm.schema.fault_kinds import FaultSpec, Rule
+from driftswarm.schema.fault_kinds import BodyEffect, FaultSpec, Rule
 from driftswarm.schema.scenario import Scenario
+from driftswarm.theory.body_loops import LIMITS_NOTE, TrackingVerdict, tracking_verdict
 from driftswarm.theory.condensation import Decomposition, decompose
 from driftswarm.theory.local import LocalLaw, closed_loop_from_laws, faulted_law, local_laws
 from driftswarm.theory.model import Model
@@ -96,6 +107,25 @@ def segments(scen: Scenario, faults: list[FaultSpec], t_end: float,
     return out
 
 
+def segment_gains(model: Model, scen: Scenario, seg: Segment) -> FloatArray:
+    """Each agent's inner-loop gain during a segment (1/s): its body's, or the value of
+    its newest active ``gain`` fault; 0 for bodies without an inner loop.
+
+    Returns
+    -------
+    ndarray, shape (n,)
+    """
+    bodies = model.bodies
+    if bodies is None:
+        return np.zeros(scen.n)
+    gains = np.array([b.gain for b in bodies], dtype=np.float64)
+    idx = {a: i for i, a in enumerate(scen.ids)}
+    for f in sorted(seg.faults, key=lambda f: f.at):
+        if f.info.body is BodyEffect.GAIN and f.value is not None:
+            gains[idx[f.agent]] = float(f.value)
+    return gains
+
+
 def expected_down(scen: Scenario, t_end: float) -> list[tuple[float, float, int]]:
     """Dead intervals a scenario's crash faults imply (restart: back after restart_after)."""
     out = []
@@ -122,6 +152,10 @@ def segment_laws(model: Model, scen: Scenario, seg: Segment
         laws[i] = faulted_law(laws[i], mine, idx)
         for f in mine:
             rule = f.info.rule
+            if f.info.body is BodyEffect.LIMIT:
+                notes.append(f"agent {spec.id}: saturation ({f.limit}) is outside the "
+                             "linear theory: no linear prediction (analyze measures the run)")
+                continue
             if rule is Rule.ROGUE and f.mode == "constant" and f.value is not None:
                 leaders[i] = np.asarray(f.value, dtype=np.float64)
             elif rule not in (Rule.SILENT, Rule.ROGUE):
@@ -264,6 +298,10 @@ class SegmentPrediction:
         shape and stability.
     torn : list of int
         Agent ids that hear groups moving differently: no steady motion of theirs.
+    bodies : TrackingVerdict or None
+        With velocity-tracking bodies: the augmented system's verdict (``spectrum``'s
+        stability, rate and eigenvalues are then its own; its margins the first-order
+        loop's), the gains in force and the critical gain.
     """
 
     start: float
@@ -280,6 +318,7 @@ class SegmentPrediction:
     shape: FloatArray | None = None
     groups: list[GroupPrediction] = field(default_factory=list)
     torn: list[int] = field(default_factory=list)
+    bodies: TrackingVerdict | None = None
 
     @property
     def split(self) -> bool:
@@ -315,7 +354,8 @@ class SegmentPrediction:
                    list(d["leaders"]), list(d["notes"]), d["predicted"], spectrum, v,
                    arr("relative_positions"), arr("shape"),
                    [GroupPrediction.from_json(g, m) for g in d.get("groups", [])],
-                   list(d.get("torn", [])))
+                   list(d.get("torn", [])),
+                   None if "bodies" not in d else TrackingVerdict.from_json(d["bodies"]))
 
     def to_json(self) -> dict[str, Any]:
         """The JSON form (``predict --json`` ``segments``, ``analyze --json``)."""
@@ -339,6 +379,8 @@ class SegmentPrediction:
                 out[key] = value.tolist()
         out.update(split=self.split, groups=[g.to_json() for g in self.groups],
                    torn=self.torn)
+        if self.bodies is not None:
+            out["bodies"] = self.bodies.to_json()
         return out
 
 
@@ -366,18 +408,44 @@ def predict_segment(model: Model, scen: Scenario, seg: Segment,
     shown = list(notes)
     if any(f.info.rule is Rule.UNCHANGED for f in seg.faults):
         shown.append("noise/delay/loss leave the prediction unchanged")
+    bodies = model.bodies
+    if bodies is not None and any(b.limited for b in bodies):
+        shown.append(LIMITS_NOTE)
     if notes:
         return SegmentPrediction(**head, notes=shown, predicted=False)  # type: ignore[arg-type]
     system = closed_loop_from_laws(laws, n, m, tuple(sorted(pinned)), leaders)
+    tracking = np.array([b.model == "velocity_tracking" for b in bodies]) \
+        if bodies is not None else np.zeros(n, dtype=bool)
+    if tracking.any() and anchored_positions is not None:
+        # inner loops keep moving the bodies after the segment starts: where several
+        # roots come to rest is not where they were
+        anchored_positions = None
+        shown.append("velocity-tracking bodies keep moving after the segment start: a "
+                     "group with several roots has no predicted shape")
     dec = decompose(system, anchored_positions)
     ids = scen.ids
     spectrum = SegmentSpectrum.of(dec, ids)
-    groups = [GroupPrediction([ids[i] for i in g.agents], g.velocity, g.shape, g.stable,
+    verdict = None
+    group_stable = [g.stable for g in dec.groups]
+    if tracking.any():
+        verdict = tracking_verdict(system, dec, segment_gains(model, scen, seg), tracking)
+        spectrum = replace(spectrum, stable=verdict.stable, slowest_rate=verdict.slowest_rate,
+                           eigenvalues=verdict.eigenvalues, basis=verdict.basis,
+                           slowest_rate_basis="computed: the augmented system's slowest mode",
+                           complete=verdict.stable is not None)
+        group_stable = verdict.group_stable
+        shown.append("stability, slowest_rate and eigenvalues are the augmented "
+                     "system's (velocity tracking); delay_margin and max_euler_step the "
+                     "first-order closed loop's (A)")
+        if verdict.note is not None:
+            shown.append(f"critical_gain is null: {verdict.note}")
+    groups = [GroupPrediction([ids[i] for i in g.agents], g.velocity, g.shape, st,
                               sorted(ids[i] for r in g.roots for i in dec.blocks[r].agents),
                               len(g.roots))
-              for g in dec.groups]
+              for g, st in zip(dec.groups, group_stable, strict=True)]
     torn = [ids[i] for i in dec.torn]
     shown += _notes(groups, torn, spectrum)
+    head["bodies"] = verdict
     if len(dec.groups) == 1 and not dec.torn:
         g = dec.groups[0]
         v = np.asarray(g.velocity)

@@ -1,0 +1,233 @@
+"""Fault segments of unicycle and velocity-tracking bodies, against independent computations.
+
+The scenarios here are small and written out in the test; each check computes its
+expectation from the scenario's numbers by hand (not from ``closed_loop_from_laws``,
+``faulted_law`` or ``augmented_matrix``):
+
+- unicycles: solve_ivp of the real ``(x, y, θ)`` equations, each agent's law written
+  from its sensor, references and the faults in force (a heading-bias step and a
+  one-way dropout), the reading turned by ``R(θ + b) R(θ)ᵀ`` in the body frame;
+- velocity tracking: the augmented matrix ``[[0, I], [-K A, -K]]`` built here from the
+  same hand-written law, its dense spectrum, and its exact solution (``expm``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg as sla
+from scipy.integrate import solve_ivp
+
+from driftswarm.schema.scenario import parse_scenario
+from driftswarm.theory.predict import predict
+from driftswarm.theory.segments import SegmentPrediction
+
+REFS = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [8.0, 0.0]])
+SCALES = np.array([1.0, 1.2, 0.9, 1.1])
+ROTS = np.array([0.3, -0.4, 0.5, 0.1])
+EDGES = [(1, 2), (2, 3), (2, 4)]
+
+
+def scenario_text(bodies: str, faults: str, agent_body: dict[int, str] | None = None) -> str:
+    lines = ['name = "seg"', "dim = 2"]
+    for i in range(4):
+        x, y = float(REFS[i, 0]), float(REFS[i, 1])
+        lines += ["[[agents]]", f"id = {i + 1}", f"reference = [{x!r}, {y!r}]",
+                  f"sensor = {{ scale = {float(SCALES[i])!r}, rotation = {float(ROTS[i])!r} }}"]
+        if agent_body and i + 1 in agent_body:
+            lines.append(f"body = {agent_body[i + 1]}")
+    for t, h in EDGES:
+        lines += ["[[edges]]", f"tail = {t}", f"head = {h}"]
+    lines += ["[bodies]", bodies, "[run]", "duration = 60.0", 'missing_command = "zero"',
+              "initial_spread = 1.0"]
+    return "\n".join(lines) + "\n" + faults
+
+
+def rot(a: float) -> np.ndarray:
+    return np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+
+
+def hand_law(dropped: set[tuple[int, int]], pinned: frozenset[int] = frozenset()
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """``u = -A q + c`` (world-frame reading) with ``dropped`` (i, j) links one way
+    (agent i no longer hears j, indices) and ``pinned`` agents at u = 0."""
+    n = 4
+    a, c = np.zeros((2 * n, 2 * n)), np.zeros(2 * n)
+    for t, h in EDGES:
+        for i, j in ((t - 1, h - 1), (h - 1, t - 1)):
+            if (i, j) in dropped or i in pinned:
+                continue
+            d = SCALES[i] * rot(ROTS[i])
+            a[2 * i:2 * i + 2, 2 * i:2 * i + 2] += d
+            a[2 * i:2 * i + 2, 2 * j:2 * j + 2] -= d
+            c[2 * i:2 * i + 2] += REFS[i] - REFS[j]
+    return a, c
+
+
+# --- unicycles ---------------------------------------------------------------------
+
+UNI_FAULTS = """
+[[faults]]
+agent = 2
+kind = "heading_bias"
+at = 5.0
+value = 0.3
+[[faults]]
+agent = 2
+kind = "dropout"
+neighbour = 4
+at = 5.0
+"""
+
+
+def real_unicycles(b: np.ndarray, body_frame: bool, t_end: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Offset points and their velocities (4, 2) at ``t_end`` of the real unicycles under
+    the faulted segment's laws (agent 2 does not hear 4; heading biases ``b``)."""
+    n, ell = 4, 0.5
+    a, _ = hand_law({(1, 3)})
+    hears = [[j for j in range(n) if i != j and np.any(a[2 * i:2 * i + 2, 2 * j:2 * j + 2])]
+             for i in range(n)]
+
+    def rhs(_t: float, s: np.ndarray) -> np.ndarray:
+        x, th = s[:2 * n].reshape(n, 2), s[2 * n:]
+        q = x + ell * np.stack([np.cos(th), np.sin(th)], axis=1)
+        out = np.zeros(3 * n)
+        for i in range(n):
+            d = SCALES[i] * rot(ROTS[i])
+            turn = rot(th[i] + b[i]) @ rot(th[i]).T if body_frame else np.eye(2)
+            u = np.zeros(2)
+            for j in hears[i]:
+                u -= turn @ d @ (q[i] - q[j]) - (REFS[i] - REFS[j])
+            est = th[i] + b[i]
+            v = math.cos(est) * u[0] + math.sin(est) * u[1]
+            w = (-math.sin(est) * u[0] + math.cos(est) * u[1]) / ell
+            out[2 * i:2 * i + 2] = v * math.cos(th[i]), v * math.sin(th[i])
+            out[2 * n + i] = w
+        return out
+
+    rng = np.random.default_rng(3)
+    s0 = np.concatenate([(REFS + rng.normal(0, 1, REFS.shape)).ravel(), rng.uniform(-1, 1, n)])
+    sol = solve_ivp(rhs, (0, t_end), s0, rtol=1e-11, atol=1e-11, method="DOP853")
+    s1 = sol.y[:, -1]
+    d = rhs(t_end, s1)
+    th = s1[2 * n:]
+    q = s1[:2 * n].reshape(n, 2) + ell * np.stack([np.cos(th), np.sin(th)], axis=1)
+    qdot = d[:2 * n].reshape(n, 2) + ell * d[2 * n:, None] * np.stack(
+        [-np.sin(th), np.cos(th)], axis=1)
+    return q, qdot
+
+
+@pytest.mark.parametrize("sensing", ["world", "body"])
+def test_faulted_unicycle_segment_equals_the_real_unicycles(sensing: str) -> None:
+    """A heading-bias step on agent 2 (0 → 0.3 rad) together with a one-way dropout (2
+    no longer hears 4), agent 1 biased from the start: the segment's predicted drift and
+    shape equal the real unicycles' under those laws (1e-6), and differ from the
+    segment before (the step and the dropout matter)."""
+    text = scenario_text(f'model = "unicycle"\noffset = 0.5\nsensing = "{sensing}"',
+                         UNI_FAULTS, {1: "{ heading_bias = -0.1 }"})
+    pred = predict(parse_scenario(text))
+    assert pred.segments is not None and len(pred.segments) == 2
+    before, seg = pred.segments
+    assert seg.start == 5.0 and seg.stable and seg.velocity is not None
+    assert seg.bodies is None and seg.relative_positions is not None
+    q, qdot = real_unicycles(np.array([-0.1, 0.3, 0.0, 0.0]), sensing == "body", 120.0)
+    for i in range(4):
+        np.testing.assert_allclose(qdot[i], seg.velocity, atol=1e-6)
+    tails = np.array([t - 1 for t, _ in EDGES])
+    heads = np.array([h - 1 for _, h in EDGES])
+    np.testing.assert_allclose(q[tails] - q[heads], seg.relative_positions, atol=1e-6)
+    assert before.velocity is not None
+    assert np.linalg.norm(before.velocity - seg.velocity) > 1e-2
+    # the JSON round trip keeps the segment
+    again = SegmentPrediction.from_json(seg.to_json(), 2)
+    np.testing.assert_array_equal(again.velocity, seg.velocity)  # type: ignore[arg-type]
+
+
+def test_saturation_segment_has_no_linear_prediction() -> None:
+    """A limit switched on is outside the linear theory: the segment says so and is not
+    predicted; the segments around it are."""
+    faults = ('[[faults]]\nagent = 3\nkind = "saturation"\nlimit = "max_turn_rate"\n'
+              'value = 0.5\nat = 10.0\nuntil = 20.0\n')
+    pred = predict(parse_scenario(scenario_text('model = "unicycle"', faults)))
+    assert pred.segments is not None
+    flags = [s.predicted for s in pred.segments]
+    assert flags == [True, False, True]
+    assert any("outside the linear theory" in x for x in pred.segments[1].notes)
+
+
+# --- velocity tracking -------------------------------------------------------------
+
+def augmented(a: np.ndarray, gains: np.ndarray) -> np.ndarray:
+    k = np.repeat(gains, 2)
+    nm = a.shape[0]
+    return np.block([[np.zeros((nm, nm)), np.eye(nm)], [-k[:, None] * a, -np.diag(k)]])
+
+
+def max_re(a: np.ndarray, gains: np.ndarray, zeros: int) -> float:
+    """The largest real part of the augmented spectrum without ``zeros`` modes nearest 0."""
+    ev = np.linalg.eigvals(augmented(a, gains))
+    return float(ev[np.argsort(np.abs(ev))[zeros:]].real.max())
+
+
+def test_tracking_critical_gain_per_segment_and_after_a_crash() -> None:
+    """With one shared gain every segment carries its own critical gain: the whole
+    swarm's, and, once agent 3 has crashed (a pinned body), the pinned system's. Each
+    is where the hand-built augmented spectrum crosses the axis."""
+    faults = '[[faults]]\nagent = 3\nkind = "crash"\nat = 10.0\n'
+    pred = predict(parse_scenario(scenario_text('model = "velocity_tracking"\ngain = 5.0',
+                                                faults)))
+    assert pred.segments is not None and len(pred.segments) == 2
+    cases = [(pred.segments[0], hand_law(set()), 2),          # one closed component
+             (pred.segments[1], hand_law(set(), frozenset({2})), 2)]  # 3 pinned: the root
+    kcs = []
+    for seg, (a, _), zeros in cases:
+        assert seg.bodies is not None and seg.bodies.critical_gain is not None
+        kc = seg.bodies.critical_gain
+        kcs.append(kc)
+        assert max_re(a, np.full(4, 0.98 * kc), zeros) > 0
+        assert max_re(a, np.full(4, 1.02 * kc), zeros) < 0
+        assert seg.stable is (5.0 > kc) is (max_re(a, np.full(4, 5.0), zeros) < 0)
+    assert abs(kcs[0] - kcs[1]) > 1e-3 * kcs[0]  # the crash changes it
+
+
+@pytest.mark.parametrize("new", [0.1, 3.0])
+def test_a_gain_fault_decides_the_segments_after_it(new: float) -> None:
+    """All gains 0.3 1/s, below the critical gain (unstable); agent 1's steps to ``new``
+    at t = 10: the segment after it has per-agent gains, so critical_gain is null (with
+    the note) and ``stable`` is the augmented system's, held against the hand-built
+    spectrum (0.1: still unstable; 3.0: stable). Where stable, the exact solution of the
+    augmented system reaches the predicted drift and shape (1e-6)."""
+    faults = f'[[faults]]\nagent = 1\nkind = "gain"\nat = 10.0\nvalue = {new!r}\n'
+    pred = predict(parse_scenario(scenario_text('model = "velocity_tracking"\ngain = 0.3',
+                                                faults)))
+    assert pred.segments is not None and len(pred.segments) == 2
+    first, seg = pred.segments
+    assert first.bodies is not None and first.bodies.critical_gain is not None
+    assert first.bodies.critical_gain > 0.3 and first.stable is False
+    assert seg.bodies is not None and seg.bodies.critical_gain is None
+    assert seg.bodies.gains == [new, 0.3, 0.3, 0.3]
+    assert any("per-agent gains" in x for x in seg.notes)
+    a, c = hand_law(set())
+    gains = np.array([new, 0.3, 0.3, 0.3])
+    mine = max_re(a, gains, 2) < 0
+    assert seg.stable is mine
+    assert mine is (new > 1.0)  # the two cases differ (the test can tell them apart)
+    if not mine:
+        return
+    assert seg.velocity is not None and seg.relative_positions is not None
+    f = augmented(a, gains)
+    g = np.concatenate([np.zeros(8), np.repeat(gains, 2) * c])
+    big = np.zeros((17, 17))
+    big[:16, :16], big[:16, 16] = f, g
+    x0 = np.concatenate([REFS.ravel() + 0.5, np.zeros(8), [1.0]])
+    x = sla.expm(big * 600.0) @ x0
+    v = x[8:16].reshape(4, 2)
+    p = x[:8].reshape(4, 2)
+    for i in range(4):
+        np.testing.assert_allclose(v[i], seg.velocity, atol=1e-6)
+    tails = np.array([t - 1 for t, _ in EDGES])
+    heads = np.array([h - 1 for _, h in EDGES])
+    np.testing.assert_allclose(p[tails] - p[heads], seg.relative_positions, atol=1e-6)
