@@ -6,6 +6,12 @@ the drift speed and shape error over the stable draws
 (S, R) and draws the two heat maps; ``--check K`` runs K of the draws as real
 distributed lockstep runs. ``--workers`` bounds the worker processes
 (:mod:`driftswarm.analysis.sweep_workers`); results do not depend on it.
+
+A scenario with bodies (:mod:`driftswarm.analysis.body_maps`) is swept the same way,
+its bodies with the drawn sensors: velocity-tracking bodies at one shared inner-loop
+gain (``--gain``, default the scenario's), unicycles with their heading biases drawn
+``U[-B, B]`` (``--heading-bias-spread B``, default the scenario's own); ``--map`` then
+spans any two of ``S``, ``R``, ``gain`` and ``B``: ``--map "gain=0.01,0.1,1 x R=0.1,0.5"``.
 """
 
 
@@ -20,6 +26,16 @@ import threading
 from pathlib import Path
 from typing import Any
 
+from driftswarm.analysis.body_maps import (
+    body_map_figure,
+    body_model,
+    body_text,
+    check_value,
+    parse_body_map,
+    start_point,
+    sweep_bodies,
+    sweep_body_map,
+)
 from driftswarm.analysis.robustness_map import (
     SweepSummary,
     check_runs,
@@ -39,7 +55,7 @@ from driftswarm.analysis.sweep_workers import (
     unit_size,
 )
 from driftswarm.runtime.helptext import HelpFormatter, description
-from driftswarm.schema.scenario import ScenarioError, load_scenario
+from driftswarm.schema.scenario import Scenario, ScenarioError, load_scenario
 from driftswarm.theory.model import build_model, check_scenario
 from driftswarm.theory.robustness import (
     BatchModel,
@@ -60,7 +76,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--out", help="directory for sweep.json (and sweep.png with --map)")
     ap.add_argument("--map", metavar="S1,S2,... x R1,R2,...",
-                    help="sweep a grid of (S, R) and draw the heat maps")
+                    help="sweep a grid of (S, R) and draw the heat maps; with bodies, "
+                    "name any two dimensions of S, R, gain, B: 'gain=0.1,1 x R=0.1,0.5'")
+    ap.add_argument("--gain", type=float, default=None, metavar="K",
+                    help="velocity-tracking bodies: the shared inner-loop gain, 1/s "
+                    "(default: the scenario's)")
+    ap.add_argument("--heading-bias-spread", type=float, default=None, metavar="B",
+                    help="unicycles: heading biases b_i uniform in [-B, B] radians per draw "
+                    "(default: the scenario's own)")
     ap.add_argument("--check", type=int, default=0, metavar="K",
                     help="run K draws as real distributed lockstep runs")
     ap.add_argument("--workers", type=int, default=None, metavar="N",
@@ -95,14 +118,19 @@ def main(argv: list[str]) -> int:
         # ignore, and the sweep could not be interrupted), as every role's entry point does
         signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        grid = parse_map(args.map) if args.map else None
         check_spreads([args.scale_spread], [args.rotation_spread])
     except ValueError as exc:
         ap.error(str(exc))
     scen = check_scenario(load_scenario(args.scenario))
-    if scen.has_bodies:  # the batched sweep assumes integrator bodies
-        raise ScenarioError(scen.path, "bodies", "sweep draws sensors for integrator bodies "
-                            "only; remove [bodies] (see docs/bodies.md for the gain maps)")
+    if scen.has_bodies:
+        return _bodies(ap, args, scen, workers)
+    if args.gain is not None or args.heading_bias_spread is not None:
+        ap.error("--gain and --heading-bias-spread need a scenario with bodies "
+                 "([bodies], docs/bodies.md)")
+    try:
+        grid = parse_map(args.map) if args.map else None
+    except ValueError as exc:
+        ap.error(str(exc))
     try:
         bm = BatchModel(build_model(scen))
     except ValueError as exc:
@@ -147,6 +175,61 @@ def main(argv: list[str]) -> int:
         Path(args.out).mkdir(parents=True, exist_ok=True)
         (Path(args.out) / "sweep.json").write_text(json.dumps(summ.to_json(), indent=1))
     print(json.dumps(summ.to_json()) if args.json else text_summary(scen, summ))
+    return 0
+
+
+def _bodies(ap: argparse.ArgumentParser, args: argparse.Namespace, scen: Scenario,
+            workers: int) -> int:
+    """``sweep`` of a scenario with bodies: one point, or a map over two of S, R, gain, B
+    (:mod:`driftswarm.analysis.body_maps`), through the same workers."""
+    if args.check:
+        ap.error("--check runs integrator draws; it is not available for bodies yet")
+    bm = body_model(scen)
+    try:
+        for name, value in (("gain", args.gain), ("B", args.heading_bias_spread)):
+            if value is not None:
+                check_value(name, [value])
+        start = start_point(scen, bm, args.scale_spread, args.rotation_spread, args.gain,
+                            args.heading_bias_spread)
+        grid = parse_body_map(args.map) if args.map else None
+        if grid is not None:
+            bad = {"gain"} if bm.kind != "velocity_tracking" else {"B"}
+            used = bad & {grid[0], grid[2]}
+            if used:
+                ap.error(f"--map dimension {used.pop()} does not apply to {bm.kind} bodies")
+    except ValueError as exc:
+        ap.error(str(exc))
+    cells = len(grid[1]) * len(grid[3]) if grid else 1
+    units = cells * math.ceil(args.draws / unit_size(bm))
+    bar = _progress(args.progress, args.draws * cells)
+    try:
+        with sweep_workers(bm, workers, units, wait_idle=args.workers is None,
+                           scheduler=args.scheduler) as procs:
+            if grid is not None:
+                bmap = sweep_body_map(scen, bm, start, grid[0], grid[1], grid[2], grid[3],
+                                      args.draws, args.seed, bar, procs)
+            else:
+                one = sweep_bodies(scen, bm, start, args.draws, args.seed, bar, procs)
+    except SchedulerError as exc:
+        print(f"driftswarm sweep: error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if bar is not None:
+            bar.close()
+    if grid is not None:
+        out = Path(args.out or ".")
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "sweep.json").write_text(json.dumps(bmap.to_json(), indent=1))
+        body_map_figure(bmap, out / "sweep.png")
+        print(json.dumps(bmap.to_json()) if args.json else "\n\n".join(
+            body_text(scen, c) for c in bmap.cells))
+        print(f"driftswarm sweep: wrote {out / 'sweep.json'} and {out / 'sweep.png'}",
+              file=sys.stderr)
+        return 0
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "sweep.json").write_text(json.dumps(one.to_json(), indent=1))
+    print(json.dumps(one.to_json()) if args.json else body_text(scen, one))
     return 0
 
 

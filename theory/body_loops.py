@@ -580,21 +580,20 @@ def gain_map(model: Model, gains: FloatArray, rotation_spreads: FloatArray, draw
     -------
     GainMap
     """
+    from driftswarm.schema.bodies import BodySpec
+    from driftswarm.theory.body_sweep import BodyBatchModel, with_bodies
     from driftswarm.theory.robustness import draw_sensors
-    from driftswarm.theory.system import closed_loop
 
     n, m = model.p_star.shape
-    if n * m > DENSE_MAX:
-        raise ValueError(f"gain_map is dense: n*m = {n * m} > {DENSE_MAX}")
+    bm = BodyBatchModel(replace(model, bodies=tuple(
+        BodySpec("velocity_tracking", gain=1.0) for _ in range(n))))
     rng = np.random.default_rng(seed)
     spreads = np.asarray(rotation_spreads, dtype=np.float64)
     gains = np.asarray(gains, dtype=np.float64)
     kc = np.empty((len(spreads), draws))
     for r, spread in enumerate(spreads):
         ds = draw_sensors(n, m, draws, scale_spread, float(spread), rng)
-        for d in range(draws):
-            a = closed_loop(model.graph, model.p_star, ds.sensors[d], model.maneuver).a
-            kc[r, d] = critical_gain(nonzero_eigenvalues(a.toarray(), m))
+        kc[r] = bm.critical_gains(with_bodies(ds, np.zeros(draws), np.zeros((draws, n))))
     p = (gains[None, None, :] <= kc[:, :, None]).mean(axis=1)
     return GainMap(gains, spreads, p, kc, scale_spread, draws)
 
@@ -637,23 +636,21 @@ def heading_bias_map(model: Model, spreads: FloatArray, draws: int, seed: int = 
         ``world`` or ``body``.
     """
     from driftswarm.schema.bodies import BodySpec
-    from driftswarm.theory.steady import steady_state
+    from driftswarm.theory.body_sweep import BodyBatchModel, own_draws, with_bodies
 
     n, m = model.p_star.shape
     if m != 2:
         raise ValueError("unicycles move in the plane: the model must be 2D")
+    bm = BodyBatchModel(replace(model, bodies=tuple(BodySpec("unicycle") for _ in range(n)),
+                                sensing=sensing))
     rng = np.random.default_rng(seed)
     spreads = np.asarray(spreads, dtype=np.float64)
     unstable = np.zeros(len(spreads))
     speed = np.full((len(spreads), draws), np.nan)
+    own = own_draws(model, draws)
     for r, spread in enumerate(spreads):
-        for d in range(draws):
-            b = rng.uniform(-spread, spread, n)
-            bodies = tuple(BodySpec("unicycle", heading_bias=float(x)) for x in b)
-            system, _ = body_system(replace(model, bodies=bodies, sensing=sensing))
-            mu = nonzero_eigenvalues(system.a.toarray(), m)
-            if np.any(mu.real <= 0):
-                unstable[r] += 1
-                continue
-            speed[r, d] = float(np.linalg.norm(steady_state(system).velocity))
+        b = rng.uniform(-spread, spread, (draws, n))
+        res = bm.evaluate(with_bodies(own, np.zeros(draws), b))
+        unstable[r] = float((~res.stable).sum())
+        speed[r] = res.speed
     return HeadingBiasMap(spreads, unstable / draws, speed)

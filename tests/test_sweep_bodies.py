@@ -1,0 +1,114 @@
+"""``driftswarm sweep`` on scenarios with bodies, in-process through the CLI's main():
+each draw's verdict held against an independent computation made here from the same
+draws (the sensors of a sensor sweep with the seed, the heading biases from the stream
+``[seed, 1]``): the augmented system ``[[0, I], [-k A, -k I]]``'s dense spectrum for
+velocity tracking, and for unicycles the rotated loop ``R_b A``'s spectrum and the drift
+from its left null space."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.linalg as sla
+
+from driftswarm.cli.sweep import main
+from driftswarm.schema.scenario import load_scenario
+from driftswarm.theory.model import build_model
+from driftswarm.theory.robustness import draw_sensors
+from driftswarm.theory.system import closed_loop
+from tests.procs import ROOT
+
+TRACKING = ROOT / "scenarios" / "paper_tree9_tracking_above.toml"
+UNICYCLES = ROOT / "scenarios" / "paper_tree9_unicycles.toml"
+
+
+def loops(path: Path, count: int, s: float, r: float, seed: int
+          ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``(A, c)`` (dense) of each draw's integrator closed loop."""
+    scen = load_scenario(path)
+    model = build_model(scen)
+    ds = draw_sensors(scen.n, scen.dim, count, s, r, np.random.default_rng(seed))
+    out = []
+    for d in range(count):
+        sysd = closed_loop(model.graph, model.p_star, ds.sensors[d], model.maneuver)
+        out.append((sysd.a.toarray(), np.asarray(sysd.c)))
+    return out
+
+
+def run(capsys: pytest.CaptureFixture[str], *args: str) -> dict:
+    assert main([*args, "--json", "--workers", "1", "--no-progress"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+@pytest.mark.parametrize("gain", [0.03, 0.3])
+def test_tracking_sweep_equals_the_augmented_spectra(gain: float,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    out = run(capsys, str(TRACKING), "--draws", "40", "--rotation-spread", "0.4",
+              "--gain", str(gain))
+    assert out["bodies"]["model"] == "velocity_tracking" and out["bodies"]["gain"] == gain
+    unstable = 0
+    for a, _ in loops(TRACKING, 40, 0.1, 0.4, 0):
+        nm = a.shape[0]
+        f = np.block([[np.zeros((nm, nm)), np.eye(nm)], [-gain * a, -gain * np.eye(nm)]])
+        ev = np.linalg.eigvals(f)
+        unstable += int(ev[np.argsort(np.abs(ev))[2:]].real.max() >= 0)
+    assert 0 < unstable < 40 or gain == 0.3
+    assert out["p_unstable"] == unstable / 40
+
+
+def test_unicycle_sweep_with_heading_biases(capsys: pytest.CaptureFixture[str]) -> None:
+    """Biases ``U[-0.8, 0.8]``: stable draws and their median drift speed as the rotated
+    loop's left null space gives them."""
+    out = run(capsys, str(UNICYCLES), "--draws", "20", "--heading-bias-spread", "0.8")
+    assert out["bodies"]["heading_bias_spread"] == 0.8
+    b = np.random.default_rng([0, 1]).uniform(-0.8, 0.8, (20, 9))
+    speeds, unstable = [], 0
+    for d, (a, c) in enumerate(loops(UNICYCLES, 20, 0.1, 0.2, 0)):
+        rb = sla.block_diag(*[np.array([[math.cos(-x), -math.sin(-x)],
+                                        [math.sin(-x), math.cos(-x)]]) for x in b[d]])
+        ab, cb = rb @ a, rb @ c
+        ev = np.linalg.eigvals(ab)
+        if ev[np.argsort(np.abs(ev))[2:]].real.min() <= 0:
+            unstable += 1
+            continue
+        w = sla.null_space(ab.T)  # (18, 2): left null vectors
+        ones = np.kron(np.ones((9, 1)), np.eye(2))
+        v = np.linalg.solve(w.T @ ones, w.T @ cb)
+        speeds.append(float(np.linalg.norm(v)))
+    assert out["p_unstable"] == unstable / 20
+    assert out["speed"]["p50"] == pytest.approx(float(np.percentile(speeds, 50)), rel=1e-9)
+    # the biases matter: the scenario's own (one agent biased) drift differently
+    own = run(capsys, str(UNICYCLES), "--draws", "20")
+    assert own["bodies"]["heading_biases"] == "the scenario's"
+    assert abs(own["speed"]["p50"] - out["speed"]["p50"]) > 1e-3
+
+
+def test_body_map_over_gain_and_rotation(tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    out = run(capsys, str(TRACKING), "--draws", "10", "--map", "gain=0.005,2 x R=0.3",
+              "--out", str(tmp_path))
+    assert out["axes"]["y"] == {"name": "gain", "values": [0.005, 2.0]}
+    assert [c["bodies"]["gain"] for c in out["grid"]] == [0.005, 2.0]
+    assert out["grid"][0]["p_unstable"] > out["grid"][1]["p_unstable"]
+    assert (tmp_path / "sweep.png").stat().st_size > 0
+    assert json.loads((tmp_path / "sweep.json").read_text()) == out
+
+
+@pytest.mark.parametrize(("path", "args", "words"), [
+    (UNICYCLES, ["--gain", "2"], "--gain is for velocity_tracking"),
+    (TRACKING, ["--heading-bias-spread", "0.1"], "for unicycles"),
+    (TRACKING, ["--map", "B=0,1 x R=0.1"], "does not apply"),
+    (TRACKING, ["--map", "gain=0,1 x R=0.1"], "must be > 0"),
+    (TRACKING, ["--map", "speed=1 x R=0.1"], "unknown map dimension"),
+    (ROOT / "scenarios" / "paper_tree9.toml", ["--gain", "1"], "need a scenario with bodies"),
+])
+def test_bad_body_options_exit_2_with_one_line(path: Path, args: list[str], words: str,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main([str(path), *args, "--workers", "1"])
+    assert exc.value.code == 2
+    assert words in capsys.readouterr().err.strip().splitlines()[-1]
