@@ -14,7 +14,7 @@ any two of ``S`` (scale spread), ``R`` (rotation spread, rad), ``gain`` (1/s) an
 ``python -m driftswarm.analysis.body_maps SCENARIO OUT.png [--draws D] [--seed S]``
 draws the probability that velocity-tracking bodies are unstable over the shared
 inner-loop gain × the sensors' misalignment spread, with the gain 95 % of the draws need
-(:func:`driftswarm.theory.body_loops.gain_map`).
+(:func:`driftswarm.theory.body_sweep.gain_map`).
 """
 
 from __future__ import annotations
@@ -39,8 +39,8 @@ from driftswarm.analysis.robustness_map import (
 )
 from driftswarm.analysis.sweep_workers import AnyWorkers
 from driftswarm.schema.scenario import Scenario, ScenarioError, load_scenario
-from driftswarm.theory.body_loops import LIMITS_NOTE, gain_map, heading_biases
-from driftswarm.theory.body_sweep import BodyBatchModel, BodyDraws, with_bodies
+from driftswarm.theory.body_loops import LIMITS_NOTE, heading_biases
+from driftswarm.theory.body_sweep import BodyBatchModel, BodyDraws, gain_map, with_bodies
 from driftswarm.theory.model import build_model
 
 AXES = ("S", "R", "gain", "B")

@@ -112,11 +112,13 @@ def test_cli_exits_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture
         assert main(["predict", str(path)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and str(path) in err[0] and "bodies." in err[0]
-    # the batched sweep assumes integrators: a scenario with bodies is refused, not swept
-    uni = str(ROOT / "scenarios" / "paper_tree9_unicycles.toml")
-    assert main(["sweep", uni, "--draws", "4"]) == 2
+    # the batched sweep has no verdict for unicycles mixed with velocity tracking
+    mixed = tmp_path / "mixed.toml"
+    mixed.write_text(with_bodies(PAPER, 'model = "unicycle"',
+                                 {3: '{ model = "velocity_tracking", gain = 1.0 }'}))
+    assert main(["sweep", str(mixed), "--draws", "4"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "bodies: sweep draws sensors for integrator bodies only" in err[0]
+    assert len(err) == 1 and "bodies: cannot be swept" in err[0]
 
 
 def test_defaults_overrides_and_round_trip() -> None:
@@ -457,7 +459,7 @@ def test_tracking_prediction_per_agent_gains_and_limits() -> None:
 def test_gain_map_verdicts_equal_the_augmented_spectrum() -> None:
     """Every draw's verdict at every gain, from its critical gain, equals the sign of its
     augmented system's spectrum; the heading-bias map's speeds equal body_system's."""
-    from driftswarm.theory.body_loops import gain_map, heading_bias_map
+    from driftswarm.theory.body_sweep import gain_map, heading_bias_map
     from driftswarm.theory.robustness import draw_sensors
     from driftswarm.theory.system import closed_loop
 

@@ -31,7 +31,7 @@ ROLE_LIBRARIES = {
     "msgpack": {"schema.codec"},
     "mcap": {"runtime.recorder"},
     "rerun": {"viz.rerun_sink"},
-    "matplotlib": {"analysis.report", "analysis.robustness_map"},
+    "matplotlib": {"analysis.report", "analysis.robustness_map", "analysis.body_maps"},
     "pandas": {"runtime.run_data"},
     "pyarrow": {"analysis.export"},
     "foxglove": {"analysis.foxglove"},

@@ -24,14 +24,20 @@ the unlimited bodies. κ_critical is not swept for bodies (``kappa_critical`` No
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
 from driftswarm.theory.body_loops import ZERO_TOL
 from driftswarm.theory.model import Model
-from driftswarm.theory.robustness import BASIS_SPECTRUM, BatchModel, DrawResults, Draws
+from driftswarm.theory.robustness import (
+    BASIS_SPECTRUM,
+    BatchModel,
+    DrawResults,
+    Draws,
+    draw_sensors,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -192,4 +198,134 @@ class BodyBatchModel(BatchModel):
                            np.full(bsz, BASIS_SPECTRUM, dtype=np.int8))
 
 
-__all__ = ["BodyBatchModel", "BodyDraws", "critical_gains", "own_draws", "with_bodies"]
+@dataclass(frozen=True)
+class GainMap:
+    """P(unstable) of velocity-tracking bodies over inner-loop gain × misalignment spread.
+
+    Attributes
+    ----------
+    gains : ndarray, shape (G,)
+        Shared inner-loop gains (1 / s).
+    rotation_spreads : ndarray, shape (R,)
+        Misalignment spreads (rad): ``r_i ~ U[-R, R]``.
+    p_unstable : ndarray, shape (R, G)
+        Fraction of draws unstable at each gain.
+    critical_gain : ndarray, shape (R, D)
+        Every draw's critical gain (``inf``: unstable at every gain).
+    scale_spread : float
+    draws : int
+    basis : str
+    """
+
+    gains: FloatArray
+    rotation_spreads: FloatArray
+    p_unstable: FloatArray
+    critical_gain: FloatArray
+    scale_spread: float
+    draws: int
+    basis: str = ("per draw, the critical gain from A's dense spectrum (exact): a shared "
+                  "gain k is unstable iff k <= k_c")
+
+    def needed_gain(self, q: float = 0.95) -> FloatArray:
+        """The gain that makes a fraction ``q`` of the draws stable, per spread (1 / s;
+        ``inf`` when more than ``1 - q`` of them are unstable at every gain)."""
+        return np.asarray(np.quantile(self.critical_gain, q, axis=1))
+
+
+def gain_map(model: Model, gains: FloatArray, rotation_spreads: FloatArray, draws: int,
+             scale_spread: float = 0.0, seed: int = 0) -> GainMap:
+    """Monte-Carlo map of the inner-loop gain a formation needs (random sensors as
+    :func:`driftswarm.theory.robustness.draw_sensors` draws them): one dense spectrum per draw
+    gives its critical gain, hence its verdict at every gain at once.
+
+    Parameters
+    ----------
+    model : Model
+        The formation (graph, references, maneuver); its sensors are replaced.
+    gains : ndarray, shape (G,)
+    rotation_spreads : ndarray, shape (R,)
+    draws : int
+        Per spread.
+    scale_spread : float
+        ``a_i ~ U[1 - S, 1 + S]``.
+    seed : int
+
+    Returns
+    -------
+    GainMap
+    """
+    from driftswarm.schema.bodies import BodySpec
+
+    n, m = model.p_star.shape
+    bm = BodyBatchModel(replace(model, bodies=tuple(
+        BodySpec("velocity_tracking", gain=1.0) for _ in range(n))))
+    rng = np.random.default_rng(seed)
+    spreads = np.asarray(rotation_spreads, dtype=np.float64)
+    gains = np.asarray(gains, dtype=np.float64)
+    kc = np.empty((len(spreads), draws))
+    for r, spread in enumerate(spreads):
+        ds = draw_sensors(n, m, draws, scale_spread, float(spread), rng)
+        kc[r] = bm.critical_gains(with_bodies(ds, np.zeros(draws), np.zeros((draws, n))))
+    p = (gains[None, None, :] <= kc[:, :, None]).mean(axis=1)
+    return GainMap(gains, spreads, p, kc, scale_spread, draws)
+
+
+@dataclass(frozen=True)
+class HeadingBiasMap:
+    """Unicycles with random heading biases ``b_i ~ U[-B, B]``: stability and drift.
+
+    Attributes
+    ----------
+    spreads : ndarray, shape (R,)
+        ``B`` (rad).
+    p_unstable : ndarray, shape (R,)
+    speed : ndarray, shape (R, D)
+        ``|ṽ|`` of each draw (units / s; NaN where unstable).
+    basis : str
+    """
+
+    spreads: FloatArray
+    p_unstable: FloatArray
+    speed: FloatArray
+    basis: str = ("per draw, the offset points' closed loop (R_b A, R_b c): dense spectrum "
+                  "and general steady state")
+
+
+def heading_bias_map(model: Model, spreads: FloatArray, draws: int, seed: int = 0,
+                     sensing: str = "world") -> HeadingBiasMap:
+    """Monte-Carlo map of unicycles' heading biases on the model's own sensors (every
+    agent a unicycle without limits; :func:`body_system` per draw).
+
+    Parameters
+    ----------
+    model : Model
+    spreads : ndarray, shape (R,)
+        Heading-bias spreads ``B`` (rad).
+    draws : int
+        Per spread.
+    seed : int
+    sensing : str
+        ``world`` or ``body``.
+    """
+    from driftswarm.schema.bodies import BodySpec
+
+    n, m = model.p_star.shape
+    if m != 2:
+        raise ValueError("unicycles move in the plane: the model must be 2D")
+    bm = BodyBatchModel(replace(model, bodies=tuple(BodySpec("unicycle") for _ in range(n)),
+                                sensing=sensing))
+    rng = np.random.default_rng(seed)
+    spreads = np.asarray(spreads, dtype=np.float64)
+    unstable = np.zeros(len(spreads))
+    speed = np.full((len(spreads), draws), np.nan)
+    own = own_draws(model, draws)
+    for r, spread in enumerate(spreads):
+        b = rng.uniform(-spread, spread, (draws, n))
+        res = bm.evaluate(with_bodies(own, np.zeros(draws), b))
+        unstable[r] = float((~res.stable).sum())
+        speed[r] = res.speed
+    return HeadingBiasMap(spreads, unstable / draws, speed)
+
+
+__all__ = ["BodyBatchModel", "BodyDraws", "GainMap", "HeadingBiasMap", "critical_gains",
+           "gain_map", "heading_bias_map", "own_draws", "with_bodies"]
