@@ -375,7 +375,7 @@ def text_summary(scen: Scenario, s: SweepSummary) -> str:
 
 
 def gain_map_figure(gm: Any, path: Path, title: str) -> None:
-    """Write a :class:`driftswarm.theory.body_loops.GainMap` (velocity-tracking bodies) as a
+    """Write a :class:`driftswarm.theory.body_sweep.GainMap` (velocity-tracking bodies) as a
     PNG: P(unstable) in colour (log gain axis), the 95 % gain as a
     line."""
     import matplotlib

@@ -306,13 +306,19 @@ def _body_model(scen: Scenario, agent: int) -> str | None:
     return str(agents[scen.ids.index(agent)].body.model)
 
 
+def _require_body(rd: Reader, scen: Scenario, agent: int, needed: str, fld: str,
+                  what: str) -> None:
+    """Refuse a body fault on an agent whose body is not ``needed`` (when the scenario
+    says which it is): ``what`` names the fault (or its limit), ``fld`` the field."""
+    model = _body_model(scen, agent)
+    if model is not None and model != needed:
+        raise rd.fail(fld, f"{what} needs a {needed} body (agent {agent}'s is {model})")
+
+
 def _heading_bias(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str,
                   agent: int) -> dict[str, Any]:
     """``value``: the new heading bias b (rad) of a unicycle."""
-    model = _body_model(scen, agent)
-    if model is not None and model != "unicycle":
-        raise rd.fail(f"{f}.kind", f"a heading_bias fault needs a unicycle body (agent "
-                                   f"{agent}'s is {model})")
+    _require_body(rd, scen, agent, "unicycle", f"{f}.kind", "a heading_bias fault")
     return {"value": np.array(_read(rd, raw, f, "value"))}
 
 
@@ -320,19 +326,13 @@ def _saturation(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str,
                 agent: int) -> dict[str, Any]:
     """``limit`` (one of :data:`BODY_LIMITS`, for the agent's body) and its ``value`` > 0."""
     limit = _read(rd, raw, f, "limit")
-    model = _body_model(scen, agent)
-    if model is not None and model != BODY_LIMITS[limit]:
-        raise rd.fail(f"{f}.limit", f"{limit} is a limit of {BODY_LIMITS[limit]} bodies; "
-                                    f"agent {agent}'s body is {model}")
+    _require_body(rd, scen, agent, BODY_LIMITS[limit], f"{f}.limit", f"the {limit} limit")
     return {"limit": limit, "value": np.array(_read(rd, raw, f, "value"))}
 
 
 def _gain(rd: Reader, raw: dict[str, Any], scen: Scenario, f: str, agent: int) -> dict[str, Any]:
     """``value``: the new inner-loop gain (1/s) of a velocity-tracking body, > 0."""
-    model = _body_model(scen, agent)
-    if model is not None and model != "velocity_tracking":
-        raise rd.fail(f"{f}.kind", f"a gain fault needs a velocity_tracking body (agent "
-                                   f"{agent}'s is {model})")
+    _require_body(rd, scen, agent, "velocity_tracking", f"{f}.kind", "a gain fault")
     return {"value": np.array(_read(rd, raw, f, "value"))}
 
 

@@ -121,6 +121,27 @@ def test_cli_exits_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture
     assert len(err) == 1 and "bodies: cannot be swept" in err[0]
 
 
+@pytest.mark.parametrize(("raw", "field", "words"), [
+    ({"kind": "heading_bias", "value": 0.1}, "faults[0].kind",
+     "a heading_bias fault needs a unicycle body (agent 1's is velocity_tracking)"),
+    ({"kind": "gain", "value": 2.0}, "faults[0].kind",
+     "a gain fault needs a velocity_tracking body (agent 1's is unicycle)"),
+    ({"kind": "saturation", "limit": "max_accel", "value": 2.0}, "faults[0].limit",
+     "the max_accel limit needs a velocity_tracking body (agent 1's is unicycle)"),
+    ({"kind": "saturation", "limit": "max_speed", "value": 2.0}, "faults[0].limit",
+     "the max_speed limit needs a unicycle body (agent 1's is velocity_tracking)"),
+])
+def test_body_faults_need_their_body(raw: dict[str, object], field: str, words: str) -> None:
+    """Each body fault on the wrong body is one line naming the field and both models."""
+    uni = "heading_bias" not in str(raw) and "max_speed" not in str(raw)
+    body = 'model = "unicycle"' if uni else 'model = "velocity_tracking"\ngain = 1.0'
+    fault = "\n[[faults]]\nagent = 1\nat = 1.0\n" + "\n".join(
+        f"{k} = {v!r}".replace("'", '"') for k, v in raw.items()) + "\n"
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(with_bodies(PAPER, body) + fault)
+    assert f"{field}: {words}" in str(exc.value)
+
+
 def test_defaults_overrides_and_round_trip() -> None:
     text = with_bodies(PAPER, 'model = "unicycle"\noffset = 0.4\nmax_speed = 2.0\n'
                               'sensing = "body"',
