@@ -16,7 +16,8 @@ Body faults (:mod:`driftswarm.schema.bodies`): ``heading_bias`` sets a unicycle'
 bias b while it is on (the agent's estimate is θ + value; a law effect); ``saturation``
 switches one of its body's limits on (``limit = "max_speed"``, ``"max_turn_rate"`` or
 ``"max_accel"``, at ``value``) and ``gain`` steps a velocity-tracking body's inner-loop
-gain to ``value``: both act in the world (:class:`BodyEffect`), on scheduled faults.
+gain to ``value``: both act in the world (:class:`BodyEffect`). A live one reaches the
+world as every live fault does, in the agent's announcement of it.
 """
 
 from __future__ import annotations
@@ -408,16 +409,8 @@ def parse_fault(raw: dict[str, Any], scen: Scenario, source: str = "<inject>",
     Raises
     ------
     ScenarioError
-        Also for a live injection (``source == "inject"``) of a kind that acts on the
-        world's bodies (``saturation``, ``gain``): the world applies scheduled ones only.
     """
-    fault = read_fault(Reader(source), raw, scen, fld)
-    if source == "inject" and fault.info.body is not BodyEffect.NONE:
-        raise ScenarioError(source, f"{fld}.kind", f"a {fault.kind} fault acts on the world's "
-                                                   "bodies: schedule it in the scenario's "
-                                                   "[[faults]] (a live injection reaches only "
-                                                   "the agent)")
-    return fault
+    return read_fault(Reader(source), raw, scen, fld)
 
 
 def read_fault(rd: Reader, raw: Any, scen: Scenario, f: str) -> FaultSpec:

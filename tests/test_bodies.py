@@ -256,11 +256,25 @@ def test_body_faults_switch_limits_and_gains_in_the_world() -> None:
         with pytest.raises(ScenarioError) as exc:
             parse_fault(raw, scen)
         assert exc.value.field == field
-    # the world applies scheduled body faults only: a live one is refused, not acked
-    live = {"agent": 1, "kind": "gain", "value": 3.0, "at": 0}
-    assert parse_fault(live, scen).kind == "gain"
-    with pytest.raises(ScenarioError, match="schedule it"):
-        parse_fault(live, scen, source="inject")
+    # a live one (validated as an injection is) acts from when the world is given it,
+    # exactly as the same fault scheduled: the same trajectory, not the unfaulted one
+    live = parse_fault({"agent": 1, "kind": "gain", "value": 3.0, "at": 0.2}, scen,
+                       source="inject")
+    bodies = [a.body for a in scen.agents]
+    runs = []
+    for faults in ((), (live,), ()):
+        d = BodyDynamics(bodies, 2, faults, scen._index)
+        p = scen.initial_positions()
+        u = np.ones_like(p)
+        for k in range(40):
+            if k == 3 and len(runs) == 2:  # before its time (t = 0.15 < 0.2)
+                assert d.add(0, live)
+            p = d(p, u, 0.05)
+        runs.append(p)
+    np.testing.assert_array_equal(runs[2], runs[1])
+    assert not np.allclose(runs[0][0], runs[1][0])
+    assert not BodyDynamics(bodies, 2).add(0, parse_fault(
+        {"agent": 1, "kind": "freeze", "at": 0.0}, scen))  # no body effect: not taken
 
 
 # --- the agent's mapping ------------------------------------------------------------

@@ -14,15 +14,20 @@ expectation from the scenario's numbers by hand (not from ``closed_loop_from_law
 from __future__ import annotations
 
 import math
+import os
+import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
 import scipy.linalg as sla
 from scipy.integrate import solve_ivp
 
-from driftswarm.schema.scenario import parse_scenario
+from driftswarm.schema.scenario import load_scenario, parse_scenario
 from driftswarm.theory.predict import predict
 from driftswarm.theory.segments import SegmentPrediction
+from driftswarm.world.node import World, WorldConfig
+from tests.test_trust import KEYS, RUN, FakeSession, ev, live
 
 REFS = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [8.0, 0.0]])
 SCALES = np.array([1.0, 1.2, 0.9, 1.1])
@@ -231,3 +236,29 @@ def test_a_gain_fault_decides_the_segments_after_it(new: float) -> None:
     tails = np.array([t - 1 for t, _ in EDGES])
     heads = np.array([h - 1 for _, h in EDGES])
     np.testing.assert_allclose(p[tails] - p[heads], seg.relative_positions, atol=1e-6)
+
+
+# --- live body faults reach the world's bodies --------------------------------------
+
+def test_a_live_gain_fault_reaches_the_worlds_bodies(tmp_path: Path) -> None:
+    """An agent's announcement of a live ``gain`` fault on itself (what ``driftswarm
+    inject`` makes it send) is handed to the world's bodies; one on another agent's key
+    is dropped and changes nothing."""
+    path = tmp_path / "s.toml"
+    text = scenario_text('model = "velocity_tracking"\ngain = 5.0', "")
+    path.write_text(text)
+    world = World(WorldConfig(scenario=load_scenario(path), run_id=RUN,
+                              out_dir=tmp_path / "run", mode="lockstep"),
+                  session=FakeSession(), stop=threading.Event())
+    try:
+        assert world.bodies is not None
+        world.ingest.take(KEYS.agent_events(2), ev("agent/2", "fault",
+                                                   live(1, "gain", value=0.5)))
+        assert world.bodies.params(2.0)["gain"].tolist() == [5.0] * 4  # not its own
+        world.ingest.take(KEYS.agent_events(1), ev("agent/1", "fault",
+                                                   live(1, "gain", value=0.5)))
+        assert world.bodies.params(0.5)["gain"].tolist() == [5.0] * 4  # at = 1.0
+        assert world.bodies.params(2.0)["gain"].tolist() == [0.5, 5.0, 5.0, 5.0]
+    finally:
+        world.recorder.close()
+        os.close(world._lock_fd)

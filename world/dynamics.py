@@ -14,6 +14,7 @@ tick at a constant command (:func:`unicycle_step`, :func:`tracking_step`).
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -169,9 +170,10 @@ class BodyDynamics:
     - velocity_tracking: the velocity reference, integrated exactly by
       :func:`tracking_step` (``max_accel`` saturation included).
 
-    Scheduled ``saturation`` faults switch a limit on (or change it) and ``gain`` faults
-    step the inner loop's gain, for the time they are on (the kinds'
-    :class:`~driftswarm.schema.fault_kinds.BodyEffect`).
+    ``saturation`` faults switch a limit on (or change it) and ``gain`` faults step the
+    inner loop's gain, for the time they are on (the kinds'
+    :class:`~driftswarm.schema.fault_kinds.BodyEffect`): the scheduled ones from the
+    start, live ones from when :meth:`add` is given them (any thread).
 
     Parameters
     ----------
@@ -221,6 +223,8 @@ class BodyDynamics:
         index_of = index_of or {}
         self._faults = [(index_of.get(f.agent, f.agent), f) for f in faults
                         if f.info.body in (BodyEffect.LIMIT, BodyEffect.GAIN)]
+        self._live: list[tuple[int, FaultSpec]] = []
+        self._live_lock = threading.Lock()
         self._active: tuple[int, ...] | None = None
         self._now = dict(self._base)
         self.t = 0.0
@@ -242,8 +246,23 @@ class BodyDynamics:
         """A copy of the inner-loop velocities, or None when no body tracks velocity."""
         return self.vel.copy() if self.track.any() else None
 
+    def add(self, row: int, fault: FaultSpec) -> bool:
+        """A live fault on the body of row ``row`` (thread-safe; it acts from the next
+        step on whose time it covers). False, and nothing changes, for a fault without a
+        body effect."""
+        if fault.info.body is BodyEffect.NONE:
+            return False
+        with self._live_lock:
+            self._live.append((row, fault))
+        return True
+
     def params(self, t: float) -> dict[str, FloatArray]:
         """Limits and gains in force at ``t`` (arrays of shape (n,); ``inf``: no limit)."""
+        if self._live:
+            with self._live_lock:
+                self._faults += self._live
+                self._live = []
+            self._active = None
         active = tuple(k for k, (_, f) in enumerate(self._faults) if f.active(t))
         if active != self._active:
             self._active = active

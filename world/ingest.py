@@ -104,6 +104,9 @@ class Ingest:
         self._lock = threading.Lock()
         self.started = False
         """The startup wait is over (joins are announced one by one from then on)."""
+        self.bodies: Any = None
+        """The world's :class:`~driftswarm.world.dynamics.BodyDynamics` (None without
+        bodies): a live body fault an agent announces is handed to it."""
 
     # --- samples -----------------------------------------------------------------------
     def on_any(self, sample: Any) -> None:
@@ -260,6 +263,8 @@ class Ingest:
         if fault.info.rule is Rule.DOWN and fault.restart_after is not None \
                 and ev.data["phase"] == "start":
             self.crashes.expect(src, fault.at, fault.restart_after)
+        if self.bodies is not None and ev.data["phase"] == "start":
+            self.bodies.add(self.scen.index_of(src), fault)  # saturation, gain; else no-op
 
     def _agent_event_fault(self, ev: Event, src: int) -> Any:
         """The fault an agent's event announces (None if it is not a fault), or a

@@ -173,6 +173,7 @@ class World:
                              self.recorder, self.log, self.event, self.duration,
                              JOIN_EVENTS_MAX)
         self.ingest.state_blocks = self.state_blocks
+        self.ingest.bodies = self.bodies
         self.drops = self.ingest.drops
         self.events = self.ingest.events
 
