@@ -32,3 +32,12 @@ def test_pipe_ping_pong_and_cpu_seconds() -> None:
     before = cpu_seconds(os.getpid())
     assert before is not None and before > 0
     assert cpu_seconds(2**22 + 12345) is None  # no such process
+
+
+def test_body_step_probe_times_every_model() -> None:
+    from bench.body_steps import step_times
+
+    out = step_times(10, reps=3)
+    assert set(out) == {"integrator", "unicycle", "unicycle_limited", "velocity_tracking",
+                        "velocity_tracking_limited", "unicycle_inputs"}
+    assert all(0 < v < 1.0 for v in out.values())
