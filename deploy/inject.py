@@ -32,7 +32,7 @@ from driftswarm.runtime.bus import BusOptions, add_bus_args, bus_options, open_s
 from driftswarm.runtime.helptext import HelpFormatter, description
 from driftswarm.runtime.run_dir import LOCK_NAME, run_dir_locked
 from driftswarm.schema.codec import decode, encode
-from driftswarm.schema.fault_kinds import FAULT_KINDS
+from driftswarm.schema.fault_kinds import BODY_LIMITS, FAULT_KINDS
 from driftswarm.schema.keys import Keys, check_run_id
 from driftswarm.schema.messages import Ack, Inject, WireError
 
@@ -67,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="crash: restart after this many simulation seconds")
     ap.add_argument("--mode", choices=("constant", "random", "malformed"),
                     help="rogue: what the agent sends")
+    ap.add_argument("--limit", choices=tuple(BODY_LIMITS),
+                    help="saturation: the body limit switched on (to --value)")
     ap.add_argument("--at", type=float, help="simulation time to start (default: now)")
     ap.add_argument("--until", type=float, help="simulation time to end")
     ap.add_argument("--for", dest="duration", type=float, help="duration (s) instead of --until")
@@ -79,7 +81,7 @@ def fault_fields(args: argparse.Namespace) -> dict[str, Any]:
     """The ``[[faults]]``-style fields of the request."""
     out: dict[str, Any] = {"kind": args.kind}
     for name in ("value", "std", "seed", "neighbour", "target", "probability",
-                 "restart_after", "mode", "at", "until", "duration"):
+                 "restart_after", "mode", "limit", "at", "until", "duration"):
         val = getattr(args, name)
         if val is not None:
             out[name] = val

@@ -262,3 +262,18 @@ def test_a_live_gain_fault_reaches_the_worlds_bodies(tmp_path: Path) -> None:
     finally:
         world.recorder.close()
         os.close(world._lock_fd)
+
+
+def test_inject_sends_body_faults_and_checks_them_against_the_run(tmp_path: Path) -> None:
+    """``driftswarm inject --kind saturation --limit ... --value ...`` carries the limit;
+    the run's scenario accepts it on a unicycle and refuses a gain fault there."""
+    from driftswarm.deploy.inject import build_parser, check_locally, fault_fields
+
+    (tmp_path / "scenario.toml").write_text(scenario_text('model = "unicycle"', ""))
+    args = build_parser().parse_args([str(tmp_path), "--agent", "2", "--kind", "saturation",
+                                      "--limit", "max_turn_rate", "--value", "0.5"])
+    fields = fault_fields(args)
+    assert fields == {"kind": "saturation", "limit": "max_turn_rate", "value": 0.5}
+    assert check_locally(tmp_path, 2, fields) is None
+    why = check_locally(tmp_path, 2, {"kind": "gain", "value": 0.5})
+    assert why is not None and "needs a velocity_tracking body" in why
