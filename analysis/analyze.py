@@ -521,31 +521,99 @@ def _analyze(run: RunData) -> Analysis:
 
 def body_departure(run: RunData, model: Model) -> dict[str, Any]:
     """How far a run's formation points depart from the unlimited bodies' linear model
-    (:func:`driftswarm.theory.body_loops.linear_trajectory`) started at the run's first
-    recorded state: ``departure_max`` and ``departure_final`` (units, the largest
-    distance of one agent from its modelled point), the inputs the world clipped
-    (``limited_inputs``), and the prediction's notes. With limits that bind this is the
-    price of the limits; without, it is the sampling of the commands (one tick of
-    constant inputs), first order in ``dt``."""
-    from driftswarm.theory.body_loops import body_system, linear_trajectory
-
-    system, _ = body_system(model)
-    t = run.t
-    dt = float(run.scenario.run.dt)
-    uniform = len(t) > 1 and bool(np.allclose(np.diff(t), dt, rtol=1e-6, atol=1e-9))
-    ref = linear_trajectory(model, system, run.positions[0], dt, len(t) - 1) \
-        if uniform else None
-    out: dict[str, Any] = {"limited_inputs": run.meta.get("body_limited"),
-                           "departure_basis": "exact solution of the unlimited bodies' "
-                           "linear model from the first recorded state"}
-    if ref is None:
+    (:func:`driftswarm.theory.body_loops.linear_trajectory`): ``departure_max`` and
+    ``departure_final`` (units, the largest distance of one agent from its modelled
+    point), the inputs the world clipped (``limited_inputs``), and the basis. With faults
+    (scheduled, live, or agents that died) the model is each segment's closed loop
+    (:func:`driftswarm.theory.segments.segment_laws`, the gains a ``gain`` fault sets; a
+    ``saturation`` left out: it is what is measured), started at the recorded state at
+    the segment's start (inner-loop velocities included); a segment without a linear
+    model is not measured (``departure_note``). With limits that bind this is the price
+    of the limits; without, it is the sampling of the commands (one tick of constant
+    inputs), first order in ``dt``."""
+    faults, down = fault_history(run)
+    out: dict[str, Any] = {"limited_inputs": run.meta.get("body_limited")}
+    dist, basis, note = departure(model, run.scenario, run.t, run.positions,
+                                  run.body_velocities, faults, down)
+    out["departure_basis"] = basis
+    if dist is None or not np.any(np.isfinite(dist)):
         out.update(departure_max=None, departure_final=None,
-                   departure_note="not computed: states not evenly spaced or system too "
-                                  "large for the dense model")
-    else:
-        dist = np.linalg.norm(run.positions - ref, axis=2).max(axis=1)
-        out.update(departure_max=float(dist.max()), departure_final=float(dist[-1]))
+                   departure_note=note or "not computed")
+        return out
+    out.update(departure_max=float(np.nanmax(dist)),
+               departure_final=float(dist[-1]) if math.isfinite(dist[-1]) else None)
+    if note:
+        out["departure_note"] = note
     return out
+
+
+def departure(model: Model, scen: Any, t: Any, pos: Any, vel: Any, faults: list[FaultSpec],
+              down: list[tuple[float, float, int]]) -> tuple[Any, str, str | None]:
+    """Per recorded state, the largest distance of one agent from the unlimited bodies'
+    linear model (:func:`body_departure`).
+
+    Parameters
+    ----------
+    model : Model
+    scen : Scenario
+    t : ndarray, shape (T,)
+    pos : ndarray, shape (T, n, m)
+    vel : ndarray, shape (T, n, m), or None
+        Recorded inner-loop velocities.
+    faults, down
+        As :func:`fault_history` gives them.
+
+    Returns
+    -------
+    dist : ndarray, shape (T,), or None
+        NaN for states of segments not measured; None when nothing could be.
+    basis : str
+    note : str or None
+        What was not measured, and why.
+    """
+    from dataclasses import replace
+
+    from driftswarm.schema.fault_kinds import BodyEffect
+    from driftswarm.theory.body_loops import body_system, linear_trajectory
+    from driftswarm.theory.local import closed_loop_from_laws
+    from driftswarm.theory.segments import segment_gains, segment_laws
+
+    dt = float(scen.run.dt)
+    n, m = scen.n, scen.dim
+    if not (len(t) > 1 and bool(np.allclose(np.diff(t), dt, rtol=1e-6, atol=1e-9))):
+        return None, "not computed", "states not evenly spaced"
+    if not (faults or down):
+        system, _ = body_system(model)
+        ref = linear_trajectory(model, system, pos[0], dt, len(t) - 1)
+        if ref is None:
+            return None, "not computed", "system too large for the dense model"
+        return (np.linalg.norm(pos - ref, axis=2).max(axis=1),
+                "exact solution of the unlimited bodies' linear model from the first "
+                "recorded state", None)
+    dist = np.full(len(t), np.nan)
+    skipped: list[str] = []
+    for seg in segments(scen, faults, float(t[-1]), down):
+        k0 = int(np.searchsorted(t, seg.start - 1e-9))
+        k1 = int(np.searchsorted(t, seg.end + 1e-9, side="right")) - 1
+        if k1 <= k0:
+            continue
+        free = replace(seg, faults=[f for f in seg.faults if f.info.body is not BodyEffect.LIMIT])
+        laws, pinned, leaders, notes = segment_laws(model, scen, free)
+        if notes:
+            skipped.append(f"{seg.start:g} .. {seg.end:g} s ({'; '.join(notes)})")
+            continue
+        system = closed_loop_from_laws(laws, n, m, tuple(sorted(pinned)), leaders)
+        ref = linear_trajectory(model, system, pos[k0], dt, k1 - k0,
+                                gains=segment_gains(model, scen, seg),
+                                v0=None if vel is None else vel[k0])
+        if ref is None:
+            return None, "not computed", "system too large for the dense model"
+        dist[k0:k1 + 1] = np.fmax(dist[k0:k1 + 1],
+                                  np.linalg.norm(pos[k0:k1 + 1] - ref, axis=2).max(axis=1))
+    note = ("segments without a linear model, not measured: " + "; ".join(skipped)) \
+        if skipped else None
+    return (dist, "exact solution of each fault segment's unlimited linear model from the "
+                  "recorded state at its start (inner-loop velocities included)", note)
 
 
 def compare_segment(run: RunData, sp: SegmentPrediction) -> SegmentResult:

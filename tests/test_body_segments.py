@@ -277,3 +277,60 @@ def test_inject_sends_body_faults_and_checks_them_against_the_run(tmp_path: Path
     assert check_locally(tmp_path, 2, fields) is None
     why = check_locally(tmp_path, 2, {"kind": "gain", "value": 0.5})
     assert why is not None and "needs a velocity_tracking body" in why
+
+
+# --- analyze: the departure from each segment's linear model -----------------------
+
+def stepped_run(model_table: str, faults: str, dt: float, t_end: float
+                ) -> tuple[object, np.ndarray, np.ndarray, np.ndarray | None]:
+    """A run made here tick by tick as the runtime makes it: each agent's command from
+    the hand-written law at the tick's positions (a unicycle's ``(v, ω)`` from its heading
+    estimate, the heading-bias fault in force), the world's exact body step."""
+    from driftswarm.theory.body_law import unicycle_inputs
+    from driftswarm.world.dynamics import BodyDynamics
+
+    scen = parse_scenario(scenario_text(model_table, faults).replace("[run]",
+                                                                      f"[run]\ndt = {dt!r}"))
+    a, c = hand_law(set())
+    dyn = BodyDynamics([ag.body for ag in scen.agents], 2, scen.faults, scen._index)
+    p = REFS + np.array([[1.0, -0.5], [0.3, 0.8], [-0.7, 0.2], [0.4, 0.4]])
+    steps = round(t_end / dt)
+    ps, vs = [p.copy()], [dyn.vel.copy()]
+    for k in range(steps):
+        u = (-(a @ p.ravel()) + c).reshape(4, 2)
+        if dyn.uni.any():
+            b = np.array([0.4 if (i == 1 and k * dt >= 1.0 - 1e-9) else 0.0 for i in range(4)])
+            u = unicycle_inputs(u, dyn.theta + b, np.full(4, 0.5))
+        p = dyn(p, u, dt)
+        ps.append(p.copy())
+        vs.append(dyn.vel.copy())
+    vel = np.array(vs) if dyn.track.any() else None
+    return scen, np.arange(steps + 1) * dt, np.array(ps), vel
+
+
+@pytest.mark.parametrize(("table", "faults"), [
+    ('model = "velocity_tracking"\ngain = 3.0',
+     '[[faults]]\nagent = 2\nkind = "gain"\nat = 1.0\nvalue = 0.7\n'),
+    ('model = "unicycle"\noffset = 0.5',
+     '[[faults]]\nagent = 2\nkind = "heading_bias"\nat = 1.0\nvalue = 0.4\n'),
+])
+def test_departure_is_from_each_segments_model(table: str, faults: str) -> None:
+    """A gain step (tracking) or a heading-bias step (unicycles) at t = 1: the departure
+    from each segment's model, started at the recorded state (inner-loop velocities
+    included), is the commands' sampling only: it halves with dt (first order); the
+    model of the whole run, blind to the fault, departs far more."""
+    from driftswarm.analysis.analyze import departure
+    from driftswarm.theory.model import build_model
+
+    out = {}
+    for dt in (0.02, 0.01):
+        scen, t, pos, vel = stepped_run(table, faults, dt, 3.0)
+        model = build_model(scen)  # type: ignore[arg-type]
+        dist, basis, note = departure(model, scen, t, pos, vel, list(scen.faults), [])  # type: ignore[attr-defined]
+        assert note is None and "each fault segment" in basis and dist is not None
+        blind, _, _ = departure(model, scen, t, pos, vel, [], [])
+        assert blind is not None
+        out[dt] = (float(np.max(dist)), float(np.max(blind)))
+    ratio = out[0.02][0] / out[0.01][0]
+    assert 1.6 < ratio < 2.4, out
+    assert out[0.01][1] > 10 * out[0.01][0], out

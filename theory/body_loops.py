@@ -479,10 +479,11 @@ def tracking_verdict(system: LinearSwarm, dec: Any, gains: FloatArray,
 
 
 def linear_trajectory(model: Model, system: LinearSwarm, p0: FloatArray, dt: float,
-                      steps: int) -> FloatArray | None:
+                      steps: int, gains: FloatArray | None = None,
+                      v0: FloatArray | None = None) -> FloatArray | None:
     """The unlimited bodies' formation points from ``p0``, sampled every ``dt``: the
     exact solution of the linear model (``q̇ = -A_b q + c_b``; velocity-tracking rows
-    with their inner loop, ``v(0) = 0``), continuous in time.
+    with their inner loop, from ``v0``), continuous in time.
 
     Parameters
     ----------
@@ -494,6 +495,10 @@ def linear_trajectory(model: Model, system: LinearSwarm, p0: FloatArray, dt: flo
         Sampling step (s).
     steps : int
         Samples after ``p0``.
+    gains : ndarray, shape (n,), optional
+        Inner-loop gains (1/s; default the bodies').
+    v0 : ndarray, shape (n, m), optional
+        Inner-loop velocities at the start (default 0; rows of other bodies unused).
 
     Returns
     -------
@@ -505,8 +510,9 @@ def linear_trajectory(model: Model, system: LinearSwarm, p0: FloatArray, dt: flo
     n, m = system.n, system.m
     tracking = np.array([b.model == "velocity_tracking" for b in model.bodies]) \
         if model.bodies is not None else np.zeros(n, dtype=bool)
-    gains = np.array([b.gain for b in model.bodies]) if model.bodies is not None \
-        else np.zeros(n)
+    if gains is None:
+        gains = np.array([b.gain for b in model.bodies]) if model.bodies is not None \
+            else np.zeros(n)
     size = n * m + int(tracking.sum()) * m
     if size + 1 > DENSE_MAX:
         return None
@@ -516,6 +522,8 @@ def linear_trajectory(model: Model, system: LinearSwarm, p0: FloatArray, dt: flo
     phi = sla.expm(big * dt)
     x = np.zeros(size + 1)
     x[:n * m], x[size] = np.ravel(p0), 1.0
+    if v0 is not None:
+        x[n * m:size] = np.asarray(v0, dtype=np.float64)[tracking].ravel()
     out = np.empty((steps + 1, n * m))
     out[0] = x[:n * m]
     for k in range(steps):
