@@ -382,12 +382,15 @@ class Analysis:
 
 
 def _finite_or_none(obj: Any) -> Any:
-    """``obj`` with every non-finite float replaced by None (strict JSON has no NaN)."""
+    """``obj`` as plain JSON values: numpy scalars as Python numbers, every non-finite
+    float replaced by None (strict JSON has no NaN)."""
     if isinstance(obj, dict):
         return {k: _finite_or_none(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
         return [_finite_or_none(v) for v in obj]
-    if isinstance(obj, float | np.floating) and not math.isfinite(float(obj)):
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
         return None
     return obj
 
@@ -705,9 +708,3 @@ def _segment_line(s: SegmentResult) -> str:
     lines += [f"    no comparison: {why}" for why in s.not_compared]
     lines += [f"    CONTRADICTION: {c}" for c in s.contradictions]
     return "\n".join(lines)
-
-
-def _json_default(o: object) -> object:
-    if isinstance(o, np.generic):
-        return o.item()
-    raise TypeError(type(o).__name__)

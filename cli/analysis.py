@@ -31,7 +31,7 @@ def _load(prog: str, run: str) -> RunData | None:
 
 def analyze(argv: list[str]) -> int:
     """``driftswarm analyze RUN [--json] [--tolerance X]``."""
-    from driftswarm.analysis.analyze import EXIT_MISMATCH, _json_default, summary
+    from driftswarm.analysis.analyze import EXIT_MISMATCH, summary
     from driftswarm.analysis.analyze import analyze as analyze_run
 
     prog = "driftswarm analyze"
@@ -54,7 +54,7 @@ def analyze(argv: list[str]) -> int:
     except (OSError, ValueError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps(res.to_json(), default=_json_default) if args.json else summary(res))
+    print(json.dumps(res.to_json()) if args.json else summary(res))
     if args.tolerance is not None:
         worst = res.worst_error
         if not math.isfinite(worst) or worst > args.tolerance:

@@ -94,3 +94,11 @@ def test_a_recording_of_an_older_version_still_analyses(small_run: Path, tmp_pat
     for key in ("velocity", "relative_positions", "velocity_error", "shape_error"):
         assert a[key] == b[key], key
     assert a["predicted"] == b["predicted"] | {"timing": a["predicted"]["timing"]}
+
+
+def test_analyze_json_is_plain_json(small_run: Path) -> None:
+    """``to_json()`` is the CLI's JSON as it stands: no numpy scalar needs a hook, and no
+    NaN reaches strict JSON."""
+    doc = analyze(load_run(small_run)).to_json()
+    text = json.dumps(doc, allow_nan=False)  # raises TypeError on a numpy scalar
+    assert json.loads(text) == doc

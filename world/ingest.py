@@ -30,6 +30,7 @@ are capped in size and rate; what is dropped is recorded cut to
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import time
@@ -121,10 +122,11 @@ class Ingest:
             return
         self.take(key, payload)
 
-    @property
+    @functools.cached_property
     def sample_cap(self) -> int:
         """The largest sample of this run's layout (bytes): a batch of the largest block,
-        a state of every agent, or the largest single message."""
+        a state of every agent, or the largest single message (the layout is fixed for
+        the run: computed once)."""
         rows = max((len(b) for b in self.blocks), default=1)
         return max(BUDGETS["batch"].cap(rows), BUDGETS["event"].cap(),
                    BUDGETS["cmd"].cap(), 1024 + 8 * (self.m + 2) * self.n)
