@@ -237,7 +237,12 @@ def test_limits_carry_the_note_and_analyze_reports_the_departure(
         tmp_path: Path, run_id: str) -> None:
     """A turn-rate limit that binds while the agents turn towards their places: the
     prediction says it is outside the linear theory, and analyze measures the departure
-    from the unlimited bodies' model, larger than without the limit."""
+    from the unlimited bodies' model, larger than without the limit.
+
+    The run without the limit also steps agent 5's heading bias to 0.3 rad at t = 3 s
+    (a live-law fault in the agent): its recording follows each segment's model (the
+    departure from them is the commands' sampling, as without faults), while the model
+    blind to the fault departs from it many times more."""
     text = UNI.read_text().replace('offset = 0.5\n', 'offset = 0.5\nmax_turn_rate = 1.0\n')
     path = tmp_path / "limited.toml"
     path.write_text(text.replace("duration = 100.0", "duration = 6.0"))
@@ -246,11 +251,40 @@ def test_limits_carry_the_note_and_analyze_reports_the_departure(
     notes = js["predicted"]["bodies"]["notes"]
     assert any("outside the linear theory" in x for x in notes)
     assert js["bodies"]["limited_inputs"] > 0
-    free = analyze(load_run_unlimited(tmp_path, run_id)).to_json()
+    free_run = load_run_unlimited(tmp_path, run_id)
+    free = analyze(free_run).to_json()
     assert js["bodies"]["departure_max"] > 2 * free["bodies"]["departure_max"]
+    # the heading-bias step: two predicted segments, the recording on each one's model
+    from driftswarm.analysis.analyze import departure
+
+    segs = free["segments"]
+    assert [s["predicted"]["start"] for s in segs] == [0.0, 3.0]
+    assert all(s["predicted"]["predicted"] and s["predicted"]["stable"] for s in segs)
+    assert segs[0]["predicted"]["velocity"] != segs[1]["predicted"]["velocity"]
+    scen = free_run.scenario
+    model = build_model(scen)
+    dist, basis, note = departure(model, scen, free_run.t, free_run.positions, None,
+                                  list(scen.faults), [])
+    blind, _, _ = departure(model, scen, free_run.t, free_run.positions, None, [], [])
+    assert note is None and "each fault segment" in basis
+    assert free["bodies"]["departure_max"] == pytest.approx(float(np.max(dist)), rel=1e-12)
+    after = free_run.t > 3.0 + 1.0
+    assert np.max(blind[after]) > 5 * np.max(dist[after])
+
+
+HEADING_STEP = """
+[[faults]]
+agent = 5
+kind = "heading_bias"
+at = 3.0
+value = 0.3
+"""
 
 
 def load_run_unlimited(tmp_path: Path, run_id: str) -> RunData:
-    """The same run without the limit (a second lockstep run)."""
-    return lockstep(tmp_path / "free", run_id + "-free", UNI, "--duration", "6",
+    """The same run without the limit, with agent 5's heading bias stepped to 0.3 rad at
+    t = 3 s (a second lockstep run)."""
+    path = tmp_path / "free.toml"
+    path.write_text(UNI.read_text() + HEADING_STEP)
+    return lockstep(tmp_path / "free", run_id + "-free", path, "--duration", "6",
                     "--agents-per-process", "3")
