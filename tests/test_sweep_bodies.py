@@ -112,3 +112,22 @@ def test_bad_body_options_exit_2_with_one_line(path: Path, args: list[str], word
         main([str(path), *args, "--workers", "1"])
     assert exc.value.code == 2
     assert words in capsys.readouterr().err.strip().splitlines()[-1]
+
+
+def test_body_model_travels_to_workers() -> None:
+    """Workers get the model pickled (spawn, Dask): the copy evaluates a unit alike."""
+    import pickle
+
+    from driftswarm.analysis.body_maps import BodyPoint, body_draws, body_model
+
+    for path, point in ((TRACKING, BodyPoint(0.1, 0.4, gain=0.03)),
+                        (UNICYCLES, BodyPoint(0.1, 0.2, heading_bias_spread=0.8))):
+        scen = load_scenario(path)
+        bm = body_model(scen)
+        draws = body_draws(scen, point, 12, 3)
+        a, b = bm.evaluate(draws), pickle.loads(pickle.dumps(bm)).evaluate(draws)
+        np.testing.assert_array_equal(a.stable, b.stable)
+        np.testing.assert_array_equal(a.speed, b.speed)
+        assert b.kappa_critical is None
+        piece = draws[3:7]
+        np.testing.assert_array_equal(bm.evaluate(piece).stable, a.stable[3:7])
