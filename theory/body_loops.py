@@ -406,7 +406,7 @@ def _augmented_modes(f: FloatArray, zeros: int
     rho = max(float(np.max(np.abs(ev))), 1.0)
     order = np.argsort(np.abs(ev))
     gone, rest = ev[order[:zeros]], ev[order[zeros:]]
-    out = -rest[np.lexsort((rest.imag, rest.real))] if rest.size else rest
+    out = (0.0 - rest[np.lexsort((rest.imag, rest.real))]) if rest.size else rest
     if gone.size and float(np.max(np.abs(gone))) > 1e-6 * rho:
         return None, out, ("undecided: the augmented system has fewer zero modes than the "
                            "groups' translations")
