@@ -30,11 +30,12 @@ from driftswarm.analysis.sweep_workers import AnyWorkers, cpu_idle_times, idle_c
 from driftswarm.schema.scenario import Scenario, scenario_to_toml
 from driftswarm.schema.scenario import with_sensors as scenario_with_sensors
 from driftswarm.theory.robustness import (
-    KAPPA_CRITICAL_BASIS,
     BatchModel,
     DrawResults,
     Draws,
+    concatenate_results,
     draw_sensors,
+    kappa_critical_basis,
     quantiles,
     wilson_interval,
 )
@@ -60,6 +61,12 @@ class SweepSummary:
         Fraction of draws whose κ_critical is below the scenario's |κ|.
     kappa_critical : dict or None
         p05/p50/p95 of κ_critical over the draws where it is finite.
+    kappa_critical_basis : str or None
+        How each draw's κ_critical is found (exact, or a certified lower bound).
+    kappa_exceeds_critical_bounds : list of float or None
+        ``[lo, hi]``: the true fraction of draws with κ_critical below |κ| is proven to
+        lie in it (draws whose upper bound is below |κ|, whose lower bound is); both
+        equal ``kappa_exceeds_critical`` where κ_critical is exact.
     draws_per_s : float
         Wall-clock throughput of the evaluation.
     workers : int
@@ -86,6 +93,8 @@ class SweepSummary:
     draws_per_s: float
     workers: int = 1
     draws_per_cpu_s: float = math.nan
+    kappa_critical_basis: str | None = None
+    kappa_exceeds_critical_bounds: list[float] | None = None
     check: list[dict[str, Any]] = field(default_factory=list)
 
     @property
@@ -104,8 +113,9 @@ class SweepSummary:
         }
         if self.kappa is not None:
             out.update(kappa=self.kappa, kappa_exceeds_critical=self.kappa_exceeds_critical,
+                       kappa_exceeds_critical_bounds=self.kappa_exceeds_critical_bounds,
                        kappa_critical=self.kappa_critical,
-                       kappa_critical_basis=KAPPA_CRITICAL_BASIS)
+                       kappa_critical_basis=self.kappa_critical_basis)
         if self.check:
             out["check"] = self.check
         out["workers"] = self.workers
@@ -180,15 +190,7 @@ def evaluate_draws(bm: BatchModel, draws: Draws, workers: AnyWorkers | None = No
     cpu_total = time.process_time() - c0 + worker_cpu
     done = [p for p in parts if p is not None]
     assert len(done) == len(units)
-    kc = None if done[0].kappa_critical is None else np.concatenate(
-        [p.kappa_critical for p in done if p.kappa_critical is not None])
-    basis = None if done[0].basis is None else np.concatenate(
-        [p.basis for p in done if p.basis is not None])
-    res = DrawResults(np.concatenate([p.stable for p in done]),
-                      np.concatenate([p.speed for p in done]),
-                      np.concatenate([p.shape_error for p in done]),
-                      np.concatenate([p.velocity for p in done]), kc, basis)
-    return res, wall, cpu_total
+    return concatenate_results(done), wall, cpu_total
 
 
 def run_draws(bm: BatchModel, n: int, m: int, count: int, scale_spread: float,
@@ -208,17 +210,22 @@ def summarize_draws(scen: Scenario, res: DrawResults, scale_spread: float,
     """The statistics of a set of evaluated draws (``wall`` and ``cpu`` seconds of the
     evaluation by ``workers`` processes)."""
     ok = res.stable
-    kappa = kexc = kcq = None
+    kappa = kexc = kcq = kbasis = kbounds = None
     if res.kappa_critical is not None and scen.maneuver is not None:
         kappa = scen.maneuver.kappa if scen.maneuver.kappa is not None else 1.0
         kexc = float(np.mean(res.kappa_critical < abs(kappa)))
+        upper = res.kappa_critical if res.kappa_critical_upper is None \
+            else res.kappa_critical_upper
+        kbounds = [float(np.mean(upper < abs(kappa))), kexc]
         finite = res.kappa_critical[np.isfinite(res.kappa_critical)]
         kcq = quantiles(finite)
+        kbasis = kappa_critical_basis(scen.n, scen.dim)
     return SweepSummary(
         draws=len(ok), scale_spread=scale_spread, rotation_spread=rotation_spread,
         seed=seed, unstable=int((~ok).sum()), speed=quantiles(res.speed[ok]),
         shape_error=quantiles(res.shape_error[ok]), kappa=kappa,
-        kappa_exceeds_critical=kexc, kappa_critical=kcq,
+        kappa_exceeds_critical=kexc, kappa_critical=kcq, kappa_critical_basis=kbasis,
+        kappa_exceeds_critical_bounds=kbounds,
         draws_per_s=len(ok) / wall if wall > 0 else math.inf, workers=workers,
         draws_per_cpu_s=len(ok) / cpu if cpu > 0 else math.nan)
 
@@ -366,6 +373,10 @@ def text_summary(scen: Scenario, s: SweepSummary) -> str:
     if s.kappa is not None:
         lines.append(f"kappa         {s.kappa:g} exceeds kappa_critical in "
                      f"{s.kappa_exceeds_critical:.4f} of the draws")
+        bounds = s.kappa_exceeds_critical_bounds
+        if bounds is not None and bounds[0] != bounds[1]:
+            lines[-1] += (f" (at least {bounds[0]:.4f}: kappa_critical is a certified lower "
+                          "bound)")
     for row in s.check:
         meas = row.get("measured_velocity")
         lines.append(f"check draw {row['draw']}: predicted {np.round(row['predicted_velocity'], 6)}"

@@ -3,7 +3,10 @@
 Rows for the paper's tree (n = 9) and a 100-agent grid tree, with misalignments inside
 the cone certificate (R = 0.2 rad: no computation needed) and beyond it (R = 2 rad:
 nearly every draw unstable; R = 1.7 rad at n = 100: about half stable, the costly case
-for an exact test). Each row is timed ``--repeats`` times after a warm-up and shows the
+for an exact test); and two moving formations (``square_maneuver.toml``, n = 4, and the
+3D ``tetra3d.toml``, n = 5), where each draw's κ_critical is solved too (exact, by the
+crossing of ``driftswarm.theory.crossing``, as ``predict``: the costly part of these
+rows). Each row is timed ``--repeats`` times after a warm-up and shows the
 median and the best wall-clock rate, the median rate per CPU second of this process
 (single-threaded BLAS: what an otherwise idle core gives; on a machine shared with other
 work the wall-clock rate is lower by the share of a core this process got), and how the
@@ -157,7 +160,11 @@ def table(args: argparse.Namespace, tmp: Path) -> None:
     big_path = tmp / "g100.toml"
     write_grid_tree(big_path, 100)
     big = load_scenario(big_path)
-    paths = {paper.name: paper_path, big.name: big_path}
+    square_path = ROOT / "scenarios" / "square_maneuver.toml"
+    tetra_path = ROOT / "scenarios" / "tetra3d.toml"
+    square, tetra = load_scenario(square_path), load_scenario(tetra_path)
+    paths = {paper.name: paper_path, big.name: big_path, square.name: square_path,
+             tetra.name: tetra_path}
     threads = os.environ["OPENBLAS_NUM_THREADS"]
     print(f"# driftswarm sweep bench on {platform.machine()}, {os.cpu_count()} cores, "
           f"Python {platform.python_version()}, OPENBLAS_NUM_THREADS={threads}; "
@@ -174,7 +181,10 @@ def table(args: argparse.Namespace, tmp: Path) -> None:
             (big, 0.2, small, ">= 1,000"), (big, 2.0, small, ">= 1,000"),
             # the costly case on a sweep's usual size (a map's cell, --check's source):
             # at 2,000 draws the workers' start-up is a third of the command's time
-            (big, 1.7, max(small, args.draws // 2), ">= 1,000"))
+            (big, 1.7, max(small, args.draws // 2), ">= 1,000"),
+            # moving: κ_critical of every draw
+            (square, 0.5, max(500, args.draws // 20), "-"),
+            (tetra, 0.5, max(500, args.draws // 20), "-"))
     for scen, r, count, target in rows:
         load0 = os.getloadavg()[0]
         rates, cpu_rates, p_un, share = timed(scen, count, r, args.repeats)

@@ -8,6 +8,7 @@ import json
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from driftswarm.analysis.robustness_map import evaluate_draws, make_draws
@@ -19,6 +20,7 @@ from tests.procs import ROOT
 from tests.test_sweep_workers import assert_same
 
 PAPER = ROOT / "scenarios" / "paper_tree9.toml"
+SQUARE = ROOT / "scenarios" / "square_maneuver.toml"
 
 
 @pytest.fixture(scope="module")
@@ -52,6 +54,15 @@ def test_dask_sweep_equals_a_local_one_bit_for_bit(scheduler: str) -> None:
         remote, _, _ = evaluate_draws(bm, draws, procs, bar, unit=200)  # 5 units, any order
     assert bar.n == 900
     assert not local.stable.all() and local.stable.any()  # both outcomes are compared
+    assert_same(local, remote)
+    # a moving formation: each draw's κ_critical (the crossing of theory.crossing) too
+    bm = BatchModel(build_model(load_scenario(SQUARE)))
+    draws = make_draws(bm.n, bm.m, 60, 0.1, 1.8, seed=5)
+    local, _, _ = evaluate_draws(bm, draws, None, unit=25)
+    with sweep_workers(bm, 1, 3, scheduler=scheduler) as procs:
+        assert procs is not None
+        remote, _, _ = evaluate_draws(bm, draws, procs, unit=25)
+    assert local.kappa_critical is not None and np.isfinite(local.kappa_critical).any()
     assert_same(local, remote)
 
 

@@ -28,7 +28,8 @@ from tests.procs import ROOT
 from tests.test_hurwitz import grid_tree, grid_tree_text
 
 SCEN = ROOT / "scenarios"
-FIELDS = ("stable", "speed", "shape_error", "velocity", "kappa_critical", "basis")
+FIELDS = ("stable", "speed", "shape_error", "velocity", "kappa_critical", "basis",
+          "kappa_critical_upper")
 
 
 def assert_same(a: DrawResults, b: DrawResults) -> None:

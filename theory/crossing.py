@@ -158,33 +158,76 @@ def first_crossing(y_b: FloatArray, y_l: FloatArray) -> Crossing:
 
 def _certified(y_b: FloatArray, y_l: FloatArray) -> Crossing:
     """The Lyapunov-certified scan (module docstring)."""
-    n = y_b.shape[0]
-    eye = np.eye(n)
-    s = 0.0
-    for _ in range(CERTIFIED_STEPS):
-        y = y_b - s * y_l
-        try:
-            p = sla.solve_continuous_lyapunov(y.T, 2.0 * eye)  # Yᵀ P + P Y = 2I
-        except (np.linalg.LinAlgError, ValueError):
-            break
-        p = 0.5 * (p + p.T)
-        res = float(np.linalg.norm(y.T @ p + p @ y - 2.0 * eye, 2))
-        try:
-            np.linalg.cholesky(p)
-        except np.linalg.LinAlgError:
-            break
-        lam_min = float(np.linalg.eigvalsh(p)[0])
-        if not (res < 1.0 and lam_min > 0.0):
-            break
-        # Yᵀ P + P Y ⪰ (2 − res) I: a perturbation E keeps it positive while 2‖PE‖ < 2 − res
-        step = 0.999 * (1.0 - 0.5 * res) / float(np.linalg.norm(p @ y_l, 2))
-        if not math.isfinite(step):
-            return Crossing(math.inf, "certified: the maneuver term does not move the "
-                            "spectrum", False)
-        s_next = s + step
-        if step < CERTIFIED_TOL * s_next:
-            return Crossing(s_next, BASIS_CERTIFIED, False)
-        s = s_next
+    s, why = certified_reach(y_b, y_l, math.inf)
+    if why == "moves nothing":
+        return Crossing(math.inf, "certified: the maneuver term does not move the "
+                        "spectrum", False)
+    if why == "converged":
+        return Crossing(s, BASIS_CERTIFIED, False)
     if s == 0.0:
         return Crossing(None, "undecided: no Lyapunov certificate at kappa -> 0", False)
-    return Crossing(s, BASIS_CERTIFIED + f"; stopped after {CERTIFIED_STEPS} steps", False)
+    if why == "steps":
+        return Crossing(s, BASIS_CERTIFIED + f"; stopped after {CERTIFIED_STEPS} steps", False)
+    return Crossing(s, BASIS_CERTIFIED, False)
+
+
+def lyapunov_radius(y: FloatArray, y_l: FloatArray) -> float | None:
+    """A length r such that ``Y − t Y_Λ`` is stable for every ``|t| ≤ r``, proved by the
+    Lyapunov matrix of Y (module docstring); None where Y gives no certificate (the
+    solve fails, its residual is not below 1, or P is not positive definite); ``inf``
+    where ``Y_Λ = 0``.
+
+    Parameters
+    ----------
+    y, y_l : ndarray, shape (N, N)
+        The deflated matrix at the point and the maneuver term.
+    """
+    eye = np.eye(y.shape[0])
+    try:
+        p = sla.solve_continuous_lyapunov(y.T, 2.0 * eye)  # Yᵀ P + P Y = 2I
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    p = 0.5 * (p + p.T)
+    res = float(np.linalg.norm(y.T @ p + p @ y - 2.0 * eye, 2))
+    try:
+        np.linalg.cholesky(p)
+    except np.linalg.LinAlgError:
+        return None
+    lam_min = float(np.linalg.eigvalsh(p)[0])
+    if not (res < 1.0 and lam_min > 0.0):
+        return None
+    # Yᵀ P + P Y ⪰ (2 − res) I: a perturbation E keeps it positive while 2‖PE‖ < 2 − res
+    norm = float(np.linalg.norm(p @ y_l, 2))
+    return 0.999 * (1.0 - 0.5 * res) / norm if norm > 0.0 else math.inf
+
+
+def certified_reach(y_b: FloatArray, y_l: FloatArray, target: float,
+                    steps: int = CERTIFIED_STEPS) -> tuple[float, str]:
+    """How far Lyapunov steps from s = 0 prove ``Y_B − s Y_Λ`` stable: every s in
+    ``(0, reach]`` is (module docstring).
+
+    The steps go on until reach ≥ ``target``, a step is below :data:`CERTIFIED_TOL` of
+    reach, no certificate is found, or after ``steps`` steps.
+
+    Returns
+    -------
+    reach : float
+        0.0 if Y_B itself gives no certificate; ``inf`` if Y_Λ moves nothing.
+    why : str
+        ``"target"``, ``"converged"`` (steps below the tolerance), ``"no certificate"``,
+        ``"steps"`` or ``"moves nothing"``.
+    """
+    s = 0.0
+    for _ in range(steps):
+        step = lyapunov_radius(y_b - s * y_l, y_l)
+        if step is None:
+            return s, "no certificate"
+        if not math.isfinite(step):
+            return math.inf, "moves nothing"
+        s_next = s + step
+        if step < CERTIFIED_TOL * s_next:
+            return s_next, "converged"
+        s = s_next
+        if s >= target:
+            return s, "target"
+    return s, "steps"

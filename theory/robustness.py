@@ -44,6 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from driftswarm.theory.cayley_powers import STABLE, UNSTABLE, hurwitz_dense
+from driftswarm.theory.crossing import certified_reach, first_crossing
 from driftswarm.theory.model import Model
 from driftswarm.theory.tree_elimination import TreeElimination, TreeMatrix, hurwitz_tree
 
@@ -61,14 +62,12 @@ SMALL_BISECTION = 6
 dense spectrum: within 1e-3 of the boundary LAPACK is then faster than the squarings
 (15 µs against 17 µs for 6 × 6 real matrices; from 8 rows on the exact test is faster)."""
 
-KAPPA_CRITICAL_BASIS = (
-    "grid scan, not exact: geometric steps of factor 10^(7/60) = 1.31 over "
-    "[1e-3, 1e4] |kappa|, then bisection to 1e-3 relative, each point decided exactly; a "
-    "window of instability narrower than one step can be stepped over, so a draw's "
-    "kappa_critical can be too high (and kappa_exceeds_critical too low). Each draw's "
-    "stability at kappa itself (p_unstable) is decided exactly. predict's kappa_critical "
-    "is exact (driftswarm.theory.crossing)")
-"""How the sweep's per-draw κ_critical is found, and how far it can be off."""
+SWEEP_BIALTERNATE_LIMIT = 300
+"""Largest order N(N − 1)/2 (N = (n − 1)m) of the bialternate pencil solved per draw for
+an exact κ_critical (N ≤ 25: 13 agents in 2D, 9 in 3D); above it a certified bracket."""
+
+SWEEP_CERTIFIED_STEPS = 40
+"""Most Lyapunov steps per draw of the certified bracket."""
 
 BASIS_CERTIFICATE = 0
 """``DrawResults.basis``: stable by the cone certificate (κ = 0, every angle < 90°)."""
@@ -163,10 +162,15 @@ class DrawResults:
     velocity : ndarray, shape (B, m)
         ṽ (NaN where unstable).
     kappa_critical : ndarray, shape (B,) or None
-        With a maneuver (``inf``: no crossing up to 10⁴ |κ|).
+        With a maneuver (``|κ|`` units): exact, or a certified lower bound
+        (:func:`kappa_critical_basis`); ``0``: unstable already as s → 0; ``inf``: no
+        crossing for any s > 0 (exact).
     basis : ndarray of int8, shape (B,) or None
         How each draw's stability was decided (:data:`BASIS_CERTIFICATE`,
         :data:`BASIS_CAYLEY`, :data:`BASIS_SPECTRUM`).
+    kappa_critical_upper : ndarray, shape (B,) or None
+        A proven upper bound on each draw's κ_critical (equal to ``kappa_critical``
+        where that is exact; ``inf`` where no instability was found).
     """
 
     stable: NDArray[np.bool_]
@@ -175,6 +179,7 @@ class DrawResults:
     velocity: FloatArray
     kappa_critical: FloatArray | None
     basis: NDArray[np.int8] | None = None
+    kappa_critical_upper: FloatArray | None = None
 
 
 def _complex_blocks(blocks: FloatArray) -> NDArray[np.complex128] | None:
@@ -400,10 +405,11 @@ class BatchModel:
         z = p[:, self.graph.tails] - p[:, self.graph.heads]
         return v, np.linalg.norm(z - self.zstar[None], axis=2).max(axis=1)
 
-    def kappa_critical(self, sensors: FloatArray, rel_tol: float = 1e-3) -> FloatArray:
-        """Each draw's κ_critical (``|κ|`` units; 0 if unstable at s → 0, inf if no
-        crossing up to 10⁴ |κ|), batched over the draws (in chunks): the midpoint of the
-        last bracket ``[lo, hi]`` with ``hi − lo ≤ rel_tol · hi``.
+    def kappa_critical(self, sensors: FloatArray) -> FloatArray:
+        """Each draw's κ_critical (``|κ|`` units): the lower end of
+        :meth:`kappa_critical_bracket` (exact where the draws are small enough for the
+        bialternate pencil, :data:`SWEEP_BIALTERNATE_LIMIT`; else a certified lower
+        bound).
 
         Where the crossing is through 0, κ_critical does not depend on the sensors:
         ``A(s) = D_x (L̄ − sΛ̂)`` with ``D_x`` invertible, so A(s) gains a zero eigenvalue
@@ -411,13 +417,67 @@ class BatchModel:
         the square maneuver (``square_maneuver.toml``, κ = 0.1) that is at s = 1 = 10 κ:
         ``L̄ − sΛ̂ = (B̄ − sM̂) B̄ᵀ`` and at s = 1 the x columns of ``B̄ − sM̂`` of the
         edges (2, 3), (1, 4) (``μ = −I`` at the tail, ``diag(1, 0)`` at the head) and
-        (1, 2) (μ = 0) become dependent. Every draw that stays stable up to there (all
-        draws up to R ≈ 1.5 rad) reports the same bracket's midpoint, 0.99998 for 1."""
-        step = self.chunk()
-        return np.concatenate([self._kappa_critical(sensors[lo:lo + step], rel_tol)
-                               for lo in range(0, len(sensors), step)])
+        (1, 2) (μ = 0) become dependent: every draw that stays stable up to there (all
+        draws up to R ≈ 1.5 rad) has κ_critical 1."""
+        return self.kappa_critical_bracket(sensors)[0]
 
-    def _kappa_critical(self, sensors: FloatArray, rel_tol: float) -> FloatArray:
+    @property
+    def kappa_critical_exact(self) -> bool:
+        """Whether :meth:`kappa_critical_bracket` solves each draw's pencils exactly
+        (:data:`SWEEP_BIALTERNATE_LIMIT`)."""
+        size = (self.n - 1) * self.m
+        return size * (size - 1) // 2 <= SWEEP_BIALTERNATE_LIMIT
+
+    def kappa_critical_bracket(self, sensors: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Each draw's κ_critical between a proven lower and upper bound (``|κ|`` units;
+        both 0 if unstable already at s → 0; upper ``inf`` where no instability was
+        found), by :mod:`driftswarm.theory.crossing` (module docstring).
+
+        Exact (lower = upper): :func:`~driftswarm.theory.crossing.first_crossing` on each
+        draw's deflated real matrices, as ``predict`` does. Otherwise a certified
+        bracket: the grid scan and bisection of :meth:`_kappa_grid` give a gain
+        ``upper`` at which the draw is unstable (decided exactly, so a crossing lies
+        below it) and one below it within 1e-3 at which it is stable;
+        :func:`~driftswarm.theory.crossing.certified_reach` proves by Lyapunov steps that
+        every gain in ``(0, lower]`` is stable, lower being that stable point where the
+        steps reach it (then ``upper − lower ≤ 10⁻³ upper``), else as far as they
+        reach.
+
+        Returns
+        -------
+        lower, upper : ndarray, shape (B,)
+        """
+        assert self.maneuver is not None
+        sign = math.copysign(1.0, self.maneuver.kappa)
+        step = self.chunk()
+        lows, highs = [], []
+        for lo in range(0, len(sensors), step):
+            chunk = sensors[lo:lo + step]
+            base, lam = self.parts(chunk)
+            assert lam is not None
+            y_b, y_l = self.deflated(base), sign * self.deflated(lam)
+            if self.kappa_critical_exact:
+                val = np.array([_value(first_crossing(y_b[b], y_l[b]).value)
+                                for b in range(len(chunk))])
+                lows.append(val)
+                highs.append(val.copy())
+                continue
+            low, high = self._kappa_grid(chunk)
+            for b in np.flatnonzero(high > 0):
+                reach, _ = certified_reach(y_b[b], y_l[b], low[b], SWEEP_CERTIFIED_STEPS)
+                low[b] = min(low[b], reach)
+            lows.append(low)
+            highs.append(high)
+        return np.concatenate(lows), np.concatenate(highs)
+
+    def _kappa_grid(self, sensors: FloatArray, rel_tol: float = 1e-3
+                    ) -> tuple[FloatArray, FloatArray]:
+        """A geometric scan of s over ``[10⁻³, 10⁴]·|κ|`` (factor 1.31) and bisection to
+        ``rel_tol``, batched over the draws, each point decided exactly (as the draws'
+        stability): per draw the last gain found stable and the first found unstable
+        (``(0, 0)`` if unstable at ``10⁻⁹ |κ|``; ``(10⁴ |κ|, inf)`` if no grid point is
+        unstable). Only the unstable end is proven a bound (a window of instability
+        between two stable points can be stepped over)."""
         assert self.maneuver is not None
         k0 = abs(self.maneuver.kappa)
         sign = math.copysign(1.0, self.maneuver.kappa)
@@ -435,11 +495,10 @@ class BatchModel:
                 return np.asarray(self.rates(a) <= 0)
             return ~self.stability(a)[0]
 
-        out = np.full(bsz, np.inf)
         lo = np.zeros(bsz)
-        hi = np.full(bsz, np.nan)
+        hi = np.full(bsz, np.inf)
         start = unstable_at(np.arange(bsz), 1e-9 * k0)
-        out[start] = 0.0
+        hi[start] = 0.0
         open_ = ~start
         for s in k0 * np.geomspace(1e-3, 1e4, 61):
             idx = np.flatnonzero(open_)
@@ -449,16 +508,14 @@ class BatchModel:
             hi[idx[bad]] = s
             lo[idx[~bad]] = s
             open_[idx[bad]] = False
-        todo = np.flatnonzero(np.isfinite(hi))
+        todo = np.flatnonzero(np.isfinite(hi) & (hi > 0))
         while len(todo):
             mid = 0.5 * (lo[todo] + hi[todo])
             bad = unstable_at(todo, mid, near=True)
             lo[todo[~bad]] = mid[~bad]
             hi[todo[bad]] = mid[bad]
             todo = todo[hi[todo] - lo[todo] > rel_tol * hi[todo]]
-        done = np.isfinite(hi)
-        out[done] = 0.5 * (lo[done] + hi[done])
-        return out
+        return lo, hi
 
     def evaluate(self, draws: Draws) -> DrawResults:
         """Stability, drift, shape error (and κ_critical) of every draw (in chunks, but for
@@ -469,13 +526,7 @@ class BatchModel:
         parts = [self._evaluate(draws[lo:lo + step]) for lo in range(0, len(draws), step)]
         if len(parts) == 1:
             return parts[0]
-        kc = None if parts[0].kappa_critical is None else np.concatenate(
-            [p.kappa_critical for p in parts if p.kappa_critical is not None])
-        return DrawResults(np.concatenate([p.stable for p in parts]),
-                           np.concatenate([p.speed for p in parts]),
-                           np.concatenate([p.shape_error for p in parts]),
-                           np.concatenate([p.velocity for p in parts]), kc,
-                           np.concatenate([p.basis for p in parts if p.basis is not None]))
+        return concatenate_results(parts)
 
     def _evaluate(self, draws: Draws) -> DrawResults:
         sensors = draws.sensors
@@ -504,8 +555,44 @@ class BatchModel:
         if len(ok):
             v[ok], err[ok] = (self.steady_consensus(sensors[ok]) if a is None
                               else self.steady(a[ok]))
-        kc = self.kappa_critical(sensors) if self.maneuver is not None else None
-        return DrawResults(stable, np.linalg.norm(v, axis=1), err, v, kc, basis)
+        kc = kc_up = None
+        if self.maneuver is not None:
+            kc, kc_up = self.kappa_critical_bracket(sensors)
+        return DrawResults(stable, np.linalg.norm(v, axis=1), err, v, kc, basis, kc_up)
+
+
+def concatenate_results(parts: list[DrawResults]) -> DrawResults:
+    """The results of consecutive sets of draws as one (in order)."""
+    def cat(name: str) -> Any:
+        arrays = [getattr(p, name) for p in parts]
+        return None if arrays[0] is None else np.concatenate(arrays)
+
+    return DrawResults(cat("stable"), cat("speed"), cat("shape_error"), cat("velocity"),
+                       cat("kappa_critical"), cat("basis"), cat("kappa_critical_upper"))
+
+
+def _value(found: float | None) -> float:
+    """A crossing's value as a per-draw entry (None, undecided, cannot occur within
+    :data:`SWEEP_BIALTERNATE_LIMIT`; NaN if it did)."""
+    return math.nan if found is None else found
+
+
+def kappa_critical_basis(n: int, m: int) -> str:
+    """How the sweep's per-draw κ_critical of n agents in dimension m is found, and how
+    far it can be off (:meth:`BatchModel.kappa_critical_bracket`)."""
+    size = (n - 1) * m
+    if size * (size - 1) // 2 <= SWEEP_BIALTERNATE_LIMIT:
+        return ("exact, per draw: the crossing of predict (driftswarm.theory.crossing: "
+                "smallest positive generalised eigenvalue of the reduced pencil or of its "
+                "bialternate product at which an eigenvalue reaches the imaginary axis)")
+    return ("certified lower bound, per draw: every kappa in (0, kappa_critical] is proven "
+            "stable by Lyapunov steps (driftswarm.theory.crossing.certified_reach), up to "
+            "a kappa found stable just below one found unstable (geometric scan, factor "
+            "1.31, and bisection to 1e-3, each point decided exactly), so the true value "
+            "lies in [kappa_critical, kappa_critical_upper], within 1e-3 where the steps "
+            f"reach that point; the bialternate pencil (order {size * (size - 1) // 2}) "
+            f"is solved per draw only up to order {SWEEP_BIALTERNATE_LIMIT}. "
+            "kappa_exceeds_critical_bounds bounds the fraction")
 
 
 def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
