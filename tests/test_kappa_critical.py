@@ -4,9 +4,9 @@ For random maneuver systems (2D and 3D, trees and cycles, distorted sensors) the
 gain s is assembled from the agents' own laws (``closed_loop_from_laws`` with every
 ``κμ_ij`` rescaled to ``s·sign(κ)·μ_ij``; the loop is affine in s, so two assemblies give
 all of them) and its dense spectrum scanned on a geometric grid 100× finer than the
-grid ``predict`` used (ratio 1.12^(1/100)) over [10⁻³, 10⁴]·|κ|. κ_critical must lie
-below every unstable grid point and above every stable one below it, and, where it is
-finite, an eigenvalue of the loop must sit on the imaginary axis there.
+grid ``predict`` used (ratio 1.12^(1/100)) over [10⁻³, 10⁴]·|κ| up to κ_critical. Every
+grid point below κ_critical must be stable (so κ_critical lies below every unstable one),
+and, where it is finite, an eigenvalue of the loop must sit on the imaginary axis there.
 """
 
 from __future__ import annotations
@@ -71,17 +71,27 @@ def loops(scen: Scenario) -> tuple[np.ndarray, np.ndarray, float]:
     return a0, a1, abs(scen.maneuver.kappa)
 
 
+def deflate(a: np.ndarray, m: int) -> np.ndarray:
+    """``A_FF − (1 ⊗ I_m) A_0F`` (agent 0 as reference) of a loop with ``A (1 ⊗ I_m) = 0``
+    (shape (..., nm, nm)): in the coordinates ``p_i − p_0`` the translations are gone, and
+    what is left has exactly A's other eigenvalues."""
+    k = a.shape[-1] // m - 1
+    return np.asarray(a[..., m:, m:] - np.tile(a[..., :m, m:], (k, 1)))
+
+
 def brute_rates(scen: Scenario, grid: np.ndarray) -> np.ndarray:
-    """``min Re λ`` of the non-zero eigenvalues of the agents' loop at each gain."""
+    """``min Re λ`` of the non-zero eigenvalues of the agents' loop at each gain (the
+    dense spectrum of the loop without its m translations, :func:`deflate`)."""
     a0, a1, k0 = loops(scen)
     m = scen.dim
+    ones = np.tile(np.eye(m), (scen.n, 1))
+    assert np.abs(a0 @ ones).max() < 1e-12 and np.abs(a1 @ ones).max() < 1e-12
+    y0, y1 = deflate(a0, m), deflate(a1, m)
     out = np.empty(len(grid))
     for lo in range(0, len(grid), 2000):
         s = grid[lo:lo + 2000]
-        stack = a0[None] + (s / k0)[:, None, None] * (a1 - a0)[None]
-        ev = np.linalg.eigvals(stack)
-        order = np.argsort(np.abs(ev), axis=1)[:, m:]
-        out[lo:lo + 2000] = np.take_along_axis(ev, order, axis=1).real.min(axis=1)
+        stack = y0[None] + (s / k0)[:, None, None] * (y1 - y0)[None]
+        out[lo:lo + 2000] = np.linalg.eigvals(stack).real.min(axis=1)
     return out
 
 
@@ -94,6 +104,9 @@ def check(scen: Scenario) -> tuple[float | None, str]:
     k0 = abs(model.maneuver.kappa)
     ratio = 1.12 ** (1.0 / 100.0)
     grid = k0 * np.exp(np.arange(math.log(1e-3), math.log(1e4), math.log(ratio)))
+    # the gains above κ_critical decide nothing below: the first unstable one is either
+    # below κ_critical (found here) or above it (nothing to assert)
+    grid = grid[grid <= kc * (1 + 1e-9)]
     rates = brute_rates(scen, grid)
     bad = np.flatnonzero(rates <= 0.0)
     if len(bad):
