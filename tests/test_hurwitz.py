@@ -321,7 +321,7 @@ def test_kappa_critical_per_draw_in_complex_form() -> None:
     batch = bm.kappa_critical(draws.sensors)
     for b in range(len(draws)):
         one = kappa_critical(model.graph, model.p_star, model.maneuver, draws.sensors[b])
-        assert one is not None and np.isclose(batch[b], one, rtol=2e-3), (batch[b], one)
+        assert one is not None and np.isclose(batch[b], one, rtol=1e-9), (batch[b], one)
 
 
 def test_square_3m_within_its_rounding_bound() -> None:

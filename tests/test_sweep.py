@@ -89,7 +89,7 @@ def test_kappa_critical_per_draw_matches_the_single_system_scan() -> None:
     batch = BatchModel(model).kappa_critical(draws.sensors)
     for b in range(len(draws)):
         one = kappa_critical(model.graph, model.p_star, model.maneuver, draws.sensors[b])
-        assert one is not None and math.isclose(batch[b], one, rel_tol=1e-3)
+        assert one is not None and math.isclose(batch[b], one, rel_tol=1e-9)
 
 
 def test_square_maneuver_kappa_critical_is_the_sensor_free_zero_crossing() -> None:
@@ -101,7 +101,7 @@ def test_square_maneuver_kappa_critical_is_the_sensor_free_zero_crossing() -> No
     assert scen.maneuver is not None and scen.maneuver.kappa == 0.1
     draws = draw_sensors(scen.n, 2, 8, 0.2, 1.0, np.random.default_rng(4))
     batch = BatchModel(build_model(scen)).kappa_critical(draws.sensors)
-    np.testing.assert_allclose(batch, 1.0, rtol=1e-3)
+    np.testing.assert_allclose(batch, 1.0, rtol=1e-9)
     for b in range(len(draws)):
         rates = {}
         for factor in (9.9, 10.0, 10.1):

@@ -25,11 +25,15 @@ real matrix of shape (B, n·m, n·m) is used.
 - drift and shape: one agent grounded, ``W_F = −A_FF⁻ᵀ A_PFᵀ`` spans the left null space,
   ``ṽ = (Wᵀ(1 ⊗ I))⁻¹ Wᵀ c`` and ``A_FF p̃_F = (c − 1 ⊗ ṽ)_F``; the shape error is
   ``max_k |z̃_k − z*_k|`` (without a maneuver in closed form instead);
-- with a maneuver, κ_critical of each draw: a geometric scan of ``s`` over
-  ``[10⁻³, 10⁴]·|κ|`` and bisection to 1e-3 relative, batched over the draws, each step
-  decided as above; a window of instability narrower than one step (factor 1.31) can be
-  missed (:data:`KAPPA_CRITICAL_BASIS`; ``predict``'s exact crossing,
-  :mod:`driftswarm.theory.crossing`, costs a pencil of order N(N − 1)/2 per draw).
+- with a maneuver, κ_critical of each draw by ``predict``'s method,
+  :func:`driftswarm.theory.crossing.first_crossing` on the draw's deflated real matrices
+  ``Y_B`` and ``sign(κ) Y_Λ`` (exact: no window of instability is stepped over), while
+  the bialternate order N(N − 1)/2 is at most :data:`SWEEP_BIALTERNATE_LIMIT`. Above
+  it, a certified bracket per draw: a geometric scan of ``s`` over ``[10⁻³, 10⁴]·|κ|``
+  (factor 1.31) and bisection to 1e-3, batched over the draws and each point decided as
+  above, gives a gain at which the draw is unstable (a proven upper bound), and
+  Lyapunov steps (:func:`~driftswarm.theory.crossing.certified_reach`) prove
+  ``(0, lower]`` stable (:func:`kappa_critical_basis`).
 
 Pure numpy: no I/O.
 """
