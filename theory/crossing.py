@@ -21,10 +21,10 @@ smallest positive candidate whose Y(s) has an eigenvalue on the axis (checked) i
 :data:`BIALTERNATE_LIMIT`.
 
 Above that, a certified scan: at a point s₀ where Y(s₀) is stable, the Lyapunov matrix
-``P ≻ 0`` with ``Y(s₀)ᵀ P + P Y(s₀) = 2I`` (its residual and its positive definiteness
-checked) proves every ``Y(s)`` with ``|s − s₀| ‖P Y_Λ‖₂ < 1`` stable
-(``Y(s)ᵀP + PY(s) = 2I − (s − s₀)(Y_Λᵀ P + P Y_Λ) ≻ 0``); steps of that length cover
-``(0, s]`` without a gap, and the scan stops, reporting the stable end it proved (a
+``P ≻ 0`` with ``Y(s₀)ᵀ P + P Y(s₀) = 2I`` (its residual r and its positive definiteness
+checked) proves every ``Y(s)`` with ``0 ≤ (s − s₀) λ_max(Y_Λᵀ P + P Y_Λ) < 2 − r``
+stable (``Y(s)ᵀP + PY(s) ⪰ (2 − r)I − (s − s₀)(Y_Λᵀ P + P Y_Λ) ≻ 0``); steps of that
+length cover ``(0, s]`` without a gap, and the scan stops, reporting the stable end it proved (a
 certified lower bound), where the steps shrink below a relative :data:`CERTIFIED_TOL`.
 Pure numpy/scipy: no I/O.
 """
@@ -172,10 +172,10 @@ def _certified(y_b: FloatArray, y_l: FloatArray) -> Crossing:
 
 
 def lyapunov_radius(y: FloatArray, y_l: FloatArray) -> float | None:
-    """A length r such that ``Y − t Y_Λ`` is stable for every ``|t| ≤ r``, proved by the
+    """A length r such that ``Y − t Y_Λ`` is stable for every ``0 ≤ t ≤ r``, proved by the
     Lyapunov matrix of Y (module docstring); None where Y gives no certificate (the
     solve fails, its residual is not below 1, or P is not positive definite); ``inf``
-    where ``Y_Λ = 0``.
+    where ``Y_Λᵀ P + P Y_Λ`` has no positive eigenvalue (no t > 0 can destabilise).
 
     Parameters
     ----------
@@ -196,9 +196,10 @@ def lyapunov_radius(y: FloatArray, y_l: FloatArray) -> float | None:
     lam_min = float(np.linalg.eigvalsh(p)[0])
     if not (res < 1.0 and lam_min > 0.0):
         return None
-    # Yᵀ P + P Y ⪰ (2 − res) I: a perturbation E keeps it positive while 2‖PE‖ < 2 − res
-    norm = float(np.linalg.norm(p @ y_l, 2))
-    return 0.999 * (1.0 - 0.5 * res) / norm if norm > 0.0 else math.inf
+    # Yᵀ P + P Y ⪰ (2 − res) I, so (Y − t Y_Λ)ᵀ P + P (Y − t Y_Λ) ⪰ (2 − res) I − t S with
+    # S = Y_Λᵀ P + P Y_Λ stays positive definite while t λ_max(S) < 2 − res
+    top = float(np.linalg.eigvalsh(y_l.T @ p + p @ y_l)[-1])
+    return 0.999 * (2.0 - res) / top if top > 0.0 else math.inf
 
 
 def certified_reach(y_b: FloatArray, y_l: FloatArray, target: float,

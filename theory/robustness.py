@@ -70,8 +70,13 @@ SWEEP_BIALTERNATE_LIMIT = 300
 """Largest order N(N − 1)/2 (N = (n − 1)m) of the bialternate pencil solved per draw for
 an exact κ_critical (N ≤ 25: 13 agents in 2D, 9 in 3D); above it a certified bracket."""
 
-SWEEP_CERTIFIED_STEPS = 40
-"""Most Lyapunov steps per draw of the certified bracket."""
+SWEEP_CERTIFIED_STEPS = 200
+"""Most Lyapunov steps per draw of the certified bracket (N ≤ 38; fewer above,
+:data:`SWEEP_CERTIFIED_WORK`)."""
+
+SWEEP_CERTIFIED_WORK = 200 * 38 ** 3
+"""The certified bracket takes at most ``SWEEP_CERTIFIED_WORK / N³`` Lyapunov steps per
+draw (each costs O(N³)), and at least 4."""
 
 BASIS_CERTIFICATE = 0
 """``DrawResults.basis``: stable by the cone certificate (κ = 0, every angle < 90°)."""
@@ -467,8 +472,10 @@ class BatchModel:
                 highs.append(val.copy())
                 continue
             low, high = self._kappa_grid(chunk)
+            size = y_b.shape[1]
+            steps = max(4, min(SWEEP_CERTIFIED_STEPS, SWEEP_CERTIFIED_WORK // size ** 3))
             for b in np.flatnonzero(high > 0):
-                reach, _ = certified_reach(y_b[b], y_l[b], low[b], SWEEP_CERTIFIED_STEPS)
+                reach, _ = certified_reach(y_b[b], y_l[b], low[b], steps)
                 low[b] = min(low[b], reach)
             lows.append(low)
             highs.append(high)
