@@ -31,8 +31,10 @@ Pure numpy/scipy: no I/O.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
@@ -96,15 +98,19 @@ def bialternate(a: FloatArray) -> FloatArray:
     """``2A ⊙ I`` of an N × N matrix: order N(N − 1)/2, indexed by pairs p > q, with
     ``[(p,q),(r,s)] = a_pr δ_qs − a_ps δ_qr + a_qs δ_pr − a_qr δ_ps`` (A ⊗ I + I ⊗ A on the
     antisymmetric tensors); its eigenvalues are ``λ_i + λ_j``, i < j."""
-    n = a.shape[0]
-    p, q = np.tril_indices(n, -1)
     a = np.asarray(a)
-    eq_qs = q[:, None] == q[None, :]
-    eq_qr = q[:, None] == p[None, :]
-    eq_ps = p[:, None] == q[None, :]
-    eq_pr = p[:, None] == p[None, :]
-    return np.asarray(a[p][:, p] * eq_qs - a[p][:, q] * eq_qr + a[q][:, q] * eq_pr
-                      - a[q][:, p] * eq_ps)
+    pp, pq, qq, qp, eq_qs, eq_qr, eq_pr, eq_ps = _pair_index(a.shape[0])
+    return np.asarray(a[pp] * eq_qs - a[pq] * eq_qr + a[qq] * eq_pr - a[qp] * eq_ps)
+
+
+@functools.lru_cache(maxsize=8)
+def _pair_index(n: int) -> tuple[Any, ...]:
+    """The gathers (``np.ix_`` of the pairs' rows and columns) and the four Kronecker
+    deltas of :func:`bialternate` for order n."""
+    p, q = np.tril_indices(n, -1)
+    return (np.ix_(p, p), np.ix_(p, q), np.ix_(q, q), np.ix_(q, p),
+            q[:, None] == q[None, :], q[:, None] == p[None, :], p[:, None] == p[None, :],
+            p[:, None] == q[None, :])
 
 
 def _rate(y: FloatArray) -> float:
