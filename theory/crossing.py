@@ -21,18 +21,20 @@ smallest positive candidate whose Y(s) has an eigenvalue on the axis (checked) i
 :data:`BIALTERNATE_LIMIT`.
 
 Above that, a certified scan: at a point s₀ where Y(s₀) is stable, the Lyapunov matrix
-``P ≻ 0`` with ``Y(s₀)ᵀ P + P Y(s₀) = 2I`` (its residual and its positive definiteness
-checked) proves every ``Y(s)`` with ``|s − s₀| ‖P Y_Λ‖₂ < 1`` stable
-(``Y(s)ᵀP + PY(s) = 2I − (s − s₀)(Y_Λᵀ P + P Y_Λ) ≻ 0``); steps of that length cover
-``(0, s]`` without a gap, and the scan stops, reporting the stable end it proved (a
+``P ≻ 0`` with ``Y(s₀)ᵀ P + P Y(s₀) = 2I`` (its residual r and its positive definiteness
+checked) proves every ``Y(s)`` with ``0 ≤ (s − s₀) λ_max(Y_Λᵀ P + P Y_Λ) < 2 − r``
+stable (``Y(s)ᵀP + PY(s) ⪰ (2 − r)I − (s − s₀)(Y_Λᵀ P + P Y_Λ) ≻ 0``); steps of that
+length cover ``(0, s]`` without a gap, and the scan stops, reporting the stable end it proved (a
 certified lower bound), where the steps shrink below a relative :data:`CERTIFIED_TOL`.
 Pure numpy/scipy: no I/O.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
@@ -96,15 +98,19 @@ def bialternate(a: FloatArray) -> FloatArray:
     """``2A ⊙ I`` of an N × N matrix: order N(N − 1)/2, indexed by pairs p > q, with
     ``[(p,q),(r,s)] = a_pr δ_qs − a_ps δ_qr + a_qs δ_pr − a_qr δ_ps`` (A ⊗ I + I ⊗ A on the
     antisymmetric tensors); its eigenvalues are ``λ_i + λ_j``, i < j."""
-    n = a.shape[0]
-    p, q = np.tril_indices(n, -1)
     a = np.asarray(a)
-    eq_qs = q[:, None] == q[None, :]
-    eq_qr = q[:, None] == p[None, :]
-    eq_ps = p[:, None] == q[None, :]
-    eq_pr = p[:, None] == p[None, :]
-    return np.asarray(a[p][:, p] * eq_qs - a[p][:, q] * eq_qr + a[q][:, q] * eq_pr
-                      - a[q][:, p] * eq_ps)
+    pp, pq, qq, qp, eq_qs, eq_qr, eq_pr, eq_ps = _pair_index(a.shape[0])
+    return np.asarray(a[pp] * eq_qs - a[pq] * eq_qr + a[qq] * eq_pr - a[qp] * eq_ps)
+
+
+@functools.lru_cache(maxsize=8)
+def _pair_index(n: int) -> tuple[Any, ...]:
+    """The gathers (``np.ix_`` of the pairs' rows and columns) and the four Kronecker
+    deltas of :func:`bialternate` for order n."""
+    p, q = np.tril_indices(n, -1)
+    return (np.ix_(p, p), np.ix_(p, q), np.ix_(q, q), np.ix_(q, p),
+            q[:, None] == q[None, :], q[:, None] == p[None, :], p[:, None] == p[None, :],
+            p[:, None] == q[None, :])
 
 
 def _rate(y: FloatArray) -> float:
@@ -158,33 +164,77 @@ def first_crossing(y_b: FloatArray, y_l: FloatArray) -> Crossing:
 
 def _certified(y_b: FloatArray, y_l: FloatArray) -> Crossing:
     """The Lyapunov-certified scan (module docstring)."""
-    n = y_b.shape[0]
-    eye = np.eye(n)
-    s = 0.0
-    for _ in range(CERTIFIED_STEPS):
-        y = y_b - s * y_l
-        try:
-            p = sla.solve_continuous_lyapunov(y.T, 2.0 * eye)  # Yᵀ P + P Y = 2I
-        except (np.linalg.LinAlgError, ValueError):
-            break
-        p = 0.5 * (p + p.T)
-        res = float(np.linalg.norm(y.T @ p + p @ y - 2.0 * eye, 2))
-        try:
-            np.linalg.cholesky(p)
-        except np.linalg.LinAlgError:
-            break
-        lam_min = float(np.linalg.eigvalsh(p)[0])
-        if not (res < 1.0 and lam_min > 0.0):
-            break
-        # Yᵀ P + P Y ⪰ (2 − res) I: a perturbation E keeps it positive while 2‖PE‖ < 2 − res
-        step = 0.999 * (1.0 - 0.5 * res) / float(np.linalg.norm(p @ y_l, 2))
-        if not math.isfinite(step):
-            return Crossing(math.inf, "certified: the maneuver term does not move the "
-                            "spectrum", False)
-        s_next = s + step
-        if step < CERTIFIED_TOL * s_next:
-            return Crossing(s_next, BASIS_CERTIFIED, False)
-        s = s_next
+    s, why = certified_reach(y_b, y_l, math.inf)
+    if why == "moves nothing":
+        return Crossing(math.inf, "certified: the maneuver term does not move the "
+                        "spectrum", False)
+    if why == "converged":
+        return Crossing(s, BASIS_CERTIFIED, False)
     if s == 0.0:
         return Crossing(None, "undecided: no Lyapunov certificate at kappa -> 0", False)
-    return Crossing(s, BASIS_CERTIFIED + f"; stopped after {CERTIFIED_STEPS} steps", False)
+    if why == "steps":
+        return Crossing(s, BASIS_CERTIFIED + f"; stopped after {CERTIFIED_STEPS} steps", False)
+    return Crossing(s, BASIS_CERTIFIED, False)
+
+
+def lyapunov_radius(y: FloatArray, y_l: FloatArray) -> float | None:
+    """A length r such that ``Y − t Y_Λ`` is stable for every ``0 ≤ t ≤ r``, proved by the
+    Lyapunov matrix of Y (module docstring); None where Y gives no certificate (the
+    solve fails, its residual is not below 1, or P is not positive definite); ``inf``
+    where ``Y_Λᵀ P + P Y_Λ`` has no positive eigenvalue (no t > 0 can destabilise).
+
+    Parameters
+    ----------
+    y, y_l : ndarray, shape (N, N)
+        The deflated matrix at the point and the maneuver term.
+    """
+    eye = np.eye(y.shape[0])
+    try:
+        p = sla.solve_continuous_lyapunov(y.T, 2.0 * eye)  # Yᵀ P + P Y = 2I
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    p = 0.5 * (p + p.T)
+    res = float(np.linalg.norm(y.T @ p + p @ y - 2.0 * eye, 2))
+    try:
+        np.linalg.cholesky(p)
+    except np.linalg.LinAlgError:
+        return None
+    lam_min = float(np.linalg.eigvalsh(p)[0])
+    if not (res < 1.0 and lam_min > 0.0):
+        return None
+    # Yᵀ P + P Y ⪰ (2 − res) I, so (Y − t Y_Λ)ᵀ P + P (Y − t Y_Λ) ⪰ (2 − res) I − t S with
+    # S = Y_Λᵀ P + P Y_Λ stays positive definite while t λ_max(S) < 2 − res
+    top = float(np.linalg.eigvalsh(y_l.T @ p + p @ y_l)[-1])
+    return 0.999 * (2.0 - res) / top if top > 0.0 else math.inf
+
+
+def certified_reach(y_b: FloatArray, y_l: FloatArray, target: float,
+                    steps: int = CERTIFIED_STEPS) -> tuple[float, str]:
+    """How far Lyapunov steps from s = 0 prove ``Y_B − s Y_Λ`` stable: every s in
+    ``(0, reach]`` is (module docstring).
+
+    The steps go on until reach ≥ ``target``, a step is below :data:`CERTIFIED_TOL` of
+    reach, no certificate is found, or after ``steps`` steps.
+
+    Returns
+    -------
+    reach : float
+        0.0 if Y_B itself gives no certificate; ``inf`` if Y_Λ moves nothing.
+    why : str
+        ``"target"``, ``"converged"`` (steps below the tolerance), ``"no certificate"``,
+        ``"steps"`` or ``"moves nothing"``.
+    """
+    s = 0.0
+    for _ in range(steps):
+        step = lyapunov_radius(y_b - s * y_l, y_l)
+        if step is None:
+            return s, "no certificate"
+        if not math.isfinite(step):
+            return math.inf, "moves nothing"
+        s_next = s + step
+        if step < CERTIFIED_TOL * s_next:
+            return s_next, "converged"
+        s = s_next
+        if s >= target:
+            return s, "target"
+    return s, "steps"
