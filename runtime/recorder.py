@@ -68,7 +68,8 @@ class Recorder:
 
     :meth:`write` only queues (it runs on zenoh's callback threads, on the lockstep
     tick's critical path); a writer thread of its own encodes the queue into MCAP every
-    ``DRAIN_S`` and flushes the file at least every ``FLUSH_S``, in arrival order.
+    ``DRAIN_S`` and flushes the file at least every ``FLUSH_S``, in arrival order, and
+    :meth:`drain` encodes it at once on the caller's thread.
 
     Parameters
     ----------
@@ -110,6 +111,21 @@ class Recorder:
             if origin in (ORIGIN_OUTSIDE, ORIGIN_DROPPED):
                 payload = payload[:OUTSIDE_BYTES]
             self._queue.append((key, payload, wall_ns or time.time_ns(), origin))
+
+    def drain(self) -> None:
+        """Encode what is queued now, on the caller's thread, unless the writer thread is
+        at it. The lockstep world calls this right after it publishes a tick's state,
+        while the agents compute: the encoding then runs in the world's idle gap instead
+        of holding the interpreter while the tick's commands arrive."""
+        if not self._lock.acquire(blocking=False):
+            return
+        try:
+            self._drain_locked()
+        except Exception as exc:  # as in the writer thread: say so once, stop recording
+            self._lock.release()
+            self._fail(exc)
+            return
+        self._lock.release()
 
     def _drain_loop(self) -> None:
         while not self._stop.wait(DRAIN_S):

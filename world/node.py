@@ -449,6 +449,8 @@ class World:
                 self._publish_state(pub_state, k, p, self.ended)
                 if self.ended:
                     return "completed"
+                if cfg.mode == "lockstep":
+                    self.recorder.drain()  # while the agents compute (Recorder.drain)
                 snap = self._gather(k, t_pub)
                 if self.stop.is_set():
                     return "signal"
