@@ -62,11 +62,12 @@ HexScenario = Callable[[str, str], Path]
 @pytest.fixture
 def hex_scenario(scenario_file: Callable[..., Path]) -> HexScenario:
     """``hex_scenario(extra, run)``: the hexagon, then ``extra``, then a ``[run]`` table of
-    dt 0.01, initial_spread 2.0 (unless ``run`` sets it) and ``run``; in tmp_path."""
+    dt 0.01 and initial_spread 2.0 (unless ``run`` sets them) and ``run``; in tmp_path."""
 
     def build(extra: str, run: str) -> Path:
         spread = "" if "initial_spread" in run else "initial_spread = 2.0\n"
-        return scenario_file(HEX + extra + "\n[run]\ndt = 0.01\n" + spread + run)
+        dt = "" if "dt =" in run else "dt = 0.01\n"
+        return scenario_file(HEX + extra + "\n[run]\n" + dt + spread + run)
 
     return build
 
@@ -78,10 +79,17 @@ def run_and_analyze(tmp: Path, scen: Path, *args: str, timeout: float = 240) -> 
     return analyze(load_run(tmp / rid)).to_json()
 
 
+HOSTED = ("--agents-per-process", "6")
+"""The six agents in one process: the same laws, faults and wire per agent, at a fraction
+of the wall time of seven processes (one process per agent: the paper run, the attacks,
+the crashes). With dt = 0.02 s, forward Euler drifts at the same P b and settles to the
+same shape as at 0.01 s: the steady-state checks below do not depend on it."""
+
+
 def test_sensor_step_gives_two_settled_segments(tmp_path: Path, hex_scenario: HexScenario) -> None:
     scen = hex_scenario('[[faults]]\nagent = 2\nkind = "scale"\nat = 15.0\nvalue = 0.9\n',
-                        "duration = 30.0\n")
-    out = run_and_analyze(tmp_path, scen)
+                        "dt = 0.02\nduration = 30.0\n")
+    out = run_and_analyze(tmp_path, scen, *HOSTED)
     segs = out["segments"]
     assert len(segs) == 2
     v0 = np.array(segs[0]["predicted"]["velocity"])
@@ -99,8 +107,8 @@ def test_sensor_step_gives_two_settled_segments(tmp_path: Path, hex_scenario: He
 
 def test_one_way_dropout_matches_the_directed_prediction(tmp_path: Path, hex_scenario: HexScenario) -> None:
     scen = hex_scenario('[[faults]]\nagent = 1\nkind = "dropout"\nat = 0.0\nneighbour = 2\n',
-                        "duration = 30.0\n")
-    out = run_and_analyze(tmp_path, scen)
+                        "dt = 0.02\nduration = 30.0\n")
+    out = run_and_analyze(tmp_path, scen, *HOSTED)
     (seg,) = out["segments"]
     pred = seg["predicted"]
     undirected = predict(load_scenario(scen))
@@ -204,12 +212,12 @@ def test_garbage_flood_changes_nothing_and_is_counted(
     out_json = tmp_path / "sent.json"
     common = ["--scenario", str(scen), "--run-id", rid]
     count = 12_000
-    # the flooded run is longer than the clean one (40 s), so that the flood, which starts
+    # the flooded run is longer than the clean one (32 s), so that the flood, which starts
     # when the run does, is over long before the world stops listening (it took about 1 s
-    # of the run's 17 s of wall time here); its first 25 s must equal the clean run bit
-    # for bit (lockstep)
+    # of the run's 17 s of wall time for 40 s); its first 25 s must equal the clean run
+    # bit for bit (lockstep)
     world = procs([*CLI, "world", *common, "--listen", ep, "--out", str(tmp_path / rid),
-                   "--duration", "40"], rid)
+                   "--duration", "32"], rid)
     flooder = procs([*CLI[:1], "-m", "tests.flood", ep, rid, "1,2,3,4,5,6", str(count),
                      str(out_json)], rid)
     agents = [procs([*CLI, "agent", *common, "--id", str(a), "--connect", ep], rid)
@@ -229,7 +237,7 @@ def test_garbage_flood_changes_nothing_and_is_counted(
     assert report["finished_wall"] < flooded.meta["ended"] - 1.0, \
         "the flood outlasted the run: make the flooded run longer"
     k = len(clean.positions)
-    assert k == 2501 and len(flooded.positions) == 4001
+    assert k == 2501 and len(flooded.positions) == 3201
     assert np.array_equal(clean.positions, flooded.positions[:k])  # bit-identical
     mal = flooded.meta["malformed"]
     assert mal["total"] == count
@@ -276,7 +284,7 @@ mode = "malformed"
 agent = 5
 kind = "loss"
 at = 5.0
-until = 7.0
+until = 6.0
 probability = 0.5
 [[faults]]
 agent = 6
@@ -304,7 +312,8 @@ def test_every_fault_kind_has_its_effect(tmp_path: Path, hex_scenario: HexScenar
     from driftswarm.theory.local import displacement_consensus, local_laws, sense
     from driftswarm.theory.sensors import rotation_matrix
 
-    scen_path = hex_scenario(KINDS, "duration = 10.0\ncommand_timeout = 0.3\n")
+    # each lost or malformed command costs the lockstep world one command_timeout
+    scen_path = hex_scenario(KINDS, "duration = 10.0\ncommand_timeout = 0.15\n")
     runs = []
     for extra in ([], ["--duration", "2.5"]):  # the second run only checks the noise
         rid = fresh_run_id("kinds")
@@ -345,8 +354,8 @@ def test_every_fault_kind_has_its_effect(tmp_path: Path, hex_scenario: HexScenar
     assert mal.get(f"driftswarm/{run.meta['run_id']}/agent/4/cmd", 0) == round(0.5 / dt)
     assert cmds(4, 4.0, 4.5) == []
     # loss: about half of agent 5's commands never arrive (seeded Bernoulli(0.5))
-    got = len(cmds(5, 5.0, 7.0))
-    assert 0.3 * 200 < got < 0.7 * 200
+    got = len(cmds(5, 5.0, 6.0))
+    assert 0.3 * 100 < got < 0.7 * 100
     # delay: agent 6 acts on the state 0.3 s old
     lag = round(0.3 / dt)
     for k, u in cmds(6, 7.0, 8.0):

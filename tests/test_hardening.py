@@ -292,7 +292,8 @@ def test_a_full_disk_ends_the_run_cleanly_with_recording_error(tiny_disk: Path,
     the world exits 5 without a traceback, and meta.json is final (not ``running``) with
     ``recording_error``; analyze still reads what was recorded and says it is cut."""
     res = run_cli(["run", str(ROOT / "scenarios" / "paper_tree9.toml"), "--duration", "30",
-                   "--run-id", run_id, "--out", str(tiny_disk)], run_id, timeout=180)
+                   "--run-id", run_id, "--out", str(tiny_disk), "--agents-per-process", "9"],
+                  run_id, timeout=180)
     assert res.returncode == 5, res.stderr
     assert "Traceback" not in res.stderr, res.stderr
     assert "No space left on device" in res.stderr
