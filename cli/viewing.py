@@ -121,8 +121,6 @@ def viz(argv: list[str]) -> int:
 
 def view(argv: list[str]) -> int:
     """``driftswarm view RUN``: replay a recorded run into the same view."""
-    from driftswarm.viz.rerun_sink import ViewerError
-
     prog = "driftswarm view"
     ap = argparse.ArgumentParser(prog=prog, formatter_class=HelpFormatter,
                                  description="Replay a recorded run into the rerun viewer: the swarm, the "
@@ -146,6 +144,8 @@ def view(argv: list[str]) -> int:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     spec = checked_sink_spec(prog, args)
+    from driftswarm.viz.rerun_sink import ViewerError  # rerun: after the arguments' checks
+
     stop = stop_on_signals(**viewer_signals())
     if spec.kind == "web":
         say(f"{prog}: starting the web viewer and replaying {run_dir} ...")

@@ -13,7 +13,7 @@ import collections
 import sys
 import threading
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,7 +25,9 @@ from driftswarm.schema.keys import KeyRouter, Keys
 from driftswarm.schema.messages import Batch, Command, Control, Event, State, WireError
 from driftswarm.schema.scenario import Scenario, load_scenario
 from driftswarm.theory.fit import shape_error, velocity_error
-from driftswarm.theory.predict import Prediction, predict
+
+if TYPE_CHECKING:
+    from driftswarm.theory.predict import Prediction
 
 DEFAULT_EVERY = 0.05
 """Simulation seconds between logged steps (downsampling)."""
@@ -66,7 +68,11 @@ class SwarmView:
         self.scen, self.sink, self.every = scen, sink, every
         self.ids = tuple(scen.ids)
         self.router = KeyRouter(Keys(run_id), self.ids)
-        pred = prediction if prediction is not None else predict(scen)
+        if prediction is None:
+            from driftswarm.theory.predict import predict  # scipy: not on a CLI's error path
+
+            prediction = predict(scen)
+        pred = prediction
         self.z_tilde, self.v_tilde = pred.relative_positions, pred.velocity
         self.p_tilde, self.offset = pred.shape, pred.asymptote_offset
         self.stable = pred.stable
