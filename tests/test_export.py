@@ -73,10 +73,13 @@ def test_to_pandas_long_format(run_dir: Path) -> None:
 
 
 def test_export_csv_npz_parquet(run_dir: Path, tmp_path: Path) -> None:
+    from driftswarm.cli.main import main
+
     out = tmp_path / "out"
-    for fmt in ("csv", "npz", "parquet"):
-        res = run_cli(["export", str(run_dir), "--to", fmt, "--out", str(out)], RID, 60)
-        assert res.returncode == 0, res.stderr
+    res = run_cli(["export", str(run_dir), "--to", "csv", "--out", str(out)], RID, 60)
+    assert res.returncode == 0, res.stderr  # the console command; the others in-process
+    for fmt in ("npz", "parquet"):
+        assert main(["export", str(run_dir), "--to", fmt, "--out", str(out)]) == 0
     with open(out / "states.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 10 and list(rows[0]) == ["time", "tick", "agent", "x", "y", "ux",

@@ -169,10 +169,10 @@ def test_crash_with_restart_rejoins_and_drift_returns(tmp_path: Path, hex_scenar
 
 def test_live_inject_reaches_the_agent_and_changes_its_behaviour(
         tmp_path: Path, run_id: str, hex_scenario: HexScenario) -> None:
-    scen = hex_scenario("", "duration = 1000.0\n")
+    scen = hex_scenario("", "dt = 0.02\nduration = 1000.0\n")
     run_dir = tmp_path / run_id
-    with started([*CLI, "run", str(scen), "--run-id", run_id, "--out", str(tmp_path)],
-                 run_id) as proc:
+    with started([*CLI, "run", str(scen), "--run-id", run_id, "--out", str(tmp_path),
+                  *HOSTED], run_id) as proc:
         wait_for_recording(run_dir, 120, "the run to get going", more_than=300_000)
         res = run_cli(["inject", str(run_dir), "--agent", "2", "--kind", "scale",
                        "--value", "0.85"], run_id + "-inj", timeout=60)
