@@ -197,7 +197,8 @@ def test_agents_log_their_own_view_into_the_same_recording(tmp_path: Path, run_i
 def test_a_viewer_that_dies_does_not_stop_the_swarm(tmp_path: Path, run_id: str) -> None:
     rrd = tmp_path / "v.rrd"
     with started([*CLI, "run", PAPER, "--run-id", run_id, "--out", str(tmp_path),
-                  "--duration", "20", "--rrd", str(rrd)], run_id) as proc:
+                  "--duration", "40", "--rrd", str(rrd), "--agents-per-process", "9"],
+                 run_id) as proc:
         def viewer_pid() -> int | None:
             for pid in pids_with(run_id):
                 try:
@@ -215,7 +216,7 @@ def test_a_viewer_that_dies_does_not_stop_the_swarm(tmp_path: Path, run_id: str)
         _, err = proc.communicate(timeout=180)
         assert proc.returncode == 0, err[-2000:]
     run = load_run(tmp_path / run_id)
-    assert len(run.t) == 2001 and run.meta["exit_reason"] == "completed"
+    assert len(run.t) == 4001 and run.meta["exit_reason"] == "completed"
 
 
 def test_report_shades_fault_segments_and_tables_them(tmp_path: Path) -> None:
