@@ -151,11 +151,23 @@ def test_crash_without_restart_is_noticed_and_settles_pinned(
 
 
 def test_crash_with_restart_rejoins_and_drift_returns(tmp_path: Path, hex_scenario: HexScenario) -> None:
+    """Lockstep: the world holds the tick at which the restart is due until the new
+    process is up, so agent 3 is down for exactly [8, 14) s of simulation and answers
+    every tick from 14 s on, however long its process took to start."""
     scen = hex_scenario('[[faults]]\nagent = 3\nkind = "crash"\nat = 8.0\n'
-                        'restart_after = 6.0\n', "duration = 40.0\n")
-    out = run_and_analyze(tmp_path, scen, "--mode", "realtime", "--speed", "2")
+                        'restart_after = 6.0\n', "dt = 0.02\nduration = 40.0\n")
+    rid = fresh_run_id("flt")
+    res = run_cli(["run", str(scen), "--run-id", rid, "--out", str(tmp_path)], rid, 240)
+    assert res.returncode == 0, res.stderr[-3000:]
+    run = load_run(tmp_path / rid)
+    out = analyze(run).to_json()
     kinds = [(e["kind"], e["text"]) for e in out["events"]]
     assert ("left", "agent 3 left") in kinds and ("rejoined", "agent 3 rejoined") in kinds
+    (rejoined,) = [e for e in run.events if e.kind == "rejoined"]
+    assert rejoined.t == pytest.approx(14.0, abs=1e-9)
+    ticks3 = run.commands[3].tick
+    assert ticks3[ticks3 < 700].max() == 399 and ticks3[ticks3 >= 400].min() == 700
+    assert np.array_equal(ticks3[ticks3 >= 700], np.arange(700, len(run.t) - 1))
     # a restarted agent is not "lost" while it has said nothing since it rejoined
     assert not [k for k in kinds if k[0] in ("lost", "found")], kinds
     base = predict(load_scenario(scen))

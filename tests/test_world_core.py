@@ -4,6 +4,7 @@ on, and the one key router."""
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -78,6 +79,24 @@ def test_lockstep_wait_is_woken_by_a_command_from_another_thread() -> None:
     threading.Timer(0.05, lambda: box.command(cmd(4, 0, [1, 1]))).start()
     snap = box.await_tick(threading.Event(), timeout=30.0)
     assert snap.complete and snap.fresh_ids == {4}
+
+
+def test_a_lockstep_restart_waits_for_the_rejoin_and_no_longer_than_asked() -> None:
+    box = Inbox((4, 7), 2)
+    stop = threading.Event()
+    for a in (4, 7):
+        box.liveliness(a, True)
+    box.liveliness(7, False)  # crashed
+    threading.Timer(0.05, lambda: box.liveliness(7, True)).start()  # its new process
+    t0 = time.monotonic()
+    assert box.await_rejoin([7], stop, timeout=30.0) == []
+    assert time.monotonic() - t0 < 10.0  # woken by the token, not by the timeout
+    box.liveliness(7, False)
+    assert box.await_rejoin([4, 7], stop, timeout=0.05) == [7]  # not up: said, not hung
+    stop.set()
+    t0 = time.monotonic()
+    assert box.await_rejoin([7], stop, timeout=30.0) == [7]  # a signal ends the wait
+    assert time.monotonic() - t0 < 1.0
 
 
 def test_startup_wait_and_realtime_freshness() -> None:

@@ -378,6 +378,20 @@ class Inbox:
                 self.cond.wait(min(left, 0.2, max(next_say - now, 0.01)))
             return [self.ids[i] for i in np.flatnonzero(self.alive_rows)]
 
+    def await_rejoin(self, agents: list[int], stop: threading.Event, timeout: float
+                     ) -> list[int]:
+        """Lockstep restarts: wait up to ``timeout`` wall seconds until every agent in
+        ``agents`` is up again (or ``stop`` is set); returns those still down."""
+        rows = [self.row_of[a] for a in agents]
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while not stop.is_set() and not all(self.alive_rows[r] for r in rows):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self.cond.wait(min(left, 0.2))  # a token's arrival notifies at once
+            return [a for a, r in zip(agents, rows, strict=True) if not self.alive_rows[r]]
+
     def ready(self, viewer: bool) -> bool:
         """All agents are up (and the viewer, if expected)."""
         return self._n_alive >= self.n and (self.viewer_up or not viewer)

@@ -236,9 +236,24 @@ class World:
                         self.crashes.expect(f.agent, f.at, f.restart_after)
             if f.until is not None and t_prev < f.until <= t:
                 self.event("fault", f"{f.describe()} ends", {**f.to_dict(), "phase": "end"})
-        for agent, crash, fault_at in self.crashes.due(t):
+        due = self.crashes.due(t)
+        for agent, crash, fault_at in due:
             self.event("restart", f"agent {agent} to be restarted",
                        {"agent": agent, "crash": crash, "fault_at": fault_at})
+        if due and self.cfg.mode == "lockstep":
+            self._await_restarts([agent for agent, _, _ in due])
+
+    def _await_restarts(self, agents: list[int]) -> None:
+        """Lockstep: the restarted agents rejoin at the tick their restart is due, so a
+        run with restarts is as deterministic as one without. The world holds the tick
+        (its state is not yet out) until each is up again, at most the scenario's
+        ``startup_timeout``; one that is not up by then stays down, and the run goes on."""
+        timeout = self.scen.run.startup_timeout
+        down = self.inbox.await_rejoin(agents, self.stop, timeout)
+        if down and not self.stop.is_set():
+            self.log.warning("restart: agent(s) %s not up again within %g s; the run goes "
+                             "on without them", id_ranges(self.ids, np.isin(self.ids, down)),
+                             timeout)
 
     def _write_meta(self, **extra: Any) -> bool:
         """Write meta.json (:class:`~driftswarm.world.metadata.MetaFile`); True if written."""
