@@ -81,8 +81,10 @@ def test_lockstep_paper_end_to_end(paper_run: Path) -> None:
     js = json.loads(res.stdout)
     for key in ("velocity", "relative_positions", "predicted", "velocity_error", "shape_error"):
         assert key in js
-    assert run_cli(["analyze", str(run_dir), "--tolerance", "1e-3"], run_id, 120).returncode == 0
-    assert run_cli(["analyze", str(run_dir), "--tolerance", "1e-12"], run_id, 120).returncode == 1
+    from driftswarm.cli.main import main  # the exit codes in-process (one console run above)
+
+    assert main(["analyze", str(run_dir), "--tolerance", "1e-3"]) == 0
+    assert main(["analyze", str(run_dir), "--tolerance", "1e-12"]) == 1
 
 
 def test_two_runs_at_once_are_bit_identical_and_do_not_interfere(
