@@ -1,6 +1,6 @@
 """Shared fixtures: a fresh run id, a process group stopped at teardown, scenario files
 written into the test's ``tmp_path``, and recorded runs shared by the whole session where
-the run itself is not what a test checks (:func:`paper_run`).
+the run itself is not what a test checks (:func:`paper_run`, :func:`square_run_rrd`).
 
 The repository root is :data:`tests.procs.ROOT` (defined there once; modules that need it
 at import time import it from there).
@@ -57,3 +57,18 @@ def paper_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     assert res.returncode == 0, res.stderr[-2000:]
     (out.parent / "launcher.stderr").write_text(res.stderr)
     return out / rid
+
+
+@pytest.fixture(scope="session")
+def square_run_rrd(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """One lockstep run of the square maneuver (15 s, 1,501 states) with its live view
+    saved to a ``.rrd``, made once for the session: (run directory, ``.rrd`` file). The
+    viewing, web-view and viz tests replay, serve and read it; none may change it."""
+    tmp = tmp_path_factory.mktemp("square")
+    rid = fresh_run_id("square")
+    rrd = tmp / "live.rrd"
+    res = run_cli(["run", str(ROOT / "scenarios" / "square_maneuver.toml"), "--run-id", rid,
+                   "--out", str(tmp), "--duration", "15", "--rrd", str(rrd), "--no-progress"],
+                  rid, timeout=180)
+    assert res.returncode == 0, res.stderr[-2000:]
+    return tmp / rid, rrd

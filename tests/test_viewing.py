@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.procs import ROOT, fresh_run_id, pids_with, reap, run_cli, wait_for
+from tests.procs import ROOT, fresh_run_id, pids_with, reap, wait_for
 
 SQUARE = str(ROOT / "scenarios" / "square_maneuver.toml")
 DRIFTSWARM = str(Path(sys.executable).parent / "driftswarm")
@@ -83,14 +83,10 @@ def started(argv: list[str], env: dict[str, str], token: str) -> Iterator[Proc]:
         reap(token)
 
 
-@pytest.fixture(scope="module")
-def square_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    tmp = tmp_path_factory.mktemp("viewing")
-    rid = fresh_run_id("vw")
-    res = run_cli(["run", SQUARE, "--run-id", rid, "--out", str(tmp), "--duration", "3",
-                   "--no-progress"], rid, timeout=180)
-    assert res.returncode == 0, res.stderr[-2000:]
-    return tmp / rid
+@pytest.fixture
+def square_run(square_run_rrd: tuple[Path, Path]) -> Path:
+    """The session's recorded square run (:func:`tests.conftest.square_run_rrd`)."""
+    return square_run_rrd[0]
 
 
 def occupied_port() -> socket.socket:

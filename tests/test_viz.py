@@ -52,15 +52,10 @@ def column(rows: list[dict[str, Any]], name: str) -> list[Any]:
     return [r[name] for r in rows if r.get(name) is not None]
 
 
-@pytest.fixture(scope="module")
-def square_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    tmp = tmp_path_factory.mktemp("viz")
-    rid = fresh_run_id("viz")
-    rrd = tmp / "live.rrd"
-    res = run_cli(["run", SQUARE, "--run-id", rid, "--out", str(tmp), "--duration", "15",
-                   "--rrd", str(rrd)], rid, timeout=180)
-    assert res.returncode == 0, res.stderr[-2000:]
-    return tmp / rid, rrd
+@pytest.fixture
+def square_run(square_run_rrd: tuple[Path, Path]) -> tuple[Path, Path]:
+    """The session's square run and its live .rrd (:func:`tests.conftest.square_run_rrd`)."""
+    return square_run_rrd
 
 
 def test_live_rrd_holds_the_view(square_run: tuple[Path, Path]) -> None:

@@ -124,14 +124,10 @@ def test_view_of_a_directory_without_a_run_exits_2(tmp_path: Path) -> None:
     assert res.stderr.count("\n") == 1 and "not a run directory" in res.stderr
 
 
-@pytest.fixture(scope="module")
-def square_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    tmp = tmp_path_factory.mktemp("webview")
-    rid = fresh_run_id("wv")
-    res = run_cli(["run", SQUARE, "--run-id", rid, "--out", str(tmp), "--duration", "5",
-                   "--no-progress"], rid, timeout=180)
-    assert res.returncode == 0, res.stderr[-2000:]
-    return tmp / rid
+@pytest.fixture
+def square_run(square_run_rrd: tuple[Path, Path]) -> Path:
+    """The session's recorded square run (:func:`tests.conftest.square_run_rrd`)."""
+    return square_run_rrd[0]
 
 
 @pytest.mark.multiprocess
