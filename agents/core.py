@@ -22,8 +22,11 @@ The node (:mod:`driftswarm.agents.node`) decides when to step
 on :class:`CrashDue`.
 
 :class:`TickGuard` decides whether a state's tick (or a control message's time) is one
-the world could have published by now; the node drops and counts the others before the
-controller sees them, so a forged state far ahead never becomes the agent's clock.
+the world could have published by now, and newer than the last one taken; the node drops
+and counts the others before the controller sees them, so a forged state far ahead never
+becomes the agent's clock and a replayed one is never taken again. :class:`InjectCheck`
+decides which live injections an agent takes: each request once (its nonce), a fault the
+scenario accepts, within the run.
 """
 
 from __future__ import annotations
@@ -32,13 +35,15 @@ import collections
 import functools
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from driftswarm.agents.fault_state import AgentFaults
-from driftswarm.schema.fault_kinds import FaultSpec
-from driftswarm.schema.messages import Command, State
+from driftswarm.schema.fault_kinds import FaultSpec, parse_fault
+from driftswarm.schema.messages import Command, Inject, State
+from driftswarm.schema.scenario import Scenario, ScenarioError
 from driftswarm.theory.body_law import unicycle_inputs
 from driftswarm.theory.local import ControlLaw, LocalLaw, displacement_consensus, sense
 
@@ -84,8 +89,12 @@ class TickGuard:
     of that schedule (at least ``LOCKSTEP_SLACK``). A state further ahead, or whose ``t``
     is not ``tick * dt``, is refused and the anchor stays where it was, so a forged state
     with tick 10^9 is dropped and the world's next state is accepted. The first state
-    is accepted as it comes (nothing is known before it). Older or repeated ticks are
-    accepted and do not move the anchor.
+    is accepted as it comes (nothing is known before it). A state whose tick is not newer
+    than the last accepted one is a replay (the world publishes each tick once, in
+    order), in both modes: refused, and the anchor stays.
+
+    Control messages (:meth:`check_control`) are taken once each, in order: one whose
+    ``seq`` is not above the last taken is a replay.
 
     Parameters
     ----------
@@ -107,6 +116,8 @@ class TickGuard:
             self.slack = max(float(LOCKSTEP_SLACK), REALTIME_SLACK_S * sched)
         self.tick: int | None = None
         self.wall = 0.0
+        self.control_seq = -1
+        """``seq`` of the last control message taken (-1: none yet)."""
 
     def limit(self, wall: float) -> float:
         """The highest plausible tick at wall time ``wall`` (inf before any state)."""
@@ -115,14 +126,16 @@ class TickGuard:
         return self.tick + self.slack + self.rate * max(0.0, wall - self.wall)
 
     def check(self, tick: int, t: float, wall: float) -> str | None:
-        """Accept a state (None; the anchor moves to it if it is newer) or say why not
-        (``time-mismatch``: ``t`` is not ``tick * dt``; ``tick-jump``: too far ahead)."""
+        """Accept a state (None; the anchor moves to it) or say why not (``time-mismatch``:
+        ``t`` is not ``tick * dt``; ``tick-jump``: too far ahead; ``replay``: not newer
+        than the last state accepted)."""
         if not abs(t - tick * self.dt) <= TIME_TOL * max(1.0, abs(t)):
             return "time-mismatch"
         if tick > self.limit(wall):
             return "tick-jump"
-        if self.tick is None or tick > self.tick:
-            self.tick, self.wall = tick, wall
+        if self.tick is not None and tick <= self.tick:
+            return "replay"
+        self.tick, self.wall = tick, wall
         return None
 
     def check_time(self, t: float, wall: float) -> str | None:
@@ -131,6 +144,96 @@ class TickGuard:
         if not t <= self.limit(wall) * self.dt:
             return "time-jump"
         return None
+
+    def check_control(self, seq: int, t: float, wall: float) -> str | None:
+        """Take a control message (None) or say why not: ``time-jump``
+        (:meth:`check_time`), ``replay`` (its ``seq`` is not above the last one taken)."""
+        why = self.check_time(t, wall)
+        if why is not None:
+            return why
+        if seq <= self.control_seq:
+            return "replay"
+        self.control_seq = seq
+        return None
+
+
+INJECTS_MAX = 10_000
+"""Live injection requests one agent remembers (their nonces); beyond, it refuses more."""
+
+
+class InjectRefused(Exception):
+    """A live injection an agent does not take: ``reason`` is a short stable label
+    (``replay``, ``budget``, ``outside-run``, ``fault``), the message says why in one line."""
+
+    def __init__(self, reason: str, text: str) -> None:
+        self.reason = reason
+        super().__init__(text)
+
+
+def outside_run(fields: dict[str, Any], duration: float) -> tuple[str, float] | None:
+    """The first of ``at``, ``until`` and ``duration`` in ``fields`` that is a number
+    outside ``[0, duration]`` (the run's duration, s), with its value; None when every
+    one given is inside (a field that is not a number is left to the fault's own check).
+    """
+    for name in ("at", "until", "duration"):
+        val = fields.get(name)
+        if isinstance(val, int | float) and not isinstance(val, bool):
+            x = float(val)
+            if not 0.0 <= x <= duration:
+                return name, x
+    return None
+
+
+class InjectCheck:
+    """Which live injections one agent takes (pure).
+
+    A request is taken once: its ``nonce`` is remembered (at most :data:`INJECTS_MAX`),
+    and a request with a nonce seen before is a replay. Its fault must be one the
+    scenario accepts for this agent (the rules of ``[[faults]]``), ``at`` defaulting to
+    the agent's current simulation time and ``duration`` standing for ``until - at``;
+    ``at``, ``until`` and ``duration`` must lie within the run (0 to its duration), so a
+    fault that would start after the run's end is refused, never kept.
+
+    Parameters
+    ----------
+    scen : Scenario
+    duration : float
+        The run's duration (s): ``run.duration``, or the command line's override.
+    """
+
+    def __init__(self, scen: Scenario, duration: float) -> None:
+        self.scen, self.duration = scen, float(duration)
+        self.nonces: set[int] = set()
+
+    def check(self, req: Inject, agent: int, now: float) -> FaultSpec:
+        """The fault ``req`` asks of ``agent`` at simulation time ``now`` (s), or
+        :class:`InjectRefused`."""
+        if req.nonce in self.nonces:
+            raise InjectRefused("replay", f"a replayed request (nonce {req.nonce} was "
+                                          "taken before): refused")
+        if len(self.nonces) >= INJECTS_MAX:
+            raise InjectRefused("budget", f"this agent has taken {INJECTS_MAX} injection "
+                                          "requests: no more")
+        self.nonces.add(req.nonce)
+        raw = dict(req.fault)
+        raw["agent"] = agent
+        raw.setdefault("at", now)
+        out = outside_run(raw, self.duration)
+        if out is not None:
+            name, val = out
+            where = "after the run's end" if val > self.duration else "before the run's start"
+            raise InjectRefused("outside-run", f"fault.{name} = {val:g} s is {where}: the "
+                                               f"run lasts {self.duration:g} s (at, until "
+                                               "and duration must lie within it)")
+        duration = raw.pop("duration", None)
+        try:
+            if duration is not None:
+                if type(duration) not in (int, float):
+                    raise InjectRefused("fault", "fault.duration must be a number of seconds")
+                raw["until"] = float(raw["at"]) + float(duration)
+            return parse_fault(raw, self.scen, source="inject", fld="fault")
+        except (ScenarioError, TypeError, ValueError, OverflowError) as exc:
+            raise InjectRefused("fault", str(exc)) from None
 
 
 class CrashDue(Exception):

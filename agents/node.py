@@ -30,7 +30,12 @@ Whoever publishes on the world's keys, a state whose tick the world could not ha
 reached yet, or whose time is not ``tick * dt``, and a control message from beyond
 that time, are dropped and counted (:class:`~driftswarm.agents.core.TickGuard`; reasons
 ``tick-jump``, ``time-mismatch``, ``time-jump`` under source ``world`` in the counters
-the info query reports as ``dropped``); they never become the agent's clock.
+the info query reports as ``dropped``); they never become the agent's clock. So are
+replays: a state (or a state block) not newer than the last one taken, a control
+message whose ``seq`` is not above the last one taken (reason ``replay``, source
+``world``), and an injection request whose nonce was seen before (``replay``, source
+``inject``; :class:`~driftswarm.agents.core.InjectCheck`, which also refuses a fault
+starting after the run's end, in the acknowledgement).
 """
 
 from __future__ import annotations
@@ -47,14 +52,21 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from driftswarm.agents.core import AgentController, HostController, HostStep, Schedule, TickGuard
+from driftswarm.agents.core import (
+    AgentController,
+    HostController,
+    HostStep,
+    InjectCheck,
+    InjectRefused,
+    Schedule,
+    TickGuard,
+)
 from driftswarm.runtime.proc import RateLimitedLog, identity, setup_logging, versions
 from driftswarm.schema.assembly import StateAssembler
 from driftswarm.schema.codec import DropCounter, decode, encode
-from driftswarm.schema.fault_kinds import parse_fault
 from driftswarm.schema.keys import Keys, blocks_of_rows, host_blocks
 from driftswarm.schema.messages import Ack, Batch, Command, Control, Event, Info, Inject, State, WireError
-from driftswarm.schema.scenario import Scenario, ScenarioError
+from driftswarm.schema.scenario import Scenario
 from driftswarm.theory.local import ControlLaw, LocalLaw, displacement_consensus
 
 
@@ -240,6 +252,7 @@ class HostedAgent:
         self.rate = spec.rate or scen.run.agent_rate  # Hz of simulation time
         self.log = setup_logging(f"agent[{self.id}]")
         self.crashed = False
+        self.injects = InjectCheck(scen, scen.run.duration)
         self._token: Any = None
         self._view: AgentView | None = None
 
@@ -276,24 +289,20 @@ class HostedAgent:
         query.reply(host.keys.agent_info(self.id), encode(info))
 
     def on_inject(self, query: Any) -> None:
-        """Apply a live fault and acknowledge it (or say why not)."""
+        """Apply a live fault and acknowledge it (or say why not, in the ack: a malformed
+        or replayed request is also counted)."""
         host = self.host
-        keys, scen = host.keys, host.cfg.scenario
+        keys = host.keys
         key = keys.agent_inject(self.id)
         with host.lock:
             now = self.ctl.now
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             req = decode(payload, keys.run, Inject)
-            raw = dict(req.fault)
-            raw["agent"] = self.id
-            raw.setdefault("at", now)
-            duration = raw.pop("duration", None)
-            if duration is not None:
-                raw["until"] = float(raw["at"]) + float(duration)
-            fault = parse_fault(raw, scen, source="inject", fld="fault")
-        except (WireError, ScenarioError, TypeError, ValueError) as exc:
-            if isinstance(exc, WireError):
+            with host.lock:
+                fault = self.injects.check(req, self.id, now)
+        except (WireError, InjectRefused) as exc:
+            if isinstance(exc, WireError) or exc.reason in ("replay", "budget"):
                 host.drops.add(key, "inject", exc.reason)
             query.reply(key, encode(Ack(keys.run, now, False, str(exc))))
             return
@@ -410,8 +419,7 @@ class Host:
                 self.final_seen.set()
             self.ctl.observe(st)
             if self.cfg.mode != "lockstep":
-                if self._newest is None or st.tick > self._newest[0].tick:
-                    self._newest = (st, time.monotonic())
+                self._newest = (st, time.monotonic())  # admitted: newer than any before
             elif not st.final:
                 self._send(st, self.ctl.step(st, 0.0))
 
@@ -502,7 +510,7 @@ class Host:
             self.drops.add(str(sample.key_expr), "world", exc.reason)
             return
         with self.lock:
-            why = self.guard.check_time(msg.t, time.monotonic())
+            why = self.guard.check_control(msg.seq, msg.t, time.monotonic())
         if why is not None:
             self._implausible(str(sample.key_expr), why, f"{msg.action} at t={msg.t:g}")
             return

@@ -127,7 +127,7 @@ def synth_run(run_dir: Path, n: int = 10_000, processes: int = 16, ticks: int = 
     rec.write(keys.world_events, encode(Event(run_id, "world", "joined", 0.0,
                                               f"{n:,} agents joined",
                                               {"count": n, "wall": wall0})), int(wall0 * 1e9))
-    rec.write(keys.world_control, encode(Control(run_id, "start", 0.0)), int(wall0 * 1e9))
+    rec.write(keys.world_control, encode(Control(run_id, "start", 0.0, "", 1)), int(wall0 * 1e9))
     p = scen.initial_positions()
     zeros = np.zeros(per)
     for k in range(ticks + 1):
@@ -151,7 +151,7 @@ def synth_run(run_dir: Path, n: int = 10_000, processes: int = 16, ticks: int = 
             batch, _dropped = decode_batch(payload, run_id, dim=m, owned=owned[h], dt=dt)
             inbox.batch(batch)
         p = policy.advance(p, inbox._snap(inbox.answered.copy()), dt)
-    rec.write(keys.world_control, encode(Control(run_id, "stop", ticks * dt, "completed")),
+    rec.write(keys.world_control, encode(Control(run_id, "stop", ticks * dt, "completed", 2)),
               int(wall * 1e9))
     meta.update(ended=wall, final_time=ticks * dt, loop_started=wall0,
                 loop_wall_s=ticks * tick_wall_s, missing_commands=policy.missing,

@@ -97,9 +97,12 @@ def agent(argv: list[str]) -> int:
                     help="log this agent's own measurements to a .rrd ({id} is replaced)")
     ap.add_argument("--view-grpc", metavar="URL",
                     help="log this agent's own measurements to a rerun viewer (gRPC URL)")
+    ap.add_argument("--duration", type=float,
+                    help="override run.duration (s), as the world's: a live fault must start "
+                         "within it")
     _per_process_arg(ap)
     args = ap.parse_args(argv)
-    scen = load_scenario(args.scenario)
+    scen = override_run(load_scenario(args.scenario), duration=args.duration)
     known = set(scen.ids)
     for aid in args.ids:
         if aid not in known:

@@ -257,13 +257,13 @@ def commands(dep: Deployment, host: Host) -> dict[str, list[str]]:
     ``restarter`` (a host with agents)."""
     common = ["--scenario", "scenario.toml", "--run-id", dep.run_id, "--mode", dep.mode,
               "--speed", repr(dep.speed)]
+    if dep.duration is not None:  # the world's, and the agents' bound on live faults
+        common += ["--duration", repr(dep.duration)]
     client = ["--zenoh-mode", "client", "--connect", host.client_endpoint]
     out: dict[str, list[str]] = {"router": ["router", "--zenoh-config", "secrets/router.json5"]}
     if host.world:
         world = ["world", *common, "--out", f"runs/{dep.run_id}", *client,
                  "--zenoh-config", "secrets/world.json5", "--no-progress"]
-        if dep.duration is not None:
-            world += ["--duration", repr(dep.duration)]
         out["world"] = world
     for g in host.groups:
         name = agent_identity_name(g)

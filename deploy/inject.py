@@ -1,9 +1,11 @@
 """``driftswarm inject``: put a fault into a running agent, live, and wait for its ack.
 
-The request goes over Zenoh as a query to ``driftswarm/<run>/agent/<id>/inject``; the
-agent validates it against its scenario (the same rules as ``[[faults]]``), applies it
-from its current simulation time (or ``--at``), announces it as an event (recorded)
-and replies. Exit codes: 0 acknowledged, 2 refused or bad arguments, 3 no answer.
+The request goes over Zenoh as a query to ``driftswarm/<run>/agent/<id>/inject``, with
+a fresh random nonce; the agent validates it against its scenario (the same rules as
+``[[faults]]``, ``--at``, ``--until`` and ``--for`` within the run's duration), takes each
+nonce once (a replayed request is refused), applies it from its current simulation time
+(or ``--at``), announces it as an event (recorded) and replies; a refusal is printed in
+one line with the agent's reason. Exit codes: 0 acknowledged, 2 refused or bad arguments, 3 no answer.
 
 Given a run directory, the agent id and the fault are first checked against the run's
 ``scenario.toml`` (:func:`check_locally`): an unknown agent or an out-of-range value is
@@ -89,17 +91,16 @@ def fault_fields(args: argparse.Namespace) -> dict[str, Any]:
 def check_bounds(fields: dict[str, Any], duration: Any) -> str | None:
     """Why ``at``, ``until`` or ``--for`` fall outside a run of ``duration`` seconds
     (None: inside, or the duration is not known)."""
+    from driftswarm.agents.core import outside_run
+
     if not isinstance(duration, int | float) or isinstance(duration, bool):
         return None
-    for name in ("at", "until", "duration"):
-        val = fields.get(name)
-        if val is None:
-            continue
-        if not 0.0 <= float(val) <= float(duration):
-            flag = {"duration": "--for"}.get(name, f"--{name}")
-            return (f"{flag} {val:g} is outside the run (0 to its duration, "
-                    f"{float(duration):g} s)")
-    return None
+    out = outside_run(fields, float(duration))
+    if out is None:
+        return None
+    name, val = out
+    flag = {"duration": "--for"}.get(name, f"--{name}")
+    return f"{flag} {val:g} is outside the run (0 to its duration, {float(duration):g} s)"
 
 
 def check_locally(run_dir: Path, agent: int, fields: dict[str, Any]) -> str | None:

@@ -214,11 +214,11 @@ def plan_run(cfg: LaunchConfig) -> LaunchPlan:
               "--speed", repr(cfg.speed)]
     if k > 1:  # the world checks each batch against the same blocks
         common += ["--agents-per-process", str(k)]
+    if cfg.duration is not None:  # the agents bound live faults by the same duration
+        common += ["--duration", repr(cfg.duration)]
     world_argv = [*_cli(), "world", *common, "--out", str(out), *world_bus.argv()]
     if cfg.bus is None and cfg.insecure:
         world_argv += ["--insecure"]  # said once, by the launcher
-    if cfg.duration is not None:
-        world_argv += ["--duration", repr(cfg.duration)]
     if cfg.progress is not None:
         world_argv += ["--progress" if cfg.progress else "--no-progress"]
     viz_argv, view_args = _viewer_argv(cfg, scen_path, run_id,

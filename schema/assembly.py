@@ -31,7 +31,8 @@ class StateAssembler:
         all); rows outside it are NaN in the states returned.
     keep : int
         Incomplete ticks kept at most (the oldest is dropped first); a completed tick
-        drops every older incomplete one.
+        drops every older incomplete one, and a block of a tick no newer than the last
+        completed one is refused (a replay, or too late to matter).
     """
 
     def __init__(self, run: str, ids: Iterable[int], m: int,
@@ -46,6 +47,8 @@ class StateAssembler:
         self._n_needed = int(self.needed.sum())
         self.keep = keep
         self._pending: dict[int, _Pending] = {}
+        self.done = -1
+        """The newest tick put together (-1: none yet)."""
         self._rows: dict[tuple[int, ...], NDArray[np.intp] | slice] = {}
 
     def add(self, st: State) -> State | None:
@@ -56,8 +59,11 @@ class StateAssembler:
         ------
         WireError
             ``unknown-agent``: the block names an id outside the scenario;
-            ``time-mismatch``: it disagrees with its tick's other blocks on ``t``.
+            ``time-mismatch``: it disagrees with its tick's other blocks on ``t``;
+            ``replay``: its tick is not newer than the last one put together.
         """
+        if st.tick <= self.done:
+            raise WireError("replay", f"block of tick {st.tick}, tick {self.done} is done")
         rows = self._rows.get(st.ids)
         if rows is None:
             rows = self._rows_of(st.ids)
@@ -87,6 +93,7 @@ class StateAssembler:
             return None
         for k in [k for k in self._pending if k <= st.tick]:
             del self._pending[k]
+        self.done = st.tick
         return State(self.run, st.tick, entry.t, self.ids, entry.pos, entry.final or st.final,
                      entry.headings, entry.velocities)
 

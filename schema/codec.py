@@ -36,8 +36,9 @@ FloatArray = NDArray[np.float64]
 
 _TYPES = {State: "state", Command: "cmd", Control: "control", Info: "info", Event: "event",
           Inject: "inject", Ack: "ack", Batch: "batch"}
-_SINCE = {"batch": 2}
-"""Message type → the schema version that introduced it (1 if absent)."""
+_SINCE = {"batch": 2, "control": 3, "inject": 3}
+"""Message type → the schema version of its current form (1 if absent): ``batch`` came
+with version 2; ``control`` (``seq``) and ``inject`` (``nonce``) took their form in 3."""
 _CLASSES = {name: cls for cls, name in _TYPES.items()}
 _ACTIONS = ("start", "stop")
 
@@ -51,7 +52,7 @@ def _ivec(a: NDArray[np.int64]) -> bytes:
 
 
 def encode(msg: Message) -> bytes:
-    """Serialize a message to msgpack bytes (``v``: the version that introduced its type)."""
+    """Serialize a message to msgpack bytes (``v``: the version of its type's current form)."""
     kind = _TYPES[type(msg)]
     base: dict[str, Any] = {"v": _SINCE.get(kind, 1), "type": kind, "run": msg.run,
                             "t": float(msg.t)}
@@ -72,11 +73,11 @@ def encode(msg: Message) -> bytes:
         base.update(agent=int(msg.agent), tick=int(msg.tick), u=_vec(msg.u),
                     age=float(msg.age), seq=int(msg.seq))
     elif isinstance(msg, Control):
-        base.update(action=msg.action, reason=msg.reason)
+        base.update(action=msg.action, reason=msg.reason, seq=int(msg.seq))
     elif isinstance(msg, Event):
         base.update(source=msg.source, kind=msg.kind, text=msg.text, data=msg.data)
     elif isinstance(msg, Inject):
-        base.update(fault=msg.fault)
+        base.update(fault=msg.fault, nonce=int(msg.nonce))
     elif isinstance(msg, Ack):
         base.update(ok=bool(msg.ok), text=msg.text)
     else:
@@ -342,7 +343,10 @@ def _control(d: dict[str, Any], run: str, t: float, dim: int | None,
     action = _get(d, "action", str)
     if action not in _ACTIONS:
         raise WireError("schema", f"unknown action {action!r}")
-    return Control(run, action, t, _get(d, "reason", str))
+    seq = _get(d, "seq", int)
+    if seq < 0:
+        raise WireError("schema", f"control seq {seq}")
+    return Control(run, action, t, _get(d, "reason", str), seq)
 
 
 def _event(d: dict[str, Any], run: str, t: float, dim: int | None,
@@ -353,7 +357,7 @@ def _event(d: dict[str, Any], run: str, t: float, dim: int | None,
 
 def _inject(d: dict[str, Any], run: str, t: float, dim: int | None,
             ids: tuple[int, ...] | None) -> Inject:
-    return Inject(run, t, _get(d, "fault", dict))
+    return Inject(run, t, _get(d, "fault", dict), _get(d, "nonce", int))
 
 
 def _ack(d: dict[str, Any], run: str, t: float, dim: int | None,

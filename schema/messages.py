@@ -5,25 +5,31 @@ knows the bytes) with string keys, carrying a schema version ``v``, its ``type``
 ``run`` id and the simulation time ``t`` (seconds).
 
 Schema versions: version 1 has the message types ``state``, ``cmd``, ``control``,
-``info``, ``event``, ``inject`` and ``ack``; version 2 (:data:`VERSION`) adds ``batch``
-(:class:`Batch`: the commands of every agent of one hosting process for one tick, as
-arrays). Each message carries the version that introduced its type, so the bytes of a
-version-1 type are unchanged; the decoder reads both versions. A state's body fields
-(``headings``, ``velocities``) are optional keys of the same version: absent when None,
-so a run of integrators sends the bytes it always sent.
+``info``, ``event``, ``inject`` and ``ack``; version 2 adds ``batch`` (:class:`Batch`: the
+commands of every agent of one hosting process for one tick, as arrays); version 3
+(:data:`VERSION`) gives ``control`` a sequence number ``seq`` and ``inject`` a ``nonce``,
+both required, so that a replayed control or inject is recognised (a control or inject of
+an older version is refused: ``version``). Each message carries the version of its type's
+current form, so the bytes of the other version-1 types are unchanged; the decoder reads
+every version. A state's body fields (``headings``, ``velocities``) are optional keys of
+the same version: absent when None, so a run of integrators sends the bytes it always
+sent. What makes a replay detectable: a state's ``tick`` (an agent takes only a state
+newer than the last it took), a command's ``tick`` and ``seq``, a batch's ticks and
+``seq``, a control's ``seq`` and an inject's ``nonce``.
 """
 
 from __future__ import annotations
 
+import secrets
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-VERSION = 2
+VERSION = 3
 """The wire schema version this code speaks (recorded in meta.json as ``wire_version``)."""
-VERSIONS = (1, 2)
+VERSIONS = (1, 2, 3)
 """Versions the decoder reads."""
 
 FloatArray = NDArray[np.float64]
@@ -100,12 +106,15 @@ class Command:
 
 @dataclass(frozen=True)
 class Control:
-    """Run control (world → all): ``action`` is ``"start"`` or ``"stop"``."""
+    """Run control (world → all): ``action`` is ``"start"`` or ``"stop"``; ``seq`` (>= 0)
+    the world's own control counter (schema version 3): an agent takes a control only
+    with a ``seq`` above the last it took."""
 
     run: str
     action: str
     t: float
     reason: str = ""
+    seq: int = 0
 
 
 @dataclass(frozen=True)
@@ -137,11 +146,14 @@ class Event:
 @dataclass(frozen=True)
 class Inject:
     """A live fault request (``driftswarm inject`` → agent). ``fault`` holds the fields
-    of a ``[[faults]]`` table; ``at`` may be absent (now), ``duration`` replaces ``until``."""
+    of a ``[[faults]]`` table; ``at`` may be absent (now), ``duration`` replaces ``until``.
+    ``nonce`` (schema version 3; drawn at random, 63 bits, unless given) names the request:
+    an agent takes a nonce once, so a replayed request is refused."""
 
     run: str
     t: float
     fault: dict[str, Any]
+    nonce: int = field(default_factory=lambda: secrets.randbits(63))
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,8 @@ def test_private_bus_world_and_agents(tmp_path: Path) -> None:
                                  agents_per_process=4))
     assert plan.run_id == "r1" and plan.out == tmp_path / "r1"
     common = ["--scenario", str(PAPER.resolve()), "--run-id", "r1", "--mode", "realtime",
-              "--speed", "2.0", "--agents-per-process", "4"]  # the world checks the blocks
+              "--speed", "2.0", "--agents-per-process", "4",  # the world checks the blocks
+              "--duration", "3.0"]  # and the agents bound live faults by it
     assert plan.common == common
     (listen,) = [plan.world_argv[i + 1] for i, a in enumerate(plan.world_argv) if a == "--listen"]
     port = listen.rsplit(":", 1)[1]
@@ -31,7 +32,7 @@ def test_private_bus_world_and_agents(tmp_path: Path) -> None:
     assert plan.world_argv == [*CLI, "world", *common, "--out", str(tmp_path / "r1"),
                                "--zenoh-mode", "router", "--listen", f"tcp/127.0.0.1:{port}",
                                "--zenoh-config", str(secrets / "world.json5"),
-                               "--duration", "3.0", "--no-progress"]
+                               "--no-progress"]
     assert plan.agent_bus == BusOptions(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
     assert plan.viz_argv is None and plan.view_args == []
     ids = scen.ids

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from driftswarm.schema.assembly import StateAssembler
 from driftswarm.schema.codec import DropCounter, decode, decode_any, decode_batch, encode
 from driftswarm.schema.keys import KeyRouter, Keys, blocks_of_rows, host_blocks
-from driftswarm.schema.messages import Batch, Command, Control, Event, Info, State, WireError
+from driftswarm.schema.messages import Batch, Command, Control, Event, Info, Inject, State, WireError
 
 RUN = "r1"
 IDS = (1, 2, 3)
@@ -31,7 +31,11 @@ def test_round_trips_are_exact() -> None:
     u = np.array([0.1 + 1e-17, -1 / 3])
     c = decode(encode(Command(RUN, 2, 7, 0.07, u, 0.5, 9)), RUN, Command, dim=2, ids=IDS)
     assert c.u.tolist() == u.tolist() and c.agent == 2 and c.seq == 9
-    assert decode(encode(Control(RUN, "stop", 1.0, "done")), RUN, Control).reason == "done"
+    c2 = decode(encode(Control(RUN, "stop", 1.0, "done", 2)), RUN, Control)
+    assert c2.reason == "done" and c2.seq == 2
+    j = Inject(RUN, 0.0, {"kind": "crash"})
+    assert decode(encode(j), RUN, Inject).nonce == j.nonce
+    assert Inject(RUN, 0.0, {}).nonce != j.nonce  # drawn afresh (63 random bits)
     i = decode(encode(Info(RUN, "agent", 3, 42, "h", "0.1")), RUN, Info)
     assert i.pid == 42 and i.agent == 3
     e = decode(encode(Event(RUN, "world", "left", 2.0, "x", {"agent": 1})), RUN, Event)
@@ -49,7 +53,7 @@ def raw(**over: object) -> bytes:
     (b"\xc1\xc1\xc1", "msgpack"),
     (b"", "msgpack"),
     (msgpack.packb([1, 2, 3]), "schema"),
-    (raw(v=3), "version"),
+    (raw(v=4), "version"),
     (raw(v=True), "version"),
     (raw(type="bogus"), "type"),
     (raw(type="state"), "type"),
@@ -109,6 +113,25 @@ def batch(ids: list[int], u: np.ndarray, ticks: list[int] | None = None,
     return Batch(RUN, host, 0.07, np.array(ids), np.array(ticks),
                  np.array(ts if ts is not None else [0.01 * x for x in ticks]),
                  np.asarray(u, dtype=float), np.zeros(k), 3)
+
+
+@pytest.mark.parametrize(("msg", "field", "change", "reason"), [
+    (Control(RUN, "start", 0.0, "", 1), "v", 2, "version"),  # a control without seq's form
+    (Control(RUN, "start", 0.0, "", 1), "seq", ..., "schema"),
+    (Control(RUN, "start", 0.0, "", 1), "seq", -1, "schema"),
+    (Control(RUN, "start", 0.0, "", 1), "seq", 1.0, "schema"),
+    (Inject(RUN, 0.0, {"kind": "crash"}), "v", 1, "version"),
+    (Inject(RUN, 0.0, {"kind": "crash"}), "nonce", ..., "schema"),
+    (Inject(RUN, 0.0, {"kind": "crash"}), "nonce", "x", "schema"),
+])
+def test_controls_and_injects_need_what_makes_a_replay_detectable(
+        msg: Control | Inject, field: str, change: object, reason: str) -> None:
+    d = msgpack.unpackb(encode(msg))
+    assert d["v"] == 3
+    d[field] = change
+    with pytest.raises(WireError) as info:
+        decode(msgpack.packb({k: v for k, v in d.items() if v is not ...}), RUN, type(msg))
+    assert info.value.reason == reason
 
 
 def test_batch_round_trip_is_exact_and_v1_bytes_are_unchanged() -> None:
@@ -182,7 +205,10 @@ def test_state_blocks_are_put_back_together() -> None:
     assert whole is not None and whole.tick == 4 and whole.ids == ids
     np.testing.assert_array_equal(whole.positions[:4], [[1, 1], [2, 2], [3, 3], [4, 4]])
     assert np.isnan(whole.positions[4]).all()  # nobody here senses 50
-    assert asm.add(State(RUN, 3, 0.03, (10, 20), np.zeros((2, 2)))) is None  # tick 3 gone
+    with pytest.raises(WireError, match="replay"):  # tick 4 is done: nothing older is taken
+        asm.add(State(RUN, 3, 0.03, (10, 20), np.zeros((2, 2))))
+    with pytest.raises(WireError, match="replay"):  # nor tick 4 again
+        asm.add(blk[1])
     with pytest.raises(WireError, match="unknown-agent"):
         asm.add(State(RUN, 5, 0.05, (20, 99), np.zeros((2, 2))))
     asm.add(State(RUN, 6, 0.06, (20,), np.zeros((1, 2))))

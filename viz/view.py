@@ -4,7 +4,9 @@
 viewer shows, through :mod:`driftswarm.viz.rerun_sink` (the only rerun importer). Live,
 it is its own Zenoh subscriber in its own process: the callback only appends to a
 bounded queue (oldest dropped), so a slow or closed viewer never slows the swarm.
-Replay feeds the same class from ``run.mcap``, so both give the same entities.
+Replay feeds the same class from ``run.mcap``, so both give the same entities. A
+malformed message is dropped and counted (:attr:`SwarmView.dropped`, by reason), and so is
+a state not newer than the last one shown (``replay``).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import collections
 import sys
 import threading
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -85,12 +88,18 @@ class SwarmView:
         self.prev: State | None = None
         self.last_logged = -np.inf
         self.logged = 0
+        self.dropped: Counter[str] = Counter()
+        """Messages dropped, by reason (a decode's, or ``replay``)."""
         self.summarize = scen.n > SERIES_MAX
         sink.static(list(SUMMARY_SERIES) if self.summarize else [str(i) for i in scen.ids])
         sink.event(0.0, f"scenario {scen.name}: predicted drift {self.v_tilde.round(6).tolist()}"
                    f", {'stable' if self.stable else 'UNSTABLE'}")
 
     def on_state(self, st: State) -> None:
+        """Show a state; one not newer than the last shown is a replay: dropped, counted."""
+        if self.prev is not None and st.tick <= self.prev.tick:
+            self.dropped["replay"] += 1
+            return
         prev, self.prev = self.prev, st
         if st.t - self.last_logged < self.every - 1e-12 and not st.final:
             return
@@ -129,7 +138,7 @@ class SwarmView:
         self.sink.event(ev.t, f"[{ev.source}] {ev.text}", level)
 
     def dispatch(self, key: str, payload: bytes) -> None:
-        """Route one raw sample of the run (malformed ones are ignored here)."""
+        """Route one raw sample of the run (malformed ones are dropped and counted)."""
         scen, run = self.scen, self.router.keys.run
         kind = self.router.route(key).kind
         try:
@@ -147,8 +156,8 @@ class SwarmView:
                 ev = decode(payload, run, Event)
                 if ev.source == "world":  # what the world's key may carry
                     self.on_event(ev)
-        except WireError:
-            pass
+        except WireError as exc:
+            self.dropped[exc.reason] += 1
 
 
 def _make_sink(spec: Any, scen: Scenario, recording_id: str) -> Any:
@@ -202,7 +211,11 @@ def live(scen: Scenario, run_id: str, spec: Any, session: Any, stop: threading.E
     if getattr(sink, "url", None):
         print(f"driftswarm viz: web viewer at {sink.url}", file=sys.stderr, flush=True)
     try:
-        _follow(scen, keys, sink, session, stop, every)
+        view = _follow(scen, keys, sink, session, stop, every)
+        if view.dropped:
+            print(f"driftswarm viz: dropped {view.dropped.total():,} messages "
+                  f"({', '.join(f'{r} {c:,}' for r, c in sorted(view.dropped.items()))})",
+                  file=sys.stderr, flush=True)
         if getattr(sink, "server", None) is not None and not stop.is_set():
             sink.flush()
             print(f"driftswarm viz: the run ended; the web viewer keeps serving at {sink.url} "
@@ -214,8 +227,9 @@ def live(scen: Scenario, run_id: str, spec: Any, session: Any, stop: threading.E
 
 
 def _follow(scen: Scenario, keys: Keys, sink: Any, session: Any, stop: threading.Event,
-            every: float) -> None:
-    """Log the run's messages into ``sink`` until the world stops the run or ``stop``."""
+            every: float) -> SwarmView:
+    """Log the run's messages into ``sink`` until the world stops the run or ``stop``;
+    returns the view (for its counters)."""
     view = SwarmView(scen, keys.run, sink, every)
     queue: collections.deque[tuple[str, bytes]] = collections.deque(maxlen=20000)
     ready = threading.Event()
@@ -254,3 +268,4 @@ def _follow(scen: Scenario, keys: Keys, sink: Any, session: Any, stop: threading
         token.undeclare()
         sub.undeclare()
         sink.close()
+    return view

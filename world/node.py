@@ -160,6 +160,7 @@ class World:
         self.processes: dict[str, Any] = {}
         self.metafile = MetaFile(cfg.out_dir)
         self.closing = False
+        self._control_seq = 0
         self.ended = False  # the final state is out: membership changes are the shutdown
         self._session_lock = threading.Lock()
         self.t_created = time.monotonic()
@@ -212,6 +213,11 @@ class World:
                 return
             self.events.append({"t": self.t, "kind": kind, "text": text, **(data or {})})
             self._publish(self.keys.world_events, encode(ev))
+
+    def _next_control(self) -> int:
+        """The next control message's ``seq`` (1, 2, ...: an agent takes each once)."""
+        self._control_seq += 1
+        return self._control_seq
 
     def _publish(self, key: str, payload: bytes) -> None:
         """Record, then put to the other sessions only (never back to this one)."""
@@ -317,7 +323,8 @@ class World:
         finally:
             with self._session_lock:
                 self.closing = True  # callbacks stop using the session from here on
-            self._publish(keys.world_control, encode(Control(keys.run, "stop", self.t, reason)))
+            self._publish(keys.world_control, encode(Control(keys.run, "stop", self.t, reason,
+                                                             self._next_control())))
             token.undeclare()
             for sub in subs:
                 sub.undeclare()
@@ -393,7 +400,8 @@ class World:
         self._query_infos()
         self.meta["loop_started"] = time.time()  # wall clock of tick 0
         self._write_meta()
-        self._publish(keys.world_control, encode(Control(keys.run, "start", 0.0)))
+        self._publish(keys.world_control, encode(Control(keys.run, "start", 0.0, "",
+                                                         self._next_control())))
         t_loop = time.monotonic()
         reason = self._loop(pub_state)
         self.meta["loop_wall_s"] = time.monotonic() - t_loop

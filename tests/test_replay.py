@@ -1,0 +1,200 @@
+"""No replays at the agents and the viewer: a state, a control message or an injection
+request taken once is never taken again; it is dropped and counted. A live fault that
+would start after the run's end is refused, in the acknowledgement.
+
+Each test plays messages into an agent process's :class:`~driftswarm.agents.node.Host`
+(without a bus: a fake session and fake samples) or into the viewer's
+:class:`~driftswarm.viz.view.SwarmView` (a sink that keeps nothing)."""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+import numpy as np
+import pytest
+
+from driftswarm.agents.core import INJECTS_MAX, InjectCheck, InjectRefused, outside_run
+from driftswarm.agents.node import AgentConfig, Host
+from driftswarm.schema.codec import decode, encode
+from driftswarm.schema.keys import Keys
+from driftswarm.schema.messages import Ack, Command, Control, Inject, State
+from driftswarm.schema.scenario import override_run, parse_scenario
+from driftswarm.theory.local import laws_for
+from driftswarm.viz.view import SwarmView
+
+SCENARIO = """
+name = "replay"
+dim = 2
+[[agents]]
+id = 3
+reference = [10.0, 0.0]
+[[agents]]
+id = 5
+reference = [0.0, 0.0]
+[[edges]]
+tail = 3
+head = 5
+[run]
+dt = 0.01
+duration = 10.0
+"""
+RUN = "replay"
+KEYS = Keys(RUN)
+IDS = (3, 5)
+
+
+class FakeSample:
+    def __init__(self, key: str, payload: bytes) -> None:
+        self.key_expr, self.payload, self._bytes = key, self, payload
+
+    def to_bytes(self) -> bytes:
+        return self._bytes
+
+
+class Sent:
+    """A fake publisher and session: what is put, by key."""
+
+    def __init__(self) -> None:
+        self.puts: list[tuple[str, bytes]] = []
+
+    def put(self, *args: Any, **_kwargs: Any) -> None:
+        key, payload = (args[0], args[1]) if len(args) == 2 else ("pub", args[0])
+        self.puts.append((str(key), bytes(payload)))
+
+
+class FakeQuery:
+    def __init__(self, key: str, payload: bytes) -> None:
+        self.key_expr, self.payload = key, FakeSample(key, payload)
+        self.replies: list[Ack] = []
+
+    def reply(self, _key: str, payload: bytes) -> None:
+        self.replies.append(decode(payload, RUN, Ack))
+
+
+def host(mode: str = "lockstep", duration: float | None = None) -> tuple[Host, Sent]:
+    scen = override_run(parse_scenario(SCENARIO), duration=duration)
+    cfg = AgentConfig(scenario=scen, agent_ids=(3,), laws=tuple(laws_for(scen, [3])),
+                      run_id=RUN, mode=mode)
+    sent = Sent()
+    h = Host(cfg, list(cfg.laws), sent, threading.Event())
+    h._agent_pubs = {3: sent}
+    return h, sent
+
+
+def state(tick: int) -> FakeSample:
+    pos = np.array([[10.0 + 0.1 * tick, 0.0], [0.0, 0.0]])
+    return FakeSample(KEYS.world_state, encode(State(RUN, tick, tick * 0.01, IDS, pos)))
+
+
+def drops(h: Host) -> dict[tuple[str, str, str], int]:
+    return dict(h.drops.counts)
+
+
+def test_lockstep_agent_answers_each_state_once_and_counts_a_replay() -> None:
+    h, sent = host()
+    first = state(0)
+    for k in range(3):
+        h.feed._on_whole(first if k == 0 else state(k))
+    h.feed._on_whole(first)  # tick 0 captured and replayed
+    h.feed._on_whole(state(1))
+    ticks = [decode(p, RUN, Command).tick for _k, p in sent.puts]
+    assert ticks == [0, 1, 2]  # one command per tick, none for the replays
+    assert drops(h) == {(KEYS.world_state, "world", "replay"): 2}
+    h.feed._on_whole(state(3))  # the world's next state is taken
+    assert [decode(p, RUN, Command).tick for _k, p in sent.puts][-1] == 3
+
+
+def test_realtime_agent_keeps_its_newest_state_and_clock_under_a_replay() -> None:
+    h, _sent = host("realtime")
+    for k in (0, 1, 2):
+        h.feed._on_whole(state(k))
+    assert h._newest is not None and h._newest[0].tick == 2
+    now = h.ctl.ctls[0].now
+    h.feed._on_whole(state(0))
+    assert h._newest[0].tick == 2 and h.ctl.ctls[0].now == now  # the old state is not observed
+    assert drops(h) == {(KEYS.world_state, "world", "replay"): 1}
+
+
+def test_a_control_message_is_taken_once() -> None:
+    h, _sent = host()
+    h.feed._on_whole(state(0))
+    start = FakeSample(KEYS.world_control, encode(Control(RUN, "start", 0.0, "", 1)))
+    h._on_control(start)
+    h._on_control(start)  # replayed
+    # a stop numbered as the start (a replay of a stop's bytes with an old seq): not taken
+    h._on_control(FakeSample(KEYS.world_control, encode(Control(RUN, "stop", 0.0, "x", 1))))
+    assert not h.stop.is_set()
+    assert drops(h) == {(KEYS.world_control, "world", "replay"): 2}
+    h._on_control(FakeSample(KEYS.world_control, encode(Control(RUN, "stop", 0.0, "end", 2))))
+    assert h.stop.is_set()
+
+
+def inject(h: Host, payload: bytes) -> Ack:
+    q = FakeQuery(KEYS.agent_inject(3), payload)
+    h.agents[0].on_inject(q)
+    assert len(q.replies) == 1
+    return q.replies[0]
+
+
+def test_a_replayed_inject_is_refused_and_counted() -> None:
+    h, sent = host()
+    payload = encode(Inject(RUN, 0.0, {"kind": "scale", "value": 1.1, "at": 2.0}))
+    assert inject(h, payload).ok
+    faults = len(h.ctl.ctls[0].faults.faults)
+    again = inject(h, payload)
+    assert not again.ok and "replayed" in again.text
+    assert len(h.ctl.ctls[0].faults.faults) == faults  # nothing more was applied
+    assert drops(h) == {(KEYS.agent_inject(3), "inject", "replay"): 1}
+    events = [k for k, _p in sent.puts if k == KEYS.agent_events(3)]
+    assert len(events) == 1  # announced once
+    # the same fault in a new request (a new nonce) is a request of its own
+    assert inject(h, encode(Inject(RUN, 0.0, {"kind": "scale", "value": 1.1, "at": 3.0}))).ok
+
+
+@pytest.mark.parametrize(("fault", "says"), [
+    ({"kind": "scale", "value": 1.1, "at": 1000.0}, "fault.at = 1000 s is after the run's end"),
+    ({"kind": "scale", "value": 1.1, "at": 1e308}, "is after the run's end"),
+    ({"kind": "scale", "value": 1.1, "at": 1.0, "until": 11.0}, "fault.until = 11 s"),
+    ({"kind": "scale", "value": 1.1, "duration": 1e308}, "fault.duration = 1e+308 s"),
+])
+def test_a_fault_outside_the_run_is_refused_in_the_ack(fault: dict[str, Any], says: str) -> None:
+    h, sent = host()
+    ack = inject(h, encode(Inject(RUN, 0.0, fault)))
+    assert not ack.ok and says in ack.text and "the run lasts 10 s" in ack.text, ack.text
+    assert "\n" not in ack.text
+    assert not sent.puts and not h.ctl.ctls[0].faults.faults
+    assert not drops(h)  # a refusal, not a malformed message
+
+
+def test_the_bound_is_the_runs_duration_as_overridden() -> None:
+    h, _sent = host(duration=2000.0)
+    assert inject(h, encode(Inject(RUN, 0.0, {"kind": "scale", "value": 1.1,
+                                              "at": 1000.0}))).ok
+
+
+def test_inject_check_remembers_a_bounded_number_of_nonces() -> None:
+    scen = parse_scenario(SCENARIO)
+    chk = InjectCheck(scen, 10.0)
+    chk.nonces = set(range(INJECTS_MAX - 1))
+    chk.check(Inject(RUN, 0.0, {"kind": "scale", "value": 1.1, "at": 1.0}, -1), 3, 0.0)
+    with pytest.raises(InjectRefused) as info:
+        chk.check(Inject(RUN, 0.0, {"kind": "scale", "value": 1.1, "at": 1.0}, -2), 3, 0.0)
+    assert info.value.reason == "budget"
+    assert outside_run({"at": True, "until": "x"}, 1.0) is None  # not numbers: the fault's check
+    assert outside_run({"at": -0.5}, 1.0) == ("at", -0.5)
+
+
+class NullSink:
+    def __getattr__(self, _name: str) -> Any:
+        return lambda *a, **k: None
+
+
+def test_the_viewer_shows_each_state_once_and_counts_replays_and_junk() -> None:
+    view = SwarmView(parse_scenario(SCENARIO), RUN, NullSink(), every=0.0)
+    for k in (0, 1, 2):
+        view.dispatch(KEYS.world_state, state(k).to_bytes())
+    view.dispatch(KEYS.world_state, state(1).to_bytes())
+    view.dispatch(KEYS.world_state, b"\xc1junk")
+    assert view.logged == 3 and view.prev is not None and view.prev.tick == 2
+    assert view.dropped == {"replay": 1, "msgpack": 1}
