@@ -26,7 +26,7 @@ from driftswarm.deploy.launch_plan import free_port
 from driftswarm.runtime.run_data import Samples, load_run
 from driftswarm.schema.codec import decode, encode
 from driftswarm.schema.keys import Keys
-from driftswarm.schema.messages import Command, Control, Event, Inject, State, WireError
+from driftswarm.schema.messages import Ack, Command, Control, Event, Inject, State, WireError
 from tests.procs import CLI, ProcessGroup, fresh_run_id, run_cli, wait_for
 
 pytestmark = pytest.mark.multiprocess
@@ -163,17 +163,18 @@ def test_an_attacker_with_run_credentials_changes_nothing(
         _, err = launcher.communicate(timeout=120)
     assert launcher.returncode == 0, err[-2000:]
     assert "--insecure" not in err
-    assert len(acks) == 1 and b"injected" in acks[0]  # the tool may inject
+    # the tool may inject: its request reached agent 3, which refused what starts after
+    # the run's end (t = 1000 s), and said so
+    assert len(acks) == 1 and decode(acks[0], rid, Ack).text.startswith(
+        "fault.at = 1000 s is after the run's end"), acks
     assert obs.forged == {} and obs.junk == 0, obs.forged  # 0 of 1,000, and of the rest
     procs.stop()
 
     attacked, reference = load_run(run_dir), load_run(tmp_path / ref)
     assert attacked.meta["exit_reason"] == "completed"
-    # nothing forged reached the world; the one drop is the tool's own injection, which
-    # starts after the run's end (t = 1000 s): the agent took it, the world's record not
+    # nothing forged reached the world (and the refused injection sent it nothing)
     by_key = attacked.meta["malformed"]["by_key"]
-    assert [(r["key"], r["reason"], r["count"]) for r in by_key] == [
-        (keys.agent_events(3), "schema", 1)], by_key
+    assert by_key == [], by_key
     assert attacked.meta["missing_commands"] == reference.meta["missing_commands"] == 0
     assert len(attacked.t) == len(reference.t) == 1501
     assert np.array_equal(attacked.positions, reference.positions)  # bit-identical
@@ -181,7 +182,7 @@ def test_an_attacker_with_run_credentials_changes_nothing(
     assert all(key.startswith(keys.prefix + "/agent/") or key.startswith(keys.prefix + "/world/")
                for key, *_ in recorded)
     origins = [(key, origin) for key, *_, origin in recorded if origin]
-    assert origins == [(keys.agent_events(3), "dropped")], origins  # nothing foreign, no junk
+    assert origins == [], origins  # nothing foreign, no junk, nothing dropped
     cmds = [decode(d, rid, Command) for key, d, *_ in recorded if key.endswith("/cmd")]
     assert cmds and max(c.seq for c in cmds) < FORGED_SEQ
     probes = [key for key, d, *_, origin in recorded if key == keys.agent_events(3)
@@ -385,10 +386,15 @@ def content_attack(tmp_path_factory: pytest.TempPathFactory) -> Any:
                 wait_for(lambda: idle.reopened >= IDLE, 30, "the router to drop them")
                 seen["dropped_after_s"] = time.monotonic() - t_open
                 t0 = time.monotonic()
-                replies = tool.get(keys.agent_inject(3), timeout=10.0, payload=encode(
-                    Inject(rid, 0.0, {"kind": "scale", "value": 1.1, "at": 1000.0})))
+                # a fault starting after the run's end: answered, refused
+                request = encode(Inject(rid, 0.0, {"kind": "scale", "value": 1.1,
+                                                   "at": 1000.0}))
+                replies = tool.get(keys.agent_inject(3), timeout=10.0, payload=request)
                 acks = [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
                 seen["inject_s"] = time.monotonic() - t0
+                # the same request replayed: refused as a replay (and counted by agent 3)
+                replies = tool.get(keys.agent_inject(3), timeout=10.0, payload=request)
+                acks += [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
                 # and a new session (a restarted agent, say) still joins
                 a3_conf = json.loads(config_path(run_dir, "agent-3").read_text())
                 t0 = time.monotonic()
@@ -450,11 +456,19 @@ def test_each_attack_is_dropped_and_counted_by_its_reason(content_attack: Any,
         got[r["key"], r["reason"]] = got.get((r["key"], r["reason"]), 0) + r["count"]
     ev3 = keys.agent_events(3)
     assert got[ev3, "source"] == 3  # world x 2, the freeze of agent 5
-    assert got[ev3, "schema"] == 3 + 3 + 1  # restart_after = 0, bad at, inject at 1000 s
+    assert got[ev3, "schema"] == 3 + 3  # restart_after = 0, bad at
     assert got[ev3, "oversize"] == 100
     assert got[keys.agent_cmd(3), "oversize"] == 64
     assert got[keys.agent_cmd(5), "stale"] == 2000  # a past tick's command, replayed
     assert not any(reason == "internal" for _k, reason in got)
+    # agent 3 counted the replayed injection request (and nothing else: the world's states
+    # and controls, which only the world may put, came once each)
+    at3 = attacked.meta["processes"]["agent/3"]["dropped"]
+    assert [(r["key"], r["source"], r["reason"], r["count"]) for r in at3] == [
+        (keys.agent_inject(3), "inject", "replay", 1)], at3
+    refused, replayed = (decode(a, keys.run, Ack) for a in content_attack["acks"])
+    assert not refused.ok and "after the run's end" in refused.text
+    assert not replayed.ok and "replayed request" in replayed.text
 
 
 def test_crash_claims_start_no_process(content_attack: Any, clean_and_attacked: Any) -> None:
@@ -486,7 +500,7 @@ def test_the_router_stays_reachable_under_idle_connections(content_attack: Any) 
           f"({content_attack['idle_reopened']} reopenings in all): "
           f"inject acknowledged in {content_attack['inject_s']:.2f} s, a new session "
           f"joined in {content_attack['join_s']:.2f} s")
-    assert len(content_attack["acks"]) == 1 and b"injected" in content_attack["acks"][0]
+    assert len(content_attack["acks"]) == 2  # the agent answered (a refusal: at > the end)
     assert content_attack["inject_s"] < 10.0 and content_attack["join_s"] < 10.0
     assert content_attack["idle_open"] >= IDLE - 5
     assert content_attack["dropped_after_s"] < 2.0 + 3.0  # accept_timeout, not zenoh's 10 s
