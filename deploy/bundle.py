@@ -77,7 +77,7 @@ from driftswarm.deploy.access import (
 )
 from driftswarm.deploy.certs import Authority, tls_config
 from driftswarm.deploy.hosts import Host, Hosts, load_hosts
-from driftswarm.runtime.bus import ROUTER_REACHABLE
+from driftswarm.runtime.bus import ROUTER_REACHABLE, reachable_listen
 from driftswarm.runtime.helptext import HelpFormatter
 from driftswarm.schema.keys import Keys
 from driftswarm.schema.scenario import Scenario
@@ -222,7 +222,8 @@ def router_document(dep: Deployment, host: Host) -> dict[str, Any]:
         usrpwd.update(user=me.name, password=me.password)
     conf: dict[str, Any] = {
         "mode": "router",
-        "listen": {"endpoints": [host.router_endpoint, host.client_endpoint]},
+        "listen": {"endpoints": reachable_listen([host.router_endpoint,
+                                                  host.client_endpoint])},
         "connect": {"endpoints": upstream},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {

@@ -24,7 +24,7 @@ import contextlib
 import json
 import math
 import re
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -301,6 +301,21 @@ ROUTER_REACHABLE = {"accept_timeout": ACCEPT_TIMEOUT_MS, "accept_pending": ACCEP
                     "max_sessions": MAX_SESSIONS}
 """``transport/unicast`` settings of every router of a run (the world's own, ``driftswarm
 router``, every deployment's): a router stays reachable under idle connections."""
+TLS_HANDSHAKE_TIMEOUT_MS = 60_000
+"""A router's TLS listener drops a connection whose TLS handshake has not completed within
+this many ms (zenoh's default is 10 s). Longer, not shorter, than zenoh's: the listener
+sleeps 100 ms after every failed handshake (a timed-out one included) before it accepts
+anything else, so idle connections that time out at 10 or more per second keep every new
+link out: n idle connections, each reopened as it is dropped, time out at n / (this
+timeout) per second, and a longer timeout takes proportionally more connections to do
+that (the measurements: the security page of the docs)."""
+
+
+def reachable_listen(endpoints: Iterable[str]) -> list[str]:
+    """Listen ``endpoints`` with :data:`TLS_HANDSHAKE_TIMEOUT_MS` on every ``tls/`` one that
+    has no endpoint configuration (``#...``) of its own; the others unchanged."""
+    return [f"{e}#tls_handshake_timeout_ms={TLS_HANDSHAKE_TIMEOUT_MS}"
+            if e.startswith("tls/") and "#" not in e else e for e in endpoints]
 
 
 def anonymous(opts: BusOptions) -> bool:
@@ -371,6 +386,9 @@ def zenoh_config(opts: BusOptions, attempt_s: float | None = None):  # type: ign
     if opts.mode == "router":
         for name, limit in ROUTER_REACHABLE.items():
             conf.insert_json5(f"transport/unicast/{name}", str(limit))
+        listen = file_endpoints(conf, "listen")
+        if any(e.startswith("tls/") for e in listen):
+            conf.insert_json5("listen/endpoints", json.dumps(reachable_listen(listen)))
     for key, value in opts.extra:
         conf.insert_json5(key, value)
     return conf

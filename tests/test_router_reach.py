@@ -2,12 +2,14 @@
 port (each reopened as the router drops it): another host's router still links to it over
 mutual TLS, and a message of that host's agent reaches the world's host.
 
-Zenoh 1.10's TLS listener does not drop an idle connection after ``accept_timeout`` as its
-TCP listener does (none of 100 or 300 was dropped within 3 s; in one run under heavy load
-they were dropped after about 20 s and the link then took 11 s); the link itself was made in
-about 1 s with 100 and with 300 held. The test asserts the link within 30 s (the issue's
-target is 10 s; the margin is for a loaded machine) and prints how long it took.
-"""
+The connections are held for 3 s, inside the TLS handshake timeout
+(:data:`~driftswarm.runtime.bus.TLS_HANDSHAKE_TIMEOUT_MS`): Zenoh's TLS listener drops an
+idle connection only when its handshake times out, not after ``accept_timeout``, and it
+sleeps 100 ms after every failed handshake, so what happens once they time out takes a
+minute to measure: ``DRIFTSWARM_TEST_IDLE_HOLD=65`` holds them past the timeout
+(docs/security.md has the numbers). The test asserts
+the link within 30 s (the issue's target is 10 s; the margin is for a loaded machine) and
+prints how long it took."""
 
 from __future__ import annotations
 
@@ -32,6 +34,8 @@ from tests.procs import CLI, ROOT, ProcessGroup, fresh_run_id, wait_for
 
 pytestmark = pytest.mark.multiprocess
 IDLE = int(os.environ.get("DRIFTSWARM_TEST_IDLE", "100"))
+HOLD = float(os.environ.get("DRIFTSWARM_TEST_IDLE_HOLD", "3"))
+"""Seconds the idle connections are held before the other host's router starts."""
 
 
 def _session(path: Path) -> Any:
@@ -68,7 +72,7 @@ def test_a_tls_router_links_and_delivers_under_idle_connections(tmp_path: Path) 
             idle = IdleConnections("127.0.0.1", ports[0], IDLE)
             try:
                 wait_for(lambda: idle.open >= IDLE, 30, "the idle connections")
-                time.sleep(3.0)  # held past accept_timeout (measuring, not coordinating)
+                time.sleep(HOLD)  # held past accept_timeout (measuring, not coordinating)
                 t0 = time.monotonic()
                 group(_router(dirs["b"], run_id), run_id)
                 name = next(i.name for i in dep.identities["b"] if i.role == "agent")
@@ -82,8 +86,8 @@ def test_a_tls_router_links_and_delivers_under_idle_connections(tmp_path: Path) 
                 reopened = idle.reopened
             finally:
                 idle.close()
-    print(f"{IDLE} idle connections to the TLS router port ({reopened} reopened): another "
-          f"host's router linked and delivered in {delivered:.2f} s")
+    print(f"{IDLE} idle connections held {HOLD:g} s to the TLS router port ({reopened} "
+          f"reopened): another host's router linked and delivered in {delivered:.2f} s")
     assert got.is_set() and delivered < 30.0, delivered
     assert json.loads((dirs["a"] / "secrets" / "router.json5").read_text())["transport"][
         "unicast"]["accept_timeout"] == 2000

@@ -28,7 +28,7 @@ def test_2000_agents_in_8_processes_equal_the_centralised_euler(
                    "--agents-per-process", "250"], run_id, timeout=120)
     assert res.returncode == 0, res.stderr[-3000:]
     run = load_run(tmp_path / run_id)
-    assert len(run.t) == 21 and run.meta["wire_version"] == 2
+    assert len(run.t) == 21 and run.meta["wire_version"] == 3
     assert run.meta["missing_commands"] == 0 and run.meta["malformed"]["total"] == 0
     # the recording holds one batch per hosting process per tick, each agent's rows in it
     assert set(run.commands) == set(run.scenario.ids)
