@@ -179,6 +179,7 @@ class StateFeed:
         k = cfg.agents_per_process
         self.blocks = host_blocks(cfg.ids, k) if k > 1 else None
         self.needed = blocks_of_rows(rows, k) if self.blocks is not None else []
+        self._rows = rows
         self._assembler = StateAssembler(cfg.run_id, cfg.ids, cfg.scenario.dim, rows) \
             if self.blocks is not None else None
         self._lock = threading.Lock()
@@ -194,6 +195,13 @@ class StateFeed:
         return [session.declare_subscriber(self.keys.world_state_block(b),
                                            functools.partial(self._on_block, b))
                 for b in self.needed]
+
+    def restart(self) -> None:
+        """Forget the blocks put together so far (a new world's ticks start over)."""
+        with self._lock:
+            if self._assembler is not None:
+                self._assembler = StateAssembler(self.cfg.run_id, self.cfg.ids,
+                                                 self.cfg.scenario.dim, self._rows)
 
     def _on_whole(self, sample: Any) -> None:
         payload = sample.payload.to_bytes()
@@ -522,6 +530,7 @@ class Host:
         import zenoh
 
         if sample.kind == zenoh.SampleKind.PUT:
+            self.world_came()
             self.world_seen.set()
         elif self.stop.is_set() or self.final_seen.is_set():
             self.stop.set()
@@ -535,6 +544,16 @@ class Host:
             timer = threading.Timer(wait, self._world_gone)
             timer.daemon = True
             timer.start()
+
+    def world_came(self) -> None:
+        """The world's token appeared: a world (the first, or one that replaces a lost one)
+        numbers its ticks and controls from the start, so what was taken of any world
+        before is forgotten (the guard's anchor, the newest state, the blocks put
+        together)."""
+        with self.lock:
+            self.guard = TickGuard(self.cfg.scenario.run.dt, self.cfg.mode, self.cfg.speed)
+            self._newest = None
+            self.feed.restart()
 
     def _world_gone(self) -> None:
         """``wait``: the world did not come back in time; leave."""

@@ -130,6 +130,22 @@ def test_a_control_message_is_taken_once() -> None:
     assert h.stop.is_set()
 
 
+def test_a_world_that_replaces_a_lost_one_starts_the_clock_over() -> None:
+    """--on-world-loss wait: the new world's ticks and controls start from the beginning;
+    only its token's appearance (which only a world may declare) forgets the old ones."""
+    h, sent = host()
+    for k in range(3):
+        h.feed._on_whole(state(k))
+    h._on_control(FakeSample(KEYS.world_control, encode(Control(RUN, "start", 0.0, "", 1))))
+    h.feed._on_whole(state(0))
+    assert drops(h) == {(KEYS.world_state, "world", "replay"): 1}
+    h.world_came()
+    h.feed._on_whole(state(0))
+    h._on_control(FakeSample(KEYS.world_control, encode(Control(RUN, "start", 0.0, "", 1))))
+    assert [decode(p, RUN, Command).tick for _k, p in sent.puts] == [0, 1, 2, 0]
+    assert drops(h) == {(KEYS.world_state, "world", "replay"): 1}  # nothing more dropped
+
+
 def inject(h: Host, payload: bytes) -> Ack:
     q = FakeQuery(KEYS.agent_inject(3), payload)
     h.agents[0].on_inject(q)
