@@ -77,7 +77,7 @@ from driftswarm.deploy.access import (
 )
 from driftswarm.deploy.certs import Authority, tls_config
 from driftswarm.deploy.hosts import Host, Hosts, load_hosts
-from driftswarm.runtime.bus import ROUTER_REACHABLE
+from driftswarm.runtime.bus import ROUTER_REACHABLE, reachable_listen
 from driftswarm.runtime.helptext import HelpFormatter
 from driftswarm.schema.keys import Keys
 from driftswarm.schema.scenario import Scenario
@@ -222,7 +222,8 @@ def router_document(dep: Deployment, host: Host) -> dict[str, Any]:
         usrpwd.update(user=me.name, password=me.password)
     conf: dict[str, Any] = {
         "mode": "router",
-        "listen": {"endpoints": [host.router_endpoint, host.client_endpoint]},
+        "listen": {"endpoints": reachable_listen([host.router_endpoint,
+                                                  host.client_endpoint])},
         "connect": {"endpoints": upstream},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {
@@ -257,13 +258,13 @@ def commands(dep: Deployment, host: Host) -> dict[str, list[str]]:
     ``restarter`` (a host with agents)."""
     common = ["--scenario", "scenario.toml", "--run-id", dep.run_id, "--mode", dep.mode,
               "--speed", repr(dep.speed)]
+    if dep.duration is not None:  # the world's, and the agents' bound on live faults
+        common += ["--duration", repr(dep.duration)]
     client = ["--zenoh-mode", "client", "--connect", host.client_endpoint]
     out: dict[str, list[str]] = {"router": ["router", "--zenoh-config", "secrets/router.json5"]}
     if host.world:
         world = ["world", *common, "--out", f"runs/{dep.run_id}", *client,
                  "--zenoh-config", "secrets/world.json5", "--no-progress"]
-        if dep.duration is not None:
-            world += ["--duration", repr(dep.duration)]
         out["world"] = world
     for g in host.groups:
         name = agent_identity_name(g)
