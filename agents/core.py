@@ -41,7 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from driftswarm.agents.fault_state import AgentFaults
-from driftswarm.schema.fault_kinds import FaultSpec, parse_fault
+from driftswarm.schema.fault_kinds import FaultSpec, live_loosening, parse_fault
 from driftswarm.schema.messages import Command, Inject, State
 from driftswarm.schema.scenario import Scenario, ScenarioError
 from driftswarm.theory.body_law import unicycle_inputs
@@ -231,9 +231,13 @@ class InjectCheck:
                 if type(duration) not in (int, float):
                     raise InjectRefused("fault", "fault.duration must be a number of seconds")
                 raw["until"] = float(raw["at"]) + float(duration)
-            return parse_fault(raw, self.scen, source="inject", fld="fault")
+            fault = parse_fault(raw, self.scen, source="inject", fld="fault")
         except (ScenarioError, TypeError, ValueError, OverflowError) as exc:
             raise InjectRefused("fault", str(exc)) from None
+        why = live_loosening(fault, self.scen)
+        if why is not None:
+            raise InjectRefused("fault", why)
+        return fault
 
 
 class CrashDue(Exception):

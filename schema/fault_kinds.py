@@ -393,6 +393,32 @@ FAULT_KINDS: dict[str, FaultKind] = {k.name: k for k in (
 """Every fault kind, by name."""
 
 
+def live_loosening(fault: FaultSpec, scen: Scenario) -> str | None:
+    """Why a *live* ``saturation`` or ``gain`` fault is refused, or None.
+
+    A body's limits and inner-loop gain are the world's physics: an injection (which
+    reaches the world only as the agent's own announcement) may tighten them, never
+    loosen them. A ``saturation`` value must not exceed the scenario's limit of that
+    body (any finite value tightens a body without one); a ``gain`` must not exceed the
+    scenario's gain. Scheduled faults (the scenario's own ``[[faults]]``) are not held
+    to this. The agent refuses such an injection in its acknowledgement, and the world
+    drops such an announcement (both by this rule).
+    """
+    if fault.kind not in ("saturation", "gain") or fault.value is None:
+        return None
+    agents = getattr(scen, "agents", None)
+    if agents is None:
+        return None
+    body = agents[scen.ids.index(fault.agent)].body
+    value = float(fault.value)
+    name = fault.limit if fault.kind == "saturation" else "gain"
+    base = getattr(body, name)
+    if base is not None and value > float(base):
+        return (f"a live {fault.kind} may only tighten agent {fault.agent}'s body: {name} "
+                f"{value:g} > the scenario's {float(base):g}")
+    return None
+
+
 def parse_fault(raw: dict[str, Any], scen: Scenario, source: str = "<inject>",
                 fld: str = "fault") -> FaultSpec:
     """Validate one fault (a ``[[faults]]`` table or a live injection) against a scenario.

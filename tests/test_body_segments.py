@@ -264,6 +264,80 @@ def test_a_live_gain_fault_reaches_the_worlds_bodies(tmp_path: Path) -> None:
         os.close(world._lock_fd)
 
 
+@pytest.mark.parametrize("model, fault, ok", [
+    ('model = "velocity_tracking"\ngain = 5.0', {"kind": "gain", "value": 0.5}, True),
+    ('model = "velocity_tracking"\ngain = 5.0', {"kind": "gain", "value": 50.0}, False),
+    ('model = "unicycle"\nmax_speed = 1.0',
+     {"kind": "saturation", "limit": "max_speed", "value": 1e6}, False),
+    ('model = "unicycle"\nmax_speed = 1.0',
+     {"kind": "saturation", "limit": "max_speed", "value": 0.5}, True),
+    ('model = "unicycle"', {"kind": "saturation", "limit": "max_turn_rate", "value": 1e6},
+     True),  # a body without the limit: any limit tightens it
+])
+def test_a_live_body_fault_may_only_tighten_the_body(tmp_path: Path, model: str,
+                                                     fault: dict, ok: bool) -> None:
+    """A body's limits and gain are the world's: an injection may tighten them, never
+    loosen them. The agent refuses a loosening one in its acknowledgement, and the world
+    drops a loosening announcement (counted, its bodies unchanged); a tightening one is
+    taken by both."""
+    from driftswarm.agents.core import InjectCheck, InjectRefused
+    from driftswarm.schema.messages import Inject
+
+    path = tmp_path / "s.toml"
+    path.write_text(scenario_text(model, ""))
+    scen = load_scenario(path)
+    gate = InjectCheck(scen, scen.run.duration)
+    req = Inject(RUN, 0.0, {**fault, "at": 1.0}, nonce=7)
+    if ok:
+        assert gate.check(req, 1, 0.0).kind == fault["kind"]
+    else:
+        with pytest.raises(InjectRefused, match="may only tighten"):
+            gate.check(req, 1, 0.0)
+    world = World(WorldConfig(scenario=scen, run_id=RUN, out_dir=tmp_path / "run",
+                              mode="lockstep"), session=FakeSession(), stop=threading.Event())
+    try:
+        assert world.bodies is not None
+        before = {k: v.copy() for k, v in world.bodies.params(2.0).items()}
+        world.ingest.take(KEYS.agent_events(1), ev("agent/1", "fault",
+                                                   live(1, fault["kind"], **{
+                                                       k: v for k, v in fault.items()
+                                                       if k != "kind"})))
+        after = world.bodies.params(2.0)
+        name = fault.get("limit", "gain")
+        assert bool(after[name][0] == fault["value"]) is ok
+        assert after[name][0] == (fault["value"] if ok else before[name][0])
+        assert (world.drops.total == 0) is ok
+    finally:
+        world.recorder.close()
+        os.close(world._lock_fd)
+
+
+def test_overlapping_gain_faults_the_latest_at_wins_in_world_and_theory(tmp_path: Path
+                                                                        ) -> None:
+    """A scheduled gain fault at t = 10 and a live one announced later but for t = 8:
+    from t = 10 on both are active, and the world takes the one with the latest ``at``
+    (the scheduled 2.0), as the theory's segments do, not the one that arrived last."""
+    path = tmp_path / "s.toml"
+    path.write_text(scenario_text('model = "velocity_tracking"\ngain = 5.0',
+                                  '[[faults]]\nagent = 1\nkind = "gain"\nat = 10.0\n'
+                                  'value = 2.0\n'))
+    scen = load_scenario(path)
+    world = World(WorldConfig(scenario=scen, run_id=RUN, out_dir=tmp_path / "run",
+                              mode="lockstep"), session=FakeSession(), stop=threading.Event())
+    try:
+        assert world.bodies is not None
+        world.ingest.take(KEYS.agent_events(1), ev("agent/1", "fault",
+                                                   {**live(1, "gain", value=0.5), "at": 8.0}))
+        assert world.bodies.params(9.0)["gain"][0] == 0.5
+        assert world.bodies.params(12.0)["gain"][0] == 2.0
+    finally:
+        world.recorder.close()
+        os.close(world._lock_fd)
+    seg = predict(scen).segments
+    assert seg is not None and seg[-1].bodies is not None
+    assert seg[-1].bodies.gains[0] == 2.0  # the theory's rule, for the scheduled ones
+
+
 def test_inject_sends_body_faults_and_checks_them_against_the_run(tmp_path: Path) -> None:
     """``driftswarm inject --kind saturation --limit ... --value ...`` carries the limit;
     the run's scenario accepts it on a unicycle and refuses a gain fault there."""

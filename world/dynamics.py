@@ -267,7 +267,9 @@ class BodyDynamics:
         if active != self._active:
             self._active = active
             now = {k: v.copy() for k, v in self._base.items()}
-            for k in active:
+            # overlapping faults of one kind on one body: the latest ``at`` wins, as in
+            # the theory's segments (a live one may arrive after a later scheduled one)
+            for k in sorted(active, key=lambda k: self._faults[k][1].at):
                 row, f = self._faults[k]
                 assert f.value is not None
                 now["gain" if f.info.body is BodyEffect.GAIN else f.limit][row] = float(f.value)

@@ -13,7 +13,8 @@ to an identity):
   host ``h`` and rows of block ``h``'s agents only (``source``, ``not-owned``);
 - an event on ``agent/<a>/events`` must say ``source = "agent/<a>"``, name no other
   agent in ``data.agent``, and, if it is a fault, be a fault of agent ``a`` that the
-  scenario would accept (:func:`~driftswarm.schema.fault_kinds.parse_fault`); one that
+  scenario would accept (:func:`~driftswarm.schema.fault_kinds.parse_fault`; a live
+  body fault may only tighten its body, :func:`~driftswarm.schema.fault_kinds.live_loosening`); one that
   claims to be the world or another agent is dropped (``source``) and recorded only as
   foreign, so :func:`~driftswarm.runtime.run_data.load_run` and the viewer never take it;
 - anything on the world's own keys came from someone else (the world's own samples never
@@ -43,7 +44,7 @@ import numpy as np
 from driftswarm.runtime.proc import RateLimitedLog
 from driftswarm.runtime.recorder import ORIGIN_DROPPED, ORIGIN_FOREIGN, ORIGIN_OUTSIDE, Recorder
 from driftswarm.schema.codec import DropCounter, decode, decode_batch
-from driftswarm.schema.fault_kinds import FAULT_KINDS, Rule, parse_fault
+from driftswarm.schema.fault_kinds import FAULT_KINDS, Rule, live_loosening, parse_fault
 from driftswarm.schema.keys import KeyRouter, Keys
 from driftswarm.schema.messages import Command, Control, Event, State, WireError
 from driftswarm.schema.scenario import Scenario, ScenarioError
@@ -291,6 +292,9 @@ class Ingest:
             raise WireError("schema", str(exc)[:200]) from None
         if not (math.isfinite(fault.at) and 0.0 <= fault.at <= self.duration):
             raise WireError("schema", f"data.at {fault.at!r} outside the run")
+        why = live_loosening(fault, self.scen)
+        if why is not None:
+            raise WireError("schema", why)
         return fault
 
     def _check(self, key: str, src: str, payload: bytes, cls: Any,
