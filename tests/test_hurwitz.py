@@ -311,7 +311,9 @@ def test_tree_decisions_against_eigvals(n: int) -> None:
 
 def test_kappa_critical_per_draw_in_complex_form() -> None:
     """The hexagon moving (complex form, scalar μ): each draw's κ_critical is that of the
-    single-system scan of the real matrix (theory.stability, dense eigenvalues)."""
+    single-system function on the real matrix. Both solve the same crossing problem, so
+    this checks the complex form's plumbing; the value itself is held against dense
+    spectra in tests/test_sweep_kappa.py."""
     scen = hexagon_maneuver()
     model = build_model(scen)
     assert model.maneuver is not None

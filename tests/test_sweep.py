@@ -82,6 +82,10 @@ def test_draws_agree_with_an_integration_of_each_draw(path: Path, spread: float)
 
 
 def test_kappa_critical_per_draw_matches_the_single_system_scan() -> None:
+    """The batched path (deflation, sign and draw layout) gives each draw the value of the
+    single-system function; both solve the same crossing problem, so this checks the
+    plumbing: the value itself is held against dense spectra in tests/test_sweep_kappa.py
+    and tests/test_kappa_critical.py."""
     scen = load_scenario(ROOT / "scenarios" / "tetra3d.toml")
     model = build_model(scen)
     assert model.maneuver is not None

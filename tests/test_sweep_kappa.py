@@ -88,7 +88,8 @@ def test_per_draw_kappa_critical_is_predicts_on_the_draws_scenario() -> None:
 
 def window_draw() -> tuple[Scenario, float]:
     """The 6-agent tree of ``tests.test_kappa_critical.WINDOW`` with v* scaled by f so that
-    its narrow window of instability falls between two points of the sweep's former grid.
+    its narrow window of instability falls between two points of the sweep's geometric
+    grid (the scan its certified bracket still uses).
 
     Unscaled, the loop is unstable on about [3.0725, 3.3415] and again from 3.4287. v*
     scaled by f scales every μ by f, so every crossing by 1/f. The grid points are
@@ -104,11 +105,11 @@ def window_draw() -> tuple[Scenario, float]:
                                                scen.maneuver.kappa)), f
 
 
-def test_a_window_the_former_grid_stepped_over_is_found() -> None:
-    """The sweep's former per-draw method (the geometric grid and bisection, still the
-    bracket's scan) reports its crossing above the window, at a gain past a proven
-    unstable one; the per-draw value is the window's start 3.0725 / f (predict's), and
-    the loop at 3.2 / f is unstable (dense spectrum of the agents' own loop)."""
+def test_a_window_the_grid_steps_over_is_found() -> None:
+    """The geometric grid and bisection (the bracket's scan) alone would report a
+    crossing above the window, at a gain past a proven unstable one; the per-draw value
+    is the window's start 3.0725 / f (predict's), and the loop at 3.2 / f is unstable
+    (dense spectrum of the agents' own loop)."""
     scen, f = window_draw()
     bm = BatchModel(build_model(scen))
     draw = own_sensors(scen)
@@ -116,8 +117,8 @@ def test_a_window_the_former_grid_stepped_over_is_found() -> None:
     grid_low, grid_high = bm._kappa_grid(draw.sensors)
     assert brute_rates(scen, np.array([3.2 / f]))[0] < 0
     assert grid_low[0] > 3.35 / f  # the grid alone stepped over the window
-    former = 0.5 * (grid_low[0] + grid_high[0])  # what the sweep reported before
-    assert former > 3.35 / f
+    grid_only = 0.5 * (grid_low[0] + grid_high[0])  # the grid's own answer
+    assert grid_only > 3.35 / f
     kc = bm.kappa_critical(draw.sensors)[0]
     assert 3.072 / f < kc < 3.0728 / f
     want = predicted(scen)
@@ -163,7 +164,7 @@ def test_lyapunov_radius_holds_on_random_matrices() -> None:
     random stable Y (6 × 6, some far from normal) and random directions Y_Λ, every
     ``Y − t Y_Λ`` with ``0 ≤ t ≤ r`` is stable (dense spectrum at 60 points), and r is
     not vacuous (the first t at which it is not stable, along a scan, is at most 200
-    times r; 1.4 to 148 times here, the most for the least normal Y)."""
+    times r)."""
     from driftswarm.theory.crossing import lyapunov_radius
 
     rng = np.random.default_rng(19)

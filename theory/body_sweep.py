@@ -136,7 +136,7 @@ class BodyBatchModel(BatchModel):
     def critical_gains(self, draws: Draws) -> FloatArray:
         """Each draw's critical gain ``max (Im μ)² / Re μ`` (1/s, shape (B,)): ``inf``
         where the integrator is unstable (no gain helps)."""
-        return self._critical(draws, BatchModel.evaluate(self, draws).stable)
+        return self._critical(draws, BatchModel.evaluate(self, draws, kappa=False).stable)
 
     def _critical(self, draws: Draws, stable: NDArray[np.bool_]) -> FloatArray:
         kc = np.full(len(draws), np.inf)
@@ -145,9 +145,10 @@ class BodyBatchModel(BatchModel):
             kc[ok] = critical_gains(self.matrices(draws.sensors[ok]), self.m)
         return kc
 
-    def evaluate(self, draws: Draws) -> DrawResults:
+    def evaluate(self, draws: Draws, kappa: bool = False) -> DrawResults:
         """Stability, drift and shape error of every draw of bodies (module docstring);
-        ``draws`` must be :class:`BodyDraws`."""
+        ``draws`` must be :class:`BodyDraws`. No κ_critical: a body sweep does not sweep
+        the maneuver's gain (``kappa`` is accepted for the base class's signature)."""
         if not isinstance(draws, BodyDraws):
             raise TypeError("a body sweep evaluates BodyDraws")
         if self.kind == "velocity_tracking":
@@ -155,7 +156,7 @@ class BodyBatchModel(BatchModel):
         return self._unicycles(draws)
 
     def _tracking(self, draws: BodyDraws) -> DrawResults:
-        base = BatchModel.evaluate(self, draws)
+        base = BatchModel.evaluate(self, draws, kappa=False)
         stable = draws.gains > self._critical(draws, base.stable)
         v = np.where(stable[:, None], base.velocity, np.nan)
         err = np.where(stable, base.shape_error, np.nan)

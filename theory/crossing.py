@@ -165,9 +165,10 @@ def first_crossing(y_b: FloatArray, y_l: FloatArray) -> Crossing:
 def _certified(y_b: FloatArray, y_l: FloatArray) -> Crossing:
     """The Lyapunov-certified scan (module docstring)."""
     s, why = certified_reach(y_b, y_l, math.inf)
-    if why == "moves nothing":
-        return Crossing(math.inf, "certified: the maneuver term does not move the "
-                        "spectrum", False)
+    if why == "never destabilises":
+        return Crossing(math.inf, "certified for every kappa > 0: the steps reach a point "
+                        "from which Y_Lambda^T P + P Y_Lambda has no positive eigenvalue, so "
+                        "no larger kappa can destabilise", False)
     if why == "converged":
         return Crossing(s, BASIS_CERTIFIED, False)
     if s == 0.0:
@@ -204,7 +205,11 @@ def lyapunov_radius(y: FloatArray, y_l: FloatArray) -> float | None:
         return None
     # Yᵀ P + P Y ⪰ (2 − res) I, so (Y − t Y_Λ)ᵀ P + P (Y − t Y_Λ) ⪰ (2 − res) I − t S with
     # S = Y_Λᵀ P + P Y_Λ stays positive definite while t λ_max(S) < 2 − res
-    top = float(np.linalg.eigvalsh(y_l.T @ p + p @ y_l)[-1])
+    # (λ_max computed in floating point: raised by a bound on its rounding, so that a
+    # value within rounding of 0 never gives an unbounded step)
+    sym = y_l.T @ p + p @ y_l
+    top = float(np.linalg.eigvalsh(sym)[-1]) \
+        + 8.0 * float(np.finfo(np.float64).eps) * float(np.linalg.norm(sym)) * sym.shape[0]
     return 0.999 * (2.0 - res) / top if top > 0.0 else math.inf
 
 
@@ -219,10 +224,11 @@ def certified_reach(y_b: FloatArray, y_l: FloatArray, target: float,
     Returns
     -------
     reach : float
-        0.0 if Y_B itself gives no certificate; ``inf`` if Y_Λ moves nothing.
+        0.0 if Y_B itself gives no certificate; ``inf`` if a step's ``Y_Λᵀ P + P Y_Λ``
+        has no positive eigenvalue (every larger s is then stable too).
     why : str
         ``"target"``, ``"converged"`` (steps below the tolerance), ``"no certificate"``,
-        ``"steps"`` or ``"moves nothing"``.
+        ``"steps"`` or ``"never destabilises"``.
     """
     s = 0.0
     for _ in range(steps):
@@ -230,7 +236,7 @@ def certified_reach(y_b: FloatArray, y_l: FloatArray, target: float,
         if step is None:
             return s, "no certificate"
         if not math.isfinite(step):
-            return math.inf, "moves nothing"
+            return math.inf, "never destabilises"
         s_next = s + step
         if step < CERTIFIED_TOL * s_next:
             return s_next, "converged"

@@ -173,7 +173,9 @@ class DrawResults:
     kappa_critical : ndarray, shape (B,) or None
         With a maneuver (``|κ|`` units): exact, or a certified lower bound
         (:func:`kappa_critical_basis`); ``0``: unstable already as s → 0; ``inf``: no
-        crossing for any s > 0 (exact).
+        crossing found (exact up to the largest κ the pencils' rounding resolves,
+        :data:`~driftswarm.theory.crossing.RESOLVABLE`; certified for every κ where the
+        Lyapunov steps end unbounded).
     basis : ndarray of int8, shape (B,) or None
         How each draw's stability was decided (:data:`BASIS_CERTIFICATE`,
         :data:`BASIS_CAYLEY`, :data:`BASIS_SPECTRUM`).
@@ -528,18 +530,19 @@ class BatchModel:
             todo = todo[hi[todo] - lo[todo] > rel_tol * hi[todo]]
         return lo, hi
 
-    def evaluate(self, draws: Draws) -> DrawResults:
-        """Stability, drift, shape error (and κ_critical) of every draw (in chunks, but for
-        trees without a maneuver, which hold no dense matrix but per chunk inside the
-        exact test)."""
+    def evaluate(self, draws: Draws, kappa: bool = True) -> DrawResults:
+        """Stability, drift, shape error (and, with a maneuver and ``kappa``, κ_critical)
+        of every draw (in chunks, but for trees without a maneuver, which hold no dense
+        matrix but per chunk inside the exact test)."""
         step = len(draws) if self.tree is not None and self.maneuver is None else self.chunk()
         step = max(step, 1)
-        parts = [self._evaluate(draws[lo:lo + step]) for lo in range(0, len(draws), step)]
+        parts = [self._evaluate(draws[lo:lo + step], kappa)
+                 for lo in range(0, len(draws), step)]
         if len(parts) == 1:
             return parts[0]
         return concatenate_results(parts)
 
-    def _evaluate(self, draws: Draws) -> DrawResults:
+    def _evaluate(self, draws: Draws, kappa: bool = True) -> DrawResults:
         sensors = draws.sensors
         bsz = len(draws)
         certified = np.zeros(bsz, dtype=bool)
@@ -567,7 +570,7 @@ class BatchModel:
             v[ok], err[ok] = (self.steady_consensus(sensors[ok]) if a is None
                               else self.steady(a[ok]))
         kc = kc_up = None
-        if self.maneuver is not None:
+        if self.maneuver is not None and kappa:
             kc, kc_up = self.kappa_critical_bracket(sensors)
         return DrawResults(stable, np.linalg.norm(v, axis=1), err, v, kc, basis, kc_up)
 
