@@ -331,7 +331,9 @@ def predict(scen: Scenario, model: Model | None = None) -> Prediction:
         eigenvalues=st.spectrum.eigenvalues, spectrum_complete=st.spectrum.complete,
         slowest_rate=rate, slowest_rate_basis=rate_basis if bodies is None
         or bodies.stability_basis is None else "augmented system's full spectrum",
-        margins_basis=dec.margins_basis(),
+        margins_basis=dec.margins_basis() if bodies is None or bodies.stability_basis is None
+        else dec.margins_basis() + "; of the first-order closed loop A, not of the "
+        "augmented system (velocity tracking)",
         time_constant=tau,
         delay_margin=_f(st.delay_margin), max_euler_step=_f(st.max_euler_step),
         is_tree=model.graph.is_tree(), initial=scen.initial_positions(),
