@@ -21,9 +21,10 @@ def test_cut_off_leaf_mid_run_is_measured_group_by_group(
     """Agents 1 and 2 of the paper's tree stop hearing each other at t = 10 s until the
     end (t = 180 s). Agent 1 then hears nobody and stays where it is; agents 2..9 drift
     at their own group's velocity. The nine agents run hosted in one process (the same
-    laws and wire per agent); dt = 0.02 s changes no prediction."""
+    laws and wire per agent); dt = 0.04 s (a tenth of the loop's forward-Euler bound)
+    changes no prediction."""
     text = (ROOT / "scenarios" / "paper_tree9.toml").read_text()
-    text = text.replace("duration = 100.0", "duration = 180.0").replace("dt = 0.01\n", "dt = 0.02\n")
+    text = text.replace("duration = 100.0", "duration = 180.0").replace("dt = 0.01\n", "dt = 0.04\n")
     text += "".join(f'\n[[faults]]\nagent = {a}\nkind = "dropout"\nat = 10.0\nneighbour = {b}\n'
                     for a, b in ((1, 2), (2, 1)))
     scen = scenario_file(text)

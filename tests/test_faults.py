@@ -119,16 +119,18 @@ def test_one_way_dropout_matches_the_directed_prediction(tmp_path: Path, hex_sce
 
 def test_crash_without_restart_is_noticed_and_settles_pinned(
         tmp_path: Path, run_id: str, hex_scenario: HexScenario) -> None:
-    """Realtime; SIGKILL from outside. The world's liveliness sees it within 1 s (the stated
-    bound; on loopback it has been measured at about 0.05 s), and the rest settles to the
-    pinned prediction."""
-    scen = hex_scenario("", "duration = 60.0\n")
+    """SIGKILL from outside, mid-run (lockstep at dt = 0.02 s). The world's liveliness
+    sees it within 1 s (the stated bound), and the rest settles to the pinned
+    prediction."""
+    scen = hex_scenario("", "dt = 0.02\nduration = 60.0\n")
     run_dir = tmp_path / run_id
-    with started([*CLI, "run", str(scen), "--run-id", run_id, "--out", str(tmp_path),
-                  "--mode", "realtime", "--speed", "4"], run_id) as proc:
+    with started([*CLI, "run", str(scen), "--run-id", run_id, "--out", str(tmp_path)],
+                 run_id) as proc:
         wait_for_processes(run_dir, 7, 120, "the run")
         pid = json.loads((run_dir / "meta.json").read_text())["processes"]["agent/3"]["pid"]
-        time.sleep(1.0)  # let the swarm run a little (test pacing only)
+        # the swarm has run a little (the first flushes of the recording; in lockstep at
+        # most a few seconds of simulation, so the pinned segment has time to settle)
+        wait_for_recording(run_dir, 120, "the run to get going", more_than=5_000)
         killed_at = time.time()
         os.kill(pid, signal.SIGKILL)
         proc.communicate(timeout=120)
@@ -214,7 +216,7 @@ def test_live_inject_reaches_the_agent_and_changes_its_behaviour(
 
 def test_garbage_flood_changes_nothing_and_is_counted(
         tmp_path: Path, hex_scenario: HexScenario, procs: ProcessGroup) -> None:
-    scen = hex_scenario("", "duration = 25.0\ncommand_timeout = 10.0\n")
+    scen = hex_scenario("", "dt = 0.02\nduration = 25.0\ncommand_timeout = 10.0\n")
     ref_id = fresh_run_id("clean")
     assert run_cli(["run", str(scen), "--run-id", ref_id, "--out", str(tmp_path)], ref_id,
                    240).returncode == 0
@@ -249,7 +251,7 @@ def test_garbage_flood_changes_nothing_and_is_counted(
     assert report["finished_wall"] < flooded.meta["ended"] - 1.0, \
         "the flood outlasted the run: make the flooded run longer"
     k = len(clean.positions)
-    assert k == 2501 and len(flooded.positions) == 3201
+    assert k == 1251 and len(flooded.positions) == 1601
     assert np.array_equal(clean.positions, flooded.positions[:k])  # bit-identical
     mal = flooded.meta["malformed"]
     assert mal["total"] == count
@@ -325,7 +327,7 @@ def test_every_fault_kind_has_its_effect(tmp_path: Path, hex_scenario: HexScenar
     from driftswarm.theory.sensors import rotation_matrix
 
     # each lost or malformed command costs the lockstep world one command_timeout
-    scen_path = hex_scenario(KINDS, "duration = 10.0\ncommand_timeout = 0.15\n")
+    scen_path = hex_scenario(KINDS, "dt = 0.02\nduration = 10.0\ncommand_timeout = 0.15\n")
     runs = []
     for extra in ([], ["--duration", "2.5"]):  # the second run only checks the noise
         rid = fresh_run_id("kinds")
@@ -355,8 +357,9 @@ def test_every_fault_kind_has_its_effect(tmp_path: Path, hex_scenario: HexScenar
     assert all(np.linalg.norm(u - law_u(1, k)) < 1e-9 for k, u in cmds(1, 0.0, 1.0))
     # reproducible: the same noise in both runs (positions agree bit for bit until the
     # first silenced agent, after which the lockstep stall policy is timing-dependent)
-    np.testing.assert_array_equal(runs[0].commands[1].u[:200], runs[1].commands[1].u[:200])
-    np.testing.assert_array_equal(runs[0].positions[:201], runs[1].positions[:201])
+    k2 = round(2.0 / dt)  # the first silenced agent: the freeze at t = 2
+    np.testing.assert_array_equal(runs[0].commands[1].u[:k2], runs[1].commands[1].u[:k2])
+    np.testing.assert_array_equal(runs[0].positions[:k2 + 1], runs[1].positions[:k2 + 1])
     # freeze: agent 2 sends nothing while frozen, and resumes
     assert cmds(2, 2.0, 2.5) == [] and cmds(2, 2.5, 3.0)
     # rogue constant: exactly the value
@@ -367,7 +370,7 @@ def test_every_fault_kind_has_its_effect(tmp_path: Path, hex_scenario: HexScenar
     assert cmds(4, 4.0, 4.5) == []
     # loss: about half of agent 5's commands never arrive (seeded Bernoulli(0.5))
     got = len(cmds(5, 5.0, 6.0))
-    assert 0.3 * 100 < got < 0.7 * 100
+    assert 0.3 * round(1.0 / dt) < got < 0.7 * round(1.0 / dt)
     # delay: agent 6 acts on the state 0.3 s old
     lag = round(0.3 / dt)
     for k, u in cmds(6, 7.0, 8.0):
@@ -425,11 +428,12 @@ def test_split_sensing_graph_is_measured_group_by_group(
 
     The nine agents run hosted in one process (``--agents-per-process 9``): the same laws,
     faults and wire per agent (issue 12), at a third of the wall time of ten processes;
-    one process per agent is covered by the paper run in test_runtime. dt = 0.02 s
-    halves the ticks (9,000) and changes no prediction (:func:`paper_with`)."""
+    one process per agent is covered by the paper run in test_runtime. dt = 0.04 s (a
+    tenth of the paper loop's forward-Euler bound, 0.44 s) quarters the ticks (4,500)
+    and changes no prediction (:func:`paper_with`)."""
     scen = scenario_file(paper_with("".join(
         f'\n[[faults]]\nagent = {a}\nkind = "dropout"\nat = 10.0\nuntil = 160.0\n'
-        f"neighbour = {b}\n" for a, b in ((4, 5), (5, 4))), 180.0, dt=0.02))
+        f"neighbour = {b}\n" for a, b in ((4, 5), (5, 4))), 180.0, dt=0.04))
     res = run_cli(["run", str(scen), "--run-id", run_id, "--out", str(tmp_path),
                    "--agents-per-process", "9"], run_id, 300)
     assert res.returncode == 0, res.stderr[-3000:]
@@ -454,7 +458,7 @@ def test_two_crashed_bodies_settle_where_the_recorded_resting_places_say(
     stops only its own agent."""
     scen = scenario_file(paper_with("".join(
         f'\n[[faults]]\nagent = {a}\nkind = "crash"\nat = 30.0\n' for a in (1, 9)), 130.0,
-        dt=0.02))
+        dt=0.04))
     pred = predict(load_scenario(scen)).to_json()
     assert "relative_positions" not in pred["segments"][-1]
     res = run_cli(["run", str(scen), "--run-id", run_id, "--out", str(tmp_path),

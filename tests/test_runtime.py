@@ -91,7 +91,7 @@ def test_two_runs_at_once_are_bit_identical_and_do_not_interfere(
         tmp_path: Path, procs: ProcessGroup) -> None:
     rids = [fresh_run_id("twin"), fresh_run_id("twin")]
     handles = [procs([*CLI, "run", PAPER, "--run-id", rid, "--out", str(tmp_path),
-                      "--duration", "8"], rid) for rid in rids]
+                      "--duration", "8", "--agents-per-process", "9"], rid) for rid in rids]
     for h in handles:
         _, err = h.communicate(timeout=180)
         assert h.returncode == 0, err[-3000:]

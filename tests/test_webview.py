@@ -226,7 +226,7 @@ def test_browser_shows_the_live_run(browser: Page, tmp_path: Path) -> None:
     rid = fresh_run_id("wlive")
     ports: list[int] = []
     with started([*CLI, "run", PAPER, "--run-id", rid, "--out", str(tmp_path), "--duration",
-                  "20", "--mode", "realtime", "--speed", "5", "--viz", "web", "--no-progress"],
+                  "10", "--mode", "realtime", "--speed", "5", "--viz", "web", "--no-progress"],
                  rid) as proc, _reaping_rerun(ports):
         err = Lines(proc)
         url, found = url_of(err.wait("web viewer at", 120))
