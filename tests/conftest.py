@@ -8,13 +8,45 @@ at import time import it from there).
 
 from __future__ import annotations
 
+import os
 import re
+import shutil
+import signal
+import subprocess
+import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 
 from tests.procs import ROOT, ProcessGroup, fresh_run_id, run_cli
+
+MYPY = pytest.StashKey["subprocess.Popen[str]"]()
+"""The session's mypy process, started at collection when ``test_mypy`` will run."""
+
+
+def tool(name: str) -> str:
+    """The console script ``name`` beside this interpreter (else on PATH)."""
+    found = Path(sys.executable).parent / name
+    return str(found) if found.exists() else (shutil.which(name) or name)
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """Start mypy as soon as the tests are collected, when ``test_lint.py::test_mypy`` is
+    among them: it checks the tree on the other core while the tests before it run, and
+    ``test_mypy`` takes its verdict."""
+    if any(item.nodeid.endswith("test_lint.py::test_mypy") for item in session.items):
+        session.config.stash[MYPY] = subprocess.Popen(
+            [tool("mypy")], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+            text=True, start_new_session=True)
+
+
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    """A mypy still running (its test deselected by -x, say) is killed with its group."""
+    proc = session.config.stash.get(MYPY, None)
+    if proc is not None and proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
 
 
 @pytest.fixture

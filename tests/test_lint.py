@@ -1,24 +1,27 @@
 """ruff and mypy, as configured in pyproject.toml, pass on the tree."""
 
-import shutil
 import subprocess
-import sys
-from pathlib import Path
 
+import pytest
+
+from tests.conftest import MYPY, tool
 from tests.procs import ROOT
 
 
-def _tool(name: str) -> str:
-    found = Path(sys.executable).parent / name
-    return str(found) if found.exists() else (shutil.which(name) or name)
-
-
 def test_ruff() -> None:
-    res = subprocess.run([_tool("ruff"), "check", "."], cwd=ROOT, capture_output=True,
+    res = subprocess.run([tool("ruff"), "check", "."], cwd=ROOT, capture_output=True,
                          text=True, timeout=300)
     assert res.returncode == 0, res.stdout + res.stderr
 
 
-def test_mypy() -> None:
-    res = subprocess.run([_tool("mypy")], cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stdout + res.stderr
+def test_mypy(request: pytest.FixtureRequest) -> None:
+    """mypy's verdict: from the run :func:`tests.conftest.pytest_collection_finish`
+    started at collection, or (the test run on its own some other way) one run here."""
+    proc = request.config.stash.get(MYPY, None)
+    if proc is None:
+        res = subprocess.run([tool("mypy")], cwd=ROOT, capture_output=True, text=True,
+                             timeout=600)
+        assert res.returncode == 0, res.stdout + res.stderr
+        return
+    out, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, out
