@@ -32,7 +32,7 @@ agent-<i>   for each hosted agent a: put ``P/agent/a/{cmd,events}``; token
             ``P/agent/a/{info,inject}``; subscribe ``P/world/state``, ``P/world/control``;
             watch ``P/world/alive``
 viewer      subscribe ``P/**`` (delivered: every key of the layout); token
-            ``P/viewer/alive``; nothing else (read-only)
+            ``P/viewer/alive``; watch ``P/world/alive``; nothing else (read-only)
 tool        query ``P/agent/a/inject`` for every agent a, and receive the replies
 restarter   subscribe ``P/world/events``
 =========== ================================================================================
@@ -325,7 +325,8 @@ def viewer_grant(keys: Keys, ids: Sequence[int], subject: Subject) -> Grant:
     layout = [keys.world_state, f"{keys.world_state}/*", keys.world_control,
               keys.world_events, f"{keys.prefix}/host/*/cmd",
               *(k for a in ids for k in (keys.agent_cmd(a), keys.agent_events(a)))]
-    return grant(subject, subscribe=[keys.everything], receive=layout, token=[keys.viewer_alive])
+    return grant(subject, subscribe=[keys.everything], receive=layout, token=[keys.viewer_alive],
+                 watch=[keys.world_alive])
 
 
 def tool_grant(keys: Keys, ids: Sequence[int], subject: Subject) -> Grant:

@@ -214,3 +214,19 @@ def test_the_viewer_shows_each_state_once_and_counts_replays_and_junk() -> None:
     view.dispatch(KEYS.world_state, b"\xc1junk")
     assert view.logged == 3 and view.prev is not None and view.prev.tick == 2
     assert view.dropped == {"replay": 1, "msgpack": 1}
+
+
+def test_the_viewer_follows_a_world_that_replaces_a_lost_one() -> None:
+    """A replacement world numbers its ticks from 0 again: once its liveliness token has
+    appeared (only the world's identity can declare it), its states are shown, not
+    dropped as replays of the lost world's."""
+    view = SwarmView(parse_scenario(SCENARIO), RUN, NullSink(), every=0.0)
+    for k in (0, 1, 2, 3):
+        view.dispatch(KEYS.world_state, state(k).to_bytes())
+    view.dispatch(KEYS.world_state, state(1).to_bytes())  # the lost world's, replayed
+    assert view.dropped == {"replay": 1}
+    view.world_up()
+    for k in (0, 1):
+        view.dispatch(KEYS.world_state, state(k).to_bytes())
+    assert view.logged == 6 and view.prev is not None and view.prev.tick == 1
+    assert view.dropped == {"replay": 1}

@@ -32,6 +32,8 @@ from driftswarm.theory.fit import shape_error, velocity_error
 if TYPE_CHECKING:
     from driftswarm.theory.predict import Prediction
 
+WORLD_UP = "<world up>"
+"""The live view's queue marker for the world's token appearing (not a key of the bus)."""
 DEFAULT_EVERY = 0.05
 """Simulation seconds between logged steps (downsampling)."""
 
@@ -100,6 +102,13 @@ class SwarmView:
         sink.static(list(SUMMARY_SERIES) if self.summarize else [str(i) for i in scen.ids])
         sink.event(0.0, f"scenario {scen.name}: predicted drift {self.v_tilde.round(6).tolist()}"
                    f", {'stable' if self.stable else 'UNSTABLE'}")
+
+    def world_up(self) -> None:
+        """The world's liveliness token appeared: a world that replaces a lost one numbers
+        its ticks (and its simulation time) from the start, so its states are not
+        replays of the lost one's. Only the world's identity can declare that token."""
+        self.prev = None
+        self.last_logged = -np.inf
 
     def on_state(self, st: State) -> None:
         """Show a state; one not newer than the last shown is a replay: dropped, counted."""
@@ -245,12 +254,22 @@ def _follow(scen: Scenario, keys: Keys, sink: Any, session: Any, stop: threading
         queue.append((str(sample.key_expr), sample.payload.to_bytes()))
         ready.set()
 
+    def on_world(sample: Any) -> None:  # in order with the samples: through the queue
+        import zenoh
+
+        if sample.kind == zenoh.SampleKind.PUT:
+            queue.append((WORLD_UP, b""))
+            ready.set()
+
     def consume() -> None:
         while True:
             ready.wait(0.2)
             ready.clear()
             while queue:
                 key, payload = queue.popleft()
+                if key == WORLD_UP:
+                    view.world_up()
+                    continue
                 view.dispatch(key, payload)
                 if key == keys.world_control:
                     try:
@@ -262,6 +281,8 @@ def _follow(scen: Scenario, keys: Keys, sink: Any, session: Any, stop: threading
                 return
 
     sub = session.declare_subscriber(keys.everything, on_sample)
+    world_sub = session.liveliness().declare_subscriber(keys.world_alive, on_world,
+                                                        history=True)
     token = session.liveliness().declare_token(keys.viewer_alive)
     worker = threading.Thread(target=consume, name="viz", daemon=True)
     worker.start()
@@ -272,6 +293,7 @@ def _follow(scen: Scenario, keys: Keys, sink: Any, session: Any, stop: threading
         worker.join(timeout=5.0)
     finally:
         token.undeclare()
+        world_sub.undeclare()
         sub.undeclare()
         sink.close()
     return view
