@@ -148,8 +148,11 @@ def test_only_the_world_puts_world_keys(access) -> None:  # type: ignore[no-unty
 def test_viewer_reads_everything_and_sends_nothing(access) -> None:  # type: ignore[no-untyped-def]
     rules = _rules_of(access.policy(), "viewer")
     ingress = {m for (f, m) in rules if f == "ingress"}
-    assert ingress == {"declare_subscriber", "liveliness_token"}
+    assert ingress == {"declare_subscriber", "liveliness_token", "declare_liveliness_subscriber"}
     assert rules[("ingress", "liveliness_token")] == [f"{P}/viewer/alive"]
+    # it watches the world's token only (a replacement world starts its ticks over)
+    assert rules[("ingress", "declare_liveliness_subscriber")] == [f"{P}/world/alive"]
+    assert rules[("egress", "liveliness_token")] == [f"{P}/world/alive"]
     for key in (f"{P}/world/state", f"{P}/agent/5/cmd", f"{P}/agent/1/events"):
         assert _allowed(access.policy(), "viewer", "egress", "put", key)
 
