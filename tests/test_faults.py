@@ -365,8 +365,12 @@ def test_every_fault_kind_has_its_effect(tmp_path: Path, hex_scenario: HexScenar
     # rogue constant: exactly the value
     assert all(np.array_equal(u, [0.5, -0.25]) for _, u in cmds(3, 3.0, 3.5))
     # rogue malformed: dropped by the world, counted under agent 4's key
-    mal = {r["key"]: r["count"] for r in run.meta["malformed"]["by_key"]}
-    assert mal.get(f"driftswarm/{run.meta['run_id']}/agent/4/cmd", 0) == round(0.5 / dt)
+    # (rows are per key, source and reason: a late answer of another tick, ``stale``,
+    # may sit beside them on the same key when the world stopped waiting for it)
+    key4 = f"driftswarm/{run.meta['run_id']}/agent/4/cmd"
+    rows4 = [r for r in run.meta["malformed"]["by_key"] if r["key"] == key4]
+    assert sum(r["count"] for r in rows4 if r["reason"] not in ("stale", "duplicate")) \
+        == round(0.5 / dt), rows4
     assert cmds(4, 4.0, 4.5) == []
     # loss: about half of agent 5's commands never arrive (seeded Bernoulli(0.5))
     got = len(cmds(5, 5.0, 6.0))
