@@ -18,7 +18,7 @@ from driftswarm.runtime.helptext import HelpFormatter
 from driftswarm.runtime.proc import say, stop_on_signals
 from driftswarm.runtime.run_data import NotARunError, run_dir_of
 from driftswarm.schema.scenario import load_scenario
-from driftswarm.viz.view import DEFAULT_EVERY, live, replay
+from driftswarm.viz.view import DEFAULT_EVERY, WORLD_LOSS_TIMEOUT, live, replay
 
 HARD_EXIT_S = 1.0
 """Wall seconds a viewing command may take to end in order after SIGINT/SIGTERM; then it
@@ -103,6 +103,9 @@ def viz(argv: list[str]) -> int:
                                              "served instead.")
     add_role_args(ap, timing=False)
     add_sink_args(ap)
+    ap.add_argument("--world-loss-timeout", type=float, default=WORLD_LOSS_TIMEOUT,
+                    metavar="S", help="end if the world disappears before its final state "
+                                      "and is not back within S s (a replacement is followed)")
     args = ap.parse_args(argv)
     scen = load_scenario(args.scenario)
     run_id, spec = run_id_of(args, scen), checked_sink_spec(prog, args)
@@ -111,7 +114,8 @@ def viz(argv: list[str]) -> int:
         from driftswarm.viz.rerun_sink import ViewerError
 
         try:
-            return live(scen, run_id, spec, session, stop, args.every)
+            return live(scen, run_id, spec, session, stop, args.every,
+                        args.world_loss_timeout)
         except ViewerError as exc:
             print(f"{prog}: error: {exc}", file=sys.stderr)
             return 2

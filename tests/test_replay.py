@@ -9,6 +9,7 @@ Each test plays messages into an agent process's :class:`~driftswarm.agents.node
 from __future__ import annotations
 
 import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -21,7 +22,7 @@ from driftswarm.schema.keys import Keys
 from driftswarm.schema.messages import Ack, Command, Control, Inject, State
 from driftswarm.schema.scenario import override_run, parse_scenario
 from driftswarm.theory.local import laws_for
-from driftswarm.viz.view import SwarmView
+from driftswarm.viz.view import SwarmView, _follow
 
 SCENARIO = """
 name = "replay"
@@ -82,9 +83,10 @@ def host(mode: str = "lockstep", duration: float | None = None) -> tuple[Host, S
     return h, sent
 
 
-def state(tick: int) -> FakeSample:
+def state(tick: int, final: bool = False) -> FakeSample:
     pos = np.array([[10.0 + 0.1 * tick, 0.0], [0.0, 0.0]])
-    return FakeSample(KEYS.world_state, encode(State(RUN, tick, tick * 0.01, IDS, pos)))
+    return FakeSample(KEYS.world_state, encode(State(RUN, tick, tick * 0.01, IDS, pos,
+                                                     final=final)))
 
 
 def drops(h: Host) -> dict[tuple[str, str, str], int]:
@@ -230,3 +232,96 @@ def test_the_viewer_follows_a_world_that_replaces_a_lost_one() -> None:
         view.dispatch(KEYS.world_state, state(k).to_bytes())
     assert view.logged == 6 and view.prev is not None and view.prev.tick == 1
     assert view.dropped == {"replay": 1}
+
+
+class LiveBus:
+    """A fake session for the live viewer: it keeps the callbacks the viewer declares (on
+    the run's keys, on the world's liveliness token), for the test to call."""
+
+    def __init__(self) -> None:
+        self.on_sample: Any = None
+        self.on_world: Any = None
+        bus = self
+
+        class Liveliness:
+            def declare_subscriber(self, _key: str, cb: Any, history: bool = False) -> Any:
+                bus.on_world = cb
+                return NullSink()
+
+            def declare_token(self, _key: str) -> Any:
+                return NullSink()
+
+        self._liveliness = Liveliness()
+
+    def declare_subscriber(self, _key: str, cb: Any) -> Any:
+        self.on_sample = cb
+        return NullSink()
+
+    def liveliness(self) -> Any:
+        return self._liveliness
+
+    def world(self, up: bool) -> None:
+        import zenoh
+
+        kind = zenoh.SampleKind.PUT if up else zenoh.SampleKind.DELETE
+        self.on_world(type("Token", (), {"kind": kind})())
+
+
+def _live_viewer(bus: LiveBus, timeout: float) -> tuple[threading.Thread, dict[str, Any]]:
+    """The live viewer's loop (:func:`~driftswarm.viz.view._follow`) on ``bus``, in a thread,
+    once it has declared its subscribers; ``out`` gets its view and the time it ended."""
+    out: dict[str, Any] = {}
+
+    def follow() -> None:
+        out["view"] = _follow(parse_scenario(SCENARIO), KEYS, NullSink(), bus, threading.Event(),
+                              0.0, world_loss_timeout=timeout)
+        out["ended"] = time.monotonic()
+
+    t = threading.Thread(target=follow, daemon=True)
+    t.start()
+    deadline = time.monotonic() + 10
+    while (bus.on_sample is None or bus.on_world is None) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return t, out
+
+
+@pytest.mark.parametrize("final", [False, True])
+def test_a_live_viewer_ends_when_its_world_is_gone(final: bool,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """The world's token goes away. After the final state the viewer ends at once; before
+    it (the world's stop lost behind a cut link, say) it waits ``world_loss_timeout`` for
+    a world to return, then ends and says so, instead of hanging."""
+    bus = LiveBus()
+    t, out = _live_viewer(bus, timeout=0.6)
+    bus.world(up=True)
+    for k in range(3):
+        bus.on_sample(state(k, final=final and k == 2))
+    gone = time.monotonic()
+    bus.world(up=False)
+    t.join(timeout=10)
+    assert not t.is_alive() and out["view"].logged == 3
+    waited = out["ended"] - gone
+    err = capsys.readouterr().err
+    if final:
+        assert waited < 0.5 and "did not return" not in err
+    else:
+        assert 0.6 <= waited < 3.0 and "did not return within 0.6 s; ending" in err
+
+
+def test_a_live_viewer_follows_a_world_that_returns_in_time() -> None:
+    """The world's token goes and comes back within the timeout: the viewer goes on, and
+    shows the new world's states (ticks from 0 again) until its stop."""
+    bus = LiveBus()
+    t, out = _live_viewer(bus, timeout=0.5)
+    bus.world(up=True)
+    bus.on_sample(state(0))
+    bus.world(up=False)
+    time.sleep(0.2)
+    bus.world(up=True)
+    time.sleep(0.6)  # past the timeout since the loss: the return cancelled it
+    assert t.is_alive()
+    bus.on_sample(state(0))
+    bus.on_sample(FakeSample(KEYS.world_control, encode(Control(RUN, "stop", 0.01, "done",
+                                                                seq=1))))
+    t.join(timeout=10)
+    assert not t.is_alive() and out["view"].logged == 2

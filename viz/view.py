@@ -14,6 +14,7 @@ from __future__ import annotations
 import collections
 import sys
 import threading
+import time
 from collections import Counter
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -33,6 +34,11 @@ if TYPE_CHECKING:
     from driftswarm.theory.predict import Prediction
 
 WORLD_UP = "<world up>"
+WORLD_DOWN = "<world down>"
+WORLD_LOSS_TIMEOUT = 30.0
+"""Seconds a live viewer waits for a world that disappeared before its final state (as an
+agent's ``--world-loss-timeout``): a world that replaces a lost one is followed; one that
+ended unseen (its stop lost behind a cut link, say) does not keep the viewer forever."""
 """The live view's queue marker for the world's token appearing (not a key of the bus)."""
 DEFAULT_EVERY = 0.05
 """Simulation seconds between logged steps (downsampling)."""
@@ -94,6 +100,7 @@ class SwarmView:
                                  for a in scen.agents]) if scen.has_bodies else None
         self.age = np.zeros(scen.n)
         self.prev: State | None = None
+        self.final_seen = False
         self.last_logged = -np.inf
         self.logged = 0
         self.dropped: Counter[str] = Counter()
@@ -116,6 +123,7 @@ class SwarmView:
             self.dropped["replay"] += 1
             return
         prev, self.prev = self.prev, st
+        self.final_seen = self.final_seen or st.final
         if st.t - self.last_logged < self.every - 1e-12 and not st.final:
             return
         self.last_logged = st.t
@@ -213,8 +221,9 @@ def replay(run_dir: Path, spec: Any, every: float = DEFAULT_EVERY,
 
 
 def live(scen: Scenario, run_id: str, spec: Any, session: Any, stop: threading.Event,
-         every: float = DEFAULT_EVERY) -> int:
-    """Follow a running swarm until the world stops the run (or ``stop`` is set).
+         every: float = DEFAULT_EVERY, world_loss_timeout: float = WORLD_LOSS_TIMEOUT) -> int:
+    """Follow a running swarm until the world stops the run, or its world is gone for
+    ``world_loss_timeout`` s (before its final state: said in one line), or ``stop`` is set.
 
     A web sink keeps serving after the run ended, until ``stop`` is set (SIGINT or
     SIGTERM); every other sink is closed when the run ends.
@@ -226,7 +235,7 @@ def live(scen: Scenario, run_id: str, spec: Any, session: Any, stop: threading.E
     if getattr(sink, "url", None):
         print(f"driftswarm viz: web viewer at {sink.url}", file=sys.stderr, flush=True)
     try:
-        view = _follow(scen, keys, sink, session, stop, every)
+        view = _follow(scen, keys, sink, session, stop, every, world_loss_timeout)
         if view.dropped:
             print(f"driftswarm viz: dropped {view.dropped.total():,} messages "
                   f"({', '.join(f'{r} {c:,}' for r, c in sorted(view.dropped.items()))})",
@@ -242,9 +251,10 @@ def live(scen: Scenario, run_id: str, spec: Any, session: Any, stop: threading.E
 
 
 def _follow(scen: Scenario, keys: Keys, sink: Any, session: Any, stop: threading.Event,
-            every: float) -> SwarmView:
-    """Log the run's messages into ``sink`` until the world stops the run or ``stop``;
-    returns the view (for its counters)."""
+            every: float, world_loss_timeout: float = WORLD_LOSS_TIMEOUT) -> SwarmView:
+    """Log the run's messages into ``sink`` until the world stops the run, its token is
+    gone after the final state or for ``world_loss_timeout`` s, or ``stop``; returns the
+    view (for its counters)."""
     view = SwarmView(scen, keys.run, sink, every)
     queue: collections.deque[tuple[str, bytes]] = collections.deque(maxlen=20000)
     ready = threading.Event()
@@ -257,11 +267,11 @@ def _follow(scen: Scenario, keys: Keys, sink: Any, session: Any, stop: threading
     def on_world(sample: Any) -> None:  # in order with the samples: through the queue
         import zenoh
 
-        if sample.kind == zenoh.SampleKind.PUT:
-            queue.append((WORLD_UP, b""))
-            ready.set()
+        queue.append((WORLD_UP if sample.kind == zenoh.SampleKind.PUT else WORLD_DOWN, b""))
+        ready.set()
 
     def consume() -> None:
+        down_since: float | None = None
         while True:
             ready.wait(0.2)
             ready.clear()
@@ -269,6 +279,12 @@ def _follow(scen: Scenario, keys: Keys, sink: Any, session: Any, stop: threading
                 key, payload = queue.popleft()
                 if key == WORLD_UP:
                     view.world_up()
+                    down_since = None
+                    continue
+                if key == WORLD_DOWN:
+                    if view.final_seen:
+                        done.set()
+                    down_since = time.monotonic()
                     continue
                 view.dispatch(key, payload)
                 if key == keys.world_control:
@@ -277,6 +293,11 @@ def _follow(scen: Scenario, keys: Keys, sink: Any, session: Any, stop: threading
                             done.set()
                     except WireError:
                         pass
+            if down_since is not None and not done.is_set() \
+                    and time.monotonic() - down_since > world_loss_timeout:
+                print(f"driftswarm viz: warning: the world disappeared and did not return "
+                      f"within {world_loss_timeout:g} s; ending", file=sys.stderr, flush=True)
+                done.set()
             if done.is_set() or stop.is_set():
                 return
 
