@@ -31,11 +31,46 @@ def tool(name: str) -> str:
     return str(found) if found.exists() else (shutil.which(name) or name)
 
 
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Tests that share a fixture of this suite scoped wider than one test (a session's
+    recorded run, a module's live run) run on one xdist worker, so that the fixture is made
+    once: each such test gets the ``xdist_group`` of its connected component (tests joined
+    by the shared fixtures they use), for ``--dist loadgroup``. Other tests go wherever a
+    worker is free."""
+    parent: dict[str, str] = {}
+
+    def find(key: str) -> str:
+        while parent.setdefault(key, key) != key:
+            key = parent[key]
+        return key
+
+    shared: dict[str, list[str]] = {}
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        keys = []
+        for name in (info.names_closure if info is not None else ()):
+            defs = info.name2fixturedefs.get(name, ())
+            last = defs[-1] if defs else None
+            if last is not None and last.scope != "function" \
+                    and getattr(last.func, "__module__", "").startswith("tests"):
+                keys.append(f"{last.baseid}::{name}")
+        shared[item.nodeid] = keys
+        for key in keys[1:]:
+            parent[find(key)] = find(keys[0])
+    for item in items:
+        keys = shared[item.nodeid]
+        if keys:
+            item.add_marker(pytest.mark.xdist_group(find(keys[0])))
+
+
 def pytest_collection_finish(session: pytest.Session) -> None:
     """Start mypy as soon as the tests are collected, when ``test_lint.py::test_mypy`` is
     among them: it checks the tree on the other core while the tests before it run, and
-    ``test_mypy`` takes its verdict."""
-    if any(item.nodeid.endswith("test_lint.py::test_mypy") for item in session.items):
+    ``test_mypy`` takes its verdict. Not in an xdist worker: every worker collects every
+    test, and the workers keep both cores busy; there ``test_mypy`` runs mypy itself."""
+    in_worker = "PYTEST_XDIST_WORKER" in os.environ
+    if not in_worker and any(item.nodeid.endswith("test_lint.py::test_mypy")
+                             for item in session.items):
         session.config.stash[MYPY] = subprocess.Popen(
             [tool("mypy")], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
             text=True, start_new_session=True)

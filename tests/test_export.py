@@ -76,7 +76,7 @@ def test_export_csv_npz_parquet(run_dir: Path, tmp_path: Path) -> None:
     from driftswarm.cli.main import main
 
     out = tmp_path / "out"
-    res = run_cli(["export", str(run_dir), "--to", "csv", "--out", str(out)], RID, 60)
+    res = run_cli(["export", str(run_dir), "--to", "csv", "--out", str(out)], str(out), 60)
     assert res.returncode == 0, res.stderr  # the console command; the others in-process
     for fmt in ("npz", "parquet"):
         assert main(["export", str(run_dir), "--to", fmt, "--out", str(out)]) == 0
@@ -189,7 +189,7 @@ def test_export_foxglove_every_message_decodes_against_its_schema(run_dir: Path,
     shape as lines; per-agent numeric topics held against ``load_run``; the scenario and
     the prediction in the file's metadata."""
     out = tmp_path / "fox"
-    res = run_cli(["export", str(run_dir), "--to", "foxglove", "--out", str(out)], RID, 120)
+    res = run_cli(["export", str(run_dir), "--to", "foxglove", "--out", str(out)], str(out), 120)
     assert res.returncode == 0, res.stderr
     run = driftswarm.load_run(run_dir)
     msgs, meta = _read_foxglove(out / "foxglove.mcap")
