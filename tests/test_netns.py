@@ -207,17 +207,22 @@ def test_a_router_with_a_certificate_from_another_ca_is_refused(net: Hosts, tmp_
     assert "rogue" not in seen, seen  # 0 of 300 from the router with the wrong CA
 
 
+CUT_RUN = 24.0
+"""The cut-link run's duration (s): the link is cut at about 3 s for 5 s; after it come the
+agents' return and the two injects, with room for a slow return on a loaded machine."""
+
+
 def test_a_cut_link_is_an_outage_segment_and_the_run_goes_on(net: Hosts, tmp_path: Path
                                                              ) -> None:
     """Realtime: host c's link goes down for 5 s, then comes back. The world marks agents
-    5-9 lost and applies the missing-command policy, they come back, host b's tool bundle
-    injects into agent 7 on host c, host c's viewer records what reaches it, every host
-    ends with exit 0, the recording has every tick, and ``analyze`` shows the outage as a
-    segment."""
+    5-9 lost and applies the missing-command policy, they come back, the operator's tool
+    injects into agent 7 on host c and host b's tool may not, host c's viewer records what
+    reaches it, every host ends with exit 0, the recording has every tick, and ``analyze``
+    shows the outage as a segment."""
     from driftswarm import load_run
 
     run_id = fresh_run_id("cut")
-    out = deploy(tmp_path, run_id, "--mode", "realtime", "--duration", "16")
+    out = deploy(tmp_path, run_id, "--mode", "realtime", "--duration", str(CUT_RUN))
     procs = {h: start(net, out, h) for h in ("a", "b", "c")}
     # host c's tool bundle watches the run live (read-only viewer identity), into a .rrd
     viz = json.loads((out / "c" / "bundle.json").read_text())["tool"]["viz"]
@@ -230,21 +235,22 @@ def test_a_cut_link_is_an_outage_segment_and_the_run_goes_on(net: Hosts, tmp_pat
         assert time.monotonic() < deadline, "the run did not start"
         assert all(p.poll() is None for p in procs.values())
         time.sleep(0.2)
-    # the operator's tool bundle (the world host's) reaches agent 7 on host c, through
-    # both routers; host b's tool may inject only into host b's own agents
-    tool = json.loads((out / "a" / "bundle.json").read_text())["tool"]["inject"]
-    inj = net.start("a", [*CLI, *tool[1:], "--agent", "7", "--kind", "scale", "--value", "1",
-                          "--for", "1", "--timeout", "20"], log=out / "inject.log",
-                    cwd=out / "a")
-    assert inj.wait(timeout=60) == 0, (out / "inject.log").read_text()
-    tool = json.loads((out / "b" / "bundle.json").read_text())["tool"]["inject"]
-    inj = net.start("b", [*CLI, *tool[1:], "--agent", "7", "--kind", "scale", "--value", "1",
-                          "--for", "1", "--timeout", "5"], log=out / "inject-b.log",
-                    cwd=out / "b")
-    assert inj.wait(timeout=60) != 0, (out / "inject-b.log").read_text()
     net.link("c", up=False)
     time.sleep(5.0)  # the outage itself
     net.link("c", up=True)
+    # then the operator's tool bundle (the world host's) reaches agent 7 on host c again,
+    # through both routers; host b's tool may inject only into host b's own agents (both
+    # at once: the refused one waits out its timeout)
+    tool = json.loads((out / "a" / "bundle.json").read_text())["tool"]["inject"]
+    inj = net.start("a", [*CLI, *tool[1:], "--agent", "7", "--kind", "scale", "--value", "1",
+                          "--for", "1", "--timeout", "30"], log=out / "inject.log",
+                    cwd=out / "a")
+    tool = json.loads((out / "b" / "bundle.json").read_text())["tool"]["inject"]
+    inj_b = net.start("b", [*CLI, *tool[1:], "--agent", "7", "--kind", "scale", "--value", "1",
+                            "--for", "1", "--timeout", "5"], log=out / "inject-b.log",
+                      cwd=out / "b")
+    assert inj.wait(timeout=60) == 0, (out / "inject.log").read_text()
+    assert inj_b.wait(timeout=60) != 0, (out / "inject-b.log").read_text()
     codes = wait_all(procs, out)
     logs = {h: (out / f"{h}.log").read_text()[-1500:] for h in procs}
     assert codes == {"a": 0, "b": 0, "c": 0}, logs
@@ -255,7 +261,7 @@ def test_a_cut_link_is_an_outage_segment_and_the_run_goes_on(net: Hosts, tmp_pat
     # the run as seen from c (a viewer starts late and misses the cut: a few dozen steps)
     assert sum(1 for r in seen if r.get("Points2D:positions")) > 10
     run = load_run(out / "a" / "runs" / run_id)
-    assert np.all(np.diff(run.ticks) == 1) and run.t[-1] == pytest.approx(16.0), "lost ticks"
+    assert np.all(np.diff(run.ticks) == 1) and run.t[-1] == pytest.approx(CUT_RUN), "lost ticks"
     events = [(e.kind, e.data.get("agent")) for e in run.events]
     for aid in range(5, 10):  # lost while the link was down (token or commands), back after
         assert ("lost", aid) in events or ("left", aid) in events, events
@@ -308,7 +314,8 @@ def test_crashed_agents_are_restarted_on_their_own_hosts(net: Hosts, tmp_path: P
     assert np.all(np.diff(run.ticks) == 1) and run.t[-1] == pytest.approx(12.0), "lost ticks"
     events = [(e.kind, e.data.get("agent")) for e in run.events]
     for aid in (2, 7):
-        assert ("left", aid) in events and ("rejoined", aid) in events, events
+        assert ("left", aid) in events and ("rejoined", aid) in events, "\n".join(
+            [repr(events), *(f"--- {h}.log\n{t[-4000:]}" for h, t in logs.items())])
         t = run.commands[aid].t
         assert t.min() < 3.0 and t.max() > 11.0, (aid, t.min(), t.max())  # back after
         assert np.max(np.diff(np.sort(t))) > 2.5, aid  # and silent while it was down

@@ -105,7 +105,9 @@ def test_two_runs_at_once_are_bit_identical_and_do_not_interfere(
 
 
 def test_realtime_drift_matches_prediction(tmp_path: Path, run_id: str) -> None:
-    """Realtime at --speed 5, shortened to 60 s of simulated time.
+    """Realtime at --speed 5, shortened to 60 s of simulated time, with dt = 0.04 s (a tenth
+    of the loop's forward-Euler bound, 0.44 s; 1,500 ticks instead of 6,000: the paper's
+    own dt is the lockstep paper run's).
 
     Tolerance: theory says sampling and delays leave ṽ unchanged while the run is
     stable (the paper run's delay margin is 0.33 s, far above the ~20 ms data age
@@ -116,7 +118,9 @@ def test_realtime_drift_matches_prediction(tmp_path: Path, run_id: str) -> None:
     assert 3 %, which holds on a loaded 2-core machine; the 100 s run at --speed 5 is
     measured in bench/ against the issue's 2 % target.
     """
-    res = run_cli(["run", PAPER, "--mode", "realtime", "--speed", "5", "--duration", "60",
+    scen = tmp_path / "paper_dt04.toml"
+    scen.write_text(Path(PAPER).read_text().replace("dt = 0.01\n", "dt = 0.04\n"))
+    res = run_cli(["run", str(scen), "--mode", "realtime", "--speed", "5", "--duration", "60",
                    "--run-id", run_id, "--out", str(tmp_path)], run_id, timeout=180)
     assert res.returncode == 0, res.stderr[-2000:]
     run = load_run(tmp_path / run_id)
