@@ -244,7 +244,10 @@ def test_print_commands_starts_a_secure_run_by_hand(
 # --- trust the content: every attack of one identity's own keys, on one shared live run --------
 
 ATTACK_SCENARIO = SCENARIO.replace('name = "sec-pair"', 'name = "sec-content"').replace(
-    "duration = 15.0", "duration = 30.0")
+    "duration = 15.0", "duration = 80.0")
+"""The shared attacked run: 8,000 lockstep ticks (about 9 s on a quiet machine), so that
+every attack, the idle connections and the injects happen while it runs, also on a
+loaded machine (at 3,000 ticks a loaded run once ended during the junk)."""
 IDLE = int(os.environ.get("DRIFTSWARM_TEST_IDLE", "100"))
 """Idle unauthenticated TCP connections held to the run's router while a tool injects
 (``DRIFTSWARM_TEST_IDLE=300`` to measure more)."""
@@ -431,7 +434,7 @@ def test_attacks_on_its_own_keys_leave_positions_and_analysis_as_a_clean_runs(
     (clean, attacked), (a_clean, a_attacked) = clean_and_attacked
     assert "Traceback" not in content_attack["stderr"]
     assert attacked.meta["exit_reason"] == clean.meta["exit_reason"] == "completed"
-    assert len(attacked.t) == len(clean.t) == 3001
+    assert len(attacked.t) == len(clean.t) == 8001
     assert np.array_equal(attacked.positions, clean.positions)  # bit for bit: no replay took
     assert attacked.events == [e for e in attacked.events if e.source == "world"]
     for doc in (a_clean, a_attacked):  # the run's name, its drops, and wall clocks
