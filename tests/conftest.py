@@ -36,7 +36,11 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     recorded run, a module's live run) run on one xdist worker, so that the fixture is made
     once: each such test gets the ``xdist_group`` of its connected component (tests joined
     by the shared fixtures they use), for ``--dist loadgroup``. Other tests go wherever a
-    worker is free."""
+    worker is free.
+
+    The order is longest first, as a scheduler of indivisible jobs on two machines wants
+    it: these groups, then the other ``multiprocess`` tests, then the rest (hundreds of
+    short tests, which fill whichever worker ends first)."""
     parent: dict[str, str] = {}
 
     def find(key: str) -> str:
@@ -61,6 +65,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         keys = shared[item.nodeid]
         if keys:
             item.add_marker(pytest.mark.xdist_group(find(keys[0])))
+    items.sort(key=lambda it: 0 if shared[it.nodeid] else
+               1 if it.get_closest_marker("multiprocess") else 2)
 
 
 def pytest_collection_finish(session: pytest.Session) -> None:
