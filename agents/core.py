@@ -161,6 +161,10 @@ INJECTS_MAX = 10_000
 """Live injection requests one agent remembers (their nonces); beyond, it refuses more."""
 
 
+REPLAYED = "a replayed request"
+"""How an agent's refusal of a request it has taken before begins (its ack's text)."""
+
+
 class InjectRefused(Exception):
     """A live injection an agent does not take: ``reason`` is a short stable label
     (``replay``, ``budget``, ``outside-run``, ``fault``), the message says why in one line."""
@@ -209,8 +213,8 @@ class InjectCheck:
         """The fault ``req`` asks of ``agent`` at simulation time ``now`` (s), or
         :class:`InjectRefused`."""
         if req.nonce in self.nonces:
-            raise InjectRefused("replay", f"a replayed request (nonce {req.nonce} was "
-                                          "taken before): refused")
+            raise InjectRefused("replay", f"{REPLAYED} (nonce {req.nonce} was taken "
+                                          "before): refused")
         if len(self.nonces) >= INJECTS_MAX:
             raise InjectRefused("budget", f"this agent has taken {INJECTS_MAX} injection "
                                           "requests: no more")

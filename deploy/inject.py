@@ -26,6 +26,7 @@ import argparse
 import json
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -133,6 +134,51 @@ def check_locally(run_dir: Path, agent: int, fields: dict[str, Any]) -> str | No
     return None
 
 
+RETRY_S = 0.2
+"""Seconds between two asks of an agent that nothing answered at once (no route to its
+``inject`` yet: a link that has just come back, an agent that is starting)."""
+
+
+def ask(session: Any, keys: Keys, agent: int, req: Inject, timeout: float) -> int | None:
+    """Ask ``agent`` to take ``req`` and print its answer; the exit code, or None if no
+    answer came within ``timeout`` wall seconds.
+
+    A query that finds no route ends at once with no reply; it is asked again (the same
+    request: its nonce is taken once) every :data:`RETRY_S` until ``timeout``. A refusal
+    as a replay after such a retry means an earlier ask reached the agent and its answer
+    was lost: said so, exit 3 (whether the fault was taken is in the run's events).
+    """
+    from driftswarm.agents.core import REPLAYED
+
+    deadline = time.monotonic() + timeout
+    attempt = 0
+    while True:
+        attempt += 1
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return None
+        replies = session.get(keys.agent_inject(agent), payload=encode(req), timeout=left)
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            try:
+                ack = decode(reply.ok.payload.to_bytes(), keys.run, Ack)
+            except WireError as exc:
+                print(f"driftswarm inject: error: malformed reply: {exc}", file=sys.stderr)
+                return 3
+            if ack.ok:
+                print(f"acknowledged at t = {ack.t:g} s: {ack.text}")
+                return 0
+            if attempt > 1 and ack.text.startswith(REPLAYED):
+                print(f"driftswarm inject: error: agent {agent} had this request from an "
+                      "earlier attempt whose answer was lost; whether it took the fault is "
+                      "in the run's events", file=sys.stderr)
+                return 3
+            print(f"driftswarm inject: refused: {ack.text}", file=sys.stderr)
+            return 2
+        time.sleep(min(RETRY_S, max(0.0, deadline - time.monotonic())))
+
+
 def main(argv: list[str] | None = None) -> int:
     """``driftswarm inject [RUN_DIR] --agent ID --kind KIND ...``: exit 0, 2 or 3 (see above).
 
@@ -191,21 +237,9 @@ def main(argv: list[str] | None = None) -> int:
     keys = Keys(check_run_id(run_id))
     req = Inject(keys.run, 0.0, fault_fields(args))
     with open_session(bus, "driftswarm inject", refused_fast=True) as session:
-        replies = session.get(keys.agent_inject(args.agent), payload=encode(req),
-                              timeout=args.timeout)
-        for reply in replies:
-            if reply.ok is None:
-                continue
-            try:
-                ack = decode(reply.ok.payload.to_bytes(), keys.run, Ack)
-            except WireError as exc:
-                print(f"driftswarm inject: error: malformed reply: {exc}", file=sys.stderr)
-                return 3
-            if ack.ok:
-                print(f"acknowledged at t = {ack.t:g} s: {ack.text}")
-                return 0
-            print(f"driftswarm inject: refused: {ack.text}", file=sys.stderr)
-            return 2
+        code = ask(session, keys, args.agent, req, args.timeout)
+    if code is not None:
+        return code
     print(f"driftswarm inject: error: no answer from agent {args.agent} of run {run_id} "
           f"within {args.timeout:g} s", file=sys.stderr)
     return 3

@@ -208,17 +208,17 @@ def test_a_router_with_a_certificate_from_another_ca_is_refused(net: Hosts, tmp_
 
 
 CUT_RUN = 24.0
-"""The cut-link run's duration (s): the link is cut at about 3 s for 5 s; after it come the
-agents' return and the two injects, with room for a slow return on a loaded machine."""
+"""The cut-link run's duration (s): the 5 s cut from about 3 s, then the agents' return and
+two injects, with room on a loaded machine."""
 
 
 def test_a_cut_link_is_an_outage_segment_and_the_run_goes_on(net: Hosts, tmp_path: Path
                                                              ) -> None:
     """Realtime: host c's link goes down for 5 s, then comes back. The world marks agents
-    5-9 lost and applies the missing-command policy, they come back, the operator's tool
-    injects into agent 7 on host c and host b's tool may not, host c's viewer records what
-    reaches it, every host ends with exit 0, the recording has every tick, and ``analyze``
-    shows the outage as a segment."""
+    5-9 lost and applies the missing-command policy, they come back; then the operator's
+    tool injects into agent 7 on host c and host b's tool may not; host c's viewer
+    records what reaches it, every host ends with exit 0, the recording has every tick,
+    and ``analyze`` shows the outage as a segment."""
     from driftswarm import load_run
 
     run_id = fresh_run_id("cut")
@@ -239,11 +239,11 @@ def test_a_cut_link_is_an_outage_segment_and_the_run_goes_on(net: Hosts, tmp_pat
     time.sleep(5.0)  # the outage itself
     net.link("c", up=True)
     # then the operator's tool bundle (the world host's) reaches agent 7 on host c again,
-    # through both routers; host b's tool may inject only into host b's own agents (both
-    # at once: the refused one waits out its timeout)
+    # through both routers (inject asks until the route is back); host b's tool may inject
+    # only into host b's own agents (both at once: the refused one waits out its timeout)
     tool = json.loads((out / "a" / "bundle.json").read_text())["tool"]["inject"]
     inj = net.start("a", [*CLI, *tool[1:], "--agent", "7", "--kind", "scale", "--value", "1",
-                          "--for", "1", "--timeout", "30"], log=out / "inject.log",
+                          "--for", "1", "--timeout", "10"], log=out / "inject.log",
                     cwd=out / "a")
     tool = json.loads((out / "b" / "bundle.json").read_text())["tool"]["inject"]
     inj_b = net.start("b", [*CLI, *tool[1:], "--agent", "7", "--kind", "scale", "--value", "1",

@@ -325,3 +325,43 @@ def test_a_live_viewer_follows_a_world_that_returns_in_time() -> None:
                                                                 seq=1))))
     t.join(timeout=10)
     assert not t.is_alive() and out["view"].logged == 2
+
+
+class AskBus:
+    """A fake tool session: each ``get`` answers with the next of ``answers`` (a list of
+    acks, empty: no route to the agent, the query ends at once with no reply)."""
+
+    def __init__(self, answers: list[list[Ack]]) -> None:
+        self.answers, self.asked = answers, []
+
+    def get(self, key: str, payload: bytes, timeout: float) -> list[Any]:
+        self.asked.append((key, decode(payload, RUN, Inject).nonce, timeout))
+        acks = self.answers.pop(0) if self.answers else []
+        return [type("Reply", (), {"ok": FakeSample(key, encode(a))})() for a in acks]
+
+
+def test_inject_asks_again_while_nothing_answers(capsys: pytest.CaptureFixture[str]) -> None:
+    """No route to the agent yet (a link that just came back): the query ends at once with
+    no reply, and ``inject`` asks again, the same request, until an answer or the timeout;
+    a replay refusal after a retry is an earlier ask's lost answer, said as such."""
+    from driftswarm.deploy.inject import RETRY_S, ask
+
+    req = Inject(RUN, 0.0, {"kind": "scale", "value": 1.1})
+    bus = AskBus([[], [], [Ack(RUN, 2.5, True, "injected: agent 3: scale")]])
+    assert ask(bus, KEYS, 3, req, timeout=10.0) == 0
+    assert len(bus.asked) == 3 and len({n for _, n, _ in bus.asked}) == 1  # one nonce
+    assert all(t <= 10.0 for _, _, t in bus.asked)
+    assert "acknowledged at t = 2.5 s" in capsys.readouterr().out
+    chk = InjectCheck(parse_scenario(SCENARIO), 10.0)  # the agent's own refusal of a replay
+    chk.check(req, 3, 0.0)
+    with pytest.raises(InjectRefused) as info:
+        chk.check(req, 3, 0.0)
+    refusal = Ack(RUN, 2.5, False, str(info.value))
+    assert ask(AskBus([[], [refusal]]), KEYS, 3, req, timeout=10.0) == 3
+    assert "earlier attempt whose answer was lost" in capsys.readouterr().err
+    assert ask(AskBus([[refusal]]), KEYS, 3, req, timeout=10.0) == 2  # asked once: a replay
+    t0 = time.monotonic()
+    never = AskBus([])
+    assert ask(never, KEYS, 3, req, timeout=0.5) is None
+    assert 0.5 <= time.monotonic() - t0 < 0.5 + 2 * RETRY_S + 0.5
+    assert len(never.asked) >= 2
