@@ -91,3 +91,64 @@ def test_a_tls_router_links_and_delivers_under_idle_connections(tmp_path: Path) 
     assert got.is_set() and delivered < 30.0, delivered
     assert json.loads((dirs["a"] / "secrets" / "router.json5").read_text())["transport"][
         "unicast"]["accept_timeout"] == 2000
+
+
+@pytest.mark.parametrize("count", [100, 300])
+def test_a_tool_injects_across_a_tls_router_under_idle_connections(tmp_path: Path,
+                                                                   count: int) -> None:
+    """Two hosts' routers linked over mutual TLS, then ``count`` idle unauthenticated
+    connections held to the world host's TLS router port for ``HOLD`` s (reopened as they
+    are dropped):
+    the operator's tool on the world's host injects into an agent on the other host, and
+    the agent's acknowledgement is back within 10 s. The agent is a session of its own
+    identity answering its ``inject`` as an agent does (:func:`driftswarm.deploy.inject.ask`
+    asks it, as ``driftswarm inject`` does)."""
+    from driftswarm.deploy.inject import ask
+    from driftswarm.schema.messages import Ack, Inject
+
+    scen = load_scenario(ROOT / "scenarios" / "paper_tree9.toml")
+    ports = [free_port() for _ in range(4)]
+    hosts = parse_hosts({"world": "a", "hosts": [
+        {"name": "a", "address": "127.0.0.1", "router_port": ports[0], "client_port": ports[1]},
+        {"name": "b", "address": "127.0.0.1", "router_port": ports[2], "client_port": ports[3],
+         "agents": list(scen.ids)}]}, scen)
+    run_id = fresh_run_id("tlsinject")
+    dep = plan_deployment(scen, hosts, run_id)
+    dirs = write_bundles(dep, tmp_path / "out")
+    keys, aid = dep.keys, scen.ids[0]
+    name = next(i.name for i in dep.identities["b"] if i.role == "agent" and aid in i.agents)
+    linked = threading.Event()
+    with ProcessGroup() as group:
+        group(_router(dirs["a"], run_id), run_id)
+        group(_router(dirs["b"], run_id), run_id)
+        with _session(dirs["a"] / "secrets" / "world.json5") as world, \
+                _session(dirs["b"] / "secrets" / f"{name}.json5") as agent:
+            world.declare_subscriber(keys.agent_cmd(aid), lambda _s: linked.set())
+            cmd = encode(Command(run_id, aid, 0, 0.0, np.zeros(scen.dim)))
+            deadline = time.monotonic() + 30.0
+            while not linked.is_set() and time.monotonic() < deadline:
+                agent.put(keys.agent_cmd(aid), cmd)  # until the routers have linked
+                linked.wait(0.1)
+            assert linked.is_set(), "the routers did not link"
+
+            def answer(query: Any) -> None:
+                query.reply(str(query.key_expr), encode(Ack(run_id, 1.0, True, "injected")))
+
+            queryable = agent.declare_queryable(keys.agent_inject(aid), answer)
+            idle = IdleConnections("127.0.0.1", ports[0], count)
+            try:
+                wait_for(lambda: idle.open >= count, 30, "the idle connections")
+                time.sleep(HOLD)  # held past accept_timeout (measuring, not coordinating)
+                with _session(dirs["a"] / "secrets" / "tool-a.json5") as tool:
+                    t0 = time.monotonic()
+                    code = ask(tool, keys, aid, Inject(run_id, 0.0, {"kind": "scale",
+                                                                     "value": 1.1}), 10.0)
+                    took = time.monotonic() - t0
+                held = idle.open
+            finally:
+                idle.close()
+                queryable.undeclare()
+    print(f"{count} idle connections to the TLS router port: inject acknowledged in "
+          f"{took:.2f} s")
+    assert code == 0 and took < 10.0, took
+    assert held >= count - 5
