@@ -179,6 +179,38 @@ def ask(session: Any, keys: Keys, agent: int, req: Inject, timeout: float) -> in
         time.sleep(min(RETRY_S, max(0.0, deadline - time.monotonic())))
 
 
+def check_bundle_grant(config_file: str | None, agent: int) -> str | None:
+    """Why a deployment's host tool may not inject into ``agent`` (None: it may, or this
+    is no host tool of a bundle).
+
+    ``config_file`` is ``secrets/tool-<host>.json5`` of a bundle (its ``bundle.json`` one
+    folder up): the world's host's tool is the operator's and may inject anywhere; another
+    host's tool only into that host's agents (the routers' ACL enforces this; this says
+    it at once, as a permission problem, instead of waiting for an answer that cannot come).
+    """
+    if not config_file:
+        return None
+    path = Path(config_file)
+    if not (path.name.startswith("tool-") and path.name.endswith(".json5")):
+        return None
+    try:
+        bundle = json.loads((path.parent.parent / "bundle.json").read_text())
+        host = path.name.removeprefix("tool-").removesuffix(".json5")
+        hosts = {h["name"]: h for h in bundle["hosts"]}
+        if host == bundle["world"] or host not in hosts:
+            return None
+        mine = [int(a) for a in hosts[host]["agents"]]
+        where = next((h for h, v in hosts.items() if agent in v["agents"]), None)
+    except (OSError, ValueError, KeyError, TypeError):
+        return None  # not a bundle we can read: the routers decide
+    if agent in mine:
+        return None
+    other = f"agent {agent} is on host {where}" if where else f"no host runs agent {agent}"
+    return (f"permission: tool-{host} may inject only into host {host}'s agents "
+            f"({', '.join(map(str, mine)) or 'none'}); {other}: use the operator's tool on "
+            f"host {bundle['world']}")
+
+
 def main(argv: list[str] | None = None) -> int:
     """``driftswarm inject [RUN_DIR] --agent ID --kind KIND ...``: exit 0, 2 or 3 (see above).
 
@@ -233,6 +265,10 @@ def main(argv: list[str] | None = None) -> int:
                              config_file=str(tool) if has_tool else None)
     if not run_id:
         print("driftswarm inject: error: give a run directory or --run-id", file=sys.stderr)
+        return 2
+    why = check_bundle_grant(bus.config_file, args.agent)
+    if why is not None:
+        print(f"driftswarm inject: refused: {why}", file=sys.stderr)
         return 2
     keys = Keys(check_run_id(run_id))
     req = Inject(keys.run, 0.0, fault_fields(args))
