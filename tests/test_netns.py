@@ -207,7 +207,7 @@ def test_a_router_with_a_certificate_from_another_ca_is_refused(net: Hosts, tmp_
     assert "rogue" not in seen, seen  # 0 of 300 from the router with the wrong CA
 
 
-CUT_RUN = 24.0
+CUT_RUN = 18.0
 """The cut-link run's duration (s): the 5 s cut from about 3 s, then the agents' return and
 two injects, with room on a loaded machine."""
 
@@ -240,7 +240,7 @@ def test_a_cut_link_is_an_outage_segment_and_the_run_goes_on(net: Hosts, tmp_pat
     net.link("c", up=True)
     # then the operator's tool bundle (the world host's) reaches agent 7 on host c again,
     # through both routers (inject asks until the route is back); host b's tool may inject
-    # only into host b's own agents (both at once: the refused one waits out its timeout)
+    # only into host b's own agents: refused at once, as a permission problem
     tool = json.loads((out / "a" / "bundle.json").read_text())["tool"]["inject"]
     inj = net.start("a", [*CLI, *tool[1:], "--agent", "7", "--kind", "scale", "--value", "1",
                           "--for", "1", "--timeout", "10"], log=out / "inject.log",
@@ -250,7 +250,8 @@ def test_a_cut_link_is_an_outage_segment_and_the_run_goes_on(net: Hosts, tmp_pat
                             "--for", "1", "--timeout", "5"], log=out / "inject-b.log",
                       cwd=out / "b")
     assert inj.wait(timeout=60) == 0, (out / "inject.log").read_text()
-    assert inj_b.wait(timeout=60) != 0, (out / "inject-b.log").read_text()
+    refused = (inj_b.wait(timeout=60), (out / "inject-b.log").read_text())
+    assert refused[0] == 2 and "permission: tool-b may inject only" in refused[1], refused
     codes = wait_all(procs, out)
     logs = {h: (out / f"{h}.log").read_text()[-1500:] for h in procs}
     assert codes == {"a": 0, "b": 0, "c": 0}, logs
@@ -291,17 +292,17 @@ def test_a_cut_link_is_an_outage_segment_and_the_run_goes_on(net: Hosts, tmp_pat
 
 def test_crashed_agents_are_restarted_on_their_own_hosts(net: Hosts, tmp_path: Path) -> None:
     """Realtime: agent 2 (hosted with 1-4 in one process on b) and agent 7 (a process of
-    its own on c) crash at t = 3 s with ``restart_after = 3``. Each host's restarter
+    its own on c) crash at t = 2 s with ``restart_after = 3``. Each host's restarter
     (its start.sh runs one) starts its own agent again, alone, and both rejoin; the run
     ends with exit 0 everywhere and its last segment has no dead agent."""
     from driftswarm import load_run
 
-    faults = "".join(f'\n[[faults]]\nagent = {a}\nkind = "crash"\nat = 3.0\nrestart_after = 3.0\n'
+    faults = "".join(f'\n[[faults]]\nagent = {a}\nkind = "crash"\nat = 2.0\nrestart_after = 3.0\n'
                      for a in (2, 7))
     scen = tmp_path / "crashes.toml"
     scen.write_text(SCENARIO.read_text() + faults)
     run_id = fresh_run_id("restart")
-    out = deploy(tmp_path, run_id, "--mode", "realtime", "--duration", "12",
+    out = deploy(tmp_path, run_id, "--mode", "realtime", "--duration", "14",
                  extra={"b": "agents_per_process = 4"}, scenario=scen)
     procs = {h: start(net, out, h) for h in ("a", "b", "c")}
     codes = wait_all(procs, out)
@@ -311,13 +312,13 @@ def test_crashed_agents_are_restarted_on_their_own_hosts(net: Hosts, tmp_path: P
     assert "restarter: restarting agent 7" in logs["c"], logs["c"][-1500:]
     assert "restarting agent 7" not in logs["b"] and "restarting agent 2" not in logs["c"]
     run = load_run(out / "a" / "runs" / run_id)
-    assert np.all(np.diff(run.ticks) == 1) and run.t[-1] == pytest.approx(12.0), "lost ticks"
+    assert np.all(np.diff(run.ticks) == 1) and run.t[-1] == pytest.approx(14.0), "lost ticks"
     events = [(e.kind, e.data.get("agent")) for e in run.events]
     for aid in (2, 7):
         assert ("left", aid) in events and ("rejoined", aid) in events, "\n".join(
             [repr(events), *(f"--- {h}.log\n{t[-4000:]}" for h, t in logs.items())])
         t = run.commands[aid].t
-        assert t.min() < 3.0 and t.max() > 11.0, (aid, t.min(), t.max())  # back after
+        assert t.min() < 2.0 and t.max() > 13.0, (aid, t.min(), t.max())  # back after
         assert np.max(np.diff(np.sort(t))) > 2.5, aid  # and silent while it was down
     assert not [e for e in events if e[1] in (1, 3, 4, 5, 6, 8, 9) and e[0] == "left"], events
     res = subprocess.run([*CLI, "analyze", str(out / "a" / "runs" / run_id), "--json"],

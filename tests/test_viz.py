@@ -170,22 +170,31 @@ def test_agents_log_their_own_view_into_the_same_recording(tmp_path: Path, run_i
                    "--rrd", str(rrd), "--agent-views"], run_id, timeout=180)
     assert res.returncode == 0, res.stderr[-2000:]
     live_id = chunk.RrdReader(str(rrd)).recordings()[0].recording_id
-    commands = load_run(tmp_path / run_id).commands
+    run = load_run(tmp_path / run_id)
+    commands = run.commands
+
+    def spaced(times: np.ndarray) -> int:  # type: ignore[type-arg]
+        """How many views the times give: one per step at least 0.05 s after the last."""
+        views, last = 0, -np.inf
+        for t in np.sort(times):
+            if t - last >= 0.05 - 1e-12:
+                views, last = views + 1, t
+        return views
+
+    sent = spaced(run.t)  # the states the world sent: at most one view each
     for aid in (1, 2, 3, 4):
         path = tmp_path / f"live.agent-{aid}.rrd"
         assert chunk.RrdReader(str(path)).recordings()[0].recording_id == live_id == run_id
         ents = rrd_entities(path)
         arrows = column(ents[f"/swarm/sensed/{aid}"], "Arrows2D:vectors")
         n_nbrs = {1: 2, 2: 2, 3: 1, 4: 1}[aid]
-        # one view per step at least 0.05 s of simulation after the last one: counted
-        # from the steps the world recorded (how many a loaded machine gets varies; a
-        # command still in flight at the end is the slack)
-        views, last = 0, -np.inf
-        for t in np.sort(commands[aid].t):
-            if t - last >= 0.05 - 1e-12:
-                views, last = views + 1, t
+        # one view per step the agent computed, at least 0.05 s of simulation after the
+        # last one: at least one per command the world recorded from it, at most one per
+        # state the world sent (on a loaded machine a command can miss its tick, and then
+        # is not the tick's; a command still in flight at the end is the slack of 2)
+        views = spaced(commands[aid].t)
         assert views >= 20, f"agent {aid}: only {views} views' worth of commands in 3 s"
-        assert abs(len(arrows) - views) <= 2, (aid, len(arrows), views)
+        assert views - 2 <= len(arrows) <= sent + 2, (aid, len(arrows), views, sent)
         assert all(len(a) == n_nbrs for a in arrows)
 
 
