@@ -34,12 +34,13 @@ if TYPE_CHECKING:
     from driftswarm.theory.predict import Prediction
 
 WORLD_UP = "<world up>"
+"""The live view's queue marker for the world's token appearing (not a key of the bus)."""
 WORLD_DOWN = "<world down>"
+"""The live view's queue marker for the world's token going away."""
 WORLD_LOSS_TIMEOUT = 30.0
 """Seconds a live viewer waits for a world that disappeared before its final state (as an
 agent's ``--world-loss-timeout``): a world that replaces a lost one is followed; one that
 ended unseen (its stop lost behind a cut link, say) does not keep the viewer forever."""
-"""The live view's queue marker for the world's token appearing (not a key of the bus)."""
 DEFAULT_EVERY = 0.05
 """Simulation seconds between logged steps (downsampling)."""
 
@@ -100,7 +101,6 @@ class SwarmView:
                                  for a in scen.agents]) if scen.has_bodies else None
         self.age = np.zeros(scen.n)
         self.prev: State | None = None
-        self.final_seen = False
         self.last_logged = -np.inf
         self.logged = 0
         self.dropped: Counter[str] = Counter()
@@ -123,7 +123,6 @@ class SwarmView:
             self.dropped["replay"] += 1
             return
         prev, self.prev = self.prev, st
-        self.final_seen = self.final_seen or st.final
         if st.t - self.last_logged < self.every - 1e-12 and not st.final:
             return
         self.last_logged = st.t
@@ -282,7 +281,7 @@ def _follow(scen: Scenario, keys: Keys, sink: Any, session: Any, stop: threading
                     down_since = None
                     continue
                 if key == WORLD_DOWN:
-                    if view.final_seen:
+                    if view.prev is not None and view.prev.final:  # the run's own end
                         done.set()
                     down_since = time.monotonic()
                     continue
