@@ -23,12 +23,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from driftswarm.deploy.bundle import plan_deployment, write_bundles
+from driftswarm.deploy.bundle import Deployment, plan_deployment, write_bundles
 from driftswarm.deploy.hosts import parse_hosts
 from driftswarm.deploy.launch_plan import free_port
 from driftswarm.schema.codec import encode
+from driftswarm.schema.keys import Keys
 from driftswarm.schema.messages import Command
-from driftswarm.schema.scenario import load_scenario
+from driftswarm.schema.scenario import Scenario, load_scenario
 from tests.flood import IdleConnections
 from tests.procs import CLI, ROOT, ProcessGroup, fresh_run_id, wait_for
 
@@ -53,23 +54,39 @@ def _router(bundle: Path, run_id: str) -> list[str]:
             "router", "--zenoh-config", "secrets/router.json5"]
 
 
-def test_a_tls_router_links_and_delivers_under_idle_connections(tmp_path: Path) -> None:
+def _two_hosts(tmp_path: Path, tag: str) -> tuple[Scenario, int, Deployment, dict[str, Path]]:
+    """The paper tree deployed on two hosts on loopback: the world's ``a`` and ``b`` with
+    every agent; (scenario, ``a``'s TLS router port, deployment, bundle directories)."""
     scen = load_scenario(ROOT / "scenarios" / "paper_tree9.toml")
     ports = [free_port() for _ in range(4)]
     hosts = parse_hosts({"world": "a", "hosts": [
         {"name": "a", "address": "127.0.0.1", "router_port": ports[0], "client_port": ports[1]},
         {"name": "b", "address": "127.0.0.1", "router_port": ports[2], "client_port": ports[3],
          "agents": list(scen.ids)}]}, scen)
-    run_id = fresh_run_id("tlsreach")
-    dep = plan_deployment(scen, hosts, run_id)
-    dirs = write_bundles(dep, tmp_path / "out")
+    dep = plan_deployment(scen, hosts, fresh_run_id(tag))
+    return scen, ports[0], dep, write_bundles(dep, tmp_path / "out")
+
+
+def _put_until(agent: Any, keys: Keys, scen: Scenario, got: threading.Event) -> None:
+    """Put the first agent's command every 0.1 s until ``got`` is set (at most 30 s)."""
+    aid = scen.ids[0]
+    cmd = encode(Command(keys.run, aid, 0, 0.0, np.zeros(scen.dim)))
+    deadline = time.monotonic() + 30.0
+    while not got.is_set() and time.monotonic() < deadline:
+        agent.put(keys.agent_cmd(aid), cmd)
+        got.wait(0.1)
+
+
+def test_a_tls_router_links_and_delivers_under_idle_connections(tmp_path: Path) -> None:
+    scen, port, dep, dirs = _two_hosts(tmp_path, "tlsreach")
+    run_id = dep.run_id
     got = threading.Event()
     keys = dep.keys
     with ProcessGroup() as group:
         group(_router(dirs["a"], run_id), run_id)
         with _session(dirs["a"] / "secrets" / "world.json5") as world:
             world.declare_subscriber(keys.agent_cmd(scen.ids[0]), lambda _s: got.set())
-            idle = IdleConnections("127.0.0.1", ports[0], IDLE)
+            idle = IdleConnections("127.0.0.1", port, IDLE)
             try:
                 wait_for(lambda: idle.open >= IDLE, 30, "the idle connections")
                 time.sleep(HOLD)  # held past accept_timeout (measuring, not coordinating)
@@ -77,11 +94,7 @@ def test_a_tls_router_links_and_delivers_under_idle_connections(tmp_path: Path) 
                 group(_router(dirs["b"], run_id), run_id)
                 name = next(i.name for i in dep.identities["b"] if i.role == "agent")
                 with _session(dirs["b"] / "secrets" / f"{name}.json5") as agent:
-                    cmd = encode(Command(run_id, scen.ids[0], 0, 0.0, np.zeros(scen.dim)))
-                    deadline = time.monotonic() + 30.0
-                    while not got.is_set() and time.monotonic() < deadline:
-                        agent.put(keys.agent_cmd(scen.ids[0]), cmd)
-                        got.wait(0.1)
+                    _put_until(agent, keys, scen, got)
                     delivered = time.monotonic() - t0
                 reopened = idle.reopened
             finally:
@@ -106,15 +119,8 @@ def test_a_tool_injects_across_a_tls_router_under_idle_connections(tmp_path: Pat
     from driftswarm.deploy.inject import ask
     from driftswarm.schema.messages import Ack, Inject
 
-    scen = load_scenario(ROOT / "scenarios" / "paper_tree9.toml")
-    ports = [free_port() for _ in range(4)]
-    hosts = parse_hosts({"world": "a", "hosts": [
-        {"name": "a", "address": "127.0.0.1", "router_port": ports[0], "client_port": ports[1]},
-        {"name": "b", "address": "127.0.0.1", "router_port": ports[2], "client_port": ports[3],
-         "agents": list(scen.ids)}]}, scen)
-    run_id = fresh_run_id("tlsinject")
-    dep = plan_deployment(scen, hosts, run_id)
-    dirs = write_bundles(dep, tmp_path / "out")
+    scen, port, dep, dirs = _two_hosts(tmp_path, "tlsinject")
+    run_id = dep.run_id
     keys, aid = dep.keys, scen.ids[0]
     name = next(i.name for i in dep.identities["b"] if i.role == "agent" and aid in i.agents)
     linked = threading.Event()
@@ -124,18 +130,14 @@ def test_a_tool_injects_across_a_tls_router_under_idle_connections(tmp_path: Pat
         with _session(dirs["a"] / "secrets" / "world.json5") as world, \
                 _session(dirs["b"] / "secrets" / f"{name}.json5") as agent:
             world.declare_subscriber(keys.agent_cmd(aid), lambda _s: linked.set())
-            cmd = encode(Command(run_id, aid, 0, 0.0, np.zeros(scen.dim)))
-            deadline = time.monotonic() + 30.0
-            while not linked.is_set() and time.monotonic() < deadline:
-                agent.put(keys.agent_cmd(aid), cmd)  # until the routers have linked
-                linked.wait(0.1)
+            _put_until(agent, keys, scen, linked)  # until the routers have linked
             assert linked.is_set(), "the routers did not link"
 
             def answer(query: Any) -> None:
                 query.reply(str(query.key_expr), encode(Ack(run_id, 1.0, True, "injected")))
 
             queryable = agent.declare_queryable(keys.agent_inject(aid), answer)
-            idle = IdleConnections("127.0.0.1", ports[0], count)
+            idle = IdleConnections("127.0.0.1", port, count)
             try:
                 wait_for(lambda: idle.open >= count, 30, "the idle connections")
                 time.sleep(HOLD)  # held past accept_timeout (measuring, not coordinating)
