@@ -23,8 +23,9 @@ import math
 import signal
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from driftswarm.analysis.body_maps import (
     body_map_figure,
@@ -135,46 +136,66 @@ def main(argv: list[str]) -> int:
         bm = BatchModel(build_model(scen))
     except ValueError as exc:
         raise ScenarioError(scen.path, "agents", f"too large for a sweep: {exc}") from None
-    cells = len(grid[0]) * len(grid[1]) if grid else 1
-    total = args.draws * cells
-    units = cells * math.ceil(args.draws / unit_size(bm))
-    bar = _progress(args.progress, total)
-    try:
-        with sweep_workers(bm, workers, units, wait_idle=args.workers is None,
-                           scheduler=args.scheduler) as procs:
-            if grid is not None:
-                maps = sweep_map(scen, bm, grid[0], grid[1], args.draws, args.seed, bar, procs)
-            else:
-                draws, res, wall, cpu = run_draws(bm, scen.n, scen.dim, args.draws,
-                                                  args.scale_spread, args.rotation_spread,
-                                                  args.seed, bar, procs)
-            used = 1 if procs is None else procs.used
-    except SchedulerError as exc:
-        print(f"driftswarm sweep: error: {exc}", file=sys.stderr)
-        return 2
-    finally:
-        if bar is not None:
-            bar.close()
     if grid is not None:
+        ran_map = _on_workers(args, bm, workers, len(grid[0]) * len(grid[1]), lambda bar, procs:
+                              sweep_map(scen, bm, grid[0], grid[1], args.draws, args.seed, bar,
+                                        procs))
+        if ran_map is None:
+            return 2
+        maps = ran_map[0]
         doc: dict[str, Any] = {"scenario": scen.name, "grid": [c.to_json() for c in maps],
                                "scale_spreads": grid[0], "rotation_spreads": grid[1]}
-        out = Path(args.out or ".")
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "sweep.json").write_text(json.dumps(doc, indent=1))
-        map_figure(scen, grid[0], grid[1], maps, out / "sweep.png")
-        print(json.dumps(doc) if args.json else "\n\n".join(text_summary(scen, c)
-                                                             for c in maps))
-        print(f"driftswarm sweep: wrote {out / 'sweep.json'} and {out / 'sweep.png'}",
-              file=sys.stderr)
-        return 0
+        return _report(args, doc, lambda: "\n\n".join(text_summary(scen, c) for c in maps),
+                       lambda png: map_figure(scen, grid[0], grid[1], maps, png))
+    ran = _on_workers(args, bm, workers, 1, lambda bar, procs: run_draws(
+        bm, scen.n, scen.dim, args.draws, args.scale_spread, args.rotation_spread, args.seed,
+        bar, procs))
+    if ran is None:
+        return 2
+    (draws, res, wall, cpu), used = ran
     summ = summarize_draws(scen, res, args.scale_spread, args.rotation_spread, args.seed, wall,
                            cpu, used)
     if args.check:
         summ = SweepSummary(**{**vars(summ), "check": check_runs(scen, draws, res, args.check)})
-    if args.out:
-        Path(args.out).mkdir(parents=True, exist_ok=True)
-        (Path(args.out) / "sweep.json").write_text(json.dumps(summ.to_json(), indent=1))
-    print(json.dumps(summ.to_json()) if args.json else text_summary(scen, summ))
+    return _report(args, summ.to_json(), lambda: text_summary(scen, summ))
+
+
+T = TypeVar("T")
+
+
+def _on_workers(args: argparse.Namespace, bm: Any, workers: int, cells: int,
+                work: Callable[[Any, Any], T]) -> tuple[T, int] | None:
+    """``work(bar, procs)`` on the sweep's workers (``procs`` None: in this process), with a
+    progress bar over ``args.draws`` draws in each of ``cells`` cells: (its result, the
+    processes used), or None after a scheduler error (said in one line)."""
+    units = cells * math.ceil(args.draws / unit_size(bm))
+    bar = _progress(args.progress, args.draws * cells)
+    try:
+        with sweep_workers(bm, workers, units, wait_idle=args.workers is None,
+                           scheduler=args.scheduler) as procs:
+            return work(bar, procs), 1 if procs is None else procs.used
+    except SchedulerError as exc:
+        print(f"driftswarm sweep: error: {exc}", file=sys.stderr)
+        return None
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _report(args: argparse.Namespace, doc: dict[str, Any], text: Callable[[], str],
+            figure: Callable[[Path], None] | None = None) -> int:
+    """Print the result (``doc`` with ``--json``, else ``text()``); write ``sweep.json`` to
+    ``--out``, and for a map also ``sweep.png`` (``figure``), to ``--out`` or here."""
+    out = Path(args.out or ".") if figure is not None or args.out else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "sweep.json").write_text(json.dumps(doc, indent=1))
+        if figure is not None:
+            figure(out / "sweep.png")
+    print(json.dumps(doc) if args.json else text())
+    if out is not None and figure is not None:
+        print(f"driftswarm sweep: wrote {out / 'sweep.json'} and {out / 'sweep.png'}",
+              file=sys.stderr)
     return 0
 
 
@@ -199,38 +220,22 @@ def _bodies(ap: argparse.ArgumentParser, args: argparse.Namespace, scen: Scenari
                 ap.error(f"--map dimension {used.pop()} does not apply to {bm.kind} bodies")
     except ValueError as exc:
         ap.error(str(exc))
-    cells = len(grid[1]) * len(grid[3]) if grid else 1
-    units = cells * math.ceil(args.draws / unit_size(bm))
-    bar = _progress(args.progress, args.draws * cells)
-    try:
-        with sweep_workers(bm, workers, units, wait_idle=args.workers is None,
-                           scheduler=args.scheduler) as procs:
-            if grid is not None:
-                bmap = sweep_body_map(scen, bm, start, grid[0], grid[1], grid[2], grid[3],
-                                      args.draws, args.seed, bar, procs)
-            else:
-                one = sweep_bodies(scen, bm, start, args.draws, args.seed, bar, procs)
-    except SchedulerError as exc:
-        print(f"driftswarm sweep: error: {exc}", file=sys.stderr)
-        return 2
-    finally:
-        if bar is not None:
-            bar.close()
     if grid is not None:
-        out = Path(args.out or ".")
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "sweep.json").write_text(json.dumps(bmap.to_json(), indent=1))
-        body_map_figure(bmap, out / "sweep.png")
-        print(json.dumps(bmap.to_json()) if args.json else "\n\n".join(
-            body_text(scen, c) for c in bmap.cells))
-        print(f"driftswarm sweep: wrote {out / 'sweep.json'} and {out / 'sweep.png'}",
-              file=sys.stderr)
-        return 0
-    if args.out:
-        Path(args.out).mkdir(parents=True, exist_ok=True)
-        (Path(args.out) / "sweep.json").write_text(json.dumps(one.to_json(), indent=1))
-    print(json.dumps(one.to_json()) if args.json else body_text(scen, one))
-    return 0
+        ran_map = _on_workers(args, bm, workers, len(grid[1]) * len(grid[3]), lambda bar, procs:
+                              sweep_body_map(scen, bm, start, grid[0], grid[1], grid[2],
+                                             grid[3], args.draws, args.seed, bar, procs))
+        if ran_map is None:
+            return 2
+        bmap = ran_map[0]
+        return _report(args, bmap.to_json(),
+                       lambda: "\n\n".join(body_text(scen, c) for c in bmap.cells),
+                       lambda png: body_map_figure(bmap, png))
+    ran = _on_workers(args, bm, workers, 1, lambda bar, procs:
+                      sweep_bodies(scen, bm, start, args.draws, args.seed, bar, procs))
+    if ran is None:
+        return 2
+    one = ran[0]
+    return _report(args, one.to_json(), lambda: body_text(scen, one))
 
 
 def _progress(enabled: bool | None, total: int) -> Any:
