@@ -15,8 +15,8 @@ AS_COMMAND = os.path.basename(sys.argv[0]) in ("driftswarm", "__main__.py")
 """Imported by the ``driftswarm`` console script or ``python -m driftswarm`` (not by a
 test or a notebook)."""
 if AS_COMMAND and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-    # Ctrl-C while the modules load (a second or two): a quiet exit, not a traceback
-    # from the console script's import; main() gives SIGINT back to the commands
+    # Ctrl-C while the modules load (a second or two, the command's module included): a
+    # quiet exit, not a traceback; _dispatch() gives SIGINT to the command
     signal.signal(signal.SIGINT, lambda *_: os._exit(130))
 
 SINGLE_THREAD_COMMANDS = ("run", "world", "agent", "viz", "sweep")
@@ -33,6 +33,7 @@ if next((a for a in sys.argv[1:] if not a.startswith("-")), "") in SINGLE_THREAD
 import importlib  # noqa: E402
 from collections.abc import Callable, Sequence  # noqa: E402
 
+from driftswarm.runtime.proc import interrupt_on_sigint  # noqa: E402
 from driftswarm.schema.scenario import ScenarioError  # noqa: E402
 
 EXIT_USAGE = 2
@@ -124,8 +125,6 @@ def _global_options(args: list[str]) -> tuple[list[str], int | None]:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``driftswarm`` console script."""
     args = list(sys.argv[1:] if argv is None else argv)
-    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
     exiting = False  # argparse's --help or usage error: SystemExit, raised again below
     try:
         try:
@@ -151,8 +150,10 @@ def _dispatch(args: list[str]) -> int:
     if args[0] not in COMMANDS:
         print(f"driftswarm: error: unknown command {args[0]!r}\n{usage()}", file=sys.stderr)
         return EXIT_USAGE
+    fn = entry_point(args[0])
+    interrupt_on_sigint()
     try:
-        return int(entry_point(args[0])(args[1:]))
+        return int(fn(args[1:]))
     except ScenarioError as exc:
         print(f"driftswarm: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

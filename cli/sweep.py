@@ -20,9 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import signal
 import sys
-import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
@@ -56,6 +54,7 @@ from driftswarm.analysis.sweep_workers import (
     unit_size,
 )
 from driftswarm.runtime.helptext import HelpFormatter, description
+from driftswarm.runtime.proc import interrupt_on_sigint
 from driftswarm.schema.scenario import Scenario, ScenarioError, load_scenario
 from driftswarm.theory.model import build_model, check_scenario
 from driftswarm.theory.robustness import (
@@ -113,11 +112,10 @@ def main(argv: list[str]) -> int:
     if args.workers is not None and args.workers < 1:
         ap.error("--workers must be >= 1")
     workers = default_workers() if args.workers is None else args.workers
-    if threading.current_thread() is threading.main_thread():
-        # Ctrl-C is KeyboardInterrupt even when this process was started with SIGINT
-        # ignored (a background job of a shell script, nohup ... &: Python then keeps the
-        # ignore, and the sweep could not be interrupted), as every role's entry point does
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+    # Ctrl-C is KeyboardInterrupt even when this process was started with SIGINT ignored
+    # (a background job of a shell script, nohup ... &: Python then keeps the ignore, and
+    # the sweep could not be interrupted), as every role's entry point does
+    interrupt_on_sigint(even_if_ignored=True)
     try:
         check_spreads([args.scale_spread], [args.rotation_spread])
     except ValueError as exc:

@@ -65,6 +65,52 @@ EXIT_INTERRUPTED = 130
 """Exit code of a process ended by SIGINT or SIGTERM."""
 
 
+_EARLY_SIGNALS: list[float] = []
+"""Monotonic times of the SIGINTs :func:`interrupt_on_sigint` took, before the command
+installed its own handling."""
+
+
+def _interrupt(_signum: int, _frame: object) -> None:
+    """SIGINT before the command's own handling: remembered, then KeyboardInterrupt."""
+    _EARLY_SIGNALS.append(time.monotonic())
+    raise KeyboardInterrupt
+
+
+def _quiet_lost_interrupt(hook: Callable[[Any], None]) -> Callable[[Any], None]:
+    """``sys.unraisablehook`` that drops a KeyboardInterrupt Python could not raise."""
+
+    def unraisable(arg: Any) -> None:
+        if not (isinstance(arg.exc_value, KeyboardInterrupt) and _EARLY_SIGNALS):
+            hook(arg)
+
+    return unraisable
+
+
+def interrupt_on_sigint(*, even_if_ignored: bool = False) -> None:
+    """Make SIGINT a KeyboardInterrupt that is never lost (main thread only).
+
+    Python drops an exception raised while it runs a callback that cannot raise: a
+    KeyboardInterrupt from Ctrl-C during an import's module lock clean-up is printed as
+    "Exception ignored" and the command goes on. The handler installed here also records
+    the signal; :func:`stop_on_signals` finds it and stops at once, and the lost
+    exception is not printed.
+
+    Parameters
+    ----------
+    even_if_ignored : bool
+        Also when SIGINT is ignored (a shell's background job); else an ignored SIGINT
+        stays ignored.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return
+    if even_if_ignored or signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        signal.signal(signal.SIGINT, _interrupt)
+        if not getattr(sys.unraisablehook, "_driftswarm", False):
+            hook = _quiet_lost_interrupt(sys.unraisablehook)
+            hook._driftswarm = True  # type: ignore[attr-defined]
+            sys.unraisablehook = hook
+
+
 def stop_on_signals(*, hard_exit_after: float | None = None,
                     before_hard_exit: Callable[[], None] | None = None) -> threading.Event:
     """An event set by SIGINT or SIGTERM (installed on the main thread only).
@@ -81,6 +127,9 @@ def stop_on_signals(*, hard_exit_after: float | None = None,
     before_hard_exit : callable or None
         Called by the watchdog just before ``os._exit`` (end child processes here: they
         would outlive the exit).
+
+    A SIGINT that :func:`interrupt_on_sigint` took before (its KeyboardInterrupt lost)
+    counts as received now: the event is set at once, and the watchdog runs.
     """
     stop = threading.Event()
 
@@ -92,6 +141,9 @@ def stop_on_signals(*, hard_exit_after: float | None = None,
         signal.signal(signal.SIGTERM, handler)
         if hard_exit_after is not None:
             _hard_exit_watchdog(stop, hard_exit_after, before_hard_exit)
+        if _EARLY_SIGNALS:
+            stop.set()
+            signal.raise_signal(signal.SIGINT)  # the watchdog counts from here
     return stop
 
 

@@ -220,6 +220,44 @@ def test_a_second_viewer_gets_its_own_url_not_the_first_ones(square_run: Path) -
 
 # --- signals in every state -------------------------------------------------------------
 
+LOST_INTERRUPT = """
+import signal, sys, time, weakref
+from driftswarm.runtime.proc import interrupt_on_sigint, stop_on_signals
+if sys.argv[1] == "interrupt_on_sigint":
+    interrupt_on_sigint()
+else:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+class Held: pass
+held = Held()
+def on_collect(_ref):  # Python drops what a weakref callback raises, as in an import's lock
+    signal.raise_signal(signal.SIGINT)
+ref = weakref.ref(held, on_collect)
+try:
+    del held
+except KeyboardInterrupt:
+    print("raised", flush=True)
+stop = stop_on_signals(hard_exit_after=0.5)
+print("stopped" if stop.wait(0.3) else "lost", flush=True)
+time.sleep(5)
+"""
+
+
+@pytest.mark.parametrize("handler", ["interrupt_on_sigint", "default_int_handler"])
+def test_a_ctrl_c_python_could_not_raise_is_not_lost(handler: str) -> None:
+    """Ctrl-C while Python runs a callback that cannot raise (an import's module lock
+    clean-up, the lost signal of a ``view --web`` CI run): with the command's handler the
+    later :func:`stop_on_signals` stops at once and the hard exit follows; with Python's
+    own handler the signal is gone (the hazard is real)."""
+    p = subprocess.run([sys.executable, "-c", LOST_INTERRUPT, handler], capture_output=True,
+                       text=True, timeout=30, cwd=ROOT)
+    if handler == "interrupt_on_sigint":
+        assert (p.stdout, p.returncode) == ("stopped\n", 130), (p.stdout, p.stderr)
+        assert "Exception ignored" not in p.stderr, p.stderr
+    else:
+        assert (p.stdout, p.returncode) == ("lost\n", 0), (p.stdout, p.stderr)
+        assert "KeyboardInterrupt" in p.stderr
+
+
 @pytest.mark.multiprocess
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 @pytest.mark.parametrize("state", ["importing", "starting", "serving"])
