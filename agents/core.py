@@ -619,25 +619,24 @@ class HostController:
             self._started = True
             for h, ctl in enumerate(self.ctls):
                 ctl.faults.observe(t)
-                if ctl.faults.faults or ctl.view is not None or not self.batched:
+                if ctl.faults.faults or ctl.view is not None:
                     self._own.add(h)
+        if not self.batched:
+            return self._step_each(st, age, due)
         send = ~self.crashed if due is None else due & ~self.crashed
         own = sorted(h for h in self._own if send[h])
-        if self.batched:
-            u = self.law_u(st)
-            if self._uni.any():
-                if st.headings is None:
-                    send = send & ~self._uni
-                    self.counts["no-heading"] += 1
-                else:
-                    u[self._uni] = unicycle_inputs(
-                        u[self._uni], st.headings[self._uni_index] + self._uni_bias,
-                        self._uni_offset)
-            if self.max_age is not None and age > self.max_age and send.any():
-                send = np.zeros_like(send)  # every agent's data is this old
-                self.counts["stale"] += 1
-        else:
-            u = np.zeros((len(self.ctls), self.m))
+        u = self.law_u(st)
+        if self._uni.any():
+            if st.headings is None:
+                send = send & ~self._uni
+                self.counts["no-heading"] += 1
+            else:
+                u[self._uni] = unicycle_inputs(
+                    u[self._uni], st.headings[self._uni_index] + self._uni_bias,
+                    self._uni_offset)
+        if self.max_age is not None and age > self.max_age and send.any():
+            send = np.zeros_like(send)  # every agent's data is this old
+            self.counts["stale"] += 1
         garbage: list[tuple[int, bytes]] = []
         crashed: list[int] = []
         for h in own:
@@ -658,6 +657,31 @@ class HostController:
                     garbage.append((ctl.id, out.payload))
         rows = np.flatnonzero(send).astype(np.intp)
         return HostStep(rows, u[rows], garbage, crashed)
+
+    def _step_each(self, st: State, age: float, due: NDArray[np.bool_] | None) -> HostStep:
+        """:meth:`step` without the product: every sending agent through its own
+        controller (one hosted agent, or a law other than displacement consensus)."""
+        rows: list[int] = []
+        us: list[FloatArray] = []
+        garbage: list[tuple[int, bytes]] = []
+        crashed: list[int] = []
+        for h, ctl in enumerate(self.ctls):
+            if self.crashed[h] or (due is not None and not due[h]):
+                continue
+            try:
+                out = ctl.step(st, age)
+            except CrashDue:
+                self.crashed[h] = True
+                crashed.append(ctl.id)
+                continue
+            if isinstance(out, Command):
+                rows.append(h)
+                us.append(out.u)
+            elif isinstance(out, Garbage):
+                garbage.append((ctl.id, out.payload))
+        return HostStep(np.array(rows, dtype=np.intp),
+                        np.array(us, dtype=np.float64).reshape(len(rows), self.m),
+                        garbage, crashed)
 
 
 class Schedule:

@@ -457,7 +457,7 @@ class Host:
         max_age = self.cfg.scenario.run.max_age
         if max_age is not None and age > max_age:
             self.warn_stale(age)
-        for agent in self.agents:
+        for agent in self.agents if out.crashed else ():
             if agent.id in out.crashed:
                 why = f"crash fault at t={st.t:.3f}"
                 if len(self.agents) == 1:

@@ -112,14 +112,20 @@ def _finite(d: dict[str, Any], key: str) -> float:
     return val
 
 
+_FEW = 32
+"""Up to this many values, :func:`_array` checks finiteness in Python, not numpy."""
+
+
 def _array(d: dict[str, Any], key: str, count: int) -> FloatArray:
     raw = _get(d, key, bytes)
     if len(raw) != 8 * count:
         raise WireError("shape", f"field {key!r} has {len(raw) // 8} values, expected {count}")
-    arr = np.frombuffer(raw, dtype="<f8")
-    if not np.isfinite(arr).all():
+    arr = np.frombuffer(raw, dtype="<f8").astype(np.float64)  # writable, native order
+    # a few values (a command, a small state): checked as floats, twice as fast as numpy
+    finite = all(map(math.isfinite, arr.tolist())) if count <= _FEW else np.isfinite(arr).all()
+    if not finite:
         raise WireError("non-finite", f"field {key!r}")
-    return arr.astype(np.float64)  # a writable copy in native byte order
+    return arr
 
 
 M = TypeVar("M", State, Command, Control, Info, Event, Inject, Ack, Batch)
