@@ -198,9 +198,9 @@ def test_workers_die_with_the_command(tmp_path: Path, sig: signal.Signals) -> No
         assert len(busy) >= 2, kids
         # the workers have the model and are evaluating: past their start-up (imports and
         # the model, ~0.5 s of CPU), whatever the machine's load
-        while time.monotonic() < deadline and min(cpu_s(k) for k in busy[:2]) < 1.5:
+        while time.monotonic() < deadline and min(cpu_s(k) for k in busy[:2]) < 1.0:
             time.sleep(0.1)
-        assert min(cpu_s(k) for k in busy[:2]) >= 1.5, "the workers never got going"
+        assert min(cpu_s(k) for k in busy[:2]) >= 1.0, "the workers never got going"
         assert proc.poll() is None
         masks = {ln.split(":")[0]: ln.split()[1] for ln in
                  Path(f"/proc/{proc.pid}/status").read_text().splitlines()

@@ -238,7 +238,7 @@ except KeyboardInterrupt:
     print("raised", flush=True)
 stop = stop_on_signals(hard_exit_after=0.5)
 print("stopped" if stop.wait(0.3) else "lost", flush=True)
-time.sleep(5)
+time.sleep(1.5)  # three times the hard exit's 0.5 s: it comes, or it never will
 """
 
 
