@@ -99,6 +99,8 @@ def serve(endpoint: str, index: int, scenario: str | None = None) -> None:
 def fan_out(n: int, count: int = 2000, scenario: str | None = None) -> dict[str, float]:
     """Median and p99 (s) of: publish one 100-byte message, receive all ``n`` echoes;
     ``echo_cpu``: CPU time (s) one echo process spends per message, mean over them;
+    ``pinger_cpu``: CPU time (s) this process (the router, as the world is) spends per
+    round, every thread;
     ``timeouts``: rounds not complete within 2 s (left out of the quantiles).
 
     The first tenth of the samples is discarded (warm-up). Every echo process is
@@ -145,6 +147,7 @@ def fan_out(n: int, count: int = 2000, scenario: str | None = None) -> dict[str,
                     raise RuntimeError(f"only {len(up)} of {n} echo processes came up")
             pub = s.declare_publisher("bench/ping", express=True)
             cpu0 = [cpu_seconds(p.pid) or 0.0 for p in procs]
+            own0 = time.process_time()
             for seq in range(count):
                 tag = seq.to_bytes(8, "little")
                 with cond:
@@ -157,6 +160,7 @@ def fan_out(n: int, count: int = 2000, scenario: str | None = None) -> dict[str,
                         timeouts += 1
                         continue
                 lat.append(time.perf_counter() - t0)
+            own1 = time.process_time()
             cpu1 = [cpu_seconds(p.pid) or 0.0 for p in procs]
         finally:
             for p in procs:
@@ -171,7 +175,7 @@ def fan_out(n: int, count: int = 2000, scenario: str | None = None) -> dict[str,
     st = summarize(lat[count // 10:])
     return {"p50": st["p50"], "p99": st["p99"],
             "echo_cpu": float(np.mean(np.subtract(cpu1, cpu0))) / count,
-            "timeouts": timeouts}
+            "pinger_cpu": (own1 - own0) / count, "timeouts": timeouts}
 
 
 def pipe_ping_pong(same_core: bool, count: int = 5000) -> float:

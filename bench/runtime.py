@@ -178,8 +178,9 @@ def lockstep_table(d: Path, sizes: list[int], ticks: int, rtt: dict[str, float])
     """Lockstep, one process per agent, beside the echo floor; returns an agent's RSS (KiB)."""
     print("| lockstep n | all up / first tick after launch, s | ticks/s | tick p50 ms "
           "| tick p99 ms | p50 / RTT | floor p50 ms (n echo processes) | floor / RTT "
-          "| CPU us per tick: world, agent (mean), echo process "
-          "| echo + the agent's work: p50 ms, CPU us per tick (that work alone, hot) |")
+          "| CPU us per tick: world, agent (mean); pinger, echo process "
+          "| echo + the agent's work: p50 ms, CPU us per tick: pinger, echo (that work "
+          "alone, hot) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     rss_kib = None
     for n in sizes:
@@ -193,15 +194,16 @@ def lockstep_table(d: Path, sizes: list[int], ticks: int, rtt: dict[str, float])
         worked = fan_out(n, count=1000, scenario=str(scen))
         hot = _hot_work_s(scen)
         cpu = meta.get("cpu_per_tick_s")
-        cpu_txt = (f"{cpu['world'] * 1e6:.0f}, {cpu['agent_mean'] * 1e6:.0f}, "
-                   if cpu else "n/a, n/a, ")
+        cpu_txt = (f"{cpu['world'] * 1e6:.0f}, {cpu['agent_mean'] * 1e6:.0f}; "
+                   if cpu else "n/a, n/a; ")
         print(f"| {n} | {meta['all_up_after_launch_s']:.2f} / "
               f"{meta['first_tick_after_launch_s']:.2f} | {tps:.0f} | {lat['p50'] * 1e3:.2f} | "
               f"{lat['p99'] * 1e3:.2f} | {lat['p50'] / rtt['p50']:.1f} | "
               f"{floor['p50'] * 1e3:.2f}"
               + (f" ({floor['timeouts']} rounds timed out)" if floor["timeouts"] else "")
               + f" | {floor['p50'] / rtt['p50']:.1f} | "
-              f"{cpu_txt}{floor['echo_cpu'] * 1e6:.0f} | {worked['p50'] * 1e3:.2f}, "
+              f"{cpu_txt}{floor['pinger_cpu'] * 1e6:.0f}, {floor['echo_cpu'] * 1e6:.0f} | "
+              f"{worked['p50'] * 1e3:.2f}, {worked['pinger_cpu'] * 1e6:.0f}, "
               f"{worked['echo_cpu'] * 1e6:.0f} ({hot * 1e6:.0f}) |", flush=True)
     return rss_kib
 

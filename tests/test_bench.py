@@ -23,6 +23,9 @@ def test_fan_out_probe_measures_and_leaves_no_process() -> None:
     # plus the rounding of user and system time to whole ticks (one each).
     ceiling = len(os.sched_getaffinity(0)) * elapsed + 2 / os.sysconf("SC_CLK_TCK")
     assert 0.0 <= res["echo_cpu"] * 60 <= ceiling and res["timeouts"] == 0
+    # the pinger's own CPU (every thread of this process) is counted in ns: some, and no
+    # more than all cores for the whole call
+    assert 0.0 < res["pinger_cpu"] * 60 <= len(os.sched_getaffinity(0)) * elapsed
     assert not pids_with("bench.pong serve")  # every echo process was stopped
 
 
