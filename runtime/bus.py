@@ -288,12 +288,15 @@ def endpoints_of(opts: BusOptions) -> tuple[str, ...]:
     return file_endpoints(conf, "listen") + file_endpoints(conf, "connect")
 
 
-ACCEPT_TIMEOUT_MS = 2000
-"""A router drops a connection that has not authenticated within this many ms (zenoh's
-default is 10 s: 100 idle sockets without credentials, reopened as they time out, kept
-every new session out)."""
+ACCEPT_TIMEOUT_MS = 10_000
+"""A router drops a connection that has not completed its handshake within this many ms
+(zenoh's default). The handshake is two round trips: a link with 2.5 s of latency each way,
+or a machine so loaded that its processes wait seconds for a core, still joins. A shorter
+timeout locks such sessions out: none ever completes, each attempt is dropped midway
+(and, timed out after its last reply, leaves a session the router no longer serves)."""
 ACCEPT_PENDING = 4096
-"""Connections a router holds while they authenticate (zenoh's default is 100); well
+"""Connections a router holds while they authenticate (zenoh's default is 100): what keeps
+idle unauthenticated sockets from locking new sessions out (100 did at the default), well
 above what a run opens at once (one session per process)."""
 MAX_SESSIONS = 16384
 """Sessions a router admits (zenoh's default is 1000)."""

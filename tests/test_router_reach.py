@@ -13,10 +13,13 @@ prints how long it took."""
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import json
 import os
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +29,14 @@ import pytest
 from driftswarm.deploy.bundle import Deployment, plan_deployment, write_bundles
 from driftswarm.deploy.hosts import parse_hosts
 from driftswarm.deploy.launch_plan import free_port
+from driftswarm.runtime.bus import (
+    ACCEPT_TIMEOUT_MS,
+    BusOptions,
+    close_session,
+    join,
+    listening,
+    zenoh_config,
+)
 from driftswarm.schema.codec import encode
 from driftswarm.schema.keys import Keys
 from driftswarm.schema.messages import Command
@@ -89,7 +100,7 @@ def test_a_tls_router_links_and_delivers_under_idle_connections(tmp_path: Path) 
             idle = IdleConnections("127.0.0.1", port, IDLE)
             try:
                 wait_for(lambda: idle.open >= IDLE, 30, "the idle connections")
-                time.sleep(HOLD)  # held past accept_timeout (measuring, not coordinating)
+                time.sleep(HOLD)  # held in the TLS handshake (measuring, not coordinating)
                 t0 = time.monotonic()
                 group(_router(dirs["b"], run_id), run_id)
                 name = next(i.name for i in dep.identities["b"] if i.role == "agent")
@@ -103,7 +114,7 @@ def test_a_tls_router_links_and_delivers_under_idle_connections(tmp_path: Path) 
           f"reopened): another host's router linked and delivered in {delivered:.2f} s")
     assert got.is_set() and delivered < 30.0, delivered
     assert json.loads((dirs["a"] / "secrets" / "router.json5").read_text())["transport"][
-        "unicast"]["accept_timeout"] == 2000
+        "unicast"]["accept_timeout"] == ACCEPT_TIMEOUT_MS
 
 
 @pytest.mark.parametrize("count", [100, 300])
@@ -140,7 +151,7 @@ def test_a_tool_injects_across_a_tls_router_under_idle_connections(tmp_path: Pat
             idle = IdleConnections("127.0.0.1", port, count)
             try:
                 wait_for(lambda: idle.open >= count, 30, "the idle connections")
-                time.sleep(HOLD)  # held past accept_timeout (measuring, not coordinating)
+                time.sleep(HOLD)  # held in the TLS handshake (measuring, not coordinating)
                 with _session(dirs["a"] / "secrets" / "tool-a.json5") as tool:
                     t0 = time.monotonic()
                     code = ask(tool, keys, aid, Inject(run_id, 0.0, {"kind": "scale",
@@ -154,3 +165,99 @@ def test_a_tool_injects_across_a_tls_router_under_idle_connections(tmp_path: Pat
           f"{took:.2f} s")
     assert code == 0 and took < 10.0, took
     assert held >= count - 5
+
+
+@contextlib.contextmanager
+def _delayed(to_port: int, delay: float) -> Iterator[int]:
+    """A delay proxy (:func:`driftswarm.deploy.delay.serve`) in a thread of this process
+    in front of ``127.0.0.1:to_port``; yields the port to connect to."""
+    from driftswarm.deploy.delay import serve
+
+    front = free_port()
+    stop = asyncio.Event()
+    loops: list[asyncio.AbstractEventLoop] = []
+
+    async def proxy() -> None:
+        loops.append(asyncio.get_running_loop())
+        await serve(("127.0.0.1", front), ("127.0.0.1", to_port), delay, stop)
+
+    thread = threading.Thread(target=asyncio.run, args=(proxy(),), daemon=True)
+    thread.start()
+    try:
+        wait_for(lambda: listening((f"tcp/127.0.0.1:{front}",), 0.2) is not None, 10,
+                 "the delay proxy")
+        yield front
+    finally:
+        loops[0].call_soon_threadsafe(stop.set)
+        thread.join(timeout=10)
+
+
+def _router_session(port: int, accept_timeout_ms: int | None = None) -> Any:
+    """A router of a run's settings (:data:`~driftswarm.runtime.bus.ROUTER_REACHABLE`) on
+    ``127.0.0.1:port``, in this process; ``accept_timeout_ms`` overrides its timeout."""
+    import zenoh
+
+    extra = () if accept_timeout_ms is None else (
+        ("transport/unicast/accept_timeout", str(accept_timeout_ms)),)
+    return zenoh.open(zenoh_config(BusOptions(mode="router", listen=(f"tcp/127.0.0.1:{port}",),
+                                              extra=extra)))
+
+
+@pytest.mark.multiprocess
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("accept_timeout_ms", [None, 2000], ids=["run-router", "2-s-timeout"])
+def test_a_session_whose_handshake_takes_seconds_joins(accept_timeout_ms: int | None) -> None:
+    """A client 0.75 s away each way (its handshake, two round trips, takes 3 s, as it can
+    on a slow link or a machine where every process waits for a core) joins a run's router
+    the way every process joins (:func:`~driftswarm.runtime.bus.join`), and its token
+    reaches the router. With a 2 s accept timeout (this project's before) the same client
+    never joins: every attempt is dropped midway."""
+    port = free_port()
+    seen = threading.Event()
+    with _router_session(port, accept_timeout_ms) as router, _delayed(port, 0.75) as front:
+        router.liveliness().declare_subscriber("slow/*", lambda _s: seen.set(), history=True)
+        opts = BusOptions(connect=(f"tcp/127.0.0.1:{front}",),
+                          connect_timeout=30.0 if accept_timeout_ms is None else 6.0)
+        t0 = time.monotonic()
+        if accept_timeout_ms is not None:
+            with pytest.raises(SystemExit):
+                join(opts, "driftswarm test")
+            assert not seen.is_set()
+            return
+        session = join(opts, "driftswarm test")
+        try:
+            joined = time.monotonic() - t0
+            token = session.liveliness().declare_token("slow/client")
+            assert seen.wait(10.0), "the client's token never reached the router"
+            token.undeclare()
+        finally:
+            close_session(session, None)
+    print(f"joined through 0.75 s each way in {joined:.1f} s")
+    assert 4 * 0.75 <= joined < 10.0, joined
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_a_router_drops_idle_connections_after_its_accept_timeout() -> None:
+    """``IDLE`` unauthenticated connections to a run's router: each dropped after
+    :data:`~driftswarm.runtime.bus.ACCEPT_TIMEOUT_MS` (and reopened), and while they are
+    held a new session joins at once (``accept_pending`` is far above them)."""
+    import zenoh
+
+    port = free_port()
+    with _router_session(port):
+        idle = IdleConnections("127.0.0.1", port, IDLE)
+        try:
+            wait_for(lambda: idle.open >= IDLE, 30, "the idle connections")
+            t_open = time.monotonic()
+            t0 = time.monotonic()
+            with zenoh.open(zenoh_config(BusOptions(connect=(f"tcp/127.0.0.1:{port}",)))):
+                join_s = time.monotonic() - t0
+            wait_for(lambda: idle.reopened >= IDLE, 60, "the router to drop them")
+            dropped = time.monotonic() - t_open
+        finally:
+            idle.close()
+    print(f"{IDLE} idle connections dropped after {dropped:.1f} s; a new session joined "
+          f"in {join_s:.2f} s while they were held")
+    assert join_s < 5.0, join_s
+    assert ACCEPT_TIMEOUT_MS / 1000 - 1.0 <= dropped < ACCEPT_TIMEOUT_MS / 1000 + 5.0, dropped

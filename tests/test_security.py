@@ -383,11 +383,9 @@ def content_attack(tmp_path_factory: pytest.TempPathFactory) -> Any:
             host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
             idle = IdleConnections(host, int(port), IDLE)
             try:
+                # all of them held open while the tool asks (the router drops each after
+                # accept_timeout; tests/test_router_reach.py measures that)
                 wait_for(lambda: idle.open >= IDLE, 30, "the idle connections")
-                t_open = time.monotonic()
-                # the router drops each after accept_timeout (2 s); they are reopened
-                wait_for(lambda: idle.reopened >= IDLE, 30, "the router to drop them")
-                seen["dropped_after_s"] = time.monotonic() - t_open
                 t0 = time.monotonic()
                 # a fault starting after the run's end: answered, refused
                 request = encode(Inject(rid, 0.0, {"kind": "scale", "value": 1.1,
@@ -498,12 +496,9 @@ def test_attacker_bytes_do_not_grow_the_recording_metadata_or_memory(
 
 
 def test_the_router_stays_reachable_under_idle_connections(content_attack: Any) -> None:
-    print(f"{IDLE} idle connections, all dropped by the router within "
-          f"{content_attack['dropped_after_s']:.1f} s and reopened "
-          f"({content_attack['idle_reopened']} reopenings in all): "
-          f"inject acknowledged in {content_attack['inject_s']:.2f} s, a new session "
-          f"joined in {content_attack['join_s']:.2f} s")
+    print(f"{IDLE} idle connections held open ({content_attack['idle_reopened']} "
+          f"reopened): inject acknowledged in {content_attack['inject_s']:.2f} s, a new "
+          f"session joined in {content_attack['join_s']:.2f} s")
     assert len(content_attack["acks"]) == 2  # the agent answered (a refusal: at > the end)
     assert content_attack["inject_s"] < 10.0 and content_attack["join_s"] < 10.0
     assert content_attack["idle_open"] >= IDLE - 5
-    assert content_attack["dropped_after_s"] < 2.0 + 3.0  # accept_timeout, not zenoh's 10 s
