@@ -115,7 +115,10 @@ def agent(argv: list[str]) -> int:
                       agents_per_process=args.agents_per_process,
                       view=_agent_view(scen, run_id_of(args, scen), args.view_rrd,
                                        args.view_grpc))
-    return role_main(prog, role_bus(args), lambda session, stop: run(cfg, session, stop))
+    ids = args.ids
+    who = f"{prog}[{ids[0]}]" if len(ids) == 1 else f"{prog}[{ids[0]}..{ids[-1]}]"
+    # its lines on the bus name its agents: a hundred of them start at once
+    return role_main(who, role_bus(args), lambda session, stop: run(cfg, session, stop))
 
 
 def _per_process_arg(ap: argparse.ArgumentParser) -> None:
