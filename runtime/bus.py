@@ -144,7 +144,7 @@ def open_session(opts: BusOptions, prog: str, refused_fast: bool = False) -> Ite
 
     A bad configuration is one line and exit code 2 (:func:`checked_config`); a client
     with ``connect`` endpoints tries for ``opts.connect_timeout`` seconds in attempts of
-    at most :data:`PROGRESS_S`, with a line on stderr after each failed one; joining
+    at most :data:`ATTEMPT_S`, with a line on stderr every :data:`PROGRESS_S`; joining
     fails with one clear line and exit code 3. With ``refused_fast`` (a tool, which
     joins a router that is already up) a failed attempt while an endpoint accepts TCP
     connections ends the wait at once: a router is there and did not admit this
@@ -175,28 +175,59 @@ def join(opts: BusOptions, prog: str, refused_fast: bool = False) -> Any:
                 "they belong to one run only)")
     t0 = time.monotonic()
     deadline = t0 + opts.connect_timeout
-    while True:
-        left = deadline - time.monotonic()
-        try:
-            return zenoh.open(zenoh_config(opts, min(left, PROGRESS_S) if sliced else None))
-        except zenoh.ZError as exc:
-            waited = time.monotonic() - t0
-            up = listening(connects) if sliced and refused_fast else None
-            if up is not None:
-                whose = f"the credentials in {opts.config_file}" if opts.config_file \
-                    else "a session without credentials"
-                print(f"{prog}: error: the router at {up} is up but did not admit this "
-                      f"session within {waited:.0f} s: it refused {whose} (a run's "
-                      "credentials belong to that run only), or its TLS settings differ",
-                      file=sys.stderr)
-                raise SystemExit(EXIT_UNREACHABLE) from None
-            if not sliced or deadline - time.monotonic() < 0.05:
-                within = f" within {opts.connect_timeout:g} s" if sliced else ""
-                print(f"{prog}: error: cannot join the zenoh network at {where} as "
-                      f"{opts.mode}{within}{hint}: {one_line(exc)}", file=sys.stderr)
-                raise SystemExit(EXIT_UNREACHABLE) from None
-            print(f"{prog}: waiting for the zenoh network at {where} ({waited:.0f} s of "
-                  f"{opts.connect_timeout:g} s)", file=sys.stderr)
+    with _saying_while_waiting(f"{prog}: waiting for the zenoh network at {where}",
+                               opts.connect_timeout, t0, sliced):
+        while True:
+            left = deadline - time.monotonic()
+            try:
+                return zenoh.open(zenoh_config(opts, min(left, ATTEMPT_S) if sliced else None))
+            except zenoh.ZError as exc:
+                waited = time.monotonic() - t0
+                up = listening(connects) if sliced and refused_fast else None
+                if up is not None:
+                    whose = f"the credentials in {opts.config_file}" if opts.config_file \
+                        else "a session without credentials"
+                    print(f"{prog}: error: the router at {up} is up but did not admit this "
+                          f"session within {waited:.0f} s: it refused {whose} (a run's "
+                          "credentials belong to that run only), or its TLS settings differ",
+                          file=sys.stderr)
+                    raise SystemExit(EXIT_UNREACHABLE) from None
+                if not sliced or deadline - time.monotonic() < 0.05:
+                    within = f" within {opts.connect_timeout:g} s" if sliced else ""
+                    print(f"{prog}: error: cannot join the zenoh network at {where} as "
+                          f"{opts.mode}{within}{hint}: {one_line(exc)}", file=sys.stderr)
+                    raise SystemExit(EXIT_UNREACHABLE) from None
+
+
+@contextlib.contextmanager
+def _saying_while_waiting(line: str, total_s: float, t0: float, enabled: bool
+                          ) -> Iterator[None]:
+    """While the body runs, print ``line (N s of total_s s)`` on stderr every
+    :data:`PROGRESS_S` seconds after ``t0`` (monotonic s), from a thread of its own (an
+    attempt to join blocks for up to :data:`ATTEMPT_S`)."""
+    import sys
+    import threading
+    import time
+
+    if not enabled:
+        yield
+        return
+    done = threading.Event()
+
+    def say() -> None:
+        k = 1
+        while not done.wait(max(0.0, t0 + k * PROGRESS_S - time.monotonic())):
+            print(f"{line} ({k * PROGRESS_S:.0f} s of {total_s:g} s)", file=sys.stderr,
+                  flush=True)
+            k += 1
+
+    thread = threading.Thread(target=say, name="join-progress", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join()
 
 
 def listening(endpoints: tuple[str, ...], timeout: float = 1.0) -> str | None:
@@ -298,6 +329,10 @@ ACCEPT_PENDING = 4096
 """Connections a router holds while they authenticate (zenoh's default is 100): what keeps
 idle unauthenticated sockets from locking new sessions out (100 did at the default), well
 above what a run opens at once (one session per process)."""
+ATTEMPT_S = ACCEPT_TIMEOUT_MS / 1000
+"""A client's attempt to join lasts up to this long (s), as long as a router waits for a
+handshake: a slow handshake that the router would still complete is not cut short (with
+5 s attempts, one of 6 s never completed)."""
 MAX_SESSIONS = 16384
 """Sessions a router admits (zenoh's default is 1000)."""
 ROUTER_REACHABLE = {"accept_timeout": ACCEPT_TIMEOUT_MS, "accept_pending": ACCEPT_PENDING,

@@ -18,6 +18,7 @@ import pytest
 from driftswarm.cli.analysis import analyze as analyze_main
 from driftswarm.deploy import inject
 from driftswarm.deploy.launch_plan import free_port
+from driftswarm.runtime.bus import ATTEMPT_S, PROGRESS_S
 from driftswarm.runtime.recorder import Recorder
 from driftswarm.runtime.run_dir import RunDirBusy, lock_run_dir, run_dir_locked
 from driftswarm.schema.codec import encode
@@ -89,7 +90,8 @@ def test_inject_into_an_ended_run_is_refused_at_once(run_dir: Path,
 def test_inject_with_credentials_a_router_refuses_stops_waiting(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """A router that is up and refuses the session ends inject's wait after one attempt
-    (5 s), not after the whole --connect-timeout (60 s here)."""
+    (:data:`~driftswarm.runtime.bus.ATTEMPT_S`, 10 s), not after the whole
+    --connect-timeout (60 s here)."""
     import zenoh
 
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -112,10 +114,12 @@ def test_inject_with_credentials_a_router_refuses_stops_waiting(
             inject.main(["--run-id", "t-refused", "--agent", "1", "--kind", "freeze",
                          "--zenoh-config", str(wrong), "--connect-timeout", "60"])
         took = time.monotonic() - t0
-    assert ended.value.code == 3 and took < 30.0, took
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and f"the router at {ep} is up but did not admit" in err[0], err
-    assert str(wrong) in err[0]
+    assert ended.value.code == 3 and took < ATTEMPT_S + 5.0, took
+    *waiting, err = capsys.readouterr().err.strip().splitlines()
+    # an attempt lasts as long as a router waits for a handshake (ATTEMPT_S), and says so
+    assert len(waiting) <= ATTEMPT_S / PROGRESS_S, waiting
+    assert all("waiting for the zenoh network" in ln for ln in waiting), waiting
+    assert f"the router at {ep} is up but did not admit" in err and str(wrong) in err, err
 
 
 def test_inject_refuses_an_absurd_value_before_sending(run_dir: Path,

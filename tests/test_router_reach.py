@@ -31,6 +31,7 @@ from driftswarm.deploy.hosts import parse_hosts
 from driftswarm.deploy.launch_plan import free_port
 from driftswarm.runtime.bus import (
     ACCEPT_TIMEOUT_MS,
+    ATTEMPT_S,
     BusOptions,
     close_session,
     join,
@@ -205,16 +206,20 @@ def _router_session(port: int, accept_timeout_ms: int | None = None) -> Any:
 
 @pytest.mark.multiprocess
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("accept_timeout_ms", [None, 2000], ids=["run-router", "2-s-timeout"])
-def test_a_session_whose_handshake_takes_seconds_joins(accept_timeout_ms: int | None) -> None:
-    """A client 0.75 s away each way (its handshake, two round trips, takes 3 s, as it can
-    on a slow link or a machine where every process waits for a core) joins a run's router
-    the way every process joins (:func:`~driftswarm.runtime.bus.join`), and its token
-    reaches the router. With a 2 s accept timeout (this project's before) the same client
-    never joins: every attempt is dropped midway."""
+@pytest.mark.parametrize(("delay", "accept_timeout_ms"), [(0.75, None), (1.5, None), (0.75, 2000)],
+                         ids=["3-s-handshake", "6-s-handshake", "2-s-timeout"])
+def test_a_session_whose_handshake_takes_seconds_joins(delay: float,
+                                                        accept_timeout_ms: int | None) -> None:
+    """A client ``delay`` s away each way (its handshake, two round trips, takes 4 x delay
+    s, as it can on a slow link or a machine where every process waits for a core) joins a
+    run's router the way every process joins (:func:`~driftswarm.runtime.bus.join`), and
+    its token reaches the router: 3 s, and 6 s, longer than a client's progress interval
+    (an attempt lasts as long as the router waits, :data:`~driftswarm.runtime.bus.ATTEMPT_S`;
+    with 5 s attempts the 6 s one never joined). With a 2 s accept timeout (this project's
+    before) the 3 s client never joins: every attempt is dropped midway."""
     port = free_port()
     seen = threading.Event()
-    with _router_session(port, accept_timeout_ms) as router, _delayed(port, 0.75) as front:
+    with _router_session(port, accept_timeout_ms) as router, _delayed(port, delay) as front:
         router.liveliness().declare_subscriber("slow/*", lambda _s: seen.set(), history=True)
         opts = BusOptions(connect=(f"tcp/127.0.0.1:{front}",),
                           connect_timeout=30.0 if accept_timeout_ms is None else 6.0)
@@ -232,8 +237,8 @@ def test_a_session_whose_handshake_takes_seconds_joins(accept_timeout_ms: int | 
             token.undeclare()
         finally:
             close_session(session, None)
-    print(f"joined through 0.75 s each way in {joined:.1f} s")
-    assert 4 * 0.75 <= joined < 10.0, joined
+    print(f"joined through {delay:g} s each way in {joined:.1f} s")
+    assert 4 * delay <= joined < ATTEMPT_S, joined
 
 
 @pytest.mark.slow
