@@ -101,6 +101,7 @@ def fan_out(n: int, count: int = 2000, scenario: str | None = None) -> dict[str,
     ``echo_cpu``: CPU time (s) one echo process spends per message, mean over them;
     ``pinger_cpu``: CPU time (s) this process (the router, as the world is) spends per
     round, every thread;
+    ``mean``: mean round (s), so that ``1 / mean`` is the floor's rounds per second;
     ``timeouts``: rounds not complete within 2 s (left out of the quantiles).
 
     The first tenth of the samples is discarded (warm-up). Every echo process is
@@ -173,7 +174,7 @@ def fan_out(n: int, count: int = 2000, scenario: str | None = None) -> dict[str,
                     p.kill()
                     p.wait()
     st = summarize(lat[count // 10:])
-    return {"p50": st["p50"], "p99": st["p99"],
+    return {"p50": st["p50"], "p99": st["p99"], "mean": st["mean"],
             "echo_cpu": float(np.mean(np.subtract(cpu1, cpu0))) / count,
             "pinger_cpu": (own1 - own0) / count, "timeouts": timeouts}
 

@@ -15,7 +15,7 @@
 - ``analyze`` of a 60 s recording of the same swarm (:func:`analyze_table`, the
   recording written by :mod:`bench.synthetic_run`): wall and CPU time, peak memory.
 
-Run: ``python -m bench.runtime [--sizes 9 25 50 100] [--ticks 500] [--scale-n 10000]
+Run: ``python -m bench.runtime [--sizes 9 25 50 100] [--ticks 500] [--pairs 1] [--scale-n 10000]
 [--analyze-ticks 6000] [--tables scale analyze ...]``
 """
 
@@ -130,6 +130,8 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[9, 25, 50, 100])
     ap.add_argument("--realtime-sizes", type=int, nargs="+", default=[9, 50])
     ap.add_argument("--ticks", type=int, default=1000)
+    ap.add_argument("--pairs", type=int, default=1,
+                    help="lockstep: runs (each beside its own floors) per size")
     ap.add_argument("--scale-n", type=int, default=10_000,
                     help="agents of the scale rows (0: skip them)")
     ap.add_argument("--scale-processes", type=int, default=16)
@@ -144,7 +146,7 @@ def main() -> None:
     print(f"# driftswarm runtime bench on {platform.machine()}, {os.cpu_count()} cores, "
           f"Python {platform.python_version()}; {time.strftime('%Y-%m-%d')}")
     print(f"# rerun: python -m bench.runtime --sizes {' '.join(map(str, args.sizes))} "
-          f"--ticks {args.ticks} --scale-n {args.scale_n} --scale-processes "
+          f"--ticks {args.ticks} --pairs {args.pairs} --scale-n {args.scale_n} --scale-processes "
           f"{args.scale_processes} --scale-ticks {args.scale_ticks} "
           f"--analyze-ticks {args.analyze_ticks} --tables {' '.join(args.tables)}")
     print(f"# zenoh loopback round trip (2 processes, router <-> client): p50 {rtt['p50'] * 1e3:.3f} ms, "
@@ -159,7 +161,7 @@ def main() -> None:
             scale_realtime(Path(d), args.scale_n, args.scale_processes)
         if "analyze" in want and args.scale_n and args.analyze_ticks:
             analyze_table(Path(d), args.scale_n, args.scale_processes, args.analyze_ticks)
-        rss_kib = lockstep_table(Path(d), args.sizes, args.ticks, rtt) \
+        rss_kib = lockstep_table(Path(d), args.sizes, args.ticks, rtt, args.pairs) \
             if "lockstep" in want else None
         if "hosted" in want:
             hosted_table(Path(d), args.ticks)
@@ -174,8 +176,12 @@ def main() -> None:
               f"{rss_kib / 1024:.1f} MiB")
 
 
-def lockstep_table(d: Path, sizes: list[int], ticks: int, rtt: dict[str, float]) -> int | None:
-    """Lockstep, one process per agent, beside the echo floor; returns an agent's RSS (KiB)."""
+def lockstep_table(d: Path, sizes: list[int], ticks: int, rtt: dict[str, float],
+                   pairs: int = 1) -> int | None:
+    """Lockstep, one process per agent, beside the echo floor, ``pairs`` times per size
+    (a run, then its floors: one row each); then, pair by pair, the run's tick p50 over
+    the floor's with the agent's work, and its ticks/s over that floor's rounds/s, with
+    their medians. Returns an agent's RSS (KiB)."""
     print("| lockstep n | all up / first tick after launch, s | ticks/s | tick p50 ms "
           "| tick p99 ms | p50 / RTT | floor p50 ms (n echo processes) | floor / RTT "
           "| CPU us per tick: world, agent (mean); pinger, echo process "
@@ -183,7 +189,8 @@ def lockstep_table(d: Path, sizes: list[int], ticks: int, rtt: dict[str, float])
           "alone, hot) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     rss_kib = None
-    for n in sizes:
+    ratios: dict[int, list[tuple[float, float]]] = {}
+    for n in [n for n in sizes for _ in range(pairs)]:
         scen = d / f"s{n}.toml"
         write_grid_tree(scen, n, duration=ticks * 0.01)
         meta, _, rss = launch(scen, d, "lockstep", sample_rss=rss_kib is None)
@@ -205,6 +212,14 @@ def lockstep_table(d: Path, sizes: list[int], ticks: int, rtt: dict[str, float])
               f"{cpu_txt}{floor['pinger_cpu'] * 1e6:.0f}, {floor['echo_cpu'] * 1e6:.0f} | "
               f"{worked['p50'] * 1e3:.2f}, {worked['pinger_cpu'] * 1e6:.0f}, "
               f"{worked['echo_cpu'] * 1e6:.0f} ({hot * 1e6:.0f}) |", flush=True)
+        ratios.setdefault(n, []).append((lat["p50"] / worked["p50"], tps * worked["mean"]))
+    print("\n# the run over its floor (echo + the agent's work), pair by pair: tick p50 / "
+          "floor p50; ticks/s / floor rounds/s")
+    for n, rs in ratios.items():
+        p50s, rates = zip(*rs, strict=True)
+        print(f"# n = {n}: p50 {', '.join(f'{r:.2f}' for r in p50s)} (median "
+              f"{np.median(p50s):.2f}); ticks/s {', '.join(f'{r:.2f}' for r in rates)} "
+              f"(median {np.median(rates):.2f})")
     return rss_kib
 
 
