@@ -22,7 +22,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +30,7 @@ import numpy as np
 
 from driftswarm.analysis.robustness_map import (
     SweepSummary,
+    check_runs,
     check_spreads,
     evaluate_draws,
     gain_map_figure,
@@ -255,14 +256,18 @@ def body_draws(scen: Scenario, point: BodyPoint, count: int, seed: int) -> BodyD
 
 
 def sweep_bodies(scen: Scenario, bm: BodyBatchModel, point: BodyPoint, count: int, seed: int,
-                 progress: Any = None, workers: AnyWorkers | None = None) -> BodySweep:
+                 progress: Any = None, workers: AnyWorkers | None = None,
+                 check: int = 0) -> BodySweep:
     """Draw and evaluate ``count`` draws at ``point`` (the sensor sweep's units, workers
-    and statistics)."""
+    and statistics); with ``check``, run that many of them for real
+    (:func:`~driftswarm.analysis.robustness_map.check_runs`)."""
     draws = body_draws(scen, point, count, seed)
     res, wall, cpu = evaluate_draws(bm, draws, workers, progress)
     used = 1 if workers is None else workers.used
     summ = summarize_draws(scen, res, point.scale_spread, point.rotation_spread, seed, wall,
                            cpu, used)
+    if check:
+        summ = replace(summ, check=check_runs(scen, draws, res, check))
     notes = ["kappa_critical is not swept for bodies"] if scen.maneuver is not None else []
     if any(a.body.limited for a in scen.agents):
         notes.append(LIMITS_NOTE)

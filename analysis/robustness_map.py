@@ -27,8 +27,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from driftswarm.analysis.sweep_workers import AnyWorkers, cpu_idle_times, idle_cores, unit_size
-from driftswarm.schema.scenario import Scenario, scenario_to_toml
+from driftswarm.schema.scenario import Scenario, scenario_to_toml, with_body_parameters
 from driftswarm.schema.scenario import with_sensors as scenario_with_sensors
+from driftswarm.theory.body_sweep import BodyDraws
 from driftswarm.theory.robustness import (
     BatchModel,
     DrawResults,
@@ -233,7 +234,8 @@ def summarize_draws(scen: Scenario, res: DrawResults, scale_spread: float,
 def check_runs(scen: Scenario, draws: Draws, res: DrawResults, count: int,
                timeout: float = 600.0) -> list[dict[str, Any]]:
     """Run the first ``count`` draws as distributed lockstep runs (``driftswarm run``, one
-    process per agent) and measure their drift (``analyze``)."""
+    process per agent; each draw's scenario is :func:`draw_scenario`) and measure their
+    drift (``analyze``)."""
     from driftswarm.analysis.analyze import analyze
     from driftswarm.runtime.run_data import load_run
 
@@ -241,8 +243,7 @@ def check_runs(scen: Scenario, draws: Draws, res: DrawResults, count: int,
     with tempfile.TemporaryDirectory(prefix="driftswarm-check-") as tmp:
         for b in range(min(count, len(draws))):
             path = Path(tmp) / f"draw{b}.toml"
-            path.write_text(scenario_to_toml(scenario_with_sensors(
-                scen, draws.scales[b], draws.params[b])))
+            path.write_text(scenario_to_toml(draw_scenario(scen, draws, b)))
             run_id = f"sweep-check-{b}-{int(time.time() * 1e3) % 10**9}"
             proc = subprocess.run(
                 [sys.executable, "-m", "driftswarm", "run", str(path), "--out", tmp,
@@ -258,6 +259,17 @@ def check_runs(scen: Scenario, draws: Draws, res: DrawResults, count: int,
                            velocity_error_kind=a.measured.velocity_error_kind,
                            settled=a.measured.settled)
             out.append(row)
+    return out
+
+
+def draw_scenario(scen: Scenario, draws: Draws, b: int) -> Scenario:
+    """The scenario of draw ``b``: its sensors, and for a sweep of bodies
+    (:class:`~driftswarm.theory.body_sweep.BodyDraws`) the draw's shared inner-loop gain
+    (velocity tracking) and heading biases (unicycles)."""
+    out = scenario_with_sensors(scen, draws.scales[b], draws.params[b])
+    if isinstance(draws, BodyDraws):
+        gain = float(draws.gains[b])
+        out = with_body_parameters(out, gain if gain > 0 else None, draws.biases[b])
     return out
 
 

@@ -85,7 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="unicycles: heading biases b_i uniform in [-B, B] radians per draw "
                     "(default: the scenario's own)")
     ap.add_argument("--check", type=int, default=0, metavar="K",
-                    help="run K draws as real distributed lockstep runs")
+                    help="run K draws (of one point, with their bodies) as real distributed "
+                    "lockstep runs")
     ap.add_argument("--workers", type=int, default=None, metavar="N",
                     help="at most N processes evaluate the draws, each with single-threaded "
                     "BLAS, started once the work left would take over "
@@ -109,6 +110,8 @@ def main(argv: list[str]) -> int:
         ap.error("--draws must be >= 1")
     if args.check < 0:
         ap.error("--check must be >= 0")
+    if args.check and args.map:
+        ap.error("--check runs draws of one point; it does not combine with --map")
     if args.workers is not None and args.workers < 1:
         ap.error("--workers must be >= 1")
     workers = default_workers() if args.workers is None else args.workers
@@ -201,8 +204,6 @@ def _bodies(ap: argparse.ArgumentParser, args: argparse.Namespace, scen: Scenari
             workers: int) -> int:
     """``sweep`` of a scenario with bodies: one point, or a map over two of S, R, gain, B
     (:mod:`driftswarm.analysis.body_maps`), through the same workers."""
-    if args.check:
-        ap.error("--check runs integrator draws; it is not available for bodies yet")
     bm = body_model(scen)
     try:
         for name, value in (("gain", args.gain), ("B", args.heading_bias_spread)):
@@ -229,7 +230,8 @@ def _bodies(ap: argparse.ArgumentParser, args: argparse.Namespace, scen: Scenari
                        lambda: "\n\n".join(body_text(scen, c) for c in bmap.cells),
                        lambda png: body_map_figure(bmap, png))
     ran = _on_workers(args, bm, workers, 1, lambda bar, procs:
-                      sweep_bodies(scen, bm, start, args.draws, args.seed, bar, procs))
+                      sweep_bodies(scen, bm, start, args.draws, args.seed, bar, procs,
+                                   args.check))
     if ran is None:
         return 2
     one = ran[0]

@@ -226,6 +226,22 @@ def with_sensors(scen: Scenario, scales: NDArray[np.float64],
     return replace(scen, agents=agents, source="", path="")
 
 
+def with_body_parameters(scen: Scenario, gain: float | None,
+                         heading_biases: NDArray[np.float64]) -> Scenario:
+    """The scenario with every velocity-tracking body's inner-loop gain set to ``gain``
+    (1/s; None: kept) and every unicycle's heading bias to its entry of
+    ``heading_biases`` (rad, shape (n,)); other bodies are unchanged."""
+    agents = []
+    for a, b in zip(scen.agents, heading_biases, strict=True):
+        body = a.body
+        if body.model == "velocity_tracking" and gain is not None:
+            body = replace(body, gain=float(gain))
+        elif body.model == "unicycle":
+            body = replace(body, heading_bias=float(b))
+        agents.append(replace(a, body=body))
+    return replace(scen, agents=tuple(agents), source="", path="")
+
+
 def scenario_to_toml(scen: Scenario) -> str:
     """A scenario as TOML text that :func:`parse_scenario` reads back to the same
     scenario (floats written exactly)."""

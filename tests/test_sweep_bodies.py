@@ -20,7 +20,7 @@ from driftswarm.schema.scenario import load_scenario
 from driftswarm.theory.model import build_model
 from driftswarm.theory.robustness import draw_sensors
 from driftswarm.theory.system import closed_loop
-from tests.procs import ROOT
+from tests.procs import ROOT, run_cli
 
 TRACKING = ROOT / "scenarios" / "paper_tree9_tracking_above.toml"
 UNICYCLES = ROOT / "scenarios" / "paper_tree9_unicycles.toml"
@@ -37,6 +37,21 @@ def loops(path: Path, count: int, s: float, r: float, seed: int
         sysd = closed_loop(model.graph, model.p_star, ds.sensors[d], model.maneuver)
         out.append((sysd.a.toarray(), np.asarray(sysd.c)))
     return out
+
+
+def unicycle_drift(a: np.ndarray, c: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """The drift (2,) of the offset points' loop ``R_b A``, ``R_b c`` (heading biases
+    ``b`` (n,), rad) from its left null space; None if that loop is not stable."""
+    n = len(b)
+    rb = sla.block_diag(*[np.array([[math.cos(-x), -math.sin(-x)],
+                                    [math.sin(-x), math.cos(-x)]]) for x in b])
+    ab, cb = rb @ a, rb @ c
+    ev = np.linalg.eigvals(ab)
+    if ev[np.argsort(np.abs(ev))[2:]].real.min() <= 0:
+        return None
+    w = sla.null_space(ab.T)  # (2n, 2): left null vectors
+    ones = np.kron(np.ones((n, 1)), np.eye(2))
+    return np.linalg.solve(w.T @ ones, w.T @ cb)
 
 
 def run(capsys: pytest.CaptureFixture[str], *args: str) -> dict:
@@ -68,16 +83,10 @@ def test_unicycle_sweep_with_heading_biases(capsys: pytest.CaptureFixture[str]) 
     b = np.random.default_rng([0, 1]).uniform(-0.8, 0.8, (20, 9))
     speeds, unstable = [], 0
     for d, (a, c) in enumerate(loops(UNICYCLES, 20, 0.1, 0.2, 0)):
-        rb = sla.block_diag(*[np.array([[math.cos(-x), -math.sin(-x)],
-                                        [math.sin(-x), math.cos(-x)]]) for x in b[d]])
-        ab, cb = rb @ a, rb @ c
-        ev = np.linalg.eigvals(ab)
-        if ev[np.argsort(np.abs(ev))[2:]].real.min() <= 0:
+        v = unicycle_drift(a, c, b[d])
+        if v is None:
             unstable += 1
             continue
-        w = sla.null_space(ab.T)  # (18, 2): left null vectors
-        ones = np.kron(np.ones((9, 1)), np.eye(2))
-        v = np.linalg.solve(w.T @ ones, w.T @ cb)
         speeds.append(float(np.linalg.norm(v)))
     assert out["p_unstable"] == unstable / 20
     assert out["speed"]["p50"] == pytest.approx(float(np.percentile(speeds, 50)), rel=1e-9)
@@ -105,6 +114,9 @@ def test_body_map_over_gain_and_rotation(tmp_path: Path,
     (TRACKING, ["--map", "gain=0,1 x R=0.1"], "must be > 0"),
     (TRACKING, ["--map", "speed=1 x R=0.1"], "unknown map dimension"),
     (ROOT / "scenarios" / "paper_tree9.toml", ["--gain", "1"], "need a scenario with bodies"),
+    (TRACKING, ["--map", "gain=0.1,1 x R=0.1", "--check", "1"], "does not combine with --map"),
+    (ROOT / "scenarios" / "paper_tree9.toml", ["--map", "0.1 x 0.1", "--check", "1"],
+     "does not combine with --map"),
 ])
 def test_bad_body_options_exit_2_with_one_line(path: Path, args: list[str], words: str,
                                                capsys: pytest.CaptureFixture[str]) -> None:
@@ -131,3 +143,62 @@ def test_body_model_travels_to_workers() -> None:
         assert b.kappa_critical is None
         piece = draws[3:7]
         np.testing.assert_array_equal(bm.evaluate(piece).stable, a.stable[3:7])
+
+
+TWO_BODIES = """name = "two-bodies"
+dim = 2
+
+[[agents]]
+id = 1
+reference = [10.0, 0.0]
+body = BODY
+
+[[agents]]
+id = 2
+reference = [0.0, 0.0]
+sensor = { scale = 1.2 }
+body = BODY
+
+[[edges]]
+tail = 1
+head = 2
+
+[run]
+dt = 0.01
+duration = 30.0
+seed = 2
+initial_spread = 1.0
+"""
+
+
+@pytest.mark.multiprocess
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize(("body", "args"), [
+    ('{ model = "velocity_tracking", gain = 4.0 }', ["--gain", "2"]),
+    ('{ model = "unicycle", heading = 0.2 }', ["--heading-bias-spread", "0.3"]),
+], ids=["tracking", "unicycles"])
+def test_sweep_check_runs_a_body_draw_for_real(tmp_path: Path, body: str,
+                                                args: list[str]) -> None:
+    """``sweep --check 1`` on bodies: draw 0 runs as a distributed lockstep run with the
+    draw's sensors and body parameters, and the drift it shows is the drift computed here
+    for that draw: the integrator's for velocity tracking, the rotated loop's for
+    unicycles with the draw's heading biases (far from the unbiased drift)."""
+    path = tmp_path / "two.toml"
+    path.write_text(TWO_BODIES.replace("BODY", body))
+    res = run_cli(["sweep", str(path), "--draws", "20", *args, "--check", "1", "--json",
+                   "--workers", "1"], "sweep-check-bodies", 240)
+    assert res.returncode == 0, res.stderr[-3000:]
+    (row,) = json.loads(res.stdout)["check"]
+    assert row["exit_code"] == 0 and row["stable"] and row["settled"], row
+    a, c = loops(path, 20, 0.1, 0.2, 0)[0]  # draw 0 of the 20 (drawn together)
+    if "unicycle" in body:
+        biases = np.random.default_rng([0, 1]).uniform(-0.3, 0.3, (20, 2))[0]
+        expected = unicycle_drift(a, c, biases)
+        plain = unicycle_drift(a, c, np.zeros(2))
+        assert expected is not None and plain is not None
+        assert np.linalg.norm(expected - plain) > 1e-2, (expected, plain)
+    else:
+        expected = unicycle_drift(a, c, np.zeros(2))  # no rotation: the integrator's drift
+        assert expected is not None
+    np.testing.assert_allclose(row["predicted_velocity"], expected, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(row["measured_velocity"], expected, rtol=1e-4, atol=1e-6)
