@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import _thread
 import atexit
 import functools
 import logging
@@ -76,12 +77,25 @@ def _interrupt(_signum: int, _frame: object) -> None:
     raise KeyboardInterrupt
 
 
+REDELIVER_S = 0.05
+"""A SIGINT Python could not raise is delivered again this long after (s): by then the
+callback that could not raise it has returned."""
+
+
 def _quiet_lost_interrupt(hook: Callable[[Any], None]) -> Callable[[Any], None]:
-    """``sys.unraisablehook`` that drops a KeyboardInterrupt Python could not raise."""
+    """``sys.unraisablehook`` that takes a KeyboardInterrupt Python could not raise and
+    delivers its SIGINT again, :data:`REDELIVER_S` later, to whatever handles SIGINT then
+    (a KeyboardInterrupt at the next ordinary line, or the stop of
+    :func:`stop_on_signals`); other exceptions go to ``hook``."""
 
     def unraisable(arg: Any) -> None:
         if not (isinstance(arg.exc_value, KeyboardInterrupt) and _EARLY_SIGNALS):
             hook(arg)
+            return
+        # not from here: an interrupt raised while the callback still runs is lost again
+        again = threading.Timer(REDELIVER_S, _thread.interrupt_main, (signal.SIGINT,))
+        again.daemon = True
+        again.start()
 
     return unraisable
 
@@ -92,8 +106,9 @@ def interrupt_on_sigint(*, even_if_ignored: bool = False) -> None:
     Python drops an exception raised while it runs a callback that cannot raise: a
     KeyboardInterrupt from Ctrl-C during an import's module lock clean-up is printed as
     "Exception ignored" and the command goes on. The handler installed here also records
-    the signal; :func:`stop_on_signals` finds it and stops at once, and the lost
-    exception is not printed.
+    the signal: such a KeyboardInterrupt is not printed but delivered again once the
+    callback is over (:func:`_quiet_lost_interrupt`), and :func:`stop_on_signals`, if
+    the command installs it meanwhile, stops at once.
 
     Parameters
     ----------

@@ -236,22 +236,33 @@ try:
     del held
 except KeyboardInterrupt:
     print("raised", flush=True)
+if sys.argv[2] == "then-sleep":  # a command that never installs stop_on_signals
+    try:
+        time.sleep(1.5)
+        print("lost", flush=True)
+    except KeyboardInterrupt:
+        print("raised after the callback", flush=True)
+    sys.exit(0)
 stop = stop_on_signals(hard_exit_after=0.5)
 print("stopped" if stop.wait(0.3) else "lost", flush=True)
 time.sleep(1.5)  # three times the hard exit's 0.5 s: it comes, or it never will
 """
 
 
-@pytest.mark.parametrize("handler", ["interrupt_on_sigint", "default_int_handler"])
-def test_a_ctrl_c_python_could_not_raise_is_not_lost(handler: str) -> None:
+@pytest.mark.parametrize(("handler", "then"), [
+    ("interrupt_on_sigint", "then-stop"), ("interrupt_on_sigint", "then-sleep"),
+    ("default_int_handler", "then-stop"), ("default_int_handler", "then-sleep")])
+def test_a_ctrl_c_python_could_not_raise_is_not_lost(handler: str, then: str) -> None:
     """Ctrl-C while Python runs a callback that cannot raise (an import's module lock
-    clean-up, the lost signal of a ``view --web`` CI run): with the command's handler the
-    later :func:`stop_on_signals` stops at once and the hard exit follows; with Python's
-    own handler the signal is gone (the hazard is real)."""
-    p = subprocess.run([sys.executable, "-c", LOST_INTERRUPT, handler], capture_output=True,
-                       text=True, timeout=30, cwd=ROOT)
+    clean-up, the lost signal of a ``view --web`` CI run): with the command's handler a
+    later :func:`stop_on_signals` stops at once and the hard exit follows, and a command
+    that never installs it gets its KeyboardInterrupt just after the callback; with
+    Python's own handler the signal is gone (the hazard is real)."""
+    p = subprocess.run([sys.executable, "-c", LOST_INTERRUPT, handler, then],
+                       capture_output=True, text=True, timeout=30, cwd=ROOT)
     if handler == "interrupt_on_sigint":
-        assert (p.stdout, p.returncode) == ("stopped\n", 130), (p.stdout, p.stderr)
+        want = ("stopped\n", 130) if then == "then-stop" else ("raised after the callback\n", 0)
+        assert (p.stdout, p.returncode) == want, (p.stdout, p.stderr)
         assert "Exception ignored" not in p.stderr, p.stderr
     else:
         assert (p.stdout, p.returncode) == ("lost\n", 0), (p.stdout, p.stderr)
