@@ -24,6 +24,8 @@ import contextlib
 import json
 import math
 import re
+import sys
+import threading
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +36,7 @@ CONNECT_TIMEOUT_S = 30.0
 """How long a client waits for the network by default (s)."""
 PROGRESS_S = 5.0
 """A waiting client says so this often (s)."""
-EXIT_USAGE, EXIT_UNREACHABLE = 2, 3
+EXIT_USAGE, EXIT_UNREACHABLE, EXIT_INTERRUPTED = 2, 3, 130
 
 
 @dataclass(frozen=True)
@@ -126,8 +128,6 @@ def one_line(exc: BaseException) -> str:
 def checked_config(opts: BusOptions, prog: str):  # type: ignore[no-untyped-def]
     """:func:`zenoh_config`, or one line on stderr and ``SystemExit(2)`` when the
     configuration file is missing or invalid (or an endpoint is)."""
-    import sys
-
     import zenoh
 
     try:
@@ -139,7 +139,8 @@ def checked_config(opts: BusOptions, prog: str):  # type: ignore[no-untyped-def]
 
 
 @contextlib.contextmanager
-def open_session(opts: BusOptions, prog: str, refused_fast: bool = False) -> Iterator[Any]:
+def open_session(opts: BusOptions, prog: str, refused_fast: bool = False,
+                 stop: threading.Event | None = None) -> Iterator[Any]:
     """A zenoh session as a context manager.
 
     A bad configuration is one line and exit code 2 (:func:`checked_config`); a client
@@ -148,19 +149,26 @@ def open_session(opts: BusOptions, prog: str, refused_fast: bool = False) -> Ite
     fails with one clear line and exit code 3. With ``refused_fast`` (a tool, which
     joins a router that is already up) a failed attempt while an endpoint accepts TCP
     connections ends the wait at once: a router is there and did not admit this
-    session, which waiting does not change. Closing goes through :func:`close_session`,
-    so a finished run never ends in a traceback.
+    session, which waiting does not change. Ctrl-C or ``stop`` (a role's stop event)
+    while joining ends the process with exit code 130 (:func:`join`). Closing goes
+    through :func:`close_session`, so a finished run never ends in a traceback.
     """
-    session = join(opts, prog, refused_fast)
+    session = join(opts, prog, refused_fast, stop)
     try:
         yield session
     finally:
         close_session(session, prog)
 
 
-def join(opts: BusOptions, prog: str, refused_fast: bool = False) -> Any:
-    """Open a zenoh session as :func:`open_session` does (the caller closes it)."""
-    import sys
+def join(opts: BusOptions, prog: str, refused_fast: bool = False,
+         stop: threading.Event | None = None) -> Any:
+    """Open a zenoh session as :func:`open_session` does (the caller closes it).
+
+    Each attempt runs in a thread of its own (:func:`_attempt`), so that the process
+    stays interruptible while Zenoh handshakes: Ctrl-C, or ``stop`` being set (a role's
+    :func:`~driftswarm.runtime.proc.stop_on_signals`), ends the process at once with exit
+    code 130, through ``os._exit``, since a thread still inside ``zenoh.open`` would abort
+    the interpreter's normal exit."""
     import time
 
     import zenoh
@@ -180,33 +188,77 @@ def join(opts: BusOptions, prog: str, refused_fast: bool = False) -> Any:
         while True:
             left = deadline - time.monotonic()
             try:
-                return zenoh.open(zenoh_config(opts, min(left, ATTEMPT_S) if sliced else None))
+                return _attempt(zenoh_config(opts, min(left, ATTEMPT_S) if sliced else None),
+                                stop)
             except zenoh.ZError as exc:
                 waited = time.monotonic() - t0
                 up = listening(connects) if sliced and refused_fast else None
                 if up is not None:
                     whose = f"the credentials in {opts.config_file}" if opts.config_file \
                         else "a session without credentials"
-                    print(f"{prog}: error: the router at {up} is up but did not admit this "
-                          f"session within {waited:.0f} s: it refused {whose} (a run's "
-                          "credentials belong to that run only), or its TLS settings differ",
-                          file=sys.stderr)
-                    raise SystemExit(EXIT_UNREACHABLE) from None
+                    error = (f"the router at {up} is up but did not admit this session "
+                             f"within {waited:.0f} s: it refused {whose} (a run's credentials "
+                             "belong to that run only), or its TLS settings differ")
+                    break
                 if not sliced or deadline - time.monotonic() < 0.05:
                     within = f" within {opts.connect_timeout:g} s" if sliced else ""
-                    print(f"{prog}: error: cannot join the zenoh network at {where} as "
-                          f"{opts.mode}{within}{hint}: {one_line(exc)}", file=sys.stderr)
-                    raise SystemExit(EXIT_UNREACHABLE) from None
+                    error = (f"cannot join the zenoh network at {where} as {opts.mode}"
+                             f"{within}{hint}: {one_line(exc)}")
+                    break
+    print(f"{prog}: error: {error}", file=sys.stderr)
+    raise SystemExit(EXIT_UNREACHABLE)
+
+
+STOP_POLL_S = 0.1
+"""While an attempt to join runs, a role's stop event is looked at this often (s)."""
+
+
+def _attempt(conf: Any, stop: threading.Event | None) -> Any:
+    """``zenoh.open(conf)`` in a thread while this one waits, interruptibly (:func:`join`);
+    its session, or its exception raised here."""
+    import zenoh
+
+    box: dict[str, Any] = {}
+    done = threading.Event()
+
+    def attempt() -> None:
+        try:
+            box["session"] = zenoh.open(conf)
+        except BaseException as exc:  # handed to the waiting thread as it is
+            box["error"] = exc
+        finally:
+            done.set()
+
+    threading.Thread(target=attempt, name="join", daemon=True).start()
+    try:
+        while not done.wait(None if stop is None else STOP_POLL_S):
+            if stop is not None and stop.is_set():
+                _exit_interrupted()
+    except KeyboardInterrupt:
+        _exit_interrupted()
+    if "error" in box:
+        raise box["error"]
+    return box["session"]
+
+
+def _exit_interrupted() -> None:
+    """End the process now with exit code 130 (stdio flushed)."""
+    import os
+
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(EXIT_INTERRUPTED)
 
 
 @contextlib.contextmanager
 def _saying_while_waiting(line: str, total_s: float, t0: float, enabled: bool
                           ) -> Iterator[None]:
     """While the body runs, print ``line (N s of total_s s)`` on stderr every
-    :data:`PROGRESS_S` seconds after ``t0`` (monotonic s), from a thread of its own (an
-    attempt to join blocks for up to :data:`ATTEMPT_S`)."""
-    import sys
-    import threading
+    :data:`PROGRESS_S` seconds after ``t0`` (monotonic s) before ``total_s``, from a
+    thread of its own (an attempt to join blocks for up to :data:`ATTEMPT_S`)."""
     import time
 
     if not enabled:
@@ -216,7 +268,8 @@ def _saying_while_waiting(line: str, total_s: float, t0: float, enabled: bool
 
     def say() -> None:
         k = 1
-        while not done.wait(max(0.0, t0 + k * PROGRESS_S - time.monotonic())):
+        while k * PROGRESS_S < total_s and not done.wait(
+                max(0.0, t0 + k * PROGRESS_S - time.monotonic())):
             print(f"{line} ({k * PROGRESS_S:.0f} s of {total_s:g} s)", file=sys.stderr,
                   flush=True)
             k += 1
@@ -274,7 +327,6 @@ def close_session(session: Any, prog: str | None, attempts: int = 20) -> bool:
     bool
         True if the session closed, False if it stayed busy through every attempt.
     """
-    import sys
     import time
 
     for attempt in range(attempts):

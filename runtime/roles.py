@@ -85,5 +85,5 @@ def role_main(prog: str, bus: BusOptions, run: Callable[[Any, threading.Event], 
         Passed to :func:`~driftswarm.runtime.proc.stop_on_signals` (a viewer's hard exit).
     """
     stop = stop_on_signals(**signals)
-    with open_session(bus, prog) as session:
+    with open_session(bus, prog, stop=stop) as session:
         return run(session, stop)
