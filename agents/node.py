@@ -314,16 +314,20 @@ class HostedAgent:
                 host.drops.add(key, "inject", exc.reason)
             query.reply(key, encode(Ack(keys.run, now, False, str(exc))))
             return
+        text = f"injected: {fault.describe()}"
+        # taken, announced and acknowledged under the lock that every step holds: no step
+        # acts on the fault (a crash kills this process) before its answer is out, so
+        # inject never asks again for a fault the agent took (a restarted process would
+        # not know the request's nonce and take it a second time)
         with host.lock:
             self.ctl.add(fault)
-        text = f"injected: {fault.describe()}"
-        self.log.info("%s", text)
-        if host.stop.is_set():
-            return
-        host.session.put(keys.agent_events(self.id),
-                         encode(Event(keys.run, f"agent/{self.id}", "fault", now, text,
-                                      {**fault.to_dict(), "phase": "start", "live": True})))
-        query.reply(key, encode(Ack(keys.run, now, True, text)))
+            self.log.info("%s", text)
+            if host.stop.is_set():
+                return
+            host.session.put(keys.agent_events(self.id),
+                             encode(Event(keys.run, f"agent/{self.id}", "fault", now, text,
+                                          {**fault.to_dict(), "phase": "start", "live": True})))
+            query.reply(key, encode(Ack(keys.run, now, True, text)))
 
 
 class Host:

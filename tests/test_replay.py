@@ -8,6 +8,8 @@ Each test plays messages into an agent process's :class:`~driftswarm.agents.node
 
 from __future__ import annotations
 
+import os
+import signal
 import threading
 import time
 from typing import Any
@@ -153,6 +155,38 @@ def inject(h: Host, payload: bytes) -> Ack:
     h.agents[0].on_inject(q)
     assert len(q.replies) == 1
     return q.replies[0]
+
+
+def test_an_injected_crash_is_answered_before_a_step_acts_on_it(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A crash injected live kills the agent's process at its next step. A state that
+    arrives while the agent answers waits until the ack is out (both hold the host's
+    lock), so the tool never has to ask again for a fault the agent took (a restarted
+    process would not know the request's nonce, and would take it a second time)."""
+    h, _sent = host()
+    h.feed._on_whole(state(0))
+    killed: list[int] = []
+    monkeypatch.setattr(os, "kill", lambda _pid, sig: killed.append(sig))
+    order: list[str] = []
+
+    def step() -> None:
+        h.feed._on_whole(state(1))
+        order.append("step")
+
+    stepper = threading.Thread(target=step)
+
+    class Answering(FakeQuery):
+        def reply(self, key: str, payload: bytes) -> None:
+            stepper.start()  # the next state arrives while the agent answers
+            stepper.join(0.3)
+            order.append("reply")
+            super().reply(key, payload)
+
+    q = Answering(KEYS.agent_inject(3), encode(Inject(RUN, 0.0, {"kind": "crash", "at": 0.005})))
+    h.agents[0].on_inject(q)
+    stepper.join(5.0)
+    assert order == ["reply", "step"] and q.replies[0].ok, (order, q.replies)
+    assert killed == [signal.SIGKILL]  # the step did act on it, after the answer
 
 
 def test_a_replayed_inject_is_refused_and_counted() -> None:
