@@ -1,8 +1,8 @@
 """Robustness of bodies: ``driftswarm sweep`` on a scenario with bodies, and the gain map
 figure.
 
-A scenario whose bodies are all velocity tracking (one shared gain) or unicycles (with
-integrators) is swept by the draw/evaluate/worker path of sensor sweeps
+A scenario with bodies (velocity tracking at one shared gain, unicycles, integrators, in
+any mix) is swept by the draw/evaluate/worker path of sensor sweeps
 (:func:`driftswarm.analysis.robustness_map.evaluate_draws`,
 :func:`~driftswarm.analysis.robustness_map.summarize_draws`) with a
 :class:`~driftswarm.theory.body_sweep.BodyBatchModel`: each draw's sensors are drawn as
@@ -39,6 +39,7 @@ from driftswarm.analysis.robustness_map import (
     text_summary,
 )
 from driftswarm.analysis.sweep_workers import AnyWorkers
+from driftswarm.schema.bodies import ANGLE_MAX
 from driftswarm.schema.scenario import Scenario, ScenarioError, load_scenario
 from driftswarm.theory.body_loops import LIMITS_NOTE, heading_biases
 from driftswarm.theory.body_sweep import BodyBatchModel, BodyDraws, gain_map, with_bodies
@@ -196,8 +197,9 @@ def check_value(axis: str, values: list[float]) -> None:
                 raise ValueError(f"gain {v:g} must be > 0 (1/s)")
     else:
         for v in values:
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"heading-bias spread {v:g} must be >= 0 (rad)")
+            if not (math.isfinite(v) and 0 <= v <= ANGLE_MAX):
+                raise ValueError(f"heading-bias spread {v:g} must be within [0, "
+                                 f"{ANGLE_MAX:g}] (rad)")
 
 
 def body_model(scen: Scenario) -> BodyBatchModel:
@@ -206,7 +208,7 @@ def body_model(scen: Scenario) -> BodyBatchModel:
     Raises
     ------
     ScenarioError
-        ``bodies``: a mix no batched verdict covers, or too large.
+        ``bodies``: too large.
     """
     try:
         return BodyBatchModel(build_model(scen))
@@ -224,18 +226,17 @@ def start_point(scen: Scenario, bm: BodyBatchModel, scale_spread: float,
     ValueError
         An option that does not fit the bodies (the message names it).
     """
-    if bm.kind == "velocity_tracking":
-        if heading_bias_spread is not None:
-            raise ValueError("--heading-bias-spread is for unicycles; these bodies track "
-                             "velocity")
-        if gain is None:
-            gains = {a.body.gain for a in scen.agents}
-            if len(gains) != 1:
-                raise ValueError("the bodies have per-agent gains: give one shared gain "
-                                 "with --gain")
-            gain = gains.pop()
-    elif gain is not None:
+    if bm.kind == "velocity_tracking" and heading_bias_spread is not None:
+        raise ValueError("--heading-bias-spread is for unicycles; these bodies track "
+                         "velocity")
+    if bm.kind == "unicycle" and gain is not None:
         raise ValueError("--gain is for velocity_tracking bodies; these are unicycles")
+    if bm.kind != "unicycle" and gain is None:
+        gains = {a.body.gain for a in scen.agents if a.body.model == "velocity_tracking"}
+        if len(gains) != 1:
+            raise ValueError("the velocity_tracking bodies have per-agent gains: give one "
+                             "shared gain with --gain")
+        gain = gains.pop()
     return BodyPoint(scale_spread, rotation_spread, gain, heading_bias_spread)
 
 
@@ -334,10 +335,11 @@ def body_map_figure(bmap: BodyMap, path: Path) -> None:
 def body_text(scen: Scenario, s: BodySweep) -> str:
     """A readable summary of a sweep of bodies."""
     pt = s.point
-    what = (f"gain {pt.gain:g} 1/s" if s.model == "velocity_tracking" else
-            "heading biases " + ("the scenario's" if pt.heading_bias_spread is None
-                                 else f"U[-{pt.heading_bias_spread:g}, "
-                                      f"{pt.heading_bias_spread:g}] rad"))
+    biases = "heading biases " + ("the scenario's" if pt.heading_bias_spread is None
+                                  else f"U[-{pt.heading_bias_spread:g}, "
+                                       f"{pt.heading_bias_spread:g}] rad")
+    what = {"velocity_tracking": f"gain {pt.gain:g} 1/s", "unicycle": biases,
+            "mixed": f"gain {pt.gain:g} 1/s, {biases}"}[s.model]
     lines = [text_summary(scen, s.summary), f"bodies        {s.model}, {what} "
              f"(sensing {s.sensing})"]
     lines += [f"  note: {x}" for x in s.notes]

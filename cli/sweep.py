@@ -213,7 +213,7 @@ def _bodies(ap: argparse.ArgumentParser, args: argparse.Namespace, scen: Scenari
                             args.heading_bias_spread)
         grid = parse_body_map(args.map) if args.map else None
         if grid is not None:
-            bad = {"gain"} if bm.kind != "velocity_tracking" else {"B"}
+            bad = {"unicycle": {"gain"}, "velocity_tracking": {"B"}}.get(bm.kind, set())
             used = bad & {grid[0], grid[2]}
             if used:
                 ap.error(f"--map dimension {used.pop()} does not apply to {bm.kind} bodies")

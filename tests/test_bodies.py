@@ -112,13 +112,17 @@ def test_cli_exits_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture
         assert main(["predict", str(path)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and str(path) in err[0] and "bodies." in err[0]
-    # the batched sweep has no verdict for unicycles mixed with velocity tracking
+    # a sweep shares one gain among velocity-tracking bodies (mixed with unicycles here)
     mixed = tmp_path / "mixed.toml"
     mixed.write_text(with_bodies(PAPER, 'model = "unicycle"',
-                                 {3: '{ model = "velocity_tracking", gain = 1.0 }'}))
-    assert main(["sweep", str(mixed), "--draws", "4"]) == 2
+                                 {3: '{ model = "velocity_tracking", gain = 1.0 }',
+                                  4: '{ model = "velocity_tracking", gain = 2.0 }'}))
+    with pytest.raises(SystemExit) as exc:
+        main(["sweep", str(mixed), "--draws", "4"])
+    assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "bodies: cannot be swept" in err[0]
+    assert "per-agent gains: give one shared gain with --gain" in err[-1], err
+    assert main(["sweep", str(mixed), "--draws", "4", "--gain", "1"]) == 0
 
 
 @pytest.mark.parametrize(("raw", "field", "words"), [

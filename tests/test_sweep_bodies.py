@@ -96,6 +96,54 @@ def test_unicycle_sweep_with_heading_biases(capsys: pytest.CaptureFixture[str]) 
     assert abs(own["speed"]["p50"] - out["speed"]["p50"]) > 1e-3
 
 
+def test_mixed_sweep_equals_the_augmented_spectra(tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """Unicycles (odd ids) with velocity-tracking bodies (even ids) at a shared gain 0.1:
+    each draw is stable iff the system of positions and the tracking bodies' velocities,
+    ``p' = R_b(-A p + c)`` on the other rows, ``p_T' = v``, ``v' = k((-A_b p + c_b)_T - v)``,
+    built here, has only the drift's two zero modes on the imaginary axis; its drift is the
+    rotated loop's (a tracking body's equilibrium is the integrator's)."""
+    from dataclasses import replace
+
+    from driftswarm.schema.bodies import BodySpec
+    from driftswarm.schema.scenario import scenario_to_toml
+
+    base = load_scenario(UNICYCLES)
+    path = tmp_path / "mixed.toml"
+    path.write_text(scenario_to_toml(replace(base, agents=tuple(
+        replace(a, body=BodySpec("velocity_tracking", gain=1.0)) if a.id % 2 == 0 else a
+        for a in base.agents))))
+    out = run(capsys, str(path), "--draws", "40", "--rotation-spread", "0.6",
+              "--heading-bias-spread", "0.5", "--gain", "0.1")
+    assert out["bodies"]["model"] == "mixed" and out["bodies"]["gain"] == 0.1
+    k, n = 0.1, 9
+    tracking = np.array([a.id % 2 == 0 for a in base.agents])
+    rows = np.flatnonzero(np.repeat(tracking, 2))
+    b = np.random.default_rng([0, 1]).uniform(-0.5, 0.5, (40, n)) * ~tracking
+    speeds, unstable = [], 0
+    for d, (a, c) in enumerate(loops(path, 40, 0.1, 0.6, 0)):
+        rb = sla.block_diag(*[np.array([[math.cos(-x), -math.sin(-x)],
+                                        [math.sin(-x), math.cos(-x)]]) for x in b[d]])
+        ab = rb @ a  # the stability of x' = F x + g does not depend on g
+        f = np.zeros((18 + len(rows), 18 + len(rows)))
+        f[:18, :18] = -ab
+        f[rows, :] = 0.0
+        for j, r in enumerate(rows):
+            f[r, 18 + j] = 1.0  # p_T' = v
+            f[18 + j, :18] = -k * ab[r]  # v' = k(-A_b p + c_b - v)_T
+            f[18 + j, 18 + j] = -k
+        ev = np.linalg.eigvals(f)
+        if ev[np.argsort(np.abs(ev))[2:]].real.max() >= 0:
+            unstable += 1
+            continue
+        v = unicycle_drift(a, c, b[d])
+        assert v is not None
+        speeds.append(float(np.linalg.norm(v)))
+    assert 0 < unstable < 40
+    assert out["p_unstable"] == unstable / 40
+    assert out["speed"]["p50"] == pytest.approx(float(np.percentile(speeds, 50)), rel=1e-9)
+
+
 def test_body_map_over_gain_and_rotation(tmp_path: Path,
                                          capsys: pytest.CaptureFixture[str]) -> None:
     out = run(capsys, str(TRACKING), "--draws", "10", "--map", "gain=0.005,2 x R=0.3",

@@ -16,7 +16,12 @@ differs:
   blockdiag(R(-b_i))`` and ``S = blockdiag(R(b_i))`` when they sense in their body frame
   (identity otherwise); stability from ``A_b``'s dense spectrum, drift and shape from its
   general steady state (:func:`driftswarm.theory.steady.steady_state`), exactly as
-  :func:`driftswarm.theory.body_loops.body_system` builds one prediction.
+  :func:`driftswarm.theory.body_loops.body_system` builds one prediction;
+- **mixed** (velocity tracking with unicycles or integrators): ``A_b``, ``c_b`` as for
+  unicycles (a tracking body's equilibrium is the integrator's), stability from the
+  dense spectrum of the augmented system ``[p; v_T]`` with the shared gain on the
+  tracking rows (:func:`driftswarm.theory.body_loops.augmented_matrix`), as
+  :func:`driftswarm.theory.body_loops.predict_bodies` decides one scenario.
 
 Limits (speed, turn rate, acceleration) are outside the linear theory: the sweep is of
 the unlimited bodies. κ_critical is not swept for bodies (``kappa_critical`` None).
@@ -45,6 +50,9 @@ TRACKING_BASIS = ("per draw: the integrator's verdict, drift and shape, and the 
                   "gain max (Im mu)^2 / Re mu from A's dense spectrum (stable iff k > k_c)")
 UNICYCLE_BASIS = ("per draw: the offset points' closed loop (R_b A, R_b c), its dense "
                   "spectrum and general steady state")
+MIXED_BASIS = ("per draw: the closed loop (R_b A, R_b c) for drift and shape (general steady "
+               "state), and the augmented system [p; v_T]'s dense spectrum with the shared "
+               "gain for stability")
 
 
 @dataclass(frozen=True)
@@ -108,12 +116,14 @@ class BodyBatchModel(BatchModel):
     Parameters
     ----------
     model : Model
-        With ``bodies``: every one velocity tracking, or unicycles and integrators.
+        With ``bodies``: every one velocity tracking (``kind`` ``velocity_tracking``),
+        unicycles and integrators (``unicycle``), or velocity tracking with others
+        (``mixed``).
 
     Raises
     ------
     ValueError
-        For another mix of bodies (no batched verdict), or a model too large.
+        A model too large.
     """
 
     def __init__(self, model: Model) -> None:
@@ -127,11 +137,12 @@ class BodyBatchModel(BatchModel):
         elif "velocity_tracking" not in names:
             self.kind = "unicycle"
         else:
-            raise ValueError("a body sweep needs every body velocity_tracking (one shared "
-                             "gain), or unicycles and integrators")
+            self.kind = "mixed"
         self.unicycle = np.array([b.model == "unicycle" for b in bodies])
+        self.tracking = np.array([b.model == "velocity_tracking" for b in bodies])
         self.sensing = model.sensing
-        self.basis_text = TRACKING_BASIS if self.kind == "velocity_tracking" else UNICYCLE_BASIS
+        self.basis_text = {"velocity_tracking": TRACKING_BASIS, "unicycle": UNICYCLE_BASIS,
+                           "mixed": MIXED_BASIS}[self.kind]
 
     def critical_gains(self, draws: Draws) -> FloatArray:
         """Each draw's critical gain ``max (Im μ)² / Re μ`` (1/s, shape (B,)): ``inf``
@@ -153,7 +164,7 @@ class BodyBatchModel(BatchModel):
             raise TypeError("a body sweep evaluates BodyDraws")
         if self.kind == "velocity_tracking":
             return self._tracking(draws)
-        return self._unicycles(draws)
+        return self._rotated(draws)
 
     def _tracking(self, draws: BodyDraws) -> DrawResults:
         base = BatchModel.evaluate(self, draws, kappa=False)
@@ -163,9 +174,13 @@ class BodyBatchModel(BatchModel):
         return DrawResults(stable, np.linalg.norm(v, axis=1), err, v, None,
                            np.full(len(draws), BASIS_SPECTRUM, dtype=np.int8))
 
-    def _unicycles(self, draws: BodyDraws) -> DrawResults:
+    def _rotated(self, draws: BodyDraws) -> DrawResults:
+        """Unicycles (and integrators), or a mix with velocity tracking: the closed loop
+        with each unicycle row turned by ``R(-b_i)``; stable from its spectrum, or with
+        tracking rows from the augmented system's (module docstring)."""
         import scipy.sparse as sp
 
+        from driftswarm.theory.body_loops import augmented_matrix
         from driftswarm.theory.steady import SteadyStateError, steady_state
         from driftswarm.theory.system import LinearSwarm
 
@@ -178,7 +193,12 @@ class BodyBatchModel(BatchModel):
         rb = _rot(-b)
         a_b = np.einsum("biac,bicj->biaj", rb, a).reshape(bsz, n * m, n * m)
         c_b = np.einsum("biac,ic->bia", rb, self.c.reshape(n, m)).reshape(bsz, n * m)
-        ev = np.linalg.eigvals(a_b)
+        if self.tracking.any():  # x' = F x + g: stable iff -F's modes have Re > 0
+            ev = -np.linalg.eigvals(np.stack([
+                augmented_matrix(a_b[k], c_b[k], np.full(n, draws.gains[k]), self.tracking,
+                                 m)[0] for k in range(bsz)]))
+        else:
+            ev = np.linalg.eigvals(a_b)
         order = np.argsort(np.abs(ev), axis=1)
         mu = np.take_along_axis(ev, order[:, m:], axis=1)
         rho = np.maximum(np.abs(ev).max(axis=1), 1.0)
