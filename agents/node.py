@@ -328,6 +328,14 @@ class HostedAgent:
                              encode(Event(keys.run, f"agent/{self.id}", "fault", now, text,
                                           {**fault.to_dict(), "phase": "start", "live": True})))
             query.reply(key, encode(Ack(keys.run, now, True, text)))
+            host.acked_at = time.monotonic()
+
+
+ACK_FLUSH_S = 0.05
+"""A process that kills itself for a crash fault waits until this long (s) after its last
+acknowledged live fault: ``query.reply`` only queues the ack, and a SIGKILL within a
+millisecond lost a third of them, so inject asked again and a restarted process took the
+fault twice."""
 
 
 class Host:
@@ -376,6 +384,9 @@ class Host:
         self._decls: list[Any] = []
         self._newest: tuple[State, float] | None = None
         self._timer: threading.Thread | None = None
+        self.acked_at = -float("inf")
+        """Monotonic time of the last live fault acknowledged (a crash waits for its ack
+        to leave: :data:`ACK_FLUSH_S`)."""
 
     # --- lifecycle ---------------------------------------------------------------------
     def start(self) -> None:
@@ -466,6 +477,8 @@ class Host:
                 why = f"crash fault at t={st.t:.3f}"
                 if len(self.agents) == 1:
                     self.log.warning("%s: SIGKILL to this process", why)
+                    # an ack is queued, not sent, when reply() returns: let it leave
+                    time.sleep(max(0.0, self.acked_at + ACK_FLUSH_S - time.monotonic()))
                     os.kill(os.getpid(), signal.SIGKILL)
                     return
                 agent.leave(why)

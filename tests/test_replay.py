@@ -160,13 +160,17 @@ def inject(h: Host, payload: bytes) -> Ack:
 def test_an_injected_crash_is_answered_before_a_step_acts_on_it(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """A crash injected live kills the agent's process at its next step. A state that
-    arrives while the agent answers waits until the ack is out (both hold the host's
-    lock), so the tool never has to ask again for a fault the agent took (a restarted
-    process would not know the request's nonce, and would take it a second time)."""
+    arrives while the agent answers waits until the ack is handed over (both hold the
+    host's lock), and the kill waits until :data:`~driftswarm.agents.node.ACK_FLUSH_S`
+    after it, so that the ack leaves: the tool never has to ask again for a fault the
+    agent took (a restarted process would not know the request's nonce, and would take
+    it a second time)."""
+    from driftswarm.agents.node import ACK_FLUSH_S
+
     h, _sent = host()
     h.feed._on_whole(state(0))
-    killed: list[int] = []
-    monkeypatch.setattr(os, "kill", lambda _pid, sig: killed.append(sig))
+    killed: list[tuple[int, float]] = []
+    monkeypatch.setattr(os, "kill", lambda _pid, sig: killed.append((sig, time.monotonic())))
     order: list[str] = []
 
     def step() -> None:
@@ -186,7 +190,9 @@ def test_an_injected_crash_is_answered_before_a_step_acts_on_it(
     h.agents[0].on_inject(q)
     stepper.join(5.0)
     assert order == ["reply", "step"] and q.replies[0].ok, (order, q.replies)
-    assert killed == [signal.SIGKILL]  # the step did act on it, after the answer
+    # the step did act on it, after the answer, and gave the answer time to leave
+    assert [sig for sig, _t in killed] == [signal.SIGKILL]
+    assert killed[0][1] - h.acked_at >= ACK_FLUSH_S
 
 
 def test_a_replayed_inject_is_refused_and_counted() -> None:
