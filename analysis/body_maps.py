@@ -39,7 +39,7 @@ from driftswarm.analysis.robustness_map import (
     text_summary,
 )
 from driftswarm.analysis.sweep_workers import AnyWorkers
-from driftswarm.schema.bodies import ANGLE_MAX
+from driftswarm.schema.bodies import ANGLE_MAX, PARAM_MAX
 from driftswarm.schema.scenario import Scenario, ScenarioError, load_scenario
 from driftswarm.theory.body_loops import LIMITS_NOTE, heading_biases
 from driftswarm.theory.body_sweep import BodyBatchModel, BodyDraws, gain_map, with_bodies
@@ -193,8 +193,8 @@ def check_value(axis: str, values: list[float]) -> None:
         check_spreads([], values)
     elif axis == "gain":
         for v in values:
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"gain {v:g} must be > 0 (1/s)")
+            if not (math.isfinite(v) and 0 < v <= PARAM_MAX):
+                raise ValueError(f"gain {v:g} must be within (0, {PARAM_MAX:g}] (1/s)")
     else:
         for v in values:
             if not (math.isfinite(v) and 0 <= v <= ANGLE_MAX):

@@ -252,7 +252,9 @@ def check_runs(scen: Scenario, draws: Draws, res: DrawResults, count: int,
             row: dict[str, Any] = {"draw": b, "stable": bool(res.stable[b]),
                                    "predicted_velocity": res.velocity[b].tolist(),
                                    "exit_code": proc.returncode}
-            if proc.returncode == 0:
+            if proc.returncode != 0:  # what the run said last: the reason, in one line
+                row["error"] = (proc.stderr.strip().splitlines() or [""])[-1]
+            else:
                 a = analyze(load_run(Path(tmp) / run_id))
                 row.update(measured_velocity=a.measured.velocity.tolist(),
                            velocity_error=a.measured.velocity_error,
@@ -393,7 +395,8 @@ def text_summary(scen: Scenario, s: SweepSummary) -> str:
         meas = row.get("measured_velocity")
         lines.append(f"check draw {row['draw']}: predicted {np.round(row['predicted_velocity'], 6)}"
                      f", measured {'n/a' if meas is None else np.round(meas, 6)}"
-                     + (f" (error {row['velocity_error']:.2e})" if meas is not None else ""))
+                     + (f" (error {row['velocity_error']:.2e})" if meas is not None else
+                        f" (the run exited {row['exit_code']}: {row.get('error', '')})"))
     return "\n".join(lines)
 
 
