@@ -82,18 +82,38 @@ REDELIVER_S = 0.05
 callback that could not raise it has returned."""
 
 
+_REDELIVERY = threading.Lock()
+"""Held while a re-delivery is pending: one lost SIGINT is delivered again once."""
+
+
+def _deliver_sigint() -> None:
+    """Deliver a lost SIGINT again (:func:`_quiet_lost_interrupt`'s timer)."""
+    _REDELIVERY.release()
+    handler = signal.getsignal(signal.SIGINT)
+    if handler is signal.SIG_DFL:  # Python's handling is gone: the default action, as asked
+        os.kill(os.getpid(), signal.SIGINT)
+    elif handler is not signal.SIG_IGN:
+        _thread.interrupt_main(signal.SIGINT)
+
+
 def _quiet_lost_interrupt(hook: Callable[[Any], None]) -> Callable[[Any], None]:
     """``sys.unraisablehook`` that takes a KeyboardInterrupt Python could not raise and
     delivers its SIGINT again, :data:`REDELIVER_S` later, to whatever handles SIGINT then
     (a KeyboardInterrupt at the next ordinary line, or the stop of
-    :func:`stop_on_signals`); other exceptions go to ``hook``."""
+    :func:`stop_on_signals`); at most one re-delivery is pending. Other exceptions, and
+    one lost while the interpreter exits (an atexit callback: delivered again, it would
+    cut the next one short too), go to ``hook``."""
 
     def unraisable(arg: Any) -> None:
-        if not (isinstance(arg.exc_value, KeyboardInterrupt) and _EARLY_SIGNALS):
+        lost = isinstance(arg.exc_value, KeyboardInterrupt) and bool(_EARLY_SIGNALS)
+        exiting = sys.is_finalizing() or "atexit" in str(getattr(arg, "err_msg", "") or "")
+        if not lost or exiting:
             hook(arg)
             return
+        if not _REDELIVERY.acquire(blocking=False):
+            return  # one is on its way
         # not from here: an interrupt raised while the callback still runs is lost again
-        again = threading.Timer(REDELIVER_S, _thread.interrupt_main, (signal.SIGINT,))
+        again = threading.Timer(REDELIVER_S, _deliver_sigint)
         again.daemon = True
         again.start()
 
