@@ -113,7 +113,7 @@ def main(argv: list[str]) -> int:
                   "--insecure to run it open anyway", file=sys.stderr)
             return 2
     stop = stop_on_signals()
-    with open_session(opts, "driftswarm router"):
+    with open_session(opts, "driftswarm router", stop=stop):
         where = ", ".join(opts.listen) or f"the endpoints of {opts.config_file}"
         print(f"driftswarm router: up, listening on {where}", file=sys.stderr, flush=True)
         stop.wait()

@@ -215,17 +215,26 @@ STOP_POLL_S = 0.1
 
 def _attempt(conf: Any, stop: threading.Event | None) -> Any:
     """``zenoh.open(conf)`` in a thread while this one waits, interruptibly (:func:`join`);
-    its session, or its exception raised here."""
+    its session, or its exception raised here. Interrupted (Ctrl-C, ``stop``) while the
+    attempt runs, the process ends at once; any other exception while waiting (a test's
+    timeout) leaves the attempt to close the session it may still open."""
     import zenoh
 
     box: dict[str, Any] = {}
+    lock = threading.Lock()
     done = threading.Event()
 
     def attempt() -> None:
         try:
-            box["session"] = zenoh.open(conf)
+            session = zenoh.open(conf)
         except BaseException as exc:  # handed to the waiting thread as it is
             box["error"] = exc
+        else:
+            with lock:
+                if box.get("abandoned"):
+                    session.close()
+                else:
+                    box["session"] = session
         finally:
             done.set()
 
@@ -234,8 +243,15 @@ def _attempt(conf: Any, stop: threading.Event | None) -> Any:
         while not done.wait(None if stop is None else STOP_POLL_S):
             if stop is not None and stop.is_set():
                 _exit_interrupted()
-    except KeyboardInterrupt:
-        _exit_interrupted()
+    except BaseException as exc:
+        with lock:
+            box["abandoned"] = True
+            session = box.pop("session", None)
+        if session is not None:  # it opened just now: close it, then go on with exc
+            session.close()
+        elif isinstance(exc, KeyboardInterrupt):
+            _exit_interrupted()  # a thread inside zenoh.open would abort a normal exit
+        raise
     if "error" in box:
         raise box["error"]
     return box["session"]
