@@ -101,7 +101,8 @@ def fan_out(n: int, count: int = 2000, scenario: str | None = None) -> dict[str,
     ``echo_cpu``: CPU time (s) one echo process spends per message, mean over them;
     ``pinger_cpu``: CPU time (s) this process (the router, as the world is) spends per
     round, every thread;
-    ``mean``: mean round (s), so that ``1 / mean`` is the floor's rounds per second;
+    ``rate``: rounds per second over the whole timed loop (every round, timed-out ones
+    included, and the loop's own time between rounds), as a run's ticks per second are;
     ``timeouts``: rounds not complete within 2 s (left out of the quantiles).
 
     The first tenth of the samples is discarded (warm-up). Every echo process is
@@ -149,6 +150,7 @@ def fan_out(n: int, count: int = 2000, scenario: str | None = None) -> dict[str,
             pub = s.declare_publisher("bench/ping", express=True)
             cpu0 = [cpu_seconds(p.pid) or 0.0 for p in procs]
             own0 = time.process_time()
+            loop0 = time.perf_counter()
             for seq in range(count):
                 tag = seq.to_bytes(8, "little")
                 with cond:
@@ -161,6 +163,7 @@ def fan_out(n: int, count: int = 2000, scenario: str | None = None) -> dict[str,
                         timeouts += 1
                         continue
                 lat.append(time.perf_counter() - t0)
+            loop_s = time.perf_counter() - loop0
             own1 = time.process_time()
             cpu1 = [cpu_seconds(p.pid) or 0.0 for p in procs]
         finally:
@@ -174,7 +177,7 @@ def fan_out(n: int, count: int = 2000, scenario: str | None = None) -> dict[str,
                     p.kill()
                     p.wait()
     st = summarize(lat[count // 10:])
-    return {"p50": st["p50"], "p99": st["p99"], "mean": st["mean"],
+    return {"p50": st["p50"], "p99": st["p99"], "rate": count / loop_s,
             "echo_cpu": float(np.mean(np.subtract(cpu1, cpu0))) / count,
             "pinger_cpu": (own1 - own0) / count, "timeouts": timeouts}
 

@@ -141,6 +141,8 @@ def main() -> None:
     ap.add_argument("--tables", nargs="+", default=list(TABLES), choices=TABLES,
                     help="which tables to run (default: all)")
     args = ap.parse_args()
+    if args.pairs < 1:
+        ap.error("--pairs must be >= 1")
     want = set(args.tables)
     rtt = round_trip()
     print(f"# driftswarm runtime bench on {platform.machine()}, {os.cpu_count()} cores, "
@@ -212,7 +214,7 @@ def lockstep_table(d: Path, sizes: list[int], ticks: int, rtt: dict[str, float],
               f"{cpu_txt}{floor['pinger_cpu'] * 1e6:.0f}, {floor['echo_cpu'] * 1e6:.0f} | "
               f"{worked['p50'] * 1e3:.2f}, {worked['pinger_cpu'] * 1e6:.0f}, "
               f"{worked['echo_cpu'] * 1e6:.0f} ({hot * 1e6:.0f}) |", flush=True)
-        ratios.setdefault(n, []).append((lat["p50"] / worked["p50"], tps * worked["mean"]))
+        ratios.setdefault(n, []).append((lat["p50"] / worked["p50"], tps / worked["rate"]))
     print("\n# the run over its floor (echo + the agent's work), pair by pair: tick p50 / "
           "floor p50; ticks/s / floor rounds/s")
     for n, rs in ratios.items():

@@ -16,7 +16,8 @@ def test_fan_out_probe_measures_and_leaves_no_process() -> None:
     t0 = time.monotonic()
     res = fan_out(2, count=60)
     elapsed = time.monotonic() - t0
-    assert 0 < res["p50"] <= res["p99"] < 2.0 and 0 < res["mean"] < 2.0
+    assert 0 < res["p50"] <= res["p99"] < 2.0
+    assert 60 / elapsed < res["rate"] <= 1 / res["p50"] * 1.5  # the loop's, within the call
     # echo_cpu is CPU seconds per message; /proc counts CPU in clock ticks, so 60 messages
     # may well register none. Bound it from above instead: while measuring, an echo
     # process cannot use more CPU than the call's wall time on every core it may run on,
