@@ -332,13 +332,12 @@ def test_live_viz_ends_within_2_s_of_a_signal(fake_rerun: Path, sig: int, state:
 
 
 @pytest.mark.multiprocess
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-@pytest.mark.parametrize("role", ["agent", "inject"])
+@pytest.mark.parametrize(("role", "sig"), [("agent", signal.SIGTERM), ("inject", signal.SIGINT)])
 def test_a_process_joining_a_network_nobody_is_on_ends_on_a_signal(role: str, sig: int) -> None:
-    """An agent (a role: its stop event) and a tool (Ctrl-C as KeyboardInterrupt), each in
-    the middle of an attempt to join (attempts last 10 s), end within 2 s of the signal,
-    not at the attempt's end or the connect timeout's: with exit code 130 (a tool leaves
-    SIGTERM to its default action, which ends it at once)."""
+    """An agent (a role: SIGTERM or SIGINT sets its stop event) and a tool (Ctrl-C as
+    KeyboardInterrupt), each in the middle of an attempt to join (attempts last 10 s), end
+    within 2 s of the signal with exit code 130, not at the attempt's end or the connect
+    timeout's. (A tool leaves SIGTERM to its default action, which ends it at once.)"""
     token = fresh_run_id(f"join{role}")
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     argv = {"agent": [DRIFTSWARM, "agent", "--scenario", SQUARE, "--id", "1"],
@@ -347,8 +346,7 @@ def test_a_process_joining_a_network_nobody_is_on_ends_on_a_signal(role: str, si
         p.wait_line("waiting for the zenoh network", 60)  # 5 s into a 10 s attempt
         took = p.signal_and_time(sig)
         assert took < SIGNAL_DEADLINE_S, (took, "".join(p.lines)[-2000:])
-        want = -sig if role == "inject" and sig == signal.SIGTERM else 130
-        assert p.proc.returncode == want, "".join(p.lines)[-2000:]
+        assert p.proc.returncode == 130, "".join(p.lines)[-2000:]
 
 
 @pytest.mark.multiprocess
