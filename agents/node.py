@@ -333,9 +333,8 @@ class HostedAgent:
 
 ACK_FLUSH_S = 0.05
 """A process that kills itself for a crash fault waits until this long (s) after its last
-acknowledged live fault: ``query.reply`` only queues the ack, and a SIGKILL within a
-millisecond lost a third of them, so inject asked again and a restarted process took the
-fault twice."""
+acknowledged live fault: ``query.reply`` only queues the ack, which a SIGKILL right after
+can lose (inject would then ask again, and a restarted process take the fault twice)."""
 
 
 class Host:

@@ -193,13 +193,10 @@ interpreter exit."""
 def _exit_now(code: int) -> None:
     import logging
 
+    from driftswarm.runtime.proc import exit_now
+
     logging.shutdown()
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):
-            pass
-    os._exit(code)
+    exit_now(code)
 
 
 if __name__ == "__main__":

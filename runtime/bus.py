@@ -36,7 +36,7 @@ CONNECT_TIMEOUT_S = 30.0
 """How long a client waits for the network by default (s)."""
 PROGRESS_S = 5.0
 """A waiting client says so this often (s)."""
-EXIT_USAGE, EXIT_UNREACHABLE, EXIT_INTERRUPTED = 2, 3, 130
+EXIT_USAGE, EXIT_UNREACHABLE = 2, 3
 
 
 @dataclass(frozen=True)
@@ -259,14 +259,9 @@ def _attempt(conf: Any, stop: threading.Event | None) -> Any:
 
 def _exit_interrupted() -> None:
     """End the process now with exit code 130 (stdio flushed)."""
-    import os
+    from driftswarm.runtime.proc import EXIT_INTERRUPTED, exit_now
 
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):
-            pass
-    os._exit(EXIT_INTERRUPTED)
+    exit_now(EXIT_INTERRUPTED)
 
 
 @contextlib.contextmanager
@@ -399,8 +394,7 @@ idle unauthenticated sockets from locking new sessions out (100 did at the defau
 above what a run opens at once (one session per process)."""
 ATTEMPT_S = ACCEPT_TIMEOUT_MS / 1000
 """A client's attempt to join lasts up to this long (s), as long as a router waits for a
-handshake: a slow handshake that the router would still complete is not cut short (with
-5 s attempts, one of 6 s never completed)."""
+handshake: a slow handshake that the router would still complete is not cut short."""
 MAX_SESSIONS = 16384
 """Sessions a router admits (zenoh's default is 1000)."""
 ROUTER_REACHABLE = {"accept_timeout": ACCEPT_TIMEOUT_MS, "accept_pending": ACCEPT_PENDING,

@@ -66,6 +66,17 @@ EXIT_INTERRUPTED = 130
 """Exit code of a process ended by SIGINT or SIGTERM."""
 
 
+def exit_now(code: int) -> None:
+    """End the process at once with ``code`` (``os._exit``: no clean-up, no atexit), after
+    flushing stdout and stderr (a closed stream is skipped)."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
+
+
 _EARLY_SIGNALS: list[float] = []
 """Monotonic times of the SIGINTs :func:`interrupt_on_sigint` took, before the command
 installed its own handling."""
@@ -203,12 +214,7 @@ def _hard_exit_watchdog(stop: threading.Event, after: float,
             if before is not None:
                 before()
         finally:
-            for stream in (sys.stdout, sys.stderr):
-                try:
-                    stream.flush()
-                except (OSError, ValueError):
-                    pass
-            os._exit(EXIT_INTERRUPTED)
+            exit_now(EXIT_INTERRUPTED)
 
     thread = threading.Thread(target=watch, name="hard-exit", daemon=True)
     thread.start()

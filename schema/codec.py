@@ -121,7 +121,7 @@ def _array(d: dict[str, Any], key: str, count: int) -> FloatArray:
     if len(raw) != 8 * count:
         raise WireError("shape", f"field {key!r} has {len(raw) // 8} values, expected {count}")
     arr = np.frombuffer(raw, dtype="<f8").astype(np.float64)  # writable, native order
-    # a few values (a command, a small state): checked as floats, twice as fast as numpy
+    # a few values (a command, a small state): checked as floats, cheaper than numpy's call
     finite = all(map(math.isfinite, arr.tolist())) if count <= _FEW else np.isfinite(arr).all()
     if not finite:
         raise WireError("non-finite", f"field {key!r}")
