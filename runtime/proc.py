@@ -78,8 +78,8 @@ def exit_now(code: int) -> None:
 
 
 _EARLY_SIGNALS: list[float] = []
-"""Monotonic times of the SIGINTs :func:`interrupt_on_sigint` took, before the command
-installed its own handling."""
+"""Monotonic times of the SIGINTs :func:`interrupt_on_sigint`'s handler turned into a
+KeyboardInterrupt (one Python then drops is recognised by them)."""
 
 
 def _interrupt(_signum: int, _frame: object) -> None:
@@ -138,8 +138,8 @@ def interrupt_on_sigint(*, even_if_ignored: bool = False) -> None:
     KeyboardInterrupt from Ctrl-C during an import's module lock clean-up is printed as
     "Exception ignored" and the command goes on. The handler installed here also records
     the signal: such a KeyboardInterrupt is not printed but delivered again once the
-    callback is over (:func:`_quiet_lost_interrupt`), and :func:`stop_on_signals`, if
-    the command installs it meanwhile, stops at once.
+    callback is over (:func:`_quiet_lost_interrupt`), to whatever handles SIGINT then
+    (:func:`stop_on_signals`, if the command installs it meanwhile).
 
     Parameters
     ----------
@@ -174,8 +174,8 @@ def stop_on_signals(*, hard_exit_after: float | None = None,
         Called by the watchdog just before ``os._exit`` (end child processes here: they
         would outlive the exit).
 
-    A SIGINT that :func:`interrupt_on_sigint` took before (its KeyboardInterrupt lost)
-    counts as received now: the event is set at once, and the watchdog runs.
+    A SIGINT whose KeyboardInterrupt was lost before (:func:`interrupt_on_sigint`) is
+    delivered again, to this handler if it is installed by then.
     """
     stop = threading.Event()
 
@@ -187,9 +187,6 @@ def stop_on_signals(*, hard_exit_after: float | None = None,
         signal.signal(signal.SIGTERM, handler)
         if hard_exit_after is not None:
             _hard_exit_watchdog(stop, hard_exit_after, before_hard_exit)
-        if _EARLY_SIGNALS:
-            stop.set()
-            signal.raise_signal(signal.SIGINT)  # the watchdog counts from here
     return stop
 
 

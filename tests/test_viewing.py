@@ -254,9 +254,10 @@ time.sleep(1.5)  # three times the hard exit's 0.5 s: it comes, or it never will
     ("default_int_handler", "then-stop"), ("default_int_handler", "then-sleep")])
 def test_a_ctrl_c_python_could_not_raise_is_not_lost(handler: str, then: str) -> None:
     """Ctrl-C while Python runs a callback that cannot raise (an import's module lock
-    clean-up, the lost signal of a ``view --web`` CI run): with the command's handler a
-    later :func:`stop_on_signals` stops at once and the hard exit follows, and a command
-    that never installs it gets its KeyboardInterrupt just after the callback; with
+    clean-up, the lost signal of a ``view --web`` CI run): with the command's handler the
+    signal is delivered again just after the callback, to a :func:`stop_on_signals`
+    installed meanwhile (it stops, within 0.3 s, and the hard exit follows) or as a
+    KeyboardInterrupt to a command that never installs it; with
     Python's own handler the signal is gone (the hazard is real)."""
     p = subprocess.run([sys.executable, "-c", LOST_INTERRUPT, handler, then],
                        capture_output=True, text=True, timeout=30, cwd=ROOT)
