@@ -111,11 +111,13 @@ def viz(argv: list[str]) -> int:
     run_id, spec = run_id_of(args, scen), checked_sink_spec(prog, args)
 
     def follow(session: Any, stop: threading.Event) -> int:
-        from driftswarm.viz.rerun_sink import ViewerError
+        from driftswarm.viz.rerun_sink import Stopped, ViewerError
 
         try:
             return live(scen, run_id, spec, session, stop, args.every,
                         args.world_loss_timeout)
+        except Stopped:  # a signal while the web server started
+            return 130
         except ViewerError as exc:
             print(f"{prog}: error: {exc}", file=sys.stderr)
             return 2
@@ -148,13 +150,15 @@ def view(argv: list[str]) -> int:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     spec = checked_sink_spec(prog, args)
-    from driftswarm.viz.rerun_sink import ViewerError  # rerun: after the arguments' checks
+    from driftswarm.viz.rerun_sink import Stopped, ViewerError  # rerun: after the checks
 
     stop = stop_on_signals(**viewer_signals())
     if spec.kind == "web":
         say(f"{prog}: starting the web viewer and replaying {run_dir} ...")
     try:
         view = replay(run_dir, spec, args.every, stop)
+    except Stopped:  # a signal before anything was logged
+        return 130
     except ViewerError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2

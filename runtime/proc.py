@@ -197,6 +197,7 @@ def _hard_exit_watchdog(stop: threading.Event, after: float,
     wfd.setblocking(False)
     signal.set_wakeup_fd(wfd.fileno(), warn_on_full_buffer=False)
     wanted = {int(signal.SIGINT), int(signal.SIGTERM)}
+    counting = threading.Event()
 
     def watch() -> None:
         while True:
@@ -206,6 +207,7 @@ def _hard_exit_watchdog(stop: threading.Event, after: float,
             if wanted & set(data):
                 break
         stop.set()
+        counting.set()
         time.sleep(after)
         try:
             if before is not None:
@@ -219,7 +221,11 @@ def _hard_exit_watchdog(stop: threading.Event, after: float,
 
     def disarm() -> None:
         """At a normal exit: end the watchdog thread before the interpreter finalizes (a
-        thread still blocked in ``recv`` then kept a viewer from exiting)."""
+        thread still blocked in ``recv`` then kept a viewer from exiting). One counting
+        down after a signal is left to count: the exit goes on without waiting for it,
+        and the hard exit still comes if the rest of the exit hangs."""
+        if counting.is_set():
+            return
         try:
             signal.set_wakeup_fd(-1)
             wfd.send(bytes([_QUIT]))

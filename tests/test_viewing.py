@@ -270,6 +270,53 @@ def test_a_ctrl_c_python_could_not_raise_is_not_lost(handler: str, then: str) ->
         assert "KeyboardInterrupt" in p.stderr
 
 
+ENDING_AFTER_A_SIGNAL = """
+import atexit, os, signal, sys, time
+from driftswarm.runtime.proc import stop_on_signals
+ended = []
+atexit.register(lambda: (print(f"{time.monotonic() - ended[0]:.3f}", flush=True),
+                         sys.argv[1] == "then-hang" and time.sleep(30)))
+stop = stop_on_signals(hard_exit_after=2.0)  # its clean-up runs before the one above
+os.kill(os.getpid(), signal.SIGTERM)
+stop.wait(10)
+time.sleep(0.1)  # the watchdog counting down
+ended.append(time.monotonic())
+"""
+
+
+@pytest.mark.parametrize("then", ["then-end", "then-hang"])
+def test_an_exit_after_a_signal_does_not_wait_for_the_hard_exit(then: str) -> None:
+    """A command that ends by itself after SIGTERM goes through its exit at once (the
+    watchdog's countdown holds nothing up); one whose exit then hangs still ends at the
+    hard exit, with 130."""
+    t0 = time.monotonic()
+    p = subprocess.run([sys.executable, "-c", ENDING_AFTER_A_SIGNAL, then],
+                       capture_output=True, text=True, timeout=30, cwd=ROOT)
+    took = time.monotonic() - t0
+    waited = float(p.stdout.split()[0])
+    assert waited < 0.25, (p.stdout, p.stderr)  # the clean-up before it took no 0.5 s join
+    if then == "then-end":
+        assert p.returncode == 0, p.stderr
+    else:
+        assert p.returncode == 130 and took < 20, (p.returncode, took, p.stderr)
+
+
+def test_a_server_start_ends_as_soon_as_stop_is_set(fake_rerun: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """A rerun server that never reports listening: setting the stop event ends the
+    start at once with :class:`Stopped`, and the server is gone."""
+    from driftswarm.viz.rerun_sink import Stopped, WebServer
+
+    monkeypatch.setenv("RERUN_CLI_PATH", str(fake_rerun))
+    stop = threading.Event()
+    threading.Timer(0.3, stop.set).start()
+    t0 = time.monotonic()
+    with pytest.raises(Stopped):
+        WebServer(stop=stop)
+    assert time.monotonic() - t0 < 1.5
+    wait_for(lambda: not pids_with(str(fake_rerun)), 2.0, "the killed server to be gone")
+
+
 @pytest.mark.multiprocess
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 @pytest.mark.parametrize("state", ["importing", "starting", "serving"])

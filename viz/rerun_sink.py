@@ -33,6 +33,7 @@ import re
 import subprocess
 import sys
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -68,6 +69,8 @@ SERVER_START_S = 30.0
 """Wall seconds the rerun server may take to report both ports listening."""
 STOP_S = 1.0
 """Wall seconds a stopped rerun server gets after SIGTERM before SIGKILL."""
+START_POLL_S = 0.02
+"""While the rerun server starts, the stop event is looked at this often (s)."""
 FLUSH_S = 10.0
 """Wall seconds :meth:`RerunSink.close` waits for logged data to leave (a viewer that
 died never takes it)."""
@@ -116,6 +119,11 @@ def _popen(argv: list[str], **kw: Any) -> subprocess.Popen[Any]:
         raise ViewerError(f"cannot start the rerun program {argv[0]}: "
                           f"{exc.strerror or exc} (reinstall rerun-sdk, or point "
                           "RERUN_CLI_PATH at a rerun program)") from exc
+
+
+class Stopped(Exception):
+    """The stop event was set while the rerun server started: the server was killed and
+    nothing was logged."""
 
 
 class _PortRace(Exception):
@@ -169,8 +177,6 @@ def spawn_viewer() -> None:
         The viewer exited (no window could be opened) or did not listen within
         ``SPAWN_START_S``.
     """
-    import time
-
     from driftswarm.viz.display import port_taken
 
     if port_taken("127.0.0.1", SPAWN_PORT):
@@ -240,18 +246,24 @@ class WebServer:
     grpc_url : str
         Where a recording (or an agent's own view) connects to log into it.
 
+    stop : threading.Event or None
+        Set (by SIGINT or SIGTERM) while the server starts: the server is killed at once
+        and :class:`Stopped` raised.
+
     Raises
     ------
     WebServerError
         A port asked for is taken, or the program exited, reported a taken port or stayed
         silent for ``SERVER_START_S``; the message says why.
+    Stopped
+        ``stop`` was set before the server was up.
     """
 
     def __init__(self, bind: str = DEFAULT_BIND, grpc_port: int | None = None,
-                 web_port: int | None = None) -> None:
+                 web_port: int | None = None, stop: threading.Event | None = None) -> None:
         for attempt in range(START_ATTEMPTS):
             try:
-                self._start(bind, grpc_port, web_port)
+                self._start(bind, grpc_port, web_port, stop)
                 return
             except _PortRace:
                 if (grpc_port is not None and web_port is not None) or \
@@ -262,7 +274,8 @@ class WebServer:
                         "program as it started (choose others with --web-port/--grpc-port)"
                     ) from None
 
-    def _start(self, bind: str, grpc_port: int | None, web_port: int | None) -> None:
+    def _start(self, bind: str, grpc_port: int | None, web_port: int | None,
+               stop: threading.Event | None) -> None:
         """One attempt; :class:`_PortRace` if rerun found a port taken as it started."""
         self.bind = bind
         self.grpc_port = _pick_port(bind, grpc_port, DEFAULT_GRPC_PORT, "--grpc-port")
@@ -287,12 +300,25 @@ class WebServer:
         self._last = ""
         self._taken = False
         threading.Thread(target=self._watch, name="rerun-server", daemon=True).start()
-        if not self._up.wait(SERVER_START_S) or self.proc.poll() is not None or self._taken:
+        if not self._wait_up(stop) or self.proc.poll() is not None or self._taken:
             self.stop()
             if self._taken:
                 raise _PortRace
             raise WebServerError(f"the rerun web server ({bind}, ports {self.grpc_port} and "
                                  f"{self.web_port}) did not start: {self._last or 'no output'}")
+
+    def _wait_up(self, stop: threading.Event | None) -> bool:
+        """Wait up to ``SERVER_START_S`` for :meth:`_watch`'s verdict; :class:`Stopped`
+        (the server killed) as soon as ``stop`` is set."""
+        deadline = time.monotonic() + SERVER_START_S
+        while not self._up.wait(START_POLL_S if stop is not None else SERVER_START_S):
+            if stop is not None and stop.is_set():
+                self.proc.kill()
+                _SERVERS.discard(self)
+                raise Stopped
+            if time.monotonic() > deadline:
+                return False
+        return True
 
     def _watch(self) -> None:
         """Wait for both "listening" lines, then pass on rerun's warnings and errors."""
@@ -365,11 +391,13 @@ class RerunSink:
     with_blueprint : bool
         Send the default layout (the view process does; agents logging their own view
         into the same recording do not).
+    stop : threading.Event or None
+        A web sink's server start ends with :class:`Stopped` once this is set.
     """
 
     def __init__(self, spec: SinkSpec, recording_id: str, dim: int, ids: list[int],
                  tails: NDArray[np.int64], heads: NDArray[np.int64],
-                 with_blueprint: bool = True) -> None:
+                 with_blueprint: bool = True, stop: threading.Event | None = None) -> None:
         self.dim = 3 if dim == 3 else 2
         self.m = dim
         self.ids = ids
@@ -386,7 +414,7 @@ class RerunSink:
             self.rec.connect_grpc(f"rerun+http://127.0.0.1:{SPAWN_PORT}/proxy",
                                   default_blueprint=bp)
         elif spec.kind == "web":
-            self.server = WebServer(spec.bind, spec.grpc_port, spec.web_port)
+            self.server = WebServer(spec.bind, spec.grpc_port, spec.web_port, stop)
             self.rec.connect_grpc(self.server.grpc_url, default_blueprint=bp)
             self.url = self.server.url
         elif spec.kind == "grpc":

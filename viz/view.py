@@ -182,11 +182,12 @@ class SwarmView:
             self.dropped[exc.reason] += 1
 
 
-def _make_sink(spec: Any, scen: Scenario, recording_id: str) -> Any:
+def _make_sink(spec: Any, scen: Scenario, recording_id: str,
+               stop: threading.Event | None) -> Any:
     from driftswarm.viz.rerun_sink import RerunSink
 
     tails, heads = scen.edge_arrays()
-    return RerunSink(spec, recording_id, scen.dim, scen.ids, tails, heads)
+    return RerunSink(spec, recording_id, scen.dim, scen.ids, tails, heads, stop=stop)
 
 
 def replay(run_dir: Path, spec: Any, every: float = DEFAULT_EVERY,
@@ -196,17 +197,26 @@ def replay(run_dir: Path, spec: Any, every: float = DEFAULT_EVERY,
     The sink is flushed and disconnected; a web sink's server still serves what it
     received (``view.sink.url``) until ``view.sink.stop_serving()``. Once ``stop`` is
     set, the replay ends early (what was logged stays logged).
+
+    Raises
+    ------
+    Stopped
+        ``stop`` was set before the sink existed (before or while its server started).
     """
     import json
 
     from driftswarm.runtime.run_data import Samples, recorded_prediction
+    from driftswarm.viz.rerun_sink import Stopped
 
     scen = load_scenario(run_dir / "scenario.toml")
     meta = json.loads((run_dir / "meta.json").read_text())
     keys = Keys(meta["run_id"])
-    sink = _make_sink(spec, scen, meta["run_id"])
+    prediction = recorded_prediction(run_dir, scen)[0]  # before a server: it can fail
+    if stop is not None and stop.is_set():
+        raise Stopped
+    sink = _make_sink(spec, scen, meta["run_id"], stop)
     try:
-        view = SwarmView(scen, keys.run, sink, every, recorded_prediction(run_dir, scen)[0])
+        view = SwarmView(scen, keys.run, sink, every, prediction)
         for key, payload, _t, origin in Samples(run_dir / "run.mcap").records():
             if stop is not None and stop.is_set():
                 break
@@ -225,12 +235,13 @@ def live(scen: Scenario, run_id: str, spec: Any, session: Any, stop: threading.E
     ``world_loss_timeout`` s (before its final state: said in one line), or ``stop`` is set.
 
     A web sink keeps serving after the run ended, until ``stop`` is set (SIGINT or
-    SIGTERM); every other sink is closed when the run ends.
+    SIGTERM); every other sink is closed when the run ends. ``stop`` set while a web
+    sink's server starts is :class:`~driftswarm.viz.rerun_sink.Stopped`.
     """
     keys = Keys(run_id)
     if spec.kind == "web":
         say("driftswarm viz: starting the web viewer ...")
-    sink = _make_sink(spec, scen, run_id)
+    sink = _make_sink(spec, scen, run_id, stop)
     if getattr(sink, "url", None):
         print(f"driftswarm viz: web viewer at {sink.url}", file=sys.stderr, flush=True)
     try:
