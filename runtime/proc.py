@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import _thread
 import atexit
+import faulthandler
 import functools
 import logging
 import os
@@ -169,7 +170,10 @@ def stop_on_signals(*, hard_exit_after: float | None = None,
         signal through :func:`signal.set_wakeup_fd`, which the interpreter writes from
         its C-level handler: it fires even while the main thread is blocked in native
         code (a flush to a viewer that is gone), where a Python-level handler never
-        runs. None: no watchdog.
+        runs. Native code that holds the GIL would hold the watchdog too: from its
+        wake-up on, :func:`faulthandler.dump_traceback_later` (a C thread) ends the
+        process ``NATIVE_EXIT_S`` later still, with exit code 1 and every thread's
+        traceback on stderr. None: no watchdog.
     before_hard_exit : callable or None
         Called by the watchdog just before ``os._exit`` (end child processes here: they
         would outlive the exit).
@@ -208,6 +212,7 @@ def _hard_exit_watchdog(stop: threading.Event, after: float,
                 break
         stop.set()
         counting.set()
+        faulthandler.dump_traceback_later(after + NATIVE_EXIT_S, exit=True)
         time.sleep(after)
         try:
             if before is not None:
@@ -236,6 +241,8 @@ def _hard_exit_watchdog(stop: threading.Event, after: float,
     atexit.register(disarm)
 
 
+NATIVE_EXIT_S = 0.5
+"""The GIL-free last resort of the hard exit comes this long after it (s)."""
 _QUIT = 0
 """Byte that tells the watchdog thread to end (no signal is numbered 0)."""
 _WATCHDOG_SOCKETS: list[tuple[socket.socket, socket.socket]] = []

@@ -284,6 +284,28 @@ ended.append(time.monotonic())
 """
 
 
+HOLDING_THE_GIL = """
+import ctypes, os, signal, time
+from driftswarm.runtime.proc import stop_on_signals
+stop = stop_on_signals(hard_exit_after=0.3)
+os.kill(os.getpid(), signal.SIGTERM)
+stop.wait(10)
+time.sleep(0.1)  # the watchdog woke and counts down
+ctypes.PyDLL(None).sleep(30)  # native code that keeps the GIL (PyDLL does not release it)
+"""
+
+
+def test_native_code_holding_the_gil_does_not_outlast_the_hard_exit() -> None:
+    """The watchdog cannot run while native code holds the GIL: the process still ends,
+    0.5 s after the hard exit was due, and says where every thread was."""
+    t0 = time.monotonic()
+    p = subprocess.run([sys.executable, "-c", HOLDING_THE_GIL], capture_output=True,
+                       text=True, timeout=60, cwd=ROOT)
+    took = time.monotonic() - t0
+    assert p.returncode == 1 and took < 20, (p.returncode, took, p.stderr)
+    assert "Timeout" in p.stderr and "most recent call first" in p.stderr, p.stderr
+
+
 @pytest.mark.parametrize("then", ["then-end", "then-hang"])
 def test_an_exit_after_a_signal_does_not_wait_for_the_hard_exit(then: str) -> None:
     """A command that ends by itself after SIGTERM goes through its exit at once (the
