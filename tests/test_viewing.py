@@ -287,10 +287,10 @@ ended.append(time.monotonic())
 HOLDING_THE_GIL = """
 import ctypes, os, signal, time
 from driftswarm.runtime.proc import stop_on_signals
-stop = stop_on_signals(hard_exit_after=0.3)
+stop = stop_on_signals(hard_exit_after=1.0)
 os.kill(os.getpid(), signal.SIGTERM)
 stop.wait(10)
-time.sleep(0.1)  # the watchdog woke and counts down
+time.sleep(0.5)  # the watchdog wakes and counts down
 ctypes.PyDLL(None).sleep(30)  # native code that keeps the GIL (PyDLL does not release it)
 """
 
