@@ -238,6 +238,9 @@ class WebServer:
     grpc_port, web_port : int or None
         None: rerun's defaults, 9876 and 9090, or a free port where those are taken.
         A port asked for that is taken is an error: never another server's URL.
+    stop : threading.Event or None
+        Set (by SIGINT or SIGTERM) while the server starts: the server is killed at once
+        and :class:`Stopped` raised.
 
     Attributes
     ----------
@@ -245,10 +248,6 @@ class WebServer:
         What to open in a browser: the web viewer, told where the data is.
     grpc_url : str
         Where a recording (or an agent's own view) connects to log into it.
-
-    stop : threading.Event or None
-        Set (by SIGINT or SIGTERM) while the server starts: the server is killed at once
-        and :class:`Stopped` raised.
 
     Raises
     ------
