@@ -24,6 +24,7 @@ from driftswarm.schema.keys import Keys
 from driftswarm.schema.messages import Ack, Command, Control, Inject, State
 from driftswarm.schema.scenario import override_run, parse_scenario
 from driftswarm.theory.local import laws_for
+from driftswarm.viz import view as view_module
 from driftswarm.viz.view import SwarmView, _follow
 
 SCENARIO = """
@@ -365,6 +366,54 @@ def test_a_live_viewer_follows_a_world_that_returns_in_time() -> None:
                                                                 seq=1))))
     t.join(timeout=10)
     assert not t.is_alive() and out["view"].logged == 2
+
+
+class HeldSink(NullSink):
+    """A sink whose first swarm step waits for ``release``: a viewer's logging thread
+    falling behind."""
+
+    def __init__(self) -> None:
+        self.entered, self.release = threading.Event(), threading.Event()
+
+    def swarm(self, *_a: Any, **_k: Any) -> None:
+        self.entered.set()
+        self.release.wait(30)
+
+
+def test_an_overloaded_live_viewer_keeps_the_worlds_markers(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The logging thread falls behind: the samples past the queue's bound are dropped and
+    counted, and the world's token going away after the final state, queued before a
+    flood, still ends the viewer (a marker pushed out of the queue left it waiting)."""
+    monkeypatch.setattr(view_module, "QUEUE_MAX", 50)
+    bus, sink = LiveBus(), HeldSink()
+    out: dict[str, Any] = {}
+
+    def follow() -> None:
+        out["view"] = _follow(parse_scenario(SCENARIO), KEYS, sink, bus, threading.Event(),
+                              0.0, world_loss_timeout=60.0)
+
+    t = threading.Thread(target=follow, daemon=True)
+    t.start()
+    wait_until = time.monotonic() + 10
+    while (bus.on_sample is None or bus.on_world is None) and time.monotonic() < wait_until:
+        time.sleep(0.01)
+    bus.world(up=True)
+    bus.on_sample(state(0))
+    assert sink.entered.wait(10)  # the logging thread holds on to state 0: the queue is empty
+    for k in (1, 2):
+        bus.on_sample(state(k, final=k == 2))
+    bus.world(up=False)  # the run's end
+    for _ in range(200):  # a flood behind it
+        bus.on_sample(state(1))
+    sink.release.set()
+    t.join(timeout=10)
+    assert not t.is_alive(), "the viewer missed the world's end"
+    view = out["view"]
+    assert view.logged == 3
+    queued = 50 - 3  # of the flood: the bound, less states 1 and 2 and the marker
+    assert view.dropped["overload"] == 200 - queued, view.dropped
+    assert view.dropped["replay"] == queued  # the flood's states that were taken
 
 
 class AskBus:

@@ -43,6 +43,9 @@ agent's ``--world-loss-timeout``): a world that replaces a lost one is followed;
 ended unseen (its stop lost behind a cut link, say) does not keep the viewer forever."""
 DEFAULT_EVERY = 0.05
 """Simulation seconds between logged steps (downsampling)."""
+QUEUE_MAX = 20_000
+"""Samples the live view holds for its logging thread; beyond, new samples are dropped and
+counted (``overload``), and the world's token markers are always kept."""
 
 SERIES_MAX = 64
 """Above this many agents the command-norm and data-age plots show the swarm's minimum,
@@ -264,13 +267,19 @@ def _follow(scen: Scenario, keys: Keys, sink: Any, session: Any, stop: threading
             every: float, world_loss_timeout: float = WORLD_LOSS_TIMEOUT) -> SwarmView:
     """Log the run's messages into ``sink`` until the world stops the run, its token is
     gone after the final state or for ``world_loss_timeout`` s, or ``stop``; returns the
-    view (for its counters)."""
+    view (for its counters). Samples beyond ``QUEUE_MAX`` waiting are dropped and counted
+    in ``view.dropped["overload"]``; the world's token markers are never dropped (a lost
+    one would hide the run's end, or a replacement world)."""
     view = SwarmView(scen, keys.run, sink, every)
-    queue: collections.deque[tuple[str, bytes]] = collections.deque(maxlen=20000)
+    queue: collections.deque[tuple[str, bytes]] = collections.deque()
+    overload = [0]  # counted by the sample callback alone
     ready = threading.Event()
     done = threading.Event()
 
     def on_sample(sample: Any) -> None:
+        if len(queue) >= QUEUE_MAX:
+            overload[0] += 1
+            return
         queue.append((str(sample.key_expr), sample.payload.to_bytes()))
         ready.set()
 
@@ -327,4 +336,6 @@ def _follow(scen: Scenario, keys: Keys, sink: Any, session: Any, stop: threading
         world_sub.undeclare()
         sub.undeclare()
         sink.close()
+    if overload[0]:
+        view.dropped["overload"] += overload[0]
     return view
