@@ -62,6 +62,7 @@ from driftswarm.agents.core import (
     TickGuard,
 )
 from driftswarm.runtime.proc import RateLimitedLog, identity, setup_logging, versions
+from driftswarm.runtime.world_loss import WorldLoss
 from driftswarm.schema.assembly import StateAssembler
 from driftswarm.schema.codec import DropCounter, decode, encode
 from driftswarm.schema.keys import Keys, blocks_of_rows, host_blocks
@@ -376,7 +377,7 @@ class Host:
         self._by_inject = {self.keys.agent_inject(a.id): a for a in self.agents}
         self.seq = 0
         self.feed = StateFeed(cfg, self.ctl.rows, self._on_state, self.drop)
-        self.world_seen = threading.Event()
+        self.world_loss = WorldLoss(cfg.world_loss_timeout)
         self.final_seen = threading.Event()
         self._pub: Any = None
         self._agent_pubs: dict[int, Any] = {}
@@ -547,17 +548,17 @@ class Host:
 
         if sample.kind == zenoh.SampleKind.PUT:
             self.world_came()
-            self.world_seen.set()
+            self.world_loss.back()
         elif self.stop.is_set() or self.final_seen.is_set():
             self.stop.set()
         elif self.cfg.on_world_loss == "exit":
             self.log.warning("the world disappeared; exiting")
             self.stop.set()
         else:
-            self.world_seen.clear()
-            wait = self.cfg.world_loss_timeout
+            since = self.world_loss.lost(time.monotonic())
+            wait = self.world_loss.timeout
             self.log.warning("the world disappeared; waiting up to %g s for it to return", wait)
-            timer = threading.Timer(wait, self._world_gone)
+            timer = threading.Timer(wait, self._world_gone, args=(since,))
             timer.daemon = True
             timer.start()
 
@@ -571,9 +572,10 @@ class Host:
             self._newest = None
             self.feed.restart()
 
-    def _world_gone(self) -> None:
-        """``wait``: the world did not come back in time; leave."""
-        if not self.world_seen.is_set() and not self.stop.is_set():
+    def _world_gone(self, since: float) -> None:
+        """``wait``: the loss that began at ``since`` lasted the timeout; leave (a world
+        that came back, or was lost again since, is not this loss)."""
+        if self.world_loss.goes_on(since) and not self.stop.is_set():
             self.log.warning("the world did not return within %g s; exiting",
                              self.cfg.world_loss_timeout)
             self.stop.set()

@@ -19,6 +19,7 @@ import pytest
 
 from driftswarm.agents.core import INJECTS_MAX, InjectCheck, InjectRefused, outside_run
 from driftswarm.agents.node import AgentConfig, Host
+from driftswarm.runtime.world_loss import WorldLoss
 from driftswarm.schema.codec import decode, encode
 from driftswarm.schema.keys import Keys
 from driftswarm.schema.messages import Ack, Command, Control, Inject, State
@@ -76,10 +77,11 @@ class FakeQuery:
         self.replies.append(decode(payload, RUN, Ack))
 
 
-def host(mode: str = "lockstep", duration: float | None = None) -> tuple[Host, Sent]:
+def host(mode: str = "lockstep", duration: float | None = None,
+         **cfg_args: Any) -> tuple[Host, Sent]:
     scen = override_run(parse_scenario(SCENARIO), duration=duration)
     cfg = AgentConfig(scenario=scen, agent_ids=(3,), laws=tuple(laws_for(scen, [3])),
-                      run_id=RUN, mode=mode)
+                      run_id=RUN, mode=mode, **cfg_args)
     sent = Sent()
     h = Host(cfg, list(cfg.laws), sent, threading.Event())
     h._agent_pubs = {3: sent}
@@ -149,6 +151,40 @@ def test_a_world_that_replaces_a_lost_one_starts_the_clock_over() -> None:
     h._on_control(FakeSample(KEYS.world_control, encode(Control(RUN, "start", 0.0, "", 1))))
     assert [decode(p, RUN, Command).tick for _k, p in sent.puts] == [0, 1, 2, 0]
     assert drops(h) == {(KEYS.world_state, "world", "replay"): 1}  # nothing more dropped
+
+
+def token(up: bool) -> Any:
+    """The world's liveliness token appearing (``up``) or going away, as zenoh says it."""
+    import zenoh
+
+    return type("Token", (), {"kind": zenoh.SampleKind.PUT if up else
+                              zenoh.SampleKind.DELETE})()
+
+
+def test_a_world_lost_again_gets_the_whole_timeout_again() -> None:
+    """--on-world-loss wait, 1 s: the world goes, is back 0.1 s later and goes again; the
+    agent leaves 1 s after the second loss, not when the first loss's second is up."""
+    h, _sent = host(on_world_loss="wait", world_loss_timeout=1.0)
+    h._on_world_alive(token(False))
+    time.sleep(0.1)
+    h._on_world_alive(token(True))
+    time.sleep(0.1)
+    second = time.monotonic()
+    h._on_world_alive(token(False))
+    assert h.stop.wait(5)
+    assert time.monotonic() - second >= 1.0 - 0.01  # a timer fires no earlier than asked
+
+
+def test_world_loss_counts_from_the_latest_loss() -> None:
+    loss = WorldLoss(2.0)
+    assert not loss.gone(100.0)  # never lost
+    first = loss.lost(10.0)
+    assert loss.goes_on(first) and not loss.gone(12.0) and loss.gone(12.5)
+    loss.back()
+    assert not loss.goes_on(first) and not loss.gone(20.0)
+    second = loss.lost(13.0)
+    assert not loss.goes_on(first) and loss.goes_on(second)
+    assert not loss.gone(14.5) and loss.gone(15.5)
 
 
 def inject(h: Host, payload: bytes) -> Ack:

@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from driftswarm.runtime.proc import say
+from driftswarm.runtime.world_loss import WorldLoss
 from driftswarm.schema.assembly import StateAssembler
 from driftswarm.schema.codec import decode, decode_batch
 from driftswarm.schema.keys import KeyRouter, Keys
@@ -290,7 +291,7 @@ def _follow(scen: Scenario, keys: Keys, sink: Any, session: Any, stop: threading
         ready.set()
 
     def consume() -> None:
-        down_since: float | None = None
+        loss = WorldLoss(world_loss_timeout)
         while True:
             ready.wait(0.2)
             ready.clear()
@@ -298,12 +299,12 @@ def _follow(scen: Scenario, keys: Keys, sink: Any, session: Any, stop: threading
                 key, payload = queue.popleft()
                 if key == WORLD_UP:
                     view.world_up()
-                    down_since = None
+                    loss.back()
                     continue
                 if key == WORLD_DOWN:
                     if view.prev is not None and view.prev.final:  # the run's own end
                         done.set()
-                    down_since = time.monotonic()
+                    loss.lost(time.monotonic())
                     continue
                 view.dispatch(key, payload)
                 if key == keys.world_control:
@@ -312,8 +313,7 @@ def _follow(scen: Scenario, keys: Keys, sink: Any, session: Any, stop: threading
                             done.set()
                     except WireError:
                         pass
-            if down_since is not None and not done.is_set() \
-                    and time.monotonic() - down_since > world_loss_timeout:
+            if not done.is_set() and loss.gone(time.monotonic()):
                 print(f"driftswarm viz: warning: the world disappeared and did not return "
                       f"within {world_loss_timeout:g} s; ending", file=sys.stderr, flush=True)
                 done.set()
