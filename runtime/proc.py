@@ -201,18 +201,22 @@ def _hard_exit_watchdog(stop: threading.Event, after: float,
     wfd.setblocking(False)
     signal.set_wakeup_fd(wfd.fileno(), warn_on_full_buffer=False)
     wanted = {int(signal.SIGINT), int(signal.SIGTERM)}
-    counting = threading.Event()
+    fault_fd = _fault_fd()
 
     def watch() -> None:
         while True:
             data = rfd.recv(64)
-            if not data or _QUIT in data:
-                return  # the process is ending by itself
-            if wanted & set(data):
+            if not data:
+                return
+            if wanted & set(data):  # before _QUIT: a signal just before the exit counts
                 break
+            if _QUIT in data:
+                return  # the process is ending by itself
         stop.set()
-        counting.set()
-        faulthandler.dump_traceback_later(after + NATIVE_EXIT_S, exit=True)
+        try:
+            faulthandler.dump_traceback_later(after + NATIVE_EXIT_S, exit=True, file=fault_fd)
+        except (OSError, ValueError, RuntimeError):
+            pass  # without the last resort, the hard exit below still comes
         time.sleep(after)
         try:
             if before is not None:
@@ -226,19 +230,29 @@ def _hard_exit_watchdog(stop: threading.Event, after: float,
 
     def disarm() -> None:
         """At a normal exit: end the watchdog thread before the interpreter finalizes (a
-        thread still blocked in ``recv`` then kept a viewer from exiting). One counting
-        down after a signal is left to count: the exit goes on without waiting for it,
+        thread still blocked in ``recv`` then kept a viewer from exiting). After a
+        signal (``stop`` is set by its handler before any exit), the watchdog counts
+        down, or will once it reads the signal: the exit goes on without waiting for it,
         and the hard exit still comes if the rest of the exit hangs."""
-        if counting.is_set():
-            return
         try:
             signal.set_wakeup_fd(-1)
             wfd.send(bytes([_QUIT]))
         except (OSError, ValueError):
             return
-        thread.join(timeout=0.5)
+        if not stop.is_set():
+            thread.join(timeout=0.5)
 
     atexit.register(disarm)
+
+
+def _fault_fd() -> int:
+    """A descriptor of this process's stderr for faulthandler, duplicated now (it needs a
+    real descriptor, and ``sys.stderr`` may be replaced, closed or have none); one on
+    the null device if there is no stderr."""
+    try:
+        return os.dup(2)
+    except OSError:
+        return os.open(os.devnull, os.O_WRONLY)
 
 
 NATIVE_EXIT_S = 0.5

@@ -279,14 +279,17 @@ atexit.register(lambda: (print(f"{time.monotonic() - ended[0]:.3f}", flush=True)
 stop = stop_on_signals(hard_exit_after=2.0)  # its clean-up runs before the one above
 os.kill(os.getpid(), signal.SIGTERM)
 stop.wait(10)
-time.sleep(0.1)  # the watchdog counting down
+if sys.argv[2] == "later":
+    time.sleep(0.1)  # the watchdog counting down; else it may not have read the signal yet
 ended.append(time.monotonic())
 """
 
 
 HOLDING_THE_GIL = """
-import ctypes, os, signal, time
+import ctypes, os, signal, sys, time
 from driftswarm.runtime.proc import stop_on_signals
+if sys.argv[1] == "no-stderr":
+    os.close(2)
 stop = stop_on_signals(hard_exit_after=1.0)
 os.kill(os.getpid(), signal.SIGTERM)
 stop.wait(10)
@@ -295,24 +298,28 @@ ctypes.PyDLL(None).sleep(30)  # native code that keeps the GIL (PyDLL does not r
 """
 
 
-def test_native_code_holding_the_gil_does_not_outlast_the_hard_exit() -> None:
+@pytest.mark.parametrize("stderr", ["stderr", "no-stderr"])
+def test_native_code_holding_the_gil_does_not_outlast_the_hard_exit(stderr: str) -> None:
     """The watchdog cannot run while native code holds the GIL: the process still ends,
-    0.5 s after the hard exit was due, and says where every thread was."""
+    0.5 s after the hard exit was due, and says where every thread was (or, its stderr
+    closed, ends all the same)."""
     t0 = time.monotonic()
-    p = subprocess.run([sys.executable, "-c", HOLDING_THE_GIL], capture_output=True,
+    p = subprocess.run([sys.executable, "-c", HOLDING_THE_GIL, stderr], capture_output=True,
                        text=True, timeout=60, cwd=ROOT)
     took = time.monotonic() - t0
     assert p.returncode == 1 and took < 20, (p.returncode, took, p.stderr)
-    assert "Timeout" in p.stderr and "most recent call first" in p.stderr, p.stderr
+    if stderr == "stderr":
+        assert "Timeout" in p.stderr and "most recent call first" in p.stderr, p.stderr
 
 
+@pytest.mark.parametrize("when", ["later", "at-once"])
 @pytest.mark.parametrize("then", ["then-end", "then-hang"])
-def test_an_exit_after_a_signal_does_not_wait_for_the_hard_exit(then: str) -> None:
+def test_an_exit_after_a_signal_does_not_wait_for_the_hard_exit(then: str, when: str) -> None:
     """A command that ends by itself after SIGTERM goes through its exit at once (the
     watchdog's countdown holds nothing up); one whose exit then hangs still ends at the
-    hard exit, with 130."""
+    hard exit, with 130, also when it ended before the watchdog read the signal."""
     t0 = time.monotonic()
-    p = subprocess.run([sys.executable, "-c", ENDING_AFTER_A_SIGNAL, then],
+    p = subprocess.run([sys.executable, "-c", ENDING_AFTER_A_SIGNAL, then, when],
                        capture_output=True, text=True, timeout=30, cwd=ROOT)
     took = time.monotonic() - t0
     waited = float(p.stdout.split()[0])
