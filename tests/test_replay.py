@@ -416,11 +416,13 @@ class HeldSink(NullSink):
         self.release.wait(30)
 
 
-def test_an_overloaded_live_viewer_keeps_the_worlds_markers(
-        monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("end", ["token", "control"])
+def test_an_overloaded_live_viewer_keeps_the_runs_end(end: str,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     """The logging thread falls behind: the samples past the queue's bound are dropped and
-    counted, and the world's token going away after the final state, queued before a
-    flood, still ends the viewer (a marker pushed out of the queue left it waiting)."""
+    counted, and the run's end still ends the viewer: the world's token going away after
+    the final state, queued before a flood (a marker pushed out of the queue left it
+    waiting), or the world's stop after the flood (a control dropped as it came would)."""
     monkeypatch.setattr(view_module, "QUEUE_MAX", 50)
     bus, sink = LiveBus(), HeldSink()
     out: dict[str, Any] = {}
@@ -438,16 +440,20 @@ def test_an_overloaded_live_viewer_keeps_the_worlds_markers(
     bus.on_sample(state(0))
     assert sink.entered.wait(10)  # the logging thread holds on to state 0: the queue is empty
     for k in (1, 2):
-        bus.on_sample(state(k, final=k == 2))
-    bus.world(up=False)  # the run's end
-    for _ in range(200):  # a flood behind it
+        bus.on_sample(state(k, final=end == "token" and k == 2))
+    if end == "token":
+        bus.world(up=False)  # the run's end
+    for _ in range(200):  # a flood
         bus.on_sample(state(1))
+    if end == "control":
+        bus.on_sample(FakeSample(KEYS.world_control, encode(Control(RUN, "stop", 0.02, "done",
+                                                                    seq=1))))
     sink.release.set()
     t.join(timeout=10)
-    assert not t.is_alive(), "the viewer missed the world's end"
+    assert not t.is_alive(), "the viewer missed the run's end"
     view = out["view"]
     assert view.logged == 3
-    queued = 50 - 3  # of the flood: the bound, less states 1 and 2 and the marker
+    queued = 50 - (3 if end == "token" else 2)  # of the flood: the bound, less what came first
     assert view.dropped["overload"] == 200 - queued, view.dropped
     assert view.dropped["replay"] == queued  # the flood's states that were taken
 

@@ -28,6 +28,7 @@ is stopped.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import subprocess
@@ -313,6 +314,8 @@ class WebServer:
         while not self._up.wait(START_POLL_S if stop is not None else SERVER_START_S):
             if stop is not None and stop.is_set():
                 self.proc.kill()
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    self.proc.wait(STOP_S)  # reaped
                 _SERVERS.discard(self)
                 raise Stopped
             if time.monotonic() > deadline:

@@ -12,6 +12,7 @@ a state not newer than the last one shown (``replay``).
 from __future__ import annotations
 
 import collections
+import itertools
 import sys
 import threading
 import time
@@ -46,7 +47,7 @@ DEFAULT_EVERY = 0.05
 """Simulation seconds between logged steps (downsampling)."""
 QUEUE_MAX = 20_000
 """Samples the live view holds for its logging thread; beyond, new samples are dropped and
-counted (``overload``), and the world's token markers are always kept."""
+counted (``overload``), except the world's controls and token markers (the run's end)."""
 
 SERIES_MAX = 64
 """Above this many agents the command-norm and data-age plots show the swarm's minimum,
@@ -269,19 +270,20 @@ def _follow(scen: Scenario, keys: Keys, sink: Any, session: Any, stop: threading
     """Log the run's messages into ``sink`` until the world stops the run, its token is
     gone after the final state or for ``world_loss_timeout`` s, or ``stop``; returns the
     view (for its counters). Samples beyond ``QUEUE_MAX`` waiting are dropped and counted
-    in ``view.dropped["overload"]``; the world's token markers are never dropped (a lost
-    one would hide the run's end, or a replacement world)."""
+    in ``view.dropped["overload"]``; the world's controls and token markers never are (a
+    lost one would hide the run's end, or a replacement world)."""
     view = SwarmView(scen, keys.run, sink, every)
     queue: collections.deque[tuple[str, bytes]] = collections.deque()
-    overload = [0]  # counted by the sample callback alone
+    overload = itertools.count()  # next() is atomic: callbacks may run on several threads
     ready = threading.Event()
     done = threading.Event()
 
     def on_sample(sample: Any) -> None:
-        if len(queue) >= QUEUE_MAX:
-            overload[0] += 1
+        key = str(sample.key_expr)
+        if len(queue) >= QUEUE_MAX and key != keys.world_control:
+            next(overload)
             return
-        queue.append((str(sample.key_expr), sample.payload.to_bytes()))
+        queue.append((key, sample.payload.to_bytes()))
         ready.set()
 
     def on_world(sample: Any) -> None:  # in order with the samples: through the queue
@@ -336,6 +338,7 @@ def _follow(scen: Scenario, keys: Keys, sink: Any, session: Any, stop: threading
         world_sub.undeclare()
         sub.undeclare()
         sink.close()
-    if overload[0]:
-        view.dropped["overload"] += overload[0]
+    dropped = next(overload)  # the count so far (every subscription is undeclared)
+    if dropped:
+        view.dropped["overload"] += dropped
     return view
