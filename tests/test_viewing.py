@@ -387,40 +387,70 @@ def free_tcp_port() -> int:
         return int(s.getsockname()[1])
 
 
+@contextlib.contextmanager
+def silent_router() -> Iterator[tuple[str, threading.Event]]:
+    """A TCP listener that accepts and never answers: a process joining it is inside its
+    attempt (Zenoh's handshake waits) from the moment the returned event is set, its
+    first connection accepted. Yields (endpoint, that event)."""
+    accepted = threading.Event()
+    held: list[socket.socket] = []
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(16)
+
+        def accept() -> None:
+            with contextlib.suppress(OSError):  # the listener closed
+                while True:
+                    held.append(srv.accept()[0])
+                    accepted.set()
+
+        threading.Thread(target=accept, daemon=True).start()
+        try:
+            yield f"tcp/127.0.0.1:{srv.getsockname()[1]}", accepted
+        finally:
+            for conn in held:
+                conn.close()
+            with contextlib.suppress(OSError):
+                srv.shutdown(socket.SHUT_RDWR)
+
+
 @pytest.mark.multiprocess
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 @pytest.mark.parametrize("state", ["joining", "server-starting"])
 def test_live_viz_ends_within_2_s_of_a_signal(fake_rerun: Path, sig: int, state: str) -> None:
-    """``driftswarm viz`` waiting to join a network nobody is on, or (a peer on its own
-    port) waiting for a web server that never starts: ends within 2 s either way."""
+    """``driftswarm viz`` in the middle of an attempt to join a router that never answers,
+    or (a peer on its own port) waiting for a web server that never starts: ends within
+    2 s either way."""
     token = fake_rerun.stem
-    port = free_tcp_port()
-    bus = (["--connect", f"tcp/127.0.0.1:{port}"] if state == "joining"
-           else ["--zenoh-mode", "peer", "--listen", f"tcp/127.0.0.1:{port}"])
-    argv = [DRIFTSWARM, "viz", "--scenario", SQUARE, "--run-id", token, *bus, "--web"]
-    with started(argv, headless_env(RERUN_CLI_PATH=str(fake_rerun)), token) as p:
-        if state == "joining":
-            p.wait_line("waiting for the zenoh network", 60)
-        else:
-            wait_for(lambda: bool(pids_with(str(fake_rerun))), 60, "the stuck server")
-        took = p.signal_and_time(sig)
-        assert took < SIGNAL_DEADLINE_S, (took, "".join(p.lines)[-2000:])
-        wait_for(lambda: not pids_with(str(fake_rerun)), 2.0, "the stuck server to be gone")
+    with silent_router() as (ep, accepted):
+        bus = (["--connect", ep] if state == "joining"
+               else ["--zenoh-mode", "peer", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"])
+        argv = [DRIFTSWARM, "viz", "--scenario", SQUARE, "--run-id", token, *bus, "--web"]
+        with started(argv, headless_env(RERUN_CLI_PATH=str(fake_rerun)), token) as p:
+            if state == "joining":
+                wait_for(accepted.is_set, 60, "the attempt to join")
+            else:
+                wait_for(lambda: bool(pids_with(str(fake_rerun))), 60, "the stuck server")
+            took = p.signal_and_time(sig)
+            assert took < SIGNAL_DEADLINE_S, (took, "".join(p.lines)[-2000:])
+            wait_for(lambda: not pids_with(str(fake_rerun)), 2.0, "the stuck server to be gone")
 
 
 @pytest.mark.multiprocess
 @pytest.mark.parametrize(("role", "sig"), [("agent", signal.SIGTERM), ("inject", signal.SIGINT)])
-def test_a_process_joining_a_network_nobody_is_on_ends_on_a_signal(role: str, sig: int) -> None:
+def test_a_process_joining_a_router_that_never_answers_ends_on_a_signal(role: str,
+                                                                      sig: int) -> None:
     """An agent (a role: SIGTERM or SIGINT sets its stop event) and a tool (Ctrl-C as
-    KeyboardInterrupt), each in the middle of an attempt to join (attempts last 10 s), end
-    within 2 s of the signal with exit code 130, not at the attempt's end or the connect
-    timeout's. (A tool leaves SIGTERM to its default action, which ends it at once.)"""
+    KeyboardInterrupt), each in the middle of an attempt to join (attempts last 10 s;
+    Zenoh's handshake waits for an answer that never comes), end within 2 s of the
+    signal with exit code 130, not at the attempt's end or the connect timeout's. (A
+    tool leaves SIGTERM to its default action, which ends it at once.)"""
     token = fresh_run_id(f"join{role}")
-    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     argv = {"agent": [DRIFTSWARM, "agent", "--scenario", SQUARE, "--id", "1"],
             "inject": [DRIFTSWARM, "inject", "--agent", "1", "--kind", "freeze"]}[role]
-    with started([*argv, "--run-id", token, "--connect", ep], headless_env(), token) as p:
-        p.wait_line("waiting for the zenoh network", 60)  # 5 s into a 10 s attempt
+    with silent_router() as (ep, accepted), \
+            started([*argv, "--run-id", token, "--connect", ep], headless_env(), token) as p:
+        wait_for(accepted.is_set, 60, "the attempt to join")
         took = p.signal_and_time(sig)
         assert took < SIGNAL_DEADLINE_S, (took, "".join(p.lines)[-2000:])
         assert p.proc.returncode == 130, "".join(p.lines)[-2000:]
