@@ -8,12 +8,15 @@ at import time import it from there).
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
 import signal
 import subprocess
 import sys
+import tempfile
+import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -21,8 +24,11 @@ import pytest
 
 from tests.procs import ROOT, ProcessGroup, fresh_run_id, run_cli
 
+MYPY_RESULT = "DRIFTSWARM_TEST_MYPY_RESULT"
+"""Environment variable naming the file where the session's mypy leaves its verdict (set
+by :func:`pytest_sessionstart`; xdist workers inherit it)."""
 MYPY = pytest.StashKey["subprocess.Popen[str]"]()
-"""The session's mypy process, started at collection when ``test_mypy`` will run."""
+"""The session's mypy process (:func:`pytest_sessionstart`)."""
 
 
 def tool(name: str) -> str:
@@ -69,25 +75,53 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
                1 if it.get_closest_marker("multiprocess") else 2)
 
 
-def pytest_collection_finish(session: pytest.Session) -> None:
-    """Start mypy as soon as the tests are collected, when ``test_lint.py::test_mypy`` is
-    among them: it checks the tree on the other core while the tests before it run, and
-    ``test_mypy`` takes its verdict. Not in an xdist worker: every worker collects every
-    test, and the workers keep both cores busy; there ``test_mypy`` runs mypy itself."""
-    in_worker = "PYTEST_XDIST_WORKER" in os.environ
-    if not in_worker and any(item.nodeid.endswith("test_lint.py::test_mypy")
-                             for item in session.items):
-        session.config.stash[MYPY] = subprocess.Popen(
-            [tool("mypy")], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-            text=True, start_new_session=True)
+def _may_run_mypy(config: pytest.Config) -> bool:
+    """Whether this session's selection can include ``test_lint.py::test_mypy``: no
+    ``-k``, a ``-m`` that keeps unmarked tests (it starts with ``not``), and the whole
+    suite or that file among the paths asked for."""
+    if config.option.keyword or (config.option.markexpr
+                                 and not config.option.markexpr.strip().startswith("not")):
+        return False
+    lint = ROOT / "tests" / "test_lint.py"
+    for arg in config.args:
+        path = (Path(config.invocation_params.dir) / arg.split("::", 1)[0]).resolve()
+        if path == lint.resolve() or path in lint.resolve().parents:
+            return True
+    return False
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Start mypy as the session starts, when ``test_mypy`` may run: it checks the tree
+    on whatever core is idle while the tests run, and ``test_mypy`` (in whichever xdist
+    worker) takes its verdict from the file :data:`MYPY_RESULT` names. In the controller
+    of an xdist run (or a run without xdist), not in its workers."""
+    if "PYTEST_XDIST_WORKER" in os.environ or not _may_run_mypy(session.config):
+        return
+    result = Path(tempfile.mkdtemp(prefix="driftswarm-mypy-")) / "verdict.json"
+    proc = subprocess.Popen([tool("mypy")], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    session.config.stash[MYPY] = proc
+
+    def verdict() -> None:
+        out, _ = proc.communicate()
+        part = result.with_suffix(".part")
+        part.write_text(json.dumps({"returncode": proc.returncode, "output": out}))
+        os.replace(part, result)  # whole, or not there
+
+    threading.Thread(target=verdict, name="mypy", daemon=True).start()
+    os.environ[MYPY_RESULT] = str(result)
 
 
 def pytest_sessionfinish(session: pytest.Session) -> None:
-    """A mypy still running (its test deselected by -x, say) is killed with its group."""
+    """The session's mypy, still running (its test deselected, say), is killed with its
+    group; its verdict's directory is removed."""
     proc = session.config.stash.get(MYPY, None)
-    if proc is not None and proc.poll() is None:
+    if proc is None:
+        return
+    if proc.poll() is None:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
+    shutil.rmtree(Path(os.environ.pop(MYPY_RESULT)).parent, ignore_errors=True)
 
 
 @pytest.fixture

@@ -1,11 +1,12 @@
 """ruff and mypy, as configured in pyproject.toml, pass on the tree."""
 
+import json
+import os
 import subprocess
+from pathlib import Path
 
-import pytest
-
-from tests.conftest import MYPY, tool
-from tests.procs import ROOT
+from tests.conftest import MYPY_RESULT, tool
+from tests.procs import ROOT, wait_for
 
 
 def test_ruff() -> None:
@@ -14,14 +15,15 @@ def test_ruff() -> None:
     assert res.returncode == 0, res.stdout + res.stderr
 
 
-def test_mypy(request: pytest.FixtureRequest) -> None:
-    """mypy's verdict: from the run :func:`tests.conftest.pytest_collection_finish`
-    started at collection, or (the test run on its own some other way) one run here."""
-    proc = request.config.stash.get(MYPY, None)
-    if proc is None:
+def test_mypy() -> None:
+    """mypy's verdict: from the run :func:`tests.conftest.pytest_sessionstart` started,
+    or (that run not started: the test picked by ``-k``, say) one run here."""
+    result = os.environ.get(MYPY_RESULT)
+    if result is None:
         res = subprocess.run([tool("mypy")], cwd=ROOT, capture_output=True, text=True,
                              timeout=600)
         assert res.returncode == 0, res.stdout + res.stderr
         return
-    out, _ = proc.communicate(timeout=600)
-    assert proc.returncode == 0, out
+    wait_for(Path(result).exists, 600, "the session's mypy")
+    verdict = json.loads(Path(result).read_text())
+    assert verdict["returncode"] == 0, verdict["output"]
