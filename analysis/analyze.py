@@ -491,8 +491,9 @@ def _analyze(run: RunData) -> Analysis:
     results: list[SegmentResult] = []
     if faults or down:
         for seg in segments(scen, faults, float(t[-1]), down):
-            k0 = int(np.searchsorted(t, seg.start - 1e-9))
-            sp = predict_segment(model, scen, seg, pos[min(k0, len(t) - 1)])
+            k0 = min(int(np.searchsorted(t, seg.start - 1e-9)), len(t) - 1)
+            vel = None if run.body_velocities is None else run.body_velocities[k0]
+            sp = predict_segment(model, scen, seg, pos[k0], vel)
             results.append(compare_segment(run, sp))
     last = next((s for s in reversed(results) if s.measured is not None), None)
     if last is not None:

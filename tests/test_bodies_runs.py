@@ -288,3 +288,31 @@ def load_run_unlimited(tmp_path: Path, run_id: str) -> RunData:
     path.write_text(UNI.read_text() + HEADING_STEP)
     return lockstep(tmp_path / "free", run_id + "-free", path, "--duration", "6",
                     "--agents-per-process", "3")
+
+
+def test_two_crashed_tracking_bodies_settle_where_analyze_predicts(tmp_path: Path,
+                                                                   run_id: str) -> None:
+    """Agents 1 and 4 of a velocity-tracking swarm crash at t = 10 s: two pinned roots,
+    carried on by their inner loops for a while. A priori the segment after the crash
+    has no shape; analyze, from the recorded positions and inner-loop velocities at the
+    crash, predicts the one the run settles into. (Measured here 8e-6 relative; 1e-3
+    leaves room for the commands held over each tick, which the continuous-time rest
+    places do not model.)"""
+    from tests.test_body_segments import scenario_text
+
+    faults = "".join(f'[[faults]]\nagent = {a}\nkind = "crash"\nat = 10.0\n' for a in (1, 4))
+    path = tmp_path / "crash2.toml"
+    path.write_text(scenario_text('model = "velocity_tracking"\ngain = 5.0', faults)
+                    .replace("duration = 60.0", "duration = 40.0"))
+    a_priori = predict(parse_scenario(path.read_text())).segments
+    assert a_priori is not None and a_priori[1].relative_positions is None
+    res = run_cli(["run", str(path), "--run-id", run_id, "--out", str(tmp_path)], run_id,
+                  timeout=240)
+    assert res.returncode == 0, res.stderr[-2000:]
+    run = load_run(tmp_path / run_id)
+    assert run.body_velocities is not None
+    after = analyze(run).to_json()["segments"][1]
+    assert after["predicted"]["start"] == 10.0
+    assert after["predicted"].get("relative_positions") is not None, after["predicted"]
+    assert after["measured"]["settled"], after["measured"]
+    assert after["measured"]["shape_error_relative"] < 1e-3, after["measured"]

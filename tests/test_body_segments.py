@@ -238,6 +238,41 @@ def test_a_gain_fault_decides_the_segments_after_it(new: float) -> None:
     np.testing.assert_allclose(p[tails] - p[heads], seg.relative_positions, atol=1e-6)
 
 
+def test_two_crashed_tracking_bodies_rest_where_their_velocities_take_them() -> None:
+    """Agents 1 and 4 crash (``missing_command = "zero"``): two pinned roots, whose inner
+    loops go on carrying them for a while. Given the positions and the inner-loop
+    velocities at the crash, the segment's shape is where the exact solution of the
+    hand-built augmented system from that state settles (1e-6); given the positions
+    alone it is null, with the note, and the rest places differ from the positions."""
+    from driftswarm.theory.model import build_model
+    from driftswarm.theory.segments import Segment, predict_segment
+
+    gains = np.array([5.0, 5.0, 5.0, 5.0])
+    scen = parse_scenario(scenario_text('model = "velocity_tracking"\ngain = 5.0', ""))
+    seg = Segment(10.0, 1e9, [], {1, 4})
+    rng = np.random.default_rng(7)
+    p0 = REFS + rng.normal(0, 1.0, (4, 2))
+    v0 = rng.normal(0, 2.0, (4, 2))
+    pred = predict_segment(build_model(scen), scen, seg, p0, v0)
+    a, c = hand_law(set(), frozenset({0, 3}))
+    f = augmented(a, gains)
+    g = np.concatenate([np.zeros(8), np.repeat(gains, 2) * c])
+    big = np.zeros((17, 17))
+    big[:16, :16], big[:16, 16] = f, g
+    x = sla.expm(big * 600.0) @ np.concatenate([p0.ravel(), v0.ravel(), [1.0]])
+    p, v = x[:8].reshape(4, 2), x[8:16].reshape(4, 2)
+    np.testing.assert_allclose(v, 0.0, atol=1e-9)  # it has settled
+    tails = np.array([t - 1 for t, _ in EDGES])
+    heads = np.array([h - 1 for _, h in EDGES])
+    assert pred.velocity is not None and pred.relative_positions is not None, pred.notes
+    np.testing.assert_allclose(pred.velocity, [0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(pred.relative_positions, p[tails] - p[heads], atol=1e-6)
+    np.testing.assert_allclose(p[[0, 3]], p0[[0, 3]] + v0[[0, 3]] / 5.0, atol=1e-9)
+    blind = predict_segment(build_model(scen), scen, seg, p0)
+    assert blind.relative_positions is None
+    assert any("inner-loop velocities then are not known" in x for x in blind.notes)
+
+
 # --- live body faults reach the world's bodies --------------------------------------
 
 def test_a_live_gain_fault_reaches_the_worlds_bodies(tmp_path: Path) -> None:

@@ -48,6 +48,7 @@ from driftswarm.theory.body_loops import LIMITS_NOTE, TrackingVerdict, tracking_
 from driftswarm.theory.condensation import Decomposition, decompose
 from driftswarm.theory.local import LocalLaw, closed_loop_from_laws, faulted_law, local_laws
 from driftswarm.theory.model import Model
+from driftswarm.theory.system import LinearSwarm
 
 FloatArray = NDArray[np.float64]
 
@@ -385,7 +386,8 @@ class SegmentPrediction:
 
 
 def predict_segment(model: Model, scen: Scenario, seg: Segment,
-                    anchored_positions: FloatArray | None = None) -> SegmentPrediction:
+                    anchored_positions: FloatArray | None = None,
+                    body_velocities: FloatArray | None = None) -> SegmentPrediction:
     """The prediction of one segment, by one decomposition of its sensing digraph
     (:func:`~driftswarm.theory.condensation.decompose`).
 
@@ -399,6 +401,12 @@ def predict_segment(model: Model, scen: Scenario, seg: Segment,
         roots are (an anchored body's position, a drifting root's asymptote), so that a
         group with several roots (several pinned bodies, say) has a known shape; one
         root's group does not depend on them.
+    body_velocities : ndarray, shape (n, m), optional
+        Inner-loop velocities at the segment start (units / s; a recording's; rows of
+        bodies without an inner loop are ignored). With velocity-tracking bodies the
+        roots keep moving after the start, and the places that fix the shape are
+        :func:`tracking_rest_positions`; without these velocities a group with several
+        roots has no predicted shape.
     """
     n, m = scen.n, scen.dim
     laws, pinned, leaders, notes = segment_laws(model, scen, seg)
@@ -418,10 +426,15 @@ def predict_segment(model: Model, scen: Scenario, seg: Segment,
         if bodies is not None else np.zeros(n, dtype=bool)
     if tracking.any() and anchored_positions is not None:
         # inner loops keep moving the bodies after the segment starts: where several
-        # roots come to rest is not where they were
-        anchored_positions = None
-        shown.append("velocity-tracking bodies keep moving after the segment start: a "
-                     "group with several roots has no predicted shape")
+        # roots come to rest is not where they were, but where their velocities take them
+        rest = None if body_velocities is None else tracking_rest_positions(
+            system, anchored_positions, body_velocities, segment_gains(model, scen, seg),
+            tracking)
+        if rest is None:
+            shown.append("velocity-tracking bodies keep moving after the segment start and "
+                         "their inner-loop velocities then are not known: a group with "
+                         "several roots has no predicted shape")
+        anchored_positions = rest
     dec = decompose(system, anchored_positions)
     ids = scen.ids
     spectrum = SegmentSpectrum.of(dec, ids)
@@ -461,6 +474,53 @@ def predict_segment(model: Model, scen: Scenario, seg: Segment,
                                  shape=g.shape, groups=groups)
     return SegmentPrediction(**head, notes=shown, predicted=True,  # type: ignore[arg-type]
                              spectrum=spectrum, groups=groups, torn=torn)
+
+
+def tracking_rest_positions(system: LinearSwarm, positions: FloatArray,
+                            velocities: FloatArray, gains: FloatArray,
+                            tracking: NDArray[np.bool_]) -> FloatArray | None:
+    """The positions a first-order closed loop would start from to end where the
+    velocity-tracking one does: ``p_i + (v_i - v̄_i) / k_i`` on tracking rows, ``p_i``
+    elsewhere.
+
+    With ``ṗ = v`` and ``v̇ = K (A p + c - v)`` (``K`` the inner-loop gains), a closed
+    component's left null vectors ``w`` of ``A`` keep ``w (p + K⁻¹ v) - (w c) t``
+    constant, as the first-order loop keeps ``w p - (w c) t``. Once the inner loops
+    have settled, ``v`` is the component's drift ``v̄``; so the tracking loop's asymptote
+    is the first-order one from ``p + K⁻¹ (v - v̄)``. A pinned body (``v̄ = 0``) comes to
+    rest at ``p + v / k``.
+
+    Parameters
+    ----------
+    system : LinearSwarm
+        The segment's first-order closed loop (n agents, dimension m).
+    positions, velocities : ndarray, shape (n, m)
+        Positions (units) and inner-loop velocities (units / s) at the segment start.
+    gains : ndarray, shape (n,)
+        Inner-loop gains (1/s).
+    tracking : ndarray of bool, shape (n,)
+        Rows of velocity-tracking bodies.
+
+    Returns
+    -------
+    ndarray, shape (n, m), or None
+        Rows without a steady drift (torn agents, a root with more zero modes than its
+        translations) keep their positions: they fix no steady place. None where a
+        tracking row with a drift has no finite velocity or no positive gain.
+    """
+    n, m = system.n, system.m
+    p = np.asarray(positions, dtype=np.float64).reshape(n, m)
+    v = np.asarray(velocities, dtype=np.float64).reshape(n, m)
+    drift = np.full((n, m), np.nan)
+    for g in decompose(system).groups:
+        drift[g.agents] = np.asarray(g.velocity, dtype=np.float64)
+    k = np.asarray(gains, dtype=np.float64)
+    rows = np.flatnonzero(tracking & np.all(np.isfinite(drift), axis=1))
+    if not (np.all(np.isfinite(v[rows])) and np.all(k[rows] > 0)):
+        return None
+    out = p.copy()
+    out[rows] += (v[rows] - drift[rows]) / k[rows, None]
+    return out
 
 
 def _notes(groups: list[GroupPrediction], torn: list[int],
