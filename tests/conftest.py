@@ -19,6 +19,7 @@ import tempfile
 import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -27,8 +28,8 @@ from tests.procs import ROOT, ProcessGroup, fresh_run_id, run_cli
 MYPY_RESULT = "DRIFTSWARM_TEST_MYPY_RESULT"
 """Environment variable naming the file where the session's mypy leaves its verdict (set
 by :func:`pytest_sessionstart`; xdist workers inherit it)."""
-MYPY = pytest.StashKey["subprocess.Popen[str]"]()
-"""The session's mypy process (:func:`pytest_sessionstart`)."""
+MYPY = pytest.StashKey[tuple["subprocess.Popen[str]", threading.Thread]]()
+"""The session's mypy process and the thread that leaves its verdict (:func:`_start_mypy`)."""
 
 
 def tool(name: str) -> str:
@@ -75,53 +76,78 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
                1 if it.get_closest_marker("multiprocess") else 2)
 
 
-def _may_run_mypy(config: pytest.Config) -> bool:
-    """Whether this session's selection can include ``test_lint.py::test_mypy``: no
-    ``-k``, a ``-m`` that keeps unmarked tests (it starts with ``not``), and the whole
-    suite or that file among the paths asked for."""
-    if config.option.keyword or (config.option.markexpr
-                                 and not config.option.markexpr.strip().startswith("not")):
-        return False
-    lint = ROOT / "tests" / "test_lint.py"
-    for arg in config.args:
-        path = (Path(config.invocation_params.dir) / arg.split("::", 1)[0]).resolve()
-        if path == lint.resolve() or path in lint.resolve().parents:
-            return True
-    return False
+MYPY_TEST = "tests/test_lint.py::test_mypy"
 
 
 def pytest_sessionstart(session: pytest.Session) -> None:
-    """Start mypy as the session starts, when ``test_mypy`` may run: it checks the tree
-    on whatever core is idle while the tests run, and ``test_mypy`` (in whichever xdist
-    worker) takes its verdict from the file :data:`MYPY_RESULT` names. In the controller
-    of an xdist run (or a run without xdist), not in its workers."""
-    if "PYTEST_XDIST_WORKER" in os.environ or not _may_run_mypy(session.config):
+    """In the controller of an xdist run (or a run without xdist): name the file where
+    the session's mypy will leave its verdict, in :data:`MYPY_RESULT` (the workers
+    inherit it)."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        os.environ[MYPY_RESULT] = str(Path(tempfile.mkdtemp(prefix="driftswarm-mypy-"))
+                                      / "verdict.json")
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """Without xdist: start mypy once the tests are collected, if ``test_mypy`` is among
+    them (xdist workers collect too; their controller starts it)."""
+    if "PYTEST_XDIST_WORKER" not in os.environ and \
+            any(item.nodeid == MYPY_TEST for item in session.items):
+        _start_mypy(session.config)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_node_collection_finished(node: Any, ids: list[str]) -> None:
+    """In the xdist controller: start mypy when a worker's selection holds ``test_mypy``
+    (before any test is handed out)."""
+    if MYPY_TEST in ids:
+        _start_mypy(node.config)
+
+
+def _start_mypy(config: pytest.Config) -> None:
+    """Start the session's mypy (once): it checks the tree on whatever core is idle while
+    the tests run, and ``test_mypy``, in whichever worker, reads the verdict it leaves
+    whole in the file :data:`MYPY_RESULT` names (a mypy that cannot start leaves that
+    as its verdict)."""
+    if MYPY in config.stash or config.option.collectonly:
         return
-    result = Path(tempfile.mkdtemp(prefix="driftswarm-mypy-")) / "verdict.json"
-    proc = subprocess.Popen([tool("mypy")], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
-    session.config.stash[MYPY] = proc
+    result = Path(os.environ[MYPY_RESULT])
+
+    def leave(returncode: int, output: str) -> None:
+        part = result.with_suffix(".part")
+        part.write_text(json.dumps({"returncode": returncode, "output": output}))
+        os.replace(part, result)  # whole, or not there
+
+    try:
+        proc = subprocess.Popen([tool("mypy")], cwd=ROOT, stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    except OSError as exc:
+        leave(-1, f"mypy did not start: {exc}")
+        return
 
     def verdict() -> None:
         out, _ = proc.communicate()
-        part = result.with_suffix(".part")
-        part.write_text(json.dumps({"returncode": proc.returncode, "output": out}))
-        os.replace(part, result)  # whole, or not there
+        leave(proc.returncode, out)
 
-    threading.Thread(target=verdict, name="mypy", daemon=True).start()
-    os.environ[MYPY_RESULT] = str(result)
+    thread = threading.Thread(target=verdict, name="mypy", daemon=True)
+    thread.start()
+    config.stash[MYPY] = (proc, thread)
 
 
 def pytest_sessionfinish(session: pytest.Session) -> None:
     """The session's mypy, still running (its test deselected, say), is killed with its
-    group; its verdict's directory is removed."""
-    proc = session.config.stash.get(MYPY, None)
-    if proc is None:
+    group; the directory of its verdict is removed."""
+    if "PYTEST_XDIST_WORKER" in os.environ:
         return
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-    shutil.rmtree(Path(os.environ.pop(MYPY_RESULT)).parent, ignore_errors=True)
+    started = session.config.stash.get(MYPY, None)
+    if started is not None:
+        proc, thread = started
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        thread.join(timeout=30)
+    result = os.environ.pop(MYPY_RESULT, None)
+    if result is not None:
+        shutil.rmtree(Path(result).parent, ignore_errors=True)
 
 
 @pytest.fixture

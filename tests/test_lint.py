@@ -5,6 +5,8 @@ import os
 import subprocess
 from pathlib import Path
 
+import pytest
+
 from tests.conftest import MYPY_RESULT, tool
 from tests.procs import ROOT, wait_for
 
@@ -15,9 +17,10 @@ def test_ruff() -> None:
     assert res.returncode == 0, res.stdout + res.stderr
 
 
+@pytest.mark.timeout(660)
 def test_mypy() -> None:
-    """mypy's verdict: from the run :func:`tests.conftest.pytest_sessionstart` started,
-    or (that run not started: the test picked by ``-k``, say) one run here."""
+    """mypy's verdict: from the session's run (:func:`tests.conftest._start_mypy`), or,
+    without a session that names its file (this test run some other way), one run here."""
     result = os.environ.get(MYPY_RESULT)
     if result is None:
         res = subprocess.run([tool("mypy")], cwd=ROOT, capture_output=True, text=True,
