@@ -404,14 +404,16 @@ def silent_router() -> Iterator[tuple[str, threading.Event]]:
                     held.append(srv.accept()[0])
                     accepted.set()
 
-        threading.Thread(target=accept, daemon=True).start()
+        thread = threading.Thread(target=accept, daemon=True)
+        thread.start()
         try:
             yield f"tcp/127.0.0.1:{srv.getsockname()[1]}", accepted
         finally:
+            with contextlib.suppress(OSError):
+                srv.shutdown(socket.SHUT_RDWR)  # wakes the accept
+            thread.join(timeout=5)
             for conn in held:
                 conn.close()
-            with contextlib.suppress(OSError):
-                srv.shutdown(socket.SHUT_RDWR)
 
 
 @pytest.mark.multiprocess
