@@ -242,8 +242,8 @@ def test_two_crashed_tracking_bodies_rest_where_their_velocities_take_them() -> 
     """Agents 1 and 4 crash (``missing_command = "zero"``): two pinned roots, whose inner
     loops go on carrying them for a while. Given the positions and the inner-loop
     velocities at the crash, the segment's shape is where the exact solution of the
-    hand-built augmented system from that state settles (1e-6); given the positions
-    alone it is null, with the note, and the rest places differ from the positions."""
+    hand-built augmented system from that state settles (1e-6), whatever the followers'
+    velocities; given the positions alone it is null, with the note."""
     from driftswarm.theory.model import build_model
     from driftswarm.theory.segments import Segment, predict_segment
 
@@ -268,6 +268,11 @@ def test_two_crashed_tracking_bodies_rest_where_their_velocities_take_them() -> 
     np.testing.assert_allclose(pred.velocity, [0.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(pred.relative_positions, p[tails] - p[heads], atol=1e-6)
     np.testing.assert_allclose(p[[0, 3]], p0[[0, 3]] + v0[[0, 3]] / 5.0, atol=1e-9)
+    followers_unknown = v0.copy()
+    followers_unknown[[1, 2]] = np.nan  # agents 2 and 3 follow: their velocities fix nothing
+    again = predict_segment(build_model(scen), scen, seg, p0, followers_unknown)
+    assert again.relative_positions is not None
+    np.testing.assert_allclose(again.relative_positions, pred.relative_positions, atol=1e-12)
     blind = predict_segment(build_model(scen), scen, seg, p0)
     assert blind.relative_positions is None
     assert any("inner-loop velocities then are not known" in x for x in blind.notes)

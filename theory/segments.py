@@ -427,15 +427,20 @@ def predict_segment(model: Model, scen: Scenario, seg: Segment,
     if tracking.any() and anchored_positions is not None:
         # inner loops keep moving the bodies after the segment starts: where several
         # roots come to rest is not where they were, but where their velocities take them
-        rest = None if body_velocities is None else tracking_rest_positions(
-            system, anchored_positions, body_velocities, segment_gains(model, scen, seg),
-            tracking)
-        if rest is None:
-            shown.append("velocity-tracking bodies keep moving after the segment start and "
-                         "their inner-loop velocities then are not known: a group with "
-                         "several roots has no predicted shape")
-        anchored_positions = rest
-    dec = decompose(system, anchored_positions)
+        # (one root's group does not depend on where it is)
+        dec = decompose(system)
+        if any(len(g.roots) > 1 for g in dec.groups):
+            rest = None if body_velocities is None else tracking_rest_positions(
+                system, anchored_positions, body_velocities,
+                segment_gains(model, scen, seg), tracking, dec)
+            if rest is None:
+                shown.append("velocity-tracking bodies keep moving after the segment start "
+                             "and their inner-loop velocities then are not known: a group "
+                             "with several roots has no predicted shape")
+            else:
+                dec = decompose(system, rest)
+    else:
+        dec = decompose(system, anchored_positions)
     ids = scen.ids
     spectrum = SegmentSpectrum.of(dec, ids)
     verdict = None
@@ -478,17 +483,19 @@ def predict_segment(model: Model, scen: Scenario, seg: Segment,
 
 def tracking_rest_positions(system: LinearSwarm, positions: FloatArray,
                             velocities: FloatArray, gains: FloatArray,
-                            tracking: NDArray[np.bool_]) -> FloatArray | None:
+                            tracking: NDArray[np.bool_],
+                            dec: Decomposition | None = None) -> FloatArray | None:
     """The positions a first-order closed loop would start from to end where the
-    velocity-tracking one does: ``p_i + (v_i - v̄_i) / k_i`` on tracking rows, ``p_i``
-    elsewhere.
+    velocity-tracking one does: ``p_i + (v_i - v̄_i) / k_i`` on the rows of tracking
+    roots, ``p_i`` elsewhere.
 
-    With ``ṗ = v`` and ``v̇ = K (A p + c - v)`` (``K`` the inner-loop gains), a closed
+    With ``ṗ = v`` and ``v̇ = K (-A p + c - v)`` (``K`` the inner-loop gains), a closed
     component's left null vectors ``w`` of ``A`` keep ``w (p + K⁻¹ v) - (w c) t``
     constant, as the first-order loop keeps ``w p - (w c) t``. Once the inner loops
     have settled, ``v`` is the component's drift ``v̄``; so the tracking loop's asymptote
     is the first-order one from ``p + K⁻¹ (v - v̄)``. A pinned body (``v̄ = 0``) comes to
-    rest at ``p + v / k``.
+    rest at ``p + v / k``. Only the roots' places are moved: they alone fix where a
+    group settles.
 
     Parameters
     ----------
@@ -500,23 +507,30 @@ def tracking_rest_positions(system: LinearSwarm, positions: FloatArray,
         Inner-loop gains (1/s).
     tracking : ndarray of bool, shape (n,)
         Rows of velocity-tracking bodies.
+    dec : Decomposition, optional
+        The system's decomposition without positions (computed if not given).
 
     Returns
     -------
     ndarray, shape (n, m), or None
-        Rows without a steady drift (torn agents, a root with more zero modes than its
-        translations) keep their positions: they fix no steady place. None where a
-        tracking row with a drift has no finite velocity or no positive gain.
+        None where a tracking root has no finite velocity, no positive gain or no
+        steady drift (more zero modes than its translations).
     """
     n, m = system.n, system.m
     p = np.asarray(positions, dtype=np.float64).reshape(n, m)
     v = np.asarray(velocities, dtype=np.float64).reshape(n, m)
+    dec = decompose(system) if dec is None else dec
     drift = np.full((n, m), np.nan)
-    for g in decompose(system).groups:
-        drift[g.agents] = np.asarray(g.velocity, dtype=np.float64)
+    is_root = np.zeros(n, dtype=bool)
+    for g in dec.groups:
+        for r in g.roots:
+            members = dec.blocks[r].agents
+            drift[members] = np.asarray(g.velocity, dtype=np.float64)
+            is_root[members] = True
     k = np.asarray(gains, dtype=np.float64)
-    rows = np.flatnonzero(tracking & np.all(np.isfinite(drift), axis=1))
-    if not (np.all(np.isfinite(v[rows])) and np.all(k[rows] > 0)):
+    rows = np.flatnonzero(tracking & is_root)
+    if not (np.all(np.isfinite(v[rows])) and np.all(np.isfinite(drift[rows]))
+            and np.all(k[rows] > 0)):
         return None
     out = p.copy()
     out[rows] += (v[rows] - drift[rows]) / k[rows, None]

@@ -9,7 +9,8 @@ bodies::
 
     u_i = c_i           if agent i is alive and its command is fresh,
           u_i(k-1) or 0 if it is alive without one (``missing_command`` hold | zero),
-          0             if it is dead (its body stays where it is);
+          0             if it is dead (an integrator stays where it is; a velocity-
+                        tracking body brakes through its inner loop);
     u   = sat(u, max_speed);   p(k+1) = step(p(k), u, dt)
 
 with ``step`` an integrator of :mod:`driftswarm.world.dynamics` (forward Euler of
@@ -463,7 +464,7 @@ class TickPolicy:
         use = snap.alive & snap.fresh & snap.has
         u[use] = snap.u[use]
         dead = ~snap.alive
-        u[dead] = 0.0  # a dead agent's body stays where it is
+        u[dead] = 0.0  # a dead agent commands nothing (a tracking body brakes to rest)
         self.dead_ticks += int(dead.sum())
         self.missing += int((snap.alive & ~use).sum())
         if self.raw_rows is None:
