@@ -344,14 +344,16 @@ class LiveBus:
         self.on_world(type("Token", (), {"kind": kind})())
 
 
-def _live_viewer(bus: LiveBus, timeout: float) -> tuple[threading.Thread, dict[str, Any]]:
-    """The live viewer's loop (:func:`~driftswarm.viz.view._follow`) on ``bus``, in a thread,
-    once it has declared its subscribers; ``out`` gets its view and the time it ended."""
+def _live_viewer(bus: LiveBus, timeout: float, sink: Any = None
+                 ) -> tuple[threading.Thread, dict[str, Any]]:
+    """The live viewer's loop (:func:`~driftswarm.viz.view._follow`) on ``bus``, logging
+    into ``sink`` (None: nothing), in a thread, once it has declared its subscribers;
+    ``out`` gets its view and the time it ended."""
     out: dict[str, Any] = {}
 
     def follow() -> None:
-        out["view"] = _follow(parse_scenario(SCENARIO), KEYS, NullSink(), bus, threading.Event(),
-                              0.0, world_loss_timeout=timeout)
+        out["view"] = _follow(parse_scenario(SCENARIO), KEYS, sink or NullSink(), bus,
+                              threading.Event(), 0.0, world_loss_timeout=timeout)
         out["ended"] = time.monotonic()
 
     t = threading.Thread(target=follow, daemon=True)
@@ -425,17 +427,7 @@ def test_an_overloaded_live_viewer_keeps_the_runs_end(end: str,
     waiting), or the world's stop after the flood (a control dropped as it came would)."""
     monkeypatch.setattr(view_module, "QUEUE_MAX", 50)
     bus, sink = LiveBus(), HeldSink()
-    out: dict[str, Any] = {}
-
-    def follow() -> None:
-        out["view"] = _follow(parse_scenario(SCENARIO), KEYS, sink, bus, threading.Event(),
-                              0.0, world_loss_timeout=60.0)
-
-    t = threading.Thread(target=follow, daemon=True)
-    t.start()
-    wait_until = time.monotonic() + 10
-    while (bus.on_sample is None or bus.on_world is None) and time.monotonic() < wait_until:
-        time.sleep(0.01)
+    t, out = _live_viewer(bus, 60.0, sink)
     bus.world(up=True)
     bus.on_sample(state(0))
     assert sink.entered.wait(10)  # the logging thread holds on to state 0: the queue is empty
