@@ -431,8 +431,8 @@ def predict_segment(model: Model, scen: Scenario, seg: Segment,
         dec = decompose(system)
         if any(len(g.roots) > 1 for g in dec.groups):
             rest = None if body_velocities is None else tracking_rest_positions(
-                system, anchored_positions, body_velocities,
-                segment_gains(model, scen, seg), tracking, dec)
+                system, dec, anchored_positions, body_velocities,
+                segment_gains(model, scen, seg), tracking)
             if rest is None:
                 shown.append("velocity-tracking bodies keep moving after the segment start "
                              "and their inner-loop velocities then are not known: a group "
@@ -481,10 +481,9 @@ def predict_segment(model: Model, scen: Scenario, seg: Segment,
                              spectrum=spectrum, groups=groups, torn=torn)
 
 
-def tracking_rest_positions(system: LinearSwarm, positions: FloatArray,
+def tracking_rest_positions(system: LinearSwarm, dec: Decomposition, positions: FloatArray,
                             velocities: FloatArray, gains: FloatArray,
-                            tracking: NDArray[np.bool_],
-                            dec: Decomposition | None = None) -> FloatArray | None:
+                            tracking: NDArray[np.bool_]) -> FloatArray | None:
     """The positions a first-order closed loop would start from to end where the
     velocity-tracking one does: ``p_i + (v_i - v̄_i) / k_i`` on the rows of tracking
     roots, ``p_i`` elsewhere.
@@ -501,14 +500,14 @@ def tracking_rest_positions(system: LinearSwarm, positions: FloatArray,
     ----------
     system : LinearSwarm
         The segment's first-order closed loop (n agents, dimension m).
+    dec : Decomposition
+        Its decomposition without positions (its groups, their roots and drifts).
     positions, velocities : ndarray, shape (n, m)
         Positions (units) and inner-loop velocities (units / s) at the segment start.
     gains : ndarray, shape (n,)
         Inner-loop gains (1/s).
     tracking : ndarray of bool, shape (n,)
         Rows of velocity-tracking bodies.
-    dec : Decomposition, optional
-        The system's decomposition without positions (computed if not given).
 
     Returns
     -------
@@ -519,7 +518,6 @@ def tracking_rest_positions(system: LinearSwarm, positions: FloatArray,
     n, m = system.n, system.m
     p = np.asarray(positions, dtype=np.float64).reshape(n, m)
     v = np.asarray(velocities, dtype=np.float64).reshape(n, m)
-    dec = decompose(system) if dec is None else dec
     drift = np.full((n, m), np.nan)
     is_root = np.zeros(n, dtype=bool)
     for g in dec.groups:
