@@ -19,14 +19,10 @@ def test_ruff() -> None:
 
 @pytest.mark.timeout(660)
 def test_mypy() -> None:
-    """mypy's verdict: from the session's run (:func:`tests.conftest._start_mypy`), or,
-    without a session that names its file (this test run some other way), one run here."""
+    """mypy's verdict, from the session's run (:func:`tests.conftest._start_mypy`, started
+    whenever this test is selected)."""
     result = os.environ.get(MYPY_RESULT)
-    if result is None:
-        res = subprocess.run([tool("mypy")], cwd=ROOT, capture_output=True, text=True,
-                             timeout=600)
-        assert res.returncode == 0, res.stdout + res.stderr
-        return
+    assert result, f"{MYPY_RESULT} unset: tests/conftest.py's pytest_sessionstart names it"
     wait_for(Path(result).exists, 600, "the session's mypy")
     verdict = json.loads(Path(result).read_text())
     assert verdict["returncode"] == 0, verdict["output"]
