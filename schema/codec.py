@@ -9,6 +9,7 @@ and count. Never pickle.
 from __future__ import annotations
 
 import math
+import struct
 from collections import Counter
 from collections.abc import Callable
 from typing import Any, TypeVar
@@ -40,6 +41,8 @@ _SINCE = {"batch": 2, "control": 3, "inject": 3}
 """Message type → the schema version of its current form (1 if absent): ``batch`` came
 with version 2; ``control`` (``seq``) and ``inject`` (``nonce``) took their form in 3."""
 _CLASSES = {name: cls for cls, name in _TYPES.items()}
+_SINCE_OF = {cls: _SINCE.get(name, 1) for cls, name in _TYPES.items()}
+"""Message class → the schema version of its current form."""
 _ACTIONS = ("start", "stop")
 
 
@@ -117,13 +120,18 @@ _FEW = 32
 
 
 def _array(d: dict[str, Any], key: str, count: int) -> FloatArray:
-    raw = _get(d, key, bytes)
+    raw = d.get(key)
+    if type(raw) is not bytes:
+        raw = _get(d, key, bytes)
     if len(raw) != 8 * count:
         raise WireError("shape", f"field {key!r} has {len(raw) // 8} values, expected {count}")
+    if count <= _FEW:  # a few values (a command, a small state): checked as Python floats
+        vals = struct.unpack(f"<{count}d", raw)
+        if not all(map(math.isfinite, vals)):
+            raise WireError("non-finite", f"field {key!r}")
+        return np.array(vals, dtype=np.float64)
     arr = np.frombuffer(raw, dtype="<f8").astype(np.float64)  # writable, native order
-    # a few values (a command, a small state): checked as floats, cheaper than numpy's call
-    finite = all(map(math.isfinite, arr.tolist())) if count <= _FEW else np.isfinite(arr).all()
-    if not finite:
+    if not np.isfinite(arr).all():
         raise WireError("non-finite", f"field {key!r}")
     return arr
 
@@ -184,14 +192,20 @@ def _header(payload: bytes, run: str, expect: type[Message] | None
     cls = _CLASSES.get(kind) if isinstance(kind, str) else None
     if cls is None:
         raise WireError("type", f"unknown type {kind!r}")
-    since = _SINCE.get(str(kind), 1)
+    since = _SINCE_OF[cls]
     if v < since:
         raise WireError("version", f"type {kind!r} needs version {since}, got {v}")
     if expect is not None and cls is not expect:
         raise WireError("type", f"got {kind!r} where {_TYPES[expect]!r} belongs")
-    if _get(d, "run", str) != run:
-        raise WireError("run", f"message of run {d['run']!r}")
-    return d, cls, _finite(d, "t")
+    got = d.get("run")
+    if type(got) is not str:
+        got = _get(d, "run", str)
+    if got != run:
+        raise WireError("run", f"message of run {got!r}")
+    t = d.get("t")
+    if type(t) is not float or not math.isfinite(t):  # the common case first, then _finite
+        t = _finite(d, "t")
+    return d, cls, t
 
 
 BATCH_TIME_TOL = 1e-6
@@ -333,15 +347,22 @@ def _state(d: dict[str, Any], run: str, t: float, dim: int | None,
 
 def _command(d: dict[str, Any], run: str, t: float, dim: int | None,
              ids: tuple[int, ...] | None) -> Command:
-    agent = _get(d, "agent", int)
+    agent, tick, seq, age = d.get("agent"), d.get("tick"), d.get("seq"), d.get("age")
+    if type(agent) is not int:
+        agent = _get(d, "agent", int)
     if ids is not None and agent not in ids:
         raise WireError("unknown-agent", f"agent {agent}")
     if dim is None:
         raw = _get(d, "u", bytes)
         dim = len(raw) // 8
     u = _array(d, "u", dim)
-    return Command(run, agent, _get(d, "tick", int), t, u, _finite(d, "age"),
-                   _get(d, "seq", int))
+    if type(tick) is not int:
+        tick = _get(d, "tick", int)
+    if type(age) is not float or not math.isfinite(age):
+        age = _finite(d, "age")
+    if type(seq) is not int:
+        seq = _get(d, "seq", int)
+    return Command(run, agent, tick, t, u, age, seq)
 
 
 def _control(d: dict[str, Any], run: str, t: float, dim: int | None,
