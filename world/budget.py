@@ -85,23 +85,33 @@ class Buckets:
                  clock: Callable[[], float] | None = None) -> None:
         self.budgets = dict(BUDGETS if budgets is None else budgets)
         self._clock = time.monotonic if clock is None else clock
-        self._state: dict[tuple[str, str], tuple[float, float, float]] = {}
+        self._state: dict[tuple[str, str], list[float]] = {}
+        """(identity, kind) → [samples left, bytes left, wall s of the last charge]."""
         self._lock = threading.Lock()
 
     def charge(self, identity: str, kind: str, nbytes: int, rows: int = 1) -> str | None:
         """Charge one sample of ``nbytes`` bytes; None if within budget, else the drop
         reason (``oversize`` or ``budget``)."""
         b = self.budgets[kind]
-        if nbytes > b.cap(rows):
+        if nbytes > b.max_bytes + b.row_bytes * rows:  # Budget.cap, inline: once a sample
             return "oversize"
         now = float(self._clock())
         with self._lock:
-            n, nb, last = self._state.get((identity, kind), (b.burst, b.bytes_per_s, now))
-            dt = max(0.0, now - last)
-            n = min(b.burst, n + dt * b.per_s)
-            nb = min(b.bytes_per_s, nb + dt * b.bytes_per_s)
+            st = self._state.get((identity, kind))
+            if st is None:
+                st = self._state[identity, kind] = [b.burst, b.bytes_per_s, now]
+            dt = now - st[2]
+            if dt < 0.0:
+                dt = 0.0
+            n = st[0] + dt * b.per_s
+            if n > b.burst:
+                n = b.burst
+            nb = st[1] + dt * b.bytes_per_s
+            if nb > b.bytes_per_s:
+                nb = b.bytes_per_s
+            st[2] = now
             if n < 1.0 or nb < nbytes:
-                self._state[identity, kind] = (n, nb, now)
+                st[0], st[1] = n, nb
                 return "budget"
-            self._state[identity, kind] = (n - 1.0, nb - nbytes, now)
+            st[0], st[1] = n - 1.0, nb - nbytes
         return None

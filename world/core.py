@@ -462,11 +462,13 @@ class TickPolicy:
         """The velocities applied this tick, shape (n, m) (counters updated)."""
         u = self.u_last.copy() if self.hold else np.zeros((len(self.ids), self.m))
         use = snap.alive & snap.fresh & snap.has
-        u[use] = snap.u[use]
+        np.copyto(u, snap.u, where=use[:, None])
         dead = ~snap.alive
-        u[dead] = 0.0  # a dead agent commands nothing (a tracking body brakes to rest)
-        self.dead_ticks += int(dead.sum())
-        self.missing += int((snap.alive & ~use).sum())
+        n_dead = int(np.count_nonzero(dead))
+        if n_dead:
+            u[dead] = 0.0  # a dead agent commands nothing (a tracking body brakes to rest)
+            self.dead_ticks += n_dead
+        self.missing += int(np.count_nonzero(snap.alive & ~use))
         if self.raw_rows is None:
             u, nsat = saturate(u, self.max_speed)
         else:

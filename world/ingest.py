@@ -90,6 +90,9 @@ class Ingest:
         self.id_set = frozenset(self.ids)
         self.m, self.n = scen.dim, scen.n
         self.router = KeyRouter(keys, self.ids)
+        self.run = keys.run
+        self._identity = {a: f"agent/{a}" for a in self.ids}
+        """Agent id → the identity its samples are charged to."""
         self.inbox, self.crashes, self.recorder = inbox, crashes, recorder
         self.log, self.rlog = log, RateLimitedLog(log)
         self.announce = announce
@@ -116,11 +119,12 @@ class Ingest:
         message of the run could be is dropped before its bytes are copied."""
         key = str(sample.key_expr)
         try:
-            size = len(sample.payload)
+            zbytes = sample.payload
+            size = len(zbytes)
             if size > self.sample_cap:
                 self._too_big(key, size)
                 return
-            payload = sample.payload.to_bytes()
+            payload = zbytes.to_bytes()
         except Exception:  # a payload zenoh cannot hand over: nothing to record
             self.drops.add(key, "?", "internal")
             return
@@ -193,22 +197,22 @@ class Ingest:
         self._drop(key, src, exc)
 
     def _on_cmd(self, key: str, src: int, payload: bytes) -> None:
-        who = str(src)
-        over = self.buckets.charge(f"agent/{src}", "cmd", len(payload))
+        over = self.buckets.charge(self._identity[src], "cmd", len(payload))
         if over is not None:
-            self._refuse(key, who, payload, WireError(over, f"{len(payload)} bytes"))
+            self._refuse(key, str(src), payload, WireError(over, f"{len(payload)} bytes"))
             return
         try:
             # the key's agent is a scenario id (checked by the caller) and must be the sender
-            cmd = decode(payload, self.keys.run, Command, dim=self.m)
+            cmd = decode(payload, self.run, Command, dim=self.m)
             if cmd.agent != src:
                 raise WireError("source", f"agent {cmd.agent} published under {src}")
         except WireError as exc:
-            self._refuse(key, who, payload, exc)
+            self._refuse(key, str(src), payload, exc)
             return
         why = self.inbox.command(cmd)
         if why is not None:
-            self._refuse(key, who, payload, WireError(why, f"tick {cmd.tick}, seq {cmd.seq}"))
+            self._refuse(key, str(src), payload,
+                         WireError(why, f"tick {cmd.tick}, seq {cmd.seq}"))
             return
         self.recorder.write(key, payload)
 
