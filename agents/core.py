@@ -580,6 +580,9 @@ class HostController:
         self._g_vals = np.concatenate(vals)
         self._g_len = k * m
         self.crashed = np.zeros(k, dtype=bool)
+        self._every = np.arange(k, dtype=np.intp)
+        """Every hosted agent's row (a step's ``rows`` when they all send; read-only)."""
+        self._every.flags.writeable = False
         self._uni = np.array([law.body is not None and law.body.maps_inputs for law in laws],
                              dtype=bool)
         """Hosted unicycles: their batched commands are mapped to ``(v, ω)``."""
@@ -662,7 +665,7 @@ class HostController:
         """:meth:`step` without the product: every sending agent through its own
         controller (one hosted agent, or a law other than displacement consensus)."""
         rows: list[int] = []
-        us: list[FloatArray] = []
+        u = np.empty((len(self.ctls), self.m))
         garbage: list[tuple[int, bytes]] = []
         crashed: list[int] = []
         for h, ctl in enumerate(self.ctls):
@@ -675,13 +678,13 @@ class HostController:
                 crashed.append(ctl.id)
                 continue
             if isinstance(out, Command):
+                u[len(rows)] = out.u
                 rows.append(h)
-                us.append(out.u)
             elif isinstance(out, Garbage):
                 garbage.append((ctl.id, out.payload))
-        return HostStep(np.array(rows, dtype=np.intp),
-                        np.array(us, dtype=np.float64).reshape(len(rows), self.m),
-                        garbage, crashed)
+        n = len(rows)
+        return HostStep(self._every if n == len(self.ctls) else np.array(rows, dtype=np.intp),
+                        u[:n], garbage, crashed)
 
 
 class Schedule:

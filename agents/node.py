@@ -376,6 +376,9 @@ class Host:
                        for c in self.ctl.ctls]
         self._by_inject = {self.keys.agent_inject(a.id): a for a in self.agents}
         self.seq = 0
+        self._hosted_ids = tuple(self.ctl.ids.tolist())
+        """The hosted agents' ids, in host order (a step's rows index them)."""
+        self._max_age = scen.run.max_age
         self.feed = StateFeed(cfg, self.ctl.rows, self._on_state, self.drop)
         self.world_loss = WorldLoss(cfg.world_loss_timeout)
         self.final_seen = threading.Event()
@@ -469,7 +472,7 @@ class Host:
         """Publish one step's commands (computed from ``st``, data ``age`` old, sim s): one
         batch, or one command per agent. An agent alone in its process that reached its
         crash fault is killed with the process."""
-        max_age = self.cfg.scenario.run.max_age
+        max_age = self._max_age
         if max_age is not None and age > max_age:
             self.warn_stale(age)
         for agent in self.agents if out.crashed else ():
@@ -488,8 +491,8 @@ class Host:
                 pub.put(payload)
             else:
                 self.session.put(self.keys.agent_cmd(aid), payload)
-        ids = self.ctl.ids[out.rows]
         if self.host is not None:
+            ids = self.ctl.ids[out.rows]
             self.seq += 1
             k = len(ids)
             if k:
@@ -498,10 +501,12 @@ class Host:
                                            np.full(k, st.t), out.u, np.full(k, age),
                                            self.seq)))
             return
-        for aid, u in zip(ids.tolist(), out.u, strict=True):
+        run, tick, t, hosted = self.keys.run, st.tick, st.t, self._hosted_ids
+        for j, row in enumerate(out.rows.tolist()):
+            aid = hosted[row]
             self.seq += 1
-            self._agent_pubs[aid].put(encode(Command(self.keys.run, aid, st.tick, st.t, u,
-                                                     age, self.seq)))
+            self._agent_pubs[aid].put(encode(Command(run, aid, tick, t, out.u[j], age,
+                                                     self.seq)))
 
     def warn_stale(self, age: float) -> None:
         """Say (rate-limited) that a step's neighbour data was older than ``max_age``."""
