@@ -29,8 +29,21 @@ def fresh_run_id(tag: str) -> str:
     return f"t-{tag}-{uuid.uuid4().hex[:10]}"
 
 
-def pids_with(token: str) -> list[int]:
-    """PIDs of live processes whose command line contains ``token``."""
+def _parent_and_session(stat: str) -> tuple[int, int]:
+    """(parent pid, session id) from the text of ``/proc/<pid>/stat``."""
+    fields = stat.rsplit(")", 1)[1].split()
+    return int(fields[1]), int(fields[3])
+
+
+def pids_with(token: str, session: int | None = None) -> list[int]:
+    """PIDs of live processes whose command line contains ``token``.
+
+    With ``session`` (the session a test started its command in), only the processes of
+    that session and those that left it for a session of their own (the rerun web server
+    does) whose parent is gone or is in that session: another test's processes, whose
+    command lines may share the token (a sweep's check runs all have run ids starting
+    ``sweep-check-``), are never among them.
+    """
     out = []
     for d in Path("/proc").iterdir():
         if not d.name.isdigit() or int(d.name) == os.getpid():
@@ -40,19 +53,35 @@ def pids_with(token: str) -> list[int]:
             stat = (d / "stat").read_text()
         except OSError:
             continue
-        if token in cmd and ") Z " not in stat:
-            out.append(int(d.name))
+        if token not in cmd or ") Z " in stat:
+            continue
+        if session is not None:
+            ppid, sid = _parent_and_session(stat)
+            if sid != session and not (sid == int(d.name) and _in_session(ppid, session)):
+                continue
+        out.append(int(d.name))
     return out
 
 
-def reap(token: str, timeout: float = 5.0) -> list[int]:
-    """SIGKILL every process carrying ``token``; returns those that had to be killed."""
-    killed = pids_with(token)
+def _in_session(pid: int, session: int) -> bool:
+    """Whether ``pid`` is gone, init, or a live process of ``session``."""
+    if pid <= 1:
+        return True
+    try:
+        return _parent_and_session(Path(f"/proc/{pid}/stat").read_text())[1] == session
+    except OSError:
+        return True
+
+
+def reap(token: str, timeout: float = 5.0, session: int | None = None) -> list[int]:
+    """SIGKILL every process carrying ``token`` (with ``session``: of that session only,
+    as :func:`pids_with` selects); returns those that had to be killed."""
+    killed = pids_with(token, session)
     for pid in killed:
         with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGKILL)
     deadline = time.monotonic() + timeout
-    while pids_with(token) and time.monotonic() < deadline:
+    while pids_with(token, session) and time.monotonic() < deadline:
         time.sleep(0.05)
     return killed
 
@@ -71,7 +100,7 @@ def started(argv: list[str], token: str, **kw: object) -> Iterator[subprocess.Po
             os.killpg(proc.pid, signal.SIGKILL)
         with contextlib.suppress(subprocess.TimeoutExpired, ValueError):
             proc.communicate(timeout=10)
-        reap(token)
+        reap(token, session=proc.pid)
 
 
 class ProcessGroup:

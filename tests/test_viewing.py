@@ -80,7 +80,7 @@ def started(argv: list[str], env: dict[str, str], token: str) -> Iterator[Proc]:
         yield p
     finally:
         p.kill()
-        reap(token)
+        reap(token, session=p.proc.pid)
 
 
 @pytest.fixture
