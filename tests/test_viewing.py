@@ -22,6 +22,9 @@ SQUARE = str(ROOT / "scenarios" / "square_maneuver.toml")
 DRIFTSWARM = str(Path(sys.executable).parent / "driftswarm")
 """The console script of this interpreter's environment, called by path."""
 SIGNAL_DEADLINE_S = 2.0
+LAST_RESORT = "most recent call first"
+"""What faulthandler prints when the watchdog's last resort ends a process (every thread's
+stack): a signal test's command must end by its own path, not that way."""
 
 
 def headless_env(**extra: str) -> dict[str, str]:
@@ -309,7 +312,7 @@ def test_native_code_holding_the_gil_does_not_outlast_the_hard_exit(stderr: str)
     took = time.monotonic() - t0
     assert p.returncode == 1 and took < 20, (p.returncode, took, p.stderr)
     if stderr == "stderr":
-        assert "Timeout" in p.stderr and "most recent call first" in p.stderr, p.stderr
+        assert "Timeout" in p.stderr and LAST_RESORT in p.stderr, p.stderr
 
 
 @pytest.mark.parametrize("when", ["later", "at-once"])
@@ -362,7 +365,7 @@ def test_view_web_ends_within_2_s_of_a_signal(square_run: Path, sig: int, state:
         took = p.signal_and_time(sig)
         err = "".join(p.lines)
     assert took < SIGNAL_DEADLINE_S, (took, err[-2000:])
-    assert "Traceback" not in err
+    assert "Traceback" not in err and LAST_RESORT not in err, err[-2000:]
 
 
 @pytest.mark.multiprocess
@@ -378,6 +381,7 @@ def test_a_server_stuck_in_startup_does_not_hold_the_viewer(square_run: Path, fa
         wait_for(lambda: bool(pids_with(token)), 30, "the stuck server")
         took = p.signal_and_time(sig)
         assert took < SIGNAL_DEADLINE_S, (took, "".join(p.lines)[-2000:])
+        assert LAST_RESORT not in "".join(p.lines), "".join(p.lines)[-2000:]
         wait_for(lambda: not pids_with(token), 2.0, "the stuck server to be gone")
 
 
@@ -435,6 +439,7 @@ def test_live_viz_ends_within_2_s_of_a_signal(fake_rerun: Path, sig: int, state:
                 wait_for(lambda: bool(pids_with(str(fake_rerun))), 60, "the stuck server")
             took = p.signal_and_time(sig)
             assert took < SIGNAL_DEADLINE_S, (took, "".join(p.lines)[-2000:])
+            assert LAST_RESORT not in "".join(p.lines), "".join(p.lines)[-2000:]
             wait_for(lambda: not pids_with(str(fake_rerun)), 2.0, "the stuck server to be gone")
 
 
