@@ -93,7 +93,7 @@ class Buckets:
         """Charge one sample of ``nbytes`` bytes; None if within budget, else the drop
         reason (``oversize`` or ``budget``)."""
         b = self.budgets[kind]
-        if nbytes > b.max_bytes + b.row_bytes * rows:  # Budget.cap, inline: once a sample
+        if nbytes > b.cap(rows):
             return "oversize"
         now = float(self._clock())
         with self._lock:
