@@ -376,9 +376,6 @@ class Host:
                        for c in self.ctl.ctls]
         self._by_inject = {self.keys.agent_inject(a.id): a for a in self.agents}
         self.seq = 0
-        self._hosted_ids = tuple(self.ctl.ids.tolist())
-        """The hosted agents' ids, in host order (a step's rows index them)."""
-        self._max_age = scen.run.max_age
         self.feed = StateFeed(cfg, self.ctl.rows, self._on_state, self.drop)
         self.world_loss = WorldLoss(cfg.world_loss_timeout)
         self.final_seen = threading.Event()
@@ -472,7 +469,7 @@ class Host:
         """Publish one step's commands (computed from ``st``, data ``age`` old, sim s): one
         batch, or one command per agent. An agent alone in its process that reached its
         crash fault is killed with the process."""
-        max_age = self._max_age
+        max_age = self.ctl.max_age
         if max_age is not None and age > max_age:
             self.warn_stale(age)
         for agent in self.agents if out.crashed else ():
@@ -491,8 +488,8 @@ class Host:
                 pub.put(payload)
             else:
                 self.session.put(self.keys.agent_cmd(aid), payload)
+        ids = self.ctl.ids[out.rows]
         if self.host is not None:
-            ids = self.ctl.ids[out.rows]
             self.seq += 1
             k = len(ids)
             if k:
@@ -501,12 +498,10 @@ class Host:
                                            np.full(k, st.t), out.u, np.full(k, age),
                                            self.seq)))
             return
-        run, tick, t, hosted = self.keys.run, st.tick, st.t, self._hosted_ids
-        for j, row in enumerate(out.rows.tolist()):
-            aid = hosted[row]
+        run, tick, t = self.keys.run, st.tick, st.t
+        for aid, u in zip(ids.tolist(), out.u, strict=True):
             self.seq += 1
-            self._agent_pubs[aid].put(encode(Command(run, aid, tick, t, out.u[j], age,
-                                                     self.seq)))
+            self._agent_pubs[aid].put(encode(Command(run, aid, tick, t, u, age, self.seq)))
 
     def warn_stale(self, age: float) -> None:
         """Say (rate-limited) that a step's neighbour data was older than ``max_age``."""
@@ -582,7 +577,7 @@ class Host:
         that came back, or was lost again since, is not this loss)."""
         if self.world_loss.goes_on(since) and not self.stop.is_set():
             self.log.warning("the world did not return within %g s; exiting",
-                             self.cfg.world_loss_timeout)
+                             self.world_loss.timeout)
             self.stop.set()
 
     def _on_agent_info(self, query: Any) -> None:

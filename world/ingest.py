@@ -90,9 +90,6 @@ class Ingest:
         self.id_set = frozenset(self.ids)
         self.m, self.n = scen.dim, scen.n
         self.router = KeyRouter(keys, self.ids)
-        self.run = keys.run
-        self._identity = {a: f"agent/{a}" for a in self.ids}
-        """Agent id → the identity its samples are charged to."""
         self.inbox, self.crashes, self.recorder = inbox, crashes, recorder
         self.log, self.rlog = log, RateLimitedLog(log)
         self.announce = announce
@@ -197,13 +194,13 @@ class Ingest:
         self._drop(key, src, exc)
 
     def _on_cmd(self, key: str, src: int, payload: bytes) -> None:
-        over = self.buckets.charge(self._identity[src], "cmd", len(payload))
+        over = self.buckets.charge(f"agent/{src}", "cmd", len(payload))
         if over is not None:
             self._refuse(key, str(src), payload, WireError(over, f"{len(payload)} bytes"))
             return
         try:
             # the key's agent is a scenario id (checked by the caller) and must be the sender
-            cmd = decode(payload, self.run, Command, dim=self.m)
+            cmd = decode(payload, self.keys.run, Command, dim=self.m)
             if cmd.agent != src:
                 raise WireError("source", f"agent {cmd.agent} published under {src}")
         except WireError as exc:
