@@ -499,12 +499,16 @@ class HostStep:
         Agent id and the malformed bytes a rogue ``malformed`` agent sends instead.
     crashed : list of int
         Ids of the agents whose crash fault came due now (they stop for good).
+    commands : list of Command or None
+        The agents' commands as their own controllers made them, one per row, when
+        each agent stepped on its own (None: computed as one product).
     """
 
     rows: NDArray[np.intp]
     u: FloatArray
     garbage: list[tuple[int, bytes]]
     crashed: list[int]
+    commands: list[Command] | None = None
 
 
 class HostController:
@@ -665,6 +669,7 @@ class HostController:
         """:meth:`step` without the product: every sending agent through its own
         controller (one hosted agent, or a law other than displacement consensus)."""
         rows: list[int] = []
+        commands: list[Command] = []
         u = np.empty((len(self.ctls), self.m))
         garbage: list[tuple[int, bytes]] = []
         crashed: list[int] = []
@@ -680,11 +685,12 @@ class HostController:
             if isinstance(out, Command):
                 u[len(rows)] = out.u
                 rows.append(h)
+                commands.append(out)
             elif isinstance(out, Garbage):
                 garbage.append((ctl.id, out.payload))
         n = len(rows)
         return HostStep(self._every if n == len(self.ctls) else np.array(rows, dtype=np.intp),
-                        u[:n], garbage, crashed)
+                        u[:n], garbage, crashed, commands)
 
 
 class Schedule:

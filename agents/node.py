@@ -488,6 +488,10 @@ class Host:
                 pub.put(payload)
             else:
                 self.session.put(self.keys.agent_cmd(aid), payload)
+        if self.host is None and out.commands is not None:
+            for cmd in out.commands:  # as each agent's own controller made it (its seq)
+                self._agent_pubs[cmd.agent].put(encode(cmd))
+            return
         ids = self.ctl.ids[out.rows]
         if self.host is not None:
             self.seq += 1
