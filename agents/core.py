@@ -493,22 +493,36 @@ class HostStep:
     ----------
     rows : ndarray of int, shape (r,)
         Which hosted agents (positions in the host's order) send a command.
-    u : ndarray, shape (r, m)
-        Their commands (units / s).
     garbage : list of (int, bytes)
         Agent id and the malformed bytes a rogue ``malformed`` agent sends instead.
     crashed : list of int
         Ids of the agents whose crash fault came due now (they stop for good).
     commands : list of Command or None
-        The agents' commands as their own controllers made them, one per row, when
-        each agent stepped on its own (None: computed as one product).
+        When each agent stepped through its own controller: their commands as those
+        controllers made them (each with its agent's own ``seq``), one per row.
+    product : ndarray, shape (r, m), or None
+        When the rows were computed as one product: their commands (units / s).
+    m : int
+        Dimension of a command.
     """
 
     rows: NDArray[np.intp]
-    u: FloatArray
     garbage: list[tuple[int, bytes]]
     crashed: list[int]
-    commands: list[Command] | None = None
+    commands: list[Command] | None
+    product: FloatArray | None
+    m: int
+
+    @functools.cached_property
+    def u(self) -> FloatArray:
+        """The rows' commands, shape (r, m) (units / s): the product, or the agents' own
+        commands stacked (only when asked: an agent alone sends its command as it is)."""
+        if self.product is not None:
+            return self.product
+        u = np.empty((len(self.commands or ()), self.m))
+        for i, cmd in enumerate(self.commands or ()):
+            u[i] = cmd.u
+        return u
 
 
 class HostController:
@@ -663,14 +677,13 @@ class HostController:
                 if isinstance(out, Garbage):
                     garbage.append((ctl.id, out.payload))
         rows = np.flatnonzero(send).astype(np.intp)
-        return HostStep(rows, u[rows], garbage, crashed)
+        return HostStep(rows, garbage, crashed, None, u[rows], self.m)
 
     def _step_each(self, st: State, age: float, due: NDArray[np.bool_] | None) -> HostStep:
         """:meth:`step` without the product: every sending agent through its own
         controller (one hosted agent, or a law other than displacement consensus)."""
         rows: list[int] = []
         commands: list[Command] = []
-        u = np.empty((len(self.ctls), self.m))
         garbage: list[tuple[int, bytes]] = []
         crashed: list[int] = []
         for h, ctl in enumerate(self.ctls):
@@ -683,14 +696,13 @@ class HostController:
                 crashed.append(ctl.id)
                 continue
             if isinstance(out, Command):
-                u[len(rows)] = out.u
                 rows.append(h)
                 commands.append(out)
             elif isinstance(out, Garbage):
                 garbage.append((ctl.id, out.payload))
-        n = len(rows)
-        return HostStep(self._every if n == len(self.ctls) else np.array(rows, dtype=np.intp),
-                        u[:n], garbage, crashed, commands)
+        every = len(rows) == len(self.ctls)
+        return HostStep(self._every if every else np.array(rows, dtype=np.intp), garbage,
+                        crashed, commands, None, self.m)
 
 
 class Schedule:
