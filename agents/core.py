@@ -367,7 +367,9 @@ class AgentController:
             return None
         return rows if self._own_history else rows[self._local]
 
-    def _command(self, st: State, u: FloatArray, age: float) -> Command:
+    def command(self, st: State, u: FloatArray, age: float) -> Command:
+        """This agent's command ``u`` for ``st`` (data ``age`` old, sim s), numbered by its
+        own counter (:attr:`seq`, one more per command made)."""
         self.seq += 1
         return Command(self.run_id, self.id, st.tick, st.t, u, age, self.seq)
 
@@ -402,9 +404,9 @@ class AgentController:
             law, pos = self.law, st.positions
             measured = sense(law, pos[law.index], pos[self._neighbours])
             if law.body is None:
-                return self._command(st, self.control(law, measured), age)
+                return self.command(st, self.control(law, measured), age)
             inputs = self._inputs(st, law, self.control(law, _body_frame(law, measured)))
-            return None if inputs is None else self._command(st, inputs, age)
+            return None if inputs is None else self.command(st, inputs, age)
         rogue = f.rogue(t, self.m)
         if rogue is not None:
             self.counts["rogue"] += 1
@@ -427,7 +429,7 @@ class AgentController:
             if inputs is None:
                 return None
             u = inputs
-        return self._command(st, u, age)
+        return self.command(st, u, age)
 
     def _inputs(self, st: State, law: LocalLaw, u: FloatArray) -> FloatArray | None:
         """What the body takes for the law's ``u``: a unicycle's ``(v, ω)`` from its
@@ -498,12 +500,17 @@ class HostStep:
     crashed : list of int
         Ids of the agents whose crash fault came due now (they stop for good).
     commands : list of Command or None
-        When each agent stepped through its own controller: their commands as those
-        controllers made them (each with its agent's own ``seq``), one per row.
+        Set when every hosted agent stepped through its own controller (the host's
+        agents are not computed as one product): the commands those controllers made,
+        one per row, each with its agent's own ``seq``.
     product : ndarray, shape (r, m), or None
-        When the rows were computed as one product: their commands (units / s).
+        Set when the rows were computed as one product: their commands. Exactly one of
+        ``commands`` and ``product`` is set.
     m : int
         Dimension of a command.
+
+    A command is the body's input: a velocity (units / s), or a unicycle's ``(v, ω)``
+    (units / s, rad / s).
     """
 
     rows: NDArray[np.intp]
@@ -515,8 +522,9 @@ class HostStep:
 
     @functools.cached_property
     def u(self) -> FloatArray:
-        """The rows' commands, shape (r, m) (units / s): the product, or the agents' own
-        commands stacked (only when asked: an agent alone sends its command as it is)."""
+        """The rows' commands, shape (r, m): the product, or the agents' own commands
+        stacked on first use (a process of per-agent commands publishes them as they
+        are and never asks)."""
         if self.product is not None:
             return self.product
         u = np.empty((len(self.commands or ()), self.m))

@@ -66,7 +66,7 @@ from driftswarm.runtime.world_loss import WorldLoss
 from driftswarm.schema.assembly import StateAssembler
 from driftswarm.schema.codec import DropCounter, decode, encode
 from driftswarm.schema.keys import Keys, blocks_of_rows, host_blocks
-from driftswarm.schema.messages import Ack, Batch, Command, Control, Event, Info, Inject, State, WireError
+from driftswarm.schema.messages import Ack, Batch, Control, Event, Info, Inject, State, WireError
 from driftswarm.schema.scenario import Scenario
 from driftswarm.theory.local import ControlLaw, LocalLaw, displacement_consensus
 
@@ -376,6 +376,7 @@ class Host:
                        for c in self.ctl.ctls]
         self._by_inject = {self.keys.agent_inject(a.id): a for a in self.agents}
         self.seq = 0
+        """Batches sent (a batch's ``seq``; a command carries its agent's own counter)."""
         self.feed = StateFeed(cfg, self.ctl.rows, self._on_state, self.drop)
         self.world_loss = WorldLoss(cfg.world_loss_timeout)
         self.final_seen = threading.Event()
@@ -492,9 +493,9 @@ class Host:
             for cmd in out.commands:  # as each agent's own controller made it (its seq)
                 self._agent_pubs[cmd.agent].put(encode(cmd))
             return
-        ids = self.ctl.ids[out.rows]
         if self.host is not None:
             self.seq += 1
+            ids = self.ctl.ids[out.rows]
             k = len(ids)
             if k:
                 self._pub.put(encode(Batch(self.keys.run, self.host, st.t, ids,
@@ -502,10 +503,10 @@ class Host:
                                            np.full(k, st.t), out.u, np.full(k, age),
                                            self.seq)))
             return
-        run, tick, t = self.keys.run, st.tick, st.t
-        for aid, u in zip(ids.tolist(), out.u, strict=True):
-            self.seq += 1
-            self._agent_pubs[aid].put(encode(Command(run, aid, tick, t, u, age, self.seq)))
+        ctls = self.ctl.ctls  # per-agent commands computed as one product
+        for h, u in zip(out.rows.tolist(), out.u, strict=True):
+            cmd = ctls[h].command(st, u, age)
+            self._agent_pubs[cmd.agent].put(encode(cmd))
 
     def warn_stale(self, age: float) -> None:
         """Say (rate-limited) that a step's neighbour data was older than ``max_age``."""

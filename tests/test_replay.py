@@ -24,7 +24,7 @@ from driftswarm.schema.codec import decode, encode
 from driftswarm.schema.keys import Keys
 from driftswarm.schema.messages import Ack, Command, Control, Inject, State
 from driftswarm.schema.scenario import override_run, parse_scenario
-from driftswarm.theory.local import laws_for
+from driftswarm.theory.local import displacement_consensus, laws_for
 from driftswarm.viz import view as view_module
 from driftswarm.viz.view import SwarmView, _follow
 
@@ -111,6 +111,28 @@ def test_lockstep_agent_answers_each_state_once_and_counts_a_replay() -> None:
     h.feed._on_whole(state(3))  # the world's next state is taken
     assert [decode(p, RUN, Command).tick for _k, p in sent.puts][-1] == 3
 
+
+
+@pytest.mark.parametrize("law", ["product", "each"])
+def test_per_agent_commands_carry_each_agents_own_counter(law: str) -> None:
+    """A process hosting two agents that sends per-agent commands (no hosting block):
+    each agent's commands are numbered 1, 2, 3 by its own counter (``Command.seq``),
+    whether the two are computed as one product (the default law) or each through its
+    own controller (another law)."""
+    scen = parse_scenario(SCENARIO)
+    extra = {} if law == "product" else {"law": lambda lw, measured:
+                                         displacement_consensus(lw, measured)}
+    cfg = AgentConfig(scenario=scen, agent_ids=IDS, laws=tuple(laws_for(scen, list(IDS))),
+                      run_id=RUN, **extra)
+    sent = Sent()
+    h = Host(cfg, list(cfg.laws), sent, threading.Event())
+    h._agent_pubs = {a: sent for a in IDS}
+    assert h.host is None and h.ctl.batched == (law == "product")
+    for k in range(3):
+        h.feed._on_whole(state(k))
+    cmds = [decode(p, RUN, Command) for _k, p in sent.puts]
+    assert {a: [(c.tick, c.seq) for c in cmds if c.agent == a] for a in IDS} == \
+        {a: [(0, 1), (1, 2), (2, 3)] for a in IDS}
 
 def test_realtime_agent_keeps_its_newest_state_and_clock_under_a_replay() -> None:
     h, _sent = host("realtime")
