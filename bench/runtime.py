@@ -183,7 +183,8 @@ def lockstep_table(d: Path, sizes: list[int], ticks: int, rtt: dict[str, float],
     """Lockstep, one process per agent, beside the echo floor, ``pairs`` times per size
     (a run, then its floors: one row each); then, pair by pair, the run's tick p50 over
     the floor's with the agent's work, and its ticks/s over that floor's rounds/s, with
-    their medians. Returns an agent's RSS (KiB)."""
+    their medians, and the run's CPU per tick (the world and every agent process) over
+    that floor's (the pinger and every echo process). Returns an agent's RSS (KiB)."""
     print("| lockstep n | all up / first tick after launch, s | ticks/s | tick p50 ms "
           "| tick p99 ms | p50 / RTT | floor p50 ms (n echo processes) | floor / RTT "
           "| CPU us per tick: world, agent (mean); pinger, echo process "
@@ -191,7 +192,7 @@ def lockstep_table(d: Path, sizes: list[int], ticks: int, rtt: dict[str, float],
           "alone, hot) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     rss_kib = None
-    ratios: dict[int, list[tuple[float, float]]] = {}
+    ratios: dict[int, list[tuple[float, float, float]]] = {}
     for n in [n for n in sizes for _ in range(pairs)]:
         scen = d / f"s{n}.toml"
         write_grid_tree(scen, n, duration=ticks * 0.01)
@@ -214,14 +215,18 @@ def lockstep_table(d: Path, sizes: list[int], ticks: int, rtt: dict[str, float],
               f"{cpu_txt}{floor['pinger_cpu'] * 1e6:.0f}, {floor['echo_cpu'] * 1e6:.0f} | "
               f"{worked['p50'] * 1e3:.2f}, {worked['pinger_cpu'] * 1e6:.0f}, "
               f"{worked['echo_cpu'] * 1e6:.0f} ({hot * 1e6:.0f}) |", flush=True)
-        ratios.setdefault(n, []).append((lat["p50"] / worked["p50"], tps / worked["rate"]))
+        run_cpu = cpu["world"] + n * cpu["agent_mean"] if cpu else float("nan")
+        ratios.setdefault(n, []).append((lat["p50"] / worked["p50"], tps / worked["rate"],
+                                         run_cpu / (worked["pinger_cpu"]
+                                                    + n * worked["echo_cpu"])))
     print("\n# the run over its floor (echo + the agent's work), pair by pair: tick p50 / "
-          "floor p50; ticks/s / floor rounds/s")
+          "floor p50; ticks/s / floor rounds/s; CPU per tick, run / floor")
     for n, rs in ratios.items():
-        p50s, rates = zip(*rs, strict=True)
+        p50s, rates, cpus = zip(*rs, strict=True)
         print(f"# n = {n}: p50 {', '.join(f'{r:.2f}' for r in p50s)} (median "
               f"{np.median(p50s):.2f}); ticks/s {', '.join(f'{r:.2f}' for r in rates)} "
-              f"(median {np.median(rates):.2f})")
+              f"(median {np.median(rates):.2f}); CPU {', '.join(f'{r:.2f}' for r in cpus)} "
+              f"(median {np.median(cpus):.2f})")
     return rss_kib
 
 
