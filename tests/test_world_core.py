@@ -72,6 +72,53 @@ def test_lockstep_wait_completes_on_the_last_answer_and_stalls_the_silent() -> N
     assert box.liveliness(9, False) == "left" and box.liveliness(9, True) == "rejoined"
 
 
+
+@pytest.mark.parametrize("silent", [(4, 7, 9), (7, 9)], ids=["all", "some"])
+def test_a_stalled_agent_that_answers_late_is_waited_for_again(silent: tuple[int, ...]
+                                                               ) -> None:
+    """Agents miss tick 0 (a slow first step under load) and are stalled. Their late
+    answers for tick 0 arrive during tick 1: the world waits for them again at tick 1,
+    and they catch up, instead of the world outrunning them to the end of the run (when
+    every agent is stalled, it waits for nobody, and each answer is for a tick gone)."""
+    box = Inbox(IDS, 2)
+    for a in IDS:
+        box.liveliness(a, True)
+    stop = threading.Event()
+    box.begin_tick(0)
+    for a in set(IDS) - set(silent):
+        box.command(cmd(a, 0, [0, 0]))
+    snap = box.await_tick(stop, timeout=0.05)
+    assert not snap.complete and box.stalled == set(silent)
+    box.begin_tick(1)
+    for a in set(IDS) - set(silent):
+        box.command(cmd(a, 1, [0, 0]))
+    for a in silent:
+        assert box.command(cmd(a, 0, [1, 1])) == "stale"  # late: not taken, but heard
+    assert box.stalled == set()
+    snap = box.await_tick(stop, timeout=0.05)
+    assert not snap.complete and snap.fresh_ids == set(IDS) - set(silent)
+    assert box.stalled == set(silent)  # missed tick 1 as well: stalled again
+    box.begin_tick(2)
+    for a in IDS:
+        box.command(cmd(a, 2, [0, 0]))
+    snap = box.await_tick(stop, timeout=5.0)
+    assert snap.complete and snap.fresh_ids == set(IDS) and box.stalled == set()
+
+
+def test_a_late_batch_row_un_stalls_its_agent() -> None:
+    box = Inbox(IDS, 2)
+    for a in IDS:
+        box.liveliness(a, True)
+    stop = threading.Event()
+    box.begin_tick(0)
+    box.await_tick(stop, timeout=0.05)
+    assert box.stalled == set(IDS)
+    box.begin_tick(1)
+    late = Batch("r", 0, 0.0, np.array([4, 7], dtype=np.int64), np.zeros(2, dtype=np.int64),
+                 np.array([0.0, 0.0]), np.zeros((2, 2)), np.zeros(2), 1)
+    assert box.batch(late) == {"stale": 2}
+    assert box.stalled == {9}
+
 def test_lockstep_wait_is_woken_by_a_command_from_another_thread() -> None:
     box = Inbox((4,), 2)
     box.liveliness(4, True)

@@ -190,7 +190,8 @@ class Inbox:
         self.ever_alive = np.zeros(self.n, dtype=bool)
         self.answered = np.zeros(self.n, dtype=bool)
         self.stalled_rows = np.zeros(self.n, dtype=bool)
-        """Agents that missed a lockstep wait: not waited for again until they answer."""
+        """Agents that missed a lockstep wait: not waited for again until a command of
+        theirs arrives, for any tick."""
         self._n_alive = self._n_answered = self._n_stalled = 0
         self.current_tick = -1
         self.viewer_up = False
@@ -235,9 +236,16 @@ class Inbox:
         only its first answer to that tick (``stale``, ``duplicate``); in realtime only
         a command newer than the last one taken from that agent, by sequence number and
         by time (``replay``).
+
+        A stalled agent is waited for again from any command of its own, a late one
+        included: a world that waits for nobody would otherwise outrun every stalled
+        agent for good (each answer would be for a tick already gone).
         """
         i = self.row_of[cmd.agent]
         with self.cond:
+            if self.stalled_rows[i]:
+                self.stalled_rows[i] = False
+                self._n_stalled -= 1
             if self.lockstep:
                 if cmd.tick != self.current_tick:
                     return "stale"
@@ -253,9 +261,6 @@ class Inbox:
                 if not self.answered[i]:
                     self.answered[i] = True
                     self._n_answered += 1
-                if self.stalled_rows[i]:
-                    self.stalled_rows[i] = False
-                    self._n_stalled -= 1
                 if self.all_answered():
                     self.cond.notify_all()
         return None
@@ -273,6 +278,7 @@ class Inbox:
         rows = self.rows(b.ids)
         dropped: dict[str, int] = {}
         with self.cond:
+            self._unstall(rows)  # heard from, late or not (:meth:`command`)
             if self.lockstep:
                 ok = b.ticks == self.current_tick
                 if not ok.all():
@@ -303,7 +309,6 @@ class Inbox:
                 new = cur[~self.answered[cur]]
                 self.answered[new] = True
                 self._n_answered += len(new)
-                self._unstall(cur)
                 if self.all_answered():
                     self.cond.notify_all()
         return dropped
@@ -403,8 +408,9 @@ class Inbox:
 
     def await_tick(self, stop: threading.Event, timeout: float) -> Snapshot:
         """Lockstep: wait up to ``timeout`` wall seconds for every live agent's command
-        for the current tick. Those who miss it are stalled (not waited for again until
-        they answer a tick)."""
+        for the current tick. Those who miss it are stalled: not waited for again until a
+        command of theirs arrives (:meth:`command`), so an agent slower than ``timeout``
+        at every tick is waited for at every tick it is heard from."""
         with self.cond:
             ok = self.cond.wait_for(lambda: stop.is_set() or self.all_answered(),
                                     timeout=timeout)
