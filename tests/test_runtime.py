@@ -107,7 +107,10 @@ def test_two_runs_at_once_are_bit_identical_and_do_not_interfere(
 def test_realtime_drift_matches_prediction(tmp_path: Path, run_id: str) -> None:
     """Realtime at --speed 5, shortened to 60 s of simulated time, with dt = 0.04 s (a tenth
     of the loop's forward-Euler bound, 0.44 s; 1,500 ticks instead of 6,000: the paper's
-    own dt is the lockstep paper run's).
+    own dt is the lockstep paper run's) and the agents at 25 Hz, one command per world
+    tick. (At the default 50 Hz the nine agents send 2,250 commands per wall second; with
+    the suite's other worker busy, one CI run's data ages reached 0.17 s at p99 and
+    0.32 s at most, at the delay margin, and the shape error was 5 %.)
 
     Tolerance: theory says sampling and delays leave ṽ unchanged while the run is
     stable (the paper run's delay margin is 0.33 s, far above the ~20 ms data age
@@ -119,7 +122,8 @@ def test_realtime_drift_matches_prediction(tmp_path: Path, run_id: str) -> None:
     measured in bench/ against the issue's 2 % target.
     """
     scen = tmp_path / "paper_dt04.toml"
-    scen.write_text(Path(PAPER).read_text().replace("dt = 0.01\n", "dt = 0.04\n"))
+    scen.write_text(Path(PAPER).read_text().replace("dt = 0.01\n",
+                                                    "dt = 0.04\nagent_rate = 25.0\n"))
     res = run_cli(["run", str(scen), "--mode", "realtime", "--speed", "5", "--duration", "60",
                    "--run-id", run_id, "--out", str(tmp_path)], run_id, timeout=180)
     assert res.returncode == 0, res.stderr[-2000:]
@@ -129,6 +133,7 @@ def test_realtime_drift_matches_prediction(tmp_path: Path, run_id: str) -> None:
     assert out["shape_error_relative"] < 0.03
     ages = np.concatenate([c.age for c in run.commands.values()])
     assert ages.max() > 0  # ages are tracked, not faked
+    assert run.scenario.agents[0].rate is None and run.scenario.run.agent_rate == 25.0
     assert run.meta["mode"] == "realtime"
     rt = out["realtime"]  # what the world actually held against the wall clock
     n_ticks = round(60 / run.scenario.run.dt)  # the world's ticks (--duration 60)
