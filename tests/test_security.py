@@ -102,7 +102,9 @@ def test_an_attacker_with_run_credentials_changes_nothing(
         tmp_path: Path, scenario_file: Any, procs: ProcessGroup) -> None:
     import zenoh
 
-    scen = scenario_file(SCENARIO)
+    # 30 s (3,000 ticks, about 3 s of lockstep loop here): the attack below must be over while
+    # the loop runs; with 15 s, one CI run's loop ended first (its probes never arrived)
+    scen = scenario_file(SCENARIO.replace("duration = 15.0", "duration = 30.0"))
     ref = fresh_run_id("insecure")
     res = run_cli(["run", str(scen), "--insecure", "--run-id", ref, "--out", str(tmp_path)],
                   ref, timeout=120)
@@ -176,7 +178,7 @@ def test_an_attacker_with_run_credentials_changes_nothing(
     by_key = attacked.meta["malformed"]["by_key"]
     assert by_key == [], by_key
     assert attacked.meta["missing_commands"] == reference.meta["missing_commands"] == 0
-    assert len(attacked.t) == len(reference.t) == 1501
+    assert len(attacked.t) == len(reference.t) == 3001
     assert np.array_equal(attacked.positions, reference.positions)  # bit-identical
     recorded = list(Samples(run_dir / "run.mcap").records())
     assert all(key.startswith(keys.prefix + "/agent/") or key.startswith(keys.prefix + "/world/")
