@@ -489,10 +489,6 @@ class Host:
                 pub.put(payload)
             else:
                 self.session.put(self.keys.agent_cmd(aid), payload)
-        if self.host is None and out.commands is not None:
-            for cmd in out.commands:  # as each agent's own controller made it (its seq)
-                self._agent_pubs[cmd.agent].put(encode(cmd))
-            return
         if self.host is not None:
             self.seq += 1
             ids = self.ctl.ids[out.rows]
@@ -503,9 +499,12 @@ class Host:
                                            np.full(k, st.t), out.u, np.full(k, age),
                                            self.seq)))
             return
-        ctls = self.ctl.ctls  # per-agent commands computed as one product
-        for h, u in zip(out.rows.tolist(), out.u, strict=True):
-            cmd = ctls[h].command(st, u, age)
+        # per agent: as each agent's controller made it, or numbered by that controller
+        # from the product's row (either way the agent's own seq)
+        ctls = self.ctl.ctls
+        commands = out.commands if out.commands is not None else [
+            ctls[h].command(st, u, age) for h, u in zip(out.rows.tolist(), out.u, strict=True)]
+        for cmd in commands:
             self._agent_pubs[cmd.agent].put(encode(cmd))
 
     def warn_stale(self, age: float) -> None:
